@@ -1,0 +1,164 @@
+"""What an operator core is, as the adapter (pipeline/adapter.py) sees it.
+
+A core is a pure step (STYLE.md §1): parameters, state, an input message in,
+outputs back. It knows no zenoh: the adapter subscribes to its ``inputs()``,
+decodes and validates every payload at the edge, calls ``step`` on the
+adapter's own thread (never in a zenoh callback), and publishes what ``step``
+returns. Tests drive cores directly, without a bus.
+
+For speed a core mutates its own state in place (a fresh immutable state per
+1 kHz sample would cost more than the filter); ``snapshot``/``restore`` give
+the serialisable state that resume-equals-uninterrupted tests compare.
+
+A core's constructor must have no side effects (no ports opened, no files
+written): the dataflow validator builds every core of every machine just to
+read its keys. Devices are opened in ``run`` (sources) or on first ``step``.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from msgspec import Struct
+
+# What a core publishes: (key, message). A message may be pre-encoded bytes.
+Output = tuple[str, Struct | bytes]
+Outputs = Iterable[Output]
+
+
+@dataclass(frozen=True)
+class Input:
+    """One subscription of a core.
+
+    ``msg_type`` None hands the core the raw payload bytes (the recorder).
+    ``queue``: ``fifo`` is lossless and keeps arrival order across all fifo
+    inputs of the core; ``latest`` keeps only the newest message per key
+    (a viewer). ``kind``: ``sample`` (publications), ``liveliness`` (the core
+    gets a ``Presence`` when a token appears or goes) or ``query`` (the core
+    answers queries with ``answer``). ``monotonic``: the adapter drops, and
+    counts, a message whose ``t_ns`` is not after the previous one on its key.
+    """
+
+    keyexpr: str
+    msg_type: type[Struct] | None = None
+    queue: Literal["fifo", "latest"] = "fifo"
+    kind: Literal["sample", "liveliness", "query"] = "sample"
+    monotonic: bool = False
+
+
+class Presence(Struct, frozen=True):
+    """A liveliness token appeared (``alive``) or went away, seen at ``t_ns``."""
+
+    t_ns: int
+    alive: bool
+
+
+class Skip(Exception):
+    """Raised by ``step`` to refuse one input: counted by reason, then go on."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class SourceIO:
+    """What a source (a driver) gets in ``run``: publish, count, stop."""
+
+    def __init__(
+        self,
+        publish: Callable[[str, Struct | bytes], None],
+        stop: threading.Event,
+        bad: Counter[str],
+    ) -> None:
+        self.publish = publish
+        self.stop = stop
+        self.bad = bad
+
+    @property
+    def stopped(self) -> bool:
+        return self.stop.is_set()
+
+
+class Core:
+    """Base of every operator core; override what the operator needs."""
+
+    #: seconds between ``tick`` calls (timeouts, presence), None for never
+    tick_period_s: float | None = None
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        #: reasons for refused inputs the core counted itself (merged into diag ``bad``)
+        self.rejected: Counter[str] = Counter()
+
+    def inputs(self) -> Sequence[Input]:
+        return ()
+
+    def outputs(self) -> Sequence[str]:
+        """Key expressions this core may publish on (for the dataflow validator)."""
+        return ()
+
+    def startup_queries(self) -> Sequence[str]:
+        """Selectors the adapter queries once at start; replies come to ``step``
+        as ordinary messages (e.g. the last calibration of a home hub)."""
+        return ()
+
+    def startup_query_type(self) -> type[Struct] | None:
+        return None
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        """Consume one decoded input; return what to publish."""
+        return ()
+
+    def tick(self, now_ns: int) -> Outputs:
+        return ()
+
+    def answer(self, selector: str) -> Outputs:
+        """Replies to a query on one of the ``query`` inputs."""
+        return ()
+
+    def run(self, io: SourceIO) -> None:
+        """A source's own loop (drivers): publish through ``io`` until ``io.stopped``."""
+        return None
+
+    @property
+    def is_source(self) -> bool:
+        return type(self).run is not Core.run
+
+    def close(self) -> Outputs:
+        """Called once at shutdown; last outputs (e.g. a final calibration)."""
+        return ()
+
+    def notes(self) -> dict[str, str]:
+        """Free-form figures for the operator's diagnostics."""
+        return {}
+
+    def snapshot(self) -> bytes | None:
+        """Serialisable state, for checkpoints (None: nothing worth keeping)."""
+        return None
+
+    def restore(self, state: bytes) -> None:
+        return None
+
+
+@dataclass(frozen=True)
+class Context:
+    """Where an operator runs: handed to every operator factory.
+
+    A factory is ``make(name: str, params: dict[str, Any], ctx: Context) -> Core``,
+    named in the dataflow by a builtin kind (pipeline/registry.py) or as
+    ``module:attr``. It validates ``params`` (msgspec, unknown fields refused)
+    and raises ``ValueError`` with the bad value in the message.
+    """
+
+    site: str
+    subject: str
+    #: the SESSION.toml the dataflow serves (path), if any
+    session_file: str | None = None
+    #: directory of the dataflow file, for relative paths in params
+    base_dir: str = "."
+    #: directory for state (calibration store, checkpoints)
+    state_dir: str = "."
