@@ -90,7 +90,8 @@ def parse(key: str) -> ParsedKey:
     parts = str(key).split("/")
     if len(parts) < 5 or parts[0] != ROOT:
         raise KeyError_(f"{key!r} is not a jointflow key (jf/{{site}}/{{subject}}/{{kind}}/...)")
-    _, site, subject, kind, *rest = parts
+    _, site, subject, kind_, *rest = parts
+    kind: Kind = kind_  # type: ignore[assignment]
     if kind not in KINDS:
         raise KeyError_(f"{key!r}: unknown kind {kind!r} (one of {', '.join(KINDS)})")
     expected = {"imu": 1, "skeleton": 1, "angle": 2, "calib": 1, "alive": 1, "truth": 1}
@@ -99,7 +100,7 @@ def parse(key: str) -> ParsedKey:
         raise KeyError_(f"{key!r}: wrong number of parts for a {kind} key")
     for part in (site, subject, *rest):
         chunk(part, "key part")
-    return ParsedKey(site, subject, kind, tuple(rest))  # type: ignore[arg-type]
+    return ParsedKey(site, subject, kind, tuple(rest))
 
 
 def intersects(a: str, b: str) -> bool:

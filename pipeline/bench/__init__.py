@@ -1,0 +1,36 @@
+"""``jointflow bench KIND``: each benchmark is a module with add_arguments/main
+and prints its figures (ratios against a baseline measured in the same run)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "accuracy": ("pipeline.bench.accuracy", "simulated sessions: RMSE of every method"),
+    "real": ("pipeline.bench.real", "accuracy on the public recordings (UTD-MHAD, BROAD)"),
+    "pipeline": ("pipeline.bench.perf", "latency, throughput, filter step, offline, recording"),
+    "load": ("pipeline.bench.load", "16 units x 1 kHz end to end: loss and memory"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    for name, (module_name, help_text) in BENCHES.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as e:
+            if e.name is None or not module_name.startswith(e.name):
+                raise
+            p.set_defaults(bench_main=None)
+            continue
+        module.add_arguments(p)
+        p.set_defaults(bench_main=module.main)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.bench_main is None:
+        print(f"jointflow bench {args.bench}: not delivered yet in this version")
+        return 2
+    return int(args.bench_main(args) or 0)
