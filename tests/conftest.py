@@ -1,0 +1,52 @@
+"""Shared fixtures: isolated zenoh sessions, hypothesis profiles, data paths."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from hypothesis import HealthCheck, settings
+
+from pipeline.bus import isolated_config
+
+# Hypothesis: "ci" (the default run) and "thorough" (>= 10 000 cases a target):
+#   JOINTFLOW_HYPOTHESIS=thorough .venv/bin/pytest tests -k fuzz
+settings.register_profile(
+    "ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile(
+    "thorough", max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck)
+)
+settings.load_profile(os.environ.get("JOINTFLOW_HYPOTHESIS", "ci"))
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("JOINTFLOW_DATA", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture
+def session() -> Iterator[zenoh.Session]:
+    """An isolated in-memory zenoh session (no endpoints, no scouting)."""
+    s = zenoh.open(isolated_config())
+    yield s
+    s.close()
+
+
+def wait_for(predicate: Callable[[], object], timeout: float = 5.0, period: float = 0.005) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` passes (no fixed sleeps)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period)
+    return bool(predicate())
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"the public recordings are not here ({SHARED_DATA}); see docs/datasets.md")
+    return SHARED_DATA
