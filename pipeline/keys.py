@@ -25,7 +25,13 @@ class KeyError_(ValueError):
 
 
 def chunk(value: str, what: str) -> str:
-    """Check one key chunk (a site, subject, unit, joint, ... name)."""
+    """Check one key chunk (a site, subject, unit, joint, ... name).
+
+    ``*`` and ``**`` are accepted, so the same builders make subscriptions
+    (``keys.imu(site, subject, "*")``).
+    """
+    if value in ("*", "**"):
+        return value
     if not _CHUNK.match(value):
         raise KeyError_(
             f"{what} {value!r} is not a valid key chunk "
@@ -99,7 +105,8 @@ def parse(key: str) -> ParsedKey:
     if (n is not None and len(rest) != n) or (kind == "diag" and not rest):
         raise KeyError_(f"{key!r}: wrong number of parts for a {kind} key")
     for part in (site, subject, *rest):
-        chunk(part, "key part")
+        if part in ("*", "**") or not _CHUNK.match(part):
+            raise KeyError_(f"{key!r}: {part!r} is not a concrete key part")
     return ParsedKey(site, subject, kind, tuple(rest))
 
 

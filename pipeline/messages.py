@@ -177,7 +177,8 @@ def decoder(msg_type: type[M]) -> msgspec.json.Decoder[M]:
 
 def decode(msg_type: type[M], data: bytes | bytearray | memoryview) -> M:
     """Decode and validate; raises ``msgspec.DecodeError`` with a clear reason."""
-    return decoder(msg_type).decode(data)
+    result: M = decoder(msg_type).decode(data)
+    return result
 
 
 def json_schema(msg_type: type[Struct]) -> dict[str, Any]:

@@ -1,0 +1,491 @@
+"""The operator adapter: binds pure cores (pipeline/core.py) to a zenoh session.
+
+One ``Node`` is one process's zenoh session and the ``Host`` of each operator
+on it (DESIGN.md §6: a machine's operators share one session, so a hub's own
+pipeline never depends on the network).
+
+Following zenoh's own rules (STYLE.md §4):
+
+* a subscriber callback only appends to a queue and wakes the host's thread;
+  decoding, validation and ``step`` run on that thread, never in a callback;
+* ``fifo`` inputs share one unbounded deque per operator (lossless, arrival
+  order kept across inputs); ``latest`` inputs keep the newest message per key
+  and count the ones they replace as dropped;
+* publishers are RELIABLE with congestion control BLOCK (the default DROP loses
+  samples under load) and are kept alive for the host's lifetime;
+* subscribers, queryables, tokens and publishers are undeclared explicitly.
+
+Bad input never stops an operator: a payload that does not decode, has the
+wrong type, carries NaN, or goes back in time is counted by reason in
+``diag/{operator}`` (OperatorDiag), logged (rate-limited), and dropped; the
+next good message is processed as usual. A core that raises an unexpected
+exception is restarted from its last checkpoint by the restart policy.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+import types
+from collections import Counter, deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import msgspec
+import zenoh
+
+from pipeline import keys
+from pipeline.bus import BusOptions, build_config
+from pipeline.core import Core, Input, Output, Presence, Skip, SourceIO
+from pipeline.messages import OperatorDiag, decoder, encode
+
+log = logging.getLogger(__name__)
+
+DIAG_PERIOD_S = 1.0
+_LOG_FIRST = 5  # log the first few bad messages of each reason, then every 1000th
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """``on-failure``: rebuild a core that raised, from its last checkpoint;
+    give up after ``max_restarts`` within ``window_s``."""
+
+    mode: str = "on-failure"  # or "never"
+    max_restarts: int = 5
+    window_s: float = 60.0
+    checkpoint_period_s: float = 1.0
+
+
+def classify(error: msgspec.DecodeError) -> str:
+    """A short, stable reason for a payload that did not decode."""
+    text = str(error)
+    if not isinstance(error, msgspec.ValidationError):
+        return "malformed"
+    if "finite" in text or "out of range" in text:
+        return "non-finite"
+    return "invalid"
+
+
+class Host:
+    """Runs one operator core on a session, on a thread of its own."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        core: Core,
+        *,
+        site: str,
+        subject: str,
+        factory: Callable[[], Core] | None = None,
+        restart: RestartPolicy = RestartPolicy(),
+        diag_period_s: float = DIAG_PERIOD_S,
+    ) -> None:
+        self.session = session
+        self.core = core
+        self.name = core.name
+        self.site, self.subject = site, subject
+        self._factory = factory
+        self._restart = restart
+        self._diag_period_s = diag_period_s
+        self._diag_key = keys.diag(site, subject, core.name)
+        self._alive_key = keys.alive(site, subject, core.name)
+
+        self.received = 0
+        self.published = 0
+        self.bad: Counter[str] = Counter()
+        self.dropped: Counter[str] = Counter()
+        self.crashes = 0
+        self.failed = False
+        self.high_water = 0
+
+        self._fifo: deque[tuple[int, Any, int]] = deque()
+        self._latest: dict[tuple[int, str], tuple[Any, int]] = {}
+        self._latest_lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._inputs: list[Input] = list(core.inputs())
+        self._last_t: dict[str, int] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._pub_lock = threading.Lock()
+        self._declared: list[Any] = []
+        self._token: zenoh.LivelinessToken | None = None
+        self._thread: threading.Thread | None = None
+        self._checkpoint: bytes | None = None
+        self._restarts: deque[float] = deque()
+        self._started = time.monotonic()
+
+    # -- life cycle ---------------------------------------------------------
+
+    def start(self) -> None:
+        for index, inp in enumerate(self._inputs):
+            self._declared.append(self._declare_input(index, inp))
+        self._token = self.session.liveliness().declare_token(self._alive_key)
+        self._thread = threading.Thread(target=self._main, name=f"op:{self.name}", daemon=True)
+        self._thread.start()
+
+    def request_stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+
+    def join(self, timeout: float) -> bool:
+        if self._thread is not None:
+            self._thread.join(timeout)
+            return not self._thread.is_alive()
+        return True
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self.request_stop()
+        if not self.join(timeout):
+            log.warning("%s: did not stop within %.1f s", self.name, timeout)
+        self._undeclare()
+
+    def _undeclare(self) -> None:
+        for entity in self._declared:
+            _quietly(entity.undeclare)
+        self._declared.clear()
+        if self._token is not None:
+            _quietly(self._token.undeclare)
+            self._token = None
+        with self._pub_lock:
+            for pub in self._publishers.values():
+                _quietly(pub.undeclare)
+            self._publishers.clear()
+
+    # -- the zenoh side: callbacks only enqueue -------------------------------
+
+    def _declare_input(self, index: int, inp: Input) -> Any:
+        fifo, wake = self._fifo, self._wake
+
+        if inp.kind == "query":
+
+            def on_query(query: zenoh.Query) -> None:
+                fifo.append((index, query, time.time_ns()))
+                wake.set()
+
+            return self.session.declare_queryable(inp.keyexpr, on_query)
+
+        if inp.queue == "latest":
+            latest, lock = self._latest, self._latest_lock
+
+            def on_latest(sample: zenoh.Sample) -> None:
+                slot = (index, str(sample.key_expr))
+                with lock:
+                    if slot in latest:
+                        self.dropped["superseded (newest-wins)"] += 1
+                    latest[slot] = (sample, time.time_ns())
+                wake.set()
+
+            callback = on_latest
+        else:
+
+            def on_fifo(sample: zenoh.Sample) -> None:
+                fifo.append((index, sample, time.time_ns()))
+                wake.set()
+
+            callback = on_fifo
+        if inp.kind == "liveliness":
+            return self.session.liveliness().declare_subscriber(inp.keyexpr, callback, history=True)
+        return self.session.declare_subscriber(inp.keyexpr, callback)
+
+    # -- the operator's own thread ------------------------------------------
+
+    def _main(self) -> None:
+        try:
+            if self.core.is_source:
+                self._run_source()
+            else:
+                self._run_steps()
+        finally:
+            self._finish()
+
+    def _run_source(self) -> None:
+        while not self._stop.is_set():
+            io = SourceIO(self.publish, self._stop, self.bad)
+            try:
+                self.core.run(io)
+                return
+            except Exception:
+                if not self._recover("run"):
+                    return
+
+    def _run_steps(self) -> None:
+        self._startup_queries()
+        period = self.core.tick_period_s
+        next_tick = time.monotonic() + period if period else float("inf")
+        next_diag = time.monotonic() + self._diag_period_s
+        next_checkpoint = time.monotonic() + self._restart.checkpoint_period_s
+        while True:
+            now = time.monotonic()
+            timeout = max(0.0, min(next_tick, next_diag) - now)
+            self._wake.wait(timeout)
+            self._wake.clear()
+            self._drain()
+            now = time.monotonic()
+            if now >= next_tick:
+                self._guarded("tick", self.core.tick, time.time_ns())
+                next_tick = now + (period or float("inf"))
+            if now >= next_diag:
+                self.publish_diag()
+                next_diag = now + self._diag_period_s
+            if self._factory is not None and now >= next_checkpoint:
+                self._checkpoint = self.core.snapshot()
+                next_checkpoint = now + self._restart.checkpoint_period_s
+            if self._stop.is_set() or self.failed:
+                self._drain()  # lossless to the end
+                return
+
+    def _drain(self) -> None:
+        fifo = self._fifo
+        depth = len(fifo)
+        if depth > self.high_water:
+            self.high_water = depth
+        while fifo:
+            index, item, recv_ns = fifo.popleft()
+            self._handle(self._inputs[index], item, recv_ns)
+            if self.failed:
+                return
+        if self._latest:
+            with self._latest_lock:
+                pending = dict(self._latest)
+                self._latest.clear()
+            for (index, _), (item, recv_ns) in pending.items():
+                self._handle(self._inputs[index], item, recv_ns)
+
+    def _handle(self, inp: Input, item: Any, recv_ns: int) -> None:
+        self.received += 1
+        if inp.kind == "query":
+            self._answer(item)
+            return
+        key = str(item.key_expr)
+        if inp.kind == "liveliness":
+            msg: Any = Presence(t_ns=recv_ns, alive=item.kind == zenoh.SampleKind.PUT)
+        elif inp.msg_type is None:
+            msg = item.payload.to_bytes()
+        else:
+            try:
+                msg = decoder(inp.msg_type).decode(item.payload.to_bytes())
+            except msgspec.DecodeError as e:
+                self._count_bad(classify(e), key, str(e))
+                return
+            if inp.monotonic:
+                t_ns = msg.t_ns
+                last = self._last_t.get(key)
+                if last is not None and t_ns <= last:
+                    reason = "duplicate time" if t_ns == last else "time went backwards"
+                    self._count_bad(reason, key, f"t_ns {t_ns} after {last}")
+                    return
+                self._last_t[key] = t_ns
+        self._guarded(key, self.core.step, key, msg, recv_ns)
+
+    def _guarded(self, what: str, call: Callable[..., Iterable[Output]], *args: Any) -> None:
+        try:
+            outputs = call(*args)
+            for out_key, out_msg in outputs:
+                self.publish(out_key, out_msg)
+        except Skip as s:
+            self._count_bad(s.reason, what, s.reason)
+        except Exception:
+            self._recover(what)
+
+    def _recover(self, what: str) -> bool:
+        """A core raised: restart it from its checkpoint, or give up."""
+        self.crashes += 1
+        log.exception("%s: operator raised while handling %s", self.name, what)
+        now = time.monotonic()
+        self._restarts.append(now)
+        while self._restarts and now - self._restarts[0] > self._restart.window_s:
+            self._restarts.popleft()
+        if (
+            self._factory is None
+            or self._restart.mode != "on-failure"
+            or len(self._restarts) > self._restart.max_restarts
+        ):
+            log.error("%s: giving up after %d crash(es)", self.name, self.crashes)
+            self.failed = True
+            return False
+        core = self._factory()
+        if self._checkpoint is not None:
+            core.restore(self._checkpoint)
+        self.core = core
+        log.warning("%s: restarted (%d so far)", self.name, self.crashes)
+        return True
+
+    def _answer(self, query: zenoh.Query) -> None:
+        try:
+            for key, msg in self.core.answer(str(query.selector)):
+                query.reply(key, msg if isinstance(msg, bytes) else encode(msg))
+        except Skip as s:
+            self._count_bad(s.reason, str(query.selector), s.reason)
+        except Exception:
+            self._recover(f"query {query.selector}")
+        finally:
+            query.drop()  # type: ignore[no-untyped-call]
+
+    def _startup_queries(self) -> None:
+        msg_type = self.core.startup_query_type()
+        for selector in self.core.startup_queries():
+            try:
+                replies = self.session.get(selector, timeout=2.0)
+                for reply in replies:
+                    if reply.ok is None:
+                        continue
+                    sample = reply.ok
+                    payload = sample.payload.to_bytes()
+                    try:
+                        msg = payload if msg_type is None else decoder(msg_type).decode(payload)
+                    except msgspec.DecodeError as e:
+                        self._count_bad(classify(e), str(sample.key_expr), str(e))
+                        continue
+                    key = str(sample.key_expr)
+                    self._guarded(key, self.core.step, key, msg, time.time_ns())
+            except zenoh.ZError as e:
+                log.warning("%s: startup query %s failed: %s", self.name, selector, e)
+
+    def _count_bad(self, reason: str, key: str, detail: str) -> None:
+        self.bad[reason] += 1
+        n = self.bad[reason]
+        if n <= _LOG_FIRST or n % 1000 == 0:
+            log.warning(
+                "%s: dropped a message on %s (%s, #%d): %s", self.name, key, reason, n, detail
+            )
+
+    # -- publishing ----------------------------------------------------------
+
+    def publish(self, key: str, msg: msgspec.Struct | bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            with self._pub_lock:
+                pub = self._publishers.get(key)
+                if pub is None:
+                    pub = self.session.declare_publisher(
+                        key,
+                        encoding=zenoh.Encoding.APPLICATION_JSON,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE,
+                    )
+                    self._publishers[key] = pub
+        pub.put(msg if isinstance(msg, bytes) else encode(msg))
+        self.published += 1
+
+    def diagnostics(self) -> OperatorDiag:
+        bad = Counter(self.bad)
+        bad.update(self.core.rejected)
+        notes = dict(self.core.notes())
+        if self.crashes:
+            notes["crashes"] = str(self.crashes)
+        return OperatorDiag(
+            t_ns=time.time_ns(),
+            operator=self.name,
+            received=self.received,
+            published=self.published,
+            bad=dict(bad),
+            dropped=dict(self.dropped),
+            queue_depth=len(self._fifo),
+            queue_high_water=self.high_water,
+            uptime_s=round(time.monotonic() - self._started, 3),
+            notes=notes,
+        )
+
+    def publish_diag(self) -> None:
+        try:
+            self.session.put(self._diag_key, encode(self.diagnostics()))
+        except zenoh.ZError as e:  # the session is closing
+            log.debug("%s: diagnostics not sent: %s", self.name, e)
+
+    def _finish(self) -> None:
+        self._guarded("close", self.core.close)
+        self.publish_diag()
+
+
+def _quietly(call: Callable[[], Any]) -> None:
+    try:
+        call()
+    except zenoh.ZError as e:
+        log.debug("undeclare: %s", e)
+
+
+class Node:
+    """One process: one zenoh session and the operators hosted on it."""
+
+    def __init__(self, bus: BusOptions | zenoh.Session | None = None) -> None:
+        if isinstance(bus, zenoh.Session):
+            self.session, self._owns_session = bus, False
+        else:
+            self.session = zenoh.open(build_config(bus or BusOptions()))
+            self._owns_session = True
+        self.hosts: list[Host] = []
+
+    def add(
+        self,
+        core: Core,
+        *,
+        site: str,
+        subject: str,
+        factory: Callable[[], Core] | None = None,
+        restart: RestartPolicy = RestartPolicy(),
+        diag_period_s: float = DIAG_PERIOD_S,
+    ) -> Host:
+        host = Host(
+            self.session,
+            core,
+            site=site,
+            subject=subject,
+            factory=factory,
+            restart=restart,
+            diag_period_s=diag_period_s,
+        )
+        self.hosts.append(host)
+        return host
+
+    def start(self) -> None:
+        # Sinks first, so that a source's first samples find their subscribers.
+        for host in sorted(self.hosts, key=lambda h: h.core.is_source):
+            host.start()
+
+    @property
+    def failed(self) -> list[Host]:
+        return [h for h in self.hosts if h.failed]
+
+    def stop(self, timeout: float = 1.5) -> None:
+        """Stop sources first, then sinks (they drain), then close the session.
+
+        ``Session.close`` can hang when the router it was connected to is gone,
+        so it runs on a daemon thread with a deadline.
+        """
+        deadline = time.monotonic() + timeout
+        sources = [h for h in self.hosts if h.core.is_source]
+        sinks = [h for h in self.hosts if not h.core.is_source]
+        for group in (sources, sinks):
+            for h in group:
+                h.request_stop()
+            for h in group:
+                h.join(max(0.05, deadline - time.monotonic()))
+        for h in self.hosts:
+            h._undeclare()
+        if self._owns_session:
+            closer = threading.Thread(target=_quietly, args=(self.session.close,), daemon=True)
+            closer.start()
+            closer.join(max(0.2, deadline - time.monotonic()))
+            if closer.is_alive():
+                log.warning("zenoh session did not close in time (router gone?); leaving it")
+
+    def __enter__(self) -> Node:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def stop_on_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` (the main thread waits on it)."""
+
+    def handler(signum: int, frame: types.FrameType | None) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
