@@ -1,0 +1,52 @@
+"""Simulated sessions of the paper's three tasks (docs/simulator.md).
+
+Usage::
+
+    from drivers.sim import simulate, Displacement
+
+    sim = simulate("squat", seed=1, duration_s=120.0, camera_until_s=60.0)
+    sim.session                      # pipeline.session.Session: units, axes, joints
+    sim.imu["shank_right"]           # list[ImuSample], t_ns in sensor (shared) time
+    sim.camera                       # list[(arrival_ns, SkeletonFrame)], arrival order;
+                                     # frame.t_ns is the capture time (60-120 ms earlier)
+    sim.truth["knee_right"]          # list[JointAngle] (source "truth") at the joint's
+                                     # distal unit's sample times
+    sim.truth_at("knee_right", t_ns) # exact truth (rad) at any time(s)
+    sim.events()                     # [(arrival_ns, "imu"|"skeleton", msg)] merged
+    sim.net_offset_rad, sim.units    # what the error model drew (for tests)
+
+Tasks: ``sit_to_stand`` and ``squat`` (units thigh_right, shank_right,
+foot_right; joints knee_right, ankle_right) and ``shoulder_abduction`` (unit
+upper_arm_right; joint shoulder_abduction_right). Each starts from its resting
+pose (seated for sit-to-stand, standing otherwise) held 2 s. ``displace=
+Displacement(unit, at_s, delta_deg)`` slips a unit mid-session. Everything is
+deterministic in ``seed``.
+"""
+
+from __future__ import annotations
+
+from drivers.sim.model import (
+    TASKS,
+    CameraErrors,
+    Displacement,
+    GrossError,
+    ImuErrors,
+    Simulation,
+    Task,
+    UnitTruth,
+    default_session,
+    simulate,
+)
+
+__all__ = [
+    "TASKS",
+    "CameraErrors",
+    "Displacement",
+    "GrossError",
+    "ImuErrors",
+    "Simulation",
+    "Task",
+    "UnitTruth",
+    "default_session",
+    "simulate",
+]

@@ -1,0 +1,291 @@
+"""SESSION.toml: what to estimate (DESIGN.md §4) — subject, units, joints, filter
+and supervisor parameters.
+
+Loaded with msgspec (unknown fields refused) and range-checked at load; every
+error names the field and the bad value. The conventions are those of
+DESIGN.md §1: a segment's inclination φ is the angle of its distal direction
+from the downward vertical in the plane of motion, positive anterior (sagittal)
+or lateral (abduction); knee = φ_thigh − φ_shank, ankle = φ_foot − φ_shank − 90°,
+shoulder abduction = φ_upper_arm − φ_trunk, a ``*_incl`` joint = φ of one
+segment. Radians everywhere except where a person reads (fields named ``_deg``).
+
+A unit's axes (``along``, ``normal``, ``rotation``, each ``+x``..``-z``) say how it
+sits on its segment: ``along`` is the sensor axis pointing *proximally* along the
+segment (at φ = 0 it reads +|g|), ``normal`` the axis in the plane of motion
+pointing anterior/lateral at φ = 0 (it reads |g|·sin φ), ``rotation`` the gyro
+axis whose positive rate is dφ/dt. Then Eq. 3 gives φ from (f_along, f_normal).
+See docs/session.md.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import msgspec
+
+from pipeline import keys
+
+AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+Segment = Literal[
+    "thigh_right",
+    "thigh_left",
+    "shank_right",
+    "shank_left",
+    "foot_right",
+    "foot_left",
+    "upper_arm_right",
+    "upper_arm_left",
+    "trunk",
+]
+JointKind = Literal["knee", "ankle", "shoulder_abduction", "inclination"]
+SEGMENTS: tuple[str, ...] = Segment.__args__  # type: ignore[attr-defined]
+
+#: the skeleton joints (DESIGN.md §3) spanning each segment, proximal → distal
+SEGMENT_JOINTS: dict[str, tuple[str, str]] = {
+    "thigh_right": ("hip_right", "knee_right"),
+    "thigh_left": ("hip_left", "knee_left"),
+    "shank_right": ("knee_right", "ankle_right"),
+    "shank_left": ("knee_left", "ankle_left"),
+    "foot_right": ("ankle_right", "foot_right"),
+    "foot_left": ("ankle_left", "foot_left"),
+    "upper_arm_right": ("shoulder_right", "elbow_right"),
+    "upper_arm_left": ("shoulder_left", "elbow_left"),
+    "trunk": ("shoulder_center", "hip_center"),
+}
+
+
+def plane_of(segment: str) -> Literal["sagittal", "frontal"]:
+    return "frontal" if segment.startswith("upper_arm") else "sagittal"
+
+
+def side_of(segment: str) -> Literal["left", "right", "center"]:
+    if segment.endswith("_left"):
+        return "left"
+    if segment.endswith("_right"):
+        return "right"
+    return "center"
+
+
+#: joint kind -> (coefficient of φ_proximal, coefficient of φ_distal, constant rad)
+JOINT_FORM: dict[str, tuple[float, float, float]] = {
+    "knee": (1.0, -1.0, 0.0),  # φ_thigh − φ_shank; the shank is distal
+    "ankle": (-1.0, 1.0, -math.pi / 2),  # φ_foot − φ_shank − 90°
+    "shoulder_abduction": (-1.0, 1.0, 0.0),  # φ_upper_arm − φ_trunk
+    "inclination": (0.0, 1.0, 0.0),  # φ of the distal segment
+}
+#: the segment kind each joint kind wants as (proximal, distal)
+JOINT_SEGMENTS: dict[str, tuple[str, str]] = {
+    "knee": ("thigh", "shank"),
+    "ankle": ("shank", "foot"),
+    "shoulder_abduction": ("trunk", "upper_arm"),
+    "inclination": ("", ""),
+}
+
+
+class SessionError(ValueError):
+    """A SESSION.toml that does not load or does not check."""
+
+
+class Unit(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """One inertial unit: its segment and which sensor axes lie in the plane."""
+
+    segment: Segment
+    along: str = "+x"
+    normal: str = "+z"
+    rotation: str = "+y"
+    #: per-unit α of Eq. 3 (None: the filter's α)
+    alpha: float | None = None
+
+
+class Joint(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """One estimated joint (1 DOF).
+
+    ``proximal``/``distal`` name units (keys of ``[units]``) or, for a segment
+    without a unit, the segment (only ``trunk``, taken upright: φ = 0).
+    ``rest_deg`` is the angle in the session's known resting pose.
+    """
+
+    kind: JointKind
+    distal: str
+    proximal: str = ""
+    rest_deg: float = 0.0
+
+
+class Filter(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The Kalman filter (Eq. 3-6); variances in rad², densities per second."""
+
+    accel_form: Literal["alpha", "atan2"] = "atan2"
+    alpha: float = 0.5  # Eq. 3
+    q_theta: float = 1e-4  # rad²/s, θ process noise (gyro noise, scale)
+    q_b: float = 1e-6  # (rad/s)²/s, bias random walk while calibrating
+    q_e: float = 1e-6  # rad²/s, offset random walk while calibrating
+    q_b_inertial: float = 0.0  # bias random walk in inertial mode (0: held)
+    r_accel: float = 4e-3  # rad², r of Eq. 4, per unit
+    lambda_: float = msgspec.field(default=2.0, name="lambda")  # Eq. 4
+    beta: float = 30.0  # Eq. 4
+    r_camera: float = 0.0  # rad²; 0: from camera_sigma_m and the segment lengths
+    camera_sigma_m: float = 0.015  # camera noise per coordinate
+    gate_nis: float = 12.0  # innovation test: reject camera when y²/S > this
+    history_ms: float = 400.0  # bounded history for late camera frames
+    gravity_m_s2: float = 9.80665
+    p0_theta_rest: float = 3e-3  # rad², θ variance after a resting-pose init
+    p0_b: float = 1e-3  # (rad/s)², bias prior
+    p0_e: float = 3e-2  # rad², offset prior
+
+
+class Supervisor(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The calibration supervisor (issue 5 item 1)."""
+
+    camera: str = ""  # camera name ("" = any); its operator's liveliness is alive/{camera_operator}
+    camera_operator: str = ""  # "" = do not require a liveliness token
+    frame_timeout_ms: float = 220.0  # no frame captured within this: camera absent
+    min_confidence: float = 0.5
+    length_tolerance_m: float = 0.08  # segment length vs the learned one
+    length_learn_frames: int = 30
+    init: Literal["auto", "camera", "rest"] = "auto"
+    max_consecutive_rejects: int = 20  # then re-initialise θ from the camera
+    recal_offset_sigma: float = 5.0  # e jump beyond this many random-walk σ: flag
+    recal_offset_min_deg: float = 2.0
+    swap_check: bool = True
+    swap_window_s: float = 4.0
+    store_dir: str = ""  # "" = the operator context's state_dir
+    publish_period_ms: float = 500.0  # calib/{joint} while nothing changes
+
+
+class Session(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    site: str
+    subject: str
+    units: dict[str, Unit]
+    joints: dict[str, Joint]
+    task: str = ""
+    filter: Filter = Filter()
+    supervisor: Supervisor = Supervisor()
+
+
+SessionConfig = Session
+
+
+def _range(path: str, value: float, lo: float, hi: float, *, lo_open: bool = False) -> None:
+    ok = (lo < value if lo_open else lo <= value) and value <= hi and math.isfinite(value)
+    if not ok:
+        lo_s = f"({lo}" if lo_open else f"[{lo}"
+        raise SessionError(f"{path} = {value!r} is out of range {lo_s}, {hi}]")
+
+
+def check(s: Session) -> Session:
+    """Range and cross-reference checks; raises SessionError naming the bad value."""
+    keys.chunk(s.site, "site")
+    keys.chunk(s.subject, "subject")
+    if not s.units:
+        raise SessionError("[units] is empty")
+    if not s.joints:
+        raise SessionError("[joints] is empty")
+    for name, u in s.units.items():
+        keys.chunk(name, "unit")
+        axes = (u.along, u.normal, u.rotation)
+        for field, ax in zip(("along", "normal", "rotation"), axes, strict=True):
+            if ax not in AXES:
+                raise SessionError(f"units.{name}.{field} = {ax!r} is not one of {AXES}")
+        if len({a[1] for a in axes}) != 3:
+            raise SessionError(
+                f"units.{name}: along/normal/rotation = {axes!r} must be three different axes"
+            )
+        if u.alpha is not None:
+            _range(f"units.{name}.alpha", u.alpha, 0.0, 1.0)
+    for name, j in s.joints.items():
+        keys.chunk(name, "joint")
+        want_p, want_d = JOINT_SEGMENTS[j.kind]
+        for role, ref, want in (("distal", j.distal, want_d), ("proximal", j.proximal, want_p)):
+            if role == "proximal" and ref == "":
+                if j.kind in ("knee", "ankle"):
+                    raise SessionError(f"joints.{name}.proximal is required for a {j.kind}")
+                continue
+            seg: str
+            if ref in s.units:
+                seg = s.units[ref].segment
+            elif ref in SEGMENTS and role == "proximal" and ref == "trunk":
+                seg = ref
+            else:
+                raise SessionError(f"joints.{name}.{role} = {ref!r} is not a unit of [units]")
+            if want and not seg.startswith(want):
+                raise SessionError(
+                    f"joints.{name}.{role} = {ref!r} is on {seg!r}; a {j.kind} wants a {want}"
+                )
+        if j.kind == "inclination" and j.proximal:
+            raise SessionError(f"joints.{name}.proximal = {j.proximal!r}: an inclination has none")
+        _range(f"joints.{name}.rest_deg", j.rest_deg, -180.0, 180.0)
+    f = s.filter
+    _range("filter.alpha", f.alpha, 0.0, 1.0)
+    for field in ("q_theta", "q_b", "q_e", "q_b_inertial", "r_camera", "lambda_", "beta"):
+        _range(f"filter.{field.rstrip('_')}", getattr(f, field), 0.0, 1e3)
+    for field in ("r_accel", "p0_theta_rest", "p0_b", "p0_e"):
+        _range(f"filter.{field}", getattr(f, field), 0.0, 1e3, lo_open=True)
+    _range("filter.camera_sigma_m", f.camera_sigma_m, 0.0, 1.0, lo_open=True)
+    _range("filter.gate_nis", f.gate_nis, 0.0, 1e6, lo_open=True)
+    _range("filter.history_ms", f.history_ms, 0.0, 10_000.0)
+    _range("filter.gravity_m_s2", f.gravity_m_s2, 9.7, 9.9)
+    v = s.supervisor
+    _range("supervisor.frame_timeout_ms", v.frame_timeout_ms, 0.0, 60_000.0, lo_open=True)
+    _range("supervisor.min_confidence", v.min_confidence, 0.0, 1.0)
+    _range("supervisor.length_tolerance_m", v.length_tolerance_m, 0.0, 2.0, lo_open=True)
+    _range("supervisor.length_learn_frames", v.length_learn_frames, 1, 100_000)
+    _range("supervisor.max_consecutive_rejects", v.max_consecutive_rejects, 1, 100_000)
+    _range("supervisor.recal_offset_sigma", v.recal_offset_sigma, 0.0, 1e3, lo_open=True)
+    _range("supervisor.recal_offset_min_deg", v.recal_offset_min_deg, 0.0, 180.0)
+    _range("supervisor.swap_window_s", v.swap_window_s, 0.5, 600.0)
+    _range("supervisor.publish_period_ms", v.publish_period_ms, 0.0, 3_600_000.0, lo_open=True)
+    return s
+
+
+def from_dict(data: dict[str, Any]) -> Session:
+    try:
+        s = msgspec.convert(data, Session)
+    except msgspec.ValidationError as e:
+        raise SessionError(f"SESSION: {e}") from None
+    return check(s)
+
+
+def loads(text: str, *, source: str = "SESSION.toml") -> Session:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SessionError(f"{source}: {e}") from None
+    try:
+        return from_dict(data)
+    except SessionError as e:
+        raise SessionError(f"{source}: {e}") from None
+
+
+def load(path: str | Path) -> Session:
+    p = Path(path)
+    return loads(p.read_text(encoding="utf-8"), source=str(p))
+
+
+def to_dict(s: Session) -> dict[str, Any]:
+    out: dict[str, Any] = msgspec.to_builtins(s)
+    return out
+
+
+def dumps(s: Session) -> str:
+    """TOML text of a session (written by hand: tomllib reads, does not write)."""
+
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+    d = to_dict(s)
+    lines = [f"{k} = {val(d[k])}" for k in ("site", "subject", "task") if d.get(k) != ""]
+    for table in ("filter", "supervisor"):
+        lines.append(f"\n[{table}]")
+        lines += [f"{k} = {val(v)}" for k, v in d[table].items() if v is not None]
+    for table in ("units", "joints"):
+        for name, body in d[table].items():
+            lines.append(f"\n[{table}.{name}]")
+            lines += [f"{k} = {val(v)}" for k, v in body.items() if v is not None]
+    return "\n".join(lines) + "\n"
