@@ -75,7 +75,7 @@ def build_config(opts: BusOptions) -> zenoh.Config:
         _insert(config, "listen/endpoints", list(opts.listen))
     if opts.connect:
         _insert(config, "connect/endpoints", list(opts.connect))
-        _insert(config, "connect/timeout_ms", 0)
+        _insert(config, "connect/timeout_ms", -1)  # keep retrying in the background
         _insert(config, "connect/exit_on_failure", False)
         _insert(config, "connect/retry", RETRY)
     for key, value in opts.overrides.items():
