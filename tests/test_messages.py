@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import math
@@ -79,7 +80,7 @@ def test_decode_refuses_with_a_decode_error(payload: bytes) -> None:
 
 
 def test_confidence_outside_zero_one_is_refused() -> None:
-    with pytest.raises(msgspec.ValidationError, match="0..1"):
+    with pytest.raises(msgspec.ValidationError, match=r"0\.\.1"):
         decode(SkeletonFrame, b'{"t_ns":1,"seq":0,"camera":"k","joints":{},"confidence":{"a":2}}')
 
 
@@ -98,10 +99,8 @@ def test_imu_roundtrip(
 @given(st.binary(max_size=200))
 def test_fuzz_decoders_never_raise_anything_but_decode_error(data: bytes) -> None:
     for t in (ImuSample, SkeletonFrame, JointAngle, CalibState, OperatorDiag, FilterDiag):
-        try:
+        with contextlib.suppress(msgspec.DecodeError):
             decode(t, data)
-        except msgspec.DecodeError:
-            pass
 
 
 @pytest.mark.parametrize(
