@@ -1,0 +1,403 @@
+"""The recorder: bus topics into MCAP (DESIGN.md §5, pipeline/mcap_io.py).
+
+Inputs: every key matching its key expressions (default ``jf/**`` for the
+command, ``jf/{site}/{subject}/**`` in a dataflow), as raw payload bytes
+(``Input.msg_type`` None) on the adapter's lossless fifo queue. Outputs: none
+on the bus; an MCAP file (or numbered files when rotating) with one channel
+per key, the payload bytes exactly as received, log time = receive time,
+publish time = the message's ``t_ns``, and the statistics of what was written
+and what was seen to be lost (sequence gaps of ``imu/`` and ``skeleton/``,
+with the exact missing ``seq`` ranges) stored in the file, printed at the
+end, and published in the operator's ``diag/{operator}`` notes.
+
+At start the recorder queries ``calib/`` keys (replies are recorded like any
+message), so the calibration in force is in the file even when the
+supervisor publishes it rarely.
+
+Durability: the chunk in progress is flushed to the OS about every second
+(``flush_s``), so a ``kill -9`` loses at most that much; ``jointflow recover``
+makes such a file whole. A write that fails (disk full) stops the recorder
+with a clear error naming the file; what was flushed before stays readable.
+
+``jointflow record -o FILE.mcap [KEYEXPR ...] [--max-size MB]
+[--max-duration S] [--duration S] [--dataflow F] [--session F] [bus flags]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+import pipeline
+from pipeline import keys
+from pipeline.core import Context, Core, Input, Outputs
+from pipeline.mcap_io import ChannelStats, McapSink, format_stats
+
+log = logging.getLogger(__name__)
+
+CALIB_SELECTOR = "jf/*/*/calib/*"
+
+
+class RecorderParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """Parameters of a recorder in a dataflow (``kind = "recorder"``)."""
+
+    out: str  # relative to the dataflow file's directory
+    keyexprs: list[str] = []  # default: jf/{site}/{subject}/**
+    max_size_mb: float | None = None
+    max_duration_s: float | None = None
+    flush_s: float = 1.0
+    dataflow: str | None = None  # the dataflow file, for the metadata
+    query_calibration: bool = True
+
+    def __post_init__(self) -> None:
+        if self.max_size_mb is not None and not self.max_size_mb > 0:
+            raise ValueError(f"max_size_mb must be > 0, got {self.max_size_mb!r}")
+        if self.max_duration_s is not None and not self.max_duration_s > 0:
+            raise ValueError(f"max_duration_s must be > 0, got {self.max_duration_s!r}")
+        if not 0 < self.flush_s <= 60:
+            raise ValueError(f"flush_s must be in (0, 60], got {self.flush_s!r}")
+
+
+class RecordingError(RuntimeError):
+    """Writing the recording failed (disk full, ...): the message says what
+    was kept and how to make it whole."""
+
+
+def config_metadata(
+    *, dataflow: str | None, session: str | None, tool: str, keyexprs: Sequence[str]
+) -> dict[str, dict[str, str]]:
+    """The ``jointflow``, ``jointflow.dataflow`` and ``jointflow.session`` records."""
+    meta: dict[str, dict[str, str]] = {
+        "jointflow": {
+            "software_version": pipeline.__version__,
+            "writer": tool,
+            "keyexprs": " ".join(keyexprs),
+        }
+    }
+    for name, path in (("dataflow", dataflow), ("session", session)):
+        if path:
+            p = Path(path)
+            meta[f"jointflow.{name}"] = {"path": str(p), "text": p.read_text()}
+    return meta
+
+
+def unique_path(path: Path) -> Path:
+    """``path`` itself, or ``NAME-1.mcap``, ``NAME-2.mcap``, ... if taken
+    (a restarted recorder must never overwrite what it wrote before)."""
+    if not path.exists():
+        return path
+    n = 1
+    while True:
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+        if not candidate.exists():
+            return candidate
+        n += 1
+
+
+class Recorder(Core):
+    """Writes every input payload to MCAP; see the module docstring."""
+
+    tick_period_s = 0.25
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        out: str | Path,
+        keyexprs: Sequence[str] = ("jf/**",),
+        metadata: dict[str, dict[str, str]] | Callable[[], dict[str, dict[str, str]]] | None = None,
+        max_size_bytes: int | None = None,
+        max_duration_s: float | None = None,
+        flush_s: float = 1.0,
+        query_calibration: bool = True,
+        overwrite: bool = False,
+    ) -> None:
+        super().__init__(name)
+        self.out = Path(out)
+        self.keyexprs = list(keyexprs)
+        for k in self.keyexprs:
+            keys.intersects(k, k)  # a bad key expression fails here, not on the bus
+        self._metadata = metadata or {}
+        self._max_size = max_size_bytes
+        self._max_duration_s = max_duration_s
+        self._flush_ns = int(flush_s * 1e9)
+        self._query_calibration = query_calibration
+        self._overwrite = overwrite
+        self.sink: McapSink | None = None
+        self.error: RecordingError | None = None
+        self.gaps: list[tuple[str, int, int]] = []
+        self._last_flush_ns = 0
+        self._lock = threading.Lock()
+
+    # -- the core interface ---------------------------------------------------
+
+    def inputs(self) -> Sequence[Input]:
+        return [Input(k, None, "fifo") for k in self.keyexprs]
+
+    def startup_queries(self) -> Sequence[str]:
+        if not self._query_calibration:
+            return ()
+        if any(keys.intersects(k, CALIB_SELECTOR) for k in self.keyexprs):
+            return (CALIB_SELECTOR,)
+        return ()
+
+    def open(self) -> McapSink:
+        """Create the file (the first step does it if nobody did)."""
+        if self.sink is None:
+            path = self.out if self._overwrite else unique_path(self.out)
+            meta = self._metadata() if callable(self._metadata) else self._metadata
+            self.sink = McapSink(
+                path,
+                metadata=meta,
+                max_size_bytes=self._max_size,
+                max_duration_s=self._max_duration_s,
+            )
+            self.sink.on_gap = self._on_gap
+        return self.sink
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if self.error is not None:
+            raise self.error
+        sink = self.sink or self.open()
+        try:
+            sink.write(key, msg, recv_ns)
+            if recv_ns - self._last_flush_ns >= self._flush_ns:
+                self._last_flush_ns = recv_ns
+                sink.flush()
+        except OSError as e:
+            raise self._fail(e) from e
+        return ()
+
+    def tick(self, now_ns: int) -> Outputs:
+        if (
+            self.sink is not None
+            and self.error is None
+            and now_ns - self._last_flush_ns >= (self._flush_ns)
+        ):
+            self._last_flush_ns = now_ns
+            try:
+                self.sink.flush()
+            except OSError as e:
+                raise self._fail(e) from e
+        return ()
+
+    def close(self) -> Outputs:
+        if self.sink is not None and self.error is None:
+            try:
+                self.sink.close()
+            except OSError as e:
+                raise self._fail(e) from e
+        return ()
+
+    def notes(self) -> dict[str, str]:
+        stats = self.stats
+        notes = {
+            "recorded": str(sum(s.messages for s in stats.values())),
+            "missed": str(sum(s.missed for s in stats.values())),
+            "invalid": str(sum(s.invalid for s in stats.values())),
+        }
+        if self.sink is not None:
+            notes["file"] = str(self.sink.paths[-1])
+        if self.gaps:
+            key, a, b = self.gaps[-1]
+            notes["last_gap"] = f"{key} seq {a}-{b}"
+        if self.error is not None:
+            notes["error"] = str(self.error)
+        return notes
+
+    # -- the rest -------------------------------------------------------------
+
+    @property
+    def stats(self) -> dict[str, ChannelStats]:
+        return {} if self.sink is None else self.sink.stats
+
+    def _on_gap(self, key: str, first: int, last: int) -> None:
+        self.gaps.append((key, first, last))
+        n = last - first + 1
+        log.error("%s: %s lost %d sample(s): seq %d-%d", self.name, key, n, first, last)
+
+    def _fail(self, e: OSError) -> RecordingError:
+        sink = self.sink
+        path = sink.paths[-1] if sink is not None else self.out
+        written = sum(s.messages for s in self.stats.values())
+        what = "disk full" if e.errno == 28 else (e.strerror or type(e).__name__)
+        self.error = RecordingError(
+            f"recording stopped: {what} writing {path} ({e}); {written} messages were "
+            f"received; what was flushed before (all but at most the last ~1 s) is readable: "
+            f"`jointflow recover {path}` makes the file whole"
+        )
+        if sink is not None:
+            sink.closed = True  # nothing more can be written; do not try a footer
+            f = sink._file
+            if f is not None:
+                with contextlib.suppress(OSError):
+                    f.close()
+        log.error("%s: %s", self.name, self.error)
+        return self.error
+
+
+def make(name: str, params: dict[str, Any], ctx: Context) -> Recorder:
+    """Factory for ``kind = "recorder"`` in a dataflow."""
+    p = msgspec.convert(params, RecorderParams)
+    keyexprs = p.keyexprs or [keys.subject_all(ctx.site, ctx.subject)]
+    out = Path(p.out) if Path(p.out).is_absolute() else Path(ctx.base_dir) / p.out
+    dataflow = None
+    if p.dataflow:
+        df = Path(p.dataflow)
+        dataflow = str(df if df.is_absolute() else Path(ctx.base_dir) / df)
+
+    def metadata() -> dict[str, dict[str, str]]:  # read when the file opens
+        return config_metadata(
+            dataflow=dataflow, session=ctx.session_file, tool=f"recorder {name}", keyexprs=keyexprs
+        )
+
+    core = Recorder(
+        name,
+        out=out,
+        keyexprs=keyexprs,
+        metadata=metadata,
+        max_size_bytes=None if p.max_size_mb is None else int(p.max_size_mb * 1e6),
+        max_duration_s=p.max_duration_s,
+        flush_s=p.flush_s,
+        query_calibration=p.query_calibration,
+    )
+    return core
+
+
+# -- the command -----------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.bus import add_bus_arguments
+
+    parser.add_argument("-o", "--output", required=True, metavar="FILE.mcap")
+    parser.add_argument(
+        "keyexprs", nargs="*", metavar="KEYEXPR", help="what to record (default: jf/**)"
+    )
+    parser.add_argument(
+        "--max-size", type=float, metavar="MB", help="start a new numbered file past this size"
+    )
+    parser.add_argument(
+        "--max-duration", type=float, metavar="S", help="start a new numbered file every S s"
+    )
+    parser.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)"
+    )
+    parser.add_argument("--dataflow", metavar="FILE", help="DATAFLOW.toml to store in the file")
+    parser.add_argument("--session", metavar="FILE", help="SESSION.toml to store in the file")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing file")
+    parser.add_argument(
+        "--site", default="local", help="site of the recorder's own diag/alive keys"
+    )
+    parser.add_argument(
+        "--subject", default="recorder", help="subject of the recorder's own diag/alive keys"
+    )
+    add_bus_arguments(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    from pipeline.bus import options_from_args
+    from pipeline.cli import UserError
+
+    out = Path(args.output)
+    if out.exists() and not args.force:
+        raise UserError(f"{out} exists (use --force to overwrite)")
+    for name in ("max_size", "max_duration", "duration"):
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            raise UserError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    keyexprs = args.keyexprs or ["jf/**"]
+    try:
+        for k in keyexprs:
+            keys.intersects(k, k)
+    except Exception as e:
+        raise UserError(f"bad key expression: {e}") from None
+    metadata = config_metadata(
+        dataflow=args.dataflow, session=args.session, tool="jointflow record", keyexprs=keyexprs
+    )
+    core = Recorder(
+        "recorder",
+        out=out,
+        keyexprs=keyexprs,
+        metadata=metadata,
+        max_size_bytes=None if args.max_size is None else int(args.max_size * 1e6),
+        max_duration_s=args.max_duration,
+        overwrite=True,
+    )
+    stats = record(
+        core,
+        options_from_args(args),
+        duration_s=args.duration,
+        site=args.site,
+        subject=args.subject,
+    )
+    print(format_stats(stats), file=sys.stderr)
+    if core.error is not None:
+        raise UserError(str(core.error))
+    lost = sum(s.missed for s in stats.values())
+    invalid = sum(s.invalid for s in stats.values())
+    paths = core.sink.paths if core.sink is not None else []
+    print(f"wrote {', '.join(map(str, paths))}", file=sys.stderr)
+    if lost or invalid:
+        print(
+            f"jointflow record: ERROR: {lost} sample(s) lost upstream, {invalid} invalid "
+            "(recorded on schemaless channels); see the statistics above",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+def record(
+    core: Recorder,
+    bus: Any,
+    *,
+    duration_s: float | None = None,
+    site: str = "local",
+    subject: str = "recorder",
+    stop: threading.Event | None = None,
+    ready: threading.Event | None = None,
+    install_signals: bool = True,
+) -> dict[str, ChannelStats]:
+    """Run a recorder on its own node until ``stop``, ``duration_s`` or Ctrl-C;
+    drain everything received, close the file, return the statistics."""
+    from pipeline.adapter import Node, stop_on_signals
+
+    stop = stop or threading.Event()
+    if install_signals and threading.current_thread() is threading.main_thread():
+        stop_on_signals(stop)
+    core.open()
+    node = Node(bus)
+    host = node.add(core, site=site, subject=subject)
+    node.start()
+    if ready is not None:
+        ready.set()
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        while not stop.is_set() and not host.failed:
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                break
+            stop.wait(0.1 if remaining is None else min(0.1, remaining))
+    finally:
+        # Drain the whole queue before the session goes: the recorder is lossless.
+        for sub in list(host._declared):
+            try:
+                sub.undeclare()
+            except Exception as e:
+                log.debug("undeclare: %s", e)
+        host._declared.clear()
+        host.request_stop()
+        while not host.join(1.0):
+            log.info("recorder: draining %d queued messages", len(host._fifo))
+        node.stop()
+    return core.stats

@@ -1,0 +1,638 @@
+"""jointflow's MCAP conventions (DESIGN.md §5), shared by record, replay,
+process and recover.
+
+* One channel per zenoh key, topic = the key, message encoding ``json``.
+* Schema encoding ``jsonschema``, the schema generated from the msgspec type of
+  the key's kind (``pipeline.messages.json_schema``: no ``$ref``, no null
+  unions, so Foxglove and Lichtblick display it); see ``message_type``.
+* Log time = receive time (or, for ``process``, the log time of the input that
+  produced the output), publish time = the message's ``t_ns``; the MCAP
+  message ``sequence`` carries ``seq`` of ImuSample / SkeletonFrame (mod 2³²).
+* zstd chunks; ``flush()`` closes the chunk in progress, so a file cut short
+  (kill -9, a full disk) is readable up to its last flushed chunk by a
+  non-seeking reader (``pipeline/recover.py``).
+* Metadata records: ``jointflow`` (software version, who wrote the file),
+  ``jointflow.dataflow`` / ``jointflow.session`` (the configuration files, as
+  text), ``jointflow.calibration`` (the calibration in force: the latest
+  ``calib/`` message per key), ``jointflow.statistics`` (per channel: messages
+  written, sequence gaps with the exact missing ranges, duplicates, payloads
+  that did not validate). Values are strings (MCAP metadata is str → str);
+  statistics are JSON text.
+* A payload that does not validate against its key's contract type is still
+  recorded, byte for byte, but on a second channel of the same topic without a
+  schema (channel metadata ``jointflow.invalid=true``), so that every channel
+  with a schema holds only messages that validate against it, and nothing is
+  lost. Keys outside the key scheme also go to schemaless ``json`` channels.
+
+Rotation (``max_size_bytes`` / ``max_duration_s``) writes numbered files
+``NAME_0000.mcap``, ``NAME_0001.mcap``, ...; each is a whole MCAP file with its
+own metadata and statistics. Sequence tracking runs across the files, so the
+boundary between two files is not a gap.
+
+Nothing in this module reads the wall clock: given the same messages, the same
+bytes come out (``process`` relies on it).
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import json
+import struct
+import zlib
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from functools import cache
+from pathlib import Path
+from typing import IO, Any, NamedTuple
+
+import msgspec
+import zstandard
+from mcap.reader import make_reader
+from mcap.records import Channel, Schema
+from mcap.writer import CompressionType, Writer
+from msgspec import Struct
+
+import pipeline
+from pipeline import keys
+from pipeline.messages import (
+    CalibState,
+    FilterDiag,
+    ImuSample,
+    JointAngle,
+    OperatorDiag,
+    SkeletonFrame,
+    decoder,
+    json_schema,
+)
+
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+#: uncompressed bytes per chunk: large enough for zstd to do well and the
+#: writer's per-chunk cost to vanish, small enough that ``flush()`` about
+#: every second (the recorder) decides the chunk boundaries, not this
+CHUNK_SIZE = 4 * 1024 * 1024
+#: at most this many missing-sequence ranges are kept per channel (the count
+#: ``missed`` stays exact beyond it)
+MAX_RANGES = 10_000
+
+_KIND_TYPES: dict[str, type[Struct]] = {
+    "imu": ImuSample,
+    "skeleton": SkeletonFrame,
+    "angle": JointAngle,
+    "truth": JointAngle,
+    "calib": CalibState,
+}
+
+
+@cache
+def message_type(key: str) -> type[Struct] | None:
+    """The contract type of the messages on a concrete key, None if unknown.
+
+    ``diag/{operator}`` is OperatorDiag and ``diag/{operator}/filter/{joint}``
+    FilterDiag; other diag paths, ``alive/`` and foreign keys have no type.
+    """
+    try:
+        parsed = keys.parse(key)
+    except keys.KeyError_:
+        return None
+    if parsed.kind == "diag":
+        if len(parsed.rest) == 1:
+            return OperatorDiag
+        if len(parsed.rest) == 3 and parsed.rest[1] == "filter":
+            return FilterDiag
+        return None
+    return _KIND_TYPES.get(parsed.kind)
+
+
+@cache
+def schema_data(msg_type: type[Struct]) -> bytes:
+    """The jsonschema bytes of a type (sorted keys: the same bytes every time)."""
+    return json.dumps(json_schema(msg_type), sort_keys=True, separators=(",", ":")).encode()
+
+
+class _Seq(Struct):
+    seq: int
+
+
+_seq_decoder = msgspec.json.Decoder(_Seq)
+_SEQ_TYPES = (ImuSample, SkeletonFrame)
+
+
+# -- statistics ----------------------------------------------------------------
+
+
+class ChannelStats(Struct):
+    """What was recorded on one topic, and what was seen to be lost.
+
+    ``missed`` counts the sequence numbers never seen between the first and
+    the last; ``missing`` lists them as inclusive ranges ``[first, last]``.
+    ``duplicates``: a ``seq`` seen twice in a row; ``restarts``: ``seq`` went
+    back to a number never missed (a driver restarted); ``reordered``: a
+    missing number arrived late (it is then no longer missing).
+    """
+
+    topic: str
+    type: str
+    messages: int = 0
+    bytes: int = 0
+    invalid: int = 0
+    first_log_ns: int = 0
+    last_log_ns: int = 0
+    seq_first: int | None = None
+    seq_last: int | None = None
+    missed: int = 0
+    missing: list[tuple[int, int]] = []
+    missing_truncated: bool = False
+    duplicates: int = 0
+    reordered: int = 0
+    restarts: int = 0
+
+
+class SeqTracker:
+    """Follows ``seq`` on one topic and reports gaps to the stats it feeds."""
+
+    __slots__ = ("last",)
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+
+    def observe(self, seq: int, sinks: Iterable[ChannelStats]) -> tuple[int, int] | None:
+        """Count ``seq``; a new gap is returned as ``(first, last)`` missing."""
+        last = self.last
+        if last is None or seq == last + 1:
+            self.last = seq
+            for s in sinks:
+                if s.seq_first is None:
+                    s.seq_first = seq
+                s.seq_last = seq
+            return None
+        if seq > last + 1:
+            self.last = seq
+            for s in sinks:
+                if s.seq_first is None:  # a new file of a rotated recording
+                    s.seq_first = seq
+                s.missed += seq - last - 1
+                _add_range(s, last + 1, seq - 1)
+                s.seq_last = seq
+            return (last + 1, seq - 1)
+        if seq == last:
+            for s in sinks:
+                s.duplicates += 1
+            return None
+        # seq < last: a late sample filling a gap, or a restart
+        filled = [s for s in sinks if _fill(s, seq)]
+        if not filled:
+            self.last = seq
+            for s in sinks:
+                s.restarts += 1
+                s.seq_last = seq
+        return None
+
+
+def _add_range(s: ChannelStats, first: int, last: int) -> None:
+    if len(s.missing) < MAX_RANGES:
+        s.missing.append((first, last))
+    else:
+        s.missing_truncated = True
+
+
+def _fill(s: ChannelStats, seq: int) -> bool:
+    i = bisect.bisect_right(s.missing, (seq, 2**63)) - 1
+    if i < 0:
+        return False
+    a, b = s.missing[i]
+    if not a <= seq <= b:
+        return False
+    pieces = [r for r in ((a, seq - 1), (seq + 1, b)) if r[0] <= r[1]]
+    s.missing[i : i + 1] = pieces
+    s.missed -= 1
+    s.reordered += 1
+    return True
+
+
+def stats_metadata(stats: Mapping[str, ChannelStats]) -> dict[str, str]:
+    """The ``jointflow.statistics`` record: topic → JSON of its ChannelStats."""
+    return {topic: msgspec.json.encode(s).decode() for topic, s in sorted(stats.items())}
+
+
+def stats_from_metadata(record: Mapping[str, str]) -> dict[str, ChannelStats]:
+    return {t: msgspec.json.decode(v, type=ChannelStats) for t, v in record.items()}
+
+
+def format_stats(stats: Mapping[str, ChannelStats], *, title: str = "recorded") -> str:
+    """A table a person reads: per channel, written / missed / invalid."""
+    rows = [("topic", "messages", "missed", "dup", "invalid", "missing seq")]
+    total = [0, 0, 0, 0]
+    for topic, s in sorted(stats.items()):
+        ranges = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in s.missing[:4])
+        if len(s.missing) > 4 or s.missing_truncated:
+            ranges += ", ..."
+        rows.append(
+            (topic, str(s.messages), str(s.missed), str(s.duplicates), str(s.invalid), ranges)
+        )
+        total[0] += s.messages
+        total[1] += s.missed
+        total[2] += s.duplicates
+        total[3] += s.invalid
+    rows.append(("total", str(total[0]), str(total[1]), str(total[2]), str(total[3]), ""))
+    widths = [max(len(r[i]) for r in rows) for i in range(6)]
+    lines = [f"{title}: {total[0]} messages on {len(stats)} channels, {total[1]} lost"]
+    for r in rows:
+        lines.append(
+            "  "
+            + "  ".join(
+                c.ljust(widths[i]) if i in (0, 5) else c.rjust(widths[i]) for i, c in enumerate(r)
+            ).rstrip()
+        )
+    return "\n".join(lines)
+
+
+# -- writing -------------------------------------------------------------------
+
+
+class _Chan(NamedTuple):
+    id: int
+    decoder: msgspec.json.Decoder[Any] | None
+    track_seq: bool
+
+
+def rotated_path(path: Path, index: int) -> Path:
+    """``NAME.mcap`` → ``NAME_0003.mcap``."""
+    return path.with_name(f"{path.stem}_{index:04d}{path.suffix or '.mcap'}")
+
+
+class McapSink:
+    """Writes messages into one MCAP recording, rotated into numbered files.
+
+    ``write(key, payload, log_ns, publish_ns)`` keeps the payload bytes as
+    given. With ``validate`` each payload on a key of known type is decoded
+    with the contract type (one reused msgspec decoder per type): a payload
+    that does not validate goes to the topic's schemaless channel, and
+    ``seq`` of IMU samples and skeleton frames feeds the gap statistics;
+    ``publish_ns`` None takes the message's ``t_ns``. Without ``validate``
+    (``process``, whose outputs are built by the contract types) payloads are
+    written as they are and ``publish_ns`` must be given.
+
+    ``metadata`` is written at the start of every file; ``calibration`` holds
+    the latest payload seen per ``calib/`` key and goes into each file's
+    ``jointflow.calibration`` record when it closes (with ``statistics``).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        metadata: Mapping[str, Mapping[str, str]] | None = None,
+        max_size_bytes: int | None = None,
+        max_duration_s: float | None = None,
+        chunk_size: int = CHUNK_SIZE,
+        validate: bool = True,
+        library: str | None = None,
+        opener: Callable[[Path], IO[bytes]] | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self._metadata = {k: dict(v) for k, v in (metadata or {}).items()}
+        self._max_size = max_size_bytes
+        self._max_duration_ns = None if max_duration_s is None else int(max_duration_s * 1e9)
+        self._rotating = max_size_bytes is not None or max_duration_s is not None
+        self._chunk_size = chunk_size
+        self._validate = validate
+        self._library = library or f"jointflow {pipeline.__version__}"
+        self._opener = opener or (lambda p: open(p, "wb"))  # noqa: SIM115
+        self.paths: list[Path] = []
+        #: statistics of the whole recording (all files), per topic
+        self.stats: dict[str, ChannelStats] = {}
+        #: statistics of the file being written
+        self.file_stats: dict[str, ChannelStats] = {}
+        self.calibration: dict[str, str] = {}
+        #: called as ``on_gap(key, first_missing, last_missing)`` when a gap is seen
+        self.on_gap: Callable[[str, int, int], None] | None = None
+        self._trackers: dict[str, SeqTracker] = {}
+        self._channels: dict[str, _Chan] = {}
+        self._invalid_channels: dict[str, int] = {}
+        self._schemas: dict[type[Struct], int] = {}
+        self._file: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._file_start_ns: int | None = None
+        self._since_size_check = 0
+        self.closed = False
+        self._open_next()
+
+    # the hot path ---------------------------------------------------------
+
+    def write(self, key: str, payload: bytes, log_ns: int, publish_ns: int | None = None) -> None:
+        if self._rotating:
+            self._maybe_rotate(log_ns)
+        chan = self._channels.get(key)
+        if chan is None:
+            chan = self._open_channel(key)
+        writer = self._writer
+        assert writer is not None
+        sequence = 0
+        if chan.decoder is not None:
+            try:
+                msg = chan.decoder.decode(payload)
+            except msgspec.DecodeError:
+                self._write_invalid(key, payload, log_ns, publish_ns)
+                return
+            if publish_ns is None:
+                publish_ns = msg.t_ns
+            if chan.track_seq:
+                seq = msg.seq
+                sequence = seq & 0xFFFFFFFF
+                gap = self._trackers[key].observe(seq, (self.stats[key], self.file_stats[key]))
+                if gap is not None and self.on_gap is not None:
+                    self.on_gap(key, *gap)
+            if key in self.calibration or type(msg) is CalibState:
+                self.calibration[key] = payload.decode()
+        writer.add_message(chan.id, log_ns, payload, publish_ns or 0, sequence)
+        for s in (self.stats[key], self.file_stats[key]):
+            if s.messages == 0:
+                s.first_log_ns = log_ns
+            s.messages += 1
+            s.bytes += len(payload)
+            s.last_log_ns = log_ns
+
+    def write_many(self, items: Iterable[tuple[str, bytes, int, int]]) -> None:
+        """``(key, payload, log_ns, publish_ns)`` items, without validation."""
+        for key, payload, log_ns, publish_ns in items:
+            self.write(key, payload, log_ns, publish_ns)
+
+    def add_metadata(self, name: str, record: Mapping[str, str]) -> None:
+        """A metadata record in the file being written."""
+        assert self._writer is not None
+        self._writer.add_metadata(name, dict(record))
+
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything to the OS: after
+        this, a kill -9 loses nothing written so far."""
+        if self._writer is not None:
+            self._writer.flush()  # type: ignore[no-untyped-call]
+
+    def close(self) -> dict[str, ChannelStats]:
+        """Write statistics and calibration, the summary and the footer."""
+        if not self.closed:
+            self._close_file()
+            self.closed = True
+        return self.stats
+
+    def __enter__(self) -> McapSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # the rest -------------------------------------------------------------
+
+    def _open_next(self) -> None:
+        path = rotated_path(self.path, len(self.paths)) if self._rotating else self.path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self._opener(path)
+        self.paths.append(path)
+        writer = Writer(
+            self._file,
+            chunk_size=self._chunk_size,
+            compression=CompressionType.ZSTD,
+            enable_data_crcs=True,
+        )
+        writer.start(profile="", library=self._library)
+        for name, record in self._metadata.items():
+            writer.add_metadata(name, record)
+        self._writer = writer
+        self._channels.clear()
+        self._invalid_channels.clear()
+        self._schemas.clear()
+        self.file_stats = {}
+        self._file_start_ns = None
+
+    def _close_file(self) -> None:
+        writer, f = self._writer, self._file
+        if writer is None or f is None:
+            return
+        self._writer = self._file = None
+        try:
+            writer.add_metadata("jointflow.statistics", stats_metadata(self.file_stats))
+            if self.calibration:
+                writer.add_metadata("jointflow.calibration", dict(sorted(self.calibration.items())))
+            writer.finish()  # type: ignore[no-untyped-call]
+        finally:
+            f.close()
+
+    def _maybe_rotate(self, log_ns: int) -> None:
+        if self._file_start_ns is None:
+            self._file_start_ns = log_ns
+            return
+        due = (
+            self._max_duration_ns is not None
+            and log_ns - self._file_start_ns >= self._max_duration_ns
+        )
+        if not due and self._max_size is not None:
+            self._since_size_check += 1
+            if self._since_size_check >= 256:
+                self._since_size_check = 0
+                assert self._file is not None
+                due = self._file.tell() >= self._max_size
+        if due and self.file_stats:
+            self._close_file()
+            self._open_next()
+            self._file_start_ns = log_ns
+
+    def _schema_id(self, msg_type: type[Struct]) -> int:
+        sid = self._schemas.get(msg_type)
+        if sid is None:
+            assert self._writer is not None
+            sid = self._writer.register_schema(
+                msg_type.__name__, SCHEMA_ENCODING, schema_data(msg_type)
+            )
+            self._schemas[msg_type] = sid
+        return sid
+
+    def _open_channel(self, key: str) -> _Chan:
+        assert self._writer is not None
+        msg_type = message_type(key)
+        sid = 0 if msg_type is None else self._schema_id(msg_type)
+        cid = self._writer.register_channel(key, MESSAGE_ENCODING, sid)
+        dec = decoder(msg_type) if (msg_type is not None and self._validate) else None
+        chan = _Chan(cid, dec, dec is not None and msg_type in _SEQ_TYPES)
+        self._channels[key] = chan
+        type_name = msg_type.__name__ if msg_type is not None else ""
+        if key not in self.stats:
+            self.stats[key] = ChannelStats(topic=key, type=type_name)
+            self._trackers[key] = SeqTracker()
+        self.file_stats.setdefault(key, ChannelStats(topic=key, type=type_name))
+        return chan
+
+    def _write_invalid(self, key: str, payload: bytes, log_ns: int, publish_ns: int | None) -> None:
+        assert self._writer is not None
+        cid = self._invalid_channels.get(key)
+        if cid is None:
+            cid = self._writer.register_channel(
+                key, MESSAGE_ENCODING, 0, {"jointflow.invalid": "true"}
+            )
+            self._invalid_channels[key] = cid
+        self._writer.add_message(cid, log_ns, payload, publish_ns or 0, 0)
+        for s in (self.stats[key], self.file_stats[key]):
+            s.invalid += 1
+            s.bytes += len(payload)
+
+
+# -- reading -------------------------------------------------------------------
+
+
+class LogMessage(NamedTuple):
+    topic: str
+    log_ns: int
+    publish_ns: int
+    data: bytes
+    sequence: int
+
+
+class FileInfo(NamedTuple):
+    metadata: dict[str, dict[str, str]]
+    channels: dict[int, Channel]
+    schemas: dict[int, Schema]
+    message_count: int
+    start_ns: int
+    end_ns: int
+    #: per channel id
+    counts: dict[int, int]
+
+
+def read_info(path: str | Path) -> FileInfo:
+    """Summary of a whole file (it must have a footer: see ``recover``)."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is None:
+            raise ValueError(f"{path}: no summary section (cut short? try `jointflow recover`)")
+        metadata: dict[str, dict[str, str]] = {}
+        for m in reader.iter_metadata():
+            metadata[m.name] = dict(m.metadata)
+        st = summary.statistics
+        return FileInfo(
+            metadata=metadata,
+            channels=dict(summary.channels),
+            schemas=dict(summary.schemas),
+            message_count=st.message_count if st else 0,
+            start_ns=st.message_start_time if st else 0,
+            end_ns=st.message_end_time if st else 0,
+            counts=dict(st.channel_message_counts) if st else {},
+        )
+
+
+_MSG_HEAD = struct.Struct("<HIQQ")
+_RECORD_HEAD = struct.Struct("<BQ")
+_OP_MESSAGE = 0x05
+
+
+def iter_messages(
+    path: str | Path,
+    *,
+    topics: Callable[[str], bool] | None = None,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
+) -> Iterator[LogMessage]:
+    """Messages in log-time order (ties in file order), from a whole file.
+
+    The common case, a file whose chunks do not overlap in time (anything the
+    recorder or ``process`` wrote), is read chunk by chunk with a tight parser
+    (about 1 µs a message); otherwise the mcap library's reader merges the
+    chunks by log time. ``end_ns`` is exclusive.
+    """
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is None or not summary.chunk_indexes:
+            raise ValueError(f"{path}: no chunk index (cut short? try `jointflow recover`)")
+        chans = summary.channels
+        wanted = {cid: topics is None or topics(c.topic) for cid, c in chans.items()}
+        chunk_list = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        ordered = all(
+            a.message_end_time <= b.message_start_time for a, b in itertools.pairwise(chunk_list)
+        )
+        if not ordered:
+            yield from _iter_library(reader, chans, wanted, start_ns, end_ns)
+            return
+        lo = -1 if start_ns is None else start_ns
+        hi = 2**64 if end_ns is None else end_ns
+        for ci in chunk_list:
+            if ci.message_end_time < lo or ci.message_start_time >= hi:
+                continue
+            batch = _read_chunk(f, ci.chunk_start_offset, ci.chunk_length)
+            items: list[LogMessage] = []
+            sorted_ = True
+            prev = -1
+            for cid, seq, log_ns, pub_ns, data in batch:
+                if log_ns < prev:
+                    sorted_ = False
+                prev = log_ns
+                if lo <= log_ns < hi and wanted.get(cid, False):
+                    items.append(LogMessage(chans[cid].topic, log_ns, pub_ns, data, seq))
+            if not sorted_:
+                items.sort(key=lambda m: m.log_ns)  # stable: ties stay in file order
+            yield from items
+
+
+def _read_chunk(f: IO[bytes], offset: int, length: int) -> list[tuple[int, int, int, int, bytes]]:
+    f.seek(offset)
+    record = f.read(length)
+    # chunk record: opcode u8, length u64, start u64, end u64, size u64, crc u32,
+    # compression str (u32 length), records bytes (u64 length)
+    pos = 1 + 8 + 8 + 8
+    (uncompressed_size, crc) = struct.unpack_from("<QI", record, pos)
+    pos += 12
+    (clen,) = struct.unpack_from("<I", record, pos)
+    pos += 4
+    compression = record[pos : pos + clen].decode()
+    pos += clen
+    (rlen,) = struct.unpack_from("<Q", record, pos)
+    pos += 8
+    raw = record[pos : pos + rlen]
+    if compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=uncompressed_size)
+    elif compression == "":
+        data = raw
+    else:
+        import lz4.frame  # type: ignore[import-untyped]
+
+        data = lz4.frame.decompress(raw)
+    if crc != 0 and zlib.crc32(data) != crc:
+        raise ValueError(f"chunk at offset {offset}: CRC mismatch")
+    out: list[tuple[int, int, int, int, bytes]] = []
+    append = out.append
+    unpack_head = _RECORD_HEAD.unpack_from
+    unpack_msg = _MSG_HEAD.unpack_from
+    end = len(data)
+    p = 0
+    while p < end:
+        op, n = unpack_head(data, p)
+        body = p + 9
+        if op == _OP_MESSAGE:
+            cid, seq, log_ns, pub_ns = unpack_msg(data, body)
+            append((cid, seq, log_ns, pub_ns, data[body + 22 : body + n]))
+        p = body + n
+    return out
+
+
+def _iter_library(
+    reader: Any,
+    chans: Mapping[int, Channel],
+    wanted: Mapping[int, bool],
+    start_ns: int | None,
+    end_ns: int | None,
+) -> Iterator[LogMessage]:
+    for _schema, channel, m in reader.iter_messages(
+        start_time=start_ns, end_time=end_ns, log_time_order=True
+    ):
+        if end_ns is not None and m.log_time >= end_ns:
+            continue
+        if wanted.get(channel.id, False):
+            yield LogMessage(channel.topic, m.log_time, m.publish_time, m.data, m.sequence)
+
+
+def iter_messages_library(path: str | Path) -> Iterator[LogMessage]:
+    """The mcap library's own log-time-ordered reader (the bare-pass baseline)."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, m in reader.iter_messages(log_time_order=True):
+            yield LogMessage(channel.topic, m.log_time, m.publish_time, m.data, m.sequence)

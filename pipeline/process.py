@@ -1,0 +1,446 @@
+"""``jointflow process FILE.mcap --config SESSION.toml -o OUT.mcap``: the
+estimation, offline, over a recording (DESIGN.md §5).
+
+No network: the estimation core built from SESSION.toml (the same
+``operators.estimation`` core the live pipeline runs) is driven directly.
+Every input message is fed to ``step`` in log-time order (as it arrived live,
+late camera frames included), decoded and checked as the adapter does (its
+type, ``monotonic``); each output is written with the log time of the input
+that produced it and publish time = its ``t_ns``. ``tick`` runs on log time
+(every ``tick_period_s`` of recording), never on the wall clock; the core's
+state directory is a fresh empty one, so no calibration store of a previous
+run leaks in. Outputs: the core's ``angle/``, ``calib/`` and ``diag/`` keys,
+plus ``diag/{operator}`` OperatorDiag every second of log time, like the
+adapter's.
+
+Deterministic: the same input and configuration give the same bytes. The
+output's metadata holds only fixed things (software version, the
+configuration text, the input's name and counts), never a wall-clock time.
+
+With ``truth/{joint}`` topics in the input, a short accuracy summary (RMSE,
+max error, bias per joint and source, in degrees) is printed and stored in
+the output's ``jointflow.accuracy`` record.
+
+For benchmarks: ``process_file(...)`` returns ``ProcessStats``;
+``bare_pass(...)`` is the I/O limit (read the same file with the mcap library
+and write as many messages, no estimation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import zenoh
+from mcap.writer import CompressionType, Writer
+from msgspec import Struct
+
+import pipeline
+from pipeline import keys
+from pipeline.core import Context, Core, Input, Skip
+from pipeline.mcap_io import (
+    CHUNK_SIZE,
+    LogMessage,
+    McapSink,
+    iter_messages,
+    iter_messages_library,
+    read_info,
+)
+from pipeline.messages import JointAngle, OperatorDiag, decoder, encode
+
+DIAG_PERIOD_NS = 1_000_000_000
+CoreFactory = Callable[[Context], Core]
+
+
+class _T(Struct):
+    t_ns: int
+
+
+_t_decoder = msgspec.json.Decoder(_T)
+
+
+@dataclass
+class ProcessStats:
+    input_messages: int = 0
+    stepped: int = 0
+    output_messages: int = 0
+    bad: Counter[str] = field(default_factory=Counter)
+    seconds: float = 0.0
+    recording_s: float = 0.0
+    accuracy: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.input_messages / self.seconds if self.seconds else 0.0
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.recording_s / self.seconds if self.seconds else 0.0
+
+
+def estimation_factory(config: str | Path) -> tuple[CoreFactory, str, str]:
+    """The estimation core of a SESSION.toml: ``(factory, site, subject)``."""
+    from pipeline import session as session_mod
+    from pipeline.registry import factory
+
+    s = session_mod.load(config)
+    make = factory("estimation")
+
+    def build(ctx: Context) -> Core:
+        return make("estimation", {}, ctx)
+
+    return build, s.site, s.subject
+
+
+class _Route:
+    __slots__ = ("decoder", "input", "last_t")
+
+    def __init__(self, inp: Input | None) -> None:
+        self.input = inp
+        self.decoder = None if inp is None or inp.msg_type is None else decoder(inp.msg_type).decode
+        self.last_t: int | None = None
+
+
+def _routes(core: Core) -> Callable[[str], _Route]:
+    inputs = [i for i in core.inputs() if i.kind == "sample"]
+    exprs = [(zenoh.KeyExpr(i.keyexpr), i) for i in inputs]
+    cache: dict[str, _Route] = {}
+
+    def route(topic: str) -> _Route:
+        r = cache.get(topic)
+        if r is None:
+            match = None
+            try:
+                k = zenoh.KeyExpr(topic)
+                match = next((i for e, i in exprs if e.includes(k)), None)
+            except zenoh.ZError:
+                pass
+            r = cache[topic] = _Route(match)
+        return r
+
+    return route
+
+
+def process_file(
+    input_path: str | Path,
+    config: str | Path,
+    output_path: str | Path,
+    *,
+    factory: CoreFactory | None = None,
+    site: str | None = None,
+    subject: str | None = None,
+    copy_inputs: bool = False,
+    progress: Any = None,
+    name: str = "estimation",
+) -> ProcessStats:
+    """Run the estimation core over ``input_path``; write ``output_path``.
+
+    ``factory`` builds the core from a Context (default: the estimation
+    operator of ``config``); tests pass their own.
+    """
+    config = Path(config)
+    if factory is None:
+        factory, s_site, s_subject = estimation_factory(config)
+        site, subject = site or s_site, subject or s_subject
+    site, subject = site or "offline", subject or "offline"
+    info = read_info(input_path)
+    stats = ProcessStats(recording_s=max(0, info.end_ns - info.start_ns) / 1e9)
+    metadata = {
+        "jointflow": {
+            "software_version": pipeline.__version__,
+            "writer": "jointflow process",
+            "input": Path(input_path).name,
+            "input_messages": str(info.message_count),
+        },
+        "jointflow.session": {"path": str(config), "text": config.read_text()},
+    }
+    diag_key = keys.diag(site, subject, name)
+    truth: dict[str, tuple[list[int], list[float]]] = {}
+    estimates: dict[tuple[str, str], tuple[list[int], list[float]]] = {}
+    span = max(1, info.end_ns - info.start_ns)
+    began = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="jointflow-process-") as state_dir:
+        ctx = Context(
+            site=site,
+            subject=subject,
+            session_file=str(config),
+            base_dir=str(config.parent),
+            state_dir=state_dir,
+        )
+        core = factory(ctx)
+        route = _routes(core)
+        tick_ns = int(core.tick_period_s * 1e9) if core.tick_period_s else None
+        sink = McapSink(output_path, metadata=metadata, validate=False)
+        write = sink.write
+        bad = stats.bad
+        n_in = n_out = stepped = 0
+        next_tick: int | None = None
+        next_diag: int | None = None
+        log_ns = info.start_ns
+        published = 0
+
+        def emit(outputs: Iterable[tuple[str, Struct | bytes]], at_ns: int) -> int:
+            n = 0
+            for out_key, out_msg in outputs:
+                if isinstance(out_msg, bytes):
+                    payload = out_msg
+                    t_ns = _t_decoder.decode(payload).t_ns
+                else:
+                    payload = encode(out_msg)
+                    t_ns = out_msg.t_ns  # type: ignore[attr-defined]
+                    if type(out_msg) is JointAngle:
+                        series = estimates.get((out_msg.joint, out_msg.source))
+                        if series is None:
+                            series = estimates[(out_msg.joint, out_msg.source)] = ([], [])
+                        series[0].append(t_ns)
+                        series[1].append(out_msg.angle_rad)
+                write(out_key, payload, at_ns, t_ns)
+                n += 1
+            return n
+
+        for m in iter_messages(input_path):
+            log_ns = m.log_ns
+            n_in += 1
+            if tick_ns is not None:
+                if next_tick is None:
+                    next_tick = log_ns + tick_ns
+                while log_ns >= next_tick:
+                    published += emit(_guard(core.tick, bad, next_tick), next_tick)
+                    next_tick += tick_ns
+            if next_diag is None:
+                next_diag = log_ns + DIAG_PERIOD_NS
+            elif log_ns >= next_diag:
+                _write_diag(
+                    write, diag_key, name, next_diag, info.start_ns, n_in - 1, published, bad, core
+                )
+                n_out += 1
+                while next_diag <= log_ns:
+                    next_diag += DIAG_PERIOD_NS
+            if copy_inputs:
+                write(m.topic, m.data, log_ns, m.publish_ns)
+                n_out += 1
+            if m.topic.find("/truth/") > 0:
+                _collect_truth(truth, m)
+            r = route(m.topic)
+            inp = r.input
+            if inp is None:
+                continue
+            if r.decoder is None:
+                msg: Any = m.data
+            else:
+                try:
+                    msg = r.decoder(m.data)
+                except msgspec.DecodeError as e:
+                    bad[_reason(e)] += 1
+                    continue
+                if inp.monotonic:
+                    last = r.last_t
+                    if last is not None and msg.t_ns <= last:
+                        bad["duplicate time" if msg.t_ns == last else "time went backwards"] += 1
+                        continue
+                    r.last_t = msg.t_ns
+            stepped += 1
+            try:
+                published += emit(core.step(m.topic, msg, log_ns), log_ns)
+            except Skip as s:
+                bad[s.reason] += 1
+            if progress is not None and (n_in & 4095) == 0:
+                progress.update((log_ns - info.start_ns) / span, f"{n_in} msgs")
+        published += emit(_guard(core.close, bad), log_ns)
+        _write_diag(write, diag_key, name, log_ns, info.start_ns, n_in, published, bad, core)
+        n_out += published + 1
+        stats.accuracy = accuracy(truth, estimates)
+        if stats.accuracy:
+            sink.add_metadata(
+                "jointflow.accuracy",
+                {k: msgspec.json.encode(v).decode() for k, v in sorted(stats.accuracy.items())},
+            )
+        sink.close()
+    stats.input_messages, stats.stepped, stats.output_messages = n_in, stepped, n_out
+    stats.seconds = time.perf_counter() - began
+    if progress is not None:
+        progress.done(f"{n_in} msgs")
+    return stats
+
+
+def _guard(call: Callable[..., Iterable[Any]], bad: Counter[str], *args: Any) -> list[Any]:
+    try:
+        return list(call(*args))
+    except Skip as s:
+        bad[s.reason] += 1
+        return []
+
+
+def _reason(e: msgspec.DecodeError) -> str:
+    from pipeline.adapter import classify
+
+    return classify(e)
+
+
+def _write_diag(
+    write: Callable[[str, bytes, int, int], None],
+    key: str,
+    name: str,
+    t_ns: int,
+    start_ns: int,
+    received: int,
+    published: int,
+    bad: Counter[str],
+    core: Core,
+) -> None:
+    allbad = Counter(bad)
+    allbad.update(core.rejected)
+    diag = OperatorDiag(
+        t_ns=t_ns,
+        operator=name,
+        received=received,
+        published=published,
+        bad=dict(sorted(allbad.items())),
+        uptime_s=round((t_ns - start_ns) / 1e9, 3),
+        notes=dict(sorted(core.notes().items())),
+    )
+    write(key, encode(diag), t_ns, t_ns)
+
+
+def _collect_truth(truth: dict[str, tuple[list[int], list[float]]], m: LogMessage) -> None:
+    try:
+        a = decoder(JointAngle).decode(m.data)
+    except msgspec.DecodeError:
+        return
+    series = truth.get(a.joint)
+    if series is None:
+        series = truth[a.joint] = ([], [])
+    series[0].append(a.t_ns)
+    series[1].append(a.angle_rad)
+
+
+def accuracy(
+    truth: dict[str, tuple[list[int], list[float]]],
+    estimates: dict[tuple[str, str], tuple[list[int], list[float]]],
+) -> dict[str, dict[str, float]]:
+    """Per ``joint/source``: RMSE, max |error| and mean error in degrees, and
+    the number of estimates compared, against truth interpolated at their t_ns."""
+    out: dict[str, dict[str, float]] = {}
+    for (joint, source), (t, a) in sorted(estimates.items()):
+        if joint not in truth or source == "truth" or not t:
+            continue
+        tt = np.asarray(truth[joint][0], dtype=np.float64)
+        ta = np.asarray(truth[joint][1], dtype=np.float64)
+        order = np.argsort(tt, kind="stable")
+        tt, ta = tt[order], ta[order]
+        te = np.asarray(t, dtype=np.float64)
+        inside = (te >= tt[0]) & (te <= tt[-1])
+        if not inside.any():
+            continue
+        err = np.degrees(np.asarray(a, dtype=np.float64)[inside] - np.interp(te[inside], tt, ta))
+        out[f"{joint}/{source}"] = {
+            "rmse_deg": round(float(np.sqrt(np.mean(err**2))), 4),
+            "max_abs_deg": round(float(np.max(np.abs(err))), 4),
+            "bias_deg": round(float(np.mean(err)), 4),
+            "n": float(int(inside.sum())),
+        }
+    return out
+
+
+def format_accuracy(acc: dict[str, dict[str, float]]) -> str:
+    lines = ["accuracy against truth/ (degrees):"]
+    lines.append(f"  {'joint/source':32s} {'RMSE':>8s} {'max':>8s} {'bias':>8s} {'n':>8s}")
+    for k, v in acc.items():
+        lines.append(
+            f"  {k:32s} {v['rmse_deg']:8.3f} {v['max_abs_deg']:8.3f} {v['bias_deg']:8.3f} "
+            f"{int(v['n']):8d}"
+        )
+    return "\n".join(lines)
+
+
+# -- the I/O limit, for benchmarks ------------------------------------------------
+
+
+def bare_pass(
+    input_path: str | Path,
+    output_path: str | Path,
+    output_messages: int,
+    *,
+    reader: str = "library",
+) -> float:
+    """Seconds to read ``input_path`` in log-time order and write
+    ``output_messages`` messages (spread evenly over the input, each an input
+    payload on one of a few channels) with the mcap library's writer, with the
+    same chunking and compression as ``process``; no decoding, no estimation.
+
+    ``reader="library"`` reads with the mcap library's reader (the baseline of
+    issue 9); ``"fast"`` with jointflow's chunk reader (the one ``process`` uses).
+    """
+    began = time.perf_counter()
+    messages = (
+        iter_messages_library(input_path) if reader == "library" else iter_messages(input_path)
+    )
+    n_in = read_info(input_path).message_count
+    with open(output_path, "wb") as f:
+        w = Writer(
+            f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True
+        )
+        w.start(profile="", library="bare pass")
+        sid = w.register_schema("JointAngle", "jsonschema", b"{}")
+        chans = [w.register_channel(f"bare/{i}", "json", sid) for i in range(4)]
+        written = 0
+        for i, m in enumerate(messages):
+            due = (i + 1) * output_messages // max(1, n_in)
+            while written < due:
+                w.add_message(chans[written & 3], m.log_ns, m.data, m.publish_ns)
+                written += 1
+        w.finish()  # type: ignore[no-untyped-call]
+    return time.perf_counter() - began
+
+
+# -- the command ------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE.mcap", help="a recording")
+    parser.add_argument("--config", required=True, metavar="SESSION.toml")
+    parser.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
+    parser.add_argument(
+        "--copy-inputs", action="store_true", help="also copy every input message to OUT"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    from pipeline.cli import UserError
+    from pipeline.replay import Progress
+
+    src, cfg, out = Path(args.file), Path(args.config), Path(args.output)
+    for p in (src, cfg):
+        if not p.is_file():
+            raise FileNotFoundError(2, "no such file", str(p))
+    if out.resolve() == src.resolve():
+        raise UserError("the output must not be the input")
+    stats = process_file(
+        src,
+        cfg,
+        out,
+        copy_inputs=args.copy_inputs,
+        progress=Progress("process", enabled=False if args.no_progress else None),
+    )
+    print(
+        f"process: {stats.input_messages} messages in ({stats.stepped} to the estimation), "
+        f"{stats.output_messages} out, {stats.seconds:.2f} s "
+        f"({stats.samples_per_s:,.0f} msg/s, {stats.realtime_factor:.1f}x real time) -> {out}",
+        file=sys.stderr,
+    )
+    if stats.bad:
+        detail = ", ".join(f"{k}: {v}" for k, v in sorted(stats.bad.items()))
+        print(f"process: refused inputs: {detail}", file=sys.stderr)
+    if stats.accuracy:
+        print(format_accuracy(stats.accuracy))
+    return 0

@@ -1,0 +1,195 @@
+"""``jointflow recover FILE [-o OUT]``: make a recording cut short whole.
+
+A recorder killed with ``kill -9``, or stopped by a full disk, leaves a file
+without its summary and footer, and possibly a last chunk cut in the middle.
+This reads the file from the start with the mcap library's non-seeking
+reader (chunk CRCs checked), keeps every record up to the first one that is
+cut or corrupt, and writes a whole file: the same schemas, channels (same
+topics, encodings and channel metadata), messages and metadata, plus a
+``jointflow.recovered`` record saying where and why reading stopped, and
+``jointflow.statistics`` recomputed from the messages when the original had
+none (the recorder writes its statistics only when it closes).
+
+The documented equivalent without jointflow: any MCAP reader that reads
+records in order without the summary (``mcap recover`` of the mcap CLI, or
+``mcap.stream_reader.StreamReader`` in Python).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+from mcap.records import Channel, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from pipeline.mcap_io import (
+    CHUNK_SIZE,
+    ChannelStats,
+    SeqTracker,
+    format_stats,
+    message_type,
+    stats_metadata,
+)
+from pipeline.messages import ImuSample, SkeletonFrame
+
+
+class _Seq(msgspec.Struct):
+    seq: int
+
+
+_seq = msgspec.json.Decoder(_Seq)
+
+
+@dataclass
+class Recovered:
+    source: Path
+    output: Path
+    messages: int = 0
+    complete: bool = False  # the source had its footer: nothing was missing
+    stopped_because: str = ""
+    stats: dict[str, ChannelStats] = field(default_factory=dict)
+
+
+def default_output(path: Path) -> Path:
+    return path.with_name(f"{path.stem}-recovered{path.suffix or '.mcap'}")
+
+
+def recover(source: str | Path, output: str | Path | None = None) -> Recovered:
+    """Copy every readable record of ``source`` into a whole file ``output``."""
+    src = Path(source)
+    out = Path(output) if output is not None else default_output(src)
+    if out.resolve() == src.resolve():
+        raise ValueError("recover writes a new file: give an output other than the input")
+    result = Recovered(src, out)
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    channels: dict[int, Channel] = {}
+    metadata: list[Metadata] = []
+    trackers: dict[str, SeqTracker] = {}
+    library = ""
+    with open(src, "rb") as fin, open(out, "wb") as fout:
+        writer = Writer(fout, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        started = False
+        records = StreamReader(fin, validate_crcs=True).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                result.complete = True
+                break
+            except Exception as e:  # a cut or corrupt record ends what is readable
+                result.stopped_because = f"{type(e).__name__}: {e}".strip(": ")
+                break
+            if isinstance(record, Header):
+                library = record.library
+                writer.start(profile=record.profile, library=record.library)
+                started = True
+                continue
+            if not started:
+                writer.start(profile="", library="jointflow recover")
+                started = True
+            if isinstance(record, Schema):
+                if record.id not in schema_ids:
+                    schema_ids[record.id] = writer.register_schema(
+                        record.name, record.encoding, record.data
+                    )
+            elif isinstance(record, Channel):
+                if record.id not in channel_ids:
+                    channel_ids[record.id] = writer.register_channel(
+                        record.topic,
+                        record.message_encoding,
+                        schema_ids.get(record.schema_id, 0),
+                        dict(record.metadata),
+                    )
+                    channels[record.id] = record
+            elif isinstance(record, Message):
+                cid = channel_ids.get(record.channel_id)
+                if cid is None:
+                    continue  # its channel record was lost with a cut chunk
+                writer.add_message(
+                    cid, record.log_time, record.data, record.publish_time, record.sequence
+                )
+                result.messages += 1
+                _count(result.stats, trackers, channels[record.channel_id], record)
+            elif isinstance(record, Metadata):
+                metadata.append(record)
+        if not started:
+            writer.start(profile="", library="jointflow recover")
+        names = {m.name for m in metadata}
+        for m in metadata:
+            if m.name != "jointflow.recovered":
+                writer.add_metadata(m.name, dict(m.metadata))
+        if "jointflow.statistics" not in names:
+            writer.add_metadata("jointflow.statistics", stats_metadata(result.stats))
+        writer.add_metadata(
+            "jointflow.recovered",
+            {
+                "source": str(src),
+                "messages": str(result.messages),
+                "complete": str(result.complete).lower(),
+                "stopped_because": result.stopped_because,
+                "source_library": library,
+            },
+        )
+        writer.finish()  # type: ignore[no-untyped-call]
+    return result
+
+
+def _count(
+    stats: dict[str, ChannelStats],
+    trackers: dict[str, SeqTracker],
+    channel: Channel,
+    m: Message,
+) -> None:
+    topic = channel.topic
+    s = stats.get(topic)
+    if s is None:
+        t = message_type(topic)
+        s = stats[topic] = ChannelStats(topic=topic, type=t.__name__ if t else "")
+        trackers[topic] = SeqTracker()
+    if channel.metadata.get("jointflow.invalid") == "true":
+        s.invalid += 1
+        return
+    if s.messages == 0:
+        s.first_log_ns = m.log_time
+    s.messages += 1
+    s.bytes += len(m.data)
+    s.last_log_ns = m.log_time
+    if message_type(topic) in (ImuSample, SkeletonFrame):
+        with contextlib.suppress(msgspec.DecodeError):
+            trackers[topic].observe(_seq.decode(m.data).seq, (s,))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE", help="a recording cut short (or whole)")
+    parser.add_argument(
+        "-o", "--output", metavar="OUT", help="the whole file to write (default FILE-recovered)"
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    from pipeline.cli import UserError
+
+    src = Path(args.file)
+    if not src.is_file():
+        raise FileNotFoundError(2, "no such file", str(src))
+    try:
+        r = recover(src, args.output)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if r.complete:
+        print(f"{src} was whole; copied {r.messages} messages to {r.output}", file=sys.stderr)
+    else:
+        print(
+            f"recovered {r.messages} messages from {src} into {r.output} "
+            f"(reading stopped: {r.stopped_because or 'end of data'})",
+            file=sys.stderr,
+        )
+    print(format_stats(r.stats, title="recovered"), file=sys.stderr)
+    return 0
