@@ -367,6 +367,8 @@ def record(
     stop: threading.Event | None = None,
     ready: threading.Event | None = None,
     install_signals: bool = True,
+    quiet_s: float = 0.2,
+    quiet_max_s: float = 2.0,
 ) -> dict[str, ChannelStats]:
     """Run a recorder on its own node until ``stop``, ``duration_s`` or Ctrl-C;
     drain everything received, close the file, return the statistics."""
@@ -389,7 +391,19 @@ def record(
                 break
             stop.wait(0.1 if remaining is None else min(0.1, remaining))
     finally:
-        # Drain the whole queue before the session goes: the recorder is lossless.
+        # Samples already put may still be on their way: wait until the input
+        # has been quiet for ``quiet_s`` (at most ``quiet_max_s``), then stop
+        # the inputs and drain the whole queue before the session goes.
+        quiet_until = time.monotonic() + quiet_max_s
+        seen, since = -1, time.monotonic()
+        while time.monotonic() < quiet_until and not host.failed:
+            arrived = host.received + len(host._fifo)
+            now = time.monotonic()
+            if arrived != seen:
+                seen, since = arrived, now
+            elif now - since >= quiet_s:
+                break
+            time.sleep(0.02)
         for sub in list(host._declared):
             try:
                 sub.undeclare()

@@ -1,0 +1,216 @@
+"""kinect-angle: joint angles from the skeleton camera (Eq. 1).
+
+Inputs:  ``jf/{site}/{subject}/skeleton/{camera}`` — SkeletonFrame (metres, camera
+         frame; ``t_ns`` is the capture time), fifo.
+Outputs: ``jf/{site}/{subject}/angle/{joint}/camera`` — JointAngle (rad) at the
+         frame's capture time, ``var_rad2`` from the camera's noise per
+         coordinate and the segment lengths (see ``camera_variance``).
+
+Eq. 1, θ = arccos(p1·p2 / (|p1||p2|)), on the two segment vectors projected
+into the joint's plane of motion, signed by the rotation from p1 to p2 about
+the plane's normal, so that the result follows DESIGN.md §1: knee =
+φ_thigh − φ_shank (0 extended), ankle = φ_foot − φ_shank − 90° (segments
+knee→ankle and ankle→foot), shoulder abduction = φ_upper_arm − φ_trunk (trunk =
+shoulder_center→hip_center), an inclination = φ against the downward vertical.
+The plane comes from the skeleton itself: "up" is the camera's +y (a level
+camera), the subject's right is hip_left→hip_right (else
+shoulder_left→shoulder_right) made horizontal, anterior = up × right; the
+sagittal plane's normal is "right", the frontal plane's is "anterior".
+Unsigned arccos near 0 would turn the camera's noise into a bias (|noise|);
+the sign keeps it unbiased.
+
+A missing skeleton joint or a zero-length segment gives no angle: counted in
+``rejected`` (``missing_joint``, ``zero_length``), never a crash.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+from operators.accel_angle import load_session
+from operators.joints import JointSpec, joint_specs
+from pipeline import keys
+from pipeline.core import Context, Core, Input, Outputs
+from pipeline.messages import JointAngle, SkeletonFrame
+from pipeline.session import SEGMENT_JOINTS, Session
+
+V = tuple[float, float, float]
+UP: V = (0.0, 1.0, 0.0)
+
+
+def _sub(a: V, b: V) -> V:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _dot(a: V, b: V) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: V, b: V) -> V:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _scale(a: V, k: float) -> V:
+    return (a[0] * k, a[1] * k, a[2] * k)
+
+
+def _norm(a: V) -> float:
+    return math.sqrt(_dot(a, a))
+
+
+def eq1(p1: V, p2: V) -> float | None:
+    """Eq. 1: the angle between two vectors (None if one has zero length)."""
+    n = _norm(p1) * _norm(p2)
+    if n <= 1e-12:
+        return None
+    c = _dot(p1, p2) / n
+    return math.acos(1.0 if c > 1.0 else (-1.0 if c < -1.0 else c))
+
+
+def signed_in_plane(p1: V, p2: V, normal: V) -> float | None:
+    """Eq. 1 on p1, p2 projected onto the plane ⟂ ``normal`` (unit), signed
+    positive when p1 turns to p2 about ``normal`` (right hand)."""
+    a = _sub(p1, _scale(normal, _dot(p1, normal)))
+    b = _sub(p2, _scale(normal, _dot(p2, normal)))
+    th = eq1(a, b)
+    if th is None:
+        return None
+    return th if _dot(_cross(a, b), normal) >= 0.0 else -th
+
+
+class Plane:
+    """The subject's axes seen by the camera: up, right, anterior (unit vectors)."""
+
+    __slots__ = ("anterior", "right", "up")
+
+    def __init__(self, up: V, right: V, anterior: V) -> None:
+        self.up, self.right, self.anterior = up, right, anterior
+
+    def normal(self, plane: str, side: str) -> V:
+        """Normal about which a positive rotation increases φ (see module doc)."""
+        if plane == "sagittal":
+            lateral = self.anterior
+        else:
+            lateral = self.right if side != "left" else _scale(self.right, -1.0)
+        return _cross(_scale(self.up, -1.0), lateral)
+
+
+def body_plane(joints: dict[str, V], up: V = UP) -> Plane | None:
+    for a, b in (("hip_left", "hip_right"), ("shoulder_left", "shoulder_right")):
+        if a in joints and b in joints:
+            r = _sub(joints[b], joints[a])
+            r = _sub(r, _scale(up, _dot(r, up)))
+            n = _norm(r)
+            if n > 1e-6:
+                right = _scale(r, 1.0 / n)
+                return Plane(up, right, _cross(up, right))
+    return None
+
+
+def segment_vector(joints: dict[str, V], segment: str) -> V | None:
+    a, b = SEGMENT_JOINTS[segment]
+    if a not in joints or b not in joints:
+        return None
+    return _sub(joints[b], joints[a])
+
+
+def camera_variance(sigma_m: float, l_p: float, l_d: float, shared: bool) -> float:
+    """Variance (rad²) of a camera joint angle from per-coordinate noise σ:
+    each point's in-plane perpendicular error over the segment length; a joint
+    point shared by both segments counts in both (1/L_p + 1/L_d)."""
+    s2 = sigma_m * sigma_m
+    if l_p <= 0.0:  # an inclination: one segment against the vertical
+        return 2.0 * s2 / (l_d * l_d)
+    if shared:
+        return s2 * (1.0 / l_p**2 + (1.0 / l_p + 1.0 / l_d) ** 2 + 1.0 / l_d**2)
+    return 2.0 * s2 * (1.0 / l_p**2 + 1.0 / l_d**2)
+
+
+class CameraAngle:
+    """One joint's camera angle, its segment lengths and the vectors used."""
+
+    __slots__ = ("lengths", "theta")
+
+    def __init__(self, theta: float, lengths: dict[str, float]) -> None:
+        self.theta = theta
+        self.lengths = lengths
+
+
+def joint_angle(spec: JointSpec, joints: dict[str, V], plane: Plane | None) -> CameraAngle | str:
+    """The camera angle of one joint, or the reason there is none."""
+    if plane is None:
+        return "missing_joint"
+    pd = segment_vector(joints, spec.distal_segment)
+    if pd is None:
+        return "missing_joint"
+    ld = _norm(pd)
+    if ld <= 1e-9:
+        return "zero_length"
+    normal = plane.normal(spec.plane, spec.side)
+    lengths = {spec.distal_segment: ld}
+    if spec.c_p == 0.0 or not spec.proximal_segment:
+        th = signed_in_plane(_scale(plane.up, -1.0), pd, normal)
+        if th is None:
+            return "zero_length"
+        return CameraAngle(spec.c_d * th + spec.c_0, lengths)
+    pp = segment_vector(joints, spec.proximal_segment)
+    if pp is None:
+        return "missing_joint"
+    lp = _norm(pp)
+    if lp <= 1e-9:
+        return "zero_length"
+    lengths[spec.proximal_segment] = lp
+    th = signed_in_plane(pp, pd, normal)  # φ_d − φ_p
+    if th is None:
+        return "zero_length"
+    return CameraAngle(spec.c_d * th + spec.c_0, lengths)
+
+
+def shares_point(spec: JointSpec) -> bool:
+    if not spec.proximal_segment:
+        return False
+    a = SEGMENT_JOINTS[spec.proximal_segment]
+    b = SEGMENT_JOINTS[spec.distal_segment]
+    return bool(set(a) & set(b))
+
+
+class KinectAngleCore(Core):
+    def __init__(self, name: str, session: Session) -> None:
+        super().__init__(name)
+        self.session = session
+        self._joints = list(joint_specs(session).values())
+        s = session
+        self._keys = {j.name: keys.angle(s.site, s.subject, j.name, "camera") for j in self._joints}
+        self._sigma = session.filter.camera_sigma_m
+
+    def inputs(self) -> Sequence[Input]:
+        s = self.session
+        return [Input(keys.skeleton(s.site, s.subject, "*"), SkeletonFrame)]
+
+    def outputs(self) -> Sequence[str]:
+        return list(self._keys.values())
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if not isinstance(msg, SkeletonFrame):
+            return ()
+        plane = body_plane(msg.joints)
+        out = []
+        for j in self._joints:
+            r = joint_angle(j, msg.joints, plane)
+            if isinstance(r, str):
+                self.rejected[r] += 1
+                continue
+            lens = list(r.lengths.values())
+            lp = lens[1] if len(lens) > 1 else 0.0
+            var = camera_variance(self._sigma, lp, lens[0], shares_point(j))
+            out.append((self._keys[j.name], JointAngle(msg.t_ns, j.name, "camera", r.theta, var)))
+        return out
+
+
+def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
+    extra = set(params) - {"session"}
+    if extra:
+        raise ValueError(f"kinect-angle: unknown parameter(s) {sorted(extra)!r}")
+    return KinectAngleCore(name, load_session(params, ctx))

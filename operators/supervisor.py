@@ -1,0 +1,492 @@
+"""The calibration supervisor (the paper's experimental flow, DESIGN.md §1).
+
+A pure core that decides, per joint, whether the camera is present and
+trustworthy, and so the filter's mode (``calibrating`` / ``inertial``). The
+estimation operator (operators/estimation.py) composes it with the filter, so
+the live pipeline and ``jointflow process`` make the same decisions; run alone
+it checks frames and answers calibration queries.
+
+Inputs (alone): ``jf/{site}/{subject}/skeleton/{camera}`` SkeletonFrame (fifo),
+``jf/{site}/{subject}/alive/{camera_operator}`` (liveliness → Presence), and a
+queryable on ``jf/{site}/{subject}/calib/**`` answering the last CalibState of
+each joint. Outputs: ``jf/{site}/{subject}/calib/{joint}`` CalibState (b_ω rad/s,
+e_θ rad, their variances, mode, last calibration time ns, recalibration flag).
+
+The camera is present for a joint when (all in message time, no wall clock):
+its liveliness token is not known to be gone; a frame was captured within
+``frame_timeout_ms`` of the latest IMU sample time; and the joint's frames pass
+the checks: the skeleton joints' confidence ≥ ``min_confidence``; every segment
+length within ``length_tolerance_m`` of the subject's learned length (median of
+the first ``length_learn_frames`` frames — a chair taken for a leg changes it);
+the filter's innovation test (counted here; after ``max_consecutive_rejects``
+refusals in a row with consistent lengths, the filter is re-initialised from
+the camera); no unit swap.
+
+Unit swap: while the camera sees the subject, each unit's accelerometer
+inclination is compared with the camera inclination of every segment in its
+plane over ``swap_window_s``; if another segment explains it much better than
+the configured one (residual spread < ½, configured > 8°, with motion), the
+swap is reported (CalibState.reason, ``recalibration_needed``) and the joints of
+that unit are not fused with the camera.
+
+Persistence: the last calibration of each joint, ``{store}/{subject}/{joint}.json``
+(CalibState JSON), written atomically (temp file + os.replace) when a joint
+leaves ``calibrating``, every 10 s while calibrating, and at close; read on the
+first step. Recalibration: once e_θ has converged (σ < 1°) its value is the
+reference; a later e_θ beyond ``recal_offset_sigma`` random-walk σ (and at
+least ``recal_offset_min_deg``) from it, or a loaded calibration's e_θ that far
+from the camera's, sets ``recalibration_needed`` (a displaced sensor).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from operators.joints import JointSpec, joint_specs
+from operators.kinect_angle import UP, V, body_plane, segment_vector, signed_in_plane
+from pipeline import keys
+from pipeline.core import Context, Core, Input, Outputs, Presence
+from pipeline.messages import CalibState, SkeletonFrame, decode, encode
+from pipeline.session import SEGMENT_JOINTS, Session, plane_of, side_of
+
+DEG = math.pi / 180.0
+_PERSIST_EVERY_NS = 10_000_000_000
+
+
+class JointWatch:
+    """What the supervisor knows of one joint."""
+
+    __slots__ = (
+        "calib",
+        "camera_inited",
+        "consecutive_rejects",
+        "e_ref",
+        "e_ref_ns",
+        "e_ref_var",
+        "last_persist_ns",
+        "last_publish_ns",
+        "mode",
+        "reason",
+        "recal",
+    )
+
+    def __init__(self) -> None:
+        self.mode = "inertial"
+        self.camera_inited = False
+        self.consecutive_rejects = 0
+        self.calib: CalibState | None = None
+        self.e_ref: float | None = None
+        self.e_ref_var = 0.0
+        self.e_ref_ns = 0
+        self.recal = False
+        self.reason = ""
+        self.last_persist_ns = 0
+        self.last_publish_ns = 0
+
+
+class Verdict(msgspec.Struct, frozen=True):
+    """The supervisor's word on one joint of one frame."""
+
+    joint: str
+    ok: bool
+    reason: str = ""
+    theta: float = 0.0
+    r: float = 0.0
+
+
+class SupervisorCore(Core):
+    def __init__(
+        self,
+        name: str,
+        session: Session,
+        *,
+        store_dir: str | None = None,
+        persist: bool = True,
+    ) -> None:
+        super().__init__(name)
+        self.session = session
+        self.p = session.supervisor
+        self.specs: dict[str, JointSpec] = joint_specs(session)
+        self.watch = {j: JointWatch() for j in self.specs}
+        self.store = Path(store_dir) / session.subject if (persist and store_dir) else None
+        self._loaded = False
+        self.alive: bool | None = None  # None: no liveliness seen
+        self.last_frame_ns: int | None = None
+        self.lengths: dict[str, float] = {}
+        self._len_buf: dict[str, list[float]] = {}
+        self._swap_buf: dict[str, deque[tuple[int, float, dict[str, float]]]] = {}
+        self.swapped: dict[str, str] = {}  # unit -> segment it seems to be on
+        s = session
+        self._calib_keys = {j: keys.calib(s.site, s.subject, j) for j in self.specs}
+        # segments the camera is looked at for (joints' own and, for swaps, all in a plane)
+        self._unit_seg = {u: v.segment for u, v in session.units.items()}
+        self._candidates: dict[str, list[str]] = {
+            u: [g for g in SEGMENT_JOINTS if g != "trunk" and plane_of(g) == plane_of(seg)]
+            for u, seg in self._unit_seg.items()
+        }
+        from operators.kinect_angle import camera_variance, joint_angle, shares_point
+
+        self._joint_angle = joint_angle
+        self._cam_var = camera_variance
+        self._shares = {j: shares_point(sp) for j, sp in self.specs.items()}
+
+    # --- Core interface (run alone) -------------------------------------------
+
+    def inputs(self) -> Sequence[Input]:
+        s = self.session
+        ins = [Input(keys.skeleton(s.site, s.subject, self.p.camera or "*"), SkeletonFrame)]
+        if self.p.camera_operator:
+            ins.append(
+                Input(keys.alive(s.site, s.subject, self.p.camera_operator), kind="liveliness")
+            )
+        ins.append(Input(keys.prefix(s.site, s.subject) + "/calib/**", kind="query"))
+        return ins
+
+    def outputs(self) -> Sequence[str]:
+        return list(self._calib_keys.values())
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if isinstance(msg, Presence):
+            self.presence(msg)
+        elif isinstance(msg, SkeletonFrame):
+            self.frame(msg, {})
+        elif isinstance(msg, CalibState):
+            self.adopt(msg)
+        return ()
+
+    def answer(self, selector: str) -> Outputs:
+        out = []
+        for j, w in self.watch.items():
+            if w.calib is not None and keys.intersects(selector, self._calib_keys[j]):
+                out.append((self._calib_keys[j], w.calib))
+        return out
+
+    def snapshot(self) -> bytes:
+        d = {
+            "alive": self.alive,
+            "last_frame_ns": self.last_frame_ns,
+            "lengths": self.lengths,
+            "len_buf": self._len_buf,
+            "swapped": self.swapped,
+            "watch": {
+                j: {
+                    "mode": w.mode,
+                    "camera_inited": w.camera_inited,
+                    "rejects": w.consecutive_rejects,
+                    "calib": None if w.calib is None else msgspec.to_builtins(w.calib),
+                    "e_ref": w.e_ref,
+                    "e_ref_var": w.e_ref_var,
+                    "e_ref_ns": w.e_ref_ns,
+                    "recal": w.recal,
+                    "reason": w.reason,
+                    "persist": w.last_persist_ns,
+                    "publish": w.last_publish_ns,
+                }
+                for j, w in self.watch.items()
+            },
+            "swap_buf": {u: [list(e) for e in b] for u, b in self._swap_buf.items()},
+            "loaded": self._loaded,
+        }
+        return msgspec.json.encode(d)
+
+    def restore(self, state: bytes) -> None:
+        d = msgspec.json.decode(state)
+        self.alive = d["alive"]
+        self.last_frame_ns = d["last_frame_ns"]
+        self.lengths = d["lengths"]
+        self._len_buf = d["len_buf"]
+        self.swapped = d["swapped"]
+        self._loaded = d["loaded"]
+        for j, wd in d["watch"].items():
+            w = self.watch[j]
+            w.mode = wd["mode"]
+            w.camera_inited = wd["camera_inited"]
+            w.consecutive_rejects = wd["rejects"]
+            w.calib = None if wd["calib"] is None else msgspec.convert(wd["calib"], CalibState)
+            w.e_ref, w.e_ref_var, w.e_ref_ns = wd["e_ref"], wd["e_ref_var"], wd["e_ref_ns"]
+            w.recal, w.reason = wd["recal"], wd["reason"]
+            w.last_persist_ns, w.last_publish_ns = wd["persist"], wd["publish"]
+        self._swap_buf = {
+            u: deque((int(t), float(p), dict(c)) for t, p, c in b) for u, b in d["swap_buf"].items()
+        }
+
+    # --- decisions -------------------------------------------------------------
+
+    def presence(self, p: Presence) -> None:
+        self.alive = p.alive
+
+    def camera_present(self, now_ns: int) -> bool:
+        if self.alive is False or self.last_frame_ns is None:
+            return False
+        return now_ns - self.last_frame_ns <= self.p.frame_timeout_ms * 1e6
+
+    def mode_for(self, joint: str, now_ns: int) -> str:
+        if not self.camera_present(now_ns):
+            return "inertial"
+        spec = self.specs[joint]
+        if spec.distal in self.swapped or (spec.proximal and spec.proximal in self.swapped):
+            return "inertial"
+        return "calibrating"
+
+    def frame(self, f: SkeletonFrame, unit_phi: dict[str, float]) -> list[Verdict]:
+        """Check one frame: a verdict per joint (the camera angle and its r when ok)."""
+        if self.p.camera and f.camera != self.p.camera:
+            self.rejected["other_camera"] += 1
+            return []
+        if self.last_frame_ns is None or f.t_ns > self.last_frame_ns:
+            self.last_frame_ns = f.t_ns
+        joints = f.joints
+        plane = body_plane(joints, UP)
+        seen: dict[str, float] = {}
+        for seg, (a, b) in SEGMENT_JOINTS.items():
+            if a in joints and b in joints:
+                v = segment_vector(joints, seg)
+                if v is not None:
+                    seen[seg] = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        self._learn_lengths(seen)
+        if self.p.swap_check and plane is not None:
+            self._swap_observe(f.t_ns, joints, plane, unit_phi)
+        out = []
+        fp = self.session.filter
+        for jn, spec in self.specs.items():
+            res = self._joint_angle(spec, joints, plane)
+            if isinstance(res, str):
+                out.append(Verdict(jn, False, res))
+                continue
+            bad = self._check(spec, joints, res.lengths, f.confidence)
+            if bad:
+                out.append(Verdict(jn, False, bad, res.theta))
+                continue
+            if fp.r_camera > 0.0:
+                r = fp.r_camera
+            else:
+                ls = [self.lengths.get(s, L) for s, L in res.lengths.items()]
+                lp = ls[1] if len(ls) > 1 else 0.0
+                r = self._cam_var(fp.camera_sigma_m, lp, ls[0], self._shares[jn])
+            out.append(Verdict(jn, True, "", res.theta, r))
+        return out
+
+    def _check(
+        self,
+        spec: JointSpec,
+        joints: dict[str, V],
+        lengths: dict[str, float],
+        conf: dict[str, float],
+    ) -> str:
+        for seg in lengths:
+            for jp in SEGMENT_JOINTS[seg]:
+                if conf.get(jp, 1.0) < self.p.min_confidence:
+                    return "low_confidence"
+        for seg, L in lengths.items():
+            ref = self.lengths.get(seg)
+            if ref is None:
+                return "learning_lengths"
+            if abs(L - ref) > self.p.length_tolerance_m:
+                return "segment_length"
+        for u in (spec.distal, spec.proximal):
+            if u and u in self.swapped:
+                return "unit_swap"
+        return ""
+
+    def _learn_lengths(self, seen: dict[str, float]) -> None:
+        n = self.p.length_learn_frames
+        for seg, L in seen.items():
+            if seg in self.lengths:
+                continue
+            buf = self._len_buf.setdefault(seg, [])
+            buf.append(L)
+            if len(buf) >= n:
+                srt = sorted(buf)
+                self.lengths[seg] = srt[len(srt) // 2]
+                del self._len_buf[seg]
+
+    def _swap_observe(
+        self, t_ns: int, joints: dict[str, V], plane: Any, unit_phi: dict[str, float]
+    ) -> None:
+        down = (-UP[0], -UP[1], -UP[2])
+        for u, phi_a in unit_phi.items():
+            cams: dict[str, float] = {}
+            for seg in self._candidates[u]:
+                v = segment_vector(joints, seg)
+                if v is None:
+                    continue
+                th = signed_in_plane(down, v, plane.normal(plane_of(seg), side_of(seg)))
+                if th is not None:
+                    cams[seg] = th
+            buf = self._swap_buf.setdefault(u, deque())
+            buf.append((t_ns, phi_a, cams))
+            lim = t_ns - int(self.p.swap_window_s * 1e9)
+            while buf and buf[0][0] < lim:
+                buf.popleft()
+            if len(buf) >= 30 and len(buf) % 15 == 0:
+                self._swap_decide(u, buf)
+
+    def _swap_decide(self, u: str, buf: deque[tuple[int, float, dict[str, float]]]) -> None:
+        own = self._unit_seg[u]
+        spread: dict[str, float] = {}
+        motion = 0.0
+        for seg in self._candidates[u]:
+            d = [p - c[seg] for _, p, c in buf if seg in c]
+            if len(d) < 20:
+                continue
+            m = sum(d) / len(d)
+            spread[seg] = math.sqrt(sum((x - m) ** 2 for x in d) / len(d))
+            if seg == own:
+                cs = [c[seg] for _, _, c in buf if seg in c]
+                mc = sum(cs) / len(cs)
+                motion = math.sqrt(sum((x - mc) ** 2 for x in cs) / len(cs))
+        if own not in spread or motion < 10 * DEG:
+            return
+        best = min(spread, key=lambda s: spread[s])
+        if best != own and spread[own] > 8 * DEG and spread[best] < 0.5 * spread[own]:
+            if self.swapped.get(u) != best:
+                self.swapped[u] = best
+                self.rejected["unit_swap"] += 1
+                for j, sp in self.specs.items():
+                    if u in (sp.distal, sp.proximal):
+                        w = self.watch[j]
+                        w.recal = True
+                        w.reason = f"unit {u} seems to be on {best}, not {own}"
+        elif best == own and u in self.swapped:
+            del self.swapped[u]
+
+    def camera_result(self, joint: str, result: str, lengths_ok: bool = True) -> bool:
+        """The filter's answer to a verdict; True: re-initialise θ from the camera."""
+        w = self.watch[joint]
+        if result == "rejected":
+            self.rejected["innovation"] += 1
+            w.consecutive_rejects += 1
+            if w.consecutive_rejects >= self.p.max_consecutive_rejects and lengths_ok:
+                w.consecutive_rejects = 0
+                return True
+        elif result == "fused":
+            w.consecutive_rejects = 0
+        return False
+
+    # --- calibration state ------------------------------------------------------
+
+    def initial_calibration(self, joint: str) -> CalibState | None:
+        self._load()
+        return self.watch[joint].calib
+
+    def adopt(self, c: CalibState) -> None:
+        """A calibration from elsewhere (a startup query): kept if newer."""
+        if c.joint not in self.watch or c.subject != self.session.subject:
+            return
+        w = self.watch[c.joint]
+        if w.mode == "calibrating":
+            return
+        if w.calib is None or c.last_calibrated_ns > w.calib.last_calibrated_ns:
+            w.calib = c
+
+    def _load(self) -> None:
+        if self._loaded:
+            return
+        self._loaded = True
+        if self.store is None:
+            return
+        for j, w in self.watch.items():
+            p = self.store / f"{j}.json"
+            try:
+                c = decode(CalibState, p.read_bytes())
+            except (OSError, msgspec.DecodeError):
+                continue
+            if w.calib is None or c.last_calibrated_ns > w.calib.last_calibrated_ns:
+                w.calib = c
+                w.e_ref, w.e_ref_var, w.e_ref_ns = c.accel_offset_rad, c.accel_offset_var, c.t_ns
+
+    def _persist(self, c: CalibState) -> None:
+        if self.store is None:
+            return
+        self.store.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.store, prefix=f".{c.joint}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(encode(c))
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.store / f"{c.joint}.json")
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    def update(
+        self,
+        joint: str,
+        t_ns: int,
+        mode: str,
+        x: tuple[float, float, float],
+        p_bb: float,
+        p_ee: float,
+        *,
+        force: bool = False,
+    ) -> CalibState | None:
+        """After a filter step: the CalibState to publish on calib/{joint}, when
+        the mode changed, the period passed, or ``force``; persists it."""
+        w = self.watch[joint]
+        changed = mode != w.mode
+        leaving = changed and w.mode == "calibrating"
+        w.mode = mode
+        if mode == "calibrating":
+            fp = self.session.filter
+            if w.e_ref is None:
+                if p_ee < (1.0 * DEG) ** 2:
+                    w.e_ref, w.e_ref_var, w.e_ref_ns = x[2], p_ee, t_ns
+            elif p_ee < (1.0 * DEG) ** 2:
+                dt = max(0.0, (t_ns - w.e_ref_ns) * 1e-9)
+                sig = math.sqrt(fp.q_e * dt + p_ee + w.e_ref_var)
+                lim = max(self.p.recal_offset_sigma * sig, self.p.recal_offset_min_deg * DEG)
+                if abs(x[2] - w.e_ref) > lim and not w.recal:
+                    w.recal = True
+                    w.reason = (
+                        f"accelerometer offset moved {math.degrees(x[2] - w.e_ref):+.1f} deg "
+                        f"(limit {math.degrees(lim):.1f}): a displaced sensor?"
+                    )
+        period = self.p.publish_period_ms * 1e6
+        if not (changed or force or t_ns - w.last_publish_ns >= period):
+            return None
+        w.last_publish_ns = t_ns
+        last_cal = t_ns if mode == "calibrating" else (w.calib.last_calibrated_ns if w.calib else 0)
+        c = CalibState(
+            t_ns=t_ns,
+            subject=self.session.subject,
+            joint=joint,
+            mode="calibrating" if mode == "calibrating" else "inertial",
+            gyro_bias_rad_s=x[1],
+            gyro_bias_var=p_bb,
+            accel_offset_rad=x[2],
+            accel_offset_var=p_ee,
+            last_calibrated_ns=last_cal,
+            site=self.session.site,
+            recalibration_needed=w.recal,
+            reason=w.reason,
+        )
+        if mode == "calibrating" or w.calib is None or leaving:
+            w.calib = c
+        if (
+            leaving
+            or force
+            or (mode == "calibrating" and t_ns - w.last_persist_ns >= _PERSIST_EVERY_NS)
+        ):
+            w.last_persist_ns = t_ns
+            self._persist(w.calib)
+        return c
+
+
+def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
+    from operators.accel_angle import load_session
+
+    extra = set(params) - {"session", "persist"}
+    if extra:
+        raise ValueError(f"supervisor: unknown parameter(s) {sorted(extra)!r}")
+    s = load_session(params, ctx)
+    store = s.supervisor.store_dir or os.path.join(ctx.state_dir, "calib")
+    return SupervisorCore(name, s, store_dir=store, persist=bool(params.get("persist", True)))

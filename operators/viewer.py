@@ -1,0 +1,907 @@
+"""Viewer: a rerun sink for the live bus or a recording (``jointflow view``).
+
+Input keys (all newest-wins, ``queue="latest"``: a slow viewer drops
+intermediate messages, counted by the adapter, and never holds up the
+estimation):
+
+- ``jf/{site}/{subject}/angle/{joint}/{source}`` (JointAngle, rad, var rad²);
+- ``jf/{site}/{subject}/truth/{joint}`` (JointAngle, rad), simulated sessions;
+- ``jf/{site}/{subject}/calib/{joint}`` (CalibState: mode, b_ω rad/s, e_θ rad);
+- ``jf/{site}/{subject}/skeleton/{camera}`` (SkeletonFrame, metres, camera frame);
+- ``jf/{site}/{subject}/diag/{operator}/filter/{joint}`` (FilterDiag: rejected
+  corrections become events on the timeline).
+
+Output: no keys; a rerun recording (spawned viewer, ``--connect URL`` or
+``--save FILE.rrd``). Zenoh keys are rerun entity paths (STYLE.md §11):
+
+- ``{key of angle}``: the angle in degrees (gyro Eq. 2, accel Eq. 3, camera
+  Eq. 1, fused KF), ``.../fused/plus_2sigma`` and ``.../fused/minus_2sigma`` the
+  ±2σ band of the fused estimate where it carries a variance;
+- ``{key of truth}``: the truth in degrees;
+- ``{key of calib}/gyro_bias_deg_s``, ``/accel_offset_deg``, ``/calibrating``
+  (1 calibrating, 0 inertial), ``/events`` (mode changes, rejected frames);
+- ``{key of skeleton}``: the joints as keypoints, the bones from an annotation
+  context logged once as static; ``.../present`` camera presence (1/0) and
+  ``.../events``; ``.../inertial``: the limbs as the inertial estimate places
+  them (from the camera's hip and shoulder, with the camera's segment
+  lengths, and the fused angles at the frame's capture time), so that a wrong
+  estimate shows against the camera's skeleton.
+
+One timeline, ``time``, the messages' ``t_ns`` (the deployment's shared clock).
+Logging is batched with ``send_columns`` every ``flush_ms`` of data time (and
+on every tick), never one call per sample; the core's own buffer is bounded by
+``max_pending_rows`` (reaching it forces a flush). ``notes()`` gives the
+buffer depth, its high water, the flushes and their cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import logging
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict, deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from pipeline.core import Context, Core, Input, Outputs
+from pipeline.messages import CalibState, FilterDiag, JointAngle, SkeletonFrame, decoder
+
+log = logging.getLogger(__name__)
+
+TIMELINE = "time"
+KINECT_JOINTS = (
+    *("hip_center", "spine", "shoulder_center", "head"),
+    *("shoulder_left", "elbow_left", "wrist_left", "hand_left"),
+    *("shoulder_right", "elbow_right", "wrist_right", "hand_right"),
+    *("hip_left", "knee_left", "ankle_left", "foot_left"),
+    *("hip_right", "knee_right", "ankle_right", "foot_right"),
+)
+_JID = {n: i for i, n in enumerate(KINECT_JOINTS)}
+BONES = [
+    (a, b)
+    for a, b in (
+        ("hip_center", "spine"),
+        ("spine", "shoulder_center"),
+        ("shoulder_center", "head"),
+        ("shoulder_center", "shoulder_left"),
+        ("shoulder_left", "elbow_left"),
+        ("elbow_left", "wrist_left"),
+        ("wrist_left", "hand_left"),
+        ("shoulder_center", "shoulder_right"),
+        ("shoulder_right", "elbow_right"),
+        ("elbow_right", "wrist_right"),
+        ("wrist_right", "hand_right"),
+        ("hip_center", "hip_left"),
+        ("hip_left", "knee_left"),
+        ("knee_left", "ankle_left"),
+        ("ankle_left", "foot_left"),
+        ("hip_center", "hip_right"),
+        ("hip_right", "knee_right"),
+        ("knee_right", "ankle_right"),
+        ("ankle_right", "foot_right"),
+    )
+]
+COLORS: dict[str, tuple[int, int, int]] = {
+    "gyro": (44, 160, 44),
+    "accel": (214, 39, 40),
+    "camera": (30, 30, 30),
+    "fused": (31, 119, 180),
+    "band": (120, 170, 215),
+    "truth": (150, 150, 150),
+    "inertial": (31, 119, 220),
+    "bias": (44, 160, 44),
+    "offset": (214, 39, 40),
+    "mode": (230, 170, 20),
+}
+HISTORY = 4096  # fused samples kept per joint to place limbs at a frame's capture time
+
+
+class ViewerParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Parameters of the viewer core (dataflow ``params`` or command line)."""
+
+    site: str = "*"
+    subject: str = "*"
+    flush_ms: float = 100.0
+    max_pending_rows: int = 50_000
+    presence_timeout_s: float = 0.5
+    band_sigma: float = 2.0
+    skeleton: bool = True
+    save: str | None = None
+    connect: str | None = None
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.flush_ms <= 10_000.0:
+            raise ValueError(f"flush_ms must be in 1..10000, got {self.flush_ms!r}")
+        if self.max_pending_rows < 100:
+            raise ValueError(f"max_pending_rows must be >= 100, got {self.max_pending_rows!r}")
+        if not self.presence_timeout_s > 0:
+            raise ValueError(f"presence_timeout_s must be > 0, got {self.presence_timeout_s!r}")
+        if self.save is not None and self.connect is not None:
+            raise ValueError("give save or connect, not both")
+
+
+# -- where the limbs are, by the inertial estimate ----------------------------------------
+
+
+def _unit(v: np.ndarray) -> np.ndarray | None:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else None
+
+
+@dataclass(frozen=True)
+class BodyFrame:
+    """Up, lateral (towards the subject's right) and anterior directions of a
+    skeleton, in the camera frame."""
+
+    up: np.ndarray
+    right: np.ndarray
+    forward: np.ndarray
+
+    @classmethod
+    def of(cls, j: dict[str, np.ndarray]) -> BodyFrame | None:
+        up = None
+        if "shoulder_center" in j and "hip_center" in j:
+            up = _unit(j["shoulder_center"] - j["hip_center"])
+        if up is None:
+            return None
+        right = None
+        for a, b in (("hip_left", "hip_right"), ("shoulder_left", "shoulder_right")):
+            if a in j and b in j:
+                r = j[b] - j[a]
+                right = _unit(r - np.dot(r, up) * up)
+                if right is not None:
+                    break
+        if right is None:
+            return None
+        return cls(up, right, np.cross(up, right))
+
+    def sagittal(self, phi: float) -> np.ndarray:
+        """Direction at inclination φ from the downward vertical, positive anterior."""
+        return math.cos(phi) * -self.up + math.sin(phi) * self.forward
+
+    def frontal(self, phi: float, side: str) -> np.ndarray:
+        """Direction at φ from the downward vertical, positive lateral (away from the body)."""
+        lateral = self.right if side == "right" else -self.right
+        return math.cos(phi) * -self.up + math.sin(phi) * lateral
+
+    def inclination(self, d: np.ndarray) -> float:
+        return math.atan2(float(np.dot(d, self.forward)), float(np.dot(d, -self.up)))
+
+
+def inertial_limbs(
+    joints: dict[str, np.ndarray], angles: dict[str, float]
+) -> list[list[np.ndarray]]:
+    """Line strips of the limbs placed by joint angles (rad, DESIGN.md §1 conventions).
+
+    Knee = φ_thigh − φ_shank, ankle = φ_foot − φ_shank − 90°, shoulder abduction
+    = φ_upper_arm (upright trunk). The thigh is the camera's (or, with a
+    ``thigh_{side}_incl`` angle, placed from the camera's hip by it); the shank
+    hangs from its end by the knee angle, the foot from the shank's end by the
+    ankle angle; the upper arm hangs from the camera's shoulder. Segment
+    lengths are the camera's.
+    """
+    body = BodyFrame.of(joints)
+    if body is None:
+        return []
+    strips: list[list[np.ndarray]] = []
+    for side in ("left", "right"):
+        hip, knee, ankle, foot = (
+            joints.get(f"{n}_{side}") for n in ("hip", "knee", "ankle", "foot")
+        )
+        k = angles.get(f"knee_{side}")
+        a = angles.get(f"ankle_{side}")
+        thigh_incl = angles.get(f"thigh_{side}_incl")
+        if (
+            hip is not None
+            and knee is not None
+            and ankle is not None
+            and (k is not None or a is not None or thigh_incl is not None)
+        ):
+            l_thigh = float(np.linalg.norm(knee - hip))
+            l_shank = float(np.linalg.norm(ankle - knee))
+            phi_thigh = body.inclination(knee - hip) if thigh_incl is None else thigh_incl
+            knee_est = hip + l_thigh * body.sagittal(phi_thigh)
+            strip = [hip, knee_est]
+            if k is not None:
+                phi_shank = phi_thigh - k
+                ankle_est = knee_est + l_shank * body.sagittal(phi_shank)
+                strip.append(ankle_est)
+            else:
+                phi_shank = body.inclination(ankle - knee)
+                ankle_est = ankle
+            if a is not None and foot is not None:
+                l_foot = float(np.linalg.norm(foot - ankle))
+                if k is None:
+                    strip = [ankle]
+                strip.append(ankle_est + l_foot * body.sagittal(a + phi_shank + math.pi / 2))
+            if len(strip) > 1:
+                strips.append(strip)
+        sh, el = joints.get(f"shoulder_{side}"), joints.get(f"elbow_{side}")
+        s = angles.get(f"shoulder_abduction_{side}")
+        if s is not None and sh is not None and el is not None:
+            l_arm = float(np.linalg.norm(el - sh))
+            strips.append([sh, sh + l_arm * body.frontal(s, side)])
+    return strips
+
+
+# -- column buffers -----------------------------------------------------------------------
+
+
+@dataclass
+class _Scalars:
+    t: list[int] = field(default_factory=list)
+    v: list[float] = field(default_factory=list)
+
+
+@dataclass
+class _Texts:
+    t: list[int] = field(default_factory=list)
+    text: list[str] = field(default_factory=list)
+    level: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Frames:
+    t: list[int] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)
+    ids: list[list[int]] = field(default_factory=list)
+    strips_t: list[int] = field(default_factory=list)
+    strips: list[list[list[np.ndarray]]] = field(default_factory=list)
+
+
+@dataclass
+class _Camera:
+    last_t: int = 0
+    present: bool = False
+
+
+StreamFactory = Callable[[], Any]  # () -> rr.RecordingStream
+
+
+class ViewerCore(Core):
+    """The viewer as a pure-ish core: ``step`` buffers, ``flush`` sends columns."""
+
+    tick_period_s = 0.1
+
+    def __init__(self, name: str, params: ViewerParams, stream: StreamFactory) -> None:
+        super().__init__(name)
+        self.params = params
+        self._open_stream = stream
+        self._rec: Any = None
+        self._flush_ns = int(params.flush_ms * 1e6)
+        self._scalars: dict[str, _Scalars] = defaultdict(_Scalars)
+        self._texts: dict[str, _Texts] = defaultdict(_Texts)
+        self._frames: dict[str, _Frames] = defaultdict(_Frames)
+        self._styled: set[str] = set()
+        self._cameras: dict[str, _Camera] = defaultdict(_Camera)
+        self._modes: dict[str, bool] = {}
+        self._history: dict[tuple[str, str], deque[tuple[int, float]]] = {}
+        self._joints: set[tuple[str, str]] = set()  # (prefix, joint)
+        self._camera_keys: set[str] = set()
+        self._blueprint_sent: tuple[frozenset[tuple[str, str]], frozenset[str]] | None = None
+        self._last_flush_t = 0
+        self._latest_t = 0
+        self.pending = 0
+        self.pending_high_water = 0
+        self.received = 0
+        self.rows_sent = 0
+        self.flushes = 0
+        self.flush_s_total = 0.0
+        self.flush_s_max = 0.0
+        self.step_s_total = 0.0
+
+    # -- the core interface ------------------------------------------------------------------
+
+    def inputs(self) -> Sequence[Input]:
+        root = f"jf/{self.params.site}/{self.params.subject}"
+        return (
+            Input(f"{root}/angle/*/*", JointAngle, queue="latest"),
+            Input(f"{root}/truth/*", JointAngle, queue="latest"),
+            Input(f"{root}/calib/*", CalibState, queue="latest"),
+            Input(f"{root}/skeleton/*", SkeletonFrame, queue="latest"),
+            Input(f"{root}/diag/*/filter/*", FilterDiag, queue="latest"),
+        )
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        started = time.perf_counter()
+        self.received += 1
+        parts = key.split("/")
+        kind = parts[3] if len(parts) > 4 else ""
+        if kind in ("angle", "truth"):
+            self._angle(key, parts, msg)
+        elif kind == "calib":
+            self._calib(key, msg)
+        elif kind == "skeleton" and self.params.skeleton:
+            self._skeleton(key, parts, msg)
+        elif kind == "diag" and msg.rejected:
+            self._text(
+                "/".join(parts[:3]) + f"/calib/{msg.joint}/events",
+                msg.t_ns,
+                f"{msg.source} correction rejected (innovation "
+                f"{math.degrees(msg.innovation_rad):.1f}°, NIS {msg.nis:.1f})",
+                "WARN",
+            )
+        t_ns = int(getattr(msg, "t_ns", 0))
+        if t_ns > self._latest_t:
+            self._latest_t = t_ns
+        if self.pending > self.pending_high_water:
+            self.pending_high_water = self.pending
+        if self.pending >= self.params.max_pending_rows or (
+            self._latest_t - self._last_flush_t >= self._flush_ns
+        ):
+            self.flush()
+        self.step_s_total += time.perf_counter() - started
+        return ()
+
+    def tick(self, now_ns: int) -> Outputs:
+        self.flush()
+        return ()
+
+    def close(self) -> Outputs:
+        self._presence_timeouts()
+        self.flush()
+        if self._rec is not None:
+            self._rec.flush()
+        return ()
+
+    def notes(self) -> dict[str, str]:
+        n = max(1, self.flushes)
+        return {
+            "pending_rows": str(self.pending),
+            "pending_high_water": str(self.pending_high_water),
+            "received": str(self.received),
+            "rows_sent": str(self.rows_sent),
+            "flushes": str(self.flushes),
+            "flush_ms_mean": f"{1e3 * self.flush_s_total / n:.3f}",
+            "flush_ms_max": f"{1e3 * self.flush_s_max:.3f}",
+            "step_us_mean": f"{1e6 * self.step_s_total / max(1, self.received):.2f}",
+        }
+
+    # -- buffering -----------------------------------------------------------------------------
+
+    def _add(self, entity: str, t_ns: int, value: float) -> None:
+        col = self._scalars[entity]
+        col.t.append(t_ns)
+        col.v.append(value)
+        self.pending += 1
+
+    def _text(self, entity: str, t_ns: int, text: str, level: str = "INFO") -> None:
+        col = self._texts[entity]
+        col.t.append(t_ns)
+        col.text.append(text)
+        col.level.append(level)
+        self.pending += 1
+
+    def _angle(self, key: str, parts: list[str], msg: JointAngle) -> None:
+        deg = math.degrees(msg.angle_rad)
+        self._add(key, msg.t_ns, deg)
+        prefix = "/".join(parts[:3])
+        self._joints.add((prefix, parts[4]))
+        if parts[3] == "angle" and parts[-1] == "fused":
+            if msg.var_rad2 is not msgspec.UNSET:
+                band = self.params.band_sigma * math.degrees(math.sqrt(msg.var_rad2))
+                self._add(f"{key}/plus_2sigma", msg.t_ns, deg + band)
+                self._add(f"{key}/minus_2sigma", msg.t_ns, deg - band)
+            hist = self._history.get((prefix, msg.joint))
+            if hist is None:
+                hist = self._history[(prefix, msg.joint)] = deque(maxlen=HISTORY)
+            if not hist or msg.t_ns > hist[-1][0]:
+                hist.append((msg.t_ns, msg.angle_rad))
+
+    def _calib(self, key: str, msg: CalibState) -> None:
+        self._add(f"{key}/gyro_bias_deg_s", msg.t_ns, math.degrees(msg.gyro_bias_rad_s))
+        self._add(f"{key}/accel_offset_deg", msg.t_ns, math.degrees(msg.accel_offset_rad))
+        calibrating = msg.mode == "calibrating"
+        self._add(f"{key}/calibrating", msg.t_ns, 1.0 if calibrating else 0.0)
+        if self._modes.get(key) != calibrating:
+            self._modes[key] = calibrating
+            why = f" ({msg.reason})" if msg.reason else ""
+            self._text(f"{key}/events", msg.t_ns, f"mode: {msg.mode}{why}")
+
+    def _angle_at(self, prefix: str, joint: str, t_ns: int) -> float | None:
+        hist = self._history.get((prefix, joint))
+        if not hist:
+            return None
+        i = bisect.bisect_left(hist, (t_ns, -math.inf))
+        if i == 0:
+            return hist[0][1] if hist[0][0] - t_ns < self._flush_ns else None
+        if i == len(hist):
+            return hist[-1][1]
+        (t0, a0), (t1, a1) = hist[i - 1], hist[i]
+        return a0 + (a1 - a0) * (t_ns - t0) / (t1 - t0)
+
+    def _skeleton(self, key: str, parts: list[str], frame: SkeletonFrame) -> None:
+        self._camera_keys.add(key)
+        cam = self._cameras[key]
+        gap = frame.t_ns - cam.last_t
+        if cam.present and gap > self.params.presence_timeout_s * 1e9:
+            self._camera_lost(key, cam)
+        if not cam.present:
+            cam.present = True
+            self._add(f"{key}/present", frame.t_ns, 1.0)
+            self._text(f"{key}/events", frame.t_ns, "camera present")
+        cam.last_t = max(cam.last_t, frame.t_ns)
+        names = [n for n in frame.joints if n in _JID]
+        if not names:
+            return
+        xyz = {n: np.asarray(frame.joints[n], dtype=np.float64) for n in names}
+        buf = self._frames[key]
+        buf.t.append(frame.t_ns)
+        buf.positions.append(np.array([xyz[n] for n in names], dtype=np.float32))
+        buf.ids.append([_JID[n] for n in names])
+        self.pending += 1
+        prefix = "/".join(parts[:3])
+        angles = {}
+        for p, joint in self._joints:
+            if p == prefix:
+                a = self._angle_at(prefix, joint, frame.t_ns)
+                if a is not None:
+                    angles[joint] = a
+        strips = inertial_limbs(xyz, angles) if angles else []
+        if strips:
+            buf.strips_t.append(frame.t_ns)
+            buf.strips.append(strips)
+
+    def _camera_lost(self, key: str, cam: _Camera) -> None:
+        t_lost = cam.last_t + int(self.params.presence_timeout_s * 1e9)
+        cam.present = False
+        self._add(f"{key}/present", t_lost, 0.0)
+        self._text(f"{key}/events", t_lost, "camera lost", "WARN")
+
+    def _presence_timeouts(self) -> None:
+        limit = int(self.params.presence_timeout_s * 1e9)
+        for key, cam in self._cameras.items():
+            if cam.present and self._latest_t - cam.last_t > limit:
+                self._camera_lost(key, cam)
+
+    # -- sending ---------------------------------------------------------------------------------
+
+    def _stream(self) -> Any:
+        if self._rec is None:
+            import rerun as rr
+
+            self._rec = self._open_stream()
+            self._rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
+        return self._rec
+
+    def flush(self) -> None:
+        """Send every buffered row, one ``send_columns`` per entity."""
+        self._presence_timeouts()
+        self._last_flush_t = self._latest_t
+        if self.pending == 0:
+            return
+        import rerun as rr
+
+        started = time.perf_counter()
+        rec = self._stream()
+        self._send_blueprint(rec)
+        for entity, col in self._scalars.items():
+            if not col.t:
+                continue
+            self._style(rec, entity)
+            rr.send_columns(
+                entity,
+                indexes=[
+                    rr.TimeColumn(TIMELINE, timestamp=np.array(col.t, dtype="datetime64[ns]"))
+                ],
+                columns=rr.Scalars.columns(scalars=np.array(col.v, dtype=np.float64)),
+                recording=rec,
+            )
+            self.rows_sent += len(col.t)
+            col.t.clear()
+            col.v.clear()
+        for entity, tcol in self._texts.items():
+            if not tcol.t:
+                continue
+            rr.send_columns(
+                entity,
+                indexes=[
+                    rr.TimeColumn(TIMELINE, timestamp=np.array(tcol.t, dtype="datetime64[ns]"))
+                ],
+                columns=rr.TextLog.columns(text=tcol.text, level=tcol.level),
+                recording=rec,
+            )
+            self.rows_sent += len(tcol.t)
+            tcol.t.clear()
+            tcol.text.clear()
+            tcol.level.clear()
+        for entity, fr in self._frames.items():
+            if fr.t:
+                self._style_skeleton(rec, entity)
+                lengths = [len(p) for p in fr.positions]
+                rr.send_columns(
+                    entity,
+                    indexes=[
+                        rr.TimeColumn(TIMELINE, timestamp=np.array(fr.t, dtype="datetime64[ns]"))
+                    ],
+                    columns=rr.Points3D.columns(
+                        positions=np.concatenate(fr.positions),
+                        keypoint_ids=np.concatenate([np.array(i, dtype=np.uint16) for i in fr.ids]),
+                        class_ids=np.zeros(sum(lengths), dtype=np.uint16),
+                    ).partition(lengths),
+                    recording=rec,
+                )
+                self.rows_sent += len(fr.t)
+            if fr.strips_t:
+                flat = [np.array(s, dtype=np.float32) for strips in fr.strips for s in strips]
+                rr.send_columns(
+                    f"{entity}/inertial",
+                    indexes=[
+                        rr.TimeColumn(
+                            TIMELINE, timestamp=np.array(fr.strips_t, dtype="datetime64[ns]")
+                        )
+                    ],
+                    columns=rr.LineStrips3D.columns(strips=flat).partition(
+                        [len(s) for s in fr.strips]
+                    ),
+                    recording=rec,
+                )
+            fr.t.clear()
+            fr.positions.clear()
+            fr.ids.clear()
+            fr.strips_t.clear()
+            fr.strips.clear()
+        self.pending = 0
+        self.flushes += 1
+        elapsed = time.perf_counter() - started
+        self.flush_s_total += elapsed
+        self.flush_s_max = max(self.flush_s_max, elapsed)
+
+    def _style(self, rec: Any, entity: str) -> None:
+        if entity in self._styled:
+            return
+        import rerun as rr
+
+        self._styled.add(entity)
+        leaf = entity.rsplit("/", 1)[-1]
+        if leaf == "camera":
+            rr_style: Any = rr.SeriesPoints(
+                colors=[COLORS["camera"]], names=["camera"], markers=["circle"], marker_sizes=[2.0]
+            )
+        elif leaf in ("plus_2sigma", "minus_2sigma"):
+            sign = "+" if leaf.startswith("plus") else "−"
+            rr_style = rr.SeriesLines(
+                colors=[COLORS["band"]],
+                names=[f"fused {sign}{self.params.band_sigma:g}σ"],
+                widths=[0.5],
+            )
+        elif "/truth/" in entity:
+            rr_style = rr.SeriesLines(colors=[COLORS["truth"]], names=["truth"], widths=[1.0])
+        elif leaf in COLORS:
+            rr_style = rr.SeriesLines(colors=[COLORS[leaf]], names=[leaf], widths=[1.5])
+        elif leaf == "gyro_bias_deg_s":
+            rr_style = rr.SeriesLines(colors=[COLORS["bias"]], names=["gyro bias b_ω (°/s)"])
+        elif leaf == "accel_offset_deg":
+            rr_style = rr.SeriesLines(colors=[COLORS["offset"]], names=["accel offset e_θ (°)"])
+        elif leaf == "calibrating":
+            rr_style = rr.SeriesLines(
+                colors=[COLORS["mode"]], names=["calibrating (1) / inertial (0)"]
+            )
+        elif leaf == "present":
+            rr_style = rr.SeriesLines(colors=[COLORS["camera"]], names=["camera present"])
+        else:
+            return
+        rec.log(entity, rr_style, static=True)
+
+    def _style_skeleton(self, rec: Any, entity: str) -> None:
+        if entity in self._styled:
+            return
+        import rerun as rr
+
+        self._styled.add(entity)
+        context = rr.AnnotationContext(
+            [
+                rr.ClassDescription(
+                    info=rr.AnnotationInfo(id=0, label="skeleton", color=(200, 200, 200)),
+                    keypoint_annotations=[
+                        rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(KINECT_JOINTS)
+                    ],
+                    keypoint_connections=[(_JID[a], _JID[b]) for a, b in BONES],
+                )
+            ]
+        )
+        rec.log(entity, context, static=True)  # the bones, once
+        rec.log(
+            f"{entity}/inertial",
+            rr.LineStrips3D.from_fields(colors=[COLORS["inertial"]], radii=[0.012]),
+            static=True,
+        )
+
+    def _send_blueprint(self, rec: Any) -> None:
+        state = (frozenset(self._joints), frozenset(self._camera_keys))
+        if state == self._blueprint_sent or not self._joints:
+            return
+        self._blueprint_sent = state
+        rec.send_blueprint(blueprint(sorted(self._joints), sorted(self._camera_keys)))
+
+
+def blueprint(joints: Sequence[tuple[str, str]], cameras: Sequence[str]) -> Any:
+    """The layout: the 3D skeleton, per joint the angles, the calibration and modes."""
+    import rerun.blueprint as rrb
+
+    angle_views = [
+        rrb.TimeSeriesView(
+            name=f"{joint} (°)",
+            origin="/",
+            contents=[f"+ {prefix}/angle/{joint}/**", f"+ {prefix}/truth/{joint}"],
+        )
+        for prefix, joint in joints
+    ]
+    calib_views = [
+        rrb.TimeSeriesView(
+            name=f"{joint}: calibration and mode",
+            origin="/",
+            contents=[f"+ {prefix}/calib/{joint}/**"]
+            + [f"+ {c}/present" for c in cameras if c.startswith(prefix + "/")],
+        )
+        for prefix, joint in joints
+    ]
+    spatial = [
+        rrb.Spatial3DView(
+            name="skeleton (grey: camera, blue: inertial estimate)",
+            origin="/",
+            contents=[f"+ {c}/**" for c in cameras] + [f"- {c}/present" for c in cameras],
+        )
+    ]
+    texts = [rrb.TextLogView(name="events", origin="/")]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(*spatial, *texts, row_shares=[3, 1]),
+            rrb.Vertical(*angle_views),
+            rrb.Vertical(*calib_views),
+            column_shares=[2, 3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def make(name: str, params: dict[str, Any], ctx: Context) -> ViewerCore:
+    """Dataflow factory: ``save`` a .rrd file or ``connect`` to a viewer (else spawn)."""
+    p = msgspec.convert({"site": ctx.site, "subject": ctx.subject, **params}, ViewerParams)
+    return ViewerCore(name, p, stream_factory(save=p.save, connect=p.connect, spawn=True))
+
+
+# -- sinks --------------------------------------------------------------------------------
+
+
+def _rerun_binary() -> str | None:
+    local = Path(sys.executable).parent / "rerun"
+    if local.is_file():
+        return str(local)
+    return shutil.which("rerun")
+
+
+def _free_loopback_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def can_spawn() -> str | None:
+    """None when a local viewer can be spawned, else the reason why not."""
+    if not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ) and sys.platform.startswith("linux"):
+        return "no display (DISPLAY/WAYLAND_DISPLAY unset)"
+    if _rerun_binary() is None:
+        return "no rerun viewer binary (pip install rerun-sdk)"
+    return None
+
+
+def spawn_loopback_viewer(*, timeout_s: float = 10.0) -> str:
+    """Start a native rerun viewer whose gRPC server listens on 127.0.0.1 only.
+
+    ``rr.spawn`` leaves the viewer's server on its default bind address
+    (0.0.0.0, every interface); this passes ``--bind 127.0.0.1``. Returns the
+    URL to connect to.
+    """
+    binary = _rerun_binary()
+    if binary is None:
+        raise RuntimeError("no rerun viewer binary")
+    port = _free_loopback_port()
+    subprocess.Popen(  # our own binary, fixed arguments
+        [
+            binary,
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--hide-welcome-screen",
+            "--expect-data-soon",
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return f"rerun+http://127.0.0.1:{port}/proxy"
+        except OSError:
+            time.sleep(0.1)
+    raise RuntimeError(f"the rerun viewer did not listen on 127.0.0.1:{port} within {timeout_s} s")
+
+
+def stream_factory(
+    *, save: str | None, connect: str | None, spawn: bool, application_id: str = "jointflow"
+) -> StreamFactory:
+    """A function that opens the recording stream on first use (cores have no
+    side effects at construction)."""
+
+    def open_stream() -> Any:
+        import rerun as rr
+
+        rec = rr.RecordingStream(application_id)
+        if save is not None:
+            rec.save(save)
+        elif connect is not None:
+            rec.connect_grpc(connect)
+        elif spawn:
+            rec.connect_grpc(spawn_loopback_viewer())
+        return rec
+
+    return open_stream
+
+
+# -- from a recording ---------------------------------------------------------------------
+
+_TYPES: dict[str, type[msgspec.Struct]] = {
+    "angle": JointAngle,
+    "truth": JointAngle,
+    "calib": CalibState,
+    "skeleton": SkeletonFrame,
+    "diag": FilterDiag,
+}
+
+
+def messages_for_viewer(
+    records: Iterable[tuple[int, str, bytes]],
+) -> Iterator[tuple[int, str, msgspec.Struct]]:
+    """Decode what the viewer shows from (log time, key, payload), skipping the rest."""
+    for log_ns, key, data in records:
+        parts = key.split("/")
+        if len(parts) < 5 or parts[0] != "jf":
+            continue
+        kind = parts[3]
+        if kind == "diag" and not (len(parts) == 7 and parts[5] == "filter"):
+            continue
+        msg_type = _TYPES.get(kind)
+        if msg_type is None:
+            continue
+        try:
+            yield log_ns, key, decoder(msg_type).decode(data)
+        except msgspec.DecodeError:
+            continue
+
+
+def view_recording(path: str | Path, core: ViewerCore) -> int:
+    """Feed a recording to the viewer in log-time order (as it arrived); returns
+    the number of messages shown."""
+    from pipeline.report import iter_recording
+
+    n = 0
+    for log_ns, key, msg in messages_for_viewer(iter_recording(path)):
+        core.step(key, msg, log_ns)
+        n += 1
+    core.close()
+    return n
+
+
+def recording_to_rrd(mcap: str | Path, rrd: str | Path, **params: Any) -> int:
+    """Convert a recording into a rerun .rrd file (what ``jointflow view FILE.mcap
+    --save FILE.rrd`` does); returns the number of messages shown."""
+    p = ViewerParams(**params)
+    core = ViewerCore("viewer", p, stream_factory(save=str(rrd), connect=None, spawn=False))
+    n = view_recording(mcap, core)
+    if core._rec is not None:
+        core._rec.flush()
+        core._rec.disconnect()
+    return n
+
+
+# -- command line -------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.bus import add_bus_arguments
+
+    parser.add_argument(
+        "recording", nargs="?", metavar="FILE.mcap", help="show a recording (default: the live bus)"
+    )
+    sink = parser.add_mutually_exclusive_group()
+    sink.add_argument("--save", metavar="FILE.rrd", help="write a rerun recording file")
+    sink.add_argument(
+        "--connect", metavar="URL", help="send to a running viewer (rerun+http://HOST:PORT/proxy)"
+    )
+    parser.add_argument("--site", default="*", help="site to show (default: all)")
+    parser.add_argument("--subject", default="*", help="subject to show (default: all)")
+    parser.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="live: stop after S seconds"
+    )
+    parser.add_argument(
+        "--flush-ms", type=float, default=100.0, help="batch period in data time (default: 100)"
+    )
+    parser.add_argument("--no-skeleton", action="store_true", help="leave out the 3D skeleton")
+    add_bus_arguments(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    from pipeline.cli import UserError
+
+    spawn = args.save is None and args.connect is None
+    if spawn:
+        why = can_spawn()
+        if why is None and not sys.stdout.isatty():
+            why = "not an interactive terminal"
+        if why is not None:
+            raise UserError(
+                f"cannot spawn a rerun viewer here ({why}); "
+                "use --save FILE.rrd (then `rerun FILE.rrd`) or --connect URL"
+            )
+    try:
+        params = ViewerParams(
+            site=args.site,
+            subject=args.subject,
+            flush_ms=args.flush_ms,
+            skeleton=not args.no_skeleton,
+            save=args.save,
+            connect=args.connect,
+        )
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    factory = stream_factory(save=args.save, connect=args.connect, spawn=spawn)
+    core = ViewerCore("viewer", params, factory)
+    if args.recording is not None:
+        if not Path(args.recording).is_file():
+            raise FileNotFoundError(args.recording)
+        try:
+            n = view_recording(args.recording, core)
+        except ValueError as e:
+            raise UserError(f"{args.recording}: {e}") from None
+        if core._rec is not None:
+            core._rec.flush()
+        print(
+            f"viewer: {n} messages from {args.recording}"
+            + (f" -> {args.save}" if args.save else "")
+        )
+        return 0
+    return _run_live(args, core)
+
+
+def _run_live(args: argparse.Namespace, core: ViewerCore) -> int:
+    from pipeline.adapter import Node, stop_on_signals
+    from pipeline.bus import options_from_args
+
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        stop_on_signals(stop)
+    node = Node(options_from_args(args))
+    site = args.site if args.site != "*" else "any"
+    subject = args.subject if args.subject != "*" else "any"
+    host = node.add(core, site=site, subject=subject)
+    node.start()
+    try:
+        stop.wait(args.duration)
+    finally:
+        node.stop()
+    d = host.diagnostics()
+    print(
+        f"viewer: {d.received} messages, {sum(d.dropped.values())} superseded (newest-wins), "
+        f"buffer high water {core.pending_high_water} rows"
+    )
+    return 0

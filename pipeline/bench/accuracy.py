@@ -1,0 +1,237 @@
+"""``jointflow bench accuracy``: RMSE of every method on simulated sessions (issue 3).
+
+For every task (sit_to_stand, squat, shoulder_abduction), seed and joint, a
+120 s session from drivers.sim, run through the one estimation core
+(operators/estimation.py) in arrival order, exactly as ``jointflow process``
+drives it. Methods, each overall and per half of the session's time:
+
+- ``gyro`` — Eq. 2 alone (from the resting pose), ``accel`` — Eq. 3 alone;
+- ``camera`` — the simulated camera's angle (Eq. 1), the camera on all session;
+- ``kf_fixed`` — accelerometer + gyro, fixed r (λ = 0 in Eq. 4), no camera;
+- ``kf_adaptive`` — accelerometer + gyro, Eq. 4, no camera;
+- ``kf_calibrated`` — Eq. 4 with the camera present in the first half only,
+  initialised from the first camera frame (the paper's Fig. 5);
+- ``accel_alpha`` / ``kf_calibrated_alpha`` — the same with Eq. 3 in the paper's
+  α form instead of the atan2 form (the default).
+
+Filters without a camera start from the known resting pose. RMSE is against
+the simulator's exact truth at each output's ``t_ns``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from drivers.sim import TASKS, Simulation, simulate
+from operators.estimation import EstimationCore
+from pipeline import keys
+from pipeline.messages import JointAngle
+from pipeline.session import Session
+
+METHODS = (
+    "gyro",
+    "accel",
+    "camera",
+    "kf_fixed",
+    "kf_adaptive",
+    "kf_calibrated",
+    "accel_alpha",
+    "kf_calibrated_alpha",
+)
+DURATION_S = 120.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", metavar="FILE", help="write the figures as JSON")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds per task (default 5)")
+    parser.add_argument("--first-seed", type=int, default=1, help="first seed (default 1)")
+    parser.add_argument("--duration", type=float, default=DURATION_S, help="session length s")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--per-seed", action="store_true", help="also print each seed's table")
+
+
+def run(
+    core: EstimationCore, events: Iterable[tuple[int, str, Any]]
+) -> dict[tuple[str, str], tuple[list[int], list[float]]]:
+    """Drive the core in arrival order; collect every JointAngle by (joint, source)."""
+    s = core.session
+    imu_key = {u: keys.imu(s.site, s.subject, u) for u in s.units}
+    skel_key = keys.skeleton(s.site, s.subject, "kinect0")
+    got: dict[tuple[str, str], tuple[list[int], list[float]]] = {}
+    step = core.step
+    for arrival, kind, msg in events:
+        key = imu_key.get(msg.unit, "") if kind == "imu" else skel_key
+        for _, m in step(key, msg, arrival):
+            if type(m) is JointAngle:
+                slot = got.get((m.joint, m.source))
+                if slot is None:
+                    slot = got[(m.joint, m.source)] = ([], [])
+                slot[0].append(m.t_ns)
+                slot[1].append(m.angle_rad)
+    return got
+
+
+def _variant(s: Session, **filt: Any) -> Session:
+    return msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, **filt))
+
+
+def _supervised(s: Session, init: str) -> Session:
+    return msgspec.structs.replace(
+        s, supervisor=msgspec.structs.replace(s.supervisor, init=init, camera_operator="")
+    )
+
+
+def _rmse(sim: Simulation, joint: str, series: tuple[list[int], list[float]]) -> dict[str, float]:
+    t = np.asarray(series[0], dtype=np.int64)
+    est = np.asarray(series[1])
+    err = np.degrees(est - sim.truth_at(joint, t))
+    half = sim.start_ns + int(sim.duration_s / 2 * 1e9)
+    first, second = t < half, t >= half
+
+    def r(mask: Any) -> float:
+        return float(np.sqrt(np.mean(err[mask] ** 2))) if np.any(mask) else float("nan")
+
+    return {"rmse_deg": r(slice(None)), "first_half_deg": r(first), "second_half_deg": r(second)}
+
+
+def evaluate(
+    task: str, seed: int, duration_s: float = DURATION_S
+) -> dict[str, dict[str, dict[str, float]]]:
+    """{joint: {method: {rmse_deg, first_half_deg, second_half_deg}}} for one session."""
+    sim = simulate(task, seed, duration_s)  # type: ignore[arg-type]
+    half = sim.start_ns + int(duration_s / 2 * 1e9)
+    ev = sim.events()
+    imu_only = [e for e in ev if e[1] == "imu"]
+    cam_first = [e for e in ev if e[1] == "imu" or e[2].t_ns < half]
+    cam_only = [e for e in ev if e[1] == "skeleton"]
+    base = sim.session
+
+    def core(s: Session, publish: tuple[str, ...]) -> EstimationCore:
+        return EstimationCore("estimation", s, publish=publish, persist=False)
+
+    rest = _supervised(base, "rest")
+    cam = _supervised(base, "camera")
+    runs = {
+        "fixed": run(core(_variant(rest, lambda_=0.0), ("fused",)), imu_only),
+        "adaptive": run(core(rest, ("fused", "gyro", "accel")), imu_only),
+        "calibrated": run(core(cam, ("fused",)), cam_first),
+        "camera": run(core(cam, ("camera",)), cam_only),
+        "alpha": run(core(_variant(cam, accel_form="alpha"), ("fused", "accel")), cam_first),
+    }
+    pick = {
+        "gyro": ("adaptive", "gyro"),
+        "accel": ("adaptive", "accel"),
+        "camera": ("camera", "camera"),
+        "kf_fixed": ("fixed", "fused"),
+        "kf_adaptive": ("adaptive", "fused"),
+        "kf_calibrated": ("calibrated", "fused"),
+        "accel_alpha": ("alpha", "accel"),
+        "kf_calibrated_alpha": ("alpha", "fused"),
+    }
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for joint in base.joints:
+        out[joint] = {}
+        for method, (rn, src) in pick.items():
+            series = runs[rn].get((joint, src))
+            if series is not None:
+                out[joint][method] = _rmse(sim, joint, series)
+    return out
+
+
+def _job(args: tuple[str, int, float]) -> tuple[str, int, dict[str, Any]]:
+    task, seed, dur = args
+    return task, seed, evaluate(task, seed, dur)
+
+
+def average(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    seeds = list(per_seed)
+    first = per_seed[seeds[0]]
+    out: dict[str, Any] = {}
+    for joint, methods in first.items():
+        out[joint] = {}
+        for method, figs in methods.items():
+            out[joint][method] = {
+                k: float(np.mean([per_seed[s][joint][method][k] for s in seeds])) for k in figs
+            }
+    return out
+
+
+def table(results: dict[str, dict[str, Any]], title: str) -> str:
+    lines = [title, f"{'task':<19}{'joint':<26}{'method':<21}{'rmse°':>7}{'1st½°':>7}{'2nd½°':>7}"]
+    for task, joints in results.items():
+        for joint, methods in joints.items():
+            for method in METHODS:
+                if method in methods:
+                    f = methods[method]
+                    lines.append(
+                        f"{task:<19}{joint:<26}{method:<21}{f['rmse_deg']:7.2f}"
+                        f"{f['first_half_deg']:7.2f}{f['second_half_deg']:7.2f}"
+                    )
+    return "\n".join(lines)
+
+
+def goals(avg: dict[str, dict[str, Any]]) -> list[str]:
+    """The issue's 'done when', checked; the failures as text."""
+    fails = []
+    for task, joints in avg.items():
+        for joint, m in joints.items():
+            c, a, f = m["kf_calibrated"], m["kf_adaptive"], m["kf_fixed"]
+            if not c["rmse_deg"] <= 2.0:
+                fails.append(f"{task}/{joint}: kf_calibrated rmse {c['rmse_deg']:.2f} > 2.0")
+            if not c["second_half_deg"] <= 2.5:
+                fails.append(
+                    f"{task}/{joint}: kf_calibrated 2nd half {c['second_half_deg']:.2f} > 2.5"
+                )
+            if not c["second_half_deg"] <= 0.5 * a["second_half_deg"]:
+                fails.append(
+                    f"{task}/{joint}: kf_calibrated 2nd half {c['second_half_deg']:.2f} > "
+                    f"half of kf_adaptive's {a['second_half_deg']:.2f}"
+                )
+            if not a["rmse_deg"] < f["rmse_deg"]:
+                fails.append(
+                    f"{task}/{joint}: kf_adaptive {a['rmse_deg']:.2f} not below kf_fixed "
+                    f"{f['rmse_deg']:.2f}"
+                )
+    return fails
+
+
+def main(args: argparse.Namespace) -> int:
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    jobs = [(t, s, float(args.duration)) for t in TASKS for s in seeds]
+    t0 = time.perf_counter()
+    per: dict[str, dict[int, dict[str, Any]]] = {str(t): {} for t in TASKS}
+    if args.jobs > 1:
+        with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+            for task, seed, res in ex.map(_job, jobs):
+                per[task][seed] = res
+    else:
+        for task, seed, res in map(_job, jobs):
+            per[task][seed] = res
+    avg: dict[str, dict[str, Any]] = {str(t): average(per[t]) for t in TASKS}
+    if args.per_seed:
+        for s in seeds:
+            print(table({str(t): per[t][s] for t in TASKS}, f"seed {s}"))
+            print()
+    print(table(avg, f"mean over seeds {seeds[0]}..{seeds[-1]} ({args.duration:g} s sessions)"))
+    fails = goals(avg)
+    print()
+    print("goals (issue 3): " + ("all met" if not fails else "NOT met:\n  " + "\n  ".join(fails)))
+    print(f"({time.perf_counter() - t0:.1f} s)")
+    if args.json:
+        doc = {
+            "tasks": avg,
+            "seeds": {t: {str(s): per[t][s] for s in seeds} for t in TASKS},
+            "duration_s": args.duration,
+            "goals_met": not fails,
+        }
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=1, allow_nan=False)
+    return 0
