@@ -112,9 +112,7 @@ def _signed(i: int, s: float) -> str:
     return ("+" if s > 0 else "-") + AXIS_NAMES[i]
 
 
-def nearest_signed_axes(
-    rotation: FloatArray, along: FloatArray, normal: FloatArray
-) -> SignedAxes:
+def nearest_signed_axes(rotation: FloatArray, along: FloatArray, normal: FloatArray) -> SignedAxes:
     """The assignment of three different signed sensor axes closest to the
     three vectors (largest summed cosine), with the angle each one is off."""
     vecs = [np.asarray(rotation), np.asarray(along), np.asarray(normal)]
@@ -203,7 +201,7 @@ def fit_from_camera(
         accel_residual_rad=accel_res,
         axis_disagreement_rad=disagreement,
         eigen_ratio=ratio,
-        samples=int(len(t)),
+        samples=len(t),
     )
 
 
@@ -220,7 +218,9 @@ def joint_axes_from_gyros(
     w1 = np.asarray(gyr1, dtype=float)
     w2 = np.asarray(gyr2, dtype=float)
     if w1.shape != w2.shape or w1.ndim != 2 or w1.shape[1] != 3 or len(w1) < 10:
-        raise ValueError(f"joint_axes_from_gyros: need two N×3 arrays, N >= 10; got {w1.shape}, {w2.shape}")
+        raise ValueError(
+            f"joint_axes_from_gyros: need two N×3 arrays, N >= 10; got {w1.shape}, {w2.shape}"
+        )
 
     def vec(th: float, ph: float) -> FloatArray:
         return np.array([math.cos(th) * math.cos(ph), math.cos(th) * math.sin(ph), math.sin(th)])
@@ -239,8 +239,12 @@ def joint_axes_from_gyros(
     for v1, v2 in ((a1, a2), (a1, -a2)):
         starts.append(
             np.array(
-                [math.asin(np.clip(v1[2], -1, 1)), math.atan2(v1[1], v1[0]),
-                 math.asin(np.clip(v2[2], -1, 1)), math.atan2(v2[1], v2[0])]
+                [
+                    math.asin(np.clip(v1[2], -1, 1)),
+                    math.atan2(v1[1], v1[0]),
+                    math.asin(np.clip(v2[2], -1, 1)),
+                    math.atan2(v2[1], v2[0]),
+                ]
             )
         )
     best_x, best_cost = starts[0], math.inf
@@ -286,9 +290,7 @@ def anterior_direction(
     """The subject's forward direction in the camera frame, up × (hip_right − hip_left),
     averaged over the frames and made horizontal."""
     u = _unit(np.asarray(up, dtype=float))
-    lateral = np.mean(
-        [np.subtract(f["hip_right"], f["hip_left"]) for f in frames], axis=0
-    )
+    lateral = np.mean([np.subtract(f["hip_right"], f["hip_left"]) for f in frames], axis=0)
     fwd = np.cross(u, lateral)
     return _unit(fwd - (fwd @ u) * u)
 

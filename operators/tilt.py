@@ -118,7 +118,7 @@ def accel_variance(f_norm: float, params: TiltParams) -> float:
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
 Vec = tuple[float, float, float]
 _I3: Mat3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
-_Z3: Mat3 = (0.0,) * 9  # type: ignore[assignment]
+_Z3: Mat3 = (0.0,) * 9
 
 # 3×3 blocks in plain floats, row-major: one numpy call costs about a
 # microsecond, so a filter step of numpy 6×6 products costs 200 µs; these
@@ -144,7 +144,7 @@ def _tr(a: Mat3) -> Mat3:
 
 
 def _add(*ms: Mat3) -> Mat3:
-    return tuple(sum(v) for v in zip(*ms, strict=True))  # type: ignore[return-value]
+    return tuple(sum(v) for v in zip(*ms, strict=True))
 
 
 def _sub(a: Mat3, b: Mat3) -> Mat3:
@@ -296,14 +296,18 @@ class TiltFilter:
                     _mm(BPbb, _tr(B)),
                     _outer_tangent(
                         u,
-                        (p.gyro_noise_rad2_s + p.gyro_scale_var_s * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])) * T,
+                        (
+                            p.gyro_noise_rad2_s
+                            + p.gyro_scale_var_s * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+                        )
+                        * T,
                     ),
                 )
             )
             self.Pub = _add(RPub, BPbb)
             qb = p.bias_rw_rad2_s3 * T
             pb = self.Pbb
-            self.Pbb = (pb[0] + qb, *pb[1:4], pb[4] + qb, *pb[5:8], pb[8] + qb)  # type: ignore[assignment]
+            self.Pbb = (pb[0] + qb, *pb[1:4], pb[4] + qb, *pb[5:8], pb[8] + qb)
             self.u = u
         if f_norm > 0.0:
             # Correct with z = f/|f|, H = [I, 0], R = r(f)·I of Eq. 4.
@@ -312,7 +316,7 @@ class TiltFilter:
             u = self.u
             y = (fx / f_norm - u[0], fy / f_norm - u[1], fz / f_norm - u[2])
             Puu, Pub = self.Puu, self.Pub
-            Si = _inv((Puu[0] + r, *Puu[1:4], Puu[4] + r, *Puu[5:8], Puu[8] + r))  # type: ignore[arg-type]
+            Si = _inv((Puu[0] + r, *Puu[1:4], Puu[4] + r, *Puu[5:8], Puu[8] + r))
             Ku = _mm(Puu, Si)
             Kb = _mm(_tr(Pub), Si)
             du = _mv(Ku, y)
@@ -372,7 +376,11 @@ def run_tilt(
     if init_up is not None:
         filt.initialise(int(t_ns[0]), init_up)
     out = np.empty((len(t_ns), 3))
-    acc_l, gyr_l, t_l = np.asarray(acc).tolist(), np.asarray(gyr).tolist(), np.asarray(t_ns).tolist()
+    acc_l, gyr_l, t_l = (
+        np.asarray(acc).tolist(),
+        np.asarray(gyr).tolist(),
+        np.asarray(t_ns).tolist(),
+    )
     for i in range(len(t_l)):
         out[i] = filt.update(t_l[i], acc_l[i], gyr_l[i])
     return out

@@ -1,0 +1,545 @@
+"""``jointflow import``: public datasets into recordings in the message contract.
+
+    jointflow import utd-mhad INERTIAL.mat SKELETON.mat -o FILE.mcap
+    jointflow import broad TRIAL.mat -o FILE.mcap
+
+The output is an ordinary jointflow recording (DESIGN.md §5, written with
+``pipeline.mcap_io.McapSink``): one channel per key, JSON messages with
+jsonschema schemas, log time = publish time = ``t_ns`` (the sample reached
+"the bus" when it was taken: the datasets carry no arrival times). A metadata
+record ``jointflow.import`` states the source files (SHA-256), the unit
+conversions and every assumption, so a reader of the file knows what is
+measured and what is made up. Where each dataset comes from and how to point
+jointflow at it: docs/datasets.md.
+
+UTD-MHAD (Chen, Jafari, Kehtarnavaz, ICIP 2015): ``d_iner`` N×6 (g, deg/s) and
+``d_skel`` 20×3×T (Kinect v1 joints, metres). Neither file has timestamps.
+The inertial stream is taken at its nominal 50 Hz; the skeleton frames are
+spread evenly over the same span as the inertial samples ("span alignment":
+first frame at the first sample, last frame at the last sample), which is
+what the streams' claimed synchronisation implies and what the data support
+(docs/datasets.md). ``--skeleton-offset-ms`` shifts the skeleton if a user
+knows better.
+
+  keys: ``jf/{site}/{subject}/imu/{unit}`` (ImuSample; unit ``thigh_right``
+  for actions 22–27, ``wrist_right`` for 1–21, the dataset's placements) and
+  ``jf/{site}/{subject}/skeleton/kinect`` (SkeletonFrame, the 20 joints under
+  their DESIGN.md §3 names).
+
+BROAD (Laidig et al., Data 2021): ``imu_acc`` (m/s²), ``imu_gyr`` (rad/s) at
+``sampling_rate``, and the optical orientation ``opt_quat`` (sensor to ENU).
+The reference goes on ``truth/`` as JointAngle (source ``truth``): a
+JointAngle is one angle, so the reference's gravity direction in the sensor
+frame u = R_optᵀ·e_z is carried exactly by two angles, ``imu_roll`` =
+atan2(u_y, u_z) and ``imu_pitch`` = atan2(−u_x, √(u_y²+u_z²)) (so
+u = (−sin p, sin r·cos p, cos r·cos p)), plus ``imu_incl`` = acos(u_z), the
+inclination of the sensor z axis, for display. The heading is not carried
+(6D filters cannot observe it). Rows where the optical system lost track
+(NaN) have no truth message. The samples BROAD counts in its errors
+(``movement``) are stated in the metadata as ``t_ns`` intervals. The
+magnetometer is not imported (ImuSample has no field for it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+import pipeline
+from pipeline import keys
+from pipeline.mcap_io import McapSink
+from pipeline.messages import ImuSample, JointAngle, SkeletonFrame, encode
+
+G_STANDARD = 9.80665  # m/s² per g (the unit of UTD-MHAD's accelerometer)
+UTD_IMU_RATE_HZ = 50.0
+DEFAULT_T0_NS = 1_000_000_000  # the datasets have no clock: times start here
+
+#: UTD-MHAD's joint order (Skeleton_joint_order.txt, 1-based there) as DESIGN.md §3 names
+UTD_JOINTS: tuple[str, ...] = (
+    "head",
+    "shoulder_center",
+    "spine",
+    "hip_center",
+    "shoulder_left",
+    "elbow_left",
+    "wrist_left",
+    "hand_left",
+    "shoulder_right",
+    "elbow_right",
+    "wrist_right",
+    "hand_right",
+    "hip_left",
+    "knee_left",
+    "ankle_left",
+    "foot_left",
+    "hip_right",
+    "knee_right",
+    "ankle_right",
+    "foot_right",
+)
+
+UTD_ACTIONS: dict[int, str] = {
+    16: "arm curl (two arms)",
+    22: "jogging in place",
+    23: "walking in place",
+    24: "sit to stand",
+    25: "stand to sit",
+    26: "forward lunge (left foot forward)",
+    27: "squat (two arms stretched out)",
+}
+
+_UTD_NAME = re.compile(r"^a(\d+)_s(\d+)_t(\d+)")
+_BROAD_NAME = re.compile(r"^(\d+)_")
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class ImportError_(ValueError):
+    """A dataset file that is not what the importer expects."""
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _loadmat(path: Path, variables: tuple[str, ...]) -> dict[str, Any]:
+    from scipy.io import loadmat
+
+    if not path.is_file():
+        raise FileNotFoundError(2, "No such file", str(path))
+    try:
+        data: dict[str, Any] = loadmat(str(path))
+    except Exception as e:  # scipy raises several types for a file that is not .mat
+        raise ImportError_(f"{path}: not a MATLAB .mat file ({e})") from None
+    missing = [v for v in variables if v not in data]
+    if missing:
+        raise ImportError_(f"{path}: no variable {', '.join(missing)} (is it the right file?)")
+    return data
+
+
+# -- UTD-MHAD ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class UtdTrial:
+    """One UTD-MHAD trial in the contract's units, times already assigned."""
+
+    stem: str
+    action: int
+    subject: str
+    unit: str
+    imu_t_ns: list[int]
+    acc_m_s2: list[tuple[float, float, float]]
+    gyr_rad_s: list[tuple[float, float, float]]
+    skel_t_ns: list[int]
+    joints: list[dict[str, tuple[float, float, float]]]
+
+
+def utd_placement(action: int) -> str:
+    """The unit's placement in UTD-MHAD: right wrist for actions 1–21, right thigh for 22–27."""
+    return "thigh_right" if action >= 22 else "wrist_right"
+
+
+def span_times(n: int, *, t0_ns: int, span_ns: int) -> list[int]:
+    """``n`` instants spread evenly from ``t0_ns`` to ``t0_ns + span_ns`` inclusive."""
+    if n == 1:
+        return [t0_ns]
+    return [t0_ns + round(k * span_ns / (n - 1)) for k in range(n)]
+
+
+def read_utd(
+    inertial: Path,
+    skeleton: Path,
+    *,
+    t0_ns: int = DEFAULT_T0_NS,
+    skeleton_offset_ns: int = 0,
+) -> UtdTrial:
+    """Read a UTD-MHAD pair: convert units, assign times (span alignment)."""
+    stem = inertial.name.removesuffix(".mat").removesuffix("_inertial")
+    stem_s = skeleton.name.removesuffix(".mat").removesuffix("_skeleton")
+    if stem != stem_s:
+        raise ImportError_(f"{inertial.name} and {skeleton.name} are not the same trial")
+    m = _UTD_NAME.match(stem)
+    if m is None:
+        raise ImportError_(f"{inertial.name}: not a UTD-MHAD name (a<action>_s<subject>_t<trial>)")
+    action, subject = int(m.group(1)), f"s{int(m.group(2))}"
+    d = np.asarray(_loadmat(inertial, ("d_iner",))["d_iner"], dtype=float)
+    k = np.asarray(_loadmat(skeleton, ("d_skel",))["d_skel"], dtype=float)
+    if d.ndim != 2 or d.shape[1] != 6 or len(d) < 2:
+        raise ImportError_(f"{inertial}: d_iner has shape {d.shape}, expected N×6 with N >= 2")
+    if k.ndim != 3 or k.shape[:2] != (20, 3) or k.shape[2] < 1:
+        raise ImportError_(f"{skeleton}: d_skel has shape {k.shape}, expected 20×3×T")
+    if not (np.isfinite(d).all() and np.isfinite(k).all()):
+        raise ImportError_(f"{stem}: the data hold NaN or infinite values")
+    n, frames = len(d), k.shape[2]
+    period_ns = round(1e9 / UTD_IMU_RATE_HZ)
+    imu_t = [t0_ns + i * period_ns for i in range(n)]
+    skel_t = span_times(frames, t0_ns=t0_ns + skeleton_offset_ns, span_ns=(n - 1) * period_ns)
+    acc = d[:, :3] * G_STANDARD
+    gyr = np.radians(d[:, 3:])
+    joints = [
+        {
+            name: (float(x), float(y), float(z))
+            for name, (x, y, z) in zip(UTD_JOINTS, k[:, :, f], strict=True)
+        }
+        for f in range(frames)
+    ]
+    return UtdTrial(
+        stem=stem,
+        action=action,
+        subject=subject,
+        unit=utd_placement(action),
+        imu_t_ns=imu_t,
+        acc_m_s2=[(a[0], a[1], a[2]) for a in acc.tolist()],
+        gyr_rad_s=[(g[0], g[1], g[2]) for g in gyr.tolist()],
+        skel_t_ns=skel_t,
+        joints=joints,
+    )
+
+
+def utd_messages(
+    trial: UtdTrial, *, site: str, camera: str = "kinect"
+) -> Iterator[tuple[str, bytes, int]]:
+    """(key, payload, t_ns) of a trial, in time order (IMU first on a tie)."""
+    imu_key = keys.imu(site, trial.subject, trial.unit)
+    skel_key = keys.skeleton(site, trial.subject, camera)
+    items: list[tuple[int, int, int, str, bytes]] = []
+    for i, t in enumerate(trial.imu_t_ns):
+        msg = ImuSample(t, i, trial.unit, trial.acc_m_s2[i], trial.gyr_rad_s[i])
+        items.append((t, 0, i, imu_key, encode(msg)))
+    for f, t in enumerate(trial.skel_t_ns):
+        frame = SkeletonFrame(t, f, camera, trial.joints[f])
+        items.append((t, 1, f, skel_key, encode(frame)))
+    items.sort(key=lambda it: it[:3])
+    for t, _, _, key, payload in items:
+        yield key, payload, t
+
+
+def import_utd(
+    inertial: Path,
+    skeleton: Path,
+    out: Path,
+    *,
+    site: str = "utd-mhad",
+    t0_ns: int = DEFAULT_T0_NS,
+    skeleton_offset_ms: float = 0.0,
+) -> dict[str, Any]:
+    """Write one UTD-MHAD trial as a recording; returns the import metadata."""
+    trial = read_utd(
+        inertial, skeleton, t0_ns=t0_ns, skeleton_offset_ns=round(skeleton_offset_ms * 1e6)
+    )
+    n, frames = len(trial.imu_t_ns), len(trial.skel_t_ns)
+    span_s = (trial.imu_t_ns[-1] - trial.imu_t_ns[0]) * 1e-9
+    meta = {
+        "dataset": "UTD-MHAD (C. Chen, R. Jafari, N. Kehtarnavaz, ICIP 2015)",
+        "trial": trial.stem,
+        "action": f"a{trial.action}: {UTD_ACTIONS.get(trial.action, 'unknown')}",
+        "inertial_file": inertial.name,
+        "inertial_sha256": _sha256(inertial),
+        "skeleton_file": skeleton.name,
+        "skeleton_sha256": _sha256(skeleton),
+        "site": site,
+        "subject": trial.subject,
+        "unit": trial.unit,
+        "unit_placement": "right thigh" if trial.unit == "thigh_right" else "right wrist",
+        "camera": "kinect",
+        "imu_samples": str(n),
+        "skeleton_frames": str(frames),
+        "units": f"acc: g x {G_STANDARD} -> m/s^2; gyr: deg/s x pi/180 -> rad/s; "
+        "skeleton: metres in the Kinect v1 camera frame (y up, z depth), unchanged",
+        "timestamps": "none in the source files; t_ns assigned, starting at "
+        f"{t0_ns} ns (no wall-clock meaning)",
+        "imu_timing": f"nominal {UTD_IMU_RATE_HZ:g} Hz, evenly spaced (assumed)",
+        "alignment": "span: skeleton frames spread evenly over the inertial span "
+        f"(first frame at the first sample, last at the last, {span_s:.3f} s), offset "
+        f"{skeleton_offset_ms:g} ms; implied camera rate {(frames - 1) / span_s:.2f} fps "
+        "(nominal 30 fps: frames are dropped or the rates differ; assumed even)",
+        "log_time": "log time = publish time = t_ns (no arrival times in the source)",
+        "sensor_axes": "not documented by the dataset; see operators/axes.py to find them",
+        "joints": "the 20 Kinect v1 joints of the source, renamed to DESIGN.md section 3",
+        "importer": f"jointflow {pipeline.__version__} pipeline/importers.py",
+    }
+    with McapSink(out, metadata={"jointflow": _writer_meta(), "jointflow.import": meta}) as sink:
+        for key, payload, t in utd_messages(trial, site=site):
+            sink.write(key, payload, t, t)
+    return meta
+
+
+# -- BROAD ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BroadTrial:
+    stem: str
+    subject: str
+    rate_hz: float
+    t_ns: list[int]
+    acc_m_s2: FloatArray
+    gyr_rad_s: FloatArray
+    quat: FloatArray  # N×4 [w x y z], NaN rows where the reference lost track
+    movement: npt.NDArray[np.bool_]
+
+
+def read_broad(path: Path, *, t0_ns: int = DEFAULT_T0_NS) -> BroadTrial:
+    data = _loadmat(path, ("imu_acc", "imu_gyr", "opt_quat", "sampling_rate", "movement"))
+    stem = path.name.removesuffix(".mat")
+    m = _BROAD_NAME.match(stem)
+    subject = (
+        f"trial{m.group(1)}" if m else keys.chunk(re.sub(r"[^A-Za-z0-9_.-]", "_", stem), "subject")
+    )
+    acc = np.asarray(data["imu_acc"], dtype=float)
+    gyr = np.asarray(data["imu_gyr"], dtype=float)
+    quat = np.asarray(data["opt_quat"], dtype=float)
+    movement = np.asarray(data["movement"]).ravel().astype(bool)
+    rate = float(np.asarray(data["sampling_rate"]).ravel()[0])
+    n = len(acc)
+    if acc.shape != (n, 3) or gyr.shape != (n, 3) or quat.shape != (n, 4) or len(movement) != n:
+        raise ImportError_(f"{path}: imu_acc, imu_gyr, opt_quat, movement differ in length")
+    if not (np.isfinite(acc).all() and np.isfinite(gyr).all()):
+        raise ImportError_(f"{path}: imu_acc or imu_gyr holds NaN")
+    if not (math.isfinite(rate) and rate > 0):
+        raise ImportError_(f"{path}: sampling_rate = {rate!r}")
+    t = [t0_ns + round(i * 1e9 / rate) for i in range(n)]
+    return BroadTrial(stem, subject, rate, t, acc, gyr, quat, movement)
+
+
+def up_from_quat(quat: FloatArray) -> FloatArray:
+    """Earth "up" (ENU z) in the sensor frame, R(q)ᵀ·e_z, for sensor-to-earth [w x y z] rows."""
+    w, x, y, z = quat.T
+    return np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)
+
+
+def roll_pitch_from_up(up: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The two angles that carry an up vector exactly (see the module docstring)."""
+    roll = np.arctan2(up[:, 1], up[:, 2])
+    pitch = np.arctan2(-up[:, 0], np.hypot(up[:, 1], up[:, 2]))
+    return roll, pitch
+
+
+def up_from_roll_pitch(roll: FloatArray, pitch: FloatArray) -> FloatArray:
+    cp = np.cos(pitch)
+    return np.stack([-np.sin(pitch), np.sin(roll) * cp, np.cos(roll) * cp], axis=1)
+
+
+def intervals(t_ns: list[int], mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """Inclusive [first, last] ``t_ns`` of each run of True in ``mask``."""
+    out: list[tuple[int, int]] = []
+    start: int | None = None
+    for i, flag in enumerate(mask.tolist()):
+        if flag and start is None:
+            start = i
+        elif not flag and start is not None:
+            out.append((t_ns[start], t_ns[i - 1]))
+            start = None
+    if start is not None:
+        out.append((t_ns[start], t_ns[-1]))
+    return out
+
+
+BROAD_TRUTH = ("imu_roll", "imu_pitch", "imu_incl")
+
+
+def import_broad(
+    path: Path, out: Path, *, site: str = "broad", t0_ns: int = DEFAULT_T0_NS
+) -> dict[str, Any]:
+    """Write one BROAD trial as a recording; returns the import metadata."""
+    trial = read_broad(path, t0_ns=t0_ns)
+    unit = "imu"
+    q = trial.quat
+    valid: npt.NDArray[np.bool_] = np.asarray(np.isfinite(q).all(axis=1))
+    qn = q / np.linalg.norm(np.where(valid[:, None], q, 1.0), axis=1, keepdims=True)
+    up = up_from_quat(np.where(valid[:, None], qn, np.array([1.0, 0.0, 0.0, 0.0])))
+    roll, pitch = roll_pitch_from_up(up)
+    incl = np.arccos(np.clip(up[:, 2], -1.0, 1.0))
+    meta = {
+        "dataset": "BROAD (D. Laidig, M. Caruso, A. Cereatti, T. Seel, Data 6(7):72, 2021), "
+        "CC BY 4.0",
+        "trial": trial.stem,
+        "file": path.name,
+        "sha256": _sha256(path),
+        "site": site,
+        "subject": trial.subject,
+        "unit": unit,
+        "samples": str(len(trial.t_ns)),
+        "rate_hz": repr(trial.rate_hz),
+        "units": "acc m/s^2 and gyr rad/s as in the source (unchanged)",
+        "timestamps": f"t_ns = t0 + i/rate, t0 = {t0_ns} ns (no wall-clock meaning); IMU and "
+        "reference are synchronised in the source",
+        "log_time": "log time = publish time = t_ns",
+        "truth": "opt_quat (sensor to ENU) as the gravity direction in the sensor frame "
+        "u = R^T e_z, carried exactly by truth/imu_roll = atan2(u_y, u_z) and "
+        "truth/imu_pitch = atan2(-u_x, hypot(u_y, u_z)); truth/imu_incl = acos(u_z). "
+        "Heading not carried. No truth where opt_quat is NaN "
+        f"({int((~valid).sum())} of {len(valid)} rows)",
+        "movement_t_ns": json.dumps(intervals(trial.t_ns, trial.movement)),
+        "movement": "BROAD's error metric counts the samples whose t_ns lies in "
+        "movement_t_ns (inclusive intervals)",
+        "magnetometer": "not imported (ImuSample has no magnetometer field)",
+        "importer": f"jointflow {pipeline.__version__} pipeline/importers.py",
+    }
+    imu_key = keys.imu(site, trial.subject, unit)
+    truth_keys = [keys.truth(site, trial.subject, j) for j in BROAD_TRUTH]
+    acc, gyr = trial.acc_m_s2.tolist(), trial.gyr_rad_s.tolist()
+    angles = np.stack([roll, pitch, incl], axis=1).tolist()
+    valid_l: list[bool] = valid.tolist()
+    with McapSink(out, metadata={"jointflow": _writer_meta(), "jointflow.import": meta}) as sink:
+        for i, t in enumerate(trial.t_ns):
+            a, g = acc[i], gyr[i]
+            sample = ImuSample(t, i, unit, (a[0], a[1], a[2]), (g[0], g[1], g[2]))
+            sink.write(imu_key, encode(sample), t, t)
+            if valid_l[i]:
+                for key, joint, value in zip(truth_keys, BROAD_TRUTH, angles[i], strict=True):
+                    sink.write(key, encode(JointAngle(t, joint, "truth", value)), t, t)
+    return meta
+
+
+# -- reading a recording back into arrays ---------------------------------------
+
+
+@dataclass
+class ImuArrays:
+    """One unit's samples: ``t_ns`` (N,), ``acc`` and ``gyr`` (N×3, SI)."""
+
+    t_ns: npt.NDArray[np.int64]
+    acc: FloatArray
+    gyr: FloatArray
+
+
+@dataclass
+class Recording:
+    """What a recording holds, as arrays (for axis fits and benchmarks)."""
+
+    metadata: dict[str, dict[str, str]]
+    imu: dict[str, ImuArrays]
+    frame_t_ns: npt.NDArray[np.int64]
+    frames: list[dict[str, tuple[float, float, float]]]
+    #: truth joint -> (t_ns, angle_rad)
+    truth: dict[str, tuple[npt.NDArray[np.int64], FloatArray]]
+
+
+def load_recording(path: str | Path) -> Recording:
+    """Read a recording's IMU, skeleton and truth topics (log-time order),
+    decoding every message with its contract type."""
+    from pipeline.mcap_io import iter_messages, read_info
+    from pipeline.messages import decoder
+
+    info = read_info(path)
+    imu: dict[str, tuple[list[int], list[tuple[float, ...]], list[tuple[float, ...]]]] = {}
+    frame_t: list[int] = []
+    frames: list[dict[str, tuple[float, float, float]]] = []
+    truth: dict[str, tuple[list[int], list[float]]] = {}
+    dec_imu, dec_skel, dec_angle = decoder(ImuSample), decoder(SkeletonFrame), decoder(JointAngle)
+    for m in iter_messages(path):
+        try:
+            kind = keys.parse(m.topic).kind
+        except keys.KeyError_:
+            continue
+        if kind == "imu":
+            s = dec_imu.decode(m.data)
+            ts, acc, gyr = imu.setdefault(s.unit, ([], [], []))
+            ts.append(s.t_ns)
+            acc.append(s.acc_m_s2)
+            gyr.append(s.gyr_rad_s)
+        elif kind == "skeleton":
+            f = dec_skel.decode(m.data)
+            frame_t.append(f.t_ns)
+            frames.append(dict(f.joints))
+        elif kind == "truth":
+            a = dec_angle.decode(m.data)
+            tt, vv = truth.setdefault(a.joint, ([], []))
+            tt.append(a.t_ns)
+            vv.append(a.angle_rad)
+    return Recording(
+        metadata=info.metadata,
+        imu={
+            u: ImuArrays(np.asarray(t, dtype=np.int64), np.asarray(a), np.asarray(g))
+            for u, (t, a, g) in imu.items()
+        },
+        frame_t_ns=np.asarray(frame_t, dtype=np.int64),
+        frames=frames,
+        truth={
+            j: (np.asarray(t, dtype=np.int64), np.asarray(v, dtype=float))
+            for j, (t, v) in truth.items()
+        },
+    )
+
+
+def _writer_meta() -> dict[str, str]:
+    return {"version": pipeline.__version__, "writer": "jointflow import"}
+
+
+# -- command line ----------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="dataset", metavar="DATASET", required=True)
+    u = sub.add_parser(
+        "utd-mhad",
+        help="a UTD-MHAD trial (inertial + skeleton .mat pair)",
+        description="Convert one UTD-MHAD trial (a<action>_s<subject>_t<trial>_inertial.mat "
+        "and _skeleton.mat) into a recording. The files have no timestamps: the skeleton is "
+        "spread over the inertial span (see docs/datasets.md).",
+    )
+    u.add_argument("inertial", type=Path, metavar="INERTIAL.mat")
+    u.add_argument("skeleton", type=Path, metavar="SKELETON.mat")
+    u.add_argument("-o", "--output", type=Path, required=True, metavar="FILE.mcap")
+    u.add_argument("--site", default="utd-mhad", help="site of the keys (default utd-mhad)")
+    u.add_argument(
+        "--skeleton-offset-ms",
+        type=float,
+        default=0.0,
+        help="shift the skeleton frames by this much after span alignment (default 0)",
+    )
+    u.add_argument(
+        "--axes",
+        action="store_true",
+        help="also find the unit's axes from the camera (operators/axes.py) and print the "
+        "[units] entry for SESSION.toml",
+    )
+    b = sub.add_parser(
+        "broad",
+        help="a BROAD trial (.mat with IMU and optical reference)",
+        description="Convert one BROAD trial into a recording with the optical reference "
+        "on truth/ topics.",
+    )
+    b.add_argument("trial", type=Path, metavar="TRIAL.mat")
+    b.add_argument("-o", "--output", type=Path, required=True, metavar="FILE.mcap")
+    b.add_argument("--site", default="broad", help="site of the keys (default broad)")
+
+
+def main(args: argparse.Namespace) -> int:
+    keys.chunk(args.site, "site")
+    if args.dataset == "utd-mhad":
+        meta = import_utd(
+            args.inertial,
+            args.skeleton,
+            args.output,
+            site=args.site,
+            skeleton_offset_ms=args.skeleton_offset_ms,
+        )
+        print(
+            f"{args.output}: {meta['imu_samples']} IMU samples on "
+            f"{keys.imu(args.site, meta['subject'], meta['unit'])}, "
+            f"{meta['skeleton_frames']} skeleton frames (span alignment)"
+        )
+        if args.axes:
+            from operators import axes
+
+            print(axes.describe_recording(args.output))
+        return 0
+    meta = import_broad(args.trial, args.output, site=args.site)
+    print(
+        f"{args.output}: {meta['samples']} IMU samples at {float(meta['rate_hz']):.3f} Hz on "
+        f"{keys.imu(args.site, meta['subject'], meta['unit'])}, optical reference on truth/"
+    )
+    return 0
