@@ -106,6 +106,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "offset": (214, 39, 40),
     "mode": (230, 170, 20),
 }
+FILE_FLUSH_MS = 2000.0  # from a recording nothing waits: bigger batches, fewer calls
 HISTORY = 4096  # fused samples kept per joint to place limbs at a frame's capture time
 
 
@@ -805,7 +806,7 @@ def view_recording(path: str | Path, core: ViewerCore) -> int:
 def recording_to_rrd(mcap: str | Path, rrd: str | Path, **params: Any) -> int:
     """Convert a recording into a rerun .rrd file (what ``jointflow view FILE.mcap
     --save FILE.rrd`` does); returns the number of messages shown."""
-    p = ViewerParams(**params)
+    p = ViewerParams(**{"flush_ms": FILE_FLUSH_MS, **params})
     core = ViewerCore("viewer", p, stream_factory(save=str(rrd), connect=None, spawn=False))
     n = view_recording(mcap, core)
     if core._rec is not None:
@@ -823,27 +824,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "recording", nargs="?", metavar="FILE.mcap", help="show a recording (default: the live bus)"
     )
-    sink = parser.add_mutually_exclusive_group()
-    sink.add_argument("--save", metavar="FILE.rrd", help="write a rerun recording file")
-    sink.add_argument(
-        "--connect", metavar="URL", help="send to a running viewer (rerun+http://HOST:PORT/proxy)"
-    )
+    parser.add_argument("--save", metavar="FILE.rrd", help="write a rerun recording file")
     parser.add_argument("--site", default="*", help="site to show (default: all)")
     parser.add_argument("--subject", default="*", help="subject to show (default: all)")
     parser.add_argument(
         "--duration", type=float, default=None, metavar="S", help="live: stop after S seconds"
     )
     parser.add_argument(
-        "--flush-ms", type=float, default=100.0, help="batch period in data time (default: 100)"
+        "--flush-ms",
+        type=float,
+        default=None,
+        help="batch period in data time (default: 100 live, 2000 from a recording)",
     )
     parser.add_argument("--no-skeleton", action="store_true", help="leave out the 3D skeleton")
     add_bus_arguments(parser)
+    parser.epilog = (
+        "--connect takes both kinds of address: a rerun viewer URL "
+        "(rerun+http://127.0.0.1:9876/proxy) sends the view there; a zenoh endpoint "
+        "(tcp/127.0.0.1:7447) is where the live bus is."
+    )
+
+
+RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
 def main(args: argparse.Namespace) -> int:
     from pipeline.cli import UserError
 
-    spawn = args.save is None and args.connect is None
+    # One --connect flag serves both: rerun viewer URLs and zenoh endpoints.
+    viewers = [c for c in args.connect if c.startswith(RERUN_SCHEMES)]
+    args.connect = [c for c in args.connect if not c.startswith(RERUN_SCHEMES)]
+    if len(viewers) > 1:
+        raise UserError(f"one rerun viewer at a time, got {', '.join(viewers)}")
+    args.viewer_url = viewers[0] if viewers else None
+    if args.save is not None and args.viewer_url is not None:
+        raise UserError("give --save FILE.rrd or --connect URL, not both")
+    spawn = args.save is None and args.viewer_url is None
     if spawn:
         why = can_spawn()
         if why is None and not sys.stdout.isatty():
@@ -857,14 +873,14 @@ def main(args: argparse.Namespace) -> int:
         params = ViewerParams(
             site=args.site,
             subject=args.subject,
-            flush_ms=args.flush_ms,
+            flush_ms=args.flush_ms or (FILE_FLUSH_MS if args.recording else 100.0),
             skeleton=not args.no_skeleton,
             save=args.save,
-            connect=args.connect,
+            connect=args.viewer_url,
         )
     except ValueError as e:
         raise UserError(str(e)) from None
-    factory = stream_factory(save=args.save, connect=args.connect, spawn=spawn)
+    factory = stream_factory(save=args.save, connect=args.viewer_url, spawn=spawn)
     core = ViewerCore("viewer", params, factory)
     if args.recording is not None:
         if not Path(args.recording).is_file():
