@@ -154,7 +154,16 @@ class Recorder(Core):
         """Create the file (the first step does it if nobody did)."""
         if self.sink is None:
             path = self.out if self._overwrite else unique_path(self.out)
-            meta = self._metadata() if callable(self._metadata) else self._metadata
+            meta = self._metadata() if callable(self._metadata) else dict(self._metadata)
+            if "jointflow" not in meta:
+                meta.update(
+                    config_metadata(
+                        dataflow=None,
+                        session=None,
+                        tool=f"recorder {self.name}",
+                        keyexprs=self.keyexprs,
+                    )
+                )
             self.sink = McapSink(
                 path,
                 metadata=meta,

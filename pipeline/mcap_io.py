@@ -104,10 +104,83 @@ def message_type(key: str) -> type[Struct] | None:
     return _KIND_TYPES.get(parsed.kind)
 
 
+#: the skeleton joints of DESIGN.md §3, named in SkeletonFrame's schema
+SKELETON_JOINTS = (
+    "hip_center",
+    "spine",
+    "shoulder_center",
+    "head",
+    "shoulder_left",
+    "elbow_left",
+    "wrist_left",
+    "hand_left",
+    "shoulder_right",
+    "elbow_right",
+    "wrist_right",
+    "hand_right",
+    "hip_left",
+    "knee_left",
+    "ankle_left",
+    "foot_left",
+    "hip_right",
+    "knee_right",
+    "ankle_right",
+    "foot_right",
+)
+
+
+def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:
+    """``json_schema(msg_type)`` in the subset Foxglove and Lichtblick parse.
+
+    Their JSON-schema reader (``parseJsonSchema`` of Foxglove's mcap-support)
+    wants every field to have a ``type``, every array an ``items`` object
+    with a ``type``, and every object a ``properties`` map. So: fixed-length
+    tuples (``Vec3``) become arrays of numbers with min/max items; ``enum``
+    fields get their ``type``; maps (``dict[str, ...]``) get ``properties``:
+    the 20 skeleton joints for SkeletonFrame's ``joints``/``confidence`` (so
+    ``/topic.joints.knee_left[1]`` plots), none elsewhere, the map itself
+    still open through ``additionalProperties``. Validation is unchanged.
+    """
+
+    def fix(node: Any, field: str = "") -> Any:
+        if isinstance(node, list):
+            return [fix(v) for v in node]
+        if not isinstance(node, dict):
+            return node
+        node = dict(node)
+        if "prefixItems" in node:
+            items = [fix(i) for i in node.pop("prefixItems")]
+            first = items[0] if items else {"type": "number"}
+            node["items"] = first if all(i == first for i in items) else {"type": "number"}
+            node.setdefault("minItems", len(items))
+            node.setdefault("maxItems", len(items))
+        elif isinstance(node.get("items"), dict):
+            node["items"] = fix(node["items"])
+        if "enum" in node and "type" not in node:
+            kinds = {type(v) for v in node["enum"]}
+            node["type"] = {str: "string", int: "integer", float: "number", bool: "boolean"}.get(
+                kinds.pop() if len(kinds) == 1 else str, "string"
+            )
+        if "properties" in node:
+            node["properties"] = {k: fix(v, k) for k, v in node["properties"].items()}
+        if node.get("type") == "object" and "properties" not in node:
+            extra = node.get("additionalProperties")
+            if isinstance(extra, dict):
+                extra = node["additionalProperties"] = fix(extra)
+                names = SKELETON_JOINTS if field in ("joints", "confidence") else ()
+                node["properties"] = {n: extra for n in names}
+            else:
+                node["properties"] = {}
+        return node
+
+    schema: dict[str, Any] = fix(json_schema(msg_type))
+    return schema
+
+
 @cache
 def schema_data(msg_type: type[Struct]) -> bytes:
     """The jsonschema bytes of a type (sorted keys: the same bytes every time)."""
-    return json.dumps(json_schema(msg_type), sort_keys=True, separators=(",", ":")).encode()
+    return json.dumps(viewer_schema(msg_type), sort_keys=True, separators=(",", ":")).encode()
 
 
 class _Seq(Struct):
@@ -433,9 +506,14 @@ class McapSink:
                 assert self._file is not None
                 due = self._file.tell() >= self._max_size
         if due and self.file_stats:
+            start = log_ns
+            if self._max_duration_ns is not None:  # files cover whole windows of time
+                windows = (log_ns - self._file_start_ns) // self._max_duration_ns
+                start = self._file_start_ns + max(1, windows) * self._max_duration_ns
+                start = min(start, log_ns)
             self._close_file()
             self._open_next()
-            self._file_start_ns = log_ns
+            self._file_start_ns = start
 
     def _schema_id(self, msg_type: type[Struct]) -> int:
         sid = self._schemas.get(msg_type)
@@ -542,10 +620,13 @@ def iter_messages(
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        if summary is None or not summary.chunk_indexes:
-            raise ValueError(f"{path}: no chunk index (cut short? try `jointflow recover`)")
+        if summary is None:
+            raise ValueError(f"{path}: no summary section (cut short? try `jointflow recover`)")
         chans = summary.channels
         wanted = {cid: topics is None or topics(c.topic) for cid, c in chans.items()}
+        if not summary.chunk_indexes:  # empty, or written without chunks
+            yield from _iter_library(reader, chans, wanted, start_ns, end_ns)
+            return
         chunk_list = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
         ordered = all(
             a.message_end_time <= b.message_start_time for a, b in itertools.pairwise(chunk_list)

@@ -74,7 +74,9 @@ def recover(source: str | Path, output: str | Path | None = None) -> Recovered:
     trackers: dict[str, SeqTracker] = {}
     library = ""
     with open(src, "rb") as fin, open(out, "wb") as fout:
-        writer = Writer(fout, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        writer = Writer(
+            fout, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True
+        )
         started = False
         records = StreamReader(fin, validate_crcs=True).records
         while True:

@@ -1,0 +1,174 @@
+"""``jointflow process`` (pipeline/process.py) driven by a tiny core of the
+test's own: log-time order, stamping, ticks on log time, determinism,
+accuracy against truth, the bare pass."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from pipeline import keys
+from pipeline.core import Context, Core, Input, Outputs, Skip
+from pipeline.mcap_io import McapSink, iter_messages, read_info
+from pipeline.messages import FilterDiag, ImuSample, JointAngle, OperatorDiag, decoder, encode
+from pipeline.process import bare_pass, process_file
+
+SITE, SUBJECT = "clinic-a", "p7"
+
+
+class Integrator(Core):
+    """Integrates gyr_rad_s[1] of each unit (Eq. 2); a FilterDiag every tick."""
+
+    tick_period_s = 0.5
+
+    def __init__(self, ctx: Context) -> None:
+        super().__init__("estimation")
+        self.ctx = ctx
+        self.theta: dict[str, float] = {}
+        self.last_t: dict[str, int] = {}
+        self.seen_recv: list[int] = []
+        self.ticks: list[int] = []
+
+    def inputs(self) -> Sequence[Input]:
+        return [Input(keys.imu(SITE, SUBJECT, "*"), ImuSample, monotonic=True)]
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        self.seen_recv.append(recv_ns)
+        if msg.unit == "bad":
+            raise Skip("unit refused")
+        last = self.last_t.get(msg.unit)
+        self.last_t[msg.unit] = msg.t_ns
+        if last is None:
+            self.theta[msg.unit] = 0.0
+        else:
+            self.theta[msg.unit] += msg.gyr_rad_s[1] * (msg.t_ns - last) / 1e9
+        joint = f"{msg.unit}_incl"
+        yield (
+            keys.angle(SITE, SUBJECT, joint, "gyro"),
+            JointAngle(msg.t_ns, joint, "gyro", self.theta[msg.unit]),
+        )
+
+    def tick(self, now_ns: int) -> Outputs:
+        self.ticks.append(now_ns)
+        return [
+            (
+                keys.diag(SITE, SUBJECT, "estimation", "filter", "thigh_incl"),
+                FilterDiag(now_ns, "thigh_incl", "accel", "inertial", 0.0, 0.0, 1e-3),
+            )
+        ]
+
+
+def recording(path: Path, seconds: float = 3.0) -> int:
+    """A thigh swinging at 0.5 Hz, 200 Hz IMU, truth at 100 Hz, a late-arriving
+    message, a duplicate time; log time = t_ns + 2 ms."""
+    n = int(seconds * 200)
+    with McapSink(path) as sink:
+        for i in range(n):
+            t = 10**12 + i * 5_000_000
+            w = 0.5 * 2 * math.pi * 0.4 * math.cos(2 * math.pi * 0.5 * i / 200)
+            imu = ImuSample(t, i, "thigh", (0.0, 0.0, 9.81), (0.0, w, 0.0))
+            sink.write(keys.imu(SITE, SUBJECT, "thigh"), encode(imu), t + 2_000_000)
+            if i % 2 == 0:
+                a = 0.4 * math.sin(2 * math.pi * 0.5 * i / 200)
+                truth = JointAngle(t, "thigh_incl", "truth", a)
+                sink.write(keys.truth(SITE, SUBJECT, "thigh_incl"), encode(truth), t + 2_000_000)
+            if i == 100:  # same t_ns again: refused as a duplicate time
+                sink.write(keys.imu(SITE, SUBJECT, "thigh"), encode(imu), t + 2_500_000)
+            if i == 200:
+                bad = ImuSample(t, 0, "bad", (0.0, 0.0, 9.81), (0.0, 0.0, 0.0))
+                sink.write(keys.imu(SITE, SUBJECT, "bad"), encode(bad), t + 2_600_000)
+    return n
+
+
+@pytest.fixture
+def rec(tmp_path: Path) -> Path:
+    path = tmp_path / "in.mcap"
+    recording(path)
+    return path
+
+
+@pytest.fixture
+def config(tmp_path: Path) -> Path:
+    path = tmp_path / "SESSION.toml"
+    path.write_text(f'site = "{SITE}"\nsubject = "{SUBJECT}"\n')
+    return path
+
+
+def run(rec: Path, config: Path, out: Path, cores: list[Integrator] | None = None) -> Any:
+    def factory(ctx: Context) -> Core:
+        core = Integrator(ctx)
+        if cores is not None:
+            cores.append(core)
+        return core
+
+    return process_file(rec, config, out, factory=factory, site=SITE, subject=SUBJECT)
+
+
+def test_same_input_same_bytes(rec: Path, config: Path, tmp_path: Path) -> None:
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    run(rec, config, a)
+    run(rec, config, b)
+    assert a.read_bytes() == b.read_bytes()
+    assert b"time" not in read_info(a).metadata["jointflow"].get("created", "").encode()
+
+
+def test_outputs_are_stamped_with_the_input_log_time(
+    rec: Path, config: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "out.mcap"
+    cores: list[Integrator] = []
+    stats = run(rec, config, out, cores)
+    (core,) = cores
+    inputs: dict[int, int] = {}
+    for m in iter_messages(rec):
+        if "/imu/thigh" in m.topic:
+            inputs.setdefault(m.publish_ns, m.log_ns)  # the duplicate is refused
+    angles = [m for m in iter_messages(out) if "/angle/" in m.topic]
+    assert len(angles) == 600
+    for m in angles:
+        t_ns = decoder(JointAngle).decode(m.data).t_ns
+        assert m.publish_ns == t_ns and m.log_ns == inputs[t_ns]
+    # the core saw log times as receive times, in order; the duplicate and the
+    # refused unit were counted, not lost silently
+    assert core.seen_recv == sorted(core.seen_recv) and len(core.seen_recv) == 601
+    assert stats.bad == {"duplicate time": 1, "unit refused": 1}
+    # ticks run on log time: every 0.5 s of recording from the first message
+    first = min(inputs.values())
+    assert core.ticks == [first + k * 500_000_000 for k in range(1, len(core.ticks) + 1)]
+    assert len(core.ticks) == 5
+    diags = [m for m in iter_messages(out) if m.topic == keys.diag(SITE, SUBJECT, "estimation")]
+    last = decoder(OperatorDiag).decode(diags[-1].data)
+    assert last.received == stats.input_messages and last.bad["duplicate time"] == 1
+    assert stats.output_messages == read_info(out).message_count
+
+
+def test_accuracy_summary_when_truth_is_there(rec: Path, config: Path, tmp_path: Path) -> None:
+    stats = run(rec, config, tmp_path / "out.mcap")
+    acc = stats.accuracy["thigh_incl/gyro"]
+    assert acc["n"] == 599  # the last estimate is after the last truth sample
+    assert acc["rmse_deg"] < 0.5  # Eq. 2 on a clean gyro
+    stored = read_info(tmp_path / "out.mcap").metadata["jointflow.accuracy"]
+    assert '"rmse_deg"' in stored["thigh_incl/gyro"]
+
+
+def test_bare_pass_writes_as_many_messages(rec: Path, tmp_path: Path) -> None:
+    for reader in ("library", "fast"):
+        out = tmp_path / f"bare-{reader}.mcap"
+        seconds = bare_pass(rec, out, 1234, reader=reader)
+        assert seconds > 0 and read_info(out).message_count == 1234
+
+
+def test_cli_process_with_the_estimation_operator(tmp_path: Path) -> None:
+    pytest.importorskip("operators.estimation", reason="the estimation operator (issue 3)")
+    from pipeline.cli import main
+
+    cfg = next(Path(__file__).resolve().parents[1].glob("docs/**/*.toml"), None)
+    if cfg is None:
+        pytest.skip("no example SESSION.toml in docs/")
+    path = tmp_path / "in.mcap"
+    recording(path)
+    assert main(["process", str(path), "--config", str(cfg), "-o", str(tmp_path / "o.mcap")]) == 0

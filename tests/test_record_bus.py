@@ -1,0 +1,256 @@
+"""The recorder through the bus: lossless, exact gap reports, record → replay
+→ record, a full disk, and a kill -9 (issue 6 items 1, 2, 5; issue 8)."""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from operators.recorder import Recorder, record
+from pipeline import keys
+from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
+from pipeline.messages import ImuSample, encode
+from pipeline.recover import recover
+from pipeline.replay import replay
+from tests.conftest import REPO, wait_for
+
+
+def imu_payload(unit: str, seq: int) -> bytes:
+    t = 1_700_000_000_000_000_000 + seq * 1_000_000
+    return encode(
+        ImuSample(t, seq, unit, (0.1 * (seq % 7), 9.81, 0.2), (0.01, 0.02 * seq % 3, 0.0))
+    )
+
+
+def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+
+
+class Running:
+    """A recorder on its own thread, on the test's session."""
+
+    def __init__(self, session: zenoh.Session, out: Path, *exprs: str) -> None:
+        self.core = Recorder("rec", out=out, keyexprs=exprs or ("jf/**",), query_calibration=False)
+        self.stop = threading.Event()
+        ready = threading.Event()
+        self.stats: dict[str, Any] = {}
+        self.thread = threading.Thread(
+            target=lambda: self.stats.update(
+                record(self.core, session, stop=self.stop, ready=ready, install_signals=False)
+            )
+        )
+        self.thread.start()
+        assert ready.wait(5)
+
+    def finish(self) -> dict[str, Any]:
+        self.stop.set()
+        self.thread.join(30)
+        assert not self.thread.is_alive()
+        return self.stats
+
+
+def test_lossless_at_16_units(session: zenoh.Session, tmp_path: Path) -> None:
+    """16 units, 600 samples each, published as fast as the bus takes them."""
+    out = tmp_path / "rec.mcap"
+    rec = Running(session, out, "jf/clinic-a/p1/**")
+    units = [f"u{i:02d}" for i in range(16)]
+    pubs = {u: publisher(session, keys.imu("clinic-a", "p1", u)) for u in units}
+    sent: dict[str, list[bytes]] = {u: [] for u in units}
+    for seq in range(600):
+        for u in units:
+            p = imu_payload(u, seq)
+            pubs[u].put(p)
+            sent[u].append(p)
+    stats = rec.finish()
+    for pub in pubs.values():
+        pub.undeclare()  # type: ignore[no-untyped-call]
+    assert sum(s.messages for s in stats.values()) == 16 * 600
+    assert all(s.missed == 0 and s.invalid == 0 for s in stats.values())
+    got: dict[str, list[bytes]] = {u: [] for u in units}
+    for m in iter_messages(out):
+        got[keys.parse(m.topic).rest[0]].append(m.data)
+    assert got == sent  # bytes exactly as published, in order
+    stored = stats_from_metadata(read_info(out).metadata["jointflow.statistics"])
+    assert {k: (s.messages, s.missed) for k, s in stored.items()} == {
+        keys.imu("clinic-a", "p1", u): (600, 0) for u in units
+    }
+
+
+def test_gaps_are_reported_exactly(session: zenoh.Session, tmp_path: Path) -> None:
+    out = tmp_path / "gaps.mcap"
+    rec = Running(session, out)
+    key = keys.imu("s", "p", "u1")
+    pub = publisher(session, key)
+    seqs = [*range(0, 100), *range(120, 200), *range(201, 300)]
+    for seq in seqs:
+        pub.put(imu_payload("u1", seq))
+    stats = rec.finish()
+    pub.undeclare()  # type: ignore[no-untyped-call]
+    s = stats[key]
+    assert (s.messages, s.missed, s.missing) == (len(seqs), 21, [(100, 119), (200, 200)])
+    assert rec.core.gaps == [(key, 100, 119), (key, 200, 200)]
+
+
+def test_record_replay_record_gives_the_same_payloads(
+    session: zenoh.Session, tmp_path: Path
+) -> None:
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    rec = Running(session, first, "jf/s/**")
+    pubs = [publisher(session, keys.imu("s", "p", u)) for u in ("l", "r")]
+    for seq in range(300):
+        for u, pub in zip(("l", "r"), pubs, strict=True):
+            pub.put(imu_payload(u, seq))
+    rec.finish()
+    for pub in pubs:
+        pub.undeclare()  # type: ignore[no-untyped-call]
+    rec2 = Running(session, second, "jf/t/**")
+    result = replay(first, session, rate=None, remap=[("jf/s", "jf/t")])
+    rec2.finish()
+    assert result.published == 600
+    a = [(m.topic.replace("jf/s/", "jf/t/"), m.data) for m in iter_messages(first)]
+    b = [(m.topic, m.data) for m in iter_messages(second)]
+    assert a == b and len(a) == 600
+
+
+def test_replay_keeps_the_timing_and_filters(session: zenoh.Session, tmp_path: Path) -> None:
+    from pipeline.mcap_io import McapSink
+
+    path = tmp_path / "timed.mcap"
+    with McapSink(path) as sink:
+        for seq in range(21):  # 0.2 s of recording at 100 Hz, two units
+            for u in ("a", "b"):
+                sink.write(keys.imu("s", "p", u), imu_payload(u, seq), seq * 10_000_000)
+    got: list[str] = []
+    sub = session.declare_subscriber("jf/**", lambda s: got.append(str(s.key_expr)))
+    began = time.monotonic()
+    r = replay(path, session, rate=0.5, topics=["jf/s/p/imu/a"], start_s=0.05)
+    elapsed = time.monotonic() - began
+    assert wait_for(lambda: len(got) == 16)
+    sub.undeclare()  # type: ignore[no-untyped-call]
+    assert r.published == 16 and set(got) == {"jf/s/p/imu/a"}
+    assert 0.28 <= elapsed < 1.0  # 0.15 s of recording at half speed
+
+
+class FullDisk:
+    """A file that takes ``room`` bytes, then fails like a full disk."""
+
+    def __init__(self, path: Path, room: int) -> None:
+        self.f: IO[bytes] = open(path, "wb")  # noqa: SIM115
+        self.room = room
+
+    def write(self, data: bytes) -> int:
+        if self.f.tell() + len(data) > self.room:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self.f.write(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.f, name)
+
+
+def test_disk_full_is_a_clear_error_and_the_file_stays_readable(tmp_path: Path) -> None:
+    out = tmp_path / "full.mcap"
+    core = Recorder("rec", out=out, flush_s=0.05, overwrite=True)
+    core.open()
+    assert core.sink is not None
+    core.sink.close()  # reopen on a "disk" with 200 kB of room
+    from pipeline.mcap_io import McapSink
+
+    core.sink = McapSink(out, opener=lambda p: FullDisk(p, 200_000))  # type: ignore[arg-type,return-value]
+    key = keys.imu("s", "p", "u")
+    error = None
+    sent = 0
+    for seq in range(100_000):
+        try:
+            core.step(key, imu_payload("u", seq), 1_000 + seq * 1_000_000)
+            sent += 1
+        except Exception as e:
+            error = e
+            break
+    assert error is not None and "disk full" in str(error) and "jointflow recover" in str(error)
+    with pytest.raises(type(error)):  # it stays stopped, it does not write half records
+        core.step(key, imu_payload("u", 0), 0)
+    r = recover(out, tmp_path / "whole.mcap")
+    assert not r.complete and r.messages > 0
+    msgs = list(iter_messages(tmp_path / "whole.mcap"))
+    assert [m.data for m in msgs] == [imu_payload("u", s) for s in range(len(msgs))]
+    assert sent - len(msgs) <= 60  # at most ~ one flush period (50 ms of 1 kHz) lost
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
+    """A real ``jointflow record`` process, fed at 1 kHz over 127.0.0.1, killed."""
+    out = tmp_path / "killed.mcap"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log = open(tmp_path / "record.log", "wb")  # noqa: SIM115
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "record",
+            "-o",
+            str(out),
+            "--listen",
+            endpoint,
+            "jf/**",
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=log,
+    )
+    from pipeline.bus import BusOptions, build_config
+
+    session = zenoh.open(build_config(BusOptions(connect=(endpoint,))))
+    try:
+        alive = keys.alive("local", "recorder", "recorder")
+        assert wait_for(lambda: len(list(session.liveliness().get(alive, timeout=0.2))) > 0, 10)
+        key = keys.imu("s", "p", "u")
+        pub = publisher(session, key)
+        seq = 0
+        began = time.monotonic()
+        while time.monotonic() - began < 2.5:
+            due = began + seq / 1000
+            if due > time.monotonic():
+                time.sleep(due - time.monotonic())
+            pub.put(imu_payload("u", seq))
+            seq += 1
+        time.sleep(0.05)  # let the last samples arrive
+        child.send_signal(signal.SIGKILL)
+        child.wait(5)
+        pub.undeclare()  # type: ignore[no-untyped-call]
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        session.close()  # type: ignore[no-untyped-call]
+        log.close()
+    assert out.exists()
+    r = recover(out, tmp_path / "recovered.mcap")
+    assert not r.complete
+    msgs = list(iter_messages(tmp_path / "recovered.mcap", topics=lambda t: t == key))
+    assert [m.data for m in msgs] == [imu_payload("u", s) for s in range(len(msgs))]
+    assert seq - len(msgs) <= 1300, (seq, len(msgs))  # at most about 1 s of 1 kHz lost
+    assert len(msgs) >= 1000
+    with open(tmp_path / "recovered.mcap", "rb") as f:  # whole: the library reads its summary
+        assert make_reader(f).get_summary() is not None
