@@ -233,20 +233,15 @@ def joint_axes_from_gyros(
 
     # Start from the principal axes, and from a few others (the cost has
     # local minima); Gauss-Newton with a numeric Jacobian and damping.
-    starts = []
     a1, _ = dominant_axis(w1)
     a2, _ = dominant_axis(w2)
-    for v1, v2 in ((a1, a2), (a1, -a2)):
-        starts.append(
-            np.array(
-                [
-                    math.asin(np.clip(v1[2], -1, 1)),
-                    math.atan2(v1[1], v1[0]),
-                    math.asin(np.clip(v2[2], -1, 1)),
-                    math.atan2(v2[1], v2[0]),
-                ]
-            )
-        )
+    cands = [a1, *np.eye(3)]
+    cands2 = [a2, *np.eye(3)]
+
+    def sph(v: FloatArray) -> tuple[float, float]:
+        return math.asin(float(np.clip(v[2], -1.0, 1.0))), math.atan2(float(v[1]), float(v[0]))
+
+    starts = [np.array([*sph(v1), *sph(v2)]) for v1 in cands for v2 in cands2]
     best_x, best_cost = starts[0], math.inf
     for x0 in starts:
         x = x0.copy()

@@ -49,6 +49,8 @@ import numpy as np
 import numpy.typing as npt
 
 from operators import axes
+from operators.accel_angle import eq4_variance
+from operators.kalman import CALIBRATING, INERTIAL, INERTIAL_UNCALIBRATED, JointFilter
 from operators.tilt import TiltParams, run_tilt
 from pipeline import importers
 
@@ -76,62 +78,28 @@ TILT_ADAPTIVE = TiltParams(
 )
 
 
-# -- the paper's 1-DOF filter -----------------------------------------------------
+# -- the paper's 1-DOF filter (the product's: operators/kalman.py) ---------------
 
 
 @dataclass(frozen=True)
 class OneDofParams:
-    """Variances in rad² (densities per second), Eq. 4 constants."""
+    """Variances in rad² (densities per second), Eq. 4 constants: the fields
+    of SESSION.toml's ``[filter]`` that the 1-DOF filter uses. Chosen on
+    UTD-MHAD a24_s1_t1 alone (lowest calibrated second-half RMSE over the grid
+    q_θ {1e-3, 1e-2}, q_b {1e-5, 1e-4}, q_e {1e-4, 1e-3}, r {3e-3, 1e-2},
+    r_k {1e-2, 3e-2, 1e-1}), held for every trial."""
 
-    q_theta: float = 1e-3
-    q_b: float = 1e-3
-    q_e: float = 1e-3
-    r_accel: float = 3e-2
+    q_theta: float = 1e-2
+    q_b: float = 1e-4
+    q_e: float = 1e-4
+    r_accel: float = 1e-2
     lambda_: float = 2.0
     beta: float = 30.0
-    r_camera: float = 3e-3
+    r_camera: float = 1e-2
     gravity: float = 9.80665
     p0_theta: float = 3e-3
-    p0_b: float = 1e-2
+    p0_b: float = 1e-3
     p0_e: float = 3e-2
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-class OneDof:
-    """[θ, b_ω, e_θ] of DESIGN.md §1 (Eq. 4, 6): a thin stand-in until the
-    product's filter (operators/kalman.py) is wired in here."""
-
-    def __init__(self, p: OneDofParams, theta0: float, e0: float, b0: float = 0.0) -> None:
-        self.p = p
-        self.x = np.array([theta0, b0, e0])
-        self.P = np.diag([p.p0_theta, p.p0_b, p.p0_e])
-        self.calibrating = True
-
-    def predict(self, omega: float, T: float) -> None:
-        p = self.p
-        F = np.array([[1.0, -T, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-        self.x = F @ self.x + np.array([omega * T, 0.0, 0.0])  # Eq. 6
-        qb, qe = (p.q_b, p.q_e) if self.calibrating else (0.0, 0.0)
-        self.P = F @ self.P @ F.T + np.diag([p.q_theta, qb, qe]) * T
-
-    def _correct(self, H: FloatArray, y: float, r: float) -> None:
-        S = float(H @ self.P @ H) + r
-        K = self.P @ H / S
-        self.x = self.x + K * y
-        self.P = (np.eye(3) - np.outer(K, H)) @ self.P
-
-    def accel(self, theta_a: float, f_norm: float) -> None:
-        p = self.p
-        ri = (p.gravity - f_norm) / p.gravity  # Eq. 5
-        r = p.r_accel + p.lambda_ * math.expm1(p.beta * abs(ri)) / math.exp(p.beta)  # Eq. 4
-        H = np.array([1.0, 0.0, -1.0])
-        self._correct(H, _wrap(theta_a - (self.x[0] - self.x[2])), r)
-
-    def camera(self, theta_k: float) -> None:
-        self._correct(np.array([1.0, 0.0, 0.0]), theta_k - self.x[0], self.p.r_camera)
 
 
 def run_one_dof(
@@ -146,36 +114,55 @@ def run_one_dof(
     cam_t_ns: npt.NDArray[np.int64] | None = None,
     cam_theta: FloatArray | None = None,
     calibrate_until_ns: int | None = None,
+    estimate_bias: bool = False,
 ) -> FloatArray:
-    """θ after each sample. Camera frames up to ``calibrate_until_ns`` are
-    fused at their capture time (between the samples around it); after that
-    the filter is inertial (b_ω and e_θ held)."""
-    f = OneDof(params, theta0, e0)
-    out = np.empty(len(t_ns))
-    frames = (
-        []
-        if cam_t_ns is None or cam_theta is None
-        else list(zip(cam_t_ns.tolist(), cam_theta.tolist(), strict=True))
+    """θ after each sample through the product's filter (``JointFilter``),
+    initialised at the first sample with θ = ``theta0``, e_θ = ``e0``,
+    b_ω = 0. Up to ``calibrate_until_ns`` it calibrates (b_ω, e_θ estimated;
+    camera frames fused at their capture time); after that, and throughout
+    when None, it is inertial with b_ω and e_θ held (Eq. 4 for r(f));
+    ``estimate_bias``: inertial with e_θ held but b_ω estimated from the
+    accelerometer (the product's mode for a joint never calibrated)."""
+    p = params
+    f = JointFilter(q_theta=p.q_theta, q_b=p.q_b, q_e=p.q_e, q_b_inertial=0.0, gate_nis=1e9)
+    frames: list[tuple[int, float]] = []
+    if cam_t_ns is not None and cam_theta is not None:
+        frames = list(zip(cam_t_ns.tolist(), cam_theta.tolist(), strict=True))
+    until = -1 if calibrate_until_ns is None else calibrate_until_ns
+    inertial = INERTIAL_UNCALIBRATED if estimate_bias else INERTIAL
+    f.set_mode(CALIBRATING if int(t_ns[0]) <= until else inertial)
+    f.initialise(
+        int(t_ns[0]),
+        theta=theta0,
+        p_theta=p.p0_theta,
+        b=0.0,
+        p_b=p.p0_b,
+        e=e0,
+        p_e=p.p0_e,
+        w=float(omega[0]),
     )
+    out = np.empty(len(t_ns))
     k = 0
-    t_prev = int(t_ns[0])
-    for i in range(len(t_ns)):
-        t = int(t_ns[i])
-        calibrating = calibrate_until_ns is not None and t <= calibrate_until_ns
-        f.calibrating = calibrating
+    ts, ws, zs, fs = t_ns.tolist(), omega.tolist(), theta_a.tolist(), f_norm.tolist()
+    for i, t in enumerate(ts):
         while k < len(frames) and frames[k][0] <= t:
             tf, th = frames[k]
             k += 1
-            if calibrate_until_ns is None or tf > calibrate_until_ns:
-                continue
-            f.predict(float(omega[max(i - 1, 0)]), (tf - t_prev) * 1e-9)
-            t_prev = tf
-            f.camera(th)
-        f.predict(float(omega[max(i - 1, 0)]), (t - t_prev) * 1e-9)
-        t_prev = t
-        f.accel(float(theta_a[i]), float(f_norm[i]))
-        out[i] = f.x[0]
+            if tf <= until:
+                f.camera(tf, th, p.r_camera)
+        if t > until and f.mode != inertial:
+            f.set_mode(inertial)
+        r = eq4_variance(p.r_accel, p.lambda_, p.beta, eq5_ratio(fs[i], p.gravity))
+        # the wrapped accelerometer angle nearest the filter's θ − e_θ
+        z = zs[i] + 2.0 * math.pi * round((f.th - f.e - zs[i]) / (2.0 * math.pi))
+        f.step(t, ws[i], z, r)
+        out[i] = f.th
     return out
+
+
+def eq5_ratio(f_norm: float, gravity: float) -> float:
+    """r_i(f) of Eq. 5 from |f|."""
+    return (gravity - f_norm) / gravity
 
 
 # -- UTD-MHAD ----------------------------------------------------------------------

@@ -1,0 +1,119 @@
+"""The tilt filter (operators/tilt.py) and jointflow bench real."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.io
+
+from operators.tilt import TiltCore, TiltFilter, TiltParams, TiltState, accel_variance, run_tilt
+from pipeline import importers, keys
+from pipeline.bench import real
+from pipeline.messages import ImuSample
+
+
+def _slice(shared_data: Path, n: int) -> tuple[np.ndarray, ...]:
+    d = scipy.io.loadmat(str(shared_data / "broad" / "02_undisturbed_slow_rotation_B.mat"))
+    t = (np.arange(n) * 1e9 / 285.714).astype(np.int64)
+    return t, d["imu_acc"][:n], d["imu_gyr"][:n], importers.up_from_quat(d["opt_quat"][:n])
+
+
+def test_eq4_variance() -> None:
+    p = TiltParams(accel_var_rad2=0.01, lambda_rad2=2.0, beta=30.0)
+    assert accel_variance(9.80665, p) == pytest.approx(0.01)
+    ri = 0.5
+    assert accel_variance(9.80665 * (1 - ri), p) == pytest.approx(
+        0.01 + 2.0 * (math.exp(30 * ri) - 1) / math.exp(30)
+    )
+    assert accel_variance(1.0, TiltParams(adaptive=False, accel_var_rad2=0.01)) == 0.01
+
+
+def test_params_refuse_bad_values() -> None:
+    with pytest.raises(ValueError, match="accel_var_rad2"):
+        TiltParams(accel_var_rad2=-1.0)
+    with pytest.raises(ValueError, match="axis"):
+        TiltParams(axis=(0.0, 0.0, 0.0))
+
+
+def test_gyro_turns_up_vector_backwards() -> None:
+    """Turning the sensor +90° about x makes a world-fixed up vector read −y... (3-D Eq. 6)."""
+    f = TiltFilter(TiltParams(accel_var_rad2=1e9, adaptive=False, init_bias_var=1e-12))
+    f.initialise(0, (0.0, 0.0, 1.0))
+    n = 1000
+    for k in range(1, n + 1):
+        f.update(k * 1_000_000, (0.0, 0.0, 0.0), (math.pi / 2, 0.0, 0.0))  # 1 s at 90°/s
+    np.testing.assert_allclose(f.u, (0.0, 1.0, 0.0), atol=1e-6)
+
+
+def test_tilt_beats_gyro_only_and_resumes(shared_data: Path) -> None:
+    t, acc, gyr, up_ref = _slice(shared_data, 6000)
+    params = real.TILT_ADAPTIVE
+    up = run_tilt(t, acc, gyr, params)
+    gyro = run_tilt(
+        t, acc, gyr, TiltParams(accel_var_rad2=1e12, adaptive=False, init_bias_var=1e-12)
+    )
+    err = np.degrees(real.angle_between(up, up_ref))
+    err_g = np.degrees(real.angle_between(gyro, up_ref))
+    assert np.nanmean(err[3000:]) < 1.5
+    assert np.nanmean(err[3000:]) < 0.5 * np.nanmean(err_g[3000:])
+    # resume equals uninterrupted: N samples, snapshot/restore at k
+    k = 2500
+    a = TiltFilter(params)
+    for i in range(k):
+        a.update(int(t[i]), acc[i], gyr[i])
+    state = a.snapshot()
+    b = TiltFilter(params, TiltState(**{f: getattr(state, f) for f in state.__struct_fields__}))
+    for i in range(k, 4000):
+        a.update(int(t[i]), acc[i], gyr[i])
+        b.update(int(t[i]), acc[i], gyr[i])
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-15)
+
+
+def test_tilt_core_publishes_inclination() -> None:
+    core = TiltCore("tilt", site="s", subject="p1", unit="u1", params=TiltParams(axis=(0, 0, -1)))
+    out = list(core.step("", ImuSample(1, 0, "u1", (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)), 1))
+    (key, msg) = out[0]
+    assert key == keys.angle("s", "p1", "u1_incl", "fused")
+    assert msg.angle_rad == pytest.approx(0.0, abs=1e-9)  # −z points down: φ = 0
+    snap = core.snapshot()
+    core2 = TiltCore("tilt", site="s", subject="p1", unit="u1", params=TiltParams(axis=(0, 0, -1)))
+    core2.restore(snap)
+    assert core2.filter.u == core.filter.u
+
+
+def test_bench_real_json_shape_on_utd(shared_data: Path, tmp_path: Path) -> None:
+    pytest.importorskip("vqf")
+    out = tmp_path / "r.json"
+    ns = argparse.Namespace(json=out, data=shared_data, only="a25_s2")
+    assert real.main(ns) == 0
+    d = json.loads(out.read_text())
+    assert set(d) == {"utd_mhad", "broad"} and d["broad"] == {}
+    assert set(d["utd_mhad"]["a25_s2_t1"]) == {
+        "calibrated_second_half_deg",
+        "uncalibrated_second_half_deg",
+    }
+    r = d["utd_mhad"]["a25_s2_t1"]
+    assert r["calibrated_second_half_deg"] < r["uncalibrated_second_half_deg"]
+
+
+def test_bench_real_says_when_vqf_is_missing(monkeypatch: pytest.MonkeyPatch) -> None:
+    import builtins
+
+    from pipeline.cli import UserError
+
+    real_import = builtins.__import__
+
+    def no_vqf(name: str, *a: object, **k: object) -> object:
+        if name == "vqf":
+            raise ImportError("no vqf")
+        return real_import(name, *a, **k)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(builtins, "__import__", no_vqf)
+    with pytest.raises(UserError, match="vqf"):
+        real._import_vqf()
