@@ -3,7 +3,8 @@
 A TOML file per unit (deploy/imu-calibration.example.toml shows every field)::
 
     unit = "thigh_right"       # optional; when given it must match --unit
-    input = "raw"              # CSV only: "raw" counts, or "si" (m/s², rad/s)
+    input = "raw"              # CSV only: "raw" counts, or "si" (m/s², rad/s, the
+                               # CSV default); binary frames are always "raw"
 
     [accelerometer]
     scale = 0.00478803         # SI per count: one number, or one per sensor axis
@@ -18,7 +19,8 @@ A TOML file per unit (deploy/imu-calibration.example.toml shows every field)::
 For output axis i: ``si[i] = sign_i * (value[a_i] - offset[a_i]) * scale[a_i]``
 where ``axes[i]`` is ``±a_i``. Binary frames always carry int16 raw counts; the
 defaults (no file, or a section left out) are ±16 g and ±2000 °/s full scale on
-int16, identity axes, no offset. CSV with ``input = "si"`` defaults to scale 1.
+int16, identity axes, no offset. CSV lines are SI unless the file says
+``input = "raw"``; SI input defaults to scale 1.
 
 Unknown fields are refused and every bad value is named with its place in the
 file (``accelerometer.scale[1] = 0.0: ...``).
@@ -50,7 +52,7 @@ class SensorCalibration(msgspec.Struct, forbid_unknown_fields=True, frozen=True)
 
 class CalibrationFile(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     unit: str | None = None
-    input: Literal["raw", "si"] = "raw"
+    input: Literal["raw", "si"] | None = None  # None: raw for binary, si for CSV
     accelerometer: SensorCalibration = SensorCalibration()
     gyroscope: SensorCalibration = SensorCalibration()
 
@@ -84,25 +86,33 @@ class AxisMap:
 class Calibration:
     """A unit's calibration, ready to apply."""
 
-    def __init__(self, spec: CalibrationFile | None = None, *, source: str = "calibration") -> None:
+    def __init__(
+        self,
+        spec: CalibrationFile | None = None,
+        *,
+        fmt: Literal["binary", "csv"] = "binary",
+        source: str = "calibration",
+    ) -> None:
         spec = spec or CalibrationFile()
         self.spec = spec
         self.unit = spec.unit
-        self.input = spec.input
+        if fmt == "binary" and spec.input == "si":
+            raise ValueError(f'{source}: input = "si" is for CSV lines; binary frames are raw')
+        self.input: Literal["raw", "si"] = spec.input or ("raw" if fmt == "binary" else "si")
         self.acc = _axis_map(
-            spec.accelerometer, "accelerometer", ACC_SCALE_DEFAULT, spec.input, source
+            spec.accelerometer, "accelerometer", ACC_SCALE_DEFAULT, self.input, source
         )
-        self.gyr = _axis_map(spec.gyroscope, "gyroscope", GYR_SCALE_DEFAULT, spec.input, source)
+        self.gyr = _axis_map(spec.gyroscope, "gyroscope", GYR_SCALE_DEFAULT, self.input, source)
 
     @classmethod
-    def load(cls, path: str | Path) -> Calibration:
+    def load(cls, path: str | Path, *, fmt: Literal["binary", "csv"] = "binary") -> Calibration:
         p = Path(path)
         data = p.read_bytes()  # FileNotFoundError is the user's one-line error
         try:
             spec = msgspec.toml.decode(data, type=CalibrationFile)
         except msgspec.DecodeError as e:
             raise ValueError(f"calibration {p}: {e}") from None
-        return cls(spec, source=f"calibration {p}")
+        return cls(spec, fmt=fmt, source=f"calibration {p}")
 
     def to_si(
         self, acc: tuple[float, float, float], gyr: tuple[float, float, float]

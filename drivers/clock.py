@@ -36,11 +36,15 @@ import msgspec
 
 
 class ClockParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    block_s: float = 1.0
-    window_blocks: int = 60
+    block_s: float = 0.1
+    window_blocks: int = 600
     min_latency_ns: int = 0
     jump_ns: int = 50_000_000
     patience: int = 3
+    #: the slope is trusted once the kept points span this much device time
+    min_span_s: float = 2.0
+    #: bound on |drift| (crystals: 100 ppm; RC oscillators, or a wrong --rate: more)
+    max_drift_ppm: float = 20_000.0
 
     def __post_init__(self) -> None:
         if not 0.01 <= self.block_s <= 60.0:
@@ -97,56 +101,58 @@ class ClockMapper:
         self.reset()
 
     def reset(self) -> None:
-        self._blocks: deque[tuple[int, int]] = deque(maxlen=self.params.window_blocks)
-        self._ref: tuple[int, int] | None = None  # (d, o) origin of the fit
-        self._block_start = 0
-        self._cur: tuple[int, int] | None = None  # lowest (d, o) of the open block
-        self._a = 0.0  # fitted offset at d_ref (ns, relative to o_ref)
-        self._b = 0.0  # fitted slope (ns of offset per ns of device time)
+        # Points are (x, y) = (d - d0, o - o0) around the origin (d0, o0), in
+        # integers: epoch nanoseconds do not fit a float's 53 bits.
+        self._origin: tuple[int, int] | None = None
+        self._blocks: deque[tuple[int, int]] = deque()  # lowest point of each closed block
+        self._sum_x = 0
+        self._hull: list[tuple[int, int]] = []  # lower convex hull of _blocks
+        self._block_start = 0  # x where the open block started
+        self._cur: tuple[int, int] = (0, 0)  # lowest point of the open block
+        self._a = 0.0  # the line y = a + b x
+        self._b = 0.0
         self._below = 0
         self.last_t_ns: int | None = None
 
     # -- the estimate ---------------------------------------------------------
 
     def offset_at(self, d: int) -> int:
-        """The fitted offset (ns) at device time ``d``; call after at least one point.
-
-        Integer arithmetic around the fit's origin: epoch nanoseconds do not fit a
-        float's 53 bits (a float would round them to 256 ns).
-        """
-        assert self._ref is not None
-        return self._ref[1] + round(self._a + self._b * (d - self._ref[0]))
+        """The fitted offset (ns) at device time ``d``; call after at least one point."""
+        assert self._origin is not None
+        d0, o0 = self._origin
+        return o0 + round(self._a + self._b * (d - d0))
 
     @property
     def drift_ppm(self) -> float:
+        """d(offset)/d(device time): negative when the device clock runs fast."""
         return self._b * 1e6
 
     @property
     def ready(self) -> bool:
-        return self._ref is not None
+        return self._origin is not None
 
     def map(self, d: int, a: int) -> int | None:
         """The shared-clock time of a sample with device time ``d`` that arrived at
         ``a``; None if the point is refused (counted in ``refused``)."""
-        o = a - d
-        if self._ref is None:
-            self._start(d, o)
+        if self._origin is None:
+            self._start(d, a - d)
         else:
-            if d - self._block_start >= self._block_ns:
-                self._close_block(d, o)
-            residual = o - self.offset_at(d)
-            if residual < -self.params.jump_ns and len(self._blocks) > 0:
+            d0, o0 = self._origin
+            x, y = d - d0, a - d - o0
+            if x - self._block_start >= self._block_ns:
+                self._close_block(x, y)
+            residual = y - (self._a + self._b * x)
+            if residual < -self.params.jump_ns and self._blocks:
                 self._below += 1
                 if self._below < self.params.patience:
                     self.refused += 1
                     return None
                 self.resets += 1
-                self._start(d, o)
+                self._start(d, a - d)
             else:
                 self._below = 0
-                assert self._cur is not None
-                if o < self._cur[1]:
-                    self._cur = (d, o)
+                if y < self._cur[1]:
+                    self._cur = (x, y)
                     if residual < 0:
                         self._fit(include_current=True)
         t = d + self.offset_at(d) - self.params.min_latency_ns
@@ -163,44 +169,75 @@ class ClockMapper:
 
     def _start(self, d: int, o: int) -> None:
         self.restart()
-        self._ref = (d, o)
-        self._block_start = d
-        self._cur = (d, o)
+        self._origin = (d, o)
 
-    def _close_block(self, d: int, o: int) -> None:
-        assert self._cur is not None
-        if self._blocks and self._cur[1] - self.offset_at(self._cur[0]) > self.params.jump_ns:
+    def _close_block(self, x: int, y: int) -> None:
+        cur = self._cur
+        if self._blocks and cur[1] - (self._a + self._b * cur[0]) > self.params.jump_ns:
             # A whole block far above the line: the host clock stepped forward.
+            assert self._origin is not None
+            d0, o0 = self._origin
             self.resets += 1
-            self._start(d, o)
+            self._start(d0 + x, o0 + y)
             return
-        self._blocks.append(self._cur)
+        if len(self._blocks) >= self.params.window_blocks:
+            old = self._blocks.popleft()
+            self._sum_x -= old[0]
+            if self._hull and self._hull[0] == old:
+                self._hull = _lower_hull(self._blocks)
+        self._blocks.append(cur)
+        self._sum_x += cur[0]
+        _push(self._hull, cur)
         # Blocks follow device time; a long silence leaves no empty blocks behind.
-        self._block_start += ((d - self._block_start) // self._block_ns) * self._block_ns
-        self._cur = (d, o)
+        self._block_start += ((x - self._block_start) // self._block_ns) * self._block_ns
+        self._cur = (x, y)
         self._fit(include_current=False)
 
     def _fit(self, *, include_current: bool) -> None:
-        points = list(self._blocks)
-        if include_current and self._cur is not None:
-            points.append(self._cur)
-        if not points:
+        """The line under every kept point that is highest at their centroid.
+
+        That line minimises the mean residual (delay) subject to no point lying
+        below it (Moon, Skelly & Towsley, "Estimation and removal of clock skew
+        from network delay measurements", 1999): it is the edge of the lower
+        convex hull above the centroid. Until the points span ``min_span_s`` the
+        slope is not trusted and the line is the lowest point, level.
+        """
+        hull, n, sum_x = self._hull, len(self._blocks), self._sum_x
+        if include_current:
+            hull = list(hull)
+            _push(hull, self._cur)
+            n += 1
+            sum_x += self._cur[0]
+        if not hull:
             return
-        d0, o0 = points[-1]
-        self._ref = (d0, o0)
-        if len(points) == 1:
-            self._a, self._b = 0.0, 0.0
+        span = hull[-1][0] - hull[0][0]
+        if len(hull) < 2 or span < self.params.min_span_s * 1e9:
+            self._a, self._b = float(min(y for _, y in hull)), 0.0
             return
-        xs = [(d - d0) * 1e-9 for d, _ in points]
-        ys = [float(o - o0) for _, o in points]
-        n = len(points)
-        mx = sum(xs) / n
-        my = sum(ys) / n
-        sxx = sum((x - mx) ** 2 for x in xs)
-        if sxx <= 0.0:
-            self._a, self._b = min(ys), 0.0
-            return
-        sxy = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True))
-        slope = sxy / sxx  # ns per s
-        self._b = slope * 1e-9
-        self._a = my - slope * mx  # value at x = 0, i.e. d = d0
+        xc = sum_x / n
+        k = 0
+        while k < len(hull) - 2 and hull[k + 1][0] < xc:
+            k += 1
+        (x1, y1), (x2, y2) = hull[k], hull[k + 1]
+        limit = self.params.max_drift_ppm * 1e-6
+        b = max(-limit, min(limit, (y2 - y1) / (x2 - x1)))
+        self._b = b
+        self._a = y2 - b * x2  # through the edge's vertex nearer the present
+
+
+def _push(hull: list[tuple[int, int]], p: tuple[int, int]) -> None:
+    """Append a point right of all others to a lower convex hull (monotone chain)."""
+    while len(hull) >= 2:
+        (x1, y1), (x2, y2) = hull[-2], hull[-1]
+        if (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1) <= 0:
+            hull.pop()  # hull[-1] is on or above the segment hull[-2] -> p
+        else:
+            break
+    hull.append(p)
+
+
+def _lower_hull(points: deque[tuple[int, int]]) -> list[tuple[int, int]]:
+    hull: list[tuple[int, int]] = []
+    for p in points:
+        _push(hull, p)
+    return hull

@@ -25,7 +25,7 @@ frames, and a 16-bit check would let one in 65 536 corrupted frames through;
 CSV line: ``seq,t_us,ax,ay,az,gx,gy,gz`` then ``\\n`` (``\\r\\n`` accepted), an
 empty ``t_us`` when the device has no clock, and an optional checksum suffix
 ``*XXXXXXXX``: the same CRC-32 as the binary frames, of every byte before the
-``*``, in 8 hex digits. When present it must match; a driver told that its
+``*``, in 8 upper-case hex digits. When present it must match; a driver told that its
 device always sends it refuses lines without (``missing_checksum``).
 
 Counted reasons (``FrameParser.counts`` / ``CsvLineParser.counts``):
@@ -135,7 +135,15 @@ class FrameParser:
                 continue
             total = HEADER + body_len + CRC_SIZE
             if n - pos < total:
-                break
+                # Waiting for the rest; but a whole good frame starting inside
+                # the span means this one was cut short (or its length damaged):
+                # do not hold the good one back.
+                j = self._good_frame_inside(pos + 1)
+                if j < 0:
+                    break
+                counts["truncated"] += 1
+                pos = j
+                continue
             end = pos + HEADER + body_len
             (crc,) = _CRC.unpack_from(buf, end)
             if crc != crc32(memoryview(buf)[pos + 2 : end]):
@@ -165,6 +173,21 @@ class FrameParser:
         del buf[:pos]
         return out
 
+    def _good_frame_inside(self, start: int) -> int:
+        """The start of the first complete frame with a good CRC at or after ``start``."""
+        buf = self._buf
+        n = len(buf)
+        j = buf.find(SYNC, start)
+        while 0 <= j <= n - (HEADER + MIN_BODY + CRC_SIZE):
+            body_len = buf[j + 2]
+            end = j + HEADER + body_len
+            if MIN_BODY <= body_len <= MAX_BODY and end + CRC_SIZE <= n:
+                (crc,) = _CRC.unpack_from(buf, end)
+                if crc == crc32(memoryview(buf)[j + 2 : end]):
+                    return j
+            j = buf.find(SYNC, j + 1)
+        return -1
+
     def _plausible(self, j: int) -> bool:
         """Whether a sync at ``j`` looks like the start of a real frame."""
         buf = self._buf
@@ -189,9 +212,15 @@ class FrameParser:
 # -- CSV lines ---------------------------------------------------------------
 
 MAX_LINE = 256
-_INT = re.compile(rb"\A[+]?[0-9]{1,20}\Z")
-_NUM = re.compile(rb"\A[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]{1,4})?\Z")
-_HEX8 = re.compile(rb"\A[0-9A-Fa-f]{8}\Z")
+_INT = rb"\+?[0-9]{1,20}"
+_NUM = rb"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]{1,4})?"
+_SP = rb"[ \t]*"
+_LINE = re.compile(
+    rb"\A" + _SP + rb"(" + _INT + rb")" + _SP + rb"," + _SP + rb"(" + _INT + rb")?" + _SP
+    + (rb"," + _SP + rb"(" + _NUM + rb")" + _SP) * 6
+    + rb"\Z"
+)  # fmt: skip
+_HEX8 = re.compile(rb"\A[0-9A-F]{8}\Z")  # upper case only: a flipped case is damage
 
 
 def format_csv_line(
@@ -223,29 +252,17 @@ def parse_csv_line(line: bytes, *, require_checksum: bool = False) -> RawRecord 
             return "bad_checksum"
     elif require_checksum:
         return "missing_checksum"
-    fields = line.split(b",")
-    if len(fields) != 8:
+    m = _LINE.match(line)
+    if m is None:
         return "malformed"
-    seq_s, t_s, *vals = (f.strip(b" \t") for f in fields)
-    if not _INT.match(seq_s):
-        return "malformed"
-    if t_s == b"":
-        t_us: int | None = None
-    elif _INT.match(t_s):
-        t_us = int(t_s)
-    else:
-        return "malformed"
-    nums: list[float] = []
-    for v in vals:
-        if not _NUM.match(v):
-            return "malformed"
-        x = float(v)
-        if not math.isfinite(x):
+    seq_s, t_s, *vals = m.groups()
+    nums = [float(v) for v in vals]
+    for x in nums:
+        if not math.isfinite(x):  # 1e999
             return "bad_value"
-        nums.append(x)
     return RawRecord(
         seq=int(seq_s),
-        t_us=t_us,
+        t_us=None if t_s is None else int(t_s),
         acc=(nums[0], nums[1], nums[2]),
         gyr=(nums[3], nums[4], nums[5]),
     )

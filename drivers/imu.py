@@ -327,14 +327,14 @@ class ImuDriver(Core):
         self.key = keys.imu(site, subject, params.unit)
         if calibration is None:
             calibration = (
-                Calibration.load(params.calibration) if params.calibration else Calibration()
+                Calibration.load(params.calibration, fmt=params.format)
+                if params.calibration
+                else Calibration(fmt=params.format)
             )
         if calibration.unit is not None and calibration.unit != params.unit:
             raise ValueError(
                 f"calibration is for unit {calibration.unit!r}, not for unit {params.unit!r}"
             )
-        if params.format == "binary" and calibration.input == "si":
-            raise ValueError('calibration input = "si" is for CSV lines; binary frames are raw')
         self.calibration = calibration
         self._opener = opener
         self.assembler: Assembler | None = None

@@ -158,7 +158,7 @@ def render(
     counts. CSV lines carry SI values (or raw counts if the calibration's
     input is ``raw``) in shortest round-trip form.
     """
-    cal = calibration or Calibration()
+    cal = calibration or Calibration(fmt="binary" if fmt == "binary" else "csv")
     rng = random.Random(seed)
     first: int | None = None
     for s in samples:
@@ -322,7 +322,7 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--unit-number {args.unit_number}: must be in 0..255")
     if not 0 <= args.t0_us < 1 << 32:
         raise UserError(f"--t0-us {args.t0_us}: must be in 0..2^32-1")
-    cal = Calibration.load(args.calibration) if args.calibration else None
+    cal = Calibration.load(args.calibration, fmt=args.format) if args.calibration else None
 
     def samples() -> Iterator[ImuSample]:
         if args.task is None:
