@@ -1,0 +1,102 @@
+"""The report on sessions from the simulator (drivers.sim) run through the
+estimation core (operators.estimation), as ``jointflow demo`` records them: the
+true number of repetitions, and each repetition's range of motion within
+max(2°, 1.5 × fused RMSE) of the truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from drivers.sim import Simulation, simulate
+from operators.estimation import EstimationCore
+from pipeline import keys
+from pipeline.report import build_report
+from tests.test_report_synth import Record, write_mcap
+
+
+def sim_records(sim: Simulation) -> list[Record]:
+    """What a recorder would hold: the sensors as they arrived, every output of
+    the estimation logged at the arrival of the input that produced it, the truth."""
+    s = sim.session
+    s = msgspec.structs.replace(
+        s, supervisor=msgspec.structs.replace(s.supervisor, camera_operator="")
+    )
+    core = EstimationCore("estimation", s, persist=False)
+    imu_key = {u: keys.imu(s.site, s.subject, u) for u in s.units}
+    skel_key = keys.skeleton(s.site, s.subject, sim.camera_name)
+    records: list[Record] = []
+    for arrival, kind, msg in sim.events():
+        key = imu_key[msg.unit] if kind == "imu" else skel_key  # type: ignore[union-attr]
+        records.append((arrival, key, msg))
+        records += [(arrival, k, m) for k, m in core.step(key, msg, arrival)]  # type: ignore[misc]
+    records += [(arrival, k, m) for k, m in core.close()]  # type: ignore[misc]
+    for joint, truth in sim.truth.items():
+        records += [(m.t_ns + 1_000_000, keys.truth(s.site, s.subject, joint), m) for m in truth]
+    records.sort(key=lambda r: r[0])
+    return records
+
+
+def true_repetitions(sim: Simulation, joint: str) -> list[tuple[float, float]]:
+    """Repetitions of the truth by a different rule than the report's: each
+    crossing above half the excursion from rest and back below it; (min, max)
+    in degrees from the previous repetition's end to the next one's start."""
+    t = np.arange(sim.start_ns, sim.start_ns + int(sim.duration_s * 1e9), 5_000_000)
+    x = np.degrees(sim.truth_at(joint, t))
+    rest = float(np.median(x[: int(1.5 / 0.005)]))  # every task starts at rest, 2 s
+    sign = 1.0 if x.max() - rest >= rest - x.min() else -1.0
+    d = sign * (x - rest)
+    above = d > d.max() / 2
+    ups = list(np.flatnonzero(~above[:-1] & above[1:]))
+    downs = list(np.flatnonzero(above[:-1] & ~above[1:]))
+    pairs = [(u, next(dn for dn in downs if dn > u)) for u in ups if any(dn > u for dn in downs)]
+    reps = []
+    for i, (_u, _dn) in enumerate(pairs):
+        lo = pairs[i - 1][1] if i > 0 else 0
+        hi = pairs[i + 1][0] if i + 1 < len(pairs) else len(d) - 1
+        reps.append((float(x[lo : hi + 1].min()), float(x[lo : hi + 1].max())))
+    return reps
+
+
+@pytest.fixture(scope="module")
+def squat(tmp_path_factory: pytest.TempPathFactory) -> tuple[Simulation, Path]:
+    sim = simulate("squat", 3, 40.0, camera_until_s=20.0)
+    path = tmp_path_factory.mktemp("sim") / "session.mcap"
+    return sim, write_mcap(path, sim_records(sim))
+
+
+def test_squat_repetitions_and_rom_match_the_simulation(
+    squat: tuple[Simulation, Path], tmp_path: Path
+) -> None:
+    sim, path = squat
+    report = build_report(path, tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["joints"]) == set(sim.session.joints)
+    for joint in sim.session.joints:
+        truth = true_repetitions(sim, joint)
+        entry = summary["joints"][joint]
+        assert len(truth) >= 5
+        assert entry["repetitions"] == len(truth), joint
+        tol = max(2.0, 1.5 * entry["truth"]["fused_rmse_deg"])
+        for (lo, hi), (tlo, thi) in zip(entry["rom_deg"], truth, strict=True):
+            assert abs(lo - tlo) <= tol and abs(hi - thi) <= tol, (joint, lo, hi, tlo, thi, tol)
+    assert report.truth_failures() == []
+    modes = summary["quality"]["modes_s"][sim.session.joints.__iter__().__next__()]
+    assert modes["calibrating"] == pytest.approx(20.0, abs=1.0)  # camera until 20 s
+    assert summary["quality"]["cameras"]["kinect0"]["coverage_pct"] == pytest.approx(50, abs=3)
+
+
+@pytest.mark.parametrize("task", ["sit_to_stand", "shoulder_abduction"])
+def test_other_tasks_count_their_repetitions(task: str, tmp_path: Path) -> None:
+    sim = simulate(task, 5, 24.0, camera_until_s=12.0)  # type: ignore[arg-type]
+    path = write_mcap(tmp_path / "s.mcap", sim_records(sim))
+    report = build_report(path, tmp_path / "out")
+    for joint in sim.session.joints:
+        got = report.summary["joints"][joint]["repetitions"]
+        if joint.startswith("ankle"):
+            continue  # in sit-to-stand the ankle barely moves: not an exercise of its own
+        assert got == len(true_repetitions(sim, joint)), joint
