@@ -40,7 +40,7 @@ import msgspec
 from operators.accel_angle import SegmentAngle, load_session, segment_angles
 from operators.gyro_integrator import Integrator
 from operators.joints import JointSpec, joint_specs, unit_axes
-from operators.kalman import CALIBRATING, INERTIAL, JointFilter
+from operators.kalman import CALIBRATING, INERTIAL, INERTIAL_UNCALIBRATED, JointFilter
 from operators.supervisor import SupervisorCore
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -49,13 +49,13 @@ from pipeline.session import Session
 
 PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
 _SOURCES = ("gyro", "accel", "camera", "fused")
-_MODES: tuple[Mode, Mode] = ("calibrating", "inertial")
+_MODES: tuple[Mode, Mode, Mode] = ("calibrating", "inertial", "inertial")
 
 
 class _Joint:
     """Per joint: its spec, filter, integrator and precomputed keys."""
 
-    __slots__ = ("diag_key", "filt", "gyro", "keys", "mode", "name", "spec")
+    __slots__ = ("calibrated", "diag_key", "filt", "gyro", "keys", "mode", "name", "spec")
 
     def __init__(self, spec: JointSpec, filt: JointFilter, k: dict[str, str], dk: str) -> None:
         self.name = spec.name
@@ -65,6 +65,7 @@ class _Joint:
         self.keys = k
         self.diag_key = dk
         self.mode = INERTIAL
+        self.calibrated = False
 
 
 class EstimationCore(Core):
@@ -226,11 +227,12 @@ class EstimationCore(Core):
             rate = sp.c_p * w_p + sp.c_d * w
             rj = r + r_p
             f = j.filt
-            mode = (
-                CALIBRATING
-                if present and self.sup.mode_for(j.name, self.now_ns) == "calibrating"
-                else INERTIAL
-            )
+            if present and self.sup.mode_for(j.name, self.now_ns) == "calibrating":
+                mode = CALIBRATING
+            elif j.calibrated or self.sup.watch[j.name].calib is not None:
+                mode = INERTIAL
+            else:
+                mode = INERTIAL_UNCALIBRATED
             if mode != j.mode:
                 j.mode = mode
                 f.set_mode(mode)
@@ -278,6 +280,7 @@ class EstimationCore(Core):
                 continue
             f = j.filt
             w = self.sup.watch[j.name]
+            j.calibrated = True
             if j.mode != CALIBRATING:
                 j.mode = CALIBRATING
                 f.set_mode(CALIBRATING)
@@ -315,6 +318,7 @@ class EstimationCore(Core):
             "joints": {
                 n: {
                     "mode": j.mode,
+                    "calibrated": j.calibrated,
                     "filt": j.filt.snapshot(),
                     "gyro": [j.gyro.theta, j.gyro.t_ns, j.gyro.rate],
                 }
@@ -332,6 +336,7 @@ class EstimationCore(Core):
         for n, jd in d["joints"].items():
             j = self.joints[n]
             j.mode = int(jd["mode"])
+            j.calibrated = bool(jd["calibrated"])
             j.filt.restore(jd["filt"])
             th, tn, rate = jd["gyro"]
             j.gyro.theta, j.gyro.t_ns, j.gyro.rate = float(th), int(tn), float(rate)

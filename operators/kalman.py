@@ -17,7 +17,9 @@ the sample that opens the interval:
     camera   z = θ_k (Eq. 1), H = [1, 0, 0],  R = r_k; refused when y²/S > gate
 
 Modes: ``calibrating`` estimates b_ω and e_θ; ``inertial`` holds e_θ (and b_ω
-unless ``q_b_inertial`` > 0) at their values: the gains of held states are
+unless ``q_b_inertial`` > 0) at their calibrated values; a joint never
+calibrated (``INERTIAL_UNCALIBRATED``) holds e_θ (unobservable from the
+accelerometer) but estimates b_ω, which the accelerometer does observe: the gains of held states are
 zeroed (a Schmidt "consider" update, P⁺ = (I−KH)P(I−KH)ᵀ + KRKᵀ with the
 reduced K), so their uncertainty still widens θ's.
 
@@ -46,7 +48,9 @@ from numpy.typing import NDArray
 
 CALIBRATING = 0
 INERTIAL = 1
-MODES = ("calibrating", "inertial")
+#: inertial, never calibrated: e_θ held, b_ω still estimated from the accelerometer
+INERTIAL_UNCALIBRATED = 2
+MODES = ("calibrating", "inertial", "inertial")
 
 # history entry kinds
 _IMU = 0
@@ -112,6 +116,7 @@ class JointFilter:
         self.q: tuple[tuple[float, float, float, bool, bool], ...] = (
             (q_theta, q_b, q_e, False, False),
             (q_theta, q_b_inertial, 0.0, q_b_inertial == 0.0, True),
+            (q_theta, q_b, 0.0, False, True),
         )
         self.gate = gate_nis
         self.hist_ns = history_ns

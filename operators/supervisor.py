@@ -332,17 +332,15 @@ class SupervisorCore(Core):
     def _swap_decide(self, u: str, buf: deque[tuple[int, float, dict[str, float]]]) -> None:
         own = self._unit_seg[u]
         spread: dict[str, float] = {}
-        motion = 0.0
         for seg in self._candidates[u]:
             d = [p - c[seg] for _, p, c in buf if seg in c]
             if len(d) < 20:
                 continue
             m = sum(d) / len(d)
             spread[seg] = math.sqrt(sum((x - m) ** 2 for x in d) / len(d))
-            if seg == own:
-                cs = [c[seg] for _, _, c in buf if seg in c]
-                mc = sum(cs) / len(cs)
-                motion = math.sqrt(sum((x - mc) ** 2 for x in cs) / len(cs))
+        ps = [p for _, p, _ in buf]
+        mp = sum(ps) / len(ps)
+        motion = math.sqrt(sum((x - mp) ** 2 for x in ps) / len(ps))  # what the unit sees
         if own not in spread or motion < 10 * DEG:
             return
         best = min(spread, key=lambda s: spread[s])
@@ -469,9 +467,9 @@ class SupervisorCore(Core):
             recalibration_needed=w.recal,
             reason=w.reason,
         )
-        if mode == "calibrating" or w.calib is None or leaving:
+        if mode == "calibrating" or leaving:
             w.calib = c
-        if (
+        if w.calib is not None and (
             leaving
             or force
             or (mode == "calibrating" and t_ns - w.last_persist_ns >= _PERSIST_EVERY_NS)

@@ -124,8 +124,9 @@ class Filter(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     q_e: float = 1e-6  # rad²/s, offset random walk while calibrating
     q_b_inertial: float = 0.0  # bias random walk in inertial mode (0: held)
     r_accel: float = 4e-3  # rad², r of Eq. 4, per unit
-    lambda_: float = msgspec.field(default=2.0, name="lambda")  # Eq. 4
-    beta: float = 30.0  # Eq. 4
+    # Eq. 4: r(f) doubles at |r_i| ≈ 0.03 and is ≈ 30 r at 0.2 (λ is the rise at |r_i| = 1)
+    lambda_: float = msgspec.field(default=1e6, name="lambda")
+    beta: float = 20.0  # Eq. 4
     r_camera: float = 0.0  # rad²; 0: from camera_sigma_m and the segment lengths
     camera_sigma_m: float = 0.015  # camera noise per coordinate
     gate_nis: float = 12.0  # innovation test: reject camera when y²/S > this
@@ -220,7 +221,7 @@ def check(s: Session) -> Session:
     f = s.filter
     _range("filter.alpha", f.alpha, 0.0, 1.0)
     for field in ("q_theta", "q_b", "q_e", "q_b_inertial", "r_camera", "lambda_", "beta"):
-        _range(f"filter.{field.rstrip('_')}", getattr(f, field), 0.0, 1e3)
+        _range(f"filter.{field.rstrip('_')}", getattr(f, field), 0.0, 1e9)
     for field in ("r_accel", "p0_theta_rest", "p0_b", "p0_e"):
         _range(f"filter.{field}", getattr(f, field), 0.0, 1e3, lo_open=True)
     _range("filter.camera_sigma_m", f.camera_sigma_m, 0.0, 1.0, lo_open=True)

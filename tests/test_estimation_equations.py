@@ -1,0 +1,126 @@
+"""Eq. 1-5 against hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from operators.accel_angle import eq3_alpha, eq3_atan2, eq4_variance, eq5_residual
+from operators.gyro_integrator import Integrator
+from operators.joints import joint_specs
+from operators.kinect_angle import KinectAngleCore, eq1
+from pipeline.messages import SkeletonFrame
+from pipeline.session import Joint, Session, Unit
+
+G = 9.80665
+D = math.radians
+
+
+def test_eq3_alpha_form_hand_values() -> None:
+    # φ = 30°: f_along = g cos φ, f_normal = g sin φ; both terms give 30°
+    assert eq3_alpha(G * math.cos(D(30)), G * math.sin(D(30)), G, 0.5) == pytest.approx(D(30))
+    # α = 1 is arccos alone, signed by f_normal (a shank leaning back in a squat)
+    assert eq3_alpha(G * math.cos(D(-25)), G * math.sin(D(-25)), G, 1.0) == pytest.approx(D(-25))
+    # α = 0 is arcsin alone: 0.5 → 30°
+    assert eq3_alpha(0.0, 0.5 * G, G, 0.0) == pytest.approx(D(30))
+
+
+def test_eq3_clips_scale_errors_instead_of_nan() -> None:
+    v = eq3_alpha(1.03 * G, 0.0, G, 0.5)  # +3 % scale at rest: arccos(1.03) would be NaN
+    assert v == 0.0
+    v = eq3_alpha(0.0, -1.05 * G, G, 0.5)
+    assert math.isfinite(v)
+    assert v == pytest.approx(-math.pi / 2)
+
+
+def test_eq3_atan2_form() -> None:
+    assert eq3_atan2(0.0, G) == pytest.approx(math.pi / 2)
+    assert eq3_atan2(G * math.cos(D(100)), G * math.sin(D(100))) == pytest.approx(D(100))
+
+
+def test_eq5_and_eq4() -> None:
+    assert eq5_residual((0.0, 0.9 * G, 0.0), G) == pytest.approx(0.1)
+    assert eq5_residual((0.6 * G, 0.0, 0.8 * G), G) == pytest.approx(0.0, abs=1e-15)
+    # r + λ(exp(β|r_i|) − 1)/exp(β) with r=0.01, λ=2, β=3, r_i=−0.5 (hand: 0.356686...)
+    assert eq4_variance(0.01, 2.0, 3.0, -0.5) == pytest.approx(0.35668618356113174, rel=1e-12)
+    assert eq4_variance(0.01, 2.0, 3.0, 0.0) == 0.01
+
+
+def test_eq2_over_irregular_intervals() -> None:
+    g = Integrator(D(10))
+    # rate held over each interval from the sample that opens it (Eq. 2 as Eq. 6)
+    seq = [(0, 0.1), (10_000_000, 0.2), (25_000_000, -0.4), (31_000_000, 0.0)]
+    out = [g.step(t, w) for t, w in seq]
+    assert out[-1] == pytest.approx(D(10) + 0.1 * 0.010 + 0.2 * 0.015 - 0.4 * 0.006, abs=1e-15)
+
+
+def test_eq1_hand_values() -> None:
+    assert eq1((1.0, 0.0, 0.0), (0.0, 2.0, 0.0)) == pytest.approx(math.pi / 2)
+    assert eq1((1.0, 1.0, 0.0), (1.0, 0.0, 0.0)) == pytest.approx(math.pi / 4)
+    assert eq1((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)) is None
+
+
+def _session() -> Session:
+    return Session(
+        site="t",
+        subject="s",
+        units={
+            "a": Unit(segment="thigh_right"),
+            "b": Unit(segment="shank_right"),
+            "c": Unit(segment="foot_right"),
+        },
+        joints={
+            "knee_right": Joint(kind="knee", proximal="a", distal="b"),
+            "ankle_right": Joint(kind="ankle", proximal="b", distal="c"),
+            "thigh_right_incl": Joint(kind="inclination", distal="a"),
+        },
+    )
+
+
+def _frame(knee_deg: float, shank_deg: float, foot_deg: float = 90.0) -> SkeletonFrame:
+    # camera frame: y up, subject's right = +x, anterior = up × right = −z
+    up, ant = (0.0, 1.0, 0.0), (0.0, 0.0, -1.0)
+
+    def seg(p: tuple[float, float, float], phi_deg: float, length: float) -> tuple[float, ...]:
+        s, c = math.sin(D(phi_deg)), math.cos(D(phi_deg))
+        return tuple(p[i] + length * (s * ant[i] - c * up[i]) for i in range(3))
+
+    thigh = knee_deg + shank_deg  # knee = φ_thigh − φ_shank
+    hip = (0.1, 1.0, 0.0)
+    knee = seg(hip, thigh, 0.45)
+    ankle = seg(knee, shank_deg, 0.42)
+    foot = seg(ankle, foot_deg, 0.18)
+    joints = {
+        "hip_right": hip,
+        "hip_left": (-0.1, 1.0, 0.0),
+        "knee_right": knee,
+        "ankle_right": ankle,
+        "foot_right": foot,
+    }
+    return SkeletonFrame(t_ns=1, seq=1, camera="k", joints=joints)  # type: ignore[arg-type]
+
+
+def test_kinect_angles_follow_the_conventions() -> None:
+    core = KinectAngleCore("k", _session())
+    out = {m.joint: m.angle_rad for _, m in core.step("", _frame(60.0, -20.0), 0)}  # type: ignore[union-attr]
+    assert out["knee_right"] == pytest.approx(D(60))
+    assert out["ankle_right"] == pytest.approx(D(20))  # φ_foot − φ_shank − 90° = 90 + 20 − 90
+    assert out["thigh_right_incl"] == pytest.approx(D(40))
+    # hyperextension is negative, not |θ| (Eq. 1 signed in the plane)
+    out = {m.joint: m.angle_rad for _, m in core.step("", _frame(-5.0, 0.0), 0)}  # type: ignore[union-attr]
+    assert out["knee_right"] == pytest.approx(D(-5))
+
+
+def test_kinect_missing_joint_and_zero_length_are_counted() -> None:
+    core = KinectAngleCore("k", _session())
+    f = _frame(30.0, 0.0)
+    joints = dict(f.joints)
+    del joints["foot_right"]
+    joints["knee_right"] = joints["hip_right"]  # a zero-length thigh
+    f2 = SkeletonFrame(t_ns=2, seq=2, camera="k", joints=joints)
+    out = list(core.step("", f2, 0))
+    assert out == []
+    assert core.rejected["missing_joint"] == 1
+    assert core.rejected["zero_length"] == 2
+    assert set(joint_specs(_session())) == {"knee_right", "ankle_right", "thigh_right_incl"}

@@ -1,0 +1,51 @@
+"""The simulator: deterministic, faithful to the issue's error model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.sim import TASKS, simulate
+from pipeline.session import dumps, loads
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_deterministic_rest_pose_and_error_ranges(task: str) -> None:
+    a = simulate(task, 3, 12.0)  # type: ignore[arg-type]
+    b = simulate(task, 3, 12.0)  # type: ignore[arg-type]
+    assert a.imu == b.imu and a.camera == b.camera
+    assert simulate(task, 4, 12.0).imu != a.imu  # type: ignore[arg-type]
+    for joint, tr in a.truth.items():
+        rest = a.session.joints[joint].rest_deg
+        first = [x for x in tr if x.t_ns < a.start_ns + 2 * 10**9]
+        assert all(abs(math.degrees(x.angle_rad) - rest) < 1e-9 for x in first)
+        assert 3.0 <= abs(math.degrees(a.net_offset_rad[joint])) <= 10.0
+    for u, samples in a.imu.items():
+        t = np.array([s.t_ns for s in samples])
+        rate = 1e9 / np.mean(np.diff(t))
+        assert 99.0 <= rate <= 201.0
+        assert np.std(np.diff(t)) > 0  # jitter
+        acc = np.array([s.acc_m_s2 for s in samples[:100]])  # at rest: |f| ≈ g (±2 % scale)
+        assert np.all(np.abs(np.linalg.norm(acc, axis=1) / 9.80665 - 1) < 0.04)
+        b = np.degrees(np.abs(a.units[u].gyro_bias_rad_s))
+        assert np.all((b >= 0.5) & (b <= 3.0))
+    lat = np.array([arr - f.t_ns for arr, f in a.camera]) * 1e-6
+    assert lat.min() >= 60.0 and lat.max() <= 125.0
+    assert 0.85 * 30 * 12 < len(a.camera) < 30 * 12
+    arrivals = [arr for arr, _ in a.camera]
+    assert arrivals == sorted(arrivals)
+
+
+def test_camera_until_and_same_imu() -> None:
+    a = simulate("squat", 1, 10.0)
+    b = simulate("squat", 1, 10.0, camera_until_s=5.0)
+    assert a.imu == b.imu
+    assert all(f.t_ns < b.start_ns + 5 * 10**9 for _, f in b.camera)
+    assert [f for _, f in b.camera] == [f for _, f in a.camera if f.t_ns < b.start_ns + 5 * 10**9]
+
+
+def test_session_round_trips_through_toml() -> None:
+    s = simulate("sit_to_stand", 1, 3.0).session
+    assert loads(dumps(s)) == s
