@@ -202,6 +202,9 @@ class Host:
             self._finish()
 
     def _run_source(self) -> None:
+        # A source's thread belongs to its own loop; its diagnostics go out
+        # from a small companion thread.
+        threading.Thread(target=self._diag_loop, name=f"diag:{self.name}", daemon=True).start()
         while not self._stop.is_set():
             io = SourceIO(self.publish, self._stop, self.bad)
             try:
@@ -210,6 +213,10 @@ class Host:
             except Exception:
                 if not self._recover("run"):
                     return
+
+    def _diag_loop(self) -> None:
+        while not self._stop.wait(self._diag_period_s):
+            self.publish_diag()
 
     def _run_steps(self) -> None:
         self._startup_queries()

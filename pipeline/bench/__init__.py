@@ -20,10 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p = sub.add_parser(name, help=help_text, description=help_text)
         try:
             module = importlib.import_module(module_name)
-        except ModuleNotFoundError as e:
-            if e.name is None or not module_name.startswith(e.name):
-                raise
-            p.set_defaults(bench_main=None)
+        except ImportError as e:
+            # One bench that cannot load (not delivered, a missing optional
+            # package) must not take the others down: it says why when chosen.
+            p.set_defaults(bench_main=None, bench_error=f"{type(e).__name__}: {e}")
             continue
         module.add_arguments(p)
         p.set_defaults(bench_main=module.main)
@@ -31,6 +31,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     if args.bench_main is None:
-        print(f"jointflow bench {args.bench}: not delivered yet in this version")
+        print(f"jointflow bench {args.bench}: cannot load ({args.bench_error})")
         return 2
     return int(args.bench_main(args) or 0)

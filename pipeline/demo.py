@@ -1,0 +1,330 @@
+"""``jointflow demo``: the main job on one machine, in one command.
+
+Simulated inertial units (drivers/sim) write binary frames (or CSV lines) to
+real pseudo-terminal serial ports in real time; one IMU driver per unit reads
+its port, exactly as it would read a USB adapter. A simulated camera publishes
+skeletons (at their arrival times, stamped with their capture times) for the
+first half of the session, then goes away (its liveliness token with it). The
+estimation operator, the recorder (``DIR/session.mcap``) and a status sink run
+on the same isolated zenoh session: no router, no configuration, nothing on
+the network.
+
+At the end the fused angle of every joint is compared with the simulated
+truth, while the camera was present and after it had gone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import msgspec
+
+from drivers.imu import ImuDriver, ImuParams
+from drivers.sim import TASKS, Simulation, simulate
+from drivers.sim.device import Chunk, PtyDevice, render
+from operators.estimation import EstimationCore
+from operators.recorder import Recorder, config_metadata
+from pipeline import keys
+from pipeline import session as session_file
+from pipeline.adapter import Node, stop_on_signals
+from pipeline.bus import BusOptions
+from pipeline.core import Core, Input, Outputs, SourceIO
+from pipeline.mcap_io import format_stats, iter_messages
+from pipeline.messages import CalibState, JointAngle, Message, decoder
+
+CAMERA_OPERATOR = "camera"
+
+
+class Scheduled(Core):
+    """A source that publishes prepared messages at their due wall-clock times.
+
+    The simulated camera and the simulated truth are such sources: what the
+    simulator produced, played in real time.
+    """
+
+    def __init__(self, name: str, items: Sequence[tuple[int, str, Message]]) -> None:
+        super().__init__(name)
+        self.items = sorted(items, key=lambda item: item[0])
+        self.sent = 0
+
+    def outputs(self) -> Sequence[str]:
+        return sorted({key for _, key, _ in self.items})
+
+    def run(self, io: SourceIO) -> None:
+        for due_ns, key, msg in self.items[self.sent :]:
+            delay = (due_ns - time.time_ns()) * 1e-9
+            if delay > 0 and io.stop.wait(delay):
+                return
+            if io.stopped:
+                return
+            io.publish(key, msg)
+            self.sent += 1
+
+
+class Status(Core):
+    """Newest fused angle and mode per joint, and sample counts per unit."""
+
+    def __init__(self, name: str, site: str, subject: str) -> None:
+        super().__init__(name)
+        self.prefix = keys.prefix(site, subject)
+        self.counts: Counter[str] = Counter()
+        self.angle_deg: dict[str, float] = {}
+        self.mode: dict[str, str] = {}
+
+    def inputs(self) -> Sequence[Input]:
+        return [
+            Input(f"{self.prefix}/imu/*", None),
+            Input(f"{self.prefix}/angle/*/fused", JointAngle, queue="latest"),
+            Input(f"{self.prefix}/calib/*", CalibState, queue="latest"),
+        ]
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if isinstance(msg, JointAngle):
+            self.angle_deg[msg.joint] = math.degrees(msg.angle_rad)
+        elif isinstance(msg, CalibState):
+            self.mode[msg.joint] = msg.mode
+        else:
+            self.counts[key.rsplit("/", 1)[-1]] += 1
+        return ()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="session length in seconds (default: 60)",
+    )
+    parser.add_argument("--task", choices=TASKS, default="sit_to_stand")
+    parser.add_argument(
+        "--out",
+        default="out/demo",
+        metavar="DIR",
+        help="where session.mcap and session.toml go (default: out/demo)",
+    )
+    parser.add_argument("--summary-json", metavar="FILE", help="write the accuracy summary")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--camera-until",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the camera leaves at this time (default: half the session)",
+    )
+    parser.add_argument(
+        "--format",
+        choices=["binary", "csv"],
+        default="binary",
+        help="what the simulated units send over the serial ports",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def main(args: argparse.Namespace) -> int:
+    if not args.duration > 0:
+        raise ValueError(f"--duration must be > 0, got {args.duration}")
+    camera_until = args.duration / 2 if args.camera_until is None else args.camera_until
+    stop = threading.Event()
+    stop_on_signals(stop)
+    summary = run(
+        task=args.task,
+        duration_s=args.duration,
+        out=Path(args.out),
+        seed=args.seed,
+        camera_until_s=camera_until,
+        fmt=args.format,
+        stop=stop,
+        status=not args.quiet,
+    )
+    print(format_summary(summary))
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+def run(
+    *,
+    task: str,
+    duration_s: float,
+    out: Path,
+    seed: int = 1,
+    camera_until_s: float,
+    fmt: str = "binary",
+    stop: threading.Event | None = None,
+    status: bool = False,
+    bus: BusOptions | None = None,
+) -> dict[str, Any]:
+    """Run the demo; returns the summary (also usable from tests and benchmarks)."""
+    stop = stop or threading.Event()
+    out.mkdir(parents=True, exist_ok=True)
+    lead_ns = 500_000_000  # time to open ports and sessions before the first sample
+    t0_ns = time.time_ns() + lead_ns
+    sim = simulate(task, seed, duration_s, camera_until_s=camera_until_s, start_ns=t0_ns)  # type: ignore[arg-type]
+    sess = msgspec.structs.replace(
+        sim.session,
+        supervisor=msgspec.structs.replace(sim.session.supervisor, camera_operator=CAMERA_OPERATOR),
+    )
+    (out / "session.toml").write_text(session_file.dumps(sess))
+    site, subject = sess.site, sess.subject
+
+    devices = {unit: PtyDevice() for unit in sim.imu}
+    node = Node(bus)
+    recording = out / "session.mcap"
+    recorder = Recorder(
+        "recorder",
+        out=recording,
+        keyexprs=[keys.subject_all(site, subject)],
+        metadata=lambda: config_metadata(
+            dataflow=None,
+            session=str(out / "session.toml"),
+            tool="jointflow demo",
+            keyexprs=[keys.subject_all(site, subject)],
+        ),
+        overwrite=True,
+    )
+    node.add(recorder, site=site, subject=subject)
+    node.add(
+        EstimationCore("estimation", sess, store_dir=str(out / "state" / "calib")),
+        site=site,
+        subject=subject,
+    )
+    watch = Status("status", site, subject)
+    node.add(watch, site=site, subject=subject)
+    for unit, device in devices.items():
+        params = ImuParams(port=device.path, unit=unit, format=fmt)  # type: ignore[arg-type]
+        node.add(
+            ImuDriver(f"imu-{unit}", params, site=site, subject=subject), site=site, subject=subject
+        )
+    camera = node.add(
+        Scheduled(
+            CAMERA_OPERATOR,
+            [
+                (arrival, keys.skeleton(site, subject, frame.camera), frame)
+                for arrival, frame in sim.camera
+            ],
+        ),
+        site=site,
+        subject=subject,
+    )
+    truth = [
+        (m.t_ns, keys.truth(site, subject, joint), m) for joint, ms in sim.truth.items() for m in ms
+    ]
+    node.add(Scheduled("truth", truth), site=site, subject=subject)
+    if status:
+        # The live line is the report while running; the recorder's statistics
+        # (sequence gaps included: the simulated camera drops 5 % of its
+        # frames) are printed at the end instead of interleaved with it.
+        logging.getLogger("operators.recorder").setLevel(logging.CRITICAL)
+    node.start()
+
+    writer = threading.Thread(
+        target=_write_devices, args=(sim, devices, fmt, seed, t0_ns, stop), daemon=True
+    )
+    writer.start()
+    end_ns = t0_ns + int(duration_s * 1e9)
+    camera_gone_ns = t0_ns + int(camera_until_s * 1e9)
+    camera_on = True
+    try:
+        while not stop.is_set() and time.time_ns() < end_ns + 300_000_000:
+            if camera_on and time.time_ns() >= camera_gone_ns:
+                camera.stop()  # the camera leaves: frames stop and its token goes
+                camera_on = False
+            if status:
+                _print_status(watch, t0_ns, duration_s, camera_on)
+            stop.wait(0.25)
+    finally:
+        stop.set()
+        writer.join(2.0)
+        node.stop(timeout=3.0)
+        for device in devices.values():
+            device.close()
+        if status:
+            print(file=sys.stderr)
+    if recorder.error is not None:
+        raise recorder.error
+    print(format_stats(recorder.stats), file=sys.stderr)
+    return summarise(recording, sim, camera_gone_ns)
+
+
+def _write_devices(
+    sim: Simulation,
+    devices: dict[str, PtyDevice],
+    fmt: str,
+    seed: int,
+    t0_ns: int,
+    stop: threading.Event,
+) -> None:
+    """All units' frames, merged in time order, each written at its sample time."""
+    chunks: list[tuple[int, str, Chunk]] = []
+    for n, (unit, samples) in enumerate(sim.imu.items()):
+        for chunk in render(samples, fmt=fmt, unit_number=n, seed=seed + n):  # type: ignore[arg-type]
+            chunks.append((chunk.t_ns, unit, chunk))
+    chunks.sort(key=lambda c: c[0])
+    for t_ns, unit, chunk in chunks:
+        delay = (t_ns - time.time_ns()) * 1e-9
+        if delay > 0 and stop.wait(delay):
+            return
+        devices[unit].write(chunk.data)
+
+
+def _print_status(watch: Status, t0_ns: int, duration_s: float, camera_on: bool) -> None:
+    elapsed = max(0.0, (time.time_ns() - t0_ns) * 1e-9)
+    rates = " ".join(f"{u}:{n / max(elapsed, 1e-3):.0f}Hz" for u, n in sorted(watch.counts.items()))
+    joints = " ".join(
+        f"{j}={a:6.1f}° [{watch.mode.get(j, '?')}]" for j, a in sorted(watch.angle_deg.items())
+    )
+    cam = "camera: present" if camera_on else "camera: gone"
+    line = f"\r{elapsed:5.1f}/{duration_s:.0f}s  {cam}  {joints}  {rates}"
+    print(line[:200].ljust(120), end="", file=sys.stderr, flush=True)
+
+
+def summarise(recording: Path, sim: Simulation, camera_gone_ns: int) -> dict[str, Any]:
+    """Fused RMSE against the simulator's exact truth, with and without the camera."""
+    decode = decoder(JointAngle).decode
+    errors: dict[str, tuple[list[float], list[float]]] = {}
+    counts: Counter[str] = Counter()
+    for m in iter_messages(recording):
+        counts[m.topic.split("/")[3]] += 1
+        if not m.topic.endswith("/fused") or "/angle/" not in m.topic:
+            continue
+        a = decode(m.data)
+        err = math.degrees(a.angle_rad - float(sim.truth_at(a.joint, a.t_ns)))
+        with_cam, without = errors.setdefault(a.joint, ([], []))
+        (with_cam if a.t_ns < camera_gone_ns else without).append(err)
+
+    def rmse(e: list[float]) -> float:
+        return math.sqrt(sum(x * x for x in e) / len(e)) if e else math.nan
+
+    joints = {
+        joint: {
+            "rmse_with_camera_deg": round(rmse(w), 3),
+            "rmse_without_camera_deg": round(rmse(wo), 3),
+            "samples": len(w) + len(wo),
+        }
+        for joint, (w, wo) in sorted(errors.items())
+    }
+    return {"recording": str(recording), "messages": dict(counts), "joints": joints}
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    lines = [
+        f"recording: {summary['recording']}",
+        "fused angle vs simulated truth (RMSE, degrees):",
+        f"  {'joint':28s} {'camera present':>15s} {'camera gone':>12s}",
+    ]
+    for joint, s in summary["joints"].items():
+        lines.append(
+            f"  {joint:28s} {s['rmse_with_camera_deg']:15.2f} {s['rmse_without_camera_deg']:12.2f}"
+        )
+    return "\n".join(lines)
