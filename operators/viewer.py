@@ -837,6 +837,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="batch period in data time (default: 100 live, 2000 from a recording)",
     )
     parser.add_argument("--no-skeleton", action="store_true", help="leave out the 3D skeleton")
+    parser.add_argument(
+        "--measure-overhead",
+        type=float,
+        default=None,
+        metavar="S",
+        help="measure the estimation's latency without/with a viewer, rounds of S seconds",
+    )
+    parser.add_argument(
+        "--in-process",
+        action="store_true",
+        help="with --measure-overhead: the viewer on the estimation's node (worst case)",
+    )
     add_bus_arguments(parser)
     parser.epilog = (
         "--connect takes both kinds of address: a rerun viewer URL "
@@ -851,6 +863,17 @@ RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 def main(args: argparse.Namespace) -> int:
     from pipeline.cli import UserError
 
+    if args.measure_overhead is not None:
+        import json
+
+        result = measure_overhead(round_s=args.measure_overhead, in_process=args.in_process)
+        print(json.dumps(result, indent=2))
+        ratio = max(result["p50_ratio"], result["p95_ratio"])
+        print(
+            f"latency with viewer / without: p50 x{result['p50_ratio']:.3f}, "
+            f"p95 x{result['p95_ratio']:.3f} ({'within' if ratio <= 1.1 else 'OVER'} 10 %)"
+        )
+        return 0
     # One --connect flag serves both: rerun viewer URLs and zenoh endpoints.
     viewers = [c for c in args.connect if c.startswith(RERUN_SCHEMES)]
     args.connect = [c for c in args.connect if not c.startswith(RERUN_SCHEMES)]
@@ -921,3 +944,177 @@ def _run_live(args: argparse.Namespace, core: ViewerCore) -> int:
         f"buffer high water {core.pending_high_water} rows"
     )
     return 0
+
+
+# -- measuring what the viewer costs the estimation ----------------------------------------
+
+
+def measure_overhead(
+    *,
+    task: str = "squat",
+    seed: int = 1,
+    round_s: float = 6.0,
+    rounds: int = 3,
+    in_process: bool = False,
+    warmup_s: float = 2.5,
+) -> dict[str, Any]:
+    """The estimation's latency without and with a live viewer, measured.
+
+    A node runs the estimation core on the adapter; a paced source publishes a
+    simulated session's IMU samples and camera frames in real time with
+    ``t_ns`` = the wall clock at publication; a probe takes latency = receive
+    time − ``t_ns`` of every ``angle/*/fused`` (after ``warmup_s``, which holds
+    the camera initialisation's re-run). Rounds alternate without and with the
+    viewer, so drift of the machine's load falls on both.
+
+    The viewer is ``jointflow view --connect tcp/127.0.0.1:PORT --save X.rrd`` in
+    its own process (how it is used on a live demo: the node listens on
+    loopback only), or, with ``in_process``, a second core on the same node
+    (the worst case: it shares the interpreter, hence the GIL). Returns
+    p50/p95/mean latency (µs) per condition, their ratios and the viewer's
+    figures (messages, superseded by newest-wins, buffer high water).
+    """
+    import tempfile
+
+    import zenoh
+
+    from drivers.sim import simulate
+    from operators.estimation import EstimationCore
+    from pipeline import keys
+    from pipeline.adapter import Node
+    from pipeline.bus import BusOptions, build_config
+    from pipeline.messages import encode
+
+    sim = simulate(task, seed, round_s + warmup_s + 1.0)  # type: ignore[arg-type]
+    s = msgspec.structs.replace(
+        sim.session,
+        supervisor=msgspec.structs.replace(sim.session.supervisor, camera_operator=""),
+    )
+    events = sim.events()
+    tmp = tempfile.mkdtemp(prefix="jf-viewer-overhead-")
+    results: dict[str, list[float]] = {"without": [], "with": []}
+    viewer_figures: list[str] = []
+    dec = decoder(JointAngle)
+    for r in range(2 * rounds):
+        with_viewer = r % 2 == 1
+        port = _free_loopback_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        session = zenoh.open(build_config(BusOptions(listen=(endpoint,))))
+        node = Node(session)
+        node.add(EstimationCore("estimation", s, persist=False), site=s.site, subject=s.subject)
+        viewer: ViewerCore | None = None
+        child: subprocess.Popen[str] | None = None
+        if with_viewer and in_process:
+            viewer = ViewerCore(
+                "viewer",
+                ViewerParams(site=s.site, subject=s.subject),
+                stream_factory(save=f"{tmp}/round{r}.rrd", connect=None, spawn=False),
+            )
+            node.add(viewer, site=s.site, subject=s.subject)
+        lat: list[float] = []
+        start_wall = time.time_ns()
+        warm_ns = start_wall + int(warmup_s * 1e9)
+
+        def probe(sample: zenoh.Sample, lat: list[float] = lat, warm_ns: int = warm_ns) -> None:
+            now = time.time_ns()
+            t_ns = dec.decode(sample.payload.to_bytes()).t_ns
+            if t_ns >= warm_ns:
+                lat.append((now - t_ns) / 1e3)
+
+        sub = session.declare_subscriber(f"{keys.prefix(s.site, s.subject)}/angle/*/fused", probe)
+        node.start()
+        if with_viewer and not in_process:
+            child = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "pipeline.cli",
+                    "view",
+                    "--connect",
+                    endpoint,
+                    "--save",
+                    f"{tmp}/round{r}.rrd",
+                    "--site",
+                    s.site,
+                    "--subject",
+                    s.subject,
+                    "--duration",
+                    str(round_s + warmup_s + 30),
+                ],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+            alive = keys.alive(s.site, s.subject, "viewer")
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                if list(session.liveliness().get(alive, timeout=0.5)):
+                    break
+                time.sleep(0.1)
+            else:
+                child.kill()
+                raise RuntimeError("the viewer process did not come up")
+            start_wall = time.time_ns()
+            warm_ns = start_wall + int(warmup_s * 1e9)
+            probe.__defaults__ = (lat, warm_ns)
+        pubs: dict[str, Any] = {}
+        first = events[0][0]
+        for arrival, kind, msg in events:
+            due = start_wall + (arrival - first)
+            delay = (due - time.time_ns()) / 1e9
+            if delay > 0:
+                time.sleep(delay)
+            now = time.time_ns()
+            if kind == "imu":
+                key = keys.imu(s.site, s.subject, msg.unit)  # type: ignore[union-attr]
+                out: msgspec.Struct = msgspec.structs.replace(msg, t_ns=now)
+            else:
+                key = keys.skeleton(s.site, s.subject, sim.camera_name)
+                out = msgspec.structs.replace(msg, t_ns=now - (arrival - msg.t_ns))
+            pub = pubs.get(key)
+            if pub is None:
+                pub = pubs[key] = session.declare_publisher(
+                    key,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE,
+                )
+            pub.put(encode(out))
+            if (now - start_wall) / 1e9 > round_s + warmup_s:
+                break
+        time.sleep(0.2)
+        sub.undeclare()  # type: ignore[no-untyped-call]
+        for pub in pubs.values():
+            pub.undeclare()
+        if viewer is not None:
+            viewer.close()
+            viewer_figures.append(json_notes(viewer.notes()))
+        if child is not None:
+            child.send_signal(2)  # SIGINT: the viewer flushes and prints its figures
+            out_text, _ = child.communicate(timeout=20)
+            viewer_figures.append(out_text.strip().splitlines()[-1] if out_text.strip() else "")
+        node.stop()
+        session.close()  # type: ignore[no-untyped-call]
+        results["with" if with_viewer else "without"] += lat
+
+    def stats(x: list[float]) -> dict[str, float]:
+        a = np.asarray(x) if x else np.zeros(1)
+        return {
+            "n": float(len(x)),
+            "p50_us": float(np.percentile(a, 50)),
+            "p95_us": float(np.percentile(a, 95)),
+            "mean_us": float(a.mean()),
+        }
+
+    without, with_ = stats(results["without"]), stats(results["with"])
+    return {
+        "viewer": "in process" if in_process else "own process",
+        "without": without,
+        "with": with_,
+        "p50_ratio": with_["p50_us"] / without["p50_us"],
+        "p95_ratio": with_["p95_us"] / without["p95_us"],
+        "viewer_figures": viewer_figures,
+    }
+
+
+def json_notes(notes: dict[str, str]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in notes.items())
