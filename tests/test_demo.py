@@ -1,0 +1,52 @@
+"""`jointflow demo`, the main job, end to end in a real subprocess."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from pipeline.mcap_io import iter_messages
+from tests.conftest import REPO
+
+
+def test_demo_runs_records_and_meets_its_accuracy(tmp_path: Path) -> None:
+    out, summary = tmp_path / "demo", tmp_path / "summary.json"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "demo",
+            "--duration",
+            "16",
+            "--task",
+            "squat",
+            "--out",
+            str(out),
+            "--summary-json",
+            str(summary),
+            "--quiet",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    joints = json.loads(summary.read_text())["joints"]
+    assert set(joints) == {"knee_right", "ankle_right"}
+    for joint, s in joints.items():
+        assert s["rmse_with_camera_deg"] <= 3.0, (joint, s)
+        assert s["rmse_without_camera_deg"] <= 3.0, (joint, s)
+    topics = {m.topic for m in iter_messages(out / "session.mcap")}
+    for needed in (
+        "imu/thigh_right",
+        "skeleton/kinect0",
+        "angle/knee_right/fused",
+        "truth/knee_right",
+        "calib/knee_right",
+    ):
+        assert any(t.endswith(needed) for t in topics), needed
+    assert (out / "session.toml").is_file()
