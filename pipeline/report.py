@@ -44,7 +44,6 @@ import io
 import itertools
 import json
 import math
-import struct
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -146,106 +145,13 @@ class Session:
         return min(starts), max(ends)
 
 
-def iter_recording(
-    path: str | Path, *, log_time_order: bool = False
-) -> Iterator[tuple[int, str, bytes]]:
-    """(log time ns, zenoh key, payload) of every message, in file order or in
-    log-time order.
+def iter_recording(path: str | Path) -> Iterator[tuple[int, str, bytes]]:
+    """(log time ns, zenoh key, payload) of every message, in log-time order
+    (pipeline.mcap_io's reader)."""
+    from pipeline.mcap_io import iter_messages
 
-    File order goes through a small direct reader of MCAP's data section
-    (about 1 µs a message, against about 30 µs for the mcap library's reader);
-    on anything it does not know it hands over to the mcap library.
-    """
-    if not log_time_order:
-        try:
-            yield from _fast_iter(path)
-            return
-        except _NotFast:
-            pass
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(log_time_order=log_time_order):
-            yield message.log_time, channel.topic, message.data
-
-
-class _NotFast(Exception):
-    """The direct reader met something it leaves to the mcap library."""
-
-
-_MAGIC = b"\x89MCAP0\r\n"
-_U8, _U16, _U32, _U64 = (struct.Struct(f) for f in ("<B", "<H", "<I", "<Q"))
-_RECORD = struct.Struct("<BQ")
-_MESSAGE = struct.Struct("<HIQQ")
-
-
-def _fast_iter(path: str | Path) -> Iterator[tuple[int, str, bytes]]:
-    data = Path(path).read_bytes()
-    if not data.startswith(_MAGIC):
-        raise _NotFast
-    topics: dict[int, str] = {}
-    # Nothing is yielded before the whole file parsed, so that a fall-back to
-    # the mcap library never repeats a message.
-    out: list[tuple[int, str, bytes]] = []
-    _parse_records(memoryview(data), len(_MAGIC), len(data), topics, out, top=True)
-    yield from out
-
-
-def _parse_records(
-    buf: memoryview,
-    pos: int,
-    end: int,
-    topics: dict[int, str],
-    out: list[tuple[int, str, bytes]],
-    *,
-    top: bool,
-) -> None:
-    record, message = _RECORD.unpack_from, _MESSAGE.unpack_from
-    while pos + 9 <= end:
-        op, length = record(buf, pos)
-        body = pos + 9
-        pos = body + length
-        if pos > end:
-            raise _NotFast  # truncated: the mcap library says what is wrong
-        if op == 0x05:  # Message
-            channel, _seq, log_time, _pub = message(buf, body)
-            topic = topics.get(channel)
-            if topic is None:
-                raise _NotFast
-            out.append((log_time, topic, bytes(buf[body + 22 : pos])))
-        elif op == 0x04:  # Channel
-            cid = _U16.unpack_from(buf, body)[0]
-            n = _U32.unpack_from(buf, body + 4)[0]
-            topics[cid] = bytes(buf[body + 8 : body + 8 + n]).decode()
-        elif op == 0x06 and top:  # Chunk
-            q = body + 28
-            n = _U32.unpack_from(buf, q)[0]
-            compression = bytes(buf[q + 4 : q + 4 + n]).decode()
-            q += 4 + n
-            size = _U64.unpack_from(buf, q)[0]
-            raw = buf[q + 8 : q + 8 + size]
-            uncompressed = _U64.unpack_from(buf, body + 16)[0]
-            inner = memoryview(_decompress(compression, raw, uncompressed))
-            _parse_records(inner, 0, len(inner), topics, out, top=False)
-        elif op == 0x0F and top:  # DataEnd: the summary section repeats what we have
-            return
-    if pos != end and not top:
-        raise _NotFast
-
-
-def _decompress(compression: str, raw: memoryview, size: int) -> bytes:
-    if compression == "":
-        return bytes(raw)
-    if compression == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(bytes(raw), max_output_size=size)
-    if compression == "lz4":
-        import lz4.frame  # type: ignore[import-untyped,import-not-found,unused-ignore]
-
-        return bytes(lz4.frame.decompress(bytes(raw)))
-    raise _NotFast
+    for m in iter_messages(path):
+        yield m.log_ns, m.topic, m.data
 
 
 def load_session(path: str | Path, *, subject: str | None = None) -> Session:
