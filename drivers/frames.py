@@ -154,6 +154,8 @@ class FrameParser:
                 else:
                     counts["bad_crc"] += 1
                     pos += total
+                    if buf[pos - 1] == SYNC[0]:
+                        pos -= 1  # may start a sync whose second byte is still to come
                 continue
             ver, flags, unit, seq, t_us, ax, ay, az, gx, gy, gz = _BODY.unpack_from(buf, pos + 3)
             pos += total

@@ -64,9 +64,7 @@ def test_file_replay_keeps_the_timing_and_skips_bad_lines(tmp_path: Path) -> Non
     assert all(m.camera == "kinect0" for m in frames)
     # restamped to now, original intervals
     assert abs(frames[0].t_ns - start) < 50_000_000
-    assert [b.t_ns - a.t_ns for a, b in itertools.pairwise(frames)][:3] == [
-        50_000_000
-    ] * 3
+    assert [b.t_ns - a.t_ns for a, b in itertools.pairwise(frames)][:3] == [50_000_000] * 3
     gaps = [b - a for (a, _), (b, _) in zip(out.items, out.items[1:], strict=False)]
     assert all(0.03 < g < 0.08 for g in gaps if g < 0.09)  # 50 ms apart, 100 ms around 4
     assert out.bad["bad_line"] == 2
@@ -97,7 +95,7 @@ def test_sim_camera_loses_the_person_and_keeps_liveliness(session: zenoh.Session
         assert isinstance(diag, OperatorDiag) and diag.notes["person"] == "lost"
     finally:
         node.stop()
-        sub.undeclare()
+        sub.undeclare()  # type: ignore[no-untyped-call]
     # capture times precede arrival (latency 60-120 ms) and increase
     assert all(b.t_ns > a.t_ns for a, b in itertools.pairwise(got))
     assert 9 <= len(got) <= 40

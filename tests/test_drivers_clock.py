@@ -86,7 +86,7 @@ def test_no_device_time_arrivals_smoothed_at_the_nominal_rate() -> None:
     for k in range(3000):
         s = S0 + round(k * true_period)
         arrival = s + LATENCY + round(rng.uniform(-JITTER, JITTER))
-        (sample,) = asm.feed(format_csv_line(k, None, (0.0, 0.0, 9.8), (0.0,) * 3), arrival)  # type: ignore[arg-type]
+        (sample,) = asm.feed(format_csv_line(k, None, (0.0, 0.0, 9.8), (0.0,) * 3), arrival)
         if s - S0 > 5e9:
             errors.append(sample.t_ns - (s + LATENCY - JITTER))
     assert max(abs(e) for e in errors) < 200_000

@@ -16,7 +16,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.frames import (
+    CRC_SIZE,
     FRAME_V1,
+    HEADER,
     MAX_BODY,
     SYNC,
     CsvLineParser,
@@ -167,6 +169,7 @@ def test_fuzz_frames_stream(items: list[tuple], cuts: list[int]) -> None:  # typ
             stream += SYNC + bytes([21, 1]) + it[1]
     p = FrameParser()
     out = _feed_in_pieces(p, bytes(stream), cuts)
+    assert p.pending <= MAX_BODY + HEADER + CRC_SIZE
     # Exactly the intact frames, in order: none lost, none from the damage.
     assert out == expected
 
@@ -275,6 +278,8 @@ def test_fuzz_csv_stream(items: list[tuple], cuts: list[int], checksum: bool) ->
         if kind == "good":
             expected.append((seq, t, acc, gyr))
         elif kind == "foreign":
+            if line[it[2] % body] == it[3]:
+                continue  # the same byte: nothing changed
             line[it[2] % body] = it[3]
         elif kind == "flip":
             if not checksum:
@@ -292,3 +297,13 @@ def test_fuzz_csv_stream(items: list[tuple], cuts: list[int], checksum: bool) ->
     p = CsvLineParser(require_checksum=checksum)
     out = _feed_in_pieces(p, bytes(stream), cuts)
     assert [(r.seq, r.t_us, r.acc, r.gyr) for r in out] == expected
+
+
+def test_regression_a_sync_at_the_end_of_a_bad_frame_is_kept() -> None:
+    """Found by the thorough profile: a bad frame ending a read, the next frame's
+    first sync byte its last byte; that byte must not be skipped with it."""
+    f = encode_frame(unit=0, seq=0, t_us=None, acc=(0, 0, 0), gyr=(0, 0, 0))
+    stream = f[:20] + f[:20] + f[:27] + f + b"\0" * 9 + f + f
+    p = FrameParser()
+    out = p.feed(stream[:68]) + p.feed(stream[68:])
+    assert len(out) == 3

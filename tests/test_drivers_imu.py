@@ -130,7 +130,7 @@ class Bus:
 
     def __exit__(self, *exc: object) -> None:
         self.node.stop()
-        self.sub.undeclare()
+        self.sub.undeclare()  # type: ignore[no-untyped-call]
 
 
 @pytest.fixture
