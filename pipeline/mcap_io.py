@@ -47,9 +47,23 @@ from typing import IO, Any, NamedTuple
 
 import msgspec
 import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Schema
-from mcap.writer import CompressionType, Writer
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from msgspec import Struct
 
 import pipeline
@@ -323,6 +337,239 @@ def format_stats(stats: Mapping[str, ChannelStats], *, title: str = "recorded") 
 # -- writing -------------------------------------------------------------------
 
 
+# -- the writer ------------------------------------------------------------------
+
+MAGIC = b"\x89MCAP0\r\n"
+_MSG_RECORD = struct.Struct("<BQHIQQ")
+
+
+class FastWriter:
+    """The mcap library's ``Writer`` (zstd chunks, all indexes, statistics,
+    summary offsets, chunk, data-section and summary CRCs), with the
+    per-message path rewritten: a message is two appends to a bytearray and
+    two to its channel's index list (about 1 µs), where the library's writer
+    builds record objects and BytesIO writes per message (about 8 µs, which
+    alone would keep ``process`` under 20× real time with three outputs per
+    sample). Everything else is serialised by the library's own record
+    classes. The same calls give the same bytes as ``mcap.writer.Writer(...,
+    compression=ZSTD, enable_data_crcs=True)``; tests/test_mcap_io.py checks
+    it byte for byte, and tests/mcapcheck checks the files independently.
+    """
+
+    def __init__(self, stream: IO[bytes], *, chunk_size: int = CHUNK_SIZE) -> None:
+        self._out = stream
+        self._chunk_size = chunk_size
+        self._pos = 0
+        self._crc = 0
+        self._chunk = bytearray()
+        self._index: dict[int, list[int]] = {}
+        self._n = 0  # messages in the chunk in progress
+        self._start = 0
+        self._end = 0
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._counts: dict[int, int] = {}
+        self._messages = 0
+        self._first = 0
+        self._last = 0
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+
+    def _write(self, data: bytes | bytearray) -> None:
+        self._out.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._pos += len(data)
+
+    @staticmethod
+    def _record(record: McapRecord) -> bytes:
+        builder = RecordBuilder()
+        record.write(builder)
+        data: bytes = builder.end()  # type: ignore[no-untyped-call]
+        return data
+
+    def start(self, *, profile: str = "", library: str) -> None:
+        self._write(MAGIC)
+        self._write(self._record(Header(profile=profile, library=library)))
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        schema = Schema(id=sid, name=name, encoding=encoding, data=data)
+        self._schemas[sid] = schema
+        self._chunk += self._record(schema)
+        if len(self._chunk) > self._chunk_size:
+            self._finish_chunk()
+        return sid
+
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
+        cid = len(self._channels) + 1
+        channel = Channel(
+            id=cid,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=metadata or {},
+        )
+        self._channels[cid] = channel
+        self._chunk += self._record(channel)
+        if len(self._chunk) > self._chunk_size:
+            self._finish_chunk()
+        return cid
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        chunk = self._chunk
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = []
+        index.append(log_time)
+        index.append(len(chunk))
+        chunk += _MSG_RECORD.pack(5, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        chunk += data
+        if len(chunk) > self._chunk_size:
+            self._finish_chunk()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        record = self._record(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._pos, length=len(record), name=name)
+        )
+        self._write(record)
+
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything to the OS."""
+        self._finish_chunk()
+        self._out.flush()
+
+    def _finish_chunk(self) -> None:
+        if not self._index:
+            return
+        # times and counts from the index lists (log times at even places): no
+        # per-message bookkeeping on the hot path
+        counts = self._counts
+        for cid, entries in self._index.items():
+            times = entries[0::2]
+            lo, hi = min(times), max(times)
+            if self._n == 0:
+                self._start, self._end = lo, hi
+            else:
+                self._start, self._end = min(self._start, lo), max(self._end, hi)
+            self._n += len(times)
+            counts[cid] = counts.get(cid, 0) + len(times)
+        if self._messages == 0:
+            self._first, self._last = self._start, self._end
+        else:
+            self._first, self._last = min(self._first, self._start), max(self._last, self._end)
+        self._messages += self._n
+        raw = bytes(self._chunk)
+        compressed = zstandard.compress(raw)
+        chunk_start = self._pos
+        self._write(
+            self._record(
+                Chunk(
+                    compression="zstd",
+                    data=compressed,
+                    message_start_time=self._start,
+                    message_end_time=self._end,
+                    uncompressed_crc=zlib.crc32(raw),
+                    uncompressed_size=len(raw),
+                )
+            )
+        )
+        chunk_length = self._pos - chunk_start
+        offsets: dict[int, int] = {}
+        parts = []
+        at = self._pos
+        for cid, entries in self._index.items():
+            n = len(entries)
+            part = struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n, *entries)
+            offsets[cid] = at
+            at += len(part)
+            parts.append(part)
+        index_start = self._pos
+        self._write(b"".join(parts))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._start,
+                message_end_time=self._end,
+                chunk_start_offset=chunk_start,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=self._pos - index_start,
+                compression="zstd",
+                compressed_size=len(compressed),
+                uncompressed_size=len(raw),
+            )
+        )
+        self._chunk = bytearray()
+        self._index = {}
+        self._n = 0
+        self._start = self._end = 0
+
+    def finish(self) -> None:
+        """Summary (schemas, channels, statistics, indexes, offsets), footer, magic."""
+        self._finish_chunk()
+        self._write(self._record(DataEnd(data_section_crc=self._crc)))
+        summary_start = self._pos
+        builder = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: Iterable[McapRecord]) -> None:
+            start = builder.count
+            for r in records:
+                r.write(builder)
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + start,
+                    group_length=builder.count - start,
+                )
+            )
+
+        stats = Statistics(
+            attachment_count=0,
+            channel_count=len(self._channels),
+            channel_message_counts=dict(self._counts),
+            chunk_count=len(self._chunk_indexes),
+            message_count=self._messages,
+            metadata_count=len(self._metadata_indexes),
+            message_start_time=self._first,
+            message_end_time=self._last,
+            schema_count=len(self._schemas),
+        )
+        group(Opcode.SCHEMA, self._schemas.values())
+        group(Opcode.CHANNEL, self._channels.values())
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, [])
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + builder.count
+        for o in offsets:
+            o.write(builder)
+        summary = builder.end()  # type: ignore[no-untyped-call]
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc
+        )
+        self._out.write(summary)
+        self._out.write(
+            self._record(
+                Footer(
+                    summary_start=summary_start,
+                    summary_offset_start=summary_offset_start,
+                    summary_crc=crc,
+                )
+            )
+        )
+        self._out.write(MAGIC)
+
+
 class _Chan(NamedTuple):
     id: int
     decoder: msgspec.json.Decoder[Any] | None
@@ -385,7 +632,7 @@ class McapSink:
         self._invalid_channels: dict[str, int] = {}
         self._schemas: dict[type[Struct], int] = {}
         self._file: IO[bytes] | None = None
-        self._writer: Writer | None = None
+        self._writer: FastWriter | None = None
         self._file_start_ns: int | None = None
         self._since_size_check = 0
         self.closed = False
@@ -426,6 +673,16 @@ class McapSink:
             s.bytes += len(payload)
             s.last_log_ns = log_ns
 
+    def channel(self, key: str) -> tuple[FastWriter, int]:
+        """The writer and channel id of ``key`` in the file being written, for
+        callers that write many messages with their own cache (``process``):
+        ``writer.add_message(cid, log_ns, payload, publish_ns)`` skips
+        validation, rotation and the per-topic statistics. Invalidated by
+        rotation (``process`` does not rotate)."""
+        chan = self._channels.get(key) or self._open_channel(key)
+        assert self._writer is not None
+        return self._writer, chan.id
+
     def write_many(self, items: Iterable[tuple[str, bytes, int, int]]) -> None:
         """``(key, payload, log_ns, publish_ns)`` items, without validation."""
         for key, payload, log_ns, publish_ns in items:
@@ -440,7 +697,7 @@ class McapSink:
         """Close the chunk in progress and hand everything to the OS: after
         this, a kill -9 loses nothing written so far."""
         if self._writer is not None:
-            self._writer.flush()  # type: ignore[no-untyped-call]
+            self._writer.flush()
 
     def close(self) -> dict[str, ChannelStats]:
         """Write statistics and calibration, the summary and the footer."""
@@ -462,12 +719,7 @@ class McapSink:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self._opener(path)
         self.paths.append(path)
-        writer = Writer(
-            self._file,
-            chunk_size=self._chunk_size,
-            compression=CompressionType.ZSTD,
-            enable_data_crcs=True,
-        )
+        writer = FastWriter(self._file, chunk_size=self._chunk_size)
         writer.start(profile="", library=self._library)
         for name, record in self._metadata.items():
             writer.add_metadata(name, record)
@@ -487,7 +739,7 @@ class McapSink:
             writer.add_metadata("jointflow.statistics", stats_metadata(self.file_stats))
             if self.calibration:
                 writer.add_metadata("jointflow.calibration", dict(sorted(self.calibration.items())))
-            writer.finish()  # type: ignore[no-untyped-call]
+            writer.finish()
         finally:
             f.close()
 

@@ -96,7 +96,7 @@ def estimation_factory(config: str | Path) -> tuple[CoreFactory, str, str]:
     make = factory("estimation")
 
     def build(ctx: Context) -> Core:
-        return make("estimation", {}, ctx)
+        return make("estimation", {"persist": False}, ctx)  # no calibration store
 
     return build, s.site, s.subject
 
@@ -181,6 +181,8 @@ def process_file(
         tick_ns = int(core.tick_period_s * 1e9) if core.tick_period_s else None
         sink = McapSink(output_path, metadata=metadata, validate=False)
         write = sink.write
+        channels: dict[str, int] = {}
+        add_message = sink.channel(diag_key)[0].add_message
         bad = stats.bad
         n_in = n_out = stepped = 0
         next_tick: int | None = None
@@ -203,7 +205,10 @@ def process_file(
                             series = estimates[(out_msg.joint, out_msg.source)] = ([], [])
                         series[0].append(t_ns)
                         series[1].append(out_msg.angle_rad)
-                write(out_key, payload, at_ns, t_ns)
+                cid = channels.get(out_key)
+                if cid is None:
+                    cid = channels[out_key] = sink.channel(out_key)[1]
+                add_message(cid, at_ns, payload, t_ns)
                 n += 1
             return n
 

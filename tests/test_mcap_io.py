@@ -243,3 +243,32 @@ def test_same_messages_same_bytes(tmp_path: Path) -> None:
 def test_stats_round_trip() -> None:
     s = ChannelStats(topic="t", type="ImuSample", messages=3, missing=[(1, 2)], missed=2)
     assert msgspec.json.decode(msgspec.json.encode(s), type=ChannelStats) == s
+
+
+def test_fast_writer_writes_what_the_library_writes(tmp_path: Path) -> None:
+    """FastWriter and mcap.writer.Writer, same calls: the same bytes."""
+    from mcap.writer import CompressionType
+
+    from pipeline.mcap_io import FastWriter
+
+    def calls(w: Any) -> None:
+        w.start(profile="", library="same")
+        w.add_metadata("jointflow", {"software_version": "1", "b": "2"})
+        sid = w.register_schema("ImuSample", "jsonschema", schema_data(ImuSample))
+        chans = [
+            w.register_channel(f"jf/a/p/imu/u{i}", "json", sid, {"k": str(i)}) for i in range(3)
+        ]
+        for i in range(3000):
+            if i == 1200:
+                chans.append(w.register_channel("jf/a/p/other", "json", 0))
+            w.add_message(chans[i % len(chans)], 1000 + (i * 7919) % 5000, b'{"x":%d}' % i, i, i)
+            if i % 1000 == 999:
+                w.flush()
+        w.add_metadata("jointflow.statistics", {"t": "{}"})
+        w.finish()
+
+    with open(tmp_path / "lib.mcap", "wb") as f:
+        calls(Writer(f, chunk_size=5000, compression=CompressionType.ZSTD, enable_data_crcs=True))
+    with open(tmp_path / "fast.mcap", "wb") as f:
+        calls(FastWriter(f, chunk_size=5000))
+    assert (tmp_path / "fast.mcap").read_bytes() == (tmp_path / "lib.mcap").read_bytes()

@@ -162,13 +162,26 @@ def test_bare_pass_writes_as_many_messages(rec: Path, tmp_path: Path) -> None:
         assert seconds > 0 and read_info(out).message_count == 1234
 
 
-def test_cli_process_with_the_estimation_operator(tmp_path: Path) -> None:
+def test_the_command_with_the_estimation_operator_twice(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The real estimation core over a simulated squat (drivers/sim): the same
+    bytes twice, every output key in the contract, an accuracy summary."""
     pytest.importorskip("operators.estimation", reason="the estimation operator (issue 3)")
     from pipeline.cli import main
+    from pipeline.mcap_bench import sim_recording
 
-    cfg = next(Path(__file__).resolve().parents[1].glob("docs/**/*.toml"), None)
-    if cfg is None:
-        pytest.skip("no example SESSION.toml in docs/")
-    path = tmp_path / "in.mcap"
-    recording(path)
-    assert main(["process", str(path), "--config", str(cfg), "-o", str(tmp_path / "o.mcap")]) == 0
+    rec = tmp_path / "squat.mcap"
+    cfg = sim_recording(rec, seconds=4.0)
+    outs = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
+    for out in outs:
+        assert (
+            main(["process", str(rec), "--config", str(cfg), "-o", str(out), "--no-progress"]) == 0
+        )
+    assert outs[0].read_bytes() == outs[1].read_bytes()
+    info = read_info(outs[0])
+    kinds = {keys.parse(c.topic).kind for c in info.channels.values()}
+    assert {"angle", "diag"} <= kinds
+    sources = {keys.parse(c.topic).rest[1] for c in info.channels.values() if "/angle/" in c.topic}
+    assert {"fused", "accel", "gyro"} <= sources
+    assert "knee_right/fused" in capsys.readouterr().out
