@@ -1,0 +1,188 @@
+"""The camera driver in a process of its own dies or freezes: inertial mode, fast.
+
+Issue 5 (Done when) and issue 8 (fault tests): after ``kill -9`` of the camera
+process its liveliness token goes and the filter is in ``inertial`` mode
+within 100 ms; after ``SIGSTOP`` frames stop flowing and it is within 3 frame
+periods plus the camera's maximum latency; after ``SIGCONT`` calibration
+resumes; the estimate never jumps by more than 0.5° at a switch.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgspec
+import pytest
+import zenoh
+
+from drivers.sim import simulate
+from operators.estimation import EstimationCore
+from pipeline import keys
+from pipeline.adapter import Node
+from pipeline.bus import BusOptions, build_config
+from pipeline.demo import Scheduled
+from pipeline.messages import CalibState, JointAngle, SkeletonFrame, decode
+from tests.conftest import REPO, wait_for
+
+TASK, SEED, DURATION = "squat", 3, 40.0
+SITE, SUBJECT = "sim", "s01"
+FRAME_PERIOD_S, MAX_LATENCY_S = 1 / 30, 0.120
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[dict[str, object]]:
+    port = free_port()
+    session = zenoh.open(build_config(BusOptions(listen=(f"tcp/127.0.0.1:{port}",))))
+    frames: list[SkeletonFrame] = []
+    calib: list[tuple[int, CalibState]] = []
+    fused: list[JointAngle] = []
+    subs = [
+        session.declare_subscriber(
+            keys.skeleton(SITE, SUBJECT, "*"),
+            lambda s: frames.append(decode(SkeletonFrame, s.payload.to_bytes())),
+        ),
+        session.declare_subscriber(
+            keys.calib(SITE, SUBJECT, "*"),
+            lambda s: calib.append((time.time_ns(), decode(CalibState, s.payload.to_bytes()))),
+        ),
+        session.declare_subscriber(
+            keys.angle(SITE, SUBJECT, "knee_right", "fused"),
+            lambda s: fused.append(decode(JointAngle, s.payload.to_bytes())),
+        ),
+    ]
+    log = open(tmp_path / "camera.log", "wb")  # noqa: SIM115 - closed below
+    camera = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "camera",
+            "--source",
+            "sim",
+            "--task",
+            TASK,
+            "--seed",
+            str(SEED),
+            "--duration",
+            str(DURATION),
+            "--site",
+            SITE,
+            "--subject",
+            SUBJECT,
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    node = Node(session)
+    try:
+        assert wait_for(lambda: frames, timeout=20), (tmp_path / "camera.log").read_text()
+        sim = simulate(TASK, SEED, DURATION, site=SITE, subject=SUBJECT)
+        by_seq = {f.seq: f for _, f in sim.camera}
+        shift = frames[0].t_ns - by_seq[frames[0].seq].t_ns  # the camera's clock vs the sim's
+        sess = msgspec.structs.replace(
+            sim.session,
+            supervisor=msgspec.structs.replace(sim.session.supervisor, camera_operator="camera"),
+        )
+        node.add(
+            EstimationCore("estimation", sess, store_dir=str(tmp_path / "calib")),
+            site=SITE,
+            subject=SUBJECT,
+        )
+        imu = [
+            (
+                s.t_ns + shift,
+                keys.imu(SITE, SUBJECT, unit),
+                msgspec.structs.replace(s, t_ns=s.t_ns + shift),
+            )
+            for unit, samples in sim.imu.items()
+            for s in samples
+        ]
+        node.add(Scheduled("imu", imu), site=SITE, subject=SUBJECT)
+        node.start()
+        yield {"camera": camera, "calib": calib, "fused": fused, "sim": sim, "shift": shift}
+    finally:
+        node.stop()
+        if camera.poll() is None:
+            camera.send_signal(signal.SIGCONT)
+            camera.kill()
+        camera.wait()
+        log.close()
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+
+
+def mode_after(calib: list[tuple[int, CalibState]], t_ns: int, mode: str) -> int | None:
+    """Receive time of the first knee CalibState in ``mode`` after ``t_ns``."""
+    for recv, c in calib:
+        if recv >= t_ns and c.joint == "knee_right" and c.mode == mode:
+            return recv
+    return None
+
+
+def jump_deg(fused: list[JointAngle], sim: object, shift: int, at_ns: int) -> float:
+    """Largest step of (fused − truth) between consecutive samples within ±0.5 s."""
+    errors = [
+        math.degrees(a.angle_rad - float(sim.truth_at("knee_right", a.t_ns - shift)))  # type: ignore[attr-defined]
+        for a in fused
+        if abs(a.t_ns - at_ns) < 500_000_000
+    ]
+    return max((abs(b - a) for a, b in itertools.pairwise(errors)), default=0.0)
+
+
+def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, object]) -> None:
+    camera: subprocess.Popen[bytes] = rig["camera"]  # type: ignore[assignment]
+    calib: list[tuple[int, CalibState]] = rig["calib"]  # type: ignore[assignment]
+    fused: list[JointAngle] = rig["fused"]  # type: ignore[assignment]
+    assert wait_for(lambda: mode_after(calib, 0, "calibrating"), timeout=10)
+    time.sleep(5.0)  # calibrating, through a squat or two
+
+    # Freeze: frames stop flowing; the token stays.
+    t_stop = time.time_ns()
+    os.kill(camera.pid, signal.SIGSTOP)
+    assert wait_for(lambda: mode_after(calib, t_stop, "inertial"), timeout=3)
+    freeze_s = (mode_after(calib, t_stop, "inertial") - t_stop) * 1e-9  # type: ignore[operator]
+    limit = 3 * FRAME_PERIOD_S + MAX_LATENCY_S
+    assert freeze_s <= limit, f"inertial {freeze_s * 1e3:.0f} ms after SIGSTOP (> {limit:.3f} s)"
+    time.sleep(1.0)
+
+    # Thaw: calibration resumes.
+    t_cont = time.time_ns()
+    os.kill(camera.pid, signal.SIGCONT)
+    assert wait_for(lambda: mode_after(calib, t_cont, "calibrating"), timeout=3)
+    time.sleep(3.0)
+
+    # Death: the liveliness token goes with the process.
+    t_kill = time.time_ns()
+    camera.kill()
+    assert wait_for(lambda: mode_after(calib, t_kill, "inertial"), timeout=3)
+    death_s = (mode_after(calib, t_kill, "inertial") - t_kill) * 1e-9  # type: ignore[operator]
+    assert death_s <= 0.100, f"inertial {death_s * 1e3:.0f} ms after kill -9 (limit 100)"
+    time.sleep(0.6)
+
+    sim, shift = rig["sim"], rig["shift"]
+    jumps = [jump_deg(fused, sim, shift, at) for at in (t_stop, t_cont, t_kill)]  # type: ignore[arg-type]
+    assert max(jumps) <= 0.5, f"the estimate jumped by {max(jumps):.2f} deg at a switch"
+    print(
+        f"freeze -> inertial {freeze_s * 1e3:.0f} ms, death -> inertial {death_s * 1e3:.0f} ms, "
+        f"largest step of the error at a switch {max(jumps):.3f} deg"
+    )
