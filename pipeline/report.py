@@ -300,6 +300,9 @@ class DetectParams:
     rel_prominence: float = 0.4
     min_period_s: float = 0.8
     smooth_s: float = 0.3
+    #: the estimate's first seconds (the filter converging from its initial state) are
+    #: left out of repetitions and ROM
+    settle_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.min_excursion_deg > 0:
@@ -310,6 +313,8 @@ class DetectParams:
             raise ValueError(f"min_period_s must be > 0, got {self.min_period_s}")
         if not self.smooth_s >= 0:
             raise ValueError(f"smooth_s must be >= 0, got {self.smooth_s}")
+        if not self.settle_s >= 0:
+            raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
 
 
 @dataclass(frozen=True)
@@ -601,6 +606,10 @@ def analyse(session: Session, params: DetectParams = DetectParams()) -> Analysis
         if source is None:
             continue
         series = sources[source]
+        if params.settle_s > 0 and len(series.t_ns):
+            keep = series.t_ns >= series.t_ns[0] + int(params.settle_s * 1e9)
+            var = series.var_rad2[keep] if series.var_rad2 is not None else None
+            series = AngleSeries(series.t_ns[keep], series.angle_rad[keep], var)
         reps = detect_repetitions(series.t_ns, series.deg, params)
         result = JointResult(joint, source, reps)
         truth = session.truth.get(joint)
