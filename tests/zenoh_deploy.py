@@ -1,0 +1,246 @@
+"""Helpers for the tests of the shipped deployment (deploy/zenoh, deploy/certs).
+
+The tests load the *shipped* zenoh configurations and change only what a
+machine changes when it is installed: where the certificates live
+(``/etc/jointflow/certs/`` becomes a temporary directory) and the endpoints
+(explicit 127.0.0.1 ports, or addresses inside the test's own network
+namespaces). The access-control rules, TLS settings, modes and scouting are
+the shipped ones, so a test that passes proves the shipped file.
+
+The router is a real process (``tests/zenoh_router.py``), as on the clinic
+server.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+REPO = Path(__file__).resolve().parents[1]
+ZENOH_DIR = REPO / "deploy" / "zenoh"
+MAKE_CERTS = REPO / "deploy" / "certs" / "make-certs.sh"
+ROUTER_SCRIPT = Path(__file__).resolve().parent / "zenoh_router.py"
+SHIPPED_CERTS = "/etc/jointflow/certs/"
+
+# The two example subjects of deploy/zenoh/router.json5.
+SITE_A, SUBJECT_A = "home-0412", "s-0412"
+SITE_B, SUBJECT_B = "home-0977", "s-0977"
+CLINIC_SITE = "clinic-a"
+CN_A = f"hub.{SITE_A}.{SUBJECT_A}"
+CN_B = f"hub.{SITE_B}.{SUBJECT_B}"
+CN_CLINIC = "clinic-server"
+CN_WEARABLE = "wearable-hub.clinic-a"
+CN_KINECT = "kinect-pc.clinic-a"
+ROUTER_CN = "router.clinic"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@dataclass(frozen=True)
+class Certs:
+    """Certificates made by deploy/certs/make-certs.sh for a test."""
+
+    dir: Path  # the deployment's CA and every certificate it signed
+    rogue: Path  # a second, unrelated CA with a certificate for CN_A
+
+    def name(self, name: str) -> tuple[str, str]:
+        """(certificate, key) of ``name`` in the deployment's CA directory."""
+        return str(self.dir / f"{name}.pem"), str(self.dir / f"{name}.key")
+
+
+def make_certs(base: Path, *, router_sans: Sequence[str] = ("IP:127.0.0.1",)) -> Certs:
+    """The CA, the router's certificate, one client per machine and subject,
+    an expired certificate for subject A (``hub-a-expired``) and a rogue CA
+    with its own certificate for subject A's common name (``rogue/rogue-a``)."""
+    ca, rogue = base / "ca", base / "rogue"
+
+    def run(*args: str) -> None:
+        subprocess.run(
+            ["bash", str(MAKE_CERTS), *args], check=True, capture_output=True, timeout=30
+        )
+
+    run("--dir", str(ca), "ca")
+    run("--dir", str(ca), "server", ROUTER_CN, *router_sans)
+    for cn in (CN_A, CN_B, CN_CLINIC, CN_WEARABLE, CN_KINECT):
+        run("--dir", str(ca), "client", cn)
+    run("--dir", str(ca), "--expired", "client", CN_A, "hub-a-expired")
+    run("--dir", str(rogue), "ca", "rogue CA")
+    run("--dir", str(rogue), "client", CN_A, "rogue-a")
+    run("--dir", str(rogue), "server", ROUTER_CN, *router_sans)
+    return Certs(ca, rogue)
+
+
+def shipped_config(name: str, certs: Path, overrides: dict[str, Any] | None = None) -> zenoh.Config:
+    """deploy/zenoh/{name}.json5 with the certificates in ``certs`` and ``overrides``
+    (zenoh config paths such as ``connect/endpoints``) applied."""
+    text = (ZENOH_DIR / f"{name}.json5").read_text()
+    config = zenoh.Config.from_json5(text.replace(SHIPPED_CERTS, f"{certs}/"))
+    for key, value in (overrides or {}).items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def write_config(path: Path, config: zenoh.Config) -> Path:
+    """Write a config as JSON (valid JSON5) for another process."""
+    path.write_text(str(config))
+    return path
+
+
+def hub_overrides(
+    endpoint: str, *, name: str | None = None, certs: Certs | None = None
+) -> dict[str, Any]:
+    """Point a shipped hub configuration at ``endpoint``; optionally use another
+    certificate ``name`` from ``certs`` (the expired or rogue one)."""
+    out: dict[str, Any] = {"connect/endpoints": [endpoint]}
+    if name is not None and certs is not None:
+        base = certs.rogue if name.startswith("rogue") else certs.dir
+        out["transport/link/tls/connect_certificate"] = str(base / f"{name}.pem")
+        out["transport/link/tls/connect_private_key"] = str(base / f"{name}.key")
+    return out
+
+
+class RouterProcess:
+    """A zenoh router in a process of its own, optionally inside a netns."""
+
+    def __init__(self, config_file: Path, *, netns: str | None = None, log: Path) -> None:
+        argv = [sys.executable, str(ROUTER_SCRIPT), str(config_file)]
+        if netns is not None:
+            argv = ["ip", "netns", "exec", netns, *argv]
+        self.log = log
+        self._log = open(log, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            argv, stdout=subprocess.PIPE, stderr=self._log, cwd=REPO, env=_env()
+        )
+
+    def wait_ready(self, timeout: float = 10.0) -> str:
+        """Wait for the router's "ready ZID" line; raise with its log if it dies."""
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + timeout
+        fd = self.proc.stdout.fileno()
+        buf = b""
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([fd], [], [], 0.05)
+            if ready:
+                chunk = os.read(fd, 4096)
+                if not chunk:
+                    break
+                buf += chunk
+                if b"\n" in buf:
+                    line = buf.split(b"\n", 1)[0].decode()
+                    if line.startswith("ready "):
+                        return line.split()[1]
+            if self.proc.poll() is not None:
+                break
+        self.stop()
+        raise RuntimeError(f"router did not start: {self.log.read_text()[-2000:]}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(3)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self._log.close()
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    env.setdefault("RUST_LOG", "warn")
+    return env
+
+
+def open_shipped(
+    name: str,
+    certs: Certs,
+    endpoint: str,
+    *,
+    cert: str | None = None,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Session:
+    """Open a session from the shipped ``deploy/zenoh/{name}.json5`` pointed at
+    ``endpoint`` (its own mode: peer for every shipped hub)."""
+    overrides = hub_overrides(endpoint, name=cert, certs=certs if cert else None)
+    overrides.update(extra or {})
+    return zenoh.open(shipped_config(name, certs.dir, overrides))
+
+
+def router_zids(session: zenoh.Session) -> list[str]:
+    return [str(z) for z in session.info.routers_zid()]
+
+
+def wait_connected(session: zenoh.Session, router_zid: str, timeout: float = 5.0) -> float:
+    """Seconds until ``session`` has a transport to the router (raises on timeout)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if router_zid in router_zids(session):
+            return time.monotonic() - t0
+        time.sleep(0.002)
+    raise TimeoutError(f"no link to router {router_zid} within {timeout} s")
+
+
+def listening_sockets(pid: int) -> list[str]:
+    """The TCP sockets in LISTEN state and the bound UDP sockets a process owns,
+    as ``proto address:port`` (from /proc, in the process's network namespace)."""
+    inodes: set[str] = set()
+    fd_dir = Path(f"/proc/{pid}/fd")
+    for fd in fd_dir.iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found: list[str] = []
+    for proto in ("tcp", "tcp6", "udp", "udp6"):
+        table = Path(f"/proc/{pid}/net/{proto}")
+        for line in table.read_text().splitlines()[1:]:
+            fields = line.split()
+            local, state, inode = fields[1], fields[3], fields[9]
+            if inode not in inodes:
+                continue
+            if proto.startswith("tcp") and state != "0A":  # 0A = LISTEN
+                continue
+            found.append(f"{proto} {_address(local)}")
+    return sorted(found)
+
+
+def _address(hex_address: str) -> str:
+    host, port = hex_address.split(":")
+    raw = bytes.fromhex(host)
+    if len(raw) == 4:
+        addr = socket.inet_ntop(socket.AF_INET, raw[::-1])
+    else:  # /proc prints an IPv6 address as four little-endian 32-bit words
+        words = b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4))
+        addr = "[" + socket.inet_ntop(socket.AF_INET6, words) + "]"
+    return f"{addr}:{int(port, 16)}"
+
+
+def drop(*things: Any) -> None:
+    """Undeclare zenoh entities and close sessions, in order (zenoh's stubs
+    leave ``undeclare`` and ``close`` untyped)."""
+    for thing in things:
+        if isinstance(thing, zenoh.Session):
+            thing.close()  # type: ignore[no-untyped-call]
+        else:
+            thing.undeclare()
