@@ -258,7 +258,11 @@ def test_hub_a_cannot_read_subject_b(net: Net) -> None:
         # B publishes its data, the clinic publishes B's calibration
         for key in (f"{B}/imu/thigh_right", f"{B}/angle/knee_right/fused"):
             put_until(net.hub_b, key, lambda key=key: clinic.has(key))  # type: ignore[misc]
+        # what the clinic itself publishes for B (a client: the router forwards
+        # client -> peer, unlike peer -> peer, so these test the rules alone)
         net.clinic.put(f"jf/{CLINIC_SITE}/{SUBJECT_B}/calib/knee_right", b"{}")
+        net.clinic.put(f"{B}/angle/knee_right/fused", b"{}")
+        net.clinic.put(f"{B}/calib/knee_right", b"{}")
         net.clinic.put(f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/marker2", b"{}")
         wait_for(lambda: a_got.has(f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/marker2"))
         leaked = [k for k in a_got.keys if f"/{SUBJECT_B}/" in k]
