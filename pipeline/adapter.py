@@ -6,11 +6,18 @@ pipeline never depends on the network).
 
 Following zenoh's own rules (STYLE.md §4):
 
-* a subscriber callback only appends to a queue and wakes the host's thread;
-  decoding, validation and ``step`` run on that thread, never in a callback;
-* ``fifo`` inputs share one unbounded deque per operator (lossless, arrival
-  order kept across inputs); ``latest`` inputs keep the newest message per key
-  and count the ones they replace as dropped;
+* no work in zenoh's threads: decoding, validation and ``step`` run on the
+  host's own thread, never in a callback;
+* ``fifo`` inputs share one unbounded deque per operator (lossless). Each fifo
+  sample input has a zenoh FIFO channel, filled by zenoh's network thread
+  without the GIL, and a small pump thread that moves what the channel holds
+  into the deque in batches: one GIL hand-off per batch instead of one per
+  sample (per-sample Python callbacks cost a GIL hand-off each, and at high
+  rates that, not the work, bounded an operator's throughput; see
+  docs/performance.md). Arrival order is kept per input, and across inputs
+  to within one batch (under load a batch is what arrived while the operator
+  was busy); liveliness and query inputs keep callbacks. ``latest`` inputs
+  keep the newest message per key and count the ones they replace as dropped;
 * publishers are RELIABLE with congestion control BLOCK (the default DROP loses
   samples under load) and are kept alive for the host's lifetime;
 * subscribers, queryables, tokens and publishers are undeclared explicitly.
@@ -45,6 +52,11 @@ from pipeline.messages import OperatorDiag, decoder, encode
 log = logging.getLogger(__name__)
 
 DIAG_PERIOD_S = 1.0
+#: items a fifo input's zenoh channel holds before zenoh's network thread waits
+#: (back-pressure, nothing lost); the pump empties it into the unbounded deque
+PUMP_CAPACITY = 1 << 16
+#: at most this many samples per GIL hand-off of a pump
+PUMP_BATCH = 4096
 _LOG_FIRST = 5  # log the first few bad messages of each reason, then every 1000th
 
 
@@ -111,6 +123,7 @@ class Host:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_lock = threading.Lock()
         self._declared: list[Any] = []
+        self._pumps: list[tuple[_Pumped, threading.Thread]] = []
         self._token: zenoh.LivelinessToken | None = None
         self._thread: threading.Thread | None = None
         self._checkpoint: bytes | None = None
@@ -121,7 +134,10 @@ class Host:
 
     def start(self) -> None:
         for index, inp in enumerate(self._inputs):
-            self._declared.append(self._declare_input(index, inp))
+            if inp.kind == "sample" and inp.queue == "fifo":
+                self._declare_pump(index, inp)
+            else:
+                self._declared.append(self._declare_input(index, inp))
         self._token = self.session.liveliness().declare_token(self._alive_key)
         self._thread = threading.Thread(target=self._main, name=f"op:{self.name}", daemon=True)
         self._thread.start()
@@ -146,6 +162,7 @@ class Host:
         for entity in self._declared:
             _quietly(entity.undeclare)
         self._declared.clear()
+        self._close_pumps()
         if self._token is not None:
             _quietly(self._token.undeclare)
             self._token = None
@@ -155,6 +172,47 @@ class Host:
             self._publishers.clear()
 
     # -- the zenoh side: callbacks only enqueue -------------------------------
+
+    def _declare_pump(self, index: int, inp: Input) -> None:
+        """A lossless fifo sample input: a zenoh FIFO channel and its pump."""
+        sub = self.session.declare_subscriber(
+            inp.keyexpr, zenoh.handlers.FifoChannel(PUMP_CAPACITY)
+        )
+        handler = sub.handler
+        fifo, wake = self._fifo, self._wake
+        tns = time.time_ns
+
+        def pump() -> None:
+            recv, try_recv = handler.recv, handler.try_recv
+            try:
+                while True:
+                    first = recv()  # blocks without the GIL
+                    batch = [(index, first, tns())]
+                    append = batch.append
+                    while len(batch) < PUMP_BATCH:
+                        more = try_recv()
+                        if more is None:
+                            break
+                        append((index, more, tns()))
+                    fifo.extend(batch)
+                    wake.set()
+            except zenoh.ZError:  # undeclared: the channel is empty and closed
+                return
+
+        thread = threading.Thread(target=pump, name=f"pump:{self.name}", daemon=True)
+        pumped = _Pumped(sub)
+        self._pumps.append((pumped, thread))
+        self._declared.append(pumped)
+        thread.start()
+
+    def _close_pumps(self, timeout: float = 1.0) -> None:
+        """Undeclare the pumped subscribers; their pumps move what is left in
+        the channels into the fifo, then end."""
+        for pumped, _ in self._pumps:
+            pumped.undeclare()
+        for _, thread in self._pumps:
+            if thread is not threading.current_thread():
+                thread.join(timeout)
 
     def _declare_input(self, index: int, inp: Input) -> Any:
         fifo, wake = self._fifo, self._wake
@@ -241,6 +299,7 @@ class Host:
                 self._checkpoint = self.core.snapshot()
                 next_checkpoint = now + self._restart.checkpoint_period_s
             if self._stop.is_set() or self.failed:
+                self._close_pumps()  # what zenoh already holds comes in too
                 self._drain()  # lossless to the end
                 return
 
@@ -405,6 +464,21 @@ class Host:
     def _finish(self) -> None:
         self._guarded("close", self.core.close)
         self.publish_diag()
+
+
+class _Pumped:
+    """A pumped subscriber in ``Host._declared``: undeclaring it (the
+    recorder's ``record`` does, to stop input before its final drain) closes
+    the channel, and the pump moves what is left into the fifo."""
+
+    def __init__(self, sub: zenoh.Subscriber[Any]) -> None:
+        self.sub = sub
+        self.closed = False
+
+    def undeclare(self) -> None:
+        if not self.closed:
+            self.closed = True
+            _quietly(self.sub.undeclare)
 
 
 def _quietly(call: Callable[[], Any]) -> None:
