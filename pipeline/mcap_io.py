@@ -85,6 +85,9 @@ MESSAGE_ENCODING = "json"
 #: writer's per-chunk cost to vanish, small enough that ``flush()`` about
 #: every second (the recorder) decides the chunk boundaries, not this
 CHUNK_SIZE = 4 * 1024 * 1024
+#: zstd level of jointflow's files: level 1 compresses this JSON about as well
+#: as the library's default 3 (measured: smaller, even) at 4x the speed
+ZSTD_LEVEL = 1
 #: at most this many missing-sequence ranges are kept per channel (the count
 #: ``missed`` stays exact beyond it)
 MAX_RANGES = 10_000
@@ -352,13 +355,17 @@ class FastWriter:
     alone would keep ``process`` under 20× real time with three outputs per
     sample). Everything else is serialised by the library's own record
     classes. The same calls give the same bytes as ``mcap.writer.Writer(...,
-    compression=ZSTD, enable_data_crcs=True)``; tests/test_mcap_io.py checks
+    compression=ZSTD, enable_data_crcs=True)`` at ``zstd_level=3`` (the
+    library's); tests/test_mcap_io.py checks
     it byte for byte, and tests/mcapcheck checks the files independently.
     """
 
-    def __init__(self, stream: IO[bytes], *, chunk_size: int = CHUNK_SIZE) -> None:
+    def __init__(
+        self, stream: IO[bytes], *, chunk_size: int = CHUNK_SIZE, zstd_level: int = 3
+    ) -> None:
         self._out = stream
         self._chunk_size = chunk_size
+        self._zstd_level = zstd_level
         self._pos = 0
         self._crc = 0
         self._chunk = bytearray()
@@ -468,7 +475,7 @@ class FastWriter:
             self._first, self._last = min(self._first, self._start), max(self._last, self._end)
         self._messages += self._n
         raw = bytes(self._chunk)
-        compressed = zstandard.compress(raw)
+        compressed = zstandard.compress(raw, self._zstd_level)
         chunk_start = self._pos
         self._write(
             self._record(
@@ -719,7 +726,7 @@ class McapSink:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self._opener(path)
         self.paths.append(path)
-        writer = FastWriter(self._file, chunk_size=self._chunk_size)
+        writer = FastWriter(self._file, chunk_size=self._chunk_size, zstd_level=ZSTD_LEVEL)
         writer.start(profile="", library=self._library)
         for name, record in self._metadata.items():
             writer.add_metadata(name, record)
