@@ -10,6 +10,11 @@ and what was seen to be lost (sequence gaps of ``imu/`` and ``skeleton/``,
 with the exact missing ``seq`` ranges) stored in the file, printed at the
 end, and published in the operator's ``diag/{operator}`` notes.
 
+Liveliness tokens under its key expressions (``alive/{operator}``) are
+recorded too, as a Presence message (``t_ns`` = when the recorder saw the
+token appear or go, ``alive``) on the token's key, so that ``process`` sees
+an operator die when it died, as the live pipeline did.
+
 At start the recorder queries ``calib/`` keys (replies are recorded like any
 message), so the calibration in force is in the file even when the
 supervisor publishes it rarely.
@@ -39,12 +44,14 @@ import msgspec
 
 import pipeline
 from pipeline import keys
-from pipeline.core import Context, Core, Input, Outputs
+from pipeline.core import Context, Core, Input, Outputs, Presence
 from pipeline.mcap_io import ChannelStats, McapSink, format_stats
+from pipeline.messages import encode
 
 log = logging.getLogger(__name__)
 
 CALIB_SELECTOR = "jf/*/*/calib/*"
+ALIVE_KEYS = "jf/*/*/alive/*"
 
 
 class RecorderParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -141,7 +148,11 @@ class Recorder(Core):
     # -- the core interface ---------------------------------------------------
 
     def inputs(self) -> Sequence[Input]:
-        return [Input(k, None, "fifo") for k in self.keyexprs]
+        samples = [Input(k, None, "fifo") for k in self.keyexprs]
+        tokens = [
+            Input(k, kind="liveliness") for k in self.keyexprs if keys.intersects(k, ALIVE_KEYS)
+        ]
+        return samples + tokens
 
     def startup_queries(self) -> Sequence[str]:
         if not self._query_calibration:
@@ -177,6 +188,8 @@ class Recorder(Core):
         if self.error is not None:
             raise self.error
         sink = self.sink or self.open()
+        if isinstance(msg, Presence):  # a liveliness token came or went
+            msg = encode(msg)
         try:
             sink.write(key, msg, recv_ns)
             if recv_ns - self._last_flush_ns >= self._flush_ns:

@@ -68,6 +68,7 @@ from msgspec import Struct
 
 import pipeline
 from pipeline import keys
+from pipeline.core import Presence
 from pipeline.messages import (
     CalibState,
     FilterDiag,
@@ -98,6 +99,7 @@ _KIND_TYPES: dict[str, type[Struct]] = {
     "angle": JointAngle,
     "truth": JointAngle,
     "calib": CalibState,
+    "alive": Presence,  # liveliness changes, as the recorder saw them
 }
 
 
@@ -106,7 +108,8 @@ def message_type(key: str) -> type[Struct] | None:
     """The contract type of the messages on a concrete key, None if unknown.
 
     ``diag/{operator}`` is OperatorDiag and ``diag/{operator}/filter/{joint}``
-    FilterDiag; other diag paths, ``alive/`` and foreign keys have no type.
+    FilterDiag; ``alive/`` is the Presence the recorder writes when a liveliness
+    token appears or goes; other diag paths and foreign keys have no type.
     """
     try:
         parsed = keys.parse(key)

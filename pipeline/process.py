@@ -46,7 +46,7 @@ from msgspec import Struct
 
 import pipeline
 from pipeline import keys
-from pipeline.core import Context, Core, Input, Skip
+from pipeline.core import Context, Core, Input, Presence, Skip
 from pipeline.mcap_io import (
     CHUNK_SIZE,
     LogMessage,
@@ -106,12 +106,19 @@ class _Route:
 
     def __init__(self, inp: Input | None) -> None:
         self.input = inp
-        self.decoder = None if inp is None or inp.msg_type is None else decoder(inp.msg_type).decode
+        msg_type: type[Struct] | None = None
+        if inp is not None and inp.kind == "liveliness":
+            msg_type = Presence
+        if inp is not None and inp.msg_type is not None:
+            msg_type = inp.msg_type
+        self.decoder = None if msg_type is None else decoder(msg_type).decode
         self.last_t: int | None = None
 
 
 def _routes(core: Core) -> Callable[[str], _Route]:
-    inputs = [i for i in core.inputs() if i.kind == "sample"]
+    # samples, and liveliness as the recorder wrote it (Presence on alive/ keys);
+    # queries need a network: there are none offline
+    inputs = [i for i in core.inputs() if i.kind in ("sample", "liveliness")]
     exprs = [(zenoh.KeyExpr(i.keyexpr), i) for i in inputs]
     cache: dict[str, _Route] = {}
 

@@ -185,3 +185,37 @@ def test_the_command_with_the_estimation_operator_twice(
     sources = {keys.parse(c.topic).rest[1] for c in info.channels.values() if "/angle/" in c.topic}
     assert {"fused", "accel", "gyro"} <= sources
     assert "knee_right/fused" in capsys.readouterr().out
+
+
+class Watcher(Core):
+    """Records what reaches a liveliness input offline."""
+
+    def __init__(self, ctx: Context) -> None:
+        super().__init__("watch")
+        self.seen: list[tuple[str, Any, int]] = []
+
+    def inputs(self) -> Sequence[Input]:
+        return [Input(keys.alive(SITE, SUBJECT, "camera"), kind="liveliness")]
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        self.seen.append((key, msg, recv_ns))
+        return ()
+
+
+def test_recorded_liveliness_reaches_liveliness_inputs(config: Path, tmp_path: Path) -> None:
+    from pipeline.core import Presence
+
+    path = tmp_path / "alive.mcap"
+    key = keys.alive(SITE, SUBJECT, "camera")
+    with McapSink(path) as sink:
+        sink.write(key, encode(Presence(t_ns=5, alive=True)), 5)
+        sink.write(keys.alive(SITE, SUBJECT, "other"), encode(Presence(t_ns=6, alive=True)), 6)
+        sink.write(key, encode(Presence(t_ns=9, alive=False)), 9)
+    cores: list[Watcher] = []
+
+    def factory(ctx: Context) -> Core:
+        cores.append(Watcher(ctx))
+        return cores[-1]
+
+    process_file(path, config, tmp_path / "o.mcap", factory=factory, site=SITE, subject=SUBJECT)
+    assert cores[0].seen == [(key, Presence(5, True), 5), (key, Presence(9, False), 9)]

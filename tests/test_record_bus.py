@@ -254,3 +254,24 @@ def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
     assert len(msgs) >= 1000
     with open(tmp_path / "recovered.mcap", "rb") as f:  # whole: the library reads its summary
         assert make_reader(f).get_summary() is not None
+
+
+def test_liveliness_is_recorded_as_presence(session: zenoh.Session, tmp_path: Path) -> None:
+    from pipeline.core import Presence
+    from pipeline.messages import decoder
+
+    out = tmp_path / "alive.mcap"
+    before = session.liveliness().declare_token(keys.alive("s", "p", "early"))
+    rec = Running(session, out, "jf/s/**")
+    token = session.liveliness().declare_token(keys.alive("s", "p", "camera"))
+    assert wait_for(lambda: rec.core.sink is not None and len(rec.core.stats) == 2)
+    token.undeclare()  # type: ignore[no-untyped-call]
+    assert wait_for(lambda: rec.core.stats[keys.alive("s", "p", "camera")].messages == 2)
+    rec.finish()
+    before.undeclare()  # type: ignore[no-untyped-call]
+    seen = [(m.topic, decoder(Presence).decode(m.data).alive) for m in iter_messages(out)]
+    assert seen == [
+        (keys.alive("s", "p", "early"), True),  # a token there before the recorder
+        (keys.alive("s", "p", "camera"), True),
+        (keys.alive("s", "p", "camera"), False),
+    ]
