@@ -60,6 +60,10 @@ class CameraParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     duration_s: float = 120.0
     #: sim: the camera sees the person only until then (None: all along)
     camera_until_s: float | None = None
+    #: sim: where the simulated session starts on the shared clock (ns). A camera
+    #: (re)started later joins the session where it is now, as a real camera
+    #: sees the person where they are; None: the session starts when it does.
+    start_ns: int | None = None
     #: no frame for this long: the person is lost
     lost_after_s: float = 0.5
     device_index: int = 0
@@ -105,9 +109,14 @@ class CameraDriver(Core):
         p = self.params
         start_mono, start_wall = time.monotonic(), time.time_ns()
         t0: int | None = None  # the backend's clock at the start
-        restamp = p.source == "sim" or (p.source == "file" and not p.keep_time)
+        anchored = p.source == "sim" and p.start_ns is not None
+        if anchored:
+            t0 = start_wall  # the backend's clock is the shared clock
+        restamp = (p.source == "sim" and not anchored) or (p.source == "file" and not p.keep_time)
         for due, frame in self.events(io):
             if due is not None:
+                if anchored and due < start_wall:
+                    continue  # already past when this camera started
                 if t0 is None:
                     t0 = due
                 if not self._wait_until(start_mono + (due - t0) * 1e-9 / p.speed, io):
@@ -178,6 +187,7 @@ def sim_events(p: CameraParams, *, site: str, subject: str) -> Iterator[Event]:
     task = next((t for t in TASKS if t == p.task), None)
     if task is None:
         raise ValueError(f"task {p.task!r}: one of {', '.join(TASKS)}")
+    anchor: dict[str, Any] = {} if p.start_ns is None else {"start_ns": p.start_ns}
     sim = simulate(
         task,
         p.seed,
@@ -186,6 +196,7 @@ def sim_events(p: CameraParams, *, site: str, subject: str) -> Iterator[Event]:
         site=site,
         subject=subject,
         camera_name=p.camera,
+        **anchor,
     )
     loops = 0
     while True:
@@ -353,6 +364,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="sim: seed")
     parser.add_argument("--duration", type=float, default=120.0, help="sim: seconds")
     parser.add_argument("--camera-until", type=float, help="sim: the camera leaves at (s)")
+    parser.add_argument(
+        "--start-ns",
+        type=int,
+        default=None,
+        help="sim: the session's start on the shared clock (ns); a restarted camera rejoins it",
+    )
     parser.add_argument("--device-index", type=int, default=0, help="azure-kinect: device")
     add_bus_arguments(parser)
 
@@ -375,6 +392,7 @@ def main(args: argparse.Namespace) -> int:
             seed=args.seed,
             duration_s=args.duration,
             camera_until_s=args.camera_until,
+            start_ns=args.start_ns,
             device_index=args.device_index,
         )
     except keys.KeyError_ as e:
@@ -396,12 +414,11 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
     node = Node(options_from_args(args))
-    host = node.add(core, site=args.site, subject=args.subject)
+    node.add(core, site=args.site, subject=args.subject)
     node.start()
     log.info("publishing on %s", core.key)
     try:
         while not stop.wait(1.0):
-            host.publish_diag()  # the host sends a source's diagnostics only at its end
             if node.failed:
                 return 1
     finally:

@@ -512,12 +512,11 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
     node = Node(options_from_args(args))
-    host = node.add(core, site=args.site, subject=args.subject, factory=build)
+    node.add(core, site=args.site, subject=args.subject, factory=build)
     node.start()
     log.info("publishing on %s", core.key)
     try:
         while not stop.wait(1.0):
-            host.publish_diag()  # the host sends a source's diagnostics only at its end
             if node.failed:
                 return 1
     finally:

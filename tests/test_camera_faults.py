@@ -66,38 +66,26 @@ def rig(tmp_path: Path) -> Iterator[dict[str, object]]:
             lambda s: fused.append(decode(JointAngle, s.payload.to_bytes())),
         ),
     ]
+    # The simulated session starts at t0 on the shared clock: the camera process
+    # and this process's simulated units play the same session, and a restarted
+    # camera joins it where it is, as a real one would see the person.
+    t0 = time.time_ns() + 2_000_000_000
+    argv = [
+        *(sys.executable, "-m", "pipeline.cli", "camera", "--source", "sim"),
+        *("--task", TASK, "--seed", str(SEED), "--duration", str(DURATION)),
+        *("--site", SITE, "--subject", SUBJECT, "--start-ns", str(t0)),
+        *("--connect", f"tcp/127.0.0.1:{port}"),
+    ]
     log = open(tmp_path / "camera.log", "wb")  # noqa: SIM115 - closed below
-    camera = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "camera",
-            "--source",
-            "sim",
-            "--task",
-            TASK,
-            "--seed",
-            str(SEED),
-            "--duration",
-            str(DURATION),
-            "--site",
-            SITE,
-            "--subject",
-            SUBJECT,
-            "--connect",
-            f"tcp/127.0.0.1:{port}",
-        ],
-        cwd=REPO,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    cameras: list[subprocess.Popen[bytes]] = []
+
+    def start_camera() -> subprocess.Popen[bytes]:
+        cameras.append(subprocess.Popen(argv, cwd=REPO, stdout=log, stderr=subprocess.STDOUT))
+        return cameras[-1]
+
     node = Node(session)
     try:
-        assert wait_for(lambda: frames, timeout=20), (tmp_path / "camera.log").read_text()
-        sim = simulate(TASK, SEED, DURATION, site=SITE, subject=SUBJECT)
-        by_seq = {f.seq: f for _, f in sim.camera}
-        shift = frames[0].t_ns - by_seq[frames[0].seq].t_ns  # the camera's clock vs the sim's
+        sim = simulate(TASK, SEED, DURATION, site=SITE, subject=SUBJECT, start_ns=t0)
         sess = msgspec.structs.replace(
             sim.session,
             supervisor=msgspec.structs.replace(sim.session.supervisor, camera_operator="camera"),
@@ -108,23 +96,28 @@ def rig(tmp_path: Path) -> Iterator[dict[str, object]]:
             subject=SUBJECT,
         )
         imu = [
-            (
-                s.t_ns + shift,
-                keys.imu(SITE, SUBJECT, unit),
-                msgspec.structs.replace(s, t_ns=s.t_ns + shift),
-            )
+            (s.t_ns, keys.imu(SITE, SUBJECT, unit), s)
             for unit, samples in sim.imu.items()
             for s in samples
         ]
         node.add(Scheduled("imu", imu), site=SITE, subject=SUBJECT)
         node.start()
-        yield {"camera": camera, "calib": calib, "fused": fused, "sim": sim, "shift": shift}
+        camera = start_camera()
+        assert wait_for(lambda: frames, timeout=20), (tmp_path / "camera.log").read_text()
+        yield {
+            "camera": camera,
+            "restart": start_camera,
+            "calib": calib,
+            "fused": fused,
+            "sim": sim,
+        }
     finally:
         node.stop()
-        if camera.poll() is None:
-            camera.send_signal(signal.SIGCONT)
-            camera.kill()
-        camera.wait()
+        for camera in cameras:
+            if camera.poll() is None:
+                camera.send_signal(signal.SIGCONT)
+                camera.kill()
+            camera.wait()
         log.close()
         for sub in subs:
             sub.undeclare()
@@ -139,10 +132,10 @@ def mode_after(calib: list[tuple[int, CalibState]], t_ns: int, mode: str) -> int
     return None
 
 
-def jump_deg(fused: list[JointAngle], sim: object, shift: int, at_ns: int) -> float:
+def jump_deg(fused: list[JointAngle], sim: object, at_ns: int) -> float:
     """Largest step of (fused − truth) between consecutive samples within ±0.5 s."""
     errors = [
-        math.degrees(a.angle_rad - float(sim.truth_at("knee_right", a.t_ns - shift)))  # type: ignore[attr-defined]
+        math.degrees(a.angle_rad - float(sim.truth_at("knee_right", a.t_ns)))  # type: ignore[attr-defined]
         for a in fused
         if abs(a.t_ns - at_ns) < 500_000_000
     ]
@@ -177,12 +170,20 @@ def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, objec
     assert wait_for(lambda: mode_after(calib, t_kill, "inertial"), timeout=3)
     death_s = (mode_after(calib, t_kill, "inertial") - t_kill) * 1e-9  # type: ignore[operator]
     assert death_s <= 0.100, f"inertial {death_s * 1e3:.0f} ms after kill -9 (limit 100)"
+    time.sleep(1.0)
+
+    # A new camera process joins the session where it is: calibration resumes.
+    t_back = time.time_ns()
+    rig["restart"]()  # type: ignore[operator]
+    assert wait_for(lambda: mode_after(calib, t_back, "calibrating"), timeout=10)
+    back_s = (mode_after(calib, t_back, "calibrating") - t_back) * 1e-9  # type: ignore[operator]
     time.sleep(0.6)
 
-    sim, shift = rig["sim"], rig["shift"]
-    jumps = [jump_deg(fused, sim, shift, at) for at in (t_stop, t_cont, t_kill)]  # type: ignore[arg-type]
+    sim = rig["sim"]
+    jumps = [jump_deg(fused, sim, at) for at in (t_stop, t_cont, t_kill)]  # type: ignore[arg-type]
     assert max(jumps) <= 0.5, f"the estimate jumped by {max(jumps):.2f} deg at a switch"
     print(
         f"freeze -> inertial {freeze_s * 1e3:.0f} ms, death -> inertial {death_s * 1e3:.0f} ms, "
+        f"restarted camera -> calibrating {back_s:.2f} s, "
         f"largest step of the error at a switch {max(jumps):.3f} deg"
     )
