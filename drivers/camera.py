@@ -36,7 +36,7 @@ from typing import Any, Literal
 import msgspec
 
 from pipeline import keys
-from pipeline.core import Context, Core, SourceIO
+from pipeline.core import Context, Core, Fatal, SourceIO
 from pipeline.messages import SkeletonFrame, decoder
 
 log = logging.getLogger(__name__)
@@ -281,7 +281,7 @@ def azure_kinect_events(p: CameraParams, io: SourceIO) -> Iterator[Event]:
     try:
         import pykinect_azure as pykinect
     except ImportError:
-        raise ValueError(
+        raise Fatal(
             "the azure-kinect camera needs pykinect-azure and the Azure Kinect SDKs: "
             "pip install 'jointflow[azure-kinect]'"
         ) from None
@@ -293,7 +293,7 @@ def azure_kinect_events(p: CameraParams, io: SourceIO) -> Iterator[Event]:
         device = pykinect.start_device(device_index=p.device_index, config=config)
         tracker = pykinect.start_body_tracker()
     except Exception as e:  # the SDK raises plain Exceptions or exits via VERIFY
-        raise ValueError(f"no Azure Kinect with body tracking: {' '.join(str(e).split())}") from e
+        raise Fatal(f"no Azure Kinect with body tracking: {' '.join(str(e).split())}") from e
     clock = ClockMapper()
     mono_to_wall = time.time_ns() - time.monotonic_ns()
     seq = 0

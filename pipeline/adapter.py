@@ -46,7 +46,7 @@ import zenoh
 
 from pipeline import keys
 from pipeline.bus import BusOptions, build_config
-from pipeline.core import Core, Input, Output, Presence, Skip, SourceIO
+from pipeline.core import Core, Fatal, Input, Output, Presence, Skip, SourceIO
 from pipeline.messages import OperatorDiag, decoder, encode
 
 log = logging.getLogger(__name__)
@@ -111,6 +111,7 @@ class Host:
         self.dropped: Counter[str] = Counter()
         self.crashes = 0
         self.failed = False
+        self.fatal = ""
         self.high_water = 0
 
         self._fifo: deque[tuple[int, Any, int]] = deque()
@@ -268,6 +269,9 @@ class Host:
             try:
                 self.core.run(io)
                 return
+            except Fatal as e:
+                self._give_up(e)
+                return
             except Exception:
                 if not self._recover("run"):
                     return
@@ -353,8 +357,16 @@ class Host:
                 self.publish(out_key, out_msg)
         except Skip as s:
             self._count_bad(s.reason, what, s.reason)
+        except Fatal as e:
+            self._give_up(e)
         except Exception:
             self._recover(what)
+
+    def _give_up(self, e: Fatal) -> None:
+        """A core that cannot work (no device, no package): one line, no restarts."""
+        log.error("%s: %s", self.name, e)
+        self.fatal = str(e)
+        self.failed = True
 
     def _recover(self, what: str) -> bool:
         """A core raised: restart it from its checkpoint, or give up."""

@@ -65,6 +65,11 @@ class Skip(Exception):
         self.reason = reason
 
 
+class Fatal(Exception):
+    """Raised by a core that cannot work at all (the device or the optional
+    package is missing): reported in one line, not restarted."""
+
+
 class SourceIO:
     """What a source (a driver) gets in ``run``: publish, count, stop."""
 

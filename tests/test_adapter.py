@@ -13,7 +13,7 @@ import zenoh
 
 from pipeline import keys
 from pipeline.adapter import Node, RestartPolicy
-from pipeline.core import Core, Input, Outputs, Presence, Skip, SourceIO
+from pipeline.core import Core, Fatal, Input, Outputs, Presence, Skip, SourceIO
 from pipeline.messages import ImuSample, JointAngle, OperatorDiag, decode, encode
 from tests.conftest import wait_for
 
@@ -242,3 +242,19 @@ def test_garbage_never_reaches_the_core(session: zenoh.Session, bad: bytes) -> N
     assert wait_for(lambda: core.seen == [0])
     node.stop()
     assert sum(host.bad.values()) == 1
+
+
+class NoDevice(Core):
+    def run(self, io: SourceIO) -> None:
+        raise Fatal("no such camera")
+
+
+def test_a_fatal_core_fails_once_without_restarts(session: zenoh.Session) -> None:
+    node = Node(session)
+    host = node.add(NoDevice("cam"), site=SITE, subject=SUBJECT, factory=lambda: NoDevice("cam"))
+    node.start()
+    assert wait_for(lambda: host.failed)
+    node.stop()
+    assert host.crashes == 0
+    assert host.fatal == "no such camera"
+    assert node.failed == [host]
