@@ -324,10 +324,14 @@ def run_recorder(args: argparse.Namespace) -> int:
     node.start()
     ready()
     deadline = time.monotonic() + args.seconds
-    first_ns = 0
-    while time.monotonic() < deadline and host.received < args.expect:
-        if not first_ns and host.received:
-            first_ns = time.time_ns()
+    closed = threading.Event()  # the parent closes stdin: stop now
+
+    def watch() -> None:
+        sys.stdin.read()
+        closed.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    while time.monotonic() < deadline and host.received < args.expect and not closed.is_set():
         time.sleep(0.0005)
     node.stop(timeout=5.0)  # drains the fifo, closes the file
     end_ns = time.time_ns()

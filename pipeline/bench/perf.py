@@ -679,10 +679,16 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
         return (time.perf_counter() - t0) / m
 
     reps = max(3, sz.repeats + 1)
-    t_jf = min(run_jointflow() for _ in range(reps))
-    t_cf = min(run_closed() for _ in range(reps))
+    # interleaved, best of each: load from other processes hits both alike
+    pairs = [(run_jointflow(), run_closed()) for _ in range(reps)]
+    t_jf = min(p[0] for p in pairs)
+    t_cf = min(p[1] for p in pairs)
     t_fp = min(run_filterpy() for _ in range(max(1, sz.repeats)))
-    t_core = estimation_core_step(min(n, 30_000))
+    try:
+        t_core = estimation_core_step(min(n, 30_000))
+    except Exception as e:  # the estimation operator is someone else's, and may be mid-change
+        log(f"  (estimation core step not measured: {type(e).__name__}: {e})")
+        t_core = math.nan
     log(
         f"  jointflow {t_jf * 1e6:.2f} µs   closed form {t_cf * 1e6:.2f} µs   "
         f"filterpy {t_fp * 1e6:.1f} µs   (lockstep max |Δ| {max(max_dx, max_dp, max_dkf):.1e})"
@@ -850,7 +856,7 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
     ticks = int(sz.memory_s * 1000)
     n_fused = ticks * fused_per_tick(s)
     deadline = sz.memory_s + 20
-    flow = write_dataflow(tmp, s, publish=PUBLISH_ALL)
+    flow = write_dataflow(tmp, s, publish=["fused", "calib"])
     with cluster(tmp) as c:
         router = c.peers("router", "router", "--mode", "router", "--listen", ep,
                          "--seconds", str(deadline))  # fmt: skip
@@ -862,7 +868,7 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
         rec = c.peers(
             "recorder", "recorder", "--mode", "client", "--connect", ep,
             "--keyexpr", f"jf/{SITE}/{SUBJECT}/**", "--out", str(tmp / "rec16.mcap"),
-            "--expect", str(10**9), "--seconds", str(sz.memory_s + 2.0),
+            "--expect", str(10**9), "--seconds", str(deadline),
         )  # fmt: skip
         est = c.start(
             "estimation", up_argv(flow, "--mode", "client", "--connect", ep), wait="stderr"
@@ -885,6 +891,8 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
             time.sleep(0.1)
         src = c.wait_result(source, deadline)
         out = c.wait_result(sink, deadline + 5)
+        assert rec.proc.stdin is not None
+        rec.proc.stdin.close()  # the recorder drains, closes its file, reports
         recout = c.wait_result(rec, deadline + 5)
     lat = out.pop("latency_ns")
     kept = [v / 1e3 for v in lat[len(lat) // 10 :]]
@@ -913,7 +921,11 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
 
 
 def run(sz: Sizes, log: Callable[[str], None], only: Sequence[str] = ()) -> dict[str, Any]:
-    report: dict[str, Any] = {"sizes": msgspec.to_builtins(sz.__dict__), "cpus": os.cpu_count()}
+    report: dict[str, Any] = {
+        "sizes": msgspec.to_builtins(sz.__dict__),
+        "cpus": os.cpu_count(),
+        "loadavg_before": os.getloadavg(),
+    }
     with tempfile.TemporaryDirectory(prefix="jointflow-bench-") as d:
         tmp = Path(d)
         steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [
@@ -936,7 +948,11 @@ def run(sz: Sizes, log: Callable[[str], None], only: Sequence[str] = ()) -> dict
                 for sub in (f"raw{i}", f"est{i}", f"rec{i}"):
                     (tmp / name / sub).mkdir(exist_ok=True)
             (tmp / name / "est-full").mkdir(exist_ok=True)
-            report[name] = step()
+            try:
+                report[name] = step()
+            except Exception as e:  # one broken measurement does not stop the others
+                log(f"  FAILED: {type(e).__name__}: {e}")
+                report[name] = {"error": f"{type(e).__name__}: {e}"}
             report[name]["seconds"] = round(time.monotonic() - t0, 1)
     summary: dict[str, Any] = {}
     for section in ("latency", "throughput", "filter", "offline", "recording"):
@@ -944,6 +960,7 @@ def run(sz: Sizes, log: Callable[[str], None], only: Sequence[str] = ()) -> dict
             if section in report and key in report[section]:
                 summary[key] = report[section][key]
     report.update(summary)
+    report["loadavg_after"] = os.getloadavg()
     report["goals"] = {
         k: {"value": summary[k], "goal": f"{op} {v}", "met": _met(summary[k], op, v)}
         for k, (op, v) in GOALS.items()
