@@ -17,7 +17,7 @@ import zenoh
 from drivers.camera import CameraDriver, CameraParams, make
 from pipeline import cli, keys
 from pipeline.adapter import Node
-from pipeline.core import Context, SourceIO
+from pipeline.core import Context, Fatal, SourceIO
 from pipeline.messages import OperatorDiag, SkeletonFrame, decode, encode
 from tests.conftest import wait_for
 
@@ -120,5 +120,5 @@ def test_azure_kinect_missing_is_one_line(capsys: pytest.CaptureFixture[str]) ->
     assert rc == 2 and "\n" not in err and "pykinect-azure" in err
     # from a dataflow the core fails in run() with one line, too
     core = CameraDriver("c", CameraParams(source="azure-kinect"), site=SITE, subject=SUBJECT)
-    with pytest.raises(ValueError, match="pykinect-azure"):
+    with pytest.raises(Fatal, match="pykinect-azure"):
         core.run(Collect().io)
