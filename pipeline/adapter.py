@@ -332,6 +332,9 @@ class Host:
         key = str(item.key_expr)
         if inp.kind == "liveliness":
             msg: Any = Presence(t_ns=recv_ns, alive=item.kind == zenoh.SampleKind.PUT)
+        elif len(item.payload) > inp.max_bytes:
+            self._count_bad("too large", key, f"{len(item.payload)} bytes > {inp.max_bytes}")
+            return
         elif inp.msg_type is None:
             msg = item.payload.to_bytes()
         else:

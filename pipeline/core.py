@@ -41,6 +41,7 @@ class Input:
     gets a ``Presence`` when a token appears or goes) or ``query`` (the core
     answers queries with ``answer``). ``monotonic``: the adapter drops, and
     counts, a message whose ``t_ns`` is not after the previous one on its key.
+    ``max_bytes``: a larger payload is refused ("too large") without decoding.
     """
 
     keyexpr: str
@@ -48,6 +49,7 @@ class Input:
     queue: Literal["fifo", "latest"] = "fifo"
     kind: Literal["sample", "liveliness", "query"] = "sample"
     monotonic: bool = False
+    max_bytes: int = 1 << 20
 
 
 class Presence(Struct, frozen=True):

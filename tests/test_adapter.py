@@ -258,3 +258,15 @@ def test_a_fatal_core_fails_once_without_restarts(session: zenoh.Session) -> Non
     assert host.crashes == 0
     assert host.fatal == "no such camera"
     assert node.failed == [host]
+
+
+def test_a_huge_payload_is_refused_without_decoding(session: zenoh.Session) -> None:
+    node = Node(session)
+    core = Echo()
+    host = node.add(core, site=SITE, subject=SUBJECT)
+    node.start()
+    session.put(IMU, b"[" + b"0," * 5_000_000 + b"0]")  # 10 MB
+    session.put(IMU, encode(sample(0)))
+    assert wait_for(lambda: core.seen == [0])
+    node.stop()
+    assert host.bad == {"too large": 1}
