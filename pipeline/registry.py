@@ -22,6 +22,7 @@ BUILTIN: dict[str, str] = {
     "recorder": "operators.recorder:make",
     "viewer": "operators.viewer:make",
     "forwarder": "operators.forwarder:make",
+    "clock": "operators.clock:make",
 }
 
 
