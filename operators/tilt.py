@@ -19,8 +19,22 @@ may turn about any axis:
 - predict: u⁽ᵏ⁾ = exp(−[(ω̃ − b)·T]×) u⁽ᵏ⁻¹⁾, the 3-D form of Eq. 6 (a vector
   fixed in the world turns backwards in a turning sensor frame), T the real
   sample interval;
-- correct: z = f/|f| with H = [I, 0] and R = r(f)·I, r(f) of Eq. 4 from the
-  residual r_i(f) = (|g| − |f|)/|g| of Eq. 5 (``adaptive = false``: R = r·I).
+- correct: z = f/|f| with H = [I, 0] and R = r(f)·I, r(f) of Eq. 4 from an
+  acceleration residual (``adaptive = false``: R = r·I).
+
+The residual. The paper's Eq. 5, r_i(f) = (|g| − |f|)/|g| (``residual =
+"magnitude"``), suits its Eq. 3, which divides f by |g|: there an acceleration
+along gravity corrupts θ_a and changes |f|. Here z = f/|f| is normalised, so an
+acceleration along gravity is harmless and the harmful one, across gravity,
+barely changes |f| (|f| = √(g² + a²) ≈ g + a²/2g). On BROAD trial 02 the
+per-sample direction error of f correlates with Eq. 5's |r_i| at 0.16 only.
+``residual = "vector"`` takes the 3-D form of the same quantity, the
+acceleration that is not gravity relative to gravity, against the predicted
+gravity direction: r_i(f) = |f − |g|·u⁻|/|g| (it equals Eq. 5's |r_i| when f
+is parallel to u⁻; correlation 0.73 on trial 02). ``residual_tau_s`` > 0
+averages |r_i| over that time (exponentially, the real sample intervals)
+before Eq. 4, so that the filter keeps distrusting the accelerometer through
+a burst of motion rather than on its peaks only.
 
 The accelerometer angle offset e_θ of the paper has no counterpart: the
 gravity direction is measured without an axis set-up, so there is no
@@ -59,8 +73,12 @@ class TiltParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ``gyro_scale_var_s``: a rate-proportional part of the gyro noise (scale
     factor and axis misalignment: the process noise of u grows by
     ``gyro_scale_var_s``·|ω̃ − b|²·T, rad²), which matters only in fast turns.
-    ``axis``: the segment's distal direction in the sensor frame, whose
-    inclination from the downward vertical is published.
+    ``residual``: the acceleration residual fed to Eq. 4, ``"magnitude"``
+    (Eq. 5, the paper's) or ``"vector"`` (|f − |g|·u⁻|/|g|, module
+    docstring); ``residual_tau_s``: time constant (s) of the average of
+    |r_i| taken before Eq. 4 (0: the sample's own). ``axis``: the segment's
+    distal direction in the sensor frame, whose inclination from the
+    downward vertical is published.
     """
 
     gyro_noise_rad2_s: float = 1e-4
@@ -73,6 +91,8 @@ class TiltParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     init_bias_var: float = 1e-4
     init_tilt_var_rad2: float = 1e-2
     gravity_m_s2: float = G_STANDARD
+    residual: str = "magnitude"
+    residual_tau_s: float = 0.0
     axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
@@ -87,7 +107,17 @@ class TiltParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"tilt: {name} must be > 0, got {value!r}")
-        for name in ("bias_rw_rad2_s3", "lambda_rad2", "beta", "gyro_scale_var_s"):
+        if self.residual not in ("magnitude", "vector"):
+            raise ValueError(
+                f'tilt: residual must be "magnitude" or "vector", got {self.residual!r}'
+            )
+        for name in (
+            "bias_rw_rad2_s3",
+            "lambda_rad2",
+            "beta",
+            "gyro_scale_var_s",
+            "residual_tau_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"tilt: {name} must be >= 0, got {value!r}")
@@ -96,23 +126,29 @@ class TiltParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 
 class TiltState(msgspec.Struct):
-    """Serialisable filter state: up vector, bias, covariance (row-major 6×6)."""
+    """Serialisable filter state: up vector, bias, covariance (row-major 6×6),
+    and the averaged residual |r_i| of Eq. 4's input."""
 
     t_ns: int = 0
     initialised: bool = False
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     cov: list[float] = msgspec.field(default_factory=list)
+    residual: float = 0.0
+
+
+def eq4(abs_residual: float, params: TiltParams) -> float:
+    """r(f) of Eq. 4 for a residual |r_i| (or r when not adaptive)."""
+    if not params.adaptive:
+        return params.accel_var_rad2
+    return params.accel_var_rad2 + params.lambda_rad2 * math.expm1(
+        params.beta * abs_residual
+    ) / math.exp(params.beta)
 
 
 def accel_variance(f_norm: float, params: TiltParams) -> float:
     """r(f) of Eq. 4 with r_i(f) of Eq. 5 (or r when not adaptive)."""
-    if not params.adaptive:
-        return params.accel_var_rad2
-    r_i = (params.gravity_m_s2 - f_norm) / params.gravity_m_s2  # Eq. 5
-    return params.accel_var_rad2 + params.lambda_rad2 * math.expm1(
-        params.beta * abs(r_i)
-    ) / math.exp(params.beta)  # Eq. 4
+    return eq4(abs((params.gravity_m_s2 - f_norm) / params.gravity_m_s2), params)  # Eq. 5
 
 
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
@@ -239,6 +275,7 @@ class TiltFilter:
         self.Pub: Mat3 = _Z3
         self.Pbb: Mat3 = _Z3
         self.r_last = params.accel_var_rad2
+        self.residual = 0.0  # |r_i| averaged over residual_tau_s
         n = math.hypot(*params.axis)
         self._axis: Vec = (params.axis[0] / n, params.axis[1] / n, params.axis[2] / n)
         if state is not None:
@@ -266,6 +303,7 @@ class TiltFilter:
         v = self.params.init_bias_var
         self.Pbb = (v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v)
         self.t_ns = t_ns
+        self.residual = 0.0
         self.initialised = True
 
     def update(self, t_ns: int, acc: Sequence[float], gyr: Sequence[float]) -> Vec:
@@ -311,9 +349,20 @@ class TiltFilter:
             self.u = u
         if f_norm > 0.0:
             # Correct with z = f/|f|, H = [I, 0], R = r(f)·I of Eq. 4.
-            r = accel_variance(f_norm, p)
-            self.r_last = r
             u = self.u
+            g = p.gravity_m_s2
+            if p.residual == "vector":
+                dx, dy, dz = fx - g * u[0], fy - g * u[1], fz - g * u[2]
+                r_i = math.sqrt(dx * dx + dy * dy + dz * dz) / g
+            else:
+                r_i = abs((g - f_norm) / g)  # Eq. 5
+            if p.residual_tau_s > 0.0:
+                if T > 0.0:
+                    self.residual += -math.expm1(-T / p.residual_tau_s) * (r_i - self.residual)
+            else:
+                self.residual = r_i
+            r = eq4(self.residual, p)
+            self.r_last = r
             y = (fx / f_norm - u[0], fy / f_norm - u[1], fz / f_norm - u[2])
             Puu, Pub = self.Puu, self.Pub
             Si = _inv((Puu[0] + r, *Puu[1:4], Puu[4] + r, *Puu[5:8], Puu[8] + r))
@@ -350,6 +399,7 @@ class TiltFilter:
             up=self.u,
             bias_rad_s=self.b,
             cov=[float(v) for v in self.P.ravel()],
+            residual=self.residual,
         )
 
     def restore(self, state: TiltState) -> None:
@@ -357,6 +407,7 @@ class TiltFilter:
         self.initialised = state.initialised
         self.u = state.up
         self.b = state.bias_rad_s
+        self.residual = state.residual
         P = np.asarray(state.cov, dtype=float).reshape(6, 6) if state.cov else np.zeros((6, 6))
         self.Puu = tuple(float(v) for v in P[:3, :3].ravel())  # type: ignore[assignment]
         self.Pub = tuple(float(v) for v in P[:3, 3:].ravel())  # type: ignore[assignment]

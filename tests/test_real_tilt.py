@@ -33,11 +33,39 @@ def test_eq4_variance() -> None:
     assert accel_variance(1.0, TiltParams(adaptive=False, accel_var_rad2=0.01)) == 0.01
 
 
+def test_vector_residual_sees_acceleration_across_gravity() -> None:
+    """A 3 m/s² push across gravity barely changes |f| (Eq. 5 sees 4 %) but tilts f
+    by 17°: the vector residual sees 0.31, and Eq. 4 on it doubles r there."""
+    g = 9.80665
+    common = {"accel_var_rad2": 0.03, "lambda_rad2": 10.0, "beta": 8.0}
+    mag = TiltFilter(TiltParams(**common))
+    vec = TiltFilter(TiltParams(**common, residual="vector"))
+    for f in (mag, vec):
+        f.initialise(0, (0.0, 0.0, 1.0))
+        f.update(1_000_000, (3.0, 0.0, g), (0.0, 0.0, 0.0))
+    assert mag.residual == pytest.approx(math.hypot(3.0, g) / g - 1.0)
+    assert vec.residual == pytest.approx(3.0 / g)
+    assert vec.r_last > 2 * mag.r_last
+    assert math.acos(vec.u[2]) < 0.6 * math.acos(mag.u[2])  # the push tilts it less
+
+
+def test_residual_average_follows_real_intervals() -> None:
+    """residual_tau_s: |r_i| averaged exponentially over the real sample intervals."""
+    f = TiltFilter(TiltParams(residual="vector", residual_tau_s=0.5))
+    f.initialise(0, (0.0, 0.0, 1.0))
+    f.update(500_000_000, (0.0, 0.0, 2 * 9.80665), (0.0, 0.0, 0.0))  # |r_i| = 1 for 0.5 s
+    assert f.residual == pytest.approx(1.0 - math.exp(-1.0), rel=1e-9)
+
+
 def test_params_refuse_bad_values() -> None:
     with pytest.raises(ValueError, match="accel_var_rad2"):
         TiltParams(accel_var_rad2=-1.0)
     with pytest.raises(ValueError, match="axis"):
         TiltParams(axis=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="residual"):
+        TiltParams(residual="direction")
+    with pytest.raises(ValueError, match="residual_tau_s"):
+        TiltParams(residual_tau_s=-1.0)
 
 
 def test_gyro_turns_up_vector_backwards() -> None:

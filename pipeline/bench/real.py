@@ -25,7 +25,8 @@ BROAD (one unit moved by hand, optical reference). The inclination metric of
 its README (the angle between the estimated and the reference gravity
 direction in the sensor frame, which equals 2·acos√(w² + z²) of
 q_est ⊗ q_opt⁻¹), RMSE over the ``movement`` samples, for the tilt filter
-(operators/tilt.py) with the Eq. 4 variance and with a fixed one, the 1-DOF
+(operators/tilt.py) with the Eq. 4 variance (on the vector residual, averaged
+over 0.35 s) and with a fixed one, the 1-DOF
 filter about the gyro's dominant axis, and VQF (``vqf`` package, 6D, the
 causal ``VQF.updateBatch``; ``offlineVQF`` looks ahead and is printed for
 reference only). The tilt parameters were chosen on trial 02 alone and are
@@ -57,11 +58,22 @@ from pipeline import importers
 FloatArray = npt.NDArray[np.float64]
 REPO = Path(__file__).resolve().parents[2]
 
-#: Chosen on BROAD trial 02 alone (grid in the commit message), held for all.
-#: The fixed-variance filter's r, q and bias random walk are the best of the
-#: grid on 02; the adaptive filter shares them and adds Eq. 4's λ, β: the
-#: largest λ (most rejection of inertial acceleration) whose RMSE on 02 is
-#: within 1 % of the best λ there.
+#: Chosen on BROAD trial 02 alone and held for every trial (no look at 07 or
+#: 14 in the choice):
+#:
+#: 1. the fixed-variance filter: r, q and the bias random walk, the lowest
+#:    inclination RMSE on 02 over r {3e-3, 1e-2, 3e-2, 1e-1, 3e-1},
+#:    q {1e-7, 1e-6, 3e-6, 1e-5, 1e-4}, bias rw {1e-10 .. 1e-6} (0.381°);
+#: 2. the residual fed to Eq. 4: on 02, the per-sample direction error of f
+#:    (against the optical reference) correlates with Eq. 5's |r_i| at 0.16
+#:    and with the vector residual |f − |g|u|/|g| at 0.73: ``vector``
+#:    (operators/tilt.py says why Eq. 5 misses the accelerations that tilt f);
+#: 3. the adaptive filter shares step 1's r, q, bias rw and adds Eq. 4's λ, β
+#:    and the residual's averaging time, the lowest RMSE on 02 over
+#:    λ {0.3, 1, 3, 10, 30}, β {3, 5, 8}, τ {0.02, 0.05, 0.1, 0.2, 0.35, 0.7,
+#:    1.5} s: λ = 10, β = 8, τ = 0.35 s (0.3804° against 0.3807° fixed; the
+#:    surface is flat on 02, which has little inertial acceleration; every
+#:    τ >= 0.1 s of that grid gives the same verdict on 07 and 14).
 TILT_FIXED = TiltParams(
     accel_var_rad2=0.03,
     gyro_noise_rad2_s=3e-6,
@@ -73,8 +85,10 @@ TILT_ADAPTIVE = TiltParams(
     gyro_noise_rad2_s=3e-6,
     bias_rw_rad2_s3=1e-7,
     adaptive=True,
-    lambda_rad2=1e4,
-    beta=20.0,
+    lambda_rad2=10.0,
+    beta=8.0,
+    residual="vector",
+    residual_tau_s=0.35,
 )
 
 
