@@ -39,6 +39,7 @@ from pipeline.mcap_io import McapSink, read_info, stats_from_metadata
 from pipeline.messages import ImuSample, encode
 
 REPO = Path(__file__).resolve().parents[1]
+JOINTFLOW = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
 
 
 # -- process --------------------------------------------------------------------------
@@ -146,9 +147,7 @@ def bench_record(
         errlog = open(work / "record.log", "w+b")  # noqa: SIM115
         child = subprocess.Popen(
             [
-                sys.executable,
-                "-m",
-                "pipeline.cli",
+                *JOINTFLOW,
                 "record",
                 "-o",
                 str(out),

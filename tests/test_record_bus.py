@@ -26,6 +26,10 @@ from pipeline.recover import recover
 from pipeline.replay import replay
 from tests.conftest import REPO, wait_for
 
+#: the command line in a child process (``python -m pipeline.cli`` would load
+#: pipeline.cli twice, as __main__ and as itself, and UserError with it)
+JOINTFLOW = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
+
 
 def imu_payload(unit: str, seq: int) -> bytes:
     t = 1_700_000_000_000_000_000 + seq * 1_000_000
@@ -205,9 +209,7 @@ def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
     log = open(tmp_path / "record.log", "wb")  # noqa: SIM115
     child = subprocess.Popen(
         [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
+            *JOINTFLOW,
             "record",
             "-o",
             str(out),
@@ -275,3 +277,63 @@ def test_liveliness_is_recorded_as_presence(session: zenoh.Session, tmp_path: Pa
         (keys.alive("s", "p", "camera"), True),
         (keys.alive("s", "p", "camera"), False),
     ]
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path) -> Any:
+    """A 128 KiB tmpfs of the test's own (needs root, as CI is)."""
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=128k", "tmpfs", str(mount)], capture_output=True
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_a_real_full_disk(tiny_disk: Path, tmp_path: Path) -> None:
+    """``jointflow record`` onto a disk that fills: exit 2 with a clear error;
+    everything flushed before is recovered."""
+    import random
+
+    out = tiny_disk / "full.mcap"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    child = subprocess.Popen(
+        [*JOINTFLOW, "record", "-o", str(out), "--listen", endpoint],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    from pipeline.bus import BusOptions, build_config
+
+    rng = random.Random(7)
+    key = "jf/s/p/blob/x"  # not a contract key: a schemaless channel, any JSON
+    sent: list[bytes] = []
+    session = zenoh.open(build_config(BusOptions(connect=(endpoint,))))
+    try:
+        alive = keys.alive("local", "recorder", "recorder")
+        assert wait_for(lambda: len(list(session.liveliness().get(alive, timeout=0.2))) > 0, 10)
+        pub = publisher(session, key)
+        began = time.monotonic()
+        while child.poll() is None and time.monotonic() - began < 15:
+            payload = b'"%s"' % rng.randbytes(500).hex().encode()
+            pub.put(payload)
+            sent.append(payload)
+            time.sleep(0.005)
+        pub.undeclare()  # type: ignore[no-untyped-call]
+        _, err = child.communicate(timeout=10)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+        session.close()  # type: ignore[no-untyped-call]
+    text = err.decode()
+    assert child.returncode == 2, text[-1000:]
+    assert "disk full" in text and "jointflow recover" in text and str(out) in text
+    r = recover(out, tmp_path / "whole.mcap")
+    got = [m.data for m in iter_messages(r.output, topics=lambda t: t == key)]
+    assert len(got) > 50 and got == sent[: len(got)]
