@@ -395,3 +395,26 @@ def test_clinic_catch_up_query_must_name_the_hubs_prefix(net: Net) -> None:
         assert _reply_keys(net.clinic, "jf/**")[0] == []
     finally:
         drop(qb)
+
+
+def test_clinic_puts_on_a_hubs_keys_do_not_reach_the_hub(net: Net) -> None:
+    """The clinic's catch-up republishes what it missed on the hub's own keys
+    (operators/forwarder.py): the router passes no put on its own keys to a
+    hub (rule s-0412-own-out), so a hub never records its own samples twice.
+    Calibrations still reach it (s-0412-calib-get), from any site, and the
+    marker proves the route: sent after the refused puts, FIFO."""
+    got = Inbox()
+    sub = net.hub_a.declare_subscriber(f"{A}/**", got)
+    sub_calib = net.hub_a.declare_subscriber(f"jf/*/{SUBJECT_A}/calib/**", got)
+    try:
+        first = f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/route"
+        put_until(net.clinic, first, lambda: got.has(first))
+        for key in (f"{A}/imu/thigh_right", f"{A}/angle/knee_right/fused", f"{A}/diag/x"):
+            net.clinic.put(key, b"{}")
+        own_calib = f"{A}/calib/knee_right"
+        net.clinic.put(own_calib, b"{}")
+        wait_for(lambda: got.has(own_calib))
+        assert [k for k in got.keys if "/calib/" not in k] == []
+    finally:
+        drop(sub)
+        drop(sub_calib)

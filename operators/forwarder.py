@@ -1,0 +1,764 @@
+"""forwarder: after an outage, the clinic gets what it missed from the hub's own recording.
+
+zenoh does not buffer through an outage (DESIGN.md §6): a home hub goes on
+estimating and recording locally, and when its link to the clinic returns the
+clinic fetches what it did not receive. One operator kind (``forwarder``), two
+roles (``params.role``):
+
+``serve`` (the home hub, ``ServeCore``, a pure core):
+    Input: a queryable (``Input.kind = "query"``) on ``jf/{site}/{subject}/**``.
+    A selector ``KEYEXPR?t_ns_from=A;t_ns_to=B[;limit=N]`` is answered with the
+    messages of the hub's local recording (the MCAP files of its recorder,
+    ``params.recording``, read while they are being written: every chunk the
+    recorder has flushed, about every second) whose key matches ``KEYEXPR`` and
+    whose publish time (the message's ``t_ns``, ns of the shared clock) lies in
+    ``[A, B]``, oldest first, at most ``N`` (default ``limit``): the payload
+    bytes exactly as recorded, on their original keys. Liveliness records
+    (``alive/``) and payloads the recorder kept as invalid are not served.
+    Outputs: the replies only.
+
+``catch-up`` (the clinic server, ``CatchUpCore``, pure bookkeeping, driven by
+``CatchUpSource``):
+    Inputs: every hub's ``jf/{site}/{subject}/**`` as it arrives live (raw
+    bytes) and the liveliness token ``jf/{site}/{subject}/alive/{forwarder}`` of
+    the hub's serving forwarder. A gap is seen when the token goes and comes
+    back (the link was down) or when the ``seq`` of an ``imu/`` or ``skeleton/``
+    key jumps (samples lost without the token going). Then, ``settle_s`` later
+    (the hub's recorder has flushed what it recorded during the gap), it asks
+    the hub ``jf/{site}/{subject}/**?t_ns_from=…;t_ns_to=…`` for the gap's time
+    range widened by ``margin_s`` on each side, and republishes each reply that
+    the clinic did not already receive: de-duplicated by ``(key, seq)`` for IMU
+    samples and skeleton frames and by ``(key, t_ns)`` for everything else.
+    Outputs: the missed messages, payload bytes unchanged, on their original
+    keys; the clinic's recorder (``jf/**``) records them like any message
+    (log time = when they came; its missing-``seq`` statistics fill back in).
+    The router's access control does not pass these puts on to the hub
+    (a hub receives no ``put`` on its own keys but calibrations,
+    deploy/zenoh/router.json5), so a hub never records its own samples twice.
+
+    ``CatchUpSource`` holds a zenoh session of its own (WORKAROUND, see below):
+    the adapter gives a core no way to query when it decides to (only
+    ``startup_queries``), so this source opens a second session from
+    ``params.zenoh_config`` (the machine's own configuration file, e.g.
+    deploy/zenoh/clinic-server.json5) for its subscriptions and queries, and
+    publishes through the adapter (``SourceIO.publish``) like any operator.
+    Requested of pipeline/: a query-on-demand output from ``step``/``tick``,
+    after which the catch-up becomes a plain core on the machine's session.
+
+Why the time range and not only the missing ``seq`` ranges: angles,
+calibrations and diagnostics carry no ``seq``, and the hub's recording holds
+them too; one range per gap fetches all of them, and de-duplication drops the
+overlap with what arrived live.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import logging
+import os
+import struct
+import threading
+import time
+import zlib
+from collections import Counter, deque
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import msgspec
+import zstandard
+
+from pipeline import keys
+from pipeline.core import Context, Core, Input, Outputs, Skip, SourceIO
+
+log = logging.getLogger(__name__)
+
+DEFAULT_LIMIT = 20_000
+#: kinds whose messages carry a device ``seq`` (de-duplicated by it, gaps seen by it)
+SEQ_KINDS = ("imu", "skeleton")
+
+
+# -- selectors -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Range:
+    """What a catch-up query asks for: ``keyexpr`` with ``t_ns`` in ``[t_from, t_to]``."""
+
+    keyexpr: str
+    t_from: int
+    t_to: int
+    limit: int = DEFAULT_LIMIT
+
+    def selector(self) -> str:
+        return f"{self.keyexpr}?t_ns_from={self.t_from};t_ns_to={self.t_to};limit={self.limit}"
+
+
+def parse_selector(selector: str, *, max_limit: int = DEFAULT_LIMIT) -> Range:
+    """``KEYEXPR?t_ns_from=A;t_ns_to=B[;limit=N]`` (``;`` or ``&`` between
+    parameters); raises ``Skip`` with the reason on anything else."""
+    keyexpr, _, query = selector.partition("?")
+    params: dict[str, str] = {}
+    for part in query.replace("&", ";").split(";"):
+        if part:
+            name, _, value = part.partition("=")
+            params[name] = value
+    try:
+        t_from = int(params["t_ns_from"])
+        t_to = int(params["t_ns_to"])
+        limit = int(params.get("limit", max_limit))
+    except (KeyError, ValueError):
+        raise Skip("selector without t_ns_from and t_ns_to") from None
+    if t_to < t_from or limit <= 0:
+        raise Skip("empty range in selector")
+    try:
+        keys.intersects(keyexpr, keyexpr)
+    except Exception:
+        raise Skip("bad key expression in selector") from None
+    return Range(keyexpr, t_from, t_to, min(limit, max_limit))
+
+
+# -- reading a recording while it is written ---------------------------------------
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_FOOTER = 0x04, 0x05, 0x06, 0x02
+_HEAD = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+
+
+@dataclass
+class _Chunk:
+    offset: int  # of the chunk's record body in the file
+    length: int
+    pub_min: int
+    pub_max: int
+
+
+@dataclass
+class _File:
+    path: Path
+    scanned: int = len(_MAGIC)  # offset of the first record not yet indexed
+    done: bool = False  # the footer was read: the file is complete
+    channels: dict[int, tuple[str, bool]] = field(default_factory=dict)  # id -> (topic, serve)
+    chunks: list[_Chunk] = field(default_factory=list)
+
+
+class RecordingIndex:
+    """The messages of a recorder's MCAP files, by publish time, read as they grow.
+
+    ``paths`` (a callable) lists the files; each is indexed incrementally: the
+    complete top-level records after the last indexed one are read (a record
+    cut at the end of a file being written is left for next time), each chunk
+    decompressed once to learn its channels and its publish-time span. A
+    query decompresses only the chunks whose span meets its range. Files from
+    a recorder killed mid-write are read up to their last complete chunk.
+    """
+
+    def __init__(self, paths: Callable[[], list[Path]]) -> None:
+        self._paths = paths
+        self._files: dict[Path, _File] = {}
+        self._dctx = zstandard.ZstdDecompressor()
+        self.errors: Counter[str] = Counter()
+
+    def refresh(self) -> None:
+        for path in self._paths():
+            f = self._files.get(path)
+            if f is None:
+                f = self._files[path] = _File(path)
+            if not f.done:
+                self._scan(f)
+
+    def _scan(self, f: _File) -> None:
+        try:
+            size = f.path.stat().st_size
+            with open(f.path, "rb") as fh:
+                if size < len(_MAGIC):
+                    return  # just created: nothing written yet
+                if f.scanned == len(_MAGIC) and fh.read(len(_MAGIC)) != _MAGIC:
+                    self.errors["not an MCAP file"] += 1
+                    f.done = True
+                    return
+                fh.seek(f.scanned)
+                pos = f.scanned
+                while pos + _HEAD.size <= size:
+                    head = fh.read(_HEAD.size)
+                    op, n = _HEAD.unpack(head)
+                    body = pos + _HEAD.size
+                    if body + n > size:
+                        break  # being written: next time
+                    if op == _OP_CHUNK:
+                        self._index_chunk(f, fh.read(n), body)
+                    elif op == _OP_CHANNEL:
+                        self._channel(f, fh.read(n))
+                    elif op == _OP_FOOTER:
+                        f.done = True
+                        pos = body + n
+                        break
+                    else:
+                        fh.seek(n, os.SEEK_CUR)
+                    pos = body + n
+                f.scanned = pos
+        except (OSError, ValueError, struct.error, zstandard.ZstdError) as e:
+            self.errors[type(e).__name__] += 1
+            log.warning("forwarder: %s unreadable after offset %d: %s", f.path, f.scanned, e)
+            f.done = True
+
+    def _channel(self, f: _File, body: bytes) -> None:
+        cid, _schema = struct.unpack_from("<HH", body, 0)
+        (n,) = struct.unpack_from("<I", body, 4)
+        topic = body[8 : 8 + n].decode()
+        p = 8 + n
+        (n,) = struct.unpack_from("<I", body, p)
+        p += 4 + n
+        (mlen,) = struct.unpack_from("<I", body, p)
+        invalid = b"jointflow.invalid" in body[p + 4 : p + 4 + mlen]
+        f.channels[cid] = (topic, not invalid and _served(topic))
+
+    def _records(self, body: bytes) -> bytes:
+        # chunk: start u64, end u64, uncompressed size u64, crc u32, compression, records
+        size, crc = struct.unpack_from("<QI", body, 16)
+        (clen,) = struct.unpack_from("<I", body, 28)
+        compression = body[32 : 32 + clen].decode()
+        p = 32 + clen
+        (rlen,) = struct.unpack_from("<Q", body, p)
+        raw = body[p + 8 : p + 8 + rlen]
+        if compression == "zstd":
+            data = self._dctx.decompress(raw, max_output_size=size)
+        elif compression == "":
+            data = raw
+        else:
+            raise ValueError(f"chunk compression {compression!r} not supported")
+        if crc and zlib.crc32(data) != crc:
+            raise ValueError("chunk CRC mismatch")
+        return bytes(data)
+
+    def _index_chunk(self, f: _File, body: bytes, offset: int) -> None:
+        data = self._records(body)
+        lo, hi = 2**64, -1
+        p, end = 0, len(data)
+        while p < end:
+            op, n = _HEAD.unpack_from(data, p)
+            b = p + _HEAD.size
+            if op == _OP_MESSAGE:
+                pub = _MSG.unpack_from(data, b)[3]
+                lo, hi = min(lo, pub), max(hi, pub)
+            elif op == _OP_CHANNEL:
+                self._channel(f, data[b : b + n])
+            p = b + n
+        if hi >= 0:
+            f.chunks.append(_Chunk(offset, len(body), lo, hi))
+
+    def messages(self, want: Range) -> Iterator[tuple[str, int, bytes]]:
+        """``(key, t_ns, payload)`` in ``want``, sorted by ``t_ns`` (ties in file order)."""
+        self.refresh()
+        matches: dict[str, bool] = {}
+        found: list[tuple[int, int, str, bytes]] = []
+        order = 0
+        for f in self._files.values():
+            chunks = [c for c in f.chunks if c.pub_max >= want.t_from and c.pub_min <= want.t_to]
+            if not chunks:
+                continue
+            try:
+                with open(f.path, "rb") as fh:
+                    for c in chunks:
+                        fh.seek(c.offset)
+                        data = self._records(fh.read(c.length))
+                        p, end = 0, len(data)
+                        while p < end:
+                            op, n = _HEAD.unpack_from(data, p)
+                            b = p + _HEAD.size
+                            if op == _OP_MESSAGE:
+                                cid, _seq, _log, pub = _MSG.unpack_from(data, b)
+                                if want.t_from <= pub <= want.t_to:
+                                    topic, serve = f.channels.get(cid, ("", False))
+                                    ok = matches.get(topic)
+                                    if ok is None:
+                                        ok = matches[topic] = serve and keys.intersects(
+                                            want.keyexpr, topic
+                                        )
+                                    if ok:
+                                        found.append((pub, order, topic, data[b + 22 : b + n]))
+                                        order += 1
+                            p = b + n
+            except (OSError, ValueError, struct.error, zstandard.ZstdError) as e:
+                self.errors[type(e).__name__] += 1
+                log.warning("forwarder: reading %s: %s", f.path, e)
+        found.sort(key=lambda m: (m[0], m[1]))
+        for pub, _, topic, payload in found:
+            yield topic, pub, payload
+
+
+def _served(topic: str) -> bool:
+    try:
+        return keys.parse(topic).kind != "alive"
+    except ValueError:
+        return False
+
+
+def recording_files(out: Path) -> list[Path]:
+    """The files a recorder with output ``out`` writes: ``NAME.mcap``, after a
+    restart ``NAME-1.mcap`` …, rotated ``NAME_0000.mcap`` … (not ``-recovered``)."""
+    pattern = str(out.with_name(f"{glob.escape(out.stem)}*{out.suffix or '.mcap'}"))
+    return sorted(
+        Path(p)
+        for p in glob.glob(pattern)
+        if "-recovered" not in Path(p).name and Path(p).is_file()
+    )
+
+
+# -- the hub side ---------------------------------------------------------------------
+
+
+class ServeCore(Core):
+    """The home hub's forwarder: answers catch-up queries from its recording."""
+
+    def __init__(
+        self, name: str, *, keyexpr: str, index: RecordingIndex, limit: int = DEFAULT_LIMIT
+    ) -> None:
+        super().__init__(name)
+        self.keyexpr = keyexpr
+        self.index = index
+        self.limit = limit
+        self.queries = 0
+        self.served = 0
+
+    def inputs(self) -> Sequence[Input]:
+        return [Input(self.keyexpr, kind="query")]
+
+    def answer(self, selector: str) -> Outputs:
+        want = parse_selector(selector, max_limit=self.limit)
+        self.queries += 1
+        for n, (key, _t, payload) in enumerate(self.index.messages(want)):
+            if n >= want.limit:
+                break
+            self.served += 1
+            yield key, payload
+
+    def notes(self) -> dict[str, str]:
+        out = {"queries": str(self.queries), "served": str(self.served)}
+        if self.index.errors:
+            out["read_errors"] = str(sum(self.index.errors.values()))
+        return out
+
+
+# -- the clinic side --------------------------------------------------------------------
+
+
+class _Ident(msgspec.Struct):
+    t_ns: int | None = None
+    seq: int | None = None
+
+
+_ident = msgspec.json.Decoder(_Ident)
+Ident = tuple[str, int]
+
+
+def ident(kind: str, payload: bytes) -> tuple[Ident, int | None, int | None]:
+    """``(id, t_ns, seq)`` of a payload: the id is ``("seq", seq)`` for IMU
+    samples and skeleton frames, ``("t", t_ns)`` otherwise, a digest of the
+    bytes when the payload carries neither."""
+    try:
+        m = _ident.decode(payload)
+    except msgspec.DecodeError:
+        m = _Ident()
+    if kind in SEQ_KINDS and m.seq is not None:
+        return ("seq", m.seq), m.t_ns, m.seq
+    if m.t_ns is not None:
+        return ("t", m.t_ns), m.t_ns, None
+    digest = int.from_bytes(hashlib.blake2b(payload, digest_size=8).digest(), "big")
+    return ("h", digest), None, None
+
+
+@dataclass
+class _Key:
+    seen: dict[Ident, int] = field(default_factory=dict)  # id -> t_ns it carried (for pruning)
+    last_seq: int | None = None
+    last_t: int | None = None
+
+
+@dataclass
+class _Hub:
+    site: str
+    subject: str
+    prefix: str
+    token: str
+    alive: bool | None = None
+    last_live_ns: int | None = None  # newest t_ns received live from this hub
+    lost_from_ns: int | None = None  # the token went: the gap starts here
+    pending: list[list[int]] = field(default_factory=list)  # [t_from, t_to or -1, due_ns]
+    keys: dict[str, _Key] = field(default_factory=dict)
+
+
+class CatchUpParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The clinic side: ``hubs`` as ``"site/subject"``."""
+
+    hubs: list[str]
+    role: Literal["catch-up"] = "catch-up"
+    forwarder: str = "forwarder"  # the hubs' serving operator (its alive/ token)
+    margin_s: float = 2.0
+    settle_s: float = 2.0
+    keep_s: float = 60.0
+    limit: int = DEFAULT_LIMIT
+    query_timeout_s: float = 60.0
+    zenoh_config: str | None = None  # WORKAROUND: the session of CatchUpSource
+
+    def __post_init__(self) -> None:
+        if not self.hubs:
+            raise ValueError("hubs must name at least one 'site/subject'")
+        for h in self.hubs:
+            site, sep, subject = h.partition("/")
+            if not sep:
+                raise ValueError(f"hub {h!r} is not 'site/subject'")
+            keys.prefix(site, subject)
+        for name in ("margin_s", "settle_s", "keep_s", "query_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.limit <= 0:
+            raise ValueError(f"limit must be > 0, got {self.limit!r}")
+
+
+class CatchUpCore:
+    """What the clinic received from each hub, what it missed, what to ask.
+
+    Pure: no zenoh, no clock (``now_ns`` is passed in). ``live`` for each
+    message received live, ``presence`` for the hub's forwarder token,
+    ``due`` for the queries to make now, ``reply`` for each reply (True:
+    republish it), ``finished`` when a query is over.
+    """
+
+    def __init__(self, p: CatchUpParams) -> None:
+        self.p = p
+        self.margin_ns = int(p.margin_s * 1e9)
+        self.settle_ns = int(p.settle_s * 1e9)
+        self.keep_ns = int(p.keep_s * 1e9)
+        self.hubs: dict[str, _Hub] = {}
+        for h in p.hubs:
+            site, _, subject = h.partition("/")
+            prefix = keys.prefix(site, subject)
+            token = keys.alive(site, subject, p.forwarder)
+            self.hubs[prefix] = _Hub(site, subject, prefix, token)
+        self.counts: Counter[str] = Counter()
+        self.last_range = ""
+
+    def hub_of(self, key: str) -> _Hub | None:
+        parts = key.split("/", 3)
+        return self.hubs.get("/".join(parts[:3])) if len(parts) >= 4 else None
+
+    def _hub_of_range(self, want: Range) -> _Hub | None:
+        return self.hubs.get("/".join(want.keyexpr.split("/")[:3]))
+
+    def live(self, key: str, payload: bytes, now_ns: int) -> None:
+        hub = self.hub_of(key)
+        if hub is None:
+            return
+        kind = key.split("/")[3]
+        if kind == "alive":
+            return
+        i, t_ns, seq = ident(kind, payload)
+        k = hub.keys.get(key)
+        if k is None:
+            k = hub.keys[key] = _Key()
+        if i in k.seen:
+            self.counts["live duplicate"] += 1
+            return
+        k.seen[i] = t_ns if t_ns is not None else now_ns
+        self.counts["live"] += 1
+        if t_ns is not None and (hub.last_live_ns is None or t_ns > hub.last_live_ns):
+            hub.last_live_ns = t_ns
+        if seq is not None:
+            if k.last_seq is not None and seq > k.last_seq + 1 and k.last_t is not None:
+                # samples lost without the token going: ask for the gap
+                self.counts["seq gaps"] += 1
+                t_to = t_ns if t_ns is not None else now_ns
+                self._ask(hub, k.last_t - self.margin_ns, t_to + self.margin_ns, now_ns)
+            if k.last_seq is None or seq > k.last_seq or k.last_seq - seq > 1000:
+                k.last_seq, k.last_t = seq, t_ns
+
+    def presence(self, token: str, alive: bool, now_ns: int) -> None:
+        hub = next((h for h in self.hubs.values() if h.token == token), None)
+        if hub is None:
+            return
+        was = hub.alive
+        hub.alive = alive
+        if not alive and was:
+            self.counts["hub lost"] += 1
+            start = hub.last_live_ns if hub.last_live_ns is not None else now_ns
+            hub.lost_from_ns = start - self.margin_ns
+        elif alive and was is False and hub.lost_from_ns is not None:
+            self.counts["hub back"] += 1
+            # t_to is resolved when the query is made (-1): up to then + margin
+            hub.pending.append([hub.lost_from_ns, -1, now_ns + self.settle_ns])
+            hub.lost_from_ns = None
+
+    def _ask(self, hub: _Hub, t_from: int, t_to: int, now_ns: int) -> None:
+        for r in hub.pending:  # merge with a range not asked yet
+            if r[1] != -1 and t_from <= r[1] and t_to >= r[0]:
+                r[0], r[1] = min(r[0], t_from), max(r[1], t_to)
+                return
+        hub.pending.append([t_from, t_to, now_ns + self.settle_ns])
+
+    def due(self, now_ns: int) -> list[Range]:
+        out: list[Range] = []
+        for hub in self.hubs.values():
+            if hub.alive is False:
+                continue  # nobody to ask; the range waits for the token
+            keep = []
+            for r in hub.pending:
+                if r[2] <= now_ns:
+                    t_to = r[1] if r[1] != -1 else now_ns + self.margin_ns
+                    out.append(
+                        Range(keys.subject_all(hub.site, hub.subject), r[0], t_to, self.p.limit)
+                    )
+                else:
+                    keep.append(r)
+            hub.pending = keep
+        return out
+
+    def reply(self, want: Range, key: str, payload: bytes) -> bool:
+        """Whether a reply is new to the clinic (then it is counted as seen)."""
+        hub = self.hub_of(key)
+        if hub is None or not keys.intersects(want.keyexpr, key):
+            self.counts["reply outside the hub"] += 1
+            return False
+        kind = key.split("/")[3]
+        if kind == "alive":
+            return False
+        i, t_ns, _seq = ident(kind, payload)
+        if t_ns is not None and not want.t_from <= t_ns <= want.t_to:
+            self.counts["reply outside the range"] += 1
+            return False
+        k = hub.keys.get(key)
+        if k is None:
+            k = hub.keys[key] = _Key()
+        if i in k.seen:
+            self.counts["already received"] += 1
+            return False
+        k.seen[i] = t_ns if t_ns is not None else want.t_to
+        self.counts["caught up"] += 1
+        return True
+
+    def finished(self, want: Range, replies: int, last_t: int | None, now_ns: int) -> None:
+        """A query is over: a full page (``limit`` replies) asks for the rest."""
+        self.counts["queries"] += 1
+        self.last_range = f"{want.keyexpr} {want.t_from}..{want.t_to}: {replies}"
+        if replies >= want.limit and last_t is not None:
+            hub = self._hub_of_range(want)
+            if hub is not None:
+                nxt = max(last_t, want.t_from + 1)
+                hub.pending.append([nxt, want.t_to, now_ns])
+
+    def failed(self, want: Range, now_ns: int) -> None:
+        """A query failed (hub gone again): ask again when it is back."""
+        self.counts["queries failed"] += 1
+        hub = self._hub_of_range(want)
+        if hub is not None:
+            hub.pending.append([want.t_from, want.t_to, now_ns + self.settle_ns])
+
+    def prune(self, now_ns: int) -> None:
+        """Forget ids older than ``keep_s`` and than any gap still to ask."""
+        for hub in self.hubs.values():
+            floor = now_ns - self.keep_ns
+            starts = [r[0] for r in hub.pending]
+            if hub.lost_from_ns is not None:
+                starts.append(hub.lost_from_ns)
+            if starts:
+                floor = min(floor, *starts)
+            for k in hub.keys.values():
+                if k.seen and min(k.seen.values()) < floor:
+                    k.seen = {i: t for i, t in k.seen.items() if t >= floor}
+
+    def notes(self) -> dict[str, str]:
+        out = {name.replace(" ", "_"): str(n) for name, n in sorted(self.counts.items())}
+        if self.last_range:
+            out["last_query"] = self.last_range
+        return out
+
+
+class CatchUpSource(Core):
+    """Runs ``CatchUpCore`` on a zenoh session of its own (WORKAROUND).
+
+    The adapter has no query on demand, so this source subscribes, watches
+    tokens and queries on ``session`` (given, or opened from
+    ``params.zenoh_config``), and republishes through ``SourceIO.publish``
+    (the machine's session, so the clinic's recorder on it records the
+    replies). Zenoh callbacks only enqueue; everything else runs on the
+    source's own thread.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        p: CatchUpParams,
+        *,
+        config_file: str | None = None,
+        session: Any = None,
+    ) -> None:
+        super().__init__(name)
+        self.p = p
+        self.core = CatchUpCore(p)
+        self._config_file = config_file
+        self._session = session
+
+    def outputs(self) -> Sequence[str]:
+        return [keys.subject_all(h.site, h.subject) for h in self.core.hubs.values()]
+
+    def notes(self) -> dict[str, str]:
+        return self.core.notes()
+
+    def run(self, io: SourceIO) -> None:
+        import zenoh
+
+        own = self._session is None
+        if own:
+            if self._config_file is None:
+                raise ValueError(f"{self.name}: catch-up needs zenoh_config (its own session)")
+            session = zenoh.open(zenoh.Config.from_file(self._config_file))
+        else:
+            session = self._session
+        queue: deque[tuple[str, str, Any, int]] = deque()
+        wake = threading.Event()
+
+        def on_sample(sample: Any) -> None:
+            queue.append(("live", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            wake.set()
+
+        def on_token(sample: Any) -> None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            queue.append(("token", str(sample.key_expr), alive, time.time_ns()))
+            wake.set()
+
+        declared: list[Any] = []
+        try:
+            for hub in self.core.hubs.values():
+                declared.append(
+                    session.declare_subscriber(keys.subject_all(hub.site, hub.subject), on_sample)
+                )
+                declared.append(
+                    session.liveliness().declare_subscriber(hub.token, on_token, history=True)
+                )
+            next_prune = time.monotonic() + 1.0
+            while not io.stopped:
+                wake.wait(0.1)
+                wake.clear()
+                while queue:
+                    what, key, value, t = queue.popleft()
+                    if what == "live":
+                        self.core.live(key, value, t)
+                    else:
+                        self.core.presence(key, value, t)
+                for want in self.core.due(time.time_ns()):
+                    self._fetch(session, io, want, queue, wake)
+                if time.monotonic() >= next_prune:
+                    self.core.prune(time.time_ns())
+                    next_prune = time.monotonic() + 1.0
+        finally:
+            for d in declared:
+                try:
+                    d.undeclare()
+                except Exception as e:  # the session is closing
+                    log.debug("undeclare: %s", e)
+            if own:
+                session.close()  # type: ignore[no-untyped-call]
+
+    def _fetch(
+        self,
+        session: Any,
+        io: SourceIO,
+        want: Range,
+        queue: deque[tuple[str, str, Any, int]],
+        wake: threading.Event,
+    ) -> None:
+        import zenoh
+
+        # What arrived live up to now is marked seen before the replies are judged.
+        while queue:
+            what, key, value, t = queue.popleft()
+            if what == "live":
+                self.core.live(key, value, t)
+            else:
+                self.core.presence(key, value, t)
+        t0 = time.monotonic()
+        n, last_t, new = 0, None, 0
+        try:
+            replies = session.get(want.selector(), timeout=self.p.query_timeout_s)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                key, payload = str(reply.ok.key_expr), reply.ok.payload.to_bytes()
+                n += 1
+                _i, t_ns, _s = ident(key.split("/")[3] if key.count("/") >= 3 else "", payload)
+                if t_ns is not None:
+                    last_t = t_ns if last_t is None else max(last_t, t_ns)
+                if self.core.reply(want, key, payload):
+                    io.publish(key, payload)
+                    new += 1
+        except zenoh.ZError as e:
+            log.warning("%s: catch-up query %s failed: %s", self.name, want.selector(), e)
+            self.core.failed(want, time.time_ns())
+            return
+        self.core.finished(want, n, last_t, time.time_ns())
+        log.info(
+            "%s: caught up %d of %d replies for %s in %.2f s",
+            self.name,
+            new,
+            n,
+            want.selector(),
+            time.monotonic() - t0,
+        )
+
+
+# -- factory ------------------------------------------------------------------------------
+
+
+class ServeParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The hub side: ``recording`` is the ``out`` of the hub's recorder."""
+
+    recording: str
+    role: Literal["serve"] = "serve"
+    keyexpr: str = ""  # default jf/{site}/{subject}/**
+    limit: int = DEFAULT_LIMIT
+
+    def __post_init__(self) -> None:
+        if self.limit <= 0:
+            raise ValueError(f"limit must be > 0, got {self.limit!r}")
+
+
+def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
+    """Factory for ``kind = "forwarder"``: ``role = "serve"`` (ServeParams) or
+    ``role = "catch-up"`` (CatchUpParams)."""
+    role = params.get("role", "serve")
+    try:
+        if role == "serve":
+            sp = msgspec.convert(params, ServeParams)
+            out = Path(sp.recording)
+            if not out.is_absolute():
+                out = Path(ctx.base_dir) / out
+            keyexpr = sp.keyexpr or keys.subject_all(ctx.site, ctx.subject)
+            keys.intersects(keyexpr, keyexpr)
+            index = RecordingIndex(lambda: recording_files(out))
+            return ServeCore(name, keyexpr=keyexpr, index=index, limit=sp.limit)
+        if role == "catch-up":
+            cp = msgspec.convert(params, CatchUpParams)
+            config = cp.zenoh_config
+            if config is not None and not Path(config).is_absolute():
+                config = str(Path(ctx.base_dir) / config)
+            return CatchUpSource(name, cp, config_file=config)
+    except msgspec.ValidationError as e:
+        raise ValueError(f"forwarder {name}: {e}") from None
+    raise ValueError(f"forwarder {name}: role {role!r} is not 'serve' or 'catch-up'")
+
+
+__all__ = [
+    "CatchUpCore",
+    "CatchUpParams",
+    "CatchUpSource",
+    "Range",
+    "RecordingIndex",
+    "ServeCore",
+    "ServeParams",
+    "make",
+    "parse_selector",
+    "recording_files",
+]
