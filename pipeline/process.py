@@ -172,6 +172,8 @@ def process_file(
     }
     diag_key = keys.diag(site, subject, name)
     truth: dict[str, tuple[list[int], list[float]]] = {}
+    truth_topics = {c.topic for c in info.channels.values() if "/truth/" in c.topic}
+    has_truth = bool(truth_topics)
     estimates: dict[tuple[str, str], tuple[list[int], list[float]]] = {}
     span = max(1, info.end_ns - info.start_ns)
     began = time.perf_counter()
@@ -206,7 +208,7 @@ def process_file(
                 else:
                     payload = encode(out_msg)
                     t_ns = out_msg.t_ns  # type: ignore[attr-defined]
-                    if type(out_msg) is JointAngle:
+                    if has_truth and type(out_msg) is JointAngle:
                         series = estimates.get((out_msg.joint, out_msg.source))
                         if series is None:
                             series = estimates[(out_msg.joint, out_msg.source)] = ([], [])
@@ -240,7 +242,7 @@ def process_file(
             if copy_inputs:
                 write(m.topic, m.data, log_ns, m.publish_ns)
                 n_out += 1
-            if m.topic.find("/truth/") > 0:
+            if has_truth and m.topic in truth_topics:
                 _collect_truth(truth, m)
             r = route(m.topic)
             inp = r.input

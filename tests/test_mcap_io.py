@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from pipeline import keys
+from pipeline.core import Presence
 from pipeline.mcap_io import (
     ChannelStats,
     McapSink,
@@ -36,7 +37,7 @@ from pipeline.messages import (
     encode,
 )
 
-TYPES = (ImuSample, SkeletonFrame, JointAngle, CalibState, OperatorDiag, FilterDiag)
+TYPES = (ImuSample, SkeletonFrame, JointAngle, CalibState, OperatorDiag, FilterDiag, Presence)
 
 
 def foxglove_parsable(schema: dict[str, Any], path: str = "") -> None:
@@ -77,6 +78,7 @@ def test_kind_to_type() -> None:
     assert message_type("jf/a/p/diag/est") is OperatorDiag
     assert message_type("jf/a/p/diag/est/filter/knee_left") is FilterDiag
     assert message_type("jf/a/p/diag/est/other") is None
+    assert message_type("jf/a/p/alive/camera") is Presence
     assert message_type("not/a/jointflow/key/x") is None
 
 
