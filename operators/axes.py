@@ -85,6 +85,21 @@ class AxisFit:
     def signed_axes(self) -> SignedAxes:
         return nearest_signed_axes(self.rotation, self.along, self.normal)
 
+    def toml(self, name: str, segment: str) -> str:
+        """The ``[units.NAME]`` entry with the fitted vectors themselves (a
+        SESSION.toml axis may be a 3-vector: no rounding cost)."""
+
+        def v(x: FloatArray) -> str:
+            return "[" + ", ".join(f"{c:.4f}" for c in x.tolist()) + "]"
+
+        return (
+            f"[units.{name}]  # found from data (vectors)\n"
+            f'segment = "{segment}"\n'
+            f"rotation = {v(self.rotation)}\n"
+            f"along = {v(self.along)}\n"
+            f"normal = {v(self.normal)}\n"
+        )
+
 
 @dataclass(frozen=True)
 class SignedAxes:
@@ -325,7 +340,8 @@ PLACEMENT_SEGMENTS: dict[str, tuple[str, str, str]] = {
 def describe_recording(path: str | Path, *, fraction: float = 1.0) -> str:
     """The axis set-up of each unit of a recording with a camera (the first
     ``fraction`` of the camera's span), as a SESSION.toml ``[units]`` entry
-    with the fit's figures: what ``jointflow import utd-mhad --axes`` prints."""
+    (vectors, then the signed-axis rounding as a comment) with the fit's
+    figures: what ``jointflow import utd-mhad --axes`` prints."""
     from pipeline.importers import load_recording
 
     rec = load_recording(path)
@@ -346,6 +362,9 @@ def describe_recording(path: str | Path, *, fraction: float = 1.0) -> str:
             f"{math.degrees(fit.gyro_residual_rad):.1f}° accel "
             f"{math.degrees(fit.accel_residual_rad):.1f}°, gyro vs accel axis "
             f"{math.degrees(fit.axis_disagreement_rad):.0f}°, {fit.samples} samples\n"
-            + signed.toml(unit, seg)
+            + fit.toml(unit, seg)
+            + "# or rounded to signed sensor axes:\n"
+            + "\n".join("# " + line for line in signed.toml(unit, seg).splitlines())
+            + "\n"
         )
     return "\n".join(out)

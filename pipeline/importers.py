@@ -18,8 +18,13 @@ The inertial stream is taken at its nominal 50 Hz; the skeleton frames are
 spread evenly over the same span as the inertial samples ("span alignment":
 first frame at the first sample, last frame at the last sample), which is
 what the streams' claimed synchronisation implies and what the data support
-(docs/datasets.md). ``--skeleton-offset-ms`` shifts the skeleton if a user
-knows better.
+(docs/datasets.md). ``--align estimate`` instead finds the skeleton's
+offset and rate from the data (``estimate_alignment``: the time map under
+which the integrated gyro rate explains the camera's inclination of the
+unit's segment best); on the thigh trials it finds the skeleton spanning
+5–10 % more time than the inertial stream, centred on it. Frames that fall
+outside the inertial span are kept. ``--skeleton-offset-ms`` shifts the
+skeleton if a user knows better.
 
   keys: ``jf/{site}/{subject}/imu/{unit}`` (ImuSample; unit ``thigh_right``
   for actions 22–27, ``wrist_right`` for 1–21, the dataset's placements) and
@@ -157,14 +162,72 @@ def span_times(n: int, *, t0_ns: int, span_ns: int) -> list[int]:
     return [t0_ns + round(k * span_ns / (n - 1)) for k in range(n)]
 
 
+@dataclass(frozen=True)
+class Alignment:
+    """Skeleton time map: frame k at t0 + offset_s + scale·k·span/(T − 1) (span
+    alignment is scale 1, offset 0), with the fit's residual (rad) and the
+    slope of the camera's angle on the integrated gyro rate."""
+
+    scale: float
+    offset_s: float
+    residual_rad: float
+    slope: float
+
+
+def estimate_alignment(
+    imu_t_ns: npt.NDArray[np.int64],
+    gyr: FloatArray,
+    frame_phi: FloatArray,
+    *,
+    scales: FloatArray | None = None,
+    offsets_s: FloatArray | None = None,
+    min_coverage: float = 0.9,
+) -> Alignment:
+    """The skeleton's offset and rate against the inertial stream (files without
+    timestamps). For each candidate map (scale 0.85–1.15 of the span, offset
+    ±0.3 s, at least ``min_coverage`` of the frames inside the inertial span),
+    the camera's segment angle φ is regressed on the integrated rate about the
+    gyro's principal axis (Eq. 2) plus an offset and a drift; the map with the
+    smallest residual wins. The slope is left free: the Kinect's thigh angle
+    moves 0.65–1.05× the unit's on these trials, which no time map explains."""
+    from operators.axes import dominant_axis
+
+    t = (np.asarray(imu_t_ns) - imu_t_ns[0]).astype(float) * 1e-9
+    axis, _ = dominant_axis(gyr)
+    rate = np.asarray(gyr) @ axis
+    angle = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
+    frames = len(frame_phi)
+    base = np.linspace(0.0, t[-1], frames)
+    sc = np.arange(0.85, 1.1501, 0.01) if scales is None else scales
+    of = np.arange(-0.3, 0.3001, 0.01) if offsets_s is None else offsets_s
+    best: Alignment | None = None
+    for scale in sc.tolist():
+        for off in of.tolist():
+            tc = off + scale * base
+            inside = (tc >= 0.0) & (tc <= t[-1])
+            if inside.sum() < max(3, min_coverage * frames):
+                continue
+            g = np.interp(tc[inside], t, angle)
+            design = np.column_stack([g, np.ones_like(g), tc[inside]])
+            sol, *_ = np.linalg.lstsq(design, frame_phi[inside], rcond=None)
+            res = float(np.sqrt(np.mean((design @ sol - frame_phi[inside]) ** 2)))
+            if best is None or res < best.residual_rad:
+                best = Alignment(float(scale), float(off), res, abs(float(sol[0])))
+    if best is None:
+        raise ImportError_("estimate_alignment: no candidate time map covers the frames")
+    return best
+
+
 def read_utd(
     inertial: Path,
     skeleton: Path,
     *,
     t0_ns: int = DEFAULT_T0_NS,
     skeleton_offset_ns: int = 0,
+    align: str = "span",
 ) -> UtdTrial:
-    """Read a UTD-MHAD pair: convert units, assign times (span alignment)."""
+    """Read a UTD-MHAD pair: convert units, assign times (``align``: ``span``,
+    or ``estimate`` with ``estimate_alignment``)."""
     stem = inertial.name.removesuffix(".mat").removesuffix("_inertial")
     stem_s = skeleton.name.removesuffix(".mat").removesuffix("_skeleton")
     if stem != stem_s:
@@ -184,9 +247,10 @@ def read_utd(
     n, frames = len(d), k.shape[2]
     period_ns = round(1e9 / UTD_IMU_RATE_HZ)
     imu_t = [t0_ns + i * period_ns for i in range(n)]
-    skel_t = span_times(frames, t0_ns=t0_ns + skeleton_offset_ns, span_ns=(n - 1) * period_ns)
     acc = d[:, :3] * G_STANDARD
     gyr = np.radians(d[:, 3:])
+    span_ns = (n - 1) * period_ns
+    skel_t = span_times(frames, t0_ns=t0_ns + skeleton_offset_ns, span_ns=span_ns)
     joints = [
         {
             name: (float(x), float(y), float(z))
@@ -194,6 +258,18 @@ def read_utd(
         }
         for f in range(frames)
     ]
+    if align == "estimate":
+        from operators import axes
+
+        _, prox, dist = axes.PLACEMENT_SEGMENTS[utd_placement(action)]
+        phi = axes.segment_inclination(joints, prox, dist)
+        a = estimate_alignment(np.asarray(imu_t, dtype=np.int64), gyr, phi)
+        skel_t = [
+            t0_ns + skeleton_offset_ns + round(a.offset_s * 1e9 + a.scale * (t - t0_ns))
+            for t in span_times(frames, t0_ns=t0_ns, span_ns=span_ns)
+        ]
+    elif align != "span":
+        raise ImportError_(f"align must be span or estimate, got {align!r}")
     return UtdTrial(
         stem=stem,
         action=action,
@@ -233,13 +309,34 @@ def import_utd(
     site: str = "utd-mhad",
     t0_ns: int = DEFAULT_T0_NS,
     skeleton_offset_ms: float = 0.0,
+    align: str = "span",
 ) -> dict[str, Any]:
     """Write one UTD-MHAD trial as a recording; returns the import metadata."""
     trial = read_utd(
-        inertial, skeleton, t0_ns=t0_ns, skeleton_offset_ns=round(skeleton_offset_ms * 1e6)
+        inertial,
+        skeleton,
+        t0_ns=t0_ns,
+        skeleton_offset_ns=round(skeleton_offset_ms * 1e6),
+        align=align,
     )
     n, frames = len(trial.imu_t_ns), len(trial.skel_t_ns)
     span_s = (trial.imu_t_ns[-1] - trial.imu_t_ns[0]) * 1e-9
+    cam_s = (trial.skel_t_ns[-1] - trial.skel_t_ns[0]) * 1e-9
+    if align == "span":
+        alignment = (
+            "span: skeleton frames spread evenly over the inertial span "
+            f"(first frame at the first sample, last at the last, {span_s:.3f} s), offset "
+            f"{skeleton_offset_ms:g} ms; implied camera rate {(frames - 1) / span_s:.2f} fps "
+            "(nominal 30 fps: frames are dropped or the rates differ; assumed even)"
+        )
+    else:
+        alignment = (
+            "estimate: skeleton frames evenly spaced, offset and rate found from the data "
+            "(importers.estimate_alignment: integrated gyro rate against the camera's "
+            f"segment angle); first frame at {(trial.skel_t_ns[0] - t0_ns) * 1e-9:+.3f} s, "
+            f"camera span {cam_s:.3f} s against the inertial {span_s:.3f} s, "
+            f"{(frames - 1) / cam_s:.2f} fps; extra offset {skeleton_offset_ms:g} ms"
+        )
     meta = {
         "dataset": "UTD-MHAD (C. Chen, R. Jafari, N. Kehtarnavaz, ICIP 2015)",
         "trial": trial.stem,
@@ -260,10 +357,7 @@ def import_utd(
         "timestamps": "none in the source files; t_ns assigned, starting at "
         f"{t0_ns} ns (no wall-clock meaning)",
         "imu_timing": f"nominal {UTD_IMU_RATE_HZ:g} Hz, evenly spaced (assumed)",
-        "alignment": "span: skeleton frames spread evenly over the inertial span "
-        f"(first frame at the first sample, last at the last, {span_s:.3f} s), offset "
-        f"{skeleton_offset_ms:g} ms; implied camera rate {(frames - 1) / span_s:.2f} fps "
-        "(nominal 30 fps: frames are dropped or the rates differ; assumed even)",
+        "alignment": alignment,
         "log_time": "log time = publish time = t_ns (no arrival times in the source)",
         "sensor_axes": "not documented by the dataset; see operators/axes.py to find them",
         "joints": "the 20 Kinect v1 joints of the source, renamed to DESIGN.md section 3",
@@ -501,6 +595,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="shift the skeleton frames by this much after span alignment (default 0)",
     )
     u.add_argument(
+        "--align",
+        choices=("span", "estimate"),
+        default="span",
+        help="skeleton timing: spread over the inertial span (default), or offset and rate "
+        "estimated from the data (gyro against the camera's segment angle)",
+    )
+    u.add_argument(
         "--axes",
         action="store_true",
         help="also find the unit's axes from the camera (operators/axes.py) and print the "
@@ -526,11 +627,12 @@ def main(args: argparse.Namespace) -> int:
             args.output,
             site=args.site,
             skeleton_offset_ms=args.skeleton_offset_ms,
+            align=args.align,
         )
         print(
             f"{args.output}: {meta['imu_samples']} IMU samples on "
             f"{keys.imu(args.site, meta['subject'], meta['unit'])}, "
-            f"{meta['skeleton_frames']} skeleton frames (span alignment)"
+            f"{meta['skeleton_frames']} skeleton frames ({args.align} alignment)"
         )
         if args.axes:
             from operators import axes

@@ -70,3 +70,30 @@ def test_import_utd_refuses_mismatched_pair(shared_data: Path, tmp_path: Path) -
 def test_span_times() -> None:
     assert importers.span_times(3, t0_ns=10, span_ns=100) == [10, 60, 110]
     assert importers.span_times(1, t0_ns=5, span_ns=100) == [5]
+
+
+def test_estimate_alignment_recovers_offset_and_rate() -> None:
+    """A camera 8 % slower than the span says, starting 0.15 s early: found again."""
+    t = np.arange(200) * 0.02
+    phi = 0.6 * np.sin(2 * np.pi * 0.5 * t) ** 2
+    gyr = np.zeros((200, 3))
+    gyr[:, 2] = np.gradient(phi, t)
+    frames = 60
+    true_tc = -0.15 + 1.08 * np.linspace(0.0, t[-1], frames)
+    cam_phi = 0.8 * np.interp(true_tc, t, phi) + 0.1  # the camera's own scale and zero
+    a = importers.estimate_alignment((t * 1e9).astype(np.int64), gyr, cam_phi)
+    assert a.scale == pytest.approx(1.08, abs=0.011)
+    assert a.offset_s == pytest.approx(-0.15, abs=0.011)
+    assert a.slope == pytest.approx(0.8, abs=0.05)
+
+
+def test_import_utd_estimated_alignment(utd: tuple[Path, Path], tmp_path: Path) -> None:
+    inertial, skeleton = utd
+    out = tmp_path / "a27e.mcap"
+    meta = importers.import_utd(inertial, skeleton, out, align="estimate")
+    assert meta["alignment"].startswith("estimate:")
+    rec = importers.load_recording(out)
+    imu = rec.imu["thigh_right"]
+    span = imu.t_ns[-1] - imu.t_ns[0]
+    cam = rec.frame_t_ns[-1] - rec.frame_t_ns[0]
+    assert 0.85 * span <= cam <= 1.15 * span and np.all(np.diff(rec.frame_t_ns) > 0)

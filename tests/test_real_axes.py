@@ -95,4 +95,5 @@ def test_utd_thigh_axis_from_camera(shared_data: Path, tmp_path: Path) -> None:
     assert fit.signed_axes().rotation == "-z"
     assert fit.gyro_residual_rad < math.radians(3)
     text = axes.describe_recording(out)
-    assert 'rotation = "-z"' in text and "[units.thigh_right]" in text
+    assert '# rotation = "-z"' in text and "[units.thigh_right]" in text
+    assert "rotation = [" in text  # the vectors themselves, for SESSION.toml

@@ -3,15 +3,17 @@ recordings in ../shared/data (issue 10). Every trial goes through
 ``jointflow import`` (pipeline/importers.py) into a recording first, and is
 read back from it, so the benchmark sees what ``jointflow process`` sees.
 
-UTD-MHAD (Kinect v1 + one unit; docs/datasets.md). Streams aligned by span
-(the files have no timestamps: the skeleton frames are spread over the
-inertial span, importers.py). Per trial, the inclination φ of the segment
+UTD-MHAD (Kinect v1 + one unit; docs/datasets.md). The files have no
+timestamps: the skeleton's offset and rate are estimated from the data at
+import (``jointflow import utd-mhad --align estimate``,
+importers.estimate_alignment, over the whole trial); frames outside the
+inertial span are left out. Per trial, the inclination φ of the segment
 carrying the unit (thigh for a24–a27, forearm for a16) against the camera's:
 
 - the unit's axes are found from data while the camera is present, in the
-  first half only (operators/axes.py), and rounded to the signed sensor axes
-  SESSION.toml takes; the in-plane zero of the accelerometer angle is left to
-  e_θ (it is not taken from the camera);
+  first half only (operators/axes.py), and used as vectors (rounding them to
+  signed sensor axes costs 10–40° on these trials); the in-plane zero of the
+  accelerometer angle is left to e_θ (it is not taken from the camera);
 - ``calibrated``: the paper's 1-DOF filter [θ, b_ω, e_θ] (Eq. 3–6),
   initialised from the first camera frame, calibrated online against the
   camera in the first half (camera corrections, b_ω and e_θ estimated), then
@@ -114,6 +116,7 @@ class OneDofParams:
     p0_theta: float = 3e-3
     p0_b: float = 1e-3
     p0_e: float = 3e-2
+    gate_nis: float = 1e9
 
 
 def run_one_dof(
@@ -138,7 +141,7 @@ def run_one_dof(
     ``estimate_bias``: inertial with e_θ held but b_ω estimated from the
     accelerometer (the product's mode for a joint never calibrated)."""
     p = params
-    f = JointFilter(q_theta=p.q_theta, q_b=p.q_b, q_e=p.q_e, q_b_inertial=0.0, gate_nis=1e9)
+    f = JointFilter(q_theta=p.q_theta, q_b=p.q_b, q_e=p.q_e, q_b_inertial=0.0, gate_nis=p.gate_nis)
     frames: list[tuple[int, float]] = []
     if cam_t_ns is not None and cam_theta is not None:
         frames = list(zip(cam_t_ns.tolist(), cam_theta.tolist(), strict=True))
@@ -196,27 +199,34 @@ def _rmse_deg(err: FloatArray) -> float:
     return float(np.degrees(np.sqrt(np.nanmean(np.square(err)))))
 
 
+def _vec(v: FloatArray) -> str:
+    return "[" + ", ".join(f"{x:+.2f}" for x in v.tolist()) + "]"
+
+
 def utd_trial(rec: importers.Recording, params: OneDofParams) -> UtdResult:
     (unit, imu), *_ = rec.imu.items()
     _seg, prox, dist = axes.PLACEMENT_SEGMENTS[unit]
-    phi_cam = axes.segment_inclination(rec.frames, prox, dist)
-    ft = rec.frame_t_ns
+    # the frames inside the inertial span (estimated alignment may put a few outside)
+    inside = (rec.frame_t_ns >= imu.t_ns[0]) & (rec.frame_t_ns <= imu.t_ns[-1])
+    frames = [f for f, keep in zip(rec.frames, inside.tolist(), strict=True) if keep]
+    phi_cam = axes.segment_inclination(frames, prox, dist)
+    ft = rec.frame_t_ns[inside]
     half = int(imu.t_ns[0] + (imu.t_ns[-1] - imu.t_ns[0]) // 2)
     first = ft <= half
     try:
         fit = axes.fit_from_camera(imu.t_ns, imu.acc, imu.gyr, ft[first], phi_cam[first])
-        signed = fit.signed_axes()
-        note = f"slope {fit.gyro_scale:.2f}, axis off {math.degrees(signed.errors_rad[0]):.0f}°"
+        rotation, along, normal = fit.rotation, fit.along, fit.normal
+        off = math.degrees(fit.signed_axes().errors_rad[0])
+        note = f"slope {fit.gyro_scale:.2f}, {off:.0f}° from a signed axis"
     except ValueError:
         # The segment barely moved while the camera saw it: the gyro's principal axis.
-        a, _ = axes.dominant_axis(imu.gyr[imu.t_ns <= half])
-        signed = axes.nearest_signed_axes(a, np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
+        rotation, _ = axes.dominant_axis(imu.gyr[imu.t_ns <= half])
+        along = np.array([1.0, 0.0, 0.0]) - rotation[0] * rotation
+        along /= np.linalg.norm(along)
+        normal = np.cross(along, rotation)
         note = "too little motion for a camera fit: dominant gyro axis"
-    ia, sa = _axis(signed.along)
-    i_n, sn = _axis(signed.normal)
-    ir, sr = _axis(signed.rotation)
-    omega = imu.gyr[:, ir] * sr
-    theta_a = np.unwrap(np.arctan2(imu.acc[:, i_n] * sn, imu.acc[:, ia] * sa))
+    omega = imu.gyr @ rotation
+    theta_a = np.unwrap(np.arctan2(imu.acc @ normal, imu.acc @ along))
     f_norm = np.linalg.norm(imu.acc, axis=1)
     theta0 = float(phi_cam[0])
     # e_θ = θ − θ_a at the first frame (the accelerometer's angle there)
@@ -243,13 +253,9 @@ def utd_trial(rec: importers.Recording, params: OneDofParams) -> UtdResult:
         calibrated_second=_rmse_deg(cal_at[second] - phi_cam[second]),
         uncalibrated_first=_rmse_deg(unc_at[first] - phi_cam[first]),
         uncalibrated_second=_rmse_deg(unc_at[second] - phi_cam[second]),
-        axes=f"rot {signed.rotation} along {signed.along} normal {signed.normal}",
+        axes=f"rot {_vec(rotation)} along {_vec(along)}",
         axis_note=note,
     )
-
-
-def _axis(spec: str) -> tuple[int, float]:
-    return "xyz".index(spec[1]), (1.0 if spec[0] == "+" else -1.0)
 
 
 # -- BROAD --------------------------------------------------------------------------
@@ -437,7 +443,7 @@ def run(
             if only not in stem:
                 continue
             out = Path(tmp) / f"{stem}.mcap"
-            importers.import_utd(inertial, skel, out)
+            importers.import_utd(inertial, skel, out, align="estimate")
             r = utd_trial(importers.load_recording(out), params)
             result["utd_mhad"][stem] = {
                 "calibrated_second_half_deg": round(r.calibrated_second, 3),
@@ -464,7 +470,7 @@ def run(
 
 def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
     lines = [
-        "UTD-MHAD: segment inclination vs the camera, RMSE in degrees (span alignment;",
+        "UTD-MHAD: segment inclination vs the camera, RMSE in degrees (estimated alignment;",
         "calibrated online in the first half, inertial only in the second)",
         f"  {'trial':<11} {'cal 1st':>8} {'cal 2nd':>8} {'uncal 1st':>9} {'uncal 2nd':>9}  axes",
     ]
