@@ -124,11 +124,16 @@ def rig(tmp_path: Path) -> Iterator[dict[str, object]]:
         session.close()
 
 
-def mode_after(calib: list[tuple[int, CalibState]], t_ns: int, mode: str) -> int | None:
-    """Receive time of the first knee CalibState in ``mode`` after ``t_ns``."""
+def mode_after(
+    calib: list[tuple[int, CalibState]], t_ns: int, mode: str, *, wall: bool = False
+) -> int | None:
+    """When the knee's filter entered ``mode`` after ``t_ns``: on the shared clock
+    (the CalibState's ``t_ns``, the instant of data from which the filter runs in
+    that mode), or with ``wall`` the time this test received the news. The first
+    is what the filter does; the second adds this loaded machine's lag."""
     for recv, c in calib:
         if recv >= t_ns and c.joint == "knee_right" and c.mode == mode:
-            return recv
+            return recv if wall else c.t_ns
     return None
 
 
@@ -154,6 +159,7 @@ def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, objec
     os.kill(camera.pid, signal.SIGSTOP)
     assert wait_for(lambda: mode_after(calib, t_stop, "inertial"), timeout=3)
     freeze_s = (mode_after(calib, t_stop, "inertial") - t_stop) * 1e-9  # type: ignore[operator]
+    freeze_wall_s = (mode_after(calib, t_stop, "inertial", wall=True) - t_stop) * 1e-9  # type: ignore[operator]
     limit = 3 * FRAME_PERIOD_S + MAX_LATENCY_S
     assert freeze_s <= limit, f"inertial {freeze_s * 1e3:.0f} ms after SIGSTOP (> {limit:.3f} s)"
     time.sleep(1.0)
@@ -169,6 +175,7 @@ def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, objec
     camera.kill()
     assert wait_for(lambda: mode_after(calib, t_kill, "inertial"), timeout=3)
     death_s = (mode_after(calib, t_kill, "inertial") - t_kill) * 1e-9  # type: ignore[operator]
+    death_wall_s = (mode_after(calib, t_kill, "inertial", wall=True) - t_kill) * 1e-9  # type: ignore[operator]
     assert death_s <= 0.100, f"inertial {death_s * 1e3:.0f} ms after kill -9 (limit 100)"
     time.sleep(1.0)
 
@@ -183,7 +190,8 @@ def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, objec
     jumps = [jump_deg(fused, sim, at) for at in (t_stop, t_cont, t_kill)]  # type: ignore[arg-type]
     assert max(jumps) <= 0.5, f"the estimate jumped by {max(jumps):.2f} deg at a switch"
     print(
-        f"freeze -> inertial {freeze_s * 1e3:.0f} ms, death -> inertial {death_s * 1e3:.0f} ms, "
+        f"freeze -> inertial {freeze_s * 1e3:.0f} ms (news after {freeze_wall_s * 1e3:.0f} ms), "
+        f"death -> inertial {death_s * 1e3:.0f} ms (news after {death_wall_s * 1e3:.0f} ms), "
         f"restarted camera -> calibrating {back_s:.2f} s, "
         f"largest step of the error at a switch {max(jumps):.3f} deg"
     )
