@@ -17,6 +17,7 @@ the router, docs/deviations.md 1). Proven from the two recordings:
 
 from __future__ import annotations
 
+import itertools
 import signal
 import socket
 import subprocess
@@ -206,7 +207,7 @@ def test_router_killed_and_restarted(procs: Procs, tmp_path: Path) -> None:
     # The hub recorded everything and estimated all along.
     assert hub_seq == list(range(len(hub_seq))), "the hub's own recording lost samples"
     outage = [t for t in fused if t_kill - 500_000_000 <= t <= t_back + 500_000_000]
-    gaps = [b - a for a, b in zip(outage, outage[1:], strict=False)]
+    gaps = [b - a for a, b in itertools.pairwise(outage)]
     assert len(outage) >= (OUTAGE_S + 0.9) * RATE_HZ
     assert max(gaps) < 50_000_000, f"the estimation stopped for {max(gaps) / 1e6:.0f} ms"
 
