@@ -337,3 +337,23 @@ def test_a_real_full_disk(tiny_disk: Path, tmp_path: Path) -> None:
     r = recover(out, tmp_path / "whole.mcap")
     got = [m.data for m in iter_messages(r.output, topics=lambda t: t == key)]
     assert len(got) > 50 and got == sent[: len(got)]
+
+
+def test_replay_honours_ctrl_c(tmp_path: Path) -> None:
+    from pipeline.mcap_io import McapSink
+
+    path = tmp_path / "long.mcap"
+    with McapSink(path) as sink:
+        for seq in range(600):  # 60 s of recording at 10 Hz
+            sink.write(keys.imu("s", "p", "u"), imu_payload("u", seq), seq * 100_000_000)
+    child = subprocess.Popen(
+        [*JOINTFLOW, "replay", str(path), "--rate", "1"],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    time.sleep(1.5)
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=5)
+    assert child.returncode == 130, err.decode()[-500:]
+    assert "interrupted after" in err.decode()
