@@ -13,14 +13,15 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import msgspec
 
 from pipeline import keys
 from pipeline import session as session_file
-from pipeline.core import Context, Core, SourceIO
-from pipeline.messages import ImuSample
+from pipeline.core import Context, Core, Input, Outputs, SourceIO
+from pipeline.messages import CalibState, ImuSample, JointAngle
 
 G = 9.80665
 JOINT = "thigh_right_incl"
@@ -99,3 +100,51 @@ class Swing(Core):
 
 def swing(name: str, params: dict[str, Any], ctx: Context) -> Swing:
     return Swing(name, msgspec.convert(params, SwingParams), site=ctx.site, subject=ctx.subject)
+
+
+class ProbeParams(msgspec.Struct, forbid_unknown_fields=True):
+    out: str
+
+
+class Probe(Core):
+    """Appends every fused angle and CalibState of the subject to a file, one
+    JSON line each with the receive time (``kind = "tests.test_faults_ops:probe"``):
+    how a test sees, while it runs, what an isolated child process publishes."""
+
+    def __init__(self, name: str, out: Path, *, site: str, subject: str) -> None:
+        super().__init__(name)
+        self.out = out
+        self.prefix = keys.prefix(site, subject)
+        self._file: Any = None
+
+    def inputs(self) -> Sequence[Input]:
+        return [
+            Input(f"{self.prefix}/angle/*/fused", JointAngle),
+            Input(f"{self.prefix}/calib/*", CalibState),
+        ]
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if self._file is None:
+            self._file = open(self.out, "ab")  # noqa: SIM115 - closed in close()
+        kind = "calib" if isinstance(msg, CalibState) else "fused"
+        self._file.write(msgspec.json.encode({"recv_ns": recv_ns, "kind": kind, "msg": msg}))
+        self._file.write(b"\n")
+        self._file.flush()
+        return ()
+
+    def close(self) -> Outputs:
+        if self._file is not None:
+            self._file.close()
+        return ()
+
+
+def probe(name: str, params: dict[str, Any], ctx: Context) -> Probe:
+    p = msgspec.convert(params, ProbeParams)
+    return Probe(name, Path(ctx.base_dir) / p.out, site=ctx.site, subject=ctx.subject)
+
+
+def read_probe(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    lines = path.read_bytes().split(b"\n")
+    return [msgspec.json.decode(line) for line in lines[:-1] if line]

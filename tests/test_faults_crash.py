@@ -1,0 +1,162 @@
+"""An operator process crashes (kill -9) and the restart policy brings it back
+from the persisted calibration (issue 8, item 1).
+
+``jointflow up`` of one machine: a simulated IMU and a probe in the main
+process, the estimation ``isolate = true`` in a child process of its own. The
+estimation's calibration store (``state/calib/{subject}/{joint}.json``) holds
+a calibration, as the operator's previous life persisted it (the supervisor
+writes it when a joint leaves calibrating, every 10 s while calibrating and at
+close). The test replaces the stored calibration while the child runs (what
+the running operator would have persisted), kills the child with SIGKILL,
+and checks that ``up`` starts it again with back-off, that the new process
+starts from the stored calibration (b_ω and e_θ of its first CalibState are
+the file's, not the old process's memory nor the priors), that the fused
+angle resumes, and that the main process's own operators never stopped.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from pipeline.messages import CalibState, encode
+from tests.conftest import REPO, wait_for
+from tests.test_faults_ops import JOINT, read_probe, session_toml
+
+SITE, SUBJECT = "lab", "p01"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def store_calib(path: Path, bias: float, offset: float, t_ns: int) -> None:
+    c = CalibState(
+        t_ns=t_ns,
+        subject=SUBJECT,
+        joint=JOINT,
+        mode="inertial",
+        gyro_bias_rad_s=bias,
+        gyro_bias_var=1e-6,
+        accel_offset_rad=offset,
+        accel_offset_var=1e-5,
+        last_calibrated_ns=t_ns,
+        site=SITE,
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(encode(c))
+    os.replace(tmp, path)
+
+
+def children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except FileNotFoundError:
+        return []
+    return [int(p) for p in text.split()]
+
+
+def test_an_isolated_operator_killed_restarts_from_the_persisted_calibration(
+    tmp_path: Path,
+) -> None:
+    (tmp_path / "session.toml").write_text(session_toml(SITE, SUBJECT))
+    flow = tmp_path / "flow.toml"
+    flow.write_text(f"""
+site = "{SITE}"
+subject = "{SUBJECT}"
+session = "session.toml"
+external = ["jf/{SITE}/{SUBJECT}/skeleton/*"]
+
+[machines.hub.bus]
+listen = ["tcp/127.0.0.1:{free_port()}"]
+
+[[machines.hub.operators]]
+name = "imu-u1"
+kind = "tests.test_faults_ops:swing"
+params = {{ unit = "u1", rate_hz = 200 }}
+
+[[machines.hub.operators]]
+name = "probe"
+kind = "tests.test_faults_ops:probe"
+params = {{ out = "probe.jsonl" }}
+
+[[machines.hub.operators]]
+name = "estimation"
+kind = "estimation"
+isolate = true
+""")
+    store = tmp_path / "state" / "calib" / SUBJECT / f"{JOINT}.json"
+    store_calib(store, 0.0123, 0.050, 1_000)
+    probe = tmp_path / "probe.jsonl"
+    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115 - closed below
+    up = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+
+        def calibs(after_ns: int = 0) -> list[dict[str, object]]:
+            return [
+                r["msg"]
+                for r in read_probe(probe)
+                if r["kind"] == "calib" and r["recv_ns"] > after_ns
+            ]
+
+        assert wait_for(lambda: calibs(), timeout=30), (tmp_path / "up.log").read_text()
+        first = calibs()[0]
+        assert (first["gyro_bias_rad_s"], first["accel_offset_rad"]) == (0.0123, 0.050)
+        [child] = children(up.pid)
+
+        store_calib(store, 0.0456, -0.020, 2_000)  # what this life would have persisted
+        time.sleep(0.5)
+        t_kill = time.time_ns()
+        os.kill(child, signal.SIGKILL)
+        assert wait_for(lambda: calibs(t_kill + 20_000_000), timeout=30), (
+            tmp_path / "up.log"
+        ).read_text()
+        assert wait_for(
+            lambda: [
+                r
+                for r in read_probe(probe)
+                if r["kind"] == "fused" and r["recv_ns"] > t_kill + 20_000_000
+            ],
+            timeout=10,
+        )
+        rows = read_probe(probe)
+        [new_child] = children(up.pid)
+        assert up.poll() is None, "the main process must go on"
+    finally:
+        up.send_signal(signal.SIGTERM)
+        try:
+            code = up.wait(timeout=10)
+        finally:
+            if up.poll() is None:
+                up.kill()
+                up.wait()
+            log.close()
+    assert code == 0
+    assert new_child != child
+    after = [r for r in rows if r["recv_ns"] > t_kill + 20_000_000]
+    restarted = next(r["msg"] for r in after if r["kind"] == "calib")
+    assert (restarted["gyro_bias_rad_s"], restarted["accel_offset_rad"]) == (0.0456, -0.020)
+    assert restarted["last_calibrated_ns"] == 2_000
+    back_s = (next(r["recv_ns"] for r in after if r["kind"] == "fused") - t_kill) / 1e9
+    before = [r for r in rows if r["kind"] == "fused" and r["recv_ns"] <= t_kill]
+    assert before and after
+    assert "restarting in" in (tmp_path / "up.log").read_text()
+    print(
+        f"kill -9 of the estimation child: restarted, first fused angle {back_s:.2f} s after "
+        f"the kill (0.5 s back-off + process start + the 2 s startup query), from the stored calibration "
+        f"b={restarted['gyro_bias_rad_s']} e={restarted['accel_offset_rad']}"
+    )
