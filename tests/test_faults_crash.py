@@ -157,6 +157,7 @@ isolate = true
     assert "restarting in" in (tmp_path / "up.log").read_text()
     print(
         f"kill -9 of the estimation child: restarted, first fused angle {back_s:.2f} s after "
-        f"the kill (0.5 s back-off + process start + the 2 s startup query), from the stored calibration "
+        f"the kill (0.5 s back-off + process start + the 2 s startup query), from the stored "
+        f"calibration "
         f"b={restarted['gyro_bias_rad_s']} e={restarted['accel_offset_rad']}"
     )
