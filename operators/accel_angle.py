@@ -70,18 +70,46 @@ def eq4_variance(r: float, lam: float, beta: float, ri: float) -> float:
 class SegmentAngle:
     """φ and r(f) of one unit's segment from one sample (Eq. 3-5)."""
 
-    __slots__ = ("_alpha", "_atan2", "_beta", "_eb", "_g", "_ia", "_in", "_lam", "_r", "_sa", "_sn")
+    __slots__ = (
+        "_alpha",
+        "_atan2",
+        "_beta",
+        "_eb",
+        "_g",
+        "_ia",
+        "_in",
+        "_lam",
+        "_r",
+        "_sa",
+        "_sn",
+        "_va",
+        "_vn",
+    )
 
     def __init__(self, ax: Axes, *, form: str, g: float, r: float, lam: float, beta: float):
         self._ia, self._sa, self._in, self._sn = ax.i_along, ax.s_along, ax.i_normal, ax.s_normal
+        self._va, self._vn = ax.v_along, ax.v_normal
         self._alpha = ax.alpha
         self._atan2 = form == "atan2"
         self._g, self._r, self._lam, self._beta = g, r, lam, beta
         self._eb = lam / _exp(beta)
 
+    def project(self, acc: Sequence[float]) -> tuple[float, float]:
+        """(f_along, f_normal) of one sample."""
+        if self._ia >= 0 and self._in >= 0:
+            return self._sa * acc[self._ia], self._sn * acc[self._in]
+        va, vn = self._va, self._vn
+        return (
+            va[0] * acc[0] + va[1] * acc[1] + va[2] * acc[2],
+            vn[0] * acc[0] + vn[1] * acc[1] + vn[2] * acc[2],
+        )
+
     def __call__(self, acc: Sequence[float]) -> tuple[float, float]:
-        fa = self._sa * acc[self._ia]
-        fn = self._sn * acc[self._in]
+        if self._ia >= 0 and self._in >= 0:
+            fa = self._sa * acc[self._ia]
+            fn = self._sn * acc[self._in]
+        else:
+            fa, fn = self.project(acc)
         phi = _atan2(fn, fa) if self._atan2 else eq3_alpha(fa, fn, self._g, self._alpha)
         g = self._g
         ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g

@@ -26,12 +26,28 @@ Initialisation (``supervisor.init``): ``rest`` — θ = the joint's ``rest_deg``
 the first sample; ``camera`` — θ from the first trusted camera frame, at its
 capture time (samples before it are re-run); ``auto`` — the camera when it is
 there at the first sample, the resting pose otherwise. b_ω and e_θ start from
-the last calibration (disk store or startup query), else 0 with their priors.
+the last calibration (disk store or startup query), else 0 with their priors;
+with ``supervisor.init_offset = "camera"`` a camera initialisation also sets
+e_θ = θ_camera − θ_a (the accelerometer angle of the last sample at or before the
+frame's capture time), variance r_camera + r(f). ``supervisor.calibration =
+"none"`` (uncalibrated): b_ω and e_θ are held from the start (never estimated)
+and the camera only initialises.
+
+The hot path (one IMU sample) does no dictionary work beyond the unit's
+lookup: the filter's mode is cached per joint and recomputed only when a frame
+or a liveliness change arrives or the camera's timeout passes; the
+supervisor's bookkeeping (calib/{joint}, recalibration tests) runs when due
+(``publish_period_ms``) or on a mode change. While ``swap_check`` is on, each
+unit's gyro rate about its axis is integrated (a short ring of (t, ∫ω dt)), so
+the supervisor can compare it with the camera's segment rotations at the
+frames' capture times.
 """
 
 from __future__ import annotations
 
+import math
 import os
+from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,7 +56,7 @@ import msgspec
 from operators.accel_angle import SegmentAngle, load_session, segment_angles
 from operators.gyro_integrator import Integrator
 from operators.joints import JointSpec, joint_specs, unit_axes
-from operators.kalman import CALIBRATING, INERTIAL, INERTIAL_UNCALIBRATED, JointFilter
+from operators.kalman import CALIBRATING, HELD, INERTIAL, INERTIAL_UNCALIBRATED, JointFilter
 from operators.supervisor import SupervisorCore
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -49,13 +65,29 @@ from pipeline.session import Session
 
 PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
 _SOURCES = ("gyro", "accel", "camera", "fused")
-_MODES: tuple[Mode, Mode, Mode] = ("calibrating", "inertial", "inertial")
+_MODES: tuple[Mode, Mode, Mode, Mode] = ("calibrating", "inertial", "inertial", "inertial")
+#: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
+_RING = 96
 
 
 class _Joint:
-    """Per joint: its spec, filter, integrator and precomputed keys."""
+    """Per joint: its spec, filter, integrator, precomputed keys and cached mode."""
 
-    __slots__ = ("calibrated", "diag_key", "filt", "gyro", "keys", "mode", "name", "spec")
+    __slots__ = (
+        "c_0",
+        "c_d",
+        "c_p",
+        "calibrated",
+        "diag_key",
+        "due_ns",
+        "filt",
+        "gyro",
+        "keys",
+        "mode",
+        "name",
+        "proximal",
+        "spec",
+    )
 
     def __init__(self, spec: JointSpec, filt: JointFilter, k: dict[str, str], dk: str) -> None:
         self.name = spec.name
@@ -66,6 +98,39 @@ class _Joint:
         self.diag_key = dk
         self.mode = INERTIAL
         self.calibrated = False
+        self.proximal = spec.proximal
+        self.c_p, self.c_d, self.c_0 = spec.c_p, spec.c_d, spec.c_0
+        self.due_ns = -1  # next supervisor bookkeeping (-1: at the first step)
+
+
+class _Unit:
+    """Per unit: Eq. 3-5, its rotation axis, its joints, the swap-check ring."""
+
+    __slots__ = ("i_rot", "joints", "ring", "s_rot", "seg", "t_prev", "th_int", "v_rot", "w_prev")
+
+    def __init__(self, seg: SegmentAngle, i_rot: int, s_rot: float, v_rot: Any) -> None:
+        self.seg = seg
+        self.i_rot, self.s_rot, self.v_rot = i_rot, s_rot, v_rot
+        self.joints: list[_Joint] = []
+        self.ring: deque[tuple[int, float]] | None = None
+        self.t_prev = -1
+        self.w_prev = 0.0
+        self.th_int = 0.0
+
+    def theta_at(self, t_ns: int) -> float | None:
+        """∫ω dt about the unit's axis at ``t_ns`` (exact: the rate is held between
+        samples; None: older than the ring)."""
+        ring = self.ring
+        if not ring or t_ns < ring[0][0]:
+            return None
+        nxt: tuple[int, float] | None = None
+        for t, th in reversed(ring):
+            if t <= t_ns:
+                if nxt is None:  # after the newest sample: its rate held
+                    return th + self.w_prev * (t_ns - t) * 1e-9
+                return th + (nxt[1] - th) * (t_ns - t) / (nxt[0] - t)
+            nxt = (t, th)
+        return None
 
 
 class EstimationCore(Core):
@@ -84,12 +149,18 @@ class EstimationCore(Core):
             raise ValueError(f"publish: unknown output(s) {sorted(bad)!r} (of {PUBLISH})")
         self.session = session
         self.pub = frozenset(publish)
-        s, f = session, session.filter
+        s, f, v = session, session.filter, session.supervisor
         self.sup = SupervisorCore(
             f"{name}.supervisor", session, store_dir=store_dir, persist=persist
         )
         self._seg: dict[str, SegmentAngle] = segment_angles(session)
-        self._rot = {u: (a.i_rot, a.s_rot) for u, a in unit_axes(session).items()}
+        ax = unit_axes(session)
+        self._units: dict[str, _Unit] = {
+            u: _Unit(self._seg[u], a.i_rot, a.s_rot, a.v_rot) for u, a in ax.items()
+        }
+        if v.swap_check:
+            for un in self._units.values():
+                un.ring = deque(maxlen=_RING)
         self.joints: dict[str, _Joint] = {}
         for jn, spec in joint_specs(session).items():
             filt = JointFilter(
@@ -105,17 +176,21 @@ class EstimationCore(Core):
                 for src in ("gyro", "accel", "camera", "fused")
             }
             k["calib"] = keys.calib(s.site, s.subject, jn)
-            self.joints[jn] = _Joint(
-                spec, filt, k, keys.diag(s.site, s.subject, name, "filter", jn)
-            )
-        self._by_distal: dict[str, list[_Joint]] = {}
-        for j in self.joints.values():
-            self._by_distal.setdefault(j.spec.distal, []).append(j)
+            j = _Joint(spec, filt, k, keys.diag(s.site, s.subject, name, "filter", jn))
+            self.joints[jn] = j
+            self._units[spec.distal].joints.append(j)
         # latest per unit: (φ_a, r(f), ω about the joint axis)
         self.latest: dict[str, tuple[float, float, float]] = {}
         self.now_ns = 0
-        self.init = session.supervisor.init
+        self.init = v.init
+        self.held = v.calibration == "none"
+        self.offset_from_camera = v.init_offset == "camera"
         self._p0 = (f.p0_theta_rest, f.p0_b, f.p0_e)
+        self._period_ns = int(v.publish_period_ms * 1e6)
+        self._timeout_ns = math.floor(v.frame_timeout_ms * 1e6)
+        self._present_until = -1  # camera present while now_ns <= this
+        self._present = False
+        self._refresh_modes()
 
     # --- interface ----------------------------------------------------------
 
@@ -156,9 +231,11 @@ class EstimationCore(Core):
             return self._frame(msg)
         if isinstance(msg, Presence):
             self.sup.presence(msg)
+            self._refresh_modes()
             return ()
         if isinstance(msg, CalibState):
             self.sup.adopt(msg)
+            self._refresh_modes()
             return ()
         self.rejected["unexpected_message"] += 1
         return ()
@@ -167,18 +244,59 @@ class EstimationCore(Core):
         out: list[Output] = []
         for j in self.joints.values():
             if j.filt.ready:
-                f = j.filt
-                c = self.sup.update(j.name, f.t_ns, _MODES[j.mode], f.x, f.p11, f.p22, force=True)
+                c = self._bookkeep(j, j.filt.t_ns, force=True)
                 if c is not None and "calib" in self.pub:
                     out.append((j.keys["calib"], c))
         return out
 
     def notes(self) -> dict[str, str]:
-        return {j.name: _MODES[j.mode] for j in self.joints.values()}
+        out: dict[str, str] = {j.name: _MODES[j.mode] for j in self.joints.values()}
+        for u, seg in self.sup.swapped.items():
+            out[f"swap/{u}"] = f"seems to be on {seg}, not {self.session.units[u].segment}"
+        for jn, w in self.sup.watch.items():
+            if w.recal:
+                out[f"recal/{jn}"] = w.reason
+        return out
+
+    # --- modes --------------------------------------------------------------
+
+    def _refresh_modes(self) -> None:
+        """Recompute every joint's mode (after a frame, a liveliness change, an
+        adopted calibration, or when the camera's timeout passes)."""
+        sup = self.sup
+        last = sup.last_frame_ns
+        if sup.alive is False or last is None:
+            self._present_until = -1
+        else:
+            self._present_until = last + self._timeout_ns
+        present = self._present = self.now_ns <= self._present_until
+        for j in self.joints.values():
+            if self.held:
+                mode = HELD
+            elif present and sup.mode_for(j.name, self.now_ns) == "calibrating":
+                mode = CALIBRATING
+            elif j.calibrated or sup.watch[j.name].calib is not None:
+                mode = INERTIAL
+            else:
+                mode = INERTIAL_UNCALIBRATED
+            if mode != j.mode:
+                j.mode = mode
+                j.filt.set_mode(mode)
+                j.due_ns = -1  # calib/{joint} at the next step: the mode changed
+
+    def _bookkeep(self, j: _Joint, t: int, *, force: bool = False) -> CalibState | None:
+        f = j.filt
+        c = self.sup.update(
+            j.name, t, _MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=f.pull
+        )
+        j.due_ns = self.sup.watch[j.name].last_publish_ns + self._period_ns
+        return c
 
     # --- IMU ----------------------------------------------------------------
 
-    def _initialise(self, j: _Joint, t_ns: int, theta: float, p_theta: float) -> None:
+    def _initialise(
+        self, j: _Joint, t_ns: int, theta: float, p_theta: float, *, camera: bool = False
+    ) -> None:
         c = self.sup.initial_calibration(j.name)
         _, p_b, p_e = self._p0
         if c is not None:
@@ -192,83 +310,115 @@ class EstimationCore(Core):
             b, e, p_b, p_e = j.filt.b, j.filt.e, j.filt.p11, j.filt.p22
         else:
             b = e = 0.0
+        if camera and self.offset_from_camera:
+            acc = j.filt.accel_at(t_ns)
+            if acc is None:
+                acc = self._accel_now(j)
+            if acc is not None:
+                e, p_e = theta - acc[0], p_theta + acc[1]
         j.filt.initialise(t_ns, theta=theta, p_theta=p_theta, b=b, p_b=p_b, e=e, p_e=p_e)
+        self._refresh_modes()
+
+    def _accel_now(self, j: _Joint) -> tuple[float, float] | None:
+        d = self.latest.get(j.spec.distal)
+        if d is None:
+            return None
+        phi_p, r_p = 0.0, 0.0
+        if j.proximal:
+            p = self.latest.get(j.proximal)
+            if p is None:
+                return None
+            phi_p, r_p = p[0], p[1]
+        return j.c_p * phi_p + j.c_d * d[0] + j.c_0, d[1] + r_p
 
     def _imu(self, m: ImuSample) -> Outputs:
         unit = m.unit
-        seg = self._seg.get(unit)
-        if seg is None:
+        u = self._units.get(unit)
+        if u is None:
             self.rejected["unknown_unit"] += 1
             return ()
         t = m.t_ns
         if t > self.now_ns:
             self.now_ns = t
-        phi, r = seg(m.acc_m_s2)
-        i, sgn = self._rot[unit]
-        w = sgn * m.gyr_rad_s[i]
-        self.latest[unit] = (phi, r, w)
-        joints = self._by_distal.get(unit)
+        phi, r = u.seg(m.acc_m_s2)
+        g = m.gyr_rad_s
+        i = u.i_rot
+        if i >= 0:
+            w = u.s_rot * g[i]
+        else:
+            v = u.v_rot
+            w = v[0] * g[0] + v[1] * g[1] + v[2] * g[2]
+        latest = self.latest
+        latest[unit] = (phi, r, w)
+        ring = u.ring
+        if ring is not None:
+            if u.t_prev >= 0:
+                u.th_int += u.w_prev * (t - u.t_prev) * 1e-9
+            u.t_prev, u.w_prev = t, w
+            ring.append((t, u.th_int))
+        joints = u.joints
         if not joints:
             return ()
+        if (self.now_ns <= self._present_until) is not self._present:
+            self._refresh_modes()
         out: list[Output] = []
         pub = self.pub
-        present = self.sup.camera_present(self.now_ns)
         for j in joints:
-            sp = j.spec
-            if sp.proximal:
-                prox = self.latest.get(sp.proximal)
+            if j.proximal:
+                prox = latest.get(j.proximal)
                 if prox is None:
                     self.rejected["no_proximal_yet"] += 1
                     continue
-                phi_p, r_p, w_p = prox
+                theta_a = j.c_p * prox[0] + j.c_d * phi + j.c_0
+                rate = j.c_p * prox[2] + j.c_d * w
+                rj = r + prox[1]
             else:
-                phi_p = r_p = w_p = 0.0
-            theta_a = sp.c_p * phi_p + sp.c_d * phi + sp.c_0
-            rate = sp.c_p * w_p + sp.c_d * w
-            rj = r + r_p
+                theta_a = j.c_d * phi + j.c_0
+                rate = j.c_d * w
+                rj = r
             f = j.filt
-            if present and self.sup.mode_for(j.name, self.now_ns) == "calibrating":
-                mode = CALIBRATING
-            elif j.calibrated or self.sup.watch[j.name].calib is not None:
-                mode = INERTIAL
-            else:
-                mode = INERTIAL_UNCALIBRATED
-            if mode != j.mode:
-                j.mode = mode
-                f.set_mode(mode)
-            if not f.ready and (self.init == "rest" or (self.init == "auto" and not present)):
-                self._initialise(j, t, sp.rest_rad, self._p0[0])
+            if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
+                self._initialise(j, t, j.spec.rest_rad, self._p0[0])
                 f.w = rate
             f.step(t, rate, theta_a, rj)
-            th_g = j.gyro.step(t, rate)
-            if "gyro" in pub:
-                out.append((j.keys["gyro"], JointAngle(t, j.name, "gyro", th_g)))
-            if "accel" in pub:
-                out.append((j.keys["accel"], JointAngle(t, j.name, "accel", theta_a, rj)))
-            if not f.ready:
-                continue
-            if "fused" in pub:
-                out.append((j.keys["fused"], JointAngle(t, j.name, "fused", f.th, f.p00)))
-            if "diag" in pub:
-                out.append(
-                    (
-                        j.diag_key,
-                        FilterDiag(t, j.name, "accel", _MODES[mode], f.last_y, f.last_nis, rj),
-                    )
-                )
-            c = self.sup.update(j.name, t, _MODES[mode], (f.th, f.b, f.e), f.p11, f.p22)
-            if c is not None and "calib" in pub:
-                out.append((j.keys["calib"], c))
+            if pub:
+                if "gyro" in pub:
+                    th_g = j.gyro.step(t, rate)
+                    out.append((j.keys["gyro"], JointAngle(t, j.name, "gyro", th_g)))
+                if "accel" in pub:
+                    out.append((j.keys["accel"], JointAngle(t, j.name, "accel", theta_a, rj)))
+                if f.ready:
+                    if "fused" in pub:
+                        out.append((j.keys["fused"], JointAngle(t, j.name, "fused", f.th, f.p00)))
+                    if "diag" in pub:
+                        out.append(
+                            (
+                                j.diag_key,
+                                FilterDiag(
+                                    t, j.name, "accel", _MODES[j.mode], f.last_y, f.last_nis, rj
+                                ),
+                            )
+                        )
+            if f.ready and t >= j.due_ns:
+                c = self._bookkeep(j, t)
+                if c is not None and "calib" in pub:
+                    out.append((j.keys["calib"], c))
         return out
 
     # --- camera -------------------------------------------------------------
 
     def _frame(self, fr: SkeletonFrame) -> Outputs:
-        phis = {u: v[0] for u, v in self.latest.items()}
-        verdicts = self.sup.frame(fr, phis)
+        t = fr.t_ns
+        thetas: dict[str, float] = {}
+        for un, u in self._units.items():
+            if u.ring is not None:
+                th = u.theta_at(t)
+                if th is not None:
+                    thetas[un] = th
+        verdicts = self.sup.frame(fr, thetas)
+        self._refresh_modes()
         out: list[Output] = []
         pub = self.pub
-        t = fr.t_ns
         for v in verdicts:
             j = self.joints[v.joint]
             if v.reason not in ("missing_joint", "zero_length") and "camera" in pub:
@@ -280,12 +430,18 @@ class EstimationCore(Core):
                 continue
             f = j.filt
             w = self.sup.watch[j.name]
+            if self.held:
+                if not f.ready:  # uncalibrated: the camera only initialises
+                    self._initialise(j, t, v.theta, v.r, camera=True)
+                    w.camera_inited = True
+                continue
             j.calibrated = True
             if j.mode != CALIBRATING:
                 j.mode = CALIBRATING
                 f.set_mode(CALIBRATING)
+                j.due_ns = -1
             if not f.ready:
-                self._initialise(j, t, v.theta, v.r)
+                self._initialise(j, t, v.theta, v.r, camera=True)
                 w.camera_inited = True
                 res = "init"
             else:
@@ -319,10 +475,15 @@ class EstimationCore(Core):
                 n: {
                     "mode": j.mode,
                     "calibrated": j.calibrated,
+                    "due": j.due_ns,
                     "filt": j.filt.snapshot(),
                     "gyro": [j.gyro.theta, j.gyro.t_ns, j.gyro.rate],
                 }
                 for n, j in self.joints.items()
+            },
+            "units": {
+                n: [u.t_prev, u.w_prev, u.th_int, [list(e) for e in (u.ring or ())]]
+                for n, u in self._units.items()
             },
             "sup": self.sup.snapshot().decode(),
             "rejected": dict(self.rejected),
@@ -337,12 +498,20 @@ class EstimationCore(Core):
             j = self.joints[n]
             j.mode = int(jd["mode"])
             j.calibrated = bool(jd["calibrated"])
+            j.due_ns = int(jd.get("due", -1))
             j.filt.restore(jd["filt"])
             th, tn, rate = jd["gyro"]
             j.gyro.theta, j.gyro.t_ns, j.gyro.rate = float(th), int(tn), float(rate)
+        for n, (tp, wp, ti, ring) in d.get("units", {}).items():
+            u = self._units[n]
+            u.t_prev, u.w_prev, u.th_int = int(tp), float(wp), float(ti)
+            if u.ring is not None:
+                u.ring.clear()
+                u.ring.extend((int(a), float(b)) for a, b in ring)
         self.sup.restore(d["sup"].encode())
         self.rejected.clear()
         self.rejected.update(d["rejected"])
+        self._refresh_modes()
 
 
 class Params(msgspec.Struct, forbid_unknown_fields=True):

@@ -49,7 +49,7 @@ class GyroIntegratorCore(Core):
         super().__init__(name)
         self.session = session
         ax = unit_axes(session)
-        self._rot = {u: (a.i_rot, a.s_rot) for u, a in ax.items()}
+        self._rot = {u: (a.i_rot, a.s_rot, a.v_rot) for u, a in ax.items()}
         self._joints: list[JointSpec] = list(joint_specs(session).values())
         self._int = {j.name: Integrator(j.rest_rad) for j in self._joints}
         self._w: dict[str, float] = {}
@@ -67,8 +67,9 @@ class GyroIntegratorCore(Core):
         if not isinstance(msg, ImuSample) or msg.unit not in self._rot:
             self.rejected["unknown_unit"] += 1
             return ()
-        i, s = self._rot[msg.unit]
-        self._w[msg.unit] = s * msg.gyr_rad_s[i]
+        i, s, v = self._rot[msg.unit]
+        g = msg.gyr_rad_s
+        self._w[msg.unit] = s * g[i] if i >= 0 else v[0] * g[0] + v[1] * g[1] + v[2] * g[2]
         out = []
         for j in self._joints:
             if j.distal != msg.unit:

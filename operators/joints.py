@@ -7,16 +7,20 @@ accel-angle, gyro-integrator and estimation cores.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-from pipeline.session import JOINT_FORM, SEGMENT_JOINTS, Session, plane_of, side_of
+from pipeline.session import JOINT_FORM, SEGMENT_JOINTS, Session, axis_vector, plane_of, side_of
 
 _AX = {"x": 0, "y": 1, "z": 2}
+V3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
 class Axes:
-    """Indices and signs of a unit's along, normal and rotation axes."""
+    """A unit's along, normal and rotation axes: as index and sign when the
+    session gives a signed sensor axis (``i_* >= 0``), else ``i_* = -1`` and the
+    unit vector ``v_*`` to project on (pipeline/session.py normalises it)."""
 
     i_along: int
     s_along: float
@@ -25,11 +29,25 @@ class Axes:
     i_rot: int
     s_rot: float
     alpha: float
+    v_along: V3 = (1.0, 0.0, 0.0)
+    v_normal: V3 = (0.0, 0.0, 1.0)
+    v_rot: V3 = (0.0, 1.0, 0.0)
+
+    @property
+    def simple(self) -> bool:
+        """All three axes are signed sensor axes (index the sample, no dot product)."""
+        return self.i_along >= 0 and self.i_normal >= 0 and self.i_rot >= 0
 
 
-def axis(spec: str) -> tuple[int, float]:
-    """``"+x"`` → (0, 1.0), ``"-z"`` → (2, -1.0)."""
+def axis(spec: str | Sequence[float]) -> tuple[int, float]:
+    """``"+x"`` → (0, 1.0), ``"-z"`` → (2, -1.0); a vector → (-1, 1.0)."""
+    if not isinstance(spec, str):
+        return -1, 1.0
     return _AX[spec[1]], (1.0 if spec[0] == "+" else -1.0)
+
+
+def project(v: V3, x: Sequence[float]) -> float:
+    return v[0] * x[0] + v[1] * x[1] + v[2] * x[2]
 
 
 @dataclass(frozen=True)
@@ -59,7 +77,18 @@ def unit_axes(session: Session, alpha: float | None = None) -> dict[str, Axes]:
         i_n, sn = axis(u.normal)
         ir, sr = axis(u.rotation)
         a = u.alpha if u.alpha is not None else (session.filter.alpha if alpha is None else alpha)
-        out[name] = Axes(ia, sa, i_n, sn, ir, sr, a)
+        out[name] = Axes(
+            ia,
+            sa,
+            i_n,
+            sn,
+            ir,
+            sr,
+            a,
+            axis_vector(u.along),
+            axis_vector(u.normal),
+            axis_vector(u.rotation),
+        )
     return out
 
 

@@ -19,9 +19,15 @@ the sample that opens the interval:
 Modes: ``calibrating`` estimates b_ω and e_θ; ``inertial`` holds e_θ (and b_ω
 unless ``q_b_inertial`` > 0) at their calibrated values; a joint never
 calibrated (``INERTIAL_UNCALIBRATED``) holds e_θ (unobservable from the
-accelerometer) but estimates b_ω, which the accelerometer does observe: the gains of held states are
-zeroed (a Schmidt "consider" update, P⁺ = (I−KH)P(I−KH)ᵀ + KRKᵀ with the
-reduced K), so their uncertainty still widens θ's.
+accelerometer) but estimates b_ω, which the accelerometer does observe;
+``HELD`` (a session without online calibration) holds both from the start.
+The gains of held states are zeroed (a Schmidt "consider" update, P⁺ =
+(I−KH)P(I−KH)ᵀ + KRKᵀ with the reduced K), so their uncertainty still widens θ's.
+
+The filter also sums the accelerometer's pull on θ (Σ k_θ·y of the
+accelerometer corrections, ``pull``, part of the state): with b_ω and e_θ held
+it stays near zero unless the accelerometer disagrees persistently with the gyro
+(a displaced sensor); the supervisor runs a CUSUM on it.
 
 Several joints form one filter (``Filter``): x stacks the joints' states, Q(T)
 and R are block-diagonal matrices (``q_matrix``, ``r_matrix``), and since the
@@ -30,19 +36,25 @@ closed form: 3×3 symmetric P as six floats, no numpy in the step (STYLE.md:
 closed-form ≈ 0.5 µs, numpy ≈ 8 µs, filterpy ≈ 18 µs). The closed form is
 tested in lockstep against filterpy.kalman.KalmanFilter to 1e-9.
 
-Late camera frames: every step is kept in a bounded history (``history_ns``)
-with the state after it; a frame captured before the filter's time rolls the
-filter back to the last step at or before its capture time, fuses it there and
-re-runs the later steps, so a late frame gives the same estimate as an on-time
-one. Older than the history: refused (``too_late``).
+Late camera frames: every step's inputs are kept in a bounded history
+(``history_ns``), with the state after it every ``SNAPSHOT_EVERY`` steps (and at
+every camera entry); a frame captured before the filter's time rolls the filter
+back to the last snapshot at or before its capture time, replays the stored
+inputs up to it, fuses it there and replays the later ones (a tight loop, no
+history rebuilt: only the snapshots are refreshed), so a late frame gives the
+same estimate as an on-time one. Older than the history: refused (``too_late``).
+
+``step_timings(n)`` measures the full estimation step per joint-sample next to
+a closed-form 3-state predict+update and a filterpy KalmanFilter, lockstep-checked.
 """
 
 from __future__ import annotations
 
-from collections import deque
+import time
 from collections.abc import Sequence
 from typing import Any
 
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -50,13 +62,21 @@ CALIBRATING = 0
 INERTIAL = 1
 #: inertial, never calibrated: e_θ held, b_ω still estimated from the accelerometer
 INERTIAL_UNCALIBRATED = 2
-MODES = ("calibrating", "inertial", "inertial")
+#: no online calibration (``supervisor.calibration = "none"``): b_ω and e_θ held always
+HELD = 3
+MODES = ("calibrating", "inertial", "inertial", "inertial")
+#: a history snapshot (the state after a step) every this many IMU steps
+SNAPSHOT_EVERY = 8
 
 # history entry kinds
 _IMU = 0
 _CAM = 1
+_INIT = 2
 
-State = tuple[int, float, float, float, float, float, float, float, float, float, float]
+#: (t_ns, ω held, θ, b_ω, e_θ, P00, P01, P02, P11, P12, P22, pull)
+State = tuple[int, float, float, float, float, float, float, float, float, float, float, float]
+#: (t_ns, kind, ω, z, r (< 0: none / rejected), mode, state after it or None)
+Entry = tuple[int, int, float, float, float, int, State | None]
 
 
 def _state(s: Sequence[Any]) -> State:
@@ -72,6 +92,7 @@ def _state(s: Sequence[Any]) -> State:
         float(s[8]),
         float(s[9]),
         float(s[10]),
+        float(s[11]) if len(s) > 11 else 0.0,
     )
 
 
@@ -89,13 +110,16 @@ class JointFilter:
         "last_rejected",
         "last_y",
         "mode",
+        "n_snap",
         "p00",
         "p01",
         "p02",
         "p11",
         "p12",
         "p22",
+        "pull",
         "q",
+        "qm",
         "ready",
         "t_ns",
         "th",
@@ -117,15 +141,18 @@ class JointFilter:
             (q_theta, q_b, q_e, False, False),
             (q_theta, q_b_inertial, 0.0, q_b_inertial == 0.0, True),
             (q_theta, q_b, 0.0, False, True),
+            (q_theta, 0.0, 0.0, True, True),
         )
         self.gate = gate_nis
         self.hist_ns = history_ns
-        self.hist: deque[tuple[int, int, float, float, float, int, State | None]] = deque()
+        self.hist: list[Entry] = []
+        self.n_snap = 0
         self.mode = INERTIAL
+        self.qm = self.q[INERTIAL]
         self.ready = False
         self.t_ns = 0
         self.w = 0.0
-        self.th = self.b = self.e = 0.0
+        self.th = self.b = self.e = self.pull = 0.0
         self.p00 = self.p01 = self.p02 = self.p11 = self.p12 = self.p22 = 0.0
         self.last_y = self.last_nis = self.last_r = 0.0
         self.last_rejected = False
@@ -145,6 +172,7 @@ class JointFilter:
             self.p11,
             self.p12,
             self.p22,
+            self.pull,
         )
 
     def set_state(self, s: State) -> None:
@@ -160,6 +188,7 @@ class JointFilter:
             self.p11,
             self.p12,
             self.p22,
+            self.pull,
         ) = s
         self.ready = True
 
@@ -176,6 +205,14 @@ class JointFilter:
                 [self.p02, self.p12, self.p22],
             ]
         )
+
+    def accel_at(self, t_ns: int) -> tuple[float, float] | None:
+        """(θ_a, r) of the last accelerometer sample at or before ``t_ns`` in the
+        history (None: there is none)."""
+        for ent in reversed(self.hist):
+            if ent[0] <= t_ns and ent[1] == _IMU and ent[4] >= 0.0:
+                return ent[3], ent[4]
+        return None
 
     def initialise(
         self,
@@ -197,30 +234,86 @@ class JointFilter:
         for ent in self.hist:
             if ent[0] <= t_ns and ent[1] == _IMU:
                 wi = ent[2]
-        s: State = (t_ns, wi, theta, b, e, p_theta, 0.0, 0.0, p_b, 0.0, p_e)
+        s: State = (t_ns, wi, theta, b, e, p_theta, 0.0, 0.0, p_b, 0.0, p_e, 0.0)
         later = [ent for ent in self.hist if ent[0] > t_ns]
-        self.hist.clear()
         self.set_state(s)
-        self.hist.append((t_ns, -1, wi, 0.0, 0.0, self.mode, s))
+        self.hist = [(t_ns, _INIT, wi, 0.0, 0.0, self.mode, s)]
+        self.n_snap = 0
+        saved = self.mode
         for ent in later:
-            self._apply(ent)
+            self.mode = ent[5]
+            self.qm = self.q[ent[5]]
+            if ent[1] == _IMU:
+                self.step(ent[0], ent[2], None if ent[4] < 0.0 else ent[3], ent[4])
+            else:
+                ok = self._camera_now(ent[0], ent[3], abs(ent[4]))
+                self._record_camera(ent[0], ent[3], abs(ent[4]), ok)
+        self.set_mode(saved)
 
     # --- the step ------------------------------------------------------------
 
+    def _advance(self, t_ns: int, w: float, z: float, r: float) -> None:
+        """Eq. 6 up to ``t_ns`` with the held rate, the accelerometer correction
+        (``r`` < 0: none), then ``w`` held. No history."""
+        qth, qb, qe, hold_b, hold_e = self.qm
+        p00, p01, p02 = self.p00, self.p01, self.p02
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        th, b, e = self.th, self.b, self.e
+        T = (t_ns - self.t_ns) * 1e-9
+        if T > 0.0:
+            # predict (Eq. 6): x⁻ = F x + [ω̃T, 0, 0], P⁻ = F P Fᵀ + Q T
+            th += (self.w - b) * T
+            p00 += T * (T * p11 - 2.0 * p01 + qth)
+            p01 -= T * p11
+            p02 -= T * p12
+            p11 += qb * T
+            p22 += qe * T
+            self.t_ns = t_ns
+        self.w = w
+        if r >= 0.0:
+            # accelerometer: z = θ − e_θ, H = [1, 0, −1], R = r(f) (Eq. 4)
+            v0 = p00 - p02
+            v1 = p01 - p12
+            v2 = p02 - p22
+            S = v0 - v2 + r
+            y = z - th + e
+            iS = 1.0 / S
+            k0 = v0 * iS
+            th += k0 * y
+            self.pull += k0 * y
+            if not hold_b and not hold_e:
+                k1, k2 = v1 * iS, v2 * iS
+                b += k1 * y
+                e += k2 * y
+                p00 -= k0 * v0
+                p01 -= k0 * v1
+                p02 -= k0 * v2
+                p11 -= k1 * v1
+                p12 -= k1 * v2
+                p22 -= k2 * v2
+            else:
+                k1 = 0.0 if hold_b else v1 * iS
+                k2 = 0.0 if hold_e else v2 * iS
+                b += k1 * y
+                e += k2 * y
+                # P − k vᵀ − v kᵀ + S k kᵀ
+                p00 += k0 * (S * k0 - 2.0 * v0)
+                p01 += S * k0 * k1 - k0 * v1 - v0 * k1
+                p02 += S * k0 * k2 - k0 * v2 - v0 * k2
+                p11 += k1 * (S * k1 - 2.0 * v1)
+                p12 += S * k1 * k2 - k1 * v2 - v1 * k2
+                p22 += k2 * (S * k2 - 2.0 * v2)
+            self.last_y = y
+            self.last_nis = y * y * iS
+            self.last_r = r
+            self.last_rejected = False
+        self.th, self.b, self.e = th, b, e
+        self.p00, self.p01, self.p02 = p00, p01, p02
+        self.p11, self.p12, self.p22 = p11, p12, p22
+
     def _predict(self, t_ns: int) -> None:
         """Eq. 6 over the real interval up to ``t_ns`` (no-op if not later)."""
-        T = (t_ns - self.t_ns) * 1e-9
-        if T <= 0.0:
-            return
-        qth, qb, qe, _, _ = self.q[self.mode]
-        p01, p11, p12 = self.p01, self.p11, self.p12
-        self.th += (self.w - self.b) * T
-        self.p00 += T * (T * p11 - 2.0 * p01 + qth)
-        self.p01 = p01 - T * p11
-        self.p02 -= T * p12
-        self.p11 = p11 + qb * T
-        self.p22 += qe * T
-        self.t_ns = t_ns
+        self._advance(t_ns, self.w, 0.0, -1.0)
 
     def _update(self, z: float, r: float, h2: float) -> tuple[float, float]:
         """One scalar correction, H = [1, 0, h2]; returns (y, S)."""
@@ -230,12 +323,14 @@ class JointFilter:
         v2 = p02 + h2 * p22
         S = v0 + h2 * v2 + r
         y = z - self.th - h2 * self.e
-        _, _, _, hold_b, hold_e = self.q[self.mode]
+        _, _, _, hold_b, hold_e = self.qm
+        k0 = v0 / S
+        k1 = 0.0 if hold_b else v1 / S
+        k2 = 0.0 if hold_e else v2 / S
+        self.th += k0 * y
+        self.b += k1 * y
+        self.e += k2 * y
         if not hold_b and not hold_e:
-            k0, k1, k2 = v0 / S, v1 / S, v2 / S
-            self.th += k0 * y
-            self.b += k1 * y
-            self.e += k2 * y
             self.p00 = p00 - k0 * v0
             self.p01 = p01 - k0 * v1
             self.p02 = p02 - k0 * v2
@@ -243,13 +338,6 @@ class JointFilter:
             self.p12 = p12 - k1 * v2
             self.p22 = p22 - k2 * v2
             return y, S
-        k0 = v0 / S
-        k1 = 0.0 if hold_b else v1 / S
-        k2 = 0.0 if hold_e else v2 / S
-        self.th += k0 * y
-        self.b += k1 * y
-        self.e += k2 * y
-        # P − k vᵀ − v kᵀ + S k kᵀ
         self.p00 = p00 - 2.0 * k0 * v0 + S * k0 * k0
         self.p01 = p01 - k0 * v1 - v0 * k1 + S * k0 * k1
         self.p02 = p02 - k0 * v2 - v0 * k2 + S * k0 * k2
@@ -259,45 +347,46 @@ class JointFilter:
         return y, S
 
     def _trim(self, t_ns: int) -> None:
+        """Drop history older than ``history_ns`` before ``t_ns``, keeping the
+        last snapshot at or before the limit (the base for the oldest frame)."""
         hist = self.hist
         lim = t_ns - self.hist_ns
-        while len(hist) > 1 and hist[1][0] < lim:
-            hist.popleft()
+        keep = 0
+        for i in range(1, len(hist)):
+            ent = hist[i]
+            if ent[0] > lim:
+                break
+            if ent[6] is not None:
+                keep = i
+        if keep:
+            del hist[:keep]
 
     def step(self, t_ns: int, w: float, z: float | None, r: float) -> None:
         """One IMU sample of the joint's distal unit: Eq. 6 up to ``t_ns`` with
         the held rate, then the accelerometer correction (``z`` None: none),
         then ``w`` becomes the rate held until the next step."""
+        if z is None:
+            z, r = 0.0, -1.0
         if not self.ready:
-            self.hist.append(
-                (t_ns, _IMU, w, 0.0 if z is None else z, -1.0 if z is None else r, self.mode, None)
-            )
-            self._trim(t_ns)
+            self.hist.append((t_ns, _IMU, w, z, r, self.mode, None))
+            if self.hist[0][0] < t_ns - self.hist_ns:
+                del self.hist[0]
             self.w = w
             return
-        self._predict(t_ns)
-        self.w = w
-        if z is not None:
-            y, S = self._update(z, r, -1.0)
-            self.last_y, self.last_nis, self.last_r, self.last_rejected = y, y * y / S, r, False
-        self.hist.append(
-            (
-                t_ns,
-                _IMU,
-                w,
-                0.0 if z is None else z,
-                -1.0 if z is None else r,
-                self.mode,
-                self.state(),
-            )
-        )
+        self._advance(t_ns, w, z, r)
+        n = self.n_snap + 1
+        if n < SNAPSHOT_EVERY:
+            self.n_snap = n
+            self.hist.append((t_ns, _IMU, w, z, r, self.mode, None))
+            return
+        self.n_snap = 0
+        self.hist.append((t_ns, _IMU, w, z, r, self.mode, self.state()))
         if self.hist[0][0] < t_ns - self.hist_ns:
             self._trim(t_ns)
 
     def _camera_now(self, t_ns: int, z: float, r: float) -> bool:
         self._predict(t_ns)
-        p = self.p00
-        S = p + r
+        S = self.p00 + r
         y = z - self.th
         nis = y * y / S
         self.last_y, self.last_nis, self.last_r = y, nis, r
@@ -308,17 +397,8 @@ class JointFilter:
         self.last_rejected = False
         return True
 
-    def _apply(self, ent: tuple[int, int, float, float, float, int, State | None]) -> None:
-        """Re-run one history entry from the current state (records it again)."""
-        t_ns, kind, w, z, r, mode, _ = ent
-        saved = self.mode
-        self.mode = mode
-        if kind == _IMU:
-            self.step(t_ns, w, None if r < 0.0 else z, r)
-        elif kind == _CAM:
-            ok = self._camera_now(t_ns, z, abs(r))
-            self.hist.append((t_ns, _CAM, 0.0, z, abs(r) if ok else -abs(r), mode, self.state()))
-        self.mode = saved
+    def _record_camera(self, t_ns: int, z: float, r: float, ok: bool) -> None:
+        self.hist.append((t_ns, _CAM, 0.0, z, r if ok else -r, self.mode, self.state()))
 
     def camera(self, t_ns: int, z: float, r: float) -> str:
         """A camera angle captured at ``t_ns``: ``fused``, ``rejected`` (the
@@ -328,30 +408,52 @@ class JointFilter:
             return "not_ready"
         if t_ns >= self.t_ns:
             ok = self._camera_now(t_ns, z, r)
-            self.hist.append((t_ns, _CAM, 0.0, z, r if ok else -r, self.mode, self.state()))
+            self._record_camera(t_ns, z, r, ok)
             return "fused" if ok else "rejected"
         hist = self.hist
         i = len(hist) - 1
         while i >= 0 and hist[i][0] > t_ns:
             i -= 1
-        if i < 0 or hist[i][6] is None:
+        k = i
+        while k >= 0 and hist[k][6] is None:
+            k -= 1
+        if k < 0:
             return "too_late"
-        base = hist[i][6]
+        now_mode = self.mode
+        base = hist[k][6]
         assert base is not None
-        later = [hist[k] for k in range(i + 1, len(hist))]
-        for _ in range(len(later)):
-            hist.pop()
-        now_rate, now_mode = self.w, self.mode
         self.set_state(base)
+        self._replay(k + 1, i + 1, refresh=False)  # up to the capture time: as before
+        self.set_mode(now_mode)
         ok = self._camera_now(t_ns, z, r)
-        hist.append((t_ns, _CAM, 0.0, z, r if ok else -r, self.mode, self.state()))
-        for ent in later:
-            self._apply(ent)
-        self.w, self.mode = now_rate, now_mode
+        hist.insert(i + 1, (t_ns, _CAM, 0.0, z, r if ok else -r, self.mode, self.state()))
+        self._replay(i + 2, len(hist), refresh=True)
+        self.set_mode(now_mode)
         return "fused" if ok else "rejected"
+
+    def _replay(self, lo: int, hi: int, *, refresh: bool) -> None:
+        """Re-run history entries ``lo:hi`` from the current state; with
+        ``refresh``, their snapshots (and camera decisions) are rewritten."""
+        hist = self.hist
+        q = self.q
+        adv = self._advance
+        for k in range(lo, hi):
+            t_ns, kind, w, z, r, mode, snap = hist[k]
+            self.qm = q[mode]
+            if kind == _IMU:
+                adv(t_ns, w, z, r)
+                if refresh and snap is not None:
+                    hist[k] = (t_ns, kind, w, z, r, mode, self.state())
+            elif kind == _CAM:
+                self.mode = mode
+                ra = r if r >= 0.0 else -r
+                ok = self._camera_now(t_ns, z, ra)
+                if refresh:
+                    hist[k] = (t_ns, kind, w, z, ra if ok else -ra, mode, self.state())
 
     def set_mode(self, mode: int) -> None:
         self.mode = mode
+        self.qm = self.q[mode]
 
     # --- serialisable state ---------------------------------------------------
 
@@ -360,6 +462,7 @@ class JointFilter:
             "ready": self.ready,
             "mode": self.mode,
             "state": list(self.state()),
+            "n_snap": self.n_snap,
             "hist": [[*h[:6], None if h[6] is None else list(h[6])] for h in self.hist],
             "diag": [self.last_y, self.last_nis, self.last_r, self.last_rejected],
         }
@@ -367,8 +470,9 @@ class JointFilter:
     def restore(self, d: dict[str, Any]) -> None:
         self.set_state(_state(d["state"]))
         self.ready = bool(d["ready"])
-        self.mode = int(d["mode"])
-        self.hist = deque(
+        self.set_mode(int(d["mode"]))
+        self.n_snap = int(d.get("n_snap", 0))
+        self.hist = [
             (
                 int(h[0]),
                 int(h[1]),
@@ -379,7 +483,7 @@ class JointFilter:
                 None if h[6] is None else _state(h[6]),
             )
             for h in d["hist"]
-        )
+        ]
         y, nis, r, rej = d["diag"]
         self.last_y, self.last_nis, self.last_r, self.last_rejected = (
             float(y),
@@ -441,3 +545,211 @@ class Filter:
     ) -> None:
         for n, w, z, r in zip(self.names, ws, zs, rs, strict=True):
             self.joints[n].step(t_ns, w, z, r)
+
+
+# --- measurement (issue 9 item 3) ------------------------------------------------
+
+
+class ClosedForm:
+    """The baseline: a bare closed-form 3-state predict + accelerometer update,
+    nothing else (no modes, no gating, no history)."""
+
+    __slots__ = ("b", "e", "p00", "p01", "p02", "p11", "p12", "p22", "q", "th")
+
+    def __init__(self, p0: tuple[float, float, float], q: tuple[float, float, float]) -> None:
+        self.th = self.b = self.e = 0.0
+        self.p00, self.p11, self.p22 = p0
+        self.p01 = self.p02 = self.p12 = 0.0
+        self.q = q
+
+    def step(self, T: float, w: float, z: float, r: float) -> None:
+        qth, qb, qe = self.q
+        p01, p11, p12 = self.p01, self.p11, self.p12
+        self.th += (w - self.b) * T
+        p00 = self.p00 + T * (T * p11 - 2.0 * p01 + qth)
+        p01 = p01 - T * p11
+        p02 = self.p02 - T * p12
+        p11 = p11 + qb * T
+        p22 = self.p22 + qe * T
+        v0, v1, v2 = p00 - p02, p01 - p12, p02 - p22
+        S = v0 - v2 + r
+        y = z - self.th + self.e
+        k0, k1, k2 = v0 / S, v1 / S, v2 / S
+        self.th += k0 * y
+        self.b += k1 * y
+        self.e += k2 * y
+        self.p00 = p00 - k0 * v0
+        self.p01 = p01 - k0 * v1
+        self.p02 = p02 - k0 * v2
+        self.p11 = p11 - k1 * v1
+        self.p12 = p12 - k1 * v2
+        self.p22 = p22 - k2 * v2
+
+
+def step_timings(n: int = 20_000, *, repeats: int = 3, lockstep: int = 2000) -> dict[str, Any]:
+    """µs per step, best of ``repeats``, measured in one run on a simulated
+    squat (3 units at 100-200 Hz, knee + ankle, camera present for the first half
+    so that both modes, camera corrections and late frames are exercised):
+
+    - ``core_us``: the estimation core's full step (operators/estimation.py:
+      Eq. 3-6, Eq. 4, gating, supervisor, history, late frames) per joint-sample,
+      nothing published (``publish=()``); ``core_fused_us`` with the fused angle
+      built (``publish=("fused",)``);
+    - ``core_camera_us``: the same run's added cost of the camera frames, per
+      IMU joint-sample (late frames re-run the history);
+    - ``closed_form_us``: ``ClosedForm.step``; ``joint_filter_us``: ``JointFilter.step``;
+    - ``filterpy_us``: a plain ``filterpy.kalman.KalmanFilter`` predict + update;
+    - ``lockstep_max_abs_diff`` over ``lockstep`` steps of JointFilter, ClosedForm and
+      filterpy on the same inputs (``lockstep_verified``: below 1e-9);
+    - the ratios ``filter_step_ratio_closed_form`` = core_us / closed_form_us and
+      ``filter_speedup_vs_filterpy`` = filterpy_us / core_us.
+    """
+    from drivers.sim import simulate
+    from operators.estimation import EstimationCore
+    from pipeline.messages import SkeletonFrame
+
+    duration = max(4.0, n / 300.0)  # ~300 joint-samples per second of the squat
+    sim = simulate("squat", 1, duration, camera_until_s=duration / 2)
+    s = sim.session
+    sess = msgspec.structs.replace(
+        s, supervisor=msgspec.structs.replace(s.supervisor, camera_operator="", init="camera")
+    )
+    events = sim.events()
+    imu_events: list[tuple[int, Any]] = [(a, m) for a, k, m in events if k == "imu"]
+    all_events: list[tuple[int, Any]] = [(a, m) for a, _, m in events]
+
+    def run_core(publish: tuple[str, ...], evs: list[tuple[int, Any]]) -> tuple[float, int]:
+        core = EstimationCore("estimation", sess, publish=publish, persist=False)
+        step = core.step
+        t0 = time.perf_counter()
+        for a, m in evs:
+            step("", m, a)
+        dt = time.perf_counter() - t0
+        js = sum(
+            len(core._units[m.unit].joints)
+            for _, m in evs
+            if not isinstance(m, SkeletonFrame) and m.unit in core._units
+        )
+        return dt, js
+
+    def best(f: Any) -> float:
+        return float(min(f() for _ in range(repeats)))
+
+    t_core_cam, js = min(run_core((), all_events) for _ in range(repeats))
+    t_core_imu, js_imu = min(run_core((), imu_events) for _ in range(repeats))
+    t_fused, _ = min(run_core(("fused",), all_events) for _ in range(repeats))
+
+    # the bare filter inputs: the knee's (t, ω, θ_a, r) from the same session
+    core = EstimationCore("x", sess, publish=("accel",), persist=False)
+    inputs: list[tuple[int, float, float, float]] = []
+    rates: dict[str, float] = {}
+    for _, m in imu_events:
+        core.step("", m, 0)
+        lat = core.latest.get(m.unit)
+        if lat is not None:
+            rates[m.unit] = lat[2]
+        if m.unit == "shank_right" and "thigh_right" in core.latest:
+            th, sh = core.latest["thigh_right"], core.latest["shank_right"]
+            inputs.append((m.t_ns, th[2] - sh[2], th[0] - sh[0], th[1] + sh[1]))
+    f = s.filter
+    q = (f.q_theta, f.q_b, f.q_e)
+    p0 = (f.p0_theta_rest, f.p0_b, f.p0_e)
+
+    def new_jf() -> JointFilter:
+        jf = JointFilter(
+            q_theta=f.q_theta,
+            q_b=f.q_b,
+            q_e=f.q_e,
+            gate_nis=f.gate_nis,
+            history_ns=int(f.history_ms * 1e6),
+        )
+        jf.set_mode(CALIBRATING)
+        t0, w0 = inputs[0][0], inputs[0][1]
+        jf.initialise(t0, theta=0.0, p_theta=p0[0], b=0.0, p_b=p0[1], e=0.0, p_e=p0[2], w=w0)
+        return jf
+
+    rest = inputs[1:]
+
+    def run_jf() -> float:
+        jf = new_jf()
+        step = jf.step
+        t0 = time.perf_counter()
+        for t_ns, w, z, r in rest:
+            step(t_ns, w, z, r)
+        return (time.perf_counter() - t0) / len(rest)
+
+    def run_cf() -> float:
+        cf = ClosedForm(p0, q)
+        step = cf.step
+        prev_t, prev_w = inputs[0][0], inputs[0][1]
+        t0 = time.perf_counter()
+        for t_ns, w, z, r in rest:
+            step((t_ns - prev_t) * 1e-9, prev_w, z, r)
+            prev_t, prev_w = t_ns, w
+        return (time.perf_counter() - t0) / len(rest)
+
+    from filterpy.kalman import KalmanFilter
+
+    def new_kf() -> Any:
+        kf = KalmanFilter(dim_x=3, dim_z=1, dim_u=1)
+        kf.x = np.zeros((3, 1))
+        kf.P = np.diag(p0)
+        kf.H = np.array([[1.0, 0.0, -1.0]])
+        return kf
+
+    def kf_step(kf: Any, T: float, w: float, z: float, r: float) -> None:
+        kf.F = np.array([[1.0, -T, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        kf.Q = np.diag(q) * T
+        kf.B = np.array([[T], [0.0], [0.0]])
+        kf.predict(u=np.array([[w]]))
+        kf.update(np.array([[z]]), R=np.array([[r]]))
+
+    m_fp = min(len(rest), 3000)
+
+    def run_fp() -> float:
+        kf = new_kf()
+        prev_t, prev_w = inputs[0][0], inputs[0][1]
+        t0 = time.perf_counter()
+        for t_ns, w, z, r in rest[:m_fp]:
+            kf_step(kf, (t_ns - prev_t) * 1e-9, prev_w, z, r)
+            prev_t, prev_w = t_ns, w
+        return (time.perf_counter() - t0) / m_fp
+
+    # lockstep: JointFilter, ClosedForm and filterpy on the same inputs
+    jf, cf, kf = new_jf(), ClosedForm(p0, q), new_kf()
+    prev_t, prev_w = inputs[0][0], inputs[0][1]
+    diff = 0.0
+    for t_ns, w, z, r in rest[:lockstep]:
+        T = (t_ns - prev_t) * 1e-9
+        jf.step(t_ns, w, z, r)
+        cf.step(T, prev_w, z, r)
+        kf_step(kf, T, prev_w, z, r)
+        prev_t, prev_w = t_ns, w
+        xc = np.array([cf.th, cf.b, cf.e])
+        Pc = np.array(
+            [[cf.p00, cf.p01, cf.p02], [cf.p01, cf.p11, cf.p12], [cf.p02, cf.p12, cf.p22]]
+        )
+        diff = max(
+            diff,
+            float(np.max(np.abs(np.array(jf.x) - xc))),
+            float(np.max(np.abs(jf.P - Pc))),
+            float(np.max(np.abs(kf.x[:, 0] - xc))),
+            float(np.max(np.abs(kf.P - Pc))),
+        )
+    t_cf, t_jf, t_fp = best(run_cf), best(run_jf), best(run_fp)
+    core_us = t_core_imu / js_imu * 1e6
+    return {
+        "core_us": core_us,
+        "core_fused_us": t_fused / js * 1e6,
+        "core_with_camera_us": t_core_cam / js * 1e6,
+        "core_camera_us": (t_core_cam - t_core_imu * js / js_imu) / js * 1e6,
+        "joint_filter_us": t_jf * 1e6,
+        "closed_form_us": t_cf * 1e6,
+        "filterpy_us": t_fp * 1e6,
+        "joint_samples": js_imu,
+        "lockstep_steps": min(lockstep, len(rest)),
+        "lockstep_max_abs_diff": diff,
+        "lockstep_verified": diff < 1e-9,
+        "filter_step_ratio_closed_form": core_us / (t_cf * 1e6),
+        "filter_speedup_vs_filterpy": t_fp * 1e6 / core_us,
+    }

@@ -22,12 +22,16 @@ the filter's innovation test (counted here; after ``max_consecutive_rejects``
 refusals in a row with consistent lengths, the filter is re-initialised from
 the camera); no unit swap.
 
-Unit swap: while the camera sees the subject, each unit's accelerometer
-inclination is compared with the camera inclination of every segment in its
-plane over ``swap_window_s``; if another segment explains it much better than
-the configured one (residual spread < ½, configured > 8°, with motion), the
-swap is reported (CalibState.reason, ``recalibration_needed``) and the joints of
-that unit are not fused with the camera.
+Unit swap: while the camera sees the subject, each unit's gyro rotation about
+its axis (∫ω dt at the frames' capture times, from the estimation core) is
+compared over ``swap_window_s`` with the rotation of every camera segment of
+the same limb, both sides: over lags of 0.4 s while the unit moves, the median
+of |Δ∫ω − Δφ_segment| against the median |Δ∫ω|. If the configured segment
+explains the gyro worse than the camera's noise allows and another segment
+explains it at least twice as well (a left/right or thigh/shank swap), the swap
+is reported (CalibState.reason, ``recalibration_needed``, the operator's notes)
+and the joints of that unit are not fused with the camera; it is cleared when
+the configured segment explains the gyro again.
 
 Persistence: the last calibration of each joint, ``{store}/{subject}/{joint}.json``
 (CalibState JSON), written atomically (temp file + os.replace) when a joint
@@ -35,7 +39,13 @@ leaves ``calibrating``, every 10 s while calibrating, and at close; read on the
 first step. Recalibration: once e_θ has converged (σ < 1°) its value is the
 reference; a later e_θ beyond ``recal_offset_sigma`` random-walk σ (and at
 least ``recal_offset_min_deg``) from it, or a loaded calibration's e_θ that far
-from the camera's, sets ``recalibration_needed`` (a displaced sensor).
+from the camera's, sets ``recalibration_needed`` (a displaced sensor). In
+inertial mode, with b_ω and e_θ held at a calibration, the accelerometer's
+pull on θ (the filter's Σ k_θ·y) should only follow the residual bias: its
+mean over the last 6 s against its mean over the 6 s before moving by more
+than ``recal_inertial_deg`` beyond ``recal_inertial_drift_deg_s`` × 6 s flags a
+persistent disagreement between the accelerometer and the gyro (a displaced
+sensor while the camera is away).
 """
 
 from __future__ import annotations
@@ -55,10 +65,14 @@ from operators.kinect_angle import UP, V, body_plane, segment_vector, signed_in_
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs, Presence
 from pipeline.messages import CalibState, SkeletonFrame, decode, encode
-from pipeline.session import SEGMENT_JOINTS, Session, plane_of, side_of
+from pipeline.session import SEGMENT_JOINTS, Session, limb_of, plane_of, side_of
 
 DEG = math.pi / 180.0
 _PERSIST_EVERY_NS = 10_000_000_000
+_SWAP_LAG_NS = 400_000_000  # lag of the rotation differences compared
+_SWAP_MIN_PAIRS = 10  # moving pairs needed to decide
+_SWAP_MIN_MOVE = 5.0 * DEG  # |Δ∫ω| for a pair to count as moving
+_RECAL_WINDOW_NS = 6_000_000_000  # the inertial test's averaging window
 
 
 class JointWatch:
@@ -68,6 +82,11 @@ class JointWatch:
         "calib",
         "camera_inited",
         "consecutive_rejects",
+        "cu_neg",
+        "cu_pos",
+        "cu_pull",
+        "cu_t",
+        "cu_win",
         "e_ref",
         "e_ref_ns",
         "e_ref_var",
@@ -90,6 +109,10 @@ class JointWatch:
         self.reason = ""
         self.last_persist_ns = 0
         self.last_publish_ns = 0
+        # the inertial-mode CUSUM on the accelerometer's pull (t = -1: not running)
+        self.cu_t = -1
+        self.cu_pull = self.cu_pos = self.cu_neg = 0.0
+        self.cu_win: deque[tuple[int, float]] = deque()
 
 
 class Verdict(msgspec.Struct, frozen=True):
@@ -122,16 +145,18 @@ class SupervisorCore(Core):
         self.last_frame_ns: int | None = None
         self.lengths: dict[str, float] = {}
         self._len_buf: dict[str, list[float]] = {}
-        self._swap_buf: dict[str, deque[tuple[int, float, dict[str, float]]]] = {}
+        # per frame: (capture t_ns, {unit: ∫ω dt}, {segment: camera φ})
+        self._swap_buf: deque[tuple[int, dict[str, float], dict[str, float]]] = deque()
         self.swapped: dict[str, str] = {}  # unit -> segment it seems to be on
         s = session
         self._calib_keys = {j: keys.calib(s.site, s.subject, j) for j in self.specs}
         # segments the camera is looked at for (joints' own and, for swaps, all in a plane)
         self._unit_seg = {u: v.segment for u, v in session.units.items()}
         self._candidates: dict[str, list[str]] = {
-            u: [g for g in SEGMENT_JOINTS if g != "trunk" and plane_of(g) == plane_of(seg)]
+            u: [g for g in SEGMENT_JOINTS if g != "trunk" and limb_of(g) == limb_of(seg)]
             for u, seg in self._unit_seg.items()
         }
+        self._swap_segs = sorted({g for c in self._candidates.values() for g in c})
         from operators.kinect_angle import camera_variance, joint_angle, shares_point
 
         self._joint_angle = joint_angle
@@ -189,10 +214,11 @@ class SupervisorCore(Core):
                     "reason": w.reason,
                     "persist": w.last_persist_ns,
                     "publish": w.last_publish_ns,
+                    "cusum": [w.cu_t, w.cu_pull, w.cu_pos, w.cu_neg, [list(x) for x in w.cu_win]],
                 }
                 for j, w in self.watch.items()
             },
-            "swap_buf": {u: [list(e) for e in b] for u, b in self._swap_buf.items()},
+            "swap_buf": [list(e) for e in self._swap_buf],
             "loaded": self._loaded,
         }
         return msgspec.json.encode(d)
@@ -214,9 +240,13 @@ class SupervisorCore(Core):
             w.e_ref, w.e_ref_var, w.e_ref_ns = wd["e_ref"], wd["e_ref_var"], wd["e_ref_ns"]
             w.recal, w.reason = wd["recal"], wd["reason"]
             w.last_persist_ns, w.last_publish_ns = wd["persist"], wd["publish"]
-        self._swap_buf = {
-            u: deque((int(t), float(p), dict(c)) for t, p, c in b) for u, b in d["swap_buf"].items()
-        }
+            ct, cp, cpos, cneg, win = wd.get("cusum", [-1, 0.0, 0.0, 0.0, []])
+            w.cu_t, w.cu_pull, w.cu_pos, w.cu_neg = int(ct), float(cp), float(cpos), float(cneg)
+            w.cu_win = deque((int(a), float(b)) for a, b in win)
+        self._swap_buf = deque(
+            (int(t), {k: float(x) for k, x in th.items()}, {k: float(x) for k, x in ph.items()})
+            for t, th, ph in d["swap_buf"]
+        )
 
     # --- decisions -------------------------------------------------------------
 
@@ -236,8 +266,10 @@ class SupervisorCore(Core):
             return "inertial"
         return "calibrating"
 
-    def frame(self, f: SkeletonFrame, unit_phi: dict[str, float]) -> list[Verdict]:
-        """Check one frame: a verdict per joint (the camera angle and its r when ok)."""
+    def frame(self, f: SkeletonFrame, unit_theta: dict[str, float]) -> list[Verdict]:
+        """Check one frame: a verdict per joint (the camera angle and its r when ok).
+        ``unit_theta``: each unit's ∫ω dt about its axis at the capture time (rad;
+        the estimation core's), for the swap check; {} skips it."""
         if self.p.camera and f.camera != self.p.camera:
             self.rejected["other_camera"] += 1
             return []
@@ -252,8 +284,8 @@ class SupervisorCore(Core):
                 if v is not None:
                     seen[seg] = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
         self._learn_lengths(seen)
-        if self.p.swap_check and plane is not None:
-            self._swap_observe(f.t_ns, joints, plane, unit_phi)
+        if self.p.swap_check and plane is not None and unit_theta:
+            self._swap_observe(f.t_ns, joints, plane, unit_theta, seen)
         out = []
         fp = self.session.filter
         for jn, spec in self.specs.items():
@@ -309,42 +341,93 @@ class SupervisorCore(Core):
                 del self._len_buf[seg]
 
     def _swap_observe(
-        self, t_ns: int, joints: dict[str, V], plane: Any, unit_phi: dict[str, float]
+        self,
+        t_ns: int,
+        joints: dict[str, V],
+        plane: Any,
+        unit_theta: dict[str, float],
+        seen: dict[str, float],
     ) -> None:
         down = (-UP[0], -UP[1], -UP[2])
-        for u, phi_a in unit_phi.items():
-            cams: dict[str, float] = {}
-            for seg in self._candidates[u]:
-                v = segment_vector(joints, seg)
-                if v is None:
-                    continue
-                th = signed_in_plane(down, v, plane.normal(plane_of(seg), side_of(seg)))
-                if th is not None:
-                    cams[seg] = th
-            buf = self._swap_buf.setdefault(u, deque())
-            buf.append((t_ns, phi_a, cams))
-            lim = t_ns - int(self.p.swap_window_s * 1e9)
-            while buf and buf[0][0] < lim:
-                buf.popleft()
-            if len(buf) >= 30 and len(buf) % 15 == 0:
-                self._swap_decide(u, buf)
-
-    def _swap_decide(self, u: str, buf: deque[tuple[int, float, dict[str, float]]]) -> None:
-        own = self._unit_seg[u]
-        spread: dict[str, float] = {}
-        for seg in self._candidates[u]:
-            d = [p - c[seg] for _, p, c in buf if seg in c]
-            if len(d) < 20:
+        tol = self.p.length_tolerance_m
+        phis: dict[str, float] = {}
+        for seg in self._swap_segs:
+            L, ref = seen.get(seg), self.lengths.get(seg)
+            if L is None or ref is None or abs(L - ref) > tol:
+                continue  # not seen, lengths not learned yet, or a gross error
+            v = segment_vector(joints, seg)
+            if v is None:
                 continue
-            m = sum(d) / len(d)
-            spread[seg] = math.sqrt(sum((x - m) ** 2 for x in d) / len(d))
-        ps = [p for _, p, _ in buf]
-        mp = sum(ps) / len(ps)
-        motion = math.sqrt(sum((x - mp) ** 2 for x in ps) / len(ps))  # what the unit sees
-        if own not in spread or motion < 10 * DEG:
+            th = signed_in_plane(down, v, plane.normal(plane_of(seg), side_of(seg)))
+            if th is not None:
+                phis[seg] = th
+        if not phis:
             return
-        best = min(spread, key=lambda s: spread[s])
-        if best != own and spread[own] > 8 * DEG and spread[best] < 0.5 * spread[own]:
+        buf = self._swap_buf
+        buf.append((t_ns, dict(unit_theta), phis))
+        lim = t_ns - int(self.p.swap_window_s * 1e9)
+        while buf and buf[0][0] < lim:
+            buf.popleft()
+        if len(buf) >= 30 and len(buf) % 15 == 0:
+            pairs = self._swap_pairs()
+            for u in self._unit_seg:
+                self._swap_decide(u, pairs)
+
+    def _swap_pairs(self) -> list[tuple[int, int]]:
+        """(a, b) frame indices of the buffer with t_b − t_a just over the lag."""
+        buf = self._swap_buf
+        out = []
+        a = 0
+        for b in range(len(buf)):
+            tb = buf[b][0]
+            if tb - buf[0][0] < _SWAP_LAG_NS:
+                continue
+            while a + 1 < b and tb - buf[a + 1][0] >= _SWAP_LAG_NS:
+                a += 1
+            out.append((a, b))
+        return out
+
+    def _swap_decide(self, u: str, pairs: list[tuple[int, int]]) -> None:
+        buf = self._swap_buf
+        own: str = self._unit_seg[u]
+        d_unit: list[float] = []
+        d_seg: dict[str, list[float | None]] = {g: [] for g in self._candidates[u]}
+        for a, b in pairs:
+            ta, tb = buf[a][1].get(u), buf[b][1].get(u)
+            if ta is None or tb is None or abs(tb - ta) < _SWAP_MIN_MOVE:
+                continue
+            d_unit.append(tb - ta)
+            pa, pb = buf[a][2], buf[b][2]
+            for g, lst in d_seg.items():
+                lst.append(pb[g] - pa[g] if g in pa and g in pb else None)
+        if len(d_unit) < _SWAP_MIN_PAIRS:
+            return
+        move = _median([abs(x) for x in d_unit])
+
+        def residual(g: str, sign: float) -> float | None:
+            ys = d_seg[g]
+            res = [abs(x - sign * y) for x, y in zip(d_unit, ys, strict=True) if y is not None]
+            return _median(res) if len(res) >= _SWAP_MIN_PAIRS else None
+
+        r_own = residual(own, 1.0)
+        if r_own is None:
+            return
+        # what the camera's noise alone gives on the configured segment: Δφ has
+        # σ = 2σ_cam/L (two points, two frames); its median |·| is 0.674 σ
+        L = self.lengths.get(own, 0.4)
+        noise = 0.674 * 2.0 * self.session.filter.camera_sigma_m / max(L, 0.05)
+        consistent = r_own <= 2.5 * noise + 0.15 * move
+        best, r_best = own, r_own
+        for g in self._candidates[u]:
+            if g == own:
+                continue
+            for sign in (1.0, -1.0):
+                r = residual(g, sign)
+                # prefer the configured side on a near tie (both legs may move alike)
+                same_side = side_of(g) == side_of(own)
+                if r is not None and (r < 0.9 * r_best or (same_side and r < r_best)):
+                    best, r_best = g, r
+        if not consistent and best != own and r_best < 0.5 * r_own:
             if self.swapped.get(u) != best:
                 self.swapped[u] = best
                 self.rejected["unit_swap"] += 1
@@ -352,8 +435,12 @@ class SupervisorCore(Core):
                     if u in (sp.distal, sp.proximal):
                         w = self.watch[j]
                         w.recal = True
-                        w.reason = f"unit {u} seems to be on {best}, not {own}"
-        elif best == own and u in self.swapped:
+                        w.reason = (
+                            f"unit {u} seems to be on {best}, not {own} (its gyro follows "
+                            f"{best}'s camera rotation within {math.degrees(r_best):.1f} deg, "
+                            f"{own}'s within {math.degrees(r_own):.1f})"
+                        )
+        elif consistent and u in self.swapped:
             del self.swapped[u]
 
     def camera_result(self, joint: str, result: str, lengths_ok: bool = True) -> bool:
@@ -426,13 +513,17 @@ class SupervisorCore(Core):
         p_ee: float,
         *,
         force: bool = False,
+        pull: float | None = None,
     ) -> CalibState | None:
         """After a filter step: the CalibState to publish on calib/{joint}, when
-        the mode changed, the period passed, or ``force``; persists it."""
+        the mode changed, the period passed, or ``force``; persists it. ``pull``:
+        the filter's accumulated accelerometer pull on θ (the inertial test)."""
         w = self.watch[joint]
         changed = mode != w.mode
         leaving = changed and w.mode == "calibrating"
         w.mode = mode
+        if pull is not None:
+            self._inertial_test(w, t_ns, mode, pull, changed)
         if mode == "calibrating":
             fp = self.session.filter
             if w.e_ref is None:
@@ -477,6 +568,51 @@ class SupervisorCore(Core):
             w.last_persist_ns = t_ns
             self._persist(w.calib)
         return c
+
+    def _inertial_test(
+        self, w: JointWatch, t_ns: int, mode: str, pull: float, changed: bool
+    ) -> None:
+        """The windowed mean test on the accelerometer's pull while b_ω and e_θ
+        are held at a calibration (see the module docstring); ``cu_pos``/``cu_neg``
+        keep the largest excess seen (diagnostics)."""
+        calibrated = w.calib is not None and w.calib.last_calibrated_ns > 0
+        if mode == "calibrating" or not self.p.recal_inertial or not calibrated:
+            w.cu_t = -1
+            return
+        if w.cu_t < 0 or changed or t_ns <= w.cu_t:
+            w.cu_win.clear()
+        w.cu_t = t_ns
+        # the pull's mean over the last window against its mean over the window
+        # before: a repetition's reversible excursions (gyro scale error, inertial
+        # acceleration) average out, a residual bias drift gives at most
+        # allowance × window, a displaced sensor's step shows whole
+        win = w.cu_win
+        win.append((t_ns, pull))
+        while win[0][0] < t_ns - 2 * _RECAL_WINDOW_NS:
+            win.popleft()
+        if win[-1][0] - win[0][0] < 1.9 * _RECAL_WINDOW_NS:
+            return
+        mid = t_ns - _RECAL_WINDOW_NS
+        new = [p for t, p in win if t > mid]
+        old = [p for t, p in win if t <= mid]
+        d = sum(new) / len(new) - sum(old) / len(old)
+        allow = self.p.recal_inertial_drift_deg_s * DEG * _RECAL_WINDOW_NS * 1e-9
+        w.cu_pull = d
+        w.cu_pos = max(w.cu_pos, d - allow)
+        w.cu_neg = max(w.cu_neg, -d - allow)
+        if abs(d) - allow > self.p.recal_inertial_deg * DEG and not w.recal:
+            w.recal = True
+            w.reason = (
+                f"inertial mode: the accelerometer's pull on the angle moved "
+                f"{math.degrees(d):+.1f} deg in {_RECAL_WINDOW_NS * 1e-9:g} s beyond the gyro "
+                f"(limit {self.p.recal_inertial_deg:g} + drift): a displaced sensor?"
+            )
+
+
+def _median(xs: Sequence[float]) -> float:
+    s = sorted(xs)
+    n = len(s)
+    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 
 
 def make(name: str, params: dict[str, Any], ctx: Context) -> Core:

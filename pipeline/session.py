@@ -9,8 +9,10 @@ or lateral (abduction); knee = φ_thigh − φ_shank, ankle = φ_foot − φ_sha
 shoulder abduction = φ_upper_arm − φ_trunk, a ``*_incl`` joint = φ of one
 segment. Radians everywhere except where a person reads (fields named ``_deg``).
 
-A unit's axes (``along``, ``normal``, ``rotation``, each ``+x``..``-z``) say how it
-sits on its segment: ``along`` is the sensor axis pointing *proximally* along the
+A unit's axes (``along``, ``normal``, ``rotation``, each a signed sensor axis
+``+x``..``-z`` or a 3-vector in sensor coordinates, unit-normalised at load and
+checked orthogonal within ``AXIS_ORTHOGONALITY_TOL_DEG``) say how it sits on its
+segment: ``along`` is the sensor axis pointing *proximally* along the
 segment (at φ = 0 it reads +|g|), ``normal`` the axis in the plane of motion
 pointing anterior/lateral at φ = 0 (it reads |g|·sin φ), ``rotation`` the gyro
 axis whose positive rate is dφ/dt. Then Eq. 3 gives φ from (f_along, f_normal).
@@ -29,6 +31,10 @@ import msgspec
 from pipeline import keys
 
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
+#: vector axes of one unit must be within this of perpendicular to each other
+AXIS_ORTHOGONALITY_TOL_DEG = 5.0
+#: a unit axis: a signed sensor axis ("+y") or a 3-vector in sensor coordinates
+AxisSpec = str | tuple[float, float, float]
 Segment = Literal[
     "thigh_right",
     "thigh_left",
@@ -38,6 +44,8 @@ Segment = Literal[
     "foot_left",
     "upper_arm_right",
     "upper_arm_left",
+    "forearm_right",
+    "forearm_left",
     "trunk",
 ]
 JointKind = Literal["knee", "ankle", "shoulder_abduction", "inclination"]
@@ -53,12 +61,24 @@ SEGMENT_JOINTS: dict[str, tuple[str, str]] = {
     "foot_left": ("ankle_left", "foot_left"),
     "upper_arm_right": ("shoulder_right", "elbow_right"),
     "upper_arm_left": ("shoulder_left", "elbow_left"),
+    "forearm_right": ("elbow_right", "wrist_right"),
+    "forearm_left": ("elbow_left", "wrist_left"),
     "trunk": ("shoulder_center", "hip_center"),
 }
 
 
 def plane_of(segment: str) -> Literal["sagittal", "frontal"]:
+    """The plane of motion: the upper arm abducts (frontal); the legs and the
+    forearm (elbow flexion, an arm curl) move in the sagittal plane."""
     return "frontal" if segment.startswith("upper_arm") else "sagittal"
+
+
+def limb_of(segment: str) -> Literal["leg", "arm", "trunk"]:
+    if segment.startswith(("thigh", "shank", "foot")):
+        return "leg"
+    if segment.startswith(("upper_arm", "forearm")):
+        return "arm"
+    return "trunk"
 
 
 def side_of(segment: str) -> Literal["left", "right", "center"]:
@@ -93,9 +113,9 @@ class Unit(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """One inertial unit: its segment and which sensor axes lie in the plane."""
 
     segment: Segment
-    along: str = "+x"
-    normal: str = "+z"
-    rotation: str = "+y"
+    along: AxisSpec = "+x"
+    normal: AxisSpec = "+z"
+    rotation: AxisSpec = "+y"
     #: per-unit α of Eq. 3 (None: the filter's α)
     alpha: float | None = None
 
@@ -147,11 +167,20 @@ class Supervisor(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     length_tolerance_m: float = 0.08  # segment length vs the learned one
     length_learn_frames: int = 30
     init: Literal["auto", "camera", "rest"] = "auto"
+    #: e_θ at a camera initialisation: "calibration" (the last one, else 0 with
+    #: its prior) or "camera" (θ_camera − θ_a at the frame's capture time)
+    init_offset: Literal["calibration", "camera"] = "calibration"
+    #: "online": b_ω, e_θ estimated while the camera is trusted; "none": held
+    #: from the start (uncalibrated), the camera only initialises
+    calibration: Literal["online", "none"] = "online"
     max_consecutive_rejects: int = 20  # then re-initialise θ from the camera
     recal_offset_sigma: float = 5.0  # e jump beyond this many random-walk σ: flag
     recal_offset_min_deg: float = 2.0
+    recal_inertial: bool = True  # also watch the accelerometer correction in inertial mode
+    recal_inertial_deg: float = 1.5  # window-mean test: threshold on the pull's move
+    recal_inertial_drift_deg_s: float = 0.2  # allowance for a residual bias drift
     swap_check: bool = True
-    swap_window_s: float = 4.0
+    swap_window_s: float = 6.0
     store_dir: str = ""  # "" = the operator context's state_dir
     publish_period_ms: float = 500.0  # calib/{joint} while nothing changes
 
@@ -176,6 +205,53 @@ def _range(path: str, value: float, lo: float, hi: float, *, lo_open: bool = Fal
         raise SessionError(f"{path} = {value!r} is out of range {lo_s}, {hi}]")
 
 
+def axis_vector(spec: AxisSpec) -> tuple[float, float, float]:
+    """A unit axis as a 3-vector: ``"-y"`` → (0, −1, 0); a vector as it is."""
+    if isinstance(spec, str):
+        v = [0.0, 0.0, 0.0]
+        v["xyz".index(spec[1])] = 1.0 if spec[0] == "+" else -1.0
+        return (v[0], v[1], v[2])
+    return (float(spec[0]), float(spec[1]), float(spec[2]))
+
+
+def _check_unit_axes(name: str, u: Unit) -> Unit:
+    """Signed axes checked; vectors unit-normalised and checked orthogonal."""
+    fields = ("along", "normal", "rotation")
+    specs: tuple[AxisSpec, ...] = (u.along, u.normal, u.rotation)
+    vecs = []
+    changed = {}
+    for field, ax in zip(fields, specs, strict=True):
+        if isinstance(ax, str):
+            if ax not in AXES:
+                raise SessionError(
+                    f"units.{name}.{field} = {ax!r} is not one of {AXES} nor a 3-vector"
+                )
+            vecs.append(axis_vector(ax))
+            continue
+        n = math.sqrt(sum(c * c for c in ax))
+        if not (math.isfinite(n) and n > 1e-9):
+            raise SessionError(f"units.{name}.{field} = {list(ax)!r} is not a usable vector")
+        v = (ax[0] / n, ax[1] / n, ax[2] / n)
+        vecs.append(v)
+        changed[field] = v
+    if all(isinstance(a, str) for a in specs):
+        if len({str(a)[1] for a in specs}) != 3:
+            raise SessionError(
+                f"units.{name}: along/normal/rotation = {specs!r} must be three different axes"
+            )
+    else:
+        tol = math.sin(math.radians(AXIS_ORTHOGONALITY_TOL_DEG))
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            c = sum(a * b for a, b in zip(vecs[i], vecs[j], strict=True))
+            if abs(c) > tol:
+                off = 90.0 - math.degrees(math.acos(min(1.0, abs(c))))
+                raise SessionError(
+                    f"units.{name}: {fields[i]} and {fields[j]} are {off:.1f} deg from "
+                    f"perpendicular (tolerance {AXIS_ORTHOGONALITY_TOL_DEG} deg)"
+                )
+    return msgspec.structs.replace(u, **changed) if changed else u
+
+
 def check(s: Session) -> Session:
     """Range and cross-reference checks; raises SessionError naming the bad value."""
     keys.chunk(s.site, "site")
@@ -184,18 +260,14 @@ def check(s: Session) -> Session:
         raise SessionError("[units] is empty")
     if not s.joints:
         raise SessionError("[joints] is empty")
+    units = {}
     for name, u in s.units.items():
         keys.chunk(name, "unit")
-        axes = (u.along, u.normal, u.rotation)
-        for field, ax in zip(("along", "normal", "rotation"), axes, strict=True):
-            if ax not in AXES:
-                raise SessionError(f"units.{name}.{field} = {ax!r} is not one of {AXES}")
-        if len({a[1] for a in axes}) != 3:
-            raise SessionError(
-                f"units.{name}: along/normal/rotation = {axes!r} must be three different axes"
-            )
+        units[name] = _check_unit_axes(name, u)
         if u.alpha is not None:
             _range(f"units.{name}.alpha", u.alpha, 0.0, 1.0)
+    if units != s.units:
+        s = msgspec.structs.replace(s, units=units)
     for name, j in s.joints.items():
         keys.chunk(name, "joint")
         want_p, want_d = JOINT_SEGMENTS[j.kind]
@@ -236,6 +308,8 @@ def check(s: Session) -> Session:
     _range("supervisor.max_consecutive_rejects", v.max_consecutive_rejects, 1, 100_000)
     _range("supervisor.recal_offset_sigma", v.recal_offset_sigma, 0.0, 1e3, lo_open=True)
     _range("supervisor.recal_offset_min_deg", v.recal_offset_min_deg, 0.0, 180.0)
+    _range("supervisor.recal_inertial_deg", v.recal_inertial_deg, 0.0, 180.0, lo_open=True)
+    _range("supervisor.recal_inertial_drift_deg_s", v.recal_inertial_drift_deg_s, 0.0, 100.0)
     _range("supervisor.swap_window_s", v.swap_window_s, 0.5, 600.0)
     _range("supervisor.publish_period_ms", v.publish_period_ms, 0.0, 3_600_000.0, lo_open=True)
     return s
@@ -278,6 +352,8 @@ def dumps(s: Session) -> str:
             return "true" if v else "false"
         if isinstance(v, int | float):
             return repr(v)
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(val(x) for x in v) + "]"
         return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
 
     d = to_dict(s)

@@ -16,7 +16,7 @@ from operators.gyro_integrator import GyroIntegratorCore
 from operators.supervisor import SupervisorCore
 from pipeline import keys
 from pipeline.core import Context, Presence
-from pipeline.messages import CalibState, JointAngle
+from pipeline.messages import CalibState, FilterDiag, JointAngle
 from pipeline.session import Session, Unit
 
 
@@ -175,3 +175,65 @@ def test_supervisor_timeout_without_frames() -> None:
     t_last = sim.camera[39][1].t_ns
     assert sup.camera_present(t_last + 100_000_000)
     assert not sup.camera_present(t_last + 300_000_000)
+
+
+def test_displaced_sensor_is_flagged_in_inertial_mode() -> None:
+    # the camera calibrates for 20 s, then leaves; the shank unit slips at 32 s
+    disp = simulate(
+        "squat", 2, 45.0, camera_until_s=20.0, displace=Displacement("shank_right", 32.0, 8.0)
+    )
+    core = EstimationCore("e", _sup(disp.session, init="camera"), persist=False)
+    out = _feed(core, disp.events())
+    flags = [m for _, m in out if isinstance(m, CalibState) and m.recalibration_needed]
+    assert flags and min(m.t_ns for m in flags) > disp.start_ns + 32 * 10**9
+    assert all(m.mode == "inertial" for m in flags)
+    assert any("inertial mode" in m.reason for m in flags)
+    assert "recal/knee_right" in core.notes()
+    clean = simulate("squat", 2, 45.0, camera_until_s=20.0)
+    core2 = EstimationCore("e", _sup(clean.session, init="camera"), persist=False)
+    out2 = _feed(core2, clean.events())
+    assert not [m for _, m in out2 if isinstance(m, CalibState) and m.recalibration_needed]
+
+
+def test_left_right_unit_swap_is_detected_and_not_fused() -> None:
+    # the right arm abducts, the left hangs; the session says the unit is on the left arm
+    sim = simulate("shoulder_abduction", 3, 30.0)
+    s = sim.session
+    units = {"upper_arm_right": Unit(segment="upper_arm_left")}
+    joints = {
+        "shoulder_abduction_left": msgspec.structs.replace(
+            s.joints["shoulder_abduction_right"], distal="upper_arm_right"
+        )
+    }
+    bad = _sup(msgspec.structs.replace(s, units=units, joints=joints), init="camera")
+    core = EstimationCore("e", bad, persist=False)
+    out = _feed(core, sim.events())
+    assert core.sup.swapped == {"upper_arm_right": "upper_arm_right"}
+    assert core.joints["shoulder_abduction_left"].mode != 0  # not calibrating
+    assert "swap/upper_arm_right" in core.notes()
+    reasons = {m.reason for _, m in out if isinstance(m, CalibState) and m.recalibration_needed}
+    assert any("seems to be on upper_arm_right" in r for r in reasons)
+    # once suspected, no camera frame is fused into the joint
+    swap_t = min(m.t_ns for _, m in out if isinstance(m, CalibState) and m.recalibration_needed)
+    fused_after = [
+        m
+        for _, m in out
+        if isinstance(m, FilterDiag)
+        and m.source == "camera"
+        and m.t_ns > swap_t + 10**9
+        and not m.rejected
+    ]
+    assert not fused_after
+    good = EstimationCore("e", _sup(s, init="camera"), persist=False)
+    _feed(good, sim.events())
+    assert not good.sup.swapped
+
+
+@pytest.mark.parametrize("task", ["sit_to_stand", "squat", "shoulder_abduction"])
+def test_no_swap_or_recalibration_is_reported_on_clean_sessions(task: str) -> None:
+    for seed in (7, 8):
+        sim = simulate(task, seed, 40.0, camera_until_s=20.0)  # type: ignore[arg-type]
+        core = EstimationCore("e", _sup(sim.session, init="camera"), persist=False)
+        _feed(core, sim.events())
+        assert not core.sup.swapped, (task, seed)
+        assert not any(w.recal for w in core.sup.watch.values()), (task, seed)
