@@ -357,25 +357,36 @@ Ident = tuple[str, int]
 
 def ident(kind: str, payload: bytes) -> tuple[Ident, int | None, int | None]:
     """``(id, t_ns, seq)`` of a payload: the id is ``("seq", seq)`` for IMU
-    samples and skeleton frames, ``("t", t_ns)`` otherwise, a digest of the
-    bytes when the payload carries neither."""
+    samples and skeleton frames, else a digest of the payload bytes (which
+    the forwarder serves unchanged): angles, calibrations and diagnostics
+    have no ``seq``, and ``t_ns`` alone is not unique on every key (two
+    calibration states may share a sample's time)."""
     try:
         m = _ident.decode(payload)
     except msgspec.DecodeError:
         m = _Ident()
     if kind in SEQ_KINDS and m.seq is not None:
         return ("seq", m.seq), m.t_ns, m.seq
-    if m.t_ns is not None:
-        return ("t", m.t_ns), m.t_ns, None
     digest = int.from_bytes(hashlib.blake2b(payload, digest_size=8).digest(), "big")
-    return ("h", digest), None, None
+    return ("d", digest), m.t_ns, None
+
+
+def _kind(key: str) -> str:
+    parts = key.split("/")
+    return parts[3] if len(parts) > 3 else ""
 
 
 @dataclass
 class _Key:
-    seen: dict[Ident, int] = field(default_factory=dict)  # id -> t_ns it carried (for pruning)
     last_seq: int | None = None
     last_t: int | None = None
+
+
+@dataclass
+class _Pending:
+    t_from: int
+    t_to: int
+    due_ns: int
 
 
 @dataclass
@@ -387,19 +398,23 @@ class _Hub:
     alive: bool | None = None
     last_live_ns: int | None = None  # newest t_ns received live from this hub
     lost_from_ns: int | None = None  # the token went: the gap starts here
-    pending: list[list[int]] = field(default_factory=list)  # [t_from, t_to or -1, due_ns]
+    pending: list[_Pending] = field(default_factory=list)
     keys: dict[str, _Key] = field(default_factory=dict)
 
 
 class CatchUpParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """The clinic side: ``hubs`` as ``"site/subject"``."""
+    """The clinic side: ``hubs`` as ``"site/subject"``; ``recording`` is the
+    ``out`` of the clinic's recorder on the same machine (what the clinic
+    holds, to de-duplicate against)."""
 
     hubs: list[str]
+    recording: str
     role: Literal["catch-up"] = "catch-up"
     forwarder: str = "forwarder"  # the hubs' serving operator (its alive/ token)
     margin_s: float = 2.0
-    settle_s: float = 2.0
-    keep_s: float = 60.0
+    #: how long after a range's end it is asked: both recorders have flushed it
+    #: (they flush about every second)
+    lag_s: float = 3.0
     limit: int = DEFAULT_LIMIT
     query_timeout_s: float = 60.0
     zenoh_config: str | None = None  # WORKAROUND: the session of CatchUpSource
@@ -412,7 +427,7 @@ class CatchUpParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             if not sep:
                 raise ValueError(f"hub {h!r} is not 'site/subject'")
             keys.prefix(site, subject)
-        for name in ("margin_s", "settle_s", "keep_s", "query_timeout_s"):
+        for name in ("margin_s", "lag_s", "query_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.limit <= 0:
@@ -420,19 +435,22 @@ class CatchUpParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 
 class CatchUpCore:
-    """What the clinic received from each hub, what it missed, what to ask.
+    """When to ask which hub for what, and which replies the clinic lacks.
 
-    Pure: no zenoh, no clock (``now_ns`` is passed in). ``live`` for each
-    message received live, ``presence`` for the hub's forwarder token,
-    ``due`` for the queries to make now, ``reply`` for each reply (True:
-    republish it), ``finished`` when a query is over.
+    Pure: no zenoh, no clock (``now_ns`` is passed in). Triggers: ``live``
+    for each message received live (a ``seq`` jump on an imu/skeleton key is
+    a gap), ``presence`` for the hub's forwarder token (gone and back: the
+    gap is from the last message before to ``margin_s`` after the return).
+    ``due`` gives the ranges to ask now (``lag_s`` after their end, merged
+    when they overlap). For each, ``begin`` takes what the clinic's recording
+    holds in the range, ``reply`` says whether a reply is new (republish it),
+    ``finished`` ends it (a full page asks for the rest).
     """
 
     def __init__(self, p: CatchUpParams) -> None:
         self.p = p
         self.margin_ns = int(p.margin_s * 1e9)
-        self.settle_ns = int(p.settle_s * 1e9)
-        self.keep_ns = int(p.keep_s * 1e9)
+        self.lag_ns = int(p.lag_s * 1e9)
         self.hubs: dict[str, _Hub] = {}
         for h in p.hubs:
             site, _, subject = h.partition("/")
@@ -441,133 +459,122 @@ class CatchUpCore:
             self.hubs[prefix] = _Hub(site, subject, prefix, token)
         self.counts: Counter[str] = Counter()
         self.last_range = ""
+        self._have: set[tuple[str, Ident]] = set()
+        self._carry: set[tuple[str, Ident]] = set()
 
     def hub_of(self, key: str) -> _Hub | None:
-        parts = key.split("/", 3)
-        return self.hubs.get("/".join(parts[:3])) if len(parts) >= 4 else None
-
-    def _hub_of_range(self, want: Range) -> _Hub | None:
-        return self.hubs.get("/".join(want.keyexpr.split("/")[:3]))
+        return self.hubs.get("/".join(key.split("/")[:3]))
 
     def live(self, key: str, payload: bytes, now_ns: int) -> None:
         hub = self.hub_of(key)
-        if hub is None:
+        kind = _kind(key)
+        if hub is None or kind == "alive":
             return
-        kind = key.split("/")[3]
-        if kind == "alive":
+        self.counts["live"] += 1
+        _i, t_ns, seq = ident(kind, payload)
+        if t_ns is not None and (hub.last_live_ns is None or t_ns > hub.last_live_ns):
+            hub.last_live_ns = t_ns
+        if seq is None or t_ns is None:
             return
-        i, t_ns, seq = ident(kind, payload)
         k = hub.keys.get(key)
         if k is None:
             k = hub.keys[key] = _Key()
-        if i in k.seen:
-            self.counts["live duplicate"] += 1
+        if k.last_seq is None or k.last_t is None:
+            k.last_seq, k.last_t = seq, t_ns
             return
-        k.seen[i] = t_ns if t_ns is not None else now_ns
-        self.counts["live"] += 1
-        if t_ns is not None and (hub.last_live_ns is None or t_ns > hub.last_live_ns):
-            hub.last_live_ns = t_ns
-        if seq is not None:
-            if k.last_seq is not None and seq > k.last_seq + 1 and k.last_t is not None:
-                # samples lost without the token going: ask for the gap
-                self.counts["seq gaps"] += 1
-                t_to = t_ns if t_ns is not None else now_ns
-                self._ask(hub, k.last_t - self.margin_ns, t_to + self.margin_ns, now_ns)
-            if k.last_seq is None or seq > k.last_seq or k.last_seq - seq > 1000:
-                k.last_seq, k.last_t = seq, t_ns
+        if t_ns <= k.last_t:
+            return  # older than what came live: a republished or late sample
+        if seq > k.last_seq + 1:
+            self.counts["seq gaps"] += 1
+            self._ask(hub, k.last_t - self.margin_ns, t_ns + self.margin_ns)
+        k.last_seq, k.last_t = seq, t_ns  # also a device restart (seq back, time on)
 
     def presence(self, token: str, alive: bool, now_ns: int) -> None:
         hub = next((h for h in self.hubs.values() if h.token == token), None)
         if hub is None:
             return
-        was = hub.alive
-        hub.alive = alive
+        was, hub.alive = hub.alive, alive
         if not alive and was:
             self.counts["hub lost"] += 1
             start = hub.last_live_ns if hub.last_live_ns is not None else now_ns
-            hub.lost_from_ns = start - self.margin_ns
+            hub.lost_from_ns = min(start, now_ns) - self.margin_ns
         elif alive and was is False and hub.lost_from_ns is not None:
             self.counts["hub back"] += 1
-            # t_to is resolved when the query is made (-1): up to then + margin
-            hub.pending.append([hub.lost_from_ns, -1, now_ns + self.settle_ns])
+            self._ask(hub, hub.lost_from_ns, now_ns + self.margin_ns)
             hub.lost_from_ns = None
 
-    def _ask(self, hub: _Hub, t_from: int, t_to: int, now_ns: int) -> None:
-        for r in hub.pending:  # merge with a range not asked yet
-            if r[1] != -1 and t_from <= r[1] and t_to >= r[0]:
-                r[0], r[1] = min(r[0], t_from), max(r[1], t_to)
+    def _ask(self, hub: _Hub, t_from: int, t_to: int, due_ns: int | None = None) -> None:
+        due = t_to + self.lag_ns if due_ns is None else due_ns
+        for r in hub.pending:
+            if t_from <= r.t_to and t_to >= r.t_from:
+                r.t_from, r.t_to, r.due_ns = (
+                    min(r.t_from, t_from),
+                    max(r.t_to, t_to),
+                    max(r.due_ns, due),
+                )
                 return
-        hub.pending.append([t_from, t_to, now_ns + self.settle_ns])
+        hub.pending.append(_Pending(t_from, t_to, due))
 
     def due(self, now_ns: int) -> list[Range]:
         out: list[Range] = []
         for hub in self.hubs.values():
             if hub.alive is False:
-                continue  # nobody to ask; the range waits for the token
+                continue  # nobody to ask: the ranges wait for the token
             keep = []
             for r in hub.pending:
-                if r[2] <= now_ns:
-                    t_to = r[1] if r[1] != -1 else now_ns + self.margin_ns
-                    out.append(
-                        Range(keys.subject_all(hub.site, hub.subject), r[0], t_to, self.p.limit)
-                    )
+                if r.due_ns <= now_ns:
+                    prefix = keys.subject_all(hub.site, hub.subject)
+                    out.append(Range(prefix, r.t_from, r.t_to, self.p.limit))
                 else:
                     keep.append(r)
             hub.pending = keep
         return out
 
+    def begin(self, want: Range, recorded: Iterator[tuple[str, int, bytes]]) -> None:
+        """What the clinic's recording holds in ``want`` (key, t_ns, payload)."""
+        self._have = {(key, ident(_kind(key), payload)[0]) for key, _t, payload in recorded}
+        self._have |= self._carry
+        self._carry = set()
+
     def reply(self, want: Range, key: str, payload: bytes) -> bool:
-        """Whether a reply is new to the clinic (then it is counted as seen)."""
-        hub = self.hub_of(key)
-        if hub is None or not keys.intersects(want.keyexpr, key):
+        """Whether a reply is new to the clinic (then it counts as held)."""
+        kind = _kind(key)
+        if self.hub_of(key) is None or not keys.intersects(want.keyexpr, key) or kind == "alive":
             self.counts["reply outside the hub"] += 1
-            return False
-        kind = key.split("/")[3]
-        if kind == "alive":
             return False
         i, t_ns, _seq = ident(kind, payload)
         if t_ns is not None and not want.t_from <= t_ns <= want.t_to:
             self.counts["reply outside the range"] += 1
             return False
-        k = hub.keys.get(key)
-        if k is None:
-            k = hub.keys[key] = _Key()
-        if i in k.seen:
-            self.counts["already received"] += 1
+        if (key, i) in self._have:
+            self.counts["already held"] += 1
             return False
-        k.seen[i] = t_ns if t_ns is not None else want.t_to
+        self._have.add((key, i))
         self.counts["caught up"] += 1
         return True
 
     def finished(self, want: Range, replies: int, last_t: int | None, now_ns: int) -> None:
-        """A query is over: a full page (``limit`` replies) asks for the rest."""
+        """A query is over: a full page (``limit`` replies) asks for the rest,
+        from its last ``t_ns`` on (what was republished at that time is kept)."""
         self.counts["queries"] += 1
         self.last_range = f"{want.keyexpr} {want.t_from}..{want.t_to}: {replies}"
-        if replies >= want.limit and last_t is not None:
-            hub = self._hub_of_range(want)
-            if hub is not None:
-                nxt = max(last_t, want.t_from + 1)
-                hub.pending.append([nxt, want.t_to, now_ns])
+        hub = self.hub_of(want.keyexpr)
+        if replies >= want.limit and last_t is not None and hub is not None:
+            self.counts["pages"] += 1
+            nxt = max(last_t, want.t_from + 1)
+            self._carry = {(k, i) for k, i in self._have if k.startswith(hub.prefix + "/")}
+            hub.pending.append(_Pending(nxt, want.t_to, now_ns))
+        else:
+            self._carry = set()
+        self._have = set()
 
     def failed(self, want: Range, now_ns: int) -> None:
-        """A query failed (hub gone again): ask again when it is back."""
+        """A query failed (the hub went again): asked again later."""
         self.counts["queries failed"] += 1
-        hub = self._hub_of_range(want)
+        hub = self.hub_of(want.keyexpr)
         if hub is not None:
-            hub.pending.append([want.t_from, want.t_to, now_ns + self.settle_ns])
-
-    def prune(self, now_ns: int) -> None:
-        """Forget ids older than ``keep_s`` and than any gap still to ask."""
-        for hub in self.hubs.values():
-            floor = now_ns - self.keep_ns
-            starts = [r[0] for r in hub.pending]
-            if hub.lost_from_ns is not None:
-                starts.append(hub.lost_from_ns)
-            if starts:
-                floor = min(floor, *starts)
-            for k in hub.keys.values():
-                if k.seen and min(k.seen.values()) < floor:
-                    k.seen = {i: t for i, t in k.seen.items() if t >= floor}
+            self._ask(hub, want.t_from, want.t_to, now_ns + self.lag_ns)
+        self._have = set()
 
     def notes(self) -> dict[str, str]:
         out = {name.replace(" ", "_"): str(n) for name, n in sorted(self.counts.items())}
@@ -581,10 +588,13 @@ class CatchUpSource(Core):
 
     The adapter has no query on demand, so this source subscribes, watches
     tokens and queries on ``session`` (given, or opened from
-    ``params.zenoh_config``), and republishes through ``SourceIO.publish``
-    (the machine's session, so the clinic's recorder on it records the
-    replies). Zenoh callbacks only enqueue; everything else runs on the
-    source's own thread.
+    ``params.zenoh_config``), and republishes through ``SourceIO.publish``:
+    the machine's session, so the clinic's recorder on it records the
+    replies. De-duplication is against the clinic recorder's files (what
+    the clinic really holds), not against this session's own subscription,
+    which may see a sample the recorder's session missed (e.g. when the two
+    sessions reconnect at different moments). Zenoh callbacks only enqueue;
+    everything else runs on the source's own thread.
     """
 
     def __init__(
@@ -592,12 +602,14 @@ class CatchUpSource(Core):
         name: str,
         p: CatchUpParams,
         *,
+        recording: RecordingIndex,
         config_file: str | None = None,
         session: Any = None,
     ) -> None:
         super().__init__(name)
         self.p = p
         self.core = CatchUpCore(p)
+        self.recording = recording
         self._config_file = config_file
         self._session = session
 
@@ -638,21 +650,15 @@ class CatchUpSource(Core):
                 declared.append(
                     session.liveliness().declare_subscriber(hub.token, on_token, history=True)
                 )
-            next_prune = time.monotonic() + 1.0
             while not io.stopped:
                 wake.wait(0.1)
                 wake.clear()
-                while queue:
-                    what, key, value, t = queue.popleft()
-                    if what == "live":
-                        self.core.live(key, value, t)
-                    else:
-                        self.core.presence(key, value, t)
+                self._drain(queue)
                 for want in self.core.due(time.time_ns()):
-                    self._fetch(session, io, want, queue, wake)
-                if time.monotonic() >= next_prune:
-                    self.core.prune(time.time_ns())
-                    next_prune = time.monotonic() + 1.0
+                    if io.stopped:
+                        break
+                    self._fetch(session, io, want)
+                    self._drain(queue)
         finally:
             for d in declared:
                 try:
@@ -662,33 +668,34 @@ class CatchUpSource(Core):
             if own:
                 session.close()  # type: ignore[no-untyped-call]
 
-    def _fetch(
-        self,
-        session: Any,
-        io: SourceIO,
-        want: Range,
-        queue: deque[tuple[str, str, Any, int]],
-        wake: threading.Event,
-    ) -> None:
-        import zenoh
-
-        # What arrived live up to now is marked seen before the replies are judged.
+    def _drain(self, queue: deque[tuple[str, str, Any, int]]) -> None:
         while queue:
             what, key, value, t = queue.popleft()
             if what == "live":
                 self.core.live(key, value, t)
             else:
                 self.core.presence(key, value, t)
+
+    def _fetch(self, session: Any, io: SourceIO, want: Range) -> None:
+        import zenoh
+
         t0 = time.monotonic()
+        held = Range(want.keyexpr, want.t_from, want.t_to, 2**62)
+        self.core.begin(want, self.recording.messages(held))
         n, last_t, new = 0, None, 0
         try:
-            replies = session.get(want.selector(), timeout=self.p.query_timeout_s)
+            # every reply, not the latest per key (zenoh's default consolidation)
+            replies = session.get(
+                want.selector(),
+                timeout=self.p.query_timeout_s,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
             for reply in replies:
                 if reply.ok is None:
                     continue
                 key, payload = str(reply.ok.key_expr), reply.ok.payload.to_bytes()
                 n += 1
-                _i, t_ns, _s = ident(key.split("/")[3] if key.count("/") >= 3 else "", payload)
+                _i, t_ns, _s = ident(_kind(key), payload)
                 if t_ns is not None:
                     last_t = t_ns if last_t is None else max(last_t, t_ns)
                 if self.core.reply(want, key, payload):
@@ -699,7 +706,7 @@ class CatchUpSource(Core):
             self.core.failed(want, time.time_ns())
             return
         self.core.finished(want, n, last_t, time.time_ns())
-        log.info(
+        log.warning(
             "%s: caught up %d of %d replies for %s in %.2f s",
             self.name,
             new,
@@ -744,7 +751,11 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
             config = cp.zenoh_config
             if config is not None and not Path(config).is_absolute():
                 config = str(Path(ctx.base_dir) / config)
-            return CatchUpSource(name, cp, config_file=config)
+            rec = Path(cp.recording)
+            if not rec.is_absolute():
+                rec = Path(ctx.base_dir) / rec
+            index = RecordingIndex(lambda: recording_files(rec))
+            return CatchUpSource(name, cp, recording=index, config_file=config)
     except msgspec.ValidationError as e:
         raise ValueError(f"forwarder {name}: {e}") from None
     raise ValueError(f"forwarder {name}: role {role!r} is not 'serve' or 'catch-up'")

@@ -244,3 +244,155 @@ def drop(*things: Any) -> None:
             thing.close()  # type: ignore[no-untyped-call]
         else:
             thing.undeclare()
+
+
+# -- the shipped dataflow (deploy/clinic.toml), installed for a test ----------------
+
+DEPLOY = REPO / "deploy"
+SIM_PORTS = "/tmp/jointflow-sim/"
+#: the zenoh file of each machine of deploy/clinic.toml
+MACHINE_ZENOH = {
+    "clinic-router": "router",
+    "clinic-server": "clinic-server",
+    "wearable-hub": "wearable-hub",
+    "kinect-pc": "kinect-pc",
+    "home-hub": "home-hub",
+}
+
+
+def install_clinic(
+    dest: Path,
+    certs: Certs,
+    *,
+    router_listen: Sequence[str],
+    connect: dict[str, str],
+    sim_dir: Path,
+) -> Path:
+    """deploy/clinic.toml and what it names, installed in ``dest`` as on the
+    machines, with only what an installation changes: the certificates'
+    directory, the router's listen endpoints, each machine's connect endpoint
+    (``connect[machine]``), and the simulator's pseudo-terminal paths
+    (``sim_dir``). Returns the installed dataflow file."""
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "zenoh").mkdir(exist_ok=True)
+    (dest / "sessions").mkdir(exist_ok=True)
+    for session in (DEPLOY / "sessions").glob("*.toml"):
+        (dest / "sessions" / session.name).write_text(session.read_text())
+    for machine, name in MACHINE_ZENOH.items():
+        if machine == "clinic-router":
+            overrides: dict[str, Any] = {"listen/endpoints": list(router_listen)}
+        else:
+            overrides = {"connect/endpoints": [connect[machine]]}
+        write_config(dest / "zenoh" / f"{name}.json5", shipped_config(name, certs.dir, overrides))
+    text = (DEPLOY / "clinic.toml").read_text().replace(SIM_PORTS, f"{sim_dir}/")
+    flow = dest / "clinic.toml"
+    flow.write_text(text)
+    return flow
+
+
+class Proc:
+    """A child process with its output in a log file, stopped with SIGTERM."""
+
+    def __init__(self, argv: Sequence[str], log: Path, *, cwd: Path = REPO) -> None:
+        self.log = log
+        self._out = open(log, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            list(argv), stdout=self._out, stderr=subprocess.STDOUT, cwd=cwd, env=_env()
+        )
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 8.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._out.close()
+        return self.proc.returncode
+
+    def tail(self, n: int = 3000) -> str:
+        return self.log.read_text(errors="replace")[-n:]
+
+
+def jointflow(*args: str) -> list[str]:
+    return [sys.executable, "-m", "pipeline.cli", *args]
+
+
+def sim_imus(sim_dir: Path, units: Sequence[str], logs: Path, *, seed: int = 0) -> list[Proc]:
+    """One ``jointflow sim imu`` per unit (the squat), its pty linked at sim_dir/UNIT."""
+    sim_dir.mkdir(parents=True, exist_ok=True)
+    return [
+        Proc(
+            jointflow(
+                "sim",
+                "imu",
+                "--task",
+                "squat",
+                "--unit",
+                u,
+                "--loop",
+                "--seed",
+                str(seed),
+                "--link",
+                str(sim_dir / u),
+            ),
+            logs / f"sim-{sim_dir.name}-{u}.log",
+        )
+        for u in units
+    ]
+
+
+SQUAT_UNITS = ("thigh_right", "shank_right", "foot_right")
+
+
+def recorded_ids(path: Path, prefix: str) -> dict[tuple[str, tuple[str, int]], list[int]]:
+    """``(key, id) -> [publish t_ns, ...]`` of a recording's messages under
+    ``prefix`` (``alive/`` left out); the id as the catch-up de-duplicates by
+    (operators/forwarder.py: ``seq`` for imu/skeleton, else ``t_ns``)."""
+    from operators.forwarder import ident
+    from pipeline.mcap_io import iter_messages
+
+    out: dict[tuple[str, tuple[str, int]], list[int]] = {}
+    for m in iter_messages(path, topics=lambda t: t.startswith(prefix + "/")):
+        kind = m.topic.split("/")[3]
+        if kind == "alive":
+            continue
+        i, _t, _s = ident(kind, m.data)
+        out.setdefault((m.topic, i), []).append(m.publish_ns)
+    return out
+
+
+def compare_recordings(
+    hub: Path, clinic: Path, prefix: str, *, kinds: Sequence[str] = ("imu", "angle")
+) -> dict[str, Any]:
+    """What the clinic holds of what the hub recorded, per kind: from the first
+    message of each key the clinic received to the hub's last, every
+    (key, id) of the hub's file must be in the clinic's, once."""
+    h, c = recorded_ids(hub, prefix), recorded_ids(clinic, prefix)
+    first: dict[str, int] = {}
+    for (key, _i), ts in c.items():
+        first[key] = min(first.get(key, ts[0]), *ts)
+    report: dict[str, Any] = {}
+    for kind in kinds:
+        want = {
+            k
+            for k, ts in h.items()
+            if k[0].split("/")[3] == kind and ts[0] >= first.get(k[0], 2**63)
+        }
+        got = {k for k in c if k[0].split("/")[3] == kind}
+        report[kind] = {
+            "hub": len(want),
+            "missing": len(want - got),
+            "missing_examples": sorted(want - got)[:5],
+            "twice": sum(1 for k in got if len(c[k]) > 1),
+            "hub_twice": sum(
+                1 for k, ts in h.items() if k[0].split("/")[3] == kind and len(ts) > 1
+            ),
+        }
+    report["clinic_twice_any"] = sum(1 for v in c.values() if len(v) > 1)
+    report["hub_twice_any"] = sum(1 for v in h.values() if len(v) > 1)
+    return report
