@@ -50,6 +50,7 @@ a closed-form 3-state predict+update and a filterpy KalmanFilter, lockstep-check
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -586,7 +587,7 @@ class ClosedForm:
         self.p22 = p22 - k2 * v2
 
 
-def step_timings(n: int = 20_000, *, repeats: int = 3, lockstep: int = 2000) -> dict[str, Any]:
+def step_timings(n: int = 20_000, *, repeats: int = 5, lockstep: int = 2000) -> dict[str, Any]:
     """µs per step, best of ``repeats``, measured in one run on a simulated
     squat (3 units at 100-200 Hz, knee + ankle, camera present for the first half
     so that both modes, camera corrections and late frames are exercised):
@@ -631,13 +632,6 @@ def step_timings(n: int = 20_000, *, repeats: int = 3, lockstep: int = 2000) -> 
             if not isinstance(m, SkeletonFrame) and m.unit in core._units
         )
         return dt, js
-
-    def best(f: Any) -> float:
-        return float(min(f() for _ in range(repeats)))
-
-    t_core_cam, js = min(run_core((), all_events) for _ in range(repeats))
-    t_core_imu, js_imu = min(run_core((), imu_events) for _ in range(repeats))
-    t_fused, _ = min(run_core(("fused",), all_events) for _ in range(repeats))
 
     # the bare filter inputs: the knee's (t, ω, θ_a, r) from the same session
     core = EstimationCore("x", sess, publish=("accel",), persist=False)
@@ -736,7 +730,16 @@ def step_timings(n: int = 20_000, *, repeats: int = 3, lockstep: int = 2000) -> 
             float(np.max(np.abs(kf.x[:, 0] - xc))),
             float(np.max(np.abs(kf.P - Pc))),
         )
-    t_cf, t_jf, t_fp = best(run_cf), best(run_jf), best(run_fp)
+    # interleaved, best of ``repeats`` each: the ratios hold on a loaded machine
+    t_cf = t_jf = t_fp = t_core_cam = t_core_imu = t_fused = math.inf
+    js = js_imu = 1
+    for _ in range(repeats):
+        t_cf = min(t_cf, run_cf())
+        t_core_imu, js_imu = min((t_core_imu, js_imu), run_core((), imu_events))
+        t_jf = min(t_jf, run_jf())
+        t_core_cam, js = min((t_core_cam, js), run_core((), all_events))
+        t_fused = min(t_fused, run_core(("fused",), all_events)[0])
+        t_fp = min(t_fp, run_fp())
     core_us = t_core_imu / js_imu * 1e6
     return {
         "core_us": core_us,

@@ -348,9 +348,10 @@ class SupervisorCore(Core):
         unit_theta: dict[str, float],
         seen: dict[str, float],
     ) -> None:
-        down = (-UP[0], -UP[1], -UP[2])
         tol = self.p.length_tolerance_m
         phis: dict[str, float] = {}
+        normals: dict[tuple[str, str], V] = {}
+        uy = UP[1]
         for seg in self._swap_segs:
             L, ref = seen.get(seg), self.lengths.get(seg)
             if L is None or ref is None or abs(L - ref) > tol:
@@ -358,9 +359,20 @@ class SupervisorCore(Core):
             v = segment_vector(joints, seg)
             if v is None:
                 continue
-            th = signed_in_plane(down, v, plane.normal(plane_of(seg), side_of(seg)))
-            if th is not None:
-                phis[seg] = th
+            key = (plane_of(seg), side_of(seg))
+            n = normals.get(key)
+            if n is None:
+                n = normals[key] = plane.normal(*key)
+            # φ: the signed angle from "down" to v about n (n is horizontal, so
+            # this is Eq. 1 on v projected into the plane, as signed_in_plane does):
+            # atan2(n·(down × v), down·v) with down = −UP = (0, −1, 0)
+            if UP[0] == 0.0 and UP[2] == 0.0:
+                phis[seg] = math.atan2(uy * (n[2] * v[0] - n[0] * v[2]), -uy * v[1])
+            else:
+                down = (-UP[0], -UP[1], -UP[2])
+                th = signed_in_plane(down, v, n)
+                if th is not None:
+                    phis[seg] = th
         if not phis:
             return
         buf = self._swap_buf
