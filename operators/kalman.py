@@ -594,10 +594,11 @@ def step_timings(n: int = 20_000, *, repeats: int = 5, lockstep: int = 2000) -> 
 
     - ``core_us``: the estimation core's full step (operators/estimation.py:
       Eq. 3-6, Eq. 4, gating, supervisor, history, late frames) per joint-sample,
-      nothing published (``publish=()``); ``core_fused_us`` with the fused angle
-      built (``publish=("fused",)``);
-    - ``core_camera_us``: the same run's added cost of the camera frames, per
-      IMU joint-sample (late frames re-run the history);
+      nothing published (``publish=()``), on the IMU samples alone (from the
+      resting pose); ``core_with_camera_us`` the same with the camera's frames
+      (first half, initialised from the camera, late frames re-run the
+      history), ``core_camera_us`` their added cost per IMU joint-sample, and
+      ``core_fused_us`` that with the fused angle built (``publish=("fused",)``);
     - ``closed_form_us``: ``ClosedForm.step``; ``joint_filter_us``: ``JointFilter.step``;
     - ``filterpy_us``: a plain ``filterpy.kalman.KalmanFilter`` predict + update;
     - ``lockstep_max_abs_diff`` over ``lockstep`` steps of JointFilter, ClosedForm and
@@ -619,8 +620,16 @@ def step_timings(n: int = 20_000, *, repeats: int = 5, lockstep: int = 2000) -> 
     imu_events: list[tuple[int, Any]] = [(a, m) for a, k, m in events if k == "imu"]
     all_events: list[tuple[int, Any]] = [(a, m) for a, _, m in events]
 
+    # without frames the filter starts from the resting pose (inertial all along)
+    rest = msgspec.structs.replace(
+        sess, supervisor=msgspec.structs.replace(sess.supervisor, init="rest")
+    )
+
     def run_core(publish: tuple[str, ...], evs: list[tuple[int, Any]]) -> tuple[float, int]:
-        core = EstimationCore("estimation", sess, publish=publish, persist=False)
+        with_frames = any(isinstance(m, SkeletonFrame) for _, m in evs[:2000])
+        core = EstimationCore(
+            "estimation", sess if with_frames else rest, publish=publish, persist=False
+        )
         step = core.step
         t0 = time.perf_counter()
         for a, m in evs:
@@ -662,25 +671,25 @@ def step_timings(n: int = 20_000, *, repeats: int = 5, lockstep: int = 2000) -> 
         jf.initialise(t0, theta=0.0, p_theta=p0[0], b=0.0, p_b=p0[1], e=0.0, p_e=p0[2], w=w0)
         return jf
 
-    rest = inputs[1:]
+    rest_in = inputs[1:]
 
     def run_jf() -> float:
         jf = new_jf()
         step = jf.step
         t0 = time.perf_counter()
-        for t_ns, w, z, r in rest:
+        for t_ns, w, z, r in rest_in:
             step(t_ns, w, z, r)
-        return (time.perf_counter() - t0) / len(rest)
+        return (time.perf_counter() - t0) / len(rest_in)
 
     def run_cf() -> float:
         cf = ClosedForm(p0, q)
         step = cf.step
         prev_t, prev_w = inputs[0][0], inputs[0][1]
         t0 = time.perf_counter()
-        for t_ns, w, z, r in rest:
+        for t_ns, w, z, r in rest_in:
             step((t_ns - prev_t) * 1e-9, prev_w, z, r)
             prev_t, prev_w = t_ns, w
-        return (time.perf_counter() - t0) / len(rest)
+        return (time.perf_counter() - t0) / len(rest_in)
 
     from filterpy.kalman import KalmanFilter
 
@@ -698,13 +707,13 @@ def step_timings(n: int = 20_000, *, repeats: int = 5, lockstep: int = 2000) -> 
         kf.predict(u=np.array([[w]]))
         kf.update(np.array([[z]]), R=np.array([[r]]))
 
-    m_fp = min(len(rest), 3000)
+    m_fp = min(len(rest_in), 3000)
 
     def run_fp() -> float:
         kf = new_kf()
         prev_t, prev_w = inputs[0][0], inputs[0][1]
         t0 = time.perf_counter()
-        for t_ns, w, z, r in rest[:m_fp]:
+        for t_ns, w, z, r in rest_in[:m_fp]:
             kf_step(kf, (t_ns - prev_t) * 1e-9, prev_w, z, r)
             prev_t, prev_w = t_ns, w
         return (time.perf_counter() - t0) / m_fp
@@ -713,7 +722,7 @@ def step_timings(n: int = 20_000, *, repeats: int = 5, lockstep: int = 2000) -> 
     jf, cf, kf = new_jf(), ClosedForm(p0, q), new_kf()
     prev_t, prev_w = inputs[0][0], inputs[0][1]
     diff = 0.0
-    for t_ns, w, z, r in rest[:lockstep]:
+    for t_ns, w, z, r in rest_in[:lockstep]:
         T = (t_ns - prev_t) * 1e-9
         jf.step(t_ns, w, z, r)
         cf.step(T, prev_w, z, r)
@@ -750,7 +759,7 @@ def step_timings(n: int = 20_000, *, repeats: int = 5, lockstep: int = 2000) -> 
         "closed_form_us": t_cf * 1e6,
         "filterpy_us": t_fp * 1e6,
         "joint_samples": js_imu,
-        "lockstep_steps": min(lockstep, len(rest)),
+        "lockstep_steps": min(lockstep, len(rest_in)),
         "lockstep_max_abs_diff": diff,
         "lockstep_verified": diff < 1e-9,
         "filter_step_ratio_closed_form": core_us / (t_cf * 1e6),
