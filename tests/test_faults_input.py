@@ -1,0 +1,274 @@
+"""The named bad inputs of issue 8 item 2, through a real adapter on an
+isolated session, into the estimation operator and the recorder.
+
+Each bad input is refused or skipped with a counted reason; the operator goes
+on and nothing else is lost: every good sample sent after (and before) the bad
+ones is fused (its ``t_ns`` appears in the fused output) and recorded.
+
+Cases: NaN and infinities (in the JSON, as msgspec reads ``NaN`` and
+``1e999``); times going backwards and a duplicated sample (same ``seq`` and
+``t_ns`` twice); a skeleton with missing joints and with a zero-length
+segment (the estimation counts them and goes on); an accelerometer at
+saturation (±16 g clipped: the estimate does not blow up, Eq. 4 trusts it
+less); a 10 MB payload (refused as "too large" without decoding, the next
+message processed).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from operators.estimation import EstimationCore
+from operators.recorder import Recorder
+from pipeline import keys
+from pipeline.adapter import Host, Node
+from pipeline.messages import ImuSample, JointAngle, SkeletonFrame, decode, encode
+from tests.conftest import wait_for
+from tests.test_faults_ops import JOINT, G, one_leg_session, swing_sample
+
+SITE, SUBJECT = "lab", "p01"
+IMU = keys.imu(SITE, SUBJECT, "u1")
+SKEL = keys.skeleton(SITE, SUBJECT, "kinect")
+FUSED = keys.angle(SITE, SUBJECT, JOINT, "fused")
+ACCEL = keys.angle(SITE, SUBJECT, JOINT, "accel")
+PERIOD_NS = 10_000_000  # 100 Hz
+T0 = 1_700_000_000_000_000_000
+
+
+class Rig:
+    def __init__(self, session: zenoh.Session, out: Path) -> None:
+        self.session = session
+        self.node = Node(session)
+        self.est_core = EstimationCore("estimation", one_leg_session(SITE, SUBJECT), persist=False)
+        self.est: Host = self.node.add(self.est_core, site=SITE, subject=SUBJECT)
+        self.rec_core = Recorder(
+            "recorder", out=out, keyexprs=[IMU, SKEL], query_calibration=False, overwrite=True
+        )
+        self.rec: Host = self.node.add(self.rec_core, site=SITE, subject=SUBJECT)
+        self.fused: list[JointAngle] = []
+        self.accel: list[JointAngle] = []
+        self.subs = [
+            session.declare_subscriber(
+                FUSED, lambda s: self.fused.append(decode(JointAngle, s.payload.to_bytes()))
+            ),
+            session.declare_subscriber(
+                ACCEL, lambda s: self.accel.append(decode(JointAngle, s.payload.to_bytes()))
+            ),
+        ]
+        self.pub = session.declare_publisher(
+            IMU,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self.skel_pub = session.declare_publisher(SKEL)
+        self.seq = 0
+        self.good_t: list[int] = []  # t_ns of every good sample sent
+        self.sent = 0
+        self.closed = False
+        self.node.start()
+
+    def good_sample(self, **kw: object) -> ImuSample:
+        t = T0 + self.seq * PERIOD_NS
+        s = swing_sample(t, self.seq, "u1", self.seq * PERIOD_NS * 1e-9)
+        if kw:
+            s = ImuSample(t, self.seq, "u1", kw.get("acc", s.acc_m_s2), s.gyr_rad_s)  # type: ignore[arg-type]
+        self.seq += 1
+        return s
+
+    def put(self, payload: bytes, key: str = IMU) -> None:
+        (self.pub if key == IMU else self.skel_pub).put(payload)
+        self.sent += 1
+
+    def good(self, n: int) -> list[ImuSample]:
+        out = []
+        for _ in range(n):
+            s = self.good_sample()
+            self.put(encode(s))
+            self.good_t.append(s.t_ns)
+            out.append(s)
+        return out
+
+    def settle(self) -> None:
+        assert wait_for(
+            lambda: self.est.received >= self.sent_imu() and not self.est._fifo, timeout=10
+        )
+
+    def sent_imu(self) -> int:
+        return self.sent - self.skel_sent
+
+    skel_sent = 0
+
+    def frame(self, frame: SkeletonFrame) -> None:
+        self.skel_pub.put(encode(frame))
+        self.skel_sent += 1
+        self.sent += 1
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self.node.stop()
+        for s in self.subs:
+            s.undeclare()  # type: ignore[no-untyped-call]
+        self.pub.undeclare()  # type: ignore[no-untyped-call]
+        self.skel_pub.undeclare()  # type: ignore[no-untyped-call]
+
+    def all_good_fused(self) -> None:
+        fused = {f.t_ns for f in self.fused}
+        missing = [t for t in self.good_t if t not in fused]
+        assert not missing, f"{len(missing)} good samples not fused, first {missing[:3]}"
+
+
+@pytest.fixture
+def rig(session: zenoh.Session, tmp_path: Path) -> Iterator[Rig]:
+    r = Rig(session, tmp_path / "rec.mcap")
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def imu_json(t_ns: int, seq: int, acc: str, gyr: str = "[0,0,0]") -> bytes:
+    return f'{{"t_ns":{t_ns},"seq":{seq},"unit":"u1","acc_m_s2":{acc},"gyr_rad_s":{gyr}}}'.encode()
+
+
+def test_nan_and_infinities_are_refused_and_counted(rig: Rig) -> None:
+    rig.good(50)
+    t = T0 + rig.seq * PERIOD_NS
+    bad = [
+        imu_json(t + 1, 10_001, "[NaN,0,9.8]"),
+        imu_json(t + 2, 10_002, "[1e999,0,9.8]"),
+        imu_json(t + 3, 10_003, "[0,0,9.8]", "[0,-Infinity,0]"),
+        imu_json(t + 4, 10_004, "[0,0,9.8]", "[0,Infinity,0]"),
+        imu_json(t + 5, 10_005, "[null,0,9.8]"),
+    ]
+    for b in bad:
+        rig.put(b)
+    rig.seq += 1  # leave room: the next good sample is after the refused ones' times
+    rig.good(50)
+    rig.settle()
+    # NaN and ±Infinity are not JSON (malformed); 1e999 reads as inf (non-finite)
+    assert rig.est.bad == {"malformed": 3, "non-finite": 1, "invalid": 1}
+    rig.all_good_fused()
+    assert all(math.isfinite(f.angle_rad) for f in rig.fused)
+
+
+def test_times_going_backwards_and_duplicates_are_dropped_and_counted(rig: Rig) -> None:
+    first = rig.good(30)
+    dup = first[-1]
+    rig.put(encode(dup))  # the same sample twice (same seq, same t_ns)
+    for k in range(1, 6):  # five samples stamped in the past
+        back = swing_sample(dup.t_ns - k * PERIOD_NS, 900 + k, "u1", 0.0)
+        rig.put(encode(back))
+    rig.good(30)
+    rig.settle()
+    assert rig.est.bad["duplicate time"] == 1
+    assert rig.est.bad["time went backwards"] == 5
+    rig.all_good_fused()
+    ts = [f.t_ns for f in rig.fused]
+    assert ts == sorted(ts) and len(ts) == len(set(ts)) == len(rig.good_t)
+    rig.close()
+    stats = rig.rec_core.stats[IMU]
+    assert stats.duplicates == 1  # the recorder sees the repeated seq too
+    assert stats.restarts + stats.reordered >= 1  # seq 901.. then back: not silent
+
+
+def leg_frame(
+    t_ns: int, seq: int, phi: float, **over: tuple[float, float, float] | None
+) -> SkeletonFrame:
+    hip = (0.0, 1.0, 2.5)
+    knee = (0.0, hip[1] - 0.45 * math.cos(phi), hip[2] - 0.45 * math.sin(phi))
+    joints = {
+        "hip_left": (-0.2, 1.0, 2.5),
+        "hip_right": hip,
+        "knee_right": knee,
+        "ankle_right": (0.0, 0.1, 2.5),
+    }
+    for name, value in over.items():
+        if value is None:
+            del joints[name]
+        else:
+            joints[name] = value
+    return SkeletonFrame(t_ns, seq, "kinect", joints)
+
+
+def test_skeletons_with_missing_joints_or_zero_length_segments_are_counted(rig: Rig) -> None:
+    rig.good(20)
+    t = T0 + (rig.seq - 1) * PERIOD_NS
+    rig.frame(leg_frame(t, 1, 0.0, knee_right=None))  # the knee is missing
+    rig.frame(leg_frame(t + 1, 2, 0.0, knee_right=(0.0, 1.0, 2.5)))  # hip == knee
+    rig.frame(leg_frame(t + 2, 3, 0.0, hip_right=None, knee_right=None))
+    rig.good(30)
+    assert wait_for(lambda: rig.est.received >= rig.sent, timeout=10)
+    rig.settle()
+    rej = rig.est_core.rejected
+    assert rej["camera_missing_joint"] == 2
+    assert rej["camera_zero_length"] == 1
+    assert rig.est.crashes == 0
+    rig.all_good_fused()
+
+
+def test_accelerometer_at_saturation_is_trusted_less_and_the_estimate_holds(rig: Rig) -> None:
+    rig.good(200)
+    rig.settle()
+    before = rig.fused[-1].angle_rad
+    r_normal = max(a.var_rad2 for a in rig.accel[-50:])  # type: ignore[type-var]
+    sat = 16 * G
+    for _ in range(50):  # 0.5 s of a clipped accelerometer (an impact, a fall)
+        s = rig.good_sample(acc=(sat, -sat, sat))
+        rig.put(encode(s))
+        rig.good_t.append(s.t_ns)
+    rig.good(100)
+    rig.settle()
+    sat_ts = set(rig.good_t[200:250])
+    sat_accel = [a for a in rig.accel if a.t_ns in sat_ts]
+    assert len(sat_accel) == 50
+    assert all(a.var_rad2 > 1e6 * r_normal for a in sat_accel)  # type: ignore[operator]
+    fused = {f.t_ns: f.angle_rad for f in rig.fused}
+    during = [fused[t] for t in sorted(sat_ts)]
+    assert all(math.isfinite(x) for x in fused.values())
+    # the gyro carries the estimate: it follows the swing (≤ 0.4 rad), no jump
+    assert max(abs(b - a) for a, b in itertools.pairwise(during)) < math.radians(1.5)
+    assert abs(during[0] - before) < math.radians(1.5)
+    assert rig.est.crashes == 0
+    rig.all_good_fused()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="operators/accel_angle.py SegmentAngle: math.exp(beta*|r_i|) overflows for "
+    "|f| > ~36 g (beta 20): OverflowError in step, the estimation core crashes",
+)
+def test_a_finite_spike_far_beyond_saturation_is_survived(rig: Rig) -> None:
+    rig.good(20)
+    s = rig.good_sample(acc=(500.0, 0.0, 0.0))  # 51 g: a corrupt but finite sample
+    rig.put(encode(s))
+    rig.good(20)
+    rig.settle()
+    assert rig.est.crashes == 0
+    rig.all_good_fused()
+
+
+def test_a_10_mb_payload_is_refused_as_too_large_and_the_next_is_processed(rig: Rig) -> None:
+    rig.good(20)
+    t = T0 + rig.seq * PERIOD_NS
+    huge = imu_json(t, rig.seq, "[0,0,9.8]").replace(b'"u1"', b'"' + b"u" * 10_000_000 + b'"')
+    assert len(huge) > 10_000_000
+    t0 = time.monotonic()
+    rig.put(huge)
+    rig.seq += 1
+    rig.good(20)
+    rig.settle()
+    assert rig.est.bad["too large"] == 1
+    assert rig.rec.bad["too large"] == 1
+    assert time.monotonic() - t0 < 5
+    rig.all_good_fused()
+    rig.close()
+    assert rig.rec_core.stats[IMU].missing == [(20, 20)]  # the refused one, reported
