@@ -357,3 +357,42 @@ def test_replay_honours_ctrl_c(tmp_path: Path) -> None:
     _, err = child.communicate(timeout=5)
     assert child.returncode == 130, err.decode()[-500:]
     assert "interrupted after" in err.decode()
+
+
+def test_the_dataflow_factory(tmp_path: Path) -> None:
+    from operators.recorder import make
+    from pipeline.core import Context
+
+    (tmp_path / "SESSION.toml").write_text('site = "clinic-a"\n')
+    (tmp_path / "DATAFLOW.toml").write_text('site = "clinic-a"\n')
+    ctx = Context(
+        site="clinic-a",
+        subject="p1",
+        session_file=str(tmp_path / "SESSION.toml"),
+        base_dir=str(tmp_path),
+        state_dir=str(tmp_path / "state"),
+    )
+    with pytest.raises(msgspec_error()):
+        make("rec", {"out": "x.mcap", "nope": 1}, ctx)
+    with pytest.raises(ValueError, match="max_duration_s"):
+        make("rec", {"out": "x.mcap", "max_duration_s": -1}, ctx)
+    core = make("rec", {"out": "rec/s.mcap", "dataflow": "DATAFLOW.toml"}, ctx)
+    assert [i.keyexpr for i in core.inputs()] == ["jf/clinic-a/p1/**"] * 2  # samples, tokens
+    assert not (tmp_path / "rec").exists()  # no side effects before the first message
+    key = keys.imu("clinic-a", "p1", "u")
+    core.step(key, imu_payload("u", 0), 1)
+    core.close()
+    again = make("rec", {"out": "rec/s.mcap"}, ctx)  # a restart must not overwrite
+    again.step(key, imu_payload("u", 1), 2)
+    again.close()
+    assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == ["s-1.mcap", "s.mcap"]
+    meta = read_info(tmp_path / "rec" / "s.mcap").metadata
+    assert meta["jointflow.session"]["text"] == 'site = "clinic-a"\n'
+    assert meta["jointflow.dataflow"]["path"].endswith("DATAFLOW.toml")
+    assert meta["jointflow"]["writer"] == "recorder rec"
+
+
+def msgspec_error() -> type[Exception]:
+    import msgspec
+
+    return msgspec.ValidationError
