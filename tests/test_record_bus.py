@@ -233,8 +233,9 @@ def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
         began = time.monotonic()
         while time.monotonic() - began < 2.5:
             due = began + seq / 1000
-            if due > time.monotonic():
-                time.sleep(due - time.monotonic())
+            delay = due - time.monotonic()  # once: a second reading may be negative
+            if delay > 0:
+                time.sleep(delay)
             pub.put(imu_payload("u", seq))
             seq += 1
         time.sleep(0.05)  # let the last samples arrive
