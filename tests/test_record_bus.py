@@ -253,6 +253,7 @@ def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
     assert not r.complete
     msgs = list(iter_messages(tmp_path / "recovered.mcap", topics=lambda t: t == key))
     assert [m.data for m in msgs] == [imu_payload("u", s) for s in range(len(msgs))]
+    print(f"kill -9 after {seq} samples at 1 kHz: {len(msgs)} recovered, {seq - len(msgs)} lost")
     assert seq - len(msgs) <= 1300, (seq, len(msgs))  # at most about 1 s of 1 kHz lost
     assert len(msgs) >= 1000
     with open(tmp_path / "recovered.mcap", "rb") as f:  # whole: the library reads its summary
