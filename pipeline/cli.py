@@ -114,4 +114,8 @@ def _one_line(e: BaseException) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m pipeline.cli`` runs this file as __main__, a second copy of
+    # the module: call the real one, so that its UserError is the one raised.
+    from pipeline.cli import main as _main
+
+    sys.exit(_main())

@@ -128,12 +128,6 @@ PYTHON_M = [sys.executable, "-m", "pipeline.cli"]
         pytest.param(
             PYTHON_M,
             id="python-m",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="pipeline/cli.py run as __main__: recorder.main raises "
-                "pipeline.cli.UserError, which main() does not catch (it catches "
-                "__main__.UserError): a traceback and exit 1 instead of one line and exit 2",
-            ),
         ),
     ],
 )
