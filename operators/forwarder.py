@@ -76,6 +76,8 @@ from pipeline.core import Context, Core, Input, Outputs, Skip, SourceIO
 log = logging.getLogger(__name__)
 
 DEFAULT_LIMIT = 20_000
+#: a range whose query fails (or gets no reply) this many times is given up (counted)
+MAX_ATTEMPTS = 5
 #: kinds whose messages carry a device ``seq`` (de-duplicated by it, gaps seen by it)
 SEQ_KINDS = ("imu", "skeleton")
 
@@ -91,6 +93,7 @@ class Range:
     t_from: int
     t_to: int
     limit: int = DEFAULT_LIMIT
+    attempt: int = 0  # the clinic's retries of this range
 
     def selector(self) -> str:
         return f"{self.keyexpr}?t_ns_from={self.t_from};t_ns_to={self.t_to};limit={self.limit}"
@@ -387,6 +390,7 @@ class _Pending:
     t_from: int
     t_to: int
     due_ns: int
+    attempt: int = 0
 
 
 @dataclass
@@ -412,6 +416,9 @@ class CatchUpParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     role: Literal["catch-up"] = "catch-up"
     forwarder: str = "forwarder"  # the hubs' serving operator (its alive/ token)
     margin_s: float = 2.0
+    #: after a hub's token returns, the gap is taken to last this much longer
+    #: (measured in the netns test: samples lost live up to 3.5 s after it)
+    after_s: float = 10.0
     #: how long after a range's end it is asked: both recorders have flushed it
     #: (they flush about every second)
     lag_s: float = 3.0
@@ -427,7 +434,7 @@ class CatchUpParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             if not sep:
                 raise ValueError(f"hub {h!r} is not 'site/subject'")
             keys.prefix(site, subject)
-        for name in ("margin_s", "lag_s", "query_timeout_s"):
+        for name in ("margin_s", "after_s", "lag_s", "query_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.limit <= 0:
@@ -476,6 +483,11 @@ class CatchUpCore:
             hub.last_live_ns = t_ns
         if seq is None or t_ns is None:
             return
+        if now_ns - t_ns > self.margin_ns:
+            # not live: a republished sample (the catch-up's own, back through
+            # the router) or one held up on the way; gaps are seen on live ones
+            self.counts["not live"] += 1
+            return
         k = hub.keys.get(key)
         if k is None:
             k = hub.keys[key] = _Key()
@@ -500,7 +512,7 @@ class CatchUpCore:
             hub.lost_from_ns = min(start, now_ns) - self.margin_ns
         elif alive and was is False and hub.lost_from_ns is not None:
             self.counts["hub back"] += 1
-            self._ask(hub, hub.lost_from_ns, now_ns + self.margin_ns)
+            self._ask(hub, hub.lost_from_ns, now_ns + int(self.p.after_s * 1e9))
             hub.lost_from_ns = None
 
     def _ask(self, hub: _Hub, t_from: int, t_to: int, due_ns: int | None = None) -> None:
@@ -524,7 +536,7 @@ class CatchUpCore:
             for r in hub.pending:
                 if r.due_ns <= now_ns:
                     prefix = keys.subject_all(hub.site, hub.subject)
-                    out.append(Range(prefix, r.t_from, r.t_to, self.p.limit))
+                    out.append(Range(prefix, r.t_from, r.t_to, self.p.limit, r.attempt))
                 else:
                     keep.append(r)
             hub.pending = keep
@@ -569,11 +581,18 @@ class CatchUpCore:
         self._have = set()
 
     def failed(self, want: Range, now_ns: int) -> None:
-        """A query failed (the hub went again): asked again later."""
+        """A query failed or got no reply at all (the hub's link died while it
+        was asked: a live hub's recording always holds something in a gap's
+        range): asked again ``lag_s`` later, or when the hub is back, at most
+        ``MAX_ATTEMPTS`` times."""
         self.counts["queries failed"] += 1
         hub = self.hub_of(want.keyexpr)
-        if hub is not None:
-            self._ask(hub, want.t_from, want.t_to, now_ns + self.lag_ns)
+        if hub is not None and want.attempt + 1 < MAX_ATTEMPTS:
+            hub.pending.append(
+                _Pending(want.t_from, want.t_to, now_ns + self.lag_ns, want.attempt + 1)
+            )
+        elif hub is not None:
+            self.counts["ranges given up"] += 1
         self._have = set()
 
     def notes(self) -> dict[str, str]:
@@ -703,6 +722,10 @@ class CatchUpSource(Core):
                     new += 1
         except zenoh.ZError as e:
             log.warning("%s: catch-up query %s failed: %s", self.name, want.selector(), e)
+            self.core.failed(want, time.time_ns())
+            return
+        if n == 0:
+            log.warning("%s: no reply to %s; asking again", self.name, want.selector())
             self.core.failed(want, time.time_ns())
             return
         self.core.finished(want, n, last_t, time.time_ns())

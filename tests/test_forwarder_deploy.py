@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from operators.forwarder import Range, RecordingIndex, recording_files
 from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
 from tests.zenoh_deploy import (
     SQUAT_UNITS,
@@ -90,8 +91,6 @@ def test_clinic_deployment_on_loopback_with_router_outage(tmp_path: Path) -> Non
     try:
         # both subjects' fused angles reach the clinic: read its recorder's
         # files while they are written (the forwarder's reader)
-        from operators.forwarder import Range, RecordingIndex, recording_files
-
         index = RecordingIndex(lambda: recording_files(clinic_rec))
 
         def fused(prefix: str) -> bool:
@@ -109,8 +108,13 @@ def test_clinic_deployment_on_loopback_with_router_outage(tmp_path: Path) -> Non
         time.sleep(OUTAGE_S)
         router = up("clinic-router")
         t_back = time.time_ns()
-        # the catch-up asks settle_s (2 s) after the hub's token is back
-        time.sleep(8.0)
+        # the catch-up asks lag_s (3 s) after the gap's end: wait until the
+        # clinic's recording holds the hub's samples from the middle of the outage
+        mid = Range(f"{HOME}/imu/thigh_right", t_cut + 10**9, t_back - 10**9, 2**62)
+        expected = 0.9 * 100 * max(0.5, OUTAGE_S - 2)
+        took = wait(lambda: sum(1 for _ in index.messages(mid)) >= expected, 60, "catch-up")
+        print(f"the clinic had caught up {took:.1f} s after the router returned")
+        time.sleep(3.0)
         for m, p in up_.items():
             assert p.alive(), f"{m} died: {p.tail()}"
         # the hub first (its last samples go out live), then the clinic
