@@ -187,11 +187,16 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
         # the hub's token returns, the catch-up asks lag_s (3 s) after the
         # gap's end (margin 2 s past the return): wait until the clinic's
         # recording holds the hub's samples from the middle of the cut
+        # (as many as the hub's own recording holds there: its drivers lose
+        # a little now and then, outage or not)
         mid = Range(f"{A}/imu/thigh_right", t_cut + 2 * 10**9, t_back - 2 * 10**9, 2**62)
-        expected = 0.9 * 100 * (OUTAGE_S - 4)
-        took = _wait(
-            lambda: sum(1 for _ in index.messages(mid)) >= expected, 120, "catch-up at the clinic"
-        )
+        at_hub = RecordingIndex(lambda: recording_files(home_rec))
+
+        def caught_up() -> bool:
+            hub_n = sum(1 for _ in at_hub.messages(mid))
+            return hub_n > 0 and sum(1 for _ in index.messages(mid)) >= hub_n
+
+        took = _wait(caught_up, 120, "catch-up at the clinic")
         print(f"the clinic had caught up {took:.1f} s after the link returned")
         time.sleep(3.0)
         for m, p in running.items():
