@@ -126,6 +126,7 @@ class Recorder(Core):
         max_duration_s: float | None = None,
         flush_s: float = 1.0,
         query_calibration: bool = True,
+        calib_selector: str = CALIB_SELECTOR,
         overwrite: bool = False,
     ) -> None:
         super().__init__(name)
@@ -138,6 +139,7 @@ class Recorder(Core):
         self._max_duration_s = max_duration_s
         self._flush_ns = int(flush_s * 1e9)
         self._query_calibration = query_calibration
+        self._calib_selector = calib_selector
         self._overwrite = overwrite
         self.sink: McapSink | None = None
         self.error: RecordingError | None = None
@@ -157,8 +159,8 @@ class Recorder(Core):
     def startup_queries(self) -> Sequence[str]:
         if not self._query_calibration:
             return ()
-        if any(keys.intersects(k, CALIB_SELECTOR) for k in self.keyexprs):
-            return (CALIB_SELECTOR,)
+        if any(keys.intersects(k, self._calib_selector) for k in self.keyexprs):
+            return (self._calib_selector,)
         return ()
 
     def open(self) -> McapSink:
@@ -291,6 +293,9 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Recorder:
         max_duration_s=p.max_duration_s,
         flush_s=p.flush_s,
         query_calibration=p.query_calibration,
+        # A router refuses a hub's query for other subjects' keys, silently:
+        # ask only for this subject's calibration, from any site.
+        calib_selector=f"jf/*/{keys.chunk(ctx.subject, 'subject')}/calib/*",
     )
     return core
 

@@ -53,8 +53,9 @@ class Dataflow(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     machines: dict[str, MachineSpec]
     version: int = 1
     session: str | None = None  # the SESSION.toml this dataflow serves
-    #: key expressions published by something outside this file (another
-    #: subject's hub, a tool): inputs that match them are not dangling
+    #: key expressions published (or liveliness tokens declared) by something
+    #: outside this file (another subject's hub, a tool): inputs that match
+    #: them are not dangling
     external: list[str] = []
 
 
@@ -147,7 +148,7 @@ def validate(loaded: Loaded) -> dict[str, list[Core]]:
             for inp in core.inputs():
                 if inp.kind == "query":
                     continue
-                pool = alive if inp.kind == "liveliness" else outputs
+                pool = [*alive, *loaded.dataflow.external] if inp.kind == "liveliness" else outputs
                 if not any(keys.intersects(inp.keyexpr, out) for out in pool):
                     what = "liveliness token" if inp.kind == "liveliness" else "output"
                     raise ValueError(
