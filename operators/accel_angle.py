@@ -94,6 +94,19 @@ class SegmentAngle:
         self._g, self._r, self._lam, self._beta = g, r, lam, beta
         self._eb = lam / _exp(beta)
 
+    def atan2_axes(self) -> tuple[int, float, int, float] | None:
+        """(i_along, s_along, i_normal, s_normal) when φ is the atan2 form on
+        signed sensor axes (the case a caller may write out in place:
+        φ = atan2(s_normal·f[i_normal], s_along·f[i_along])), else None."""
+        if self._atan2 and self._ia >= 0 and self._in >= 0:
+            return self._ia, self._sa, self._in, self._sn
+        return None
+
+    def variance_constants(self) -> tuple[float, float, float, float]:
+        """(|g|, r, λ/exp(β), β): Eq. 5 and Eq. 4 as ``__call__`` computes them,
+        r(f) = r + λ/exp(β)·(exp(β·|r_i|) − 1), r_i = (|g| − |f|)/|g|."""
+        return self._g, self._r, self._eb, self._beta
+
     def project(self, acc: Sequence[float]) -> tuple[float, float]:
         """(f_along, f_normal) of one sample."""
         if self._ia >= 0 and self._in >= 0:

@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 import os
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import msgspec
@@ -68,6 +68,10 @@ _SOURCES = ("gyro", "accel", "camera", "fused")
 _MODES: tuple[Mode, Mode, Mode, Mode] = ("calibrating", "inertial", "inertial", "inertial")
 #: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
 _RING = 96
+
+_atan2 = math.atan2
+_sqrt = math.sqrt
+_exp = math.exp
 
 
 class _Joint:
@@ -191,6 +195,7 @@ class EstimationCore(Core):
         self._present_until = -1  # camera present while now_ns <= this
         self._present = False
         self._refresh_modes()
+        self._steps = {un: self._unit_step(un, u) for un, u in self._units.items()}
 
     # --- interface ----------------------------------------------------------
 
@@ -226,7 +231,11 @@ class EstimationCore(Core):
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         if type(msg) is ImuSample:
-            return self._imu(msg)
+            fn = self._steps.get(msg.unit)
+            if fn is not None:
+                return fn(msg)
+            self.rejected["unknown_unit"] += 1
+            return ()
         if type(msg) is SkeletonFrame:
             return self._frame(msg)
         if isinstance(msg, Presence):
@@ -332,78 +341,114 @@ class EstimationCore(Core):
         return j.c_p * phi_p + j.c_d * d[0] + j.c_0, d[1] + r_p
 
     def _imu(self, m: ImuSample) -> Outputs:
-        unit = m.unit
-        u = self._units.get(unit)
-        if u is None:
+        fn = self._steps.get(m.unit)
+        if fn is None:
             self.rejected["unknown_unit"] += 1
             return ()
-        t = m.t_ns
-        if t > self.now_ns:
-            self.now_ns = t
-        phi, r = u.seg(m.acc_m_s2)
-        g = m.gyr_rad_s
-        i = u.i_rot
-        if i >= 0:
-            w = u.s_rot * g[i]
-        else:
-            v = u.v_rot
-            w = v[0] * g[0] + v[1] * g[1] + v[2] * g[2]
+        return fn(m)
+
+    def _unit_step(self, unit: str, u: _Unit) -> Callable[[ImuSample], Outputs]:
+        """One unit's IMU step, precomputed (the hot path, DESIGN.md §1 in one
+        closure): Eq. 3-5 of the unit, its rate about its axis, the swap
+        check's ring, then for each joint it is the distal unit of: the joint's
+        θ_a, rate and r (the proximal unit's latest held), the filter step
+        (Eq. 6, the correction, the history) and the outputs. Everything
+        constant (axes, coefficients, keys, what is published) is bound here
+        once; the arithmetic is that of ``SegmentAngle.__call__`` and
+        ``_Joint``'s combination, in the same order (bit-identical results)."""
+        core = self
         latest = self.latest
-        latest[unit] = (phi, r, w)
+        rejected = self.rejected
+        seg = u.seg
+        fast = seg.atan2_axes()  # the signed-axes atan2 case, written out below
+        ia, sa, i_n, sn = fast if fast is not None else (0, 1.0, 0, 1.0)
+        g, r0, eb, beta = seg.variance_constants()
+        i_rot, s_rot, v_rot = u.i_rot, u.s_rot, u.v_rot
         ring = u.ring
-        if ring is not None:
-            if u.t_prev >= 0:
-                u.th_int += u.w_prev * (t - u.t_prev) * 1e-9
-            u.t_prev, u.w_prev = t, w
-            ring.append((t, u.th_int))
-        joints = u.joints
-        if not joints:
-            return ()
-        if (self.now_ns <= self._present_until) is not self._present:
-            self._refresh_modes()
-        out: list[Output] = []
         pub = self.pub
-        for j in joints:
-            if j.proximal:
-                prox = latest.get(j.proximal)
-                if prox is None:
-                    self.rejected["no_proximal_yet"] += 1
-                    continue
-                theta_a = j.c_p * prox[0] + j.c_d * phi + j.c_0
-                rate = j.c_p * prox[2] + j.c_d * w
-                rj = r + prox[1]
+        p_gyro, p_accel, p_fused, p_diag = ("gyro" in pub, "accel" in pub, "fused" in pub,
+                                            "diag" in pub)  # fmt: skip
+        p_calib = "calib" in pub
+        p_any = bool(pub)
+        init_rest, init_auto = self.init == "rest", self.init == "auto"
+        rest_p0 = self._p0[0]
+        joints = [
+            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0, j.name, j.keys["gyro"], j.keys["accel"],
+             j.keys["fused"], j.diag_key, j.keys["calib"], j.gyro.step)
+            for j in u.joints
+        ]  # fmt: skip
+        bookkeep = self._bookkeep
+        initialise = self._initialise
+        refresh = self._refresh_modes
+        modes = _MODES
+        JA = JointAngle
+        FD = FilterDiag
+
+        def step(m: ImuSample) -> Outputs:
+            t = m.t_ns
+            if t > core.now_ns:
+                core.now_ns = t
+            acc = m.acc_m_s2
+            if fast is not None:
+                phi = _atan2(sn * acc[i_n], sa * acc[ia])
+                ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
+                r = r0 + eb * (_exp(beta * (ri if ri > 0.0 else -ri)) - 1.0)
             else:
-                theta_a = j.c_d * phi + j.c_0
-                rate = j.c_d * w
-                rj = r
-            f = j.filt
-            if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
-                self._initialise(j, t, j.spec.rest_rad, self._p0[0])
-                f.w = rate
-            f.step(t, rate, theta_a, rj)
-            if pub:
-                if "gyro" in pub:
-                    th_g = j.gyro.step(t, rate)
-                    out.append((j.keys["gyro"], JointAngle(t, j.name, "gyro", th_g)))
-                if "accel" in pub:
-                    out.append((j.keys["accel"], JointAngle(t, j.name, "accel", theta_a, rj)))
-                if f.ready:
-                    if "fused" in pub:
-                        out.append((j.keys["fused"], JointAngle(t, j.name, "fused", f.th, f.p00)))
-                    if "diag" in pub:
-                        out.append(
-                            (
-                                j.diag_key,
-                                FilterDiag(
-                                    t, j.name, "accel", _MODES[j.mode], f.last_y, f.last_nis, rj
-                                ),
+                phi, r = seg(acc)
+            gy = m.gyr_rad_s
+            if i_rot >= 0:
+                w = s_rot * gy[i_rot]
+            else:
+                w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
+            latest[unit] = (phi, r, w)
+            if ring is not None:
+                tp = u.t_prev
+                if tp >= 0:
+                    u.th_int += u.w_prev * (t - tp) * 1e-9
+                u.t_prev = t
+                u.w_prev = w
+                ring.append((t, u.th_int))
+            if not joints:
+                return ()
+            if (core.now_ns <= core._present_until) is not core._present:
+                refresh()
+            out: list[Output] = []
+            for j, f, prox_u, c_p, c_d, c_0, name, k_g, k_a, k_f, k_d, k_c, gyro in joints:
+                if prox_u:
+                    prox = latest.get(prox_u)
+                    if prox is None:
+                        rejected["no_proximal_yet"] += 1
+                        continue
+                    theta_a = c_p * prox[0] + c_d * phi + c_0
+                    rate = c_p * prox[2] + c_d * w
+                    rj = r + prox[1]
+                else:
+                    theta_a = c_d * phi + c_0
+                    rate = c_d * w
+                    rj = r
+                if not f.ready and (init_rest or (init_auto and not core._present)):
+                    initialise(j, t, j.spec.rest_rad, rest_p0)
+                    f.w = rate
+                f.step(t, rate, theta_a, rj)
+                if p_any:
+                    if p_gyro:
+                        out.append((k_g, JA(t, name, "gyro", gyro(t, rate))))
+                    if p_accel:
+                        out.append((k_a, JA(t, name, "accel", theta_a, rj)))
+                    if f.ready:
+                        if p_fused:
+                            out.append((k_f, JA(t, name, "fused", f.th, f.p00)))
+                        if p_diag:
+                            out.append(
+                                (k_d, FD(t, name, "accel", modes[j.mode], f.last_y, f.last_nis, rj))
                             )
-                        )
-            if f.ready and t >= j.due_ns:
-                c = self._bookkeep(j, t)
-                if c is not None and "calib" in pub:
-                    out.append((j.keys["calib"], c))
-        return out
+                if t >= j.due_ns and f.ready:
+                    c = bookkeep(j, t)
+                    if c is not None and p_calib:
+                        out.append((k_c, c))
+            return out
+
+        return step
 
     # --- camera -------------------------------------------------------------
 
@@ -493,7 +538,10 @@ class EstimationCore(Core):
     def restore(self, state: bytes) -> None:
         d = msgspec.json.decode(state)
         self.now_ns = int(d["now_ns"])
-        self.latest = {u: (float(a), float(b), float(c)) for u, (a, b, c) in d["latest"].items()}
+        self.latest.clear()  # in place: the units' steps hold it
+        self.latest.update(
+            {u: (float(a), float(b), float(c)) for u, (a, b, c) in d["latest"].items()}
+        )
         for n, jd in d["joints"].items():
             j = self.joints[n]
             j.mode = int(jd["mode"])

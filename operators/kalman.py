@@ -123,6 +123,7 @@ class JointFilter:
         "qm",
         "ready",
         "t_ns",
+        "t_snap",
         "th",
         "w",
     )
@@ -148,6 +149,7 @@ class JointFilter:
         self.hist_ns = history_ns
         self.hist: list[Entry] = []
         self.n_snap = 0
+        self.t_snap = 0  # time of the last IMU snapshot step (the trim's reference)
         self.mode = INERTIAL
         self.qm = self.q[INERTIAL]
         self.ready = False
@@ -210,6 +212,7 @@ class JointFilter:
     def accel_at(self, t_ns: int) -> tuple[float, float] | None:
         """(θ_a, r) of the last accelerometer sample at or before ``t_ns`` in the
         history (None: there is none)."""
+        self._settle()
         for ent in reversed(self.hist):
             if ent[0] <= t_ns and ent[1] == _IMU and ent[4] >= 0.0:
                 return ent[3], ent[4]
@@ -230,6 +233,7 @@ class JointFilter:
         """θ and its variance from the camera or the resting pose; b_ω, e_θ
         from the last calibration (or 0 with their priors). Steps already in
         the history after ``t_ns`` are re-run from this state."""
+        self._settle()
         wi = self.w if w is None else w
         # the rate in force at t_ns is that of the last sample at or before it
         for ent in self.hist:
@@ -240,6 +244,7 @@ class JointFilter:
         self.set_state(s)
         self.hist = [(t_ns, _INIT, wi, 0.0, 0.0, self.mode, s)]
         self.n_snap = 0
+        self.t_snap = 0
         saved = self.mode
         for ent in later:
             self.mode = ent[5]
@@ -347,6 +352,14 @@ class JointFilter:
         self.p22 = p22 - 2.0 * k2 * v2 + S * k2 * k2
         return y, S
 
+    def _settle(self) -> None:
+        """Bring the history to what trimming at every snapshot step would have
+        left (``step`` trims only every ``history_ns`` or so: trimming at the
+        latest snapshot step alone drops exactly what trimming at each one would)."""
+        hist = self.hist
+        if hist and hist[0][0] < self.t_snap - self.hist_ns:
+            self._trim(self.t_snap)
+
     def _trim(self, t_ns: int) -> None:
         """Drop history older than ``history_ns`` before ``t_ns``, keeping the
         last snapshot at or before the limit (the base for the oldest frame)."""
@@ -365,24 +378,100 @@ class JointFilter:
     def step(self, t_ns: int, w: float, z: float | None, r: float) -> None:
         """One IMU sample of the joint's distal unit: Eq. 6 up to ``t_ns`` with
         the held rate, then the accelerometer correction (``z`` None: none),
-        then ``w`` becomes the rate held until the next step."""
+        then ``w`` becomes the rate held until the next step.
+
+        The hot path: ``_advance`` written out in place (the same operations in
+        the same order, so the result is bit-identical to a replay; one Python
+        call less per joint-sample), then the history entry."""
         if z is None:
             z, r = 0.0, -1.0
+        hist = self.hist
         if not self.ready:
-            self.hist.append((t_ns, _IMU, w, z, r, self.mode, None))
-            if self.hist[0][0] < t_ns - self.hist_ns:
-                del self.hist[0]
+            hist.append((t_ns, _IMU, w, z, r, self.mode, None))
+            if hist[0][0] < t_ns - self.hist_ns:
+                del hist[0]
             self.w = w
             return
-        self._advance(t_ns, w, z, r)
+        qth, qb, qe, hold_b, hold_e = self.qm
+        p00, p01, p02 = self.p00, self.p01, self.p02
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        th, b, e = self.th, self.b, self.e
+        T = (t_ns - self.t_ns) * 1e-9
+        if T > 0.0:
+            # predict (Eq. 6), as in _advance
+            th += (self.w - b) * T
+            p00 += T * (T * p11 - 2.0 * p01 + qth)
+            p01 -= T * p11
+            p02 -= T * p12
+            p11 += qb * T
+            p22 += qe * T
+            self.t_ns = t_ns
+        self.w = w
+        if r >= 0.0:
+            # accelerometer: z = θ − e_θ, H = [1, 0, −1], R = r(f) (Eq. 4), as in _advance
+            v0 = p00 - p02
+            v1 = p01 - p12
+            v2 = p02 - p22
+            S = v0 - v2 + r
+            y = z - th + e
+            iS = 1.0 / S
+            k0 = v0 * iS
+            th += k0 * y
+            self.pull += k0 * y
+            if not hold_b and not hold_e:
+                k1, k2 = v1 * iS, v2 * iS
+                b += k1 * y
+                e += k2 * y
+                p00 -= k0 * v0
+                p01 -= k0 * v1
+                p02 -= k0 * v2
+                p11 -= k1 * v1
+                p12 -= k1 * v2
+                p22 -= k2 * v2
+            elif hold_e and not hold_b:
+                # the consider update with k2 = 0 (a zero gain's terms dropped:
+                # x + (−0·y) and p + (S·k·0 − k·v − v·0) are x and p − k·v exactly)
+                k1 = v1 * iS
+                b += k1 * y
+                p00 += k0 * (S * k0 - 2.0 * v0)
+                p01 += S * k0 * k1 - k0 * v1 - v0 * k1
+                p02 -= k0 * v2
+                p11 += k1 * (S * k1 - 2.0 * v1)
+                p12 -= k1 * v2
+            elif hold_e:  # and hold_b: k1 = k2 = 0
+                p00 += k0 * (S * k0 - 2.0 * v0)
+                p01 -= k0 * v1
+                p02 -= k0 * v2
+            else:
+                k1 = 0.0 if hold_b else v1 * iS
+                k2 = 0.0 if hold_e else v2 * iS
+                b += k1 * y
+                e += k2 * y
+                p00 += k0 * (S * k0 - 2.0 * v0)
+                p01 += S * k0 * k1 - k0 * v1 - v0 * k1
+                p02 += S * k0 * k2 - k0 * v2 - v0 * k2
+                p11 += k1 * (S * k1 - 2.0 * v1)
+                p12 += S * k1 * k2 - k1 * v2 - v1 * k2
+                p22 += k2 * (S * k2 - 2.0 * v2)
+            self.last_y = y
+            self.last_nis = y * y * iS
+            self.last_r = r
+            self.last_rejected = False
+        self.th, self.b, self.e = th, b, e
+        self.p00, self.p01, self.p02 = p00, p01, p02
+        self.p11, self.p12, self.p22 = p11, p12, p22
         n = self.n_snap + 1
         if n < SNAPSHOT_EVERY:
             self.n_snap = n
-            self.hist.append((t_ns, _IMU, w, z, r, self.mode, None))
+            hist.append((t_ns, _IMU, w, z, r, self.mode, None))
             return
         self.n_snap = 0
-        self.hist.append((t_ns, _IMU, w, z, r, self.mode, self.state()))
-        if self.hist[0][0] < t_ns - self.hist_ns:
+        self.t_snap = t_ns
+        hist.append(
+            (t_ns, _IMU, w, z, r, self.mode,
+             (self.t_ns, w, th, b, e, p00, p01, p02, p11, p12, p22, self.pull))
+        )  # fmt: skip
+        if hist[0][0] < t_ns - 2 * self.hist_ns:  # amortised: see _settle
             self._trim(t_ns)
 
     def _camera_now(self, t_ns: int, z: float, r: float) -> bool:
@@ -407,6 +496,7 @@ class JointFilter:
         ``not_ready`` (initialise first)."""
         if not self.ready:
             return "not_ready"
+        self._settle()
         if t_ns >= self.t_ns:
             ok = self._camera_now(t_ns, z, r)
             self._record_camera(t_ns, z, r, ok)
@@ -459,6 +549,7 @@ class JointFilter:
     # --- serialisable state ---------------------------------------------------
 
     def snapshot(self) -> dict[str, Any]:
+        self._settle()
         return {
             "ready": self.ready,
             "mode": self.mode,
@@ -473,6 +564,7 @@ class JointFilter:
         self.ready = bool(d["ready"])
         self.set_mode(int(d["mode"]))
         self.n_snap = int(d.get("n_snap", 0))
+        self.t_snap = 0  # the snapshot was settled
         self.hist = [
             (
                 int(h[0]),
