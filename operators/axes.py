@@ -17,6 +17,12 @@ saw the segment, its inclination φ (rad, DESIGN.md §1); no keys, no bus.
   (``normal``); then the rotation axis is N × A. The gyro's principal axis
   gives the same axis independently; its sign comes from the regression of
   the camera's φ on the integrated rate (Eq. 2), whose slope should be ≈ 1.
+  ``along`` and ``normal`` are then turned about the rotation axis
+  (``zero_in_plane``) so that the accelerometer angle atan2(f·N, f·A) matches
+  the camera's φ on average, which is what SESSION.toml's ``along`` means
+  (+|g| at φ = 0): with little motion the regression fixes the plane well but
+  its zero poorly (UTD-MHAD a27_s2: 154° off), and an accelerometer angle that
+  far from φ crosses ±180° during the motion.
 - ``joint_axes_from_gyros``: the hinge axis of a joint in each of its two
   units' frames from their gyros alone (Seel, Raisch, Schauer, Sensors 2012:
   |ω₁ × j₁| = |ω₂ × j₂| for a hinge), by Gauss-Newton over spherical angles.
@@ -81,6 +87,8 @@ class AxisFit:
     #: eigenvalue ratio of the gyro's principal axis
     eigen_ratio: float
     samples: int
+    #: the in-plane turn (rad) ``zero_in_plane`` gave ``along``/``normal``
+    zero_offset_rad: float = 0.0
 
     def signed_axes(self) -> SignedAxes:
         return nearest_signed_axes(self.rotation, self.along, self.normal)
@@ -204,7 +212,8 @@ def fit_from_camera(
     rotation = axis_gyr if ratio >= 4.0 else axis_acc * math.copysign(1.0, axis_gyr @ axis_acc)
     along = _unit(along_raw - (along_raw @ rotation) * rotation)
     normal = _unit(np.cross(along, rotation))  # N = A × rotation (module docstring)
-    theta_a = np.unwrap(np.arctan2(a @ normal, a @ along))
+    along, normal, zero = zero_in_plane(a, phi, along, normal)
+    theta_a = phi + _wrap(np.arctan2(a @ normal, a @ along) - phi)
     offset = float(np.mean(theta_a - phi))
     accel_res = float(np.sqrt(np.mean((theta_a - offset - phi) ** 2)))
     return AxisFit(
@@ -217,7 +226,27 @@ def fit_from_camera(
         axis_disagreement_rad=disagreement,
         eigen_ratio=ratio,
         samples=len(t),
+        zero_offset_rad=zero,
     )
+
+
+def _wrap(x: FloatArray) -> FloatArray:
+    """Angles into [−π, π)."""
+    return np.asarray(np.remainder(x + math.pi, 2.0 * math.pi) - math.pi)
+
+
+def zero_in_plane(
+    acc: FloatArray, phi: FloatArray, along: FloatArray, normal: FloatArray
+) -> tuple[FloatArray, FloatArray, float]:
+    """``along`` and ``normal`` turned together in their plane (about the
+    rotation axis, so N = A × rotation still holds) by the circular mean c of
+    atan2(f·N, f·A) − φ over matching rows of ``acc`` and the camera's ``phi``:
+    afterwards the accelerometer angle is φ on average (``along`` reads +|g| at
+    φ = 0, the SESSION.toml contract). Returns (along, normal, c)."""
+    d = np.arctan2(acc @ normal, acc @ along) - np.asarray(phi, dtype=float)
+    c = math.atan2(float(np.mean(np.sin(d))), float(np.mean(np.cos(d))))
+    cc, sc = math.cos(c), math.sin(c)
+    return _unit(cc * along + sc * normal), _unit(cc * normal - sc * along), c
 
 
 def joint_axes_from_gyros(

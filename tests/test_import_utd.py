@@ -54,7 +54,7 @@ def test_import_utd_contract_units_and_span(utd: tuple[Path, Path], tmp_path: Pa
         assert schema.encoding == "jsonschema" and c.message_encoding == "json"
         assert "$ref" not in schema.data.decode()
     assert json.loads(info.schemas[1].data)["title"] in ("ImuSample", "SkeletonFrame")
-    assert json_schema  # the schemas come from the contract types
+    assert callable(json_schema)  # the schemas come from the contract types
 
 
 def test_import_utd_refuses_mismatched_pair(shared_data: Path, tmp_path: Path) -> None:

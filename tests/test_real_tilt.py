@@ -14,7 +14,7 @@ import scipy.io
 from operators.tilt import TiltCore, TiltFilter, TiltParams, TiltState, accel_variance, run_tilt
 from pipeline import importers, keys
 from pipeline.bench import real
-from pipeline.messages import ImuSample
+from pipeline.messages import ImuSample, JointAngle
 
 
 def _slice(shared_data: Path, n: int) -> tuple[np.ndarray, ...]:
@@ -37,9 +37,8 @@ def test_vector_residual_sees_acceleration_across_gravity() -> None:
     """A 3 m/s² push across gravity barely changes |f| (Eq. 5 sees 4 %) but tilts f
     by 17°: the vector residual sees 0.31, and Eq. 4 on it doubles r there."""
     g = 9.80665
-    common = {"accel_var_rad2": 0.03, "lambda_rad2": 10.0, "beta": 8.0}
-    mag = TiltFilter(TiltParams(**common))
-    vec = TiltFilter(TiltParams(**common, residual="vector"))
+    mag = TiltFilter(TiltParams(accel_var_rad2=0.03, lambda_rad2=10.0, beta=8.0))
+    vec = TiltFilter(TiltParams(accel_var_rad2=0.03, lambda_rad2=10.0, beta=8.0, residual="vector"))
     for f in (mag, vec):
         f.initialise(0, (0.0, 0.0, 1.0))
         f.update(1_000_000, (3.0, 0.0, g), (0.0, 0.0, 0.0))
@@ -108,6 +107,7 @@ def test_tilt_core_publishes_inclination() -> None:
     out = list(core.step("", ImuSample(1, 0, "u1", (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)), 1))
     (key, msg) = out[0]
     assert key == keys.angle("s", "p1", "u1_incl", "fused")
+    assert isinstance(msg, JointAngle)
     assert msg.angle_rad == pytest.approx(0.0, abs=1e-9)  # −z points down: φ = 0
     snap = core.snapshot()
     core2 = TiltCore("tilt", site="s", subject="p1", unit="u1", params=TiltParams(axis=(0, 0, -1)))

@@ -6,22 +6,29 @@ read back from it, so the benchmark sees what ``jointflow process`` sees.
 UTD-MHAD (Kinect v1 + one unit; docs/datasets.md). The files have no
 timestamps: the skeleton's offset and rate are estimated from the data at
 import (``jointflow import utd-mhad --align estimate``,
-importers.estimate_alignment, over the whole trial); frames outside the
-inertial span are left out. Per trial, the inclination φ of the segment
-carrying the unit (thigh for a24–a27, forearm for a16) against the camera's:
+importers.estimate_alignment, over the whole trial). Per trial, the
+inclination φ of the segment carrying the unit (thigh for a24–a27, forearm
+for a16) against the camera's, through the product (``jointflow process``,
+pipeline/process.py ``process_file``, the estimation core in log-time order):
 
-- the unit's axes are found from data while the camera is present, in the
-  first half only (operators/axes.py), and used as vectors (rounding them to
-  signed sensor axes costs 10–40° on these trials); the in-plane zero of the
-  accelerometer angle is left to e_θ (it is not taken from the camera);
-- ``calibrated``: the paper's 1-DOF filter [θ, b_ω, e_θ] (Eq. 3–6),
-  initialised from the first camera frame, calibrated online against the
-  camera in the first half (camera corrections, b_ω and e_θ estimated), then
-  inertial only in the second half with b_ω and e_θ held (Fig. 5 protocol);
-- ``uncalibrated``: the same filter initialised from the first camera frame
-  (θ from it, e_θ = θ − θ_a at that instant, b_ω = 0), then inertial only:
-  b_ω and e_θ never estimated;
-- RMSE against the camera at the camera's frames, per half.
+- the half is the middle of the inertial span; the unit's axes are found from
+  the first half's samples and frames only (operators/axes.py; vectors, the
+  in-plane zero turned onto the camera's φ, see ``fit_from_camera``);
+- the bench writes a SESSION.toml per method: that unit with vector axes, the
+  ``inclination`` joint ``{segment}_incl``, ``[filter]`` = ``UTD_FILTER`` and
+  ``[supervisor]`` = ``UTD_SUPERVISOR`` (both say what was chosen where);
+- the recording is cut: skeleton frames captured after the half are left out
+  (the camera leaves), so the supervisor switches the joint to inertial
+  through its own ``frame_timeout_ms``, b_ω and e_θ held at the calibration;
+- ``calibrated``: ``calibration = "online"`` (the paper's flow: θ and e_θ
+  initialised from the first trusted frame, b_ω and e_θ estimated while the
+  camera is trusted); ``uncalibrated``: ``calibration = "none"``, the same
+  initialisation, b_ω and e_θ never estimated; both on the same cut recording;
+- RMSE against the camera at its frames inside the inertial span, per half,
+  the error wrapped to ±180°; the reference is the product's own camera angle
+  (Eq. 1, operators/kinect_angle.py, what ``angle/{joint}/camera`` carries) on
+  every frame, the second half's too; first-half frames before the filter's
+  first estimate (lengths being learned) are not counted (``frames``).
 
 BROAD (one unit moved by hand, optical reference). The inclination metric of
 its README (the angle between the estimated and the reference gravity
@@ -29,7 +36,8 @@ direction in the sensor frame, which equals 2·acos√(w² + z²) of
 q_est ⊗ q_opt⁻¹), RMSE over the ``movement`` samples, for the tilt filter
 (operators/tilt.py) with the Eq. 4 variance (on the vector residual, averaged
 over 0.35 s) and with a fixed one, the 1-DOF
-filter about the gyro's dominant axis, and VQF (``vqf`` package, 6D, the
+filter about the gyro's dominant axis (through ``jointflow process`` too:
+``one_dof_up``), and VQF (``vqf`` package, 6D, the
 causal ``VQF.updateBatch``; ``offlineVQF`` looks ahead and is printed for
 reference only). The tilt parameters were chosen on trial 02 alone and are
 held for every trial (``TILT_FIXED`` / ``TILT_ADAPTIVE`` below say how).
@@ -48,14 +56,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
 from operators import axes
-from operators.accel_angle import eq4_variance
-from operators.kalman import CALIBRATING, INERTIAL, INERTIAL_UNCALIBRATED, JointFilter
+from operators.joints import joint_specs
+from operators.kinect_angle import UP, body_plane, joint_angle
 from operators.tilt import TiltParams, run_tilt
-from pipeline import importers
+from pipeline import importers, keys
+from pipeline import session as session_mod
+from pipeline.mcap_io import McapSink, iter_messages, read_info
+from pipeline.messages import JointAngle, OperatorDiag, decoder
+from pipeline.process import process_file
+from pipeline.session import Filter, Joint, Session, Supervisor, Unit
 
 FloatArray = npt.NDArray[np.float64]
 REPO = Path(__file__).resolve().parents[2]
@@ -94,92 +108,132 @@ TILT_ADAPTIVE = TiltParams(
 )
 
 
-# -- the paper's 1-DOF filter (the product's: operators/kalman.py) ---------------
+# -- the product path: a SESSION, jointflow process, the output's angles ------------
+
+#: SESSION.toml ``[filter]`` of every UTD-MHAD trial (and, with ``q_e = 0``, of
+#: the BROAD 1-DOF reference). Chosen on UTD-MHAD a24_s1_t1 alone, by the
+#: lowest calibrated second-half RMSE over the grid q_θ {1e-3, 1e-2},
+#: q_b {1e-5, 1e-4}, q_e {1e-4, 1e-3}, r {3e-3, 1e-2}, r_k {1e-2, 3e-2, 1e-1}
+#: (48 runs): first through operators/kalman.py directly, and again through
+#: ``jointflow process`` (the same grid, the same winner: 6.27° there). Eq. 4's λ, β
+#: are the earlier round's; ``gate_nis`` is the product's default (on a24_s1_t1
+#: it refuses no frame: 12 and 1e6 give the same figures). Held for every trial.
+UTD_FILTER = Filter(
+    accel_form="atan2",
+    q_theta=1e-2,
+    q_b=1e-4,
+    q_e=1e-4,
+    r_accel=1e-2,
+    lambda_=2.0,
+    beta=30.0,
+    r_camera=1e-2,
+    p0_theta_rest=3e-3,
+    p0_b=1e-3,
+    p0_e=3e-2,
+)
+#: SESSION.toml ``[supervisor]`` of the UTD-MHAD trials: both methods are
+#: initialised from the first trusted frame with e_θ = θ_camera − θ_a there
+#: (``init = "camera"``, ``init_offset = "camera"``); ``calibrated`` runs
+#: ``calibration = "online"``, ``uncalibrated`` ``"none"``. Everything else is
+#: the product's default but ``length_learn_frames``: the supervisor trusts no
+#: frame until it has learned the segment lengths, and its default (30 frames,
+#: 1 s at 30 fps) is longer than the first half of every trial here (22-45
+#: frames at ~19 fps): no camera initialisation at all. 5 frames (~0.25 s) is
+#: set from the trials' length, not fitted (a24_s1_t1 with 3/5/10/15 frames:
+#: calibrated second half 6.7/6.3/5.0/4.5°, uncalibrated 12.6/11.5/5.0/4.1°: the
+#: later the start, the shorter the calibration and the second half's drift).
+UTD_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_learn_frames=5)
 
 
-@dataclass(frozen=True)
-class OneDofParams:
-    """Variances in rad² (densities per second), Eq. 4 constants: the fields
-    of SESSION.toml's ``[filter]`` that the 1-DOF filter uses. Chosen on
-    UTD-MHAD a24_s1_t1 alone (lowest calibrated second-half RMSE over the grid
-    q_θ {1e-3, 1e-2}, q_b {1e-5, 1e-4}, q_e {1e-4, 1e-3}, r {3e-3, 1e-2},
-    r_k {1e-2, 3e-2, 1e-1}), held for every trial."""
-
-    q_theta: float = 1e-2
-    q_b: float = 1e-4
-    q_e: float = 1e-4
-    r_accel: float = 1e-2
-    lambda_: float = 2.0
-    beta: float = 30.0
-    r_camera: float = 1e-2
-    gravity: float = 9.80665
-    p0_theta: float = 3e-3
-    p0_b: float = 1e-3
-    p0_e: float = 3e-2
-    gate_nis: float = 1e9
+def _wrap(x: FloatArray) -> FloatArray:
+    return np.asarray(np.remainder(x + math.pi, 2.0 * math.pi) - math.pi)
 
 
-def run_one_dof(
-    t_ns: npt.NDArray[np.int64],
-    omega: FloatArray,
-    theta_a: FloatArray,
-    f_norm: FloatArray,
-    params: OneDofParams,
+def _rmse_deg(err: FloatArray) -> float:
+    e = err[np.isfinite(err)]
+    return float(np.degrees(np.sqrt(np.mean(np.square(e))))) if len(e) else math.nan
+
+
+def _vec(v: FloatArray) -> str:
+    return "[" + ", ".join(f"{x:+.2f}" for x in v.tolist()) + "]"
+
+
+def _tuple3(v: FloatArray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def write_session(
+    path: Path,
     *,
-    theta0: float,
-    e0: float,
-    cam_t_ns: npt.NDArray[np.int64] | None = None,
-    cam_theta: FloatArray | None = None,
-    calibrate_until_ns: int | None = None,
-    estimate_bias: bool = False,
-) -> FloatArray:
-    """θ after each sample through the product's filter (``JointFilter``),
-    initialised at the first sample with θ = ``theta0``, e_θ = ``e0``,
-    b_ω = 0. Up to ``calibrate_until_ns`` it calibrates (b_ω, e_θ estimated;
-    camera frames fused at their capture time); after that, and throughout
-    when None, it is inertial with b_ω and e_θ held (Eq. 4 for r(f));
-    ``estimate_bias``: inertial with e_θ held but b_ω estimated from the
-    accelerometer (the product's mode for a joint never calibrated)."""
-    p = params
-    f = JointFilter(q_theta=p.q_theta, q_b=p.q_b, q_e=p.q_e, q_b_inertial=0.0, gate_nis=p.gate_nis)
-    frames: list[tuple[int, float]] = []
-    if cam_t_ns is not None and cam_theta is not None:
-        frames = list(zip(cam_t_ns.tolist(), cam_theta.tolist(), strict=True))
-    until = -1 if calibrate_until_ns is None else calibrate_until_ns
-    inertial = INERTIAL_UNCALIBRATED if estimate_bias else INERTIAL
-    f.set_mode(CALIBRATING if int(t_ns[0]) <= until else inertial)
-    f.initialise(
-        int(t_ns[0]),
-        theta=theta0,
-        p_theta=p.p0_theta,
-        b=0.0,
-        p_b=p.p0_b,
-        e=e0,
-        p_e=p.p0_e,
-        w=float(omega[0]),
+    site: str,
+    subject: str,
+    unit: str,
+    segment: str,
+    rotation: FloatArray,
+    along: FloatArray,
+    normal: FloatArray,
+    filt: Filter,
+    supervisor: Supervisor,
+    rest_deg: float = 0.0,
+) -> Session:
+    """A SESSION.toml with one unit (vector axes) and the ``inclination`` joint
+    of its segment, ``{segment}_incl``; returns it as loaded back."""
+    s = Session(
+        site=site,
+        subject=subject,
+        task="jointflow bench real",
+        units={
+            unit: Unit(
+                segment=segment,  # type: ignore[arg-type]
+                along=_tuple3(along),
+                normal=_tuple3(normal),
+                rotation=_tuple3(rotation),
+            )
+        },
+        joints={f"{segment}_incl": Joint(kind="inclination", distal=unit, rest_deg=rest_deg)},
+        filter=filt,
+        supervisor=supervisor,
     )
-    out = np.empty(len(t_ns))
-    k = 0
-    ts, ws, zs, fs = t_ns.tolist(), omega.tolist(), theta_a.tolist(), f_norm.tolist()
-    for i, t in enumerate(ts):
-        while k < len(frames) and frames[k][0] <= t:
-            tf, th = frames[k]
-            k += 1
-            if tf <= until:
-                f.camera(tf, th, p.r_camera)
-        if t > until and f.mode != inertial:
-            f.set_mode(inertial)
-        r = eq4_variance(p.r_accel, p.lambda_, p.beta, eq5_ratio(fs[i], p.gravity))
-        # the wrapped accelerometer angle nearest the filter's θ − e_θ
-        z = zs[i] + 2.0 * math.pi * round((f.th - f.e - zs[i]) / (2.0 * math.pi))
-        f.step(t, ws[i], z, r)
-        out[i] = f.th
+    path.write_text(session_mod.dumps(s))
+    return session_mod.load(path)
+
+
+def camera_until(src: Path, dst: Path, until_ns: int) -> int:
+    """``src`` without the skeleton frames captured after ``until_ns`` (the
+    camera leaves; everything else as recorded); returns the frames dropped."""
+    info = read_info(src)
+    dropped = 0
+    with McapSink(dst, metadata=info.metadata) as sink:
+        for m in iter_messages(src):
+            if m.publish_ns > until_ns and keys.parse(m.topic).kind == "skeleton":
+                dropped += 1
+                continue
+            sink.write(m.topic, m.data, m.log_ns, m.publish_ns)
+    return dropped
+
+
+def read_angles(path: Path, joint: str) -> dict[str, tuple[npt.NDArray[np.int64], FloatArray]]:
+    """``angle/{joint}/{source}`` of a ``process`` output: source -> (t_ns, rad)."""
+    dec = decoder(JointAngle)
+    out: dict[str, tuple[list[int], list[float]]] = {}
+    for m in iter_messages(path, topics=lambda t: f"/angle/{joint}/" in t):
+        a = dec.decode(m.data)
+        t, v = out.setdefault(a.source, ([], []))
+        t.append(a.t_ns)
+        v.append(a.angle_rad)
+    return {k: (np.asarray(t, dtype=np.int64), np.asarray(v)) for k, (t, v) in out.items()}
+
+
+def camera_reference(frames: list[dict[str, tuple[float, float, float]]], s: Session) -> FloatArray:
+    """θ of the session's joint per frame by the product's Eq. 1 (what
+    ``angle/{joint}/camera`` carries; NaN where the joints are missing)."""
+    (spec,) = joint_specs(s).values()
+    out = np.full(len(frames), np.nan)
+    for k, f in enumerate(frames):
+        res = joint_angle(spec, f, body_plane(f, UP))
+        if not isinstance(res, str):
+            out[k] = res.theta
     return out
-
-
-def eq5_ratio(f_norm: float, gravity: float) -> float:
-    """r_i(f) of Eq. 5 from |f|."""
-    return (gravity - f_norm) / gravity
 
 
 # -- UTD-MHAD ----------------------------------------------------------------------
@@ -191,71 +245,114 @@ class UtdResult:
     calibrated_second: float
     uncalibrated_first: float
     uncalibrated_second: float
+    #: frames of each half compared (the first half's before the filter's
+    #: first estimate are not: lengths learned, initialisation)
+    first_frames: str
+    second_frames: int
     axes: str
     axis_note: str
+    #: the core's refusals in the calibrated run (reason: count)
+    refused: dict[str, int]
 
 
-def _rmse_deg(err: FloatArray) -> float:
-    return float(np.degrees(np.sqrt(np.nanmean(np.square(err)))))
-
-
-def _vec(v: FloatArray) -> str:
-    return "[" + ", ".join(f"{x:+.2f}" for x in v.tolist()) + "]"
-
-
-def utd_trial(rec: importers.Recording, params: OneDofParams) -> UtdResult:
-    (unit, imu), *_ = rec.imu.items()
-    _seg, prox, dist = axes.PLACEMENT_SEGMENTS[unit]
-    # the frames inside the inertial span (estimated alignment may put a few outside)
-    inside = (rec.frame_t_ns >= imu.t_ns[0]) & (rec.frame_t_ns <= imu.t_ns[-1])
-    frames = [f for f, keep in zip(rec.frames, inside.tolist(), strict=True) if keep]
-    phi_cam = axes.segment_inclination(frames, prox, dist)
-    ft = rec.frame_t_ns[inside]
-    half = int(imu.t_ns[0] + (imu.t_ns[-1] - imu.t_ns[0]) // 2)
-    first = ft <= half
+def utd_axes(
+    imu: importers.ImuArrays,
+    frame_t_ns: npt.NDArray[np.int64],
+    phi_cam: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, str]:
+    """(rotation, along, normal, note) from the first half's samples and frames."""
     try:
-        fit = axes.fit_from_camera(imu.t_ns, imu.acc, imu.gyr, ft[first], phi_cam[first])
-        rotation, along, normal = fit.rotation, fit.along, fit.normal
+        fit = axes.fit_from_camera(imu.t_ns, imu.acc, imu.gyr, frame_t_ns, phi_cam)
         off = math.degrees(fit.signed_axes().errors_rad[0])
-        note = f"slope {fit.gyro_scale:.2f}, {off:.0f}° from a signed axis"
+        note = (
+            f"slope {fit.gyro_scale:.2f}, {off:.0f}° from a signed axis, "
+            f"zero turned {math.degrees(fit.zero_offset_rad):+.0f}°"
+        )
+        return fit.rotation, fit.along, fit.normal, note
     except ValueError:
-        # The segment barely moved while the camera saw it: the gyro's principal axis.
-        rotation, _ = axes.dominant_axis(imu.gyr[imu.t_ns <= half])
+        # The segment barely moved while the camera saw it: the gyro's principal
+        # axis, the in-plane zero from the camera all the same.
+        rotation, _ = axes.dominant_axis(imu.gyr[imu.t_ns <= frame_t_ns[-1]])
         along = np.array([1.0, 0.0, 0.0]) - rotation[0] * rotation
         along /= np.linalg.norm(along)
         normal = np.cross(along, rotation)
-        note = "too little motion for a camera fit: dominant gyro axis"
-    omega = imu.gyr @ rotation
-    theta_a = np.unwrap(np.arctan2(imu.acc @ normal, imu.acc @ along))
-    f_norm = np.linalg.norm(imu.acc, axis=1)
-    theta0 = float(phi_cam[0])
-    # e_θ = θ − θ_a at the first frame (the accelerometer's angle there)
-    ta0 = float(np.interp(ft[0], imu.t_ns, theta_a))
-    e0 = theta0 - ta0
-    cal = run_one_dof(
-        imu.t_ns,
-        omega,
-        theta_a,
-        f_norm,
-        params,
-        theta0=theta0,
-        e0=e0,
-        cam_t_ns=ft,
-        cam_theta=phi_cam,
-        calibrate_until_ns=half,
-    )
-    unc = run_one_dof(imu.t_ns, omega, theta_a, f_norm, params, theta0=theta0, e0=e0)
-    cal_at = np.interp(ft, imu.t_ns, cal)
-    unc_at = np.interp(ft, imu.t_ns, unc)
-    second = ~first
+        inside = (imu.t_ns >= frame_t_ns[0]) & (imu.t_ns <= frame_t_ns[-1])
+        ph = np.interp(imu.t_ns[inside], frame_t_ns, phi_cam)
+        along, normal, _ = axes.zero_in_plane(imu.acc[inside], ph, along, normal)
+        return rotation, along, normal, "too little motion for a camera fit: dominant gyro axis"
+
+
+def utd_trial(recording: Path, work: Path) -> UtdResult:
+    """One imported UTD-MHAD trial through ``jointflow process`` (see the module docstring)."""
+    rec = importers.load_recording(recording)
+    meta = rec.metadata["jointflow.import"]
+    (unit, imu), *_ = rec.imu.items()
+    segment, prox, dist = axes.PLACEMENT_SEGMENTS[unit]
+    half = int(imu.t_ns[0] + (imu.t_ns[-1] - imu.t_ns[0]) // 2)
+    ft = rec.frame_t_ns
+    inside = (ft >= imu.t_ns[0]) & (ft <= imu.t_ns[-1])
+    first, second = inside & (ft <= half), inside & (ft > half)
+    # the axis set-up from the first half only
+    frames1 = [f for f, keep in zip(rec.frames, first.tolist(), strict=True) if keep]
+    phi1 = axes.segment_inclination(frames1, prox, dist)
+    rotation, along, normal, note = utd_axes(imu, ft[first], phi1)
+    cut = work / f"{recording.stem}.camera-first-half.mcap"
+    camera_until(recording, cut, half)
+    joint = f"{segment}_incl"
+    res: dict[str, tuple[float, float, int]] = {}
+    refused: dict[str, int] = {}
+    ref: FloatArray | None = None
+    for method in ("online", "none"):
+        cfg = work / f"{recording.stem}.{method}.toml"
+        s = write_session(
+            cfg,
+            site=meta["site"],
+            subject=meta["subject"],
+            unit=unit,
+            segment=segment,
+            rotation=rotation,
+            along=along,
+            normal=normal,
+            filt=UTD_FILTER,
+            supervisor=msgspec.structs.replace(UTD_SUPERVISOR, calibration=method),
+        )
+        if ref is None:
+            ref = camera_reference(rec.frames, s)
+        out = work / f"{recording.stem}.{method}.out.mcap"
+        stats = process_file(cut, cfg, out)
+        if method == "online":
+            refused = dict(stats.bad) | _core_refusals(out)
+        ang = read_angles(out, joint)
+        tf, vf = ang.get("fused", (np.zeros(0, dtype=np.int64), np.zeros(0)))
+        est = np.full(len(ft), np.nan)
+        if len(tf):
+            est = np.interp(ft, tf, vf, left=np.nan, right=np.nan)
+        err = _wrap(est - ref)
+        res[method] = (
+            _rmse_deg(err[first]),
+            _rmse_deg(err[second]),
+            int(np.isfinite(err[first]).sum()),
+        )
     return UtdResult(
-        calibrated_first=_rmse_deg(cal_at[first] - phi_cam[first]),
-        calibrated_second=_rmse_deg(cal_at[second] - phi_cam[second]),
-        uncalibrated_first=_rmse_deg(unc_at[first] - phi_cam[first]),
-        uncalibrated_second=_rmse_deg(unc_at[second] - phi_cam[second]),
+        calibrated_first=res["online"][0],
+        calibrated_second=res["online"][1],
+        uncalibrated_first=res["none"][0],
+        uncalibrated_second=res["none"][1],
+        first_frames=f"{res['online'][2]}/{int(first.sum())}",
+        second_frames=int(second.sum()),
         axes=f"rot {_vec(rotation)} along {_vec(along)}",
         axis_note=note,
+        refused=refused,
     )
+
+
+def _core_refusals(out: Path) -> dict[str, int]:
+    """The estimation core's refusal counts (its last ``diag/{operator}``)."""
+    dec = decoder(OperatorDiag)
+    last: dict[str, int] = {}
+    for m in iter_messages(out, topics=lambda t: t.endswith("/diag/estimation")):
+        last = dict(dec.decode(m.data).bad)
+    return last
 
 
 # -- BROAD --------------------------------------------------------------------------
@@ -317,7 +414,7 @@ def broad_truth(rec: importers.Recording) -> tuple[FloatArray, npt.NDArray[np.bo
     return up, mask
 
 
-def broad_trial(rec: importers.Recording, vqf_mod: Any) -> BroadResult:
+def broad_trial(rec: importers.Recording, vqf_mod: Any, recording: Path, work: Path) -> BroadResult:
     (imu,) = rec.imu.values()
     up_ref, moving = broad_truth(rec)
 
@@ -335,7 +432,7 @@ def broad_trial(rec: importers.Recording, vqf_mod: Any) -> BroadResult:
     gyro_only = run_tilt(
         imu.t_ns, acc, gyr, TiltParams(accel_var_rad2=1e12, adaptive=False, init_bias_var=1e-12)
     )
-    one = one_dof_up(imu.t_ns, acc, gyr)
+    one = one_dof_up(rec, recording, work)
     return BroadResult(
         tilt_adaptive=rmse(adaptive),
         tilt_fixed=rmse(fixed),
@@ -346,26 +443,43 @@ def broad_trial(rec: importers.Recording, vqf_mod: Any) -> BroadResult:
     )
 
 
-def one_dof_up(t_ns: npt.NDArray[np.int64], acc: FloatArray, gyr: FloatArray) -> FloatArray:
-    """The 1-DOF filter about the gyro's dominant axis, as an up vector: the
-    in-plane zero is the first sample's gravity (the unit starts at rest),
-    the component along the axis is held from it."""
-    a, _ = axes.dominant_axis(gyr)
-    u0 = acc[0] / np.linalg.norm(acc[0])
+#: the BROAD 1-DOF reference's [filter]: UTD-MHAD's with q_e = 0 and e_θ known
+#: (the in-plane zero is the first sample's gravity, at rest)
+BROAD_ONE_DOF_FILTER = msgspec.structs.replace(UTD_FILTER, q_e=0.0, p0_e=1e-12)
+
+
+def one_dof_up(rec: importers.Recording, recording: Path, work: Path) -> FloatArray:
+    """The 1-DOF filter about the gyro's dominant axis through ``jointflow
+    process`` (an ``inclination`` joint of one unit with vector axes, started
+    from the resting pose, no camera: b_ω estimated from the accelerometer,
+    e_θ held), as an up vector: the in-plane zero is the first sample's gravity
+    (the unit starts at rest), the component along the axis is held from it."""
+    (unit, imu), *_ = rec.imu.items()
+    meta = rec.metadata["jointflow.import"]
+    a, _ = axes.dominant_axis(imu.gyr)
+    u0 = imu.acc[0] / np.linalg.norm(imu.acc[0])
     perp = u0 - (u0 @ a) * a
     along = perp / np.linalg.norm(perp)
     normal = np.cross(along, a)
-    theta_a = np.unwrap(np.arctan2(acc @ normal, acc @ along))
-    theta = run_one_dof(
-        t_ns,
-        gyr @ a,
-        theta_a,
-        np.linalg.norm(acc, axis=1),
-        OneDofParams(q_e=0.0),
-        theta0=float(theta_a[0]),
-        e0=0.0,
-        calibrate_until_ns=int(t_ns[-1]),
+    segment = "forearm_right"  # a hand-held unit; without a camera the segment only names the joint
+    cfg = work / f"{recording.stem}.one-dof.toml"
+    write_session(
+        cfg,
+        site=meta["site"],
+        subject=meta["subject"],
+        unit=unit,
+        segment=segment,
+        rotation=a,
+        along=along,
+        normal=normal,
+        filt=BROAD_ONE_DOF_FILTER,
+        supervisor=Supervisor(init="rest"),
     )
+    out = work / f"{recording.stem}.one-dof.out.mcap"
+    process_file(recording, cfg, out)
+    t, theta = read_angles(out, f"{segment}_incl")["fused"]
+    if not np.array_equal(t, imu.t_ns):
+        raise RuntimeError(f"{recording.name}: the core's fused angles are not one per sample")
     return np.asarray(
         (u0 @ a) * a[None, :]
         + float(np.linalg.norm(perp))
@@ -437,14 +551,14 @@ def run(
     vqf_mod = _import_vqf()
     result: dict[str, Any] = {"utd_mhad": {}, "broad": {}}
     extra: dict[str, Any] = {"utd_mhad": {}, "broad": {}}
-    params = OneDofParams()
     with tempfile.TemporaryDirectory(prefix="jointflow-bench-real-") as tmp:
+        work = Path(tmp)
         for stem, inertial, skel in utd_trials(data):
             if only not in stem:
                 continue
-            out = Path(tmp) / f"{stem}.mcap"
+            out = work / f"{stem}.mcap"
             importers.import_utd(inertial, skel, out, align="estimate")
-            r = utd_trial(importers.load_recording(out), params)
+            r = utd_trial(out, work)
             result["utd_mhad"][stem] = {
                 "calibrated_second_half_deg": round(r.calibrated_second, 3),
                 "uncalibrated_second_half_deg": round(r.uncalibrated_second, 3),
@@ -454,9 +568,9 @@ def run(
             if only not in stem:
                 continue
             t0 = time.perf_counter()
-            out = Path(tmp) / f"{stem}.mcap"
+            out = work / f"{stem}.mcap"
             importers.import_broad(path, out)
-            b = broad_trial(importers.load_recording(out), vqf_mod)
+            b = broad_trial(importers.load_recording(out), vqf_mod, out, work)
             result["broad"][stem] = {
                 "tilt_adaptive_deg": round(b.tilt_adaptive, 3),
                 "tilt_fixed_deg": round(b.tilt_fixed, 3),
@@ -470,14 +584,18 @@ def run(
 
 def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
     lines = [
-        "UTD-MHAD: segment inclination vs the camera, RMSE in degrees (estimated alignment;",
-        "calibrated online in the first half, inertial only in the second)",
-        f"  {'trial':<11} {'cal 1st':>8} {'cal 2nd':>8} {'uncal 1st':>9} {'uncal 2nd':>9}  axes",
+        "UTD-MHAD: segment inclination vs the camera, RMSE in degrees, through jointflow process",
+        "(estimated alignment; the camera present in the first half only: calibrated online,",
+        "then inertial after the supervisor's timeout; uncalibrated: calibration = none)",
+        f"  {'trial':<11} {'cal 1st':>8} {'cal 2nd':>8} {'uncal 1st':>9} {'uncal 2nd':>9} "
+        f"{'frames':>9}  refused (calibrated run)",
     ]
     for stem, r in extra["utd_mhad"].items():
+        refused = ", ".join(f"{k} {v}" for k, v in sorted(r.refused.items())) or "-"
         lines.append(
             f"  {stem:<11} {r.calibrated_first:8.2f} {r.calibrated_second:8.2f} "
-            f"{r.uncalibrated_first:9.2f} {r.uncalibrated_second:9.2f}  {r.axes} ({r.axis_note})"
+            f"{r.uncalibrated_first:9.2f} {r.uncalibrated_second:9.2f} "
+            f"{r.first_frames:>5}+{r.second_frames:<3}  {refused}"
         )
     core = [s for s in extra["utd_mhad"] if s.split("_")[0] in ("a24", "a25", "a27")]
     if core:
@@ -490,6 +608,10 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
             f"  sit-to-stand, stand-to-sit, squat: calibrated better in {wins} of {len(core)}, "
             f"median calibrated 2nd half {med:.2f}°"
         )
+    if extra["utd_mhad"]:
+        lines.append("  axes (found on the first half, operators/axes.py):")
+        for stem, r in extra["utd_mhad"].items():
+            lines.append(f"    {stem:<11} {r.axes} ({r.axis_note})")
     lines += [
         "",
         "BROAD: inclination RMSE over movement samples, degrees",
@@ -501,7 +623,10 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
             f"  {stem:<46} {b.tilt_adaptive:10.2f} {b.tilt_fixed:10.2f} {b.one_dof:7.2f} "
             f"{b.vqf:6.2f} {b.vqf_offline:7.2f} {b.gyro_only:6.2f}"
         )
-    lines.append("  (VQF: causal 6D; VQF off: offlineVQF, acausal, for reference; gyro: gyro only)")
+    lines.append(
+        "  (1-DOF: through jointflow process; VQF: causal 6D; VQF off: offlineVQF, acausal, "
+        "for reference; gyro: gyro only)"
+    )
     return "\n".join(lines)
 
 

@@ -1,0 +1,104 @@
+"""jointflow bench real's UTD-MHAD part through the product path: import ->
+SESSION.toml -> jointflow process (pipeline/bench/real.py), and the in-plane
+zero of the fitted axes (operators/axes.py)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from operators import axes
+from pipeline import importers, keys
+from pipeline import session as session_mod
+from pipeline.bench import real
+from pipeline.mcap_io import iter_messages
+from pipeline.messages import CalibState, decoder
+
+
+def _utd(shared_data: Path, stem: str, tmp_path: Path) -> Path:
+    root = shared_data / "utd-mhad"
+    out = tmp_path / f"{stem}.mcap"
+    importers.import_utd(
+        root / "Inertial" / f"{stem}_inertial.mat",
+        root / "Skeleton" / f"{stem}_skeleton.mat",
+        out,
+        align="estimate",
+    )
+    return out
+
+
+def test_zero_in_plane_turns_along_onto_the_camera() -> None:
+    """A plane known, its zero 150° off: turned so that atan2(f·N, f·A) = φ."""
+    rng = np.random.default_rng(3)
+    phi = rng.uniform(-0.3, 0.5, 200)
+    c = math.radians(150)
+    A, N = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])  # rotation +y: N = A × rot
+    acc = 9.81 * (np.cos(phi + c)[:, None] * A + np.sin(phi + c)[:, None] * N)
+    along, normal, off = axes.zero_in_plane(acc, phi, A, N)
+    assert off == pytest.approx(c, abs=1e-9)
+    np.testing.assert_allclose(np.arctan2(acc @ normal, acc @ along), phi, atol=1e-9)
+    np.testing.assert_allclose(np.cross(along, np.array([0.0, 1.0, 0.0])), normal, atol=1e-12)
+
+
+def test_fitted_along_reads_gravity_at_zero_on_a27_s2(shared_data: Path, tmp_path: Path) -> None:
+    """a27_s2's first half moves the thigh ~35°: the regression's zero was 154° off."""
+    rec = importers.load_recording(_utd(shared_data, "a27_s2_t1", tmp_path))
+    imu = rec.imu["thigh_right"]
+    half = imu.t_ns[0] + (imu.t_ns[-1] - imu.t_ns[0]) // 2
+    keep = (rec.frame_t_ns >= imu.t_ns[0]) & (rec.frame_t_ns <= half)
+    frames = [f for f, k in zip(rec.frames, keep.tolist(), strict=True) if k]
+    phi = axes.segment_inclination(frames, "hip_right", "knee_right")
+    fit = axes.fit_from_camera(imu.t_ns, imu.acc, imu.gyr, rec.frame_t_ns[keep], phi)
+    assert abs(fit.zero_offset_rad) > math.radians(90)
+    ct = rec.frame_t_ns[keep]
+    inside = (imu.t_ns >= ct[0]) & (imu.t_ns <= ct[-1])
+    ph = np.interp(imu.t_ns[inside], ct, phi)
+    ta = np.arctan2(imu.acc[inside] @ fit.normal, imu.acc[inside] @ fit.along)
+    d = ta - ph
+    assert abs(math.atan2(np.mean(np.sin(d)), np.mean(np.cos(d)))) < 1e-9
+    assert float(np.max(np.abs(ta))) < math.radians(90)  # far from ±180°
+
+
+def test_utd_trial_goes_through_process(shared_data: Path, tmp_path: Path) -> None:
+    rec_path = _utd(shared_data, "a25_s2_t1", tmp_path)
+    r = real.utd_trial(rec_path, tmp_path)
+    assert r.calibrated_second < r.uncalibrated_second
+    assert all(
+        math.isfinite(x) for x in (r.calibrated_first, r.calibrated_second, r.uncalibrated_first)
+    )
+    rec = importers.load_recording(rec_path)
+    imu = rec.imu["thigh_right"]
+    half = int(imu.t_ns[0] + (imu.t_ns[-1] - imu.t_ns[0]) // 2)
+    # the sessions the bench wrote: vector axes, the thigh's inclination, the two methods
+    on = session_mod.load(tmp_path / "a25_s2_t1.online.toml")
+    off = session_mod.load(tmp_path / "a25_s2_t1.none.toml")
+    assert isinstance(on.units["thigh_right"].rotation, tuple)
+    assert on.joints["thigh_right_incl"].kind == "inclination"
+    assert (on.supervisor.calibration, off.supervisor.calibration) == ("online", "none")
+    assert on.supervisor.init == off.supervisor.init == "camera"
+    assert on.supervisor.init_offset == "camera" and on.filter == off.filter
+    # the camera leaves at the half
+    cut = importers.load_recording(tmp_path / "a25_s2_t1.camera-first-half.mcap")
+    assert cut.frame_t_ns.max() <= half < rec.frame_t_ns.max()
+    # the reference is the product's camera angle: what process published, frame for frame
+    out = tmp_path / "a25_s2_t1.online.out.mcap"
+    cam_t, cam = real.read_angles(out, "thigh_right_incl")["camera"]
+    ref = real.camera_reference(rec.frames, on)
+    idx = np.searchsorted(rec.frame_t_ns, cam_t)
+    np.testing.assert_allclose(cam, ref[idx], atol=1e-12)
+    # the supervisor itself switched the calibrated run to inertial once the frames stopped
+    dec = decoder(CalibState)
+    modes = [
+        (c.t_ns, c.mode)
+        for c in (
+            dec.decode(m.data)
+            for m in iter_messages(out, topics=lambda t: keys.parse(t).kind == "calib")
+        )
+    ]
+    assert any(m == "calibrating" for t, m in modes if t <= half)
+    timeout = int(on.supervisor.frame_timeout_ms * 1e6)
+    assert all(m == "inertial" for t, m in modes if t > int(cut.frame_t_ns.max()) + timeout)
+    assert modes[-1][1] == "inertial"
