@@ -68,6 +68,9 @@ _SOURCES = ("gyro", "accel", "camera", "fused")
 _MODES: tuple[Mode, Mode, Mode, Mode] = ("calibrating", "inertial", "inertial", "inertial")
 #: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
 _RING = 96
+_NEVER = 1 << 62
+#: samples a unit integrates for the swap check in one go (``_Unit.integrate``)
+_PENDING = 64
 
 _atan2 = math.atan2
 _sqrt = math.sqrt
@@ -110,20 +113,50 @@ class _Joint:
 class _Unit:
     """Per unit: Eq. 3-5, its rotation axis, its joints, the swap-check ring."""
 
-    __slots__ = ("i_rot", "joints", "ring", "s_rot", "seg", "t_prev", "th_int", "v_rot", "w_prev")
+    __slots__ = (
+        "i_rot",
+        "joints",
+        "pending",
+        "ring",
+        "s_rot",
+        "seg",
+        "t_prev",
+        "th_int",
+        "v_rot",
+        "w_prev",
+    )
 
     def __init__(self, seg: SegmentAngle, i_rot: int, s_rot: float, v_rot: Any) -> None:
         self.seg = seg
         self.i_rot, self.s_rot, self.v_rot = i_rot, s_rot, v_rot
         self.joints: list[_Joint] = []
         self.ring: deque[tuple[int, float]] | None = None
+        #: (t, ω) of the samples not yet integrated into the ring (``integrate``)
+        self.pending: list[tuple[int, float]] = []
         self.t_prev = -1
         self.w_prev = 0.0
         self.th_int = 0.0
 
+    def integrate(self) -> None:
+        """Move the pending samples into the ring: ∫ω dt (the rate held from
+        each sample to the next), in sample order, as if done one by one."""
+        ring, pend = self.ring, self.pending
+        if ring is None or not pend:
+            return
+        tp, wp, th = self.t_prev, self.w_prev, self.th_int
+        append = ring.append
+        for t, w in pend:
+            if tp >= 0:
+                th += wp * (t - tp) * 1e-9
+            tp, wp = t, w
+            append((t, th))
+        self.t_prev, self.w_prev, self.th_int = tp, wp, th
+        pend.clear()
+
     def theta_at(self, t_ns: int) -> float | None:
         """∫ω dt about the unit's axis at ``t_ns`` (exact: the rate is held between
         samples; None: older than the ring)."""
+        self.integrate()
         ring = self.ring
         if not ring or t_ns < ring[0][0]:
             return None
@@ -194,6 +227,7 @@ class EstimationCore(Core):
         self._timeout_ns = math.floor(v.frame_timeout_ms * 1e6)
         self._present_until = -1  # camera present while now_ns <= this
         self._present = False
+        self._switch_ns = _NEVER  # now_ns beyond this: presence may change (refresh)
         self._refresh_modes()
         self._steps = {un: self._unit_step(un, u) for un, u in self._units.items()}
 
@@ -279,6 +313,9 @@ class EstimationCore(Core):
         else:
             self._present_until = last + self._timeout_ns
         present = self._present = self.now_ns <= self._present_until
+        # present: it ends once now_ns passes present_until; absent: only a frame,
+        # a liveliness change or an adopted calibration (all refresh) changes it
+        self._switch_ns = self._present_until if present else _NEVER
         for j in self.joints.values():
             if self.held:
                 mode = HELD
@@ -364,7 +401,7 @@ class EstimationCore(Core):
         ia, sa, i_n, sn = fast if fast is not None else (0, 1.0, 0, 1.0)
         g, r0, eb, beta = seg.variance_constants()
         i_rot, s_rot, v_rot = u.i_rot, u.s_rot, u.v_rot
-        ring = u.ring
+        pend = u.pending if u.ring is not None else None
         pub = self.pub
         p_gyro, p_accel, p_fused, p_diag = ("gyro" in pub, "accel" in pub, "fused" in pub,
                                             "diag" in pub)  # fmt: skip
@@ -373,8 +410,9 @@ class EstimationCore(Core):
         init_rest, init_auto = self.init == "rest", self.init == "auto"
         rest_p0 = self._p0[0]
         joints = [
-            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0, j.name, j.keys["gyro"], j.keys["accel"],
-             j.keys["fused"], j.diag_key, j.keys["calib"], j.gyro.step)
+            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0,
+             (j.name, j.keys["gyro"], j.keys["accel"], j.keys["fused"], j.diag_key,
+              j.keys["calib"], j.gyro.step))
             for j in u.joints
         ]  # fmt: skip
         bookkeep = self._bookkeep
@@ -401,19 +439,16 @@ class EstimationCore(Core):
             else:
                 w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
             latest[unit] = (phi, r, w)
-            if ring is not None:
-                tp = u.t_prev
-                if tp >= 0:
-                    u.th_int += u.w_prev * (t - tp) * 1e-9
-                u.t_prev = t
-                u.w_prev = w
-                ring.append((t, u.th_int))
+            if pend is not None:
+                pend.append((t, w))
+                if len(pend) >= _PENDING:
+                    u.integrate()
             if not joints:
                 return ()
-            if (core.now_ns <= core._present_until) is not core._present:
+            if core.now_ns > core._switch_ns:
                 refresh()
             out: list[Output] = []
-            for j, f, prox_u, c_p, c_d, c_0, name, k_g, k_a, k_f, k_d, k_c, gyro in joints:
+            for j, f, prox_u, c_p, c_d, c_0, ks in joints:
                 if prox_u:
                     prox = latest.get(prox_u)
                     if prox is None:
@@ -426,11 +461,15 @@ class EstimationCore(Core):
                     theta_a = c_d * phi + c_0
                     rate = c_d * w
                     rj = r
-                if not f.ready and (init_rest or (init_auto and not core._present)):
-                    initialise(j, t, j.spec.rest_rad, rest_p0)
-                    f.w = rate
-                f.step(t, rate, theta_a, rj)
+                if f.ready:
+                    f.step_accel(t, rate, theta_a, rj)
+                else:
+                    if init_rest or (init_auto and not core._present):
+                        initialise(j, t, j.spec.rest_rad, rest_p0)
+                        f.w = rate
+                    f.step(t, rate, theta_a, rj)
                 if p_any:
+                    name, k_g, k_a, k_f, k_d, _, gyro = ks
                     if p_gyro:
                         out.append((k_g, JA(t, name, "gyro", gyro(t, rate))))
                     if p_accel:
@@ -445,7 +484,7 @@ class EstimationCore(Core):
                 if t >= j.due_ns and f.ready:
                     c = bookkeep(j, t)
                     if c is not None and p_calib:
-                        out.append((k_c, c))
+                        out.append((ks[5], c))
             return out
 
         return step
@@ -513,6 +552,8 @@ class EstimationCore(Core):
     # --- state --------------------------------------------------------------
 
     def snapshot(self) -> bytes:
+        for u in self._units.values():
+            u.integrate()
         d = {
             "now_ns": self.now_ns,
             "latest": self.latest,
@@ -553,6 +594,7 @@ class EstimationCore(Core):
         for n, (tp, wp, ti, ring) in d.get("units", {}).items():
             u = self._units[n]
             u.t_prev, u.w_prev, u.th_int = int(tp), float(wp), float(ti)
+            u.pending.clear()
             if u.ring is not None:
                 u.ring.clear()
                 u.ring.extend((int(a), float(b)) for a, b in ring)

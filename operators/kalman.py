@@ -385,13 +385,19 @@ class JointFilter:
         call less per joint-sample), then the history entry."""
         if z is None:
             z, r = 0.0, -1.0
-        hist = self.hist
         if not self.ready:
+            hist = self.hist
             hist.append((t_ns, _IMU, w, z, r, self.mode, None))
             if hist[0][0] < t_ns - self.hist_ns:
                 del hist[0]
             self.w = w
             return
+        self.step_accel(t_ns, w, z, r)
+
+    def step_accel(self, t_ns: int, w: float, z: float, r: float) -> None:
+        """``step`` of a ready filter with an accelerometer angle ``z`` (``r`` < 0:
+        none): the estimation operator's hot path."""
+        hist = self.hist
         qth, qb, qe, hold_b, hold_e = self.qm
         p00, p01, p02 = self.p00, self.p01, self.p02
         p11, p12, p22 = self.p11, self.p12, self.p22

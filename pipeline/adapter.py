@@ -122,6 +122,8 @@ class Host:
         self._inputs: list[Input] = list(core.inputs())
         self._last_t: dict[str, int] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
+        #: each declared publisher's ``put``, by key (the per-sample path)
+        self._puts: dict[str, Callable[[bytes], None]] = {}
         self._pub_lock = threading.Lock()
         self._declared: list[Any] = []
         self._pumps: list[tuple[_Pumped, threading.Thread]] = []
@@ -130,6 +132,7 @@ class Host:
         self._checkpoint: bytes | None = None
         self._restarts: deque[float] = deque()
         self._started = time.monotonic()
+        self._fast = [self._fast_handler(i) for i in self._inputs]
 
     # -- life cycle ---------------------------------------------------------
 
@@ -168,6 +171,7 @@ class Host:
             _quietly(self._token.undeclare)
             self._token = None
         with self._pub_lock:
+            self._puts.clear()
             for pub in self._publishers.values():
                 _quietly(pub.undeclare)
             self._publishers.clear()
@@ -312,9 +316,16 @@ class Host:
         depth = len(fifo)
         if depth > self.high_water:
             self.high_water = depth
+        popleft = fifo.popleft
+        fast = self._fast
+        inputs = self._inputs
         while fifo:
-            index, item, recv_ns = fifo.popleft()
-            self._handle(self._inputs[index], item, recv_ns)
+            index, item, recv_ns = popleft()
+            handle = fast[index]
+            if handle is not None:
+                handle(item, recv_ns)
+            else:
+                self._handle(inputs[index], item, recv_ns)
             if self.failed:
                 return
         if self._latest:
@@ -323,6 +334,59 @@ class Host:
                 self._latest.clear()
             for (index, _), (item, recv_ns) in pending.items():
                 self._handle(self._inputs[index], item, recv_ns)
+
+    def _fast_handler(self, inp: Input) -> Callable[[Any, int], None] | None:
+        """The per-sample path of a decoded sample input, with everything
+        constant bound once (the decoder, the limits, the publishers' ``put``):
+        what ``_handle`` and ``publish`` do, in the same order, without their
+        per-sample lookups. None for inputs ``_handle`` keeps (raw bytes,
+        liveliness, queries)."""
+        if inp.kind != "sample" or inp.msg_type is None:
+            return None
+        decode = decoder(inp.msg_type).decode
+        max_bytes = inp.max_bytes
+        monotonic = inp.monotonic
+        last_t = self._last_t
+        puts = self._puts
+        count_bad = self._count_bad
+        enc = encode
+
+        def handle(item: Any, recv_ns: int) -> None:
+            self.received += 1
+            key = str(item.key_expr)
+            payload = item.payload
+            if len(payload) > max_bytes:
+                count_bad("too large", key, f"{len(payload)} bytes > {max_bytes}")
+                return
+            try:
+                msg = decode(payload.to_bytes())
+            except msgspec.DecodeError as e:
+                count_bad(classify(e), key, str(e))
+                return
+            if monotonic:
+                t_ns = msg.t_ns
+                last = last_t.get(key)
+                if last is not None and t_ns <= last:
+                    reason = "duplicate time" if t_ns == last else "time went backwards"
+                    count_bad(reason, key, f"t_ns {t_ns} after {last}")
+                    return
+                last_t[key] = t_ns
+            try:
+                for out_key, out_msg in self.core.step(key, msg, recv_ns):
+                    put = puts.get(out_key)
+                    if put is None:
+                        self.publish(out_key, out_msg)  # declares the publisher
+                        continue
+                    put(out_msg if isinstance(out_msg, bytes) else enc(out_msg))
+                    self.published += 1
+            except Skip as s:
+                count_bad(s.reason, key, s.reason)
+            except Fatal as e:
+                self._give_up(e)
+            except Exception:
+                self._recover(key)
+
+        return handle
 
     def _handle(self, inp: Input, item: Any, recv_ns: int) -> None:
         self.received += 1
@@ -448,6 +512,7 @@ class Host:
                         reliability=zenoh.Reliability.RELIABLE,
                     )
                     self._publishers[key] = pub
+                    self._puts[key] = pub.put
         pub.put(msg if isinstance(msg, bytes) else encode(msg))
         self.published += 1
 

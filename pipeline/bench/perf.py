@@ -684,20 +684,33 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
     t_jf = min(p[0] for p in pairs)
     t_cf = min(p[1] for p in pairs)
     t_fp = min(run_filterpy() for _ in range(max(1, sz.repeats)))
-    try:
-        t_core = estimation_core_step(min(n, 30_000))
-    except Exception as e:  # the estimation operator is someone else's, and may be mid-change
-        log(f"  (estimation core step not measured: {type(e).__name__}: {e})")
-        t_core = math.nan
+    # the whole estimation core per joint-sample (the supervisor, modes, the
+    # proximal unit's hold and the swap check's ring on top of the filter step),
+    # nothing built (``publish=()``) and with the outputs built, interleaved
+    # with the closed form again: the ratio of the whole operator's arithmetic
+    ticks = min(n, 30_000)
+    t_core = t_bare = t_cf2 = math.inf
+    for _ in range(reps):
+        t_bare = min(t_bare, estimation_core_step(ticks, publish=()))
+        t_cf2 = min(t_cf2, run_closed())
+        t_core = min(t_core, estimation_core_step(ticks))
     log(
         f"  jointflow {t_jf * 1e6:.2f} µs   closed form {t_cf * 1e6:.2f} µs   "
         f"filterpy {t_fp * 1e6:.1f} µs   (lockstep max |Δ| {max(max_dx, max_dp, max_dkf):.1e})"
+    )
+    log(
+        f"  whole estimation core per joint-sample {t_bare * 1e6:.2f} µs "
+        f"({t_bare / t_cf2:.2f}× the closed form {t_cf2 * 1e6:.2f} µs; outputs built "
+        f"{t_core * 1e6:.2f} µs)"
     )
     return {
         "jointflow_step_us": t_jf * 1e6,
         "closed_form_step_us": t_cf * 1e6,
         "filterpy_step_us": t_fp * 1e6,
         "estimation_core_per_joint_sample_us": t_core * 1e6,
+        "estimation_core_nothing_built_us": t_bare * 1e6,
+        "estimation_core_closed_form_us": t_cf2 * 1e6,
+        "estimation_core_ratio_closed_form": t_bare / t_cf2,
         "lockstep_steps": n_check,
         "lockstep_max_abs_diff": max(max_dx, max_dp, max_dkf),
         "lockstep_verified": verified,
@@ -706,15 +719,17 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
     }
 
 
-def estimation_core_step(ticks: int) -> float:
+def estimation_core_step(ticks: int, *, publish: Sequence[str] | None = None) -> float:
     """Seconds per joint-sample of the whole estimation core (``step`` of every
-    IMU sample, outputs built but not published), for the table."""
+    IMU sample; by default every output built but not published, ``publish=()``
+    nothing built), for the table."""
     from operators.estimation import EstimationCore
     from pipeline.messages import ImuSample, decoder
 
     s = session3()
     with tempfile.TemporaryDirectory(prefix="jointflow-bench-") as state:
-        core = EstimationCore("estimation", s, store_dir=state, persist=False)
+        kw = {} if publish is None else {"publish": tuple(publish)}
+        core = EstimationCore("estimation", s, store_dir=state, persist=False, **kw)
         dec = decoder(ImuSample).decode
         items = peers.samples(UNITS3, ticks, rate_hz=1000.0, t0_ns=1_700_000_000_000_000_000)
         msgs = [(f"jf/{SITE}/{SUBJECT}/imu/{u}", dec(b)) for u, b in items]
