@@ -38,6 +38,9 @@ _asin = math.asin
 _atan2 = math.atan2
 _sqrt = math.sqrt
 _exp = math.exp
+#: Eq. 4's exponent is capped here: beyond it the accelerometer already has no
+#: weight, and an absurd |f| (a spike of hundreds of g) must not overflow.
+EXP_CAP = 60.0
 
 
 def eq3_alpha(f_along: float, f_normal: float, g: float, alpha: float) -> float:
@@ -64,7 +67,7 @@ def eq5_residual(f: Sequence[float], g: float) -> float:
 
 def eq4_variance(r: float, lam: float, beta: float, ri: float) -> float:
     """Eq. 4: r(f) = r + λ·(exp(β·|r_i(f)|) − 1)/exp(β)."""
-    return r + lam * (_exp(beta * abs(ri)) - 1.0) / _exp(beta)
+    return r + lam * (_exp(min(beta * abs(ri), EXP_CAP)) - 1.0) / _exp(beta)
 
 
 class SegmentAngle:
@@ -126,7 +129,8 @@ class SegmentAngle:
         phi = _atan2(fn, fa) if self._atan2 else eq3_alpha(fa, fn, self._g, self._alpha)
         g = self._g
         ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
-        r = self._r + self._eb * (_exp(self._beta * (ri if ri > 0.0 else -ri)) - 1.0)
+        x = self._beta * (ri if ri > 0.0 else -ri)
+        r = self._r + self._eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)
         return phi, r
 
 

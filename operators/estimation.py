@@ -53,7 +53,7 @@ from typing import Any
 
 import msgspec
 
-from operators.accel_angle import SegmentAngle, load_session, segment_angles
+from operators.accel_angle import EXP_CAP, SegmentAngle, load_session, segment_angles
 from operators.gyro_integrator import Integrator
 from operators.joints import JointSpec, joint_specs, unit_axes
 from operators.kalman import CALIBRATING, HELD, INERTIAL, INERTIAL_UNCALIBRATED, JointFilter
@@ -430,7 +430,8 @@ class EstimationCore(Core):
             if fast is not None:
                 phi = _atan2(sn * acc[i_n], sa * acc[ia])
                 ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
-                r = r0 + eb * (_exp(beta * (ri if ri > 0.0 else -ri)) - 1.0)
+                x = beta * (ri if ri > 0.0 else -ri)
+                r = r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)  # Eq. 4
             else:
                 phi, r = seg(acc)
             gy = m.gyr_rad_s

@@ -59,6 +59,8 @@ import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
+TAU = 2.0 * math.pi  # an angle's innovation is taken modulo a turn
+
 CALIBRATING = 0
 INERTIAL = 1
 #: inertial, never calibrated: e_θ held, b_ω still estimated from the accelerometer
@@ -282,7 +284,7 @@ class JointFilter:
             v1 = p01 - p12
             v2 = p02 - p22
             S = v0 - v2 + r
-            y = z - th + e
+            y = math.remainder(z - th + e, TAU)  # angles wrap: innovation in [−π, π]
             iS = 1.0 / S
             k0 = v0 * iS
             th += k0 * y
@@ -328,7 +330,7 @@ class JointFilter:
         v1 = p01 + h2 * p12
         v2 = p02 + h2 * p22
         S = v0 + h2 * v2 + r
-        y = z - self.th - h2 * self.e
+        y = math.remainder(z - self.th - h2 * self.e, TAU)
         _, _, _, hold_b, hold_e = self.qm
         k0 = v0 / S
         k1 = 0.0 if hold_b else v1 / S
@@ -419,7 +421,7 @@ class JointFilter:
             v1 = p01 - p12
             v2 = p02 - p22
             S = v0 - v2 + r
-            y = z - th + e
+            y = math.remainder(z - th + e, TAU)  # angles wrap: innovation in [−π, π]
             iS = 1.0 / S
             k0 = v0 * iS
             th += k0 * y
@@ -483,7 +485,7 @@ class JointFilter:
     def _camera_now(self, t_ns: int, z: float, r: float) -> bool:
         self._predict(t_ns)
         S = self.p00 + r
-        y = z - self.th
+        y = math.remainder(z - self.th, TAU)
         nis = y * y / S
         self.last_y, self.last_nis, self.last_r = y, nis, r
         if nis > self.gate:
@@ -672,7 +674,7 @@ class ClosedForm:
         p22 = self.p22 + qe * T
         v0, v1, v2 = p00 - p02, p01 - p12, p02 - p22
         S = v0 - v2 + r
-        y = z - self.th + self.e
+        y = math.remainder(z - self.th + self.e, TAU)
         k0, k1, k2 = v0 / S, v1 / S, v2 / S
         self.th += k0 * y
         self.b += k1 * y

@@ -142,7 +142,7 @@ def eq4(abs_residual: float, params: TiltParams) -> float:
     if not params.adaptive:
         return params.accel_var_rad2
     return params.accel_var_rad2 + params.lambda_rad2 * math.expm1(
-        params.beta * abs_residual
+        min(params.beta * abs_residual, 60.0)  # no overflow on an absurd |f|
     ) / math.exp(params.beta)
 
 

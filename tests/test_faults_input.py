@@ -121,8 +121,13 @@ class Rig:
         self.skel_pub.undeclare()  # type: ignore[no-untyped-call]
 
     def all_good_fused(self) -> None:
-        fused = {f.t_ns for f in self.fused}
-        missing = [t for t in self.good_t if t not in fused]
+        def missing_now() -> list[int]:
+            fused = {f.t_ns for f in self.fused}
+            return [t for t in self.good_t if t not in fused]
+
+        # the last ones may still be on their way from the operator's thread
+        wait_for(lambda: not missing_now(), timeout=5)
+        missing = missing_now()
         assert not missing, f"{len(missing)} good samples not fused, first {missing[:3]}"
 
 
@@ -201,6 +206,9 @@ def leg_frame(
 
 def test_skeletons_with_missing_joints_or_zero_length_segments_are_counted(rig: Rig) -> None:
     rig.good(20)
+    # Order across inputs is kept only within one of the adapter's batches: let
+    # the samples in before the frames, as they would be after 20 samples live.
+    rig.settle()
     t = T0 + (rig.seq - 1) * PERIOD_NS
     rig.frame(leg_frame(t, 1, 0.0, knee_right=None))  # the knee is missing
     rig.frame(leg_frame(t + 1, 2, 0.0, knee_right=(0.0, 1.0, 2.5)))  # hip == knee
@@ -218,7 +226,8 @@ def test_skeletons_with_missing_joints_or_zero_length_segments_are_counted(rig: 
 def test_accelerometer_at_saturation_is_trusted_less_and_the_estimate_holds(rig: Rig) -> None:
     rig.good(200)
     rig.settle()
-    before = rig.fused[-1].angle_rad
+    rig.all_good_fused()
+    before = next(f.angle_rad for f in rig.fused if f.t_ns == rig.good_t[-1])
     r_normal = max(a.var_rad2 for a in rig.accel[-50:])  # type: ignore[type-var]
     sat = 16 * G
     for _ in range(50):  # 0.5 s of a clipped accelerometer (an impact, a fall)
@@ -227,6 +236,7 @@ def test_accelerometer_at_saturation_is_trusted_less_and_the_estimate_holds(rig:
         rig.good_t.append(s.t_ns)
     rig.good(100)
     rig.settle()
+    rig.all_good_fused()
     sat_ts = set(rig.good_t[200:250])
     sat_accel = [a for a in rig.accel if a.t_ns in sat_ts]
     assert len(sat_accel) == 50
@@ -241,11 +251,6 @@ def test_accelerometer_at_saturation_is_trusted_less_and_the_estimate_holds(rig:
     rig.all_good_fused()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="operators/accel_angle.py SegmentAngle: math.exp(beta*|r_i|) overflows for "
-    "|f| > ~36 g (beta 20): OverflowError in step, the estimation core crashes",
-)
 def test_a_finite_spike_far_beyond_saturation_is_survived(rig: Rig) -> None:
     rig.good(20)
     s = rig.good_sample(acc=(500.0, 0.0, 0.0))  # 51 g: a corrupt but finite sample
