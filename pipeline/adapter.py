@@ -437,6 +437,12 @@ class Host:
 
     def _recover(self, what: str) -> bool:
         """A core raised: restart it from its checkpoint, or give up."""
+        if self._stop.is_set():
+            # Stopping: the session may already be closing under a slow drain.
+            # Not a crash to restart from; what was not sent is counted.
+            self.dropped["not sent: stopping"] += 1
+            log.warning("%s: while stopping, handling %s failed", self.name, what, exc_info=True)
+            return False
         self.crashes += 1
         log.exception("%s: operator raised while handling %s", self.name, what)
         now = time.monotonic()
@@ -473,7 +479,12 @@ class Host:
         msg_type = self.core.startup_query_type()
         for selector in self.core.startup_queries():
             try:
-                replies = self.session.get(selector, timeout=2.0)
+                # What others know (the clinic's last calibration): this
+                # session's own queryables, the core's among them, cannot
+                # answer while this thread waits, and would only repeat it.
+                replies = self.session.get(
+                    selector, timeout=2.0, allowed_destination=zenoh.Locality.REMOTE
+                )
                 for reply in replies:
                     if reply.ok is None:
                         continue
@@ -625,7 +636,10 @@ class Node:
             for h in group:
                 h.join(max(0.05, deadline - time.monotonic()))
         for h in self.hosts:
-            h._undeclare()
+            if h.join(0.0):
+                h._undeclare()
+            else:  # still draining: its publishers stay until the session goes
+                log.warning("%s: still draining %d message(s) at stop", h.name, len(h._fifo))
         if self._owns_session:
             closer = threading.Thread(target=_quietly, args=(self.session.close,), daemon=True)
             closer.start()
