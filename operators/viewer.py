@@ -929,6 +929,9 @@ def _run_live(args: argparse.Namespace, core: ViewerCore) -> int:
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         stop_on_signals(stop)
+    # A live viewer must never slow the estimation: on a machine that runs
+    # both, the scheduler serves the estimation first.
+    os.nice(10)
     node = Node(options_from_args(args))
     site = args.site if args.site != "*" else "any"
     subject = args.subject if args.subject != "*" else "any"
