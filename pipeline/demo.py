@@ -37,7 +37,7 @@ from operators.recorder import Recorder, config_metadata
 from pipeline import keys
 from pipeline import session as session_file
 from pipeline.adapter import Node, stop_on_signals
-from pipeline.bus import BusOptions
+from pipeline.bus import BusOptions, add_bus_arguments, options_from_args
 from pipeline.core import Core, Input, Outputs, SourceIO
 from pipeline.mcap_io import format_stats, iter_messages
 from pipeline.messages import CalibState, JointAngle, Message, decoder
@@ -129,6 +129,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="what the simulated units send over the serial ports",
     )
     parser.add_argument("--quiet", action="store_true", help="no live status line")
+    add_bus_arguments(parser)
+    parser.epilog = (
+        "By default the demo talks to nobody (an isolated session). To watch it live: "
+        "jointflow demo --listen tcp/127.0.0.1:7447, then jointflow view --connect "
+        "tcp/127.0.0.1:7447."
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -146,6 +152,7 @@ def main(args: argparse.Namespace) -> int:
         fmt=args.format,
         stop=stop,
         status=not args.quiet,
+        bus=options_from_args(args),
     )
     print(format_summary(summary))
     if args.summary_json:
