@@ -57,18 +57,19 @@ import msgspec
 import numpy as np
 
 from pipeline.core import Context, Core, Input, Outputs
-from pipeline.messages import CalibState, FilterDiag, JointAngle, SkeletonFrame, decoder
+from pipeline.messages import (
+    SKELETON_JOINTS,
+    CalibState,
+    FilterDiag,
+    JointAngle,
+    SkeletonFrame,
+    decoder,
+)
 
 log = logging.getLogger(__name__)
 
 TIMELINE = "time"
-KINECT_JOINTS = (
-    *("hip_center", "spine", "shoulder_center", "head"),
-    *("shoulder_left", "elbow_left", "wrist_left", "hand_left"),
-    *("shoulder_right", "elbow_right", "wrist_right", "hand_right"),
-    *("hip_left", "knee_left", "ankle_left", "foot_left"),
-    *("hip_right", "knee_right", "ankle_right", "foot_right"),
-)
+KINECT_JOINTS = SKELETON_JOINTS
 _JID = {n: i for i, n in enumerate(KINECT_JOINTS)}
 BONES = [
     (a, b)

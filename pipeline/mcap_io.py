@@ -70,6 +70,7 @@ import pipeline
 from pipeline import keys
 from pipeline.core import Presence
 from pipeline.messages import (
+    SKELETON_JOINTS,
     CalibState,
     FilterDiag,
     ImuSample,
@@ -122,31 +123,6 @@ def message_type(key: str) -> type[Struct] | None:
             return FilterDiag
         return None
     return _KIND_TYPES.get(parsed.kind)
-
-
-#: the skeleton joints of DESIGN.md §3, named in SkeletonFrame's schema
-SKELETON_JOINTS = (
-    "hip_center",
-    "spine",
-    "shoulder_center",
-    "head",
-    "shoulder_left",
-    "elbow_left",
-    "wrist_left",
-    "hand_left",
-    "shoulder_right",
-    "elbow_right",
-    "wrist_right",
-    "hand_right",
-    "hip_left",
-    "knee_left",
-    "ankle_left",
-    "foot_left",
-    "hip_right",
-    "knee_right",
-    "ankle_right",
-    "foot_right",
-)
 
 
 def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:

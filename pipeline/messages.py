@@ -26,6 +26,16 @@ import msgspec
 from msgspec import UNSET, Struct, UnsetType
 
 Vec3 = tuple[float, float, float]
+
+#: The skeleton joint names (DESIGN.md §3): the 20 of the Kinect v1 skeleton in
+#: snake_case. A driver for another camera maps its joints onto these.
+SKELETON_JOINTS: tuple[str, ...] = (
+    *("hip_center", "spine", "shoulder_center", "head"),
+    *("shoulder_left", "elbow_left", "wrist_left", "hand_left"),
+    *("shoulder_right", "elbow_right", "wrist_right", "hand_right"),
+    *("hip_left", "knee_left", "ankle_left", "foot_left"),
+    *("hip_right", "knee_right", "ankle_right", "foot_right"),
+)
 Mode = Literal["calibrating", "inertial"]
 
 
