@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import threading
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -375,7 +374,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from pipeline.adapter import Node, stop_on_signals
+    from pipeline.adapter import Node, serve
     from pipeline.bus import options_from_args
     from pipeline.cli import UserError
 
@@ -411,16 +410,8 @@ def main(args: argparse.Namespace) -> int:
         return CameraDriver(args.name, params, site=args.site, subject=args.subject)
 
     core = build()
-    stop = threading.Event()
-    stop_on_signals(stop)
     node = Node(options_from_args(args))
     node.add(core, site=args.site, subject=args.subject)
     node.start()
     log.info("publishing on %s", core.key)
-    try:
-        while not stop.wait(1.0):
-            if node.failed:
-                return 1
-    finally:
-        node.stop()
-    return 0
+    return serve(node)

@@ -484,7 +484,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from pipeline.adapter import Node, stop_on_signals
+    from pipeline.adapter import Node, serve
     from pipeline.bus import options_from_args
     from pipeline.cli import UserError
 
@@ -509,16 +509,8 @@ def main(args: argparse.Namespace) -> int:
         return ImuDriver(name, params, site=args.site, subject=args.subject)
 
     core = build()
-    stop = threading.Event()
-    stop_on_signals(stop)
     node = Node(options_from_args(args))
     node.add(core, site=args.site, subject=args.subject, factory=build)
     node.start()
     log.info("publishing on %s", core.key)
-    try:
-        while not stop.wait(1.0):
-            if node.failed:
-                return 1
-    finally:
-        node.stop()
-    return 0
+    return serve(node)

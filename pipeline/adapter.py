@@ -664,3 +664,17 @@ def stop_on_signals(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+def serve(node: Node) -> int:
+    """Run a started node until SIGINT/SIGTERM (0) or until an operator fails
+    for good (1); stop it either way. The body of a one-operator command."""
+    stop = threading.Event()
+    stop_on_signals(stop)
+    try:
+        while not stop.wait(0.2):
+            if node.failed:
+                return 1
+    finally:
+        node.stop()
+    return 0
