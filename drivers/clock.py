@@ -22,7 +22,9 @@ Steps: a point more than ``jump_ns`` below the line cannot be delay (the device
 clock jumped forward, or the host clock stepped back); it is refused
 (``time_jump``) unless ``patience`` such points come in a row, then the
 estimator restarts from them (``clock_reset``). A whole block more than
-``jump_ns`` above the line (host clock stepped forward) restarts it too.
+``jump_ns`` above the line for ``step_confirm_s`` in a row (host clock
+stepped forward) restarts it too; a shorter stretch is only delay (a starved
+reader on a loaded machine is late for a few hundred ms, then catches up).
 
 ``Unwrap`` turns a counter that wraps (uint32 microseconds, uint16 sequence)
 into an ever-growing integer.
@@ -41,6 +43,8 @@ class ClockParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     min_latency_ns: int = 0
     jump_ns: int = 50_000_000
     patience: int = 3
+    #: blocks far above the line for this long in a row: the host clock stepped
+    step_confirm_s: float = 2.0
     #: the slope is trusted once the kept points span this much device time
     min_span_s: float = 2.0
     #: bound on |drift| (crystals: 100 ppm; RC oscillators, or a wrong --rate: more)
@@ -57,6 +61,10 @@ class ClockParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             raise ValueError(f"clock jump_ns = {self.jump_ns!r}: must be > 0")
         if self.patience < 1:
             raise ValueError(f"clock patience = {self.patience!r}: must be >= 1")
+        if not self.block_s <= self.step_confirm_s <= 600.0:
+            raise ValueError(
+                f"clock step_confirm_s = {self.step_confirm_s!r}: must be in block_s..600"
+            )
 
 
 class Unwrap:
@@ -96,6 +104,7 @@ class ClockMapper:
     def __init__(self, params: ClockParams | None = None) -> None:
         self.params = params or ClockParams()
         self._block_ns = int(self.params.block_s * 1e9)
+        self._confirm_blocks = max(1, round(self.params.step_confirm_s / self.params.block_s))
         self.resets = 0
         self.refused = 0
         self.reset()
@@ -112,6 +121,7 @@ class ClockMapper:
         self._a = 0.0  # the line y = a + b x
         self._b = 0.0
         self._below = 0
+        self._above = 0  # closed blocks in a row far above the line
         self.last_t_ns: int | None = None
 
     # -- the estimate ---------------------------------------------------------
@@ -174,12 +184,16 @@ class ClockMapper:
     def _close_block(self, x: int, y: int) -> None:
         cur = self._cur
         if self._blocks and cur[1] - (self._a + self._b * cur[0]) > self.params.jump_ns:
-            # A whole block far above the line: the host clock stepped forward.
-            assert self._origin is not None
-            d0, o0 = self._origin
-            self.resets += 1
-            self._start(d0 + x, o0 + y)
-            return
+            self._above += 1
+            if self._above >= self._confirm_blocks:
+                # Blocks far above the line for long: the host clock stepped forward.
+                assert self._origin is not None
+                d0, o0 = self._origin
+                self.resets += 1
+                self._start(d0 + x, o0 + y)
+                return
+        else:
+            self._above = 0
         if len(self._blocks) >= self.params.window_blocks:
             old = self._blocks.popleft()
             self._sum_x -= old[0]

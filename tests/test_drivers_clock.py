@@ -132,6 +132,26 @@ def test_host_clock_step_forward_restarts_the_estimate() -> None:
     assert t is not None and abs(t - (S0 + 1_000_000_000 + 999 * 10_000_000 + 1_000_000)) < 1_000
 
 
+def test_a_starved_reader_is_delay_not_a_clock_step() -> None:
+    """A driver starved for 400 ms on a loaded machine gets its samples late and
+    in a burst: that is delay, not the host clock stepping forward. Treating it
+    as a step restarted the estimate on the late arrivals and then refused the
+    next on-time samples as "below the line": two samples lost per stall."""
+    m = ClockMapper()
+    for k in range(500):
+        d = k * 10_000_000
+        assert m.map(d, S0 + d + 1_000_000) is not None
+    for k in range(500, 540):  # 400 ms of samples that all arrive at its end
+        d = k * 10_000_000
+        assert m.map(d, S0 + 540 * 10_000_000 + 1_000_000) is not None
+    for k in range(540, 800):
+        d = k * 10_000_000
+        t = m.map(d, S0 + d + 1_000_000)
+        assert t is not None
+    assert m.resets == 0 and m.refused == 0
+    assert abs(t - (S0 + 799 * 10_000_000 + 1_000_000)) < 1_000
+
+
 def test_clock_params_are_checked() -> None:
     with pytest.raises(ValueError, match="block_s"):
         ClockParams(block_s=0.0)
