@@ -162,6 +162,17 @@ class Host:
             log.warning("%s: did not stop within %.1f s", self.name, timeout)
         self._undeclare()
 
+    def abandon(self) -> None:
+        """Stop draining now (a shutdown deadline passed): what is still queued is
+        dropped, counted and reported as an error, so that the process can end
+        instead of publishing on a session that is closing."""
+        left = len(self._fifo)
+        self._fifo.clear()
+        if left:
+            self.dropped["not processed: stopped"] += left
+            log.error("%s: stopped with %d message(s) not processed", self.name, left)
+        self.join(0.5)
+
     def _undeclare(self) -> None:
         for entity in self._declared:
             _quietly(entity.undeclare)
@@ -441,7 +452,8 @@ class Host:
             # Stopping: the session may already be closing under a slow drain.
             # Not a crash to restart from; what was not sent is counted.
             self.dropped["not sent: stopping"] += 1
-            log.warning("%s: while stopping, handling %s failed", self.name, what, exc_info=True)
+            if self.dropped["not sent: stopping"] == 1:  # once: the rest is counted
+                log.warning("%s: stopping, %s failed", self.name, what, exc_info=True)
             return False
         self.crashes += 1
         log.exception("%s: operator raised while handling %s", self.name, what)
@@ -636,10 +648,9 @@ class Node:
             for h in group:
                 h.join(max(0.05, deadline - time.monotonic()))
         for h in self.hosts:
-            if h.join(0.0):
-                h._undeclare()
-            else:  # still draining: its publishers stay until the session goes
-                log.warning("%s: still draining %d message(s) at stop", h.name, len(h._fifo))
+            if not h.join(0.0):
+                h.abandon()
+            h._undeclare()
         if self._owns_session:
             closer = threading.Thread(target=_quietly, args=(self.session.close,), daemon=True)
             closer.start()
