@@ -261,7 +261,10 @@ class JointFilter:
 
     def _advance(self, t_ns: int, w: float, z: float, r: float) -> None:
         """Eq. 6 up to ``t_ns`` with the held rate, the accelerometer correction
-        (``r`` < 0: none), then ``w`` held. No history."""
+        (``r`` < 0: none), then ``w`` held. No history. The same arithmetic as
+        ``step_accel``, written out twice on purpose: a shared helper would cost
+        a call per sample on the hot path, more than the update itself; the
+        late-frame tests (late == on-time to 1e-12) keep the two equal."""
         qth, qb, qe, hold_b, hold_e = self.qm
         p00, p01, p02 = self.p00, self.p01, self.p02
         p11, p12, p22 = self.p11, self.p12, self.p22
