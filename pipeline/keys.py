@@ -79,6 +79,17 @@ def alive(site: str, subject: str, operator: str) -> str:
     return _key(prefix(site, subject), "alive", chunk(operator, "operator"))
 
 
+#: the last chunk of a batch key: the per-sample key + ``/batch`` carries the
+#: same messages column by column (pipeline/messages.py: ImuBatch, ...)
+BATCH = "batch"
+
+
+def batch(key: str) -> str:
+    """The batch key of a per-sample key (or subscription): ``imu/thigh`` →
+    ``imu/thigh/batch``."""
+    return _key(key, BATCH)
+
+
 def subject_all(site: str, subject: str) -> str:
     """``jf/{site}/{subject}/**``: everything of one subject at one site."""
     return _key(prefix(site, subject), "**")
@@ -89,6 +100,7 @@ class ParsedKey(NamedTuple):
     subject: str
     kind: Kind
     rest: tuple[str, ...]  # unit / camera / (joint, source) / joint / (operator, ...)
+    batch: bool = False  # the key ends in /batch (not part of rest)
 
 
 def parse(key: str) -> ParsedKey:
@@ -102,12 +114,22 @@ def parse(key: str) -> ParsedKey:
         raise KeyError_(f"{key!r}: unknown kind {kind!r} (one of {', '.join(KINDS)})")
     expected = {"imu": 1, "skeleton": 1, "angle": 2, "calib": 1, "alive": 1, "truth": 1}
     n = expected.get(kind)
+    is_batch = False
+    if (
+        rest
+        and rest[-1] == BATCH
+        and (
+            (kind in ("imu", "angle", "truth") and len(rest) == (n or 0) + 1)
+            or (kind == "diag" and len(rest) == 4 and rest[1] == "filter")
+        )
+    ):
+        rest, is_batch = rest[:-1], True
     if (n is not None and len(rest) != n) or (kind == "diag" and not rest):
         raise KeyError_(f"{key!r}: wrong number of parts for a {kind} key")
     for part in (site, subject, *rest):
         if part in ("*", "**") or not _CHUNK.match(part):
             raise KeyError_(f"{key!r}: {part!r} is not a concrete key part")
-    return ParsedKey(site, subject, kind, tuple(rest))
+    return ParsedKey(site, subject, kind, tuple(rest), is_batch)
 
 
 def intersects(a: str, b: str) -> bool:

@@ -70,6 +70,7 @@ import pipeline
 from pipeline import keys
 from pipeline.core import Presence
 from pipeline.messages import (
+    BATCH_FOR,
     SKELETON_JOINTS,
     CalibState,
     FilterDiag,
@@ -109,20 +110,25 @@ def message_type(key: str) -> type[Struct] | None:
     """The contract type of the messages on a concrete key, None if unknown.
 
     ``diag/{operator}`` is OperatorDiag and ``diag/{operator}/filter/{joint}``
-    FilterDiag; ``alive/`` is the Presence the recorder writes when a liveliness
-    token appears or goes; other diag paths and foreign keys have no type.
+    FilterDiag; a ``/batch`` key the batch of its per-sample type; ``alive/``
+    is the Presence the recorder writes when a liveliness token appears or
+    goes; other diag paths and foreign keys have no type.
     """
     try:
         parsed = keys.parse(key)
     except keys.KeyError_:
         return None
     if parsed.kind == "diag":
+        t: type[Struct] | None = None
         if len(parsed.rest) == 1:
-            return OperatorDiag
-        if len(parsed.rest) == 3 and parsed.rest[1] == "filter":
-            return FilterDiag
-        return None
-    return _KIND_TYPES.get(parsed.kind)
+            t = OperatorDiag
+        elif len(parsed.rest) == 3 and parsed.rest[1] == "filter":
+            t = FilterDiag
+    else:
+        t = _KIND_TYPES.get(parsed.kind)
+    if parsed.batch and t is not None:
+        return BATCH_FOR.get(t)
+    return t
 
 
 def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:

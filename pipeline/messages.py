@@ -5,6 +5,13 @@ field names and types forever; new fields only with defaults. CalibState,
 OperatorDiag and FilterDiag are jointflow's own (DESIGN.md §2 leaves them to
 us) and follow the same rules.
 
+ImuBatch, JointAngleBatch and FilterDiagBatch are the same messages column by
+column, several consecutive samples in one message, on the key of the
+per-sample message with ``/batch`` appended (``keys.batch``). At 1 kHz one
+message per sample costs more in zenoh, JSON and Python per message than the
+estimation itself; a batch of 10 ms divides those costs by ten
+(docs/deviations.md). ``items()`` gives a batch's per-sample messages.
+
 Every message refuses NaN and infinities when it is built *and* when it is
 decoded: msgspec's encoder would silently write them as ``null`` and its
 decoder turns ``1e999`` into ``inf``. ``__post_init__`` runs in both paths, and
@@ -20,6 +27,7 @@ from __future__ import annotations
 
 import math
 from functools import cache
+from itertools import pairwise
 from typing import Any, Literal, TypeVar
 
 import msgspec
@@ -48,6 +56,40 @@ def _finite_vec(name: str, values: Vec3 | list[float]) -> None:
     for v in values:
         if not math.isfinite(v):
             raise ValueError(f"{name} must be finite, got {list(values)!r}")
+
+
+#: the most samples one batch message may carry
+MAX_BATCH = 4096
+
+
+def _columns(name: str, ts: list[int], t_ns: int, *cols: tuple[str, list[Any], bool]) -> None:
+    """A batch's shape: 1..MAX_BATCH samples, times strictly increasing and the
+    last one ``t_ns``, every column as long as ``ts_ns`` (an optional one may
+    be empty), every number finite."""
+    n = len(ts)
+    if not 0 < n <= MAX_BATCH:
+        raise ValueError(f"{name}: 1 to {MAX_BATCH} samples, got {n}")
+    if ts[-1] != t_ns:
+        raise ValueError(f"{name}: t_ns {t_ns} is not the last sample's time {ts[-1]}")
+    if any(b <= a for a, b in pairwise(ts)):
+        raise ValueError(f"{name}: ts_ns must increase strictly")
+    for field, col, optional in cols:
+        if len(col) != n and not (optional and not col):
+            raise ValueError(f"{name}: {field} has {len(col)} values for {n} samples")
+
+
+def _finite_rows(name: str, rows: list[Vec3]) -> None:
+    # one C-level sum instead of a Python test per number: a NaN or an infinity
+    # makes the sum non-finite (so would values near 1e308, garbage anyway)
+    if not math.isfinite(sum(map(sum, rows))):
+        bad = next(r for r in rows if not math.isfinite(sum(r)))
+        raise ValueError(f"{name} must be finite, got {list(bad)!r}")
+
+
+def _finite_col(name: str, col: list[float]) -> None:
+    if not math.isfinite(sum(col)):
+        bad = next(v for v in col if not math.isfinite(v))
+        raise ValueError(f"{name} must be finite, got {bad!r}")
 
 
 class ImuSample(Struct, frozen=True, gc=False):
@@ -168,7 +210,143 @@ class FilterDiag(Struct, frozen=True, gc=False):
         _finite("r_rad2", self.r_rad2)
 
 
-Message = ImuSample | SkeletonFrame | JointAngle | CalibState | OperatorDiag | FilterDiag
+class ImuBatch(Struct, frozen=True, gc=False):
+    """Consecutive samples of one unit (``imu/{unit}/batch``): sample i is
+    ImuSample(ts_ns[i], seq + i, unit, acc_m_s2[i], gyr_rad_s[i]); ``t_ns`` is
+    the last sample's time (the message's time: MCAP publish time, order checks)."""
+
+    t_ns: int
+    seq: int
+    unit: str
+    ts_ns: list[int]
+    acc_m_s2: list[Vec3]
+    gyr_rad_s: list[Vec3]
+
+    def __post_init__(self) -> None:
+        _columns(
+            "ImuBatch",
+            self.ts_ns,
+            self.t_ns,
+            ("acc_m_s2", self.acc_m_s2, False),
+            ("gyr_rad_s", self.gyr_rad_s, False),
+        )
+        _finite_rows("acc_m_s2", self.acc_m_s2)
+        _finite_rows("gyr_rad_s", self.gyr_rad_s)
+
+    def items(self) -> list[ImuSample]:
+        s, u = self.seq, self.unit
+        return [
+            ImuSample(t, s + i, u, a, g)
+            for i, (t, a, g) in enumerate(
+                zip(self.ts_ns, self.acc_m_s2, self.gyr_rad_s, strict=True)
+            )
+        ]
+
+
+class JointAngleBatch(Struct, frozen=True, gc=False):
+    """Consecutive angles of one joint and source (``angle/{joint}/{source}/batch``,
+    ``truth/{joint}/batch``); ``var_rad2`` empty where unknown."""
+
+    t_ns: int
+    joint: str
+    source: str
+    ts_ns: list[int]
+    angle_rad: list[float]
+    var_rad2: list[float] = []
+
+    def __post_init__(self) -> None:
+        _columns(
+            "JointAngleBatch",
+            self.ts_ns,
+            self.t_ns,
+            ("angle_rad", self.angle_rad, False),
+            ("var_rad2", self.var_rad2, True),
+        )
+        _finite_col("angle_rad", self.angle_rad)
+        if self.var_rad2:
+            _finite_col("var_rad2", self.var_rad2)
+            if min(self.var_rad2) < 0.0:
+                raise ValueError(f"var_rad2 must be >= 0, got {min(self.var_rad2)!r}")
+
+    def items(self) -> list[JointAngle]:
+        j, src = self.joint, self.source
+        if not self.var_rad2:
+            return [
+                JointAngle(t, j, src, a) for t, a in zip(self.ts_ns, self.angle_rad, strict=True)
+            ]
+        return [
+            JointAngle(t, j, src, a, v)
+            for t, a, v in zip(self.ts_ns, self.angle_rad, self.var_rad2, strict=True)
+        ]
+
+
+class FilterDiagBatch(Struct, frozen=True, gc=False):
+    """Consecutive corrections of one joint's filter from one source, in one mode
+    (``diag/{operator}/filter/{joint}/batch``); ``rejected`` empty: none was."""
+
+    t_ns: int
+    joint: str
+    source: str
+    mode: Mode
+    ts_ns: list[int]
+    innovation_rad: list[float]
+    nis: list[float]
+    r_rad2: list[float]
+    rejected: list[bool] = []
+
+    def __post_init__(self) -> None:
+        _columns(
+            "FilterDiagBatch",
+            self.ts_ns,
+            self.t_ns,
+            ("innovation_rad", self.innovation_rad, False),
+            ("nis", self.nis, False),
+            ("r_rad2", self.r_rad2, False),
+            ("rejected", self.rejected, True),
+        )
+        _finite_col("innovation_rad", self.innovation_rad)
+        _finite_col("nis", self.nis)
+        _finite_col("r_rad2", self.r_rad2)
+
+    def items(self) -> list[FilterDiag]:
+        rej = self.rejected or [False] * len(self.ts_ns)
+        j, src, m = self.joint, self.source, self.mode
+        return [
+            FilterDiag(t, j, src, m, y, n, r, x)
+            for t, y, n, r, x in zip(
+                self.ts_ns, self.innovation_rad, self.nis, self.r_rad2, rej, strict=True
+            )
+        ]
+
+
+#: a batch type -> the type of its items
+BATCH_OF: dict[type[Struct], type[Struct]] = {
+    ImuBatch: ImuSample,
+    JointAngleBatch: JointAngle,
+    FilterDiagBatch: FilterDiag,
+}
+#: a per-sample type -> its batch type
+BATCH_FOR: dict[type[Struct], type[Struct]] = {v: k for k, v in BATCH_OF.items()}
+
+
+def items(msg: Struct) -> list[Any]:
+    """The per-sample messages of ``msg``: a batch's items, or ``[msg]``."""
+    if type(msg) in BATCH_OF:
+        return msg.items()  # type: ignore[attr-defined,no-any-return]
+    return [msg]
+
+
+Message = (
+    ImuSample
+    | SkeletonFrame
+    | JointAngle
+    | CalibState
+    | OperatorDiag
+    | FilterDiag
+    | ImuBatch
+    | JointAngleBatch
+    | FilterDiagBatch
+)
 M = TypeVar("M", bound=Struct)
 
 _encoder = msgspec.json.Encoder()

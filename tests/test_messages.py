@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from pipeline import keys
 from pipeline.bus import BusOptions, build_config
 from pipeline.messages import (
+    BATCH_OF,
     CalibState,
     FilterDiag,
     ImuSample,
@@ -98,13 +99,21 @@ def test_imu_roundtrip(
 
 @given(st.binary(max_size=200))
 def test_fuzz_decoders_never_raise_anything_but_decode_error(data: bytes) -> None:
-    for t in (ImuSample, SkeletonFrame, JointAngle, CalibState, OperatorDiag, FilterDiag):
+    for t in (
+        ImuSample,
+        SkeletonFrame,
+        JointAngle,
+        CalibState,
+        OperatorDiag,
+        FilterDiag,
+        *BATCH_OF,
+    ):
         with contextlib.suppress(msgspec.DecodeError):
             decode(t, data)
 
 
 @pytest.mark.parametrize(
-    "t", [ImuSample, SkeletonFrame, JointAngle, CalibState, OperatorDiag, FilterDiag]
+    "t", [ImuSample, SkeletonFrame, JointAngle, CalibState, OperatorDiag, FilterDiag, *BATCH_OF]
 )
 def test_schemas_have_no_refs_and_no_null_unions(t: type[msgspec.Struct]) -> None:
     text = json.dumps(json_schema(t))
@@ -115,7 +124,11 @@ def test_schemas_have_no_refs_and_no_null_unions(t: type[msgspec.Struct]) -> Non
 def test_keys_build_parse_and_refuse() -> None:
     k = keys.angle("clinic-a", "p0412", "knee_right", "fused")
     assert k == "jf/clinic-a/p0412/angle/knee_right/fused"
-    assert keys.parse(k) == ("clinic-a", "p0412", "angle", ("knee_right", "fused"))
+    assert keys.parse(k) == ("clinic-a", "p0412", "angle", ("knee_right", "fused"), False)
+    assert keys.parse(keys.batch(k)).batch and keys.parse(keys.batch(k)).rest == (
+        "knee_right",
+        "fused",
+    )
     assert keys.parse(keys.diag("s", "p", "est", "filter", "knee")).rest == (
         "est",
         "filter",
@@ -145,3 +158,55 @@ def test_bus_refuses_to_listen_on_all_interfaces() -> None:
             build_config(BusOptions(listen=(endpoint,)))
     c = build_config(BusOptions(connect=("tcp/127.0.0.1:7447",)))
     assert json.loads(c.get_json("connect/timeout_ms")) == -1
+
+
+def test_batches_are_their_samples_column_by_column() -> None:
+    from pipeline.messages import BATCH_FOR, FilterDiagBatch, ImuBatch, JointAngleBatch, items
+
+    acc, gyr = [(0.1, 0.2, 9.8), (0.0, 0.1, 9.7)], [(0.01, 0.0, 0.0), (0.02, 0.0, 0.0)]
+    b = decode(ImuBatch, encode(ImuBatch(20, 7, "shank", [10, 20], acc, gyr)))
+    assert items(b) == [
+        ImuSample(10, 7, "shank", acc[0], gyr[0]),
+        ImuSample(20, 8, "shank", acc[1], gyr[1]),
+    ]
+    a = JointAngleBatch(20, "knee", "fused", [10, 20], [0.1, 0.2], [1e-4, 2e-4])
+    assert [x.var_rad2 for x in a.items()] == [1e-4, 2e-4]
+    assert (
+        JointAngleBatch(20, "knee", "gyro", [10, 20], [0.1, 0.2]).items()[0].var_rad2
+        is msgspec.UNSET
+    )
+    d = FilterDiagBatch(
+        20, "knee", "accel", "inertial", [10, 20], [0.0, 0.1], [0.0, 1.0], [1e-3] * 2
+    )
+    assert [x.rejected for x in d.items()] == [False, False]
+    assert BATCH_FOR[ImuSample] is ImuBatch
+    assert items(a.items()[0]) == [a.items()[0]]
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b'{"t_ns":20,"seq":0,"unit":"u","ts_ns":[],"acc_m_s2":[],"gyr_rad_s":[]}', "1 to"),
+        (
+            b'{"t_ns":30,"seq":0,"unit":"u","ts_ns":[10,20],"acc_m_s2":[[0,0,9],[0,0,9]],"gyr_rad_s":[[0,0,0],[0,0,0]]}',
+            "last sample",
+        ),
+        (
+            b'{"t_ns":20,"seq":0,"unit":"u","ts_ns":[20,20],"acc_m_s2":[[0,0,9],[0,0,9]],"gyr_rad_s":[[0,0,0],[0,0,0]]}',
+            "increase",
+        ),
+        (
+            b'{"t_ns":20,"seq":0,"unit":"u","ts_ns":[10,20],"acc_m_s2":[[0,0,9]],"gyr_rad_s":[[0,0,0],[0,0,0]]}',
+            "acc_m_s2 has 1",
+        ),
+        (
+            b'{"t_ns":20,"seq":0,"unit":"u","ts_ns":[10,20],"acc_m_s2":[[0,0,9],[0,0,9]],"gyr_rad_s":[[0,0,0],[0,0,1e999]]}',
+            "range",
+        ),
+    ],
+)
+def test_a_malformed_batch_is_refused_with_its_reason(payload: bytes, reason: str) -> None:
+    from pipeline.messages import ImuBatch
+
+    with pytest.raises(msgspec.DecodeError, match=reason):
+        decode(ImuBatch, payload)
