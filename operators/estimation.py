@@ -7,7 +7,10 @@ calibration supervisor (operators/supervisor.py), so that the live pipeline and
 decisions from the same inputs. No wall clock: time is the messages' ``t_ns``.
 
 Inputs:
-- ``jf/{site}/{subject}/imu/*`` — ImuSample (m/s², rad/s), fifo, monotonic per key;
+- ``jf/{site}/{subject}/imu/*`` — ImuSample (m/s², rad/s), fifo, monotonic per key, and
+  ``imu/*/batch`` — ImuBatch (the same samples, several per message); a unit's
+  samples are stepped once in time order whichever key brings them (a time not
+  after the unit's last is refused, counted);
 - ``jf/{site}/{subject}/skeleton/{camera|*}`` — SkeletonFrame (m; ``t_ns`` = capture), fifo;
 - ``jf/{site}/{subject}/alive/{camera_operator}`` — liveliness (Presence), if configured;
 - a queryable on ``jf/{site}/{subject}/calib/**`` (the last CalibState per joint), and a
@@ -21,6 +24,11 @@ Outputs, per joint (rad, rad², rad/s):
 - ``angle/{joint}/camera`` JointAngle (Eq. 1, at the frame's capture time);
 - ``calib/{joint}`` CalibState (on mode changes and every ``publish_period_ms``);
 - ``diag/{name}/filter/{joint}`` FilterDiag (each accelerometer and camera correction).
+
+An ImuBatch is answered with batches on the same keys + ``/batch``
+(JointAngleBatch of gyro, accel and fused, FilterDiagBatch of the accelerometer
+corrections, one per run of one mode): the same values as the per-sample
+messages its samples would have given, one message per joint and stream.
 
 Initialisation (``supervisor.init``): ``rest`` — θ = the joint's ``rest_deg`` at
 the first sample; ``camera`` — θ from the first trusted camera frame, at its
@@ -48,7 +56,7 @@ from __future__ import annotations
 import math
 import os
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import msgspec
@@ -60,7 +68,18 @@ from operators.kalman import CALIBRATING, HELD, INERTIAL, INERTIAL_UNCALIBRATED,
 from operators.supervisor import SupervisorCore
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
-from pipeline.messages import CalibState, FilterDiag, ImuSample, JointAngle, Mode, SkeletonFrame
+from pipeline.messages import (
+    CalibState,
+    FilterDiag,
+    FilterDiagBatch,
+    ImuBatch,
+    ImuSample,
+    JointAngle,
+    JointAngleBatch,
+    Mode,
+    SkeletonFrame,
+    Vec3,
+)
 from pipeline.session import Session
 
 PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
@@ -81,6 +100,7 @@ class _Joint:
     """Per joint: its spec, filter, integrator, precomputed keys and cached mode."""
 
     __slots__ = (
+        "bkeys",
         "c_0",
         "c_d",
         "c_p",
@@ -103,6 +123,9 @@ class _Joint:
         self.gyro = Integrator(spec.rest_rad)
         self.keys = k
         self.diag_key = dk
+        #: the batch keys of the streams answered to an ImuBatch
+        self.bkeys = {src: keys.batch(k[src]) for src in ("gyro", "accel", "fused")}
+        self.bkeys["diag"] = keys.batch(dk)
         self.mode = INERTIAL
         self.calibrated = False
         self.proximal = spec.proximal
@@ -120,6 +143,7 @@ class _Unit:
         "ring",
         "s_rot",
         "seg",
+        "t_last",
         "t_prev",
         "th_int",
         "v_rot",
@@ -134,6 +158,7 @@ class _Unit:
         #: (t, ω) of the samples not yet integrated into the ring (``integrate``)
         self.pending: list[tuple[int, float]] = []
         self.t_prev = -1
+        self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
         self.w_prev = 0.0
         self.th_int = 0.0
 
@@ -168,6 +193,45 @@ class _Unit:
                 return th + (nxt[1] - th) * (t_ns - t) / (nxt[0] - t)
             nxt = (t, th)
         return None
+
+
+def _batches(
+    j: _Joint, rows: list[tuple[Any, ...]], gyro: bool, accel: bool, fused: bool, diag: bool
+) -> list[Output]:
+    """One joint's rows of a batch as batch messages: gyro and accel of every
+    row, fused and the accelerometer corrections of the rows where the filter
+    was ready (FilterDiagBatch per run of one mode)."""
+    ts, th_g, th_a, rs, th, p00, ys, nis, modes = (list(c) for c in zip(*rows, strict=True))
+    k, n, t = j.bkeys, j.name, ts[-1]
+    out: list[Output] = []
+    if gyro:
+        out.append((k["gyro"], JointAngleBatch(t, n, "gyro", ts, th_g)))
+    if accel:
+        out.append((k["accel"], JointAngleBatch(t, n, "accel", ts, th_a, rs)))
+    if None in th:  # the filter became ready within the batch
+        keep = [i for i, x in enumerate(th) if x is not None]
+        if not keep:
+            return out
+        ts, th, p00, ys, nis, rs, modes = (
+            [c[i] for i in keep] for c in (ts, th, p00, ys, nis, rs, modes)
+        )
+    if fused:
+        out.append((k["fused"], JointAngleBatch(ts[-1], n, "fused", ts, th, p00)))
+    if diag:
+        lo = 0
+        for hi in range(1, len(ts) + 1):
+            if hi == len(ts) or modes[hi] != modes[lo]:
+                out.append(
+                    (
+                        k["diag"],
+                        FilterDiagBatch(
+                            ts[hi - 1], n, "accel", _MODES[modes[lo]], ts[lo:hi], ys[lo:hi],
+                            nis[lo:hi], rs[lo:hi],
+                        ),
+                    )
+                )  # fmt: skip
+                lo = hi
+    return out
 
 
 class EstimationCore(Core):
@@ -237,6 +301,12 @@ class EstimationCore(Core):
         s, v = self.session, self.session.supervisor
         ins = [
             Input(keys.imu(s.site, s.subject, "*"), ImuSample, monotonic=True),
+            Input(
+                keys.batch(keys.imu(s.site, s.subject, "*")),
+                ImuBatch,
+                monotonic=True,
+                optional=True,
+            ),
             Input(keys.skeleton(s.site, s.subject, v.camera or "*"), SkeletonFrame),
         ]
         if v.camera_operator:
@@ -250,6 +320,7 @@ class EstimationCore(Core):
             out += [
                 j.keys[k] for k in ("gyro", "accel", "camera", "fused", "calib") if k in self.pub
             ]
+            out += [j.bkeys[k] for k in ("gyro", "accel", "fused", "diag") if k in self.pub]
             if "diag" in self.pub:
                 out.append(j.diag_key)
         return out
@@ -264,7 +335,7 @@ class EstimationCore(Core):
         return self.sup.answer(selector)
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        if type(msg) is ImuSample:
+        if type(msg) is ImuSample or type(msg) is ImuBatch:
             fn = self._steps.get(msg.unit)
             if fn is not None:
                 return fn(msg)
@@ -377,22 +448,17 @@ class EstimationCore(Core):
             phi_p, r_p = p[0], p[1]
         return j.c_p * phi_p + j.c_d * d[0] + j.c_0, d[1] + r_p
 
-    def _imu(self, m: ImuSample) -> Outputs:
-        fn = self._steps.get(m.unit)
-        if fn is None:
-            self.rejected["unknown_unit"] += 1
-            return ()
-        return fn(m)
-
-    def _unit_step(self, unit: str, u: _Unit) -> Callable[[ImuSample], Outputs]:
+    def _unit_step(self, unit: str, u: _Unit) -> Callable[[Any], Outputs]:
         """One unit's IMU step, precomputed (the hot path, DESIGN.md §1 in one
-        closure): Eq. 3-5 of the unit, its rate about its axis, the swap
-        check's ring, then for each joint it is the distal unit of: the joint's
-        θ_a, rate and r (the proximal unit's latest held), the filter step
-        (Eq. 6, the correction, the history) and the outputs. Everything
-        constant (axes, coefficients, keys, what is published) is bound here
-        once; the arithmetic is that of ``SegmentAngle.__call__`` and
-        ``_Joint``'s combination, in the same order (bit-identical results)."""
+        closure): per sample, Eq. 3-5 of the unit, its rate about its axis, the
+        swap check's ring, then for each joint it is the distal unit of: the
+        joint's θ_a, rate and r (the proximal unit's latest held), the filter
+        step (Eq. 6, the correction, the history), one row of results. An
+        ImuSample gets per-sample messages from its rows, an ImuBatch one batch
+        message per joint and stream. Everything constant (axes, coefficients,
+        keys, what is published) is bound here once; the arithmetic is that of
+        ``SegmentAngle.__call__`` and ``_Joint``'s combination, in the same
+        order (bit-identical results)."""
         core = self
         latest = self.latest
         rejected = self.rejected
@@ -406,87 +472,128 @@ class EstimationCore(Core):
         p_gyro, p_accel, p_fused, p_diag = ("gyro" in pub, "accel" in pub, "fused" in pub,
                                             "diag" in pub)  # fmt: skip
         p_calib = "calib" in pub
-        p_any = bool(pub)
         init_rest, init_auto = self.init == "rest", self.init == "auto"
         rest_p0 = self._p0[0]
+        #: per joint, one row per joint-sample:
+        #: (t, θ_g, θ_a, r, θ, P_θθ, y, NIS, mode) — θ None while the filter is not ready
+        rows: list[list[tuple[Any, ...]]] = [[] for _ in u.joints]
         joints = [
-            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0,
-             (j.name, j.keys["gyro"], j.keys["accel"], j.keys["fused"], j.diag_key,
-              j.keys["calib"], j.gyro.step))
-            for j in u.joints
-        ]  # fmt: skip
+            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0, j.gyro.step, rows[k])
+            for k, j in enumerate(u.joints)
+        ]
+        calibs: list[Output] = []
         bookkeep = self._bookkeep
         initialise = self._initialise
         refresh = self._refresh_modes
-        modes = _MODES
-        JA = JointAngle
-        FD = FilterDiag
 
-        def step(m: ImuSample) -> Outputs:
-            t = m.t_ns
-            if t > core.now_ns:
-                core.now_ns = t
-            acc = m.acc_m_s2
-            if fast is not None:
-                phi = _atan2(sn * acc[i_n], sa * acc[ia])
-                ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
-                x = beta * (ri if ri > 0.0 else -ri)
-                r = r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)  # Eq. 4
-            else:
-                phi, r = seg(acc)
-            gy = m.gyr_rad_s
-            if i_rot >= 0:
-                w = s_rot * gy[i_rot]
-            else:
-                w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
-            latest[unit] = (phi, r, w)
-            if pend is not None:
-                pend.append((t, w))
-                if len(pend) >= _PENDING:
-                    u.integrate()
-            if not joints:
-                return ()
-            if core.now_ns > core._switch_ns:
-                refresh()
-            out: list[Output] = []
-            for j, f, prox_u, c_p, c_d, c_0, ks in joints:
-                if prox_u:
-                    prox = latest.get(prox_u)
-                    if prox is None:
-                        rejected["no_proximal_yet"] += 1
-                        continue
-                    theta_a = c_p * prox[0] + c_d * phi + c_0
-                    rate = c_p * prox[2] + c_d * w
-                    rj = r + prox[1]
+        def run(samples: Iterable[tuple[int, Vec3, Vec3]]) -> None:
+            for t, acc, gy in samples:
+                if t > core.now_ns:
+                    core.now_ns = t
+                if fast is not None:
+                    phi = _atan2(sn * acc[i_n], sa * acc[ia])
+                    ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
+                    x = beta * (ri if ri > 0.0 else -ri)
+                    r = r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)  # Eq. 4
                 else:
-                    theta_a = c_d * phi + c_0
-                    rate = c_d * w
-                    rj = r
-                if f.ready:
-                    f.step_accel(t, rate, theta_a, rj)
+                    phi, r = seg(acc)
+                if i_rot >= 0:
+                    w = s_rot * gy[i_rot]
                 else:
-                    if init_rest or (init_auto and not core._present):
-                        initialise(j, t, j.spec.rest_rad, rest_p0)
-                        f.w = rate
-                    f.step(t, rate, theta_a, rj)
-                if p_any:
-                    name, k_g, k_a, k_f, k_d, _, gyro = ks
-                    if p_gyro:
-                        out.append((k_g, JA(t, name, "gyro", gyro(t, rate))))
-                    if p_accel:
-                        out.append((k_a, JA(t, name, "accel", theta_a, rj)))
+                    w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
+                latest[unit] = (phi, r, w)
+                if pend is not None:
+                    pend.append((t, w))
+                    if len(pend) >= _PENDING:
+                        u.integrate()
+                if not joints:
+                    continue
+                if core.now_ns > core._switch_ns:
+                    refresh()
+                for j, f, prox_u, c_p, c_d, c_0, gyro, out in joints:
+                    if prox_u:
+                        prox = latest.get(prox_u)
+                        if prox is None:
+                            rejected["no_proximal_yet"] += 1
+                            continue
+                        theta_a = c_p * prox[0] + c_d * phi + c_0
+                        rate = c_p * prox[2] + c_d * w
+                        rj = r + prox[1]
+                    else:
+                        theta_a = c_d * phi + c_0
+                        rate = c_d * w
+                        rj = r
                     if f.ready:
-                        if p_fused:
-                            out.append((k_f, JA(t, name, "fused", f.th, f.p00)))
-                        if p_diag:
-                            out.append(
-                                (k_d, FD(t, name, "accel", modes[j.mode], f.last_y, f.last_nis, rj))
-                            )
-                if t >= j.due_ns and f.ready:
-                    c = bookkeep(j, t)
-                    if c is not None and p_calib:
-                        out.append((ks[5], c))
+                        f.step_accel(t, rate, theta_a, rj)
+                    else:
+                        if init_rest or (init_auto and not core._present):
+                            initialise(j, t, j.spec.rest_rad, rest_p0)
+                            f.w = rate
+                        f.step(t, rate, theta_a, rj)
+                    if f.ready:
+                        out.append((t, gyro(t, rate), theta_a, rj, f.th, f.p00, f.last_y,
+                                    f.last_nis, j.mode))  # fmt: skip
+                    else:
+                        out.append((t, gyro(t, rate), theta_a, rj, None, 0.0, 0.0, 0.0, j.mode))
+                    if t >= j.due_ns and f.ready:
+                        c = bookkeep(j, t)
+                        if c is not None and p_calib:
+                            calibs.append((j.keys["calib"], c))
+
+        def sample(m: ImuSample) -> Outputs:
+            run(((m.t_ns, m.acc_m_s2, m.gyr_rad_s),))
+            out = calibs[:]
+            calibs.clear()
+            for j, _, _, _, _, _, _, jr in joints:
+                if not jr:
+                    continue
+                t, th_g, th_a, rj, th, p00, y, nis, mode = jr[0]
+                jr.clear()
+                k, n = j.keys, j.name
+                if p_gyro:
+                    out.append((k["gyro"], JointAngle(t, n, "gyro", th_g)))
+                if p_accel:
+                    out.append((k["accel"], JointAngle(t, n, "accel", th_a, rj)))
+                if th is not None:
+                    if p_fused:
+                        out.append((k["fused"], JointAngle(t, n, "fused", th, p00)))
+                    if p_diag:
+                        out.append(
+                            (j.diag_key, FilterDiag(t, n, "accel", _MODES[mode], y, nis, rj))
+                        )
             return out
+
+        def batch(b: ImuBatch) -> Outputs:
+            ts = b.ts_ns
+            lo = 0
+            last = u.t_last
+            if ts[0] <= last:  # overlaps what this unit already gave: the rest only
+                while lo < len(ts) and ts[lo] <= last:
+                    lo += 1
+                rejected["time went backwards"] += lo
+            if lo == len(ts):
+                return ()
+            u.t_last = ts[-1]
+            if lo:
+                run(zip(ts[lo:], b.acc_m_s2[lo:], b.gyr_rad_s[lo:], strict=True))
+            else:
+                run(zip(ts, b.acc_m_s2, b.gyr_rad_s, strict=True))
+            out = calibs[:]
+            calibs.clear()
+            for j, _, _, _, _, _, _, jr in joints:
+                if jr:
+                    out += _batches(j, jr, p_gyro, p_accel, p_fused, p_diag)
+                    jr.clear()
+            return out
+
+        def step(m: Any) -> Outputs:
+            if type(m) is ImuBatch:
+                return batch(m)
+            if m.t_ns <= u.t_last:  # the batch key gave this time already
+                rejected["time went backwards"] += 1
+                return ()
+            u.t_last = m.t_ns
+            return sample(m)
 
         return step
 
@@ -569,7 +676,7 @@ class EstimationCore(Core):
                 for n, j in self.joints.items()
             },
             "units": {
-                n: [u.t_prev, u.w_prev, u.th_int, [list(e) for e in (u.ring or ())]]
+                n: [u.t_prev, u.w_prev, u.th_int, [list(e) for e in (u.ring or ())], u.t_last]
                 for n, u in self._units.items()
             },
             "sup": self.sup.snapshot().decode(),
@@ -592,9 +699,10 @@ class EstimationCore(Core):
             j.filt.restore(jd["filt"])
             th, tn, rate = jd["gyro"]
             j.gyro.theta, j.gyro.t_ns, j.gyro.rate = float(th), int(tn), float(rate)
-        for n, (tp, wp, ti, ring) in d.get("units", {}).items():
+        for n, (tp, wp, ti, ring, *tl) in d.get("units", {}).items():
             u = self._units[n]
             u.t_prev, u.w_prev, u.th_int = int(tp), float(wp), float(ti)
+            u.t_last = int(tl[0]) if tl else -1
             u.pending.clear()
             if u.ring is not None:
                 u.ring.clear()

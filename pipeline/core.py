@@ -42,6 +42,8 @@ class Input:
     answers queries with ``answer``). ``monotonic``: the adapter drops, and
     counts, a message whose ``t_ns`` is not after the previous one on its key.
     ``max_bytes``: a larger payload is refused ("too large") without decoding.
+    ``optional``: the dataflow's wiring check does not ask for a producer (an
+    alternative form of another input, such as the ``/batch`` keys).
     """
 
     keyexpr: str
@@ -50,6 +52,7 @@ class Input:
     kind: Literal["sample", "liveliness", "query"] = "sample"
     monotonic: bool = False
     max_bytes: int = 1 << 20
+    optional: bool = False
 
 
 class Presence(Struct, frozen=True):

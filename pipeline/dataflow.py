@@ -146,7 +146,7 @@ def validate(loaded: Loaded) -> dict[str, list[Core]]:
     for machine, spec in loaded.dataflow.machines.items():
         for op, core in zip(spec.operators, cores[machine], strict=True):
             for inp in core.inputs():
-                if inp.kind == "query":
+                if inp.kind == "query" or inp.optional:
                     continue
                 pool = [*alive, *loaded.dataflow.external] if inp.kind == "liveliness" else outputs
                 if not any(keys.intersects(inp.keyexpr, out) for out in pool):

@@ -1,0 +1,80 @@
+"""An ImuBatch gives exactly what its samples give one by one (issue 9: batches
+on the wire), and a batch that overlaps what a unit already gave is trimmed."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Any
+
+import pytest
+
+from drivers.sim import simulate
+from operators.estimation import EstimationCore
+from pipeline import keys
+from pipeline.messages import ImuBatch, ImuSample, items
+
+
+def _batched(events: list[tuple[int, str, Any]], per: int) -> list[tuple[int, str, Any]]:
+    """The IMU samples of ``events`` grouped per unit into batches of ``per``
+    samples, each batch at the arrival of its last sample; the rest unchanged."""
+    out: list[tuple[int, str, Any]] = []
+    pending: dict[str, list[ImuSample]] = defaultdict(list)
+    for arrival, kind, msg in events:
+        if kind != "imu":
+            out.append((arrival, kind, msg))
+            continue
+        p = pending[msg.unit]
+        p.append(msg)
+        if len(p) == per:
+            out.append((arrival, kind, _batch(p)))
+            p.clear()
+    return out
+
+
+def _batch(s: list[ImuSample]) -> ImuBatch:
+    return ImuBatch(
+        s[-1].t_ns,
+        s[0].seq,
+        s[0].unit,
+        [m.t_ns for m in s],
+        [m.acc_m_s2 for m in s],
+        [m.gyr_rad_s for m in s],
+    )
+
+
+def _run(events: list[tuple[int, str, Any]]) -> dict[tuple[str, str], list[Any]]:
+    """Every output of a fresh core over ``events``, per stream, per sample."""
+    sim_core = EstimationCore("est", SIM.session, persist=False)
+    got: dict[tuple[str, str], list[Any]] = defaultdict(list)
+    for arrival, _kind, msg in events:
+        for key, out in sim_core.step("", msg, arrival):
+            p = keys.parse(key)
+            stream = (p.kind, "/".join(p.rest))
+            got[stream] += items(out)
+    return got
+
+
+SIM = simulate("squat", 3, 12.0, camera_until_s=6.0)
+
+
+@pytest.mark.parametrize("per", [1, 7, 10])
+def test_a_batch_gives_what_its_samples_give(per: int) -> None:
+    batched = _batched(SIM.events(), per)
+    # the same samples one by one, in the order the batches bring them
+    one_by_one = [(a, k, m) for a, k, b in batched for m in items(b)]
+    got, want = _run(batched), _run(one_by_one)
+    assert set(got) == set(want)
+    assert {s for s in got if s[0] == "angle"} >= {
+        ("angle", f"{j}/{src}") for j in SIM.session.joints for src in ("gyro", "accel", "fused")
+    }
+    for stream, msgs in want.items():
+        assert got[stream] == msgs, stream
+
+
+def test_overlapping_samples_are_stepped_once() -> None:
+    core = EstimationCore("est", SIM.session, persist=False)
+    imu = [m for _, k, m in SIM.events() if k == "imu" and m.unit == "thigh_right"][:30]
+    assert list(core.step("", _batch(imu[:20]), 0)) == []  # the thigh has no joint of its own
+    core.step("", _batch(imu[10:30]), 0)  # 10 again, 10 new
+    core.step("", imu[25], 0)  # already given by the batch
+    assert core.rejected["time went backwards"] == 11
