@@ -2,7 +2,9 @@
 
 Output: ``jf/{site}/{subject}/imu/{unit}`` — ImuSample (``t_ns`` shared-clock
 ns of the sampling instant, ``seq`` the device sequence made monotonic,
-``acc_m_s2`` m/s², ``gyr_rad_s`` rad/s). Inputs: none (a source); the device
+``acc_m_s2`` m/s², ``gyr_rad_s`` rad/s); with ``batch_ms`` > 0 instead
+``jf/{site}/{subject}/imu/{unit}/batch`` — ImuBatch, the same samples column
+by column (docs/deviations.md 9). Inputs: none (a source); the device
 is a pyserial port or URL (``/dev/ttyACM0``, ``socket://host:port``,
 ``rfc2217://host:port``) speaking binary frames or CSV lines
 (drivers/frames.py, docs/imu-frame-format.md).
@@ -11,7 +13,15 @@ Pipeline per port: bulk reads (what is waiting, never ``readline``) -> frame or
 line parser (resync, CRC, reasons counted) -> sequence check (gaps,
 duplicates, device restarts) -> device time unwrapped (uint32 µs) -> clock
 mapping onto the shared clock (drivers/clock.py; ``seq / rate`` when the
-device sends no time) -> calibration to SI (drivers/calibration.py).
+device sends no time) -> calibration to SI (drivers/calibration.py) -> with
+``batch_ms`` > 0, batching (``Batcher``): every sample is mapped exactly as
+without batching, then consecutive samples are grouped. A batch is published
+when the next sample does not belong to it (its ``seq`` is not the last one's
++ 1, its time is not later, or it is ``batch_ms`` of sample time or more after
+the batch's first sample), when it holds ``MAX_BATCH`` samples, or at the
+latest ``batch_ms`` after its first sample was read, whether more bytes come
+or not (the read waits no longer than that): no sample waits more than
+``batch_ms`` in the driver.
 
 The port may vanish (cable pulled): the driver logs it, retries with backoff
 (0.1 s doubling to 1 s) and resumes by itself. Counts by reason go to
@@ -19,7 +29,7 @@ The port may vanish (cable pulled): the driver logs it, retries with backoff
 reconnections, clock offset and drift.
 
 Command: ``jointflow imu --port DEVICE --unit ID --site S --subject P
-[--format binary|csv] [--calibration FILE] [--rate HZ] [bus flags]``; from a
+[--format binary|csv] [--calibration FILE] [--rate HZ] [--batch-ms MS] [bus flags]``; from a
 dataflow file: ``drivers.imu:make`` with the fields of ``ImuParams``.
 """
 
@@ -27,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import select
 import threading
 import time
 from collections import Counter
@@ -41,7 +52,7 @@ from drivers.clock import ClockMapper, ClockParams
 from drivers.frames import CsvLineParser, FrameParser, RawRecord
 from pipeline import keys
 from pipeline.core import Context, Core, SourceIO
-from pipeline.messages import ImuSample
+from pipeline.messages import MAX_BATCH, ImuBatch, ImuSample
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +79,9 @@ class ImuParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     reconnect_initial_s: float = 0.1
     reconnect_max_s: float = 1.0
     clock: ClockParams = ClockParams()
+    #: > 0: publish ImuBatch on ``imu/{unit}/batch``, at most this much sample
+    #: time per batch and this long held (ms); 0: one ImuSample per sample
+    batch_ms: float = 0.0
 
     def __post_init__(self) -> None:
         keys.chunk(self.unit, "unit")
@@ -84,6 +98,8 @@ class ImuParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
                 f"reconnect_initial_s = {self.reconnect_initial_s!r}, reconnect_max_s = "
                 f"{self.reconnect_max_s!r}: need 0 < initial <= max <= 60"
             )
+        if not 0.0 <= self.batch_ms <= 1000.0:
+            raise ValueError(f"batch_ms = {self.batch_ms!r}: must be in 0..1000")
 
 
 class Assembler:
@@ -287,6 +303,84 @@ class _Step:
         self.saved: tuple[int | None, int, int | None, int] | None = None
 
 
+class Batcher:
+    """Consecutive samples of one unit -> ImuBatch (docs/deviations.md 9).
+
+    Pure (no clock read): ``add(sample, read_ns)`` takes each sample as it is
+    mapped, with the (monotonic) time it was read, and returns the batch the
+    sample closed, if any; ``flush()`` returns what is pending. A batch holds
+    samples whose ``seq`` follow one another (sample i has the first's seq +
+    i), whose times increase, which lie less than ``window_ns`` of sample time
+    after its first sample, at most ``max_samples`` of them; a sample that
+    does not fit closes the batch and starts the next. ``deadline_ns`` is when
+    the pending batch must go out at the latest: ``window_ns`` after its
+    first sample was read (the caller flushes then, whether more samples come
+    or not), so no sample is held longer than the window.
+    """
+
+    __slots__ = (
+        "_acc",
+        "_gyr",
+        "_next_seq",
+        "_seq0",
+        "_ts",
+        "deadline_ns",
+        "max",
+        "unit",
+        "window_ns",
+    )
+
+    def __init__(self, unit: str, window_ns: int, max_samples: int = MAX_BATCH) -> None:
+        if window_ns <= 0 or not 1 <= max_samples <= MAX_BATCH:
+            raise ValueError(f"Batcher: window_ns {window_ns} > 0, max_samples 1..{MAX_BATCH}")
+        self.unit = unit
+        self.window_ns = window_ns
+        self.max = max_samples
+        self._ts: list[int] = []
+        self._acc: list[tuple[float, float, float]] = []
+        self._gyr: list[tuple[float, float, float]] = []
+        self._seq0 = 0
+        self._next_seq = 0
+        #: monotonic ns by which the pending batch must be published (None: none pending)
+        self.deadline_ns: int | None = None
+
+    @property
+    def pending(self) -> int:
+        return len(self._ts)
+
+    def add(self, sample: ImuSample, read_ns: int) -> ImuBatch | None:
+        done = None
+        ts = self._ts
+        t = sample.t_ns
+        if ts and (
+            sample.seq != self._next_seq
+            or t <= ts[-1]
+            or t - ts[0] >= self.window_ns
+            or len(ts) >= self.max
+        ):
+            done = self.flush()
+            ts = self._ts
+        if not ts:
+            self._seq0 = sample.seq
+            self.deadline_ns = read_ns + self.window_ns
+        ts.append(t)
+        self._acc.append(sample.acc_m_s2)
+        self._gyr.append(sample.gyr_rad_s)
+        self._next_seq = sample.seq + 1
+        if done is None and len(ts) >= self.max:
+            done = self.flush()
+        return done
+
+    def flush(self) -> ImuBatch | None:
+        ts = self._ts
+        if not ts:
+            return None
+        batch = ImuBatch(ts[-1], self._seq0, self.unit, ts, self._acc, self._gyr)
+        self._ts, self._acc, self._gyr = [], [], []
+        self.deadline_ns = None
+        return batch
+
+
 class SerialLike(Protocol):
     """What the driver needs of a pyserial port (tests may pass their own)."""
 
@@ -324,7 +418,10 @@ class ImuDriver(Core):
     ) -> None:
         super().__init__(name)
         self.params = params
+        #: the key the driver publishes on (``imu/{unit}``, or ``imu/{unit}/batch``)
         self.key = keys.imu(site, subject, params.unit)
+        if params.batch_ms > 0:
+            self.key = keys.batch(self.key)
         if calibration is None:
             calibration = (
                 Calibration.load(params.calibration, fmt=params.format)
@@ -406,7 +503,16 @@ class ImuDriver(Core):
                 asm.link_lost()
                 _close_quietly(port)
 
+    def new_batcher(self) -> Batcher | None:
+        """The batcher of ``batch_ms`` (None: one message per sample)."""
+        b = self.params.batch_ms
+        return Batcher(self.params.unit, max(1, round(b * 1e6))) if b > 0 else None
+
     def _read(self, port: SerialLike, asm: Assembler, io: SourceIO) -> None:
+        batcher = self.new_batcher()
+        if batcher is not None:
+            self._read_batches(port, asm, io, batcher)
+            return
         publish, key = io.publish, self.key
         while not io.stopped:
             waiting = port.in_waiting
@@ -416,6 +522,53 @@ class ImuDriver(Core):
             now = time.time_ns()
             for sample in asm.feed(data, now):
                 publish(key, sample)
+
+    def _read_batches(
+        self, port: SerialLike, asm: Assembler, io: SourceIO, batcher: Batcher
+    ) -> None:
+        """The read loop with batching: while a batch is pending, a read waits
+        no longer than its deadline (``select`` on the port's descriptor; a
+        port without one is polled every millisecond), and the batch goes out
+        on time whether bytes come or not. What is pending when the port
+        vanishes or the driver stops is published before leaving."""
+        publish, key = io.publish, self.key
+        mono = time.monotonic_ns
+        fd = _fileno(port)
+        try:
+            while not io.stopped:
+                waiting = port.in_waiting
+                if waiting <= 0 and batcher.deadline_ns is not None:
+                    left = batcher.deadline_ns - mono()
+                    if left > 0:
+                        if fd is not None:
+                            ready = bool(select.select([fd], [], [], left * 1e-9)[0])
+                        else:
+                            io.stop.wait(min(left * 1e-9, 0.001))
+                            ready = port.in_waiting > 0
+                        if not ready:
+                            continue  # the deadline, or stopped: checked above
+                        waiting = port.in_waiting
+                    else:
+                        done = batcher.flush()
+                        if done is not None:
+                            publish(key, done)
+                        continue
+                data = port.read(waiting if waiting > 0 else 1)
+                if data:
+                    read_ns = mono()
+                    for sample in asm.feed(data, time.time_ns()):
+                        done = batcher.add(sample, read_ns)
+                        if done is not None:
+                            publish(key, done)
+                deadline = batcher.deadline_ns
+                if deadline is not None and mono() >= deadline:
+                    done = batcher.flush()
+                    if done is not None:
+                        publish(key, done)
+        finally:
+            done = batcher.flush()
+            if done is not None:
+                publish(key, done)
 
     def notes(self) -> dict[str, str]:
         out = {
@@ -429,6 +582,19 @@ class ImuDriver(Core):
         if self.assembler is not None:
             out.update(self.assembler.notes())
         return out
+
+
+def _fileno(port: SerialLike) -> int | None:
+    """The port's file descriptor where it has one to wait on (a serial
+    device, a pty, ``socket://``), else None."""
+    get = getattr(port, "fileno", None)
+    if get is None:
+        return None
+    try:
+        fd = get()
+    except (OSError, ValueError, AttributeError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def _close_quietly(port: SerialLike) -> None:
@@ -479,6 +645,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="least transport latency to subtract from mapped times (µs)",
     )
+    parser.add_argument(
+        "--batch-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="publish ImuBatch on imu/UNIT/batch, up to MS of samples each (default 0: "
+        "one ImuSample per sample on imu/UNIT)",
+    )
     parser.add_argument("--name", help="operator name (default imu-UNIT)")
     add_bus_arguments(parser)
 
@@ -499,9 +673,10 @@ def main(args: argparse.Namespace) -> int:
             device_unit=args.device_unit,
             require_checksum=args.require_checksum,
             clock=ClockParams(min_latency_ns=round(args.min_latency_us * 1000)),
+            batch_ms=args.batch_ms,
         )
         keys.prefix(args.site, args.subject)
-    except keys.KeyError_ as e:
+    except ValueError as e:  # keys.KeyError_ too
         raise UserError(str(e)) from None
     name = args.name or f"imu-{args.unit}"
 

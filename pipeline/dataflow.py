@@ -145,11 +145,22 @@ def validate(loaded: Loaded) -> dict[str, list[Core]]:
             alive.append(keys.alive(ctx.site, ctx.subject, op.name))
     for machine, spec in loaded.dataflow.machines.items():
         for op, core in zip(spec.operators, cores[machine], strict=True):
-            for inp in core.inputs():
+            inputs = core.inputs()
+            for inp in inputs:
                 if inp.kind == "query" or inp.optional:
                     continue
                 pool = [*alive, *loaded.dataflow.external] if inp.kind == "liveliness" else outputs
-                if not any(keys.intersects(inp.keyexpr, out) for out in pool):
+                # fed by a producer of it, or of its /batch form where the core
+                # takes that too (an optional input: IMU drivers with batch_ms)
+                wanted = [inp.keyexpr]
+                if inp.kind == "sample":
+                    bkey = keys.batch(inp.keyexpr)
+                    wanted += [
+                        o.keyexpr
+                        for o in inputs
+                        if o.optional and o.kind == "sample" and keys.intersects(o.keyexpr, bkey)
+                    ]
+                if not any(keys.intersects(w, out) for w in wanted for out in pool):
                     what = "liveliness token" if inp.kind == "liveliness" else "output"
                     raise ValueError(
                         f"machine {machine!r} operator {op.name!r}: input {inp.keyexpr} "
