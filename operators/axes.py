@@ -8,6 +8,8 @@ proximally along the segment, reading +|g| at φ = 0) and ``normal`` (the axis
 in the plane of motion reading |g|·sin φ). Inputs are arrays (ImuSample
 ``acc_m_s2`` m/s², ``gyr_rad_s`` rad/s, times ``t_ns``) and, where a camera
 saw the segment, its inclination φ (rad, DESIGN.md §1); no keys, no bus.
+``imu_arrays`` makes those arrays from a unit's messages, ImuSample or ImuBatch
+(``imu/{unit}/batch``, stepped through its ``items()``) alike.
 
 - ``dominant_axis``: the principal axis of the gyro rates (the axis a 1-DOF
   motion turns about; no camera needed, the sign is left open).
@@ -35,15 +37,38 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
+from pipeline.messages import ImuBatch, ImuSample, items
+
 FloatArray = npt.NDArray[np.float64]
 AXIS_NAMES = ("x", "y", "z")
+
+
+def imu_arrays(
+    messages: Iterable[ImuSample | ImuBatch],
+) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:
+    """``t_ns`` (N), ``acc`` (N×3, m/s²) and ``gyr`` (N×3, rad/s) of one unit's
+    messages in the order given, per-sample or batches (a batch's samples in
+    its order): what the fits below take."""
+    t: list[int] = []
+    acc: list[tuple[float, float, float]] = []
+    gyr: list[tuple[float, float, float]] = []
+    for m in messages:
+        for s in items(m):
+            t.append(s.t_ns)
+            acc.append(s.acc_m_s2)
+            gyr.append(s.gyr_rad_s)
+    return (
+        np.asarray(t, dtype=np.int64),
+        np.asarray(acc, dtype=float).reshape(-1, 3),
+        np.asarray(gyr, dtype=float).reshape(-1, 3),
+    )
 
 
 def _unit(v: FloatArray) -> FloatArray:

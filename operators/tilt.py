@@ -2,10 +2,15 @@
 about one axis.
 
 Input key ``jf/{site}/{subject}/imu/{unit}`` (ImuSample: ``acc_m_s2`` m/s²,
-``gyr_rad_s`` rad/s, sensor frame). Output key
+``gyr_rad_s`` rad/s, sensor frame), or ``imu/{unit}/batch`` (ImuBatch: the
+same samples several per message, stepped one by one, docs/deviations.md 9); a
+sample whose time is not after the last one stepped is refused and counted,
+whichever key brings it. Output key
 ``jf/{site}/{subject}/angle/{joint}/fused`` (JointAngle, ``angle_rad``: the
 inclination of the configured segment axis from the downward vertical,
-``var_rad2`` its variance), where ``joint`` is ``{unit}_incl`` unless set.
+``var_rad2`` its variance), where ``joint`` is ``{unit}_incl`` unless set; to
+an ImuBatch the core answers one JointAngleBatch on ``angle/{joint}/fused/batch``
+with the very values its samples give one by one.
 
 Bó et al. (EMBC 2011) fuse, per joint and about one axis, the gyro angle
 (Eq. 2, with the bias of Eq. 6 in the state) with the accelerometer angle
@@ -55,7 +60,7 @@ import numpy.typing as npt
 
 from pipeline import keys
 from pipeline.core import Core, Input, Outputs
-from pipeline.messages import ImuSample, JointAngle
+from pipeline.messages import ImuBatch, ImuSample, JointAngle, JointAngleBatch
 
 FloatArray = npt.NDArray[np.float64]
 G_STANDARD = 9.80665
@@ -456,17 +461,47 @@ class TiltCore(Core):
         self._in = keys.imu(site, subject, unit)
         self.joint = keys.chunk(joint or f"{unit}_incl", "joint")
         self._out = keys.angle(site, subject, self.joint, "fused")
+        self._bout = keys.batch(self._out)
 
     def inputs(self) -> Sequence[Input]:
-        return (Input(self._in, ImuSample, monotonic=True),)
+        return (
+            Input(self._in, ImuSample, monotonic=True),
+            Input(keys.batch(self._in), ImuBatch, monotonic=True, optional=True),
+        )
 
     def outputs(self) -> Sequence[str]:
-        return (self._out,)
+        return (self._out, self._bout)
+
+    def _fresh(self, t_ns: int) -> bool:
+        """A sample after the last one stepped (else refused, counted)."""
+        f = self.filter
+        if f.initialised and t_ns <= f.t_ns:
+            self.rejected["time went backwards" if t_ns < f.t_ns else "duplicate time"] += 1
+            return False
+        return True
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        f, fresh = self.filter, self._fresh
+        if type(msg) is ImuBatch:
+            ts: list[int] = []
+            angles: list[float] = []
+            variances: list[float] = []
+            for s in msg.items():
+                if fresh(s.t_ns):
+                    f.update(s.t_ns, s.acc_m_s2, s.gyr_rad_s)
+                    phi, var = f.inclination()
+                    ts.append(s.t_ns)
+                    angles.append(phi)
+                    variances.append(var)
+            if not ts:
+                return ()
+            batch = JointAngleBatch(ts[-1], self.joint, "fused", ts, angles, variances)
+            return [(self._bout, batch)]
         assert isinstance(msg, ImuSample)
-        self.filter.update(msg.t_ns, msg.acc_m_s2, msg.gyr_rad_s)
-        phi, var = self.filter.inclination()
+        if not fresh(msg.t_ns):
+            return ()
+        f.update(msg.t_ns, msg.acc_m_s2, msg.gyr_rad_s)
+        phi, var = f.inclination()
         return [(self._out, JointAngle(msg.t_ns, self.joint, "fused", phi, var))]
 
     def notes(self) -> dict[str, str]:

@@ -47,6 +47,37 @@ def test_fit_from_camera_recovers_a_random_mounting(seed: int) -> None:
     assert fit.accel_residual_rad < math.radians(1.5)
 
 
+def test_imu_arrays_from_samples_or_batches_fit_alike() -> None:
+    """The same unit's samples as ImuSample or as ImuBatch (imu/{unit}/batch)
+    give the same arrays, so the same fit."""
+    from drivers.imu import Batcher
+    from pipeline.messages import ImuBatch, ImuSample
+
+    t_ns, acc, gyr, phi, _ = _mounted_unit(2)
+    samples = [
+        ImuSample(int(t), k, "u", (*map(float, a),), (*map(float, g),))  # type: ignore[arg-type]
+        for k, (t, a, g) in enumerate(zip(t_ns, acc, gyr, strict=True))
+    ]
+    batcher = Batcher("u", 100_000_000)  # 100 ms: 5 samples at 50 Hz
+    batches: list[ImuBatch] = [b for s in samples if (b := batcher.add(s, 0)) is not None]
+    last = batcher.flush()
+    assert last is not None
+    batches.append(last)
+    assert len(batches) == 80
+    one = axes.imu_arrays(samples)
+    many = axes.imu_arrays(batches)
+    for x, y, z in zip(one, many, (t_ns, acc, gyr), strict=True):
+        np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(x, z)
+    a = axes.fit_from_camera(*one, t_ns, phi)
+    b = axes.fit_from_camera(*many, t_ns, phi)
+    for v, w in ((a.rotation, b.rotation), (a.along, b.along), (a.normal, b.normal)):
+        np.testing.assert_array_equal(v, w)
+    assert (a.gyro_scale, a.samples) == (b.gyro_scale, b.samples)
+    empty = axes.imu_arrays([])
+    assert [x.shape for x in empty] == [(0,), (0, 3), (0, 3)]
+
+
 def test_fit_refuses_too_little_motion() -> None:
     t_ns, acc, gyr, _, _ = _mounted_unit(1)
     with pytest.raises(ValueError, match="at least 10°"):

@@ -145,3 +145,42 @@ def test_bench_real_says_when_vqf_is_missing(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(builtins, "__import__", no_vqf)
     with pytest.raises(UserError, match="vqf"):
         real._import_vqf()
+
+
+def test_tilt_core_on_batches_gives_the_per_sample_values() -> None:
+    """An ImuBatch on imu/{unit}/batch is stepped sample by sample: one
+    JointAngleBatch on angle/{joint}/fused/batch with the per-sample values
+    (to the bit, through JSON too); a time already stepped is refused."""
+    from drivers.imu import Batcher
+    from drivers.sim.device import swinging_leg
+    from pipeline.messages import ImuBatch, JointAngleBatch, decode, encode
+
+    samples = list(swinging_leg(unit="u1", rate_hz=500.0, duration_s=2.0, seed=7))
+    params = TiltParams(axis=(0, 0, -1), residual="vector", residual_tau_s=0.05)
+    one = TiltCore("tilt", site="s", subject="p1", unit="u1", params=params)
+    want = [m for s in samples for _, m in one.step("", s, 0)]
+    batcher = Batcher("u1", 10_000_000)
+    batches = [b for s in samples if (b := batcher.add(s, 0)) is not None]
+    batches.append(batcher.flush())  # type: ignore[arg-type]
+    core = TiltCore("tilt", site="s", subject="p1", unit="u1", params=params)
+    imu_b = keys.batch(keys.imu("s", "p1", "u1"))
+    assert [i.keyexpr for i in core.inputs()] == [keys.imu("s", "p1", "u1"), imu_b]
+    got: list[JointAngle] = []
+    for b in batches:
+        wire = decode(ImuBatch, encode(b))
+        ((key, msg),) = core.step(imu_b, wire, 0)
+        assert key == keys.batch(keys.angle("s", "p1", "u1_incl", "fused"))
+        assert isinstance(msg, JointAngleBatch) and msg.ts_ns == b.ts_ns
+        got += decode(JointAngleBatch, encode(msg)).items()
+    assert len(batches) == 200 and got == want
+    # the same samples again, as a batch or one by one: refused, counted, no output
+    assert list(core.step(imu_b, batches[-1], 0)) == []
+    assert list(core.step("", samples[-1], 0)) == []
+    assert core.rejected == {"duplicate time": 2, "time went backwards": 4}
+    # a batch overlapping what was stepped: its new samples only
+    core2 = TiltCore("tilt", site="s", subject="p1", unit="u1", params=params)
+    for s in samples[:7]:
+        core2.step("", s, 0)
+    ((_, part),) = core2.step(imu_b, batches[1], 0)  # samples 5..9
+    assert part.ts_ns == [s.t_ns for s in samples[7:10]]
+    assert part.items() == want[7:10]

@@ -49,3 +49,43 @@ def test_camera_until_and_same_imu() -> None:
 def test_session_round_trips_through_toml() -> None:
     s = simulate("sit_to_stand", 1, 3.0).session
     assert loads(dumps(s)) == s
+
+
+def test_messages_per_sample_and_in_batches() -> None:
+    from pipeline import keys
+    from pipeline.messages import ImuBatch, ImuSample, JointAngle, JointAngleBatch
+
+    sim = simulate("squat", 2, 6.0)
+    per = sim.messages()
+    assert [(a, m) for a, _, m in per] == [(a, m) for a, _, m in sim.events()]
+    assert {keys.parse(k).kind for _, k, _ in per} == {"imu", "skeleton"}
+    with_truth = sim.messages(truth=True)
+    assert sum(isinstance(m, JointAngle) for _, _, m in with_truth) == sum(
+        len(v) for v in sim.truth.values()
+    )
+    batched = sim.messages(10.0, truth=True)
+    arrivals = [a for a, _, _ in batched]
+    assert arrivals == sorted(arrivals)
+    imu: dict[str, list[ImuSample]] = {}
+    truth: dict[str, list[JointAngle]] = {}
+    for arrival, key, msg in batched:
+        parsed = keys.parse(key)
+        if parsed.kind == "skeleton":
+            assert not parsed.batch
+            continue
+        assert parsed.batch
+        assert isinstance(msg, (ImuBatch, JointAngleBatch))
+        assert msg.ts_ns[-1] - msg.ts_ns[0] < 10_000_000
+        assert arrival == msg.ts_ns[0] + 11_000_000 > msg.t_ns
+        if isinstance(msg, ImuBatch):
+            assert key == keys.batch(keys.imu("sim", "s01", msg.unit))
+            imu.setdefault(msg.unit, []).extend(msg.items())
+        else:
+            assert key == keys.batch(keys.truth("sim", "s01", msg.joint))
+            truth.setdefault(msg.joint, []).extend(msg.items())
+    assert imu == sim.imu and truth == sim.truth
+    # 100-200 Hz (interval jitter 0.3 ms) in less than 10 ms: 1 to 3 samples a batch
+    sizes = {len(m.ts_ns) for _, _, m in batched if isinstance(m, ImuBatch)}
+    assert sizes <= {1, 2, 3} and 2 in sizes
+    with pytest.raises(ValueError, match="batch_ms"):
+        sim.messages(-1.0)

@@ -13,6 +13,10 @@ Usage::
                                      # distal unit's sample times
     sim.truth_at("knee_right", t_ns) # exact truth (rad) at any time(s)
     sim.events()                     # [(arrival_ns, "imu"|"skeleton", msg)] merged
+    sim.messages(batch_ms=10, truth=True)
+                                     # [(arrival_ns, key, msg)] as on the bus: ImuBatch on
+                                     # imu/{unit}/batch, SkeletonFrame, JointAngleBatch on
+                                     # truth/{joint}/batch (batch_ms 0: per-sample keys)
     sim.net_offset_rad, sim.units    # what the error model drew (for tests)
 
 Tasks: ``sit_to_stand`` and ``squat`` (units thigh_right, shank_right,
@@ -31,6 +35,7 @@ from drivers.sim.model import (
     Displacement,
     GrossError,
     ImuErrors,
+    SimMessage,
     Simulation,
     Task,
     UnitTruth,
@@ -44,6 +49,7 @@ __all__ = [
     "Displacement",
     "GrossError",
     "ImuErrors",
+    "SimMessage",
     "Simulation",
     "Task",
     "UnitTruth",

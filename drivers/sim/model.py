@@ -21,7 +21,16 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline.messages import ImuSample, JointAngle, SkeletonFrame
+from drivers.imu import Batcher
+from pipeline import keys
+from pipeline.messages import (
+    MAX_BATCH,
+    ImuBatch,
+    ImuSample,
+    JointAngle,
+    JointAngleBatch,
+    SkeletonFrame,
+)
 from pipeline.session import JOINT_FORM, Filter, Joint, Session, Supervisor, Unit
 
 Task = Literal["sit_to_stand", "squat", "shoulder_abduction"]
@@ -29,6 +38,8 @@ TASKS: tuple[Task, ...] = ("sit_to_stand", "squat", "shoulder_abduction")
 G = 9.80665
 DEG = math.pi / 180.0
 Arr = NDArray[np.float64]
+#: what ``Simulation.messages`` yields
+SimMessage = ImuSample | ImuBatch | SkeletonFrame | JointAngle | JointAngleBatch
 
 
 @dataclass(frozen=True)
@@ -128,6 +139,69 @@ class Simulation:
         ev += [(a, 1, "skeleton", f) for a, f in self.camera]
         ev.sort(key=lambda e: (e[0], e[1]))
         return [(a, k, m) for a, _, k, m in ev]
+
+    def messages(
+        self, batch_ms: float = 0.0, *, truth: bool = False
+    ) -> list[tuple[int, str, SimMessage]]:
+        """Every message as the bus carries it, ``(arrival_ns, key, msg)`` in
+        arrival order (ties: IMU, skeleton, truth): what a recording of the
+        session holds. ``batch_ms`` 0: ImuSample on ``imu/{unit}`` 1 ms after
+        its ``t_ns``, as ``events()``. ``batch_ms`` > 0: each unit's samples as
+        ImuBatch on ``imu/{unit}/batch``, cut as the IMU driver cuts them
+        (drivers.imu.Batcher: less than ``batch_ms`` of sample time from a
+        batch's first sample, at most MAX_BATCH); a batch arrives when the
+        driver would publish it, ``batch_ms`` + 1 ms after its first sample.
+        ``truth``: the truth too, JointAngle on ``truth/{joint}`` (1 ms after
+        its time) or with ``batch_ms`` > 0 JointAngleBatch on
+        ``truth/{joint}/batch`` cut the same way."""
+        if not (0.0 <= batch_ms <= 1000.0):
+            raise ValueError(f"batch_ms must be in 0..1000, got {batch_ms!r}")
+        site, subject = self.session.site, self.session.subject
+        late = 1_000_000
+        window = max(1, round(batch_ms * 1e6))
+        ev: list[tuple[int, int, str, SimMessage]] = []
+        for unit, samples in self.imu.items():
+            key = keys.imu(site, subject, unit)
+            if batch_ms <= 0:
+                ev += [(s.t_ns + late, 0, key, s) for s in samples]
+                continue
+            bkey = keys.batch(key)
+            batcher = Batcher(unit, window)
+            batches = [b for s in samples if (b := batcher.add(s, 0)) is not None]
+            last = batcher.flush()
+            if last is not None:
+                batches.append(last)
+            ev += [(b.ts_ns[0] + window + late, 0, bkey, b) for b in batches]
+        skel = keys.skeleton(site, subject, self.camera_name)
+        ev += [(a, 1, skel, f) for a, f in self.camera]
+        if truth:
+            for joint, series in self.truth.items():
+                key = keys.truth(site, subject, joint)
+                if batch_ms <= 0:
+                    ev += [(a.t_ns + late, 2, key, a) for a in series]
+                    continue
+                bkey = keys.batch(key)
+                for run in _windows([a.t_ns for a in series], window):
+                    first, part = series[run.start].t_ns, series[run]
+                    ts = [a.t_ns for a in part]
+                    tb = JointAngleBatch(ts[-1], joint, "truth", ts, [a.angle_rad for a in part])
+                    ev.append((first + window + late, 2, bkey, tb))
+        ev.sort(key=lambda e: (e[0], e[1]))
+        return [(a, k, m) for a, _, k, m in ev]
+
+
+def _windows(t_ns: list[int], window_ns: int) -> list[slice]:
+    """Runs of increasing times less than ``window_ns`` after their first, at
+    most MAX_BATCH long (the IMU driver's batches, drivers.imu.Batcher)."""
+    out: list[slice] = []
+    start = 0
+    for k in range(1, len(t_ns)):
+        if t_ns[k] <= t_ns[k - 1] or t_ns[k] - t_ns[start] >= window_ns or k - start >= MAX_BATCH:
+            out.append(slice(start, k))
+            start = k
+    if t_ns:
+        out.append(slice(start, len(t_ns)))
+    return out
 
 
 # --- trajectories -----------------------------------------------------------
