@@ -56,7 +56,7 @@ from __future__ import annotations
 import math
 import os
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import msgspec
@@ -448,7 +448,7 @@ class EstimationCore(Core):
             phi_p, r_p = p[0], p[1]
         return j.c_p * phi_p + j.c_d * d[0] + j.c_0, d[1] + r_p
 
-    def _unit_step(self, unit: str, u: _Unit) -> Callable[[Any], Outputs]:
+    def _unit_step(self, unit_name: str, u: _Unit) -> Callable[[Any], Outputs]:
         """One unit's IMU step, precomputed (the hot path, DESIGN.md §1 in one
         closure): per sample, Eq. 3-5 of the unit, its rate about its axis, the
         swap check's ring, then for each joint it is the distal unit of: the
@@ -478,7 +478,7 @@ class EstimationCore(Core):
         #: (t, θ_g, θ_a, r, θ, P_θθ, y, NIS, mode) — θ None while the filter is not ready
         rows: list[list[tuple[Any, ...]]] = [[] for _ in u.joints]
         joints = [
-            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0, j.gyro.step, rows[k])
+            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0, j.gyro, rows[k])
             for k, j in enumerate(u.joints)
         ]
         calibs: list[Output] = []
@@ -486,81 +486,192 @@ class EstimationCore(Core):
         initialise = self._initialise
         refresh = self._refresh_modes
 
-        def run(samples: Iterable[tuple[int, Vec3, Vec3]]) -> None:
-            for t, acc, gy in samples:
-                if t > core.now_ns:
-                    core.now_ns = t
-                if fast is not None:
-                    phi = _atan2(sn * acc[i_n], sa * acc[ia])
-                    ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
+        def unit(accs: Sequence[Vec3], gys: Sequence[Vec3]) -> tuple[list[float], ...]:
+            """Eq. 3-5 (φ, r(f)) and the rate about the unit's axis, per sample."""
+            if fast is not None:
+                phis = [_atan2(sn * a[i_n], sa * a[ia]) for a in accs]
+                rs = []
+                for a in accs:
+                    ri = (g - _sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])) / g
                     x = beta * (ri if ri > 0.0 else -ri)
-                    r = r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)  # Eq. 4
+                    rs.append(r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0))  # Eq. 4
+            else:
+                both = [seg(a) for a in accs]
+                phis, rs = [p for p, _ in both], [r for _, r in both]
+            if i_rot >= 0:
+                ws = [s_rot * gy[i_rot] for gy in gys]
+            else:
+                ws = [v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2] for gy in gys]
+            return phis, rs, ws
+
+        def joint(jt: tuple[Any, ...], ts: Sequence[int], phis: list[float], rs: list[float],
+                  ws: list[float]) -> None:  # fmt: skip
+            """One joint over consecutive samples of its distal unit in one mode:
+            θ_a, rate and r with the proximal unit's latest held, the filter, Eq. 2."""
+            j, f, prox_u, c_p, c_d, c_0, gyro, out = jt
+            if prox_u:
+                prox = latest.get(prox_u)
+                if prox is None:
+                    rejected["no_proximal_yet"] += len(ts)
+                    return
+                pp, pr, pw = prox
+                tas = [c_p * pp + c_d * phi + c_0 for phi in phis]
+                rates = [c_p * pw + c_d * w for w in ws]
+                rjs = [r + pr for r in rs]
+            else:
+                tas = [c_d * phi + c_0 for phi in phis]
+                rates = [c_d * w for w in ws]
+                rjs = rs
+            n, m = len(ts), 0
+            while m < n and not f.ready:  # before the initialisation: one by one
+                t, rate = ts[m], rates[m]
+                if init_rest or (init_auto and not core._present):
+                    initialise(j, t, j.spec.rest_rad, rest_p0)
+                    f.w = rate
+                f.step(t, rate, tas[m], rjs[m])
+                th_g = gyro.step(t, rate)
+                if f.ready:
+                    out.append((t, th_g, tas[m], rjs[m], f.th, f.p00, f.last_y, f.last_nis,
+                                j.mode))  # fmt: skip
+                    if t >= j.due_ns:
+                        due(j, t)
                 else:
-                    phi, r = seg(acc)
-                if i_rot >= 0:
-                    w = s_rot * gy[i_rot]
+                    out.append((t, th_g, tas[m], rjs[m], None, 0.0, 0.0, 0.0, j.mode))
+                m += 1
+            while m < n:  # ready: in runs that end at the supervisor's next bookkeeping
+                e, limit = m, j.due_ns
+                while e < n - 1 and ts[e] < limit:
+                    e += 1
+                e += 1
+                mode = j.mode
+                if e - m == 1:
+                    t, rate = ts[m], rates[m]
+                    f.step_accel(t, rate, tas[m], rjs[m])
+                    out.append((t, gyro.step(t, rate), tas[m], rjs[m], f.th, f.p00, f.last_y,
+                                f.last_nis, mode))  # fmt: skip
                 else:
-                    w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
-                latest[unit] = (phi, r, w)
-                if pend is not None:
-                    pend.append((t, w))
-                    if len(pend) >= _PENDING:
-                        u.integrate()
-                if not joints:
-                    continue
+                    res: list[tuple[float, float, float, float]] = []
+                    tsr, rr, tr, rjr = ts[m:e], rates[m:e], tas[m:e], rjs[m:e]
+                    f.steps(tsr, rr, tr, rjr, res)
+                    out += [
+                        (t, tg, ta, rj, th, p, y, nis, mode)
+                        for t, tg, ta, rj, (th, p, y, nis) in zip(
+                            tsr, gyro.run(tsr, rr), tr, rjr, res, strict=True
+                        )
+                    ]
+                if ts[e - 1] >= j.due_ns:
+                    due(j, ts[e - 1])
+                m = e
+
+        def due(j: _Joint, t: int) -> None:
+            c = bookkeep(j, t)
+            if c is not None and p_calib:
+                calibs.append((j.keys["calib"], c))
+
+        def run(ts: Sequence[int], accs: Sequence[Vec3], gys: Sequence[Vec3]) -> None:
+            phis, rs, ws = unit(accs, gys)
+            latest[unit_name] = (phis[-1], rs[-1], ws[-1])
+            if pend is not None:
+                pend.extend(zip(ts, ws, strict=True))
+                if len(pend) >= _PENDING:
+                    u.integrate()
+            n = len(ts)
+            if not joints:
+                if ts[-1] > core.now_ns:
+                    core.now_ns = ts[-1]
+                return
+            i = 0
+            while i < n:  # in runs of one mode: the camera's timeout may pass within
+                if ts[i] > core.now_ns:
+                    core.now_ns = ts[i]
                 if core.now_ns > core._switch_ns:
                     refresh()
-                for j, f, prox_u, c_p, c_d, c_0, gyro, out in joints:
-                    if prox_u:
-                        prox = latest.get(prox_u)
-                        if prox is None:
-                            rejected["no_proximal_yet"] += 1
-                            continue
-                        theta_a = c_p * prox[0] + c_d * phi + c_0
-                        rate = c_p * prox[2] + c_d * w
-                        rj = r + prox[1]
-                    else:
-                        theta_a = c_d * phi + c_0
-                        rate = c_d * w
-                        rj = r
-                    if f.ready:
-                        f.step_accel(t, rate, theta_a, rj)
-                    else:
-                        if init_rest or (init_auto and not core._present):
-                            initialise(j, t, j.spec.rest_rad, rest_p0)
-                            f.w = rate
-                        f.step(t, rate, theta_a, rj)
-                    if f.ready:
-                        out.append((t, gyro(t, rate), theta_a, rj, f.th, f.p00, f.last_y,
-                                    f.last_nis, j.mode))  # fmt: skip
-                    else:
-                        out.append((t, gyro(t, rate), theta_a, rj, None, 0.0, 0.0, 0.0, j.mode))
-                    if t >= j.due_ns and f.ready:
-                        c = bookkeep(j, t)
-                        if c is not None and p_calib:
-                            calibs.append((j.keys["calib"], c))
+                k, limit = i + 1, core._switch_ns
+                while k < n and ts[k] <= limit:
+                    k += 1
+                if ts[k - 1] > core.now_ns:
+                    core.now_ns = ts[k - 1]
+                if i == 0 and k == n:
+                    for jt in joints:
+                        joint(jt, ts, phis, rs, ws)
+                else:
+                    for jt in joints:
+                        joint(jt, ts[i:k], phis[i:k], rs[i:k], ws[i:k])
+                i = k
+
+        modes = _MODES
+        JA = JointAngle
+        FD = FilterDiag
 
         def sample(m: ImuSample) -> Outputs:
-            run(((m.t_ns, m.acc_m_s2, m.gyr_rad_s),))
-            out = calibs[:]
-            calibs.clear()
-            for j, _, _, _, _, _, _, jr in joints:
-                if not jr:
-                    continue
-                t, th_g, th_a, rj, th, p00, y, nis, mode = jr[0]
-                jr.clear()
-                k, n = j.keys, j.name
+            """``run`` of one sample written out (the per-sample hot path: ``run``'s
+            lists and calls cost more than the arithmetic for one sample; the
+            batch tests keep the two equal)."""
+            t = m.t_ns
+            if t > core.now_ns:
+                core.now_ns = t
+            acc = m.acc_m_s2
+            if fast is not None:
+                phi = _atan2(sn * acc[i_n], sa * acc[ia])
+                ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
+                x = beta * (ri if ri > 0.0 else -ri)
+                r = r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)  # Eq. 4
+            else:
+                phi, r = seg(acc)
+            gy = m.gyr_rad_s
+            if i_rot >= 0:
+                w = s_rot * gy[i_rot]
+            else:
+                w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
+            latest[unit_name] = (phi, r, w)
+            if pend is not None:
+                pend.append((t, w))
+                if len(pend) >= _PENDING:
+                    u.integrate()
+            if not joints:
+                return ()
+            if core.now_ns > core._switch_ns:
+                refresh()
+            out: list[Output] = []
+            for j, f, prox_u, c_p, c_d, c_0, gyro, _ in joints:
+                if prox_u:
+                    prox = latest.get(prox_u)
+                    if prox is None:
+                        rejected["no_proximal_yet"] += 1
+                        continue
+                    theta_a = c_p * prox[0] + c_d * phi + c_0
+                    rate = c_p * prox[2] + c_d * w
+                    rj = r + prox[1]
+                else:
+                    theta_a = c_d * phi + c_0
+                    rate = c_d * w
+                    rj = r
+                if f.ready:
+                    f.step_accel(t, rate, theta_a, rj)
+                else:
+                    if init_rest or (init_auto and not core._present):
+                        initialise(j, t, j.spec.rest_rad, rest_p0)
+                        f.w = rate
+                    f.step(t, rate, theta_a, rj)
+                name = j.name
                 if p_gyro:
-                    out.append((k["gyro"], JointAngle(t, n, "gyro", th_g)))
+                    out.append((j.keys["gyro"], JA(t, name, "gyro", gyro.step(t, rate))))
+                else:
+                    gyro.step(t, rate)
                 if p_accel:
-                    out.append((k["accel"], JointAngle(t, n, "accel", th_a, rj)))
-                if th is not None:
+                    out.append((j.keys["accel"], JA(t, name, "accel", theta_a, rj)))
+                if f.ready:
                     if p_fused:
-                        out.append((k["fused"], JointAngle(t, n, "fused", th, p00)))
+                        out.append((j.keys["fused"], JA(t, name, "fused", f.th, f.p00)))
                     if p_diag:
                         out.append(
-                            (j.diag_key, FilterDiag(t, n, "accel", _MODES[mode], y, nis, rj))
-                        )
+                            (j.diag_key,
+                             FD(t, name, "accel", modes[j.mode], f.last_y, f.last_nis, rj))
+                        )  # fmt: skip
+                    if t >= j.due_ns:
+                        c = bookkeep(j, t)
+                        if c is not None and p_calib:
+                            out.append((j.keys["calib"], c))
             return out
 
         def batch(b: ImuBatch) -> Outputs:
@@ -575,9 +686,9 @@ class EstimationCore(Core):
                 return ()
             u.t_last = ts[-1]
             if lo:
-                run(zip(ts[lo:], b.acc_m_s2[lo:], b.gyr_rad_s[lo:], strict=True))
+                run(ts[lo:], b.acc_m_s2[lo:], b.gyr_rad_s[lo:])
             else:
-                run(zip(ts, b.acc_m_s2, b.gyr_rad_s, strict=True))
+                run(ts, b.acc_m_s2, b.gyr_rad_s)
             out = calibs[:]
             calibs.clear()
             for j, _, _, _, _, _, _, jr in joints:

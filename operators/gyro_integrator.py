@@ -43,6 +43,18 @@ class Integrator:
         self.rate = rate
         return self.theta
 
+    def run(self, ts: Sequence[int], rates: Sequence[float]) -> list[float]:
+        """``step`` of consecutive samples (the same sums in the same order)."""
+        th, tp, rp = self.theta, self.t_ns, self.rate
+        out = []
+        for t, w in zip(ts, rates, strict=True):
+            if tp >= 0:
+                th += rp * (t - tp) * 1e-9
+            tp, rp = t, w
+            out.append(th)
+        self.theta, self.t_ns, self.rate = th, tp, rp
+        return out
+
 
 class GyroIntegratorCore(Core):
     def __init__(self, name: str, session: Session) -> None:

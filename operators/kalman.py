@@ -79,6 +79,8 @@ _INIT = 2
 State = tuple[int, float, float, float, float, float, float, float, float, float, float, float]
 #: (t_ns, kind, ω, z, r (< 0: none / rejected), mode, state after it or None)
 Entry = tuple[int, int, float, float, float, int, State | None]
+#: the snapshot of a new entry, until ``_run`` writes the state in
+_SNAP: State = (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def _state(s: Sequence[Any]) -> State:
@@ -259,71 +261,19 @@ class JointFilter:
 
     # --- the step ------------------------------------------------------------
 
-    def _advance(self, t_ns: int, w: float, z: float, r: float) -> None:
-        """Eq. 6 up to ``t_ns`` with the held rate, the accelerometer correction
-        (``r`` < 0: none), then ``w`` held. No history. The same arithmetic as
-        ``step_accel``, written out twice on purpose: a shared helper would cost
-        a call per sample on the hot path, more than the update itself; the
-        late-frame tests (late == on-time to 1e-12) keep the two equal."""
-        qth, qb, qe, hold_b, hold_e = self.qm
-        p00, p01, p02 = self.p00, self.p01, self.p02
-        p11, p12, p22 = self.p11, self.p12, self.p22
-        th, b, e = self.th, self.b, self.e
-        T = (t_ns - self.t_ns) * 1e-9
-        if T > 0.0:
-            # predict (Eq. 6): x⁻ = F x + [ω̃T, 0, 0], P⁻ = F P Fᵀ + Q T
-            th += (self.w - b) * T
-            p00 += T * (T * p11 - 2.0 * p01 + qth)
-            p01 -= T * p11
-            p02 -= T * p12
-            p11 += qb * T
-            p22 += qe * T
-            self.t_ns = t_ns
-        self.w = w
-        if r >= 0.0:
-            # accelerometer: z = θ − e_θ, H = [1, 0, −1], R = r(f) (Eq. 4)
-            v0 = p00 - p02
-            v1 = p01 - p12
-            v2 = p02 - p22
-            S = v0 - v2 + r
-            y = math.remainder(z - th + e, TAU)  # angles wrap: innovation in [−π, π]
-            iS = 1.0 / S
-            k0 = v0 * iS
-            th += k0 * y
-            self.pull += k0 * y
-            if not hold_b and not hold_e:
-                k1, k2 = v1 * iS, v2 * iS
-                b += k1 * y
-                e += k2 * y
-                p00 -= k0 * v0
-                p01 -= k0 * v1
-                p02 -= k0 * v2
-                p11 -= k1 * v1
-                p12 -= k1 * v2
-                p22 -= k2 * v2
-            else:
-                k1 = 0.0 if hold_b else v1 * iS
-                k2 = 0.0 if hold_e else v2 * iS
-                b += k1 * y
-                e += k2 * y
-                # P − k vᵀ − v kᵀ + S k kᵀ
-                p00 += k0 * (S * k0 - 2.0 * v0)
-                p01 += S * k0 * k1 - k0 * v1 - v0 * k1
-                p02 += S * k0 * k2 - k0 * v2 - v0 * k2
-                p11 += k1 * (S * k1 - 2.0 * v1)
-                p12 += S * k1 * k2 - k1 * v2 - v1 * k2
-                p22 += k2 * (S * k2 - 2.0 * v2)
-            self.last_y = y
-            self.last_nis = y * y * iS
-            self.last_r = r
-            self.last_rejected = False
-        self.th, self.b, self.e = th, b, e
-        self.p00, self.p01, self.p02 = p00, p01, p02
-        self.p11, self.p12, self.p22 = p11, p12, p22
-
     def _predict(self, t_ns: int) -> None:
         """Eq. 6 over the real interval up to ``t_ns`` (no-op if not later)."""
-        self._advance(t_ns, self.w, 0.0, -1.0)
+        T = (t_ns - self.t_ns) * 1e-9
+        if T > 0.0:
+            qth, qb, qe, _, _ = self.qm
+            p01, p11 = self.p01, self.p11
+            self.th += (self.w - self.b) * T
+            self.p00 += T * (T * p11 - 2.0 * p01 + qth)
+            self.p01 = p01 - T * p11
+            self.p02 -= T * self.p12
+            self.p11 = p11 + qb * T
+            self.p22 += qe * T
+            self.t_ns = t_ns
 
     def _update(self, z: float, r: float, h2: float) -> tuple[float, float]:
         """One scalar correction, H = [1, 0, h2]; returns (y, S)."""
@@ -382,11 +332,7 @@ class JointFilter:
     def step(self, t_ns: int, w: float, z: float | None, r: float) -> None:
         """One IMU sample of the joint's distal unit: Eq. 6 up to ``t_ns`` with
         the held rate, then the accelerometer correction (``z`` None: none),
-        then ``w`` becomes the rate held until the next step.
-
-        The hot path: ``_advance`` written out in place (the same operations in
-        the same order, so the result is bit-identical to a replay; one Python
-        call less per joint-sample), then the history entry."""
+        then ``w`` becomes the rate held until the next step."""
         if z is None:
             z, r = 0.0, -1.0
         if not self.ready:
@@ -400,7 +346,9 @@ class JointFilter:
 
     def step_accel(self, t_ns: int, w: float, z: float, r: float) -> None:
         """``step`` of a ready filter with an accelerometer angle ``z`` (``r`` < 0:
-        none): the estimation operator's hot path."""
+        none): one sample, the arithmetic of ``_run`` written out for it (a
+        call of ``_run`` costs its setup per sample, more than the update; the
+        lockstep tests keep the two equal)."""
         hist = self.hist
         qth, qb, qe, hold_b, hold_e = self.qm
         p00, p01, p02 = self.p00, self.p01, self.p02
@@ -408,7 +356,7 @@ class JointFilter:
         th, b, e = self.th, self.b, self.e
         T = (t_ns - self.t_ns) * 1e-9
         if T > 0.0:
-            # predict (Eq. 6), as in _advance
+            # predict (Eq. 6), as in _run
             th += (self.w - b) * T
             p00 += T * (T * p11 - 2.0 * p01 + qth)
             p01 -= T * p11
@@ -418,7 +366,7 @@ class JointFilter:
             self.t_ns = t_ns
         self.w = w
         if r >= 0.0:
-            # accelerometer: z = θ − e_θ, H = [1, 0, −1], R = r(f) (Eq. 4), as in _advance
+            # accelerometer: z = θ − e_θ, H = [1, 0, −1], R = r(f) (Eq. 4), as in _run
             v0 = p00 - p02
             v1 = p01 - p12
             v2 = p02 - p22
@@ -484,6 +432,155 @@ class JointFilter:
         if hist[0][0] < t_ns - 2 * self.hist_ns:  # amortised: see _settle
             self._trim(t_ns)
 
+    def steps(
+        self,
+        ts: Sequence[int],
+        ws: Sequence[float],
+        zs: Sequence[float],
+        rs: Sequence[float],
+        out: list[tuple[float, float, float, float]] | None = None,
+    ) -> None:
+        """``step`` of a ready filter for consecutive samples (``r`` < 0: no
+        correction), in the current mode: the estimation operator's hot path.
+        With ``out``, (θ, P_θθ, y, NIS) after each sample is appended."""
+        hist = self.hist
+        lo = len(hist)
+        mode = self.mode
+        n = self.n_snap
+        t_snap = -1
+        for t, w, z, r in zip(ts, ws, zs, rs, strict=True):
+            n += 1
+            if n < SNAPSHOT_EVERY:
+                hist.append((t, _IMU, w, z, r, mode, None))
+            else:  # the state after this step is written in by _run
+                n = 0
+                t_snap = t
+                hist.append((t, _IMU, w, z, r, mode, _SNAP))
+        self.n_snap = n
+        self._run(lo, len(hist), True, out)
+        if t_snap >= 0:
+            self.t_snap = t_snap
+            if hist[0][0] < t_snap - 2 * self.hist_ns:  # amortised: see _settle
+                self._trim(t_snap)
+
+    def _run(
+        self,
+        lo: int,
+        hi: int,
+        refresh: bool,
+        out: list[tuple[float, float, float, float]] | None = None,
+    ) -> None:
+        """Step the history entries ``lo:hi`` from the current state (each in
+        its own mode; camera entries decided again); with ``refresh``, their
+        snapshots (and camera decisions) are rewritten. The one place of the
+        IMU step's arithmetic, for new samples (``steps``) and for a replay
+        after a late frame alike, the state in locals between entries."""
+        hist = self.hist
+        q = self.q
+        mode = -1
+        qth = qb = qe = 0.0
+        hold_b = hold_e = False
+        t_ns, w_h = self.t_ns, self.w
+        th, b, e, pull = self.th, self.b, self.e, self.pull
+        p00, p01, p02 = self.p00, self.p01, self.p02
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        y = nis = r_c = 0.0
+        corrected = False
+        _rem = math.remainder
+        for k in range(lo, hi):
+            t, kind, w, z, r, m, snap = hist[k]
+            if m != mode:
+                mode = m
+                qth, qb, qe, hold_b, hold_e = q[m]
+            if kind == _IMU:
+                T = (t - t_ns) * 1e-9
+                if T > 0.0:
+                    # predict (Eq. 6): x⁻ = F x + [ω̃T, 0, 0], P⁻ = F P Fᵀ + Q T
+                    th += (w_h - b) * T
+                    p00 += T * (T * p11 - 2.0 * p01 + qth)
+                    p01 -= T * p11
+                    p02 -= T * p12
+                    p11 += qb * T
+                    p22 += qe * T
+                    t_ns = t
+                w_h = w
+                if r >= 0.0:
+                    # accelerometer: z = θ − e_θ, H = [1, 0, −1], R = r(f) (Eq. 4)
+                    v0 = p00 - p02
+                    v1 = p01 - p12
+                    v2 = p02 - p22
+                    S = v0 - v2 + r
+                    y = _rem(z - th + e, TAU)  # angles wrap: innovation in [−π, π]
+                    iS = 1.0 / S
+                    k0 = v0 * iS
+                    th += k0 * y
+                    pull += k0 * y
+                    if not hold_b and not hold_e:
+                        k1, k2 = v1 * iS, v2 * iS
+                        b += k1 * y
+                        e += k2 * y
+                        p00 -= k0 * v0
+                        p01 -= k0 * v1
+                        p02 -= k0 * v2
+                        p11 -= k1 * v1
+                        p12 -= k1 * v2
+                        p22 -= k2 * v2
+                    elif hold_e and not hold_b:
+                        # the consider update (P − k vᵀ − v kᵀ + S k kᵀ) with k2 = 0, its
+                        # zero terms dropped: x + (−0·y) and p + (S·k·0 − k·v − v·0) are
+                        # exactly x and p − k·v
+                        k1 = v1 * iS
+                        b += k1 * y
+                        p00 += k0 * (S * k0 - 2.0 * v0)
+                        p01 += S * k0 * k1 - k0 * v1 - v0 * k1
+                        p02 -= k0 * v2
+                        p11 += k1 * (S * k1 - 2.0 * v1)
+                        p12 -= k1 * v2
+                    elif hold_e:  # and hold_b: k1 = k2 = 0
+                        p00 += k0 * (S * k0 - 2.0 * v0)
+                        p01 -= k0 * v1
+                        p02 -= k0 * v2
+                    else:  # hold_b only
+                        k2 = v2 * iS
+                        e += k2 * y
+                        p00 += k0 * (S * k0 - 2.0 * v0)
+                        p01 -= k0 * v1
+                        p02 += S * k0 * k2 - k0 * v2 - v0 * k2
+                        p12 -= k2 * v1
+                        p22 += k2 * (S * k2 - 2.0 * v2)
+                    nis = y * y * iS
+                    r_c = r
+                    corrected = True
+                if refresh and snap is not None:
+                    hist[k] = (t, kind, w, z, r, m,
+                               (t_ns, w, th, b, e, p00, p01, p02, p11, p12, p22, pull))  # fmt: skip
+                if out is not None:
+                    out.append((th, p00, y, nis))
+            elif kind == _CAM:
+                self.t_ns, self.w = t_ns, w_h
+                self.th, self.b, self.e, self.pull = th, b, e, pull
+                self.p00, self.p01, self.p02 = p00, p01, p02
+                self.p11, self.p12, self.p22 = p11, p12, p22
+                if corrected:
+                    self.last_y, self.last_nis, self.last_r = y, nis, r_c
+                    corrected = False
+                self.mode, self.qm = m, q[m]
+                ra = r if r >= 0.0 else -r
+                ok = self._camera_now(t, z, ra)
+                if refresh:
+                    hist[k] = (t, kind, w, z, ra if ok else -ra, m, self.state())
+                t_ns, w_h = self.t_ns, self.w
+                th, b, e, pull = self.th, self.b, self.e, self.pull
+                p00, p01, p02 = self.p00, self.p01, self.p02
+                p11, p12, p22 = self.p11, self.p12, self.p22
+        self.t_ns, self.w = t_ns, w_h
+        self.th, self.b, self.e, self.pull = th, b, e, pull
+        self.p00, self.p01, self.p02 = p00, p01, p02
+        self.p11, self.p12, self.p22 = p11, p12, p22
+        if corrected:
+            self.last_y, self.last_nis, self.last_r = y, nis, r_c
+            self.last_rejected = False
+
     def _camera_now(self, t_ns: int, z: float, r: float) -> bool:
         self._predict(t_ns)
         S = self.p00 + r
@@ -524,33 +621,13 @@ class JointFilter:
         base = hist[k][6]
         assert base is not None
         self.set_state(base)
-        self._replay(k + 1, i + 1, refresh=False)  # up to the capture time: as before
+        self._run(k + 1, i + 1, False)  # up to the capture time: as before
         self.set_mode(now_mode)
         ok = self._camera_now(t_ns, z, r)
         hist.insert(i + 1, (t_ns, _CAM, 0.0, z, r if ok else -r, self.mode, self.state()))
-        self._replay(i + 2, len(hist), refresh=True)
+        self._run(i + 2, len(hist), True)
         self.set_mode(now_mode)
         return "fused" if ok else "rejected"
-
-    def _replay(self, lo: int, hi: int, *, refresh: bool) -> None:
-        """Re-run history entries ``lo:hi`` from the current state; with
-        ``refresh``, their snapshots (and camera decisions) are rewritten."""
-        hist = self.hist
-        q = self.q
-        adv = self._advance
-        for k in range(lo, hi):
-            t_ns, kind, w, z, r, mode, snap = hist[k]
-            self.qm = q[mode]
-            if kind == _IMU:
-                adv(t_ns, w, z, r)
-                if refresh and snap is not None:
-                    hist[k] = (t_ns, kind, w, z, r, mode, self.state())
-            elif kind == _CAM:
-                self.mode = mode
-                ra = r if r >= 0.0 else -r
-                ok = self._camera_now(t_ns, z, ra)
-                if refresh:
-                    hist[k] = (t_ns, kind, w, z, ra if ok else -ra, mode, self.state())
 
     def set_mode(self, mode: int) -> None:
         self.mode = mode

@@ -78,3 +78,34 @@ def test_overlapping_samples_are_stepped_once() -> None:
     core.step("", _batch(imu[10:30]), 0)  # 10 again, 10 new
     core.step("", imu[25], 0)  # already given by the batch
     assert core.rejected["time went backwards"] == 11
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2, 3])
+def test_the_filter_over_a_batch_equals_it_step_by_step(mode: int) -> None:
+    """``JointFilter.steps`` (the batch path and the replay after a late frame)
+    and ``step_accel`` (one sample) are two writings of one step: bit-equal."""
+    import math
+    import random
+
+    from operators.kalman import JointFilter
+
+    rnd = random.Random(mode)
+    a, b = (JointFilter(q_theta=1e-4, q_b=1e-6, q_e=1e-7, q_b_inertial=1e-8) for _ in range(2))
+    for f in (a, b):
+        f.set_mode(mode)
+        f.initialise(0, theta=0.1, p_theta=1e-2, b=0.01, p_b=1e-4, e=0.02, p_e=1e-3, w=0.0)
+    t, rows = 0, []
+    for _ in range(300):
+        t += rnd.randint(800_000, 1_200_000)
+        rows.append((t, rnd.gauss(0, 1), math.sin(t * 1e-9), 1e-3 * rnd.random()))
+    out: list[tuple[float, float, float, float]] = []
+    for lo in range(0, 300, 37):
+        chunk = rows[lo : lo + 37]
+        a.steps(*zip(*chunk, strict=True), out)  # type: ignore[arg-type]
+    want = []
+    for row in rows:
+        b.step_accel(*row)
+        want.append((b.th, b.p00, b.last_y, b.last_nis))
+    assert out == want
+    assert a.state() == b.state()
+    assert a.snapshot() == b.snapshot()

@@ -42,7 +42,7 @@ import zenoh
 
 from pipeline import keys
 from pipeline.bus import BusOptions, build_config
-from pipeline.messages import ImuSample, OperatorDiag, encode
+from pipeline.messages import ImuBatch, ImuSample, OperatorDiag, encode
 
 G = 9.80665
 
@@ -52,6 +52,13 @@ class _T(msgspec.Struct):
 
 
 _t_decode = msgspec.json.Decoder(_T).decode
+
+
+class _Ts(msgspec.Struct):
+    ts_ns: list[int]
+
+
+_ts_decode = msgspec.json.Decoder(_Ts).decode
 
 
 def bus(args: argparse.Namespace) -> zenoh.Config:
@@ -105,16 +112,38 @@ def synthetic(unit: str, k: int, rate_hz: float) -> tuple[Vec, Vec]:
 Vec = tuple[float, float, float]
 
 
-def samples(units: Sequence[str], n: int, *, rate_hz: float, t0_ns: int) -> list[tuple[str, bytes]]:
-    """``n`` ticks of every unit, interleaved in time order, pre-encoded."""
+def samples(
+    units: Sequence[str], n: int, *, rate_hz: float, t0_ns: int, batch: int = 1
+) -> list[tuple[str, bytes]]:
+    """``n`` ticks of every unit, interleaved in time order, pre-encoded; with
+    ``batch`` > 1, every ``batch`` ticks one ImuBatch per unit (a driver's
+    ``batch_ms``), the units' batches in the order of their last sample."""
     out = []
     step = int(1e9 / rate_hz)
+    rows: list[list[ImuSample]] = [[] for _ in units]
     for k in range(n):
         for i, u in enumerate(units):
             acc, gyr = synthetic(u, k, rate_hz)
             m = ImuSample(t_ns=t0_ns + k * step + i, seq=k, unit=u, acc_m_s2=acc, gyr_rad_s=gyr)
-            out.append((u, encode(m)))
+            if batch <= 1:
+                out.append((u, encode(m)))
+                continue
+            rows[i].append(m)
+            if len(rows[i]) == batch or k == n - 1:
+                out.append((u, encode(_batch(rows[i]))))
+                rows[i] = []
     return out
+
+
+def _batch(s: list[ImuSample]) -> ImuBatch:
+    return ImuBatch(
+        s[-1].t_ns,
+        s[0].seq,
+        s[0].unit,
+        [m.t_ns for m in s],
+        [m.acc_m_s2 for m in s],
+        [m.gyr_rad_s for m in s],
+    )
 
 
 # -- roles -------------------------------------------------------------------------
@@ -138,11 +167,11 @@ def run_router(args: argparse.Namespace) -> int:
 
 
 def _publishers(
-    session: zenoh.Session, site: str, subject: str, units: Sequence[str]
+    session: zenoh.Session, site: str, subject: str, units: Sequence[str], *, batch: bool = False
 ) -> dict[str, zenoh.Publisher]:
     return {
         u: session.declare_publisher(
-            keys.imu(site, subject, u),
+            keys.batch(keys.imu(site, subject, u)) if batch else keys.imu(site, subject, u),
             encoding=zenoh.Encoding.APPLICATION_JSON,
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
@@ -163,7 +192,7 @@ def _wait_matching(pubs: dict[str, zenoh.Publisher], timeout: float) -> bool:
 def run_source(args: argparse.Namespace) -> int:
     units = args.units.split(",")
     session = zenoh.open(bus(args))
-    pubs = _publishers(session, args.site, args.subject, units)
+    pubs = _publishers(session, args.site, args.subject, units, batch=args.batch > 1)
     matched = _wait_matching(pubs, args.wait_match)
     time.sleep(args.settle)  # the rest of the chain (outputs → sink) settles
     ready()
@@ -188,14 +217,15 @@ def run_source(args: argparse.Namespace) -> int:
                 pubs[u].put(encode(m))
         result.update(published=n * len(units), late_ticks=late, seconds=time.monotonic() - t0)
     else:
-        items = samples(units, args.count, rate_hz=args.rate_hz, t0_ns=args.t0_ns)
+        items = samples(units, args.count, rate_hz=args.rate_hz, t0_ns=args.t0_ns, batch=args.batch)
         puts = [(pubs[u].put, b) for u, b in items]
         first_ns = time.time_ns()
         t0 = time.perf_counter()
         for put, payload in puts:
             put(payload)
         dt = time.perf_counter() - t0
-        result.update(published=len(puts), first_ns=first_ns, seconds=dt, rate=len(puts) / dt)
+        n = args.count * len(units)  # samples, whether one or a batch per message
+        result.update(published=n, messages=len(puts), first_ns=first_ns, seconds=dt, rate=n / dt)
     time.sleep(args.linger)  # let zenoh's tx queue empty before the session goes
     for p in pubs.values():
         p.undeclare()  # type: ignore[no-untyped-call]
@@ -265,13 +295,14 @@ def run_sink(args: argparse.Namespace) -> int:
         counter = [0]
         first = [0]
         tns = time.time_ns
+        per = (lambda p: len(_ts_decode(p.to_bytes()).ts_ns)) if args.samples else None
 
         def on_count(sample: zenoh.Sample) -> None:
-            c = counter[0] + 1
+            c = counter[0] + (1 if per is None else per(sample.payload))
             counter[0] = c
-            if c == 1:
+            if not first[0]:
                 first[0] = tns()
-            if c == expect:
+            if c >= expect and not done.is_set():
                 state["last_ns"] = tns()
                 done.set()
 
@@ -372,6 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keyexpr", action="append", default=[])
     p.add_argument("--expect", type=int, default=0)
     p.add_argument("--latency", action="store_true")
+    p.add_argument("--batch", type=int, default=1, help="source: samples per ImuBatch (1: none)")
+    p.add_argument("--samples", action="store_true", help="sink: count the samples of batches")
     p.add_argument("--diag", default=None, help="key expression of diagnostics to keep")
     p.add_argument("--diag-wait", type=float, default=0.0)
     p.add_argument("--out", default="bench.mcap")

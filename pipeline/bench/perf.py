@@ -50,6 +50,7 @@ from typing import IO, Any
 
 import msgspec
 
+from pipeline import keys
 from pipeline import session as session_mod
 from pipeline.bench import peers
 from pipeline.session import Joint, Session, Unit
@@ -83,6 +84,7 @@ class Sizes:
     record_ticks: int = 40_000  # x 3 units
     memory_s: float = 5.0
     repeats: int = 2
+    batch: int = 10  # samples per message: a driver's batch_ms = 10 at 1 kHz
 
     @classmethod
     def quick(cls) -> Sizes:
@@ -139,6 +141,7 @@ def fused_per_tick(s: Session) -> int:
 
 
 def write_dataflow(tmp: Path, s: Session, *, publish: Sequence[str]) -> Path:
+    tmp.mkdir(parents=True, exist_ok=True)
     (tmp / "session.toml").write_text(session_mod.dumps(s))
     flow = tmp / "flow.toml"
     pub = ", ".join(f'"{p}"' for p in publish)
@@ -422,32 +425,45 @@ def bench_latency(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str,
 # -- 2. throughput ----------------------------------------------------------------------------
 
 
-def raw_receive(tmp: Path, ticks: int) -> dict[str, Any]:
+def _imu_keyexpr(batch: int) -> str:
+    k = f"jf/{SITE}/{SUBJECT}/imu/*"
+    return keys.batch(k) if batch > 1 else k
+
+
+def raw_receive(tmp: Path, ticks: int, batch: int = 1) -> dict[str, Any]:
+    """One Python subscriber receiving the same messages (a batch counts as
+    its samples; it is received, not decoded: the limit)."""
     port = free_port()
     ep = endpoint(port)
     n = ticks * len(UNITS3)
+    n_msgs = len(UNITS3) * -(-ticks // batch)
     with cluster(tmp) as c:
         sink = c.peers(
             "raw-sink", "sink",
-            "--listen", ep, "--keyexpr", f"jf/{SITE}/{SUBJECT}/imu/*",
-            "--expect", str(n), "--seconds", "60",
+            "--listen", ep, "--keyexpr", _imu_keyexpr(batch),
+            "--expect", str(n_msgs), "--seconds", "60",
         )  # fmt: skip
         source = c.peers(
             "raw-source", "source",
             "--connect", ep, "--count", str(ticks), "--units", ",".join(UNITS3),
+            "--batch", str(batch),
         )  # fmt: skip
         src = c.wait_result(source, 60)
         out = c.wait_result(sink, 60)
     span = (out["last_ns"] - src["first_ns"]) / 1e9 if out["last_ns"] else math.inf
+    received = out["n"] * n // n_msgs
     return {
-        "received": out["n"],
+        "batch": batch,
+        "received": received,
         "expected": n,
-        "samples_s": out["n"] / span,
+        "samples_s": received / span,
         "publish_samples_s": src["rate"],
     }
 
 
-def estimation_throughput(tmp: Path, ticks: int, *, publish: Sequence[str]) -> dict[str, Any]:
+def estimation_throughput(
+    tmp: Path, ticks: int, *, publish: Sequence[str], batch: int = 1
+) -> dict[str, Any]:
     s = session3()
     port = free_port()
     ep = endpoint(port)
@@ -458,15 +474,18 @@ def estimation_throughput(tmp: Path, ticks: int, *, publish: Sequence[str]) -> d
         est = c.start("estimation", up_argv(flow, "--listen", ep), wait="stderr")
         if not wait_operator(ep, mode="peer"):
             raise RuntimeError("the estimation operator did not start stepping")
+        fused = f"jf/{SITE}/{SUBJECT}/angle/*/fused"
         sink = c.peers(
             "est-sink", "sink",
-            "--connect", ep, "--keyexpr", f"jf/{SITE}/{SUBJECT}/angle/*/fused",
+            "--connect", ep, "--keyexpr", keys.batch(fused) if batch > 1 else fused,
+            *(["--samples"] if batch > 1 else []),
             "--expect", str(n_out), "--seconds", "60",
             "--diag", f"jf/{SITE}/{SUBJECT}/diag/*", "--diag-wait", "1.2",
         )  # fmt: skip
         source = c.peers(
             "est-source", "source",
             "--connect", ep, "--count", str(ticks), "--units", ",".join(UNITS3),
+            "--batch", str(batch),
         )  # fmt: skip
         src = c.wait_result(source, 60)
         out = c.wait_result(sink, 70)
@@ -474,6 +493,7 @@ def estimation_throughput(tmp: Path, ticks: int, *, publish: Sequence[str]) -> d
     span = (out["last_ns"] - src["first_ns"]) / 1e9 if out["last_ns"] else math.inf
     diag = out["diag"].get(f"jf/{SITE}/{SUBJECT}/diag/estimation", {})
     return {
+        "batch": batch,
         "input_samples": n_in,
         "fused_expected": n_out,
         "fused_received": out["n"],
@@ -487,22 +507,43 @@ def estimation_throughput(tmp: Path, ticks: int, *, publish: Sequence[str]) -> d
     }
 
 
-def bench_throughput(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
+def _best_pair(
+    tmp: Path, sz: Sizes, batch: int, log: Callable[[str], None]
+) -> tuple[dict[str, Any], dict[str, Any]]:
     raws, ests = [], []
+    ticks = sz.throughput_ticks * (4 if batch > 1 else 1)  # long enough to measure
     for i in range(sz.repeats):
-        raws.append(raw_receive(tmp / f"raw{i}", sz.throughput_ticks))
-        ests.append(estimation_throughput(tmp / f"est{i}", sz.throughput_ticks, publish=["fused"]))
+        raws.append(raw_receive(tmp / f"raw{batch}-{i}", ticks, batch))
+        ests.append(
+            estimation_throughput(tmp / f"est{batch}-{i}", ticks, publish=["fused"], batch=batch)
+        )
     raw = max(raws, key=lambda r: float(r["samples_s"]))
     est = max(ests, key=lambda r: float(r["samples_s"]) if r["lost"] == 0 else 0.0)
     log(
-        f"  raw receive {raw['samples_s']:,.0f}/s (publisher {raw['publish_samples_s']:,.0f}/s)"
-        f"   estimation {est['samples_s']:,.0f}/s, lost {est['lost']}"
+        f"  batch {batch}: raw receive {raw['samples_s']:,.0f}/s (publisher "
+        f"{raw['publish_samples_s']:,.0f}/s)   estimation {est['samples_s']:,.0f}/s, "
+        f"lost {est['lost']}"
     )
-    full = estimation_throughput(tmp / "est-full", sz.throughput_ticks, publish=PUBLISH_ALL)
+    return raw, est
+
+
+def bench_throughput(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
+    """The headline with the drivers' batches of ``sz.batch`` samples (10 ms at
+    1 kHz), and the same with one message per sample."""
+    raw, est = _best_pair(tmp, sz, sz.batch, log)
+    raw1, est1 = _best_pair(tmp, sz, 1, log)
+    full = estimation_throughput(
+        tmp / "est-full", sz.throughput_ticks * 4, publish=PUBLISH_ALL, batch=sz.batch
+    )
     log(f"  estimation publishing everything: {full['samples_s']:,.0f}/s, lost {full['lost']}")
     return {
         "raw": raw,
         "estimation": est,
+        "raw_per_sample": raw1,
+        "estimation_per_sample": est1,
+        "throughput_per_sample_samples_s": est1["samples_s"] if est1["lost"] == 0 else 0.0,
+        "throughput_per_sample_ratio": (est1["samples_s"] if est1["lost"] == 0 else 0.0)
+        / raw1["samples_s"],
         "estimation_all_outputs": full,
         "throughput_samples_s": est["samples_s"] if est["lost"] == 0 else 0.0,
         "throughput_ratio": (est["samples_s"] if est["lost"] == 0 else 0.0) / raw["samples_s"],
