@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from functools import cache
-from itertools import pairwise
+from operator import lt as _lt
 from typing import Any, Literal, TypeVar
 
 import msgspec
@@ -71,7 +71,7 @@ def _columns(name: str, ts: list[int], t_ns: int, *cols: tuple[str, list[Any], b
         raise ValueError(f"{name}: 1 to {MAX_BATCH} samples, got {n}")
     if ts[-1] != t_ns:
         raise ValueError(f"{name}: t_ns {t_ns} is not the last sample's time {ts[-1]}")
-    if any(b <= a for a, b in pairwise(ts)):
+    if not all(map(_lt, ts, ts[1:])):  # C-level: a generator costs 8x
         raise ValueError(f"{name}: ts_ns must increase strictly")
     for field, col, optional in cols:
         if len(col) != n and not (optional and not col):
