@@ -203,6 +203,7 @@ def run_source(args: argparse.Namespace) -> int:
         ticks = [[synthetic(u, k, args.rate_hz) for u in units] for k in range(min(n, 2000))]
         t0 = time.monotonic()
         late = 0
+        pending: list[list[ImuSample]] = [[] for _ in units]
         for k in range(n):
             due = t0 + k * period
             now = time.monotonic()
@@ -214,7 +215,13 @@ def run_source(args: argparse.Namespace) -> int:
             for i, u in enumerate(units):
                 acc, gyr = row[i]
                 m = ImuSample(t_ns=time.time_ns(), seq=k, unit=u, acc_m_s2=acc, gyr_rad_s=gyr)
-                pubs[u].put(encode(m))
+                if args.batch <= 1:
+                    pubs[u].put(encode(m))
+                    continue
+                pending[i].append(m)
+                if len(pending[i]) == args.batch or k == n - 1:
+                    pubs[u].put(encode(_batch(pending[i])))
+                    pending[i] = []
         result.update(published=n * len(units), late_ticks=late, seconds=time.monotonic() - t0)
     else:
         items = samples(units, args.count, rate_hz=args.rate_hz, t0_ns=args.t0_ns, batch=args.batch)

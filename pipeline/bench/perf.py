@@ -786,52 +786,69 @@ def estimation_core_step(ticks: int, *, publish: Sequence[str] | None = None) ->
 # -- 4. offline -------------------------------------------------------------------------------
 
 
-def write_recording(path: Path, seconds: float) -> int:
-    """An MCAP recording of the 3 units at 1 kHz, as the recorder writes one."""
+def write_recording(path: Path, seconds: float, batch: int = 1) -> int:
+    """An MCAP recording of the 3 units at 1 kHz, as the recorder writes one
+    (``batch`` > 1: the drivers' ImuBatch of that many samples); returns the
+    number of samples."""
     from pipeline.mcap_io import McapSink
 
     ticks = int(seconds * 1000)
-    items = peers.samples(UNITS3, ticks, rate_hz=1000.0, t0_ns=1_700_000_000_000_000_000)
+    t0 = 1_700_000_000_000_000_000
+    items = peers.samples(UNITS3, ticks, rate_hz=1000.0, t0_ns=t0, batch=batch)
+    per_tick = len(UNITS3) if batch <= 1 else len(UNITS3) / batch
     with McapSink(path) as sink:
         for i, (u, payload) in enumerate(items):
-            log_ns = 1_700_000_000_000_000_000 + (i // 3) * 1_000_000 + 300_000 + i % 3
-            sink.write(f"jf/{SITE}/{SUBJECT}/imu/{u}", payload, log_ns)
-    return len(items)
+            key = f"jf/{SITE}/{SUBJECT}/imu/{u}"
+            # received 0.3 ms after the (last) sample of the message
+            log_ns = t0 + int(i // per_tick) * 1_000_000 + 300_000 + i % len(UNITS3)
+            sink.write(keys.batch(key) if batch > 1 else key, payload, log_ns)
+    return ticks * len(UNITS3)
 
 
-def bench_offline(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
+def _offline(tmp: Path, sz: Sizes, batch: int) -> dict[str, Any]:
     from pipeline.process import bare_pass, process_file
 
     tmp.mkdir(parents=True, exist_ok=True)
-    rec = tmp / "input.mcap"
-    n = write_recording(rec, sz.offline_s)
+    rec = tmp / f"input-{batch}.mcap"
+    n = write_recording(rec, sz.offline_s, batch)
     cfg = tmp / "session.toml"
     cfg.write_text(session_mod.dumps(session3()))
     best = None
     bare = math.inf
     for i in range(sz.repeats):
-        st = process_file(rec, cfg, tmp / f"out{i}.mcap")
+        st = process_file(rec, cfg, tmp / f"out{batch}-{i}.mcap")
         if best is None or st.seconds < best.seconds:
             best = st
-        bare = min(bare, bare_pass(rec, tmp / f"bare{i}.mcap", st.output_messages))
+        bare = min(bare, bare_pass(rec, tmp / f"bare{batch}-{i}.mcap", st.output_messages))
     assert best is not None
-    bare_rate = best.input_messages / bare
-    log(
-        f"  process {best.samples_per_s:,.0f} samples/s ({best.realtime_factor:.1f}× real time)"
-        f"   bare read+write {bare_rate:,.0f}/s   ({n} samples in, "
-        f"{best.output_messages} out)"
-    )
     return {
+        "batch": batch,
+        "input_samples": n,
         "input_messages": best.input_messages,
         "output_messages": best.output_messages,
         "process_seconds": best.seconds,
         "bare_seconds": bare,
-        "process_samples_s": best.samples_per_s,
-        "bare_samples_s": bare_rate,
+        "process_samples_s": n / best.seconds,
+        "bare_samples_s": n / bare,
         "process_ratio": bare / best.seconds,
         "process_realtime_factor": best.realtime_factor,
         "bad": dict(best.bad),
     }
+
+
+def bench_offline(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
+    """``process`` over a recording of the drivers' batches (the headline), and
+    over one message per sample."""
+    res = _offline(tmp, sz, sz.batch)
+    one = _offline(tmp, sz, 1)
+    for r in (res, one):
+        log(
+            f"  batch {r['batch']}: process {r['process_samples_s']:,.0f} samples/s "
+            f"({r['process_realtime_factor']:.1f}× real time)   bare read+write "
+            f"{r['bare_samples_s']:,.0f}/s   ({r['input_messages']} messages in, "
+            f"{r['output_messages']} out)"
+        )
+    return {**res, "per_sample": one}
 
 
 # -- 5. recording -----------------------------------------------------------------------------
@@ -911,6 +928,10 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
     ep = endpoint(port)
     ticks = int(sz.memory_s * 1000)
     n_fused = ticks * fused_per_tick(s)
+    batch = sz.batch
+    fused = f"jf/{SITE}/{SUBJECT}/angle/*/fused"
+    # the sink times each message: with batches, one per joint per batch
+    n_msgs = n_fused if batch <= 1 else -(-ticks // batch) * fused_per_tick(s)
     deadline = sz.memory_s + 20
     flow = write_dataflow(tmp, s, publish=["fused", "calib"])
     with cluster(tmp) as c:
@@ -918,8 +939,8 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
                          "--seconds", str(deadline))  # fmt: skip
         sink = c.peers(
             "sink", "sink", "--mode", "client", "--connect", ep, "--latency",
-            "--keyexpr", f"jf/{SITE}/{SUBJECT}/angle/*/fused",
-            "--expect", str(n_fused), "--seconds", str(deadline),
+            "--keyexpr", keys.batch(fused) if batch > 1 else fused,
+            "--expect", str(n_msgs), "--seconds", str(deadline),
         )  # fmt: skip
         rec = c.peers(
             "recorder", "recorder", "--mode", "client", "--connect", ep,
@@ -934,6 +955,7 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
         source = c.peers(
             "source", "source", "--mode", "client", "--connect", ep, "--paced", "--rate-hz", "1000",
             "--seconds", str(sz.memory_s), "--units", ",".join(units), "--linger", "0.0",
+            "--batch", str(batch),
         )  # fmt: skip
         procs = {"source": source, "router": router, "estimation": est, "recorder": rec,
                  "sink": sink}  # fmt: skip
@@ -957,8 +979,10 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
         "rate_hz_per_unit": 1000,
         "rss_mib": {k: round(v[0] / 1024, 1) for k, v in peak.items()},
         "hwm_mib": {k: round(v[1] / 1024, 1) for k, v in peak.items()},
+        "batch": batch,
         "fused_expected": n_fused,
-        "fused_received": out["n"],
+        "fused_messages_expected": n_msgs,
+        "fused_messages_received": out["n"],
         "fused_p50_us": percentile(kept, 50),
         "fused_p99_us": percentile(kept, 99),
         "recorded": recout["written"],
@@ -968,7 +992,8 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
     log(
         "  RSS MiB: "
         + ", ".join(f"{k} {v}" for k, v in res["rss_mib"].items())
-        + f"   fused {out['n']}/{n_fused}, p50 {res['fused_p50_us']:.0f} µs"
+        + f"   fused messages {out['n']}/{n_msgs} (batch {batch}), "
+        f"p50 {res['fused_p50_us']:.0f} µs"
     )
     return res
 
