@@ -1,19 +1,25 @@
 """Benchmarks of the MCAP commands (issue 6, Done when; issue 9 items 4-5).
 
-``python -m pipeline.mcap_bench process [--seconds 600]``: a simulated
-squat session (drivers/sim) with 4 units at 1 kHz (thigh, shank and foot of
-the right leg, and a left thigh unit that mirrors the right one as a
-``thigh_left_incl`` joint), camera at 30 Hz and truth; then, in the same run,
-``process_file`` (the estimation operator) and ``bare_pass`` (read the same
-file with the mcap library and write as many messages, no estimation). Prints
-samples/s of both, their ratio, and the real-time factor.
+``python -m pipeline.mcap_bench process [--seconds 600] [--batch-ms 10]``: a
+simulated squat session (drivers/sim) with 4 units at 1 kHz (thigh, shank and
+foot of the right leg, and a left thigh unit that mirrors the right one as a
+``thigh_left_incl`` joint), camera at 30 Hz and truth; the IMU samples and the
+truth in batches of ``--batch-ms`` (ImuBatch on ``imu/{unit}/batch``,
+JointAngleBatch on ``truth/{joint}/batch``, as drivers with ``batch_ms``
+publish them; ``--batch-ms 0``: one message per sample, the recording of
+before). Then, in the same run, ``process_file`` (the estimation operator) and
+``bare_pass`` (read the same file with the mcap library and write as many
+messages, no estimation). Prints messages/s and IMU samples/s, the ratio of
+the two passes, and the real-time factor.
 
-``python -m pipeline.mcap_bench record [--units 16 --rate 1000 --seconds 60]``:
-a real ``jointflow record`` process listening on 127.0.0.1, fed by this
-process at ``units`` × ``rate`` samples/s in real time over TCP; then the
+``python -m pipeline.mcap_bench record [--units 16 --rate 1000 --seconds 60]
+[--batch-ms 10]``: a real ``jointflow record`` process listening on
+127.0.0.1, fed by this process at ``units`` × ``rate`` samples/s in real time
+over TCP, in ImuBatch of ``--batch-ms`` (0: ImuSample per sample); then the
 recording's own statistics and a count of every sample sent against every
-sample in the file. Also the recorder's write path alone (its core, no bus)
-against the mcap library writing the same messages directly.
+sample in the file (a batch counts its samples). Also the recorder's write
+path alone (its core, no bus) against the mcap library writing the same
+messages directly.
 
 Both are bounded in time and clean up what they started.
 """
@@ -32,11 +38,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import zenoh
 
 from pipeline import keys
 from pipeline.mcap_io import McapSink, read_info, stats_from_metadata
-from pipeline.messages import ImuSample, encode
+from pipeline.messages import ImuBatch, ImuSample, encode
 
 REPO = Path(__file__).resolve().parents[1]
 JOINTFLOW = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
@@ -45,10 +52,10 @@ JOINTFLOW = [sys.executable, "-c", "import sys; from pipeline.cli import main; s
 # -- process --------------------------------------------------------------------------
 
 
-def sim_recording(path: Path, *, seconds: float, seed: int = 1) -> Path:
-    """Write the simulated recording and its SESSION.toml; returns the latter."""
-    import msgspec
-
+def sim_recording(path: Path, *, seconds: float, seed: int = 1, batch_ms: float = 0.0) -> Path:
+    """Write the simulated recording and its SESSION.toml; returns the latter.
+    ``batch_ms`` > 0: IMU samples and truth in batches of that much sample
+    time (drivers/sim ``Simulation.messages``), else one message per sample."""
     from drivers.sim.model import ImuErrors, simulate
     from pipeline import session as session_mod
     from pipeline.session import Joint, Unit
@@ -69,21 +76,15 @@ def sim_recording(path: Path, *, seconds: float, seed: int = 1) -> Path:
     s = msgspec.structs.replace(s, units=units, joints=joints)
     cfg = path.with_suffix(".toml")
     cfg.write_text(session_mod.dumps(s))
+    left_key = keys.imu(s.site, s.subject, "thigh_left")
+    if batch_ms > 0:
+        left_key = keys.batch(left_key)
     events: list[tuple[int, str, bytes]] = []
-    for arrival, kind, msg in sim.events():
-        if kind == "imu":
-            assert isinstance(msg, ImuSample)
-            events.append((arrival, keys.imu(s.site, s.subject, msg.unit), encode(msg)))
-            if msg.unit == "thigh_right":
-                left = msgspec.structs.replace(msg, unit="thigh_left")
-                events.append(
-                    (arrival + 1, keys.imu(s.site, s.subject, "thigh_left"), encode(left))
-                )
-        else:
-            events.append((arrival, keys.skeleton(s.site, s.subject, sim.camera_name), encode(msg)))
-    for joint, series in sim.truth.items():
-        tkey = keys.truth(s.site, s.subject, joint)
-        events += [(a.t_ns + 1_000_000, tkey, encode(a)) for a in series]
+    for arrival, key, msg in sim.messages(batch_ms, truth=True):
+        events.append((arrival, key, encode(msg)))
+        if isinstance(msg, ImuSample | ImuBatch) and msg.unit == "thigh_right":
+            left = msgspec.structs.replace(msg, unit="thigh_left")
+            events.append((arrival + 1, left_key, encode(left)))
     events.sort(key=lambda e: e[0])
     with McapSink(path) as sink:
         for arrival, key, payload in events:
@@ -91,24 +92,47 @@ def sim_recording(path: Path, *, seconds: float, seed: int = 1) -> Path:
     return cfg
 
 
-def bench_process(*, seconds: float = 600.0, tmp: Path | None = None) -> dict[str, Any]:
+class _Span(msgspec.Struct):
+    ts_ns: list[int] = []
+
+
+_span = msgspec.json.Decoder(_Span)
+
+
+def count_samples(path: Path, kind: str = "imu") -> tuple[int, int]:
+    """(messages, samples) of one kind of key in a recording: a batch message
+    (``{key}/batch``) counts its samples, every other message one."""
+    from pipeline.mcap_io import iter_messages
+
+    messages = samples = 0
+    for m in iter_messages(path, topics=lambda t: f"/{kind}/" in t):
+        messages += 1
+        samples += len(_span.decode(m.data).ts_ns) if m.topic.endswith("/batch") else 1
+    return messages, samples
+
+
+def bench_process(
+    *, seconds: float = 600.0, batch_ms: float = 10.0, tmp: Path | None = None
+) -> dict[str, Any]:
     from pipeline.process import bare_pass, process_file
 
     with tempfile.TemporaryDirectory(prefix="jf-bench-process-") as d:
         work = tmp or Path(d)
         rec = work / "input.mcap"
         t0 = time.perf_counter()
-        cfg = sim_recording(rec, seconds=seconds)
+        cfg = sim_recording(rec, seconds=seconds, batch_ms=batch_ms)
         made = time.perf_counter() - t0
-        info = read_info(rec)
+        imu_messages, imu = count_samples(rec, "imu")
         st = process_file(rec, cfg, work / "out.mcap")
         bare_lib = bare_pass(rec, work / "bare.mcap", st.output_messages, reader="library")
         bare_fast = bare_pass(rec, work / "bare-fast.mcap", st.output_messages, reader="fast")
-        imu = sum(n for cid, n in info.counts.items() if "/imu/" in info.channels[cid].topic)
         out = {
+            "batch_ms": batch_ms,
             "recording_s": round(st.recording_s, 1),
             "input_messages": st.input_messages,
+            "imu_messages": imu_messages,
             "imu_samples": imu,
+            "imu_samples_s": round(imu / st.seconds),
             "output_messages": st.output_messages,
             "process_s": round(st.seconds, 2),
             "bare_library_s": round(bare_lib, 2),
@@ -136,7 +160,12 @@ def _free_port() -> int:
 
 
 def bench_record(
-    *, units: int = 16, rate_hz: float = 1000.0, seconds: float = 60.0, tmp: Path | None = None
+    *,
+    units: int = 16,
+    rate_hz: float = 1000.0,
+    seconds: float = 60.0,
+    batch_ms: float = 10.0,
+    tmp: Path | None = None,
 ) -> dict[str, Any]:
     from pipeline.bus import BusOptions, build_config
 
@@ -171,9 +200,13 @@ def bench_record(
             while not list(session.liveliness().get(alive, timeout=0.5)):
                 if time.monotonic() > deadline or child.poll() is not None:
                     raise RuntimeError("the recorder did not come up")
+            # per message: one sample, or the samples of batch_ms (ImuBatch)
+            per = max(1, int(rate_hz * batch_ms / 1000.0)) if batch_ms > 0 else 1
             pubs = [
                 session.declare_publisher(
-                    keys.imu("clinic-a", "load", u),
+                    keys.batch(keys.imu("clinic-a", "load", u))
+                    if batch_ms > 0
+                    else keys.imu("clinic-a", "load", u),
                     congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE,
                 )
@@ -182,17 +215,22 @@ def bench_record(
             n = int(seconds * rate_hz)
             t0_ns = time.time_ns()
             began = time.monotonic()
-            for seq in range(n):
-                due = began + seq / rate_hz
+            acc, gyr = (0.1, 9.8, 0.2), (0.01, 0.0, -0.02)
+            for seq in range(0, n, per):
+                k = min(per, n - seq)
+                due = began + (seq + k - 1) / rate_hz  # when its last sample is taken
                 lag = time.monotonic() - due
                 if lag < 0:
                     time.sleep(-lag)
                 else:
                     late_max = max(late_max, lag)
-                t = t0_ns + int(seq * 1e9 / rate_hz)
+                ts = [t0_ns + int(i * 1e9 / rate_hz) for i in range(seq, seq + k)]
                 for u, pub in zip(names, pubs, strict=True):
-                    pub.put(encode(ImuSample(t, seq, u, (0.1, 9.8, 0.2), (0.01, 0.0, -0.02))))
-                sent += units
+                    if batch_ms > 0:
+                        pub.put(encode(ImuBatch(ts[-1], seq, u, ts, [acc] * k, [gyr] * k)))
+                    else:
+                        pub.put(encode(ImuSample(ts[0], seq, u, acc, gyr)))
+                sent += units * k
             publish_s = time.monotonic() - began
             time.sleep(0.5)
             child.send_signal(signal.SIGINT)
@@ -207,7 +245,7 @@ def bench_record(
         info = read_info(out)
         stats = stats_from_metadata(info.metadata["jointflow.statistics"])
         imu = {k: s for k, s in stats.items() if "/imu/" in k}
-        recorded = sum(s.messages for s in imu.values())
+        messages, recorded = count_samples(out, "imu")
         errlog.seek(0)
         tail = errlog.read().decode(errors="replace").strip().splitlines()[-3:]
         errlog.close()
@@ -216,8 +254,10 @@ def bench_record(
             "units": units,
             "rate_hz": rate_hz,
             "seconds": seconds,
+            "batch_ms": batch_ms,
             "sent": sent,
             "recorded": recorded,
+            "recorded_messages": messages,
             "lost": sent - recorded,
             "stats_missed": sum(s.missed for s in imu.values()),
             "stats_invalid": sum(s.invalid for s in imu.values()),
@@ -290,11 +330,22 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--units", type=int, default=16)
     r.add_argument("--rate", type=float, default=1000.0)
     r.add_argument("--seconds", type=float, default=60.0)
+    for q in (p, r):
+        q.add_argument(
+            "--batch-ms",
+            type=float,
+            default=10.0,
+            help="IMU (and truth) in batches of this many ms (default 10; 0: one per sample)",
+        )
     args = parser.parse_args(argv)
+    if not 0.0 <= args.batch_ms <= 1000.0:
+        parser.error(f"--batch-ms {args.batch_ms}: must be in 0..1000")
     if args.what == "process":
-        result = bench_process(seconds=args.seconds)
+        result = bench_process(seconds=args.seconds, batch_ms=args.batch_ms)
     else:
-        result = bench_record(units=args.units, rate_hz=args.rate, seconds=args.seconds)
+        result = bench_record(
+            units=args.units, rate_hz=args.rate, seconds=args.seconds, batch_ms=args.batch_ms
+        )
     print(json.dumps(result, indent=1))
     return 0
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -89,3 +90,22 @@ def test_messages_per_sample_and_in_batches() -> None:
     assert sizes <= {1, 2, 3} and 2 in sizes
     with pytest.raises(ValueError, match="batch_ms"):
         sim.messages(-1.0)
+
+
+def test_bench_recording_in_batches_holds_the_same_samples(tmp_path: Path) -> None:
+    """pipeline.mcap_bench.sim_recording with batch_ms: IMU and truth on /batch
+    keys only, the same samples as the per-sample recording."""
+    from pipeline import keys
+    from pipeline.mcap_bench import count_samples, sim_recording
+    from pipeline.mcap_io import read_info
+
+    d = tmp_path
+    sim_recording(d / "per.mcap", seconds=2.0)
+    sim_recording(d / "batch.mcap", seconds=2.0, batch_ms=10.0)
+    per_msgs, per = count_samples(d / "per.mcap", "imu")
+    b_msgs, batched = count_samples(d / "batch.mcap", "imu")
+    assert per == batched == per_msgs and b_msgs < per_msgs / 8  # 4 units x 1 kHz, 10 ms
+    assert count_samples(d / "per.mcap", "truth")[1] == count_samples(d / "batch.mcap", "truth")[1]
+    topics = {c.topic for c in read_info(d / "batch.mcap").channels.values()}
+    kinds = {(keys.parse(t).kind, keys.parse(t).batch) for t in topics}
+    assert kinds == {("imu", True), ("truth", True), ("skeleton", False)}

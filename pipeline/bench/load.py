@@ -1,5 +1,5 @@
-"""``jointflow bench load [--units 16] [--rate 1000] [--duration S]``: the load
-benchmark of issue 8 item 3 — N units at R Hz end to end on one machine.
+"""``jointflow bench load [--units 16] [--rate 1000] [--duration S] [--batch-ms 10]``:
+the load benchmark of issue 8 item 3 — N units at R Hz end to end on one machine.
 
 What runs, all on 127.0.0.1 (a router and clients: a zenoh 1.9 router does
 not forward between peers, docs/deviations.md 1):
@@ -9,12 +9,15 @@ not forward between peers, docs/deviations.md 1):
   in real time, 5 frames per write (a USB adapter delivers in bursts too);
 * ``jointflow up`` machine ``router`` (bus mode router);
 * ``jointflow up`` machine ``drivers``: N IMU drivers (drivers/imu.py) reading
-  the ptys, in one process (``--driver-procs K`` splits them over K);
+  the ptys, in one process (``--driver-procs K`` splits them over K), each
+  publishing ImuBatch of ``--batch-ms`` (default 10) on ``imu/{unit}/batch``
+  (``--batch-ms 0``: one ImuSample per sample on ``imu/{unit}``);
 * ``jointflow up`` machine ``estimation``: one estimation operator, one
   inclination joint per unit (fused + calib published; ``--publish`` for more);
 * ``jointflow up`` machine ``recorder``: the recorder of ``jf/{site}/{subject}/**``.
 
-Checked at the end, from the recording: every unit's ``seq`` coverage is
+Checked at the end, from the recording, in samples (a batch counts its
+samples, whichever key brought them): every unit's ``seq`` coverage is
 exactly what was written to its device (count, first, last, no gap, no
 duplicate), every fused angle is there (one per sample), and the resident
 size (VmRSS) of every process grows less than 10 % from the first minute to
@@ -45,8 +48,9 @@ from drivers.calibration import Calibration
 from drivers.frames import encode_frame
 from drivers.imu import ImuDriver, ImuParams
 from drivers.sim.device import PtyDevice, to_raw
+from pipeline import keys
 from pipeline.core import Context, Core, Outputs, SourceIO
-from pipeline.mcap_io import ChannelStats, iter_messages, read_info, stats_from_metadata
+from pipeline.mcap_io import iter_messages
 
 SITE, SUBJECT = "bench", "load"
 G = 9.80665
@@ -74,6 +78,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="pty",
         help="pty: real pseudo-terminals read by the IMU drivers; parser: the same frames "
         "fed to the driver's parser (drivers.imu.Assembler) in the drivers' process",
+    )
+    parser.add_argument(
+        "--batch-ms",
+        type=float,
+        default=10.0,
+        metavar="MS",
+        help="the drivers publish ImuBatch of MS (default 10; 0: one ImuSample per sample)",
     )
     parser.add_argument("--out", default=None, metavar="DIR", help="keep files here")
 
@@ -125,6 +136,7 @@ def dataflow_text(
     *,
     parser_dir: Path | None = None,
     rate_hz: float = 1000.0,
+    batch_ms: float = 0.0,
 ) -> str:
     ep = f"tcp/127.0.0.1:{port}"
     client = f'[machines.{{m}}.bus]\nmode = "client"\nconnect = ["{ep}"]\n'
@@ -145,12 +157,13 @@ def dataflow_text(
         out.append(client.format(m=m))
         for u in names[k::procs]:
             if parser_dir is None:
-                kind, params = "imu", f'port = "{devices[u]}", unit = "{u}"'
+                kind = "imu"
+                params = f'port = "{devices[u]}", unit = "{u}", batch_ms = {batch_ms}'
             else:
                 kind = "pipeline.bench.load:parser_unit"
                 params = (
                     f'unit = "{u}", unit_number = {names.index(u)}, rate_hz = {rate_hz}, '
-                    f'sent_file = "{parser_dir / f"sent-{u}.txt"}"'
+                    f'sent_file = "{parser_dir / f"sent-{u}.txt"}", batch_ms = {batch_ms}'
                 )
             out += [
                 f"[[machines.{m}.operators]]",
@@ -215,41 +228,65 @@ class ParserParams(msgspec.Struct, forbid_unknown_fields=True):
     unit_number: int
     rate_hz: float
     sent_file: str
+    batch_ms: float = 0.0
 
 
 class ParserUnit(Core):
     """``--path parser``: a unit's frames, generated in real time, fed straight to
     the IMU driver's parser and clock mapping (drivers.imu.Assembler), as the
-    driver does with what it reads from the port; ``sent_file`` gets the count."""
+    driver does with what it reads from the port, and batched as the driver
+    batches (drivers.imu.Batcher, its deadline kept); ``sent_file`` gets the count
+    and the seconds it ran (from its own start, before the measured span)."""
 
     def __init__(self, name: str, p: ParserParams, ctx: Context) -> None:
         super().__init__(name)
         self.p = p
         self.driver = ImuDriver(
-            name, ImuParams(port="none", unit=p.unit), site=ctx.site, subject=ctx.subject
+            name,
+            ImuParams(port="none", unit=p.unit, batch_ms=p.batch_ms),
+            site=ctx.site,
+            subject=ctx.subject,
         )
         self.sent = 0
+        self._began = time.monotonic()
 
     def outputs(self) -> Sequence[str]:
         return self.driver.outputs()
 
     def run(self, io: SourceIO) -> None:
         asm = self.driver._new_assembler(io.bad)
+        batcher = self.driver.new_batcher()
         table = swing_table(self.p.rate_hz)
-        key = self.driver.key
-        start = time.monotonic()
-        while not io.stopped:
-            delay = start + (self.sent + BATCH) / self.p.rate_hz - time.monotonic()
-            if delay > 0:
-                io.stop.wait(delay)
-            for sample in asm.feed(
-                frames(self.p.unit_number, self.sent, self.p.rate_hz, table), time.time_ns()
-            ):
-                io.publish(key, sample)
-            self.sent += BATCH
+        key, publish, mono = self.driver.key, io.publish, time.monotonic_ns
+        start = self._began = time.monotonic()
+        try:
+            while not io.stopped:
+                delay = start + (self.sent + BATCH) / self.p.rate_hz - time.monotonic()
+                deadline = None if batcher is None else batcher.deadline_ns
+                if deadline is not None and (deadline - mono()) * 1e-9 < delay:
+                    io.stop.wait(max(0.0, (deadline - mono()) * 1e-9))
+                    if batcher is not None and (done := batcher.flush()) is not None:
+                        publish(key, done)
+                    continue
+                if delay > 0:
+                    io.stop.wait(delay)
+                data = frames(self.p.unit_number, self.sent, self.p.rate_hz, table)
+                samples = asm.feed(data, time.time_ns())
+                self.sent += BATCH
+                if batcher is None:
+                    for sample in samples:
+                        publish(key, sample)
+                    continue
+                read_ns = mono()
+                for sample in samples:
+                    if (done := batcher.add(sample, read_ns)) is not None:
+                        publish(key, done)
+        finally:
+            if batcher is not None and (done := batcher.flush()) is not None:
+                publish(key, done)
 
     def close(self) -> Outputs:
-        Path(self.p.sent_file).write_text(str(self.sent))
+        Path(self.p.sent_file).write_text(f"{self.sent} {time.monotonic() - self._began:.3f}")
         return ()
 
 
@@ -266,6 +303,8 @@ class Devices:
         self.rate = rate_hz
         self.devices = {u: PtyDevice() for u in units}
         self.sent = dict.fromkeys(units, 0)
+        #: --path parser: the longest a parser unit ran (it starts with its process)
+        self.ran_s = 0.0
         self.late_max_s = 0.0
         self.stop = threading.Event()
         self.table = swing_table(rate_hz)
@@ -321,6 +360,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--rate must be in 1..10000, got {args.rate}")
     if not args.duration > 0:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
+    batch_ms = float(getattr(args, "batch_ms", 10.0))
+    if not 0.0 <= batch_ms <= 1000.0:
+        raise ValueError(f"--batch-ms must be in 0..1000, got {batch_ms}")
     publish = [p for p in args.publish.split(",") if p]
     units = unit_names(args.units)
     procs: list[Proc] = []
@@ -341,6 +383,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 recording,
                 parser_dir=None if pty else d,
                 rate_hz=args.rate,
+                batch_ms=batch_ms,
             )
         )
 
@@ -420,13 +463,63 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if not pty:
                 for u in units:
                     f = d / f"sent-{u}.txt"
-                    devices.sent[u] = int(f.read_text()) if f.exists() else 0
+                    sent, ran = f.read_text().split() if f.exists() else ("0", "0")
+                    devices.sent[u] = int(sent)
+                    devices.ran_s = max(devices.ran_s, float(ran))
             for p in procs:
                 if p.popen.poll() is None:
                     p.popen.kill()
                     p.popen.wait()
                 p.log.close()
-        return analyse(recording, units, devices, procs, elapsed, args, logs())
+        return analyse(recording, units, devices, procs, elapsed, args, logs(), batch_ms)
+
+
+class _Span(msgspec.Struct):
+    """What the check needs of an ImuSample or ImuBatch, a JointAngle or a
+    JointAngleBatch: ``seq`` and the number of samples (``ts_ns``)."""
+
+    seq: int = 0
+    ts_ns: list[int] = []
+
+
+def recorded_samples(
+    recording: Path, units: list[str]
+) -> tuple[dict[str, list[tuple[int, int]]], dict[str, int]]:
+    """Per unit, the ``(seq, samples)`` of every IMU message in log order
+    (per-sample or batch key), and per fused topic (without ``/batch``) the
+    number of fused angles."""
+    dec = msgspec.json.Decoder(_Span)
+    runs: dict[str, list[tuple[int, int]]] = {u: [] for u in units}
+    fused: dict[str, int] = {}
+    for m in iter_messages(recording):
+        try:
+            k = keys.parse(m.topic)
+        except keys.KeyError_:
+            continue
+        if k.kind == "imu" and k.rest[0] in runs:
+            span = dec.decode(m.data)
+            runs[k.rest[0]].append((span.seq, len(span.ts_ns) if k.batch else 1))
+        elif k.kind == "angle" and k.rest[1] == "fused":
+            topic = m.topic.removesuffix("/batch")
+            fused[topic] = fused.get(topic, 0) + (len(dec.decode(m.data).ts_ns) if k.batch else 1)
+    return runs, fused
+
+
+def coverage(runs: list[tuple[int, int]]) -> tuple[int, int | None, int | None, int, int]:
+    """(samples, first seq, last seq, missed, duplicated) of ``(seq, n)`` runs."""
+    total = sum(n for _, n in runs)
+    if not runs:
+        return 0, None, None, 0, 0
+    missed = dup = 0
+    nxt: int | None = None
+    for seq, n in runs:
+        if nxt is not None:
+            if seq > nxt:
+                missed += seq - nxt
+            elif seq < nxt:
+                dup += min(nxt - seq, n)
+        nxt = max(nxt or 0, seq + n)
+    return total, runs[0][0], runs[-1][0] + runs[-1][1] - 1, missed, dup
 
 
 def analyse(
@@ -437,27 +530,25 @@ def analyse(
     elapsed: float,
     args: argparse.Namespace,
     logs: str,
+    batch_ms: float = 0.0,
 ) -> dict[str, Any]:
-    stats: dict[str, ChannelStats] = stats_from_metadata(
-        read_info(recording).metadata["jointflow.statistics"]
-    )
-    fused: dict[str, int] = {}
-    for m in iter_messages(recording):
-        if m.topic.endswith("/fused"):
-            fused[m.topic] = fused.get(m.topic, 0) + 1
+    runs, fused = recorded_samples(recording, units)
     per_unit = {}
     lost = 0
     problems: list[str] = []
+    messages = 0
     for u in units:
-        key = f"jf/{SITE}/{SUBJECT}/imu/{u}"
-        s = stats.get(key)
+        got, first, last, missed, dup = coverage(runs[u])
+        messages += len(runs[u])
         sent = devices.sent[u]
-        got = s.messages if s else 0
         f = fused.get(f"jf/{SITE}/{SUBJECT}/angle/{u}_incl/fused", 0)
-        per_unit[u] = {"sent": sent, "recorded": got, "fused": f}
+        per_unit[u] = {"sent": sent, "recorded": got, "fused": f, "messages": len(runs[u])}
         lost += sent - got
-        if s is None or (s.seq_first, s.seq_last, s.missed, s.duplicates) != (0, sent - 1, 0, 0):
-            problems.append(f"{u}: sent seq 0-{sent - 1}, recorded {s}")
+        if (first, last, missed, dup) != (0, sent - 1, 0, 0):
+            problems.append(
+                f"{u}: sent seq 0-{sent - 1}, recorded {first}-{last}, "
+                f"{missed} missed, {dup} duplicated"
+            )
         if got != sent:
             problems.append(f"{u}: {sent} sent, {got} recorded")
         if f != sent:
@@ -478,10 +569,12 @@ def analyse(
         "units": args.units,
         "path": "ptys" if args.path == "pty" else "driver parser",
         "rate_hz": args.rate,
+        "batch_ms": batch_ms,
+        "imu_messages": messages,
         "duration_s": elapsed,
         "samples_sent": total,
         "samples_lost": lost,
-        "throughput_per_s": total / elapsed,
+        "throughput_per_s": total / max(elapsed, devices.ran_s),
         "writer_late_max_ms": devices.late_max_s * 1e3,
         "memory_ref_s": ref_t,
         "memory": mem,
@@ -495,6 +588,12 @@ def format_result(r: dict[str, Any]) -> str:
     lines = [
         f"load: {r['units']} units x {r['rate_hz']:.0f} Hz for {r['duration_s']:.1f} s "
         f"({r['path']} -> IMU drivers -> estimation -> recorder, through a router on 127.0.0.1)",
+        "  "
+        + (
+            f"batches of {r['batch_ms']:g} ms: {r['imu_messages']} IMU messages"
+            if r["batch_ms"] > 0
+            else f"one message per sample: {r['imu_messages']} IMU messages"
+        ),
         f"  samples sent {r['samples_sent']}  lost end to end {r['samples_lost']}  "
         f"({r['throughput_per_s']:.0f}/s; device writer at most "
         f"{r['writer_late_max_ms']:.1f} ms late)",
