@@ -47,6 +47,9 @@ SKELETON_JOINTS: tuple[str, ...] = (
 Mode = Literal["calibrating", "inertial"]
 
 
+_isfinite = math.isfinite
+
+
 def _finite(name: str, value: float) -> None:
     if not math.isfinite(value):
         raise ValueError(f"{name} must be finite, got {value!r}")
@@ -102,8 +105,11 @@ class ImuSample(Struct, frozen=True, gc=False):
     gyr_rad_s: Vec3
 
     def __post_init__(self) -> None:
-        _finite_vec("acc_m_s2", self.acc_m_s2)
-        _finite_vec("gyr_rad_s", self.gyr_rad_s)
+        # one C-level sum per vector (a NaN or an infinity makes it non-finite)
+        if not _isfinite(sum(self.acc_m_s2)):
+            _finite_vec("acc_m_s2", self.acc_m_s2)
+        if not _isfinite(sum(self.gyr_rad_s)):
+            _finite_vec("gyr_rad_s", self.gyr_rad_s)
 
 
 class SkeletonFrame(Struct, frozen=True):
@@ -134,11 +140,12 @@ class JointAngle(Struct, frozen=True, gc=False):
     var_rad2: float | UnsetType = UNSET  # absent, not null, where unknown
 
     def __post_init__(self) -> None:
-        _finite("angle_rad", self.angle_rad)
-        if self.var_rad2 is not UNSET:
-            _finite("var_rad2", self.var_rad2)
-            if self.var_rad2 < 0.0:
-                raise ValueError(f"var_rad2 must be >= 0, got {self.var_rad2!r}")
+        if not _isfinite(self.angle_rad):
+            _finite("angle_rad", self.angle_rad)
+        v = self.var_rad2
+        if v is not UNSET and not (v >= 0.0 and _isfinite(v)):
+            _finite("var_rad2", v)
+            raise ValueError(f"var_rad2 must be >= 0, got {v!r}")
 
 
 class CalibState(Struct, frozen=True):
