@@ -23,12 +23,15 @@ roles (``params.role``):
     bytes) and the liveliness token ``jf/{site}/{subject}/alive/{forwarder}`` of
     the hub's serving forwarder. A gap is seen when the token goes and comes
     back (the link was down) or when the ``seq`` of an ``imu/`` or ``skeleton/``
-    key jumps (samples lost without the token going). Then, ``settle_s`` later
+    key jumps (samples lost without the token going; an ``imu/{unit}/batch``
+    ImuBatch covers the ``seq`` of each of its samples, so consecutive batches
+    are no gap). Then, ``settle_s`` later
     (the hub's recorder has flushed what it recorded during the gap), it asks
     the hub ``jf/{site}/{subject}/**?t_ns_from=…;t_ns_to=…`` for the gap's time
     range widened by ``margin_s`` on each side, and republishes each reply that
     the clinic did not already receive: de-duplicated by ``(key, seq)`` for IMU
-    samples and skeleton frames and by ``(key, t_ns)`` for everything else.
+    samples, IMU batches (their first ``seq``) and skeleton frames and by
+    ``(key, payload digest)`` for everything else.
     Outputs: the missed messages, payload bytes unchanged, on their original
     keys; the clinic's recorder (``jf/**``) records them like any message
     (log time = when they came; its missing-``seq`` statistics fill back in).
@@ -352,10 +355,22 @@ class ServeCore(Core):
 class _Ident(msgspec.Struct):
     t_ns: int | None = None
     seq: int | None = None
+    ts_ns: list[int] = []  # a batch's sample times (docs/deviations.md item 9)
 
 
 _ident = msgspec.json.Decoder(_Ident)
 Ident = tuple[str, int]
+
+
+def _decode(kind: str, payload: bytes) -> tuple[Ident, int | None, int | None, int]:
+    try:
+        m = _ident.decode(payload)
+    except msgspec.DecodeError:
+        m = _Ident()
+    if kind in SEQ_KINDS and m.seq is not None:
+        return ("seq", m.seq), m.t_ns, m.seq, len(m.ts_ns) or 1
+    digest = int.from_bytes(hashlib.blake2b(payload, digest_size=8).digest(), "big")
+    return ("d", digest), m.t_ns, None, 1
 
 
 def ident(kind: str, payload: bytes) -> tuple[Ident, int | None, int | None]:
@@ -363,15 +378,11 @@ def ident(kind: str, payload: bytes) -> tuple[Ident, int | None, int | None]:
     samples and skeleton frames, else a digest of the payload bytes (which
     the forwarder serves unchanged): angles, calibrations and diagnostics
     have no ``seq``, and ``t_ns`` alone is not unique on every key (two
-    calibration states may share a sample's time)."""
-    try:
-        m = _ident.decode(payload)
-    except msgspec.DecodeError:
-        m = _Ident()
-    if kind in SEQ_KINDS and m.seq is not None:
-        return ("seq", m.seq), m.t_ns, m.seq
-    digest = int.from_bytes(hashlib.blake2b(payload, digest_size=8).digest(), "big")
-    return ("d", digest), m.t_ns, None
+    calibration states may share a sample's time). An ImuBatch
+    (``imu/{unit}/batch``) is identified by its first sample's ``seq`` (a
+    driver's batches never share one), its ``t_ns`` is its last sample's."""
+    i, t_ns, seq, _n = _decode(kind, payload)
+    return i, t_ns, seq
 
 
 def _kind(key: str) -> str:
@@ -478,7 +489,7 @@ class CatchUpCore:
         if hub is None or kind == "alive":
             return
         self.counts["live"] += 1
-        _i, t_ns, seq = ident(kind, payload)
+        _i, t_ns, seq, n = _decode(kind, payload)
         if t_ns is not None and (hub.last_live_ns is None or t_ns > hub.last_live_ns):
             hub.last_live_ns = t_ns
         if seq is None or t_ns is None:
@@ -492,14 +503,16 @@ class CatchUpCore:
         if k is None:
             k = hub.keys[key] = _Key()
         if k.last_seq is None or k.last_t is None:
-            k.last_seq, k.last_t = seq, t_ns
+            k.last_seq, k.last_t = seq + n - 1, t_ns  # a batch: its last sample's
             return
         if t_ns <= k.last_t:
             return  # older than what came live: a republished or late sample
         if seq > k.last_seq + 1:
             self.counts["seq gaps"] += 1
             self._ask(hub, k.last_t - self.margin_ns, t_ns + self.margin_ns)
-        k.last_seq, k.last_t = seq, t_ns  # also a device restart (seq back, time on)
+        # a batch of n samples covers seq … seq + n - 1 (the next one starts after);
+        # also a device restart (seq back, time on)
+        k.last_seq, k.last_t = seq + n - 1, t_ns
 
     def presence(self, token: str, alive: bool, now_ns: int) -> None:
         hub = next((h for h in self.hubs.values() if h.token == token), None)

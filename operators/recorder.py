@@ -10,6 +10,13 @@ and what was seen to be lost (sequence gaps of ``imu/`` and ``skeleton/``,
 with the exact missing ``seq`` ranges) stored in the file, printed at the
 end, and published in the operator's ``diag/{operator}`` notes.
 
+Batch keys (``imu/{unit}/batch`` ImuBatch, ``angle/…/batch``, ``truth/…/batch``,
+``diag/…/filter/…/batch``) are recorded and validated like the others; their
+statistics count samples (an ImuBatch with ``seq`` s and n samples is the
+samples s … s+n−1, a gap between two batches is counted in samples), so the
+end-of-recording table and the notes say how many samples were recorded and
+lost whether they came one per message or in batches.
+
 Liveliness tokens under its key expressions (``alive/{operator}``) are
 recorded too, as a Presence message (``t_ns`` = when the recorder saw the
 token appear or go, ``alive``) on the token's key, so that ``process`` sees
@@ -226,6 +233,7 @@ class Recorder(Core):
         stats = self.stats
         notes = {
             "recorded": str(sum(s.messages for s in stats.values())),
+            "samples": str(sum(s.samples for s in stats.values())),
             "missed": str(sum(s.missed for s in stats.values())),
             "invalid": str(sum(s.invalid for s in stats.values())),
         }

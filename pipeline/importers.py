@@ -523,9 +523,10 @@ class Recording:
 
 def load_recording(path: str | Path) -> Recording:
     """Read a recording's IMU, skeleton and truth topics (log-time order),
-    decoding every message with its contract type."""
+    decoding every message with its contract type; batches (``imu/{unit}/batch``,
+    ``truth/{joint}/batch``) column by column into the same arrays."""
     from pipeline.mcap_io import iter_messages, read_info
-    from pipeline.messages import decoder
+    from pipeline.messages import ImuBatch, JointAngleBatch, decoder
 
     info = read_info(path)
     imu: dict[str, tuple[list[int], list[tuple[float, ...]], list[tuple[float, ...]]]] = {}
@@ -533,12 +534,20 @@ def load_recording(path: str | Path) -> Recording:
     frames: list[dict[str, tuple[float, float, float]]] = []
     truth: dict[str, tuple[list[int], list[float]]] = {}
     dec_imu, dec_skel, dec_angle = decoder(ImuSample), decoder(SkeletonFrame), decoder(JointAngle)
+    dec_imu_b, dec_angle_b = decoder(ImuBatch), decoder(JointAngleBatch)
     for m in iter_messages(path):
         try:
-            kind = keys.parse(m.topic).kind
+            parsed = keys.parse(m.topic)
         except keys.KeyError_:
             continue
-        if kind == "imu":
+        kind = parsed.kind
+        if kind == "imu" and parsed.batch:
+            b = dec_imu_b.decode(m.data)
+            ts, acc, gyr = imu.setdefault(b.unit, ([], [], []))
+            ts += b.ts_ns
+            acc += b.acc_m_s2
+            gyr += b.gyr_rad_s
+        elif kind == "imu":
             s = dec_imu.decode(m.data)
             ts, acc, gyr = imu.setdefault(s.unit, ([], [], []))
             ts.append(s.t_ns)
@@ -548,6 +557,11 @@ def load_recording(path: str | Path) -> Recording:
             f = dec_skel.decode(m.data)
             frame_t.append(f.t_ns)
             frames.append(dict(f.joints))
+        elif kind == "truth" and parsed.batch:
+            ab = dec_angle_b.decode(m.data)
+            tt, vv = truth.setdefault(ab.joint, ([], []))
+            tt += ab.ts_ns
+            vv += ab.angle_rad
         elif kind == "truth":
             a = dec_angle.decode(m.data)
             tt, vv = truth.setdefault(a.joint, ([], []))

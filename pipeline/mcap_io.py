@@ -7,7 +7,8 @@ process and recover.
   unions, so Foxglove and Lichtblick display it); see ``message_type``.
 * Log time = receive time (or, for ``process``, the log time of the input that
   produced the output), publish time = the message's ``t_ns``; the MCAP
-  message ``sequence`` carries ``seq`` of ImuSample / SkeletonFrame (mod 2³²).
+  message ``sequence`` carries ``seq`` of ImuSample / SkeletonFrame (mod 2³²),
+  and of an ImuBatch its first sample's ``seq`` (mod 2³²).
 * zstd chunks; ``flush()`` closes the chunk in progress, so a file cut short
   (kill -9, a full disk) is readable up to its last flushed chunk by a
   non-seeking reader (``pipeline/recover.py``).
@@ -15,9 +16,14 @@ process and recover.
   ``jointflow.dataflow`` / ``jointflow.session`` (the configuration files, as
   text), ``jointflow.calibration`` (the calibration in force: the latest
   ``calib/`` message per key), ``jointflow.statistics`` (per channel: messages
-  written, sequence gaps with the exact missing ranges, duplicates, payloads
-  that did not validate). Values are strings (MCAP metadata is str → str);
-  statistics are JSON text.
+  and samples written, sequence gaps with the exact missing ranges,
+  duplicates, payloads that did not validate). Values are strings (MCAP
+  metadata is str → str); statistics are JSON text.
+* Batches (``{key}/batch``, docs/deviations.md item 9) are channels like the
+  others, typed with their batch type. Their statistics count samples as
+  well as messages, and sequence tracking sees an ImuBatch of ``n`` samples
+  with ``seq`` = s as the samples s … s+n−1: a gap is between two batches,
+  counted in samples, exactly as if the samples had come one by one.
 * A payload that does not validate against its key's contract type is still
   recorded, byte for byte, but on a second channel of the same topic without a
   schema (channel metadata ``jointflow.invalid=true``), so that every channel
@@ -71,9 +77,11 @@ from pipeline import keys
 from pipeline.core import Presence
 from pipeline.messages import (
     BATCH_FOR,
+    BATCH_OF,
     SKELETON_JOINTS,
     CalibState,
     FilterDiag,
+    ImuBatch,
     ImuSample,
     JointAngle,
     OperatorDiag,
@@ -141,7 +149,15 @@ def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:
     fields get their ``type``; maps (``dict[str, ...]``) get ``properties``:
     the 20 skeleton joints for SkeletonFrame's ``joints``/``confidence`` (so
     ``/topic.joints.knee_left[1]`` plots), none elsewhere, the map itself
-    still open through ``additionalProperties``. Validation is unchanged.
+    still open through ``additionalProperties``.
+
+    An array of arrays (a batch's ``acc_m_s2``: one Vec3 per sample) has no
+    equivalent in their field types (an array item must be a number, string,
+    boolean or object; ``parseJsonSchema`` throws on any other), so such a
+    field is declared in an ``allOf`` entry next to ``properties``: JSON-schema
+    validators apply it exactly, the viewers, which read only ``properties``,
+    do not list it as a typed field (their raw message view still shows it).
+    Validation is unchanged.
     """
 
     def fix(node: Any, field: str = "") -> Any:
@@ -165,6 +181,12 @@ def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:
             )
         if "properties" in node:
             node["properties"] = {k: fix(v, k) for k, v in node["properties"].items()}
+            nested = {k: v for k, v in node["properties"].items() if _nested_array(v)}
+            if nested:
+                node["properties"] = {
+                    k: v for k, v in node["properties"].items() if k not in nested
+                }
+                node["allOf"] = [*node.get("allOf", []), {"properties": nested}]
         if node.get("type") == "object" and "properties" not in node:
             extra = node.get("additionalProperties")
             if isinstance(extra, dict):
@@ -179,18 +201,42 @@ def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:
     return schema
 
 
+def _nested_array(node: Any) -> bool:
+    items = node.get("items") if isinstance(node, dict) else None
+    return node.get("type") == "array" and isinstance(items, dict) and items.get("type") == "array"
+
+
 @cache
 def schema_data(msg_type: type[Struct]) -> bytes:
     """The jsonschema bytes of a type (sorted keys: the same bytes every time)."""
     return json.dumps(viewer_schema(msg_type), sort_keys=True, separators=(",", ":")).encode()
 
 
-class _Seq(Struct):
-    seq: int
+#: types whose ``seq`` is tracked (an ImuBatch's covers its samples)
+SEQ_TYPES: tuple[type[Struct], ...] = (ImuSample, SkeletonFrame, ImuBatch)
+BATCH_TYPES: tuple[type[Struct], ...] = tuple(BATCH_OF)
+_BATCH_NAMES = frozenset(t.__name__ for t in BATCH_OF)
 
 
-_seq_decoder = msgspec.json.Decoder(_Seq)
-_SEQ_TYPES = (ImuSample, SkeletonFrame)
+class _Span(Struct):
+    """What the statistics need of a message, decoded without validating it
+    (``recover``, and batches written without validation)."""
+
+    seq: int | None = None
+    ts_ns: list[int] = []
+
+
+_span_decoder = msgspec.json.Decoder(_Span)
+
+
+def span(payload: bytes) -> tuple[int | None, int]:
+    """``(seq, samples)`` of a payload: ``seq`` None where it has none (or
+    does not decode), samples the length of a batch's ``ts_ns``, else 1."""
+    try:
+        m = _span_decoder.decode(payload)
+    except msgspec.DecodeError:
+        return None, 1
+    return m.seq, len(m.ts_ns) or 1
 
 
 # -- statistics ----------------------------------------------------------------
@@ -199,16 +245,22 @@ _SEQ_TYPES = (ImuSample, SkeletonFrame)
 class ChannelStats(Struct):
     """What was recorded on one topic, and what was seen to be lost.
 
-    ``missed`` counts the sequence numbers never seen between the first and
-    the last; ``missing`` lists them as inclusive ranges ``[first, last]``.
-    ``duplicates``: a ``seq`` seen twice in a row; ``restarts``: ``seq`` went
-    back to a number never missed (a driver restarted); ``reordered``: a
-    missing number arrived late (it is then no longer missing).
+    ``messages`` counts messages written, ``samples`` the per-sample messages
+    they carry (a batch's items; one per message elsewhere; 0 in statistics
+    written before batches: read ``samples or messages``). Everything about
+    sequence numbers counts samples: ``missed`` the sequence numbers never
+    seen between the first and the last, ``missing`` lists them as inclusive
+    ranges ``[first, last]``; ``duplicates``: samples seen twice (a ``seq``
+    twice in a row, a batch again); ``restarts``: ``seq`` went back to numbers
+    never missed (a driver restarted; counted once per restart);
+    ``reordered``: missing samples that arrived late (they are then no longer
+    missing).
     """
 
     topic: str
     type: str
     messages: int = 0
+    samples: int = 0
     bytes: int = 0
     invalid: int = 0
     first_log_ns: int = 0
@@ -224,43 +276,69 @@ class ChannelStats(Struct):
 
 
 class SeqTracker:
-    """Follows ``seq`` on one topic and reports gaps to the stats it feeds."""
+    """Follows ``seq`` on one topic and reports gaps to the stats it feeds.
 
-    __slots__ = ("last",)
+    ``observe(seq, sinks, n)`` takes a message covering the ``n`` sequence
+    numbers ``seq`` … ``seq + n - 1`` (an ImuBatch; 1 for a sample): the
+    gaps (``missed``, ``missing``, ``seq_first``/``seq_last``) are those of
+    the ``n`` samples one by one in that order. Numbers seen before count as
+    samples: the last message again is ``n`` duplicates, a batch that fills
+    part of a gap is reordered where it fills and duplicates elsewhere, one
+    that overlaps the end of the last is duplicates up to it; a message
+    wholly before the last that fills nothing is one restart.
+    """
+
+    __slots__ = ("first", "last")
 
     def __init__(self) -> None:
+        self.first: int | None = None  # of the last message
         self.last: int | None = None
 
-    def observe(self, seq: int, sinks: Iterable[ChannelStats]) -> tuple[int, int] | None:
-        """Count ``seq``; a new gap is returned as ``(first, last)`` missing."""
+    def observe(
+        self, seq: int, sinks: Iterable[ChannelStats], n: int = 1
+    ) -> tuple[int, int] | None:
+        """Count ``seq`` … ``seq + n - 1``; a new gap is returned as ``(first, last)`` missing."""
         last = self.last
+        end = seq + n - 1
         if last is None or seq == last + 1:
-            self.last = seq
+            self.first, self.last = seq, end
             for s in sinks:
                 if s.seq_first is None:
                     s.seq_first = seq
-                s.seq_last = seq
+                s.seq_last = end
             return None
         if seq > last + 1:
-            self.last = seq
+            self.first, self.last = seq, end
             for s in sinks:
                 if s.seq_first is None:  # a new file of a rotated recording
                     s.seq_first = seq
                 s.missed += seq - last - 1
                 _add_range(s, last + 1, seq - 1)
-                s.seq_last = seq
+                s.seq_last = end
             return (last + 1, seq - 1)
-        if seq == last:
+        if end > last:
+            # a batch overlapping the end of the last one: the overlap is late
+            # samples where missing, duplicates elsewhere; the rest is new
+            self.first, self.last = seq, end
             for s in sinks:
-                s.duplicates += 1
+                s.duplicates += last - seq + 1 - _fill(s, seq, last)
+                s.seq_last = end
             return None
-        # seq < last: a late sample filling a gap, or a restart
-        filled = [s for s in sinks if _fill(s, seq)]
-        if not filled:
-            self.last = seq
+        if seq == self.first and end == last:  # the last message again
+            for s in sinks:
+                s.duplicates += n
+            return None
+        # all before the last: late samples filling a gap, or a restart
+        filled = [(s, _fill(s, seq, end)) for s in sinks]
+        if not any(k for _, k in filled):
+            self.first, self.last = seq, end
             for s in sinks:
                 s.restarts += 1
-                s.seq_last = seq
+                s.seq_last = end
+            return None
+        for s, k in filled:
+            if k:
+                s.duplicates += n - k
         return None
 
 
@@ -271,18 +349,25 @@ def _add_range(s: ChannelStats, first: int, last: int) -> None:
         s.missing_truncated = True
 
 
-def _fill(s: ChannelStats, seq: int) -> bool:
-    i = bisect.bisect_right(s.missing, (seq, 2**63)) - 1
-    if i < 0:
-        return False
-    a, b = s.missing[i]
-    if not a <= seq <= b:
-        return False
-    pieces = [r for r in ((a, seq - 1), (seq + 1, b)) if r[0] <= r[1]]
-    s.missing[i : i + 1] = pieces
-    s.missed -= 1
-    s.reordered += 1
-    return True
+def _fill(s: ChannelStats, first: int, last: int) -> int:
+    """Take ``first`` … ``last`` out of the missing ranges; how many were missing."""
+    missing = s.missing
+    i = max(0, bisect.bisect_right(missing, (first, 2**63)) - 1)
+    filled = 0
+    while i < len(missing):
+        a, b = missing[i]
+        if a > last:
+            break
+        if b < first:
+            i += 1
+            continue
+        pieces = [r for r in ((a, first - 1), (last + 1, b)) if r[0] <= r[1]]
+        missing[i : i + 1] = pieces
+        filled += min(b, last) - max(a, first) + 1
+        i += len(pieces)
+    s.missed -= filled
+    s.reordered += filled
+    return filled
 
 
 def stats_metadata(stats: Mapping[str, ChannelStats]) -> dict[str, str]:
@@ -295,28 +380,44 @@ def stats_from_metadata(record: Mapping[str, str]) -> dict[str, ChannelStats]:
 
 
 def format_stats(stats: Mapping[str, ChannelStats], *, title: str = "recorded") -> str:
-    """A table a person reads: per channel, written / missed / invalid."""
-    rows = [("topic", "messages", "missed", "dup", "invalid", "missing seq")]
-    total = [0, 0, 0, 0]
+    """A table a person reads: per channel, written / missed / invalid.
+
+    With batch channels, a ``samples`` column (the per-sample messages the
+    batches carry) and the summary line in samples; missed and duplicates
+    are samples in every case.
+    """
+    batches = any(s.type in _BATCH_NAMES for s in stats.values())
+    head = ["topic", "messages", *(["samples"] if batches else []), "missed", "dup", "invalid"]
+    rows = [(*head, "missing seq")]
+    total = [0, 0, 0, 0, 0]
     for topic, s in sorted(stats.items()):
         ranges = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in s.missing[:4])
         if len(s.missing) > 4 or s.missing_truncated:
             ranges += ", ..."
-        rows.append(
-            (topic, str(s.messages), str(s.missed), str(s.duplicates), str(s.invalid), ranges)
+        n = [s.messages, s.samples or s.messages, s.missed, s.duplicates, s.invalid]
+        total = [a + b for a, b in zip(total, n, strict=True)]
+        if not batches:
+            del n[1]
+        rows.append((topic, *map(str, n), ranges))
+    if not batches:
+        del total[1]
+    rows.append(("total", *map(str, total), ""))
+    cols = len(rows[0])
+    widths = [max(len(r[i]) for r in rows) for i in range(cols)]
+    if batches:
+        line = (
+            f"{title}: {total[0]} messages ({total[1]} samples) on {len(stats)} channels, "
+            f"{total[2]} lost samples"
         )
-        total[0] += s.messages
-        total[1] += s.missed
-        total[2] += s.duplicates
-        total[3] += s.invalid
-    rows.append(("total", str(total[0]), str(total[1]), str(total[2]), str(total[3]), ""))
-    widths = [max(len(r[i]) for r in rows) for i in range(6)]
-    lines = [f"{title}: {total[0]} messages on {len(stats)} channels, {total[1]} lost"]
+    else:
+        line = f"{title}: {total[0]} messages on {len(stats)} channels, {total[1]} lost"
+    lines = [line]
     for r in rows:
         lines.append(
             "  "
             + "  ".join(
-                c.ljust(widths[i]) if i in (0, 5) else c.rjust(widths[i]) for i, c in enumerate(r)
+                c.ljust(widths[i]) if i in (0, cols - 1) else c.rjust(widths[i])
+                for i, c in enumerate(r)
             ).rstrip()
         )
     return "\n".join(lines)
@@ -566,6 +667,10 @@ class _Chan(NamedTuple):
     id: int
     decoder: msgspec.json.Decoder[Any] | None
     track_seq: bool
+    batch: bool  # messages carry several samples (``ts_ns``)
+    #: the statistics it feeds: the recording's and the file's (a new _Chan per file)
+    sinks: tuple[ChannelStats, ChannelStats]
+    tracker: SeqTracker
 
 
 def rotated_path(path: Path, index: int) -> Path:
@@ -580,7 +685,8 @@ class McapSink:
     given. With ``validate`` each payload on a key of known type is decoded
     with the contract type (one reused msgspec decoder per type): a payload
     that does not validate goes to the topic's schemaless channel, and
-    ``seq`` of IMU samples and skeleton frames feeds the gap statistics;
+    ``seq`` of IMU samples, IMU batches (all their samples' numbers) and
+    skeleton frames feeds the gap statistics;
     ``publish_ns`` None takes the message's ``t_ns``. Without ``validate``
     (``process``, whose outputs are built by the contract types) payloads are
     written as they are and ``publish_ns`` must be given.
@@ -641,6 +747,7 @@ class McapSink:
         writer = self._writer
         assert writer is not None
         sequence = 0
+        n = 1
         if chan.decoder is not None:
             try:
                 msg = chan.decoder.decode(payload)
@@ -649,19 +756,24 @@ class McapSink:
                 return
             if publish_ns is None:
                 publish_ns = msg.t_ns
+            if chan.batch:
+                n = len(msg.ts_ns)
             if chan.track_seq:
                 seq = msg.seq
                 sequence = seq & 0xFFFFFFFF
-                gap = self._trackers[key].observe(seq, (self.stats[key], self.file_stats[key]))
+                gap = chan.tracker.observe(seq, chan.sinks, n)
                 if gap is not None and self.on_gap is not None:
                     self.on_gap(key, *gap)
             if key in self.calibration or type(msg) is CalibState:
                 self.calibration[key] = payload.decode()
+        elif chan.batch:  # not validated: what the statistics need only
+            n = span(payload)[1]
         writer.add_message(chan.id, log_ns, payload, publish_ns or 0, sequence)
-        for s in (self.stats[key], self.file_stats[key]):
+        for s in chan.sinks:
             if s.messages == 0:
                 s.first_log_ns = log_ns
             s.messages += 1
+            s.samples += n
             s.bytes += len(payload)
             s.last_log_ns = log_ns
 
@@ -775,13 +887,20 @@ class McapSink:
         sid = 0 if msg_type is None else self._schema_id(msg_type)
         cid = self._writer.register_channel(key, MESSAGE_ENCODING, sid)
         dec = decoder(msg_type) if (msg_type is not None and self._validate) else None
-        chan = _Chan(cid, dec, dec is not None and msg_type in _SEQ_TYPES)
-        self._channels[key] = chan
         type_name = msg_type.__name__ if msg_type is not None else ""
         if key not in self.stats:
             self.stats[key] = ChannelStats(topic=key, type=type_name)
             self._trackers[key] = SeqTracker()
         self.file_stats.setdefault(key, ChannelStats(topic=key, type=type_name))
+        chan = _Chan(
+            cid,
+            dec,
+            dec is not None and msg_type in SEQ_TYPES,
+            msg_type in BATCH_TYPES,
+            (self.stats[key], self.file_stats[key]),
+            self._trackers[key],
+        )
+        self._channels[key] = chan
         return chan
 
     def _write_invalid(self, key: str, payload: bytes, log_ns: int, publish_ns: int | None) -> None:

@@ -21,6 +21,14 @@ With ``truth/{joint}`` topics in the input, a short accuracy summary (RMSE,
 max error, bias per joint and source, in degrees) is printed and stored in
 the output's ``jointflow.accuracy`` record.
 
+Batches (docs/deviations.md item 9) go through the same path: an ImuBatch
+input is stepped as one message (the core answers it with JointAngleBatch and
+FilterDiagBatch outputs on ``/batch`` keys, written like any output), and the
+accuracy summary takes the samples of ``truth/{joint}/batch`` and of the
+JointAngleBatch outputs column by column, so a recording of batches gives
+the summary its per-sample recording gives. ``ProcessStats.input_samples``
+counts the samples of the batches it decodes (inputs stepped, truth).
+
 For benchmarks: ``process_file(...)`` returns ``ProcessStats``;
 ``bare_pass(...)`` is the I/O limit (read the same file with the mcap library
 and write as many messages, no estimation).
@@ -55,7 +63,7 @@ from pipeline.mcap_io import (
     iter_messages_library,
     read_info,
 )
-from pipeline.messages import JointAngle, OperatorDiag, decoder, encode
+from pipeline.messages import BATCH_OF, JointAngle, JointAngleBatch, OperatorDiag, decoder, encode
 
 DIAG_PERIOD_NS = 1_000_000_000
 CoreFactory = Callable[[Context], Core]
@@ -71,6 +79,9 @@ _t_decoder = msgspec.json.Decoder(_T)
 @dataclass
 class ProcessStats:
     input_messages: int = 0
+    #: input messages counted in samples: a batch decoded (stepped, or truth)
+    #: counts its samples, every other message one
+    input_samples: int = 0
     stepped: int = 0
     output_messages: int = 0
     bad: Counter[str] = field(default_factory=Counter)
@@ -80,7 +91,7 @@ class ProcessStats:
 
     @property
     def samples_per_s(self) -> float:
-        return self.input_messages / self.seconds if self.seconds else 0.0
+        return (self.input_samples or self.input_messages) / self.seconds if self.seconds else 0.0
 
     @property
     def realtime_factor(self) -> float:
@@ -102,7 +113,7 @@ def estimation_factory(config: str | Path) -> tuple[CoreFactory, str, str]:
 
 
 class _Route:
-    __slots__ = ("decoder", "input", "last_t")
+    __slots__ = ("batch", "decoder", "input", "last_t")
 
     def __init__(self, inp: Input | None) -> None:
         self.input = inp
@@ -112,6 +123,7 @@ class _Route:
         if inp is not None and inp.msg_type is not None:
             msg_type = inp.msg_type
         self.decoder = None if msg_type is None else decoder(msg_type).decode
+        self.batch = msg_type in BATCH_OF
         self.last_t: int | None = None
 
 
@@ -172,7 +184,10 @@ def process_file(
     }
     diag_key = keys.diag(site, subject, name)
     truth: dict[str, tuple[list[int], list[float]]] = {}
-    truth_topics = {c.topic for c in info.channels.values() if "/truth/" in c.topic}
+    #: truth topic -> whether it carries batches
+    truth_topics = {
+        c.topic: c.topic.endswith("/batch") for c in info.channels.values() if "/truth/" in c.topic
+    }
     has_truth = bool(truth_topics)
     estimates: dict[tuple[str, str], tuple[list[int], list[float]]] = {}
     span = max(1, info.end_ns - info.start_ns)
@@ -193,7 +208,7 @@ def process_file(
         channels: dict[str, int] = {}
         add_message = sink.channel(diag_key)[0].add_message
         bad = stats.bad
-        n_in = n_out = stepped = 0
+        n_in = n_out = stepped = extra = 0  # extra: samples of batches beyond one each
         next_tick: int | None = None
         next_diag: int | None = None
         log_ns = info.start_ns
@@ -208,12 +223,19 @@ def process_file(
                 else:
                     payload = encode(out_msg)
                     t_ns = out_msg.t_ns  # type: ignore[attr-defined]
-                    if has_truth and type(out_msg) is JointAngle:
-                        series = estimates.get((out_msg.joint, out_msg.source))
-                        if series is None:
-                            series = estimates[(out_msg.joint, out_msg.source)] = ([], [])
-                        series[0].append(t_ns)
-                        series[1].append(out_msg.angle_rad)
+                    if has_truth:
+                        kind = type(out_msg)
+                        if kind is JointAngle or kind is JointAngleBatch:
+                            a: Any = out_msg
+                            series = estimates.get((a.joint, a.source))
+                            if series is None:
+                                series = estimates[(a.joint, a.source)] = ([], [])
+                            if kind is JointAngle:
+                                series[0].append(t_ns)
+                                series[1].append(a.angle_rad)
+                            else:  # a batch: its samples
+                                series[0].extend(a.ts_ns)
+                                series[1].extend(a.angle_rad)
                 cid = channels.get(out_key)
                 if cid is None:
                     cid = channels[out_key] = sink.channel(out_key)[1]
@@ -243,7 +265,7 @@ def process_file(
                 write(m.topic, m.data, log_ns, m.publish_ns)
                 n_out += 1
             if has_truth and m.topic in truth_topics:
-                _collect_truth(truth, m)
+                extra += _collect_truth(truth, m, truth_topics[m.topic])
             r = route(m.topic)
             inp = r.input
             if inp is None:
@@ -256,6 +278,8 @@ def process_file(
                 except msgspec.DecodeError as e:
                     bad[_reason(e)] += 1
                     continue
+                if r.batch:
+                    extra += len(msg.ts_ns) - 1
                 if inp.monotonic:
                     last = r.last_t
                     if last is not None and msg.t_ns <= last:
@@ -280,6 +304,7 @@ def process_file(
             )
         sink.close()
     stats.input_messages, stats.stepped, stats.output_messages = n_in, stepped, n_out
+    stats.input_samples = n_in + extra
     stats.seconds = time.perf_counter() - began
     if progress is not None:
         progress.done(f"{n_in} msgs")
@@ -325,16 +350,26 @@ def _write_diag(
     write(key, encode(diag), t_ns, t_ns)
 
 
-def _collect_truth(truth: dict[str, tuple[list[int], list[float]]], m: LogMessage) -> None:
+def _collect_truth(
+    truth: dict[str, tuple[list[int], list[float]]], m: LogMessage, batch: bool = False
+) -> int:
+    """Add a ``truth/{joint}`` message (``truth/{joint}/batch`` when ``batch``)
+    to the truth series; returns its samples beyond one (0 if it does not decode)."""
     try:
-        a = decoder(JointAngle).decode(m.data)
+        a = decoder(JointAngleBatch if batch else JointAngle).decode(m.data)
     except msgspec.DecodeError:
-        return
+        return 0
     series = truth.get(a.joint)
     if series is None:
         series = truth[a.joint] = ([], [])
+    if type(a) is JointAngleBatch:
+        series[0].extend(a.ts_ns)
+        series[1].extend(a.angle_rad)
+        return len(a.ts_ns) - 1
+    assert type(a) is JointAngle
     series[0].append(a.t_ns)
     series[1].append(a.angle_rad)
+    return 0
 
 
 def accuracy(
@@ -446,10 +481,15 @@ def main(args: argparse.Namespace) -> int:
         copy_inputs=args.copy_inputs,
         progress=Progress("process", enabled=False if args.no_progress else None),
     )
+    samples = (
+        f" ({stats.input_samples} samples)"
+        if stats.input_samples not in (0, stats.input_messages)
+        else ""
+    )
     print(
-        f"process: {stats.input_messages} messages in ({stats.stepped} to the estimation), "
-        f"{stats.output_messages} out, {stats.seconds:.2f} s "
-        f"({stats.samples_per_s:,.0f} msg/s, {stats.realtime_factor:.1f}x real time) -> {out}",
+        f"process: {stats.input_messages} messages{samples} in ({stats.stepped} to the "
+        f"estimation), {stats.output_messages} out, {stats.seconds:.2f} s "
+        f"({stats.samples_per_s:,.0f} samples/s, {stats.realtime_factor:.1f}x real time) -> {out}",
         file=sys.stderr,
     )
     if stats.bad:

@@ -8,7 +8,9 @@ cut or corrupt, and writes a whole file: the same schemas, channels (same
 topics, encodings and channel metadata), messages and metadata, plus a
 ``jointflow.recovered`` record saying where and why reading stopped, and
 ``jointflow.statistics`` recomputed from the messages when the original had
-none (the recorder writes its statistics only when it closes).
+none (the recorder writes its statistics only when it closes): samples and
+sequence gaps as the recorder counts them, batches included (an ImuBatch is
+its samples' ``seq`` numbers).
 
 The documented equivalent without jointflow: any MCAP reader that reads
 records in order without the summary (``mcap recover`` of the mcap CLI, or
@@ -18,32 +20,25 @@ records in order without the summary (``mcap recover`` of the mcap CLI, or
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
 from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from pipeline.mcap_io import (
+    BATCH_TYPES,
     CHUNK_SIZE,
+    SEQ_TYPES,
     ChannelStats,
     SeqTracker,
     format_stats,
     message_type,
+    span,
     stats_metadata,
 )
-from pipeline.messages import ImuSample, SkeletonFrame
-
-
-class _Seq(msgspec.Struct):
-    seq: int
-
-
-_seq = msgspec.json.Decoder(_Seq)
 
 
 @dataclass
@@ -160,12 +155,14 @@ def _count(
         return
     if s.messages == 0:
         s.first_log_ns = m.log_time
+    t = message_type(topic)
+    seq, n = span(m.data) if t in SEQ_TYPES or t in BATCH_TYPES else (None, 1)
     s.messages += 1
+    s.samples += n
     s.bytes += len(m.data)
     s.last_log_ns = m.log_time
-    if message_type(topic) in (ImuSample, SkeletonFrame):
-        with contextlib.suppress(msgspec.DecodeError):
-            trackers[topic].observe(_seq.decode(m.data).seq, (s,))
+    if seq is not None and t in SEQ_TYPES:
+        trackers[topic].observe(seq, (s,), n)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -13,7 +13,13 @@ the most angle messages is reported, the others are named):
 - ``jf/{site}/{subject}/skeleton/{camera}`` (SkeletonFrame: capture ``t_ns`` and
   the log time, for camera coverage and lateness);
 - ``jf/{site}/{subject}/diag/{operator}/filter/{joint}`` (FilterDiag: counts of
-  rejected corrections).
+  rejected corrections);
+- the batch keys of these (``angle/{joint}/{source}/batch``, ``truth/{joint}/batch``
+  JointAngleBatch, ``imu/{unit}/batch`` ImuBatch, ``diag/{operator}/filter/{joint}/batch``
+  FilterDiagBatch; docs/deviations.md item 9), read column by column into the
+  same series as their per-sample keys, so a recording made with batches gives
+  the report its per-sample recording gives (the subject chosen by angle
+  samples, not messages).
 
 Output, in DIR: ``report.html`` (self-contained: the PNG figures are embedded
 as data URIs), the same figures as ``fig_*.png``, and ``summary.json`` shaped
@@ -56,7 +62,15 @@ import numpy.typing as npt
 from matplotlib.figure import Figure
 from scipy.signal import find_peaks, savgol_filter
 
-from pipeline.messages import CalibState, FilterDiag, JointAngle, SkeletonFrame, decoder
+from pipeline.messages import (
+    CalibState,
+    FilterDiag,
+    FilterDiagBatch,
+    JointAngle,
+    JointAngleBatch,
+    SkeletonFrame,
+    decoder,
+)
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -83,6 +97,13 @@ class _Seq(msgspec.Struct):
 
     t_ns: int
     seq: int
+
+
+class _SeqBatch(msgspec.Struct):
+    """The part of an ImuBatch the report needs: sample i is (ts_ns[i], seq + i)."""
+
+    seq: int
+    ts_ns: list[int]
 
 
 @dataclass
@@ -177,32 +198,56 @@ def session_from_messages(
     angle_count: Counter[tuple[str, str]] = Counter()
     undecodable: Counter[str] = Counter()
     seq_decoder = msgspec.json.Decoder(_Seq)
+    seq_batch_decoder = msgspec.json.Decoder(_SeqBatch)
+    angle_decoder, angle_batch_decoder = decoder(JointAngle), decoder(JointAngleBatch)
     for log_ns, key, data in messages:
         parts = key.split("/")
         if len(parts) < 5 or parts[0] != "jf":
             continue
         who = (parts[1], parts[2])
         kind, rest = parts[3], parts[4:]
+        batch = rest[-1] == "batch"
+        if batch:
+            rest = rest[:-1]
         bucket = rows[who]
         try:
             if kind == "angle" and len(rest) == 2:
-                a = decoder(JointAngle).decode(data)
-                bucket[f"angle/{rest[0]}/{rest[1]}"].append(a)
-                angle_count[who] += 1
+                if batch:
+                    b = angle_batch_decoder.decode(data)
+                    bucket[f"angle/{rest[0]}/{rest[1]}"].append(b)
+                    angle_count[who] += len(b.ts_ns)
+                else:
+                    bucket[f"angle/{rest[0]}/{rest[1]}"].append(angle_decoder.decode(data))
+                    angle_count[who] += 1
             elif kind == "truth" and len(rest) == 1:
-                bucket[f"truth/{rest[0]}"].append(decoder(JointAngle).decode(data))
-            elif kind == "calib" and len(rest) == 1:
+                dec = angle_batch_decoder if batch else angle_decoder
+                bucket[f"truth/{rest[0]}"].append(dec.decode(data))
+            elif kind == "calib" and len(rest) == 1 and not batch:
                 bucket[f"calib/{rest[0]}"].append(decoder(CalibState).decode(data))
             elif kind == "imu" and len(rest) == 1:
-                s = seq_decoder.decode(data)
-                bucket[f"imu/{rest[0]}"].append((s.t_ns, s.seq))
-            elif kind == "skeleton" and len(rest) == 1:
+                cols = bucket[f"imu/{rest[0]}"]  # [t_ns list, seq list]
+                if not cols:
+                    cols += [[], []]
+                if batch:
+                    sb = seq_batch_decoder.decode(data)
+                    cols[0].extend(sb.ts_ns)
+                    cols[1].extend(range(sb.seq, sb.seq + len(sb.ts_ns)))
+                else:
+                    s = seq_decoder.decode(data)
+                    cols[0].append(s.t_ns)
+                    cols[1].append(s.seq)
+            elif kind == "skeleton" and len(rest) == 1 and not batch:
                 frame = decoder(SkeletonFrame).decode(data)
                 bucket[f"skeleton/{rest[0]}"].append((frame.t_ns, log_ns))
             elif kind == "diag" and len(rest) == 3 and rest[1] == "filter":
-                d = decoder(FilterDiag).decode(data)
-                if d.rejected:
-                    bucket[f"rejected/{rest[2]}"].append(d.source)
+                if batch:
+                    db = decoder(FilterDiagBatch).decode(data)
+                    if any(db.rejected):
+                        bucket[f"rejected/{rest[2]}"].extend([db.source] * sum(db.rejected))
+                else:
+                    d = decoder(FilterDiag).decode(data)
+                    if d.rejected:
+                        bucket[f"rejected/{rest[2]}"].append(d.source)
         except msgspec.DecodeError:
             undecodable[kind] += 1
     if not rows:
@@ -224,17 +269,36 @@ def _choose_subject(
     raise ValueError(f"subject {subject!r} is not in the recording (it holds {known})")
 
 
-def _angles(msgs: list[JointAngle]) -> AngleSeries:
-    msgs = sorted(msgs, key=lambda m: m.t_ns)
-    t = np.fromiter((m.t_ns for m in msgs), dtype=np.int64, count=len(msgs))
-    a = np.fromiter((m.angle_rad for m in msgs), dtype=np.float64, count=len(msgs))
-    var: F64 | None = None
-    if any(m.var_rad2 is not msgspec.UNSET for m in msgs):
-        var = np.array(
-            [m.var_rad2 if m.var_rad2 is not msgspec.UNSET else np.nan for m in msgs],
-            dtype=np.float64,
-        )
-    return AngleSeries(t, a, var)
+def _angles(msgs: list[JointAngle | JointAngleBatch]) -> AngleSeries:
+    """One series from per-sample messages and batches (their columns), in
+    ``t_ns`` order (ties in arrival order); ``var_rad2`` NaN where unknown."""
+    t: list[int] = []
+    a: list[float] = []
+    v: list[float] = []
+    has_var = False
+    nan = math.nan
+    for m in msgs:
+        if type(m) is JointAngleBatch:
+            t += m.ts_ns
+            a += m.angle_rad
+            if m.var_rad2:
+                v += m.var_rad2
+                has_var = True
+            else:
+                v += [nan] * len(m.ts_ns)
+        else:
+            assert type(m) is JointAngle
+            t.append(m.t_ns)
+            a.append(m.angle_rad)
+            if m.var_rad2 is msgspec.UNSET:
+                v.append(nan)
+            else:
+                v.append(m.var_rad2)
+                has_var = True
+    tt = np.asarray(t, dtype=np.int64)
+    order = np.argsort(tt, kind="stable")
+    var = np.asarray(v, dtype=np.float64)[order] if has_var else None
+    return AngleSeries(tt[order], np.asarray(a, dtype=np.float64)[order], var)
 
 
 def _to_session(
@@ -266,8 +330,7 @@ def _to_session(
                 np.array([c.accel_offset_rad for c in cs], dtype=np.float64),
             )
         elif kind == "imu":
-            arr = np.array(items, dtype=np.int64).reshape(-1, 2)
-            imu[rest] = (arr[:, 0], arr[:, 1])
+            imu[rest] = (np.asarray(items[0], dtype=np.int64), np.asarray(items[1], dtype=np.int64))
         elif kind == "skeleton":
             arr = np.array(items, dtype=np.int64).reshape(-1, 2)
             order = np.argsort(arr[:, 0], kind="stable")
