@@ -40,7 +40,14 @@ from pipeline.adapter import Node, stop_on_signals
 from pipeline.bus import BusOptions, add_bus_arguments, options_from_args
 from pipeline.core import Core, Input, Outputs, SourceIO
 from pipeline.mcap_io import format_stats, iter_messages
-from pipeline.messages import CalibState, JointAngle, Message, decoder
+from pipeline.messages import (
+    CalibState,
+    ImuBatch,
+    JointAngle,
+    JointAngleBatch,
+    Message,
+    decoder,
+)
 
 CAMERA_OPERATOR = "camera"
 
@@ -84,6 +91,7 @@ class Status(Core):
     def inputs(self) -> Sequence[Input]:
         return [
             Input(f"{self.prefix}/imu/*", None),
+            Input(keys.batch(f"{self.prefix}/imu/*"), ImuBatch, optional=True),
             Input(f"{self.prefix}/angle/*/fused", JointAngle, queue="latest"),
             Input(f"{self.prefix}/calib/*", CalibState, queue="latest"),
         ]
@@ -93,6 +101,8 @@ class Status(Core):
             self.angle_deg[msg.joint] = math.degrees(msg.angle_rad)
         elif isinstance(msg, CalibState):
             self.mode[msg.joint] = msg.mode
+        elif isinstance(msg, ImuBatch):
+            self.counts[msg.unit] += len(msg.ts_ns)
         else:
             self.counts[key.rsplit("/", 1)[-1]] += 1
         return ()
@@ -128,6 +138,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="binary",
         help="what the simulated units send over the serial ports",
     )
+    parser.add_argument(
+        "--batch-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="the IMU drivers publish ImuBatch of MS ms on imu/{unit}/batch (default 0: "
+        "one ImuSample per sample)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no live status line")
     add_bus_arguments(parser)
     parser.epilog = (
@@ -150,6 +168,7 @@ def main(args: argparse.Namespace) -> int:
         seed=args.seed,
         camera_until_s=camera_until,
         fmt=args.format,
+        batch_ms=args.batch_ms,
         stop=stop,
         status=not args.quiet,
         bus=options_from_args(args),
@@ -168,6 +187,7 @@ def run(
     seed: int = 1,
     camera_until_s: float,
     fmt: str = "binary",
+    batch_ms: float = 0.0,
     stop: threading.Event | None = None,
     status: bool = False,
     bus: BusOptions | None = None,
@@ -209,7 +229,7 @@ def run(
     watch = Status("status", site, subject)
     node.add(watch, site=site, subject=subject)
     for unit, device in devices.items():
-        params = ImuParams(port=device.path, unit=unit, format=fmt)  # type: ignore[arg-type]
+        params = ImuParams(port=device.path, unit=unit, format=fmt, batch_ms=batch_ms)  # type: ignore[arg-type]
         node.add(
             ImuDriver(f"imu-{unit}", params, site=site, subject=subject), site=site, subject=subject
         )
@@ -299,16 +319,23 @@ def _print_status(watch: Status, t0_ns: int, duration_s: float, camera_on: bool)
 def summarise(recording: Path, sim: Simulation, camera_gone_ns: int) -> dict[str, Any]:
     """Fused RMSE against the simulator's exact truth, with and without the camera."""
     decode = decoder(JointAngle).decode
+    decode_batch = decoder(JointAngleBatch).decode
     errors: dict[str, tuple[list[float], list[float]]] = {}
     counts: Counter[str] = Counter()
     for m in iter_messages(recording):
         counts[m.topic.split("/")[3]] += 1
-        if not m.topic.endswith("/fused") or "/angle/" not in m.topic:
+        if "/angle/" not in m.topic:
             continue
-        a = decode(m.data)
-        err = math.degrees(a.angle_rad - float(sim.truth_at(a.joint, a.t_ns)))
-        with_cam, without = errors.setdefault(a.joint, ([], []))
-        (with_cam if a.t_ns < camera_gone_ns else without).append(err)
+        if m.topic.endswith("/fused"):
+            angles = [decode(m.data)]
+        elif m.topic.endswith("/fused/batch"):
+            angles = decode_batch(m.data).items()
+        else:
+            continue
+        for a in angles:
+            err = math.degrees(a.angle_rad - float(sim.truth_at(a.joint, a.t_ns)))
+            with_cam, without = errors.setdefault(a.joint, ([], []))
+            (with_cam if a.t_ns < camera_gone_ns else without).append(err)
 
     def rmse(e: list[float]) -> float:
         return math.sqrt(sum(x * x for x in e) / len(e)) if e else math.nan

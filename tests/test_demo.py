@@ -7,11 +7,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from pipeline.mcap_io import iter_messages
 from tests.conftest import REPO
 
 
-def test_demo_runs_records_and_meets_its_accuracy(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "batch_ms, imu, fused", [(0, "imu/thigh_right", "angle/knee_right/fused"),
+                             (10, "imu/thigh_right/batch", "angle/knee_right/fused/batch")]
+)  # fmt: skip
+def test_demo_runs_records_and_meets_its_accuracy(
+    tmp_path: Path, batch_ms: int, imu: str, fused: str
+) -> None:
     out, summary = tmp_path / "demo", tmp_path / "summary.json"
     r = subprocess.run(
         [
@@ -28,6 +36,8 @@ def test_demo_runs_records_and_meets_its_accuracy(tmp_path: Path) -> None:
             "--summary-json",
             str(summary),
             "--quiet",
+            "--batch-ms",
+            str(batch_ms),
         ],
         cwd=REPO,
         capture_output=True,
@@ -42,9 +52,9 @@ def test_demo_runs_records_and_meets_its_accuracy(tmp_path: Path) -> None:
         assert s["rmse_without_camera_deg"] <= 3.0, (joint, s)
     topics = {m.topic for m in iter_messages(out / "session.mcap")}
     for needed in (
-        "imu/thigh_right",
+        imu,
         "skeleton/kinect0",
-        "angle/knee_right/fused",
+        fused,
         "truth/knee_right",
         "calib/knee_right",
     ):
