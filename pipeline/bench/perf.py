@@ -1078,10 +1078,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["filter", "latency", "throughput", "offline", "recording", "memory"],
         help="run only this measurement (repeatable)",
     )
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=Sizes.batch,
+        metavar="N",
+        help=f"samples per IMU message of the batched runs (a driver's batch_ms at 1 kHz; "
+        f"default {Sizes.batch})",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     sz = Sizes.quick() if args.quick else Sizes()
+    sz.batch = getattr(args, "batch", sz.batch)
+    if sz.batch < 2:
+        raise ValueError(
+            f"--batch must be >= 2 (the per-sample runs are beside it), got {sz.batch}"
+        )
     t0 = time.monotonic()
 
     def log(line: str) -> None:
