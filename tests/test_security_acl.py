@@ -338,9 +338,17 @@ def test_hub_a_cannot_see_or_forge_liveliness_of_b(net: Net) -> None:
         wait_for(lambda: clinic_seen.has(f"{B}/alive/imu-thigh"))
         wait_for(lambda: clinic_seen.has(f"{A}/alive/marker"))
         assert not clinic_seen.has(f"{B}/alive/forged")
-        got = [
-            str(r.ok.key_expr) for r in net.clinic.liveliness().get(f"{B}/**", timeout=1.0) if r.ok
-        ]
+        got: list[str] = []
+
+        def clinic_lists() -> bool:  # a get can time out on a loaded machine: ask again
+            got[:] = [
+                str(r.ok.key_expr)
+                for r in net.clinic.liveliness().get(f"{B}/**", timeout=1.0)
+                if r.ok
+            ]
+            return bool(got)
+
+        wait_for(clinic_lists)
         assert got == [f"{B}/alive/imu-thigh"]
         # A cannot list B's tokens
         a_list = [
