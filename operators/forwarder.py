@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import heapq
 import logging
 import os
 import struct
@@ -134,12 +135,38 @@ _HEAD = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
 
 
+#: publish times further apart than this split a chunk's span in two
+SPAN_GAP_NS = 1_000_000_000
+
+
 @dataclass
 class _Chunk:
     offset: int  # of the chunk's record body in the file
     length: int
-    pub_min: int
-    pub_max: int
+    #: the publish times of its messages, as disjoint spans ``(first, last)``,
+    #: oldest first: a chunk of the clinic's recording written while it catches
+    #: up holds samples of now and republished ones of minutes ago, and a
+    #: query for neither time need not read it
+    spans: list[tuple[int, int]]
+
+    def start_in(self, t_from: int, t_to: int) -> int | None:
+        """The earliest publish time this chunk may hold in [t_from, t_to], or
+        None when it holds none there."""
+        for lo, hi in self.spans:
+            if hi >= t_from and lo <= t_to:
+                return max(lo, t_from)
+        return None
+
+
+def _spans(times: list[int]) -> list[tuple[int, int]]:
+    times.sort()
+    out: list[tuple[int, int]] = []
+    for t in times:
+        if out and t - out[-1][1] <= SPAN_GAP_NS:
+            out[-1] = (out[-1][0], t)
+        else:
+            out.append((t, t))
+    return out
 
 
 @dataclass
@@ -242,58 +269,105 @@ class RecordingIndex:
 
     def _index_chunk(self, f: _File, body: bytes, offset: int) -> None:
         data = self._records(body)
-        lo, hi = 2**64, -1
+        times: list[int] = []
         p, end = 0, len(data)
         while p < end:
             op, n = _HEAD.unpack_from(data, p)
             b = p + _HEAD.size
             if op == _OP_MESSAGE:
-                pub = _MSG.unpack_from(data, b)[3]
-                lo, hi = min(lo, pub), max(hi, pub)
+                times.append(_MSG.unpack_from(data, b)[3])
             elif op == _OP_CHANNEL:
                 self._channel(f, data[b : b + n])
             p = b + n
-        if hi >= 0:
-            f.chunks.append(_Chunk(offset, len(body), lo, hi))
+        if times:
+            f.chunks.append(_Chunk(offset, len(body), _spans(times)))
 
-    def messages(self, want: Range) -> Iterator[tuple[str, int, bytes]]:
-        """``(key, t_ns, payload)`` in ``want``, sorted by ``t_ns`` (ties in file order)."""
+    def messages(self, want: Range, limit: int | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """``(key, t_ns, payload)`` in ``want``, sorted by ``t_ns`` (ties in file order).
+
+        Only the chunks with a span of publish times in the range are read.
+        With ``limit``: at least the ``limit`` oldest (all, when there are
+        fewer), reading no more chunks than that needs. Chunks are read by
+        their earliest publish time in the range, and the reading stops once
+        ``limit`` messages are found and the next chunk starts after the
+        ``limit``-th oldest of them. A page of a catch-up thus reads about a page of the
+        recording, not everything after it: without the limit a 10-minute
+        outage (≈ 1.2 M messages, 60 pages) was quadratic in its length.
+        """
         self.refresh()
+        todo = sorted(
+            (start, fi, c.offset, f, c)
+            for fi, f in enumerate(self._files.values())
+            for c in f.chunks
+            if (start := c.start_in(want.t_from, want.t_to)) is not None
+        )
         matches: dict[str, bool] = {}
-        found: list[tuple[int, int, str, bytes]] = []
-        order = 0
-        for f in self._files.values():
-            chunks = [c for c in f.chunks if c.pub_max >= want.t_from and c.pub_min <= want.t_to]
-            if not chunks:
-                continue
-            try:
-                with open(f.path, "rb") as fh:
-                    for c in chunks:
+        found: list[tuple[int, int, int, int, str, bytes]] = []
+        handles: dict[Path, Any] = {}
+        try:
+            for start, fi, _off, f, c in todo:
+                if limit is not None and len(found) >= limit:
+                    nth = heapq.nsmallest(limit, (m[0] for m in found))[-1]
+                    if start > nth:
+                        break  # every message up to the limit-th oldest is read
+                try:
+                    fh = handles.get(f.path)
+                    if fh is None:
+                        fh = handles[f.path] = open(f.path, "rb")  # noqa: SIM115 - closed below
+                    fh.seek(c.offset)
+                    data = self._records(fh.read(c.length))
+                    found.extend(self._matching(f, fi, c.offset, data, want, matches))
+                except (OSError, ValueError, struct.error, zstandard.ZstdError) as e:
+                    self.errors[type(e).__name__] += 1
+                    log.warning("forwarder: reading %s at %d: %s", f.path, c.offset, e)
+        finally:
+            for fh in handles.values():
+                fh.close()
+        found.sort(key=lambda m: m[:4])
+        for pub, _fi, _off, _pos, topic, payload in found:
+            yield topic, pub, payload
+
+    def count_new(self, want: Range, seen: set[tuple[Path, int]]) -> int:
+        """How many messages in ``want`` the chunks not in ``seen`` hold (they
+        are added to it): a watcher's running count of a growing recording,
+        each chunk read once (a written chunk never changes)."""
+        self.refresh()
+        n = 0
+        for fi, f in enumerate(self._files.values()):
+            for c in f.chunks:
+                if (f.path, c.offset) in seen or c.start_in(want.t_from, want.t_to) is None:
+                    continue
+                try:
+                    with open(f.path, "rb") as fh:
                         fh.seek(c.offset)
                         data = self._records(fh.read(c.length))
-                        p, end = 0, len(data)
-                        while p < end:
-                            op, n = _HEAD.unpack_from(data, p)
-                            b = p + _HEAD.size
-                            if op == _OP_MESSAGE:
-                                cid, _seq, _log, pub = _MSG.unpack_from(data, b)
-                                if want.t_from <= pub <= want.t_to:
-                                    topic, serve = f.channels.get(cid, ("", False))
-                                    ok = matches.get(topic)
-                                    if ok is None:
-                                        ok = matches[topic] = serve and keys.intersects(
-                                            want.keyexpr, topic
-                                        )
-                                    if ok:
-                                        found.append((pub, order, topic, data[b + 22 : b + n]))
-                                        order += 1
-                            p = b + n
-            except (OSError, ValueError, struct.error, zstandard.ZstdError) as e:
-                self.errors[type(e).__name__] += 1
-                log.warning("forwarder: reading %s: %s", f.path, e)
-        found.sort(key=lambda m: (m[0], m[1]))
-        for pub, _, topic, payload in found:
-            yield topic, pub, payload
+                    n += sum(1 for _ in self._matching(f, fi, c.offset, data, want, {}))
+                except (OSError, ValueError, struct.error, zstandard.ZstdError) as e:
+                    self.errors[type(e).__name__] += 1
+                    continue
+                seen.add((f.path, c.offset))
+        return n
+
+    @staticmethod
+    def _matching(
+        f: _File, fi: int, offset: int, data: bytes, want: Range, matches: dict[str, bool]
+    ) -> Iterator[tuple[int, int, int, int, str, bytes]]:
+        """The messages of one decompressed chunk in ``want``: (publish time,
+        file, chunk, position: the sort key; key, payload)."""
+        p, end = 0, len(data)
+        while p < end:
+            op, n = _HEAD.unpack_from(data, p)
+            b = p + _HEAD.size
+            if op == _OP_MESSAGE:
+                cid, _seq, _log, pub = _MSG.unpack_from(data, b)
+                if want.t_from <= pub <= want.t_to:
+                    topic, serve = f.channels.get(cid, ("", False))
+                    ok = matches.get(topic)
+                    if ok is None:
+                        ok = matches[topic] = serve and keys.intersects(want.keyexpr, topic)
+                    if ok:
+                        yield pub, fi, offset, p, topic, data[b + 22 : b + n]
+            p = b + n
 
 
 def _served(topic: str) -> bool:
@@ -336,7 +410,7 @@ class ServeCore(Core):
     def answer(self, selector: str) -> Outputs:
         want = parse_selector(selector, max_limit=self.limit)
         self.queries += 1
-        for n, (key, _t, payload) in enumerate(self.index.messages(want)):
+        for n, (key, _t, payload) in enumerate(self.index.messages(want, want.limit)):
             if n >= want.limit:
                 break
             self.served += 1
@@ -709,12 +783,15 @@ class CatchUpSource(Core):
                 self.core.presence(key, value, t)
 
     def _fetch(self, session: Any, io: SourceIO, want: Range) -> None:
+        """One page: the hub's replies first (at most ``limit``, oldest
+        first), then what the clinic's recording holds in the span they
+        cover, then the new ones republished. Reading the clinic's
+        recording over the page's span, not the whole range left, keeps a
+        page's cost that of a page (a 10-minute outage is some 60 pages)."""
         import zenoh
 
         t0 = time.monotonic()
-        held = Range(want.keyexpr, want.t_from, want.t_to, 2**62)
-        self.core.begin(want, self.recording.messages(held))
-        n, last_t, new = 0, None, 0
+        page: list[tuple[str, bytes, int | None]] = []
         try:
             # every reply, not the latest per key (zenoh's default consolidation)
             replies = session.get(
@@ -726,27 +803,32 @@ class CatchUpSource(Core):
                 if reply.ok is None:
                     continue
                 key, payload = str(reply.ok.key_expr), reply.ok.payload.to_bytes()
-                n += 1
-                _i, t_ns, _s = ident(_kind(key), payload)
-                if t_ns is not None:
-                    last_t = t_ns if last_t is None else max(last_t, t_ns)
-                if self.core.reply(want, key, payload):
-                    io.publish(key, payload)
-                    new += 1
+                page.append((key, payload, ident(_kind(key), payload)[1]))
         except zenoh.ZError as e:
             log.warning("%s: catch-up query %s failed: %s", self.name, want.selector(), e)
             self.core.failed(want, time.time_ns())
             return
-        if n == 0:
+        if not page:
             log.warning("%s: no reply to %s; asking again", self.name, want.selector())
             self.core.failed(want, time.time_ns())
             return
-        self.core.finished(want, n, last_t, time.time_ns())
+        times = [t for _k, _p, t in page if t is not None]
+        last_t = max(times) if times else None
+        # a reply without t_ns is matched over the whole range, as before
+        span_to = last_t if last_t is not None and len(times) == len(page) else want.t_to
+        held = Range(want.keyexpr, want.t_from, min(span_to, want.t_to), 2**62)
+        self.core.begin(want, self.recording.messages(held))
+        new = 0
+        for key, payload, _t in page:
+            if self.core.reply(want, key, payload):
+                io.publish(key, payload)
+                new += 1
+        self.core.finished(want, len(page), last_t, time.time_ns())
         log.warning(
             "%s: caught up %d of %d replies for %s in %.2f s",
             self.name,
             new,
-            n,
+            len(page),
             want.selector(),
             time.monotonic() - t0,
         )

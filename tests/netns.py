@@ -4,6 +4,12 @@ Topology: one "clinic" namespace and one per hub, each hub joined to the
 clinic by its own veth pair: hub i is 10.231.i.2/24, the clinic's end of
 that link 10.231.i.1/24. Addresses exist only inside the namespaces; nothing
 is added to the host's own network. Needs root and iproute2.
+
+Every namespace gets the TCP setting of deploy/sysctl/60-jointflow-tcp.conf
+(``net.ipv4.tcp_retries2``, a per-namespace sysctl), as the machines it stands
+for have: without it a hub whose TLS link died with data unsent reconnects
+only at the kernel's next retransmission after the link is back, up to
+2 minutes later (docs/deployment.md, "Outages and catch-up").
 """
 
 from __future__ import annotations
@@ -31,8 +37,22 @@ def unavailable() -> str | None:
     return None
 
 
+#: deploy/sysctl/60-jointflow-tcp.conf
+SYSCTL = {"net.ipv4.tcp_retries2": "4"}
+
+
 def _ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
+
+
+def _sysctl(ns: str) -> None:
+    for name, value in SYSCTL.items():
+        subprocess.run(
+            ["ip", "netns", "exec", ns, "sysctl", "-q", "-w", f"{name}={value}"],
+            check=True,
+            capture_output=True,
+            timeout=10,
+        )
 
 
 @dataclass
@@ -65,12 +85,14 @@ def topology(hubs: Sequence[str]) -> Iterator[Topology]:
         _ip("netns", "add", clinic)
         made.append(clinic)
         _ip("-n", clinic, "link", "set", "lo", "up")
+        _sysctl(clinic)
         topo = Topology(clinic)
         for i, hub in enumerate(hubs, start=1):
             ns = f"jf-test-{tag}-{i}"
             _ip("netns", "add", ns)
             made.append(ns)
             _ip("-n", ns, "link", "set", "lo", "up")
+            _sysctl(ns)
             hub_if, clinic_if = f"jfh{i}", f"jfc{i}"
             # created inside the hub namespace, so no name ever lands in the host's
             _ip("-n", ns, "link", "add", hub_if, "type", "veth", "peer", "name", clinic_if)

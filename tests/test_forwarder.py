@@ -167,3 +167,96 @@ def test_replayed_samples_coming_back_live_are_not_a_gap() -> None:
         core.live(f"{P}/imu/thigh", imu(2000 + i, 50 + i / 100), 100 * S)
     core.live(f"{P}/imu/thigh", imu(1010, 100.1), 100 * S)
     assert core.due(10**12 * S) == []
+
+
+def test_a_page_reads_about_a_page_of_the_recording(tmp_path: Path) -> None:
+    """Regression (issue 8, the 10-minute outage): a page of ``limit`` replies
+    read every chunk after its start, so catching up N pages read the
+    recording N times over and a 10-minute cut never caught up in time."""
+    out = tmp_path / "home.mcap"
+    with McapSink(out) as sink:
+        for i in range(2000):
+            t = 10 + i / 100
+            sink.write(f"{P}/imu/thigh", imu(i, t), int(t * S))
+            sink.write(f"{P}/angle/knee_right/fused", angle(t), int(t * S))
+            if i == 1234:  # a late sample: recorded in a later chunk than its time
+                sink.write(f"{P}/imu/shank", imu(0, 10.005, "shank"), int(10.005 * S))
+            if i % 100 == 99:
+                sink.flush()  # 20 chunks of 1 s
+    index = RecordingIndex(lambda: [out])
+    reads = 0
+    records = index._records
+
+    def counted(body: bytes) -> bytes:
+        nonlocal reads
+        reads += 1
+        return records(body)
+
+    index.refresh()
+    index._records = counted  # type: ignore[method-assign]
+    everything = Range(f"{P}/**", 0, 2**62)
+    full = list(index.messages(everything))
+    assert reads == 20 and len(full) == 4001
+    for start, limit in [(0, 150), (int(10.005 * S), 150), (int(15.5 * S), 1000), (0, 10_000)]:
+        want = Range(f"{P}/**", start, 2**62)
+        reads = 0
+        page = list(index.messages(want, limit))
+        expected = [m for m in full if m[1] >= start]
+        assert page[:limit] == expected[:limit]
+        # the chunks of the page, the late sample's, and one more at most
+        assert reads <= min(20, limit // 200 + 3), (start, limit, reads)
+    core = ServeCore("forwarder", keyexpr=f"{P}/**", index=index, limit=150)
+    reads = 0
+    replies = list(core.answer(everything.selector()))
+    assert replies == [(k, p) for k, _t, p in full[:150]] and reads <= 3
+
+
+def test_a_chunk_of_now_and_of_minutes_ago_is_read_only_for_those_times(tmp_path: Path) -> None:
+    """The clinic's recording while it catches up: each chunk holds live
+    samples (now) and republished ones (minutes ago). A page's look at what
+    the clinic holds must not read every such chunk (regression: each page
+    of a 10-minute catch-up read all the chunks written since it began)."""
+    out = tmp_path / "clinic.mcap"
+    with McapSink(out) as sink:
+        for page in range(10):
+            for i in range(100):
+                now = 1000 + page + i / 100  # live
+                old = 100 + page * 10 + i / 10  # republished: 10 s of the cut a page
+                sink.write(f"{P}/imu/thigh", imu(100_000 + page * 100 + i, now), int(now * S))
+                sink.write(f"{P}/imu/shank", imu(page * 100 + i, old, "shank"), int(old * S))
+            sink.flush()
+    index = RecordingIndex(lambda: [out])
+    index.refresh()
+    reads = 0
+    records = index._records
+
+    def counted(body: bytes) -> bytes:
+        nonlocal reads
+        reads += 1
+        return records(body)
+
+    index._records = counted  # type: ignore[method-assign]
+    got = list(index.messages(Range(f"{P}/**", 150 * S, 159 * S)))
+    assert reads == 1 and len(got) == 91 and {k for k, _, _ in got} == {f"{P}/imu/shank"}
+    reads = 0
+    assert len(list(index.messages(Range(f"{P}/**", 500 * S, 900 * S)))) == 0 and reads == 0
+    reads = 0
+    assert len(list(index.messages(Range(f"{P}/**", 1000 * S, 2000 * S)))) == 1000 and reads == 10
+
+
+def test_count_new_reads_each_chunk_once(tmp_path: Path) -> None:
+    out = tmp_path / "clinic.mcap"
+    sink = McapSink(out)
+    index = RecordingIndex(lambda: [out])
+    want = Range(f"{P}/imu/*", 10 * S, 20 * S)
+    seen: set[tuple[Path, int]] = set()
+    for i in range(50):
+        sink.write(f"{P}/imu/thigh", imu(i, 5 + i / 5), int((5 + i / 5) * S))  # 5 … 14.8 s
+    sink.flush()
+    assert index.count_new(want, seen) == 25 and index.count_new(want, seen) == 0
+    for i in range(50, 100):
+        sink.write(f"{P}/imu/thigh", imu(i, 5 + i / 5), int((5 + i / 5) * S))  # 15 … 24.8 s
+    sink.flush()
+    assert index.count_new(want, seen) == 26 and len(seen) == 2
+    sink.close()
+    assert sum(1 for _ in index.messages(want)) == 51

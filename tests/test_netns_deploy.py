@@ -99,6 +99,19 @@ def _gaps_ms(path: Path, key: str, t0: int, t1: int) -> tuple[int, float, float]
     return len(ts), biggest(ts), biggest(logs)
 
 
+def _arrivals(path: Path, prefix: str, t_cut: int, t_back: int) -> tuple[int, int]:
+    """When ``prefix``'s samples came live again after the link's return (the
+    first IMU sample at the clinic sampled and received after it), and when
+    the last message of the cut (sampled in it) was recorded: log times, ns."""
+    back, done = 2**63, 0
+    for m in iter_messages(path, topics=lambda t: t.startswith(prefix + "/")):
+        if t_cut <= m.publish_ns <= t_back:
+            done = max(done, m.log_ns)
+        elif m.publish_ns > t_back and "/imu/" in m.topic:
+            back = min(back, m.log_ns)
+    return back, done
+
+
 def test_clinic_deployment_across_namespaces_with_home_outage(
     deployment: tuple[netns.Topology, Certs, Path],
 ) -> None:
@@ -191,12 +204,19 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
         # a little now and then, outage or not)
         mid = Range(f"{A}/imu/thigh_right", t_cut + 2 * 10**9, t_back - 2 * 10**9, 2**62)
         at_hub = RecordingIndex(lambda: recording_files(home_rec))
+        hub_n: list[int] = []  # the hub's recording of the cut is complete: counted once
+        seen: set[tuple[Path, int]] = set()
+        at_clinic = [0]  # counted as the clinic's recording grows, each chunk once
 
         def caught_up() -> bool:
-            hub_n = sum(1 for _ in at_hub.messages(mid))
-            return hub_n > 0 and sum(1 for _ in index.messages(mid)) >= hub_n
+            if not hub_n:
+                hub_n.append(sum(1 for _ in at_hub.messages(mid)))
+            time.sleep(1.0)
+            at_clinic[0] += index.count_new(mid, seen)
+            return hub_n[0] > 0 and at_clinic[0] >= hub_n[0]
 
-        took = _wait(caught_up, 120, "catch-up at the clinic")
+        # a page of 20 000 replies per query; 10 minutes are ~60 pages
+        took = _wait(caught_up, 120 + OUTAGE_S / 2, "catch-up at the clinic")
         print(f"the clinic had caught up {took:.1f} s after the link returned")
         time.sleep(3.0)
         for m, p in running.items():
@@ -250,6 +270,12 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
             if "/imu/" in key and t_cut + 1_000_000_000 < ts[0] < t_back
         ]
         print(f"IMU samples the hub recorded during the cut: {len(outage)}")
+        back, done = _arrivals(clinic_rec, A, t_cut, t_back)
+        print(
+            f"at the clinic: A live again {(back - t_back) / 1e9:.1f} s after the link returned, "
+            f"the last of the cut recorded {(done - t_back) / 1e9:.1f} s after it"
+        )
+        assert back - t_back < 5 * 10**9  # not the kernel's next retransmission (netns.SYSCTL)
         assert int(notes.get("caught_up", "0")) >= len(outage) > 0
 
         def missing(path: Path) -> dict[str, list[tuple[int, int]]]:
