@@ -116,6 +116,11 @@ def load(path: str | Path) -> Loaded:
         raise ValueError(f"{path}: {e}") from None
     for name in df.machines:
         keys.chunk(name, "machine name")
+    for expr in df.external:
+        try:
+            keys.keyexpr(expr, "external")
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
     return Loaded(df, path)
 
 

@@ -48,9 +48,12 @@ magnetometer is not imported (ImuSample has no field for it).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import hashlib
 import json
 import math
+import os
+import pickle
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -118,17 +121,66 @@ def _sha256(path: Path) -> str:
 
 
 def _loadmat(path: Path, variables: tuple[str, ...]) -> dict[str, Any]:
-    from scipy.io import loadmat
-
     if not path.is_file():
         raise FileNotFoundError(2, "No such file", str(path))
-    try:
-        data: dict[str, Any] = loadmat(str(path))
-    except Exception as e:  # scipy raises several types for a file that is not .mat
-        raise ImportError_(f"{path}: not a MATLAB .mat file ({e})") from None
+    data = _loadmat_isolated(path)
     missing = [v for v in variables if v not in data]
     if missing:
         raise ImportError_(f"{path}: no variable {', '.join(missing)} (is it the right file?)")
+    return data
+
+
+def _loadmat_isolated(path: Path) -> dict[str, Any]:
+    """scipy's ``loadmat`` of ``path`` in a forked child, its result sent back.
+
+    On a corrupted file scipy (1.17) can die of SIGSEGV inside its MATLAB 5
+    reader: one changed byte of a variable's header is enough (found by the
+    thorough fuzz run, docs/reliability.md). In a child, that is an
+    ``ImportError_`` naming the file, like any other file that is not .mat,
+    and not the end of ``jointflow import`` (or of whatever imported it). The
+    variables come back pickled (a dataset's .mat files are small). Where
+    there is no ``fork``, the reader runs in this process."""
+    from scipy.io import loadmat
+
+    if not hasattr(os, "fork"):
+        try:
+            return dict(loadmat(str(path)))
+        except Exception as e:  # scipy raises several types for a file that is not .mat
+            raise ImportError_(f"{path}: not a MATLAB .mat file ({e})") from None
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: only the reader, then out without any clean-up
+        try:
+            os.close(r)
+            faulthandler.disable()  # its crash is reported by the parent, in one line
+            try:
+                out: tuple[str, Any] = ("ok", dict(loadmat(str(path))))
+            except Exception as e:  # scipy raises several types for a file that is not .mat
+                out = ("error", str(e))
+            try:
+                blob = pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as e:
+                blob = pickle.dumps(("error", f"its variables cannot be passed on: {e}"))
+            with os.fdopen(w, "wb") as f:
+                f.write(blob)
+        finally:
+            os._exit(0)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        blob = f.read()
+    _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status):
+        raise ImportError_(
+            f"{path}: not a MATLAB .mat file (the reader died of signal "
+            f"{os.WTERMSIG(status)} on it)"
+        )
+    try:
+        kind, value = pickle.loads(blob)
+    except Exception:
+        raise ImportError_(f"{path}: not a MATLAB .mat file (the reader gave no result)") from None
+    if kind != "ok":
+        raise ImportError_(f"{path}: not a MATLAB .mat file ({value})")
+    data: dict[str, Any] = value
     return data
 
 
@@ -247,8 +299,12 @@ def read_utd(
     n, frames = len(d), k.shape[2]
     period_ns = round(1e9 / UTD_IMU_RATE_HZ)
     imu_t = [t0_ns + i * period_ns for i in range(n)]
-    acc = d[:, :3] * G_STANDARD
-    gyr = np.radians(d[:, 3:])
+    with np.errstate(over="ignore"):  # a finite but absurd value: refused below
+        acc = d[:, :3] * G_STANDARD
+        gyr = np.radians(d[:, 3:])
+    if not (np.isfinite(acc).all() and np.isfinite(gyr).all()):
+        # found by the thorough fuzz run: 1e308 g is finite, in m/s² it is not
+        raise ImportError_(f"{inertial}: d_iner holds values too large for m/s² or rad/s")
     span_ns = (n - 1) * period_ns
     skel_t = span_times(frames, t0_ns=t0_ns + skeleton_offset_ns, span_ns=span_ns)
     joints = [
@@ -384,6 +440,10 @@ class BroadTrial:
     movement: npt.NDArray[np.bool_]
 
 
+#: the sampling rates a BROAD file may state (the dataset's is 286 Hz)
+MIN_RATE_HZ, MAX_RATE_HZ = 0.1, 100_000.0
+
+
 def read_broad(path: Path, *, t0_ns: int = DEFAULT_T0_NS) -> BroadTrial:
     data = _loadmat(path, ("imu_acc", "imu_gyr", "opt_quat", "sampling_rate", "movement"))
     stem = path.name.removesuffix(".mat")
@@ -401,8 +461,11 @@ def read_broad(path: Path, *, t0_ns: int = DEFAULT_T0_NS) -> BroadTrial:
         raise ImportError_(f"{path}: imu_acc, imu_gyr, opt_quat, movement differ in length")
     if not (np.isfinite(acc).all() and np.isfinite(gyr).all()):
         raise ImportError_(f"{path}: imu_acc or imu_gyr holds NaN")
-    if not (math.isfinite(rate) and rate > 0):
-        raise ImportError_(f"{path}: sampling_rate = {rate!r}")
+    if not (math.isfinite(rate) and MIN_RATE_HZ <= rate <= MAX_RATE_HZ):
+        # a rate of 1e-300 Hz is finite and > 0, and its sample times are not
+        raise ImportError_(
+            f"{path}: sampling_rate = {rate!r}, not in [{MIN_RATE_HZ}, {MAX_RATE_HZ}] Hz"
+        )
     t = [t0_ns + round(i * 1e9 / rate) for i in range(n)]
     return BroadTrial(stem, subject, rate, t, acc, gyr, quat, movement)
 

@@ -42,7 +42,7 @@ def chunk(value: str, what: str) -> str:
 
 def _key(*parts: str) -> str:
     key = "/".join(parts)
-    zenoh.KeyExpr(key)  # raises on anything zenoh would refuse
+    keyexpr(key, "key")  # KeyError_ on anything zenoh would refuse (``jf/a/**/**``)
     return key
 
 
@@ -132,6 +132,19 @@ def parse(key: str) -> ParsedKey:
     return ParsedKey(site, subject, kind, tuple(rest), is_batch)
 
 
+def keyexpr(expr: str, what: str = "key expression") -> zenoh.KeyExpr:
+    """``expr`` as a zenoh key expression; ``KeyError_`` (a ValueError) naming
+    it when zenoh refuses it (``""``, ``a//b``, ``a/``, ``**/**`` …), so a
+    file that names one fails like any other bad value, not with zenoh's
+    ``ZError`` (found by the thorough fuzz run, docs/reliability.md)."""
+    try:
+        return zenoh.KeyExpr(expr)
+    except zenoh.ZError as e:
+        why = str(e).split(" at /", 1)[0]  # without zenoh's source file and line
+        raise KeyError_(f"{what} {expr!r} is not a valid zenoh key expression: {why}") from None
+
+
 def intersects(a: str, b: str) -> bool:
-    """Whether two key expressions can match a common key (zenoh's rule)."""
-    return bool(zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b)))
+    """Whether two key expressions can match a common key (zenoh's rule);
+    ``KeyError_`` when either is not a key expression."""
+    return bool(keyexpr(a).intersects(keyexpr(b)))

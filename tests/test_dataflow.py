@@ -141,6 +141,26 @@ def test_validate_refuses_an_input_that_matches_no_output(tmp_path: Path) -> Non
             "unknown field `rate`",
         ),
         ("site = [", "not valid TOML"),
+        # regressions (the thorough fuzz run, docs/reliability.md): a key
+        # expression zenoh refuses raised zenoh.ZError, not a ValueError
+        (
+            'site = "a"\nsubject = "b"\nexternal = [""]\nmachines = {}',
+            "external '' is not a valid zenoh key expression: Invalid Key Expr",
+        ),
+        (
+            'site = "a"\nsubject = "b"\nexternal = ["jf/a//b"]\nmachines = {}',
+            "external 'jf/a//b' is not a valid zenoh key expression",
+        ),
+        (
+            'site = "a"\nsubject = "b"\n[machines.m]\n'
+            'operators = [{name="rec", kind="recorder", params={out="r.mcap", keyexprs=["jf/"]}}]',
+            "operator 'rec': key expression 'jf/' is not a valid zenoh key expression",
+        ),
+        (
+            'site = "a"\nsubject = "**"\n[machines.m]\n'
+            'operators = [{name="rec", kind="recorder", params={out="r.mcap"}}]',
+            "operator 'rec': key 'jf/a/",  # **/** (a regular expression here): not canon
+        ),
     ],
 )
 def test_bad_dataflows_are_refused_with_a_clear_reason(

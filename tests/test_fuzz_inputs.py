@@ -416,15 +416,14 @@ def _utd_files() -> tuple[bytes, bytes]:
 
 
 UTD = _utd_files()
-BROAD = _mat_bytes(
-    {
-        "imu_acc": np.ones((30, 3)),
-        "imu_gyr": np.zeros((30, 3)),
-        "opt_quat": np.tile([1.0, 0, 0, 0], (30, 1)),
-        "sampling_rate": 100.0,
-        "movement": np.zeros(30, dtype=bool),
-    }
-)
+BROAD_VARIABLES: dict[str, Any] = {
+    "imu_acc": np.ones((30, 3)),
+    "imu_gyr": np.zeros((30, 3)),
+    "opt_quat": np.tile([1.0, 0, 0, 0], (30, 1)),
+    "sampling_rate": 100.0,
+    "movement": np.zeros(30, dtype=bool),
+}
+BROAD = _mat_bytes(BROAD_VARIABLES)
 
 
 @st.composite
@@ -473,11 +472,59 @@ def _in_child(call: Callable[[], object]) -> str:
     return out
 
 
-@pytest.mark.xfail(
-    strict=False,  # hypothesis finds it in most CI runs, not in every one
-    reason="scipy.io.loadmat (pipeline/importers.py _loadmat) can die of SIGSEGV on a "
-    "corrupted .mat file: not an ImportError_ but a crashed process",
+@pytest.mark.parametrize(
+    ("which", "offset", "value"),
+    [("utd-inertial", 184, 0x00), ("utd-inertial", 185, 0xFF), ("broad", 145, 0xFF)],
 )
+def test_regression_a_mat_file_that_crashes_scipy_is_an_import_error(
+    tmp_path: Path, which: str, offset: int, value: int
+) -> None:
+    """scipy 1.17's loadmat can die of SIGSEGV on these (one byte of a
+    variable's header changed; found by the thorough fuzz run). Whether it
+    does depends on what its reader finds in memory (30 of 30 tries of a
+    bare ``loadmat`` crashed, about half of them under pytest), hence a few
+    tries: the importer reads in a child process, so every try ends in an
+    ``ImportError_`` naming the file, and the caller lives on."""
+    files = {"utd-inertial": UTD[0], "broad": BROAD}
+    bad = bytearray(files[which])
+    bad[offset] = value
+    inertial, skeleton = tmp_path / "a22_s1_t1_inertial.mat", tmp_path / "a22_s1_t1_skeleton.mat"
+    inertial.write_bytes(bytes(bad) if which == "utd-inertial" else UTD[0])
+    skeleton.write_bytes(UTD[1])
+    broad = tmp_path / "01_trial.mat"
+    broad.write_bytes(bytes(bad) if which == "broad" else BROAD)
+    bad_file = broad if which == "broad" else inertial
+
+    def read() -> None:
+        try:
+            read_broad(broad) if which == "broad" else read_utd(inertial, skeleton)
+        except ImportError_ as e:
+            assert str(bad_file) in str(e), e
+            raise AssertionError("ok") from None  # reported back by _in_child
+        raise AssertionError("no error")
+
+    for _ in range(8):
+        assert _in_child(read) == "AssertionError('ok')"
+
+
+def test_regression_absurd_but_finite_values_are_an_import_error(tmp_path: Path) -> None:
+    """Found by the thorough fuzz run: 1e308 g is finite, in m/s² it is inf
+    (numpy's overflow, then a non-finite sample); a BROAD sampling_rate of
+    1e-300 Hz is finite and > 0, its sample times are not (OverflowError)."""
+    inertial, skeleton = tmp_path / "a22_s1_t1_inertial.mat", tmp_path / "a22_s1_t1_skeleton.mat"
+    d = np.zeros((40, 6))
+    d[7, 1] = 1e308
+    inertial.write_bytes(_mat_bytes({"d_iner": d}))
+    skeleton.write_bytes(UTD[1])
+    with pytest.raises(ImportError_, match=r"a22_s1_t1_inertial.mat: d_iner holds values too"):
+        read_utd(inertial, skeleton)
+    for rate in (1e-300, 1e300, 0.0):
+        broad = tmp_path / "01_trial.mat"
+        broad.write_bytes(_mat_bytes({**BROAD_VARIABLES, "sampling_rate": rate}))
+        with pytest.raises(ImportError_, match=r"01_trial.mat: sampling_rate = "):
+            read_broad(broad)
+
+
 @FILES
 @given(st.data())
 def test_fuzz_importers_on_corrupted_mat(tmp_path: Path, data: st.DataObject) -> None:

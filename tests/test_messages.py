@@ -141,6 +141,13 @@ def test_keys_build_parse_and_refuse() -> None:
     for foreign in ("jf/s/p/imu", "other/s/p/imu/u", "jf/s/p/colour/x", "jf/s/*/imu/u"):
         with pytest.raises(keys.KeyError_):
             keys.parse(foreign)
+    # regressions (the thorough fuzz run): zenoh's refusals are KeyError_ (a
+    # ValueError naming the expression), not zenoh.ZError
+    for a, b in [("", "jf/**"), ("jf/**", "jf//x"), ("jf/x/", "jf/**"), ("jf/**/**", "jf/x")]:
+        with pytest.raises(keys.KeyError_, match="is not a valid zenoh key expression"):
+            keys.intersects(a, b)
+    with pytest.raises(keys.KeyError_, match=r"key 'jf/s/\*\*/\*\*' is not a valid zenoh"):
+        keys.subject_all("s", "**")
 
 
 def test_default_bus_is_isolated() -> None:
