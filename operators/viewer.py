@@ -65,6 +65,7 @@ from pipeline.messages import (
     SkeletonFrame,
     decoder,
 )
+from pipeline.viewrelay import ViewFrame, view_key
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +122,9 @@ class ViewerParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     presence_timeout_s: float = 0.5
     band_sigma: float = 2.0
     skeleton: bool = True
+    #: live: the name of the view relay (pipeline/viewrelay.py) whose frames to
+    #: take instead of subscribing to the full-rate keys
+    relay: str | None = None
     save: str | None = None
     connect: str | None = None
 
@@ -304,11 +308,22 @@ class ViewerCore(Core):
         self.flush_s_total = 0.0
         self.flush_s_max = 0.0
         self.step_s_total = 0.0
+        self.frames = 0
+        self._frame_seqs: dict[str, tuple[int, int]] = {}  # relay's key -> (first, last) seq
+        self.relay_saturated = 0
 
     # -- the core interface ------------------------------------------------------------------
 
     def inputs(self) -> Sequence[Input]:
         root = f"jf/{self.params.site}/{self.params.subject}"
+        if (relay := self.params.relay) is not None:
+            # One frame per relay tick; a viewer that falls behind skips whole
+            # frames (counted as superseded) and never holds up the relay.
+            # Slot by slot (pipeline/viewrelay.py): up to 8 frames wait while the
+            # viewer is held up, bounded, before one is superseded. One relay by
+            # name: two relays of a subject would each carry every sample.
+            frames = view_key(self.params.site, self.params.subject, relay)
+            return (Input(frames, ViewFrame, queue="latest", max_bytes=1 << 24),)
         return (
             Input(f"{root}/angle/*/*", JointAngle, queue="latest"),
             Input(f"{root}/truth/*", JointAngle, queue="latest"),
@@ -318,6 +333,33 @@ class ViewerCore(Core):
         )
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if isinstance(msg, ViewFrame):
+            self._frame(key.rsplit("/", 1)[0], msg, recv_ns)
+            return ()
+        return self._step(key, msg, recv_ns)
+
+    def _frame(self, relay: str, frame: ViewFrame, recv_ns: int) -> None:
+        """A relay's frame: its samples, decoded as the direct inputs would be,
+        angles first so that a skeleton in the same frame finds them."""
+        self.frames += 1
+        first, last = self._frame_seqs.get(relay, (frame.seq, frame.seq))
+        self._frame_seqs[relay] = (min(first, frame.seq), max(last, frame.seq))
+        self.relay_saturated = max(self.relay_saturated, frame.saturated)
+        for key in sorted(frame.samples, key=_frame_order):
+            msg_type = _type_of(key)
+            if msg_type is None:
+                self.rejected["not a viewed key"] += 1
+                continue
+            decode = decoder(msg_type).decode
+            for raw in frame.samples[key]:
+                try:
+                    msg = decode(raw)
+                except msgspec.DecodeError:
+                    self.rejected["malformed"] += 1
+                    continue
+                self._step(key, msg, recv_ns)
+
+    def _step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         started = time.perf_counter()
         self.received += 1
         parts = key.split("/")
@@ -348,6 +390,13 @@ class ViewerCore(Core):
         self.step_s_total += time.perf_counter() - started
         return ()
 
+    @property
+    def frames_missed(self) -> int:
+        """Frames of the relays' sequences that never reached ``step`` (superseded
+        while the viewer was held up, or lost)."""
+        seen = sum(last - first + 1 for first, last in self._frame_seqs.values())
+        return max(0, seen - self.frames)
+
     def tick(self, now_ns: int) -> Outputs:
         self.flush()
         return ()
@@ -370,7 +419,15 @@ class ViewerCore(Core):
             "flush_ms_mean": f"{1e3 * self.flush_s_total / n:.3f}",
             "flush_ms_max": f"{1e3 * self.flush_s_max:.3f}",
             "step_us_mean": f"{1e6 * self.step_s_total / max(1, self.received):.2f}",
-        }
+        } | (
+            {
+                "frames": str(self.frames),
+                "frames_missed": str(self.frames_missed),
+                "relay_saturated": str(self.relay_saturated),
+            }
+            if self.params.relay is not None
+            else {}
+        )
 
     # -- buffering -----------------------------------------------------------------------------
 
@@ -470,6 +527,11 @@ class ViewerCore(Core):
                 self._camera_lost(key, cam)
 
     # -- sending ---------------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the recording stream now (importing rerun takes ~1 s): a live
+        viewer does it before it subscribes, so its first frames do not wait."""
+        self._stream()
 
     def _stream(self) -> Any:
         if self._rec is None:
@@ -771,18 +833,31 @@ _TYPES: dict[str, type[msgspec.Struct]] = {
 }
 
 
+def _type_of(key: str) -> type[msgspec.Struct] | None:
+    """The message type of a key the viewer shows, None for any other key."""
+    parts = key.split("/")
+    if len(parts) < 5 or parts[0] != "jf":
+        return None
+    kind = parts[3]
+    if kind == "diag" and not (len(parts) == 7 and parts[5] == "filter"):
+        return None
+    return _TYPES.get(kind)
+
+
+_ORDER = {"angle": 0, "truth": 1, "calib": 2, "diag": 3, "skeleton": 4}
+
+
+def _frame_order(key: str) -> tuple[int, str]:
+    parts = key.split("/")
+    return (_ORDER.get(parts[3], 5) if len(parts) > 3 else 5, key)
+
+
 def messages_for_viewer(
     records: Iterable[tuple[int, str, bytes]],
 ) -> Iterator[tuple[int, str, msgspec.Struct]]:
     """Decode what the viewer shows from (log time, key, payload), skipping the rest."""
     for log_ns, key, data in records:
-        parts = key.split("/")
-        if len(parts) < 5 or parts[0] != "jf":
-            continue
-        kind = parts[3]
-        if kind == "diag" and not (len(parts) == 7 and parts[5] == "filter"):
-            continue
-        msg_type = _TYPES.get(kind)
+        msg_type = _type_of(key)
         if msg_type is None:
             continue
         try:
@@ -839,11 +914,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-skeleton", action="store_true", help="leave out the 3D skeleton")
     parser.add_argument(
+        "--direct",
+        action="store_true",
+        help="live: subscribe to the full-rate keys even where a view relay is on the bus "
+        "(with --measure-overhead: no relay, the viewer subscribes to the full-rate keys)",
+    )
+    parser.add_argument(
+        "--relay-wait",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="live: how long to look for a view relay on the bus (default: 3 s)",
+    )
+    parser.add_argument(
         "--measure-overhead",
         type=float,
         default=None,
         metavar="S",
         help="measure the estimation's latency without/with a viewer, rounds of S seconds",
+    )
+    parser.add_argument(
+        "--measure-put-cost",
+        action="store_true",
+        help="measure what one put costs the publishing thread, by who else is subscribed",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        metavar="N",
+        help="with --measure-overhead: N counted pairs of rounds without/with the viewer "
+        "(default: 3)",
+    )
+    parser.add_argument(
+        "--max-other-cpu",
+        type=float,
+        default=0.1,
+        metavar="F",
+        help="with --measure-overhead: a pair of rounds in which other processes took more "
+        "than this share of the machine's CPU is not counted, and run again (default: 0.1)",
     )
     parser.add_argument(
         "--in-process",
@@ -864,15 +973,31 @@ RERUN_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 def main(args: argparse.Namespace) -> int:
     from pipeline.cli import UserError
 
+    if args.measure_put_cost:
+        import json
+
+        print(json.dumps(measure_put_cost(), indent=2))
+        return 0
     if args.measure_overhead is not None:
         import json
 
-        result = measure_overhead(round_s=args.measure_overhead, in_process=args.in_process)
+        result = measure_overhead(
+            round_s=args.measure_overhead,
+            rounds=args.rounds,
+            in_process=args.in_process,
+            direct=args.direct,
+            max_other_cpu=args.max_other_cpu,
+            progress=lambda line: print(line, file=sys.stderr, flush=True),
+        )
         print(json.dumps(result, indent=2))
-        ratio = max(result["p50_ratio"], result["p95_ratio"])
+        for i, pair in enumerate(result["pairs"]):
+            print(_pair_line(i, pair))
         print(
-            f"latency with viewer / without: p50 x{result['p50_ratio']:.3f}, "
-            f"p95 x{result['p95_ratio']:.3f} ({'within' if ratio <= 1.1 else 'OVER'} 10 %)"
+            f"latency with viewer / without ({result['viewer']}, {result['counted_pairs']} "
+            f"counted pairs of {args.measure_overhead:g} s rounds): "
+            f"p50 x{result['p50_ratio']:.3f} "
+            f"({'within' if result['p50_ratio'] <= 1.1 else 'OVER'} 10 %), "
+            f"p95 x{result['p95_ratio']:.3f}"
         )
         return 0
     # One --connect flag serves both: rerun viewer URLs and zenoh endpoints.
@@ -931,9 +1056,26 @@ def _run_live(args: argparse.Namespace, core: ViewerCore) -> int:
     if threading.current_thread() is threading.main_thread():
         stop_on_signals(stop)
     # A live viewer must never slow the estimation: on a machine that runs
-    # both, the scheduler serves the estimation first.
-    os.nice(10)
-    node = Node(options_from_args(args))
+    # both, the scheduler serves the estimation first (before any thread of
+    # zenoh or rerun exists, so that they all inherit it).
+    print(f"viewer: scheduled {lower_priority()}", flush=True)
+    bus = options_from_args(args)
+    node = Node(bus)
+    relay = None
+    if not args.direct and not bus.isolated:
+        relay = find_relay(node.session, args.site, args.subject, wait_s=args.relay_wait)
+    if relay is not None:
+        print(f"viewer: frames of the view relay {relay!r} (display rate)", flush=True)
+    elif not bus.isolated:
+        print(
+            "viewer: "
+            + ("--direct" if args.direct else "no view relay on the bus")
+            + ": subscribing to the full-rate keys (each of their puts costs the publisher; "
+            "see docs/viewing.md)",
+            flush=True,
+        )
+    core.params = msgspec.structs.replace(core.params, relay=relay)
+    core.open()
     site = args.site if args.site != "*" else "any"
     subject = args.subject if args.subject != "*" else "any"
     host = node.add(core, site=site, subject=subject)
@@ -943,11 +1085,43 @@ def _run_live(args: argparse.Namespace, core: ViewerCore) -> int:
     finally:
         node.stop()
     d = host.diagnostics()
+    frames = f", {core.frames} frames ({core.frames_missed} missed)" if relay is not None else ""
     print(
-        f"viewer: {d.received} messages, {sum(d.dropped.values())} superseded (newest-wins), "
-        f"buffer high water {core.pending_high_water} rows"
+        f"viewer: {core.received} messages{frames}, {sum(d.dropped.values())} superseded "
+        f"(newest-wins), buffer high water {core.pending_high_water} rows"
     )
     return 0
+
+
+def lower_priority() -> str:
+    """Run this thread (and the threads it starts) as ``SCHED_IDLE``: it gets a
+    core only when nothing else wants one, whichever terminal started it (a
+    nice value is weighed only within the terminal's own scheduling group
+    where autogroup is on). Falls back to nice 10; returns what it did."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    except (AttributeError, OSError):
+        os.nice(10)
+        return "at nice 10"
+
+
+def find_relay(session: Any, site: str, subject: str, *, wait_s: float = 3.0) -> str | None:
+    """The name of a view relay of ``site``/``subject`` on the bus (by its
+    liveliness token; the first by name if there are several), or None when
+    none answers within ``wait_s`` (the session may still be connecting)."""
+    from pipeline.viewrelay import token_key
+
+    selector = token_key(site, subject, "*")
+    deadline = time.monotonic() + wait_s
+    while True:
+        replies = session.liveliness().get(selector, timeout=0.5)
+        names = sorted(str(r.ok.key_expr).rsplit("/", 1)[1] for r in replies if r.ok is not None)
+        if names:
+            return names[0]
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.1)
 
 
 # -- measuring what the viewer costs the estimation ----------------------------------------
@@ -960,23 +1134,43 @@ def measure_overhead(
     round_s: float = 6.0,
     rounds: int = 3,
     in_process: bool = False,
+    direct: bool = False,
     warmup_s: float = 2.5,
+    quiet_wait_s: float = 120.0,
+    max_other_cpu: float = 0.1,
+    max_pairs: int | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """The estimation's latency without and with a live viewer, measured.
 
-    A node runs the estimation core on the adapter; a paced source publishes a
-    simulated session's IMU samples and camera frames in real time with
-    ``t_ns`` = the wall clock at publication; a probe takes latency = receive
-    time − ``t_ns`` of every ``angle/*/fused`` (after ``warmup_s``, which holds
-    the camera initialisation's re-run). Rounds alternate without and with the
-    viewer, so drift of the machine's load falls on both.
+    A node runs the estimation core on the adapter, listening on 127.0.0.1
+    only; a paced source publishes a simulated session's IMU samples and
+    camera frames in real time with ``t_ns`` = the wall clock at publication;
+    a probe takes latency = receive time − ``t_ns`` of every ``angle/*/fused``
+    (after ``warmup_s``, which holds the camera initialisation's re-run).
+    Rounds alternate without and with the viewer, a fresh node each round.
 
     The viewer is ``jointflow view --connect tcp/127.0.0.1:PORT --save X.rrd`` in
-    its own process (how it is used on a live demo: the node listens on
-    loopback only), or, with ``in_process``, a second core on the same node
-    (the worst case: it shares the interpreter, hence the GIL). Returns
-    p50/p95/mean latency (µs) per condition, their ratios and the viewer's
-    figures (messages, superseded by newest-wins, buffer high water).
+    its own process (how it is used on a live demo) and, in the rounds with
+    it, a view relay (pipeline/viewrelay.py) on the estimation's session, as
+    the live demo has: the viewer finds it and takes its frames, and whatever
+    the relay costs counts against the viewer. With ``direct`` there is no
+    relay and the viewer subscribes to the full-rate keys (``--direct``); with
+    ``in_process`` it is a second core on the same node (direct, sharing the
+    interpreter).
+
+    A shared machine: before each pair of rounds (without, with) the machine
+    is given up to ``quiet_wait_s`` to be idle, every round records the share
+    of the machine's CPU that went to other processes, and a pair in which
+    that share exceeded ``max_other_cpu`` in either round is reported but not
+    counted, and run again, up to ``max_pairs`` pairs in all (default
+    3 x ``rounds``). If no pair was quiet, all pairs are counted (and
+    ``counted_pairs`` says 0).
+
+    Returns per round n/p50/p95 (µs) and the CPU shares, per pair the ratios
+    and whether it counted, p50/p95/mean per condition over the counted
+    rounds and their ratios, and the viewer's figures (messages, frames,
+    superseded by newest-wins, buffer high water).
     """
     import tempfile
 
@@ -996,15 +1190,16 @@ def measure_overhead(
     )
     events = sim.events()
     tmp = tempfile.mkdtemp(prefix="jf-viewer-overhead-")
-    results: dict[str, list[float]] = {"without": [], "with": []}
-    viewer_figures: list[str] = []
     dec = decoder(JointAngle)
-    for r in range(2 * rounds):
-        with_viewer = r % 2 == 1
+    use_relay = not direct and not in_process
+
+    def one_round(r: int, with_viewer: bool) -> tuple[list[float], dict[str, Any]]:
         port = _free_loopback_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         session = zenoh.open(build_config(BusOptions(listen=(endpoint,))))
-        node = Node(session)
+        # The node's view relay only in the rounds with a viewer: whatever it
+        # costs, idle or relaying, is counted against the viewer.
+        node = Node(session, view_relays=use_relay and with_viewer)
         node.add(EstimationCore("estimation", s, persist=False), site=s.site, subject=s.subject)
         viewer: ViewerCore | None = None
         child: subprocess.Popen[str] | None = None
@@ -1016,13 +1211,12 @@ def measure_overhead(
             )
             node.add(viewer, site=s.site, subject=s.subject)
         lat: list[float] = []
-        start_wall = time.time_ns()
-        warm_ns = start_wall + int(warmup_s * 1e9)
+        warm = [time.time_ns() + int(warmup_s * 1e9)]
 
-        def probe(sample: zenoh.Sample, lat: list[float] = lat, warm_ns: int = warm_ns) -> None:
+        def probe(sample: zenoh.Sample) -> None:
             now = time.time_ns()
             t_ns = dec.decode(sample.payload.to_bytes()).t_ns
-            if t_ns >= warm_ns:
+            if t_ns >= warm[0]:
                 lat.append((now - t_ns) / 1e3)
 
         sub = session.declare_subscriber(f"{keys.prefix(s.site, s.subject)}/angle/*/fused", probe)
@@ -1044,6 +1238,7 @@ def measure_overhead(
                     s.subject,
                     "--duration",
                     str(round_s + warmup_s + 30),
+                    *(["--direct"] if direct else []),
                 ],
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
@@ -1058,9 +1253,9 @@ def measure_overhead(
             else:
                 child.kill()
                 raise RuntimeError("the viewer process did not come up")
-            start_wall = time.time_ns()
-            warm_ns = start_wall + int(warmup_s * 1e9)
-            probe.__defaults__ = (lat, warm_ns)
+        start_wall = time.time_ns()
+        warm[0] = start_wall + int(warmup_s * 1e9)
+        cpu0 = _cpu_ticks(child.pid if child is not None else None)
         pubs: dict[str, Any] = {}
         first = events[0][0]
         for arrival, kind, msg in events:
@@ -1085,20 +1280,56 @@ def measure_overhead(
             pub.put(encode(out))
             if (now - start_wall) / 1e9 > round_s + warmup_s:
                 break
+        cpu1 = _cpu_ticks(child.pid if child is not None else None)
         time.sleep(0.2)
         sub.undeclare()  # type: ignore[no-untyped-call]
         for pub in pubs.values():
             pub.undeclare()
+        figures = ""
         if viewer is not None:
             viewer.close()
-            viewer_figures.append(json_notes(viewer.notes()))
+            figures = json_notes(viewer.notes())
         if child is not None:
             child.send_signal(2)  # SIGINT: the viewer flushes and prints its figures
             out_text, _ = child.communicate(timeout=20)
-            viewer_figures.append(out_text.strip().splitlines()[-1] if out_text.strip() else "")
+            figures = out_text.strip().splitlines()[-1] if out_text.strip() else ""
         node.stop()
         session.close()  # type: ignore[no-untyped-call]
-        results["with" if with_viewer else "without"] += lat
+        total, busy, own, other = (b - a for a, b in zip(cpu0, cpu1, strict=True))
+        a = np.asarray(lat) if lat else np.zeros(1)
+        return lat, {
+            "with": with_viewer,
+            "n": len(lat),
+            "p50_us": round(float(np.percentile(a, 50)), 1),
+            "p95_us": round(float(np.percentile(a, 95)), 1),
+            # shares of the whole machine's CPU (all cores) during the round
+            "estimation_cpu": round(own / max(1, total), 3),
+            "viewer_cpu": round(other / max(1, total), 3),
+            "other_cpu": round(max(0, busy - own - other) / max(1, total), 3),
+            **({"viewer": figures} if figures else {}),
+        }
+
+    pairs: list[dict[str, Any]] = []
+    lats: list[tuple[list[float], list[float]]] = []
+    limit = max_pairs if max_pairs is not None else 3 * rounds
+    while sum(p["counted"] for p in pairs) < rounds and len(pairs) < limit:
+        wait_for_quiet(quiet_wait_s)
+        lat0, without = one_round(2 * len(pairs), False)
+        lat1, with_ = one_round(2 * len(pairs) + 1, True)
+        quiet = max(without["other_cpu"], with_["other_cpu"]) <= max_other_cpu
+        pairs.append(
+            {
+                "without": without,
+                "with": with_,
+                "p50_ratio": round(with_["p50_us"] / max(1e-9, without["p50_us"]), 3),
+                "p95_ratio": round(with_["p95_us"] / max(1e-9, without["p95_us"]), 3),
+                "counted": quiet,
+            }
+        )
+        lats.append((lat0, lat1))
+        if progress is not None:
+            progress(_pair_line(len(pairs) - 1, pairs[-1]))
+    counted = [i for i, p in enumerate(pairs) if p["counted"]] or list(range(len(pairs)))
 
     def stats(x: list[float]) -> dict[str, float]:
         a = np.asarray(x) if x else np.zeros(1)
@@ -1109,15 +1340,150 @@ def measure_overhead(
             "mean_us": float(a.mean()),
         }
 
-    without, with_ = stats(results["without"]), stats(results["with"])
+    without_all = stats([v for i in counted for v in lats[i][0]])
+    with_all = stats([v for i in counted for v in lats[i][1]])
     return {
-        "viewer": "in process" if in_process else "own process",
-        "without": without,
-        "with": with_,
-        "p50_ratio": with_["p50_us"] / without["p50_us"],
-        "p95_ratio": with_["p95_us"] / without["p95_us"],
-        "viewer_figures": viewer_figures,
+        "viewer": "in process (direct)"
+        if in_process
+        else f"own process ({'direct' if direct else 'view relay'})",
+        "round_s": round_s,
+        "max_other_cpu": max_other_cpu,
+        "pairs": pairs,
+        "counted_pairs": sum(p["counted"] for p in pairs),
+        "without": without_all,
+        "with": with_all,
+        "p50_ratio": with_all["p50_us"] / without_all["p50_us"],
+        "p95_ratio": with_all["p95_us"] / without_all["p95_us"],
     }
+
+
+def measure_put_cost(*, n: int = 3000, rate_hz: float = 470.0, keys_n: int = 8) -> dict[str, Any]:
+    """What one ``put`` costs the publishing thread, by who else is subscribed.
+
+    A session listening on 127.0.0.1 puts one JointAngle payload on each of
+    ``keys_n`` keys ``n`` times at ``rate_hz`` (the estimation's pattern: a
+    burst of puts per IMU sample), with a little Python work between puts,
+    and times each ``put`` (wall clock and this thread's CPU). Conditions:
+    nobody else; a second session (connected over TCP loopback, a zenoh ring
+    channel: no Python per sample) subscribed to the keys, to other keys, or
+    to the keys with zenoh's egress ``downsampling`` at 30 Hz on the
+    publisher; and local ring-channel subscribers (what a view relay adds).
+    """
+    import zenoh
+
+    from pipeline.bus import BusOptions, build_config
+    from pipeline.messages import encode
+
+    names = [f"jf/m/p/angle/j{i}/fused" for i in range(keys_n)]
+    angles = "jf/m/p/angle/*/*"
+    payload = encode(JointAngle(1, "j0", "fused", 0.1, var_rad2=1e-3))
+    rule = {"key_expr": angles, "freq": 30.0}
+    ds = [{"flows": ["egress"], "messages": ["put"], "rules": [rule]}]
+    conditions: list[tuple[str, dict[str, Any], str | None, bool]] = [
+        ("alone", {}, None, False),
+        ("remote subscriber of the keys", {}, angles, False),
+        ("remote subscriber of other keys", {}, "jf/m/p/other/*", False),
+        (
+            "remote subscriber, egress downsampling 30 Hz",
+            {"downsampling": ds},
+            angles,
+            False,
+        ),
+        ("local ring subscribers (a view relay)", {}, None, True),
+    ]
+    out: dict[str, Any] = {}
+    for label, overrides, remote, local in conditions:
+        endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+        pub_s = zenoh.open(build_config(BusOptions(listen=(endpoint,), overrides=overrides)))
+        sub_s = zenoh.open(build_config(BusOptions(connect=(endpoint,)))) if remote else None
+        subs: list[Any] = []
+        if sub_s is not None and remote is not None:
+            subs.append(sub_s.declare_subscriber(remote, zenoh.handlers.RingChannel(1)))
+            deadline = time.monotonic() + 5
+            while not list(pub_s.info.peers_zid()) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.5)  # the subscription reaches the publisher
+        if local:
+            subs += [pub_s.declare_subscriber(k, zenoh.handlers.RingChannel(64)) for k in names]
+        pubs = [
+            pub_s.declare_publisher(
+                k,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            for k in names
+        ]
+        wall: list[int] = []
+        cpu: list[int] = []
+        t0 = time.perf_counter()
+        for i in range(n):
+            delay = t0 + i / rate_hz - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            for p in pubs:
+                sum(range(300))  # the step's own work between puts
+                c, w = time.thread_time_ns(), time.perf_counter_ns()
+                p.put(payload)
+                wall.append(time.perf_counter_ns() - w)
+                cpu.append(time.thread_time_ns() - c)
+        for entity in (*pubs, *subs):
+            entity.undeclare()
+        for sess in (sub_s, pub_s):
+            if sess is not None:
+                sess.close()  # type: ignore[no-untyped-call]
+        w_us, c_us = np.asarray(wall) / 1e3, np.asarray(cpu) / 1e3
+        out[label] = {
+            "cpu_us_mean": round(float(c_us.mean()), 2),
+            "wall_us_p50": round(float(np.percentile(w_us, 50)), 2),
+            "wall_us_p90": round(float(np.percentile(w_us, 90)), 2),
+            "wall_us_p99": round(float(np.percentile(w_us, 99)), 2),
+        }
+    return out
+
+
+def _pair_line(i: int, pair: dict[str, Any]) -> str:
+    wo, w = pair["without"], pair["with"]
+    return (
+        f"pair {i}: p50 {wo['p50_us']:.0f} -> {w['p50_us']:.0f} us "
+        f"(x{pair['p50_ratio']:.3f}), p95 {wo['p95_us']:.0f} -> {w['p95_us']:.0f} us "
+        f"(x{pair['p95_ratio']:.3f}); other processes "
+        f"{100 * wo['other_cpu']:.0f} %/{100 * w['other_cpu']:.0f} % CPU"
+        + ("" if pair["counted"] else " (not counted: the machine was busy)")
+    )
+
+
+def _cpu_ticks(child: int | None) -> tuple[int, int, int, int]:
+    """(all, busy) clock ticks of the machine, this process's and ``child``'s."""
+    with open("/proc/stat") as f:
+        fields = [int(x) for x in f.readline().split()[1:9]]
+    total = sum(fields)
+    busy = total - fields[3] - fields[4]  # not idle, not iowait
+    tck = os.sysconf("SC_CLK_TCK")
+    times = os.times()
+    own = round((times.user + times.system) * tck)
+    other = 0
+    if child is not None:
+        try:
+            with open(f"/proc/{child}/stat") as f:
+                rest = f.read().rsplit(")", 1)[1].split()
+            other = int(rest[11]) + int(rest[12])
+        except (OSError, IndexError, ValueError):
+            other = 0
+    return total, busy, own, other
+
+
+def wait_for_quiet(max_s: float, *, idle: float = 0.9, window_s: float = 2.0) -> bool:
+    """Wait up to ``max_s`` for a ``window_s`` in which the machine is at least
+    ``idle`` idle; False if it never was."""
+    deadline = time.monotonic() + max_s
+    while True:
+        t0, b0, _, _ = _cpu_ticks(None)
+        time.sleep(window_s)
+        t1, b1, _, _ = _cpu_ticks(None)
+        if 1 - (b1 - b0) / max(1, t1 - t0) >= idle:
+            return True
+        if time.monotonic() >= deadline:
+            return False
 
 
 def json_notes(notes: dict[str, str]) -> str:

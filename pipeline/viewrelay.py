@@ -1,0 +1,275 @@
+"""The view relay: what a live viewer shows, in ~30 frames a second, from the
+estimation's own process.
+
+Why: a viewer in another process that subscribes to the full-rate keys
+(``angle/*/*`` at the IMU rate, ``diag/*/filter/*``, ``truth/*``) makes every
+one of those ``put``s on the estimation's thread go out on a link: about 4 µs
+more CPU per ``put`` and a wake-up of zenoh's TX thread, with tails of
+100-200 µs on a 2-core machine. That, not the viewer's own work, was the
+estimation's +30-50 % latency (docs/viewing.md). zenoh's egress
+``downsampling`` does not remove it: its interceptor costs ~2.3 µs on every
+``put`` it sees, passed or dropped, and its rules limit a whole key
+expression, not each key.
+
+What the relay does instead, on the estimation's session:
+
+* it declares publishers on ``jf/{site}/{subject}/@view/{name}/{slot}`` and
+  waits, its thread asleep, for a subscriber to match them. ``@view`` is a
+  verbatim chunk: ``jf/{site}/{subject}/**`` (a recorder, an ACL rule) and
+  ``**`` never match it, so only a viewer that names it gets the frames and
+  they are never recorded;
+* while a viewer is there, one ring-channel subscriber per viewed key
+  expression keeps what the estimation publishes inside zenoh (no Python per
+  sample on the publishing thread: a local delivery into a ring, ~0.5 µs per
+  ``put``), and every ``period_s`` (1/30 s) one thread drains the rings and
+  publishes everything they held as one ``ViewFrame`` (the original payloads,
+  untouched, as raw JSON), so the link carries ~30 messages a second. Frame
+  ``seq`` goes on slot ``seq % slots`` (8): a viewer's newest-wins input keeps
+  one frame per key, so it holds up to 8 frames (~270 ms) while it is held up,
+  bounded, before it skips any;
+* when the last viewer goes, the rings are undeclared: without a viewer the
+  relay costs nothing but a declared publisher and its liveliness token.
+
+Each ring holds ``capacity`` samples (the oldest are dropped beyond): at the
+demo's rates (~1 100 angle samples/s) a tick holds ~40, so nothing is lost
+unless the relay thread is held up for a second; a ring found full at a
+drain is counted in ``saturated`` (the frame then misses the oldest samples
+of that tick). A viewer that falls behind by more than the slots loses whole
+frames (its newest-wins input; congestion control DROP on the frame
+publishers if the link backs up).
+
+``jointflow view`` (operators/viewer.py) looks for a relay's liveliness token
+(``alive/@view/{name}`` beside the estimation's) and takes the frames when
+there is one; otherwise it subscribes to the full-rate keys as before.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import msgspec
+import zenoh
+
+from pipeline import keys
+
+log = logging.getLogger(__name__)
+
+#: what a viewer shows, relative to ``jf/{site}/{subject}``
+VIEWED = ("angle/*/*", "truth/*", "calib/*", "skeleton/*", "diag/*/filter/*")
+VIEW_CHUNK = "@view"
+PERIOD_S = 1 / 30
+CAPACITY = 4096
+SLOTS = 8
+
+
+class ViewFrame(msgspec.Struct, frozen=True):
+    """What the relay publishes every period: the samples its rings held, by key,
+    in arrival order per key (each one the publisher's own payload, raw JSON)."""
+
+    t_ns: int
+    seq: int
+    samples: dict[str, list[msgspec.Raw]]
+    #: rings found full at a drain since the relay started (samples may be missing)
+    saturated: int = 0
+
+
+def view_key(site: str, subject: str, name: str, slot: str = "*") -> str:
+    """``jf/{site}/{subject}/@view/{name}/{slot}`` (``*`` allowed: a viewer's
+    subscription is ``view_key(site, subject, "*")``)."""
+    relay = keys.chunk(name, "relay")
+    return f"{keys.prefix(site, subject)}/{VIEW_CHUNK}/{relay}/{keys.chunk(slot, 'slot')}"
+
+
+def token_key(site: str, subject: str, name: str) -> str:
+    """The relay's liveliness token, ``jf/{site}/{subject}/alive/@view/{name}``
+    (not an operator's ``alive/{operator}``: ``alive/*`` never matches it)."""
+    return f"{keys.prefix(site, subject)}/alive/{VIEW_CHUNK}/{keys.chunk(name, 'relay')}"
+
+
+class ViewRelay:
+    """Relays the viewed keys of one subject at display rate, on ``session``.
+
+    ``start()`` declares the frame publisher, its matching listener and the
+    liveliness token, and a thread that sleeps until a viewer matches;
+    ``stop()`` undeclares everything. Give it the session of the process that
+    publishes the full-rate keys (the node of the estimation).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        site: str,
+        subject: str,
+        *,
+        name: str = "view",
+        viewed: Sequence[str] = VIEWED,
+        period_s: float = PERIOD_S,
+        capacity: int = CAPACITY,
+        slots: int = SLOTS,
+    ) -> None:
+        if not 0.001 <= period_s <= 1.0:
+            raise ValueError(f"period_s must be in 0.001..1, got {period_s!r}")
+        if capacity < 16:
+            raise ValueError(f"capacity must be >= 16, got {capacity!r}")
+        if not 1 <= slots <= 64:
+            raise ValueError(f"slots must be in 1..64, got {slots!r}")
+        self.session = session
+        self.name = name
+        self._site, self._subject = site, subject
+        self.key = view_key(site, subject, name, "*")
+        self.slots = slots
+        self._token_key = token_key(site, subject, name)
+        root = keys.prefix(site, subject)
+        self._viewed = [f"{root}/{v}" for v in viewed]
+        self.period_s = period_s
+        self.capacity = capacity
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._matching = False
+        self._thread: threading.Thread | None = None
+        self._pubs: list[zenoh.Publisher] = []
+        self._listener: Any = None
+        self._token: zenoh.LivelinessToken | None = None
+        self._rings: list[Any] = []
+        self.frames = 0
+        self.samples = 0
+        self.saturated = 0
+        self.activations = 0
+
+    # -- life cycle -----------------------------------------------------------------
+
+    def start(self) -> None:
+        self._pubs = [
+            self.session.declare_publisher(
+                view_key(self._site, self._subject, self.name, str(slot)),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.DROP,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            for slot in range(self.slots)
+        ]
+        # Called on status changes only (a viewer came, the last one went); a
+        # viewer subscribes to every slot, so the first one tells.
+        self._listener = self._pubs[0].declare_matching_listener(self._on_matching)
+        # A viewer was there first. (``matching_status`` is a MatchingStatus,
+        # although zenoh's stub says bool.)
+        status: Any = self._pubs[0].matching_status
+        if bool(getattr(status, "matching", status)):
+            self._matching = True
+            self._wake.set()
+        self._token = self.session.liveliness().declare_token(self._token_key)
+        self._thread = threading.Thread(target=self._main, name=f"relay:{self.name}", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 1.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self._close_rings()
+        for entity in (self._listener, self._token, *self._pubs):
+            if entity is not None:
+                _quietly(entity.undeclare)
+        self._token = self._listener = None
+        self._pubs = []
+
+    def __enter__(self) -> ViewRelay:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def active(self) -> bool:
+        return bool(self._rings)
+
+    def notes(self) -> dict[str, str]:
+        return {
+            "active": str(self.active),
+            "activations": str(self.activations),
+            "frames": str(self.frames),
+            "samples": str(self.samples),
+            "saturated": str(self.saturated),
+        }
+
+    # -- the relay thread -------------------------------------------------------------
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._matching = status.matching
+        self._wake.set()
+
+    def _main(self) -> None:
+        try:
+            while not self._stop.is_set():
+                if not self._rings:
+                    self._wake.wait()  # asleep while nobody watches
+                    self._wake.clear()
+                    if self._matching and not self._stop.is_set():
+                        self._open_rings()
+                    continue
+                next_t = time.monotonic() + self.period_s
+                self._relay()
+                if not self._matching:
+                    self._close_rings()
+                    continue
+                delay = next_t - time.monotonic()
+                if delay > 0 and self._stop.wait(delay):
+                    break
+        except Exception:
+            log.exception("view relay %s failed", self.name)
+
+    def _open_rings(self) -> None:
+        self.activations += 1
+        self._rings = [
+            self.session.declare_subscriber(k, zenoh.handlers.RingChannel(self.capacity))
+            for k in self._viewed
+        ]
+        log.info("view relay %s: a viewer is there, relaying %s", self.name, self._viewed)
+
+    def _close_rings(self) -> None:
+        rings, self._rings = self._rings, []
+        for ring in rings:
+            _quietly(ring.undeclare)
+        if rings:
+            log.info("view relay %s: no viewer, relay idle", self.name)
+
+    def _relay(self) -> None:
+        samples: dict[str, list[msgspec.Raw]] = {}
+        n = 0
+        for ring in self._rings:
+            try_recv = ring.try_recv
+            drained = 0
+            while (sample := try_recv()) is not None:
+                drained += 1
+                key = str(sample.key_expr)
+                raw = msgspec.Raw(sample.payload.to_bytes())
+                got = samples.get(key)
+                if got is None:
+                    samples[key] = [raw]
+                else:
+                    got.append(raw)
+            if drained >= self.capacity:
+                self.saturated += 1
+            n += drained
+        if not n or not self._pubs:
+            return
+        frame = ViewFrame(time.time_ns(), self.frames, samples, self.saturated)
+        try:
+            self._pubs[self.frames % self.slots].put(msgspec.json.encode(frame))
+        except zenoh.ZError as e:  # the session is closing
+            log.debug("view relay %s: frame not sent: %s", self.name, e)
+            return
+        self.frames += 1
+        self.samples += n
+
+
+def _quietly(call: Any) -> None:
+    try:
+        call()
+    except zenoh.ZError as e:
+        log.debug("undeclare: %s", e)
