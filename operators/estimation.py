@@ -64,7 +64,14 @@ import msgspec
 from operators.accel_angle import EXP_CAP, SegmentAngle, load_session, segment_angles
 from operators.gyro_integrator import Integrator
 from operators.joints import JointSpec, joint_specs, unit_axes
-from operators.kalman import CALIBRATING, HELD, INERTIAL, INERTIAL_UNCALIBRATED, JointFilter
+from operators.kalman import (
+    CALIBRATING,
+    HELD,
+    INERTIAL,
+    INERTIAL_UNCALIBRATED,
+    JointFilter,
+    kernel,
+)
 from operators.supervisor import SupervisorCore
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -168,6 +175,14 @@ class _Unit:
         ring, pend = self.ring, self.pending
         if ring is None or not pend:
             return
+        if kernel is not None:
+            ts, ws = zip(*pend, strict=True)
+            ths, self.th_int, self.t_prev, self.w_prev = kernel.integrate(
+                ts, ws, self.th_int, self.t_prev, self.w_prev
+            )
+            ring.extend(zip(ts, ths, strict=True))
+            pend.clear()
+            return
         tp, wp, th = self.t_prev, self.w_prev, self.th_int
         append = ring.append
         for t, w in pend:
@@ -195,29 +210,57 @@ class _Unit:
         return None
 
 
-def _batches(
-    j: _Joint, rows: list[tuple[Any, ...]], gyro: bool, accel: bool, fused: bool, diag: bool
-) -> list[Output]:
+class _Rows:
+    """One joint's results over a batch, column by column: per joint-sample the
+    time, θ_g, θ_a, r, then θ, P_θθ, y, NIS (θ None while the filter is not
+    ready) and the mode."""
+
+    __slots__ = ("mode", "nis", "p", "rj", "ta", "tg", "th", "ts", "y")
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        # new lists, not emptied ones: the messages built from them keep them
+        self.ts: list[int] = []
+        self.tg: list[float] = []
+        self.ta: list[float] = []
+        self.rj: list[float] = []
+        self.th: list[float | None] = []
+        self.p: list[float] = []
+        self.y: list[float] = []
+        self.nis: list[float] = []
+        self.mode: list[int] = []
+
+    def filtered(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        """The lists ``JointFilter.steps`` appends θ, P_θθ, y and NIS to."""
+        return self.th, self.p, self.y, self.nis  # type: ignore[return-value]
+
+
+def _batches(j: _Joint, c: _Rows, gyro: bool, accel: bool, fused: bool, diag: bool) -> list[Output]:
     """One joint's rows of a batch as batch messages: gyro and accel of every
     row, fused and the accelerometer corrections of the rows where the filter
     was ready (FilterDiagBatch per run of one mode)."""
-    ts, th_g, th_a, rs, th, p00, ys, nis, modes = (list(c) for c in zip(*rows, strict=True))
-    k, n, t = j.bkeys, j.name, ts[-1]
+    ts, rs, k, n, t = c.ts, c.rj, j.bkeys, j.name, c.ts[-1]
+    th, p00, ys, nis, modes = c.th, c.p, c.y, c.nis, c.mode
     out: list[Output] = []
     if gyro:
-        out.append((k["gyro"], JointAngleBatch(t, n, "gyro", ts, th_g)))
+        out.append((k["gyro"], JointAngleBatch(t, n, "gyro", ts, c.tg)))
     if accel:
-        out.append((k["accel"], JointAngleBatch(t, n, "accel", ts, th_a, rs)))
+        out.append((k["accel"], JointAngleBatch(t, n, "accel", ts, c.ta, rs)))
     if None in th:  # the filter became ready within the batch
         keep = [i for i, x in enumerate(th) if x is not None]
         if not keep:
             return out
-        ts, th, p00, ys, nis, rs, modes = (
-            [c[i] for i in keep] for c in (ts, th, p00, ys, nis, rs, modes)
-        )
+        ts, th, modes = [ts[i] for i in keep], [th[i] for i in keep], [modes[i] for i in keep]
+        p00, ys, nis, rs = ([col[i] for i in keep] for col in (p00, ys, nis, rs))
     if fused:
-        out.append((k["fused"], JointAngleBatch(ts[-1], n, "fused", ts, th, p00)))
+        out.append((k["fused"], JointAngleBatch(ts[-1], n, "fused", ts, th, p00)))  # type: ignore[arg-type]
     if diag:
+        if modes.count(modes[0]) == len(modes):  # one mode: one message
+            out.append((k["diag"], FilterDiagBatch(ts[-1], n, "accel", _MODES[modes[0]], ts, ys,
+                                                   nis, rs)))  # fmt: skip
+            return out
         lo = 0
         for hi in range(1, len(ts) + 1):
             if hi == len(ts) or modes[hi] != modes[lo]:
@@ -474,9 +517,8 @@ class EstimationCore(Core):
         p_calib = "calib" in pub
         init_rest, init_auto = self.init == "rest", self.init == "auto"
         rest_p0 = self._p0[0]
-        #: per joint, one row per joint-sample:
-        #: (t, θ_g, θ_a, r, θ, P_θθ, y, NIS, mode) — θ None while the filter is not ready
-        rows: list[list[tuple[Any, ...]]] = [[] for _ in u.joints]
+        #: per joint, its results over the batch (``_Rows``)
+        rows = [_Rows() for _ in u.joints]
         joints = [
             (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0, j.gyro, rows[k])
             for k, j in enumerate(u.joints)
@@ -488,6 +530,10 @@ class EstimationCore(Core):
 
         def unit(accs: Sequence[Vec3], gys: Sequence[Vec3]) -> tuple[list[float], ...]:
             """Eq. 3-5 (φ, r(f)) and the rate about the unit's axis, per sample."""
+            if fast is not None and kernel is not None:
+                phis, rs, ws = kernel.unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, EXP_CAP,
+                                           i_rot, s_rot, v_rot)  # fmt: skip
+                return phis, rs, ws
             if fast is not None:
                 phis = [_atan2(sn * a[i_n], sa * a[ia]) for a in accs]
                 rs = []
@@ -529,36 +575,39 @@ class EstimationCore(Core):
                     initialise(j, t, j.spec.rest_rad, rest_p0)
                     f.w = rate
                 f.step(t, rate, tas[m], rjs[m])
-                th_g = gyro.step(t, rate)
+                out.ts.append(t)
+                out.tg.append(gyro.step(t, rate))
+                out.ta.append(tas[m])
+                out.rj.append(rjs[m])
+                out.mode.append(j.mode)
                 if f.ready:
-                    out.append((t, th_g, tas[m], rjs[m], f.th, f.p00, f.last_y, f.last_nis,
-                                j.mode))  # fmt: skip
+                    out.th.append(f.th)
+                    out.p.append(f.p00)
+                    out.y.append(f.last_y)
+                    out.nis.append(f.last_nis)
                     if t >= j.due_ns:
                         due(j, t)
                 else:
-                    out.append((t, th_g, tas[m], rjs[m], None, 0.0, 0.0, 0.0, j.mode))
+                    out.th.append(None)
+                    out.p.append(0.0)
+                    out.y.append(0.0)
+                    out.nis.append(0.0)
                 m += 1
             while m < n:  # ready: in runs that end at the supervisor's next bookkeeping
                 e, limit = m, j.due_ns
                 while e < n - 1 and ts[e] < limit:
                     e += 1
                 e += 1
-                mode = j.mode
-                if e - m == 1:
-                    t, rate = ts[m], rates[m]
-                    f.step_accel(t, rate, tas[m], rjs[m])
-                    out.append((t, gyro.step(t, rate), tas[m], rjs[m], f.th, f.p00, f.last_y,
-                                f.last_nis, mode))  # fmt: skip
+                if m == 0 and e == n:
+                    tsr, rr, tr, rjr = ts, rates, tas, rjs
                 else:
-                    res: list[tuple[float, float, float, float]] = []
                     tsr, rr, tr, rjr = ts[m:e], rates[m:e], tas[m:e], rjs[m:e]
-                    f.steps(tsr, rr, tr, rjr, res)
-                    out += [
-                        (t, tg, ta, rj, th, p, y, nis, mode)
-                        for t, tg, ta, rj, (th, p, y, nis) in zip(
-                            tsr, gyro.run(tsr, rr), tr, rjr, res, strict=True
-                        )
-                    ]
+                f.steps(tsr, rr, tr, rjr, out.filtered())
+                out.ts += tsr
+                out.tg += gyro.run(tsr, rr)
+                out.ta += tr
+                out.rj += rjr
+                out.mode += [j.mode] * (e - m)
                 if ts[e - 1] >= j.due_ns:
                     due(j, ts[e - 1])
                 m = e
@@ -692,7 +741,7 @@ class EstimationCore(Core):
             out = calibs[:]
             calibs.clear()
             for j, _, _, _, _, _, _, jr in joints:
-                if jr:
+                if jr.ts:
                     out += _batches(j, jr, p_gyro, p_accel, p_fused, p_diag)
                     jr.clear()
             return out

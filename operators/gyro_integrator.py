@@ -20,10 +20,13 @@ import msgspec
 
 from operators.accel_angle import load_session
 from operators.joints import JointSpec, joint_specs, unit_axes
-from pipeline import keys
+from pipeline import keys, native
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import ImuSample, JointAngle
 from pipeline.session import Session
+
+#: ``Integrator.run`` compiled (operators/_kernel.c; None: the Python)
+kernel = native.load("operators._kernel")
 
 
 class Integrator:
@@ -45,6 +48,12 @@ class Integrator:
 
     def run(self, ts: Sequence[int], rates: Sequence[float]) -> list[float]:
         """``step`` of consecutive samples (the same sums in the same order)."""
+        if kernel is not None:
+            ths: list[float]
+            ths, self.theta, self.t_ns, self.rate = kernel.integrate(
+                ts, rates, self.theta, self.t_ns, self.rate
+            )
+            return ths
         th, tp, rp = self.theta, self.t_ns, self.rate
         out = []
         for t, w in zip(ts, rates, strict=True):

@@ -58,6 +58,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline import native
+
+#: ``steps`` and ``_run`` compiled (operators/_kernel.c; None: the Python below)
+kernel = native.load("operators._kernel")
+
 TAU = 2.0 * math.pi  # an angle's innovation is taken modulo a turn
 
 CALIBRATING = 0
@@ -81,6 +86,8 @@ State = tuple[int, float, float, float, float, float, float, float, float, float
 Entry = tuple[int, int, float, float, float, int, State | None]
 #: the snapshot of a new entry, until ``_run`` writes the state in
 _SNAP: State = (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+#: per IMU step θ, P_θθ, y, NIS (``steps``' and ``_run``'s ``out``)
+Columns = tuple[list[float], list[float], list[float], list[float]]
 
 
 def _state(s: Sequence[Any]) -> State:
@@ -438,29 +445,32 @@ class JointFilter:
         ws: Sequence[float],
         zs: Sequence[float],
         rs: Sequence[float],
-        out: list[tuple[float, float, float, float]] | None = None,
+        out: Columns | None = None,
     ) -> None:
         """``step`` of a ready filter for consecutive samples (``r`` < 0: no
         correction), in the current mode: the estimation operator's hot path.
-        With ``out``, (θ, P_θθ, y, NIS) after each sample is appended."""
-        hist = self.hist
-        lo = len(hist)
-        mode = self.mode
-        n = self.n_snap
-        t_snap = -1
-        for t, w, z, r in zip(ts, ws, zs, rs, strict=True):
-            n += 1
-            if n < SNAPSHOT_EVERY:
-                hist.append((t, _IMU, w, z, r, mode, None))
-            else:  # the state after this step is written in by _run
-                n = 0
-                t_snap = t
-                hist.append((t, _IMU, w, z, r, mode, _SNAP))
-        self.n_snap = n
-        self._run(lo, len(hist), True, out)
+        With ``out``, θ, P_θθ, y and NIS after each sample are appended to its lists."""
+        if kernel is not None:
+            t_snap = kernel.steps(self, ts, ws, zs, rs, out)
+        else:
+            hist = self.hist
+            lo = len(hist)
+            mode = self.mode
+            n = self.n_snap
+            t_snap = -1
+            for t, w, z, r in zip(ts, ws, zs, rs, strict=True):
+                n += 1
+                if n < SNAPSHOT_EVERY:
+                    hist.append((t, _IMU, w, z, r, mode, None))
+                else:  # the state after this step is written in by _run
+                    n = 0
+                    t_snap = t
+                    hist.append((t, _IMU, w, z, r, mode, _SNAP))
+            self.n_snap = n
+            self._run(lo, len(hist), True, out)
         if t_snap >= 0:
             self.t_snap = t_snap
-            if hist[0][0] < t_snap - 2 * self.hist_ns:  # amortised: see _settle
+            if self.hist[0][0] < t_snap - 2 * self.hist_ns:  # amortised: see _settle
                 self._trim(t_snap)
 
     def _run(
@@ -468,13 +478,18 @@ class JointFilter:
         lo: int,
         hi: int,
         refresh: bool,
-        out: list[tuple[float, float, float, float]] | None = None,
+        out: Columns | None = None,
     ) -> None:
         """Step the history entries ``lo:hi`` from the current state (each in
         its own mode; camera entries decided again); with ``refresh``, their
         snapshots (and camera decisions) are rewritten. The one place of the
         IMU step's arithmetic, for new samples (``steps``) and for a replay
         after a late frame alike, the state in locals between entries."""
+        if kernel is not None:
+            kernel.run(self, lo, hi, refresh, out)
+            return
+        if out is not None:
+            o_th, o_p, o_y, o_nis = (c.append for c in out)
         hist = self.hist
         q = self.q
         mode = -1
@@ -555,7 +570,10 @@ class JointFilter:
                     hist[k] = (t, kind, w, z, r, m,
                                (t_ns, w, th, b, e, p00, p01, p02, p11, p12, p22, pull))  # fmt: skip
                 if out is not None:
-                    out.append((th, p00, y, nis))
+                    o_th(th)
+                    o_p(p00)
+                    o_y(y)
+                    o_nis(nis)
             elif kind == _CAM:
                 self.t_ns, self.w = t_ns, w_h
                 self.th, self.b, self.e, self.pull = th, b, e, pull
@@ -564,11 +582,7 @@ class JointFilter:
                 if corrected:
                     self.last_y, self.last_nis, self.last_r = y, nis, r_c
                     corrected = False
-                self.mode, self.qm = m, q[m]
-                ra = r if r >= 0.0 else -r
-                ok = self._camera_now(t, z, ra)
-                if refresh:
-                    hist[k] = (t, kind, w, z, ra if ok else -ra, m, self.state())
+                self._camera_entry(k, refresh)
                 t_ns, w_h = self.t_ns, self.w
                 th, b, e, pull = self.th, self.b, self.e, self.pull
                 p00, p01, p02 = self.p00, self.p01, self.p02
@@ -580,6 +594,16 @@ class JointFilter:
         if corrected:
             self.last_y, self.last_nis, self.last_r = y, nis, r_c
             self.last_rejected = False
+
+    def _camera_entry(self, k: int, refresh: bool) -> None:
+        """The camera entry ``hist[k]`` met by ``_run``, decided again from the
+        current state (in its mode); with ``refresh``, the entry rewritten."""
+        t, kind, w, z, r, m, _ = self.hist[k]
+        self.set_mode(m)
+        ra = r if r >= 0.0 else -r
+        ok = self._camera_now(t, z, ra)
+        if refresh:
+            self.hist[k] = (t, kind, w, z, ra if ok else -ra, m, self.state())
 
     def _camera_now(self, t_ns: int, z: float, r: float) -> bool:
         self._predict(t_ns)

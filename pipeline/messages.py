@@ -26,12 +26,15 @@ and one cached decoder per type.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from functools import cache
 from operator import lt as _lt
 from typing import Any, Literal, TypeVar
 
 import msgspec
 from msgspec import UNSET, Struct, UnsetType
+
+from pipeline import native
 
 Vec3 = tuple[float, float, float]
 
@@ -48,6 +51,11 @@ Mode = Literal["calibrating", "inertial"]
 
 
 _isfinite = math.isfinite
+
+# a well-formed batch's checks in C (pipeline/_columns.c); the Python below
+# says what is wrong with the others (and is all there is with PURE_PYTHON)
+_c = native.load("pipeline._columns")
+_valid = None if _c is None else _c.valid
 
 
 def _finite(name: str, value: float) -> None:
@@ -230,6 +238,10 @@ class ImuBatch(Struct, frozen=True, gc=False):
     gyr_rad_s: list[Vec3]
 
     def __post_init__(self) -> None:
+        if _valid is not None and _valid(
+            self.ts_ns, self.t_ns, MAX_BATCH, (), (), (self.acc_m_s2, self.gyr_rad_s)
+        ):
+            return
         _columns(
             "ImuBatch",
             self.ts_ns,
@@ -262,6 +274,10 @@ class JointAngleBatch(Struct, frozen=True, gc=False):
     var_rad2: list[float] = []
 
     def __post_init__(self) -> None:
+        if _valid is not None and _valid(
+            self.ts_ns, self.t_ns, MAX_BATCH, (self.angle_rad,), (self.var_rad2,), ()
+        ):
+            return
         _columns(
             "JointAngleBatch",
             self.ts_ns,
@@ -302,6 +318,15 @@ class FilterDiagBatch(Struct, frozen=True, gc=False):
     rejected: list[bool] = []
 
     def __post_init__(self) -> None:
+        if (
+            _valid is not None
+            and len(self.rejected) in (0, len(self.ts_ns))
+            and _valid(
+                self.ts_ns, self.t_ns, MAX_BATCH, (self.innovation_rad, self.nis, self.r_rad2),
+                (), (),
+            )
+        ):  # fmt: skip
+            return
         _columns(
             "FilterDiagBatch",
             self.ts_ns,
@@ -359,9 +384,8 @@ M = TypeVar("M", bound=Struct)
 _encoder = msgspec.json.Encoder()
 
 
-def encode(msg: Struct) -> bytes:
-    """JSON bytes of a message (its own ``__post_init__`` already refused NaN)."""
-    return _encoder.encode(msg)
+#: JSON bytes of a message (its own ``__post_init__`` already refused NaN)
+encode: Callable[[Struct], bytes] = _encoder.encode
 
 
 @cache

@@ -98,7 +98,7 @@ def test_the_filter_over_a_batch_equals_it_step_by_step(mode: int) -> None:
     for _ in range(300):
         t += rnd.randint(800_000, 1_200_000)
         rows.append((t, rnd.gauss(0, 1), math.sin(t * 1e-9), 1e-3 * rnd.random()))
-    out: list[tuple[float, float, float, float]] = []
+    out: tuple[list[float], list[float], list[float], list[float]] = ([], [], [], [])
     for lo in range(0, 300, 37):
         chunk = rows[lo : lo + 37]
         a.steps(*zip(*chunk, strict=True), out)  # type: ignore[arg-type]
@@ -106,6 +106,6 @@ def test_the_filter_over_a_batch_equals_it_step_by_step(mode: int) -> None:
     for row in rows:
         b.step_accel(*row)
         want.append((b.th, b.p00, b.last_y, b.last_nis))
-    assert out == want
+    assert list(zip(*out, strict=True)) == want
     assert a.state() == b.state()
     assert a.snapshot() == b.snapshot()

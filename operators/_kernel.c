@@ -1,0 +1,562 @@
+/* The estimation's hot loops in C: the same arithmetic as their Python
+ * writing, in the same order, so that the results are bit-identical (IEEE
+ * doubles, no fused multiply-add: built with -ffp-contract=off; the libm's
+ * atan2, sqrt, exp and remainder, which Python's math module calls too).
+ *
+ *   unit(accs, gys, ...)        Eq. 3-5 and the rate about the unit's axis over
+ *                               a batch's columns (EstimationCore._unit_step's
+ *                               ``unit``, the signed-axes case)
+ *   steps(f, ts, ws, zs, rs, out)  JointFilter.steps: new IMU samples, Eq. 6 and
+ *                               the accelerometer correction, into the history
+ *   run(f, lo, hi, refresh, out)   JointFilter._run: history entries again (the
+ *                               replay after a late camera frame)
+ *   integrate(ts, ws, th, tp, wp)  ∫ω dt with the rate held from each sample to
+ *                               the next (gyro_integrator.Integrator.run, Eq. 2)
+ *
+ * operators/kalman.py is the reference: with JOINTFLOW_PURE_PYTHON=1 it does
+ * not use this module, and tests/test_kernel.py keeps the two in lockstep.
+ * The filter's state stays in the JointFilter object (read at a call's start,
+ * written at its end); a camera entry met by ``run`` is handed back to
+ * ``JointFilter._camera_entry``.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+
+#define SNAPSHOT_EVERY 8 /* operators/kalman.py: SNAPSHOT_EVERY */
+#define IMU 0
+#define CAM 1
+
+static const double TAU = 2.0 * M_PI; /* kalman.TAU */
+
+static PyObject *s_hist, *s_q, *s_mode, *s_n_snap, *s_t_ns, *s_w, *s_th, *s_b, *s_e, *s_pull,
+    *s_p00, *s_p01, *s_p02, *s_p11, *s_p12, *s_p22, *s_last_y, *s_last_nis, *s_last_r,
+    *s_last_rejected, *s_camera_entry;
+
+/* the filter's state between entries (JointFilter.state()) */
+typedef struct {
+    long long t_ns;
+    double w, th, b, e, pull, p00, p01, p02, p11, p12, p22;
+} State;
+
+/* one mode's constants (JointFilter.q[mode]) */
+typedef struct {
+    long mode;
+    double qth, qb, qe;
+    int hold_b, hold_e;
+} Mode;
+
+static int get_double(PyObject *o, PyObject *name, double *v) {
+    PyObject *x = PyObject_GetAttr(o, name);
+    if (x == NULL) return -1;
+    *v = PyFloat_AsDouble(x);
+    Py_DECREF(x);
+    return (*v == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int get_ll(PyObject *o, PyObject *name, long long *v) {
+    PyObject *x = PyObject_GetAttr(o, name);
+    if (x == NULL) return -1;
+    *v = PyLong_AsLongLong(x);
+    Py_DECREF(x);
+    return (*v == -1 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int set_double(PyObject *o, PyObject *name, double v) {
+    PyObject *x = PyFloat_FromDouble(v);
+    if (x == NULL) return -1;
+    int rc = PyObject_SetAttr(o, name, x);
+    Py_DECREF(x);
+    return rc;
+}
+
+static int set_ll(PyObject *o, PyObject *name, long long v) {
+    PyObject *x = PyLong_FromLongLong(v);
+    if (x == NULL) return -1;
+    int rc = PyObject_SetAttr(o, name, x);
+    Py_DECREF(x);
+    return rc;
+}
+
+static int load_state(PyObject *f, State *s) {
+    return (get_ll(f, s_t_ns, &s->t_ns) || get_double(f, s_w, &s->w) ||
+            get_double(f, s_th, &s->th) || get_double(f, s_b, &s->b) ||
+            get_double(f, s_e, &s->e) || get_double(f, s_pull, &s->pull) ||
+            get_double(f, s_p00, &s->p00) || get_double(f, s_p01, &s->p01) ||
+            get_double(f, s_p02, &s->p02) || get_double(f, s_p11, &s->p11) ||
+            get_double(f, s_p12, &s->p12) || get_double(f, s_p22, &s->p22))
+               ? -1
+               : 0;
+}
+
+static int store_state(PyObject *f, const State *s) {
+    return (set_ll(f, s_t_ns, s->t_ns) || set_double(f, s_w, s->w) ||
+            set_double(f, s_th, s->th) || set_double(f, s_b, s->b) ||
+            set_double(f, s_e, s->e) || set_double(f, s_pull, s->pull) ||
+            set_double(f, s_p00, s->p00) || set_double(f, s_p01, s->p01) ||
+            set_double(f, s_p02, s->p02) || set_double(f, s_p11, s->p11) ||
+            set_double(f, s_p12, s->p12) || set_double(f, s_p22, s->p22))
+               ? -1
+               : 0;
+}
+
+/* the last correction's diagnostics (JointFilter.last_*) */
+static int store_diag(PyObject *f, double y, double nis, double r, int rejected_false) {
+    if (set_double(f, s_last_y, y) || set_double(f, s_last_nis, nis) ||
+        set_double(f, s_last_r, r))
+        return -1;
+    return rejected_false ? PyObject_SetAttr(f, s_last_rejected, Py_False) : 0;
+}
+
+static int load_mode(PyObject *q, long m, Mode *md) {
+    PyObject *qm = PySequence_GetItem(q, m);
+    if (qm == NULL) return -1;
+    int ok = PyTuple_Check(qm) && PyTuple_GET_SIZE(qm) == 5;
+    if (ok) {
+        md->qth = PyFloat_AsDouble(PyTuple_GET_ITEM(qm, 0));
+        md->qb = PyFloat_AsDouble(PyTuple_GET_ITEM(qm, 1));
+        md->qe = PyFloat_AsDouble(PyTuple_GET_ITEM(qm, 2));
+        md->hold_b = PyObject_IsTrue(PyTuple_GET_ITEM(qm, 3));
+        md->hold_e = PyObject_IsTrue(PyTuple_GET_ITEM(qm, 4));
+    }
+    Py_DECREF(qm);
+    if (!ok) {
+        PyErr_SetString(PyExc_TypeError, "JointFilter.q[mode] must be a 5-tuple");
+        return -1;
+    }
+    if (PyErr_Occurred()) return -1;
+    md->mode = m;
+    return 0;
+}
+
+/* The IMU step, JointFilter._run's IMU branch line by line: Eq. 6 over the
+ * real interval with the held rate, then (r >= 0) the accelerometer
+ * correction z = θ − e_θ, H = [1, 0, −1], R = r (Eq. 4); the held states'
+ * gains zeroed (the consider update). Returns 1 if it corrected. */
+static inline int imu_step(State *s, const Mode *md, long long t, double w, double z, double r,
+                           double *y_out, double *nis_out) {
+    double T = (double)(t - s->t_ns) * 1e-9;
+    if (T > 0.0) {
+        s->th += (s->w - s->b) * T;
+        s->p00 += T * (T * s->p11 - 2.0 * s->p01 + md->qth);
+        s->p01 -= T * s->p11;
+        s->p02 -= T * s->p12;
+        s->p11 += md->qb * T;
+        s->p22 += md->qe * T;
+        s->t_ns = t;
+    }
+    s->w = w;
+    if (!(r >= 0.0)) return 0;
+    double v0 = s->p00 - s->p02;
+    double v1 = s->p01 - s->p12;
+    double v2 = s->p02 - s->p22;
+    double S = v0 - v2 + r;
+    double y = remainder(z - s->th + s->e, TAU);
+    double iS = 1.0 / S;
+    double k0 = v0 * iS;
+    s->th += k0 * y;
+    s->pull += k0 * y;
+    if (!md->hold_b && !md->hold_e) {
+        double k1 = v1 * iS, k2 = v2 * iS;
+        s->b += k1 * y;
+        s->e += k2 * y;
+        s->p00 -= k0 * v0;
+        s->p01 -= k0 * v1;
+        s->p02 -= k0 * v2;
+        s->p11 -= k1 * v1;
+        s->p12 -= k1 * v2;
+        s->p22 -= k2 * v2;
+    } else if (md->hold_e && !md->hold_b) {
+        double k1 = v1 * iS;
+        s->b += k1 * y;
+        s->p00 += k0 * (S * k0 - 2.0 * v0);
+        s->p01 += S * k0 * k1 - k0 * v1 - v0 * k1;
+        s->p02 -= k0 * v2;
+        s->p11 += k1 * (S * k1 - 2.0 * v1);
+        s->p12 -= k1 * v2;
+    } else if (md->hold_e) {
+        s->p00 += k0 * (S * k0 - 2.0 * v0);
+        s->p01 -= k0 * v1;
+        s->p02 -= k0 * v2;
+    } else {
+        double k2 = v2 * iS;
+        s->e += k2 * y;
+        s->p00 += k0 * (S * k0 - 2.0 * v0);
+        s->p01 -= k0 * v1;
+        s->p02 += S * k0 * k2 - k0 * v2 - v0 * k2;
+        s->p12 -= k2 * v1;
+        s->p22 += k2 * (S * k2 - 2.0 * v2);
+    }
+    *y_out = y;
+    *nis_out = y * y * iS;
+    return 1;
+}
+
+/* (t_ns, ω held, θ, b_ω, e_θ, P00, P01, P02, P11, P12, P22, pull), as
+ * JointFilter.state(); ``w`` the entry's own rate object */
+static PyObject *snapshot(const State *s, PyObject *w) {
+    PyObject *t = PyTuple_New(12);
+    if (t == NULL) return NULL;
+    double v[10] = {s->th, s->b, s->e, s->p00, s->p01, s->p02, s->p11, s->p12, s->p22, s->pull};
+    PyObject *tn = PyLong_FromLongLong(s->t_ns);
+    if (tn == NULL) goto fail;
+    PyTuple_SET_ITEM(t, 0, tn);
+    Py_INCREF(w);
+    PyTuple_SET_ITEM(t, 1, w);
+    for (int i = 0; i < 10; i++) {
+        PyObject *x = PyFloat_FromDouble(v[i]);
+        if (x == NULL) goto fail;
+        PyTuple_SET_ITEM(t, 2 + i, x);
+    }
+    return t;
+fail:
+    Py_DECREF(t);
+    return NULL;
+}
+
+/* ``out``: None, or a sequence of 4 lists getting θ, P_θθ, y, NIS per IMU step */
+static int get_out(PyObject *out, PyObject *lists[4]) {
+    if (out == Py_None) {
+        lists[0] = NULL;
+        return 0;
+    }
+    if (!PyTuple_Check(out) || PyTuple_GET_SIZE(out) != 4) {
+        PyErr_SetString(PyExc_TypeError, "out must be None or a tuple of 4 lists");
+        return -1;
+    }
+    for (int i = 0; i < 4; i++) {
+        lists[i] = PyTuple_GET_ITEM(out, i);
+        if (!PyList_Check(lists[i])) {
+            PyErr_SetString(PyExc_TypeError, "out must be None or a tuple of 4 lists");
+            return -1;
+        }
+    }
+    return 0;
+}
+
+static int append_out(PyObject *lists[4], const State *s, double y, double nis) {
+    double v[4] = {s->th, s->p00, y, nis};
+    for (int i = 0; i < 4; i++) {
+        PyObject *x = PyFloat_FromDouble(v[i]);
+        if (x == NULL) return -1;
+        int rc = PyList_Append(lists[i], x);
+        Py_DECREF(x);
+        if (rc) return -1;
+    }
+    return 0;
+}
+
+static double as_double(PyObject *o) {
+    return PyFloat_CheckExact(o) ? PyFloat_AS_DOUBLE(o) : PyFloat_AsDouble(o);
+}
+
+/* steps(f, ts, ws, zs, rs, out) -> time of the last snapshot step (-1: none) */
+static PyObject *k_steps(PyObject *self, PyObject *args) {
+    PyObject *f, *ts, *ws, *zs, *rs, *out;
+    if (!PyArg_ParseTuple(args, "OOOOOO", &f, &ts, &ws, &zs, &rs, &out)) return NULL;
+    PyObject *cols[4];
+    if (get_out(out, cols)) return NULL;
+    PyObject *fts = NULL, *fws = NULL, *fzs = NULL, *frs = NULL, *hist = NULL, *q = NULL,
+             *mode_o = NULL, *result = NULL;
+    fts = PySequence_Fast(ts, "ts must be a sequence");
+    fws = fts ? PySequence_Fast(ws, "ws must be a sequence") : NULL;
+    fzs = fws ? PySequence_Fast(zs, "zs must be a sequence") : NULL;
+    frs = fzs ? PySequence_Fast(rs, "rs must be a sequence") : NULL;
+    if (frs == NULL) goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fts);
+    if (PySequence_Fast_GET_SIZE(fws) != n || PySequence_Fast_GET_SIZE(fzs) != n ||
+        PySequence_Fast_GET_SIZE(frs) != n) {
+        PyErr_SetString(PyExc_ValueError, "steps: ts, ws, zs and rs differ in length");
+        goto done;
+    }
+    hist = PyObject_GetAttr(f, s_hist);
+    q = hist ? PyObject_GetAttr(f, s_q) : NULL;
+    mode_o = q ? PyObject_GetAttr(f, s_mode) : NULL;
+    if (mode_o == NULL) goto done;
+    if (!PyList_Check(hist)) {
+        PyErr_SetString(PyExc_TypeError, "JointFilter.hist must be a list");
+        goto done;
+    }
+    long long n_snap;
+    State s;
+    Mode md;
+    long m = PyLong_AsLong(mode_o);
+    if ((m == -1 && PyErr_Occurred()) || get_ll(f, s_n_snap, &n_snap) || load_state(f, &s) ||
+        load_mode(q, m, &md))
+        goto done;
+    double y = 0.0, nis = 0.0, r_c = 0.0;
+    int corrected = 0;
+    long long t_snap = -1;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *to = PySequence_Fast_GET_ITEM(fts, i), *wo = PySequence_Fast_GET_ITEM(fws, i),
+                 *zo = PySequence_Fast_GET_ITEM(fzs, i), *ro = PySequence_Fast_GET_ITEM(frs, i);
+        long long t = PyLong_AsLongLong(to);
+        double w = as_double(wo), z = as_double(zo), r = as_double(ro);
+        if (PyErr_Occurred()) goto done;
+        if (imu_step(&s, &md, t, w, z, r, &y, &nis)) {
+            r_c = r;
+            corrected = 1;
+        }
+        PyObject *snap;
+        if (++n_snap < SNAPSHOT_EVERY) {
+            snap = Py_None;
+            Py_INCREF(snap);
+        } else {
+            n_snap = 0;
+            t_snap = t;
+            if ((snap = snapshot(&s, wo)) == NULL) goto done;
+        }
+        PyObject *kind = PyLong_FromLong(IMU);
+        PyObject *ent = kind ? PyTuple_Pack(7, to, kind, wo, zo, ro, mode_o, snap) : NULL;
+        Py_XDECREF(kind);
+        Py_DECREF(snap);
+        if (ent == NULL) goto done;
+        int rc = PyList_Append(hist, ent);
+        Py_DECREF(ent);
+        if (rc || (cols[0] && append_out(cols, &s, y, nis))) goto done;
+    }
+    if (store_state(f, &s) || set_ll(f, s_n_snap, n_snap) ||
+        (corrected && store_diag(f, y, nis, r_c, 1)))
+        goto done;
+    result = PyLong_FromLongLong(t_snap);
+done:
+    Py_XDECREF(fts);
+    Py_XDECREF(fws);
+    Py_XDECREF(fzs);
+    Py_XDECREF(frs);
+    Py_XDECREF(hist);
+    Py_XDECREF(q);
+    Py_XDECREF(mode_o);
+    return result;
+}
+
+/* run(f, lo, hi, refresh, out): JointFilter._run */
+static PyObject *k_run(PyObject *self, PyObject *args) {
+    PyObject *f, *out;
+    Py_ssize_t lo, hi;
+    int refresh;
+    if (!PyArg_ParseTuple(args, "OnnpO", &f, &lo, &hi, &refresh, &out)) return NULL;
+    PyObject *cols[4];
+    if (get_out(out, cols)) return NULL;
+    PyObject *hist = PyObject_GetAttr(f, s_hist);
+    PyObject *q = hist ? PyObject_GetAttr(f, s_q) : NULL;
+    PyObject *result = NULL;
+    State s;
+    Mode md = {.mode = -1};
+    if (q == NULL || load_state(f, &s)) goto done;
+    if (!PyList_Check(hist)) {
+        PyErr_SetString(PyExc_TypeError, "JointFilter.hist must be a list");
+        goto done;
+    }
+    double y = 0.0, nis = 0.0, r_c = 0.0;
+    int corrected = 0;
+    for (Py_ssize_t k = lo; k < hi; k++) {
+        if (k >= PyList_GET_SIZE(hist)) {
+            PyErr_SetString(PyExc_IndexError, "run: past the history's end");
+            goto done;
+        }
+        PyObject *ent = PyList_GET_ITEM(hist, k);
+        if (!PyTuple_Check(ent) || PyTuple_GET_SIZE(ent) != 7) {
+            PyErr_SetString(PyExc_TypeError, "a history entry must be a 7-tuple");
+            goto done;
+        }
+        long m = PyLong_AsLong(PyTuple_GET_ITEM(ent, 5));
+        long kind = PyLong_AsLong(PyTuple_GET_ITEM(ent, 1));
+        if (PyErr_Occurred() || (m != md.mode && load_mode(q, m, &md))) goto done;
+        if (kind == IMU) {
+            PyObject *wo = PyTuple_GET_ITEM(ent, 2);
+            long long t = PyLong_AsLongLong(PyTuple_GET_ITEM(ent, 0));
+            double w = as_double(wo), z = as_double(PyTuple_GET_ITEM(ent, 3)),
+                   r = as_double(PyTuple_GET_ITEM(ent, 4));
+            if (PyErr_Occurred()) goto done;
+            if (imu_step(&s, &md, t, w, z, r, &y, &nis)) {
+                r_c = r;
+                corrected = 1;
+            }
+            if (refresh && PyTuple_GET_ITEM(ent, 6) != Py_None) {
+                PyObject *snap = snapshot(&s, wo);
+                PyObject *fresh = snap ? PyTuple_New(7) : NULL;
+                if (fresh == NULL) {
+                    Py_XDECREF(snap);
+                    goto done;
+                }
+                for (int i = 0; i < 6; i++) {
+                    PyObject *x = PyTuple_GET_ITEM(ent, i);
+                    Py_INCREF(x);
+                    PyTuple_SET_ITEM(fresh, i, x);
+                }
+                PyTuple_SET_ITEM(fresh, 6, snap);
+                if (PyList_SetItem(hist, k, fresh)) goto done; /* steals fresh */
+            }
+            if (cols[0] && append_out(cols, &s, y, nis)) goto done;
+        } else if (kind == CAM) {
+            /* the camera's decision is Python's (JointFilter._camera_entry) */
+            if (store_state(f, &s) || (corrected && store_diag(f, y, nis, r_c, 0))) goto done;
+            corrected = 0;
+            PyObject *ko = PyLong_FromSsize_t(k);
+            PyObject *r = ko ? PyObject_CallMethodObjArgs(f, s_camera_entry, ko,
+                                                          refresh ? Py_True : Py_False, NULL)
+                             : NULL;
+            Py_XDECREF(ko);
+            if (r == NULL) goto done;
+            Py_DECREF(r);
+            if (load_state(f, &s)) goto done;
+        }
+    }
+    if (store_state(f, &s) || (corrected && store_diag(f, y, nis, r_c, 1))) goto done;
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    Py_XDECREF(hist);
+    Py_XDECREF(q);
+    return result;
+}
+
+/* unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot)
+ *   -> (phis, rs, ws): per sample φ = atan2(sn·a[i_n], sa·a[ia]) (Eq. 3),
+ *   r = r0 + eb·(exp(min(β·|g − |a||/g, cap)) − 1) (Eq. 4-5), and the rate
+ *   s_rot·ω[i_rot] (i_rot < 0: v_rot · ω) */
+static int vec3(PyObject *o, double v[3]) {
+    PyObject *fo = PySequence_Fast(o, "a vector must be a sequence");
+    if (fo == NULL) return -1;
+    int rc = 0;
+    if (PySequence_Fast_GET_SIZE(fo) != 3) {
+        PyErr_SetString(PyExc_ValueError, "a vector must have 3 values");
+        rc = -1;
+    } else {
+        for (int i = 0; i < 3; i++) v[i] = as_double(PySequence_Fast_GET_ITEM(fo, i));
+        if (PyErr_Occurred()) rc = -1;
+    }
+    Py_DECREF(fo);
+    return rc;
+}
+
+static PyObject *k_unit(PyObject *self, PyObject *args) {
+    PyObject *accs, *gys, *v_rot;
+    int ia, i_n, i_rot;
+    double sa, sn, g, r0, eb, beta, cap, s_rot;
+    if (!PyArg_ParseTuple(args, "OOididdddddidO", &accs, &gys, &ia, &sa, &i_n, &sn, &g, &r0, &eb,
+                          &beta, &cap, &i_rot, &s_rot, &v_rot))
+        return NULL;
+    if (ia < 0 || ia > 2 || i_n < 0 || i_n > 2 || i_rot > 2) {
+        PyErr_SetString(PyExc_ValueError, "unit: an axis index out of 0..2");
+        return NULL;
+    }
+    double vr[3] = {0.0, 0.0, 0.0};
+    if (i_rot < 0 && vec3(v_rot, vr)) return NULL;
+    PyObject *fa = PySequence_Fast(accs, "accs must be a sequence");
+    PyObject *fg = fa ? PySequence_Fast(gys, "gys must be a sequence") : NULL;
+    PyObject *phis = NULL, *rs = NULL, *ws = NULL, *result = NULL;
+    if (fg == NULL) goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fa);
+    if (PySequence_Fast_GET_SIZE(fg) != n) {
+        PyErr_SetString(PyExc_ValueError, "unit: accs and gys differ in length");
+        goto done;
+    }
+    if (!(phis = PyList_New(n)) || !(rs = PyList_New(n)) || !(ws = PyList_New(n))) goto done;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double a[3], w3[3];
+        if (vec3(PySequence_Fast_GET_ITEM(fa, i), a) || vec3(PySequence_Fast_GET_ITEM(fg, i), w3))
+            goto done;
+        double phi = atan2(sn * a[i_n], sa * a[ia]);
+        double ri = (g - sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])) / g;
+        double x = beta * (ri > 0.0 ? ri : -ri);
+        double r = r0 + eb * (exp(x < cap ? x : cap) - 1.0);
+        double w = i_rot >= 0 ? s_rot * w3[i_rot] : vr[0] * w3[0] + vr[1] * w3[1] + vr[2] * w3[2];
+        PyObject *po = PyFloat_FromDouble(phi), *ro = PyFloat_FromDouble(r),
+                 *wo = PyFloat_FromDouble(w);
+        if (po) PyList_SET_ITEM(phis, i, po);
+        if (ro) PyList_SET_ITEM(rs, i, ro);
+        if (wo) PyList_SET_ITEM(ws, i, wo);
+        if (!po || !ro || !wo) goto done;
+    }
+    result = PyTuple_Pack(3, phis, rs, ws);
+done:
+    Py_XDECREF(fa);
+    Py_XDECREF(fg);
+    Py_XDECREF(phis);
+    Py_XDECREF(rs);
+    Py_XDECREF(ws);
+    return result;
+}
+
+/* integrate(ts, ws, th, t_prev, w_prev) -> (ths, th, t_prev, w_prev):
+ * th += w_prev·(t − t_prev)·1e-9 (none before the first sample, t_prev < 0) */
+static PyObject *k_integrate(PyObject *self, PyObject *args) {
+    PyObject *ts, *ws;
+    double th, wp;
+    long long tp;
+    if (!PyArg_ParseTuple(args, "OOdLd", &ts, &ws, &th, &tp, &wp)) return NULL;
+    PyObject *fts = PySequence_Fast(ts, "ts must be a sequence");
+    PyObject *fws = fts ? PySequence_Fast(ws, "ws must be a sequence") : NULL;
+    PyObject *ths = NULL, *result = NULL;
+    if (fws == NULL) goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fts);
+    if (PySequence_Fast_GET_SIZE(fws) != n) {
+        PyErr_SetString(PyExc_ValueError, "integrate: ts and ws differ in length");
+        goto done;
+    }
+    if ((ths = PyList_New(n)) == NULL) goto done;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        long long t = PyLong_AsLongLong(PySequence_Fast_GET_ITEM(fts, i));
+        double w = as_double(PySequence_Fast_GET_ITEM(fws, i));
+        if (PyErr_Occurred()) goto done;
+        if (tp >= 0) th += wp * (double)(t - tp) * 1e-9;
+        tp = t;
+        wp = w;
+        PyObject *x = PyFloat_FromDouble(th);
+        if (x == NULL) goto done;
+        PyList_SET_ITEM(ths, i, x);
+    }
+    result = Py_BuildValue("OdLd", ths, th, tp, wp);
+done:
+    Py_XDECREF(fts);
+    Py_XDECREF(fws);
+    Py_XDECREF(ths);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"integrate", k_integrate, METH_VARARGS,
+     "integrate(ts, ws, th, t_prev, w_prev) -> (ths, th, t_prev, w_prev): Eq. 2"},
+    {"steps", k_steps, METH_VARARGS,
+     "steps(f, ts, ws, zs, rs, out) -> t_snap: JointFilter.steps' new samples"},
+    {"run", k_run, METH_VARARGS, "run(f, lo, hi, refresh, out): JointFilter._run"},
+    {"unit", k_unit, METH_VARARGS,
+     "unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot) -> "
+     "(phis, rs, ws)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_kernel", "The estimation's hot loops in C (operators/_kernel.c).",
+    -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__kernel(void) {
+#define INTERN(var, name)                                                                      \
+    if ((var = PyUnicode_InternFromString(name)) == NULL) return NULL
+    INTERN(s_hist, "hist");
+    INTERN(s_q, "q");
+    INTERN(s_mode, "mode");
+    INTERN(s_n_snap, "n_snap");
+    INTERN(s_t_ns, "t_ns");
+    INTERN(s_w, "w");
+    INTERN(s_th, "th");
+    INTERN(s_b, "b");
+    INTERN(s_e, "e");
+    INTERN(s_pull, "pull");
+    INTERN(s_p00, "p00");
+    INTERN(s_p01, "p01");
+    INTERN(s_p02, "p02");
+    INTERN(s_p11, "p11");
+    INTERN(s_p12, "p12");
+    INTERN(s_p22, "p22");
+    INTERN(s_last_y, "last_y");
+    INTERN(s_last_nis, "last_nis");
+    INTERN(s_last_r, "last_r");
+    INTERN(s_last_rejected, "last_rejected");
+    INTERN(s_camera_entry, "_camera_entry");
+#undef INTERN
+    return PyModule_Create(&module);
+}

@@ -1,0 +1,39 @@
+"""operators/_kernel.c: the estimation's hot loops compiled (see that file)."""
+
+from collections.abc import Sequence
+from typing import Any
+
+def steps(
+    f: Any,
+    ts: Sequence[int],
+    ws: Sequence[float],
+    zs: Sequence[float],
+    rs: Sequence[float],
+    out: tuple[list[float], list[float], list[float], list[float]] | None,
+) -> int: ...
+def run(
+    f: Any,
+    lo: int,
+    hi: int,
+    refresh: bool,
+    out: tuple[list[float], list[float], list[float], list[float]] | None,
+) -> None: ...
+def unit(
+    accs: Sequence[Sequence[float]],
+    gys: Sequence[Sequence[float]],
+    ia: int,
+    sa: float,
+    i_n: int,
+    sn: float,
+    g: float,
+    r0: float,
+    eb: float,
+    beta: float,
+    cap: float,
+    i_rot: int,
+    s_rot: float,
+    v_rot: Sequence[float],
+) -> tuple[list[float], list[float], list[float]]: ...
+def integrate(
+    ts: Sequence[int], ws: Sequence[float], th: float, t_prev: int, w_prev: float
+) -> tuple[list[float], float, int, float]: ...
