@@ -12,6 +12,8 @@
  *                               replay after a late camera frame)
  *   integrate(ts, ws, th, tp, wp)  ∫ω dt with the rate held from each sample to
  *                               the next (gyro_integrator.Integrator.run, Eq. 2)
+ *   combine(phis, ws, rs, ...)  a joint's θ_a, rate and r from its two units'
+ *                               (EstimationCore._unit_step's ``joint``)
  *
  * operators/kalman.py is the reference: with JOINTFLOW_PURE_PYTHON=1 it does
  * not use this module, and tests/test_kernel.py keeps the two in lockstep.
@@ -516,7 +518,50 @@ done:
     return result;
 }
 
+/* combine(phis, ws, rs, c_p, c_d, c_0, pp, pw, pr) -> (θ_a, ω̃, r) per sample of
+ * the distal unit, the proximal unit's latest (pp, pr, pw) held (DESIGN.md §1):
+ * θ_a = c_p·φ_p + c_d·φ + c_0, ω̃ = c_p·ω_p + c_d·ω, r = r_d + r_p */
+static PyObject *k_combine(PyObject *self, PyObject *args) {
+    PyObject *phis, *ws, *rs;
+    double c_p, c_d, c_0, pp, pw, pr;
+    if (!PyArg_ParseTuple(args, "OOOdddddd", &phis, &ws, &rs, &c_p, &c_d, &c_0, &pp, &pw, &pr))
+        return NULL;
+    PyObject *f[3] = {PySequence_Fast(phis, "phis must be a sequence"), NULL, NULL};
+    PyObject *out[3] = {NULL, NULL, NULL}, *result = NULL;
+    if (f[0]) f[1] = PySequence_Fast(ws, "ws must be a sequence");
+    if (f[1]) f[2] = PySequence_Fast(rs, "rs must be a sequence");
+    if (f[2] == NULL) goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(f[0]);
+    if (PySequence_Fast_GET_SIZE(f[1]) != n || PySequence_Fast_GET_SIZE(f[2]) != n) {
+        PyErr_SetString(PyExc_ValueError, "combine: phis, ws and rs differ in length");
+        goto done;
+    }
+    for (int c = 0; c < 3; c++)
+        if ((out[c] = PyList_New(n)) == NULL) goto done;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double phi = as_double(PySequence_Fast_GET_ITEM(f[0], i));
+        double w = as_double(PySequence_Fast_GET_ITEM(f[1], i));
+        double r = as_double(PySequence_Fast_GET_ITEM(f[2], i));
+        if (PyErr_Occurred()) goto done;
+        double v[3] = {c_p * pp + c_d * phi + c_0, c_p * pw + c_d * w, r + pr};
+        for (int c = 0; c < 3; c++) {
+            PyObject *x = PyFloat_FromDouble(v[c]);
+            if (x == NULL) goto done;
+            PyList_SET_ITEM(out[c], i, x);
+        }
+    }
+    result = PyTuple_Pack(3, out[0], out[1], out[2]);
+done:
+    for (int c = 0; c < 3; c++) {
+        Py_XDECREF(f[c]);
+        Py_XDECREF(out[c]);
+    }
+    return result;
+}
+
 static PyMethodDef methods[] = {
+    {"combine", k_combine, METH_VARARGS,
+     "combine(phis, ws, rs, c_p, c_d, c_0, pp, pw, pr) -> (thetas, rates, rs): a joint's inputs"},
     {"integrate", k_integrate, METH_VARARGS,
      "integrate(ts, ws, th, t_prev, w_prev) -> (ths, th, t_prev, w_prev): Eq. 2"},
     {"steps", k_steps, METH_VARARGS,

@@ -37,3 +37,14 @@ def unit(
 def integrate(
     ts: Sequence[int], ws: Sequence[float], th: float, t_prev: int, w_prev: float
 ) -> tuple[list[float], float, int, float]: ...
+def combine(
+    phis: Sequence[float],
+    ws: Sequence[float],
+    rs: Sequence[float],
+    c_p: float,
+    c_d: float,
+    c_0: float,
+    pp: float,
+    pw: float,
+    pr: float,
+) -> tuple[list[float], list[float], list[float]]: ...

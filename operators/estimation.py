@@ -53,6 +53,7 @@ frames' capture times.
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 from collections import deque
@@ -99,6 +100,7 @@ _NEVER = 1 << 62
 _PENDING = 64
 
 _atan2 = math.atan2
+_bisect_left, _bisect_right = bisect.bisect_left, bisect.bisect_right
 _sqrt = math.sqrt
 _exp = math.exp
 
@@ -561,9 +563,12 @@ class EstimationCore(Core):
                     rejected["no_proximal_yet"] += len(ts)
                     return
                 pp, pr, pw = prox
-                tas = [c_p * pp + c_d * phi + c_0 for phi in phis]
-                rates = [c_p * pw + c_d * w for w in ws]
-                rjs = [r + pr for r in rs]
+                if kernel is not None:
+                    tas, rates, rjs = kernel.combine(phis, ws, rs, c_p, c_d, c_0, pp, pw, pr)
+                else:
+                    tas = [c_p * pp + c_d * phi + c_0 for phi in phis]
+                    rates = [c_p * pw + c_d * w for w in ws]
+                    rjs = [r + pr for r in rs]
             else:
                 tas = [c_d * phi + c_0 for phi in phis]
                 rates = [c_d * w for w in ws]
@@ -594,10 +599,8 @@ class EstimationCore(Core):
                     out.nis.append(0.0)
                 m += 1
             while m < n:  # ready: in runs that end at the supervisor's next bookkeeping
-                e, limit = m, j.due_ns
-                while e < n - 1 and ts[e] < limit:
-                    e += 1
-                e += 1
+                # up to the first sample at or after the bookkeeping (or the last)
+                e = _bisect_left(ts, j.due_ns, m, n - 1) + 1
                 if m == 0 and e == n:
                     tsr, rr, tr, rjr = ts, rates, tas, rjs
                 else:
@@ -635,9 +638,7 @@ class EstimationCore(Core):
                     core.now_ns = ts[i]
                 if core.now_ns > core._switch_ns:
                     refresh()
-                k, limit = i + 1, core._switch_ns
-                while k < n and ts[k] <= limit:
-                    k += 1
+                k = _bisect_right(ts, core._switch_ns, i + 1, n)  # up to the mode's switch
                 if ts[k - 1] > core.now_ns:
                     core.now_ns = ts[k - 1]
                 if i == 0 and k == n:

@@ -125,6 +125,12 @@ class Host:
         self._latest: dict[tuple[int, str], tuple[Any, int]] = {}
         self._latest_lock = threading.Lock()
         self._wake = threading.Event()
+        #: held by whichever thread steps the core: the operator's own, or a pump
+        #: while the operator's thread is idle (``_idle``), so that a sample is
+        #: stepped and its outputs published without a hand-off between threads
+        self._core_lock = threading.Lock()
+        self._idle = False
+        self._next_checkpoint = 0.0
         self._stop = threading.Event()
         self._inputs: list[Input] = list(core.inputs())
         self._last_t: dict[str, int] = {}
@@ -202,7 +208,7 @@ class Host:
             inp.keyexpr, zenoh.handlers.FifoChannel(PUMP_CAPACITY)
         )
         handler = sub.handler
-        fifo, wake = self._fifo, self._wake
+        fifo, wake, lock = self._fifo, self._wake, self._core_lock
         tns = time.time_ns
 
         def pump() -> None:
@@ -218,7 +224,18 @@ class Host:
                             break
                         append((index, more, tns()))
                     fifo.extend(batch)
-                    wake.set()
+                    # the operator's thread is waiting: step here, in order (it
+                    # is what that thread would do next) and without waking it
+                    if self._idle and lock.acquire(blocking=False):
+                        try:
+                            self._drain()
+                            self._checkpoint_due()
+                        finally:
+                            lock.release()
+                        if self.failed:
+                            wake.set()
+                    else:
+                        wake.set()
             except zenoh.ZError:  # undeclared: the channel is empty and closed
                 return
 
@@ -307,27 +324,36 @@ class Host:
         period = self.core.tick_period_s
         next_tick = time.monotonic() + period if period else float("inf")
         next_diag = time.monotonic() + self._diag_period_s
-        next_checkpoint = time.monotonic() + self._restart.checkpoint_period_s
+        self._next_checkpoint = time.monotonic() + self._restart.checkpoint_period_s
         while True:
             now = time.monotonic()
             timeout = max(0.0, min(next_tick, next_diag) - now)
+            self._idle = True  # a pump may step the core meanwhile
             self._wake.wait(timeout)
+            self._idle = False
             self._wake.clear()
-            self._drain()
+            with self._core_lock:  # a pump stepping finishes its batch first
+                self._drain()
+                now = time.monotonic()
+                if now >= next_tick:
+                    self._guarded("tick", self.core.tick, time.time_ns())
+                    next_tick = now + (period or float("inf"))
+                if now >= next_diag:
+                    self.publish_diag()
+                    next_diag = now + self._diag_period_s
+                self._checkpoint_due()
+                if self._stop.is_set() or self.failed:
+                    self._close_pumps()  # what zenoh already holds comes in too
+                    self._drain()  # lossless to the end
+                    return
+
+    def _checkpoint_due(self) -> None:
+        """The core's state for a restart, every ``checkpoint_period_s``."""
+        if self._factory is not None:
             now = time.monotonic()
-            if now >= next_tick:
-                self._guarded("tick", self.core.tick, time.time_ns())
-                next_tick = now + (period or float("inf"))
-            if now >= next_diag:
-                self.publish_diag()
-                next_diag = now + self._diag_period_s
-            if self._factory is not None and now >= next_checkpoint:
+            if now >= self._next_checkpoint:
                 self._checkpoint = self.core.snapshot()
-                next_checkpoint = now + self._restart.checkpoint_period_s
-            if self._stop.is_set() or self.failed:
-                self._close_pumps()  # what zenoh already holds comes in too
-                self._drain()  # lossless to the end
-                return
+                self._next_checkpoint = now + self._restart.checkpoint_period_s
 
     def _drain(self) -> None:
         fifo = self._fifo
