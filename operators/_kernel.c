@@ -10,6 +10,8 @@
  *                               the accelerometer correction, into the history
  *   run(f, lo, hi, refresh, out)   JointFilter._run: history entries again (the
  *                               replay after a late camera frame)
+ *   camera_now(f, t, z, r)      JointFilter._camera_now: a camera angle fused or
+ *                               refused by the innovation gate
  *   integrate(ts, ws, th, tp, wp)  ∫ω dt with the rate held from each sample to
  *                               the next (gyro_integrator.Integrator.run, Eq. 2)
  *   combine(phis, ws, rs, ...)  a joint's θ_a, rate and r from its two units'
@@ -18,8 +20,7 @@
  * operators/kalman.py is the reference: with JOINTFLOW_PURE_PYTHON=1 it does
  * not use this module, and tests/test_kernel.py keeps the two in lockstep.
  * The filter's state stays in the JointFilter object (read at a call's start,
- * written at its end); a camera entry met by ``run`` is handed back to
- * ``JointFilter._camera_entry``.
+ * written at its end).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -33,7 +34,7 @@ static const double TAU = 2.0 * M_PI; /* kalman.TAU */
 
 static PyObject *s_hist, *s_q, *s_mode, *s_n_snap, *s_t_ns, *s_w, *s_th, *s_b, *s_e, *s_pull,
     *s_p00, *s_p01, *s_p02, *s_p11, *s_p12, *s_p22, *s_last_y, *s_last_nis, *s_last_r,
-    *s_last_rejected, *s_camera_entry;
+    *s_last_rejected, *s_gate, *s_qm;
 
 /* the filter's state between entries (JointFilter.state()) */
 typedef struct {
@@ -194,6 +195,59 @@ static inline int imu_step(State *s, const Mode *md, long long t, double w, doub
     return 1;
 }
 
+/* A camera angle z (H = [1, 0, 0], R = r): JointFilter._camera_now, _predict
+ * and _update (with h2 = 0.0, written as there) line by line. Returns 1 if
+ * fused, 0 if refused by the innovation gate (y²/S > gate); y and NIS of the
+ * test either way. */
+static int cam_step(State *s, const Mode *md, long long t, double z, double r, double gate,
+                    double *y_out, double *nis_out) {
+    double T = (double)(t - s->t_ns) * 1e-9;
+    if (T > 0.0) {
+        double p01 = s->p01, p11 = s->p11;
+        s->th += (s->w - s->b) * T;
+        s->p00 += T * (T * p11 - 2.0 * p01 + md->qth);
+        s->p01 = p01 - T * p11;
+        s->p02 -= T * s->p12;
+        s->p11 = p11 + md->qb * T;
+        s->p22 += md->qe * T;
+        s->t_ns = t;
+    }
+    double S0 = s->p00 + r;
+    double y0 = remainder(z - s->th, TAU);
+    *y_out = y0;
+    *nis_out = y0 * y0 / S0;
+    if (*nis_out > gate) return 0;
+    const double h2 = 0.0;
+    double p00 = s->p00, p01 = s->p01, p02 = s->p02, p11 = s->p11, p12 = s->p12, p22 = s->p22;
+    double v0 = p00 + h2 * p02;
+    double v1 = p01 + h2 * p12;
+    double v2 = p02 + h2 * p22;
+    double S = v0 + h2 * v2 + r;
+    double y = remainder(z - s->th - h2 * s->e, TAU);
+    double k0 = v0 / S;
+    double k1 = md->hold_b ? 0.0 : v1 / S;
+    double k2 = md->hold_e ? 0.0 : v2 / S;
+    s->th += k0 * y;
+    s->b += k1 * y;
+    s->e += k2 * y;
+    if (!md->hold_b && !md->hold_e) {
+        s->p00 = p00 - k0 * v0;
+        s->p01 = p01 - k0 * v1;
+        s->p02 = p02 - k0 * v2;
+        s->p11 = p11 - k1 * v1;
+        s->p12 = p12 - k1 * v2;
+        s->p22 = p22 - k2 * v2;
+        return 1;
+    }
+    s->p00 = p00 - 2.0 * k0 * v0 + S * k0 * k0;
+    s->p01 = p01 - k0 * v1 - v0 * k1 + S * k0 * k1;
+    s->p02 = p02 - k0 * v2 - v0 * k2 + S * k0 * k2;
+    s->p11 = p11 - 2.0 * k1 * v1 + S * k1 * k1;
+    s->p12 = p12 - k1 * v2 - v1 * k2 + S * k1 * k2;
+    s->p22 = p22 - 2.0 * k2 * v2 + S * k2 * k2;
+    return 1;
+}
+
 /* (t_ns, ω held, θ, b_ω, e_θ, P00, P01, P02, P11, P12, P22, pull), as
  * JointFilter.state(); ``w`` the entry's own rate object */
 static PyObject *snapshot(const State *s, PyObject *w) {
@@ -217,6 +271,15 @@ fail:
 }
 
 /* ``out``: None, or a sequence of 4 lists getting θ, P_θθ, y, NIS per IMU step */
+/* JointFilter.state() */
+static PyObject *state_tuple(const State *s) {
+    PyObject *w = PyFloat_FromDouble(s->w);
+    if (w == NULL) return NULL;
+    PyObject *t = snapshot(s, w);
+    Py_DECREF(w);
+    return t;
+}
+
 static int get_out(PyObject *out, PyObject *lists[4]) {
     if (out == Py_None) {
         lists[0] = NULL;
@@ -343,6 +406,7 @@ static PyObject *k_run(PyObject *self, PyObject *args) {
     PyObject *hist = PyObject_GetAttr(f, s_hist);
     PyObject *q = hist ? PyObject_GetAttr(f, s_q) : NULL;
     PyObject *result = NULL;
+    PyObject *cam_mode = NULL; /* the last camera entry's mode (NULL: none met) */
     State s;
     Mode md = {.mode = -1};
     if (q == NULL || load_state(f, &s)) goto done;
@@ -350,8 +414,12 @@ static PyObject *k_run(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_TypeError, "JointFilter.hist must be a list");
         goto done;
     }
-    double y = 0.0, nis = 0.0, r_c = 0.0;
+    double y = 0.0, nis = 0.0, r_c = 0.0, gate;
     int corrected = 0;
+    long cam_m = 0;
+    double cam_y = 0.0, cam_nis = 0.0, cam_r = 0.0;
+    int cam_rejected = 0;
+    if (get_double(f, s_gate, &gate)) goto done;
     for (Py_ssize_t k = lo; k < hi; k++) {
         if (k >= PyList_GET_SIZE(hist)) {
             PyErr_SetString(PyExc_IndexError, "run: past the history's end");
@@ -392,26 +460,71 @@ static PyObject *k_run(PyObject *self, PyObject *args) {
             }
             if (cols[0] && append_out(cols, &s, y, nis)) goto done;
         } else if (kind == CAM) {
-            /* the camera's decision is Python's (JointFilter._camera_entry) */
-            if (store_state(f, &s) || (corrected && store_diag(f, y, nis, r_c, 0))) goto done;
-            corrected = 0;
-            PyObject *ko = PyLong_FromSsize_t(k);
-            PyObject *r = ko ? PyObject_CallMethodObjArgs(f, s_camera_entry, ko,
-                                                          refresh ? Py_True : Py_False, NULL)
-                             : NULL;
-            Py_XDECREF(ko);
-            if (r == NULL) goto done;
-            Py_DECREF(r);
-            if (load_state(f, &s)) goto done;
+            /* JointFilter._camera_entry: decided again from the state, in its mode */
+            double z = as_double(PyTuple_GET_ITEM(ent, 3)), r = as_double(PyTuple_GET_ITEM(ent, 4));
+            long long t = PyLong_AsLongLong(PyTuple_GET_ITEM(ent, 0));
+            if (PyErr_Occurred()) goto done;
+            double ra = r >= 0.0 ? r : -r;
+            int ok = cam_step(&s, &md, t, z, ra, gate, &cam_y, &cam_nis);
+            cam_r = ra;
+            cam_rejected = !ok;
+            Py_XSETREF(cam_mode, Py_NewRef(PyTuple_GET_ITEM(ent, 5)));
+            cam_m = md.mode;
+            corrected = 0; /* the camera's test is the last diagnostic now */
+            if (refresh) {
+                PyObject *st = state_tuple(&s);
+                PyObject *rr = st ? PyFloat_FromDouble(ok ? ra : -ra) : NULL;
+                PyObject *fresh = rr ? PyTuple_Pack(7, PyTuple_GET_ITEM(ent, 0),
+                                                    PyTuple_GET_ITEM(ent, 1),
+                                                    PyTuple_GET_ITEM(ent, 2),
+                                                    PyTuple_GET_ITEM(ent, 3), rr, cam_mode, st)
+                                     : NULL;
+                Py_XDECREF(st);
+                Py_XDECREF(rr);
+                if (fresh == NULL || PyList_SetItem(hist, k, fresh)) goto done;
+            }
         }
+    }
+    if (cam_mode != NULL) { /* as _camera_entry left it: the last camera's mode and test */
+        PyObject *qm = PySequence_GetItem(q, cam_m);
+        int rc = qm == NULL || PyObject_SetAttr(f, s_mode, cam_mode) ||
+                 PyObject_SetAttr(f, s_qm, qm) || store_diag(f, cam_y, cam_nis, cam_r, 0) ||
+                 PyObject_SetAttr(f, s_last_rejected, cam_rejected ? Py_True : Py_False);
+        Py_XDECREF(qm);
+        if (rc) goto done;
     }
     if (store_state(f, &s) || (corrected && store_diag(f, y, nis, r_c, 1))) goto done;
     result = Py_None;
     Py_INCREF(result);
 done:
+    Py_XDECREF(cam_mode);
     Py_XDECREF(hist);
     Py_XDECREF(q);
     return result;
+}
+
+/* camera_now(f, t_ns, z, r) -> bool: JointFilter._camera_now, in f's mode */
+static PyObject *k_camera_now(PyObject *self, PyObject *args) {
+    PyObject *f;
+    long long t;
+    double z, r;
+    if (!PyArg_ParseTuple(args, "OLdd", &f, &t, &z, &r)) return NULL;
+    State s;
+    Mode md;
+    double gate, y, nis;
+    PyObject *q = PyObject_GetAttr(f, s_q);
+    PyObject *mode_o = q ? PyObject_GetAttr(f, s_mode) : NULL;
+    long m = mode_o ? PyLong_AsLong(mode_o) : -1;
+    Py_XDECREF(mode_o);
+    int rc = q == NULL || PyErr_Occurred() || load_mode(q, m, &md) || load_state(f, &s) ||
+             get_double(f, s_gate, &gate);
+    Py_XDECREF(q);
+    if (rc) return NULL;
+    int ok = cam_step(&s, &md, t, z, r, gate, &y, &nis);
+    if (store_state(f, &s) || store_diag(f, y, nis, r, 0) ||
+        PyObject_SetAttr(f, s_last_rejected, ok ? Py_False : Py_True))
+        return NULL;
+    return PyBool_FromLong(ok);
 }
 
 /* unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot)
@@ -567,6 +680,8 @@ static PyMethodDef methods[] = {
     {"steps", k_steps, METH_VARARGS,
      "steps(f, ts, ws, zs, rs, out) -> t_snap: JointFilter.steps' new samples"},
     {"run", k_run, METH_VARARGS, "run(f, lo, hi, refresh, out): JointFilter._run"},
+    {"camera_now", k_camera_now, METH_VARARGS,
+     "camera_now(f, t_ns, z, r) -> bool: JointFilter._camera_now"},
     {"unit", k_unit, METH_VARARGS,
      "unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot) -> "
      "(phis, rs, ws)"},
@@ -601,7 +716,8 @@ PyMODINIT_FUNC PyInit__kernel(void) {
     INTERN(s_last_nis, "last_nis");
     INTERN(s_last_r, "last_r");
     INTERN(s_last_rejected, "last_rejected");
-    INTERN(s_camera_entry, "_camera_entry");
+    INTERN(s_gate, "gate");
+    INTERN(s_qm, "qm");
 #undef INTERN
     return PyModule_Create(&module);
 }

@@ -58,6 +58,7 @@ import math
 import os
 from collections import deque
 from collections.abc import Callable, Sequence
+from operator import itemgetter
 from typing import Any
 
 import msgspec
@@ -101,6 +102,7 @@ _PENDING = 64
 
 _atan2 = math.atan2
 _bisect_left, _bisect_right = bisect.bisect_left, bisect.bisect_right
+_first = itemgetter(0)
 _sqrt = math.sqrt
 _exp = math.exp
 
@@ -164,8 +166,8 @@ class _Unit:
         self.i_rot, self.s_rot, self.v_rot = i_rot, s_rot, v_rot
         self.joints: list[_Joint] = []
         self.ring: deque[tuple[int, float]] | None = None
-        #: (t, ω) of the samples not yet integrated into the ring (``integrate``)
-        self.pending: list[tuple[int, float]] = []
+        #: times and rates of the samples not yet integrated into the ring (``integrate``)
+        self.pending: tuple[list[int], list[float]] = ([], [])
         self.t_prev = -1
         self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
         self.w_prev = 0.0
@@ -174,26 +176,25 @@ class _Unit:
     def integrate(self) -> None:
         """Move the pending samples into the ring: ∫ω dt (the rate held from
         each sample to the next), in sample order, as if done one by one."""
-        ring, pend = self.ring, self.pending
-        if ring is None or not pend:
+        ring, (ts, ws) = self.ring, self.pending
+        if ring is None or not ts:
             return
         if kernel is not None:
-            ts, ws = zip(*pend, strict=True)
             ths, self.th_int, self.t_prev, self.w_prev = kernel.integrate(
                 ts, ws, self.th_int, self.t_prev, self.w_prev
             )
             ring.extend(zip(ts, ths, strict=True))
-            pend.clear()
-            return
-        tp, wp, th = self.t_prev, self.w_prev, self.th_int
-        append = ring.append
-        for t, w in pend:
-            if tp >= 0:
-                th += wp * (t - tp) * 1e-9
-            tp, wp = t, w
-            append((t, th))
-        self.t_prev, self.w_prev, self.th_int = tp, wp, th
-        pend.clear()
+        else:
+            tp, wp, th = self.t_prev, self.w_prev, self.th_int
+            append = ring.append
+            for t, w in zip(ts, ws, strict=True):
+                if tp >= 0:
+                    th += wp * (t - tp) * 1e-9
+                tp, wp = t, w
+                append((t, th))
+            self.t_prev, self.w_prev, self.th_int = tp, wp, th
+        ts.clear()
+        ws.clear()
 
     def theta_at(self, t_ns: int) -> float | None:
         """∫ω dt about the unit's axis at ``t_ns`` (exact: the rate is held between
@@ -202,14 +203,12 @@ class _Unit:
         ring = self.ring
         if not ring or t_ns < ring[0][0]:
             return None
-        nxt: tuple[int, float] | None = None
-        for t, th in reversed(ring):
-            if t <= t_ns:
-                if nxt is None:  # after the newest sample: its rate held
-                    return th + self.w_prev * (t_ns - t) * 1e-9
-                return th + (nxt[1] - th) * (t_ns - t) / (nxt[0] - t)
-            nxt = (t, th)
-        return None
+        i = _bisect_right(ring, t_ns, key=_first)  # the first sample after t_ns
+        t, th = ring[i - 1]
+        if i == len(ring):  # after the newest sample: its rate held
+            return th + self.w_prev * (t_ns - t) * 1e-9
+        nxt = ring[i]
+        return th + (nxt[1] - th) * (t_ns - t) / (nxt[0] - t)
 
 
 class _Rows:
@@ -624,8 +623,9 @@ class EstimationCore(Core):
             phis, rs, ws = unit(accs, gys)
             latest[unit_name] = (phis[-1], rs[-1], ws[-1])
             if pend is not None:
-                pend.extend(zip(ts, ws, strict=True))
-                if len(pend) >= _PENDING:
+                pend[0].extend(ts)
+                pend[1].extend(ws)
+                if len(pend[0]) >= _PENDING:
                     u.integrate()
             n = len(ts)
             if not joints:
@@ -675,8 +675,9 @@ class EstimationCore(Core):
                 w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
             latest[unit_name] = (phi, r, w)
             if pend is not None:
-                pend.append((t, w))
-                if len(pend) >= _PENDING:
+                pend[0].append(t)
+                pend[1].append(w)
+                if len(pend[0]) >= _PENDING:
                     u.integrate()
             if not joints:
                 return ()
@@ -864,7 +865,8 @@ class EstimationCore(Core):
             u = self._units[n]
             u.t_prev, u.w_prev, u.th_int = int(tp), float(wp), float(ti)
             u.t_last = int(tl[0]) if tl else -1
-            u.pending.clear()
+            u.pending[0].clear()
+            u.pending[1].clear()
             if u.ring is not None:
                 u.ring.clear()
                 u.ring.extend((int(a), float(b)) for a, b in ring)

@@ -52,7 +52,9 @@ KalmanFilter, lockstep-checked (pipeline/bench/perf.py).
 from __future__ import annotations
 
 import math
+from bisect import bisect_right as _bisect_right
 from collections.abc import Sequence
+from operator import itemgetter
 from typing import Any
 
 import numpy as np
@@ -74,6 +76,9 @@ HELD = 3
 MODES = ("calibrating", "inertial", "inertial", "inertial")
 #: a history snapshot (the state after a step) every this many IMU steps
 SNAPSHOT_EVERY = 8
+
+#: a history entry's time (its entries are in time order)
+_time = itemgetter(0)
 
 # history entry kinds
 _IMU = 0
@@ -325,14 +330,11 @@ class JointFilter:
         """Drop history older than ``history_ns`` before ``t_ns``, keeping the
         last snapshot at or before the limit (the base for the oldest frame)."""
         hist = self.hist
-        lim = t_ns - self.hist_ns
-        keep = 0
-        for i in range(1, len(hist)):
-            ent = hist[i]
-            if ent[0] > lim:
-                break
-            if ent[6] is not None:
-                keep = i
+        # the last entry after the first that is at or before the limit, back
+        # to a snapshot (one in SNAPSHOT_EVERY steps, every camera entry)
+        keep = _bisect_right(hist, t_ns - self.hist_ns, 1, key=_time) - 1
+        while keep > 0 and hist[keep][6] is None:
+            keep -= 1
         if keep:
             del hist[:keep]
 
@@ -606,6 +608,9 @@ class JointFilter:
             self.hist[k] = (t, kind, w, z, ra if ok else -ra, m, self.state())
 
     def _camera_now(self, t_ns: int, z: float, r: float) -> bool:
+        if kernel is not None:
+            ok: bool = kernel.camera_now(self, t_ns, z, r)
+            return ok
         self._predict(t_ns)
         S = self.p00 + r
         y = math.remainder(z - self.th, TAU)
@@ -633,9 +638,7 @@ class JointFilter:
             self._record_camera(t_ns, z, r, ok)
             return "fused" if ok else "rejected"
         hist = self.hist
-        i = len(hist) - 1
-        while i >= 0 and hist[i][0] > t_ns:
-            i -= 1
+        i = _bisect_right(hist, t_ns, key=_time) - 1  # the last entry at or before t_ns
         k = i
         while k >= 0 and hist[k][6] is None:
             k -= 1

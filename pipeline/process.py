@@ -40,6 +40,7 @@ import argparse
 import sys
 import tempfile
 import time
+from array import array
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -183,13 +184,13 @@ def process_file(
         "jointflow.session": {"path": str(config), "text": config.read_text()},
     }
     diag_key = keys.diag(site, subject, name)
-    truth: dict[str, tuple[list[int], list[float]]] = {}
+    truth: dict[str, Series] = {}
     #: truth topic -> whether it carries batches
     truth_topics = {
         c.topic: c.topic.endswith("/batch") for c in info.channels.values() if "/truth/" in c.topic
     }
     has_truth = bool(truth_topics)
-    estimates: dict[tuple[str, str], tuple[list[int], list[float]]] = {}
+    estimates: dict[tuple[str, str], Series] = {}
     span = max(1, info.end_ns - info.start_ns)
     began = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="jointflow-process-") as state_dir:
@@ -205,7 +206,6 @@ def process_file(
         tick_ns = int(core.tick_period_s * 1e9) if core.tick_period_s else None
         sink = McapSink(output_path, metadata=metadata, validate=False)
         write = sink.write
-        channels: dict[str, int] = {}
         add_message = sink.channel(diag_key)[0].add_message
         bad = stats.bad
         n_in = n_out = stepped = extra = 0  # extra: samples of batches beyond one each
@@ -214,32 +214,38 @@ def process_file(
         log_ns = info.start_ns
         published = 0
 
+        #: per output key: its channel, and the series of its angles kept for
+        #: the accuracy summary (None: not an angle, or no truth to compare)
+        outs: dict[str, tuple[int, Series | None]] = {}
+
+        def out_channel(key: str, msg: Struct | bytes) -> tuple[int, Series | None]:
+            series = None
+            if has_truth and type(msg) in (JointAngle, JointAngleBatch):
+                a: Any = msg
+                series = estimates.setdefault((a.joint, a.source), _series())
+            outs[key] = (sink.channel(key)[1], series)
+            return outs[key]
+
         def emit(outputs: Iterable[tuple[str, Struct | bytes]], at_ns: int) -> int:
             n = 0
             for out_key, out_msg in outputs:
-                if isinstance(out_msg, bytes):
-                    payload = out_msg
+                ch = outs.get(out_key) or out_channel(out_key, out_msg)
+                a: Any = out_msg
+                if type(a) is bytes:
+                    payload = a
                     t_ns = _t_decoder.decode(payload).t_ns
                 else:
-                    payload = encode(out_msg)
-                    t_ns = out_msg.t_ns  # type: ignore[attr-defined]
-                    if has_truth:
-                        kind = type(out_msg)
-                        if kind is JointAngle or kind is JointAngleBatch:
-                            a: Any = out_msg
-                            series = estimates.get((a.joint, a.source))
-                            if series is None:
-                                series = estimates[(a.joint, a.source)] = ([], [])
-                            if kind is JointAngle:
-                                series[0].append(t_ns)
-                                series[1].append(a.angle_rad)
-                            else:  # a batch: its samples
-                                series[0].extend(a.ts_ns)
-                                series[1].extend(a.angle_rad)
-                cid = channels.get(out_key)
-                if cid is None:
-                    cid = channels[out_key] = sink.channel(out_key)[1]
-                add_message(cid, at_ns, payload, t_ns)
+                    payload = encode(a)
+                    t_ns = a.t_ns
+                    series = ch[1]
+                    if series is not None:
+                        if type(a) is JointAngleBatch:  # a batch: its samples
+                            series[0].extend(a.ts_ns)
+                            series[1].extend(a.angle_rad)
+                        else:
+                            series[0].append(t_ns)
+                            series[1].append(a.angle_rad)
+                add_message(ch[0], at_ns, payload, t_ns)
                 n += 1
             return n
 
@@ -350,9 +356,16 @@ def _write_diag(
     write(key, encode(diag), t_ns, t_ns)
 
 
-def _collect_truth(
-    truth: dict[str, tuple[list[int], list[float]]], m: LogMessage, batch: bool = False
-) -> int:
+#: a stream's times (ns) and angles (rad), packed (8 bytes a value, none a
+#: Python object kept), until the end for the accuracy summary
+Series = tuple["array[int]", "array[float]"]
+
+
+def _series() -> Series:
+    return array("q"), array("d")
+
+
+def _collect_truth(truth: dict[str, Series], m: LogMessage, batch: bool = False) -> int:
     """Add a ``truth/{joint}`` message (``truth/{joint}/batch`` when ``batch``)
     to the truth series; returns its samples beyond one (0 if it does not decode)."""
     try:
@@ -361,7 +374,7 @@ def _collect_truth(
         return 0
     series = truth.get(a.joint)
     if series is None:
-        series = truth[a.joint] = ([], [])
+        series = truth[a.joint] = _series()
     if type(a) is JointAngleBatch:
         series[0].extend(a.ts_ns)
         series[1].extend(a.angle_rad)
@@ -373,20 +386,21 @@ def _collect_truth(
 
 
 def accuracy(
-    truth: dict[str, tuple[list[int], list[float]]],
-    estimates: dict[tuple[str, str], tuple[list[int], list[float]]],
+    truth: dict[str, Series], estimates: dict[tuple[str, str], Series]
 ) -> dict[str, dict[str, float]]:
     """Per ``joint/source``: RMSE, max |error| and mean error in degrees, and
     the number of estimates compared, against truth interpolated at their t_ns."""
     out: dict[str, dict[str, float]] = {}
     for (joint, source), (t, a) in sorted(estimates.items()):
-        if joint not in truth or source == "truth" or not t:
+        if joint not in truth or source == "truth" or not t or not truth[joint][0]:
             continue
-        tt = np.asarray(truth[joint][0], dtype=np.float64)
+        t_int = np.asarray(truth[joint][0], dtype=np.int64)
+        t0 = int(t_int.min())  # times from the first: float64 keeps them exact to the ns
+        tt = (t_int - t0).astype(np.float64)
         ta = np.asarray(truth[joint][1], dtype=np.float64)
         order = np.argsort(tt, kind="stable")
         tt, ta = tt[order], ta[order]
-        te = np.asarray(t, dtype=np.float64)
+        te = (np.asarray(t, dtype=np.int64) - t0).astype(np.float64)
         inside = (te >= tt[0]) & (te <= tt[-1])
         if not inside.any():
             continue
