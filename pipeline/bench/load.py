@@ -163,7 +163,8 @@ def dataflow_text(
                 kind = "pipeline.bench.load:parser_unit"
                 params = (
                     f'unit = "{u}", unit_number = {names.index(u)}, rate_hz = {rate_hz}, '
-                    f'sent_file = "{parser_dir / f"sent-{u}.txt"}", batch_ms = {batch_ms}'
+                    f'sent_file = "{parser_dir / f"sent-{u}.txt"}", batch_ms = {batch_ms}, '
+                    f'start_file = "{parser_dir / START_FILE}"'
                 )
             out += [
                 f"[[machines.{m}.operators]]",
@@ -223,12 +224,19 @@ def frames(i: int, n: int, rate_hz: float, table: list[Raw]) -> bytes:
     return b"".join(out)
 
 
+START_FILE = "start"
+
+
 class ParserParams(msgspec.Struct, forbid_unknown_fields=True):
     unit: str
     unit_number: int
     rate_hz: float
     sent_file: str
     batch_ms: float = 0.0
+    #: generate only once this file exists (the harness makes it when every
+    #: process is up, as it starts the ptys' writer: the estimation's
+    #: subscription has reached the router by then, so it sees sample 0)
+    start_file: str = ""
 
 
 class ParserUnit(Core):
@@ -258,6 +266,9 @@ class ParserUnit(Core):
         batcher = self.driver.new_batcher()
         table = swing_table(self.p.rate_hz)
         key, publish, mono = self.driver.key, io.publish, time.monotonic_ns
+        while self.p.start_file and not Path(self.p.start_file).exists():
+            if io.stop.wait(0.02):
+                return
         start = self._began = time.monotonic()
         try:
             while not io.stopped:
@@ -428,6 +439,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             time.sleep(3.0)
             if pty:
                 devices.start()
+            else:
+                (d / START_FILE).touch()
             t0 = time.monotonic()
             next_sample = t0
             while time.monotonic() - t0 < args.duration:
