@@ -16,6 +16,8 @@
  *                               the next (gyro_integrator.Integrator.run, Eq. 2)
  *   combine(phis, ws, rs, ...)  a joint's θ_a, rate and r from its two units'
  *                               (EstimationCore._unit_step's ``joint``)
+ *   batch(ts, accs, gys, ...)   a unit's batch in one call when nothing but
+ *                               the steps happens in it (``run`` and ``joint``)
  *
  * operators/kalman.py is the reference: with JOINTFLOW_PURE_PYTHON=1 it does
  * not use this module, and tests/test_kernel.py keeps the two in lockstep.
@@ -34,7 +36,8 @@ static const double TAU = 2.0 * M_PI; /* kalman.TAU */
 
 static PyObject *s_hist, *s_q, *s_mode, *s_n_snap, *s_t_ns, *s_w, *s_th, *s_b, *s_e, *s_pull,
     *s_p00, *s_p01, *s_p02, *s_p11, *s_p12, *s_p22, *s_last_y, *s_last_nis, *s_last_r,
-    *s_last_rejected, *s_gate, *s_qm;
+    *s_last_rejected, *s_gate, *s_qm, *s_ready, *s_due_ns, *s_t_snap, *s_hist_ns, *s_trim,
+    *s_theta, *s_rate, *s_ts, *s_tg, *s_ta, *s_rj, *s_p, *s_y, *s_nis;
 
 /* the filter's state between entries (JointFilter.state()) */
 typedef struct {
@@ -315,29 +318,17 @@ static double as_double(PyObject *o) {
     return PyFloat_CheckExact(o) ? PyFloat_AS_DOUBLE(o) : PyFloat_AsDouble(o);
 }
 
-/* steps(f, ts, ws, zs, rs, out) -> time of the last snapshot step (-1: none) */
-static PyObject *k_steps(PyObject *self, PyObject *args) {
-    PyObject *f, *ts, *ws, *zs, *rs, *out;
-    if (!PyArg_ParseTuple(args, "OOOOOO", &f, &ts, &ws, &zs, &rs, &out)) return NULL;
-    PyObject *cols[4];
-    if (get_out(out, cols)) return NULL;
-    PyObject *fts = NULL, *fws = NULL, *fzs = NULL, *frs = NULL, *hist = NULL, *q = NULL,
-             *mode_o = NULL, *result = NULL;
-    fts = PySequence_Fast(ts, "ts must be a sequence");
-    fws = fts ? PySequence_Fast(ws, "ws must be a sequence") : NULL;
-    fzs = fws ? PySequence_Fast(zs, "zs must be a sequence") : NULL;
-    frs = fzs ? PySequence_Fast(rs, "rs must be a sequence") : NULL;
-    if (frs == NULL) goto done;
-    Py_ssize_t n = PySequence_Fast_GET_SIZE(fts);
-    if (PySequence_Fast_GET_SIZE(fws) != n || PySequence_Fast_GET_SIZE(fzs) != n ||
-        PySequence_Fast_GET_SIZE(frs) != n) {
-        PyErr_SetString(PyExc_ValueError, "steps: ts, ws, zs and rs differ in length");
-        goto done;
-    }
-    hist = PyObject_GetAttr(f, s_hist);
-    q = hist ? PyObject_GetAttr(f, s_q) : NULL;
-    mode_o = q ? PyObject_GetAttr(f, s_mode) : NULL;
-    if (mode_o == NULL) goto done;
+/* JointFilter.steps over n samples given as objects (their values stepped,
+ * the objects kept in the history entries): returns the time of the last
+ * snapshot step (-1: none), -2 on an error */
+static long long steps_items(PyObject *f, Py_ssize_t n, PyObject **ts, PyObject **ws,
+                             PyObject **zs, PyObject **rs, PyObject *cols[4]) {
+    long long result = -2;
+    PyObject *hist = PyObject_GetAttr(f, s_hist);
+    PyObject *q = hist ? PyObject_GetAttr(f, s_q) : NULL;
+    PyObject *mode_o = q ? PyObject_GetAttr(f, s_mode) : NULL;
+    PyObject *kind = mode_o ? PyLong_FromLong(IMU) : NULL;
+    if (kind == NULL) goto done;
     if (!PyList_Check(hist)) {
         PyErr_SetString(PyExc_TypeError, "JointFilter.hist must be a list");
         goto done;
@@ -353,10 +344,8 @@ static PyObject *k_steps(PyObject *self, PyObject *args) {
     int corrected = 0;
     long long t_snap = -1;
     for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *to = PySequence_Fast_GET_ITEM(fts, i), *wo = PySequence_Fast_GET_ITEM(fws, i),
-                 *zo = PySequence_Fast_GET_ITEM(fzs, i), *ro = PySequence_Fast_GET_ITEM(frs, i);
-        long long t = PyLong_AsLongLong(to);
-        double w = as_double(wo), z = as_double(zo), r = as_double(ro);
+        long long t = PyLong_AsLongLong(ts[i]);
+        double w = as_double(ws[i]), z = as_double(zs[i]), r = as_double(rs[i]);
         if (PyErr_Occurred()) goto done;
         if (imu_step(&s, &md, t, w, z, r, &y, &nis)) {
             r_c = r;
@@ -364,16 +353,13 @@ static PyObject *k_steps(PyObject *self, PyObject *args) {
         }
         PyObject *snap;
         if (++n_snap < SNAPSHOT_EVERY) {
-            snap = Py_None;
-            Py_INCREF(snap);
+            snap = Py_NewRef(Py_None);
         } else {
             n_snap = 0;
             t_snap = t;
-            if ((snap = snapshot(&s, wo)) == NULL) goto done;
+            if ((snap = snapshot(&s, ws[i])) == NULL) goto done;
         }
-        PyObject *kind = PyLong_FromLong(IMU);
-        PyObject *ent = kind ? PyTuple_Pack(7, to, kind, wo, zo, ro, mode_o, snap) : NULL;
-        Py_XDECREF(kind);
+        PyObject *ent = PyTuple_Pack(7, ts[i], kind, ws[i], zs[i], rs[i], mode_o, snap);
         Py_DECREF(snap);
         if (ent == NULL) goto done;
         int rc = PyList_Append(hist, ent);
@@ -383,15 +369,38 @@ static PyObject *k_steps(PyObject *self, PyObject *args) {
     if (store_state(f, &s) || set_ll(f, s_n_snap, n_snap) ||
         (corrected && store_diag(f, y, nis, r_c, 1)))
         goto done;
-    result = PyLong_FromLongLong(t_snap);
+    result = t_snap;
 done:
-    Py_XDECREF(fts);
-    Py_XDECREF(fws);
-    Py_XDECREF(fzs);
-    Py_XDECREF(frs);
     Py_XDECREF(hist);
     Py_XDECREF(q);
     Py_XDECREF(mode_o);
+    Py_XDECREF(kind);
+    return result;
+}
+
+/* steps(f, ts, ws, zs, rs, out) -> time of the last snapshot step (-1: none) */
+static PyObject *k_steps(PyObject *self, PyObject *args) {
+    PyObject *f, *seq[4], *out, *fast[4] = {NULL, NULL, NULL, NULL}, *result = NULL;
+    if (!PyArg_ParseTuple(args, "OOOOOO", &f, &seq[0], &seq[1], &seq[2], &seq[3], &out))
+        return NULL;
+    PyObject *cols[4];
+    if (get_out(out, cols)) return NULL;
+    for (int c = 0; c < 4; c++)
+        if ((fast[c] = PySequence_Fast(seq[c], "steps: ts, ws, zs and rs must be sequences")) ==
+            NULL)
+            goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(fast[0]);
+    for (int c = 1; c < 4; c++)
+        if (PySequence_Fast_GET_SIZE(fast[c]) != n) {
+            PyErr_SetString(PyExc_ValueError, "steps: ts, ws, zs and rs differ in length");
+            goto done;
+        }
+    long long t_snap = steps_items(f, n, PySequence_Fast_ITEMS(fast[0]),
+                                   PySequence_Fast_ITEMS(fast[1]), PySequence_Fast_ITEMS(fast[2]),
+                                   PySequence_Fast_ITEMS(fast[3]), cols);
+    if (t_snap != -2) result = PyLong_FromLongLong(t_snap);
+done:
+    for (int c = 0; c < 4; c++) Py_XDECREF(fast[c]);
     return result;
 }
 
@@ -525,6 +534,230 @@ static PyObject *k_camera_now(PyObject *self, PyObject *args) {
         PyObject_SetAttr(f, s_last_rejected, ok ? Py_False : Py_True))
         return NULL;
     return PyBool_FromLong(ok);
+}
+
+/* Unit constants for Eq. 3-5 (EstimationCore._unit_step's ``fast`` case) */
+typedef struct {
+    int ia, i_n, i_rot;
+    double sa, sn, g, r0, eb, beta, cap, s_rot, vr[3];
+} UnitK;
+
+static int vec3(PyObject *o, double v[3]);
+
+static int parse_unit(PyObject *u, UnitK *k) {
+    PyObject *v_rot;
+    if (!PyArg_ParseTuple(u, "ididdddddidO", &k->ia, &k->sa, &k->i_n, &k->sn, &k->g, &k->r0,
+                          &k->eb, &k->beta, &k->cap, &k->i_rot, &k->s_rot, &v_rot))
+        return -1;
+    if (k->ia < 0 || k->ia > 2 || k->i_n < 0 || k->i_n > 2 || k->i_rot > 2) {
+        PyErr_SetString(PyExc_ValueError, "unit: an axis index out of 0..2");
+        return -1;
+    }
+    k->vr[0] = k->vr[1] = k->vr[2] = 0.0;
+    return k->i_rot < 0 ? vec3(v_rot, k->vr) : 0;
+}
+
+/* Eq. 3-5 and the rate of one sample (``unit`` below, per sample) */
+static inline void unit_sample(const UnitK *k, const double a[3], const double w3[3], double *phi,
+                               double *r, double *w) {
+    *phi = atan2(k->sn * a[k->i_n], k->sa * a[k->ia]);
+    double ri = (k->g - sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])) / k->g;
+    double x = k->beta * (ri > 0.0 ? ri : -ri);
+    *r = k->r0 + k->eb * (exp(x < k->cap ? x : k->cap) - 1.0);
+    *w = k->i_rot >= 0 ? k->s_rot * w3[k->i_rot]
+                       : k->vr[0] * w3[0] + k->vr[1] * w3[1] + k->vr[2] * w3[2];
+}
+
+static int list_extend(PyObject *owner, PyObject *name, PyObject *seq) {
+    PyObject *lst = PyObject_GetAttr(owner, name);
+    if (lst == NULL) return -1;
+    int rc = PyList_Check(lst) ? PyList_SetSlice(lst, PY_SSIZE_T_MAX, PY_SSIZE_T_MAX, seq) : -1;
+    if (rc && !PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "a row column must be a list");
+    Py_DECREF(lst);
+    return rc;
+}
+
+/* batch(ts, accs, gys, unit, latest, joints) -> ((φ, r, ω), ws) | None
+ *
+ * A unit's batch in one call, for the common case (EstimationCore._unit_step's
+ * ``run`` and ``joint`` for it): every joint of the unit ready, its
+ * bookkeeping not due within the batch, its proximal unit's latest sample
+ * there (else None, nothing done: the Python does the batch). Per sample
+ * Eq. 3-5 and the rate; per joint (``joints``: (joint, filter, integrator,
+ * rows, proximal unit or None, c_p, c_d, c_0)) θ_a, rate and r with the
+ * proximal latest held, JointFilter.steps, Integrator.run, its rows. Returns
+ * the last sample's φ, r and rate (the unit's ``latest``) and every rate (its
+ * ring). */
+static PyObject *k_batch(PyObject *self, PyObject *args) {
+    PyObject *ts, *accs, *gys, *unit, *latest, *joints;
+    if (!PyArg_ParseTuple(args, "OOOO!O!O!", &ts, &accs, &gys, &PyTuple_Type, &unit,
+                          &PyDict_Type, &latest, &PyTuple_Type, &joints))
+        return NULL;
+    UnitK k;
+    if (parse_unit(unit, &k)) return NULL;
+    if (!PyList_Check(ts) || PyList_GET_SIZE(ts) < 1) {
+        PyErr_SetString(PyExc_TypeError, "batch: ts must be a non-empty list");
+        return NULL;
+    }
+    Py_ssize_t n = PyList_GET_SIZE(ts), nj = PyTuple_GET_SIZE(joints);
+    long long t_last = PyLong_AsLongLong(PyList_GET_ITEM(ts, n - 1));
+    if (t_last == -1 && PyErr_Occurred()) return NULL;
+    /* the common case? (checked before anything changes) */
+    for (Py_ssize_t i = 0; i < nj; i++) {
+        PyObject *jt = PyTuple_GET_ITEM(joints, i);
+        if (!PyTuple_Check(jt) || PyTuple_GET_SIZE(jt) != 8) {
+            PyErr_SetString(PyExc_TypeError, "batch: a joint must be an 8-tuple");
+            return NULL;
+        }
+        long long due;
+        PyObject *ready = PyObject_GetAttr(PyTuple_GET_ITEM(jt, 1), s_ready);
+        int ok = ready != NULL && PyObject_IsTrue(ready) == 1;
+        Py_XDECREF(ready);
+        if (PyErr_Occurred() || get_ll(PyTuple_GET_ITEM(jt, 0), s_due_ns, &due)) return NULL;
+        PyObject *prox = PyTuple_GET_ITEM(jt, 4);
+        if (!ok || t_last >= due || (prox != Py_None && PyDict_GetItemWithError(latest, prox) == NULL)) {
+            if (PyErr_Occurred()) return NULL;
+            Py_RETURN_NONE;
+        }
+    }
+    PyObject *fa = PySequence_Fast(accs, "accs must be a sequence");
+    PyObject *fg = fa ? PySequence_Fast(gys, "gys must be a sequence") : NULL;
+    PyObject *ws = NULL, *result = NULL, *col[3] = {NULL, NULL, NULL}, *tg = NULL;
+    double *buf = NULL;
+    if (fg == NULL) goto done;
+    if (PySequence_Fast_GET_SIZE(fa) != n || PySequence_Fast_GET_SIZE(fg) != n) {
+        PyErr_SetString(PyExc_ValueError, "batch: ts, accs and gys differ in length");
+        goto done;
+    }
+    buf = PyMem_Malloc(sizeof(double) * 3 * n); /* φ, r, ω per sample */
+    if (buf == NULL || (ws = PyList_New(n)) == NULL) {
+        if (buf == NULL) PyErr_NoMemory();
+        goto done;
+    }
+    double *phi = buf, *rr = buf + n, *w = buf + 2 * n;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double a[3], w3[3];
+        if (vec3(PySequence_Fast_GET_ITEM(fa, i), a) || vec3(PySequence_Fast_GET_ITEM(fg, i), w3))
+            goto done;
+        unit_sample(&k, a, w3, &phi[i], &rr[i], &w[i]);
+        PyObject *wo = PyFloat_FromDouble(w[i]);
+        if (wo == NULL) goto done;
+        PyList_SET_ITEM(ws, i, wo);
+    }
+    for (Py_ssize_t i = 0; i < nj; i++) {
+        PyObject *j, *f, *gyro, *rows, *prox_u;
+        double c_p, c_d, c_0, pp = 0.0, pr = 0.0, pw = 0.0;
+        if (!PyArg_ParseTuple(PyTuple_GET_ITEM(joints, i), "OOOOOddd", &j, &f, &gyro, &rows,
+                              &prox_u, &c_p, &c_d, &c_0))
+            goto done;
+        if (prox_u != Py_None) {
+            PyObject *p = PyDict_GetItemWithError(latest, prox_u); /* borrowed */
+            if (p == NULL || !PyArg_ParseTuple(p, "ddd", &pp, &pr, &pw)) {
+                if (!PyErr_Occurred()) PyErr_SetString(PyExc_KeyError, "batch: no proximal");
+                goto done;
+            }
+        }
+        for (int c = 0; c < 3; c++)
+            if ((col[c] = PyList_New(n)) == NULL) goto done;
+        for (Py_ssize_t s = 0; s < n; s++) { /* θ_a, rate, r: as ``combine`` / ``joint`` */
+            double v[3];
+            if (prox_u != Py_None) {
+                v[0] = c_p * pp + c_d * phi[s] + c_0;
+                v[1] = c_p * pw + c_d * w[s];
+                v[2] = rr[s] + pr;
+            } else {
+                v[0] = c_d * phi[s] + c_0;
+                v[1] = c_d * w[s];
+                v[2] = rr[s];
+            }
+            for (int c = 0; c < 3; c++) {
+                PyObject *x = PyFloat_FromDouble(v[c]);
+                if (x == NULL) goto done;
+                PyList_SET_ITEM(col[c], s, x);
+            }
+        }
+        PyObject *tas = col[0], *rates = col[1], *rjs = col[2];
+        /* JointFilter.steps, into the rows' θ, P_θθ, y, NIS */
+        PyObject *outs[4] = {NULL, NULL, NULL, NULL};
+        PyObject *names[4] = {s_th, s_p, s_y, s_nis};
+        int bad = 0;
+        for (int c = 0; c < 4; c++)
+            if ((outs[c] = PyObject_GetAttr(rows, names[c])) == NULL || !PyList_Check(outs[c]))
+                bad = 1;
+        long long t_snap = bad ? -2
+                               : steps_items(f, n, PySequence_Fast_ITEMS(ts),
+                                             PySequence_Fast_ITEMS(rates),
+                                             PySequence_Fast_ITEMS(tas),
+                                             PySequence_Fast_ITEMS(rjs), outs);
+        for (int c = 0; c < 4; c++) Py_XDECREF(outs[c]);
+        if (t_snap == -2) {
+            if (!PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "batch: rows' lists");
+            goto done;
+        }
+        if (t_snap >= 0) { /* as JointFilter.steps: its snapshot time, the trim when due */
+            long long hist_ns, t0;
+            PyObject *hist = PyObject_GetAttr(f, s_hist);
+            int rc = hist == NULL || set_ll(f, s_t_snap, t_snap) || get_ll(f, s_hist_ns, &hist_ns);
+            if (!rc) {
+                PyObject *first = PyList_Check(hist) && PyList_GET_SIZE(hist)
+                                      ? PyList_GET_ITEM(hist, 0)
+                                      : NULL;
+                t0 = first && PyTuple_Check(first) ? PyLong_AsLongLong(PyTuple_GET_ITEM(first, 0))
+                                                   : 0;
+                rc = PyErr_Occurred() != NULL;
+                if (!rc && first && t0 < t_snap - 2 * hist_ns) {
+                    PyObject *tso = PyLong_FromLongLong(t_snap);
+                    PyObject *r = tso ? PyObject_CallMethodOneArg(f, s_trim, tso) : NULL;
+                    Py_XDECREF(tso);
+                    rc = r == NULL;
+                    Py_XDECREF(r);
+                }
+            }
+            Py_XDECREF(hist);
+            if (rc) goto done;
+        }
+        /* Integrator.run */
+        double th, rp;
+        long long tp;
+        if (get_double(gyro, s_theta, &th) || get_ll(gyro, s_t_ns, &tp) ||
+            get_double(gyro, s_rate, &rp) || (tg = PyList_New(n)) == NULL)
+            goto done;
+        for (Py_ssize_t s = 0; s < n; s++) {
+            long long t = PyLong_AsLongLong(PyList_GET_ITEM(ts, s));
+            if (t == -1 && PyErr_Occurred()) goto done;
+            if (tp >= 0) th += rp * (double)(t - tp) * 1e-9;
+            tp = t;
+            rp = as_double(PyList_GET_ITEM(rates, s));
+            PyObject *x = PyFloat_FromDouble(th);
+            if (x == NULL) goto done;
+            PyList_SET_ITEM(tg, s, x);
+        }
+        if (set_double(gyro, s_theta, th) || set_ll(gyro, s_t_ns, tp) ||
+            set_double(gyro, s_rate, rp))
+            goto done;
+        /* the rows: ts, θ_g, θ_a, r and the mode of each sample */
+        PyObject *mode = PyObject_GetAttr(j, s_mode);
+        PyObject *modes = mode ? PyList_New(n) : NULL;
+        if (modes != NULL)
+            for (Py_ssize_t s = 0; s < n; s++) PyList_SET_ITEM(modes, s, Py_NewRef(mode));
+        Py_XDECREF(mode);
+        int rc = modes == NULL || list_extend(rows, s_ts, ts) || list_extend(rows, s_tg, tg) ||
+                 list_extend(rows, s_ta, tas) || list_extend(rows, s_rj, rjs) ||
+                 list_extend(rows, s_mode, modes);
+        Py_XDECREF(modes);
+        Py_CLEAR(tg);
+        for (int c = 0; c < 3; c++) Py_CLEAR(col[c]);
+        if (rc) goto done;
+    }
+    result = Py_BuildValue("(ddd)O", phi[n - 1], rr[n - 1], w[n - 1], ws);
+done:
+    PyMem_Free(buf);
+    Py_XDECREF(fa);
+    Py_XDECREF(fg);
+    Py_XDECREF(ws);
+    Py_XDECREF(tg);
+    for (int c = 0; c < 3; c++) Py_XDECREF(col[c]);
+    return result;
 }
 
 /* unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot)
@@ -673,6 +906,8 @@ done:
 }
 
 static PyMethodDef methods[] = {
+    {"batch", k_batch, METH_VARARGS,
+     "batch(ts, accs, gys, unit, latest, joints) -> ((phi, r, w), ws) | None: a unit's batch"},
     {"combine", k_combine, METH_VARARGS,
      "combine(phis, ws, rs, c_p, c_d, c_0, pp, pw, pr) -> (thetas, rates, rs): a joint's inputs"},
     {"integrate", k_integrate, METH_VARARGS,
@@ -717,6 +952,20 @@ PyMODINIT_FUNC PyInit__kernel(void) {
     INTERN(s_last_r, "last_r");
     INTERN(s_last_rejected, "last_rejected");
     INTERN(s_gate, "gate");
+    INTERN(s_ready, "ready");
+    INTERN(s_due_ns, "due_ns");
+    INTERN(s_t_snap, "t_snap");
+    INTERN(s_hist_ns, "hist_ns");
+    INTERN(s_trim, "_trim");
+    INTERN(s_theta, "theta");
+    INTERN(s_rate, "rate");
+    INTERN(s_ts, "ts");
+    INTERN(s_tg, "tg");
+    INTERN(s_ta, "ta");
+    INTERN(s_rj, "rj");
+    INTERN(s_p, "p");
+    INTERN(s_y, "y");
+    INTERN(s_nis, "nis");
     INTERN(s_qm, "qm");
 #undef INTERN
     return PyModule_Create(&module);

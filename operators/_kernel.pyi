@@ -49,3 +49,11 @@ def combine(
     pr: float,
 ) -> tuple[list[float], list[float], list[float]]: ...
 def camera_now(f: Any, t_ns: int, z: float, r: float) -> bool: ...
+def batch(
+    ts: Sequence[int],
+    accs: Sequence[Sequence[float]],
+    gys: Sequence[Sequence[float]],
+    unit: tuple[Any, ...],
+    latest: dict[str, tuple[float, float, float]],
+    joints: tuple[tuple[Any, ...], ...],
+) -> tuple[tuple[float, float, float], list[float]] | None: ...

@@ -619,7 +619,29 @@ class EstimationCore(Core):
             if c is not None and p_calib:
                 calibs.append((j.keys["calib"], c))
 
+        #: the batch's common case in one C call (kernel.batch): these bound once
+        k_unit = (ia, sa, i_n, sn, g, r0, eb, beta, EXP_CAP, i_rot, s_rot, v_rot)
+        k_joints = tuple(
+            (j, f, gyro, out, prox_u or None, c_p, c_d, c_0)
+            for j, f, prox_u, c_p, c_d, c_0, gyro, out in joints
+        )
+        k_batch = None if kernel is None or fast is None else kernel.batch
+
         def run(ts: Sequence[int], accs: Sequence[Vec3], gys: Sequence[Vec3]) -> None:
+            # nothing but the steps in this batch (no camera timeout, every filter
+            # ready, no bookkeeping due: kernel.batch checks the last two)?
+            if k_batch is not None and core.now_ns <= core._switch_ns >= ts[-1]:
+                done = k_batch(ts, accs, gys, k_unit, latest, k_joints)
+                if done is not None:
+                    latest[unit_name] = done[0]
+                    if pend is not None:
+                        pend[0].extend(ts)
+                        pend[1].extend(done[1])
+                        if len(pend[0]) >= _PENDING:
+                            u.integrate()
+                    if ts[-1] > core.now_ns:
+                        core.now_ns = ts[-1]
+                    return
             phis, rs, ws = unit(accs, gys)
             latest[unit_name] = (phis[-1], rs[-1], ws[-1])
             if pend is not None:
