@@ -1252,7 +1252,10 @@ def measure_overhead(
                 time.sleep(0.1)
             else:
                 child.kill()
-                raise RuntimeError("the viewer process did not come up")
+                said = child.communicate(timeout=10)[0].strip()
+                node.stop()
+                session.close()  # type: ignore[no-untyped-call]
+                raise RuntimeError(f"the viewer process did not come up: {said[-2000:]!r}")
         start_wall = time.time_ns()
         warm[0] = start_wall + int(warmup_s * 1e9)
         cpu0 = _cpu_ticks(child.pid if child is not None else None)

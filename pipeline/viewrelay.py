@@ -3,11 +3,12 @@ estimation's own process.
 
 Why: a viewer in another process that subscribes to the full-rate keys
 (``angle/*/*`` at the IMU rate, ``diag/*/filter/*``, ``truth/*``) makes every
-one of those ``put``s on the estimation's thread go out on a link: about 4 µs
+one of those ``put``s on the estimation's thread go out on a link: about 3 µs
 more CPU per ``put`` and a wake-up of zenoh's TX thread, with tails of
-100-200 µs on a 2-core machine. That, not the viewer's own work, was the
-estimation's +30-50 % latency (docs/viewing.md). zenoh's egress
-``downsampling`` does not remove it: its interceptor costs ~2.3 µs on every
+~100 µs on a 2-core machine (``jointflow view --measure-put-cost``). That,
+not the viewer's own work, was most of the estimation's added latency
+(docs/viewing.md). zenoh's egress
+``downsampling`` does not remove it: its interceptor costs ~2.6 µs on every
 ``put`` it sees, passed or dropped, and its rules limit a whole key
 expression, not each key.
 
@@ -20,7 +21,7 @@ What the relay does instead, on the estimation's session:
   they are never recorded;
 * while a viewer is there, one ring-channel subscriber per viewed key
   expression keeps what the estimation publishes inside zenoh (no Python per
-  sample on the publishing thread: a local delivery into a ring, ~0.5 µs per
+  sample on the publishing thread: a local delivery into a ring, ~1 µs per
   ``put``), and every ``period_s`` (1/30 s) one thread drains the rings and
   publishes everything they held as one ``ViewFrame`` (the original payloads,
   untouched, as raw JSON), so the link carries ~30 messages a second. Frame
@@ -40,7 +41,9 @@ publishers if the link backs up).
 
 ``jointflow view`` (operators/viewer.py) looks for a relay's liveliness token
 (``alive/@view/{name}`` beside the estimation's) and takes the frames when
-there is one; otherwise it subscribes to the full-rate keys as before.
+there is one; otherwise it subscribes to the full-rate keys as before. A
+``pipeline.adapter.Node`` starts one relay per subject whose angles one of its
+operators publishes (the estimation's node in ``jointflow demo`` and ``up``).
 """
 
 from __future__ import annotations
