@@ -9,7 +9,12 @@ estimation):
 - ``jf/{site}/{subject}/calib/{joint}`` (CalibState: mode, b_ω rad/s, e_θ rad);
 - ``jf/{site}/{subject}/skeleton/{camera}`` (SkeletonFrame, metres, camera frame);
 - ``jf/{site}/{subject}/diag/{operator}/filter/{joint}`` (FilterDiag: rejected
-  corrections become events on the timeline).
+  corrections become events on the timeline);
+- the batch keys of these, ``angle/{joint}/{source}/batch``, ``truth/{joint}/batch``
+  (JointAngleBatch) and ``diag/{operator}/filter/{joint}/batch`` (FilterDiagBatch),
+  docs/deviations.md item 9: every sample shown on the per-sample key's entities,
+  as its per-sample message would be, column by column. Newest-wins per batch
+  key too: a superseded batch is all its samples missing (a gap in that curve).
 
 Output: no keys; a rerun recording (spawned viewer, ``--connect URL`` or
 ``--save FILE.rrd``). Zenoh keys are rerun entity paths (STYLE.md §11):
@@ -58,10 +63,13 @@ import numpy as np
 
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import (
+    BATCH_FOR,
     SKELETON_JOINTS,
     CalibState,
     FilterDiag,
+    FilterDiagBatch,
     JointAngle,
+    JointAngleBatch,
     SkeletonFrame,
     decoder,
 )
@@ -302,7 +310,8 @@ class ViewerCore(Core):
         self._latest_t = 0
         self.pending = 0
         self.pending_high_water = 0
-        self.received = 0
+        self.received = 0  # per-sample messages: a batch counts its samples
+        self.batches = 0
         self.rows_sent = 0
         self.flushes = 0
         self.flush_s_total = 0.0
@@ -324,12 +333,20 @@ class ViewerCore(Core):
             # name: two relays of a subject would each carry every sample.
             frames = view_key(self.params.site, self.params.subject, relay)
             return (Input(frames, ViewFrame, queue="latest", max_bytes=1 << 24),)
+        # The batch keys (docs/deviations.md item 9) are newest-wins too: a
+        # superseded batch is all its samples missing from that curve (10 ms
+        # of it at --batch-ms 10), counted once as superseded. A lossless
+        # (fifo) input would let a slow viewer's queue grow without bound;
+        # the relay above is the path that loses nothing.
         return (
             Input(f"{root}/angle/*/*", JointAngle, queue="latest"),
             Input(f"{root}/truth/*", JointAngle, queue="latest"),
             Input(f"{root}/calib/*", CalibState, queue="latest"),
             Input(f"{root}/skeleton/*", SkeletonFrame, queue="latest"),
             Input(f"{root}/diag/*/filter/*", FilterDiag, queue="latest"),
+            Input(f"{root}/angle/*/*/batch", JointAngleBatch, queue="latest", optional=True),
+            Input(f"{root}/truth/*/batch", JointAngleBatch, queue="latest", optional=True),
+            Input(f"{root}/diag/*/filter/*/batch", FilterDiagBatch, queue="latest", optional=True),
         )
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
@@ -361,23 +378,36 @@ class ViewerCore(Core):
 
     def _step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         started = time.perf_counter()
-        self.received += 1
         parts = key.split("/")
         kind = parts[3] if len(parts) > 4 else ""
-        if kind in ("angle", "truth"):
+        batch = type(msg) is JointAngleBatch or type(msg) is FilterDiagBatch
+        if batch:
+            # A batch is shown as its samples would be, on the per-sample
+            # key's entities, column by column (no per-sample objects).
+            self.batches += 1
+            self.received += len(msg.ts_ns)
+            if parts[-1] == "batch":
+                parts = parts[:-1]
+                key = key[: -len("/batch")]
+        else:
+            self.received += 1
+        if batch and kind in ("angle", "truth"):
+            self._angle_batch(key, parts, msg)
+        elif batch and kind == "diag":
+            for i, rejected in enumerate(msg.rejected):  # empty: none was
+                if rejected:
+                    t, y, nis = msg.ts_ns[i], msg.innovation_rad[i], msg.nis[i]
+                    self._rejected(parts, msg.joint, msg.source, t, y, nis)
+        elif batch:
+            pass
+        elif kind in ("angle", "truth"):
             self._angle(key, parts, msg)
         elif kind == "calib":
             self._calib(key, msg)
         elif kind == "skeleton" and self.params.skeleton:
             self._skeleton(key, parts, msg)
         elif kind == "diag" and msg.rejected:
-            self._text(
-                "/".join(parts[:3]) + f"/calib/{msg.joint}/events",
-                msg.t_ns,
-                f"{msg.source} correction rejected (innovation "
-                f"{math.degrees(msg.innovation_rad):.1f}°, NIS {msg.nis:.1f})",
-                "WARN",
-            )
+            self._rejected(parts, msg.joint, msg.source, msg.t_ns, msg.innovation_rad, msg.nis)
         t_ns = int(getattr(msg, "t_ns", 0))
         if t_ns > self._latest_t:
             self._latest_t = t_ns
@@ -414,6 +444,7 @@ class ViewerCore(Core):
             "pending_rows": str(self.pending),
             "pending_high_water": str(self.pending_high_water),
             "received": str(self.received),
+            "batches": str(self.batches),
             "rows_sent": str(self.rows_sent),
             "flushes": str(self.flushes),
             "flush_ms_mean": f"{1e3 * self.flush_s_total / n:.3f}",
@@ -459,6 +490,44 @@ class ViewerCore(Core):
                 hist = self._history[(prefix, msg.joint)] = deque(maxlen=HISTORY)
             if not hist or msg.t_ns > hist[-1][0]:
                 hist.append((msg.t_ns, msg.angle_rad))
+
+    def _angle_batch(self, key: str, parts: list[str], msg: JointAngleBatch) -> None:
+        """``_angle`` of every sample of a batch, by columns (the same rows)."""
+        ts = msg.ts_ns
+        deg = list(map(math.degrees, msg.angle_rad))
+        col = self._scalars[key]
+        col.t += ts
+        col.v += deg
+        self.pending += len(ts)
+        prefix = "/".join(parts[:3])
+        self._joints.add((prefix, parts[4]))
+        if parts[3] == "angle" and parts[-1] == "fused":
+            if msg.var_rad2:
+                sigma = self.params.band_sigma
+                band = [sigma * math.degrees(math.sqrt(v)) for v in msg.var_rad2]
+                plus = [d + w for d, w in zip(deg, band, strict=True)]
+                minus = [d - w for d, w in zip(deg, band, strict=True)]
+                for leaf, values in (("plus_2sigma", plus), ("minus_2sigma", minus)):
+                    c = self._scalars[f"{key}/{leaf}"]
+                    c.t += ts
+                    c.v += values
+                    self.pending += len(ts)
+            hist = self._history.get((prefix, msg.joint))
+            if hist is None:
+                hist = self._history[(prefix, msg.joint)] = deque(maxlen=HISTORY)
+            last = hist[-1][0] if hist else -1
+            hist.extend((t, a) for t, a in zip(ts, msg.angle_rad, strict=True) if t > last)
+
+    def _rejected(
+        self, parts: list[str], joint: str, source: str, t_ns: int, innovation: float, nis: float
+    ) -> None:
+        self._text(
+            "/".join(parts[:3]) + f"/calib/{joint}/events",
+            t_ns,
+            f"{source} correction rejected (innovation "
+            f"{math.degrees(innovation):.1f}°, NIS {nis:.1f})",
+            "WARN",
+        )
 
     def _calib(self, key: str, msg: CalibState) -> None:
         self._add(f"{key}/gyro_bias_deg_s", msg.t_ns, math.degrees(msg.gyro_bias_rad_s))
@@ -833,15 +902,27 @@ _TYPES: dict[str, type[msgspec.Struct]] = {
 }
 
 
+#: the number of parts of a per-sample key of each kind the viewer shows
+_PARTS = {"angle": 6, "truth": 5, "calib": 5, "skeleton": 5, "diag": 7}
+
+
 def _type_of(key: str) -> type[msgspec.Struct] | None:
-    """The message type of a key the viewer shows, None for any other key."""
+    """The message type of a key the viewer shows (a batch type on the
+    ``/batch`` key of one that has batches), None for any other key."""
     parts = key.split("/")
     if len(parts) < 5 or parts[0] != "jf":
         return None
     kind = parts[3]
-    if kind == "diag" and not (len(parts) == 7 and parts[5] == "filter"):
+    n = _PARTS.get(kind)
+    if n is None:
         return None
-    return _TYPES.get(kind)
+    batch = len(parts) == n + 1 and parts[-1] == "batch"
+    if len(parts) != n and not batch:
+        return None
+    if kind == "diag" and parts[5] != "filter":
+        return None
+    msg_type = _TYPES[kind]
+    return BATCH_FOR.get(msg_type) if batch else msg_type
 
 
 _ORDER = {"angle": 0, "truth": 1, "calib": 2, "diag": 3, "skeleton": 4}
@@ -1040,8 +1121,9 @@ def main(args: argparse.Namespace) -> int:
             raise UserError(f"{args.recording}: {e}") from None
         if core._rec is not None:
             core._rec.flush()
+        batches = f" ({core.batches} batches)" if core.batches else ""
         print(
-            f"viewer: {n} messages from {args.recording}"
+            f"viewer: {core.received} samples in {n} messages{batches} from {args.recording}"
             + (f" -> {args.save}" if args.save else "")
         )
         return 0
@@ -1086,9 +1168,10 @@ def _run_live(args: argparse.Namespace, core: ViewerCore) -> int:
         node.stop()
     d = host.diagnostics()
     frames = f", {core.frames} frames ({core.frames_missed} missed)" if relay is not None else ""
+    batches = f" ({core.batches} batches)" if core.batches else ""
     print(
-        f"viewer: {core.received} messages{frames}, {sum(d.dropped.values())} superseded "
-        f"(newest-wins), buffer high water {core.pending_high_water} rows"
+        f"viewer: {core.received} messages{batches}{frames}, {sum(d.dropped.values())} "
+        f"superseded (newest-wins), buffer high water {core.pending_high_water} rows"
     )
     return 0
 

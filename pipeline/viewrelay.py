@@ -31,7 +31,8 @@ What the relay does instead, on the estimation's session:
 * when the last viewer goes, the rings are undeclared: without a viewer the
   relay costs nothing but a declared publisher and its liveliness token.
 
-Each ring holds ``capacity`` samples (the oldest are dropped beyond): at the
+Each ring holds ``capacity`` payloads (the oldest are dropped beyond; a batch
+is one payload, all its samples): at the
 demo's rates (~1 100 angle samples/s) a tick holds ~40, so nothing is lost
 unless the relay thread is held up for a second; a ring found full at a
 drain is counted in ``saturated`` (the frame then misses the oldest samples
@@ -61,8 +62,19 @@ from pipeline import keys
 
 log = logging.getLogger(__name__)
 
-#: what a viewer shows, relative to ``jf/{site}/{subject}``
-VIEWED = ("angle/*/*", "truth/*", "calib/*", "skeleton/*", "diag/*/filter/*")
+#: what a viewer shows, relative to ``jf/{site}/{subject}``: the per-sample keys
+#: and the batch keys of those that have batches (docs/deviations.md item 9; a
+#: per-sample expression never matches a ``/batch`` key)
+VIEWED = (
+    "angle/*/*",
+    "truth/*",
+    "calib/*",
+    "skeleton/*",
+    "diag/*/filter/*",
+    "angle/*/*/batch",
+    "truth/*/batch",
+    "diag/*/filter/*/batch",
+)
 VIEW_CHUNK = "@view"
 PERIOD_S = 1 / 30
 CAPACITY = 4096

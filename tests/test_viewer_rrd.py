@@ -71,6 +71,30 @@ def test_rerun_verifies_the_file(rrd: Path) -> None:
     assert printed.returncode == 0 and "jointflow" in printed.stdout
 
 
+def test_rerun_verifies_a_file_made_from_batches(tmp_path: Path) -> None:
+    """The same session recorded as batches (docs/deviations.md item 9): the
+    file loads with rerun's tools and has every sample of every series."""
+    from tests.test_batches_io import batched
+    from tests.test_report_synth import squat_messages, write_mcap
+
+    sq = Squat(rate_hz=100.0, depths_knee_deg=(70.0, 90.0), camera_gap=(4.0, 6.0))
+    records = squat_messages(sq, seed=3, with_imu=False)
+    mcap = write_mcap(tmp_path / "b.mcap", batched(records, 10))
+    rrd = tmp_path / "b.rrd"
+    recording_to_rrd(mcap, rrd)
+    done = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    chunks = list(RrdReader(rrd).store().stream())
+    for joint in JOINTS:
+        for source in ("gyro", "accel", "camera", "fused"):
+            key = f"jf/clinic-a/s01/angle/{joint}/{source}"
+            want = sum(1 for _, k, _ in records if k == key)
+            assert len(_column(chunks, f"/{key}", "Scalars:scalars")) == want > 50, key
+        truth = f"jf/clinic-a/s01/truth/{joint}"
+        want = sum(1 for _, k, _ in records if k == truth)
+        assert len(_column(chunks, f"/{truth}", "Scalars:scalars")) == want > 500
+
+
 def test_time_series_in_degrees_for_every_source_and_truth(chunks: list[Any]) -> None:
     for joint in JOINTS:
         for source in ("gyro", "accel", "camera", "fused"):
