@@ -225,8 +225,10 @@ class Host:
                         append((index, more, tns()))
                     fifo.extend(batch)
                     # the operator's thread is waiting: step here, in order (it
-                    # is what that thread would do next) and without waking it
-                    if self._idle and lock.acquire(blocking=False):
+                    # is what that thread would do next) and without waking it.
+                    # Not a backlog: what a core publishes onto its own pumped
+                    # keys must fit this pump's channel while it steps.
+                    if self._idle and len(fifo) <= PUMP_BATCH and lock.acquire(blocking=False):
                         try:
                             self._drain()
                             self._checkpoint_due()
