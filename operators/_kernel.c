@@ -273,7 +273,6 @@ fail:
     return NULL;
 }
 
-/* ``out``: None, or a sequence of 4 lists getting θ, P_θθ, y, NIS per IMU step */
 /* JointFilter.state() */
 static PyObject *state_tuple(const State *s) {
     PyObject *w = PyFloat_FromDouble(s->w);
@@ -283,6 +282,7 @@ static PyObject *state_tuple(const State *s) {
     return t;
 }
 
+/* ``out``: None, or a sequence of 4 lists getting θ, P_θθ, y, NIS per IMU step */
 static int get_out(PyObject *out, PyObject *lists[4]) {
     if (out == Py_None) {
         lists[0] = NULL;
@@ -568,6 +568,42 @@ static inline void unit_sample(const UnitK *k, const double a[3], const double w
                        : k->vr[0] * w3[0] + k->vr[1] * w3[1] + k->vr[2] * w3[2];
 }
 
+/* A joint's θ_a, rate and r from its distal unit's φ, ω, r and the proximal
+ * unit's latest (pp, pr, pw) held (DESIGN.md §1; ``prox`` 0: no proximal unit,
+ * the Python's shorter sums, for the same doubles) */
+static inline void joint_inputs(int prox, double c_p, double c_d, double c_0, double pp,
+                                double pw, double pr, double phi, double w, double r,
+                                double v[3]) {
+    if (prox) {
+        v[0] = c_p * pp + c_d * phi + c_0;
+        v[1] = c_p * pw + c_d * w;
+        v[2] = r + pr;
+    } else {
+        v[0] = c_d * phi + c_0;
+        v[1] = c_d * w;
+        v[2] = r;
+    }
+}
+
+/* Eq. 2 over n samples (Integrator.run): th += w_prev·(t − t_prev)·1e-9, none
+ * before the first sample (t_prev < 0); θ after each sample into ``out`` (a
+ * new list of n) */
+static int integrate_items(Py_ssize_t n, PyObject **ts, PyObject **ws, double *th,
+                           long long *tp, double *wp, PyObject *out) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        long long t = PyLong_AsLongLong(ts[i]);
+        double w = as_double(ws[i]);
+        if (PyErr_Occurred()) return -1;
+        if (*tp >= 0) *th += *wp * (double)(t - *tp) * 1e-9;
+        *tp = t;
+        *wp = w;
+        PyObject *x = PyFloat_FromDouble(*th);
+        if (x == NULL) return -1;
+        PyList_SET_ITEM(out, i, x);
+    }
+    return 0;
+}
+
 static int list_extend(PyObject *owner, PyObject *name, PyObject *seq) {
     PyObject *lst = PyObject_GetAttr(owner, name);
     if (lst == NULL) return -1;
@@ -661,15 +697,7 @@ static PyObject *k_batch(PyObject *self, PyObject *args) {
             if ((col[c] = PyList_New(n)) == NULL) goto done;
         for (Py_ssize_t s = 0; s < n; s++) { /* θ_a, rate, r: as ``combine`` / ``joint`` */
             double v[3];
-            if (prox_u != Py_None) {
-                v[0] = c_p * pp + c_d * phi[s] + c_0;
-                v[1] = c_p * pw + c_d * w[s];
-                v[2] = rr[s] + pr;
-            } else {
-                v[0] = c_d * phi[s] + c_0;
-                v[1] = c_d * w[s];
-                v[2] = rr[s];
-            }
+            joint_inputs(prox_u != Py_None, c_p, c_d, c_0, pp, pw, pr, phi[s], w[s], rr[s], v);
             for (int c = 0; c < 3; c++) {
                 PyObject *x = PyFloat_FromDouble(v[c]);
                 if (x == NULL) goto done;
@@ -722,16 +750,9 @@ static PyObject *k_batch(PyObject *self, PyObject *args) {
         if (get_double(gyro, s_theta, &th) || get_ll(gyro, s_t_ns, &tp) ||
             get_double(gyro, s_rate, &rp) || (tg = PyList_New(n)) == NULL)
             goto done;
-        for (Py_ssize_t s = 0; s < n; s++) {
-            long long t = PyLong_AsLongLong(PyList_GET_ITEM(ts, s));
-            if (t == -1 && PyErr_Occurred()) goto done;
-            if (tp >= 0) th += rp * (double)(t - tp) * 1e-9;
-            tp = t;
-            rp = as_double(PyList_GET_ITEM(rates, s));
-            PyObject *x = PyFloat_FromDouble(th);
-            if (x == NULL) goto done;
-            PyList_SET_ITEM(tg, s, x);
-        }
+        if (integrate_items(n, PySequence_Fast_ITEMS(ts), PySequence_Fast_ITEMS(rates), &th,
+                            &tp, &rp, tg))
+            goto done;
         if (set_double(gyro, s_theta, th) || set_ll(gyro, s_t_ns, tp) ||
             set_double(gyro, s_rate, rp))
             goto done;
@@ -760,7 +781,7 @@ done:
     return result;
 }
 
-/* unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot)
+/* unit(accs, gys, (ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot))
  *   -> (phis, rs, ws): per sample φ = atan2(sn·a[i_n], sa·a[ia]) (Eq. 3),
  *   r = r0 + eb·(exp(min(β·|g − |a||/g, cap)) − 1) (Eq. 4-5), and the rate
  *   s_rot·ω[i_rot] (i_rot < 0: v_rot · ω) */
@@ -780,18 +801,11 @@ static int vec3(PyObject *o, double v[3]) {
 }
 
 static PyObject *k_unit(PyObject *self, PyObject *args) {
-    PyObject *accs, *gys, *v_rot;
-    int ia, i_n, i_rot;
-    double sa, sn, g, r0, eb, beta, cap, s_rot;
-    if (!PyArg_ParseTuple(args, "OOididdddddidO", &accs, &gys, &ia, &sa, &i_n, &sn, &g, &r0, &eb,
-                          &beta, &cap, &i_rot, &s_rot, &v_rot))
+    PyObject *accs, *gys, *unit;
+    UnitK k;
+    if (!PyArg_ParseTuple(args, "OOO!", &accs, &gys, &PyTuple_Type, &unit) ||
+        parse_unit(unit, &k))
         return NULL;
-    if (ia < 0 || ia > 2 || i_n < 0 || i_n > 2 || i_rot > 2) {
-        PyErr_SetString(PyExc_ValueError, "unit: an axis index out of 0..2");
-        return NULL;
-    }
-    double vr[3] = {0.0, 0.0, 0.0};
-    if (i_rot < 0 && vec3(v_rot, vr)) return NULL;
     PyObject *fa = PySequence_Fast(accs, "accs must be a sequence");
     PyObject *fg = fa ? PySequence_Fast(gys, "gys must be a sequence") : NULL;
     PyObject *phis = NULL, *rs = NULL, *ws = NULL, *result = NULL;
@@ -806,11 +820,8 @@ static PyObject *k_unit(PyObject *self, PyObject *args) {
         double a[3], w3[3];
         if (vec3(PySequence_Fast_GET_ITEM(fa, i), a) || vec3(PySequence_Fast_GET_ITEM(fg, i), w3))
             goto done;
-        double phi = atan2(sn * a[i_n], sa * a[ia]);
-        double ri = (g - sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])) / g;
-        double x = beta * (ri > 0.0 ? ri : -ri);
-        double r = r0 + eb * (exp(x < cap ? x : cap) - 1.0);
-        double w = i_rot >= 0 ? s_rot * w3[i_rot] : vr[0] * w3[0] + vr[1] * w3[1] + vr[2] * w3[2];
+        double phi, r, w;
+        unit_sample(&k, a, w3, &phi, &r, &w);
         PyObject *po = PyFloat_FromDouble(phi), *ro = PyFloat_FromDouble(r),
                  *wo = PyFloat_FromDouble(w);
         if (po) PyList_SET_ITEM(phis, i, po);
@@ -844,18 +855,10 @@ static PyObject *k_integrate(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "integrate: ts and ws differ in length");
         goto done;
     }
-    if ((ths = PyList_New(n)) == NULL) goto done;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        long long t = PyLong_AsLongLong(PySequence_Fast_GET_ITEM(fts, i));
-        double w = as_double(PySequence_Fast_GET_ITEM(fws, i));
-        if (PyErr_Occurred()) goto done;
-        if (tp >= 0) th += wp * (double)(t - tp) * 1e-9;
-        tp = t;
-        wp = w;
-        PyObject *x = PyFloat_FromDouble(th);
-        if (x == NULL) goto done;
-        PyList_SET_ITEM(ths, i, x);
-    }
+    if ((ths = PyList_New(n)) == NULL ||
+        integrate_items(n, PySequence_Fast_ITEMS(fts), PySequence_Fast_ITEMS(fws), &th, &tp, &wp,
+                        ths))
+        goto done;
     result = Py_BuildValue("OdLd", ths, th, tp, wp);
 done:
     Py_XDECREF(fts);
@@ -889,7 +892,8 @@ static PyObject *k_combine(PyObject *self, PyObject *args) {
         double w = as_double(PySequence_Fast_GET_ITEM(f[1], i));
         double r = as_double(PySequence_Fast_GET_ITEM(f[2], i));
         if (PyErr_Occurred()) goto done;
-        double v[3] = {c_p * pp + c_d * phi + c_0, c_p * pw + c_d * w, r + pr};
+        double v[3];
+        joint_inputs(1, c_p, c_d, c_0, pp, pw, pr, phi, w, r, v);
         for (int c = 0; c < 3; c++) {
             PyObject *x = PyFloat_FromDouble(v[c]);
             if (x == NULL) goto done;
@@ -918,7 +922,7 @@ static PyMethodDef methods[] = {
     {"camera_now", k_camera_now, METH_VARARGS,
      "camera_now(f, t_ns, z, r) -> bool: JointFilter._camera_now"},
     {"unit", k_unit, METH_VARARGS,
-     "unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot) -> "
+     "unit(accs, gys, (ia, sa, i_n, sn, g, r0, eb, beta, cap, i_rot, s_rot, v_rot)) -> "
      "(phis, rs, ws)"},
     {NULL, NULL, 0, NULL},
 };

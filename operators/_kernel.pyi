@@ -21,18 +21,7 @@ def run(
 def unit(
     accs: Sequence[Sequence[float]],
     gys: Sequence[Sequence[float]],
-    ia: int,
-    sa: float,
-    i_n: int,
-    sn: float,
-    g: float,
-    r0: float,
-    eb: float,
-    beta: float,
-    cap: float,
-    i_rot: int,
-    s_rot: float,
-    v_rot: Sequence[float],
+    unit: tuple[Any, ...],
 ) -> tuple[list[float], list[float], list[float]]: ...
 def integrate(
     ts: Sequence[int], ws: Sequence[float], th: float, t_prev: int, w_prev: float

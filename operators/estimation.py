@@ -529,11 +529,13 @@ class EstimationCore(Core):
         initialise = self._initialise
         refresh = self._refresh_modes
 
+        #: the unit's constants for the kernel (kernel.unit, kernel.batch)
+        k_unit = (ia, sa, i_n, sn, g, r0, eb, beta, EXP_CAP, i_rot, s_rot, v_rot)
+
         def unit(accs: Sequence[Vec3], gys: Sequence[Vec3]) -> tuple[list[float], ...]:
             """Eq. 3-5 (φ, r(f)) and the rate about the unit's axis, per sample."""
             if fast is not None and kernel is not None:
-                phis, rs, ws = kernel.unit(accs, gys, ia, sa, i_n, sn, g, r0, eb, beta, EXP_CAP,
-                                           i_rot, s_rot, v_rot)  # fmt: skip
+                phis, rs, ws = kernel.unit(accs, gys, k_unit)
                 return phis, rs, ws
             if fast is not None:
                 phis = [_atan2(sn * a[i_n], sa * a[ia]) for a in accs]
@@ -620,7 +622,6 @@ class EstimationCore(Core):
                 calibs.append((j.keys["calib"], c))
 
         #: the batch's common case in one C call (kernel.batch): these bound once
-        k_unit = (ia, sa, i_n, sn, g, r0, eb, beta, EXP_CAP, i_rot, s_rot, v_rot)
         k_joints = tuple(
             (j, f, gyro, out, prox_u or None, c_p, c_d, c_0)
             for j, f, prox_u, c_p, c_d, c_0, gyro, out in joints
@@ -630,25 +631,23 @@ class EstimationCore(Core):
         def run(ts: Sequence[int], accs: Sequence[Vec3], gys: Sequence[Vec3]) -> None:
             # nothing but the steps in this batch (no camera timeout, every filter
             # ready, no bookkeeping due: kernel.batch checks the last two)?
+            done = None
             if k_batch is not None and core.now_ns <= core._switch_ns >= ts[-1]:
                 done = k_batch(ts, accs, gys, k_unit, latest, k_joints)
-                if done is not None:
-                    latest[unit_name] = done[0]
-                    if pend is not None:
-                        pend[0].extend(ts)
-                        pend[1].extend(done[1])
-                        if len(pend[0]) >= _PENDING:
-                            u.integrate()
-                    if ts[-1] > core.now_ns:
-                        core.now_ns = ts[-1]
-                    return
-            phis, rs, ws = unit(accs, gys)
-            latest[unit_name] = (phis[-1], rs[-1], ws[-1])
+            if done is not None:
+                latest[unit_name], ws = done
+            else:
+                phis, rs, ws = unit(accs, gys)
+                latest[unit_name] = (phis[-1], rs[-1], ws[-1])
             if pend is not None:
                 pend[0].extend(ts)
                 pend[1].extend(ws)
                 if len(pend[0]) >= _PENDING:
                     u.integrate()
+            if done is not None:  # stepped, rows and all
+                if ts[-1] > core.now_ns:
+                    core.now_ns = ts[-1]
+                return
             n = len(ts)
             if not joints:
                 if ts[-1] > core.now_ns:
