@@ -33,8 +33,11 @@ Output: no keys; a rerun recording (spawned viewer, ``--connect URL`` or
   estimate shows against the camera's skeleton.
 
 One timeline, ``time``, the messages' ``t_ns`` (the deployment's shared clock).
-Logging is batched with ``send_columns`` every ``flush_ms`` of data time (and
-on every tick), never one call per sample; the core's own buffer is bounded by
+Logging is batched with ``send_columns``, never one call per sample: once
+per view relay frame (250 ms), or every ``flush_ms`` of data time on the
+direct inputs and from a recording, and on a tick when the data stopped for
+``flush_ms``. Each call costs ~0.1 ms whatever its rows, so the flushes are
+the viewer's main cost. The core's own buffer is bounded by
 ``max_pending_rows`` (reaching it forces a flush). ``notes()`` gives the
 buffer depth, its high water, the flushes and their cost.
 """
@@ -55,6 +58,7 @@ import time
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +77,7 @@ from pipeline.messages import (
     SkeletonFrame,
     decoder,
 )
-from pipeline.viewrelay import ViewFrame, view_key
+from pipeline.viewrelay import ReceivedFrame, view_key
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +120,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "offset": (214, 39, 40),
     "mode": (230, 170, 20),
 }
+LIVE_FLUSH_MS = 250.0  # a quarter-second refresh: each flush costs ~0.2 ms a send_columns call
 FILE_FLUSH_MS = 2000.0  # from a recording nothing waits: bigger batches, fewer calls
 HISTORY = 4096  # fused samples kept per joint to place limbs at a frame's capture time
 
@@ -125,7 +130,7 @@ class ViewerParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     site: str = "*"
     subject: str = "*"
-    flush_ms: float = 100.0
+    flush_ms: float = LIVE_FLUSH_MS
     max_pending_rows: int = 50_000
     presence_timeout_s: float = 0.5
     band_sigma: float = 2.0
@@ -306,7 +311,8 @@ class ViewerCore(Core):
         self._joints: set[tuple[str, str]] = set()  # (prefix, joint)
         self._camera_keys: set[str] = set()
         self._blueprint_sent: tuple[frozenset[tuple[str, str]], frozenset[str]] | None = None
-        self._last_flush_t = 0
+        self._last_flush_t = 0  # data time
+        self._flushed_at = 0  # time.monotonic_ns()
         self._latest_t = 0
         self.pending = 0
         self.pending_high_water = 0
@@ -332,7 +338,7 @@ class ViewerCore(Core):
             # viewer is held up, bounded, before one is superseded. One relay by
             # name: two relays of a subject would each carry every sample.
             frames = view_key(self.params.site, self.params.subject, relay)
-            return (Input(frames, ViewFrame, queue="latest", max_bytes=1 << 24),)
+            return (Input(frames, ReceivedFrame, queue="latest", max_bytes=1 << 24),)
         # The batch keys (docs/deviations.md item 9) are newest-wins too: a
         # superseded batch is all its samples missing from that curve (10 ms
         # of it at --batch-ms 10), counted once as superseded. A lossless
@@ -350,14 +356,21 @@ class ViewerCore(Core):
         )
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        if isinstance(msg, ViewFrame):
+        if isinstance(msg, ReceivedFrame):
+            # One frame, one flush: a relay's frame is already a batch (250 ms).
             self._frame(key.rsplit("/", 1)[0], msg, recv_ns)
+            self.flush()
             return ()
-        return self._step(key, msg, recv_ns)
+        self._step(key, msg, recv_ns)
+        if self._latest_t - self._last_flush_t >= self._flush_ns:
+            self.flush()
+        return ()
 
-    def _frame(self, relay: str, frame: ViewFrame, recv_ns: int) -> None:
-        """A relay's frame: its samples, decoded as the direct inputs would be,
-        angles first so that a skeleton in the same frame finds them."""
+    def _frame(self, relay: str, frame: ReceivedFrame, recv_ns: int) -> None:
+        """A relay's frame: its samples, shown as the direct inputs would show
+        them, angles first so that a skeleton in the same frame finds them.
+        Each key's samples are one JSON array, decoded in one call; the angles
+        and corrections go into the columns without a ``_step`` per sample."""
         self.frames += 1
         first, last = self._frame_seqs.get(relay, (frame.seq, frame.seq))
         self._frame_seqs[relay] = (min(first, frame.seq), max(last, frame.seq))
@@ -367,16 +380,50 @@ class ViewerCore(Core):
             if msg_type is None:
                 self.rejected["not a viewed key"] += 1
                 continue
-            decode = decoder(msg_type).decode
-            for raw in frame.samples[key]:
-                try:
-                    msg = decode(raw)
-                except msgspec.DecodeError:
-                    self.rejected["malformed"] += 1
-                    continue
-                self._step(key, msg, recv_ns)
+            msgs = self._decode_all(msg_type, frame.samples[key])
+            if not msgs:
+                continue
+            started = time.perf_counter()
+            parts = key.split("/")
+            if msg_type is JointAngle and (
+                parts[-1] != "fused" or all(m.var_rad2 is not msgspec.UNSET for m in msgs)
+            ):
+                ts = [m.t_ns for m in msgs]
+                angles = [m.angle_rad for m in msgs]
+                variances = [m.var_rad2 for m in msgs] if parts[-1] == "fused" else []
+                self._angle_columns(key, parts, msgs[0].joint, ts, angles, variances)
+            elif msg_type is FilterDiag:
+                for m in msgs:
+                    if m.rejected:
+                        self._rejected(parts, m.joint, m.source, m.t_ns, m.innovation_rad, m.nis)
+            else:
+                for msg in msgs:
+                    self._step(key, msg, recv_ns)
+                continue
+            self._account(len(msgs), max(m.t_ns for m in msgs), started)
 
-    def _step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+    def _decode_all(self, msg_type: type[msgspec.Struct], samples: msgspec.Raw) -> list[Any]:
+        """A key's samples (one JSON array); where the array does not decode,
+        each sample on its own, the malformed ones counted and skipped."""
+        try:
+            return _array_decoder(msg_type).decode(samples)
+        except msgspec.DecodeError:
+            pass
+        try:
+            raws = _RAWS.decode(samples)
+        except msgspec.DecodeError:
+            self.rejected["malformed"] += 1
+            return []
+        decode = decoder(msg_type).decode
+        msgs = []
+        for raw in raws:
+            try:
+                msgs.append(decode(raw))
+            except msgspec.DecodeError:
+                self.rejected["malformed"] += 1
+        return msgs
+
+    def _step(self, key: str, msg: Any, recv_ns: int) -> None:
         started = time.perf_counter()
         parts = key.split("/")
         kind = parts[3] if len(parts) > 4 else ""
@@ -385,14 +432,11 @@ class ViewerCore(Core):
             # A batch is shown as its samples would be, on the per-sample
             # key's entities, column by column (no per-sample objects).
             self.batches += 1
-            self.received += len(msg.ts_ns)
             if parts[-1] == "batch":
                 parts = parts[:-1]
                 key = key[: -len("/batch")]
-        else:
-            self.received += 1
         if batch and kind in ("angle", "truth"):
-            self._angle_batch(key, parts, msg)
+            self._angle_columns(key, parts, msg.joint, msg.ts_ns, msg.angle_rad, msg.var_rad2)
         elif batch and kind == "diag":
             for i, rejected in enumerate(msg.rejected):  # empty: none was
                 if rejected:
@@ -408,17 +452,19 @@ class ViewerCore(Core):
             self._skeleton(key, parts, msg)
         elif kind == "diag" and msg.rejected:
             self._rejected(parts, msg.joint, msg.source, msg.t_ns, msg.innovation_rad, msg.nis)
-        t_ns = int(getattr(msg, "t_ns", 0))
+        self._account(len(msg.ts_ns) if batch else 1, int(getattr(msg, "t_ns", 0)), started)
+
+    def _account(self, n: int, t_ns: int, started: float) -> None:
+        """After ``n`` samples up to data time ``t_ns``: the counts, and a flush
+        if the buffer is full (``step`` flushes every ``flush_ms`` of data)."""
+        self.received += n
         if t_ns > self._latest_t:
             self._latest_t = t_ns
         if self.pending > self.pending_high_water:
             self.pending_high_water = self.pending
-        if self.pending >= self.params.max_pending_rows or (
-            self._latest_t - self._last_flush_t >= self._flush_ns
-        ):
+        if self.pending >= self.params.max_pending_rows:
             self.flush()
         self.step_s_total += time.perf_counter() - started
-        return ()
 
     @property
     def frames_missed(self) -> int:
@@ -428,7 +474,11 @@ class ViewerCore(Core):
         return max(0, seen - self.frames)
 
     def tick(self, now_ns: int) -> Outputs:
-        self.flush()
+        # Only when the data stopped (or came too slowly) for flush_ms: while
+        # it flows, _account flushes every flush_ms of it, and a tick's flush
+        # on top would double the send_columns calls, the viewer's main cost.
+        if time.monotonic_ns() - self._flushed_at >= self._flush_ns:
+            self.flush()
         return ()
 
     def close(self) -> Outputs:
@@ -491,10 +541,18 @@ class ViewerCore(Core):
             if not hist or msg.t_ns > hist[-1][0]:
                 hist.append((msg.t_ns, msg.angle_rad))
 
-    def _angle_batch(self, key: str, parts: list[str], msg: JointAngleBatch) -> None:
-        """``_angle`` of every sample of a batch, by columns (the same rows)."""
-        ts = msg.ts_ns
-        deg = list(map(math.degrees, msg.angle_rad))
+    def _angle_columns(
+        self,
+        key: str,
+        parts: list[str],
+        joint: str,
+        ts: list[int],
+        angle_rad: list[float],
+        var_rad2: list[float],
+    ) -> None:
+        """``_angle`` of consecutive samples of one key, by columns (the same
+        rows); ``var_rad2`` empty where unknown."""
+        deg = list(map(math.degrees, angle_rad))
         col = self._scalars[key]
         col.t += ts
         col.v += deg
@@ -502,9 +560,9 @@ class ViewerCore(Core):
         prefix = "/".join(parts[:3])
         self._joints.add((prefix, parts[4]))
         if parts[3] == "angle" and parts[-1] == "fused":
-            if msg.var_rad2:
+            if var_rad2:
                 sigma = self.params.band_sigma
-                band = [sigma * math.degrees(math.sqrt(v)) for v in msg.var_rad2]
+                band = [sigma * math.degrees(math.sqrt(v)) for v in var_rad2]
                 plus = [d + w for d, w in zip(deg, band, strict=True)]
                 minus = [d - w for d, w in zip(deg, band, strict=True)]
                 for leaf, values in (("plus_2sigma", plus), ("minus_2sigma", minus)):
@@ -512,11 +570,14 @@ class ViewerCore(Core):
                     c.t += ts
                     c.v += values
                     self.pending += len(ts)
-            hist = self._history.get((prefix, msg.joint))
+            hist = self._history.get((prefix, joint))
             if hist is None:
-                hist = self._history[(prefix, msg.joint)] = deque(maxlen=HISTORY)
+                hist = self._history[(prefix, joint)] = deque(maxlen=HISTORY)
             last = hist[-1][0] if hist else -1
-            hist.extend((t, a) for t, a in zip(ts, msg.angle_rad, strict=True) if t > last)
+            for t, a in zip(ts, angle_rad, strict=True):
+                if t > last:  # in time order, for the bisection of _angle_at
+                    hist.append((t, a))
+                    last = t
 
     def _rejected(
         self, parts: list[str], joint: str, source: str, t_ns: int, innovation: float, nis: float
@@ -614,6 +675,7 @@ class ViewerCore(Core):
         """Send every buffered row, one ``send_columns`` per entity."""
         self._presence_timeouts()
         self._last_flush_t = self._latest_t
+        self._flushed_at = time.monotonic_ns()
         if self.pending == 0:
             return
         import rerun as rr
@@ -630,7 +692,7 @@ class ViewerCore(Core):
                 indexes=[
                     rr.TimeColumn(TIMELINE, timestamp=np.array(col.t, dtype="datetime64[ns]"))
                 ],
-                columns=rr.Scalars.columns(scalars=np.array(col.v, dtype=np.float64)),
+                columns=[_scalars_column(col.v)],
                 recording=rec,
             )
             self.rows_sent += len(col.t)
@@ -925,6 +987,40 @@ def _type_of(key: str) -> type[msgspec.Struct] | None:
     return BATCH_FOR.get(msg_type) if batch else msg_type
 
 
+_RAWS = msgspec.json.Decoder(list[msgspec.Raw])
+
+
+class _Arrow:
+    """A ready arrow array as a rerun component batch (``ComponentBatchLike``)."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: Any) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> Any:
+        return self.array
+
+
+def _scalars_column(values: list[float]) -> Any:
+    """``rr.Scalars.columns(scalars=values)``, one scalar a row, built straight
+    from the floats: rerun's converters cost ~130 µs a call of the ~240 µs a
+    whole ``send_columns`` took, and a live flush makes one call per curve."""
+    import pyarrow as pa  # rerun's own dependency
+    import rerun as rr
+
+    return rr.ComponentColumn(
+        rr.Scalars.descriptor_scalars(),
+        _Arrow(pa.array(values, type=pa.float64())),
+        offsets=np.arange(len(values) + 1, dtype=np.int32),
+    )
+
+
+@cache
+def _array_decoder(msg_type: type[msgspec.Struct]) -> msgspec.json.Decoder[list[Any]]:
+    return msgspec.json.Decoder(list[msg_type])  # type: ignore[valid-type]
+
+
 _ORDER = {"angle": 0, "truth": 1, "calib": 2, "diag": 3, "skeleton": 4}
 
 
@@ -991,7 +1087,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--flush-ms",
         type=float,
         default=None,
-        help="batch period in data time (default: 100 live, 2000 from a recording)",
+        help="batch period in data time (default: 250 live, 2000 from a recording)",
     )
     parser.add_argument("--no-skeleton", action="store_true", help="leave out the 3D skeleton")
     parser.add_argument(
@@ -1103,7 +1199,7 @@ def main(args: argparse.Namespace) -> int:
         params = ViewerParams(
             site=args.site,
             subject=args.subject,
-            flush_ms=args.flush_ms or (FILE_FLUSH_MS if args.recording else 100.0),
+            flush_ms=args.flush_ms or (FILE_FLUSH_MS if args.recording else LIVE_FLUSH_MS),
             skeleton=not args.no_skeleton,
             save=args.save,
             connect=args.viewer_url,

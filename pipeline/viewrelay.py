@@ -1,4 +1,4 @@
-"""The view relay: what a live viewer shows, in ~30 frames a second, from the
+"""The view relay: what a live viewer shows, in 4 frames a second, from the
 estimation's own process.
 
 Why: a viewer in another process that subscribes to the full-rate keys
@@ -22,19 +22,20 @@ What the relay does instead, on the estimation's session:
 * while a viewer is there, one ring-channel subscriber per viewed key
   expression keeps what the estimation publishes inside zenoh (no Python per
   sample on the publishing thread: a local delivery into a ring, ~1 µs per
-  ``put``), and every ``period_s`` (1/30 s) one thread drains the rings and
+  ``put``), and every ``period_s`` (250 ms) one thread drains the rings and
   publishes everything they held as one ``ViewFrame`` (the original payloads,
-  untouched, as raw JSON), so the link carries ~30 messages a second. Frame
+  untouched, as raw JSON), so the link carries 4 messages a second. Frame
   ``seq`` goes on slot ``seq % slots`` (8): a viewer's newest-wins input keeps
-  one frame per key, so it holds up to 8 frames (~270 ms) while it is held up,
+  one frame per key, so it holds up to 8 frames (2 s) while it is held up,
   bounded, before it skips any;
 * when the last viewer goes, the rings are undeclared: without a viewer the
   relay costs nothing but a declared publisher and its liveliness token.
 
 Each ring holds ``capacity`` payloads (the oldest are dropped beyond; a batch
-is one payload, all its samples): at the
-demo's rates (~1 100 angle samples/s) a tick holds ~40, so nothing is lost
-unless the relay thread is held up for a second; a ring found full at a
+is one payload, all its samples): at the demo's rates (~900 angle samples/s
+on ``angle/*/*``) a tick holds ~230, so nothing is lost unless the relay
+thread is held up for ~18 s, and 16 units at 1 kHz sending one message a
+sample (~48 000 angles/s) still fit a tick; a ring found full at a
 drain is counted in ``saturated`` (the frame then misses the oldest samples
 of that tick). A viewer that falls behind by more than the slots loses whole
 frames (its newest-wins input; congestion control DROP on the frame
@@ -76,8 +77,11 @@ VIEWED = (
     "diag/*/filter/*/batch",
 )
 VIEW_CHUNK = "@view"
-PERIOD_S = 1 / 30
-CAPACITY = 4096
+# A viewer sends each frame to rerun in one flush (operators/viewer.py): its
+# cost is per call, so fewer frames cost it less, and on a 2-core machine any
+# few % of a core beside the estimation move the estimation's p95 latency.
+PERIOD_S = 0.25
+CAPACITY = 16384
 SLOTS = 8
 
 
@@ -89,6 +93,17 @@ class ViewFrame(msgspec.Struct, frozen=True):
     seq: int
     samples: dict[str, list[msgspec.Raw]]
     #: rings found full at a drain since the relay started (samples may be missing)
+    saturated: int = 0
+
+
+class ReceivedFrame(msgspec.Struct, frozen=True):
+    """A ``ViewFrame`` as a viewer decodes it: each key's samples stay one
+    undecoded JSON array until the viewer knows the key's message type, and
+    then decode in one call rather than one per sample."""
+
+    t_ns: int
+    seq: int
+    samples: dict[str, msgspec.Raw]
     saturated: int = 0
 
 

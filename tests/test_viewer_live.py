@@ -6,6 +6,7 @@ frames (the full-rate keys only with ``--direct``)."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -31,7 +32,7 @@ from pipeline.bus import BusOptions, build_config
 from pipeline.core import Core
 from pipeline.messages import CalibState, JointAngle, encode
 from pipeline.report import iter_recording
-from pipeline.viewrelay import ViewFrame, ViewRelay, token_key, view_key
+from pipeline.viewrelay import ReceivedFrame, ViewFrame, ViewRelay, token_key, view_key
 from tests.conftest import REPO, wait_for
 from tests.test_report_synth import Squat, squat_recording
 
@@ -108,6 +109,11 @@ def _rows(rrd: Path) -> dict[str, list[Any]]:
     return rows
 
 
+def _wire(frame: ViewFrame) -> ReceivedFrame:
+    """A relay's frame as the viewer's input decodes it."""
+    return msgspec.json.decode(msgspec.json.encode(frame), type=ReceivedFrame)
+
+
 def test_the_viewer_shows_a_relays_frames_as_it_shows_the_messages(tmp_path: Path) -> None:
     sq = Squat(rate_hz=100.0, depths_knee_deg=(70.0, 90.0), camera_gap=(4.0, 6.0))
     recording = squat_recording(tmp_path / "s.mcap", sq, seed=2, with_imu=False)
@@ -121,7 +127,7 @@ def test_the_viewer_shows_a_relays_frames_as_it_shows_the_messages(tmp_path: Pat
     direct._rec.disconnect()  # the footer: the file is complete
     relayed = ViewerCore(
         "v",
-        ViewerParams(relay=True),
+        ViewerParams(relay="view"),
         stream_factory(save=str(tmp_path / "r.rrd"), connect=None, spawn=False),
     )
     frame: dict[str, list[msgspec.Raw]] = defaultdict(list)
@@ -129,11 +135,11 @@ def test_the_viewer_shows_a_relays_frames_as_it_shows_the_messages(tmp_path: Pat
     seq, frame_start = 0, messages[0][0]
     for log_ns, key, msg in messages:
         if log_ns - frame_start > 33_000_000:
-            relayed.step(slot, ViewFrame(log_ns, seq, dict(frame)), log_ns)
+            relayed.step(slot, _wire(ViewFrame(log_ns, seq, dict(frame))), log_ns)
             frame.clear()
             seq, frame_start = seq + 1, log_ns
         frame[key].append(msgspec.Raw(encode(msg)))
-    relayed.step(slot, ViewFrame(frame_start, seq, dict(frame)), 0)
+    relayed.step(slot, _wire(ViewFrame(frame_start, seq, dict(frame))), 0)
     relayed.close()
     relayed._rec.disconnect()
     assert relayed.received == direct.received == len(messages)
@@ -143,6 +149,27 @@ def test_the_viewer_shows_a_relays_frames_as_it_shows_the_messages(tmp_path: Pat
     assert d == r  # every curve, the calibration, the modes and presence: the same rows
     notes = relayed.notes()
     assert notes["frames"] == str(seq + 1) and notes["frames_missed"] == "0"
+
+
+def test_a_malformed_sample_in_a_frame_loses_only_itself(tmp_path: Path) -> None:
+    viewer = ViewerCore(
+        "v",
+        ViewerParams(relay="view"),
+        stream_factory(save=str(tmp_path / "m.rrd"), connect=None, spawn=False),
+    )
+    fused = f"{ROOT}/angle/knee_left/fused"
+    good = [msgspec.Raw(_angle(i)) for i in range(5)]
+    bad = msgspec.Raw(b'{"t_ns": 7, "joint": "knee_left", "source": "fused", "angle_rad": "x"}')
+    frame = ViewFrame(0, 0, {fused: [*good[:2], bad, *good[2:]], f"{ROOT}/imu/thigh": good[:1]})
+    viewer.step(view_key(SITE, SUBJECT, "view", "0"), _wire(frame), 0)
+    viewer.close()
+    viewer._rec.disconnect()
+    assert viewer.rejected == {"malformed": 1, "not a viewed key": 1}
+    assert viewer.received == 5
+    rows = _rows(tmp_path / "m.rrd")
+    degrees = [v[0] for v in rows[f"/{fused}"]]
+    assert degrees == pytest.approx([math.degrees(0.01 * i) for i in range(5)])
+    assert len(rows[f"/{fused}/plus_2sigma"]) == 5
 
 
 class _Angles(Core):
