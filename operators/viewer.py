@@ -65,6 +65,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from pipeline import cpus
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import (
     BATCH_FOR,
@@ -1136,6 +1137,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="with --measure-overhead: the viewer on the estimation's node (worst case)",
     )
+    parser.add_argument(
+        "--estimation-cpus",
+        default="all-but-last",
+        metavar="CPUS",
+        help="with --measure-overhead: the estimation's CPUs in every round, as --cpus "
+        "(default: all-but-last, beside the viewer's default last)",
+    )
+    cpus.add_argument(
+        parser,
+        "last",
+        "live: keep off the estimation's CPUs; beside it, run the estimation with "
+        "--cpus all-but-last",
+    )
     add_bus_arguments(parser)
     parser.epilog = (
         "--connect takes both kinds of address: a rerun viewer URL "
@@ -1164,17 +1178,20 @@ def main(args: argparse.Namespace) -> int:
             in_process=args.in_process,
             direct=args.direct,
             max_other_cpu=args.max_other_cpu,
+            viewer_cpus=args.cpus,
+            estimation_cpus=args.estimation_cpus,
             progress=lambda line: print(line, file=sys.stderr, flush=True),
         )
         print(json.dumps(result, indent=2))
         for i, pair in enumerate(result["pairs"]):
             print(_pair_line(i, pair))
+        ratios = []
+        for q in ("p50", "mean", "p95"):
+            r = result[f"{q}_ratio"]
+            ratios.append(f"{q} x{r:.3f} ({'within' if r <= 1.1 else 'OVER'} 10 %)")
         print(
             f"latency with viewer / without ({result['viewer']}, {result['counted_pairs']} "
-            f"counted pairs of {args.measure_overhead:g} s rounds): "
-            f"p50 x{result['p50_ratio']:.3f} "
-            f"({'within' if result['p50_ratio'] <= 1.1 else 'OVER'} 10 %), "
-            f"p95 x{result['p95_ratio']:.3f}"
+            f"counted pairs of {args.measure_overhead:g} s rounds): {', '.join(ratios)}"
         )
         return 0
     # One --connect flag serves both: rerun viewer URLs and zenoh endpoints.
@@ -1234,9 +1251,10 @@ def _run_live(args: argparse.Namespace, core: ViewerCore) -> int:
     if threading.current_thread() is threading.main_thread():
         stop_on_signals(stop)
     # A live viewer must never slow the estimation: on a machine that runs
-    # both, the scheduler serves the estimation first (before any thread of
-    # zenoh or rerun exists, so that they all inherit it).
-    print(f"viewer: scheduled {lower_priority()}", flush=True)
+    # both, the scheduler serves the estimation first, and the viewer keeps
+    # to its own CPU (pipeline/cpus.py; before any thread of zenoh or rerun
+    # exists, so that they all inherit both).
+    print(f"viewer: scheduled {lower_priority()}, {cpus.place(args.cpus)}", flush=True)
     bus = options_from_args(args)
     node = Node(bus)
     relay = None
@@ -1318,6 +1336,8 @@ def measure_overhead(
     quiet_wait_s: float = 120.0,
     max_other_cpu: float = 0.1,
     max_pairs: int | None = None,
+    viewer_cpus: str = "last",
+    estimation_cpus: str = "all-but-last",
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """The estimation's latency without and with a live viewer, measured.
@@ -1337,6 +1357,11 @@ def measure_overhead(
     relay and the viewer subscribes to the full-rate keys (``--direct``); with
     ``in_process`` it is a second core on the same node (direct, sharing the
     interpreter).
+
+    CPU placement (pipeline/cpus.py), the same in every round: this process
+    (the estimation's node and the source) on ``estimation_cpus``, the
+    viewer's process on ``viewer_cpus`` (its ``--cpus``); ``"all"`` for both
+    measures it unplaced.
 
     A shared machine: before each pair of rounds (without, with) the machine
     is given up to ``quiet_wait_s`` to be idle, every round records the share
@@ -1417,6 +1442,8 @@ def measure_overhead(
                     s.subject,
                     "--duration",
                     str(round_s + warmup_s + 30),
+                    "--cpus",
+                    viewer_cpus,
                     *(["--direct"] if direct else []),
                 ],
                 stdout=subprocess.PIPE,
@@ -1494,23 +1521,28 @@ def measure_overhead(
     pairs: list[dict[str, Any]] = []
     lats: list[tuple[list[float], list[float]]] = []
     limit = max_pairs if max_pairs is not None else 3 * rounds
-    while sum(p["counted"] for p in pairs) < rounds and len(pairs) < limit:
-        wait_for_quiet(quiet_wait_s)
-        lat0, without = one_round(2 * len(pairs), False)
-        lat1, with_ = one_round(2 * len(pairs) + 1, True)
-        quiet = max(without["other_cpu"], with_["other_cpu"]) <= max_other_cpu
-        pairs.append(
-            {
-                "without": without,
-                "with": with_,
-                "p50_ratio": round(with_["p50_us"] / max(1e-9, without["p50_us"]), 3),
-                "p95_ratio": round(with_["p95_us"] / max(1e-9, without["p95_us"]), 3),
-                "counted": quiet,
-            }
-        )
-        lats.append((lat0, lat1))
-        if progress is not None:
-            progress(_pair_line(len(pairs) - 1, pairs[-1]))
+    own_cpus = os.sched_getaffinity(0)
+    placed = cpus.place(estimation_cpus)
+    try:
+        while sum(p["counted"] for p in pairs) < rounds and len(pairs) < limit:
+            wait_for_quiet(quiet_wait_s)
+            lat0, without = one_round(2 * len(pairs), False)
+            lat1, with_ = one_round(2 * len(pairs) + 1, True)
+            quiet = max(without["other_cpu"], with_["other_cpu"]) <= max_other_cpu
+            pairs.append(
+                {
+                    "without": without,
+                    "with": with_,
+                    "p50_ratio": round(with_["p50_us"] / max(1e-9, without["p50_us"]), 3),
+                    "p95_ratio": round(with_["p95_us"] / max(1e-9, without["p95_us"]), 3),
+                    "counted": quiet,
+                }
+            )
+            lats.append((lat0, lat1))
+            if progress is not None:
+                progress(_pair_line(len(pairs) - 1, pairs[-1]))
+    finally:
+        cpus.pin(own_cpus)
     counted = [i for i, p in enumerate(pairs) if p["counted"]] or list(range(len(pairs)))
 
     def stats(x: list[float]) -> dict[str, float]:
@@ -1527,7 +1559,8 @@ def measure_overhead(
     return {
         "viewer": "in process (direct)"
         if in_process
-        else f"own process ({'direct' if direct else 'view relay'})",
+        else f"own process ({'direct' if direct else 'view relay'}, --cpus {viewer_cpus}; "
+        f"estimation {placed})",
         "round_s": round_s,
         "max_other_cpu": max_other_cpu,
         "pairs": pairs,
@@ -1535,6 +1568,7 @@ def measure_overhead(
         "without": without_all,
         "with": with_all,
         "p50_ratio": with_all["p50_us"] / without_all["p50_us"],
+        "mean_ratio": with_all["mean_us"] / without_all["mean_us"],
         "p95_ratio": with_all["p95_us"] / without_all["p95_us"],
     }
 

@@ -34,7 +34,7 @@ from drivers.sim import TASKS, Simulation, simulate
 from drivers.sim.device import Chunk, PtyDevice, render
 from operators.estimation import EstimationCore
 from operators.recorder import Recorder, config_metadata
-from pipeline import keys
+from pipeline import cpus, keys
 from pipeline import session as session_file
 from pipeline.adapter import Node, stop_on_signals
 from pipeline.bus import BusOptions, add_bus_arguments, options_from_args
@@ -147,17 +147,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "one ImuSample per sample)",
     )
     parser.add_argument("--quiet", action="store_true", help="no live status line")
+    cpus.add_argument(parser, "all", "all-but-last to watch it live on a small machine")
     add_bus_arguments(parser)
     parser.epilog = (
         "By default the demo talks to nobody (an isolated session). To watch it live: "
-        "jointflow demo --listen tcp/127.0.0.1:7447, then jointflow view --connect "
-        "tcp/127.0.0.1:7447."
+        "jointflow demo --listen tcp/127.0.0.1:7447 --cpus all-but-last, then jointflow "
+        "view --connect tcp/127.0.0.1:7447 (which keeps to the last CPU)."
     )
 
 
 def main(args: argparse.Namespace) -> int:
     if not args.duration > 0:
         raise ValueError(f"--duration must be > 0, got {args.duration}")
+    if args.cpus != "all":
+        print(f"demo: {cpus.place(args.cpus)}", file=sys.stderr)
     camera_until = args.duration / 2 if args.camera_until is None else args.camera_until
     stop = threading.Event()
     stop_on_signals(stop)

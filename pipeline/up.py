@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from pipeline import dataflow
+from pipeline import cpus, dataflow
 from pipeline.adapter import Node, RestartPolicy, stop_on_signals
 from pipeline.bus import add_bus_arguments, options_from_args
 
@@ -39,6 +39,7 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="run just this operator (used for isolated operators' child processes)",
     )
+    cpus.add_argument(parser, "all", "all-but-last beside a live viewer on a small machine")
     add_bus_arguments(parser)
 
 
@@ -108,6 +109,8 @@ class Child:
 
 
 def up_main(args: argparse.Namespace) -> int:
+    if args.cpus != "all":
+        print(f"up: {cpus.place(args.cpus)}", file=sys.stderr)  # children inherit it
     loaded = dataflow.load(args.dataflow)
     dataflow.validate(loaded)
     machine = loaded.machine(args.machine)
