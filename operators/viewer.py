@@ -121,7 +121,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "offset": (214, 39, 40),
     "mode": (230, 170, 20),
 }
-LIVE_FLUSH_MS = 250.0  # a quarter-second refresh: each flush costs ~0.2 ms a send_columns call
+LIVE_FLUSH_MS = 250.0  # a quarter-second refresh; a flush costs ~0.1 ms a curve (one call each)
 FILE_FLUSH_MS = 2000.0  # from a recording nothing waits: bigger batches, fewer calls
 HISTORY = 4096  # fused samples kept per joint to place limbs at a frame's capture time
 
