@@ -476,6 +476,9 @@ class _Pending:
     t_to: int
     due_ns: int
     attempt: int = 0
+    # a page's continuation: what the pages before it republished (the
+    # clinic's recorder may not have written it yet), held for this range only
+    carry: frozenset[tuple[str, Ident]] = frozenset()
 
 
 @dataclass
@@ -552,7 +555,8 @@ class CatchUpCore:
         self.counts: Counter[str] = Counter()
         self.last_range = ""
         self._have: set[tuple[str, Ident]] = set()
-        self._carry: set[tuple[str, Ident]] = set()
+        self._carries: dict[Range, frozenset[tuple[str, Ident]]] = {}  # due ranges' carries
+        self._carried: frozenset[tuple[str, Ident]] = frozenset()  # the query's own
 
     def hub_of(self, key: str) -> _Hub | None:
         return self.hubs.get("/".join(key.split("/")[:3]))
@@ -623,7 +627,10 @@ class CatchUpCore:
             for r in hub.pending:
                 if r.due_ns <= now_ns:
                     prefix = keys.subject_all(hub.site, hub.subject)
-                    out.append(Range(prefix, r.t_from, r.t_to, self.p.limit, r.attempt))
+                    rng = Range(prefix, r.t_from, r.t_to, self.p.limit, r.attempt)
+                    if r.carry:
+                        self._carries[rng] = self._carries.get(rng, frozenset()) | r.carry
+                    out.append(rng)
                 else:
                     keep.append(r)
             hub.pending = keep
@@ -632,8 +639,10 @@ class CatchUpCore:
     def begin(self, want: Range, recorded: Iterator[tuple[str, int, bytes]]) -> None:
         """What the clinic's recording holds in ``want`` (key, t_ns, payload)."""
         self._have = {(key, ident(_kind(key), payload)[0]) for key, _t, payload in recorded}
-        self._have |= self._carry
-        self._carry = set()
+        # Another range may have been asked since this one's previous page:
+        # the carry is this range's, not the last query's.
+        self._carried = self._carries.pop(want, frozenset())
+        self._have |= self._carried
 
     def reply(self, want: Range, key: str, payload: bytes) -> bool:
         """Whether a reply is new to the clinic (then it counts as held)."""
@@ -661,10 +670,8 @@ class CatchUpCore:
         if replies >= want.limit and last_t is not None and hub is not None:
             self.counts["pages"] += 1
             nxt = max(last_t, want.t_from + 1)
-            self._carry = {(k, i) for k, i in self._have if k.startswith(hub.prefix + "/")}
-            hub.pending.append(_Pending(nxt, want.t_to, now_ns))
-        else:
-            self._carry = set()
+            carry = frozenset((k, i) for k, i in self._have if k.startswith(hub.prefix + "/"))
+            hub.pending.append(_Pending(nxt, want.t_to, now_ns, carry=carry))
         self._have = set()
 
     def failed(self, want: Range, now_ns: int) -> None:
@@ -676,7 +683,13 @@ class CatchUpCore:
         hub = self.hub_of(want.keyexpr)
         if hub is not None and want.attempt + 1 < MAX_ATTEMPTS:
             hub.pending.append(
-                _Pending(want.t_from, want.t_to, now_ns + self.lag_ns, want.attempt + 1)
+                _Pending(
+                    want.t_from,
+                    want.t_to,
+                    now_ns + self.lag_ns,
+                    want.attempt + 1,
+                    carry=self._carried,
+                )
             )
         elif hub is not None:
             self.counts["ranges given up"] += 1

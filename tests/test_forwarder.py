@@ -158,6 +158,41 @@ def test_a_full_page_asks_for_the_rest_without_repeating_itself() -> None:
     assert core.reply(rest, f"{P}/imu/thigh", imu(5, 3))
 
 
+def test_a_range_asked_between_two_pages_does_not_make_the_next_page_repeat() -> None:
+    core = CatchUpCore(params(limit=2))
+    want = Range(f"{P}/**", 0, 10 * S, 2)
+    core.begin(want, iter([]))
+    a, b = imu(1, 2), imu(2, 2)  # the same t_ns: the next page starts there
+    assert core.reply(want, f"{P}/imu/thigh", a) and core.reply(want, f"{P}/imu/thigh", b)
+    core.finished(want, 2, 2 * S, 0)
+    other = Range(f"{P}/**", 50 * S, 60 * S, 2)  # another gap came due meanwhile
+    core.begin(other, iter([]))
+    assert core.reply(other, f"{P}/imu/thigh", imu(100, 55))
+    core.finished(other, 1, 55 * S, 0)
+    (rest,) = core.due(0)
+    assert (rest.t_from, rest.t_to) == (2 * S, 10 * S)
+    core.begin(rest, iter([]))
+    assert not core.reply(rest, f"{P}/imu/thigh", a)  # republished by the first page
+    assert not core.reply(rest, f"{P}/imu/thigh", b)
+    assert core.reply(rest, f"{P}/imu/thigh", imu(3, 3))
+
+
+def test_a_failed_page_keeps_its_carry_for_the_retry() -> None:
+    core = CatchUpCore(params(limit=2))
+    want = Range(f"{P}/**", 0, 10 * S, 2)
+    core.begin(want, iter([]))
+    a = imu(1, 2)
+    assert core.reply(want, f"{P}/imu/thigh", a) and core.reply(want, f"{P}/imu/thigh", imu(2, 2))
+    core.finished(want, 2, 2 * S, 0)
+    (rest,) = core.due(0)
+    core.begin(rest, iter([]))
+    core.failed(rest, 0)  # the hub's link died while it was asked
+    (retry,) = core.due(10**3 * S)
+    assert retry.attempt == 1
+    core.begin(retry, iter([]))
+    assert not core.reply(retry, f"{P}/imu/thigh", a)
+
+
 def test_replayed_samples_coming_back_live_are_not_a_gap() -> None:
     core = CatchUpCore(params())
     for i in range(10):
