@@ -1,16 +1,19 @@
-# The two commands of the README. Each does its own set-up on a fresh machine
-# (a virtual environment in .venv, installed from this repository's files).
+# The two commands of the README. Each does its own set-up on a fresh machine: a
+# virtual environment in .venv with exactly the versions in uv.lock (uv itself
+# comes pinned by hash from uv-bootstrap.txt).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# never fetch an interpreter: the machine's python3 is the one we use
+export UV_PYTHON_DOWNLOADS := never
 
-.PHONY: demo test lint clean
+.PHONY: demo test test-fast lint lock clean
 
-$(STAMP): pyproject.toml operators/_kernel.c pipeline/_columns.c
+$(STAMP): pyproject.toml uv.lock uv-bootstrap.txt operators/_kernel.c pipeline/_columns.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev,bench]'
+	$(BIN)/python -m pip install -q --require-hashes -r uv-bootstrap.txt
+	$(BIN)/uv sync -q --locked --all-extras
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -23,6 +26,12 @@ lint: $(STAMP)
 
 test: lint
 	$(BIN)/pytest -q
+
+# Refresh the lock to the newest versions pyproject.toml allows, then prove them.
+lock: $(STAMP)
+	$(BIN)/uv lock --upgrade
+	$(BIN)/uv sync -q --locked --all-extras
+	$(MAKE) test
 
 clean:
 	rm -rf $(VENV) build *.egg-info .mypy_cache .ruff_cache .pytest_cache

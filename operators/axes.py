@@ -381,7 +381,8 @@ def segment_inclination(
     else:
         raise ValueError(f"segment_inclination: plane {plane!r} is not sagittal or frontal")
     d = np.array([np.subtract(f[distal], f[proximal]) for f in frames], dtype=float)
-    return np.unwrap(np.arctan2(d @ ref, -(d @ u)))
+    incl: npt.NDArray[np.float64] = np.unwrap(np.arctan2(d @ ref, -(d @ u)))
+    return incl
 
 
 #: the segments a UTD-MHAD unit sits on, proximal → distal joints

@@ -49,10 +49,10 @@ class Integrator:
     def run(self, ts: Sequence[int], rates: Sequence[float]) -> list[float]:
         """``step`` of consecutive samples (the same sums in the same order)."""
         if kernel is not None:
-            ths: list[float]
-            ths, self.theta, self.t_ns, self.rate = kernel.integrate(
+            out_c: tuple[list[float], float, int, float] = kernel.integrate(
                 ts, rates, self.theta, self.t_ns, self.rate
             )
+            ths, self.theta, self.t_ns, self.rate = out_c
             return ths
         th, tp, rp = self.theta, self.t_ns, self.rate
         out = []

@@ -185,7 +185,8 @@ def _tr(a: Mat3) -> Mat3:
 
 
 def _add(*ms: Mat3) -> Mat3:
-    return tuple(sum(v) for v in zip(*ms, strict=True))
+    s = [sum(v, 0.0) for v in zip(*ms, strict=True)]
+    return (s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8])
 
 
 def _sub(a: Mat3, b: Mat3) -> Mat3:

@@ -64,6 +64,7 @@ from typing import Any
 
 import msgspec
 import numpy as np
+import numpy.typing as npt
 
 from pipeline import cpus
 from pipeline.core import Context, Core, Input, Outputs
@@ -166,9 +167,9 @@ class BodyFrame:
     """Up, lateral (towards the subject's right) and anterior directions of a
     skeleton, in the camera frame."""
 
-    up: np.ndarray
-    right: np.ndarray
-    forward: np.ndarray
+    up: npt.NDArray[np.float64]
+    right: npt.NDArray[np.float64]
+    forward: npt.NDArray[np.float64]
 
     @classmethod
     def of(cls, j: dict[str, np.ndarray]) -> BodyFrame | None:
@@ -188,11 +189,11 @@ class BodyFrame:
             return None
         return cls(up, right, np.cross(up, right))
 
-    def sagittal(self, phi: float) -> np.ndarray:
+    def sagittal(self, phi: float) -> npt.NDArray[np.float64]:
         """Direction at inclination φ from the downward vertical, positive anterior."""
         return math.cos(phi) * -self.up + math.sin(phi) * self.forward
 
-    def frontal(self, phi: float, side: str) -> np.ndarray:
+    def frontal(self, phi: float, side: str) -> npt.NDArray[np.float64]:
         """Direction at φ from the downward vertical, positive lateral (away from the body)."""
         lateral = self.right if side == "right" else -self.right
         return math.cos(phi) * -self.up + math.sin(phi) * lateral
