@@ -39,7 +39,6 @@ import itertools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -390,36 +389,3 @@ PLACEMENT_SEGMENTS: dict[str, tuple[str, str, str]] = {
     "thigh_right": ("thigh_right", "hip_right", "knee_right"),
     "wrist_right": ("forearm_right", "elbow_right", "wrist_right"),
 }
-
-
-def describe_recording(path: str | Path, *, fraction: float = 1.0) -> str:
-    """The axis set-up of each unit of a recording with a camera (the first
-    ``fraction`` of the camera's span), as a SESSION.toml ``[units]`` entry
-    (vectors, then the signed-axis rounding as a comment) with the fit's
-    figures: what ``jointflow import utd-mhad --axes`` prints."""
-    from pipeline.importers import load_recording
-
-    rec = load_recording(path)
-    out: list[str] = []
-    if not rec.frames:
-        return f"{path}: no skeleton frames: use dominant_axis() or joint_axes_from_gyros()"
-    for unit, imu in rec.imu.items():
-        seg, prox, dist = PLACEMENT_SEGMENTS.get(unit, (unit, "hip_right", "knee_right"))
-        phi = segment_inclination(rec.frames, prox, dist)
-        end = rec.frame_t_ns[0] + fraction * (rec.frame_t_ns[-1] - rec.frame_t_ns[0])
-        keep = rec.frame_t_ns <= end
-        fit = fit_from_camera(imu.t_ns, imu.acc, imu.gyr, rec.frame_t_ns[keep], phi[keep])
-        signed = fit.signed_axes()
-        out.append(
-            f"# {unit}: rotation {np.round(fit.rotation, 3).tolist()}, "
-            f"along {np.round(fit.along, 3).tolist()}, normal {np.round(fit.normal, 3).tolist()}\n"
-            f"# gyro/camera slope {fit.gyro_scale:.2f}, residuals gyro "
-            f"{math.degrees(fit.gyro_residual_rad):.1f}° accel "
-            f"{math.degrees(fit.accel_residual_rad):.1f}°, gyro vs accel axis "
-            f"{math.degrees(fit.axis_disagreement_rad):.0f}°, {fit.samples} samples\n"
-            + fit.toml(unit, seg)
-            + "# or rounded to signed sensor axes:\n"
-            + "\n".join("# " + line for line in signed.toml(unit, seg).splitlines())
-            + "\n"
-        )
-    return "\n".join(out)

@@ -46,7 +46,7 @@ same estimate as an on-time one. Older than the history: refused (``too_late``).
 
 ``jointflow bench pipeline --only filter`` measures the full estimation step per
 joint-sample next to a closed-form 3-state predict+update and a filterpy
-KalmanFilter, lockstep-checked (pipeline/bench/perf.py).
+KalmanFilter, lockstep-checked (apps/bench/perf.py).
 """
 
 from __future__ import annotations

@@ -1048,10 +1048,11 @@ def messages_for_viewer(
 def view_recording(path: str | Path, core: ViewerCore) -> int:
     """Feed a recording to the viewer in log-time order (as it arrived); returns
     the number of messages shown."""
-    from pipeline.report import iter_recording
+    from pipeline.mcap_io import iter_messages
 
     n = 0
-    for log_ns, key, msg in messages_for_viewer(iter_recording(path)):
+    recording = ((m.log_ns, m.topic, m.data) for m in iter_messages(path))
+    for log_ns, key, msg in messages_for_viewer(recording):
         core.step(key, msg, log_ns)
         n += 1
     core.close()

@@ -28,20 +28,20 @@ class UserError(Exception):
 
 # name -> (module, one-line help). Order is the order of ``--help``.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("pipeline.demo", "run everything on this machine with simulated sensors"),
+    "demo": ("apps.demo", "run everything on this machine with simulated sensors"),
     "up": ("pipeline.up", "run one machine of a dataflow file"),
     "validate": ("pipeline.up", "check a dataflow file (keys, kinds, parameters)"),
     "record": ("operators.recorder", "record bus topics to MCAP"),
-    "replay": ("pipeline.replay", "republish an MCAP recording on the bus"),
-    "process": ("pipeline.process", "run the estimation over a recording, offline"),
-    "recover": ("pipeline.recover", "make a recording cut short (kill -9, disk full) whole"),
-    "import": ("pipeline.importers", "convert a public dataset (UTD-MHAD, BROAD) to MCAP"),
+    "replay": ("apps.replay", "republish an MCAP recording on the bus"),
+    "process": ("apps.process", "run the estimation over a recording, offline"),
+    "recover": ("apps.recover", "make a recording cut short (kill -9, disk full) whole"),
+    "import": ("apps.importers", "convert a public dataset (UTD-MHAD, BROAD) to MCAP"),
     "imu": ("drivers.imu", "inertial unit driver (serial port)"),
     "camera": ("drivers.camera", "skeleton camera driver (simulator, file, device)"),
     "sim": ("drivers.sim.device", "simulated devices (an IMU behind a pseudo-terminal)"),
     "view": ("operators.viewer", "live or recorded 3D view and curves (rerun)"),
-    "report": ("pipeline.report", "HTML session report with range of motion"),
-    "bench": ("pipeline.bench", "benchmarks: accuracy, real, pipeline, load"),
+    "report": ("apps.report", "HTML session report with range of motion"),
+    "bench": ("apps.bench", "benchmarks: accuracy, real, pipeline, load"),
 }
 
 

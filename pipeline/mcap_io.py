@@ -11,7 +11,7 @@ process and recover.
   and of an ImuBatch its first sample's ``seq`` (mod 2³²).
 * zstd chunks; ``flush()`` closes the chunk in progress, so a file cut short
   (kill -9, a full disk) is readable up to its last flushed chunk by a
-  non-seeking reader (``pipeline/recover.py``).
+  non-seeking reader (``apps/recover.py``).
 * Metadata records: ``jointflow`` (software version, who wrote the file),
   ``jointflow.dataflow`` / ``jointflow.session`` (the configuration files, as
   text), ``jointflow.calibration`` (the calibration in force: the latest

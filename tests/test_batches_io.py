@@ -27,6 +27,7 @@ import zenoh
 from mcap.reader import make_reader
 from msgspec import Struct
 
+from apps.process import bare_pass, format_accuracy, process_file
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.mcap_io import (
@@ -53,7 +54,6 @@ from pipeline.messages import (
     encode,
     items,
 )
-from pipeline.process import bare_pass, format_accuracy, process_file
 from tests import test_mcap_check
 from tests.test_mcap_check import check
 from tests.test_mcap_io import foxglove_parsable
@@ -420,7 +420,7 @@ def test_rotation_with_batches_counts_the_boundary_as_no_gap(tmp_path: Path) -> 
 
 
 def test_recover_counts_batches_as_the_recorder_does(tmp_path: Path) -> None:
-    from pipeline.recover import recover
+    from apps.recover import recover
 
     path = tmp_path / "cut.mcap"
     seqs = [q for q in range(2000) if not 500 <= q < 530]
@@ -493,7 +493,7 @@ def test_replay_of_batches_recorded_again_is_the_same(
 ) -> None:
     """record → replay (remapped) → record: the same batch payloads, the same
     statistics in samples (a gap between batches included)."""
-    from pipeline.replay import replay
+    from apps.replay import replay
     from tests.test_record_bus import Running
 
     first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
@@ -635,7 +635,7 @@ def test_process_copies_batch_inputs_with_their_samples_counted(
 
 
 def sim_file(tmp_path: Path, seconds: float = 4.0) -> tuple[Path, Path]:
-    from pipeline.mcap_bench import sim_recording
+    from apps.bench.mcap import sim_recording
 
     rec = tmp_path / "squat.mcap"
     return rec, sim_recording(rec, seconds=seconds)
@@ -670,7 +670,7 @@ def test_process_with_the_estimation_on_batched_truth_is_the_same(tmp_path: Path
 
 
 def _takes_batches(cfg: Path, tmp_path: Path) -> bool:
-    from pipeline.process import estimation_factory
+    from apps.process import estimation_factory
 
     factory, site, subject = estimation_factory(cfg)
     ctx = Context(
@@ -730,7 +730,7 @@ def test_process_with_the_estimation_on_batches(
 
 
 def test_report_on_batches_is_the_per_sample_report(tmp_path: Path) -> None:
-    from pipeline.report import analyse, load_session, write_report
+    from apps.report import analyse, load_session, write_report
     from tests.test_report_synth import Squat, squat_messages, write_mcap
 
     sq = Squat(rate_hz=100.0)
@@ -770,7 +770,7 @@ def test_report_on_batches_is_the_per_sample_report(tmp_path: Path) -> None:
 
 def test_report_chooses_the_subject_by_samples(tmp_path: Path) -> None:
     """A subject with 100 angles in 10 batches is chosen over one with 20 per sample."""
-    from pipeline.report import session_from_messages
+    from apps.report import session_from_messages
 
     recs: list[Record] = []
     for i in range(100):
@@ -822,7 +822,7 @@ def test_catch_up_sees_batches_as_their_samples() -> None:
 
 
 def test_load_recording_reads_batches(tmp_path: Path) -> None:
-    from pipeline.importers import load_recording
+    from apps.importers import load_recording
 
     recs = swing_records(1.0)
     write(tmp_path / "one.mcap", recs)

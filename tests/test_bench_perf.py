@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.bench import peers, perf
+from apps.bench import peers, perf
 
 ISSUE_KEYS = {
     "latency_p50_ratio",

@@ -24,12 +24,12 @@ import msgspec
 import pytest
 import zenoh
 
+from apps.demo import Scheduled
 from drivers.sim import simulate
 from operators.estimation import EstimationCore
 from pipeline import keys
 from pipeline.adapter import Node
 from pipeline.bus import BusOptions, build_config
-from pipeline.demo import Scheduled
 from pipeline.messages import CalibState, JointAngle, SkeletonFrame, decode
 from tests.conftest import REPO, wait_for
 

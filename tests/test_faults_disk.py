@@ -24,13 +24,13 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from apps.recover import recover
 from operators.recorder import Recorder, RecordingError
 from pipeline import keys
 from pipeline.adapter import Node
 from pipeline.bus import BusOptions, build_config
 from pipeline.mcap_io import iter_messages
 from pipeline.messages import ImuSample, OperatorDiag, decode, encode
-from pipeline.recover import recover
 from tests.conftest import REPO, wait_for
 
 SITE, SUBJECT = "lab", "p01"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.bench import load
+from apps.bench import load
 
 
 @pytest.mark.parametrize("batch_ms", [10.0, 0.0])

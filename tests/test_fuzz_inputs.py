@@ -38,10 +38,11 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from apps.importers import ImportError_, read_broad, read_utd
+from apps.recover import recover
 from pipeline import dataflow
 from pipeline import session as session_file
 from pipeline.adapter import classify
-from pipeline.importers import ImportError_, read_broad, read_utd
 from pipeline.mcap_io import McapSink, iter_messages, read_info
 from pipeline.messages import (
     CalibState,
@@ -56,7 +57,6 @@ from pipeline.messages import (
     decode,
     encode,
 )
-from pipeline.recover import recover
 from tests.test_faults_ops import session_toml
 
 FILES = settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])

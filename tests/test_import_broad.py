@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import scipy.io
 
-from pipeline import importers
-from pipeline.bench import real
+from apps import importers
+from apps.bench import real
 
 
 @pytest.fixture

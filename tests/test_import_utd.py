@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import scipy.io
 
-from pipeline import importers, keys
+from apps import importers
+from pipeline import keys
 from pipeline.cli import main as cli_main
 from pipeline.mcap_io import read_info
 from pipeline.messages import json_schema

@@ -20,6 +20,7 @@ import pytest
 import zenoh
 from mcap.writer import Writer
 
+from apps.recover import recover
 from operators.recorder import Recorder, record
 from pipeline import keys
 from pipeline.mcap_io import McapSink, schema_data
@@ -32,7 +33,6 @@ from pipeline.messages import (
     SkeletonFrame,
     encode,
 )
-from pipeline.recover import recover
 
 CHECKER_SRC = Path(__file__).resolve().parent / "mcapcheck"
 
@@ -200,7 +200,7 @@ def test_the_checker_catches_what_it_must(checker: Path, tmp_path: Path) -> None
 
 
 def test_process_output_passes(checker: Path, tmp_path: Path) -> None:
-    from pipeline.process import process_file
+    from apps.process import process_file
     from tests.test_process_offline import SITE, SUBJECT, Integrator, recording
 
     recording(tmp_path / "in.mcap")

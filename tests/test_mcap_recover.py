@@ -7,11 +7,11 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
+from apps.recover import recover
 from pipeline import keys
 from pipeline.cli import main
 from pipeline.mcap_io import McapSink, iter_messages, read_info, stats_from_metadata
 from pipeline.messages import ImuSample, encode
-from pipeline.recover import recover
 
 KEY = keys.imu("s", "p", "u")
 

@@ -1,4 +1,4 @@
-"""``jointflow process`` (pipeline/process.py) driven by a tiny core of the
+"""``jointflow process`` (apps/process.py) driven by a tiny core of the
 test's own: log-time order, stamping, ticks on log time, determinism,
 accuracy against truth, the bare pass."""
 
@@ -11,11 +11,11 @@ from typing import Any
 
 import pytest
 
+from apps.process import bare_pass, process_file
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs, Skip
 from pipeline.mcap_io import McapSink, iter_messages, read_info
 from pipeline.messages import FilterDiag, ImuSample, JointAngle, OperatorDiag, decoder, encode
-from pipeline.process import bare_pass, process_file
 
 SITE, SUBJECT = "clinic-a", "p7"
 
@@ -168,8 +168,8 @@ def test_the_command_with_the_estimation_operator_twice(
     """The real estimation core over a simulated squat (drivers/sim): the same
     bytes twice, every output key in the contract, an accuracy summary."""
     pytest.importorskip("operators.estimation", reason="the estimation operator (issue 3)")
+    from apps.bench.mcap import sim_recording
     from pipeline.cli import main
-    from pipeline.mcap_bench import sim_recording
 
     rec = tmp_path / "squat.mcap"
     cfg = sim_recording(rec, seconds=4.0)

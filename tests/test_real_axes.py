@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apps import importers
 from operators import axes
-from pipeline import importers
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -125,6 +125,6 @@ def test_utd_thigh_axis_from_camera(shared_data: Path, tmp_path: Path) -> None:
     assert 0.85 < fit.gyro_scale < 1.15  # span alignment makes the gyro explain the camera
     assert fit.signed_axes().rotation == "-z"
     assert fit.gyro_residual_rad < math.radians(3)
-    text = axes.describe_recording(out)
+    text = importers.describe_recording(out)
     assert '# rotation = "-z"' in text and "[units.thigh_right]" in text
     assert "rotation = [" in text  # the vectors themselves, for SESSION.toml

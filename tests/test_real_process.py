@@ -1,5 +1,5 @@
 """jointflow bench real's UTD-MHAD part through the product path: import ->
-SESSION.toml -> jointflow process (pipeline/bench/real.py), and the in-plane
+SESSION.toml -> jointflow process (apps/bench/real.py), and the in-plane
 zero of the fitted axes (operators/axes.py)."""
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apps import importers
+from apps.bench import real
 from operators import axes
-from pipeline import importers, keys
+from pipeline import keys
 from pipeline import session as session_mod
-from pipeline.bench import real
 from pipeline.mcap_io import iter_messages
 from pipeline.messages import CalibState, decoder
 

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import scipy.io
 
+from apps import importers
+from apps.bench import real
 from operators.tilt import TiltCore, TiltFilter, TiltParams, TiltState, accel_variance, run_tilt
-from pipeline import importers, keys
-from pipeline.bench import real
+from pipeline import keys
 from pipeline.messages import ImuSample, JointAngle
 
 

@@ -18,12 +18,12 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from apps.recover import recover
+from apps.replay import replay
 from operators.recorder import Recorder, record
 from pipeline import keys
 from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
 from pipeline.messages import ImuSample, encode
-from pipeline.recover import recover
-from pipeline.replay import replay
 from tests.conftest import REPO, wait_for
 
 #: the command line in a child process (``python -m pipeline.cli`` would load

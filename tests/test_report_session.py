@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from pipeline import cli
-from pipeline.messages import encode
-from pipeline.report import (
+from apps.report import (
     DetectParams,
     build_report,
     detect_repetitions,
@@ -21,6 +19,8 @@ from pipeline.report import (
     session_from_messages,
     write_report,
 )
+from pipeline import cli
+from pipeline.messages import encode
 from tests.test_report_synth import JOINTS, Squat, squat_messages, squat_recording, truth_deg
 
 SQ = Squat(rate_hz=100.0)

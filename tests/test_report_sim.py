@@ -12,10 +12,10 @@ import msgspec
 import numpy as np
 import pytest
 
+from apps.report import build_report
 from drivers.sim import Simulation, simulate
 from operators.estimation import EstimationCore
 from pipeline import keys
-from pipeline.report import build_report
 from tests.test_report_synth import Record, write_mcap
 
 

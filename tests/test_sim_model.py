@@ -93,10 +93,10 @@ def test_messages_per_sample_and_in_batches() -> None:
 
 
 def test_bench_recording_in_batches_holds_the_same_samples(tmp_path: Path) -> None:
-    """pipeline.mcap_bench.sim_recording with batch_ms: IMU and truth on /batch
+    """apps.bench.mcap.sim_recording with batch_ms: IMU and truth on /batch
     keys only, the same samples as the per-sample recording."""
+    from apps.bench.mcap import count_samples, sim_recording
     from pipeline import keys
-    from pipeline.mcap_bench import count_samples, sim_recording
     from pipeline.mcap_io import read_info
 
     d = tmp_path

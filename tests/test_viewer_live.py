@@ -20,6 +20,7 @@ import pytest
 import zenoh
 from rerun.chunk import RrdReader
 
+from apps.report import iter_recording
 from operators.viewer import (
     ViewerCore,
     ViewerParams,
@@ -31,7 +32,6 @@ from pipeline.adapter import Node
 from pipeline.bus import BusOptions, build_config
 from pipeline.core import Core
 from pipeline.messages import CalibState, JointAngle, encode
-from pipeline.report import iter_recording
 from pipeline.viewrelay import ReceivedFrame, ViewFrame, ViewRelay, token_key, view_key
 from tests.conftest import REPO, wait_for
 from tests.test_report_synth import Squat, squat_recording

@@ -1,6 +1,6 @@
 """Benchmarks of the MCAP commands (issue 6, Done when; issue 9 items 4-5).
 
-``python -m pipeline.mcap_bench process [--seconds 600] [--batch-ms 10]``: a
+``python -m apps.bench.mcap process [--seconds 600] [--batch-ms 10]``: a
 simulated squat session (drivers/sim) with 4 units at 1 kHz (thigh, shank and
 foot of the right leg, and a left thigh unit that mirrors the right one as a
 ``thigh_left_incl`` joint), camera at 30 Hz and truth; the IMU samples and the
@@ -12,7 +12,7 @@ before). Then, in the same run, ``process_file`` (the estimation operator) and
 messages, no estimation). Prints messages/s and IMU samples/s, the ratio of
 the two passes, and the real-time factor.
 
-``python -m pipeline.mcap_bench record [--units 16 --rate 1000 --seconds 60]
+``python -m apps.bench.mcap record [--units 16 --rate 1000 --seconds 60]
 [--batch-ms 10]``: a real ``jointflow record`` process listening on
 127.0.0.1, fed by this process at ``units`` × ``rate`` samples/s in real time
 over TCP, in ImuBatch of ``--batch-ms`` (0: ImuSample per sample); then the
@@ -114,7 +114,7 @@ def count_samples(path: Path, kind: str = "imu") -> tuple[int, int]:
 def bench_process(
     *, seconds: float = 600.0, batch_ms: float = 10.0, tmp: Path | None = None
 ) -> dict[str, Any]:
-    from pipeline.process import bare_pass, process_file
+    from apps.process import bare_pass, process_file
 
     with tempfile.TemporaryDirectory(prefix="jf-bench-process-") as d:
         work = tmp or Path(d)
@@ -322,7 +322,7 @@ def recorder_write_rate(*, units: int = 16, samples: int = 20_000) -> dict[str, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pipeline.mcap_bench")
+    parser = argparse.ArgumentParser(prog="python -m apps.bench.mcap")
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("process")
     p.add_argument("--seconds", type=float, default=600.0)

@@ -1,6 +1,6 @@
-"""Child processes of ``jointflow bench pipeline`` (pipeline/bench/perf.py).
+"""Child processes of ``jointflow bench pipeline`` (apps/bench/perf.py).
 
-``python -m pipeline.bench.peers ROLE ...``; every role is bounded in time
+``python -m apps.bench.peers ROLE ...``; every role is bounded in time
 (``--seconds``) and stops by itself, talks only over explicit 127.0.0.1
 endpoints (never zenoh's default configuration), prints ``ready`` on stdout
 when it is set up, and writes its figures as JSON to ``--result``.
@@ -390,7 +390,7 @@ def run_recorder(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m pipeline.bench.peers")
+    p = argparse.ArgumentParser(prog="python -m apps.bench.peers")
     p.add_argument("role", choices=["router", "source", "relay", "sink", "recorder"])
     p.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
     p.add_argument("--listen", action="append", default=[])

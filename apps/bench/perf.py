@@ -17,8 +17,8 @@ machine, with the same messages (absolute times drift on shared machines):
    distal unit, Eq. 4, Eq. 6 predict, the correction, the bounded history)
    next to a closed-form pure-Python predict + update and a plain filterpy
    ``KalmanFilter``, the three checked equal in lockstep first;
-4. offline — ``pipeline.process.process_file`` over a recording of the same
-   units at 1 kHz, next to ``pipeline.process.bare_pass`` (mcap library read
+4. offline — ``apps.process.process_file`` over a recording of the same
+   units at 1 kHz, next to ``apps.process.bare_pass`` (mcap library read
    + write of as many messages), and the real-time factor;
 5. recording — the recorder operator in a process of its own, fed over
    loopback, next to the mcap library writing the same messages directly;
@@ -26,7 +26,7 @@ machine, with the same messages (absolute times drift on shared machines):
    1 kHz run (source, router, estimation, recorder, sink).
 
 Every child process is bounded in time and stops by itself; every session
-uses explicit 127.0.0.1 endpoints (pipeline/bench/peers.py).
+uses explicit 127.0.0.1 endpoints (apps/bench/peers.py).
 """
 
 from __future__ import annotations
@@ -50,9 +50,9 @@ from typing import IO, Any
 
 import msgspec
 
+from apps.bench import peers
 from pipeline import keys
 from pipeline import session as session_mod
-from pipeline.bench import peers
 from pipeline.session import Joint, Session, Unit
 
 SITE, SUBJECT = "bench", "p01"
@@ -233,7 +233,7 @@ class Cluster:
         result = self.tmp / f"{name}.json"
         return self.start(
             name,
-            ["-m", "pipeline.bench.peers", role, "--result", str(result), *args],
+            ["-m", "apps.bench.peers", role, "--result", str(result), *args],
             timeout=timeout,
         )
 
@@ -809,7 +809,7 @@ def write_recording(path: Path, seconds: float, batch: int = 1) -> int:
 
 
 def _offline(tmp: Path, sz: Sizes, batch: int) -> dict[str, Any]:
-    from pipeline.process import bare_pass, process_file
+    from apps.process import bare_pass, process_file
 
     tmp.mkdir(parents=True, exist_ok=True)
     rec = tmp / f"input-{batch}.mcap"

@@ -7,10 +7,10 @@ import argparse
 import importlib
 
 BENCHES: dict[str, tuple[str, str]] = {
-    "accuracy": ("pipeline.bench.accuracy", "simulated sessions: RMSE of every method"),
-    "real": ("pipeline.bench.real", "accuracy on the public recordings (UTD-MHAD, BROAD)"),
-    "pipeline": ("pipeline.bench.perf", "latency, throughput, filter step, offline, recording"),
-    "load": ("pipeline.bench.load", "16 units x 1 kHz end to end: loss and memory"),
+    "accuracy": ("apps.bench.accuracy", "simulated sessions: RMSE of every method"),
+    "real": ("apps.bench.real", "accuracy on the public recordings (UTD-MHAD, BROAD)"),
+    "pipeline": ("apps.bench.perf", "latency, throughput, filter step, offline, recording"),
+    "load": ("apps.bench.load", "16 units x 1 kHz end to end: loss and memory"),
 }
 
 

@@ -417,7 +417,7 @@ def import_utd(
         "log_time": "log time = publish time = t_ns (no arrival times in the source)",
         "sensor_axes": "not documented by the dataset; see operators/axes.py to find them",
         "joints": "the 20 Kinect v1 joints of the source, renamed to DESIGN.md section 3",
-        "importer": f"jointflow {pipeline.__version__} pipeline/importers.py",
+        "importer": f"jointflow {pipeline.__version__} apps/importers.py",
     }
     with McapSink(out, metadata={"jointflow": _writer_meta(), "jointflow.import": meta}) as sink:
         for key, payload, t in utd_messages(trial, site=site):
@@ -542,7 +542,7 @@ def import_broad(
         "movement": "BROAD's error metric counts the samples whose t_ns lies in "
         "movement_t_ns (inclusive intervals)",
         "magnetometer": "not imported (ImuSample has no magnetometer field)",
-        "importer": f"jointflow {pipeline.__version__} pipeline/importers.py",
+        "importer": f"jointflow {pipeline.__version__} apps/importers.py",
     }
     imu_key = keys.imu(site, trial.subject, unit)
     truth_keys = [keys.truth(site, trial.subject, j) for j in BROAD_TRUTH]
@@ -712,9 +712,7 @@ def main(args: argparse.Namespace) -> int:
             f"{meta['skeleton_frames']} skeleton frames ({args.align} alignment)"
         )
         if args.axes:
-            from operators import axes
-
-            print(axes.describe_recording(args.output))
+            print(describe_recording(args.output))
         return 0
     meta = import_broad(args.trial, args.output, site=args.site)
     print(
@@ -722,3 +720,36 @@ def main(args: argparse.Namespace) -> int:
         f"{keys.imu(args.site, meta['subject'], meta['unit'])}, optical reference on truth/"
     )
     return 0
+
+
+def describe_recording(path: str | Path, *, fraction: float = 1.0) -> str:
+    """The axis set-up of each unit of a recording with a camera (the first
+    ``fraction`` of the camera's span), as a SESSION.toml ``[units]`` entry
+    (vectors, then the signed-axis rounding as a comment) with the fit's
+    figures: what ``jointflow import utd-mhad --axes`` prints."""
+    from operators import axes
+
+    rec = load_recording(path)
+    out: list[str] = []
+    if not rec.frames:
+        return f"{path}: no skeleton frames: use dominant_axis() or joint_axes_from_gyros()"
+    for unit, imu in rec.imu.items():
+        seg, prox, dist = axes.PLACEMENT_SEGMENTS.get(unit, (unit, "hip_right", "knee_right"))
+        phi = axes.segment_inclination(rec.frames, prox, dist)
+        end = rec.frame_t_ns[0] + fraction * (rec.frame_t_ns[-1] - rec.frame_t_ns[0])
+        keep = rec.frame_t_ns <= end
+        fit = axes.fit_from_camera(imu.t_ns, imu.acc, imu.gyr, rec.frame_t_ns[keep], phi[keep])
+        signed = fit.signed_axes()
+        out.append(
+            f"# {unit}: rotation {np.round(fit.rotation, 3).tolist()}, "
+            f"along {np.round(fit.along, 3).tolist()}, normal {np.round(fit.normal, 3).tolist()}\n"
+            f"# gyro/camera slope {fit.gyro_scale:.2f}, residuals gyro "
+            f"{math.degrees(fit.gyro_residual_rad):.1f}° accel "
+            f"{math.degrees(fit.accel_residual_rad):.1f}°, gyro vs accel axis "
+            f"{math.degrees(fit.axis_disagreement_rad):.0f}°, {fit.samples} samples\n"
+            + fit.toml(unit, seg)
+            + "# or rounded to signed sensor axes:\n"
+            + "\n".join("# " + line for line in signed.toml(unit, seg).splitlines())
+            + "\n"
+        )
+    return "\n".join(out)

@@ -1,6 +1,6 @@
 """``jointflow bench real [--json FILE] [--data DIR]``: accuracy on the public
 recordings in ../shared/data (issue 10). Every trial goes through
-``jointflow import`` (pipeline/importers.py) into a recording first, and is
+``jointflow import`` (apps/importers.py) into a recording first, and is
 read back from it, so the benchmark sees what ``jointflow process`` sees.
 
 UTD-MHAD (Kinect v1 + one unit; docs/datasets.md). The files have no
@@ -9,7 +9,7 @@ import (``jointflow import utd-mhad --align estimate``,
 importers.estimate_alignment, over the whole trial). Per trial, the
 inclination φ of the segment carrying the unit (thigh for a24–a27, forearm
 for a16) against the camera's, through the product (``jointflow process``,
-pipeline/process.py ``process_file``, the estimation core in log-time order):
+apps/process.py ``process_file``, the estimation core in log-time order):
 
 - the half is the middle of the inertial span; the unit's axes are found from
   the first half's samples and frames only (operators/axes.py; vectors, the
@@ -60,15 +60,16 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
+from apps import importers
+from apps.process import process_file
 from operators import axes
 from operators.joints import joint_specs
 from operators.kinect_angle import UP, body_plane, joint_angle
 from operators.tilt import TiltParams, run_tilt
-from pipeline import importers, keys
+from pipeline import keys
 from pipeline import session as session_mod
 from pipeline.mcap_io import McapSink, iter_messages, read_info
 from pipeline.messages import JointAngle, OperatorDiag, decoder
-from pipeline.process import process_file
 from pipeline.session import Filter, Joint, Session, Supervisor, Unit
 
 FloatArray = npt.NDArray[np.float64]

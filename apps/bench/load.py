@@ -160,7 +160,7 @@ def dataflow_text(
                 kind = "imu"
                 params = f'port = "{devices[u]}", unit = "{u}", batch_ms = {batch_ms}'
             else:
-                kind = "pipeline.bench.load:parser_unit"
+                kind = "apps.bench.load:parser_unit"
                 params = (
                     f'unit = "{u}", unit_number = {names.index(u)}, rate_hz = {rate_hz}, '
                     f'sent_file = "{parser_dir / f"sent-{u}.txt"}", batch_ms = {batch_ms}, '
@@ -302,7 +302,7 @@ class ParserUnit(Core):
 
 
 def parser_unit(name: str, params: dict[str, Any], ctx: Context) -> ParserUnit:
-    """Factory of ``kind = "pipeline.bench.load:parser_unit"``."""
+    """Factory of ``kind = "apps.bench.load:parser_unit"``."""
     return ParserUnit(name, msgspec.convert(params, ParserParams), ctx)
 
 

@@ -479,8 +479,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from apps.replay import Progress
     from pipeline.cli import UserError
-    from pipeline.replay import Progress
 
     src, cfg, out = Path(args.file), Path(args.config), Path(args.output)
     for p in (src, cfg):
