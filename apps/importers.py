@@ -3,7 +3,7 @@
     jointflow import utd-mhad INERTIAL.mat SKELETON.mat -o FILE.mcap
     jointflow import broad TRIAL.mat -o FILE.mcap
 
-The output is an ordinary jointflow recording (DESIGN.md §5, written with
+The output is an ordinary jointflow recording (docs/contract.md §5, written with
 ``pipeline.mcap_io.McapSink``): one channel per key, JSON messages with
 jsonschema schemas, log time = publish time = ``t_ns`` (the sample reached
 "the bus" when it was taken: the datasets carry no arrival times). A metadata
@@ -29,7 +29,7 @@ skeleton if a user knows better.
   keys: ``jf/{site}/{subject}/imu/{unit}`` (ImuSample; unit ``thigh_right``
   for actions 22–27, ``wrist_right`` for 1–21, the dataset's placements) and
   ``jf/{site}/{subject}/skeleton/kinect`` (SkeletonFrame, the 20 joints under
-  their DESIGN.md §3 names).
+  their docs/contract.md §3 names).
 
 BROAD (Laidig et al., Data 2021): ``imu_acc`` (m/s²), ``imu_gyr`` (rad/s) at
 ``sampling_rate``, and the optical orientation ``opt_quat`` (sensor to ENU).
@@ -72,7 +72,7 @@ G_STANDARD = 9.80665  # m/s² per g (the unit of UTD-MHAD's accelerometer)
 UTD_IMU_RATE_HZ = 50.0
 DEFAULT_T0_NS = 1_000_000_000  # the datasets have no clock: times start here
 
-#: UTD-MHAD's joint order (Skeleton_joint_order.txt, 1-based there) as DESIGN.md §3 names
+#: UTD-MHAD's joint order (Skeleton_joint_order.txt, 1-based there) as docs/contract.md §3 names
 UTD_JOINTS: tuple[str, ...] = (
     "head",
     "shoulder_center",
@@ -416,7 +416,7 @@ def import_utd(
         "alignment": alignment,
         "log_time": "log time = publish time = t_ns (no arrival times in the source)",
         "sensor_axes": "not documented by the dataset; see operators/axes.py to find them",
-        "joints": "the 20 Kinect v1 joints of the source, renamed to DESIGN.md section 3",
+        "joints": "the 20 Kinect v1 joints of the source, renamed to docs/contract.md section 3",
         "importer": f"jointflow {pipeline.__version__} apps/importers.py",
     }
     with McapSink(out, metadata={"jointflow": _writer_meta(), "jointflow.import": meta}) as sink:

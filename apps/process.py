@@ -1,5 +1,5 @@
 """``jointflow process FILE.mcap --config SESSION.toml -o OUT.mcap``: the
-estimation, offline, over a recording (DESIGN.md §5).
+estimation, offline, over a recording (docs/contract.md §5).
 
 No network: the estimation core built from SESSION.toml (the same
 ``operators.estimation`` core the live pipeline runs) is driven directly.

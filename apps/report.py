@@ -1,6 +1,6 @@
 """``jointflow report FILE.mcap -o DIR``: the session report a clinician reads.
 
-Input: a recording in the layout of DESIGN.md §5 (one channel per zenoh key,
+Input: a recording in the layout of docs/contract.md §5 (one channel per zenoh key,
 JSON messages). What it reads, by key (any site and subject; the subject with
 the most angle messages is reported, the others are named):
 

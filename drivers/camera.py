@@ -2,7 +2,7 @@
 
 Output: ``jf/{site}/{subject}/skeleton/{camera}`` — SkeletonFrame (``t_ns`` the
 capture time on the shared clock, joints in metres in the camera frame, named
-as the 20 joints of the Kinect v1 skeleton, DESIGN.md §3). The adapter
+as the 20 joints of the Kinect v1 skeleton, docs/contract.md §3). The adapter
 declares the liveliness token ``alive/{operator}`` (operator name default
 ``camera``) and keeps it while the camera runs, person or not.
 

@@ -569,7 +569,7 @@ static inline void unit_sample(const UnitK *k, const double a[3], const double w
 }
 
 /* A joint's θ_a, rate and r from its distal unit's φ, ω, r and the proximal
- * unit's latest (pp, pr, pw) held (DESIGN.md §1; ``prox`` 0: no proximal unit,
+ * unit's latest (pp, pr, pw) held (docs/contract.md §1; ``prox`` 0: no proximal unit,
  * the Python's shorter sums, for the same doubles) */
 static inline void joint_inputs(int prox, double c_p, double c_d, double c_0, double pp,
                                 double pw, double pr, double phi, double w, double r,
@@ -868,7 +868,7 @@ done:
 }
 
 /* combine(phis, ws, rs, c_p, c_d, c_0, pp, pw, pr) -> (θ_a, ω̃, r) per sample of
- * the distal unit, the proximal unit's latest (pp, pr, pw) held (DESIGN.md §1):
+ * the distal unit, the proximal unit's latest (pp, pr, pw) held (docs/contract.md §1):
  * θ_a = c_p·φ_p + c_d·φ + c_0, ω̃ = c_p·ω_p + c_d·ω, r = r_d + r_p */
 static PyObject *k_combine(PyObject *self, PyObject *args) {
     PyObject *phis, *ws, *rs;

@@ -13,7 +13,7 @@ by f_normal (arccos alone cannot tell +φ from −φ; the shank's φ is negative
 a squat). The atan2 form φ = atan2(f_normal, f_along) is exact for any φ when
 only gravity acts. Eq. 5: r_i(f) = (|g| − |f|)/|g|. Eq. 4: r(f) = r +
 λ·(exp(β·|r_i(f)|) − 1)/exp(β). A joint's angle combines its two segments by
-DESIGN.md §1; its variance is the sum of the two units' r(f).
+docs/contract.md §1; its variance is the sum of the two units' r(f).
 
 The accelerometer measures θ − e_θ: e_θ (the mounting offset) is the Kalman
 filter's, not this operator's.

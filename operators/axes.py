@@ -7,7 +7,7 @@ gyro axis whose positive rate is dφ/dt), ``along`` (the axis pointing
 proximally along the segment, reading +|g| at φ = 0) and ``normal`` (the axis
 in the plane of motion reading |g|·sin φ). Inputs are arrays (ImuSample
 ``acc_m_s2`` m/s², ``gyr_rad_s`` rad/s, times ``t_ns``) and, where a camera
-saw the segment, its inclination φ (rad, DESIGN.md §1); no keys, no bus.
+saw the segment, its inclination φ (rad, docs/contract.md §1); no keys, no bus.
 ``imu_arrays`` makes those arrays from a unit's messages, ImuSample or ImuBatch
 (``imu/{unit}/batch``, stepped through its ``items()``) alike.
 
@@ -368,7 +368,7 @@ def segment_inclination(
     up: Sequence[float] = (0.0, 1.0, 0.0),
 ) -> FloatArray:
     """φ (rad, unwrapped) of the segment proximal→distal from the downward
-    vertical in its plane of motion, per frame (DESIGN.md §1): positive when
+    vertical in its plane of motion, per frame (docs/contract.md §1): positive when
     the distal end moves anterior (``sagittal``) or lateral (``frontal``)."""
     u = _unit(np.asarray(up, dtype=float))
     if plane == "sagittal":

@@ -1,6 +1,6 @@
 """clock: the skew of this machine's clock against its peers, measured continuously.
 
-DESIGN.md §3 stamps every sample with the deployment's shared clock, so a
+docs/contract.md §3 stamps every sample with the deployment's shared clock, so a
 machine whose clock is off shifts its samples in time: 10 ms of skew is about
 1° at 100 °/s. Each machine runs one clock operator; they measure one another
 NTP-style by publish/subscribe ping-pong (a core makes no zenoh calls, so no

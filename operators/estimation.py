@@ -20,7 +20,7 @@ Outputs, per joint (rad, rad², rad/s):
 - ``angle/{joint}/gyro`` JointAngle (Eq. 2), ``angle/{joint}/accel`` JointAngle
   (Eq. 3, ``var_rad2`` = r(f) of Eq. 4) and ``angle/{joint}/fused`` JointAngle
   (``var_rad2`` = P_θθ), on each sample of the joint's distal unit, the proximal
-  unit's latest sample held (DESIGN.md §1), in ``t_ns`` order;
+  unit's latest sample held (docs/contract.md §1), in ``t_ns`` order;
 - ``angle/{joint}/camera`` JointAngle (Eq. 1, at the frame's capture time);
 - ``calib/{joint}`` CalibState (on mode changes and every ``publish_period_ms``);
 - ``diag/{name}/filter/{joint}`` FilterDiag (each accelerometer and camera correction).
@@ -493,7 +493,7 @@ class EstimationCore(Core):
         return j.c_p * phi_p + j.c_d * d[0] + j.c_0, d[1] + r_p
 
     def _unit_step(self, unit_name: str, u: _Unit) -> Callable[[Any], Outputs]:
-        """One unit's IMU step, precomputed (the hot path, DESIGN.md §1 in one
+        """One unit's IMU step, precomputed (the hot path, docs/contract.md §1 in one
         closure): per sample, Eq. 3-5 of the unit, its rate about its axis, the
         swap check's ring, then for each joint it is the distal unit of: the
         joint's θ_a, rate and r (the proximal unit's latest held), the filter

@@ -1,6 +1,6 @@
 """forwarder: after an outage, the clinic gets what it missed from the hub's own recording.
 
-zenoh does not buffer through an outage (DESIGN.md §6): a home hub goes on
+zenoh does not buffer through an outage (docs/contract.md §6): a home hub goes on
 estimating and recording locally, and when its link to the clinic returns the
 clinic fetches what it did not receive. One operator kind (``forwarder``), two
 roles (``params.role``):

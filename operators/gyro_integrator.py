@@ -5,7 +5,7 @@ Outputs: ``jf/{site}/{subject}/angle/{joint}/gyro`` — JointAngle (rad, no vari
          one per sample of the joint's distal unit.
 
 Eq. 2, θ_g = ∫ ω̃ dt, over the real (irregular) sample intervals: the joint
-rate ω̃ = c_p·ω_proximal + c_d·ω_distal (DESIGN.md §1, rotation axes of the
+rate ω̃ = c_p·ω_proximal + c_d·ω_distal (docs/contract.md §1, rotation axes of the
 session), the proximal unit's latest sample held; each interval integrates
 the rate of the sample that opens it (ω̃⁽ᵏ⁻¹⁾·T, as Eq. 6 does). It starts at
 the joint's resting pose (``rest_deg``) and drifts with the gyro bias.

@@ -1,5 +1,5 @@
 """A session's joints resolved for fast stepping: which unit is distal and
-proximal, which sensor axes and signs, and the joint form of DESIGN.md §1
+proximal, which sensor axes and signs, and the joint form of docs/contract.md §1
 (θ = c_p·φ_proximal + c_d·φ_distal + c_0). No keys, no messages: shared by the
 accel-angle, gyro-integrator and estimation cores.
 """
@@ -66,7 +66,7 @@ class JointSpec:
     side: str
 
     def combine(self, phi_p: float, phi_d: float) -> float:
-        """θ from the two segment inclinations (DESIGN.md §1)."""
+        """θ from the two segment inclinations (docs/contract.md §1)."""
         return self.c_p * phi_p + self.c_d * phi_d + self.c_0
 
 

@@ -7,7 +7,7 @@ operator (operators/estimation.py) feeds it and publishes
 r rad², mode, rejected).
 
 State per joint x = [θ, b_ω, e_θ] (rad, rad/s, rad); the accelerometer measures
-θ − e_θ, the camera measures θ (DESIGN.md §1). One step of length T (the real,
+θ − e_θ, the camera measures θ (docs/contract.md §1). One step of length T (the real,
 irregular interval between the joint's samples), ω̃ the joint's gyro rate of
 the sample that opens the interval:
 
@@ -32,7 +32,7 @@ it stays near zero unless the accelerometer disagrees persistently with the gyro
 Several joints form one filter (``Filter``): x stacks the joints' states, Q(T)
 and R are block-diagonal matrices (``q_matrix``, ``r_matrix``), and since the
 blocks do not couple, each joint steps on its own distal unit's samples in
-closed form: 3×3 symmetric P as six floats, no numpy in the step (STYLE.md:
+closed form: 3×3 symmetric P as six floats, no numpy in the step (measured:
 closed-form ≈ 0.5 µs, numpy ≈ 8 µs, filterpy ≈ 18 µs). The closed form is
 tested in lockstep against filterpy.kalman.KalmanFilter to 1e-9.
 

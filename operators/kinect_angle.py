@@ -8,7 +8,7 @@ Outputs: ``jf/{site}/{subject}/angle/{joint}/camera`` — JointAngle (rad) at th
 
 Eq. 1, θ = arccos(p1·p2 / (|p1||p2|)), on the two segment vectors projected
 into the joint's plane of motion, signed by the rotation from p1 to p2 about
-the plane's normal, so that the result follows DESIGN.md §1: knee =
+the plane's normal, so that the result follows docs/contract.md §1: knee =
 φ_thigh − φ_shank (0 extended), ankle = φ_foot − φ_shank − 90° (segments
 knee→ankle and ankle→foot), shoulder abduction = φ_upper_arm − φ_trunk (trunk =
 shoulder_center→hip_center), an inclination = φ against the downward vertical.

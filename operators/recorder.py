@@ -1,4 +1,4 @@
-"""The recorder: bus topics into MCAP (DESIGN.md §5, pipeline/mcap_io.py).
+"""The recorder: bus topics into MCAP (docs/contract.md §5, pipeline/mcap_io.py).
 
 Inputs: every key matching its key expressions (default ``jf/**`` for the
 command, ``jf/{site}/{subject}/**`` in a dataflow), as raw payload bytes

@@ -1,4 +1,4 @@
-"""The calibration supervisor (the paper's experimental flow, DESIGN.md §1).
+"""The calibration supervisor (the paper's experimental flow, docs/contract.md §1).
 
 A pure core that decides, per joint, whether the camera is present and
 trustworthy, and so the filter's mode (``calibrating`` / ``inertial``). The

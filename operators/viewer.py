@@ -17,7 +17,7 @@ estimation):
   key too: a superseded batch is all its samples missing (a gap in that curve).
 
 Output: no keys; a rerun recording (spawned viewer, ``--connect URL`` or
-``--save FILE.rrd``). Zenoh keys are rerun entity paths (STYLE.md §11):
+``--save FILE.rrd``). Zenoh keys are rerun entity paths:
 
 - ``{key of angle}``: the angle in degrees (gyro Eq. 2, accel Eq. 3, camera
   Eq. 1, fused KF), ``.../fused/plus_2sigma`` and ``.../fused/minus_2sigma`` the
@@ -205,7 +205,7 @@ class BodyFrame:
 def inertial_limbs(
     joints: dict[str, np.ndarray], angles: dict[str, float]
 ) -> list[list[np.ndarray]]:
-    """Line strips of the limbs placed by joint angles (rad, DESIGN.md §1 conventions).
+    """Line strips of the limbs placed by joint angles (rad, docs/contract.md §1 conventions).
 
     Knee = φ_thigh − φ_shank, ankle = φ_foot − φ_shank − 90°, shoulder abduction
     = φ_upper_arm (upright trunk). The thigh is the camera's (or, with a

@@ -1,10 +1,10 @@
 """The operator adapter: binds pure cores (pipeline/core.py) to a zenoh session.
 
 One ``Node`` is one process's zenoh session and the ``Host`` of each operator
-on it (DESIGN.md §6: a machine's operators share one session, so a hub's own
+on it (docs/contract.md §6: a machine's operators share one session, so a hub's own
 pipeline never depends on the network).
 
-Following zenoh's own rules (STYLE.md §4):
+Following zenoh's own rules:
 
 * no work in zenoh's threads: decoding, validation and ``step`` run on the
   host's own thread, never in a callback;

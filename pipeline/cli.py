@@ -1,4 +1,4 @@
-"""The ``jointflow`` command line (DESIGN.md §5).
+"""The ``jointflow`` command line (docs/contract.md §5).
 
 Each subcommand lives in its own module, imported only when it runs (so
 ``jointflow --help`` is fast and an optional camera backend is imported only

@@ -1,6 +1,6 @@
 """What an operator core is, as the adapter (pipeline/adapter.py) sees it.
 
-A core is a pure step (STYLE.md §1): parameters, state, an input message in,
+A core is a pure step: parameters, state, an input message in,
 outputs back. It knows no zenoh: the adapter subscribes to its ``inputs()``,
 decodes and validates every payload at the edge, calls ``step`` on the
 adapter's own thread (never in a zenoh callback), and publishes what ``step``

@@ -1,4 +1,4 @@
-"""DATAFLOW.toml: where the operators run (DESIGN.md §4, docs/dataflow.md).
+"""DATAFLOW.toml: where the operators run (docs/contract.md §4, docs/dataflow.md).
 
 A dataflow names its machines, the operators each runs (kind, instance name,
 parameters), each machine's bus, and the SESSION.toml it serves. Parsed with

@@ -1,4 +1,4 @@
-"""Key builders and parsers for the key scheme of DESIGN.md §2.
+"""Key builders and parsers for the key scheme of docs/contract.md §2.
 
 Every key is ``jf/{site}/{subject}/{kind}/...``. Builders validate each
 chunk (no ``/``, no wildcards, not empty) and the whole key with zenoh's
@@ -21,7 +21,7 @@ _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
 class KeyError_(ValueError):
-    """A key or key part that does not follow DESIGN.md §2."""
+    """A key or key part that does not follow docs/contract.md §2."""
 
 
 def chunk(value: str, what: str) -> str:

@@ -1,4 +1,4 @@
-"""jointflow's MCAP conventions (DESIGN.md §5), shared by record, replay,
+"""jointflow's MCAP conventions (docs/contract.md §5), shared by record, replay,
 process and recover.
 
 * One channel per zenoh key, topic = the key, message encoding ``json``.

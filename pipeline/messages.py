@@ -1,8 +1,8 @@
-"""The message contract (DESIGN.md §3): msgspec Structs, JSON on the wire.
+"""The message contract (docs/contract.md §3): msgspec Structs, JSON on the wire.
 
 The three contract messages (ImuSample, SkeletonFrame, JointAngle) keep their
 field names and types forever; new fields only with defaults. CalibState,
-OperatorDiag and FilterDiag are jointflow's own (DESIGN.md §2 leaves them to
+OperatorDiag and FilterDiag are jointflow's own (docs/contract.md §2 leaves them to
 us) and follow the same rules.
 
 ImuBatch, JointAngleBatch and FilterDiagBatch are the same messages column by
@@ -38,7 +38,7 @@ from pipeline import native
 
 Vec3 = tuple[float, float, float]
 
-#: The skeleton joint names (DESIGN.md §3): the 20 of the Kinect v1 skeleton in
+#: The skeleton joint names (docs/contract.md §3): the 20 of the Kinect v1 skeleton in
 #: snake_case. A driver for another camera maps its joints onto these.
 SKELETON_JOINTS: tuple[str, ...] = (
     *("hip_center", "spine", "shoulder_center", "head"),
@@ -160,7 +160,7 @@ class CalibState(Struct, frozen=True):
     """The calibration of one joint's sensors (``calib/{joint}``).
 
     ``gyro_bias_rad_s`` is b_ω and ``accel_offset_rad`` is e_θ of the state
-    [θ, b_ω, e_θ] (DESIGN.md §1): the accelerometer measures θ − e_θ.
+    [θ, b_ω, e_θ] (docs/contract.md §1): the accelerometer measures θ − e_θ.
     ``last_calibrated_ns`` is 0 when the joint was never calibrated.
     """
 

@@ -1,9 +1,9 @@
-"""SESSION.toml: what to estimate (DESIGN.md §4) — subject, units, joints, filter
+"""SESSION.toml: what to estimate (docs/contract.md §4) — subject, units, joints, filter
 and supervisor parameters.
 
 Loaded with msgspec (unknown fields refused) and range-checked at load; every
 error names the field and the bad value. The conventions are those of
-DESIGN.md §1: a segment's inclination φ is the angle of its distal direction
+docs/contract.md §1: a segment's inclination φ is the angle of its distal direction
 from the downward vertical in the plane of motion, positive anterior (sagittal)
 or lateral (abduction); knee = φ_thigh − φ_shank, ankle = φ_foot − φ_shank − 90°,
 shoulder abduction = φ_upper_arm − φ_trunk, a ``*_incl`` joint = φ of one
@@ -51,7 +51,7 @@ Segment = Literal[
 JointKind = Literal["knee", "ankle", "shoulder_abduction", "inclination"]
 SEGMENTS: tuple[str, ...] = Segment.__args__  # type: ignore[attr-defined]
 
-#: the skeleton joints (DESIGN.md §3) spanning each segment, proximal → distal
+#: the skeleton joints (docs/contract.md §3) spanning each segment, proximal → distal
 SEGMENT_JOINTS: dict[str, tuple[str, str]] = {
     "thigh_right": ("hip_right", "knee_right"),
     "thigh_left": ("hip_left", "knee_left"),

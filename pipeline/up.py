@@ -1,7 +1,7 @@
 """``jointflow up DATAFLOW --machine NAME`` and ``jointflow validate DATAFLOW``.
 
 ``up`` runs the operators the dataflow gives one machine: by default all in
-this process on one zenoh session (DESIGN.md §6). An operator marked
+this process on one zenoh session (docs/contract.md §6). An operator marked
 ``isolate = true`` runs in a child process of its own (``up --only NAME``),
 connected to this process's session over loopback, and is started again with
 back-off when it dies (the restart policy); an in-process operator that raises

@@ -24,6 +24,8 @@ settings.register_profile(
 settings.load_profile(os.environ.get("JOINTFLOW_HYPOTHESIS", "ci"))
 
 REPO = Path(__file__).resolve().parents[1]
+#: the public recordings (docs/datasets.md): $JOINTFLOW_DATA, else the team's
+#: layout, a shared/data folder beside the repository
 SHARED_DATA = Path(os.environ.get("JOINTFLOW_DATA", REPO.parent / "shared" / "data"))
 
 
@@ -48,5 +50,8 @@ def wait_for(predicate: Callable[[], object], timeout: float = 5.0, period: floa
 @pytest.fixture
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"the public recordings are not here ({SHARED_DATA}); see docs/datasets.md")
+        pytest.skip(
+            f"the public recordings are not here ({SHARED_DATA}): set JOINTFLOW_DATA "
+            "(docs/datasets.md says where to download them)"
+        )
     return SHARED_DATA

@@ -1,4 +1,4 @@
-"""A synthetic squat session written as an MCAP recording in the DESIGN.md §5
+"""A synthetic squat session written as an MCAP recording in the docs/contract.md §5
 layout (channel per zenoh key, JSON, jsonschema schemas, log time = receive
 time), for the report and viewer tests; and the tests of that writer.
 
@@ -243,7 +243,7 @@ def squat_messages(
 
 
 def write_mcap(path: Path, records: Iterable[Record]) -> Path:
-    """Write records in the DESIGN.md §5 layout."""
+    """Write records in the docs/contract.md §5 layout."""
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="jointflow-tests")

@@ -561,7 +561,7 @@ PUBLISH_ALL = ("gyro", "accel", "fused", "diag", "calib")
 
 
 class ClosedForm:
-    """A pure-Python 3-state predict + update (DESIGN.md §1), P as six floats."""
+    """A pure-Python 3-state predict + update (docs/contract.md §1), P as six floats."""
 
     __slots__ = ("b", "e", "p00", "p01", "p02", "p11", "p12", "p22", "qb", "qe", "qt", "th")
 

@@ -1,5 +1,5 @@
 """``jointflow bench real [--json FILE] [--data DIR]``: accuracy on the public
-recordings in ../shared/data (issue 10). Every trial goes through
+recordings under ``--data`` or ``$JOINTFLOW_DATA`` (docs/datasets.md). Every trial goes through
 ``jointflow import`` (apps/importers.py) into a recording first, and is
 read back from it, so the benchmark sees what ``jointflow process`` sees.
 
@@ -48,6 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import tempfile
 import time
@@ -491,13 +492,18 @@ def one_dof_up(rec: importers.Recording, recording: Path, work: Path) -> FloatAr
 # -- the command ---------------------------------------------------------------------
 
 
+#: where each dataset comes from (docs/datasets.md has the folder layout)
+DOWNLOADS = (
+    "UTD-MHAD: https://www.utdallas.edu/~kehtar/UTD-MHAD.html (Inertial/, Skeleton/), "
+    "BROAD: https://github.com/dlaidig/broad (data_mat/*.mat)"
+)
+
+
 def default_data() -> Path:
-    """../shared/data from the working directory, else beside the repository."""
-    for base in (Path.cwd(), REPO):
-        cand = (base / ".." / "shared" / "data").resolve()
-        if cand.is_dir():
-            return cand
-    return (REPO / ".." / "shared" / "data").resolve()
+    """``$JOINTFLOW_DATA``, else the team's layout: a shared/data folder beside
+    the repository (a plain clone has none: then ``--data DIR``)."""
+    env = os.environ.get("JOINTFLOW_DATA")
+    return Path(env) if env else (REPO.parent / "shared" / "data").resolve()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -506,8 +512,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--data",
         type=Path,
         metavar="DIR",
-        help="folder holding utd-mhad/ and broad/ (default ../shared/data, from the "
-        "working directory or beside the repository)",
+        help="folder holding utd-mhad/ and broad/ (default $JOINTFLOW_DATA; see docs/datasets.md)",
     )
     parser.add_argument(
         "--only", default="", metavar="TEXT", help="only the trials whose name contains TEXT"
@@ -521,8 +526,8 @@ def _import_vqf() -> Any:
         from pipeline.cli import UserError
 
         raise UserError(
-            "the vqf package is missing (a benchmark-only dependency): "
-            "pip install 'jointflow[bench]' or pip install vqf"
+            "the vqf package is missing: install jointflow from its lock (make test) "
+            "or pip install vqf"
         ) from None
     return vqf
 
@@ -636,7 +641,10 @@ def main(args: argparse.Namespace) -> int:
     if not data.is_dir():
         from pipeline.cli import UserError
 
-        raise UserError(f"no data folder {data} (see docs/datasets.md; --data DIR)")
+        raise UserError(
+            f"no data folder {data}: download {DOWNLOADS}, then --data DIR or "
+            "JOINTFLOW_DATA=DIR (docs/datasets.md)"
+        )
     result, extra = run(data, only=args.only)
     if not result["utd_mhad"] and not result["broad"]:
         from pipeline.cli import UserError

@@ -8,7 +8,7 @@ skeleton at 30 Hz, late, noisy, with dropped frames and gross errors. Every
 random number comes from one ``numpy.random.Generator`` seeded by ``seed``.
 
 World frame: X anterior, Y up, Z to the subject's right (metres). A segment's
-inclination φ (DESIGN.md §1) is the angle of its distal direction
+inclination φ (docs/contract.md §1) is the angle of its distal direction
 d = (sin φ, −cos φ) from the downward vertical in its plane of motion.
 """
 
