@@ -34,6 +34,7 @@ from drivers.sim import TASKS, Simulation, simulate
 from drivers.sim.device import Chunk, PtyDevice, render
 from operators.estimation import EstimationCore
 from operators.recorder import Recorder, config_metadata
+from operators.viewrelay import ViewRelayCore, ViewRelayParams
 from pipeline import cpus, keys
 from pipeline import session as session_file
 from pipeline.adapter import Node, stop_on_signals
@@ -229,6 +230,9 @@ def run(
         site=site,
         subject=subject,
     )
+    # what a live viewer takes at display rate, instead of the full-rate keys
+    view = ViewRelayCore("view-relay", site, subject, ViewRelayParams())
+    node.add(view, site=site, subject=subject)
     watch = Status("status", site, subject)
     node.add(watch, site=site, subject=subject)
     for unit, device in devices.items():

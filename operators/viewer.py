@@ -66,6 +66,7 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
+from operators.viewrelay import ReceivedFrame, view_key
 from pipeline import cpus
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import (
@@ -79,7 +80,6 @@ from pipeline.messages import (
     SkeletonFrame,
     decoder,
 )
-from pipeline.viewrelay import ReceivedFrame, view_key
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ class ViewerParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     presence_timeout_s: float = 0.5
     band_sigma: float = 2.0
     skeleton: bool = True
-    #: live: the name of the view relay (pipeline/viewrelay.py) whose frames to
+    #: live: the name of the view relay (operators/viewrelay.py) whose frames to
     #: take instead of subscribing to the full-rate keys
     relay: str | None = None
     save: str | None = None
@@ -336,7 +336,7 @@ class ViewerCore(Core):
         if (relay := self.params.relay) is not None:
             # One frame per relay tick; a viewer that falls behind skips whole
             # frames (counted as superseded) and never holds up the relay.
-            # Slot by slot (pipeline/viewrelay.py): up to 8 frames wait while the
+            # Slot by slot (operators/viewrelay.py): up to 8 frames wait while the
             # viewer is held up, bounded, before one is superseded. One relay by
             # name: two relays of a subject would each carry every sample.
             frames = view_key(self.params.site, self.params.subject, relay)
@@ -1309,7 +1309,7 @@ def find_relay(session: Any, site: str, subject: str, *, wait_s: float = 3.0) ->
     """The name of a view relay of ``site``/``subject`` on the bus (by its
     liveliness token; the first by name if there are several), or None when
     none answers within ``wait_s`` (the session may still be connecting)."""
-    from pipeline.viewrelay import token_key
+    from operators.viewrelay import token_key
 
     selector = token_key(site, subject, "*")
     deadline = time.monotonic() + wait_s
@@ -1353,7 +1353,7 @@ def measure_overhead(
 
     The viewer is ``jointflow view --connect tcp/127.0.0.1:PORT --save X.rrd`` in
     its own process (how it is used on a live demo) and, in the rounds with
-    it, a view relay (pipeline/viewrelay.py) on the estimation's session, as
+    it, a view relay (operators/viewrelay.py) on the estimation's session, as
     the live demo has: the viewer finds it and takes its frames, and whatever
     the relay costs counts against the viewer. With ``direct`` there is no
     relay and the viewer subscribes to the full-rate keys (``--direct``); with
@@ -1384,6 +1384,7 @@ def measure_overhead(
 
     from drivers.sim import simulate
     from operators.estimation import EstimationCore
+    from operators.viewrelay import ViewRelayCore, ViewRelayParams
     from pipeline import keys
     from pipeline.adapter import Node
     from pipeline.bus import BusOptions, build_config
@@ -1405,8 +1406,11 @@ def measure_overhead(
         session = zenoh.open(build_config(BusOptions(listen=(endpoint,))))
         # The node's view relay only in the rounds with a viewer: whatever it
         # costs, idle or relaying, is counted against the viewer.
-        node = Node(session, view_relays=use_relay and with_viewer)
+        node = Node(session)
         node.add(EstimationCore("estimation", s, persist=False), site=s.site, subject=s.subject)
+        if use_relay and with_viewer:
+            relay = ViewRelayCore("view-relay", s.site, s.subject, ViewRelayParams())
+            node.add(relay, site=s.site, subject=s.subject)
         viewer: ViewerCore | None = None
         child: subprocess.Popen[str] | None = None
         if with_viewer and in_process:

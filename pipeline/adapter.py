@@ -22,12 +22,6 @@ Following zenoh's own rules:
   samples under load) and are kept alive for the host's lifetime;
 * subscribers, queryables, tokens and publishers are undeclared explicitly.
 
-A node that hosts an operator publishing a subject's angles also runs a view
-relay for that subject (pipeline/viewrelay.py): a live viewer takes ~30
-frames a second from it instead of subscribing to the full-rate keys, which
-would cost every ``put`` of the publishing operator. Without a viewer the
-relay subscribes to nothing and its thread sleeps.
-
 Bad input never stops an operator: a payload that does not decode, has the
 wrong type, carries NaN, or goes back in time is counted by reason in
 ``diag/{operator}`` (OperatorDiag), logged (rate-limited), and dropped; the
@@ -54,7 +48,6 @@ from pipeline import keys
 from pipeline.bus import BusOptions, build_config
 from pipeline.core import Core, Fatal, Input, Output, Presence, Skip, SourceIO
 from pipeline.messages import OperatorDiag, decoder, encode
-from pipeline.viewrelay import ViewRelay
 
 log = logging.getLogger(__name__)
 
@@ -306,7 +299,7 @@ class Host:
         # from a small companion thread.
         threading.Thread(target=self._diag_loop, name=f"diag:{self.name}", daemon=True).start()
         while not self._stop.is_set():
-            io = SourceIO(self.publish, self._stop, self.bad)
+            io = SourceIO(self.publish, self._stop, self.bad, self.session)
             try:
                 self.core.run(io)
                 return
@@ -629,17 +622,13 @@ def _quietly(call: Callable[[], Any]) -> None:
 class Node:
     """One process: one zenoh session and the operators hosted on it."""
 
-    def __init__(
-        self, bus: BusOptions | zenoh.Session | None = None, *, view_relays: bool = True
-    ) -> None:
+    def __init__(self, bus: BusOptions | zenoh.Session | None = None) -> None:
         if isinstance(bus, zenoh.Session):
             self.session, self._owns_session = bus, False
         else:
             self.session = zenoh.open(build_config(bus or BusOptions()))
             self._owns_session = True
         self.hosts: list[Host] = []
-        self.view_relays = view_relays
-        self.relays: list[ViewRelay] = []
 
     def add(
         self,
@@ -667,22 +656,6 @@ class Node:
         # Sinks first, so that a source's first samples find their subscribers.
         for host in sorted(self.hosts, key=lambda h: h.core.is_source):
             host.start()
-        if self.view_relays:
-            self._start_relays()
-
-    def _start_relays(self) -> None:
-        """One view relay per subject whose angles an operator here publishes,
-        named after the first such operator (a viewer takes one relay by name)."""
-        relayed: set[tuple[str, str]] = set()
-        for h in self.hosts:
-            if (h.site, h.subject) in relayed or "*" in (h.site, h.subject):
-                continue
-            angles = keys.angle(h.site, h.subject, "*", "*")
-            if any(keys.intersects(out, angles) for out in h.core.outputs()):
-                relay = ViewRelay(self.session, h.site, h.subject, name=h.name)
-                relay.start()
-                self.relays.append(relay)
-                relayed.add((h.site, h.subject))
 
     @property
     def failed(self) -> list[Host]:
@@ -695,9 +668,6 @@ class Node:
         so it runs on a daemon thread with a deadline.
         """
         deadline = time.monotonic() + timeout
-        for relay in self.relays:
-            relay.stop()
-        self.relays.clear()
         sources = [h for h in self.hosts if h.core.is_source]
         sinks = [h for h in self.hosts if not h.core.is_source]
         for group in (sources, sinks):

@@ -76,17 +76,25 @@ class Fatal(Exception):
 
 
 class SourceIO:
-    """What a source (a driver) gets in ``run``: publish, count, stop."""
+    """What a source (a driver) gets in ``run``: publish, count, stop.
+
+    ``session`` is the machine's zenoh session (None off the bus), for the one
+    source whose work is zenoh's own: the view relay keeps the viewed samples
+    in zenoh's rings while a viewer matches its frames, with no Python per
+    sample (operators/viewrelay.py). Everything else goes through the adapter.
+    """
 
     def __init__(
         self,
         publish: Callable[[str, Struct | bytes], None],
         stop: threading.Event,
         bad: Counter[str],
+        session: Any = None,
     ) -> None:
         self.publish = publish
         self.stop = stop
         self.bad = bad
+        self.session = session
 
     @property
     def stopped(self) -> bool:

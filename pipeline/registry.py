@@ -21,6 +21,7 @@ BUILTIN: dict[str, str] = {
     "estimation": "operators.estimation:make",
     "recorder": "operators.recorder:make",
     "viewer": "operators.viewer:make",
+    "view-relay": "operators.viewrelay:make",
     "forwarder": "operators.forwarder:make",
     "clock": "operators.clock:make",
 }

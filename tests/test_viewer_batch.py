@@ -18,6 +18,7 @@ import zenoh
 from rerun.chunk import RrdReader
 
 from operators.viewer import ViewerCore, ViewerParams, _type_of, recording_to_rrd, stream_factory
+from operators.viewrelay import VIEWED, ViewRelayCore, ViewRelayParams
 from pipeline import keys
 from pipeline.adapter import Node
 from pipeline.core import Core
@@ -28,7 +29,6 @@ from pipeline.messages import (
     JointAngleBatch,
     SkeletonFrame,
 )
-from pipeline.viewrelay import VIEWED
 from tests.conftest import wait_for
 from tests.test_batches_io import batched
 from tests.test_report_synth import Squat, squat_messages, write_mcap
@@ -94,7 +94,7 @@ def test_a_recording_of_batches_gives_the_rows_of_its_samples(tmp_path: Path) ->
 
 
 class _Estimation(Core):
-    """Stands for the estimation: publishes a subject's angles (and has a relay)."""
+    """Stands for the estimation: publishes a subject's angles."""
 
     def outputs(self) -> Sequence[str]:
         return [f"{ROOT}/angle/*/*", f"{ROOT}/angle/*/*/batch", f"{ROOT}/truth/*/batch"]
@@ -139,10 +139,13 @@ def _finish(core: ViewerCore, viewers: Node, estimation: Node) -> None:
 def test_a_live_batched_stream_shows_its_samples(
     session: zenoh.Session, tmp_path: Path, relayed: bool
 ) -> None:
-    estimation = Node(session, view_relays=relayed)
+    estimation = Node(session)
     host = estimation.add(_Estimation("estimation"), site=SITE, subject=SUBJECT)
-    viewers = Node(session, view_relays=False)
-    core = _viewer(tmp_path, "estimation" if relayed else None)
+    view = ViewRelayCore("view-relay", SITE, SUBJECT, ViewRelayParams())
+    if relayed:
+        estimation.add(view, site=SITE, subject=SUBJECT)
+    viewers = Node(session)
+    core = _viewer(tmp_path, "view-relay" if relayed else None)
     core.open()
     viewer = viewers.add(core, site=SITE, subject=SUBJECT)
     n_batches = 60
@@ -154,8 +157,8 @@ def test_a_live_batched_stream_shows_its_samples(
     viewers.start()
     try:
         if relayed:
-            (relay,) = estimation.relays
-            assert wait_for(lambda: relay.active)
+            assert wait_for(lambda: view.relay is not None and view.relay.active)
+            relay = view.relay
         total = _publish_batches(host, n_batches, period_s=0.003)
         assert wait_for(lambda: core.received + N * superseded() >= total)
         time.sleep(0.1)
@@ -168,7 +171,8 @@ def test_a_live_batched_stream_shows_its_samples(
     rows = _rows(tmp_path / f"{core.params.relay}.rrd")
     fused = f"/{ROOT}/angle/knee_left/fused"
     if relayed:
-        assert lost == 0 and core.frames_missed == 0 and relay.samples == 3 * n_batches
+        assert relay is not None and relay.samples == 3 * n_batches
+        assert lost == 0 and core.frames_missed == 0
         assert len(rows[fused]) == n_batches * N  # every sample
         degrees = [math.degrees(0.001 * i) for i in range(n_batches * N)]
         assert [v[0] for v in rows[fused]] == pytest.approx(degrees, abs=1e-12)

@@ -28,11 +28,20 @@ from operators.viewer import (
     messages_for_viewer,
     stream_factory,
 )
+from operators.viewrelay import (
+    ReceivedFrame,
+    ViewFrame,
+    ViewRelay,
+    ViewRelayCore,
+    ViewRelayParams,
+    token_key,
+    view_key,
+)
 from pipeline.adapter import Node
 from pipeline.bus import BusOptions, build_config
-from pipeline.core import Core
+from pipeline.core import Context, Core
 from pipeline.messages import CalibState, JointAngle, encode
-from pipeline.viewrelay import ReceivedFrame, ViewFrame, ViewRelay, token_key, view_key
+from pipeline.registry import factory
 from tests.conftest import REPO, wait_for
 from tests.test_report_synth import Squat, squat_recording
 
@@ -179,29 +188,35 @@ class _Angles(Core):
         return [f"{ROOT}/angle/*/*", f"{ROOT}/calib/*"]
 
 
-class _Imu(Core):
-    def outputs(self) -> Sequence[str]:
-        return [f"{ROOT}/imu/*"]
-
-
 def _relays(session: zenoh.Session) -> list[str]:
     replies = session.liveliness().get(token_key("*", "*", "*"), timeout=1.0)
     return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
 
 
-def test_a_node_relays_the_subjects_whose_angles_it_publishes(session: zenoh.Session) -> None:
+def test_a_view_relay_is_an_operator_placed_where_the_angles_are(session: zenoh.Session) -> None:
+    """No node relays by itself; the ``view-relay`` kind relays its subject
+    on the node's session, named after the operator, figures in its diag."""
+    bare = Node(session)
+    bare.add(_Angles("estimation"), site=SITE, subject=SUBJECT)
+    with bare:
+        assert _relays(session) == []
     node = Node(session)
-    node.add(_Imu("imu"), site=SITE, subject="s02")
     node.add(_Angles("estimation"), site=SITE, subject=SUBJECT)
-    node.add(_Angles("second"), site=SITE, subject=SUBJECT)  # one relay per subject
+    core = factory("view-relay")("view", {"period_s": 0.05}, Context(SITE, SUBJECT))
+    assert isinstance(core, ViewRelayCore)
+    host = node.add(core, site=SITE, subject=SUBJECT)
     with node:
-        assert [r.name for r in node.relays] == ["estimation"]
-        assert _relays(session) == [token_key(SITE, SUBJECT, "estimation")]
-    assert not node.relays and _relays(session) == []
-    quiet = Node(session, view_relays=False)
-    quiet.add(_Angles("estimation"), site=SITE, subject=SUBJECT)
-    with quiet:
-        assert not quiet.relays and _relays(session) == []
+        assert wait_for(lambda: _relays(session) == [token_key(SITE, SUBJECT, "view")])
+        assert core.relay is not None and core.relay.period_s == 0.05
+        assert host.diagnostics().notes["frames"] == "0"
+    assert wait_for(lambda: _relays(session) == [])
+    for params, ctx, why in [
+        ({"period_s": 0}, Context(SITE, SUBJECT), "period_s"),
+        ({"rings": 3}, Context(SITE, SUBJECT), "rings"),
+        ({}, Context(SITE, "*"), "one subject"),
+    ]:
+        with pytest.raises(ValueError, match=why):
+            factory("view-relay")("view", params, ctx)
 
 
 def test_jointflow_view_over_loopback_takes_the_relay_frames(tmp_path: Path) -> None:
@@ -210,8 +225,12 @@ def test_jointflow_view_over_loopback_takes_the_relay_frames(tmp_path: Path) -> 
     try:
         node = Node(session)
         host = node.add(_Angles("estimation"), site=SITE, subject=SUBJECT)
+        relay_core = ViewRelayCore("view-relay", SITE, SUBJECT, ViewRelayParams())
+        node.add(relay_core, site=SITE, subject=SUBJECT)
         node.start()
-        (relay,) = node.relays
+        assert wait_for(lambda: relay_core.relay is not None)
+        relay = relay_core.relay
+        assert relay is not None
 
         def view(*extra: str) -> tuple[subprocess.Popen[str], Path]:
             rrd = tmp_path / f"view{len(extra)}.rrd"

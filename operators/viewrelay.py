@@ -5,7 +5,7 @@ Why: a viewer in another process that subscribes to the full-rate keys
 (``angle/*/*`` at the IMU rate, ``diag/*/filter/*``, ``truth/*``) makes every
 one of those ``put``s on the estimation's thread go out on a link: about 3 µs
 more CPU per ``put`` and a wake-up of zenoh's TX thread, with tails of
-~100 µs on a 2-core machine (``jointflow view --measure-put-cost``). That,
+~100 µs on a 2-core machine (``jointflow bench view-overhead --put-cost``). That,
 not the viewer's own work, was most of the estimation's added latency
 (docs/viewing.md). zenoh's egress
 ``downsampling`` does not remove it: its interceptor costs ~2.6 µs on every
@@ -42,10 +42,15 @@ frames (its newest-wins input; congestion control DROP on the frame
 publishers if the link backs up).
 
 ``jointflow view`` (operators/viewer.py) looks for a relay's liveliness token
-(``alive/@view/{name}`` beside the estimation's) and takes the frames when
-there is one; otherwise it subscribes to the full-rate keys as before. A
-``pipeline.adapter.Node`` starts one relay per subject whose angles one of its
-operators publishes (the estimation's node in ``jointflow demo`` and ``up``).
+(``alive/@view/{name}``) and takes the frames when there is one; otherwise it
+subscribes to the full-rate keys as before.
+
+An operator kind, ``view-relay`` (``ViewRelayCore``): a dataflow places it on
+the machine whose operators publish the viewed keys (the estimation's), and
+``jointflow demo`` runs one beside its estimation. Its params: ``period_s``,
+``capacity``, ``slots``; the relay is named after the operator. It works on
+the machine's own session (``SourceIO.session``): the rings are zenoh's, so
+that no Python runs per sample on the publishing thread.
 """
 
 from __future__ import annotations
@@ -60,6 +65,7 @@ import msgspec
 import zenoh
 
 from pipeline import keys
+from pipeline.core import Context, Core, SourceIO
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +89,22 @@ VIEW_CHUNK = "@view"
 PERIOD_S = 0.25
 CAPACITY = 16384
 SLOTS = 8
+
+
+class ViewRelayParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """A ``view-relay`` operator's params (docs/viewing.md)."""
+
+    period_s: float = PERIOD_S
+    capacity: int = CAPACITY  # payloads a ring holds
+    slots: int = SLOTS
+
+    def __post_init__(self) -> None:
+        if not 0.001 <= self.period_s <= 1.0:
+            raise ValueError(f"period_s must be in 0.001..1, got {self.period_s!r}")
+        if self.capacity < 16:
+            raise ValueError(f"capacity must be >= 16, got {self.capacity!r}")
+        if not 1 <= self.slots <= 64:
+            raise ValueError(f"slots must be in 1..64, got {self.slots!r}")
 
 
 class ViewFrame(msgspec.Struct, frozen=True):
@@ -141,12 +163,7 @@ class ViewRelay:
         capacity: int = CAPACITY,
         slots: int = SLOTS,
     ) -> None:
-        if not 0.001 <= period_s <= 1.0:
-            raise ValueError(f"period_s must be in 0.001..1, got {period_s!r}")
-        if capacity < 16:
-            raise ValueError(f"capacity must be >= 16, got {capacity!r}")
-        if not 1 <= slots <= 64:
-            raise ValueError(f"slots must be in 1..64, got {slots!r}")
+        ViewRelayParams(period_s, capacity, slots)  # checks them
         self.session = session
         self.name = name
         self._site, self._subject = site, subject
@@ -296,6 +313,59 @@ class ViewRelay:
             return
         self.frames += 1
         self.samples += n
+
+
+class ViewRelayCore(Core):
+    """Kind ``view-relay``: a ``ViewRelay`` of the operator's subject, named
+    after the operator, on the machine's session (a source: it has no inputs
+    the adapter delivers, its rings are zenoh's)."""
+
+    def __init__(self, name: str, site: str, subject: str, params: ViewRelayParams) -> None:
+        super().__init__(name)
+        self.site, self.subject = site, subject
+        self.params = params
+        #: the running relay (None before ``run`` and after it)
+        self.relay: ViewRelay | None = None
+
+    def outputs(self) -> Sequence[str]:
+        return [view_key(self.site, self.subject, self.name, "*")]
+
+    def run(self, io: SourceIO) -> None:
+        if io.session is None:
+            raise ValueError(f"{self.name}: a view relay runs on a machine's zenoh session")
+        p = self.params
+        relay = ViewRelay(
+            io.session,
+            self.site,
+            self.subject,
+            name=self.name,
+            period_s=p.period_s,
+            capacity=p.capacity,
+            slots=p.slots,
+        )
+        relay.start()
+        self.relay = relay
+        try:
+            io.stop.wait()
+        finally:
+            self.relay = None
+            relay.stop()
+
+    def notes(self) -> dict[str, str]:
+        relay = self.relay
+        return relay.notes() if relay is not None else {}
+
+
+def make(name: str, params: dict[str, Any], ctx: Context) -> ViewRelayCore:
+    """Factory for ``kind = "view-relay"`` (params: ViewRelayParams)."""
+    try:
+        p = msgspec.convert(params, ViewRelayParams)
+    except msgspec.ValidationError as e:
+        raise ValueError(f"view-relay {name}: {e}") from None
+    if "*" in ctx.site + ctx.subject:
+        raise ValueError(f"view-relay {name}: relays one subject, not {ctx.site}/{ctx.subject}")
+    keys.prefix(ctx.site, ctx.subject)
+    return ViewRelayCore(name, ctx.site, ctx.subject, p)
 
 
 def _quietly(call: Any) -> None:
