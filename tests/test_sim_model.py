@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.sim import TASKS, simulate
+from drivers.sim import PLANAR_TASKS, simulate
 from pipeline.session import dumps, loads
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", PLANAR_TASKS)
 def test_deterministic_rest_pose_and_error_ranges(task: str) -> None:
     a = simulate(task, 3, 12.0)  # type: ignore[arg-type]
     b = simulate(task, 3, 12.0)  # type: ignore[arg-type]

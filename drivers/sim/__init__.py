@@ -21,15 +21,19 @@ Usage::
 
 Tasks: ``sit_to_stand`` and ``squat`` (units thigh_right, shank_right,
 foot_right; joints knee_right, ankle_right) and ``shoulder_abduction`` (unit
-upper_arm_right; joint shoulder_abduction_right). Each starts from its resting
-pose (seated for sit-to-stand, standing otherwise) held 2 s. ``displace=
-Displacement(unit, at_s, delta_deg)`` slips a unit mid-session. Everything is
-deterministic in ``seed``.
+upper_arm_right; joint shoulder_abduction_right), planar (PLANAR_TASKS); and
+``walk`` in 3D (drivers/sim/walk.py: units on the thigh, shank and foot of both
+legs; joints knee_* and ankle_*; the units' mountings in ``units[...]``, not in
+the session). Each starts from its resting pose (seated for sit-to-stand,
+standing otherwise) held 2 s. ``displace=Displacement(unit, at_s, delta_deg)``
+(or ``at_fraction=``) slips a unit mid-session; drivers/sim/situations.py names
+the supervisor's situations. Everything is deterministic in ``seed``.
 """
 
 from __future__ import annotations
 
 from drivers.sim.model import (
+    PLANAR_TASKS,
     TASKS,
     CameraErrors,
     Displacement,
@@ -44,6 +48,7 @@ from drivers.sim.model import (
 )
 
 __all__ = [
+    "PLANAR_TASKS",
     "TASKS",
     "CameraErrors",
     "Displacement",

@@ -15,8 +15,9 @@ d = (sin φ, −cos φ) from the downward vertical in its plane of motion.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,13 +34,21 @@ from pipeline.messages import (
 )
 from pipeline.session import JOINT_FORM, Filter, Joint, Session, Supervisor, Unit
 
-Task = Literal["sit_to_stand", "squat", "shoulder_abduction"]
-TASKS: tuple[Task, ...] = ("sit_to_stand", "squat", "shoulder_abduction")
+if TYPE_CHECKING:
+    from drivers.sim.walk import WalkBody
+
+Task = Literal["sit_to_stand", "squat", "shoulder_abduction", "walk"]
+#: the paper's tasks: planar segment kinematics (issue 3's accuracy table)
+PLANAR_TASKS: tuple[Task, ...] = ("sit_to_stand", "squat", "shoulder_abduction")
+#: and walking in 3D (drivers/sim/walk.py)
+TASKS: tuple[Task, ...] = (*PLANAR_TASKS, "walk")
 G = 9.80665
 DEG = math.pi / 180.0
 Arr = NDArray[np.float64]
 #: what ``Simulation.messages`` yields
 SimMessage = ImuSample | ImuBatch | SkeletonFrame | JointAngle | JointAngleBatch
+#: a camera's pose: world (x, y, z) -> camera coordinates (Kinect: y up, z away)
+ToCamera = Callable[[float, float, float], tuple[float, float, float]]
 
 
 @dataclass(frozen=True)
@@ -70,17 +79,26 @@ class CameraErrors:
     gross_per_min: float = 1.0
     gross_m: tuple[float, float] = (0.15, 0.25)
     gross_frames: tuple[int, int] = (3, 10)
+    #: a joint the camera does not track (walking: the far leg side-on) is in
+    #: the frame at the tracker's guess with confidence 0 ("inferred", as a
+    #: Kinect reports it), or left out of the frame ("missing")
+    untracked: Literal["inferred", "missing"] = "inferred"
 
 
 @dataclass(frozen=True)
 class Displacement:
-    """A unit that slips on the skin at ``at_s``: it turns by ``delta_deg``
-    about the joint axis (its accelerometer offset jumps) and its bias changes."""
+    """A unit that slips on the skin at ``at_s`` (or at ``at_fraction`` of the
+    session, when given): it turns by ``delta_deg`` about the joint axis (its
+    accelerometer offset jumps) and its bias changes."""
 
     unit: str
-    at_s: float
+    at_s: float = 0.0
     delta_deg: float = 6.0
     bias_change_deg_s: float = 0.5
+    at_fraction: float | None = None
+
+    def start_s(self, duration_s: float) -> float:
+        return self.at_s if self.at_fraction is None else self.at_fraction * duration_s
 
 
 @dataclass(frozen=True)
@@ -103,6 +121,10 @@ class UnitTruth:
     gyro_scale: tuple[float, float, float]
     mount_fraction: float
     skin_offset_m: float
+    #: walking (3D): the unit's orientation on its segment (sensor -> segment
+    #: frame, rows) and its position in the segment frame from the proximal joint
+    mounting: tuple[tuple[float, float, float], ...] | None = None
+    lever_arm_m: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -123,10 +145,14 @@ class Simulation:
     gross_errors: list[GrossError]
     segment_lengths_m: dict[str, float]
     _traj: dict[str, _Trajectory] = field(repr=False, default_factory=dict)
+    #: walking: the subject's kinematics (drivers/sim/walk.py)
+    body: WalkBody | None = field(repr=False, default=None)
 
     def truth_at(self, joint: str, t_ns: int | NDArray[np.int64]) -> Arr:
         """The true joint angle (rad) at any time(s)."""
         t = (np.asarray(t_ns, dtype=np.int64) - self.start_ns).astype(np.float64) * 1e-9
+        if self.body is not None:
+            return self.body.joint_angle(joint, np.atleast_1d(t)).reshape(t.shape)
         j = self.session.joints[joint]
         return _joint_angle(j, self.session, self._traj, t)
 
@@ -340,6 +366,73 @@ def _point_accel(c: float, h: float, phi: Arr, w: Arr, a: Arr) -> Arr:
     return c * (a * n - w**2 * d) + h * (-a * d - w**2 * n)
 
 
+# --- the inertial units -----------------------------------------------------
+
+
+def _sample_times(
+    rng: np.random.Generator, ie: ImuErrors, t_end: float, start_ns: int
+) -> tuple[float, NDArray[np.int64], Arr]:
+    """A unit's rate and its jittered sample times (ns, and s from the start)."""
+    rate = rng.uniform(*ie.rate_hz)
+    period = 1.0 / rate
+    n = int(t_end * rate * 1.05) + 10
+    dts = period + rng.normal(0.0, ie.jitter_ms * 1e-3, n)
+    dts = np.clip(dts, 0.5 * period, 1.5 * period)
+    t = np.cumsum(dts) - dts[0] + rng.uniform(0, period)
+    t = t[t < t_end]
+    t_ns = start_ns + np.round(t * 1e9).astype(np.int64)
+    return rate, t_ns, (t_ns - start_ns).astype(np.float64) * 1e-9
+
+
+@dataclass(frozen=True)
+class _Measured:
+    """A unit's readings and the errors drawn for them."""
+
+    acc: Arr
+    gyr: Arr
+    accel_scale: tuple[float, float, float]
+    gyro_scale: tuple[float, float, float]
+    bias0: tuple[float, float, float]
+
+
+def _measure(
+    rng: np.random.Generator,
+    ie: ImuErrors,
+    rate: float,
+    t: Arr,
+    acc_s: Arr,
+    gyr_s: Arr,
+    bias_jump: Arr,
+) -> _Measured:
+    """The MEMS error model on a unit's exact specific force and rate (3, n),
+    sensor frame: scale errors, a gyro bias (initial, random walk, and
+    ``bias_jump`` on every axis), white noise."""
+    a_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
+    g_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
+    bias0 = rng.choice([-1, 1], 3) * rng.uniform(*ie.gyro_bias_deg_s, 3) * DEG
+    dt = np.diff(t, prepend=t[0])
+    rw = np.cumsum(
+        rng.normal(0.0, 1.0, (3, t.size)) * np.sqrt(dt) * ie.gyro_bias_rw_deg_s_sqrt_s * DEG,
+        axis=1,
+    )
+    bias = bias0[:, None] + rw + bias_jump[None, :]
+    gyro_sigma = ie.gyro_noise_deg_s_sqrt_hz * DEG * math.sqrt(rate / 2)
+    acc_sigma = ie.accel_noise_ug_sqrt_hz * 1e-6 * G * math.sqrt(rate / 2)
+    gyr = g_scale[:, None] * gyr_s + bias + rng.normal(0.0, gyro_sigma, (3, t.size))
+    accm = a_scale[:, None] * acc_s + rng.normal(0.0, acc_sigma, (3, t.size))
+    a3, g3, b3 = a_scale.tolist(), g_scale.tolist(), bias0.tolist()
+    return _Measured(accm, gyr, (a3[0], a3[1], a3[2]), (g3[0], g3[1], g3[2]), (b3[0], b3[1], b3[2]))
+
+
+def _samples(unit: str, t_ns: NDArray[np.int64], acc: Arr, gyr: Arr) -> list[ImuSample]:
+    gl, al = gyr.T.tolist(), acc.T.tolist()
+    tl = t_ns.tolist()
+    return [
+        ImuSample(t_ns=tl[k], seq=k, unit=unit, acc_m_s2=(*al[k],), gyr_rad_s=(*gl[k],))
+        for k in range(len(tl))
+    ]
+
+
 # --- the simulation ---------------------------------------------------------
 
 
@@ -348,7 +441,19 @@ def default_session(task: Task, *, site: str = "sim", subject: str = "s01") -> S
     side = "right"
     units: dict[str, Unit]
     joints: dict[str, Joint]
-    if task == "shoulder_abduction":
+    if task == "walk":
+        units = {}
+        joints = {}
+        for leg in ("right", "left"):
+            for seg in ("thigh", "shank", "foot"):
+                units[f"{seg}_{leg}"] = Unit(segment=f"{seg}_{leg}")  # type: ignore[arg-type]
+            joints[f"knee_{leg}"] = Joint(
+                kind="knee", proximal=f"thigh_{leg}", distal=f"shank_{leg}"
+            )
+            joints[f"ankle_{leg}"] = Joint(
+                kind="ankle", proximal=f"shank_{leg}", distal=f"foot_{leg}"
+            )
+    elif task == "shoulder_abduction":
         units = {f"upper_arm_{side}": Unit(segment="upper_arm_right")}
         joints = {
             f"shoulder_abduction_{side}": Joint(
@@ -402,6 +507,21 @@ def simulate(
         raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
     ie = imu_errors or ImuErrors()
     ce = camera_errors or CameraErrors()
+    if task == "walk":
+        from drivers.sim.walk import simulate_walk
+
+        return simulate_walk(
+            seed,
+            duration_s,
+            camera_until_s=camera_until_s,
+            displace=displace,
+            imu_errors=ie,
+            camera_errors=ce,
+            start_ns=start_ns,
+            site=site,
+            subject=subject,
+            camera_name=camera_name,
+        )
     rng = np.random.default_rng(seed)
     session = default_session(task, site=site, subject=subject)
     side = "right"
@@ -440,15 +560,7 @@ def simulate(
     for uname, unit in session.units.items():
         seg = unit.segment
         seg_kind = seg.rsplit("_", 1)[0]
-        rate = rng.uniform(*ie.rate_hz)
-        period = 1.0 / rate
-        n = int(t_end * rate * 1.05) + 10
-        dts = period + rng.normal(0.0, ie.jitter_ms * 1e-3, n)
-        dts = np.clip(dts, 0.5 * period, 1.5 * period)
-        t = np.cumsum(dts) - dts[0] + rng.uniform(0, period)
-        t = t[t < t_end]
-        t_ns = start_ns + np.round(t * 1e9).astype(np.int64)
-        t = (t_ns - start_ns).astype(np.float64) * 1e-9
+        rate, t_ns, t = _sample_times(rng, ie, t_end, start_ns)
         sample_times[uname] = t_ns
         phi, w, a = traj[seg].eval(t)
         frac = rng.uniform(*ie.mount_fraction)
@@ -470,7 +582,7 @@ def simulate(
         delta = np.full_like(t, mis[uname])
         bias_jump = np.zeros_like(t)
         if displace is not None and displace.unit == uname:
-            after = t >= displace.at_s
+            after = t >= displace.start_s(duration_s)
             delta = delta + np.where(after, displace.delta_deg * DEG, 0.0)
             bias_jump = np.where(after, displace.bias_change_deg_s * DEG, 0.0)
         ps = phi + delta
@@ -479,32 +591,15 @@ def simulate(
         # sensor frame: x along (proximal), z normal, y the joint axis (+dφ/dt)
         acc_s = np.stack([f_along, np.zeros_like(t), f_normal])
         gyr_s = np.stack([np.zeros_like(t), w, np.zeros_like(t)])
-        a_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
-        g_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
-        bias0 = rng.choice([-1, 1], 3) * rng.uniform(*ie.gyro_bias_deg_s, 3) * DEG
-        dt = np.diff(t, prepend=t[0])
-        rw = np.cumsum(
-            rng.normal(0.0, 1.0, (3, t.size)) * np.sqrt(dt) * ie.gyro_bias_rw_deg_s_sqrt_s * DEG,
-            axis=1,
-        )
-        bias = bias0[:, None] + rw + bias_jump[None, :]
-        gyro_sigma = ie.gyro_noise_deg_s_sqrt_hz * DEG * math.sqrt(rate / 2)
-        acc_sigma = ie.accel_noise_ug_sqrt_hz * 1e-6 * G * math.sqrt(rate / 2)
-        gyr = g_scale[:, None] * gyr_s + bias + rng.normal(0.0, gyro_sigma, (3, t.size))
-        accm = a_scale[:, None] * acc_s + rng.normal(0.0, acc_sigma, (3, t.size))
-        gl, al = gyr.T.tolist(), accm.T.tolist()
-        tl = t_ns.tolist()
-        imu[uname] = [
-            ImuSample(t_ns=tl[k], seq=k, unit=uname, acc_m_s2=(*al[k],), gyr_rad_s=(*gl[k],))
-            for k in range(len(tl))
-        ]
+        drawn = _measure(rng, ie, rate, t, acc_s, gyr_s, bias_jump)
+        imu[uname] = _samples(uname, t_ns, drawn.acc, drawn.gyr)
         unit_truth[uname] = UnitTruth(
             segment=seg,
             rate_hz=rate,
             misalignment_rad=mis[uname],
-            gyro_bias_rad_s=tuple(bias0.tolist()),
-            accel_scale=tuple(a_scale.tolist()),
-            gyro_scale=tuple(g_scale.tolist()),
+            gyro_bias_rad_s=drawn.bias0,
+            accel_scale=drawn.accel_scale,
+            gyro_scale=drawn.gyro_scale,
             mount_fraction=frac,
             skin_offset_m=h,
         )
@@ -523,8 +618,27 @@ def simulate(
         e = -cd * mis[j.distal] - (cp * mis[j.proximal] if j.proximal in mis else 0.0)
         net[jname] = e
 
+    candidates = (
+        [f"elbow_{side}", f"wrist_{side}", f"shoulder_{side}"]
+        if task == "shoulder_abduction"
+        else [f"knee_{side}", f"ankle_{side}", f"foot_{side}", f"hip_{side}"]
+    )
+
+    def in_front(rng: np.random.Generator) -> ToCamera:
+        depth = rng.uniform(2.2, 3.0)
+        # camera frame (Kinect): x = subject's right, y up, z depth away from the camera
+        return lambda x, y, z: (float(z), float(y), float(depth - x))
+
     camera, gross = _camera(
-        task, rng, traj, lengths, ce, duration_s, camera_until_s, start_ns, camera_name, side
+        rng,
+        ce,
+        duration_s,
+        camera_until_s,
+        start_ns,
+        camera_name,
+        candidates,
+        lambda t: (_skeleton(task, traj, lengths, t, side), {}),
+        in_front,
     )
     seg_len = {
         f"thigh_{side}": lengths["thigh"],
@@ -608,17 +722,21 @@ def _skeleton(
 
 
 def _camera(
-    task: Task,
     rng: np.random.Generator,
-    traj: dict[str, _Trajectory],
-    L: dict[str, float],
     ce: CameraErrors,
     duration_s: float,
     until_s: float | None,
     start_ns: int,
     name: str,
-    side: str,
+    candidates: list[str],
+    world: Callable[[Arr], tuple[dict[str, Arr], dict[str, NDArray[np.bool_]]]],
+    place: Callable[[np.random.Generator], ToCamera],
 ) -> tuple[list[tuple[int, SkeletonFrame]], list[GrossError]]:
+    """The camera's frames: capture times, drops, latency, gross errors on one of
+    ``candidates``, noise. ``world(t)``: the skeleton's world positions (3, n) at
+    the capture times and, per joint, the frames in which the camera does not
+    track it (absent: tracked all along); ``place(rng)``: the camera's pose, a
+    map from world to camera coordinates."""
     period = 1.0 / ce.rate_hz
     n = int(duration_s / period)
     t = np.arange(n) * period + rng.uniform(-ce.jitter_ms, ce.jitter_ms, n) * 1e-3
@@ -635,11 +753,6 @@ def _camera(
         lat[k] = x * 1e-3
     # gross errors: a Poisson process, one skeleton joint moved for 3-10 frames
     gross: list[GrossError] = []
-    candidates = (
-        [f"elbow_{side}", f"wrist_{side}", f"shoulder_{side}"]
-        if task == "shoulder_abduction"
-        else [f"knee_{side}", f"ankle_{side}", f"foot_{side}", f"hip_{side}"]
-    )
     tg = rng.exponential(60.0 / ce.gross_per_min) if ce.gross_per_min > 0 else math.inf
     while tg < duration_s:
         nf = int(rng.integers(ce.gross_frames[0], ce.gross_frames[1] + 1))
@@ -655,35 +768,33 @@ def _camera(
             )
         )
         tg += nf * period + rng.exponential(60.0 / ce.gross_per_min)
-    world = _skeleton(task, traj, L, t, side)
-    depth = rng.uniform(2.2, 3.0)
-    # camera frame (Kinect): x = subject's right, y up, z depth away from the camera
+    pos, untracked = world(t)
+    to_camera = place(rng)
     frames: list[tuple[int, SkeletonFrame]] = []
-    noise = {j: rng.normal(0.0, ce.noise_m, (3, n)) for j in world}
+    noise = {j: rng.normal(0.0, ce.noise_m, (3, n)) for j in pos}
     last_arrival = 0
     for k in range(n):
         if not keep[k]:
             continue
         t_ns = start_ns + round(float(t[k]) * 1e9)
         joints: dict[str, tuple[float, float, float]] = {}
-        for j, p in world.items():
+        confidence: dict[str, float] = {}
+        for j, p in pos.items():
+            lost = j in untracked and bool(untracked[j][k])
+            if lost and ce.untracked == "missing":
+                continue
             x, y, zz = p[0, k] + noise[j][0, k], p[1, k] + noise[j][1, k], p[2, k] + noise[j][2, k]
             for g in gross:
                 if g.joint == j and g.t0_ns <= t_ns < g.t1_ns:
                     x, y, zz = x + g.offset_m[0], y + g.offset_m[1], zz + g.offset_m[2]
-            joints[j] = (float(zz), float(y), float(depth - x))
+            joints[j] = to_camera(x, y, zz)
+            confidence[j] = 0.0 if lost else 1.0
         arrival = max(t_ns + int(lat[k] * 1e9), last_arrival + 1_000_000)
         last_arrival = arrival
         frames.append(
             (
                 arrival,
-                SkeletonFrame(
-                    t_ns=t_ns,
-                    seq=k,
-                    camera=name,
-                    joints=joints,
-                    confidence=dict.fromkeys(joints, 1.0),
-                ),
+                SkeletonFrame(t_ns=t_ns, seq=k, camera=name, joints=joints, confidence=confidence),
             )
         )
     return frames, gross
