@@ -18,7 +18,7 @@ roles (``params.role``):
     Outputs: the replies only.
 
 ``catch-up`` (the clinic server, ``CatchUpCore``, pure bookkeeping, driven by
-``CatchUpSource``):
+the operator ``CatchUpOperator``):
     Inputs: every hub's ``jf/{site}/{subject}/**`` as it arrives live (raw
     bytes) and the liveliness token ``jf/{site}/{subject}/alive/{forwarder}`` of
     the hub's serving forwarder. A gap is seen when the token goes and comes
@@ -39,14 +39,10 @@ roles (``params.role``):
     (a hub receives no ``put`` on its own keys but calibrations,
     deploy/zenoh/router.json5), so a hub never records its own samples twice.
 
-    ``CatchUpSource`` holds a zenoh session of its own (WORKAROUND, see below):
-    the adapter gives a core no way to query when it decides to (only
-    ``startup_queries``), so this source opens a second session from
-    ``params.zenoh_config`` (the machine's own configuration file, e.g.
-    deploy/zenoh/clinic-server.json5) for its subscriptions and queries, and
-    publishes through the adapter (``SourceIO.publish``) like any operator.
-    Requested of pipeline/: a query-on-demand output from ``step``/``tick``,
-    after which the catch-up becomes a plain core on the machine's session.
+    ``CatchUpOperator`` is a plain core on the machine's session: the
+    adapter delivers its inputs and sends its queries (a ``Query`` output,
+    whose replies come back to ``step``), so nothing waits on a query and no
+    second session is opened.
 
 Why the time range and not only the missing ``seq`` ranges: angles,
 calibrations and diagnostics carry no ``seq``, and the hub's recording holds
@@ -62,7 +58,6 @@ import heapq
 import logging
 import os
 import struct
-import threading
 import time
 import zlib
 from collections import Counter, deque
@@ -75,7 +70,7 @@ import msgspec
 import zstandard
 
 from pipeline import keys
-from pipeline.core import Context, Core, Input, Outputs, Skip, SourceIO
+from pipeline.core import Context, Core, Input, Output, Outputs, Presence, Query, Reply, Skip
 
 log = logging.getLogger(__name__)
 
@@ -512,7 +507,6 @@ class CatchUpParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     lag_s: float = 3.0
     limit: int = DEFAULT_LIMIT
     query_timeout_s: float = 60.0
-    zenoh_config: str | None = None  # WORKAROUND: the session of CatchUpSource
 
     def __post_init__(self) -> None:
         if not self.hubs:
@@ -702,35 +696,37 @@ class CatchUpCore:
         return out
 
 
-class CatchUpSource(Core):
-    """Runs ``CatchUpCore`` on a zenoh session of its own (WORKAROUND).
+class CatchUpOperator(Core):
+    """Runs ``CatchUpCore`` on the machine's session, through the adapter.
 
-    The adapter has no query on demand, so this source subscribes, watches
-    tokens and queries on ``session`` (given, or opened from
-    ``params.zenoh_config``), and republishes through ``SourceIO.publish``:
-    the machine's session, so the clinic's recorder on it records the
-    replies. De-duplication is against the clinic recorder's files (what
-    the clinic really holds), not against this session's own subscription,
-    which may see a sample the recorder's session missed (e.g. when the two
-    sessions reconnect at different moments). Zenoh callbacks only enqueue;
-    everything else runs on the source's own thread.
+    Inputs: each hub's ``jf/{site}/{subject}/**`` as it arrives (raw bytes,
+    lossless) and its forwarder's liveliness token. Every tick the ranges
+    come due are queued; one page is asked at a time (a ``Query``) and its
+    replies come to ``step`` among the live samples. When the page is in, it
+    is matched against what the clinic's recording holds and the new replies
+    are republished on the machine's session, so the clinic's recorder on it
+    records them. De-duplication is against the clinic recorder's files
+    (what the clinic really holds), not against the live input.
     """
 
-    def __init__(
-        self,
-        name: str,
-        p: CatchUpParams,
-        *,
-        recording: RecordingIndex,
-        config_file: str | None = None,
-        session: Any = None,
-    ) -> None:
+    tick_period_s = 0.1
+
+    def __init__(self, name: str, p: CatchUpParams, *, recording: RecordingIndex) -> None:
         super().__init__(name)
         self.p = p
         self.core = CatchUpCore(p)
         self.recording = recording
-        self._config_file = config_file
-        self._session = session
+        self._todo: deque[Range] = deque()
+        self._asking: Range | None = None
+        self._page: list[tuple[str, bytes, int | None]] = []
+        self._asked_at = 0.0
+
+    def inputs(self) -> Sequence[Input]:
+        out: list[Input] = []
+        for hub in self.core.hubs.values():
+            out.append(Input(keys.subject_all(hub.site, hub.subject)))
+            out.append(Input(hub.token, kind="liveliness"))
+        return out
 
     def outputs(self) -> Sequence[str]:
         return [keys.subject_all(h.site, h.subject) for h in self.core.hubs.values()]
@@ -738,113 +734,62 @@ class CatchUpSource(Core):
     def notes(self) -> dict[str, str]:
         return self.core.notes()
 
-    def run(self, io: SourceIO) -> None:
-        import zenoh
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if isinstance(msg, bytes):
+            self.core.live(key, msg, recv_ns)
+        elif isinstance(msg, Presence):
+            self.core.presence(key, msg.alive, recv_ns)
+        elif isinstance(msg, Reply) and self._asking is not None:
+            if msg.selector != self._asking.selector():
+                return ()  # of a query before a restart
+            if msg.done:
+                return self._finish(msg.error, recv_ns)
+            self._page.append((key, msg.payload, ident(_kind(key), msg.payload)[1]))
+        return ()
 
-        own = self._session is None
-        if own:
-            if self._config_file is None:
-                raise ValueError(f"{self.name}: catch-up needs zenoh_config (its own session)")
-            session = zenoh.open(zenoh.Config.from_file(self._config_file))
-        else:
-            session = self._session
-        queue: deque[tuple[str, str, Any, int]] = deque()
-        wake = threading.Event()
+    def tick(self, now_ns: int) -> Outputs:
+        self._todo.extend(self.core.due(now_ns))
+        return self._ask()
 
-        def on_sample(sample: Any) -> None:
-            queue.append(("live", str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-            wake.set()
+    def _ask(self) -> list[Output]:
+        """The next page to ask, when none is being asked."""
+        if self._asking is not None or not self._todo:
+            return []
+        want = self._asking = self._todo.popleft()
+        self._page = []
+        self._asked_at = time.monotonic()
+        return [(want.selector(), Query(timeout_s=self.p.query_timeout_s))]
 
-        def on_token(sample: Any) -> None:
-            alive = sample.kind == zenoh.SampleKind.PUT
-            queue.append(("token", str(sample.key_expr), alive, time.time_ns()))
-            wake.set()
-
-        declared: list[Any] = []
-        try:
-            for hub in self.core.hubs.values():
-                declared.append(
-                    session.declare_subscriber(keys.subject_all(hub.site, hub.subject), on_sample)
-                )
-                declared.append(
-                    session.liveliness().declare_subscriber(hub.token, on_token, history=True)
-                )
-            while not io.stopped:
-                wake.wait(0.1)
-                wake.clear()
-                self._drain(queue)
-                for want in self.core.due(time.time_ns()):
-                    if io.stopped:
-                        break
-                    self._fetch(session, io, want)
-                    self._drain(queue)
-        finally:
-            for d in declared:
-                try:
-                    d.undeclare()
-                except Exception as e:  # the session is closing
-                    log.debug("undeclare: %s", e)
-            if own:
-                session.close()  # type: ignore[no-untyped-call]
-
-    def _drain(self, queue: deque[tuple[str, str, Any, int]]) -> None:
-        while queue:
-            what, key, value, t = queue.popleft()
-            if what == "live":
-                self.core.live(key, value, t)
-            else:
-                self.core.presence(key, value, t)
-
-    def _fetch(self, session: Any, io: SourceIO, want: Range) -> None:
-        """One page: the hub's replies first (at most ``limit``, oldest
-        first), then what the clinic's recording holds in the span they
-        cover, then the new ones republished. Reading the clinic's
+    def _finish(self, error: str, now_ns: int) -> list[Output]:
+        """A page is in: what the clinic's recording holds in the span its
+        replies cover, then the new ones to republish. Reading the clinic's
         recording over the page's span, not the whole range left, keeps a
         page's cost that of a page (a 10-minute outage is some 60 pages)."""
-        import zenoh
-
-        t0 = time.monotonic()
-        page: list[tuple[str, bytes, int | None]] = []
-        try:
-            # every reply, not the latest per key (zenoh's default consolidation)
-            replies = session.get(
-                want.selector(),
-                timeout=self.p.query_timeout_s,
-                consolidation=zenoh.ConsolidationMode.NONE,
-            )
-            for reply in replies:
-                if reply.ok is None:
-                    continue
-                key, payload = str(reply.ok.key_expr), reply.ok.payload.to_bytes()
-                page.append((key, payload, ident(_kind(key), payload)[1]))
-        except zenoh.ZError as e:
-            log.warning("%s: catch-up query %s failed: %s", self.name, want.selector(), e)
-            self.core.failed(want, time.time_ns())
-            return
-        if not page:
-            log.warning("%s: no reply to %s; asking again", self.name, want.selector())
-            self.core.failed(want, time.time_ns())
-            return
+        want, page = self._asking, self._page
+        assert want is not None
+        self._asking, self._page = None, []
+        if error or not page:
+            why = f"failed: {error}" if error else "no reply"
+            log.warning("%s: catch-up query %s %s; asking again", self.name, want.selector(), why)
+            self.core.failed(want, now_ns)
+            return self._ask()
         times = [t for _k, _p, t in page if t is not None]
         last_t = max(times) if times else None
         # a reply without t_ns is matched over the whole range, as before
         span_to = last_t if last_t is not None and len(times) == len(page) else want.t_to
         held = Range(want.keyexpr, want.t_from, min(span_to, want.t_to), 2**62)
         self.core.begin(want, self.recording.messages(held))
-        new = 0
-        for key, payload, _t in page:
-            if self.core.reply(want, key, payload):
-                io.publish(key, payload)
-                new += 1
-        self.core.finished(want, len(page), last_t, time.time_ns())
+        out: list[Output] = [(k, p) for k, p, _t in page if self.core.reply(want, k, p)]
+        self.core.finished(want, len(page), last_t, now_ns)
         log.warning(
             "%s: caught up %d of %d replies for %s in %.2f s",
             self.name,
-            new,
+            len(out),
             len(page),
             want.selector(),
-            time.monotonic() - t0,
+            time.monotonic() - self._asked_at,
         )
+        return [*out, *self._ask()]
 
 
 # -- factory ------------------------------------------------------------------------------
@@ -879,14 +824,11 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
             return ServeCore(name, keyexpr=keyexpr, index=index, limit=sp.limit)
         if role == "catch-up":
             cp = msgspec.convert(params, CatchUpParams)
-            config = cp.zenoh_config
-            if config is not None and not Path(config).is_absolute():
-                config = str(Path(ctx.base_dir) / config)
             rec = Path(cp.recording)
             if not rec.is_absolute():
                 rec = Path(ctx.base_dir) / rec
             index = RecordingIndex(lambda: recording_files(rec))
-            return CatchUpSource(name, cp, recording=index, config_file=config)
+            return CatchUpOperator(name, cp, recording=index)
     except msgspec.ValidationError as e:
         raise ValueError(f"forwarder {name}: {e}") from None
     raise ValueError(f"forwarder {name}: role {role!r} is not 'serve' or 'catch-up'")
@@ -894,8 +836,8 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
 
 __all__ = [
     "CatchUpCore",
+    "CatchUpOperator",
     "CatchUpParams",
-    "CatchUpSource",
     "Range",
     "RecordingIndex",
     "ServeCore",

@@ -46,7 +46,7 @@ import zenoh
 
 from pipeline import keys
 from pipeline.bus import BusOptions, build_config
-from pipeline.core import Core, Fatal, Input, Output, Presence, Skip, SourceIO
+from pipeline.core import Core, Fatal, Input, Output, Presence, Query, Reply, Skip, SourceIO
 from pipeline.messages import OperatorDiag, decoder, encode
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,8 @@ PUMP_CAPACITY = 1 << 16
 #: at most this many samples per GIL hand-off of a pump
 PUMP_BATCH = 4096
 _LOG_FIRST = 5  # log the first few bad messages of each reason, then every 1000th
+#: the input through which the replies to a core's own queries (``Query``) come
+_REPLIES = Input("(replies)")
 
 
 @dataclass(frozen=True)
@@ -125,7 +127,8 @@ class Host:
         self._idle = False
         self._next_checkpoint = 0.0
         self._stop = threading.Event()
-        self._inputs: list[Input] = list(core.inputs())
+        self._inputs: list[Input] = [*core.inputs(), _REPLIES]
+        self._replies_index = len(self._inputs) - 1
         self._last_t: dict[str, int] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
         #: each declared publisher's ``put``, by key (the per-sample path)
@@ -144,6 +147,8 @@ class Host:
 
     def start(self) -> None:
         for index, inp in enumerate(self._inputs):
+            if inp is _REPLIES:
+                continue  # nothing to declare: each query brings its own
             if inp.kind == "sample" and inp.queue == "fifo":
                 self._declare_pump(index, inp)
             else:
@@ -429,6 +434,10 @@ class Host:
 
     def _handle(self, inp: Input, item: Any, recv_ns: int) -> None:
         self.received += 1
+        if inp is _REPLIES:
+            selector, reply, error = item
+            self._reply(selector, reply, error, recv_ns)
+            return
         if inp.kind == "query":
             self._answer(item)
             return
@@ -515,6 +524,40 @@ class Host:
         finally:
             query.drop()  # type: ignore[no-untyped-call]
 
+    def _query(self, selector: str, query: Query) -> None:
+        """Send a core's query without waiting: its replies, then its end, come
+        into the fifo as ``_REPLIES`` items, stepped in order with the rest."""
+        fifo, wake, index = self._fifo, self._wake, self._replies_index
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            fifo.append((index, (selector, reply, ""), time.time_ns()))
+            wake.set()
+
+        def on_end() -> None:
+            fifo.append((index, (selector, None, ""), time.time_ns()))
+            wake.set()
+
+        try:
+            self.session.get(
+                selector,
+                zenoh.handlers.Callback(on_reply, on_end),
+                timeout=query.timeout_s,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        except zenoh.ZError as e:
+            fifo.append((index, (selector, None, str(e) or "query failed"), time.time_ns()))
+            wake.set()
+
+    def _reply(self, selector: str, reply: zenoh.Reply | None, error: str, recv_ns: int) -> None:
+        if reply is None:
+            key, msg = selector, Reply(selector, done=True, error=error)
+        elif reply.ok is None:
+            self._count_bad("error reply", selector, "a queryable answered with an error")
+            return
+        else:
+            key, msg = str(reply.ok.key_expr), Reply(selector, reply.ok.payload.to_bytes())
+        self._guarded(key, self.core.step, key, msg, recv_ns)
+
     def _startup_queries(self) -> None:
         msg_type = self.core.startup_query_type()
         for selector in self.core.startup_queries():
@@ -553,6 +596,9 @@ class Host:
     def publish(self, key: str, msg: msgspec.Struct | bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
+            if isinstance(msg, Query):  # a selector, never a publisher's key
+                self._query(key, msg)
+                return
             with self._pub_lock:
                 pub = self._publishers.get(key)
                 if pub is None:

@@ -62,6 +62,27 @@ class Presence(Struct, frozen=True):
     alive: bool
 
 
+class Query(Struct, frozen=True):
+    """An output that asks rather than publishes: ``(selector, Query())`` from
+    ``step`` or ``tick``. The adapter sends it and does not wait: each reply
+    comes to ``step`` as a ``Reply`` on the reply's key, among the core's
+    other inputs, then one ``Reply`` with ``done`` on the selector when the
+    query is over (every reply in, or ``timeout_s``). Every reply is kept
+    (zenoh's consolidation to the newest per key is off)."""
+
+    timeout_s: float = 10.0
+
+
+class Reply(Struct, frozen=True):
+    """A reply to the core's ``Query`` of ``selector``: its payload, or the end."""
+
+    selector: str
+    payload: bytes = b""
+    done: bool = False
+    #: with ``done``: why the query could not be sent ("" when it was)
+    error: str = ""
+
+
 class Skip(Exception):
     """Raised by ``step`` to refuse one input: counted by reason, then go on."""
 
