@@ -30,8 +30,8 @@ def test_deterministic_rest_pose_and_error_ranges(task: str) -> None:
         assert np.std(np.diff(t)) > 0  # jitter
         acc = np.array([s.acc_m_s2 for s in samples[:100]])  # at rest: |f| ≈ g (±2 % scale)
         assert np.all(np.abs(np.linalg.norm(acc, axis=1) / 9.80665 - 1) < 0.04)
-        b = np.degrees(np.abs(a.units[u].gyro_bias_rad_s))
-        assert np.all((b >= 0.5) & (b <= 3.0))
+        bias = np.degrees(np.abs(a.units[u].gyro_bias_rad_s))
+        assert np.all((bias >= 0.5) & (bias <= 3.0))
     lat = np.array([arr - f.t_ns for arr, f in a.camera]) * 1e-6
     assert lat.min() >= 60.0 and lat.max() <= 125.0
     assert 0.85 * 30 * 12 < len(a.camera) < 30 * 12
