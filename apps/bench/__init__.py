@@ -11,6 +11,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "real": ("apps.bench.real", "accuracy on the public recordings (UTD-MHAD, BROAD)"),
     "pipeline": ("apps.bench.perf", "latency, throughput, filter step, offline, recording"),
     "load": ("apps.bench.load", "16 units x 1 kHz end to end: loss and memory"),
+    "view-overhead": ("apps.bench.view", "what a live viewer costs the estimation's latency"),
 }
 
 
