@@ -169,15 +169,16 @@ def transaction(conn: sqlite3.Connection) -> Iterator[sqlite3.Connection]:
 
 def migrate(conn: sqlite3.Connection, name: str = "database") -> int:
     """Apply the migrations the database lacks; returns its version."""
+    latest = len(MIGRATIONS)
     while True:
         with transaction(conn):
             version = int(conn.execute("PRAGMA user_version").fetchone()[0])
-            if version > SCHEMA_VERSION:
+            if version > latest:
                 raise DatabaseError(
                     f"{name}: schema version {version} is newer than this program's "
-                    f"({SCHEMA_VERSION}); upgrade jointflow"
+                    f"({latest}); upgrade jointflow"
                 )
-            if version == SCHEMA_VERSION:
+            if version == latest:
                 return version
             for statement in _statements(MIGRATIONS[version]):
                 conn.execute(statement)
