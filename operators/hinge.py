@@ -1,0 +1,440 @@
+"""hinge: a knee's or an ankle's axis and centre found from its two units'
+data, and the joint-angle measurement the paper's Kalman filter fuses
+(issue 18 item 2). No keys, no bus: arrays in, arrays out.
+
+A hinge turns its distal segment about one axis j fixed in both segments, so
+j has constant coordinates j_p in the proximal unit's frame and j_d in the
+distal unit's. Everything that moves the two segments together (the body
+turning, a step's translation) cancels in the two measurements below, and no
+sensor axis need be written down:
+
+- **the axes** (``hinge_axes``): Olsson, Kok, Seel, Halvorsen, "Robust
+  plug-and-play joint axis estimation using inertial sensors", Sensors 20(12)
+  3534, 2020: least squares over j_p, j_d (spherical coordinates, damped
+  Gauss-Newton) of the gyro residual of Seel, Raisch & Schauer 2012,
+  |ω_p × j_p| − |ω_d × j_d| (the rates differ by a rate about j only), and
+  the accelerometer residual a_p·j_p − a_d·j_d (both units see one world
+  vector along the axis), weighted w_g/w_a = ``W0`` (Olsson's 50). The
+  accelerometer residual is what fixes the pair's relative sign; with
+  ``centres`` given, it uses the accelerations moved to the joint centre,
+  for which it holds exactly. The common sign of (j_p, j_d) is left to the
+  caller (a flexion's sign comes from the camera or the joint's range);
+- **the centres** (``joint_centres``): Seel, Raisch, Schauer, "IMU-based
+  joint angle measurement for gait analysis", Sensors 14(4) 6891, 2014
+  (Section 3.2; the method of their 2012 EMBC paper): o_p, o_d, the joint
+  centre from each unit in its frame, by least squares on
+  |a_p + Γ_p(o_p)| − |a_d + Γ_d(o_d)|, Γ(o) = ω × (ω × o) + ω̇ × o (the
+  acceleration of the centre seen from a unit: a_c = a + Γ(o)); any point
+  of the axis fits alike, so the pair is moved along it to the point nearest
+  both units;
+- **the measurement** (``hinge_columns``), per sample: each unit's
+  acceleration moved to the joint centre, a' = a + Γ(o), is one world vector
+  seen from two frames that differ by the joint's rotation about j. In each
+  unit's plane ⟂ j, φ' = atan2(a'·N, a'·A) with A the segment's along axis
+  ⟂ j and N = A × j (the atan2 form of Eq. 3 on a'), and the joint angle is
+  θ_a = c_p·φ'_p + c_d·φ'_d + c_0 (docs/contract.md §1.3): the translation
+  cancels, gravity need not be the only acceleration. Its variance is Eq. 4's
+  r(f) with the residual of Eq. 5 taken between the two units,
+  r_i = (|a'_p⊥| − |a'_d⊥|)/|g| (0 for a perfect hinge), divided by
+  (|a'⊥|/|g|)² (the angle of a short vector is poorly defined). The rate is
+  c_d·ω_d·j_d + c_p·ω_p·j_p (= ω_d·j_d − ω_p·j_p for knee and ankle, up to
+  the sign of flexion): a rotation both segments share cancels.
+
+ω̇ in Γ: ``angular_acceleration`` is causal (a backward difference over the
+real intervals, low-passed with ``tau_s``) for the streaming measurement;
+the fits take ``central=True`` (they see the whole window).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+#: w_g / w_a, Olsson et al. 2020's default weighting of the two residuals
+W0 = 50.0
+#: samples a fit uses at most (the most moving ones, spread over the window)
+MAX_FIT_SAMPLES = 3000
+G_STANDARD = 9.80665
+
+
+def _unit(v: F64) -> F64:
+    n = float(np.linalg.norm(v))
+    if not (n > 0.0 and math.isfinite(n)):
+        raise ValueError("hinge: a zero or non-finite vector")
+    return np.asarray(v / n)
+
+
+def _sph(v: F64) -> tuple[float, float]:
+    v = _unit(v)
+    return math.asin(float(np.clip(v[2], -1.0, 1.0))), math.atan2(float(v[1]), float(v[0]))
+
+
+def _vec(th: float, ph: float) -> F64:
+    return np.array([math.cos(th) * math.cos(ph), math.cos(th) * math.sin(ph), math.sin(th)])
+
+
+def _dvec(th: float, ph: float) -> F64:
+    """∂j/∂(θ, φ) of the spherical parametrisation, 2×3."""
+    return np.array(
+        [
+            [-math.sin(th) * math.cos(ph), -math.sin(th) * math.sin(ph), math.cos(th)],
+            [-math.cos(th) * math.sin(ph), math.cos(th) * math.cos(ph), 0.0],
+        ]
+    )
+
+
+def angular_acceleration(t_ns: I64, gyr: F64, *, central: bool = False, tau_s: float = 0.0) -> F64:
+    """ω̇ per sample (N×3, rad/s²): a central difference over the real
+    intervals (``central``: for a fit over a window), else the causal
+    backward difference, low-passed with time constant ``tau_s`` (0: none)."""
+    t = (np.asarray(t_ns, dtype=np.int64) - int(t_ns[0])) * 1e-9 if len(t_ns) else np.zeros(0)
+    w = np.asarray(gyr, dtype=float)
+    out = np.zeros_like(w)
+    if len(w) < 2:
+        return out
+    if central:
+        out[1:-1] = (w[2:] - w[:-2]) / (t[2:] - t[:-2])[:, None]
+        out[0] = (w[1] - w[0]) / (t[1] - t[0])
+        out[-1] = (w[-1] - w[-2]) / (t[-1] - t[-2])
+        return out
+    dt = np.diff(t)
+    out[1:] = np.diff(w, axis=0) / np.maximum(dt, 1e-6)[:, None]
+    if tau_s > 0.0:
+        acc = out[1].copy()
+        for i in range(1, len(w)):
+            k = dt[i - 1] / (tau_s + dt[i - 1])
+            acc += k * (out[i] - acc)
+            out[i] = acc
+    return out
+
+
+def gamma(gyr: F64, dgyr: F64, o: F64) -> F64:
+    """Γ(o) = ω × (ω × o) + ω̇ × o per row: the centre's acceleration less the unit's."""
+    return np.cross(gyr, np.cross(gyr, o)) + np.cross(dgyr, o)
+
+
+@dataclass(frozen=True)
+class HingeFit:
+    """A hinge found from data (unit vectors / metres in each unit's frame)."""
+
+    axis_p: F64
+    axis_d: F64
+    #: RMS of |ω_p × j_p| − |ω_d × j_d| (rad/s): 0 for a perfect hinge
+    gyro_residual_rad_s: float
+    #: RMS of a_p·j_p − a_d·j_d (m/s²), at the centres when they were given
+    accel_residual_m_s2: float
+    samples: int
+
+
+def select_samples(gyr_p: F64, gyr_d: F64, limit: int = MAX_FIT_SAMPLES) -> npt.NDArray[np.intp]:
+    """Row indices a fit uses: the rows where the joint moves (|ω_d − ω_p|
+    above a fifth of its 90th percentile), thinned evenly to ``limit``
+    (Olsson et al. 2020 select samples by angular-rate energy for the same
+    reason: still samples carry no information on the axis)."""
+    rel = np.linalg.norm(np.asarray(gyr_d) - np.asarray(gyr_p), axis=1)
+    keep = np.flatnonzero(rel > 0.2 * float(np.percentile(rel, 90))) if len(rel) else rel
+    if len(keep) > limit:
+        keep = keep[np.linspace(0, len(keep) - 1, limit).astype(np.intp)]
+    return np.asarray(keep, dtype=np.intp)
+
+
+def hinge_axes(
+    gyr_p: F64,
+    gyr_d: F64,
+    acc_p: F64,
+    acc_d: F64,
+    *,
+    w0: float = W0,
+    start: tuple[F64, F64] | None = None,
+    iterations: int = 60,
+) -> HingeFit:
+    """j_p, j_d (module docstring: Olsson et al. 2020) from time-aligned rows
+    of both units: rates (rad/s) and accelerations (m/s², raw or moved to
+    the joint centre). ``start``: a previous fit to refine (else the
+    principal axes of the relative rate, and the coordinate axes)."""
+    w1, w2 = np.asarray(gyr_p, dtype=float), np.asarray(gyr_d, dtype=float)
+    a1, a2 = np.asarray(acc_p, dtype=float), np.asarray(acc_d, dtype=float)
+    if not (w1.shape == w2.shape == a1.shape == a2.shape) or w1.ndim != 2 or len(w1) < 20:
+        raise ValueError(f"hinge_axes: need four N×3 arrays, N >= 20; got {w1.shape}")
+    wg, wa = math.sqrt(w0), 1.0 / math.sqrt(w0)
+    n = len(w1)
+
+    def resid(x: F64) -> tuple[F64, F64]:
+        j1, j2 = _vec(x[0], x[1]), _vec(x[2], x[3])
+        c1, c2 = np.cross(w1, j1), np.cross(w2, j2)
+        n1, n2 = np.linalg.norm(c1, axis=1), np.linalg.norm(c2, axis=1)
+        r = np.concatenate([wg * (n1 - n2), wa * (a1 @ j1 - a2 @ j2)])
+        # d|ω × j|/dj = ((ω × j) × ω)/|ω × j|
+        g1 = np.cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
+        g2 = np.cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
+        d1, d2 = _dvec(x[0], x[1]), _dvec(x[2], x[3])
+        jac = np.empty((2 * n, 4))
+        jac[:n, :2] = wg * g1 @ d1.T
+        jac[:n, 2:] = -wg * g2 @ d2.T
+        jac[n:, :2] = wa * a1 @ d1.T
+        jac[n:, 2:] = -wa * a2 @ d2.T
+        return r, jac
+
+    def solve(x0: F64) -> tuple[F64, float]:
+        x, mu = x0.copy(), 1e-3
+        r, jac = resid(x)
+        cost = float(r @ r)
+        for _ in range(iterations):
+            step = np.linalg.solve(jac.T @ jac + mu * np.eye(4), -jac.T @ r)
+            xn = x + step
+            rn, jn = resid(xn)
+            cn = float(rn @ rn)
+            if cn < cost:
+                x, r, jac, cost, mu = xn, rn, jn, cn, max(mu * 0.3, 1e-9)
+                if float(np.linalg.norm(step)) < 1e-9:
+                    break
+            else:
+                mu *= 10.0
+                if mu > 1e8:
+                    break
+        return x, cost
+
+    if start is not None:
+        starts = [np.array([*_sph(start[0]), *_sph(start[1])])]
+    else:
+        rel = w2 - w1
+        _, vecs = np.linalg.eigh(rel.T @ rel)
+        cands = [vecs[:, -1], *np.eye(3)]
+        starts = [np.array([*_sph(c1), *_sph(c2)]) for c1 in cands for c2 in cands]
+    best, best_cost = starts[0], math.inf
+    for x0 in starts:
+        # the relative sign: from each start, also with j_d flipped (Olsson's two runs)
+        for flip in (False, True):
+            s = x0.copy()
+            if flip:
+                s[2:] = _sph(-_vec(s[2], s[3]))
+            x, cost = solve(s)
+            if cost < best_cost:
+                best, best_cost = x, cost
+    j1, j2 = _vec(best[0], best[1]), _vec(best[2], best[3])
+    gyro_res = np.linalg.norm(np.cross(w1, j1), axis=1) - np.linalg.norm(np.cross(w2, j2), axis=1)
+    acc_res = a1 @ j1 - a2 @ j2
+    return HingeFit(
+        axis_p=j1,
+        axis_d=j2,
+        gyro_residual_rad_s=float(np.sqrt(np.mean(gyro_res**2))),
+        accel_residual_m_s2=float(np.sqrt(np.mean(acc_res**2))),
+        samples=n,
+    )
+
+
+@dataclass(frozen=True)
+class CentreFit:
+    """The joint centre seen from each unit (m, unit frames)."""
+
+    centre_p: F64
+    centre_d: F64
+    #: RMS of |a_p + Γ_p(o_p)| − |a_d + Γ_d(o_d)| (m/s²)
+    residual_m_s2: float
+    samples: int
+
+
+def joint_centres(
+    gyr_p: F64,
+    dgyr_p: F64,
+    acc_p: F64,
+    gyr_d: F64,
+    dgyr_d: F64,
+    acc_d: F64,
+    *,
+    axes: tuple[F64, F64] | None = None,
+    start: tuple[F64, F64] | None = None,
+    iterations: int = 40,
+) -> CentreFit:
+    """o_p, o_d (module docstring: Seel et al.) from time-aligned rows of rates,
+    angular accelerations and accelerations of both units. With the hinge's
+    ``axes``, the pair is moved along the axis to the point nearest both
+    units (the fit cannot tell the points of the axis apart)."""
+    w1, dw1, a1 = (np.asarray(x, dtype=float) for x in (gyr_p, dgyr_p, acc_p))
+    w2, dw2, a2 = (np.asarray(x, dtype=float) for x in (gyr_d, dgyr_d, acc_d))
+    if len(w1) < 20:
+        raise ValueError(f"joint_centres: {len(w1)} rows, need at least 20")
+
+    def k_matrix(w: F64, dw: F64) -> F64:
+        """Γ(o) = K o per row: K = [ω]×² + [ω̇]×, N×3×3."""
+        n = len(w)
+        wx = np.zeros((n, 3, 3))
+        wx[:, 0, 1], wx[:, 0, 2], wx[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+        wx[:, 1, 0], wx[:, 2, 0], wx[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+        dx = np.zeros((n, 3, 3))
+        dx[:, 0, 1], dx[:, 0, 2], dx[:, 1, 2] = -dw[:, 2], dw[:, 1], -dw[:, 0]
+        dx[:, 1, 0], dx[:, 2, 0], dx[:, 2, 1] = dw[:, 2], -dw[:, 1], dw[:, 0]
+        return np.asarray(wx @ wx + dx)
+
+    k1, k2 = k_matrix(w1, dw1), k_matrix(w2, dw2)
+
+    def resid(x: F64) -> tuple[F64, F64]:
+        e1 = a1 + np.einsum("nij,j->ni", k1, x[:3])
+        e2 = a2 + np.einsum("nij,j->ni", k2, x[3:])
+        n1 = np.maximum(np.linalg.norm(e1, axis=1), 1e-9)
+        n2 = np.maximum(np.linalg.norm(e2, axis=1), 1e-9)
+        jac = np.concatenate(
+            [
+                np.einsum("ni,nij->nj", e1 / n1[:, None], k1),
+                -np.einsum("ni,nij->nj", e2 / n2[:, None], k2),
+            ],
+            axis=1,
+        )
+        return n1 - n2, jac
+
+    x = np.zeros(6) if start is None else np.concatenate([start[0], start[1]])
+    mu = 1e-6
+    r, jac = resid(x)
+    cost = float(r @ r)
+    for _ in range(iterations):
+        h = jac.T @ jac
+        step = np.linalg.solve(h + mu * (np.diag(np.diag(h)) + 1e-9 * np.eye(6)), -jac.T @ r)
+        xn = x + step
+        rn, jn = resid(xn)
+        cn = float(rn @ rn)
+        if cn < cost:
+            x, r, jac, cost, mu = xn, rn, jn, cn, max(mu * 0.3, 1e-12)
+            if float(np.linalg.norm(step)) < 1e-7:
+                break
+        else:
+            mu *= 10.0
+            if mu > 1e8:
+                break
+    o1, o2 = x[:3], x[3:]
+    if axes is not None:
+        j1, j2 = _unit(axes[0]), _unit(axes[1])
+        s = -0.5 * (float(o1 @ j1) + float(o2 @ j2))
+        o1, o2 = o1 + s * j1, o2 + s * j2
+    return CentreFit(
+        centre_p=o1, centre_d=o2, residual_m_s2=float(np.sqrt(cost / len(w1))), samples=len(w1)
+    )
+
+
+@dataclass(frozen=True)
+class Hinge:
+    """A hinge found from data: its axis and its centre in each unit's frame."""
+
+    axes: HingeFit
+    centres: CentreFit
+
+
+def fit_hinge(
+    t_ns: I64,
+    gyr_p: F64,
+    acc_p: F64,
+    gyr_d: F64,
+    acc_d: F64,
+    *,
+    start: Hinge | None = None,
+    rounds: int = 2,
+) -> Hinge:
+    """Axes and centres from time-aligned rows of both units (the proximal's
+    sample held at each distal sample's time): axes from the raw
+    accelerations, then ``rounds`` of centres and axes again on the
+    accelerations moved to the centres. ``start``: a previous fit to refine."""
+    dw_p = angular_acceleration(t_ns, gyr_p, central=True)
+    dw_d = angular_acceleration(t_ns, gyr_d, central=True)
+    idx = select_samples(gyr_p, gyr_d)
+    if len(idx) < 20:
+        raise ValueError(
+            f"fit_hinge: {len(idx)} samples with the joint moving, need at least 20 "
+            "(the joint must flex while the units record)"
+        )
+    w1, dw1, a1 = gyr_p[idx], dw_p[idx], acc_p[idx]
+    w2, dw2, a2 = gyr_d[idx], dw_d[idx], acc_d[idx]
+    c_start = None
+    if start is None:
+        ax = hinge_axes(w1, w2, a1, a2)
+    else:
+        c_start = (start.centres.centre_p, start.centres.centre_d)
+        m1, m2 = a1 + gamma(w1, dw1, c_start[0]), a2 + gamma(w2, dw2, c_start[1])
+        ax = hinge_axes(w1, w2, m1, m2, start=(start.axes.axis_p, start.axes.axis_d))
+    cen = joint_centres(w1, dw1, a1, w2, dw2, a2, axes=(ax.axis_p, ax.axis_d), start=c_start)
+    for _ in range(rounds):
+        m1 = a1 + gamma(w1, dw1, cen.centre_p)
+        m2 = a2 + gamma(w2, dw2, cen.centre_d)
+        ax = hinge_axes(w1, w2, m1, m2, start=(ax.axis_p, ax.axis_d))
+        cen = joint_centres(
+            w1, dw1, a1, w2, dw2, a2, axes=(ax.axis_p, ax.axis_d),
+            start=(cen.centre_p, cen.centre_d),
+        )  # fmt: skip
+    return Hinge(axes=ax, centres=cen)
+
+
+def along_perpendicular(up: F64, axis: F64) -> F64:
+    """A segment's along axis ⟂ its hinge axis: the rest pose's up direction
+    (f/|f| at rest, or a mean) with its component along the axis removed."""
+    j = _unit(axis)
+    return _unit(up - float(up @ j) * j)
+
+
+@numba.njit(cache=True, nogil=True)
+def hinge_columns(
+    acc_p: F64,
+    gyr_p: F64,
+    dgyr_p: F64,
+    acc_d: F64,
+    gyr_d: F64,
+    dgyr_d: F64,
+    frame_p: F64,
+    frame_d: F64,
+    centre_p: F64,
+    centre_d: F64,
+    c_p: float,
+    c_d: float,
+    c_0: float,
+    g: float,
+    r: float,
+    lam: float,
+    beta: float,
+    theta_out: F64,
+    r_out: F64,
+    w_out: F64,
+) -> None:
+    """Per row (the distal unit's samples, the proximal's held): the hinge's
+    θ_a, its variance and its rate (module docstring). ``frame_*`` is a unit's
+    3×3 [A; N; j] (rows: its along axis ⟂ j, N = A × j, the hinge axis)."""
+    eb = lam / math.exp(beta)
+    for i in range(acc_d.shape[0]):
+        mag = np.empty(2)
+        phi = np.empty(2)
+        for u in range(2):
+            if u == 0:
+                a, w, dw, fr, o = acc_p[i], gyr_p[i], dgyr_p[i], frame_p, centre_p
+            else:
+                a, w, dw, fr, o = acc_d[i], gyr_d[i], dgyr_d[i], frame_d, centre_d
+            # a' = a + ω × (ω × o) + ω̇ × o (the centre's acceleration in this unit's frame)
+            wo0 = w[1] * o[2] - w[2] * o[1]
+            wo1 = w[2] * o[0] - w[0] * o[2]
+            wo2 = w[0] * o[1] - w[1] * o[0]
+            m0 = a[0] + (w[1] * wo2 - w[2] * wo1) + (dw[1] * o[2] - dw[2] * o[1])
+            m1 = a[1] + (w[2] * wo0 - w[0] * wo2) + (dw[2] * o[0] - dw[0] * o[2])
+            m2 = a[2] + (w[0] * wo1 - w[1] * wo0) + (dw[0] * o[1] - dw[1] * o[0])
+            fa = fr[0, 0] * m0 + fr[0, 1] * m1 + fr[0, 2] * m2
+            fn = fr[1, 0] * m0 + fr[1, 1] * m1 + fr[1, 2] * m2
+            phi[u] = math.atan2(fn, fa)
+            mag[u] = math.sqrt(fa * fa + fn * fn)
+        theta_out[i] = c_p * phi[0] + c_d * phi[1] + c_0
+        ri = (mag[0] - mag[1]) / g
+        x = beta * abs(ri)
+        var = r + eb * (math.exp(min(x, 60.0)) - 1.0)
+        short = 0.5 * (mag[0] + mag[1]) / g
+        r_out[i] = var / max(short * short, 1e-2)
+        jp = gyr_p[i, 0] * frame_p[2, 0] + gyr_p[i, 1] * frame_p[2, 1] + gyr_p[i, 2] * frame_p[2, 2]
+        jd = gyr_d[i, 0] * frame_d[2, 0] + gyr_d[i, 1] * frame_d[2, 1] + gyr_d[i, 2] * frame_d[2, 2]
+        w_out[i] = c_p * jp + c_d * jd
+
+
+def unit_frame(along: F64, axis: F64) -> F64:
+    """[A; N; j] for ``hinge_columns``: A ⟂ j, N = A × j (docs/contract.md's
+    normal = along × rotation)."""
+    j = _unit(axis)
+    a = along_perpendicular(along, j)
+    return np.stack([a, np.cross(a, j), j])

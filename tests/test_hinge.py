@@ -1,0 +1,126 @@
+"""operators/hinge.py: a hinge's axes and centres from its two units' data,
+and the joint-angle measurement, on the simulator's walking (drivers/sim/walk.py:
+3D, lever arms, turns, units strapped on at random, none of it given)."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from drivers.sim import Simulation, simulate
+from operators import hinge
+
+Z = np.array([0.0, 0.0, 1.0])  # the knee's and ankle's axis in the segment frames (right)
+
+
+@functools.cache
+def walk(seed: int) -> Simulation:
+    return simulate("walk", seed, 40.0)
+
+
+def arrays(sim: Simulation, unit: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ms = sim.imu[unit]
+    return (
+        np.array([m.t_ns for m in ms], dtype=np.int64),
+        np.array([m.acc_m_s2 for m in ms]),
+        np.array([m.gyr_rad_s for m in ms]),
+    )
+
+
+def paired(sim: Simulation, prox: str, dist: str) -> tuple[np.ndarray, ...]:
+    """The distal unit's rows with the proximal's interpolated at their times."""
+    tp, ap, gp = arrays(sim, prox)
+    td, ad, gd = arrays(sim, dist)
+    inside = (td > tp[0]) & (td < tp[-1])
+    td, ad, gd = td[inside], ad[inside], gd[inside]
+
+    def at(x: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(td, tp, x[:, k]) for k in range(3)], axis=1)
+
+    return td, at(gp), at(ap), gd, ad
+
+
+def truth(sim: Simulation, prox: str, dist: str) -> tuple[np.ndarray, ...]:
+    """(j_p, j_d, o_p, o_d): the axis and the centre in each unit's frame, the
+    centres moved along the axis to the point nearest both (as the fit does)."""
+    o = {u: np.array(sim.units[u].mounting) for u in (prox, dist)}  # sensor -> segment
+    lever = {u: np.array(sim.units[u].lever_arm_m) for u in (prox, dist)}
+    j_p, j_d = o[prox].T @ Z, o[dist].T @ Z
+    # the joint is at the proximal segment's distal end, the distal segment's origin
+    end = np.array([0.0, -sim.segment_lengths_m[prox], 0.0])
+    o_p, o_d = o[prox].T @ (end - lever[prox]), o[dist].T @ (-lever[dist])
+    s = -0.5 * (o_p @ j_p + o_d @ j_d)
+    return j_p, j_d, o_p + s * j_p, o_d + s * j_d
+
+
+@pytest.mark.parametrize(
+    ("seed", "prox", "dist"),
+    [(3, "thigh_right", "shank_right"), (4, "shank_left", "foot_left")],
+)
+def test_axes_and_centres_from_walking(seed: int, prox: str, dist: str) -> None:
+    sim = walk(seed)
+    t, gp, ap, gd, ad = paired(sim, prox, dist)
+    fit = hinge.fit_hinge(t, gp, ap, gd, ad)
+    j_p, j_d, o_p, o_d = truth(sim, prox, dist)
+    sign = math.copysign(1.0, float(fit.axes.axis_p @ j_p))
+    assert math.degrees(math.acos(min(1.0, sign * float(fit.axes.axis_p @ j_p)))) < 2.0
+    # the relative sign is the data's (the accelerometer residual), not the caller's
+    assert math.degrees(math.acos(min(1.0, sign * float(fit.axes.axis_d @ j_d)))) < 2.0
+    assert np.linalg.norm(fit.centres.centre_p - o_p) < 0.02
+    assert np.linalg.norm(fit.centres.centre_d - o_d) < 0.02
+    # refining from the fit stays there
+    again = hinge.fit_hinge(t, gp, ap, gd, ad, start=fit, rounds=1)
+    assert abs(float(again.axes.axis_p @ fit.axes.axis_p)) > math.cos(math.radians(0.5))
+
+
+def test_the_measurement_cancels_translation_and_turning() -> None:
+    """θ_a from the accelerations moved to the knee follows the true knee
+    angle through steps and turns; from the raw accelerations it does not. The
+    rate ω_d·j_d − ω_p·j_p is the knee's, though the whole leg turns."""
+    sim = walk(3)
+    prox, dist = "thigh_right", "shank_right"
+    t, gp, ap, gd, ad = paired(sim, prox, dist)
+    j_p, j_d, o_p, o_d = truth(sim, prox, dist)
+    # the segments' along axes at the start (standing: the rest pose's up)
+    fp = hinge.unit_frame(ap[0], j_p)
+    fd = hinge.unit_frame(ad[0], j_d)
+    dp = hinge.angular_acceleration(t, gp, tau_s=0.005)
+    dd = hinge.angular_acceleration(t, gd, tau_s=0.005)
+    n = len(t)
+    knee = sim.truth_at("knee_right", t)
+
+    def measure(cp: np.ndarray, cd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        th, r, w = np.empty(n), np.empty(n), np.empty(n)
+        hinge.hinge_columns(
+            ap, gp, dp, ad, gd, dd, fp, fd, cp, cd, 1.0, -1.0, 0.0, 9.80665, 1e-3, 2.0, 30.0,
+            th, r, w,
+        )  # fmt: skip
+        return th, r, w
+
+    def rms_deg(theta: np.ndarray) -> float:
+        e = np.unwrap(theta) - knee
+        e -= np.median(e)  # the zero is e_θ's (the camera's or the rest pose's)
+        return float(np.degrees(np.sqrt(np.mean(e**2))))
+
+    theta, var, rate = measure(o_p, o_d)
+    raw = measure(np.zeros(3), np.zeros(3))[0]
+    assert rms_deg(theta) < 3.5
+    assert rms_deg(raw) > 2.0 * rms_deg(theta)
+    # the rate: the knee's flexion rate (the common sign: flexion = φ_thigh − φ_shank)
+    knee_rate = np.gradient(knee, t * 1e-9)
+    turning = np.abs(gp @ np.array(sim.units[prox].mounting).T[:, 1]) > math.radians(20)
+    assert turning.sum() > 100  # the leg does turn about its long axis / the vertical
+    err = rate - knee_rate
+    assert math.degrees(float(np.sqrt(np.mean(err**2)))) < 3.0
+    assert np.all(var > 0)
+
+
+def test_too_little_motion_is_refused() -> None:
+    t = np.arange(200, dtype=np.int64) * 10_000_000
+    still = np.zeros((200, 3))
+    g = np.tile([0.0, 9.8, 0.0], (200, 1))
+    with pytest.raises(ValueError, match="joint must flex"):
+        hinge.fit_hinge(t, still, g, still, g)
