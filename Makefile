@@ -10,7 +10,7 @@ export UV_PYTHON_DOWNLOADS := never
 
 .PHONY: demo test test-fast lint lock clean
 
-$(STAMP): pyproject.toml uv.lock uv-bootstrap.txt operators/_kernel.c pipeline/_columns.c
+$(STAMP): pyproject.toml uv.lock uv-bootstrap.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --require-hashes -r uv-bootstrap.txt
 	$(BIN)/uv sync -q --locked --all-extras

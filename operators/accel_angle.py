@@ -16,122 +16,74 @@ only gravity acts. Eq. 5: r_i(f) = (|g| − |f|)/|g|. Eq. 4: r(f) = r +
 docs/contract.md §1; its variance is the sum of the two units' r(f).
 
 The accelerometer measures θ − e_θ: e_θ (the mounting offset) is the Kalman
-filter's, not this operator's.
+filter's, not this operator's. The equations are operators/method.py's.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import msgspec
+import numpy as np
+from numpy.typing import NDArray
 
+from operators import method as m
 from operators.joints import Axes, JointSpec, joint_specs, unit_axes
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import ImuSample, JointAngle
 from pipeline.session import Session
 
-_acos = math.acos
-_asin = math.asin
-_atan2 = math.atan2
-_sqrt = math.sqrt
-_exp = math.exp
-#: Eq. 4's exponent is capped here: beyond it the accelerometer already has no
-#: weight, and an absurd |f| (a spike of hundreds of g) must not overflow.
-EXP_CAP = 60.0
+Columns = NDArray[np.float64]
 
 
-def eq3_alpha(f_along: float, f_normal: float, g: float, alpha: float) -> float:
-    """Eq. 3, the paper's form, arguments clipped, arccos signed by f_normal."""
-    ca = f_along / g
-    cn = f_normal / g
-    ca = 1.0 if ca > 1.0 else (-1.0 if ca < -1.0 else ca)
-    cn = 1.0 if cn > 1.0 else (-1.0 if cn < -1.0 else cn)
-    ac = _acos(ca)
-    if f_normal < 0.0:
-        ac = -ac
-    return alpha * ac + (1.0 - alpha) * _asin(cn)
+class InclinationSource(Protocol):
+    """A unit's inputs to the fusion, per sample: its segment's inclination φ
+    (rad), the variance of φ (rad²) and the rate ω about the unit's rotation
+    axis (rad/s). ``SegmentAngle`` (Eq. 3-5) is the paper's; an orientation
+    filter can give φ and its variance instead."""
 
-
-def eq3_atan2(f_along: float, f_normal: float) -> float:
-    """The atan2 form of Eq. 3: φ = atan2(f_normal, f_along)."""
-    return _atan2(f_normal, f_along)
-
-
-def eq5_residual(f: Sequence[float], g: float) -> float:
-    """Eq. 5: r_i(f) = (|g| − |f|)/|g|."""
-    return (g - _sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])) / g
-
-
-def eq4_variance(r: float, lam: float, beta: float, ri: float) -> float:
-    """Eq. 4: r(f) = r + λ·(exp(β·|r_i(f)|) − 1)/exp(β)."""
-    return r + lam * (_exp(min(beta * abs(ri), EXP_CAP)) - 1.0) / _exp(beta)
+    def columns(
+        self, ts: NDArray[np.int64], acc: Columns, gyr: Columns
+    ) -> tuple[Columns, Columns, Columns]: ...
 
 
 class SegmentAngle:
-    """φ and r(f) of one unit's segment from one sample (Eq. 3-5)."""
+    """φ and r(f) of one unit's segment (Eq. 3-5, method.unit_columns), and its
+    rate about the rotation axis: the paper's inclination source."""
 
-    __slots__ = (
-        "_alpha",
-        "_atan2",
-        "_beta",
-        "_eb",
-        "_g",
-        "_ia",
-        "_in",
-        "_lam",
-        "_r",
-        "_sa",
-        "_sn",
-        "_va",
-        "_vn",
-    )
+    __slots__ = ("_along", "_alpha", "_atan2", "_beta", "_g", "_lam", "_normal", "_r", "_rot")
 
     def __init__(self, ax: Axes, *, form: str, g: float, r: float, lam: float, beta: float):
-        self._ia, self._sa, self._in, self._sn = ax.i_along, ax.s_along, ax.i_normal, ax.s_normal
-        self._va, self._vn = ax.v_along, ax.v_normal
+        self._along = np.array(ax.v_along, dtype=np.float64)
+        self._normal = np.array(ax.v_normal, dtype=np.float64)
+        self._rot = np.array(ax.v_rot, dtype=np.float64)
         self._alpha = ax.alpha
         self._atan2 = form == "atan2"
         self._g, self._r, self._lam, self._beta = g, r, lam, beta
-        self._eb = lam / _exp(beta)
 
-    def atan2_axes(self) -> tuple[int, float, int, float] | None:
-        """(i_along, s_along, i_normal, s_normal) when φ is the atan2 form on
-        signed sensor axes (the case a caller may write out in place:
-        φ = atan2(s_normal·f[i_normal], s_along·f[i_along])), else None."""
-        if self._atan2 and self._ia >= 0 and self._in >= 0:
-            return self._ia, self._sa, self._in, self._sn
-        return None
+    def columns(
+        self, ts: NDArray[np.int64], acc: Columns, gyr: Columns
+    ) -> tuple[Columns, Columns, Columns]:
+        """(φ, r(f), ω) of each sample (the rows of ``acc`` and ``gyr``)."""
+        n = len(acc)
+        phi, r, w = np.empty(n), np.empty(n), np.empty(n)
+        m.unit_columns(acc, gyr, self._along, self._normal, self._rot, self._alpha, self._atan2,
+                       self._g, self._r, self._lam, self._beta, phi, r, w)  # fmt: skip
+        return phi, r, w
 
-    def variance_constants(self) -> tuple[float, float, float, float]:
-        """(|g|, r, λ/exp(β), β): Eq. 5 and Eq. 4 as ``__call__`` computes them,
-        r(f) = r + λ/exp(β)·(exp(β·|r_i|) − 1), r_i = (|g| − |f|)/|g|."""
-        return self._g, self._r, self._eb, self._beta
-
-    def project(self, acc: Sequence[float]) -> tuple[float, float]:
-        """(f_along, f_normal) of one sample."""
-        if self._ia >= 0 and self._in >= 0:
-            return self._sa * acc[self._ia], self._sn * acc[self._in]
-        va, vn = self._va, self._vn
-        return (
-            va[0] * acc[0] + va[1] * acc[1] + va[2] * acc[2],
-            vn[0] * acc[0] + vn[1] * acc[1] + vn[2] * acc[2],
-        )
+    def rate(self, gyr: Sequence[float]) -> float:
+        """ω about the rotation axis of one sample (a batch of one)."""
+        g = np.array((gyr,), dtype=np.float64)
+        _, _, w = self.columns(np.zeros(1, dtype=np.int64), g, g)
+        return float(w[0])
 
     def __call__(self, acc: Sequence[float]) -> tuple[float, float]:
-        if self._ia >= 0 and self._in >= 0:
-            fa = self._sa * acc[self._ia]
-            fn = self._sn * acc[self._in]
-        else:
-            fa, fn = self.project(acc)
-        phi = _atan2(fn, fa) if self._atan2 else eq3_alpha(fa, fn, self._g, self._alpha)
-        g = self._g
-        ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
-        x = self._beta * (ri if ri > 0.0 else -ri)
-        r = self._r + self._eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)
-        return phi, r
+        """(φ, r(f)) of one sample (a batch of one)."""
+        a = np.array((acc,), dtype=np.float64)
+        phi, r, _ = self.columns(np.zeros(1, dtype=np.int64), a, a)
+        return float(phi[0]), float(r[0])
 
 
 def segment_angles(session: Session, *, form: str | None = None) -> dict[str, SegmentAngle]:
@@ -185,13 +137,9 @@ class AccelAngleCore(Core):
                 phi_p, r_p = self._latest[j.proximal]
             else:
                 phi_p, r_p = 0.0, 0.0
-            theta = j.combine(phi_p, phi_d)
-            out.append(
-                (
-                    self._keys[j.name],
-                    JointAngle(msg.t_ns, j.name, "accel", theta, r_d + r_p * (j.c_p != 0.0)),
-                )
-            )
+            theta = m.joint_combination(j.c_p, phi_p, j.c_d, phi_d, j.c_0)
+            var = m.joint_variance(j.c_p, r_p, j.c_d, r_d)
+            out.append((self._keys[j.name], JointAngle(msg.t_ns, j.name, "accel", theta, var)))
         return out
 
     def snapshot(self) -> bytes:

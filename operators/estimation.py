@@ -4,7 +4,8 @@ Composes accel-angle (Eq. 3-5), gyro-integrator (Eq. 2), kinect-angle (Eq. 1),
 the adaptive Kalman filter (Eq. 4, Eq. 6; operators/kalman.py) and the
 calibration supervisor (operators/supervisor.py), so that the live pipeline and
 ``jointflow process`` (which calls ``step`` in log-time order) make the same
-decisions from the same inputs. No wall clock: time is the messages' ``t_ns``.
+decisions from the same inputs. The arithmetic is operators/method.py's, once
+per equation. No wall clock: time is the messages' ``t_ns``.
 
 Inputs:
 - ``jf/{site}/{subject}/imu/*`` — ImuSample (m/s², rad/s), fifo, monotonic per key, and
@@ -28,7 +29,13 @@ Outputs, per joint (rad, rad², rad/s):
 An ImuBatch is answered with batches on the same keys + ``/batch``
 (JointAngleBatch of gyro, accel and fused, FilterDiagBatch of the accelerometer
 corrections, one per run of one mode): the same values as the per-sample
-messages its samples would have given, one message per joint and stream.
+messages its samples would have given, one message per joint and stream. An
+ImuSample is a batch of one: both go through ``_imu``, the same compiled scans.
+
+A unit's inputs to the fusion are columns per sample: its segment's
+inclination φ, the variance r of φ, and its rate ω about its rotation axis
+(the unit's ``source``, accel_angle.SegmentAngle: Eq. 3-5). Another source of
+inclination (an orientation filter) plugs in there with the same columns.
 
 Initialisation (``supervisor.init``): ``rest`` — θ = the joint's ``rest_deg`` at
 the first sample; ``camera`` — θ from the first trusted camera frame, at its
@@ -41,39 +48,31 @@ frame's capture time), variance r_camera + r(f). ``supervisor.calibration =
 "none"`` (uncalibrated): b_ω and e_θ are held from the start (never estimated)
 and the camera only initialises.
 
-The hot path (one IMU sample) does no dictionary work beyond the unit's
-lookup: the filter's mode is cached per joint and recomputed only when a frame
-or a liveliness change arrives or the camera's timeout passes; the
-supervisor's bookkeeping (calib/{joint}, recalibration tests) runs when due
-(``publish_period_ms``) or on a mode change. While ``swap_check`` is on, each
-unit's gyro rate about its axis is integrated (a short ring of (t, ∫ω dt)), so
-the supervisor can compare it with the camera's segment rotations at the
-frames' capture times.
+The filter's mode is kept per joint and recomputed only when a frame or a
+liveliness change arrives or the camera's timeout passes; a unit's samples are
+stepped in runs of one mode. The supervisor's bookkeeping (calib/{joint},
+recalibration tests) runs when due (``publish_period_ms``) or on a mode
+change. While ``swap_check`` is on, each unit's gyro rate about its axis is
+integrated (Eq. 2, a short ring of (t, ∫ω dt)), so the supervisor can compare
+it with the camera's segment rotations at the frames' capture times.
 """
 
 from __future__ import annotations
 
-import bisect
 import math
 import os
 from collections import deque
-from collections.abc import Callable, Sequence
-from operator import itemgetter
+from collections.abc import Sequence
 from typing import Any
 
 import msgspec
+import numpy as np
+from numpy.typing import NDArray
 
-from operators.accel_angle import EXP_CAP, SegmentAngle, load_session, segment_angles
-from operators.gyro_integrator import Integrator
+from operators import method as m
+from operators.accel_angle import SegmentAngle, load_session, segment_angles
 from operators.joints import JointSpec, joint_specs, unit_axes
-from operators.kalman import (
-    CALIBRATING,
-    HELD,
-    INERTIAL,
-    INERTIAL_UNCALIBRATED,
-    JointFilter,
-    kernel,
-)
+from operators.kalman import CALIBRATING, MODES, JointFilter
 from operators.supervisor import SupervisorCore
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -85,41 +84,36 @@ from pipeline.messages import (
     ImuSample,
     JointAngle,
     JointAngleBatch,
-    Mode,
     SkeletonFrame,
-    Vec3,
 )
 from pipeline.session import Session
 
 PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
-_SOURCES = ("gyro", "accel", "camera", "fused")
-_MODES: tuple[Mode, Mode, Mode, Mode] = ("calibrating", "inertial", "inertial", "inertial")
 #: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
 _RING = 96
 _NEVER = 1 << 62
 #: samples a unit integrates for the swap check in one go (``_Unit.integrate``)
 _PENDING = 64
-
-_atan2 = math.atan2
-_bisect_left, _bisect_right = bisect.bisect_left, bisect.bisect_right
-_first = itemgetter(0)
-_sqrt = math.sqrt
-_exp = math.exp
+Rows = NDArray[np.float64]
+#: the rows' column of the mode each sample was stepped in (after method's ROW_*)
+_ROW_MODE = m.NROW
 
 
 class _Joint:
-    """Per joint: its spec, filter, integrator, precomputed keys and cached mode."""
+    """Per joint: its spec, filter, Eq. 2's state, precomputed keys and cached mode."""
 
     __slots__ = (
         "bkeys",
         "c_0",
         "c_d",
         "c_p",
+        "calib_out",
         "calibrated",
         "diag_key",
         "due_ns",
         "filt",
-        "gyro",
+        "g_f",
+        "g_t",
         "keys",
         "mode",
         "name",
@@ -131,68 +125,50 @@ class _Joint:
         self.name = spec.name
         self.spec = spec
         self.filt = filt
-        self.gyro = Integrator(spec.rest_rad)
+        # Eq. 2 of the joint's rate (method.eq2_sample): [θ_g, ω̃ held], [t of the last sample]
+        self.g_f = np.array([spec.rest_rad, 0.0])
+        self.g_t = np.array([-1], dtype=np.int64)
         self.keys = k
         self.diag_key = dk
         #: the batch keys of the streams answered to an ImuBatch
         self.bkeys = {src: keys.batch(k[src]) for src in ("gyro", "accel", "fused")}
         self.bkeys["diag"] = keys.batch(dk)
-        self.mode = INERTIAL
+        self.mode = m.INERTIAL
         self.calibrated = False
         self.proximal = spec.proximal
         self.c_p, self.c_d, self.c_0 = spec.c_p, spec.c_d, spec.c_0
         self.due_ns = -1  # next supervisor bookkeeping (-1: at the first step)
+        #: the CalibState the supervisor gave while stepping the current message
+        self.calib_out: list[CalibState] = []
 
 
 class _Unit:
-    """Per unit: Eq. 3-5, its rotation axis, its joints, the swap-check ring."""
+    """Per unit: its inputs' source (Eq. 3-5), its joints, the swap-check ring."""
 
-    __slots__ = (
-        "i_rot",
-        "joints",
-        "pending",
-        "ring",
-        "s_rot",
-        "seg",
-        "t_last",
-        "t_prev",
-        "th_int",
-        "v_rot",
-        "w_prev",
-    )
+    __slots__ = ("g_f", "g_t", "joints", "one", "pending", "ring", "source", "t_last")
 
-    def __init__(self, seg: SegmentAngle, i_rot: int, s_rot: float, v_rot: Any) -> None:
-        self.seg = seg
-        self.i_rot, self.s_rot, self.v_rot = i_rot, s_rot, v_rot
+    def __init__(self, source: SegmentAngle, swap_check: bool) -> None:
+        self.source = source
         self.joints: list[_Joint] = []
-        self.ring: deque[tuple[int, float]] | None = None
-        #: times and rates of the samples not yet integrated into the ring (``integrate``)
-        self.pending: tuple[list[int], list[float]] = ([], [])
-        self.t_prev = -1
         self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
-        self.w_prev = 0.0
-        self.th_int = 0.0
+        #: an ImuSample as a batch of one: t, acc, gyr
+        self.one = (np.zeros(1, dtype=np.int64), np.zeros((1, 3)), np.zeros((1, 3)))
+        #: (t, ∫ω dt) per sample for the swap check, and the samples not yet in it
+        self.ring: deque[tuple[int, float]] | None = deque(maxlen=_RING) if swap_check else None
+        self.pending: tuple[list[int], list[float]] = ([], [])
+        # Eq. 2 of the unit's rate about its axis: [∫ω dt, ω held], [t of the last sample]
+        self.g_f = np.zeros(2)
+        self.g_t = np.array([-1], dtype=np.int64)
 
     def integrate(self) -> None:
-        """Move the pending samples into the ring: ∫ω dt (the rate held from
-        each sample to the next), in sample order, as if done one by one."""
+        """Move the pending samples into the ring (Eq. 2, in sample order)."""
         ring, (ts, ws) = self.ring, self.pending
         if ring is None or not ts:
             return
-        if kernel is not None:
-            ths, self.th_int, self.t_prev, self.w_prev = kernel.integrate(
-                ts, ws, self.th_int, self.t_prev, self.w_prev
-            )
-            ring.extend(zip(ts, ths, strict=True))
-        else:
-            tp, wp, th = self.t_prev, self.w_prev, self.th_int
-            append = ring.append
-            for t, w in zip(ts, ws, strict=True):
-                if tp >= 0:
-                    th += wp * (t - tp) * 1e-9
-                tp, wp = t, w
-                append((t, th))
-            self.t_prev, self.w_prev, self.th_int = tp, wp, th
+        t = np.array(ts, dtype=np.int64)
+        th = np.empty(len(ts))
+        m.eq2_integral(t, np.array(ws), self.g_f, self.g_t, th)
+        ring.extend(zip(ts, th.tolist(), strict=True))
         ts.clear()
         ws.clear()
 
@@ -203,79 +179,23 @@ class _Unit:
         ring = self.ring
         if not ring or t_ns < ring[0][0]:
             return None
-        i = _bisect_right(ring, t_ns, key=_first)  # the first sample after t_ns
+        i = _bisect_right(ring, t_ns)  # the first sample after t_ns
         t, th = ring[i - 1]
         if i == len(ring):  # after the newest sample: its rate held
-            return th + self.w_prev * (t_ns - t) * 1e-9
+            return float(m.eq2_step(th, float(self.g_f[1]), (t_ns - t) * 1e-9))
         nxt = ring[i]
         return th + (nxt[1] - th) * (t_ns - t) / (nxt[0] - t)
 
 
-class _Rows:
-    """One joint's results over a batch, column by column: per joint-sample the
-    time, θ_g, θ_a, r, then θ, P_θθ, y, NIS (θ None while the filter is not
-    ready) and the mode."""
-
-    __slots__ = ("mode", "nis", "p", "rj", "ta", "tg", "th", "ts", "y")
-
-    def __init__(self) -> None:
-        self.clear()
-
-    def clear(self) -> None:
-        # new lists, not emptied ones: the messages built from them keep them
-        self.ts: list[int] = []
-        self.tg: list[float] = []
-        self.ta: list[float] = []
-        self.rj: list[float] = []
-        self.th: list[float | None] = []
-        self.p: list[float] = []
-        self.y: list[float] = []
-        self.nis: list[float] = []
-        self.mode: list[int] = []
-
-    def filtered(self) -> tuple[list[float], list[float], list[float], list[float]]:
-        """The lists ``JointFilter.steps`` appends θ, P_θθ, y and NIS to."""
-        return self.th, self.p, self.y, self.nis  # type: ignore[return-value]
-
-
-def _batches(j: _Joint, c: _Rows, gyro: bool, accel: bool, fused: bool, diag: bool) -> list[Output]:
-    """One joint's rows of a batch as batch messages: gyro and accel of every
-    row, fused and the accelerometer corrections of the rows where the filter
-    was ready (FilterDiagBatch per run of one mode)."""
-    ts, rs, k, n, t = c.ts, c.rj, j.bkeys, j.name, c.ts[-1]
-    th, p00, ys, nis, modes = c.th, c.p, c.y, c.nis, c.mode
-    out: list[Output] = []
-    if gyro:
-        out.append((k["gyro"], JointAngleBatch(t, n, "gyro", ts, c.tg)))
-    if accel:
-        out.append((k["accel"], JointAngleBatch(t, n, "accel", ts, c.ta, rs)))
-    if None in th:  # the filter became ready within the batch
-        keep = [i for i, x in enumerate(th) if x is not None]
-        if not keep:
-            return out
-        ts, th, modes = [ts[i] for i in keep], [th[i] for i in keep], [modes[i] for i in keep]
-        p00, ys, nis, rs = ([col[i] for i in keep] for col in (p00, ys, nis, rs))
-    if fused:
-        out.append((k["fused"], JointAngleBatch(ts[-1], n, "fused", ts, th, p00)))  # type: ignore[arg-type]
-    if diag:
-        if modes.count(modes[0]) == len(modes):  # one mode: one message
-            out.append((k["diag"], FilterDiagBatch(ts[-1], n, "accel", _MODES[modes[0]], ts, ys,
-                                                   nis, rs)))  # fmt: skip
-            return out
-        lo = 0
-        for hi in range(1, len(ts) + 1):
-            if hi == len(ts) or modes[hi] != modes[lo]:
-                out.append(
-                    (
-                        k["diag"],
-                        FilterDiagBatch(
-                            ts[hi - 1], n, "accel", _MODES[modes[lo]], ts[lo:hi], ys[lo:hi],
-                            nis[lo:hi], rs[lo:hi],
-                        ),
-                    )
-                )  # fmt: skip
-                lo = hi
-    return out
+def _bisect_right(ring: deque[tuple[int, float]], t_ns: int) -> int:
+    lo, hi = 0, len(ring)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if ring[mid][0] <= t_ns:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 class EstimationCore(Core):
@@ -294,18 +214,15 @@ class EstimationCore(Core):
             raise ValueError(f"publish: unknown output(s) {sorted(bad)!r} (of {PUBLISH})")
         self.session = session
         self.pub = frozenset(publish)
+        self._p_gyro, self._p_accel, self._p_fused = (src in self.pub for src in
+                                                      ("gyro", "accel", "fused"))  # fmt: skip
+        self._p_diag, self._p_calib = "diag" in self.pub, "calib" in self.pub
         s, f, v = session, session.filter, session.supervisor
         self.sup = SupervisorCore(
             f"{name}.supervisor", session, store_dir=store_dir, persist=persist
         )
         self._seg: dict[str, SegmentAngle] = segment_angles(session)
-        ax = unit_axes(session)
-        self._units: dict[str, _Unit] = {
-            u: _Unit(self._seg[u], a.i_rot, a.s_rot, a.v_rot) for u, a in ax.items()
-        }
-        if v.swap_check:
-            for un in self._units.values():
-                un.ring = deque(maxlen=_RING)
+        self._units = {u: _Unit(self._seg[u], v.swap_check) for u in unit_axes(session)}
         self.joints: dict[str, _Joint] = {}
         for jn, spec in joint_specs(session).items():
             filt = JointFilter(
@@ -324,7 +241,7 @@ class EstimationCore(Core):
             j = _Joint(spec, filt, k, keys.diag(s.site, s.subject, name, "filter", jn))
             self.joints[jn] = j
             self._units[spec.distal].joints.append(j)
-        # latest per unit: (φ_a, r(f), ω about the joint axis)
+        # latest per unit: (φ, r(f), ω about its axis)
         self.latest: dict[str, tuple[float, float, float]] = {}
         self.now_ns = 0
         self.init = v.init
@@ -333,11 +250,9 @@ class EstimationCore(Core):
         self._p0 = (f.p0_theta_rest, f.p0_b, f.p0_e)
         self._period_ns = int(v.publish_period_ms * 1e6)
         self._timeout_ns = math.floor(v.frame_timeout_ms * 1e6)
-        self._present_until = -1  # camera present while now_ns <= this
         self._present = False
         self._switch_ns = _NEVER  # now_ns beyond this: presence may change (refresh)
         self._refresh_modes()
-        self._steps = {un: self._unit_step(un, u) for un, u in self._units.items()}
 
     # --- interface ----------------------------------------------------------
 
@@ -379,13 +294,14 @@ class EstimationCore(Core):
         return self.sup.answer(selector)
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        if type(msg) is ImuSample or type(msg) is ImuBatch:
-            fn = self._steps.get(msg.unit)
-            if fn is not None:
-                return fn(msg)
-            self.rejected["unknown_unit"] += 1
-            return ()
-        if type(msg) is SkeletonFrame:
+        kind = type(msg)
+        if kind is ImuSample or kind is ImuBatch:
+            u = self._units.get(msg.unit)
+            if u is None:
+                self.rejected["unknown_unit"] += 1
+                return ()
+            return self._sample(u, msg) if kind is ImuSample else self._batch(u, msg)
+        if kind is SkeletonFrame:
             return self._frame(msg)
         if isinstance(msg, Presence):
             self.sup.presence(msg)
@@ -403,12 +319,12 @@ class EstimationCore(Core):
         for j in self.joints.values():
             if j.filt.ready:
                 c = self._bookkeep(j, j.filt.t_ns, force=True)
-                if c is not None and "calib" in self.pub:
+                if c is not None and self._p_calib:
                     out.append((j.keys["calib"], c))
         return out
 
     def notes(self) -> dict[str, str]:
-        out: dict[str, str] = {j.name: _MODES[j.mode] for j in self.joints.values()}
+        out: dict[str, str] = {j.name: MODES[j.mode] for j in self.joints.values()}
         for u, seg in self.sup.swapped.items():
             out[f"swap/{u}"] = f"seems to be on {seg}, not {self.session.units[u].segment}"
         for jn, w in self.sup.watch.items():
@@ -422,24 +338,17 @@ class EstimationCore(Core):
         """Recompute every joint's mode (after a frame, a liveliness change, an
         adopted calibration, or when the camera's timeout passes)."""
         sup = self.sup
-        last = sup.last_frame_ns
-        if sup.alive is False or last is None:
-            self._present_until = -1
-        else:
-            self._present_until = last + self._timeout_ns
-        present = self._present = self.now_ns <= self._present_until
-        # present: it ends once now_ns passes present_until; absent: only a frame,
-        # a liveliness change or an adopted calibration (all refresh) changes it
-        self._switch_ns = self._present_until if present else _NEVER
+        until = m.present_until(sup.last_frame_ns, sup.alive, self._timeout_ns)
+        present = self._present = self.now_ns <= until
+        # present: it ends once now_ns passes ``until``; absent: only a frame, a
+        # liveliness change or an adopted calibration (all refresh) changes it
+        self._switch_ns = until if present else _NEVER
         for j in self.joints.values():
-            if self.held:
-                mode = HELD
-            elif present and sup.mode_for(j.name, self.now_ns) == "calibrating":
-                mode = CALIBRATING
-            elif j.calibrated or sup.watch[j.name].calib is not None:
-                mode = INERTIAL
-            else:
-                mode = INERTIAL_UNCALIBRATED
+            mode = m.filter_mode(
+                held=self.held,
+                calibrate=present and sup.trusted(j.name),
+                calibrated=j.calibrated or sup.watch[j.name].calib is not None,
+            )
             if mode != j.mode:
                 j.mode = mode
                 j.filt.set_mode(mode)
@@ -448,7 +357,7 @@ class EstimationCore(Core):
     def _bookkeep(self, j: _Joint, t: int, *, force: bool = False) -> CalibState | None:
         f = j.filt
         c = self.sup.update(
-            j.name, t, _MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=f.pull
+            j.name, t, MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=f.pull
         )
         j.due_ns = self.sup.watch[j.name].last_publish_ns + self._period_ns
         return c
@@ -481,304 +390,190 @@ class EstimationCore(Core):
         self._refresh_modes()
 
     def _accel_now(self, j: _Joint) -> tuple[float, float] | None:
+        """(θ_a, r) of the joint from its units' latest samples."""
         d = self.latest.get(j.spec.distal)
         if d is None:
             return None
-        phi_p, r_p = 0.0, 0.0
-        if j.proximal:
-            p = self.latest.get(j.proximal)
-            if p is None:
-                return None
-            phi_p, r_p = p[0], p[1]
-        return j.c_p * phi_p + j.c_d * d[0] + j.c_0, d[1] + r_p
-
-    def _unit_step(self, unit_name: str, u: _Unit) -> Callable[[Any], Outputs]:
-        """One unit's IMU step, precomputed (the hot path, docs/contract.md §1 in one
-        closure): per sample, Eq. 3-5 of the unit, its rate about its axis, the
-        swap check's ring, then for each joint it is the distal unit of: the
-        joint's θ_a, rate and r (the proximal unit's latest held), the filter
-        step (Eq. 6, the correction, the history), one row of results. An
-        ImuSample gets per-sample messages from its rows, an ImuBatch one batch
-        message per joint and stream. Everything constant (axes, coefficients,
-        keys, what is published) is bound here once; the arithmetic is that of
-        ``SegmentAngle.__call__`` and ``_Joint``'s combination, in the same
-        order (bit-identical results)."""
-        core = self
-        latest = self.latest
-        rejected = self.rejected
-        seg = u.seg
-        fast = seg.atan2_axes()  # the signed-axes atan2 case, written out below
-        ia, sa, i_n, sn = fast if fast is not None else (0, 1.0, 0, 1.0)
-        g, r0, eb, beta = seg.variance_constants()
-        i_rot, s_rot, v_rot = u.i_rot, u.s_rot, u.v_rot
-        pend = u.pending if u.ring is not None else None
-        pub = self.pub
-        p_gyro, p_accel, p_fused, p_diag = ("gyro" in pub, "accel" in pub, "fused" in pub,
-                                            "diag" in pub)  # fmt: skip
-        p_calib = "calib" in pub
-        init_rest, init_auto = self.init == "rest", self.init == "auto"
-        rest_p0 = self._p0[0]
-        #: per joint, its results over the batch (``_Rows``)
-        rows = [_Rows() for _ in u.joints]
-        joints = [
-            (j, j.filt, j.proximal, j.c_p, j.c_d, j.c_0, j.gyro, rows[k])
-            for k, j in enumerate(u.joints)
-        ]
-        calibs: list[Output] = []
-        bookkeep = self._bookkeep
-        initialise = self._initialise
-        refresh = self._refresh_modes
-
-        #: the unit's constants for the kernel (kernel.unit, kernel.batch)
-        k_unit = (ia, sa, i_n, sn, g, r0, eb, beta, EXP_CAP, i_rot, s_rot, v_rot)
-
-        def unit(accs: Sequence[Vec3], gys: Sequence[Vec3]) -> tuple[list[float], ...]:
-            """Eq. 3-5 (φ, r(f)) and the rate about the unit's axis, per sample."""
-            if fast is not None and kernel is not None:
-                phis, rs, ws = kernel.unit(accs, gys, k_unit)
-                return phis, rs, ws
-            if fast is not None:
-                phis = [_atan2(sn * a[i_n], sa * a[ia]) for a in accs]
-                rs = []
-                for a in accs:
-                    ri = (g - _sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])) / g
-                    x = beta * (ri if ri > 0.0 else -ri)
-                    rs.append(r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0))  # Eq. 4
-            else:
-                both = [seg(a) for a in accs]
-                phis, rs = [p for p, _ in both], [r for _, r in both]
-            if i_rot >= 0:
-                ws = [s_rot * gy[i_rot] for gy in gys]
-            else:
-                ws = [v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2] for gy in gys]
-            return phis, rs, ws
-
-        def joint(jt: tuple[Any, ...], ts: Sequence[int], phis: list[float], rs: list[float],
-                  ws: list[float]) -> None:  # fmt: skip
-            """One joint over consecutive samples of its distal unit in one mode:
-            θ_a, rate and r with the proximal unit's latest held, the filter, Eq. 2."""
-            j, f, prox_u, c_p, c_d, c_0, gyro, out = jt
-            if prox_u:
-                prox = latest.get(prox_u)
-                if prox is None:
-                    rejected["no_proximal_yet"] += len(ts)
-                    return
-                pp, pr, pw = prox
-                if kernel is not None:
-                    tas, rates, rjs = kernel.combine(phis, ws, rs, c_p, c_d, c_0, pp, pw, pr)
-                else:
-                    tas = [c_p * pp + c_d * phi + c_0 for phi in phis]
-                    rates = [c_p * pw + c_d * w for w in ws]
-                    rjs = [r + pr for r in rs]
-            else:
-                tas = [c_d * phi + c_0 for phi in phis]
-                rates = [c_d * w for w in ws]
-                rjs = rs
-            n, m = len(ts), 0
-            while m < n and not f.ready:  # before the initialisation: one by one
-                t, rate = ts[m], rates[m]
-                if init_rest or (init_auto and not core._present):
-                    initialise(j, t, j.spec.rest_rad, rest_p0)
-                    f.w = rate
-                f.step(t, rate, tas[m], rjs[m])
-                out.ts.append(t)
-                out.tg.append(gyro.step(t, rate))
-                out.ta.append(tas[m])
-                out.rj.append(rjs[m])
-                out.mode.append(j.mode)
-                if f.ready:
-                    out.th.append(f.th)
-                    out.p.append(f.p00)
-                    out.y.append(f.last_y)
-                    out.nis.append(f.last_nis)
-                    if t >= j.due_ns:
-                        due(j, t)
-                else:
-                    out.th.append(None)
-                    out.p.append(0.0)
-                    out.y.append(0.0)
-                    out.nis.append(0.0)
-                m += 1
-            while m < n:  # ready: in runs that end at the supervisor's next bookkeeping
-                # up to the first sample at or after the bookkeeping (or the last)
-                e = _bisect_left(ts, j.due_ns, m, n - 1) + 1
-                if m == 0 and e == n:
-                    tsr, rr, tr, rjr = ts, rates, tas, rjs
-                else:
-                    tsr, rr, tr, rjr = ts[m:e], rates[m:e], tas[m:e], rjs[m:e]
-                f.steps(tsr, rr, tr, rjr, out.filtered())
-                out.ts += tsr
-                out.tg += gyro.run(tsr, rr)
-                out.ta += tr
-                out.rj += rjr
-                out.mode += [j.mode] * (e - m)
-                if ts[e - 1] >= j.due_ns:
-                    due(j, ts[e - 1])
-                m = e
-
-        def due(j: _Joint, t: int) -> None:
-            c = bookkeep(j, t)
-            if c is not None and p_calib:
-                calibs.append((j.keys["calib"], c))
-
-        #: the batch's common case in one C call (kernel.batch): these bound once
-        k_joints = tuple(
-            (j, f, gyro, out, prox_u or None, c_p, c_d, c_0)
-            for j, f, prox_u, c_p, c_d, c_0, gyro, out in joints
+        p = self.latest.get(j.proximal) if j.proximal else (0.0, 0.0, 0.0)
+        if p is None:
+            return None
+        return (
+            m.joint_combination(j.c_p, p[0], j.c_d, d[0], j.c_0),
+            m.joint_variance(j.c_p, p[1], j.c_d, d[1]),
         )
-        k_batch = None if kernel is None or fast is None else kernel.batch
 
-        def run(ts: Sequence[int], accs: Sequence[Vec3], gys: Sequence[Vec3]) -> None:
-            # nothing but the steps in this batch (no camera timeout, every filter
-            # ready, no bookkeeping due: kernel.batch checks the last two)?
-            done = None
-            if k_batch is not None and core.now_ns <= core._switch_ns >= ts[-1]:
-                done = k_batch(ts, accs, gys, k_unit, latest, k_joints)
-            if done is not None:
-                latest[unit_name], ws = done
-            else:
-                phis, rs, ws = unit(accs, gys)
-                latest[unit_name] = (phis[-1], rs[-1], ws[-1])
-            if pend is not None:
-                pend[0].extend(ts)
-                pend[1].extend(ws)
-                if len(pend[0]) >= _PENDING:
-                    u.integrate()
-            if done is not None:  # stepped, rows and all
-                if ts[-1] > core.now_ns:
-                    core.now_ns = ts[-1]
-                return
-            n = len(ts)
-            if not joints:
-                if ts[-1] > core.now_ns:
-                    core.now_ns = ts[-1]
-                return
-            i = 0
-            while i < n:  # in runs of one mode: the camera's timeout may pass within
-                if ts[i] > core.now_ns:
-                    core.now_ns = ts[i]
-                if core.now_ns > core._switch_ns:
-                    refresh()
-                k = _bisect_right(ts, core._switch_ns, i + 1, n)  # up to the mode's switch
-                if ts[k - 1] > core.now_ns:
-                    core.now_ns = ts[k - 1]
-                if i == 0 and k == n:
-                    for jt in joints:
-                        joint(jt, ts, phis, rs, ws)
-                else:
-                    for jt in joints:
-                        joint(jt, ts[i:k], phis[i:k], rs[i:k], ws[i:k])
-                i = k
+    def _sample(self, u: _Unit, msg: ImuSample) -> Outputs:
+        """One sample: a batch of one through ``_imu``, answered per sample."""
+        t = msg.t_ns
+        if t <= u.t_last:  # the batch key gave this time already
+            self.rejected["time went backwards"] += 1
+            return ()
+        u.t_last = t
+        ts, acc, gyr = u.one
+        ts[0] = t
+        acc[0] = msg.acc_m_s2
+        gyr[0] = msg.gyr_rad_s
+        out: list[Output] = []
+        for j, rows in self._imu(u, msg.unit, ts, acc, gyr):
+            self._sample_messages(j, t, rows[0].tolist(), out)
+        return out
 
-        modes = _MODES
-        JA = JointAngle
-        FD = FilterDiag
+    def _sample_messages(self, j: _Joint, t: int, row: list[float], out: list[Output]) -> None:
+        name = j.name
+        theta_g, theta_a, r = row[m.ROW_GYRO], row[m.ROW_ACCEL], row[m.ROW_R]
+        if self._p_gyro:
+            out.append((j.keys["gyro"], JointAngle(t, name, "gyro", theta_g)))
+        if self._p_accel:
+            out.append((j.keys["accel"], JointAngle(t, name, "accel", theta_a, r)))
+        theta = row[m.ROW_THETA]
+        if theta == theta:  # the filter was ready (θ not NaN)
+            if self._p_fused:
+                out.append((j.keys["fused"], JointAngle(t, name, "fused", theta, row[m.ROW_P])))
+            if self._p_diag:
+                out.append((j.diag_key, FilterDiag(t, name, "accel", MODES[j.mode],
+                                                   row[m.ROW_Y], row[m.ROW_NIS], r)))  # fmt: skip
+        if j.calib_out:
+            if self._p_calib:
+                out += [(j.keys["calib"], c) for c in j.calib_out]
+            j.calib_out.clear()
 
-        def sample(m: ImuSample) -> Outputs:
-            """``run`` of one sample written out (the per-sample hot path: ``run``'s
-            lists and calls cost more than the arithmetic for one sample; the
-            batch tests keep the two equal)."""
-            t = m.t_ns
-            if t > core.now_ns:
-                core.now_ns = t
-            acc = m.acc_m_s2
-            if fast is not None:
-                phi = _atan2(sn * acc[i_n], sa * acc[ia])
-                ri = (g - _sqrt(acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2])) / g
-                x = beta * (ri if ri > 0.0 else -ri)
-                r = r0 + eb * (_exp(x if x < EXP_CAP else EXP_CAP) - 1.0)  # Eq. 4
-            else:
-                phi, r = seg(acc)
-            gy = m.gyr_rad_s
-            if i_rot >= 0:
-                w = s_rot * gy[i_rot]
-            else:
-                w = v_rot[0] * gy[0] + v_rot[1] * gy[1] + v_rot[2] * gy[2]
-            latest[unit_name] = (phi, r, w)
-            if pend is not None:
-                pend[0].append(t)
-                pend[1].append(w)
-                if len(pend[0]) >= _PENDING:
-                    u.integrate()
-            if not joints:
-                return ()
-            if core.now_ns > core._switch_ns:
-                refresh()
-            out: list[Output] = []
-            for j, f, prox_u, c_p, c_d, c_0, gyro, _ in joints:
-                if prox_u:
-                    prox = latest.get(prox_u)
-                    if prox is None:
-                        rejected["no_proximal_yet"] += 1
-                        continue
-                    theta_a = c_p * prox[0] + c_d * phi + c_0
-                    rate = c_p * prox[2] + c_d * w
-                    rj = r + prox[1]
-                else:
-                    theta_a = c_d * phi + c_0
-                    rate = c_d * w
-                    rj = r
-                if f.ready:
-                    f.step_accel(t, rate, theta_a, rj)
-                else:
-                    if init_rest or (init_auto and not core._present):
-                        initialise(j, t, j.spec.rest_rad, rest_p0)
-                        f.w = rate
-                    f.step(t, rate, theta_a, rj)
-                name = j.name
-                if p_gyro:
-                    out.append((j.keys["gyro"], JA(t, name, "gyro", gyro.step(t, rate))))
-                else:
-                    gyro.step(t, rate)
-                if p_accel:
-                    out.append((j.keys["accel"], JA(t, name, "accel", theta_a, rj)))
-                if f.ready:
-                    if p_fused:
-                        out.append((j.keys["fused"], JA(t, name, "fused", f.th, f.p00)))
-                    if p_diag:
-                        out.append(
-                            (j.diag_key,
-                             FD(t, name, "accel", modes[j.mode], f.last_y, f.last_nis, rj))
-                        )  # fmt: skip
-                    if t >= j.due_ns:
-                        c = bookkeep(j, t)
-                        if c is not None and p_calib:
-                            out.append((j.keys["calib"], c))
-            return out
+    def _batch(self, u: _Unit, b: ImuBatch) -> Outputs:
+        """A unit's batch (the samples after its last only), answered in batches."""
+        ts = b.ts_ns
+        lo = 0
+        if ts[0] <= u.t_last:  # overlaps what this unit already gave: the rest only
+            while lo < len(ts) and ts[lo] <= u.t_last:
+                lo += 1
+            self.rejected["time went backwards"] += lo
+        if lo == len(ts):
+            return ()
+        u.t_last = ts[-1]
+        t = np.array(ts[lo:], dtype=np.int64)
+        acc = np.array(b.acc_m_s2[lo:], dtype=np.float64)
+        gyr = np.array(b.gyr_rad_s[lo:], dtype=np.float64)
+        stepped = self._imu(u, b.unit, t, acc, gyr)
+        out: list[Output] = []
+        for j, _ in stepped:
+            if j.calib_out:
+                if self._p_calib:
+                    out += [(j.keys["calib"], c) for c in j.calib_out]
+                j.calib_out.clear()
+        for j, rows in stepped:
+            out += self._batch_messages(j, ts[lo:], rows)
+        return out
 
-        def batch(b: ImuBatch) -> Outputs:
-            ts = b.ts_ns
+    def _imu(
+        self, u: _Unit, unit: str, ts: NDArray[np.int64], acc: Rows, gyr: Rows
+    ) -> list[tuple[_Joint, Rows]]:
+        """A unit's samples: its inputs (φ, r, ω per sample), then, in runs of
+        one mode (the camera's timeout may pass within), each joint it is the
+        distal unit of. Returns the joints stepped and their rows."""
+        phi, r, w = u.source.columns(ts, acc, gyr)
+        n = len(ts)
+        self.latest[unit] = (float(phi[n - 1]), float(r[n - 1]), float(w[n - 1]))
+        if u.ring is not None:
+            u.pending[0].extend(ts.tolist())
+            u.pending[1].extend(w.tolist())
+            if len(u.pending[0]) >= _PENDING:
+                u.integrate()
+        t_end = int(ts[n - 1])
+        if not u.joints:
+            self.now_ns = max(self.now_ns, t_end)
+            return []
+        stepped = [(j, np.empty((n, m.NROW + 1))) for j in u.joints if self._holds_proximal(j, n)]
+        i = 0
+        while i < n:
+            self.now_ns = max(self.now_ns, int(ts[i]))
+            if self.now_ns > self._switch_ns:
+                self._refresh_modes()
+            # up to the mode's switch (the camera's timeout)
+            k = (
+                n
+                if t_end <= self._switch_ns
+                else int(np.searchsorted(ts, self._switch_ns, "right"))
+            )
+            k = max(k, i + 1)
+            self.now_ns = max(self.now_ns, int(ts[k - 1]))
+            for j, rows in stepped:
+                self._joint_run(j, ts, phi, r, w, i, k, rows)
+            i = k
+        return stepped
+
+    def _holds_proximal(self, j: _Joint, n: int) -> bool:
+        """A joint steps only once its proximal unit has given a sample."""
+        if j.proximal and j.proximal not in self.latest:
+            self.rejected["no_proximal_yet"] += n
+            return False
+        return True
+
+    def _joint_run(
+        self,
+        j: _Joint,
+        ts: NDArray[np.int64],
+        phi: Rows,
+        r: Rows,
+        w: Rows,
+        lo: int,
+        hi: int,
+        rows: Rows,
+    ) -> None:
+        """Samples ``lo:hi`` of a joint's distal unit in one mode: its
+        initialisation from the resting pose if due, then the compiled scan
+        (method.joint_steps) in runs that end at the supervisor's bookkeeping."""
+        f = j.filt
+        pp, pr, pw = self.latest[j.proximal] if j.proximal else (0.0, 0.0, 0.0)
+        if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
+            self._initialise(j, int(ts[lo]), j.spec.rest_rad, self._p0[0])
+        while lo < hi:
+            e = hi
+            if f.ready and hi - lo > 1:  # up to the first sample at or after the bookkeeping
+                e = min(hi, int(np.searchsorted(ts[lo:hi], j.due_ns, "left")) + lo + 1)
+            f.room(e - lo)
+            m.joint_steps(
+                f.vec, f.ints, f.h_i, f.h_f, f.q, f.gate, f.history_ns, ts, phi, r, w, lo, e,
+                pp, pr, pw, j.c_p, j.c_d, j.c_0, j.g_f, j.g_t, rows,
+            )  # fmt: skip
+            if f.ready and ts[e - 1] >= j.due_ns:
+                c = self._bookkeep(j, int(ts[e - 1]))
+                if c is not None:
+                    j.calib_out.append(c)
+            rows[lo:e, _ROW_MODE] = j.mode
+            lo = e
+
+    def _batch_messages(self, j: _Joint, ts: list[int], rows: Rows) -> list[Output]:
+        """One joint's rows of a batch as batch messages: gyro and accel of every
+        row, fused and the accelerometer corrections of the rows where the filter
+        was ready (FilterDiagBatch per run of one mode)."""
+        k, name = j.bkeys, j.name
+        out: list[Output] = []
+        if self._p_gyro:
+            out.append((k["gyro"], JointAngleBatch(ts[-1], name, "gyro", ts,
+                                                   rows[:, m.ROW_GYRO].tolist())))  # fmt: skip
+        if self._p_accel:
+            out.append((k["accel"], JointAngleBatch(ts[-1], name, "accel", ts,
+                                                    rows[:, m.ROW_ACCEL].tolist(),
+                                                    rows[:, m.ROW_R].tolist())))  # fmt: skip
+        ready = rows[:, m.ROW_THETA] == rows[:, m.ROW_THETA]  # θ not NaN
+        if not ready.all():  # the filter became ready within the batch
+            keep = np.flatnonzero(ready)
+            if not keep.size:
+                return out
+            ts, rows = [ts[i] for i in keep.tolist()], rows[keep]
+        if self._p_fused:
+            out.append((k["fused"], JointAngleBatch(ts[-1], name, "fused", ts,
+                                                    rows[:, m.ROW_THETA].tolist(),
+                                                    rows[:, m.ROW_P].tolist())))  # fmt: skip
+        if self._p_diag:
+            modes = rows[:, _ROW_MODE].astype(np.int64).tolist()
+            ys, nis, rs = (rows[:, c].tolist() for c in (m.ROW_Y, m.ROW_NIS, m.ROW_R))
             lo = 0
-            last = u.t_last
-            if ts[0] <= last:  # overlaps what this unit already gave: the rest only
-                while lo < len(ts) and ts[lo] <= last:
-                    lo += 1
-                rejected["time went backwards"] += lo
-            if lo == len(ts):
-                return ()
-            u.t_last = ts[-1]
-            if lo:
-                run(ts[lo:], b.acc_m_s2[lo:], b.gyr_rad_s[lo:])
-            else:
-                run(ts, b.acc_m_s2, b.gyr_rad_s)
-            out = calibs[:]
-            calibs.clear()
-            for j, _, _, _, _, _, _, jr in joints:
-                if jr.ts:
-                    out += _batches(j, jr, p_gyro, p_accel, p_fused, p_diag)
-                    jr.clear()
-            return out
-
-        def step(m: Any) -> Outputs:
-            if type(m) is ImuBatch:
-                return batch(m)
-            if m.t_ns <= u.t_last:  # the batch key gave this time already
-                rejected["time went backwards"] += 1
-                return ()
-            u.t_last = m.t_ns
-            return sample(m)
-
-        return step
+            for hi in range(1, len(ts) + 1):  # one message per run of one mode
+                if hi == len(ts) or modes[hi] != modes[lo]:
+                    diag = FilterDiagBatch(ts[hi - 1], name, "accel", MODES[modes[lo]],
+                                           ts[lo:hi], ys[lo:hi], nis[lo:hi], rs[lo:hi])  # fmt: skip
+                    out.append((k["diag"], diag))
+                    lo = hi
+        return out
 
     # --- camera -------------------------------------------------------------
 
@@ -854,12 +649,16 @@ class EstimationCore(Core):
                     "calibrated": j.calibrated,
                     "due": j.due_ns,
                     "filt": j.filt.snapshot(),
-                    "gyro": [j.gyro.theta, j.gyro.t_ns, j.gyro.rate],
+                    "gyro": [*j.g_f.tolist(), int(j.g_t[0])],
                 }
                 for n, j in self.joints.items()
             },
             "units": {
-                n: [u.t_prev, u.w_prev, u.th_int, [list(e) for e in (u.ring or ())], u.t_last]
+                n: {
+                    "integral": [*u.g_f.tolist(), int(u.g_t[0])],
+                    "ring": [list(e) for e in (u.ring or ())],
+                    "t_last": u.t_last,
+                }
                 for n, u in self._units.items()
             },
             "sup": self.sup.snapshot().decode(),
@@ -870,7 +669,7 @@ class EstimationCore(Core):
     def restore(self, state: bytes) -> None:
         d = msgspec.json.decode(state)
         self.now_ns = int(d["now_ns"])
-        self.latest.clear()  # in place: the units' steps hold it
+        self.latest.clear()
         self.latest.update(
             {u: (float(a), float(b), float(c)) for u, (a, b, c) in d["latest"].items()}
         )
@@ -878,19 +677,22 @@ class EstimationCore(Core):
             j = self.joints[n]
             j.mode = int(jd["mode"])
             j.calibrated = bool(jd["calibrated"])
-            j.due_ns = int(jd.get("due", -1))
+            j.due_ns = int(jd["due"])
             j.filt.restore(jd["filt"])
-            th, tn, rate = jd["gyro"]
-            j.gyro.theta, j.gyro.t_ns, j.gyro.rate = float(th), int(tn), float(rate)
-        for n, (tp, wp, ti, ring, *tl) in d.get("units", {}).items():
+            theta, rate, t = jd["gyro"]
+            j.g_f[:] = (theta, rate)
+            j.g_t[0] = t
+        for n, ud in d["units"].items():
             u = self._units[n]
-            u.t_prev, u.w_prev, u.th_int = int(tp), float(wp), float(ti)
-            u.t_last = int(tl[0]) if tl else -1
+            theta, rate, t = ud["integral"]
+            u.g_f[:] = (theta, rate)
+            u.g_t[0] = t
+            u.t_last = int(ud["t_last"])
             u.pending[0].clear()
             u.pending[1].clear()
             if u.ring is not None:
                 u.ring.clear()
-                u.ring.extend((int(a), float(b)) for a, b in ring)
+                u.ring.extend((int(a), float(b)) for a, b in ud["ring"])
         self.sup.restore(d["sup"].encode())
         self.rejected.clear()
         self.rejected.update(d["rejected"])

@@ -17,60 +17,61 @@ from collections.abc import Sequence
 from typing import Any
 
 import msgspec
+import numpy as np
 
-from operators.accel_angle import load_session
-from operators.joints import JointSpec, joint_specs, unit_axes
-from pipeline import keys, native
+from operators import method as m
+from operators.accel_angle import load_session, segment_angles
+from operators.joints import JointSpec, joint_specs
+from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import ImuSample, JointAngle
 from pipeline.session import Session
 
-#: ``Integrator.run`` compiled (operators/_kernel.c; None: the Python)
-kernel = native.load("operators._kernel")
-
 
 class Integrator:
-    """Eq. 2 for one joint: ``step(t_ns, rate) -> θ_g``."""
+    """Eq. 2 for one joint (method.eq2_integral): ``step(t_ns, rate) -> θ_g``.
+    Its state is two arrays: [θ_g, ω̃ held] and [time of the last sample]."""
 
-    __slots__ = ("rate", "t_ns", "theta")
+    __slots__ = ("g_f", "g_t")
 
     def __init__(self, theta0: float) -> None:
-        self.theta = theta0
-        self.t_ns = -1
-        self.rate = 0.0
+        self.g_f = np.array([theta0, 0.0])
+        self.g_t = np.array([-1], dtype=np.int64)
+
+    @property
+    def theta(self) -> float:
+        return float(self.g_f[0])
+
+    @property
+    def rate(self) -> float:
+        return float(self.g_f[1])
+
+    @property
+    def t_ns(self) -> int:
+        return int(self.g_t[0])
+
+    def set(self, theta: float, t_ns: int, rate: float) -> None:
+        self.g_f[:] = (theta, rate)
+        self.g_t[0] = t_ns
 
     def step(self, t_ns: int, rate: float) -> float:
-        if self.t_ns >= 0:
-            self.theta += self.rate * (t_ns - self.t_ns) * 1e-9
-        self.t_ns = t_ns
-        self.rate = rate
-        return self.theta
+        """One sample (a batch of one)."""
+        return self.run([t_ns], [rate])[0]
 
     def run(self, ts: Sequence[int], rates: Sequence[float]) -> list[float]:
-        """``step`` of consecutive samples (the same sums in the same order)."""
-        if kernel is not None:
-            out_c: tuple[list[float], float, int, float] = kernel.integrate(
-                ts, rates, self.theta, self.t_ns, self.rate
-            )
-            ths, self.theta, self.t_ns, self.rate = out_c
-            return ths
-        th, tp, rp = self.theta, self.t_ns, self.rate
-        out = []
-        for t, w in zip(ts, rates, strict=True):
-            if tp >= 0:
-                th += rp * (t - tp) * 1e-9
-            tp, rp = t, w
-            out.append(th)
-        self.theta, self.t_ns, self.rate = th, tp, rp
-        return out
+        """θ_g at each of consecutive samples."""
+        out = np.empty(len(ts))
+        m.eq2_integral(np.asarray(ts, dtype=np.int64), np.asarray(rates, dtype=np.float64),
+                       self.g_f, self.g_t, out)  # fmt: skip
+        result: list[float] = out.tolist()
+        return result
 
 
 class GyroIntegratorCore(Core):
     def __init__(self, name: str, session: Session) -> None:
         super().__init__(name)
         self.session = session
-        ax = unit_axes(session)
-        self._rot = {u: (a.i_rot, a.s_rot, a.v_rot) for u, a in ax.items()}
+        self._seg = segment_angles(session)
         self._joints: list[JointSpec] = list(joint_specs(session).values())
         self._int = {j.name: Integrator(j.rest_rad) for j in self._joints}
         self._w: dict[str, float] = {}
@@ -85,18 +86,16 @@ class GyroIntegratorCore(Core):
         return list(self._keys.values())
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        if not isinstance(msg, ImuSample) or msg.unit not in self._rot:
+        if not isinstance(msg, ImuSample) or msg.unit not in self._seg:
             self.rejected["unknown_unit"] += 1
             return ()
-        i, s, v = self._rot[msg.unit]
-        g = msg.gyr_rad_s
-        self._w[msg.unit] = s * g[i] if i >= 0 else v[0] * g[0] + v[1] * g[1] + v[2] * g[2]
+        self._w[msg.unit] = self._seg[msg.unit].rate(msg.gyr_rad_s)
         out = []
         for j in self._joints:
             if j.distal != msg.unit:
                 continue
             wp = self._w.get(j.proximal, 0.0) if j.proximal else 0.0
-            rate = j.c_p * wp + j.c_d * self._w[msg.unit]
+            rate = m.joint_combination(j.c_p, wp, j.c_d, self._w[msg.unit], 0.0)
             th = self._int[j.name].step(msg.t_ns, rate)
             out.append((self._keys[j.name], JointAngle(msg.t_ns, j.name, "gyro", th)))
         return out
@@ -108,8 +107,7 @@ class GyroIntegratorCore(Core):
     def restore(self, state: bytes) -> None:
         raw = msgspec.json.decode(state)
         for n, (th, t, r) in raw["int"].items():
-            g = self._int[n]
-            g.theta, g.t_ns, g.rate = float(th), int(t), float(r)
+            self._int[n].set(float(th), int(t), float(r))
         self._w = {k: float(v) for k, v in raw["w"].items()}
 
 

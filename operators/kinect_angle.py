@@ -6,7 +6,7 @@ Outputs: ``jf/{site}/{subject}/angle/{joint}/camera`` — JointAngle (rad) at th
          frame's capture time, ``var_rad2`` from the camera's noise per
          coordinate and the segment lengths (see ``camera_variance``).
 
-Eq. 1, θ = arccos(p1·p2 / (|p1||p2|)), on the two segment vectors projected
+Eq. 1 (method.eq1_angle), θ = arccos(p1·p2 / (|p1||p2|)), on the two segment vectors projected
 into the joint's plane of motion, signed by the rotation from p1 to p2 about
 the plane's normal, so that the result follows docs/contract.md §1: knee =
 φ_thigh − φ_shank (0 extended), ankle = φ_foot − φ_shank − 90° (segments
@@ -29,6 +29,10 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
+from operators import method
 from operators.accel_angle import load_session
 from operators.joints import JointSpec, joint_specs
 from pipeline import keys
@@ -60,24 +64,24 @@ def _norm(a: V) -> float:
     return math.sqrt(_dot(a, a))
 
 
-def eq1(p1: V, p2: V) -> float | None:
-    """Eq. 1: the angle between two vectors (None if one has zero length)."""
-    n = _norm(p1) * _norm(p2)
-    if n <= 1e-12:
-        return None
-    c = _dot(p1, p2) / n
-    return math.acos(1.0 if c > 1.0 else (-1.0 if c < -1.0 else c))
+def inclinations(
+    vectors: NDArray[np.float64], normals: NDArray[np.float64], up: V = UP
+) -> NDArray[np.float64]:
+    """φ of segment vectors (n × 3): Eq. 1 from "down" (−``up``) to each, in the
+    plane ⟂ its normal, signed about it (NaN: no length)."""
+    down = np.empty_like(vectors)
+    down[:] = (-up[0], -up[1], -up[2])
+    out = np.empty(len(vectors))
+    method.signed_in_plane(down, vectors, normals, out)
+    return out
 
 
-def signed_in_plane(p1: V, p2: V, normal: V) -> float | None:
-    """Eq. 1 on p1, p2 projected onto the plane ⟂ ``normal`` (unit), signed
-    positive when p1 turns to p2 about ``normal`` (right hand)."""
-    a = _sub(p1, _scale(normal, _dot(p1, normal)))
-    b = _sub(p2, _scale(normal, _dot(p2, normal)))
-    th = eq1(a, b)
-    if th is None:
-        return None
-    return th if _dot(_cross(a, b), normal) >= 0.0 else -th
+def _signed(p1: V, p2: V, normal: V) -> float | None:
+    """method.signed_in_plane of one pair (None: a vector without length)."""
+    out = np.empty(1)
+    method.signed_in_plane(np.array((p1,)), np.array((p2,)), np.array((normal,)), out)
+    th = float(out[0])
+    return None if th != th else th
 
 
 class Plane:
@@ -151,7 +155,7 @@ def joint_angle(spec: JointSpec, joints: dict[str, V], plane: Plane | None) -> C
     normal = plane.normal(spec.plane, spec.side)
     lengths = {spec.distal_segment: ld}
     if spec.c_p == 0.0 or not spec.proximal_segment:
-        th = signed_in_plane(_scale(plane.up, -1.0), pd, normal)
+        th = _signed(_scale(plane.up, -1.0), pd, normal)
         if th is None:
             return "zero_length"
         return CameraAngle(spec.c_d * th + spec.c_0, lengths)
@@ -162,7 +166,7 @@ def joint_angle(spec: JointSpec, joints: dict[str, V], plane: Plane | None) -> C
     if lp <= 1e-9:
         return "zero_length"
     lengths[spec.proximal_segment] = lp
-    th = signed_in_plane(pp, pd, normal)  # φ_d − φ_p
+    th = _signed(pp, pd, normal)  # φ_d − φ_p
     if th is None:
         return "zero_length"
     return CameraAngle(spec.c_d * th + spec.c_0, lengths)

@@ -59,9 +59,11 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+import numpy as np
 
+from operators import method
 from operators.joints import JointSpec, joint_specs
-from operators.kinect_angle import UP, V, body_plane, segment_vector, signed_in_plane
+from operators.kinect_angle import UP, V, body_plane, inclinations, segment_vector
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs, Presence
 from pipeline.messages import CalibState, SkeletonFrame, decode, encode
@@ -140,6 +142,7 @@ class SupervisorCore(Core):
         self.specs: dict[str, JointSpec] = joint_specs(session)
         self.watch = {j: JointWatch() for j in self.specs}
         self.store = Path(store_dir) / session.subject if (persist and store_dir) else None
+        self._timeout_ns = math.floor(self.p.frame_timeout_ms * 1e6)
         self._loaded = False
         self.alive: bool | None = None  # None: no liveliness seen
         self.last_frame_ns: int | None = None
@@ -254,17 +257,19 @@ class SupervisorCore(Core):
         self.alive = p.alive
 
     def camera_present(self, now_ns: int) -> bool:
-        if self.alive is False or self.last_frame_ns is None:
-            return False
-        return now_ns - self.last_frame_ns <= self.p.frame_timeout_ms * 1e6
+        return now_ns <= method.present_until(self.last_frame_ns, self.alive, self._timeout_ns)
+
+    def trusted(self, joint: str) -> bool:
+        """The camera may calibrate this joint: none of its units seems swapped."""
+        spec = self.specs[joint]
+        return spec.distal not in self.swapped and not (
+            spec.proximal and spec.proximal in self.swapped
+        )
 
     def mode_for(self, joint: str, now_ns: int) -> str:
-        if not self.camera_present(now_ns):
-            return "inertial"
-        spec = self.specs[joint]
-        if spec.distal in self.swapped or (spec.proximal and spec.proximal in self.swapped):
-            return "inertial"
-        return "calibrating"
+        if self.camera_present(now_ns) and self.trusted(joint):
+            return "calibrating"
+        return "inertial"
 
     def frame(self, f: SkeletonFrame, unit_theta: dict[str, float]) -> list[Verdict]:
         """Check one frame: a verdict per joint (the camera angle and its r when ok).
@@ -321,7 +326,7 @@ class SupervisorCore(Core):
             ref = self.lengths.get(seg)
             if ref is None:
                 return "learning_lengths"
-            if abs(L - ref) > self.p.length_tolerance_m:
+            if not method.length_ok(L, ref, self.p.length_tolerance_m):
                 return "segment_length"
         for u in (spec.distal, spec.proximal):
             if u and u in self.swapped:
@@ -349,30 +354,24 @@ class SupervisorCore(Core):
         seen: dict[str, float],
     ) -> None:
         tol = self.p.length_tolerance_m
-        phis: dict[str, float] = {}
-        normals: dict[tuple[str, str], V] = {}
-        uy = UP[1]
+        segs: list[str] = []
+        vectors: list[V] = []
+        normals: list[V] = []
         for seg in self._swap_segs:
             L, ref = seen.get(seg), self.lengths.get(seg)
-            if L is None or ref is None or abs(L - ref) > tol:
+            if L is None or ref is None or not method.length_ok(L, ref, tol):
                 continue  # not seen, lengths not learned yet, or a gross error
             v = segment_vector(joints, seg)
             if v is None:
                 continue
-            key = (plane_of(seg), side_of(seg))
-            n = normals.get(key)
-            if n is None:
-                n = normals[key] = plane.normal(*key)
-            # φ: the signed angle from "down" to v about n (n is horizontal, so
-            # this is Eq. 1 on v projected into the plane, as signed_in_plane does):
-            # atan2(n·(down × v), down·v) with down = −UP = (0, −1, 0)
-            if UP[0] == 0.0 and UP[2] == 0.0:
-                phis[seg] = math.atan2(uy * (n[2] * v[0] - n[0] * v[2]), -uy * v[1])
-            else:
-                down = (-UP[0], -UP[1], -UP[2])
-                th = signed_in_plane(down, v, n)
-                if th is not None:
-                    phis[seg] = th
+            segs.append(seg)
+            vectors.append(v)
+            normals.append(plane.normal(plane_of(seg), side_of(seg)))
+        if not segs:
+            return
+        # φ of each segment: Eq. 1 from "down" to it in its plane of motion
+        incl = inclinations(np.array(vectors), np.array(normals), UP)
+        phis = {seg: phi for seg, phi in zip(segs, incl.tolist(), strict=True) if phi == phi}
         if not phis:
             return
         buf = self._swap_buf
@@ -461,7 +460,9 @@ class SupervisorCore(Core):
         if result == "rejected":
             self.rejected["innovation"] += 1
             w.consecutive_rejects += 1
-            if w.consecutive_rejects >= self.p.max_consecutive_rejects and lengths_ok:
+            if method.reinitialise(
+                w.consecutive_rejects, self.p.max_consecutive_rejects, lengths_ok
+            ):
                 w.consecutive_rejects = 0
                 return True
         elif result == "fused":
@@ -499,6 +500,8 @@ class SupervisorCore(Core):
             if w.calib is None or c.last_calibrated_ns > w.calib.last_calibrated_ns:
                 w.calib = c
                 w.e_ref, w.e_ref_var, w.e_ref_ns = c.accel_offset_rad, c.accel_offset_var, c.t_ns
+                if c.recalibration_needed:  # a restart does not make the sensor right
+                    w.recal, w.reason = True, c.reason
 
     def _persist(self, c: CalibState) -> None:
         if self.store is None:
@@ -542,15 +545,26 @@ class SupervisorCore(Core):
                 if p_ee < (1.0 * DEG) ** 2:
                     w.e_ref, w.e_ref_var, w.e_ref_ns = x[2], p_ee, t_ns
             elif p_ee < (1.0 * DEG) ** 2:
-                dt = max(0.0, (t_ns - w.e_ref_ns) * 1e-9)
-                sig = math.sqrt(fp.q_e * dt + p_ee + w.e_ref_var)
-                lim = max(self.p.recal_offset_sigma * sig, self.p.recal_offset_min_deg * DEG)
-                if abs(x[2] - w.e_ref) > lim and not w.recal:
+                moved, lim = method.offset_moved(
+                    x[2],
+                    w.e_ref,
+                    var=p_ee,
+                    ref_var=w.e_ref_var,
+                    q_e=fp.q_e,
+                    dt_s=max(0.0, (t_ns - w.e_ref_ns) * 1e-9),
+                    n_sigma=self.p.recal_offset_sigma,
+                    min_rad=self.p.recal_offset_min_deg * DEG,
+                )
+                if moved and not w.recal:
                     w.recal = True
                     w.reason = (
                         f"accelerometer offset moved {math.degrees(x[2] - w.e_ref):+.1f} deg "
                         f"(limit {math.degrees(lim):.1f}): a displaced sensor?"
                     )
+        if w.recal and w.calib is not None and not w.calib.recalibration_needed:
+            # flagged (in inertial mode, say): into the file now, for a restart
+            w.calib = msgspec.structs.replace(w.calib, recalibration_needed=True, reason=w.reason)
+            self._persist(w.calib)
         period = self.p.publish_period_ms * 1e6
         if not (changed or force or t_ns - w.last_publish_ns >= period):
             return None
@@ -612,7 +626,8 @@ class SupervisorCore(Core):
         w.cu_pull = d
         w.cu_pos = max(w.cu_pos, d - allow)
         w.cu_neg = max(w.cu_neg, -d - allow)
-        if abs(d) - allow > self.p.recal_inertial_deg * DEG and not w.recal:
+        moved = method.pull_moved(d, allowance=allow, limit=self.p.recal_inertial_deg * DEG)
+        if moved and not w.recal:
             w.recal = True
             w.reason = (
                 f"inertial mode: the accelerometer's pull on the angle moved "

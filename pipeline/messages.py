@@ -34,8 +34,6 @@ from typing import Any, Literal, TypeVar
 import msgspec
 from msgspec import UNSET, Struct, UnsetType
 
-from pipeline import native
-
 Vec3 = tuple[float, float, float]
 
 #: The skeleton joint names (docs/contract.md §3): the 20 of the Kinect v1 skeleton in
@@ -51,11 +49,6 @@ Mode = Literal["calibrating", "inertial"]
 
 
 _isfinite = math.isfinite
-
-# a well-formed batch's checks in C (pipeline/_columns.c); the Python below
-# says what is wrong with the others (and is all there is with PURE_PYTHON)
-_c = native.load("pipeline._columns")
-_valid = None if _c is None else _c.valid
 
 
 def _finite(name: str, value: float) -> None:
@@ -238,10 +231,6 @@ class ImuBatch(Struct, frozen=True, gc=False):
     gyr_rad_s: list[Vec3]
 
     def __post_init__(self) -> None:
-        if _valid is not None and _valid(
-            self.ts_ns, self.t_ns, MAX_BATCH, (), (), (self.acc_m_s2, self.gyr_rad_s)
-        ):
-            return
         _columns(
             "ImuBatch",
             self.ts_ns,
@@ -274,10 +263,6 @@ class JointAngleBatch(Struct, frozen=True, gc=False):
     var_rad2: list[float] = []
 
     def __post_init__(self) -> None:
-        if _valid is not None and _valid(
-            self.ts_ns, self.t_ns, MAX_BATCH, (self.angle_rad,), (self.var_rad2,), ()
-        ):
-            return
         _columns(
             "JointAngleBatch",
             self.ts_ns,
@@ -318,15 +303,6 @@ class FilterDiagBatch(Struct, frozen=True, gc=False):
     rejected: list[bool] = []
 
     def __post_init__(self) -> None:
-        if (
-            _valid is not None
-            and len(self.rejected) in (0, len(self.ts_ns))
-            and _valid(
-                self.ts_ns, self.t_ns, MAX_BATCH, (self.innovation_rad, self.nis, self.r_rad2),
-                (), (),
-            )
-        ):  # fmt: skip
-            return
         _columns(
             "FilterDiagBatch",
             self.ts_ns,

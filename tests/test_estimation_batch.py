@@ -82,8 +82,8 @@ def test_overlapping_samples_are_stepped_once() -> None:
 
 @pytest.mark.parametrize("mode", [0, 1, 2, 3])
 def test_the_filter_over_a_batch_equals_it_step_by_step(mode: int) -> None:
-    """``JointFilter.steps`` (the batch path and the replay after a late frame)
-    and ``step_accel`` (one sample) are two writings of one step: bit-equal."""
+    """``JointFilter.steps`` over batches and ``step`` (a batch of one) give
+    the same numbers, in every mode."""
     import math
     import random
 
@@ -98,14 +98,14 @@ def test_the_filter_over_a_batch_equals_it_step_by_step(mode: int) -> None:
     for _ in range(300):
         t += rnd.randint(800_000, 1_200_000)
         rows.append((t, rnd.gauss(0, 1), math.sin(t * 1e-9), 1e-3 * rnd.random()))
-    out: tuple[list[float], list[float], list[float], list[float]] = ([], [], [], [])
+    got = []
     for lo in range(0, 300, 37):
         chunk = rows[lo : lo + 37]
-        a.steps(*zip(*chunk, strict=True), out)  # type: ignore[arg-type]
+        got += a.steps(*zip(*chunk, strict=True)).tolist()
     want = []
     for row in rows:
-        b.step_accel(*row)
-        want.append((b.th, b.p00, b.last_y, b.last_nis))
-    assert list(zip(*out, strict=True)) == want
+        b.step(*row)
+        want.append([b.th, b.p00, b.last_y, b.last_nis])
+    assert got == want
     assert a.state() == b.state()
     assert a.snapshot() == b.snapshot()

@@ -1,15 +1,16 @@
-"""Eq. 1-5 against hand-computed values."""
+"""Eq. 1-5 (operators/method.py) against hand-computed values."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from operators.accel_angle import eq3_alpha, eq3_atan2, eq4_variance, eq5_residual
 from operators.gyro_integrator import Integrator
 from operators.joints import joint_specs
-from operators.kinect_angle import KinectAngleCore, eq1
+from operators.kinect_angle import KinectAngleCore
+from operators.method import eq1_angle, eq3_alpha, eq3_atan2, eq4_variance, eq5_residual
 from pipeline.messages import SkeletonFrame
 from pipeline.session import Joint, Session, Unit
 
@@ -40,11 +41,11 @@ def test_eq3_atan2_form() -> None:
 
 
 def test_eq5_and_eq4() -> None:
-    assert eq5_residual((0.0, 0.9 * G, 0.0), G) == pytest.approx(0.1)
-    assert eq5_residual((0.6 * G, 0.0, 0.8 * G), G) == pytest.approx(0.0, abs=1e-15)
+    assert eq5_residual(0.0, 0.9 * G, 0.0, G) == pytest.approx(0.1)
+    assert eq5_residual(0.6 * G, 0.0, 0.8 * G, G) == pytest.approx(0.0, abs=1e-15)
     # r + λ(exp(β|r_i|) − 1)/exp(β) with r=0.01, λ=2, β=3, r_i=−0.5 (hand: 0.356686...)
-    assert eq4_variance(0.01, 2.0, 3.0, -0.5) == pytest.approx(0.35668618356113174, rel=1e-12)
-    assert eq4_variance(0.01, 2.0, 3.0, 0.0) == 0.01
+    assert eq4_variance(-0.5, 0.01, 2.0, 3.0) == pytest.approx(0.35668618356113174, rel=1e-12)
+    assert eq4_variance(0.0, 0.01, 2.0, 3.0) == 0.01
 
 
 def test_eq2_over_irregular_intervals() -> None:
@@ -56,9 +57,12 @@ def test_eq2_over_irregular_intervals() -> None:
 
 
 def test_eq1_hand_values() -> None:
+    def eq1(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+        return float(eq1_angle(np.array(a), np.array(b)))
+
     assert eq1((1.0, 0.0, 0.0), (0.0, 2.0, 0.0)) == pytest.approx(math.pi / 2)
     assert eq1((1.0, 1.0, 0.0), (1.0, 0.0, 0.0)) == pytest.approx(math.pi / 4)
-    assert eq1((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)) is None
+    assert math.isnan(eq1((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
 
 
 def _session() -> Session:

@@ -1,0 +1,600 @@
+"""The paper's method, each equation written once (Bó, Hayashibe & Poignet 2011).
+
+Every equation of docs/contract.md §1 is one function here, with its number beside it.
+The cores (accel-angle, gyro-integrator, kinect-angle, the estimation) and the
+calibration supervisor call these functions and hold no arithmetic of their own.
+
+| what | function |
+|---|---|
+| Eq. 1, camera joint angle | ``eq1_angle`` (``signed_in_plane``: projected, signed) |
+| Eq. 2, gyro angle | ``eq2_step`` (per sample ``eq2_sample``, a column ``eq2_integral``) |
+| Eq. 3, accelerometer angle | ``eq3_alpha`` (the paper's form), ``eq3_atan2`` |
+| Eq. 5, acceleration residual | ``eq5_residual`` |
+| Eq. 4, adaptive accelerometer variance | ``eq4_variance`` |
+| a unit's inputs to the fusion (Eq. 3-5, ω) | ``unit_columns`` |
+| the joint combination θ = c_p·φ_p + c_d·φ_d + c_0 | ``joint_combination``, ``joint_variance`` |
+| Eq. 6, process model with gyro bias | ``eq6_predict`` |
+| the accelerometer and camera corrections | ``innovation``, ``correct`` |
+| the camera's innovation gate | ``filter_entry`` (``K_CAMERA``) |
+| the supervisor's decisions | ``present_until``, ``filter_mode``, ``reinitialise``, |
+| | ``length_ok``, ``offset_moved``, ``pull_moved`` |
+
+Arrays in, arrays out: a single sample is a batch of one. The filter's state is
+data, not objects: per joint a float vector ``x`` (the slots ``TH`` … ``W``, then
+the last correction's diagnostics), an int vector ``c`` (time, readiness,
+mode, history length) and the history, ``h_i`` (int columns) and ``h_f``
+(the inputs and the state after each entry). The scans over them
+(``filter_steps``, ``joint_steps``, ``filter_camera``, ``filter_initialise``)
+are compiled by numba from this source (``cache=True``: compiled once per
+machine, loaded afterwards); ``NUMBA_DISABLE_JIT=1`` runs the same source as
+Python (tests/test_estimation_method.py does).
+
+The filter, per joint, x = [θ, b_ω, e_θ], one step of length T (the real,
+irregular interval), ω̃ the rate held from the sample that opens it:
+
+    predict  x⁻ = F x + [ω̃·T, 0, 0]ᵀ   F = [[1, −T, 0], [0, 1, 0], [0, 0, 1]]   (Eq. 6)
+             P⁻ = F P Fᵀ + diag(q_θ, q_b, q_e)·T
+    accel    z = θ_a (Eq. 3), H = [1, 0, −1], R = r(f) (Eq. 4)
+    camera   z = θ_k (Eq. 1), H = [1, 0, 0],  R = r_k; refused when y²/S > gate
+
+Held states (inertial modes) get a zero gain, P⁺ = (I−KH)P(I−KH)ᵀ + KRKᵀ with
+that reduced K (a Schmidt "consider" update), so their uncertainty still
+widens θ's. operators/kalman.py says what the modes hold and how late frames
+are fused through the history.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+F = TypeVar("F", bound=Callable[..., Any])
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+
+def compiled(fn: F) -> F:
+    """``fn`` compiled by numba in nopython mode, cached on disk (the same
+    Python source runs as is with NUMBA_DISABLE_JIT=1)."""
+    return cast(F, numba.njit(cache=True, nogil=True)(fn))
+
+
+TAU = 2.0 * math.pi
+#: Eq. 4's exponent is capped here: beyond it the accelerometer already has no
+#: weight, and an absurd |f| (a spike of hundreds of g) must not overflow.
+EXP_CAP = 60.0
+
+# --- the filter's state vector x (float64) -----------------------------------------------
+TH, B, E = 0, 1, 2  # θ (rad), b_ω (rad/s), e_θ (rad)
+P00, P01, P02, P11, P12, P22 = 3, 4, 5, 6, 7, 8  # P, symmetric
+PULL = 9  # Σ k_θ·y of the accelerometer corrections (the supervisor's inertial test)
+W = 10  # ω̃ held from the last sample (Eq. 6's ω̃⁽ᵏ⁻¹⁾)
+#: the slots kept after each history entry (the state a late frame rolls back to)
+NS = 11
+LAST_Y, LAST_NIS, LAST_R = 11, 12, 13  # the last correction: innovation, y²/S, R
+NX = 14
+
+# --- the filter's int vector c -------------------------------------------------------------
+T_NS = 0  # the filter's time (ns)
+READY = 1  # 1 once initialised
+MODE = 2  # the mode new samples are stepped in
+N_HIST = 3  # entries used in the history
+REJECTED = 4  # 1: the last correction was a camera frame refused by the gate
+NC = 5
+
+# --- history: h_i (int64) columns, h_f (float64) columns ----------------------------------
+H_T, H_KIND, H_MODE, H_T_AFTER = 0, 1, 2, 3
+NHI = 4
+H_W, H_Z, H_R = 0, 1, 2
+H_AFTER = 3  # h_f[k, H_AFTER:] = x[:NS] after entry k
+NHF = H_AFTER + NS
+
+# history entry kinds
+K_IMU = 0  # a sample with its accelerometer correction
+K_PREDICT = 1  # a sample without a correction (Eq. 6 only)
+K_CAMERA = 2  # a camera frame, fused
+K_CAMERA_REFUSED = 3  # a camera frame refused by the innovation gate
+K_INIT = 4  # the initialisation (θ from the camera or the resting pose)
+
+# modes (the supervisor's decision, ``filter_mode``)
+CALIBRATING = 0  # b_ω and e_θ estimated
+INERTIAL = 1  # e_θ held, b_ω held unless q_b_inertial > 0
+INERTIAL_UNCALIBRATED = 2  # never calibrated: e_θ held, b_ω estimated
+HELD = 3  # no online calibration: both held always
+# columns of the per-mode parameters q (4 × 5)
+Q_TH, Q_B, Q_E, HOLD_B, HOLD_E = 0, 1, 2, 3, 4
+
+# camera results (``filter_camera``)
+FUSED, REFUSED, TOO_LATE = 0, 1, 2
+
+# --- a joint's rows (``joint_steps``): one per sample of its distal unit --------------------
+ROW_GYRO, ROW_ACCEL, ROW_R, ROW_THETA, ROW_P, ROW_Y, ROW_NIS = 0, 1, 2, 3, 4, 5, 6
+NROW = 7
+
+
+# --- Eq. 1 -----------------------------------------------------------------------------------
+
+
+@compiled
+def eq1_angle(p1: F64, p2: F64) -> float:
+    """Eq. 1: θ = arccos(p1·p2 / (|p1||p2|)) of two 3-vectors (NaN when one
+    has no length; the cosine clipped to [−1, 1])."""
+    n = math.sqrt(p1[0] * p1[0] + p1[1] * p1[1] + p1[2] * p1[2]) * math.sqrt(
+        p2[0] * p2[0] + p2[1] * p2[1] + p2[2] * p2[2]
+    )
+    if n <= 1e-12:
+        return math.nan
+    cos = (p1[0] * p2[0] + p1[1] * p2[1] + p1[2] * p2[2]) / n
+    return math.acos(min(max(cos, -1.0), 1.0))
+
+
+@compiled
+def signed_in_plane(p1: F64, p2: F64, normal: F64, out: F64) -> None:
+    """Eq. 1 on each row's p1, p2 projected onto the plane ⟂ its ``normal``
+    (a unit vector), signed positive when p1 turns to p2 about the normal
+    (right hand); rows of n × 3 arrays, NaN where a projection has no length."""
+    a = np.empty(3)
+    b = np.empty(3)
+    for i in range(p1.shape[0]):
+        n = normal[i]
+        da = p1[i, 0] * n[0] + p1[i, 1] * n[1] + p1[i, 2] * n[2]
+        db = p2[i, 0] * n[0] + p2[i, 1] * n[1] + p2[i, 2] * n[2]
+        for k in range(3):
+            a[k] = p1[i, k] - n[k] * da
+            b[k] = p2[i, k] - n[k] * db
+        th = eq1_angle(a, b)
+        # the sign: (a × b)·n
+        turn = (
+            (a[1] * b[2] - a[2] * b[1]) * n[0]
+            + (a[2] * b[0] - a[0] * b[2]) * n[1]
+            + (a[0] * b[1] - a[1] * b[0]) * n[2]
+        )
+        out[i] = th if turn >= 0.0 else -th
+
+
+# --- Eq. 2-5 and the joint combination, per element ------------------------------------------
+
+
+@compiled
+def eq2_step(theta: float, rate: float, T: float) -> float:
+    """Eq. 2 over one interval: θ_g + ω̃·T (the rate of the sample that opens it)."""
+    return theta + rate * T
+
+
+@compiled
+def eq3_alpha(f_along: float, f_normal: float, g: float, alpha: float) -> float:
+    """Eq. 3, the paper's form: θ_a = α·arccos(f_x/|g|) + (1−α)·arcsin(f_z/|g|),
+    the arguments clipped to [−1, 1] (a ±2 % scale error must not give NaN),
+    the arccos signed by f_normal (arccos alone cannot tell +φ from −φ)."""
+    ca = min(max(f_along / g, -1.0), 1.0)
+    cn = min(max(f_normal / g, -1.0), 1.0)
+    ac = math.acos(ca)
+    if f_normal < 0.0:
+        ac = -ac
+    return alpha * ac + (1.0 - alpha) * math.asin(cn)
+
+
+@compiled
+def eq3_atan2(f_along: float, f_normal: float) -> float:
+    """Eq. 3 in its atan2 form: φ = atan2(f_normal, f_along), exact for any φ
+    when only gravity acts."""
+    return math.atan2(f_normal, f_along)
+
+
+@compiled
+def eq5_residual(fx: float, fy: float, fz: float, g: float) -> float:
+    """Eq. 5: r_i(f) = (|g| − |f|) / |g|."""
+    return (g - math.sqrt(fx * fx + fy * fy + fz * fz)) / g
+
+
+@compiled
+def eq4_variance(ri: float, r: float, lam: float, beta: float) -> float:
+    """Eq. 4: r(f) = r + λ·(exp(β·|r_i(f)|) − 1)/exp(β), the exponent capped at
+    EXP_CAP."""
+    return r + lam * (math.exp(min(beta * abs(ri), EXP_CAP)) - 1.0) / math.exp(beta)
+
+
+@compiled
+def joint_combination(c_p: float, x_p: float, c_d: float, x_d: float, c_0: float) -> float:
+    """A joint from its two segments (docs/contract.md §1): θ = c_p·φ_p + c_d·φ_d + c_0;
+    with c_0 = 0 the joint's rate from the units' rates. A segment without a
+    unit (the upright trunk, an inclination) has x_p = 0."""
+    return c_p * x_p + c_d * x_d + c_0
+
+
+@compiled
+def joint_variance(c_p: float, r_p: float, c_d: float, r_d: float) -> float:
+    """The variance of ``joint_combination`` of two independent angles."""
+    return c_p * c_p * r_p + c_d * c_d * r_d
+
+
+# --- a unit's columns -----------------------------------------------------------------------
+
+
+@compiled
+def unit_columns(
+    acc: F64,
+    gyr: F64,
+    along: F64,
+    normal: F64,
+    rotation: F64,
+    alpha: float,
+    atan2_form: bool,
+    g: float,
+    r: float,
+    lam: float,
+    beta: float,
+    phi_out: F64,
+    r_out: F64,
+    w_out: F64,
+) -> None:
+    """A unit's inputs to the fusion, per sample (rows of ``acc``, ``gyr``):
+    its segment's inclination φ (Eq. 3 on the projections of f on the
+    segment's along and normal axes), the variance r(f) (Eq. 5, Eq. 4) and the
+    rate ω about its rotation axis. Signed sensor axes are unit vectors here
+    (a projection on one is the component, exactly)."""
+    for i in range(acc.shape[0]):
+        fx, fy, fz = acc[i, 0], acc[i, 1], acc[i, 2]
+        f_along = along[0] * fx + along[1] * fy + along[2] * fz
+        f_normal = normal[0] * fx + normal[1] * fy + normal[2] * fz
+        if atan2_form:
+            phi_out[i] = eq3_atan2(f_along, f_normal)
+        else:
+            phi_out[i] = eq3_alpha(f_along, f_normal, g, alpha)
+        r_out[i] = eq4_variance(eq5_residual(fx, fy, fz, g), r, lam, beta)
+        w_out[i] = rotation[0] * gyr[i, 0] + rotation[1] * gyr[i, 1] + rotation[2] * gyr[i, 2]
+
+
+@compiled
+def eq2_sample(g_f: F64, g_t: I64, t: int, rate: float) -> float:
+    """Eq. 2 up to a new sample at ``t``, whose ``rate`` is held from it on;
+    returns θ_g at ``t``. The integral's state: ``g_f`` = [θ_g, ω̃ held],
+    ``g_t`` = [time of the last sample] (−1: none yet)."""
+    if g_t[0] >= 0:
+        g_f[0] = eq2_step(g_f[0], g_f[1], (t - g_t[0]) * 1e-9)
+    g_t[0] = t
+    g_f[1] = rate
+    return float(g_f[0])
+
+
+@compiled
+def eq2_integral(ts: I64, rates: F64, g_f: F64, g_t: I64, out: F64) -> None:
+    """Eq. 2 over consecutive samples: ``out[i]`` = θ_g at ``ts[i]``."""
+    for i in range(ts.shape[0]):
+        out[i] = eq2_sample(g_f, g_t, ts[i], rates[i])
+
+
+# --- the filter -------------------------------------------------------------------------------
+
+
+@compiled
+def wrap(y: float) -> float:
+    """An angle's innovation taken modulo a turn, into [−π, π]."""
+    if -math.pi <= y <= math.pi:
+        return y
+    return y - TAU * float(np.rint(y / TAU))
+
+
+@compiled
+def eq6_predict(x: F64, T: float, q_th: float, q_b: float, q_e: float) -> None:
+    """Eq. 6: θ⁽ᵏ⁾ = θ⁽ᵏ⁻¹⁾ + (ω̃⁽ᵏ⁻¹⁾ − b_ω⁽ᵏ⁻¹⁾)·T (Eq. 2 with the bias taken
+    off), b_ω and e_θ random walks: P⁻ = F P Fᵀ + diag(q_θ, q_b, q_e)·T."""
+    x[TH] = eq2_step(x[TH], x[W] - x[B], T)
+    p01, p11 = x[P01], x[P11]
+    x[P00] += T * (T * p11 - 2.0 * p01 + q_th)
+    x[P01] = p01 - T * p11
+    x[P02] -= T * x[P12]
+    x[P11] = p11 + q_b * T
+    x[P22] += q_e * T
+
+
+@compiled
+def innovation(x: F64, h: float, z: float, r: float) -> tuple[float, float]:
+    """A scalar measurement z of H x with H = [1, 0, h] (the accelerometer:
+    h = −1, it measures θ − e_θ; the camera: h = 0) and variance R = r:
+    (y, S) = (z − H x wrapped, H P Hᵀ + R)."""
+    v0 = x[P00] + h * x[P02]
+    v2 = x[P02] + h * x[P22]
+    return wrap(z - x[TH] - h * x[E]), v0 + h * v2 + r
+
+
+@compiled
+def correct(x: F64, h: float, y: float, S: float, hold_b: bool, hold_e: bool) -> float:
+    """The correction with H = [1, 0, h]: x += K y, P ← (I−KH)P(I−KH)ᵀ + K R Kᵀ,
+    K = P Hᵀ / S with a held state's gain zeroed (the consider update; with
+    nothing held it is the optimal P − K H P). Returns k_θ."""
+    v0 = x[P00] + h * x[P02]
+    v1 = x[P01] + h * x[P12]
+    v2 = x[P02] + h * x[P22]
+    k0 = v0 / S
+    k1 = 0.0 if hold_b else v1 / S
+    k2 = 0.0 if hold_e else v2 / S
+    x[TH] += k0 * y
+    x[B] += k1 * y
+    x[E] += k2 * y
+    # P − k vᵀ − v kᵀ + S k kᵀ, the six entries of the symmetric matrix
+    x[P00] += k0 * (S * k0 - 2.0 * v0)
+    x[P01] += S * k0 * k1 - k0 * v1 - v0 * k1
+    x[P02] += S * k0 * k2 - k0 * v2 - v0 * k2
+    x[P11] += k1 * (S * k1 - 2.0 * v1)
+    x[P12] += S * k1 * k2 - k1 * v2 - v1 * k2
+    x[P22] += k2 * (S * k2 - 2.0 * v2)
+    return float(k0)
+
+
+@compiled
+def filter_entry(
+    x: F64, c: I64, q: F64, gate: float, t: int, kind: int, mode: int, w: float, z: float, r: float
+) -> int:
+    """One history entry stepped from the current state, in its ``mode``:
+    Eq. 6 up to ``t``, then the entry's correction. A sample's rate ``w`` is
+    held from it on; a camera frame is refused when its y²/S exceeds ``gate``
+    (the innovation gate). Returns the entry's kind (a camera frame's
+    decided again)."""
+    T = (t - c[T_NS]) * 1e-9
+    if T > 0.0:
+        eq6_predict(x, T, q[mode, Q_TH], q[mode, Q_B], q[mode, Q_E])
+        c[T_NS] = t
+    hold_b, hold_e = q[mode, HOLD_B] != 0.0, q[mode, HOLD_E] != 0.0
+    if kind in (K_IMU, K_PREDICT):
+        x[W] = w
+        if kind == K_IMU:
+            y, S = innovation(x, -1.0, z, r)
+            x[PULL] += correct(x, -1.0, y, S, hold_b, hold_e) * y
+            x[LAST_Y], x[LAST_NIS], x[LAST_R] = y, y * y / S, r
+            c[REJECTED] = 0
+        return kind
+    if kind in (K_CAMERA, K_CAMERA_REFUSED):
+        y, S = innovation(x, 0.0, z, r)
+        x[LAST_Y], x[LAST_NIS], x[LAST_R] = y, y * y / S, r
+        if y * y / S > gate:
+            c[REJECTED] = 1
+            return K_CAMERA_REFUSED
+        correct(x, 0.0, y, S, hold_b, hold_e)
+        c[REJECTED] = 0
+        return K_CAMERA
+    return kind
+
+
+@compiled
+def _keep_state(x: F64, c: I64, h_i: I64, h_f: F64, k: int) -> None:
+    h_i[k, H_T_AFTER] = c[T_NS]
+    h_f[k, H_AFTER:] = x[:NS]
+
+
+@compiled
+def _restore_state(x: F64, c: I64, h_i: I64, h_f: F64, k: int) -> None:
+    c[T_NS] = h_i[k, H_T_AFTER]
+    x[:NS] = h_f[k, H_AFTER:]
+
+
+@compiled
+def _put(
+    h_i: I64, h_f: F64, k: int, t: int, kind: int, mode: int, w: float, z: float, r: float
+) -> None:
+    h_i[k, H_T], h_i[k, H_KIND], h_i[k, H_MODE] = t, kind, mode
+    h_f[k, H_W], h_f[k, H_Z], h_f[k, H_R] = w, z, r
+
+
+@compiled
+def filter_scan(x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, lo: int) -> None:
+    """Step the history entries from ``lo`` on from the current state, each in
+    its own mode (a camera frame decided again), keeping the state after each:
+    the replay after a late frame or an initialisation."""
+    for k in range(lo, c[N_HIST]):
+        kind = filter_entry(x, c, q, gate, h_i[k, H_T], h_i[k, H_KIND], h_i[k, H_MODE],
+                            h_f[k, H_W], h_f[k, H_Z], h_f[k, H_R])  # fmt: skip
+        h_i[k, H_KIND] = kind
+        _keep_state(x, c, h_i, h_f, k)
+
+
+@compiled
+def trim(c: I64, h_i: I64, h_f: F64, limit: int, keep_base: bool) -> None:
+    """Drop history entries before ``limit``. ``keep_base``: keep the last entry
+    at or before it, the state a frame captured at ``limit`` rolls back to."""
+    n = c[N_HIST]
+    k = 0
+    while k < n and h_i[k, H_T] < limit:
+        k += 1
+    if keep_base and k > 0 and (k == n or h_i[k, H_T] > limit):
+        k -= 1
+    if k == 0:
+        return
+    for j in range(n - k):
+        h_i[j] = h_i[j + k]
+        h_f[j] = h_f[j + k]
+    c[N_HIST] = n - k
+
+
+@compiled
+def _append_sample(
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, t: int, kind: int, w: float,
+    z: float, r: float, history_ns: int,
+) -> None:  # fmt: skip
+    """A new sample: into the history, stepped when the filter is ready (else
+    only its rate held, and history older than ``history_ns`` dropped)."""
+    n = c[N_HIST]
+    mode = c[MODE]
+    _put(h_i, h_f, n, t, kind, mode, w, z, r)
+    c[N_HIST] = n + 1
+    if c[READY]:
+        filter_entry(x, c, q, gate, t, kind, mode, w, z, r)
+        _keep_state(x, c, h_i, h_f, n)
+    else:
+        x[W] = w
+        if h_i[0, H_T] < t - history_ns:
+            trim(c, h_i, h_f, t - history_ns, False)
+
+
+@compiled
+def _trim_due(c: I64, h_i: I64, h_f: F64, history_ns: int) -> None:
+    """Trim amortised: only once the history spans twice ``history_ns``
+    (``filter_camera`` decides what is too late as if trimmed at every step)."""
+    if c[READY] and c[N_HIST] > 0 and h_i[0, H_T] < c[T_NS] - 2 * history_ns:
+        trim(c, h_i, h_f, c[T_NS] - history_ns, True)
+
+
+@compiled
+def filter_steps(
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, history_ns: int,
+    ts: I64, ws: F64, zs: F64, rs: F64, out: F64,
+) -> None:  # fmt: skip
+    """New samples of one joint's filter (``zs[i]`` NaN: no correction), in its
+    current mode; ``out[i]`` = θ, P_θθ, y, NIS after sample i. The history must
+    have room for them (kalman.JointFilter makes it)."""
+    for i in range(ts.shape[0]):
+        kind = K_PREDICT if math.isnan(zs[i]) else K_IMU
+        _append_sample(x, c, h_i, h_f, q, gate, ts[i], kind, ws[i], zs[i], rs[i], history_ns)
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = x[TH], x[P00], x[LAST_Y], x[LAST_NIS]
+    _trim_due(c, h_i, h_f, history_ns)
+
+
+@compiled
+def joint_steps(
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, history_ns: int,
+    ts: I64, phi: F64, r: F64, w: F64, lo: int, hi: int,
+    phi_p: float, r_p: float, w_p: float, c_p: float, c_d: float, c_0: float,
+    g_f: F64, g_t: I64, rows: F64,
+) -> None:  # fmt: skip
+    """One joint over samples ``lo:hi`` of its distal unit's columns (φ, r, ω),
+    the proximal unit's latest (φ_p, r_p, ω_p) held: the joint combination of
+    the angles, rates and variances, Eq. 2 of the joint's rate, the filter
+    (Eq. 6 and the accelerometer correction, when ready). ``rows[i]``: θ_g,
+    θ_a, r, θ (NaN: not ready), P_θθ, y, NIS (see ROW_*)."""
+    for i in range(lo, hi):
+        theta_a = joint_combination(c_p, phi_p, c_d, phi[i], c_0)
+        rate = joint_combination(c_p, w_p, c_d, w[i], 0.0)
+        r_j = joint_variance(c_p, r_p, c_d, r[i])
+        rows[i, ROW_GYRO] = eq2_sample(g_f, g_t, ts[i], rate)
+        _append_sample(x, c, h_i, h_f, q, gate, ts[i], K_IMU, rate, theta_a, r_j, history_ns)
+        rows[i, ROW_ACCEL], rows[i, ROW_R] = theta_a, r_j
+        rows[i, ROW_THETA] = x[TH] if c[READY] else np.nan
+        rows[i, ROW_P], rows[i, ROW_Y], rows[i, ROW_NIS] = x[P00], x[LAST_Y], x[LAST_NIS]
+    _trim_due(c, h_i, h_f, history_ns)
+
+
+@compiled
+def filter_camera(
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, history_ns: int,
+    t: int, z: float, r: float, own: F64,
+) -> int:  # fmt: skip
+    """A camera angle captured at ``t`` (a ready filter; the history must have
+    room for one more entry). On time (not before the filter's time): fused or
+    refused there. Late: the state rolls back to the entry at or before ``t``,
+    the frame is decided there and the later entries are stepped again, so a
+    late frame gives what an on-time one would have. Older than
+    ``history_ns`` before the filter's time: TOO_LATE. ``own`` = the frame's
+    (y, y²/S)."""
+    n = c[N_HIST]
+    k = n  # where the entry goes
+    if t < c[T_NS]:
+        times = h_i[:n, H_T]
+        base = int(np.searchsorted(times, c[T_NS] - history_ns, side="right")) - 1
+        first = times[base] if base >= 0 else times[0]
+        k = int(np.searchsorted(times, t, side="right"))
+        if n == 0 or t < first or k == 0:
+            return TOO_LATE
+        _restore_state(x, c, h_i, h_f, k - 1)
+        for j in range(n, k, -1):  # room at k
+            h_i[j] = h_i[j - 1]
+            h_f[j] = h_f[j - 1]
+    mode = c[MODE]
+    _put(h_i, h_f, k, t, K_CAMERA, mode, 0.0, z, r)
+    c[N_HIST] = n + 1
+    kind = filter_entry(x, c, q, gate, t, K_CAMERA, mode, 0.0, z, r)
+    own[0], own[1] = x[LAST_Y], x[LAST_NIS]
+    h_i[k, H_KIND] = kind
+    _keep_state(x, c, h_i, h_f, k)
+    filter_scan(x, c, h_i, h_f, q, gate, k + 1)
+    return FUSED if kind == K_CAMERA else REFUSED
+
+
+@compiled
+def filter_initialise(
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float,
+    t: int, theta: float, p_theta: float, b: float, p_b: float, e: float, p_e: float, w: float,
+) -> None:  # fmt: skip
+    """θ and its variance from the camera or the resting pose at ``t``; b_ω,
+    e_θ and theirs from the last calibration. The rate in force at ``t`` is
+    the last sample's at or before it (else ``w``, NaN: the one held). Entries
+    after ``t`` are stepped again from this state; the history before it goes."""
+    n = c[N_HIST]
+    w0 = x[W] if math.isnan(w) else w
+    later = n
+    for k in range(n):
+        if h_i[k, H_T] > t:
+            later = k
+            break
+        if h_i[k, H_KIND] == K_IMU or h_i[k, H_KIND] == K_PREDICT:
+            w0 = h_f[k, H_W]
+    x[:] = 0.0
+    x[TH], x[B], x[E], x[W] = theta, b, e, w0
+    x[P00], x[P11], x[P22] = p_theta, p_b, p_e
+    c[T_NS], c[READY], c[REJECTED] = t, 1, 0
+    for j in range(n - later):  # the later entries to 1..
+        h_i[1 + j] = h_i[later + j]
+        h_f[1 + j] = h_f[later + j]
+    _put(h_i, h_f, 0, t, K_INIT, c[MODE], w0, 0.0, 0.0)
+    _keep_state(x, c, h_i, h_f, 0)
+    c[N_HIST] = 1 + n - later
+    filter_scan(x, c, h_i, h_f, q, gate, 1)
+
+
+# --- the supervisor's decisions (the paper's experimental flow) ------------------------------
+
+
+def present_until(last_frame_ns: int | None, alive: bool | None, timeout_ns: int) -> int:
+    """The camera is present while the message time is at or before this (−1:
+    absent): its liveliness not known gone and a frame captured within the
+    timeout."""
+    if alive is False or last_frame_ns is None:
+        return -1
+    return last_frame_ns + timeout_ns
+
+
+def filter_mode(*, held: bool, calibrate: bool, calibrated: bool) -> int:
+    """A joint's filter mode: HELD without online calibration; CALIBRATING
+    while the camera is present and trusted for it (``calibrate``); else
+    INERTIAL, or INERTIAL_UNCALIBRATED for a joint never calibrated (e_θ is
+    unobservable from the accelerometer, b_ω is not)."""
+    if held:
+        return HELD
+    if calibrate:
+        return CALIBRATING
+    return INERTIAL if calibrated else INERTIAL_UNCALIBRATED
+
+
+def reinitialise(consecutive_rejects: int, max_rejects: int, lengths_ok: bool) -> bool:
+    """Re-initialise θ from the camera after ``max_rejects`` refusals in a row
+    by the innovation gate, the segment lengths consistent (the filter, not
+    the camera, is then the one astray)."""
+    return consecutive_rejects >= max_rejects and lengths_ok
+
+
+def length_ok(length_m: float, learned_m: float, tolerance_m: float) -> bool:
+    """A segment's length within the tolerance of the subject's learned length
+    (a chair taken for a leg changes it: the paper's Fig. 1)."""
+    return abs(length_m - learned_m) <= tolerance_m
+
+
+def offset_moved(
+    e: float, e_ref: float, *, var: float, ref_var: float, q_e: float, dt_s: float,
+    n_sigma: float, min_rad: float,
+) -> tuple[bool, float]:  # fmt: skip
+    """Recalibration: e_θ beyond ``n_sigma`` of its random walk since the
+    reference (and at least ``min_rad``) from it; (moved, the limit)."""
+    lim = max(n_sigma * math.sqrt(q_e * dt_s + var + ref_var), min_rad)
+    return abs(e - e_ref) > lim, lim
+
+
+def pull_moved(change: float, *, allowance: float, limit: float) -> bool:
+    """In inertial mode: the accelerometer's pull on θ moved (``change``, its
+    mean over a window against the window before) by more than a residual
+    bias's drift (``allowance``) plus ``limit`` (a displaced sensor while the
+    camera is away)."""
+    return abs(change) - allowance > limit
