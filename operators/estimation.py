@@ -622,9 +622,8 @@ class EstimationCore(Core):
                 if self.sup.camera_result(j.name, res):
                     self.rejected["camera_reinit"] += 1
                     self._initialise(j, t, v.theta, v.r)
-            if "diag" in pub:
-                nis = f.last_nis if res != "init" else 0.0
-                y = f.last_y if res != "init" else 0.0
+            if "diag" in pub:  # the frame's own innovation (0: it initialised)
+                y, nis = f.camera_innovation if res != "init" else (0.0, 0.0)
                 out.append(
                     (
                         j.diag_key,

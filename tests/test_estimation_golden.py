@@ -26,7 +26,10 @@ def test_the_golden_session_has_what_it_is_for() -> None:
         m for key, msgs in topics.items() if key.endswith("/filter/knee_right")
         for _, m in msgs if m["source"] == "camera" and m["rejected"]
     ]  # fmt: skip
-    assert len(rejected) == 1
+    assert len(rejected) == 1 and rejected[0]["nis"] > 12.0  # the session's gate_nis
+    fused = [m for key, msgs in topics.items() if key.endswith("/filter/knee_right")
+             for _, m in msgs if m["source"] == "camera" and not m["rejected"]]  # fmt: skip
+    assert fused and max(m["nis"] for m in fused) <= 12.0
     modes = [m["mode"] for _, m in topics["jf/golden/g01/calib/knee_right"]]
     assert "calibrating" in modes and modes[-1] == "inertial"
     assert any(k.endswith("/fused/batch") for k in topics) and any(
