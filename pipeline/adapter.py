@@ -8,7 +8,10 @@ Following zenoh's own rules:
 
 * no work in zenoh's threads: decoding, validation and ``step`` run on the
   host's own thread, never in a callback;
-* ``fifo`` inputs share one unbounded deque per operator (lossless). Each fifo
+* ``fifo`` inputs share one deque per operator, lossless while the core keeps
+  up, each input bounded (``Input.max_queue``: beyond, the newest are dropped
+  and counted "queue full"; memory per input is at most PUMP_CAPACITY +
+  ``max_queue`` messages, whatever arrives). Each fifo
   sample input has a zenoh FIFO channel, filled by zenoh's network thread
   without the GIL, and a small pump thread that moves what the channel holds
   into the deque in batches: one GIL hand-off per batch instead of one per
@@ -18,12 +21,21 @@ Following zenoh's own rules:
   to within one batch (under load a batch is what arrived while the operator
   was busy); liveliness and query inputs keep callbacks. ``latest`` inputs
   keep the newest message per key and count the ones they replace as dropped;
+  an input follows at most MAX_KEYS keys;
+* bounded work per input (``Input.rate_check``): each key's message rate is
+  held to RATE_FACTOR times its configured or learned rate before anything is
+  decoded; the excess is dropped and counted, per key and per publisher where
+  zenoh tells it (``Sample.source_info``, which zenoh 1.10 carries only when
+  the publisher attaches it), so that a flood on one key delays neither the
+  other keys nor the diagnostics, and zenoh's network thread never waits;
 * publishers are RELIABLE with congestion control BLOCK (the default DROP loses
   samples under load) and are kept alive for the host's lifetime;
 * subscribers, queryables, tokens and publishers are undeclared explicitly.
 
 Bad input never stops an operator: a payload that does not decode, has the
-wrong type, carries NaN, or goes back in time is counted by reason in
+wrong type, carries NaN, or goes back in time or implausibly ahead of it
+(``Host._time_refused``: a refused time never becomes what the next is
+measured against) is counted by reason in
 ``diag/{operator}`` (OperatorDiag), logged (rate-limited), and dropped; the
 next good message is processed as usual. A core that raises an unexpected
 exception is restarted from its last checkpoint by the restart policy.
@@ -57,6 +69,25 @@ DIAG_PERIOD_S = 1.0
 PUMP_CAPACITY = 1 << 16
 #: at most this many samples per GIL hand-off of a pump
 PUMP_BATCH = 4096
+#: a ``monotonic`` input refuses a message stamped further than this past the
+#: receive clock (machines are kept within milliseconds; a clock stepped or
+#: set this far ahead is a fault, reported by the clock operator)
+MAX_AHEAD_NS = 2_000_000_000
+#: ... and one whose time moved past the key's last accepted time by this much
+#: more than the receive clock did, unless the next message confirms the jump
+MAX_JUMP_NS = 1_000_000_000
+#: ``rate_check``: a key's rate is learned over its first LEARN_NS of messages
+#: and held to RATE_FACTOR times that (RATE_FACTOR times ``Input.rate_hz`` when
+#: given), never above MAX_RATE_HZ; a burst of RATE_BURST_S at that rate passes
+#: (what arrives together after a stall)
+LEARN_NS = 3_000_000_000
+RATE_FACTOR = 2.0
+MAX_RATE_HZ = 4000.0
+RATE_BURST_S = 2.0
+#: keys an input follows (rates, times, newest-wins slots): more are refused
+MAX_KEYS = 512
+#: publishers whose shed messages are told apart in the diagnostics
+MAX_PUBLISHERS = 16
 _LOG_FIRST = 5  # log the first few bad messages of each reason, then every 1000th
 #: the input through which the replies to a core's own queries (``Query``) come
 _REPLIES = Input("(replies)")
@@ -129,7 +160,16 @@ class Host:
         self._stop = threading.Event()
         self._inputs: list[Input] = [*core.inputs(), _REPLIES]
         self._replies_index = len(self._inputs) - 1
-        self._last_t: dict[str, int] = {}
+        #: per input: messages put into the fifo, and taken out (``max_queue``)
+        self._enq = [0] * len(self._inputs)
+        self._deq = [0] * len(self._inputs)
+        #: per rate-checked input, its keys' rates; what they shed, by key and publisher
+        self._rates: list[dict[str, _KeyRate]] = []
+        self._shed_by: dict[str, Counter[str]] = {}
+        #: per key of a ``monotonic`` input: the last accepted (t_ns, receive
+        #: ns), and a jump ahead waiting for a second message to confirm it
+        self._last_t: dict[str, tuple[int, int]] = {}
+        self._jump: dict[str, tuple[int, int]] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
         #: each declared publisher's ``put``, by key (the per-sample path)
         self._puts: dict[str, Callable[[bytes], None]] = {}
@@ -179,6 +219,7 @@ class Host:
         instead of publishing on a session that is closing."""
         left = len(self._fifo)
         self._fifo.clear()
+        self._deq[:] = self._enq
         if left:
             self.dropped["not processed: stopped"] += left
             log.error("%s: stopped with %d message(s) not processed", self.name, left)
@@ -201,13 +242,19 @@ class Host:
     # -- the zenoh side: callbacks only enqueue -------------------------------
 
     def _declare_pump(self, index: int, inp: Input) -> None:
-        """A lossless fifo sample input: a zenoh FIFO channel and its pump."""
+        """A fifo sample input: a zenoh FIFO channel and its pump. The pump
+        sheds what is over rate (``rate_check``) and what finds the input's
+        queue full, so that zenoh's thread never waits on a flood and one
+        key's flood neither delays the others nor grows memory: at most
+        PUMP_CAPACITY messages in the channel and ``max_queue`` in the fifo."""
         sub = self.session.declare_subscriber(
             inp.keyexpr, zenoh.handlers.FifoChannel(PUMP_CAPACITY)
         )
         handler = sub.handler
         fifo, wake, lock = self._fifo, self._wake, self._core_lock
         tns = time.time_ns
+        admit = self._rate_gate(inp) if inp.rate_check else None
+        enqueue = self._enqueuer(index, inp)
 
         def pump() -> None:
             recv, try_recv = handler.recv, handler.try_recv
@@ -221,7 +268,10 @@ class Host:
                         if more is None:
                             break
                         append((index, more, tns()))
-                    fifo.extend(batch)
+                    if admit is not None:
+                        batch = admit(batch)
+                    if not enqueue(batch):
+                        continue
                     # the operator's thread is waiting: step here, in order (it
                     # is what that thread would do next) and without waking it.
                     # Not a backlog: what a core publishes onto its own pumped
@@ -254,13 +304,72 @@ class Host:
             if thread is not threading.current_thread():
                 thread.join(timeout)
 
+    def _enqueuer(self, index: int, inp: Input) -> Callable[[list[tuple[int, Any, int]]], int]:
+        """Puts what fits of a batch into the fifo (the input's ``max_queue``),
+        counts the rest as "queue full"; returns how many went in. One writer
+        per counter: ``_enq`` this input's producer, ``_deq`` whoever drains
+        (under the core lock)."""
+        fifo, enq, deq, cap = self._fifo, self._enq, self._deq, inp.max_queue
+
+        def enqueue(batch: list[tuple[int, Any, int]]) -> int:
+            room = cap - (enq[index] - deq[index])
+            if len(batch) > room:
+                lost = len(batch) - max(room, 0)
+                self.dropped["queue full"] += lost
+                if self.dropped["queue full"] == lost:  # the first time: say so
+                    log.error("%s: %s: queue of %d full, dropping", self.name, inp.keyexpr, cap)
+                batch = batch[: max(room, 0)]
+            if batch:
+                enq[index] += len(batch)
+                fifo.extend(batch)
+            return len(batch)
+
+        return enqueue
+
+    def _rate_gate(
+        self, inp: Input
+    ) -> Callable[[list[tuple[int, Any, int]]], list[tuple[int, Any, int]]]:
+        """The pump's rate check of one input: per key a token bucket (see
+        ``_KeyRate``); what it sheds is counted by key and publisher."""
+        rates: dict[str, _KeyRate] = {}
+        self._rates.append(rates)
+        shed_by = self._shed_by
+
+        def shed(item: Any, key: str, reason: str) -> None:
+            self.dropped[reason] += 1
+            by = shed_by.setdefault(key, Counter())
+            info = item.source_info  # what zenoh tells of the publisher, if it says
+            who = "unidentified" if info is None else f"{info.source_id.zid}:{info.source_id.eid}"
+            by[who if who in by or len(by) < MAX_PUBLISHERS else "other publishers"] += 1
+
+        def admit(batch: list[tuple[int, Any, int]]) -> list[tuple[int, Any, int]]:
+            kept = []
+            for entry in batch:
+                item, recv_ns = entry[1], entry[2]
+                key = str(item.key_expr)
+                rate = rates.get(key)
+                if rate is None:
+                    if len(rates) >= MAX_KEYS:
+                        shed(item, key, "too many keys")
+                        continue
+                    rate = rates[key] = _KeyRate(recv_ns, inp.rate_hz)
+                if rate.take(recv_ns):
+                    kept.append(entry)
+                else:
+                    shed(item, key, "over rate")
+            return kept
+
+        return admit
+
     def _declare_input(self, index: int, inp: Input) -> Any:
-        fifo, wake = self._fifo, self._wake
+        wake = self._wake
+        enqueue = self._enqueuer(index, inp)
 
         if inp.kind == "query":
 
             def on_query(query: zenoh.Query) -> None:
-                fifo.append((index, query, time.time_ns()))
+                if not enqueue([(index, query, time.time_ns())]):
+                    query.drop()  # type: ignore[no-untyped-call]
                 wake.set()
 
             return self.session.declare_queryable(inp.keyexpr, on_query)
@@ -273,6 +382,9 @@ class Host:
                 with lock:
                     if slot in latest:
                         self.dropped["superseded (newest-wins)"] += 1
+                    elif len(latest) >= MAX_KEYS:
+                        self.dropped["too many keys"] += 1
+                        return
                     latest[slot] = (sample, time.time_ns())
                 wake.set()
 
@@ -280,7 +392,7 @@ class Host:
         else:
 
             def on_fifo(sample: zenoh.Sample) -> None:
-                fifo.append((index, sample, time.time_ns()))
+                enqueue([(index, sample, time.time_ns())])
                 wake.set()
 
             callback = on_fifo
@@ -338,6 +450,8 @@ class Host:
                 if now >= next_tick:
                     self._guarded("tick", self.core.tick, time.time_ns())
                     next_tick = now + (period or float("inf"))
+                    if self.core.diag_due():  # a joint stopped, say, or came back
+                        next_diag = now
                 if now >= next_diag:
                     self.publish_diag()
                     next_diag = now + self._diag_period_s
@@ -363,8 +477,10 @@ class Host:
         popleft = fifo.popleft
         fast = self._fast
         inputs = self._inputs
+        deq = self._deq
         while fifo:
             index, item, recv_ns = popleft()
+            deq[index] += 1
             handle = fast[index]
             if handle is not None:
                 handle(item, recv_ns)
@@ -390,7 +506,7 @@ class Host:
         decode = decoder(inp.msg_type).decode
         max_bytes = inp.max_bytes
         monotonic = inp.monotonic
-        last_t = self._last_t
+        time_refused = self._time_refused
         puts = self._puts
         count_bad = self._count_bad
         enc = encode
@@ -408,13 +524,10 @@ class Host:
                 count_bad(classify(e), key, str(e))
                 return
             if monotonic:
-                t_ns = msg.t_ns
-                last = last_t.get(key)
-                if last is not None and t_ns <= last:
-                    reason = "duplicate time" if t_ns == last else "time went backwards"
-                    count_bad(reason, key, f"t_ns {t_ns} after {last}")
+                refused = time_refused(key, msg.t_ns, recv_ns)
+                if refused:
+                    count_bad(refused, key, f"t_ns {msg.t_ns} (received at {recv_ns})")
                     return
-                last_t[key] = t_ns
             try:
                 for out_key, out_msg in self.core.step(key, msg, recv_ns):
                     put = puts.get(out_key)
@@ -456,14 +569,40 @@ class Host:
                 self._count_bad(classify(e), key, str(e))
                 return
             if inp.monotonic:
-                t_ns = msg.t_ns
-                last = self._last_t.get(key)
-                if last is not None and t_ns <= last:
-                    reason = "duplicate time" if t_ns == last else "time went backwards"
-                    self._count_bad(reason, key, f"t_ns {t_ns} after {last}")
+                refused = self._time_refused(key, msg.t_ns, recv_ns)
+                if refused:
+                    self._count_bad(refused, key, f"t_ns {msg.t_ns} (received at {recv_ns})")
                     return
-                self._last_t[key] = t_ns
         self._guarded(key, self.core.step, key, msg, recv_ns)
+
+    def _time_refused(self, key: str, t_ns: int, recv_ns: int) -> str:
+        """Why a ``monotonic`` input's message is refused ("": accepted, and it
+        becomes what the next is measured against). A refused one never does,
+        so one bad sample cannot silence a key: ahead of the receive clock, or
+        a jump ahead that the receive clock did not make (a publisher whose
+        clock is wrong), it is refused and the next good sample is accepted. A
+        real jump (a replay skipping a pause) is confirmed by the message after
+        it and accepted from there: one message lost."""
+        if t_ns > recv_ns + MAX_AHEAD_NS:
+            return "time ahead of the clock"
+        last = self._last_t.get(key)
+        if last is not None:
+            last_t, last_recv = last
+            if t_ns <= last_t:
+                return "duplicate time" if t_ns == last_t else "time went backwards"
+            if t_ns - last_t > recv_ns - last_recv + MAX_JUMP_NS:
+                jump = self._jump.get(key)
+                if jump is None or not (
+                    jump[0] < t_ns <= jump[0] + (recv_ns - jump[1]) + MAX_JUMP_NS
+                ):
+                    self._jump[key] = (t_ns, recv_ns)
+                    return "time jumped ahead"
+            if self._jump:
+                self._jump.pop(key, None)
+        elif len(self._last_t) >= MAX_KEYS:
+            return "too many keys"
+        self._last_t[key] = (t_ns, recv_ns)
+        return ""
 
     def _guarded(self, what: str, call: Callable[..., Iterable[Output]], *args: Any) -> None:
         try:
@@ -619,6 +758,14 @@ class Host:
         notes = dict(self.core.notes())
         if self.crashes:
             notes["crashes"] = str(self.crashes)
+        for rates in self._rates:
+            for key, rate in list(rates.items()):
+                if rate.shed:
+                    by = ", ".join(f"{who} {n}" for who, n in self._shed_by[key].most_common())
+                    notes[f"shed/{key}"] = (
+                        f"passed {rate.passed}, shed {rate.shed} over {rate.limit_hz:.0f} Hz "
+                        f"(by publisher: {by})"
+                    )
         return OperatorDiag(
             t_ns=time.time_ns(),
             operator=self.name,
@@ -641,6 +788,49 @@ class Host:
     def _finish(self) -> None:
         self._guarded("close", self.core.close)
         self.publish_diag()
+
+
+class _KeyRate:
+    """One key's token bucket (``Input.rate_check``): RATE_BURST_S of messages
+    at ``limit_hz`` pass at once, then ``limit_hz``. The limit is RATE_FACTOR
+    times the configured rate; without one, MAX_RATE_HZ (a plausible IMU) while
+    the key's rate is learned (the busiest half second of its first LEARN_NS: a pause does not
+    lower it), then RATE_FACTOR times that."""
+
+    __slots__ = ("first_ns", "last_ns", "learning", "limit_hz", "passed", "peak", "shed",
+                 "tokens", "window", "window_ns")  # fmt: skip
+
+    def __init__(self, now_ns: int, rate_hz: float | None) -> None:
+        self.first_ns = self.last_ns = self.window_ns = now_ns
+        self.learning = rate_hz is None
+        self.limit_hz = MAX_RATE_HZ if rate_hz is None else RATE_FACTOR * rate_hz
+        self.tokens = self.limit_hz * RATE_BURST_S
+        self.passed = self.shed = self.window = self.peak = 0
+
+    def take(self, now_ns: int) -> bool:
+        if now_ns > self.last_ns:
+            self.tokens = min(
+                self.limit_hz * RATE_BURST_S,
+                self.tokens + (now_ns - self.last_ns) * 1e-9 * self.limit_hz,
+            )
+            self.last_ns = now_ns
+        if self.learning:
+            if now_ns - self.window_ns >= 500_000_000:
+                self.peak = max(self.peak, self.window)
+                self.window, self.window_ns = 0, now_ns
+            if now_ns - self.first_ns >= LEARN_NS:
+                learned_hz = max(self.peak, self.window) * 2.0
+                self.limit_hz = min(MAX_RATE_HZ, max(RATE_FACTOR * learned_hz, 10.0))
+                self.tokens = min(self.tokens, self.limit_hz * RATE_BURST_S)
+                self.learning = False
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            self.passed += 1
+            if self.learning:
+                self.window += 1
+            return True
+        self.shed += 1
+        return False
 
 
 class _Pumped:

@@ -40,10 +40,21 @@ class Input:
     (a viewer). ``kind``: ``sample`` (publications), ``liveliness`` (the core
     gets a ``Presence`` when a token appears or goes) or ``query`` (the core
     answers queries with ``answer``). ``monotonic``: the adapter drops, and
-    counts, a message whose ``t_ns`` is not after the previous one on its key.
+    counts, a message whose ``t_ns`` is not after the last accepted one on its
+    key, or is implausible: ahead of the receive clock, or jumped ahead of the
+    key's last accepted time by more than the receive clock moved (until a
+    second message confirms the jump). A refused message never becomes what
+    the next is measured against.
     ``max_bytes``: a larger payload is refused ("too large") without decoding.
     ``optional``: the dataflow's wiring check does not ask for a producer (an
     alternative form of another input, such as the ``/batch`` keys).
+    ``max_queue``: at most this many messages of the input wait for the core;
+    beyond, the newest are dropped and counted ("queue full"), so that a core
+    that falls behind bounds its memory instead of growing without end.
+    ``rate_check``: each key's message rate is held to a plausible one (twice
+    ``rate_hz`` when given, else twice the rate learned over the key's first
+    seconds; pipeline/adapter.py); the excess is dropped before decoding and
+    counted per key and publisher ("over rate").
     """
 
     keyexpr: str
@@ -53,6 +64,9 @@ class Input:
     monotonic: bool = False
     max_bytes: int = 1 << 20
     optional: bool = False
+    max_queue: int = 1 << 16
+    rate_check: bool = False
+    rate_hz: float | None = None
 
 
 class Presence(Struct, frozen=True):
@@ -174,6 +188,12 @@ class Core:
     def notes(self) -> dict[str, str]:
         """Free-form figures for the operator's diagnostics."""
         return {}
+
+    def diag_due(self) -> bool:
+        """True when the notes changed in a way to tell at once (a joint stopped
+        or came back): the adapter publishes its diagnostics after this tick
+        instead of at the next period."""
+        return False
 
     def snapshot(self) -> bytes | None:
         """Serialisable state, for checkpoints (None: nothing worth keeping)."""

@@ -64,6 +64,14 @@ def _free_loopback_port() -> int:
         return port
 
 
+#: an isolated operator's first restart waits this long; each crash soon after
+#: a start doubles it, up to BACKOFF_MAX_S (a crash loop costs little)
+BACKOFF_S = 0.1
+BACKOFF_MAX_S = 5.0
+#: a child that ran this long was healthy: its next restart waits BACKOFF_S again
+HEALTHY_S = 10.0
+
+
 @dataclass
 class Child:
     """An isolated operator in a process of its own, restarted with back-off."""
@@ -73,13 +81,15 @@ class Child:
     proc: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     next_start: float = 0.0
-    backoff_s: float = 0.5
+    backoff_s: float = BACKOFF_S
     history: list[float] = field(default_factory=list)
 
     def poll(self, now: float) -> None:
         if self.proc is not None and self.proc.poll() is None:
             return
         if self.proc is not None:
+            if self.history and now - self.history[-1] >= HEALTHY_S:
+                self.backoff_s = BACKOFF_S  # it had recovered: not a crash loop
             log.warning(
                 "%s exited with %s; restarting in %.1f s",
                 self.name,
@@ -87,7 +97,7 @@ class Child:
                 self.backoff_s,
             )
             self.next_start = now + self.backoff_s
-            self.backoff_s = min(5.0, self.backoff_s * 2)
+            self.backoff_s = min(BACKOFF_MAX_S, self.backoff_s * 2)
             self.restarts += 1
             self.proc = None
         if now >= self.next_start:

@@ -24,6 +24,10 @@ import sys
 import time
 from pathlib import Path
 
+import msgspec
+import pytest
+
+from pipeline import keys
 from pipeline.messages import CalibState, encode
 from tests.conftest import REPO, wait_for
 from tests.test_faults_ops import JOINT, read_probe, session_toml
@@ -161,3 +165,98 @@ isolate = true
         f"calibration "
         f"b={restarted['gyro_bias_rad_s']} e={restarted['accel_offset_rad']}"
     )
+
+
+def test_the_restart_back_off_resets_after_a_healthy_run() -> None:
+    """Issue 21, item 5: five kills 12 s apart used to bring the operator back
+    after 0.5, 1, 2, 4 and 5 s of back-off alone. A child that ran HEALTHY_S
+    was healthy: it restarts after BACKOFF_S again; only crashes soon after a
+    start back off further. Real child processes, killed for real; the clock
+    handed to ``poll`` is the test's, so that 12 s pass at once."""
+    from pipeline.up import BACKOFF_MAX_S, BACKOFF_S, HEALTHY_S, Child
+
+    child = Child("sleeper", [sys.executable, "-c", "import time; time.sleep(60)"])
+    now = 1000.0
+    child.poll(now)
+    waits = []
+    try:
+        for _ in range(5):  # healthy for 12 s, then killed
+            assert child.proc is not None
+            child.proc.kill()
+            child.proc.wait()
+            now += 12.0
+            child.poll(now)
+            waits.append(child.next_start - now)
+            now = child.next_start
+            child.poll(now)  # started again
+        assert waits == pytest.approx([BACKOFF_S] * 5)
+        assert HEALTHY_S < 12.0
+        crash_loop = []
+        for _ in range(8):  # dies at once, again and again
+            assert child.proc is not None
+            child.proc.kill()
+            child.proc.wait()
+            child.poll(now)
+            crash_loop.append(child.next_start - now)
+            now = child.next_start
+            child.poll(now)
+        # each crash right after a start doubles the wait, up to the cap
+        assert crash_loop == pytest.approx(
+            [min(BACKOFF_MAX_S, BACKOFF_S * 2**k) for k in range(1, 9)]
+        )
+    finally:
+        child.stop()
+        child.wait(2.0)
+
+
+def test_a_restarted_estimation_keeps_recalibration_needed(tmp_path: Path) -> None:
+    """Issue 21, item 4: the stored calibration says a sensor needs
+    recalibrating; a new process (a restart) loads it and goes on saying so,
+    in its calib/{joint} and its notes, until the camera recalibrates."""
+    from operators.estimation import EstimationCore
+    from pipeline.messages import ImuSample
+    from tests.test_faults_ops import one_leg_session
+
+    store = tmp_path / "calib" / SUBJECT / f"{JOINT}.json"
+    store_calib(store, 0.01, 0.05, 1_000)
+    flagged = msgspec.structs.replace(
+        msgspec.json.decode(store.read_bytes(), type=CalibState),
+        recalibration_needed=True,
+        reason="accelerometer offset moved +9.0 deg (limit 5.0): a displaced sensor?",
+    )
+    store.write_bytes(encode(flagged))
+    core = EstimationCore(
+        "estimation", one_leg_session(SITE, SUBJECT), store_dir=str(tmp_path / "calib")
+    )
+    out = []
+    for k in range(300):  # 3 s at 100 Hz, no camera: inertial, from the stored calibration
+        s = ImuSample(10**12 + k * 10_000_000, k, "u1", (9.80665, 0.0, 0.0), (0.0, 0.0, 0.0))
+        out += list(core.step(keys.imu(SITE, SUBJECT, "u1"), s, 0))
+    calibs = [m for _, m in out if isinstance(m, CalibState)]
+    assert calibs and all(c.recalibration_needed for c in calibs)
+    assert calibs[-1].reason == flagged.reason
+    assert core.notes()[f"recal/{JOINT}"] == flagged.reason
+
+
+def test_a_flag_raised_in_inertial_mode_is_in_the_file_at_once(tmp_path: Path) -> None:
+    """The flag raised while the camera is away (the inertial test) is written
+    to the calibration file when raised, not only at a clean close: a kill -9
+    right after must not lose it."""
+    from operators.supervisor import SupervisorCore
+    from tests.test_faults_ops import one_leg_session
+
+    store = tmp_path / "calib" / SUBJECT / f"{JOINT}.json"
+    store_calib(store, 0.01, 0.05, 1_000)
+    sup = SupervisorCore("sup", one_leg_session(SITE, SUBJECT), store_dir=str(tmp_path / "calib"))
+    assert sup.initial_calibration(JOINT) is not None
+    sup.update(JOINT, 2_000, "inertial", (0.0, 0.01, 0.05), 1e-6, 1e-5)
+    assert not msgspec.json.decode(store.read_bytes(), type=CalibState).recalibration_needed
+    w = sup.watch[JOINT]
+    w.recal, w.reason = True, "inertial mode: a displaced sensor?"  # what _inertial_test sets
+    sup.update(JOINT, 3_000, "inertial", (0.0, 0.01, 0.05), 1e-6, 1e-5)
+    saved = msgspec.json.decode(store.read_bytes(), type=CalibState)
+    assert saved.recalibration_needed and saved.reason == w.reason
+    assert saved.last_calibrated_ns == 1_000  # still the calibration it was
+    again = SupervisorCore("sup", one_leg_session(SITE, SUBJECT), store_dir=str(tmp_path / "calib"))
+    again.initial_calibration(JOINT)
+    assert again.watch[JOINT].recal and again.watch[JOINT].reason == w.reason

@@ -157,10 +157,11 @@ external = ["jf/{SITE}/{SUBJECT}/imu/*", "jf/{SITE}/{SUBJECT}/skeleton/*"]
 [machines.server.bus]
 mode = "peer"
 
+# the sources are unpaced on purpose: the adapter's rate check is told so
 [[machines.server.operators]]
 name = "estimation"
 kind = "estimation"
-params = {{ publish = [{pub}], persist = false }}
+params = {{ publish = [{pub}], persist = false, rate_hz = 1000000.0 }}
 """
     )
     return flow

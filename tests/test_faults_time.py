@@ -1,0 +1,112 @@
+"""A sample whose time is implausible cannot poison its key (issue 21, item 1).
+
+The adapter's ``monotonic`` inputs used to keep the largest ``t_ns`` ever seen
+on a key: one sample stamped 60 s ahead, from any publisher on the key, made
+every real sample after it "time went backwards" for the next 60 s, and the
+joint stopped. Now a sample ahead of the receive clock, or jumped ahead of the
+key's last accepted time by more than the receive clock moved, is refused and
+counted, and does not become what "backwards" is measured against. Through a
+real adapter on an isolated session into the estimation operator: every good
+sample before and after the bad one is fused, and exactly the bad one is
+refused.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from pipeline.messages import ImuSample, encode
+from tests.test_faults_input import PERIOD_NS, Rig
+from tests.test_faults_ops import swing_sample
+
+
+class LiveRig(Rig):
+    """The fault rig with samples stamped on the wall clock (as a live unit's):
+    the stream starts 20 s ago, so that it stays behind the receive clock."""
+
+    def __init__(self, session: zenoh.Session, out: Path) -> None:
+        super().__init__(session, out)
+        self.t0 = time.time_ns() - 20_000_000_000
+
+    def good_sample(self, **kw: object) -> ImuSample:
+        s = swing_sample(self.t0 + self.seq * PERIOD_NS, self.seq, "u1", self.seq * 0.01)
+        self.seq += 1
+        return s
+
+
+@pytest.fixture
+def rig(session: zenoh.Session, tmp_path: Path) -> Iterator[Rig]:
+    r = Rig(session, tmp_path / "rec.mcap")
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+@pytest.fixture
+def live(session: zenoh.Session, tmp_path: Path) -> Iterator[LiveRig]:
+    r = LiveRig(session, tmp_path / "rec.mcap")
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def test_one_sample_60_s_ahead_of_the_clock_is_refused_and_the_joint_goes_on(
+    live: LiveRig,
+) -> None:
+    live.good(100)
+    live.settle()
+    last = live.good_t[-1]
+    live.put(encode(swing_sample(time.time_ns() + 60_000_000_000, 10_000, "u1", 0.0)))
+    live.good(100)
+    live.settle()
+    assert live.est.bad == {"time ahead of the clock": 1}
+    live.all_good_fused()  # the 100 after it too
+    assert max(f.t_ns for f in live.fused) == live.good_t[-1] > last
+
+
+def test_one_sample_60_s_ahead_of_its_key_is_refused_also_on_an_old_clock(rig: Rig) -> None:
+    """A replayed session (times of 2023): the receive clock cannot tell, the
+    key's own recent samples can."""
+    rig.good(100)
+    rig.settle()
+    ahead = swing_sample(rig.good_t[-1] + 60_000_000_000, 10_000, "u1", 0.0)
+    rig.put(encode(ahead))
+    rig.good(100)
+    rig.settle()
+    assert rig.est.bad == {"time jumped ahead": 1}
+    rig.all_good_fused()
+
+
+def test_a_real_jump_is_confirmed_by_the_next_sample_and_costs_one(rig: Rig) -> None:
+    """A replay that skips a 5 s pause as fast as it can: the first sample
+    after the pause is refused, the second confirms the jump, the rest go on."""
+    rig.good(50)
+    rig.settle()
+    rig.seq += 500  # 5 s of sample time, no time at all on the receive clock
+    after = rig.good(50)
+    rig.settle()
+    assert rig.est.bad == {"time jumped ahead": 1}
+    fused = {f.t_ns for f in rig.fused}
+    assert after[0].t_ns not in fused
+    rig.good_t.remove(after[0].t_ns)
+    rig.all_good_fused()
+
+
+def test_backwards_is_measured_from_the_last_accepted_sample(rig: Rig) -> None:
+    """Samples that go back are refused; so is a sample between them that
+    jumps ahead. What comes next is judged against the last good sample."""
+    first = rig.good(30)
+    rig.put(encode(swing_sample(first[5].t_ns, 900, "u1", 0.0)))  # back
+    rig.put(encode(swing_sample(first[-1].t_ns + 90_000_000_000, 901, "u1", 0.0)))  # ahead
+    rig.put(encode(swing_sample(first[-1].t_ns, 902, "u1", 0.0)))  # the same time again
+    rig.good(30)
+    rig.settle()
+    assert rig.est.bad == {"time went backwards": 1, "time jumped ahead": 1, "duplicate time": 1}
+    rig.all_good_fused()
