@@ -9,6 +9,7 @@ import importlib
 BENCHES: dict[str, tuple[str, str]] = {
     "accuracy": ("apps.bench.accuracy", "simulated sessions: RMSE of every method"),
     "real": ("apps.bench.real", "accuracy on the public recordings (UTD-MHAD, BROAD)"),
+    "supervisor": ("apps.bench.supervisor", "simulated sessions: false alarms, displacements"),
     "pipeline": ("apps.bench.perf", "latency, throughput, filter step, offline, recording"),
     "load": ("apps.bench.load", "16 units x 1 kHz end to end: loss and memory"),
     "view-overhead": ("apps.bench.view", "what a live viewer costs the estimation's latency"),

@@ -1,7 +1,8 @@
 """``jointflow bench accuracy``: RMSE of every method on simulated sessions (issue 3).
 
-For every task (sit_to_stand, squat, shoulder_abduction), seed and joint, a
-120 s session from drivers.sim, run through the one estimation core
+For every task (sit_to_stand, squat, shoulder_abduction by default; ``--task
+walk`` for walking in 3D, issue 18), seed and joint, a 120 s session from
+drivers.sim, run through the one estimation core
 (operators/estimation.py) in arrival order, exactly as ``jointflow process``
 drives it. Methods, each overall and per half of the session's time:
 
@@ -30,7 +31,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from drivers.sim import TASKS, Simulation, simulate
+from drivers.sim import PLANAR_TASKS, TASKS, Simulation, simulate
 from operators.estimation import EstimationCore
 from pipeline import keys
 from pipeline.messages import JointAngle
@@ -56,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=DURATION_S, help="session length s")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--per-seed", action="store_true", help="also print each seed's table")
+    parser.add_argument(
+        "--task",
+        action="append",
+        choices=TASKS,
+        help="a task (repeatable; default: the paper's three, issue 3's table)",
+    )
 
 
 def run(
@@ -152,15 +159,22 @@ def _job(args: tuple[str, int, float]) -> tuple[str, int, dict[str, Any]]:
 
 
 def average(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Each figure's mean over the seeds; a method that gave no output in some
+    seed (e.g. a joint never initialised from the camera) is the mean of the
+    others, with those seeds in ``seeds_without_output``."""
     seeds = list(per_seed)
-    first = per_seed[seeds[0]]
     out: dict[str, Any] = {}
-    for joint, methods in first.items():
+    for joint in per_seed[seeds[0]]:
         out[joint] = {}
-        for method, figs in methods.items():
+        methods = dict.fromkeys(m for s in seeds for m in per_seed[s][joint])
+        for method in methods:
+            have = [s for s in seeds if method in per_seed[s][joint]]
+            figs = per_seed[have[0]][joint][method]
             out[joint][method] = {
-                k: float(np.mean([per_seed[s][joint][method][k] for s in seeds])) for k in figs
+                k: float(np.mean([per_seed[s][joint][method][k] for s in have])) for k in figs
             }
+            if len(have) < len(seeds):
+                out[joint][method]["seeds_without_output"] = [s for s in seeds if s not in have]
     return out
 
 
@@ -171,18 +185,36 @@ def table(results: dict[str, dict[str, Any]], title: str) -> str:
             for method in METHODS:
                 if method in methods:
                     f = methods[method]
+                    lost = f.get("seeds_without_output")
                     lines.append(
                         f"{task:<19}{joint:<26}{method:<21}{f['rmse_deg']:7.2f}"
                         f"{f['first_half_deg']:7.2f}{f['second_half_deg']:7.2f}"
+                        + (f"  (no output in seeds {lost})" if lost else "")
                     )
     return "\n".join(lines)
 
 
+#: issue 18, walking with the mounting unknown to the session: kf_calibrated's
+#: RMSE while the camera sees (first half) and after it left (second half)
+WALK_GOALS_DEG = {"knee": (2.0, 3.0), "ankle": (3.0, 4.0)}
+
+
 def goals(avg: dict[str, dict[str, Any]]) -> list[str]:
-    """The issue's 'done when', checked; the failures as text."""
+    """The issues' 'done when' (issue 3; issue 18 for walking), checked; the
+    failures as text."""
     fails = []
     for task, joints in avg.items():
         for joint, m in joints.items():
+            if task == "walk":
+                first, second = WALK_GOALS_DEG[joint.rsplit("_", 1)[0]]
+                c = m["kf_calibrated"]
+                lost = c.get("seeds_without_output")
+                if lost:
+                    fails.append(f"walk/{joint}: no kf_calibrated output in seeds {lost}")
+                for half, goal in (("first_half_deg", first), ("second_half_deg", second)):
+                    if not c[half] <= goal:
+                        fails.append(f"walk/{joint}: kf_calibrated {half} {c[half]:.2f} > {goal}")
+                continue
             c, a, f = m["kf_calibrated"], m["kf_adaptive"], m["kf_fixed"]
             if not c["rmse_deg"] <= 2.0:
                 fails.append(f"{task}/{joint}: kf_calibrated rmse {c['rmse_deg']:.2f} > 2.0")
@@ -205,9 +237,10 @@ def goals(avg: dict[str, dict[str, Any]]) -> list[str]:
 
 def main(args: argparse.Namespace) -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    jobs = [(t, s, float(args.duration)) for t in TASKS for s in seeds]
+    tasks = list(dict.fromkeys(args.task or PLANAR_TASKS))
+    jobs = [(t, s, float(args.duration)) for t in tasks for s in seeds]
     t0 = time.perf_counter()
-    per: dict[str, dict[int, dict[str, Any]]] = {str(t): {} for t in TASKS}
+    per: dict[str, dict[int, dict[str, Any]]] = {str(t): {} for t in tasks}
     if args.jobs > 1:
         with ProcessPoolExecutor(max_workers=args.jobs) as ex:
             for task, seed, res in ex.map(_job, jobs):
@@ -215,20 +248,25 @@ def main(args: argparse.Namespace) -> int:
     else:
         for task, seed, res in map(_job, jobs):
             per[task][seed] = res
-    avg: dict[str, dict[str, Any]] = {str(t): average(per[t]) for t in TASKS}
+    avg: dict[str, dict[str, Any]] = {str(t): average(per[t]) for t in tasks}
     if args.per_seed:
         for s in seeds:
-            print(table({str(t): per[t][s] for t in TASKS}, f"seed {s}"))
+            print(table({str(t): per[t][s] for t in tasks}, f"seed {s}"))
             print()
     print(table(avg, f"mean over seeds {seeds[0]}..{seeds[-1]} ({args.duration:g} s sessions)"))
     fails = goals(avg)
     print()
-    print("goals (issue 3): " + ("all met" if not fails else "NOT met:\n  " + "\n  ".join(fails)))
+    which = (
+        "issue 18, walking"
+        if tasks == ["walk"]
+        else "issue 3" + (", 18" if "walk" in tasks else "")
+    )
+    print(f"goals ({which}): " + ("all met" if not fails else "NOT met:\n  " + "\n  ".join(fails)))
     print(f"({time.perf_counter() - t0:.1f} s)")
     if args.json:
         doc = {
             "tasks": avg,
-            "seeds": {t: {str(s): per[t][s] for s in seeds} for t in TASKS},
+            "seeds": {t: {str(s): per[t][s] for s in seeds} for t in tasks},
             "duration_s": args.duration,
             "goals_met": not fails,
         }
