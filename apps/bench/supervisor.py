@@ -170,8 +170,9 @@ def main(args: argparse.Namespace) -> int:
                 if r["displaced_unit"]
                 else ""
             )
-            swaps = f" swap {r['swaps']}" if r["swap_reports"] else ""
-            print(f"  seed {r['seed']:>3} {r['situation']:<26}{extra}: flags {flags}{swaps}")
+            swaps = f"; {r['swap_reports']} swap report(s)" if r["swap_reports"] else ""
+            what = f"{r['situation']} ({r['task']})"
+            print(f"  seed {r['seed']:>3} {what:<32}{extra}: flags {flags}{swaps}")
     print()
     for k, v in doc.items():
         print(f"{k}: {v if not isinstance(v, float) else round(v, 2)}")

@@ -1,4 +1,5 @@
-"""The simulator of the paper's three tasks (docs/simulator.md).
+"""The simulator of the paper's three tasks (docs/simulator.md); walking in 3D
+is drivers/sim/walk.py, which shares the error model and the camera below.
 
 Planar segment kinematics (minimum-jerk movements between poses, Flash & Hogan
 1985) give every unit its specific force (gravity plus the linear acceleration

@@ -37,8 +37,8 @@ world standing at the start.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,6 +52,7 @@ from drivers.sim.model import (
     G,
     ImuErrors,
     Simulation,
+    ToCamera,
     UnitTruth,
 )
 from pipeline.messages import ImuSample, JointAngle
@@ -114,8 +115,6 @@ GAIT_CURVES: dict[str, tuple[float, ...]] = {
 # fmt: on
 HARMONICS = 10  # the curves within 0.25° of the table, smooth rates
 SIDES = {"right": 1.0, "left": -1.0}
-SEGMENTS = ("thigh", "shank", "foot")
-STANCE_END = 0.6  # toe off, fraction of the cycle (double support 0-10 %, 50-60 %)
 SIDE_ON_DEG = 45.0  # the line of sight this close to the left-right axis: side-on
 STRAIGHT_M = 10.0
 
@@ -708,7 +707,10 @@ def simulate_walk(
 
 def _beside_the_walkway(
     rng: np.random.Generator, body: WalkBody, duration_s: float
-) -> tuple[Any, Any]:
+) -> tuple[
+    Callable[[Arr], tuple[dict[str, Arr], dict[str, NDArray[np.bool_]]]],
+    Callable[[np.random.Generator], ToCamera],
+]:
     """The camera's pose (level, beside the walkway, looking across it, 2.5-3.5
     m from the nearer pass) and the skeleton it sees: the far leg's knee, ankle
     and foot untracked side-on, at the tracker's guess (the near leg's, moved
