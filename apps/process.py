@@ -161,11 +161,15 @@ def process_file(
     copy_inputs: bool = False,
     progress: Any = None,
     name: str = "estimation",
+    config_label: str | None = None,
 ) -> ProcessStats:
     """Run the estimation core over ``input_path``; write ``output_path``.
 
     ``factory`` builds the core from a Context (default: the estimation
-    operator of ``config``); tests pass their own.
+    operator of ``config``); tests pass their own. ``config_label`` is what the
+    output's metadata names as the configuration's path (default ``config``).
+    Nothing is written when no message of the input is an input of the core
+    (``NothingToProcess``, saying what the file holds).
     """
     config = Path(config)
     if factory is None:
@@ -181,7 +185,7 @@ def process_file(
             "input": Path(input_path).name,
             "input_messages": str(info.message_count),
         },
-        "jointflow.session": {"path": str(config), "text": config.read_text()},
+        "jointflow.session": {"path": config_label or str(config), "text": config.read_text()},
     }
     diag_key = keys.diag(site, subject, name)
     truth: dict[str, Series] = {}
@@ -203,6 +207,8 @@ def process_file(
         )
         core = factory(ctx)
         route = _routes(core)
+        if not any(route(c.topic).input is not None for c in info.channels.values()):
+            raise NothingToProcess(_nothing_to_process(input_path, core, site, subject, info))
         tick_ns = int(core.tick_period_s * 1e9) if core.tick_period_s else None
         sink = McapSink(output_path, metadata=metadata, validate=False)
         write = sink.write
@@ -315,6 +321,22 @@ def process_file(
     if progress is not None:
         progress.done(f"{n_in} msgs")
     return stats
+
+
+class NothingToProcess(ValueError):
+    """No message of the recording is an input of the core."""
+
+
+def _nothing_to_process(path: str | Path, core: Core, site: str, subject: str, info: Any) -> str:
+    from pipeline.cli import holds
+
+    wants = ", ".join(sorted({i.keyexpr for i in core.inputs() if i.kind == "sample"}))
+    return (
+        f"{path}: nothing in it is an input of the estimation for {site}/{subject} "
+        f"(it takes {wants}); the file holds {holds(c.topic for c in info.channels.values())}. "
+        "Give --config the session of the subject recorded, or leave --config out to use "
+        "the session recorded in the file"
+    )
 
 
 def _guard(call: Callable[..., Iterable[Any]], bad: Counter[str], *args: Any) -> list[Any]:
@@ -468,9 +490,29 @@ def bare_pass(
 # -- the command ------------------------------------------------------------------
 
 
+def recorded_session(recording: Path, folder: Path) -> Path:
+    """The session recorded in ``recording`` (its ``jointflow.session`` record,
+    written by the recorder and by ``process``), as ``folder/session.toml``."""
+    from pipeline.cli import UserError
+
+    text = read_info(recording).metadata.get("jointflow.session", {}).get("text")
+    if not text:
+        raise UserError(
+            f"{recording} holds no session (no jointflow.session record): give --config "
+            "SESSION.toml"
+        )
+    path = folder / "session.toml"
+    path.write_text(text)
+    return path
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE.mcap", help="a recording")
-    parser.add_argument("--config", required=True, metavar="SESSION.toml")
+    parser.add_argument(
+        "--config",
+        metavar="SESSION.toml",
+        help="the session (default: the one recorded in FILE, its jointflow.session record)",
+    )
     parser.add_argument("-o", "--output", required=True, metavar="OUT.mcap")
     parser.add_argument(
         "--copy-inputs", action="store_true", help="also copy every input message to OUT"
@@ -482,19 +524,24 @@ def main(args: argparse.Namespace) -> int:
     from apps.replay import Progress
     from pipeline.cli import UserError
 
-    src, cfg, out = Path(args.file), Path(args.config), Path(args.output)
-    for p in (src, cfg):
-        if not p.is_file():
-            raise FileNotFoundError(2, "no such file", str(p))
-    if out.resolve() == src.resolve():
-        raise UserError("the output must not be the input")
-    stats = process_file(
-        src,
-        cfg,
-        out,
-        copy_inputs=args.copy_inputs,
-        progress=Progress("process", enabled=False if args.no_progress else None),
-    )
+    src, out = Path(args.file), Path(args.output)  # checked by pipeline/cli.py
+    with tempfile.TemporaryDirectory(prefix="jointflow-session-") as tmp:
+        label = None
+        if args.config is None:
+            cfg, label = recorded_session(src, Path(tmp)), f"{src.name} (jointflow.session)"
+        else:
+            cfg = Path(args.config)
+        try:
+            stats = process_file(
+                src,
+                cfg,
+                out,
+                copy_inputs=args.copy_inputs,
+                progress=Progress("process", enabled=False if args.no_progress else None),
+                config_label=label,
+            )
+        except NothingToProcess as e:
+            raise UserError(str(e)) from None
     samples = (
         f" ({stats.input_samples} samples)"
         if stats.input_samples not in (0, stats.input_messages)

@@ -173,15 +173,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from pipeline.cli import UserError
+    from pipeline.cli import UserError, check_output
 
-    src = Path(args.file)
-    if not src.is_file():
-        raise FileNotFoundError(2, "no such file", str(src))
+    src = Path(args.file)  # checked by pipeline/cli.py, and -o when given
+    out = Path(args.output) if args.output is not None else default_output(src)
+    if args.output is None:
+        check_output(out, force=args.force)
+    made = not out.exists()
     try:
-        r = recover(src, args.output)
-    except ValueError as e:
-        raise UserError(str(e)) from None
+        r = recover(src, out)
+        if r.messages == 0 and not r.complete:
+            raise UserError(
+                f"{src}: not one message could be read (reading stopped: "
+                f"{r.stopped_because or 'end of data'}): nothing to recover"
+            )
+    except BaseException as e:
+        if made:  # nothing half-written is left behind
+            out.unlink(missing_ok=True)
+        if isinstance(e, ValueError):
+            raise UserError(str(e)) from None
+        raise
     if r.complete:
         print(f"{src} was whole; copied {r.messages} messages to {r.output}", file=sys.stderr)
     else:

@@ -202,6 +202,30 @@ def replay(
     return result
 
 
+def nothing_to_replay(
+    path: Path, topics: Sequence[str], start_s: float | None, end_s: float | None
+) -> str | None:
+    """Why nothing of ``path`` would be published (None: something would)."""
+    from pipeline.cli import holds
+
+    info = read_info(path)
+    wanted = topic_filter(topics)
+    kept = [c.topic for cid, c in info.channels.items() if info.counts.get(cid, 0)]
+    if wanted is not None:
+        kept = [t for t in kept if wanted(t)]
+    if not kept:
+        what = f"no key matches --topics {' '.join(topics)}" if topics else "no messages"
+        return f"{path}: {what}; the file holds {holds(c.topic for c in info.channels.values())}"
+    length_s = (info.end_ns - info.start_ns) / 1e9
+    if start_s is not None and start_s > length_s:
+        return (
+            f"{path}: --start {start_s:g} is after the end (the recording is {length_s:.1f} s long)"
+        )
+    if end_s is not None and end_s <= 0:
+        return f"--end {end_s:g} is not after the first message"
+    return None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pipeline.bus import add_bus_arguments
 
@@ -226,9 +250,7 @@ def main(args: argparse.Namespace) -> int:
     from pipeline.bus import open_session, options_from_args
     from pipeline.cli import UserError
 
-    path = Path(args.file)
-    if not path.is_file():
-        raise FileNotFoundError(2, "no such file", str(path))
+    path = Path(args.file)  # checked by pipeline/cli.py
     try:
         remaps = parse_remap(args.remap)
         for k in args.topics:
@@ -237,6 +259,9 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(str(e)) from None
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise UserError(f"--end {args.end} is not after --start {args.start}")
+    nothing = nothing_to_replay(path, args.topics, args.start, args.end)
+    if nothing:
+        raise UserError(nothing)
     session = open_session(options_from_args(args))
     try:
         result = replay(

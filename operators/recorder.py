@@ -329,7 +329,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--dataflow", metavar="FILE", help="DATAFLOW.toml to store in the file")
     parser.add_argument("--session", metavar="FILE", help="SESSION.toml to store in the file")
-    parser.add_argument("--force", action="store_true", help="overwrite an existing file")
     parser.add_argument(
         "--site", default="local", help="site of the recorder's own diag/alive keys"
     )
@@ -343,9 +342,7 @@ def main(args: argparse.Namespace) -> int:
     from pipeline.bus import options_from_args
     from pipeline.cli import UserError
 
-    out = Path(args.output)
-    if out.exists() and not args.force:
-        raise UserError(f"{out} exists (use --force to overwrite)")
+    out = Path(args.output)  # pipeline/cli.py checked it (it exists only with --force)
     for name in ("max_size", "max_duration", "duration"):
         value = getattr(args, name)
         if value is not None and not value > 0:

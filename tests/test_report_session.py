@@ -139,7 +139,7 @@ def test_command_line(recording: Path, tmp_path: Path, capsys: pytest.CaptureFix
     assert cli.main(["report", str(tmp_path / "missing.mcap"), "-o", str(tmp_path)]) == 2
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
     assert cli.main(["report", str(tmp_path / "junk.mcap"), "-o", str(tmp_path)]) == 2
-    assert "not a readable MCAP" in capsys.readouterr().err
+    assert "not an MCAP recording" in capsys.readouterr().err
 
 
 def test_load_session_reads_every_topic_kind(recording: Path) -> None:
