@@ -29,13 +29,7 @@ ALLOWED = {
 }
 #: cycles left as they are, each with its reason; the test fails when one is
 #: gone too, so that its entry is deleted with the fix
-KNOWN_CYCLES: dict[frozenset[str], str] = {
-    # drivers/sim/walk.py (issue 18's walking task) builds on model.py, and
-    # model.simulate dispatches task "walk" to it with a lazy import (and
-    # names WalkBody under TYPE_CHECKING). Not this layout's to move: the fix
-    # is in drivers/sim (e.g. the dispatch in drivers/sim/__init__.py).
-    frozenset({"drivers.sim.model", "drivers.sim.walk"}): "walk task dispatch",
-}
+KNOWN_CYCLES: dict[frozenset[str], str] = {}
 
 
 def _modules() -> dict[str, Path]:

@@ -56,7 +56,8 @@ def sim_recording(path: Path, *, seconds: float, seed: int = 1, batch_ms: float 
     """Write the simulated recording and its SESSION.toml; returns the latter.
     ``batch_ms`` > 0: IMU samples and truth in batches of that much sample
     time (drivers/sim ``Simulation.messages``), else one message per sample."""
-    from drivers.sim.model import ImuErrors, simulate
+    from drivers.sim import simulate
+    from drivers.sim.model import ImuErrors
     from pipeline import session as session_mod
     from pipeline.session import Joint, Unit
 

@@ -44,8 +44,55 @@ from drivers.sim.model import (
     Task,
     UnitTruth,
     default_session,
-    simulate,
+    simulate_planar,
 )
+from drivers.sim.walk import simulate_walk
+
+
+def simulate(
+    task: Task,
+    seed: int,
+    duration_s: float = 120.0,
+    *,
+    camera_until_s: float | None = None,
+    displace: Displacement | None = None,
+    imu_errors: ImuErrors | None = None,
+    camera_errors: CameraErrors | None = None,
+    start_ns: int = 1_700_000_000_000_000_000,
+    site: str = "sim",
+    subject: str = "s01",
+    camera_name: str = "kinect0",
+) -> Simulation:
+    """Simulate one session of ``task`` (see the module docstring)."""
+    if task != "walk":
+        return simulate_planar(
+            task,
+            seed,
+            duration_s,
+            camera_until_s=camera_until_s,
+            displace=displace,
+            imu_errors=imu_errors,
+            camera_errors=camera_errors,
+            start_ns=start_ns,
+            site=site,
+            subject=subject,
+            camera_name=camera_name,
+        )
+    if duration_s <= 0:
+        raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
+    return simulate_walk(
+        seed,
+        duration_s,
+        camera_until_s=camera_until_s,
+        displace=displace,
+        imu_errors=imu_errors or ImuErrors(),
+        camera_errors=camera_errors or CameraErrors(),
+        start_ns=start_ns,
+        site=site,
+        subject=subject,
+        camera_name=camera_name,
+    )
+
 
 __all__ = [
     "PLANAR_TASKS",

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,8 +35,12 @@ from pipeline.messages import (
 )
 from pipeline.session import JOINT_FORM, Filter, Joint, Session, Supervisor, Unit
 
-if TYPE_CHECKING:
-    from drivers.sim.walk import WalkBody
+
+class Body(Protocol):
+    """A 3D subject's kinematics (drivers/sim/walk.py's WalkBody)."""
+
+    def joint_angle(self, joint: str, t: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
 
 Task = Literal["sit_to_stand", "squat", "shoulder_abduction", "walk"]
 #: the paper's tasks: planar segment kinematics (issue 3's accuracy table)
@@ -147,7 +151,7 @@ class Simulation:
     segment_lengths_m: dict[str, float]
     _traj: dict[str, _Trajectory] = field(repr=False, default_factory=dict)
     #: walking: the subject's kinematics (drivers/sim/walk.py)
-    body: WalkBody | None = field(repr=False, default=None)
+    body: Body | None = field(repr=False, default=None)
 
     def truth_at(self, joint: str, t_ns: int | NDArray[np.int64]) -> Arr:
         """The true joint angle (rad) at any time(s)."""
@@ -487,7 +491,7 @@ def default_session(task: Task, *, site: str = "sim", subject: str = "s01") -> S
     )
 
 
-def simulate(
+def simulate_planar(
     task: Task,
     seed: int,
     duration_s: float = 120.0,
@@ -501,28 +505,14 @@ def simulate(
     subject: str = "s01",
     camera_name: str = "kinect0",
 ) -> Simulation:
-    """Simulate one session of ``task`` (see the module docstring)."""
-    if task not in TASKS:
-        raise ValueError(f"task {task!r} is not one of {TASKS}")
+    """Simulate one session of a planar ``task`` (``drivers.sim.simulate``
+    dispatches walking to drivers/sim/walk.py)."""
+    if task not in PLANAR_TASKS:
+        raise ValueError(f"task {task!r} is not one of {PLANAR_TASKS}")
     if duration_s <= 0:
         raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
     ie = imu_errors or ImuErrors()
     ce = camera_errors or CameraErrors()
-    if task == "walk":
-        from drivers.sim.walk import simulate_walk
-
-        return simulate_walk(
-            seed,
-            duration_s,
-            camera_until_s=camera_until_s,
-            displace=displace,
-            imu_errors=ie,
-            camera_errors=ce,
-            start_ns=start_ns,
-            site=site,
-            subject=subject,
-            camera_name=camera_name,
-        )
     rng = np.random.default_rng(seed)
     session = default_session(task, site=site, subject=subject)
     side = "right"

@@ -22,7 +22,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from drivers.sim.model import Displacement, ImuErrors, Simulation, Task, default_session, simulate
+from drivers.sim import simulate
+from drivers.sim.model import Displacement, ImuErrors, Simulation, Task, default_session
 
 DRIFT_DEG_S_SQRT_S = 0.05
 LARGE_BIAS_DEG_S = (15.0, 20.0)

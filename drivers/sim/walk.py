@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.sim import model
+import drivers.sim.model as model
 from drivers.sim.model import (
     DEG,
     Arr,
