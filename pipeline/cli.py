@@ -106,6 +106,12 @@ FILES: dict[str, tuple[FileArg, ...]] = {
         FileArg("config", "session"),
         FileArg("output", "output"),
     ),
+    "axes": (
+        FileArg("recording", "recording"),
+        FileArg("config", "session"),
+        FileArg("output", "output"),
+        FileArg("plot", "output"),
+    ),
     "recover": (FileArg("file", "mcap"), FileArg("output", "output")),
     "import": (
         FileArg("inertial", "mat"),

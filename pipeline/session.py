@@ -132,6 +132,14 @@ class Joint(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     distal: str
     proximal: str = ""
     rest_deg: float = 0.0
+    #: a knee's or ankle's hinge found from data (``jointflow axes``,
+    #: operators/hinge.py): its axis in the proximal and the distal unit's
+    #: frame (unit-normalised at load), and the joint centre seen from each
+    #: unit (m, its frame); None: found online from the session's first motion
+    hinge_proximal: tuple[float, float, float] | None = None
+    hinge_distal: tuple[float, float, float] | None = None
+    centre_proximal_m: tuple[float, float, float] | None = None
+    centre_distal_m: tuple[float, float, float] | None = None
 
 
 class Filter(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -252,6 +260,37 @@ def _check_unit_axes(name: str, u: Unit) -> Unit:
     return msgspec.structs.replace(u, **changed) if changed else u
 
 
+HINGE_FIELDS = ("hinge_proximal", "hinge_distal", "centre_proximal_m", "centre_distal_m")
+
+
+def _check_hinge(name: str, j: Joint) -> Joint:
+    """A hinge's axes unit-normalised, its centres within 1 m of their units;
+    all four given or none, and only on a knee or an ankle."""
+    given = [f for f in HINGE_FIELDS if getattr(j, f) is not None]
+    if not given:
+        return j
+    if j.kind not in ("knee", "ankle"):
+        raise SessionError(f"joints.{name}.{given[0]}: only a knee or an ankle has a hinge")
+    if len(given) != len(HINGE_FIELDS):
+        missing = [f for f in HINGE_FIELDS if f not in given]
+        raise SessionError(f"joints.{name}: {given[0]} given without {', '.join(missing)}")
+    changed = {}
+    for f in HINGE_FIELDS:
+        v = getattr(j, f)
+        n = math.sqrt(sum(c * c for c in v))
+        if not math.isfinite(n):
+            raise SessionError(f"joints.{name}.{f} = {list(v)!r} is not finite")
+        if f.startswith("hinge"):
+            if n < 1e-9:
+                raise SessionError(f"joints.{name}.{f} = {list(v)!r} is not a usable vector")
+            changed[f] = (v[0] / n, v[1] / n, v[2] / n)
+        elif n > 1.0:
+            raise SessionError(
+                f"joints.{name}.{f} = {list(v)!r} is {n:.2f} m from its unit (> 1 m)"
+            )
+    return msgspec.structs.replace(j, **changed)
+
+
 def check(s: Session) -> Session:
     """Range and cross-reference checks; raises SessionError naming the bad value."""
     keys.chunk(s.site, "site")
@@ -290,6 +329,9 @@ def check(s: Session) -> Session:
         if j.kind == "inclination" and j.proximal:
             raise SessionError(f"joints.{name}.proximal = {j.proximal!r}: an inclination has none")
         _range(f"joints.{name}.rest_deg", j.rest_deg, -180.0, 180.0)
+        j = _check_hinge(name, j)
+        if j is not s.joints[name]:
+            s = msgspec.structs.replace(s, joints={**s.joints, name: j})
     f = s.filter
     _range("filter.alpha", f.alpha, 0.0, 1.0)
     for field in ("q_theta", "q_b", "q_e", "q_b_inertial", "r_camera", "lambda_", "beta"):
