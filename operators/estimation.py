@@ -73,7 +73,7 @@ from operators import method as m
 from operators.accel_angle import SegmentAngle, load_session, segment_angles
 from operators.joints import JointSpec, joint_specs, unit_axes
 from operators.kalman import CALIBRATING, MODES, JointFilter
-from operators.supervisor import SupervisorCore
+from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
 from pipeline.messages import (
@@ -632,14 +632,21 @@ class EstimationCore(Core):
                 th = u.theta_at(t)
                 if th is not None:
                     thetas[un] = th
-        verdicts = self.sup.frame(fr, thetas)
+        return self._verdicts(t, self.sup.frame(fr, thetas))
+
+    def _verdicts(self, t: int, verdicts: Sequence[Verdict]) -> Outputs:
+        """The supervisor's verdicts on a frame captured at ``t`` (or the camera
+        PC's, from its camera angles: operators/split.py): each joint's camera
+        angle, the trusted ones fused, θ initialised where due."""
         self._refresh_modes()
         out: list[Output] = []
         pub = self.pub
         for v in verdicts:
             j = self.joints[v.joint]
-            if v.reason not in ("missing_joint", "zero_length") and "camera" in pub:
-                out.append((j.keys["camera"], JointAngle(t, j.name, "camera", v.theta, v.r or 0.0)))
+            if "camera" in pub:
+                a = camera_angle(t, v)
+                if a is not None:
+                    out.append((j.keys["camera"], a))
             if not v.ok:
                 self.rejected[f"camera_{v.reason}"] += 1
                 continue
@@ -745,6 +752,16 @@ class EstimationCore(Core):
         self._refresh_modes()
 
 
+def camera_angle(t_ns: int, v: Verdict) -> JointAngle | None:
+    """A joint's camera angle (Eq. 1) of a frame captured at ``t_ns`` as
+    ``angle/{joint}/camera`` carries it: ``var_rad2`` = r_k, or 0 where the
+    supervisor's frame checks refused it; None where the frame gave no angle
+    (a skeleton joint missing, a segment without length)."""
+    if v.reason in ("missing_joint", "zero_length"):
+        return None
+    return JointAngle(t_ns, v.joint, "camera", v.theta, v.r or 0.0)
+
+
 class Params(msgspec.Struct, forbid_unknown_fields=True):
     session: str | dict[str, Any] = ""
     publish: list[str] = msgspec.field(default_factory=lambda: list(PUBLISH))
@@ -775,4 +792,4 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     )
 
 
-__all__ = ["PUBLISH", "EstimationCore", "Params", "make"]
+__all__ = ["PUBLISH", "EstimationCore", "Params", "camera_angle", "make"]
