@@ -1,9 +1,17 @@
 """accel-angle: joint angles from the accelerometers alone (Eq. 3, Eq. 5, Eq. 4).
 
-Inputs:  ``jf/{site}/{subject}/imu/{unit}`` — ImuSample (acc_m_s2 m/s², fifo).
+Inputs:  ``jf/{site}/{subject}/imu/{unit}`` — ImuSample (acc_m_s2 m/s², fifo), and
+         ``imu/{unit}/batch`` — ImuBatch (the same samples, several per message).
 Outputs: ``jf/{site}/{subject}/angle/{joint}/accel`` — JointAngle (rad), with
          ``var_rad2`` = the adaptive variance r(f) of Eq. 4 (rad²), published on
-         each sample of the joint's distal unit, the proximal unit's latest held.
+         each sample of the joint's distal unit, the proximal unit's latest held;
+         an ImuBatch is answered with a JointAngleBatch on ``angle/{joint}/accel/batch``.
+
+These are the estimation's ``accel`` angles, value for value: the same
+functions, the same stepping (a unit's sample whose time is not after its
+last, from either key, is refused and counted; a joint steps once its
+proximal unit has given a sample). It runs where the units are (the wearable
+hub) when only angles are to leave it.
 
 Per segment, from the unit's two in-plane axes (pipeline/session.py): f_along
 reads |g|·cos φ and f_normal reads |g|·sin φ at rest. Eq. 3 (the paper's form)
@@ -21,6 +29,8 @@ filter's, not this operator's. The equations are operators/method.py's.
 
 from __future__ import annotations
 
+import bisect
+from collections import Counter
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -31,11 +41,12 @@ from numpy.typing import NDArray
 from operators import method as m
 from operators.joints import Axes, JointSpec, joint_specs, unit_axes
 from pipeline import keys
-from pipeline.core import Context, Core, Input, Outputs
-from pipeline.messages import ImuSample, JointAngle
+from pipeline.core import Context, Core, Input, Output, Outputs
+from pipeline.messages import ImuBatch, ImuSample, JointAngle, JointAngleBatch
 from pipeline.session import Session
 
 Columns = NDArray[np.float64]
+Times = NDArray[np.int64]
 
 
 class InclinationSource(Protocol):
@@ -101,53 +112,125 @@ def segment_angles(session: Session, *, form: str | None = None) -> dict[str, Se
     }
 
 
+def imu_inputs(session: Session) -> list[Input]:
+    """Every unit's samples: ``imu/*`` and (optional: a driver may batch or
+    not) ``imu/*/batch``."""
+    key = keys.imu(session.site, session.subject, "*")
+    return [
+        Input(key, ImuSample, monotonic=True),
+        Input(keys.batch(key), ImuBatch, monotonic=True, optional=True),
+    ]
+
+
+def new_samples(
+    msg: ImuSample | ImuBatch, t_last: dict[str, int], rejected: Counter[str]
+) -> tuple[Times, Columns, Columns] | None:
+    """A unit's message as columns (t, f, ω), an ImuSample a batch of one: the
+    samples after the unit's last only (either key brings each sample once,
+    as the estimation steps them; the others are counted); None: none new."""
+    last = t_last.get(msg.unit, -1)
+    if type(msg) is ImuSample:
+        if msg.t_ns <= last:
+            rejected["time went backwards"] += 1
+            return None
+        t_last[msg.unit] = msg.t_ns
+        t = np.array([msg.t_ns], dtype=np.int64)
+        acc = np.array([msg.acc_m_s2], dtype=np.float64)
+        return t, acc, np.array([msg.gyr_rad_s], dtype=np.float64)
+    assert isinstance(msg, ImuBatch)
+    ts = msg.ts_ns
+    lo = bisect.bisect_right(ts, last)
+    if lo:
+        rejected["time went backwards"] += lo
+    if lo == len(ts):
+        return None
+    t_last[msg.unit] = ts[-1]
+    return (
+        np.array(ts[lo:], dtype=np.int64),
+        np.array(msg.acc_m_s2[lo:], dtype=np.float64),
+        np.array(msg.gyr_rad_s[lo:], dtype=np.float64),
+    )
+
+
+def angles_output(
+    key: str,
+    joint: str,
+    source: str,
+    ts: Times,
+    angles: list[float],
+    var: list[float] | None,
+    batch: bool,
+) -> Output:
+    """A joint's angles of one message: a JointAngle for a sample, a
+    JointAngleBatch on the batch key for a batch (``var`` None: unknown)."""
+    if batch:
+        t = ts.tolist()
+        return keys.batch(key), JointAngleBatch(t[-1], joint, source, t, angles, var or [])
+    if var is None:
+        return key, JointAngle(int(ts[0]), joint, source, angles[0])
+    return key, JointAngle(int(ts[0]), joint, source, angles[0], var[0])
+
+
 class AccelAngleCore(Core):
-    """Eq. 3 per joint, standalone (the estimation core uses the same pieces)."""
+    """Eq. 3-5 per joint, standalone: the estimation's ``accel`` angles."""
 
     def __init__(self, name: str, session: Session) -> None:
         super().__init__(name)
         self.session = session
         self._seg = segment_angles(session)
-        self._joints: list[JointSpec] = list(joint_specs(session).values())
+        self._joints: dict[str, list[JointSpec]] = {u: [] for u in self._seg}
+        for j in joint_specs(session).values():
+            self._joints[j.distal].append(j)
+        #: per unit: (φ, r(f)) of its last sample, and that sample's time
         self._latest: dict[str, tuple[float, float]] = {}
+        self._t_last: dict[str, int] = {}
         s = session
-        self._keys = {j.name: keys.angle(s.site, s.subject, j.name, "accel") for j in self._joints}
+        self._keys = {
+            j.name: keys.angle(s.site, s.subject, j.name, "accel")
+            for js in self._joints.values()
+            for j in js
+        }
 
     def inputs(self) -> Sequence[Input]:
-        s = self.session
-        return [Input(keys.imu(s.site, s.subject, "*"), ImuSample, monotonic=True)]
+        return imu_inputs(self.session)
 
     def outputs(self) -> Sequence[str]:
-        return list(self._keys.values())
+        return [*self._keys.values(), *(keys.batch(k) for k in self._keys.values())]
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        if not isinstance(msg, ImuSample) or msg.unit not in self._seg:
+        if type(msg) is not ImuSample and type(msg) is not ImuBatch:
+            self.rejected["unexpected_message"] += 1
+            return ()
+        seg = self._seg.get(msg.unit)
+        if seg is None:
             self.rejected["unknown_unit"] += 1
             return ()
-        self._latest[msg.unit] = self._seg[msg.unit](msg.acc_m_s2)
+        new = new_samples(msg, self._t_last, self.rejected)
+        if new is None:
+            return ()
+        ts, acc, gyr = new
+        phi, r, _ = seg.columns(ts, acc, gyr)
+        self._latest[msg.unit] = (float(phi[-1]), float(r[-1]))
+        phis, rs = phi.tolist(), r.tolist()
         out = []
-        for j in self._joints:
-            if j.distal != msg.unit:
+        for j in self._joints[msg.unit]:
+            p = self._latest.get(j.proximal) if j.proximal else (0.0, 0.0)
+            if p is None:
+                self.rejected["no_proximal_yet"] += len(phis)
                 continue
-            phi_d, r_d = self._latest[msg.unit]
-            if j.proximal:
-                if j.proximal not in self._latest:
-                    self.rejected["no_proximal_yet"] += 1
-                    continue
-                phi_p, r_p = self._latest[j.proximal]
-            else:
-                phi_p, r_p = 0.0, 0.0
-            theta = m.joint_combination(j.c_p, phi_p, j.c_d, phi_d, j.c_0)
-            var = m.joint_variance(j.c_p, r_p, j.c_d, r_d)
-            out.append((self._keys[j.name], JointAngle(msg.t_ns, j.name, "accel", theta, var)))
+            theta = [m.joint_combination(j.c_p, p[0], j.c_d, x, j.c_0) for x in phis]
+            var = [m.joint_variance(j.c_p, p[1], j.c_d, x) for x in rs]
+            batch = type(msg) is ImuBatch
+            out.append(angles_output(self._keys[j.name], j.name, "accel", ts, theta, var, batch))
         return out
 
     def snapshot(self) -> bytes:
-        return msgspec.json.encode(self._latest)
+        return msgspec.json.encode({"latest": self._latest, "t_last": self._t_last})
 
     def restore(self, state: bytes) -> None:
-        raw = msgspec.json.decode(state, type=dict[str, tuple[float, float]])
-        self._latest = dict(raw)
+        raw = msgspec.json.decode(state)
+        self._latest = {u: (float(a), float(b)) for u, (a, b) in raw["latest"].items()}
+        self._t_last = {u: int(t) for u, t in raw["t_last"].items()}
 
 
 class _Params(msgspec.Struct, forbid_unknown_fields=True):
