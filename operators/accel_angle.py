@@ -257,8 +257,17 @@ def load_session(params: dict[str, Any], ctx: Context) -> Session:
     raise ValueError("no session: give params.session (a path or a table) or a SESSION.toml")
 
 
+def operator_session(params: dict[str, Any], ctx: Context) -> Session:
+    """``load_session`` with the operator's site and subject, as the estimation
+    takes them: the dataflow says where, the session what."""
+    s = load_session(params, ctx)
+    if ctx.site and ctx.subject and (ctx.site, ctx.subject) != (s.site, s.subject):
+        s = msgspec.structs.replace(s, site=ctx.site, subject=ctx.subject)
+    return s
+
+
 def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     extra = set(params) - {"session"}
     if extra:
         raise ValueError(f"accel-angle: unknown parameter(s) {sorted(extra)!r}")
-    return AccelAngleCore(name, load_session(params, ctx))
+    return AccelAngleCore(name, operator_session(params, ctx))

@@ -29,8 +29,8 @@ from operators import method as m
 from operators.accel_angle import (
     angles_output,
     imu_inputs,
-    load_session,
     new_samples,
+    operator_session,
     segment_angles,
 )
 from operators.joints import JointSpec, joint_specs
@@ -143,4 +143,4 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     extra = set(params) - {"session"}
     if extra:
         raise ValueError(f"gyro-integrator: unknown parameter(s) {sorted(extra)!r}")
-    return GyroIntegratorCore(name, load_session(params, ctx))
+    return GyroIntegratorCore(name, operator_session(params, ctx))

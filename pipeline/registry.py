@@ -19,6 +19,11 @@ BUILTIN: dict[str, str] = {
     "imu": "drivers.imu:make",
     "camera": "drivers.camera:make",
     "estimation": "operators.estimation:make",
+    # the estimation's parts, to run on other machines (docs/contract.md §4)
+    "accel-angle": "operators.accel_angle:make",
+    "gyro-integrator": "operators.gyro_integrator:make",
+    "kinect-angle": "operators.split:kinect_angle",
+    "fusion": "operators.split:fusion",
     "recorder": "operators.recorder:make",
     "viewer": "operators.viewer:make",
     "view-relay": "operators.viewrelay:make",
