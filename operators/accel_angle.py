@@ -50,51 +50,53 @@ Times = NDArray[np.int64]
 
 
 class InclinationSource(Protocol):
-    """A unit's inputs to the fusion, per sample: its segment's inclination φ
-    (rad), the variance of φ (rad²) and the rate ω about the unit's rotation
-    axis (rad/s). ``SegmentAngle`` (Eq. 3-5) is the paper's; an orientation
-    filter can give φ and its variance instead."""
+    """A unit's inputs to the fusion: per sample (a row), its segment's
+    inclination φ (rad), the variance of φ (rad²) and the rate ω about the
+    unit's rotation axis (rad/s), the columns method.PHI, VAR, RATE.
+    ``SegmentAngle`` (Eq. 3-5) is the paper's; an orientation filter can give
+    φ and its variance instead. The array returned is valid until the next
+    call."""
 
-    def columns(
-        self, ts: NDArray[np.int64], acc: Columns, gyr: Columns
-    ) -> tuple[Columns, Columns, Columns]: ...
+    def inputs(self, ts: NDArray[np.int64], acc: Columns, gyr: Columns) -> Columns: ...
 
 
 class SegmentAngle:
     """φ and r(f) of one unit's segment (Eq. 3-5, method.unit_columns), and its
     rate about the rotation axis: the paper's inclination source."""
 
-    __slots__ = ("_along", "_alpha", "_atan2", "_beta", "_g", "_lam", "_normal", "_r", "_rot")
+    __slots__ = ("_axes", "_one", "_p")
 
     def __init__(self, ax: Axes, *, form: str, g: float, r: float, lam: float, beta: float):
-        self._along = np.array(ax.v_along, dtype=np.float64)
-        self._normal = np.array(ax.v_normal, dtype=np.float64)
-        self._rot = np.array(ax.v_rot, dtype=np.float64)
-        self._alpha = ax.alpha
-        self._atan2 = form == "atan2"
-        self._g, self._r, self._lam, self._beta = g, r, lam, beta
+        self._axes = np.array([ax.v_along, ax.v_normal, ax.v_rot], dtype=np.float64)
+        self._p = np.zeros(6)
+        self._p[[m.U_ALPHA, m.U_ATAN2, m.U_G, m.U_R, m.U_LAMBDA, m.U_BETA]] = (
+            ax.alpha, float(form == "atan2"), g, r, lam, beta
+        )  # fmt: skip
+        self._one = np.empty((1, 3))  # a batch of one's row, reused
+
+    def inputs(self, ts: NDArray[np.int64], acc: Columns, gyr: Columns) -> Columns:
+        """φ, r(f), ω of each sample (a row each; the rows of ``acc`` and ``gyr``)."""
+        out = self._one if len(acc) == 1 else np.empty((len(acc), 3))
+        m.unit_columns(acc, gyr, self._axes, self._p, out)
+        return out
 
     def columns(
         self, ts: NDArray[np.int64], acc: Columns, gyr: Columns
     ) -> tuple[Columns, Columns, Columns]:
-        """(φ, r(f), ω) of each sample (the rows of ``acc`` and ``gyr``)."""
-        n = len(acc)
-        phi, r, w = np.empty(n), np.empty(n), np.empty(n)
-        m.unit_columns(acc, gyr, self._along, self._normal, self._rot, self._alpha, self._atan2,
-                       self._g, self._r, self._lam, self._beta, phi, r, w)  # fmt: skip
+        """``inputs`` as three columns: φ, r(f), ω."""
+        phi, r, w = self.inputs(ts, acc, gyr).T
         return phi, r, w
-
-    def rate(self, gyr: Sequence[float]) -> float:
-        """ω about the rotation axis of one sample (a batch of one)."""
-        g = np.array((gyr,), dtype=np.float64)
-        _, _, w = self.columns(np.zeros(1, dtype=np.int64), g, g)
-        return float(w[0])
 
     def __call__(self, acc: Sequence[float]) -> tuple[float, float]:
         """(φ, r(f)) of one sample (a batch of one)."""
         a = np.array((acc,), dtype=np.float64)
-        phi, r, _ = self.columns(np.zeros(1, dtype=np.int64), a, a)
-        return float(phi[0]), float(r[0])
+        phi, r, _ = self.inputs(np.zeros(1, dtype=np.int64), a, a)[0].tolist()
+        return phi, r
+
+    def rate(self, gyr: Sequence[float]) -> float:
+        """ω about the rotation axis of one sample (a batch of one)."""
+        g = np.array((gyr,), dtype=np.float64)
+        return float(self.inputs(np.zeros(1, dtype=np.int64), g, g)[0, m.RATE])
 
 
 def segment_angles(session: Session, *, form: str | None = None) -> dict[str, SegmentAngle]:

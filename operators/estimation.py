@@ -59,10 +59,12 @@ it with the camera's segment rotations at the frames' capture times.
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 from collections import deque
 from collections.abc import Sequence
+from operator import itemgetter
 from typing import Any
 
 import msgspec
@@ -70,7 +72,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from operators import method as m
-from operators.accel_angle import SegmentAngle, load_session, segment_angles
+from operators.accel_angle import InclinationSource, load_session, segment_angles
 from operators.joints import JointSpec, joint_specs, unit_axes
 from operators.kalman import CALIBRATING, MODES, JointFilter
 from operators.supervisor import SupervisorCore, Verdict
@@ -92,25 +94,23 @@ PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
 #: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
 _RING = 96
 _NEVER = 1 << 62
-#: a joint without a fused angle for this long (receive clock) is reported stopped
-_STOPPED_NS = 500_000_000
 #: samples a unit integrates for the swap check in one go (``_Unit.integrate``)
 _PENDING = 64
 Rows = NDArray[np.float64]
-#: the rows' column of the mode each sample was stepped in (after method's ROW_*)
-_ROW_MODE = m.NROW
+_first = itemgetter(0)
+#: the proximal inputs of a joint whose proximal segment has no unit
+_NO_UNIT = np.zeros(3)
 
 
 class _Joint:
-    """Per joint: its spec, filter, Eq. 2's state, precomputed keys and cached mode."""
+    """Per joint: its spec, filter, Eq. 2's state, precomputed keys and cached
+    mode, and its rows of the message being stepped."""
 
     __slots__ = (
         "bkeys",
-        "c_0",
-        "c_d",
-        "c_p",
         "calib_out",
         "calibrated",
+        "coef",
         "diag_key",
         "due_ns",
         "filt",
@@ -120,6 +120,10 @@ class _Joint:
         "mode",
         "name",
         "proximal",
+        "ready_from",
+        "rows",
+        "rows_one",
+        "runs",
         "spec",
     )
 
@@ -127,6 +131,8 @@ class _Joint:
         self.name = spec.name
         self.spec = spec
         self.filt = filt
+        #: c_p, c_d, c_0 of method.joint_combination
+        self.coef = np.array([spec.c_p, spec.c_d, spec.c_0])
         # Eq. 2 of the joint's rate (method.eq2_sample): [θ_g, ω̃ held], [t of the last sample]
         self.g_f = np.array([spec.rest_rad, 0.0])
         self.g_t = np.array([-1], dtype=np.int64)
@@ -137,22 +143,30 @@ class _Joint:
         self.bkeys["diag"] = keys.batch(dk)
         self.mode = m.INERTIAL
         self.calibrated = False
-        self.proximal = spec.proximal
-        self.c_p, self.c_d, self.c_0 = spec.c_p, spec.c_d, spec.c_0
+        self.proximal: _Unit | None = None  # the proximal segment's unit (None: it has none)
         self.due_ns = -1  # next supervisor bookkeeping (-1: at the first step)
-        #: the CalibState the supervisor gave while stepping the current message
+        # the message being stepped: its rows (method.ROW_*), the first row with
+        # the filter ready, the runs of one mode (first row, mode) and the
+        # CalibState the supervisor gave
+        self.rows_one = np.empty((1, m.NROW))
+        self.rows = self.rows_one
+        self.ready_from = 0
+        self.runs: list[tuple[int, int]] = []
         self.calib_out: list[CalibState] = []
 
 
 class _Unit:
-    """Per unit: its inputs' source (Eq. 3-5), its joints, the swap-check ring."""
+    """Per unit: its inputs' source (Eq. 3-5), its latest inputs, its joints,
+    the swap-check ring."""
 
-    __slots__ = ("g_f", "g_t", "joints", "one", "pending", "ring", "source", "t_last")
+    __slots__ = ("g_f", "g_t", "joints", "latest", "one", "pending", "ring", "source", "t_last")
 
-    def __init__(self, source: SegmentAngle, swap_check: bool) -> None:
+    def __init__(self, source: InclinationSource, swap_check: bool) -> None:
         self.source = source
         self.joints: list[_Joint] = []
         self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
+        #: the last sample's φ, r, ω (method.PHI, VAR, RATE): what its joints hold
+        self.latest = np.zeros(3)
         #: an ImuSample as a batch of one: t, acc, gyr
         self.one = (np.zeros(1, dtype=np.int64), np.zeros((1, 3)), np.zeros((1, 3)))
         #: (t, ∫ω dt) per sample for the swap check, and the samples not yet in it
@@ -167,9 +181,8 @@ class _Unit:
         ring, (ts, ws) = self.ring, self.pending
         if ring is None or not ts:
             return
-        t = np.array(ts, dtype=np.int64)
         th = np.empty(len(ts))
-        m.eq2_integral(t, np.array(ws), self.g_f, self.g_t, th)
+        m.eq2_integral(np.array(ts, dtype=np.int64), np.array(ws), self.g_f, self.g_t, th)
         ring.extend(zip(ts, th.tolist(), strict=True))
         ts.clear()
         ws.clear()
@@ -181,23 +194,12 @@ class _Unit:
         ring = self.ring
         if not ring or t_ns < ring[0][0]:
             return None
-        i = _bisect_right(ring, t_ns)  # the first sample after t_ns
+        i = bisect.bisect_right(ring, t_ns, key=_first)  # the first sample after t_ns
         t, th = ring[i - 1]
         if i == len(ring):  # after the newest sample: its rate held
             return float(m.eq2_step(th, float(self.g_f[1]), (t_ns - t) * 1e-9))
         nxt = ring[i]
         return th + (nxt[1] - th) * (t_ns - t) / (nxt[0] - t)
-
-
-def _bisect_right(ring: deque[tuple[int, float]], t_ns: int) -> int:
-    lo, hi = 0, len(ring)
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if ring[mid][0] <= t_ns:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
 
 
 class EstimationCore(Core):
@@ -209,15 +211,8 @@ class EstimationCore(Core):
         publish: Sequence[str] = PUBLISH,
         store_dir: str | None = None,
         persist: bool = True,
-        rate_hz: float | None = None,
     ) -> None:
         super().__init__(name)
-        #: each IMU key's nominal message rate (the adapter's rate check; None: learned)
-        self.rate_hz = rate_hz
-        #: joints that produced fused angles and then stopped (``tick``), and why
-        self.stopped: dict[str, str] = {}
-        self._seen: dict[str, tuple[int, int]] = {}
-        self._tell = False
         bad = set(publish) - set(PUBLISH)
         if bad:
             raise ValueError(f"publish: unknown output(s) {sorted(bad)!r} (of {PUBLISH})")
@@ -230,8 +225,8 @@ class EstimationCore(Core):
         self.sup = SupervisorCore(
             f"{name}.supervisor", session, store_dir=store_dir, persist=persist
         )
-        self._seg: dict[str, SegmentAngle] = segment_angles(session)
-        self._units = {u: _Unit(self._seg[u], v.swap_check) for u in unit_axes(session)}
+        sources: dict[str, InclinationSource] = dict(segment_angles(session))
+        self._units = {u: _Unit(sources[u], v.swap_check) for u in unit_axes(session)}
         self.joints: dict[str, _Joint] = {}
         for jn, spec in joint_specs(session).items():
             filt = JointFilter(
@@ -248,10 +243,9 @@ class EstimationCore(Core):
             }
             k["calib"] = keys.calib(s.site, s.subject, jn)
             j = _Joint(spec, filt, k, keys.diag(s.site, s.subject, name, "filter", jn))
+            j.proximal = self._units[spec.proximal] if spec.proximal else None
             self.joints[jn] = j
             self._units[spec.distal].joints.append(j)
-        # latest per unit: (φ, r(f), ω about its axis)
-        self.latest: dict[str, tuple[float, float, float]] = {}
         self.now_ns = 0
         self.init = v.init
         self.held = v.calibration == "none"
@@ -268,24 +262,14 @@ class EstimationCore(Core):
     def inputs(self) -> Sequence[Input]:
         s, v = self.session, self.session.supervisor
         ins = [
-            Input(
-                keys.imu(s.site, s.subject, "*"),
-                ImuSample,
-                monotonic=True,
-                rate_check=True,
-                rate_hz=self.rate_hz,
-            ),
+            Input(keys.imu(s.site, s.subject, "*"), ImuSample, monotonic=True),
             Input(
                 keys.batch(keys.imu(s.site, s.subject, "*")),
                 ImuBatch,
                 monotonic=True,
                 optional=True,
-                rate_check=True,
-                rate_hz=self.rate_hz,
             ),
-            Input(
-                keys.skeleton(s.site, s.subject, v.camera or "*"), SkeletonFrame, rate_check=True
-            ),
+            Input(keys.skeleton(s.site, s.subject, v.camera or "*"), SkeletonFrame),
         ]
         if v.camera_operator:
             ins.append(Input(keys.alive(s.site, s.subject, v.camera_operator), kind="liveliness"))
@@ -342,36 +326,8 @@ class EstimationCore(Core):
                     out.append((j.keys["calib"], c))
         return out
 
-    #: the adapter's clock, for ``tick``: a joint silent for _STOPPED_NS says so
-    tick_period_s = 0.1
-
-    def tick(self, now_ns: int) -> Outputs:
-        """Which joints stopped producing fused angles (by ``now_ns``, the
-        receive clock: in message time a joint whose unit is silent does not
-        stop, time does); a change is told at once (``diag_due``)."""
-        for jn, j in self.joints.items():
-            t = j.filt.t_ns if j.filt.ready else -1
-            seen = self._seen.get(jn)
-            if seen is None or seen[0] != t:
-                self._seen[jn] = (t, now_ns)
-                if self.stopped.pop(jn, None) is not None:
-                    self._tell = True
-            elif t >= 0 and jn not in self.stopped and now_ns - seen[1] >= _STOPPED_NS:
-                self.stopped[jn] = (
-                    f"no fused angle for {(now_ns - seen[1]) * 1e-9:.1f} s (the last at t_ns "
-                    f"{t}): unit {j.spec.distal}'s samples stopped or are refused (bad, dropped)"
-                )
-                self._tell = True
-        return ()
-
-    def diag_due(self) -> bool:
-        tell, self._tell = self._tell, False
-        return tell
-
     def notes(self) -> dict[str, str]:
         out: dict[str, str] = {j.name: MODES[j.mode] for j in self.joints.values()}
-        for jn, why in self.stopped.items():
-            out[f"stopped/{jn}"] = why
         for u, seg in self.sup.swapped.items():
             out[f"swap/{u}"] = f"seems to be on {seg}, not {self.session.units[u].segment}"
         for jn, w in self.sup.watch.items():
@@ -438,15 +394,15 @@ class EstimationCore(Core):
 
     def _accel_now(self, j: _Joint) -> tuple[float, float] | None:
         """(θ_a, r) of the joint from its units' latest samples."""
-        d = self.latest.get(j.spec.distal)
-        if d is None:
+        d = self._units[j.spec.distal]
+        p = j.proximal
+        if d.t_last < 0 or (p is not None and p.t_last < 0):
             return None
-        p = self.latest.get(j.proximal) if j.proximal else (0.0, 0.0, 0.0)
-        if p is None:
-            return None
+        dl, pl = d.latest, _NO_UNIT if p is None else p.latest
+        c_p, c_d, c_0 = j.coef.tolist()
         return (
-            m.joint_combination(j.c_p, p[0], j.c_d, d[0], j.c_0),
-            m.joint_variance(j.c_p, p[1], j.c_d, d[1]),
+            m.joint_combination(c_p, float(pl[m.PHI]), c_d, float(dl[m.PHI]), c_0),
+            m.joint_variance(c_p, float(pl[m.VAR]), c_d, float(dl[m.VAR])),
         )
 
     def _sample(self, u: _Unit, msg: ImuSample) -> Outputs:
@@ -461,24 +417,23 @@ class EstimationCore(Core):
         acc[0] = msg.acc_m_s2
         gyr[0] = msg.gyr_rad_s
         out: list[Output] = []
-        for j, rows in self._imu(u, msg.unit, ts, acc, gyr):
-            self._sample_messages(j, t, rows[0].tolist(), out)
+        for j in self._imu(u, ts, acc, gyr, t, t):
+            self._sample_messages(j, t, j.rows[0].tolist(), out)
         return out
 
     def _sample_messages(self, j: _Joint, t: int, row: list[float], out: list[Output]) -> None:
         name = j.name
-        theta_g, theta_a, r = row[m.ROW_GYRO], row[m.ROW_ACCEL], row[m.ROW_R]
+        theta_g, theta_a, r, theta, p_theta, y, nis = row  # method.ROW_* in order
         if self._p_gyro:
             out.append((j.keys["gyro"], JointAngle(t, name, "gyro", theta_g)))
         if self._p_accel:
             out.append((j.keys["accel"], JointAngle(t, name, "accel", theta_a, r)))
-        theta = row[m.ROW_THETA]
-        if theta == theta:  # the filter was ready (θ not NaN)
+        if j.ready_from == 0:
             if self._p_fused:
-                out.append((j.keys["fused"], JointAngle(t, name, "fused", theta, row[m.ROW_P])))
+                out.append((j.keys["fused"], JointAngle(t, name, "fused", theta, p_theta)))
             if self._p_diag:
-                out.append((j.diag_key, FilterDiag(t, name, "accel", MODES[j.mode],
-                                                   row[m.ROW_Y], row[m.ROW_NIS], r)))  # fmt: skip
+                mode = MODES[j.runs[0][1]]
+                out.append((j.diag_key, FilterDiag(t, name, "accel", mode, y, nis, r)))
         if j.calib_out:
             if self._p_calib:
                 out += [(j.keys["calib"], c) for c in j.calib_out]
@@ -495,104 +450,107 @@ class EstimationCore(Core):
         if lo == len(ts):
             return ()
         u.t_last = ts[-1]
-        t = np.array(ts[lo:], dtype=np.int64)
-        acc = np.array(b.acc_m_s2[lo:], dtype=np.float64)
-        gyr = np.array(b.gyr_rad_s[lo:], dtype=np.float64)
-        stepped = self._imu(u, b.unit, t, acc, gyr)
+        if lo:
+            ts = ts[lo:]
+        t = np.array(ts, dtype=np.int64)
+        acc = np.array(b.acc_m_s2[lo:] if lo else b.acc_m_s2, dtype=np.float64)
+        gyr = np.array(b.gyr_rad_s[lo:] if lo else b.gyr_rad_s, dtype=np.float64)
+        stepped = self._imu(u, t, acc, gyr, ts[0], ts[-1])
         out: list[Output] = []
-        for j, _ in stepped:
+        for j in stepped:
             if j.calib_out:
                 if self._p_calib:
                     out += [(j.keys["calib"], c) for c in j.calib_out]
                 j.calib_out.clear()
-        for j, rows in stepped:
-            out += self._batch_messages(j, ts[lo:], rows)
+        for j in stepped:
+            self._batch_messages(j, ts, out)
         return out
 
     def _imu(
-        self, u: _Unit, unit: str, ts: NDArray[np.int64], acc: Rows, gyr: Rows
-    ) -> list[tuple[_Joint, Rows]]:
-        """A unit's samples: its inputs (φ, r, ω per sample), then, in runs of
-        one mode (the camera's timeout may pass within), each joint it is the
-        distal unit of. Returns the joints stepped and their rows."""
-        phi, r, w = u.source.columns(ts, acc, gyr)
-        n = len(ts)
-        self.latest[unit] = (float(phi[n - 1]), float(r[n - 1]), float(w[n - 1]))
+        self, u: _Unit, ts: NDArray[np.int64], acc: Rows, gyr: Rows, t_first: int, t_last: int
+    ) -> list[_Joint]:
+        """A unit's samples (their times ``t_first`` … ``t_last``): the unit's
+        inputs (φ, r, ω per sample), then, in runs of one mode (the camera's
+        timeout may pass within), each joint it is the distal unit of. Returns
+        the joints stepped (their rows: ``_Joint.rows``)."""
+        inputs = u.source.inputs(ts, acc, gyr)
+        n = len(inputs)
+        u.latest[:] = inputs[n - 1]
         if u.ring is not None:
             u.pending[0].extend(ts.tolist())
-            u.pending[1].extend(w.tolist())
+            u.pending[1].extend(inputs[:, m.RATE].tolist())
             if len(u.pending[0]) >= _PENDING:
                 u.integrate()
-        t_end = int(ts[n - 1])
-        if not u.joints:
-            self.now_ns = max(self.now_ns, t_end)
-            return []
-        stepped = [(j, np.empty((n, m.NROW + 1))) for j in u.joints if self._holds_proximal(j, n)]
+        stepped: list[_Joint] = []
+        for j in u.joints:
+            if j.proximal is not None and j.proximal.t_last < 0:
+                self.rejected["no_proximal_yet"] += n  # it steps once its proximal unit has
+                continue
+            j.rows = j.rows_one if n == 1 else np.empty((n, m.NROW))
+            j.ready_from = n
+            j.runs.clear()
+            stepped.append(j)
+        if t_first > self.now_ns:
+            self.now_ns = t_first
+        if self.now_ns > self._switch_ns:
+            self._refresh_modes()
+        if t_last <= self._switch_ns:  # one mode throughout (always for a batch of one)
+            for j in stepped:
+                self._joint_run(j, ts, inputs, 0, n, t_first)
+            self.now_ns = max(self.now_ns, t_last)
+            return stepped
         i = 0
-        while i < n:
+        while i < n:  # the camera's timeout passes within: up to it, then the rest
             self.now_ns = max(self.now_ns, int(ts[i]))
             if self.now_ns > self._switch_ns:
                 self._refresh_modes()
-            # up to the mode's switch (the camera's timeout)
-            k = (
-                n
-                if t_end <= self._switch_ns
-                else int(np.searchsorted(ts, self._switch_ns, "right"))
-            )
-            k = max(k, i + 1)
+            k = max(i + 1, int(np.searchsorted(ts, self._switch_ns, "right")))
             self.now_ns = max(self.now_ns, int(ts[k - 1]))
-            for j, rows in stepped:
-                self._joint_run(j, ts, phi, r, w, i, k, rows)
+            for j in stepped:
+                self._joint_run(j, ts, inputs, i, k, int(ts[i]))
             i = k
         return stepped
 
-    def _holds_proximal(self, j: _Joint, n: int) -> bool:
-        """A joint steps only once its proximal unit has given a sample."""
-        if j.proximal and j.proximal not in self.latest:
-            self.rejected["no_proximal_yet"] += n
-            return False
-        return True
-
     def _joint_run(
-        self,
-        j: _Joint,
-        ts: NDArray[np.int64],
-        phi: Rows,
-        r: Rows,
-        w: Rows,
-        lo: int,
-        hi: int,
-        rows: Rows,
+        self, j: _Joint, ts: NDArray[np.int64], inputs: Rows, lo: int, hi: int, t_lo: int
     ) -> None:
-        """Samples ``lo:hi`` of a joint's distal unit in one mode: its
-        initialisation from the resting pose if due, then the compiled scan
-        (method.joint_steps) in runs that end at the supervisor's bookkeeping."""
+        """Samples ``lo:hi`` (the first at ``t_lo``) of a joint's distal unit in
+        one mode: its initialisation from the resting pose if due, then the
+        compiled scan (method.joint_steps) in runs that end at the supervisor's
+        bookkeeping."""
         f = j.filt
-        pp, pr, pw = self.latest[j.proximal] if j.proximal else (0.0, 0.0, 0.0)
         if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
-            self._initialise(j, int(ts[lo]), j.spec.rest_rad, self._p0[0])
+            self._initialise(j, t_lo, j.spec.rest_rad, self._p0[0])
+        ready = f.ready
+        if ready and j.ready_from > lo:
+            j.ready_from = lo
+        if not j.runs or j.runs[-1][1] != j.mode:
+            j.runs.append((lo, j.mode))
+        proximal = _NO_UNIT if j.proximal is None else j.proximal.latest
         while lo < hi:
             e = hi
-            if f.ready and hi - lo > 1:  # up to the first sample at or after the bookkeeping
-                e = min(hi, int(np.searchsorted(ts[lo:hi], j.due_ns, "left")) + lo + 1)
-            f.room(e - lo)
-            m.joint_steps(
-                f.vec, f.ints, f.h_i, f.h_f, f.q, f.gate, f.history_ns, ts, phi, r, w, lo, e,
-                pp, pr, pw, j.c_p, j.c_d, j.c_0, j.g_f, j.g_t, rows,
-            )  # fmt: skip
-            if f.ready and ts[e - 1] >= j.due_ns:
-                c = self._bookkeep(j, int(ts[e - 1]))
+            if ready and hi - lo > 1:  # up to the first sample at or after the bookkeeping
+                e = min(hi, lo + 1 + int(np.searchsorted(ts[lo:hi], j.due_ns, "left")))
+            done = lo
+            while done < e:  # the scan stops early when the filter's history is full
+                done = m.joint_steps(
+                    f.vec, f.ints, f.h_i, f.h_f, f.q, f.history_ns, ts, inputs, done, e,
+                    proximal, j.coef, j.g_f, j.g_t, j.rows,
+                )  # fmt: skip
+                if done < e:
+                    f.grow(e - done)
+            t_e = t_lo if hi == 1 else int(ts[e - 1])
+            if ready and t_e >= j.due_ns:
+                c = self._bookkeep(j, t_e)
                 if c is not None:
                     j.calib_out.append(c)
-            rows[lo:e, _ROW_MODE] = j.mode
             lo = e
 
-    def _batch_messages(self, j: _Joint, ts: list[int], rows: Rows) -> list[Output]:
+    def _batch_messages(self, j: _Joint, ts: list[int], out: list[Output]) -> None:
         """One joint's rows of a batch as batch messages: gyro and accel of every
         row, fused and the accelerometer corrections of the rows where the filter
         was ready (FilterDiagBatch per run of one mode)."""
-        k, name = j.bkeys, j.name
-        out: list[Output] = []
+        k, name, rows = j.bkeys, j.name, j.rows
         if self._p_gyro:
             out.append((k["gyro"], JointAngleBatch(ts[-1], name, "gyro", ts,
                                                    rows[:, m.ROW_GYRO].tolist())))  # fmt: skip
@@ -600,27 +558,24 @@ class EstimationCore(Core):
             out.append((k["accel"], JointAngleBatch(ts[-1], name, "accel", ts,
                                                     rows[:, m.ROW_ACCEL].tolist(),
                                                     rows[:, m.ROW_R].tolist())))  # fmt: skip
-        ready = rows[:, m.ROW_THETA] == rows[:, m.ROW_THETA]  # θ not NaN
-        if not ready.all():  # the filter became ready within the batch
-            keep = np.flatnonzero(ready)
-            if not keep.size:
-                return out
-            ts, rows = [ts[i] for i in keep.tolist()], rows[keep]
+        first = j.ready_from
+        if first == len(ts):
+            return  # the filter is not ready yet
+        if first:  # it became ready within the batch
+            ts, rows = ts[first:], rows[first:]
         if self._p_fused:
             out.append((k["fused"], JointAngleBatch(ts[-1], name, "fused", ts,
                                                     rows[:, m.ROW_THETA].tolist(),
                                                     rows[:, m.ROW_P].tolist())))  # fmt: skip
         if self._p_diag:
-            modes = rows[:, _ROW_MODE].astype(np.int64).tolist()
             ys, nis, rs = (rows[:, c].tolist() for c in (m.ROW_Y, m.ROW_NIS, m.ROW_R))
-            lo = 0
-            for hi in range(1, len(ts) + 1):  # one message per run of one mode
-                if hi == len(ts) or modes[hi] != modes[lo]:
-                    diag = FilterDiagBatch(ts[hi - 1], name, "accel", MODES[modes[lo]],
-                                           ts[lo:hi], ys[lo:hi], nis[lo:hi], rs[lo:hi])  # fmt: skip
+            runs = [(max(lo - first, 0), mode) for lo, mode in j.runs]
+            for i, (lo, mode) in enumerate(runs):  # one message per run of one mode
+                hi = runs[i + 1][0] if i + 1 < len(runs) else len(ts)
+                if lo < hi:
+                    diag = FilterDiagBatch(ts[hi - 1], name, "accel", MODES[mode], ts[lo:hi],
+                                           ys[lo:hi], nis[lo:hi], rs[lo:hi])  # fmt: skip
                     out.append((k["diag"], diag))
-                    lo = hi
-        return out
 
     # --- camera -------------------------------------------------------------
 
@@ -695,7 +650,7 @@ class EstimationCore(Core):
             u.integrate()
         d = {
             "now_ns": self.now_ns,
-            "latest": self.latest,
+            "latest": {n: u.latest.tolist() for n, u in self._units.items() if u.t_last >= 0},
             "joints": {
                 n: {
                     "mode": j.mode,
@@ -722,10 +677,8 @@ class EstimationCore(Core):
     def restore(self, state: bytes) -> None:
         d = msgspec.json.decode(state)
         self.now_ns = int(d["now_ns"])
-        self.latest.clear()
-        self.latest.update(
-            {u: (float(a), float(b), float(c)) for u, (a, b, c) in d["latest"].items()}
-        )
+        for n, latest in d["latest"].items():
+            self._units[n].latest[:] = latest
         for n, jd in d["joints"].items():
             j = self.joints[n]
             j.mode = int(jd["mode"])
@@ -766,19 +719,12 @@ class Params(msgspec.Struct, forbid_unknown_fields=True):
     session: str | dict[str, Any] = ""
     publish: list[str] = msgspec.field(default_factory=lambda: list(PUBLISH))
     persist: bool = True
-    #: messages per second of each IMU key (None: learned), for the rate check
-    rate_hz: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.rate_hz is not None and not self.rate_hz > 0:
-            raise ValueError(f"rate_hz = {self.rate_hz!r}: must be > 0")
 
 
 def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     """``params``: ``session`` (a SESSION.toml path, relative to the dataflow, or
     an inline table; default the dataflow's), ``publish`` (subset of
-    gyro/accel/camera/fused/diag/calib), ``persist`` (the calibration store),
-    ``rate_hz`` (each IMU key's nominal message rate; default: learned)."""
+    gyro/accel/camera/fused/diag/calib), ``persist`` (the calibration store)."""
     try:
         p = msgspec.convert(params, Params)
     except msgspec.ValidationError as e:
@@ -787,9 +733,7 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     if ctx.site and ctx.subject and (ctx.site, ctx.subject) != (s.site, s.subject):
         s = msgspec.structs.replace(s, site=ctx.site, subject=ctx.subject)
     store = s.supervisor.store_dir or os.path.join(ctx.state_dir, "calib")
-    return EstimationCore(
-        name, s, publish=p.publish, store_dir=store, persist=p.persist, rate_hz=p.rate_hz
-    )
+    return EstimationCore(name, s, publish=p.publish, store_dir=store, persist=p.persist)
 
 
 __all__ = ["PUBLISH", "EstimationCore", "Params", "camera_angle", "make"]

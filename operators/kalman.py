@@ -54,7 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from operators import method as m
-from operators.method import CALIBRATING, HELD, INERTIAL, INERTIAL_UNCALIBRATED
+from operators.method import CALIBRATING, F64, HELD, I64, INERTIAL, INERTIAL_UNCALIBRATED
 from pipeline.messages import Mode
 
 #: what each mode is called on the wire
@@ -74,7 +74,7 @@ class JointFilter:
     """The 3-state filter of one joint: its arrays (``vec`` and ``ints``, method.py's
     x and c; the history ``h_i``, ``h_f``) and the per-mode parameters ``q``."""
 
-    __slots__ = ("_one", "_own", "gate", "h_f", "h_i", "history_ns", "ints", "q", "vec")
+    __slots__ = ("_one", "_own", "h_f", "h_i", "history_ns", "ints", "q", "ready", "vec")
 
     def __init__(
         self,
@@ -86,18 +86,19 @@ class JointFilter:
         gate_nis: float = 12.0,
         history_ns: int = 400_000_000,
     ) -> None:
-        q = np.zeros((4, 5))
-        # per mode: q_θ, q_b, q_e, b_ω held, e_θ held
-        q[CALIBRATING] = (q_theta, q_b, q_e, 0.0, 0.0)
-        q[INERTIAL] = (q_theta, q_b_inertial, 0.0, float(q_b_inertial == 0.0), 1.0)
-        q[INERTIAL_UNCALIBRATED] = (q_theta, q_b, 0.0, 0.0, 1.0)
-        q[HELD] = (q_theta, 0.0, 0.0, 1.0, 1.0)
+        q = np.zeros((4, m.NQ))
+        # per mode: q_θ, q_b, q_e, b_ω held, e_θ held, the camera's gate
+        q[CALIBRATING] = (q_theta, q_b, q_e, 0.0, 0.0, gate_nis)
+        q[INERTIAL] = (q_theta, q_b_inertial, 0.0, float(q_b_inertial == 0.0), 1.0, gate_nis)
+        q[INERTIAL_UNCALIBRATED] = (q_theta, q_b, 0.0, 0.0, 1.0, gate_nis)
+        q[HELD] = (q_theta, 0.0, 0.0, 1.0, 1.0, gate_nis)
         self.q = q
-        self.gate = float(gate_nis)
         self.history_ns = int(history_ns)
         self.vec = np.zeros(m.NX)
         self.ints = np.zeros(m.NC, dtype=np.int64)
         self.ints[m.MODE] = INERTIAL
+        #: initialised (ints[READY], kept here too: the operator asks it per sample)
+        self.ready = False
         self.h_i = np.zeros((_CAPACITY, m.NHI), dtype=np.int64)
         self.h_f = np.zeros((_CAPACITY, m.NHF))
         #: a batch of one: t, w, z, r and the row out (``step``)
@@ -107,25 +108,16 @@ class JointFilter:
 
     # --- the arrays' room ------------------------------------------------------
 
-    def room(self, n_more: int) -> None:
-        """Make room in the history for ``n_more`` entries: what a frame can no
-        longer reach goes first, then the arrays grow."""
-        c = self.ints
-        if c[m.N_HIST] + n_more <= self.h_i.shape[0]:
-            return
-        if c[m.READY]:
-            m.trim(c, self.h_i, self.h_f, int(c[m.T_NS]) - self.history_ns, True)
-        need = int(c[m.N_HIST]) + n_more
-        if need > self.h_i.shape[0]:
-            size = max(2 * self.h_i.shape[0], need)
+    def grow(self, n_more: int = 1) -> None:
+        """Room in the history for ``n_more`` entries more than it holds (the
+        scans say when they need it: they stop, full)."""
+        need = int(self.ints[m.N_HIST]) + n_more
+        if need > len(self.h_i):
+            size = max(2 * len(self.h_i), need)
             self.h_i = np.concatenate([self.h_i, np.zeros((size - len(self.h_i), m.NHI), np.int64)])
             self.h_f = np.concatenate([self.h_f, np.zeros((size - len(self.h_f), m.NHF))])
 
     # --- state ---------------------------------------------------------------
-
-    @property
-    def ready(self) -> bool:
-        return bool(self.ints[m.READY])
 
     @property
     def mode(self) -> int:
@@ -203,6 +195,7 @@ class JointFilter:
         for k, v in zip(_STATE_SLOTS, s[2:], strict=False):
             self.vec[k] = float(v)
         self.ints[m.READY] = 1
+        self.ready = True
 
     @property
     def x(self) -> tuple[float, float, float]:
@@ -244,11 +237,12 @@ class JointFilter:
         """θ and its variance from the camera or the resting pose; b_ω, e_θ
         from the last calibration (or 0 with their priors). Steps already in
         the history after ``t_ns`` are re-run from this state."""
-        self.room(1)
+        self.grow(1)
         m.filter_initialise(
-            self.vec, self.ints, self.h_i, self.h_f, self.q, self.gate, t_ns,
+            self.vec, self.ints, self.h_i, self.h_f, self.q, t_ns,
             theta, p_theta, b, p_b, e, p_e, math.nan if w is None else w,
         )  # fmt: skip
+        self.ready = True
 
     # --- the step ------------------------------------------------------------
 
@@ -259,9 +253,7 @@ class JointFilter:
         t, ws, zs, rs, out = self._one
         t[0], ws[0], rs[0] = t_ns, w, r
         zs[0] = math.nan if z is None else z
-        self.room(1)
-        m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q, self.gate, self.history_ns,
-                       t, ws, zs, rs, out)  # fmt: skip
+        self._steps(t, ws, zs, rs, out)
 
     def steps(
         self, ts: Sequence[int], ws: Sequence[float], zs: Sequence[float], rs: Sequence[float]
@@ -270,13 +262,18 @@ class JointFilter:
         current mode; returns θ, P_θθ, y and NIS after each (rows)."""
         t = np.asarray(ts, dtype=np.int64)
         out = np.empty((len(t), 4))
-        self.room(len(t))
-        m.filter_steps(
-            self.vec, self.ints, self.h_i, self.h_f, self.q, self.gate, self.history_ns, t,
-            np.asarray(ws, dtype=np.float64), np.asarray(zs, dtype=np.float64),
-            np.asarray(rs, dtype=np.float64), out,
-        )  # fmt: skip
+        self._steps(t, np.asarray(ws, dtype=np.float64), np.asarray(zs, dtype=np.float64),
+                    np.asarray(rs, dtype=np.float64), out)  # fmt: skip
         return out
+
+    def _steps(self, ts: I64, ws: F64, zs: F64, rs: F64, out: F64) -> None:
+        done = 0
+        while True:
+            done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q,
+                                  self.history_ns, ts, ws, zs, rs, done, out)  # fmt: skip
+            if done == len(ts):
+                return
+            self.grow(len(ts) - done)
 
     def camera(self, t_ns: int, z: float, r: float) -> str:
         """A camera angle captured at ``t_ns``: ``fused``, ``rejected`` (the
@@ -284,10 +281,12 @@ class JointFilter:
         ``not_ready`` (initialise first)."""
         if not self.ready:
             return "not_ready"
-        self.room(1)
-        res = m.filter_camera(self.vec, self.ints, self.h_i, self.h_f, self.q, self.gate,
-                              self.history_ns, t_ns, z, r, self._own)  # fmt: skip
-        return _CAMERA_RESULT[res]
+        while True:
+            res = m.filter_camera(self.vec, self.ints, self.h_i, self.h_f, self.q,
+                                  self.history_ns, t_ns, z, r, self._own)  # fmt: skip
+            if res != m.FULL:
+                return _CAMERA_RESULT[res]
+            self.grow(1)
 
     # --- serialisable state ---------------------------------------------------
 
@@ -304,9 +303,10 @@ class JointFilter:
     def restore(self, d: dict[str, Any]) -> None:
         self.vec[:] = d["x"]
         self.ints[:] = d["c"]
+        self.ready = bool(self.ints[m.READY])
         n = len(d["h_i"])
         self.ints[m.N_HIST] = 0
-        self.room(n)
+        self.grow(n)
         self.ints[m.N_HIST] = n
         if n:
             self.h_i[:n] = d["h_i"]
@@ -326,7 +326,7 @@ class Filter:
     def q_matrix(self, T: float, mode: int = CALIBRATING) -> NDArray[np.float64]:
         q = []
         for n in self.names:
-            qth, qb, qe = self.joints[n].q[mode, :3]
+            qth, qb, qe = self.joints[n].q[mode, : m.HOLD_B]
             q += [qth * T, qb * T, qe * T]
         return np.diag(q)
 

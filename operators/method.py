@@ -106,15 +106,23 @@ CALIBRATING = 0  # b_ω and e_θ estimated
 INERTIAL = 1  # e_θ held, b_ω held unless q_b_inertial > 0
 INERTIAL_UNCALIBRATED = 2  # never calibrated: e_θ held, b_ω estimated
 HELD = 3  # no online calibration: both held always
-# columns of the per-mode parameters q (4 × 5)
-Q_TH, Q_B, Q_E, HOLD_B, HOLD_E = 0, 1, 2, 3, 4
+# columns of the per-mode parameters q (4 × 6): process noise, held states, the gate
+Q_TH, Q_B, Q_E, HOLD_B, HOLD_E, GATE = 0, 1, 2, 3, 4, 5
+NQ = 6
 
-# camera results (``filter_camera``)
-FUSED, REFUSED, TOO_LATE = 0, 1, 2
+# camera results (``filter_camera``); FULL: no room in the history, nothing done
+FUSED, REFUSED, TOO_LATE, FULL = 0, 1, 2, 3
 
 # --- a joint's rows (``joint_steps``): one per sample of its distal unit --------------------
 ROW_GYRO, ROW_ACCEL, ROW_R, ROW_THETA, ROW_P, ROW_Y, ROW_NIS = 0, 1, 2, 3, 4, 5, 6
 NROW = 7
+# a joint's coefficients (``joint_combination``)
+C_P, C_D, C_0 = 0, 1, 2
+# a unit's inputs to the fusion, per sample (``unit_columns``, the joints' scans)
+PHI, VAR, RATE = 0, 1, 2
+# a unit's axes (rows) and the parameters of its Eq. 3-5 (``unit_columns``)
+A_ALONG, A_NORMAL, A_ROTATION = 0, 1, 2
+U_ALPHA, U_ATAN2, U_G, U_R, U_LAMBDA, U_BETA = 0, 1, 2, 3, 4, 5
 
 
 # --- Eq. 1 -----------------------------------------------------------------------------------
@@ -217,37 +225,26 @@ def joint_variance(c_p: float, r_p: float, c_d: float, r_d: float) -> float:
 
 
 @compiled
-def unit_columns(
-    acc: F64,
-    gyr: F64,
-    along: F64,
-    normal: F64,
-    rotation: F64,
-    alpha: float,
-    atan2_form: bool,
-    g: float,
-    r: float,
-    lam: float,
-    beta: float,
-    phi_out: F64,
-    r_out: F64,
-    w_out: F64,
-) -> None:
-    """A unit's inputs to the fusion, per sample (rows of ``acc``, ``gyr``):
-    its segment's inclination φ (Eq. 3 on the projections of f on the
-    segment's along and normal axes), the variance r(f) (Eq. 5, Eq. 4) and the
-    rate ω about its rotation axis. Signed sensor axes are unit vectors here
-    (a projection on one is the component, exactly)."""
+def unit_columns(acc: F64, gyr: F64, axes: F64, p: F64, out: F64) -> None:
+    """A unit's inputs to the fusion, one row per sample (rows of ``acc``,
+    ``gyr``): its segment's inclination φ (Eq. 3 on the projections of f on
+    the segment's along and normal axes), the variance r(f) (Eq. 5, Eq. 4) and
+    the rate ω about its rotation axis (columns PHI, VAR, RATE). ``axes``: the
+    along, normal and rotation unit vectors (rows A_ALONG …; a signed sensor
+    axis is a unit vector: the projection is the component, exactly); ``p``:
+    α, the atan2 form (1) or the paper's (0), |g|, r, λ, β (U_*)."""
+    a, nm, rot = axes[A_ALONG], axes[A_NORMAL], axes[A_ROTATION]
+    g = p[U_G]
     for i in range(acc.shape[0]):
         fx, fy, fz = acc[i, 0], acc[i, 1], acc[i, 2]
-        f_along = along[0] * fx + along[1] * fy + along[2] * fz
-        f_normal = normal[0] * fx + normal[1] * fy + normal[2] * fz
-        if atan2_form:
-            phi_out[i] = eq3_atan2(f_along, f_normal)
+        f_along = a[0] * fx + a[1] * fy + a[2] * fz
+        f_normal = nm[0] * fx + nm[1] * fy + nm[2] * fz
+        if p[U_ATAN2] != 0.0:
+            out[i, PHI] = eq3_atan2(f_along, f_normal)
         else:
-            phi_out[i] = eq3_alpha(f_along, f_normal, g, alpha)
-        r_out[i] = eq4_variance(eq5_residual(fx, fy, fz, g), r, lam, beta)
-        w_out[i] = rotation[0] * gyr[i, 0] + rotation[1] * gyr[i, 1] + rotation[2] * gyr[i, 2]
+            out[i, PHI] = eq3_alpha(f_along, f_normal, g, p[U_ALPHA])
+        out[i, VAR] = eq4_variance(eq5_residual(fx, fy, fz, g), p[U_R], p[U_LAMBDA], p[U_BETA])
+        out[i, RATE] = rot[0] * gyr[i, 0] + rot[1] * gyr[i, 1] + rot[2] * gyr[i, 2]
 
 
 @compiled
@@ -329,13 +326,13 @@ def correct(x: F64, h: float, y: float, S: float, hold_b: bool, hold_e: bool) ->
 
 @compiled
 def filter_entry(
-    x: F64, c: I64, q: F64, gate: float, t: int, kind: int, mode: int, w: float, z: float, r: float
+    x: F64, c: I64, q: F64, t: int, kind: int, mode: int, w: float, z: float, r: float
 ) -> int:
     """One history entry stepped from the current state, in its ``mode``:
     Eq. 6 up to ``t``, then the entry's correction. A sample's rate ``w`` is
-    held from it on; a camera frame is refused when its y²/S exceeds ``gate``
-    (the innovation gate). Returns the entry's kind (a camera frame's
-    decided again)."""
+    held from it on; a camera frame is refused when its y²/S exceeds the
+    mode's gate (the innovation gate). Returns the entry's kind (a camera
+    frame's decided again)."""
     T = (t - c[T_NS]) * 1e-9
     if T > 0.0:
         eq6_predict(x, T, q[mode, Q_TH], q[mode, Q_B], q[mode, Q_E])
@@ -352,7 +349,7 @@ def filter_entry(
     if kind in (K_CAMERA, K_CAMERA_REFUSED):
         y, S = innovation(x, 0.0, z, r)
         x[LAST_Y], x[LAST_NIS], x[LAST_R] = y, y * y / S, r
-        if y * y / S > gate:
+        if y * y / S > q[mode, GATE]:
             c[REJECTED] = 1
             return K_CAMERA_REFUSED
         correct(x, 0.0, y, S, hold_b, hold_e)
@@ -382,12 +379,12 @@ def _put(
 
 
 @compiled
-def filter_scan(x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, lo: int) -> None:
+def filter_scan(x: F64, c: I64, h_i: I64, h_f: F64, q: F64, lo: int) -> None:
     """Step the history entries from ``lo`` on from the current state, each in
     its own mode (a camera frame decided again), keeping the state after each:
     the replay after a late frame or an initialisation."""
     for k in range(lo, c[N_HIST]):
-        kind = filter_entry(x, c, q, gate, h_i[k, H_T], h_i[k, H_KIND], h_i[k, H_MODE],
+        kind = filter_entry(x, c, q, h_i[k, H_T], h_i[k, H_KIND], h_i[k, H_MODE],
                             h_f[k, H_W], h_f[k, H_Z], h_f[k, H_R])  # fmt: skip
         h_i[k, H_KIND] = kind
         _keep_state(x, c, h_i, h_f, k)
@@ -412,23 +409,37 @@ def trim(c: I64, h_i: I64, h_f: F64, limit: int, keep_base: bool) -> None:
 
 
 @compiled
+def _room(c: I64, h_i: I64, h_f: F64, history_ns: int) -> bool:
+    """Room for one more entry: what no frame can reach any more goes first."""
+    if c[N_HIST] < h_i.shape[0]:
+        return True
+    if c[READY]:
+        trim(c, h_i, h_f, c[T_NS] - history_ns, True)
+    return bool(c[N_HIST] < h_i.shape[0])
+
+
+@compiled
 def _append_sample(
-    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, t: int, kind: int, w: float,
-    z: float, r: float, history_ns: int,
-) -> None:  # fmt: skip
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int, t: int, kind: int, w: float,
+    z: float, r: float,
+) -> bool:  # fmt: skip
     """A new sample: into the history, stepped when the filter is ready (else
-    only its rate held, and history older than ``history_ns`` dropped)."""
+    only its rate held, and history older than ``history_ns`` dropped). False:
+    the history is full (nothing done; kalman.JointFilter.grow)."""
+    if not _room(c, h_i, h_f, history_ns):
+        return False
     n = c[N_HIST]
     mode = c[MODE]
     _put(h_i, h_f, n, t, kind, mode, w, z, r)
     c[N_HIST] = n + 1
     if c[READY]:
-        filter_entry(x, c, q, gate, t, kind, mode, w, z, r)
+        filter_entry(x, c, q, t, kind, mode, w, z, r)
         _keep_state(x, c, h_i, h_f, n)
     else:
         x[W] = w
         if h_i[0, H_T] < t - history_ns:
             trim(c, h_i, h_f, t - history_ns, False)
+    return True
 
 
 @compiled
@@ -441,55 +452,63 @@ def _trim_due(c: I64, h_i: I64, h_f: F64, history_ns: int) -> None:
 
 @compiled
 def filter_steps(
-    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, history_ns: int,
-    ts: I64, ws: F64, zs: F64, rs: F64, out: F64,
-) -> None:  # fmt: skip
-    """New samples of one joint's filter (``zs[i]`` NaN: no correction), in its
-    current mode; ``out[i]`` = θ, P_θθ, y, NIS after sample i. The history must
-    have room for them (kalman.JointFilter makes it)."""
-    for i in range(ts.shape[0]):
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int,
+    ts: I64, ws: F64, zs: F64, rs: F64, lo: int, out: F64,
+) -> int:  # fmt: skip
+    """New samples ``lo:`` of one joint's filter (``zs[i]`` NaN: no
+    correction), in its current mode; ``out[i]`` = θ, P_θθ, y, NIS after
+    sample i. Returns where it stopped: ``len(ts)``, or earlier when the
+    history is full."""
+    for i in range(lo, ts.shape[0]):
         kind = K_PREDICT if math.isnan(zs[i]) else K_IMU
-        _append_sample(x, c, h_i, h_f, q, gate, ts[i], kind, ws[i], zs[i], rs[i], history_ns)
+        if not _append_sample(x, c, h_i, h_f, q, history_ns, ts[i], kind, ws[i], zs[i], rs[i]):
+            return i
         out[i, 0], out[i, 1], out[i, 2], out[i, 3] = x[TH], x[P00], x[LAST_Y], x[LAST_NIS]
     _trim_due(c, h_i, h_f, history_ns)
+    return len(ts)
 
 
 @compiled
 def joint_steps(
-    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, history_ns: int,
-    ts: I64, phi: F64, r: F64, w: F64, lo: int, hi: int,
-    phi_p: float, r_p: float, w_p: float, c_p: float, c_d: float, c_0: float,
-    g_f: F64, g_t: I64, rows: F64,
-) -> None:  # fmt: skip
-    """One joint over samples ``lo:hi`` of its distal unit's columns (φ, r, ω),
-    the proximal unit's latest (φ_p, r_p, ω_p) held: the joint combination of
-    the angles, rates and variances, Eq. 2 of the joint's rate, the filter
-    (Eq. 6 and the accelerometer correction, when ready). ``rows[i]``: θ_g,
-    θ_a, r, θ (NaN: not ready), P_θθ, y, NIS (see ROW_*)."""
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int, ts: I64, inputs: F64,
+    lo: int, hi: int, proximal: F64, coef: F64, g_f: F64, g_t: I64, rows: F64,
+) -> int:  # fmt: skip
+    """One joint over samples ``lo:hi`` of its distal unit's ``inputs`` (rows
+    of φ, r, ω: ``unit_columns``), the proximal unit's latest row
+    (``proximal``; zeros without one) held: the joint combination (``coef``:
+    c_p, c_d, c_0) of the angles, rates and variances, Eq. 2 of the joint's
+    rate, the filter (Eq. 6 and the accelerometer correction, when ready).
+    ``rows[i]``: θ_g, θ_a, r, θ (NaN: not ready), P_θθ, y, NIS (see ROW_*).
+    Returns where it stopped: ``hi``, or earlier when the history is full."""
+    c_p, c_d, c_0 = coef[C_P], coef[C_D], coef[C_0]
     for i in range(lo, hi):
-        theta_a = joint_combination(c_p, phi_p, c_d, phi[i], c_0)
-        rate = joint_combination(c_p, w_p, c_d, w[i], 0.0)
-        r_j = joint_variance(c_p, r_p, c_d, r[i])
+        theta_a = joint_combination(c_p, proximal[PHI], c_d, inputs[i, PHI], c_0)
+        rate = joint_combination(c_p, proximal[RATE], c_d, inputs[i, RATE], 0.0)
+        r_j = joint_variance(c_p, proximal[VAR], c_d, inputs[i, VAR])
+        if not _append_sample(x, c, h_i, h_f, q, history_ns, ts[i], K_IMU, rate, theta_a, r_j):
+            return i
         rows[i, ROW_GYRO] = eq2_sample(g_f, g_t, ts[i], rate)
-        _append_sample(x, c, h_i, h_f, q, gate, ts[i], K_IMU, rate, theta_a, r_j, history_ns)
         rows[i, ROW_ACCEL], rows[i, ROW_R] = theta_a, r_j
         rows[i, ROW_THETA] = x[TH] if c[READY] else np.nan
         rows[i, ROW_P], rows[i, ROW_Y], rows[i, ROW_NIS] = x[P00], x[LAST_Y], x[LAST_NIS]
     _trim_due(c, h_i, h_f, history_ns)
+    return hi
 
 
 @compiled
 def filter_camera(
-    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float, history_ns: int,
-    t: int, z: float, r: float, own: F64,
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int, t: int, z: float, r: float,
+    own: F64,
 ) -> int:  # fmt: skip
     """A camera angle captured at ``t`` (a ready filter; the history must have
     room for one more entry). On time (not before the filter's time): fused or
     refused there. Late: the state rolls back to the entry at or before ``t``,
     the frame is decided there and the later entries are stepped again, so a
     late frame gives what an on-time one would have. Older than
-    ``history_ns`` before the filter's time: TOO_LATE. ``own`` = the frame's
-    (y, y²/S)."""
+    ``history_ns`` before the filter's time: TOO_LATE. No room in the history:
+    FULL, nothing done. ``own`` = the frame's (y, y²/S)."""
+    if not _room(c, h_i, h_f, history_ns):
+        return FULL
     n = c[N_HIST]
     k = n  # where the entry goes
     if t < c[T_NS]:
@@ -506,23 +525,24 @@ def filter_camera(
     mode = c[MODE]
     _put(h_i, h_f, k, t, K_CAMERA, mode, 0.0, z, r)
     c[N_HIST] = n + 1
-    kind = filter_entry(x, c, q, gate, t, K_CAMERA, mode, 0.0, z, r)
+    kind = filter_entry(x, c, q, t, K_CAMERA, mode, 0.0, z, r)
     own[0], own[1] = x[LAST_Y], x[LAST_NIS]
     h_i[k, H_KIND] = kind
     _keep_state(x, c, h_i, h_f, k)
-    filter_scan(x, c, h_i, h_f, q, gate, k + 1)
+    filter_scan(x, c, h_i, h_f, q, k + 1)
     return FUSED if kind == K_CAMERA else REFUSED
 
 
 @compiled
 def filter_initialise(
-    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, gate: float,
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64,
     t: int, theta: float, p_theta: float, b: float, p_b: float, e: float, p_e: float, w: float,
 ) -> None:  # fmt: skip
     """θ and its variance from the camera or the resting pose at ``t``; b_ω,
     e_θ and theirs from the last calibration. The rate in force at ``t`` is
     the last sample's at or before it (else ``w``, NaN: the one held). Entries
-    after ``t`` are stepped again from this state; the history before it goes."""
+    after ``t`` are stepped again from this state; the history before it goes
+    (the history must have room for one more entry)."""
     n = c[N_HIST]
     w0 = x[W] if math.isnan(w) else w
     later = n
@@ -542,7 +562,7 @@ def filter_initialise(
     _put(h_i, h_f, 0, t, K_INIT, c[MODE], w0, 0.0, 0.0)
     _keep_state(x, c, h_i, h_f, 0)
     c[N_HIST] = 1 + n - later
-    filter_scan(x, c, h_i, h_f, q, gate, 1)
+    filter_scan(x, c, h_i, h_f, q, 1)
 
 
 # --- the supervisor's decisions (the paper's experimental flow) ------------------------------
@@ -598,3 +618,31 @@ def pull_moved(change: float, *, allowance: float, limit: float) -> bool:
     bias's drift (``allowance``) plus ``limit`` (a displaced sensor while the
     camera is away)."""
     return abs(change) - allowance > limit
+
+
+def _warm_up() -> None:
+    """Call every compiled entry point once on a batch of one, with the types
+    the cores pass: numba loads each from its cache (or compiles it) and sets
+    itself up now, at import, not on the first sample of a live stream (a
+    stall there queues the bus's inputs and lets the adapter reorder them)."""
+    t, f, one = np.zeros(1, dtype=np.int64), np.zeros(1), np.ones(1)
+    v3, axis = np.zeros((1, 3)), np.array([1.0, 0.0, 0.0])
+    unit_columns(v3, v3, np.eye(3), np.array([0.5, 1.0, 9.8, 0.1, 1.0, 1.0]), np.zeros((1, 3)))
+    eq2_integral(t, f, np.zeros(2), np.full(1, -1, dtype=np.int64), f)
+    x, c, q = np.zeros(NX), np.zeros(NC, dtype=np.int64), np.zeros((4, NQ))
+    h_i, h_f = np.zeros((4, NHI), dtype=np.int64), np.zeros((4, NHF))
+    filter_initialise(x, c, h_i, h_f, q, 0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, math.nan)
+    filter_steps(x, c, h_i, h_f, q, 1, t + 1, f, f, one, 0, np.zeros((1, 4)))
+    joint_steps(x, c, h_i, h_f, q, 1, t + 2, np.ones((1, 3)), 0, 1, np.zeros(3), np.ones(3),
+                np.zeros(2), np.full(1, -1, dtype=np.int64), np.zeros((1, NROW)))  # fmt: skip
+    filter_camera(x, c, h_i, h_f, q, 1, 1, 0.0, 1.0, np.zeros(2))
+    trim(c, h_i, h_f, 0, True)
+    signed_in_plane(v3, v3, v3 + axis, f)
+    eq1_angle(axis, axis)
+    eq2_step(0.0, 0.0, 0.0)
+    joint_combination(1.0, 0.0, 1.0, 0.0, 0.0)
+    joint_variance(1.0, 0.0, 1.0, 0.0)
+
+
+if not getattr(numba.config, "DISABLE_JIT", False):
+    _warm_up()
