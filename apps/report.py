@@ -1,50 +1,66 @@
-"""``jointflow report FILE.mcap -o DIR``: the session report a clinician reads.
+"""``jointflow report FILE.mcap -o DIR``: the session report a physiotherapist reads.
 
-Input: a recording in the layout of docs/contract.md §5 (one channel per zenoh key,
-JSON messages). What it reads, by key (any site and subject; the subject with
-the most angle messages is reported, the others are named):
+The page (docs/report.md), in the order it is read: the exercise, side, date
+and subject, how the angles are signed; the repetitions counted from the
+movement (stands of a sit-to-stand, squats, abductions), with the range of
+motion of each and its mean ± SD, the duration and peak angular velocity; the
+standard outcome where the exercise has one (stands in 30 s, time for five
+sit-to-stands) and cited reference ranges; left/right symmetry where both
+sides are measured; the repetitions overlaid on one normalised time scale;
+the angle over time, scaled to the measured (fused) angle, with the camera
+and a reference where the recording has them (each source's own curve with
+``--sources``); and a data-quality section that is always there.
+
+Input: a recording in the layout of docs/contract.md §5, by key (any site and
+subject; the subject with the most angle samples is reported, the others are
+named):
 
 - ``jf/{site}/{subject}/angle/{joint}/{source}`` (JointAngle, rad; ``var_rad2``
   rad² where known), ``source`` one of gyro, accel, camera, fused;
-- ``jf/{site}/{subject}/truth/{joint}`` (JointAngle, rad), simulated sessions;
+- ``jf/{site}/{subject}/truth/{joint}`` (JointAngle, rad): a reference (a
+  simulated session's true angle, an optical system's);
 - ``jf/{site}/{subject}/calib/{joint}`` (CalibState: mode, b_ω rad/s, e_θ rad);
 - ``jf/{site}/{subject}/imu/{unit}`` (ImuSample: only ``seq`` and ``t_ns``, to
   count samples lost);
-- ``jf/{site}/{subject}/skeleton/{camera}`` (SkeletonFrame: capture ``t_ns`` and
-  the log time, for camera coverage and lateness);
+- ``jf/{site}/{subject}/skeleton/{camera}`` (SkeletonFrame: capture ``t_ns``,
+  ``seq`` and the log time: coverage, lateness, frames the camera did not send);
 - ``jf/{site}/{subject}/diag/{operator}/filter/{joint}`` (FilterDiag: counts of
   rejected corrections);
-- the batch keys of these (``angle/{joint}/{source}/batch``, ``truth/{joint}/batch``
-  JointAngleBatch, ``imu/{unit}/batch`` ImuBatch, ``diag/{operator}/filter/{joint}/batch``
-  FilterDiagBatch; docs/deviations.md item 9), read column by column into the
-  same series as their per-sample keys, so a recording made with batches gives
-  the report its per-sample recording gives (the subject chosen by angle
-  samples, not messages).
+- the batch keys of these (``…/batch``, docs/deviations.md item 9), read column
+  by column into the same series as their per-sample keys;
+- the metadata records ``jointflow.session`` (the exercise, the joints' kinds),
+  ``jointflow`` (who wrote the file, the input of a ``process`` output),
+  ``jointflow.recovered``.
 
 Output, in DIR: ``report.html`` (self-contained: the PNG figures are embedded
-as data URIs), the same figures as ``fig_*.png``, and ``summary.json`` shaped
-``{"joints": {JOINT: {"repetitions": n, "rom_deg": [[min, max], ...], ...}}}``
-(degrees; extra fields per joint: ``excursion_deg``, ``peak_s`` and, with truth,
-``truth``: the same figures from the ground truth and the errors).
+as data URIs; A4 print layout), the same figures as ``fig_*.png``, and
+``summary.json`` shaped ``{"joints": {JOINT: {"repetitions": n, "rom_deg":
+[[min, max], ...], ...}}, "exercise": {...}, "quality": {...}}`` (degrees,
+seconds; per joint also ``excursion_deg``, ``peak_s``, ``duration_s``,
+``peak_velocity_deg_s`` and, with a reference, ``truth``: the same figures from
+the reference and the errors).
 
-Figures follow the paper's Figs. 3-5 (Bó, Hayashibe & Poignet, EMBC 2011): per
-joint, the gyro (Eq. 2), accelerometer (Eq. 3), camera (Eq. 1) and fused
-angles over time, the calibration periods shaded (the camera calibrating
-online, as in the first half of Fig. 5), and the calibration state (b_ω and
-e_θ of Eq. 6's state) below.
-
-Repetitions are found on the fused angle (else camera, accel, gyro): the angle
-is averaged into 10 ms bins, smoothed (Savitzky-Golay, which keeps the peaks),
-and each excursion away from the resting posture whose prominence is at least
-``max(min_excursion_deg, rel_prominence × robust range)`` is one repetition; its
-window runs from the lowest point before it to the lowest point after it, and
-its range of motion is the (min, max) of the smoothed angle in the window.
+Repetitions are counted once per exercise and side, on the joint the exercise
+moves (the knee for a sit-to-stand or a squat, the shoulder for an
+abduction; otherwise the joint with the largest range), in the direction it
+moves (a stand extends the knee from seated). The angle (fused, else camera,
+accel, gyro) is averaged into 10 ms bins and smoothed (Savitzky-Golay, which
+keeps the peaks); each excursion whose prominence is at least
+``max(min_excursion_deg, rel_prominence × robust range)`` is one repetition,
+its window running from the lowest point before it to the lowest point after
+it. A repetition cut by the start or end of the estimate (the first has no
+rest before it) is not counted. The other joints of that side are measured in
+the same windows. Per repetition: the range of motion (min, max of the
+smoothed angle in the window), the duration (from leaving rest, 10 % of the
+excursion, to being back, 10 %), the peak angular velocity (the largest
+|dθ/dt| of the smoothed angle in that time).
 """
 
 from __future__ import annotations
 
 import argparse
 import base64
+import datetime as dt
 import html
 import io
 import itertools
@@ -81,12 +97,126 @@ DETECT_ORDER = ("fused", "camera", "accel", "gyro")
 COLORS = {
     "gyro": "#2ca02c",
     "accel": "#d62728",
-    "camera": "#000000",
-    "fused": "#1f77b4",
-    "truth": "#7f7f7f",
+    "camera": "#555555",
+    "fused": "#1f5fa8",
+    "truth": "#e07b00",
+}
+#: what each source is called on the page
+SOURCE_WORDS = {
+    "fused": "measured (sensors, corrected by the camera)",
+    "camera": "camera alone",
+    "accel": "accelerometers alone",
+    "gyro": "gyroscopes alone",
+    "truth": "reference",
 }
 GRID_S = 0.01  # bin width of the resampled angle used for repetitions
 CAMERA_PRESENT_GAP_S = 0.5  # frames closer than this count as continuous coverage
+#: fraction of a repetition's excursion that marks leaving rest and being back
+ONSET_FRACTION = 0.1
+#: a repetition whose bases are further than this fraction of its excursion
+#: from the resting level was cut by the start or the end of the estimate
+CUT_FRACTION = 0.25
+NORMALISED_POINTS = 101
+
+
+# -- what the page says about exercises and joints ---------------------------------
+
+
+@dataclass(frozen=True)
+class Reference:
+    what: str
+    value: str
+    source: str  # short citation, the full one in REFERENCES
+
+
+@dataclass(frozen=True)
+class Exercise:
+    name: str
+    #: the joint kind whose movement is counted
+    counted_kind: str
+    #: the word for one repetition, and its plural
+    rep: tuple[str, str]
+    #: +1: a repetition raises the angle from rest (flexion, abduction), -1 lowers it
+    direction: int
+    outcomes: tuple[str, ...] = ()
+    references: tuple[Reference, ...] = ()
+
+
+REFERENCES = {
+    "Roaas & Andersson 1982": "Roaas A, Andersson GBJ. Normal range of motion of the hip, knee "
+    "and ankle joints in male subjects, 30–40 years of age. Acta Orthop Scand 1982;53:205–8.",
+    "Soucie et al. 2011": "Soucie JM, Wang C, Forsyth A, et al. Range of motion measurements: "
+    "reference values and a database for comparison studies. Haemophilia 2011;17:500–7 "
+    "(the CDC normal joint range of motion study).",
+    "Boone & Azen 1979": "Boone DC, Azen SP. Normal range of motion of joints in male subjects. "
+    "J Bone Joint Surg Am 1979;61:756–9.",
+    "Jones et al. 1999": "Jones CJ, Rikli RE, Beam WC. A 30-s chair-stand test as a measure of "
+    "lower body strength in community-residing older adults. Res Q Exerc Sport "
+    "1999;70:113–9.",
+    "Rikli & Jones 1999": "Rikli RE, Jones CJ. Functional fitness normative scores for "
+    "community-residing older adults, ages 60–94. J Aging Phys Act 1999;7:162–81.",
+    "Bohannon 2006": "Bohannon RW. Reference values for the five-repetition sit-to-stand test: "
+    "a descriptive meta-analysis of data from elders. Percept Mot Skills 2006;103:215–22.",
+    "Robinson et al. 1987": "Robinson RO, Herzog W, Nigg BM. Use of force platform variables to "
+    "quantify the effects of chiropractic manipulation on gait symmetry. J Manipulative "
+    "Physiol Ther 1987;10:172–6.",
+}
+
+KNEE_ROM = Reference(
+    "knee flexion, full active range, adults",
+    "about 140° (143° in men aged 30–40; 133–142° across adult age and sex groups)",
+    "Roaas & Andersson 1982; Soucie et al. 2011",
+)
+ANKLE_ROM = Reference(
+    "ankle dorsiflexion, full active range, adults",
+    "about 15° (men aged 30–40)",
+    "Roaas & Andersson 1982",
+)
+SHOULDER_ROM = Reference(
+    "shoulder abduction, full active range, adults",
+    "about 180° (184° in men)",
+    "Boone & Azen 1979",
+)
+CHAIR_STAND = Reference(
+    "30 s chair stand, below average if fewer than",
+    "women 12 (60–64 y), 11 (65–69), 10 (70–79), 9 (80–84), 8 (85–89), 4 (90–94); "
+    "men 14 (60–64), 12 (65–74), 11 (75–79), 10 (80–84), 8 (85–89), 7 (90–94)",
+    "Jones et al. 1999; Rikli & Jones 1999",
+)
+FIVE_STS = Reference(
+    "five-times sit-to-stand, worse than average if longer than",
+    "11.4 s (60–69 y), 12.6 s (70–79 y), 14.8 s (80–89 y)",
+    "Bohannon 2006",
+)
+
+EXERCISES: dict[str, Exercise] = {
+    "sit_to_stand": Exercise(
+        "Sit-to-stand",
+        "knee",
+        ("stand", "stands"),
+        -1,  # seated is the rest (knee flexed ~90°): a stand extends the knee
+        outcomes=("chair_stand_30s", "five_sit_to_stand_s"),
+        references=(CHAIR_STAND, FIVE_STS, KNEE_ROM, ANKLE_ROM),
+    ),
+    "squat": Exercise("Squat", "knee", ("squat", "squats"), +1, references=(KNEE_ROM, ANKLE_ROM)),
+    "shoulder_abduction": Exercise(
+        "Shoulder abduction",
+        "shoulder_abduction",
+        ("abduction", "abductions"),
+        +1,
+        references=(SHOULDER_ROM,),
+    ),
+}
+#: any other task (or none recorded): counted on the joint with the largest range
+GENERIC = Exercise("Exercise", "", ("repetition", "repetitions"), 0)
+
+#: joint kind -> (name on the page, what a positive angle is)
+KIND_WORDS = {
+    "knee": ("knee", "0° straight, flexion +"),
+    "ankle": ("ankle", "0° foot at right angles to the shank, dorsiflexion (toes up) +"),
+    "shoulder_abduction": ("shoulder", "0° arm by the side, abduction +"),
+    "inclination": ("segment", "inclination from vertical"),
+}
 
 
 # -- reading a recording --------------------------------------------------------
@@ -129,6 +259,7 @@ class CalibSeries:
 class CameraStream:
     t_ns: I64  # capture times
     log_ns: I64  # receive times
+    seq: I64  # the camera's frame counter
 
 
 @dataclass
@@ -146,6 +277,10 @@ class Session:
     rejected: dict[str, Counter[str]]  # joint -> source -> rejected corrections
     undecodable: Counter[str]
     other_subjects: list[str]
+    #: the recording's metadata records (name -> str -> str)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: every key of the recording, for an error saying what it holds
+    topics: list[str] = field(default_factory=list)
 
     @property
     def joints(self) -> list[str]:
@@ -165,6 +300,37 @@ class Session:
             return 0, 0
         return min(starts), max(ends)
 
+    @property
+    def task(self) -> str:
+        return str(self.session_toml().get("task", ""))
+
+    def session_toml(self) -> dict[str, Any]:
+        """The recorded SESSION.toml as a table ({} where none was recorded)."""
+        import tomllib
+
+        text = self.metadata.get("jointflow.session", {}).get("text", "")
+        try:
+            return tomllib.loads(text) if text else {}
+        except tomllib.TOMLDecodeError:
+            return {}
+
+    def joint_kind(self, joint: str) -> str:
+        kind = self.session_toml().get("joints", {}).get(joint, {}).get("kind")
+        if isinstance(kind, str):
+            return kind
+        base = side_of(joint)[0]
+        return "shoulder_abduction" if base.startswith("shoulder") else base
+
+
+def side_of(joint: str) -> tuple[str, str]:
+    """``("knee", "right")`` of ``knee_right``; ``(joint, "")`` without a side."""
+    for side in ("left", "right"):
+        if joint.endswith("_" + side):
+            return joint[: -len(side) - 1], side
+        if f"_{side}_" in joint:
+            return joint.replace(f"_{side}_", "_"), side
+    return joint, ""
+
 
 def iter_recording(path: str | Path) -> Iterator[tuple[int, str, bytes]]:
     """(log time ns, zenoh key, payload) of every message, in log-time order
@@ -177,30 +343,43 @@ def iter_recording(path: str | Path) -> Iterator[tuple[int, str, bytes]]:
 
 def load_session(path: str | Path, *, subject: str | None = None) -> Session:
     """Read a recording into arrays; ``subject`` is ``site/subject`` or ``subject``."""
+    from pipeline.mcap_io import read_info
+
     path = str(path)
     if not Path(path).is_file():
         raise FileNotFoundError(path)
     try:
-        return session_from_messages(iter_recording(path), name=path, subject=subject)
+        info = read_info(path)
+        topics = sorted({c.topic for c in info.channels.values()})
+        session = session_from_messages(iter_recording(path), name=path, subject=subject)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
     except Exception as e:  # the mcap library raises its own types on a bad file
         if isinstance(e, OSError):
             raise
         raise ValueError(f"{path}: not a readable MCAP recording ({e})") from None
+    session.metadata = info.metadata
+    session.topics = topics
+    return session
 
 
 def session_from_messages(
-    messages: Iterable[tuple[int, str, bytes]], *, name: str = "", subject: str | None = None
+    messages: Iterable[tuple[int, str, bytes]],
+    *,
+    name: str = "",
+    subject: str | None = None,
+    metadata: dict[str, dict[str, str]] | None = None,
 ) -> Session:
     """The same as ``load_session`` from (log time ns, key, JSON payload) triples."""
     rows: dict[tuple[str, str], dict[str, list[Any]]] = defaultdict(lambda: defaultdict(list))
     angle_count: Counter[tuple[str, str]] = Counter()
     undecodable: Counter[str] = Counter()
+    topics: set[str] = set()
     seq_decoder = msgspec.json.Decoder(_Seq)
     seq_batch_decoder = msgspec.json.Decoder(_SeqBatch)
     angle_decoder, angle_batch_decoder = decoder(JointAngle), decoder(JointAngleBatch)
     for log_ns, key, data in messages:
+        topics.add(key)
         parts = key.split("/")
         if len(parts) < 5 or parts[0] != "jf":
             continue
@@ -238,7 +417,7 @@ def session_from_messages(
                     cols[1].append(s.seq)
             elif kind == "skeleton" and len(rest) == 1 and not batch:
                 frame = decoder(SkeletonFrame).decode(data)
-                bucket[f"skeleton/{rest[0]}"].append((frame.t_ns, log_ns))
+                bucket[f"skeleton/{rest[0]}"].append((frame.t_ns, log_ns, frame.seq))
             elif kind == "diag" and len(rest) == 3 and rest[1] == "filter":
                 if batch:
                     db = decoder(FilterDiagBatch).decode(data)
@@ -254,7 +433,10 @@ def session_from_messages(
         raise ValueError("no jointflow topics (jf/...) in this recording")
     chosen = _choose_subject(rows, angle_count, subject)
     others = [f"{s}/{u}" for (s, u) in rows if (s, u) != chosen]
-    return _to_session(name, chosen, rows[chosen], undecodable, others)
+    session = _to_session(name, chosen, rows[chosen], undecodable, others)
+    session.metadata = metadata or {}
+    session.topics = sorted(topics)
+    return session
 
 
 def _choose_subject(
@@ -332,9 +514,9 @@ def _to_session(
         elif kind == "imu":
             imu[rest] = (np.asarray(items[0], dtype=np.int64), np.asarray(items[1], dtype=np.int64))
         elif kind == "skeleton":
-            arr = np.array(items, dtype=np.int64).reshape(-1, 2)
+            arr = np.array(items, dtype=np.int64).reshape(-1, 3)
             order = np.argsort(arr[:, 0], kind="stable")
-            cameras[rest] = CameraStream(arr[order, 0], arr[order, 1])
+            cameras[rest] = CameraStream(arr[order, 0], arr[order, 1], arr[order, 2])
         elif kind == "rejected":
             rejected[rest].update(items)
     return Session(
@@ -382,15 +564,23 @@ class DetectParams:
 
 @dataclass(frozen=True)
 class Repetition:
-    start_ns: int
+    start_ns: int  # the window: rest before ...
     peak_ns: int
-    end_ns: int
+    end_ns: int  # ... rest after
     min_deg: float
     max_deg: float
+    onset_ns: int = 0  # leaving rest (ONSET_FRACTION of the excursion)
+    reached_ns: int = 0  # at the far position (1 - ONSET_FRACTION)
+    back_ns: int = 0  # back at rest (ONSET_FRACTION)
+    peak_velocity_deg_s: float = math.nan
 
     @property
     def excursion_deg(self) -> float:
         return self.max_deg - self.min_deg
+
+    @property
+    def duration_s(self) -> float:
+        return (self.back_ns - self.onset_ns) / 1e9
 
 
 def resample(t_ns: I64, values: F64, *, step_s: float = GRID_S) -> tuple[I64, F64]:
@@ -413,53 +603,147 @@ def resample(t_ns: I64, values: F64, *, step_s: float = GRID_S) -> tuple[I64, F6
     return grid_t, out
 
 
-def smooth(values: F64, *, window_s: float, step_s: float = GRID_S) -> F64:
-    """Savitzky-Golay smoothing (cubic), which keeps the height of the peaks."""
+def smooth(values: F64, *, window_s: float, step_s: float = GRID_S, deriv: int = 0) -> F64:
+    """Savitzky-Golay smoothing (cubic), which keeps the height of the peaks;
+    ``deriv`` 1: its derivative per second."""
     n = round(window_s / step_s) | 1  # odd
     if n < 5 or len(values) < n:
+        if deriv:
+            return np.gradient(values, step_s) if len(values) > 1 else np.zeros_like(values)
         return values.copy()
-    return np.asarray(savgol_filter(values, n, 3), dtype=np.float64)
+    out = savgol_filter(values, n, 3, deriv=deriv, delta=step_s)
+    return np.asarray(out, dtype=np.float64)
+
+
+@dataclass
+class Curve:
+    """A series on the 10 ms grid, smoothed, with its rate (°/s)."""
+
+    t_ns: I64
+    deg: F64
+    rate_deg_s: F64
+
+    @classmethod
+    def of(cls, t_ns: I64, angle_deg: F64, params: DetectParams) -> Curve:
+        order = np.argsort(t_ns, kind="stable")
+        grid_t, x = resample(t_ns[order], angle_deg[order])
+        return cls(
+            grid_t,
+            smooth(x, window_s=params.smooth_s),
+            smooth(x, window_s=max(params.smooth_s, 0.05), deriv=1),
+        )
 
 
 def detect_repetitions(
-    t_ns: I64, angle_deg: F64, params: DetectParams = DetectParams()
+    t_ns: I64, angle_deg: F64, params: DetectParams = DetectParams(), *, direction: int = 0
 ) -> list[Repetition]:
-    """The repetitions of an exercise in one joint's angle (see the module doc)."""
+    """The repetitions of an exercise in one joint's angle (see the module doc);
+    ``direction`` +1 or -1: the way a repetition moves the angle from rest,
+    0: away from where the angle spends its time."""
     if len(t_ns) < 10:
         return []
-    order = np.argsort(t_ns, kind="stable")
-    grid_t, x = resample(t_ns[order], angle_deg[order])
-    x = smooth(x, window_s=params.smooth_s)
+    return _repetitions(Curve.of(t_ns, angle_deg, params), params, direction)[0]
+
+
+def _repetitions(
+    c: Curve, params: DetectParams, direction: int
+) -> tuple[list[Repetition], list[str]]:
+    """The whole repetitions, and where the cut ones were ("start", "end")."""
+    x = c.deg
     lo, med, hi = np.percentile(x, [1.0, 50.0, 99.0])
     spread = hi - lo
     if spread < params.min_excursion_deg:
-        return []
-    # Excursions go away from the resting posture, where the angle spends its time.
-    sign = 1.0 if (hi - med) >= (med - lo) else -1.0
+        return [], []
+    sign = float(direction) if direction else (1.0 if (hi - med) >= (med - lo) else -1.0)
     s = sign * x
     prominence = max(params.min_excursion_deg, params.rel_prominence * spread)
     distance = max(1, int(params.min_period_s / GRID_S))
     peaks, props = find_peaks(s, prominence=prominence, distance=distance)
     if len(peaks) == 0:
-        return []
+        return [], []
     bounds = [int(props["left_bases"][0])]
     for a, b in itertools.pairwise(peaks):
         bounds.append(int(a + np.argmin(s[a : b + 1])))
     bounds.append(int(props["right_bases"][-1]))
+    # the resting level: where the windows begin and end, most of them whole
+    rest = float(np.median([s[b] for b in bounds]))
     reps = []
+    cut = []
     for i, p in enumerate(peaks):
         lo_i, hi_i = bounds[i], bounds[i + 1]
+        top = float(s[p])
+        exc = top - rest
+        if exc <= 0 or max(s[lo_i], s[hi_i]) - rest > CUT_FRACTION * exc:
+            # cut by the start or the end of the series: not a whole repetition
+            cut.append("start" if p < len(s) / 2 else "end")
+            continue
+        rise = s[lo_i : p + 1]
+        fall = s[p : hi_i + 1]
+        base_before, base_after = float(s[lo_i]), float(s[hi_i])
+        onset = lo_i + _last_at_or_below(rise, base_before + ONSET_FRACTION * (top - base_before))
+        reached = lo_i + int(np.argmax(rise >= top - ONSET_FRACTION * (top - base_before)))
+        back = p + int(np.argmax(fall <= base_after + ONSET_FRACTION * (top - base_after)))
         window = x[lo_i : hi_i + 1]
+        moving = np.abs(c.rate_deg_s[onset : back + 1])
         reps.append(
             Repetition(
-                start_ns=int(grid_t[lo_i]),
-                peak_ns=int(grid_t[p]),
-                end_ns=int(grid_t[hi_i]),
+                start_ns=int(c.t_ns[lo_i]),
+                peak_ns=int(c.t_ns[p]),
+                end_ns=int(c.t_ns[hi_i]),
                 min_deg=float(window.min()),
                 max_deg=float(window.max()),
+                onset_ns=int(c.t_ns[onset]),
+                reached_ns=int(c.t_ns[reached]),
+                back_ns=int(c.t_ns[back]),
+                peak_velocity_deg_s=float(moving.max()) if len(moving) else math.nan,
             )
         )
-    return reps
+    return reps, cut
+
+
+def _last_at_or_below(x: F64, level: float) -> int:
+    below = np.flatnonzero(x <= level)
+    return int(below[-1]) if len(below) else 0
+
+
+def in_windows(c: Curve, reps: Sequence[Repetition]) -> list[Repetition]:
+    """Another joint measured in the repetitions of the counted joint."""
+    out = []
+    for r in reps:
+        w = (c.t_ns >= r.start_ns) & (c.t_ns <= r.end_ns)
+        m = (c.t_ns >= r.onset_ns) & (c.t_ns <= r.back_ns)
+        if not w.any():
+            continue
+        window = c.deg[w]
+        peak = int(np.flatnonzero(w)[0] + np.argmax(np.abs(window - np.median(window))))
+        out.append(
+            Repetition(
+                start_ns=r.start_ns,
+                peak_ns=int(c.t_ns[peak]),
+                end_ns=r.end_ns,
+                min_deg=float(window.min()),
+                max_deg=float(window.max()),
+                onset_ns=r.onset_ns,
+                reached_ns=r.reached_ns,
+                back_ns=r.back_ns,
+                peak_velocity_deg_s=float(np.abs(c.rate_deg_s[m]).max()) if m.any() else math.nan,
+            )
+        )
+    return out
+
+
+def normalised(c: Curve, reps: Sequence[Repetition]) -> F64:
+    """Each repetition from leaving rest to being back, on 0..100 % of its time
+    (rows: repetitions, NORMALISED_POINTS columns)."""
+    rows = []
+    pct = np.linspace(0.0, 1.0, NORMALISED_POINTS)
+    for r in reps:
+        sel = (c.t_ns >= r.onset_ns) & (c.t_ns <= r.back_ns)
+        if sel.sum() < 3:
+            continue
+        t = (c.t_ns[sel] - r.onset_ns) / max(1, r.back_ns - r.onset_ns)
+        rows.append(np.interp(pct, t, c.deg[sel]))
+    return np.array(rows, dtype=np.float64).reshape(-1, NORMALISED_POINTS)
 
 
 def rom_in_window(series: AngleSeries, rep: Repetition) -> tuple[float, float] | None:
@@ -480,6 +764,12 @@ def rmse_deg(estimate: AngleSeries, truth: AngleSeries) -> float:
     return float(np.degrees(np.sqrt(np.mean((estimate.angle_rad[sel] - ref) ** 2))))
 
 
+def _trim(series: AngleSeries, lo_ns: int, hi_ns: int) -> AngleSeries:
+    keep = (series.t_ns >= lo_ns) & (series.t_ns <= hi_ns)
+    var = series.var_rad2[keep] if series.var_rad2 is not None else None
+    return AngleSeries(series.t_ns[keep], series.angle_rad[keep], var)
+
+
 # -- data quality -----------------------------------------------------------------
 
 
@@ -491,6 +781,11 @@ class Quality:
     modes_s: dict[str, dict[str, float]] = field(default_factory=dict)
     rejected: dict[str, dict[str, int]] = field(default_factory=dict)
     undecodable: dict[str, int] = field(default_factory=dict)
+    #: seconds from the start of the recording to the first measured (fused) angle
+    first_estimate_s: float | None = None
+    #: why sample loss is unknown (None: it is known)
+    loss_unknown_because: str | None = None
+    recovered: dict[str, str] | None = None
 
 
 def imu_quality(t_ns: I64, seq: I64) -> dict[str, float]:
@@ -518,6 +813,10 @@ def camera_quality(cam: CameraStream, span_ns: tuple[int, int]) -> dict[str, flo
     gaps = np.diff(t) / 1e9
     covered = float(np.sum(gaps[gaps <= CAMERA_PRESENT_GAP_S]))
     late_ms = (cam.log_ns - cam.t_ns) / 1e6
+    # frame numbers the camera skipped: frames it never sent (dropped in the
+    # device, or no body found), not messages lost on the way
+    seq = np.unique(cam.seq)
+    not_sent = int(np.sum(np.diff(seq) - 1)) if len(seq) > 1 else 0
     return {
         "frames": float(len(t)),
         "rate_hz": (len(t) - 1) / (gaps.sum()) if gaps.sum() > 0 else 0.0,
@@ -525,6 +824,7 @@ def camera_quality(cam: CameraStream, span_ns: tuple[int, int]) -> dict[str, flo
         "longest_gap_s": float(gaps.max()) if len(gaps) else 0.0,
         "late_p50_ms": float(np.percentile(late_ms, 50)),
         "late_p95_ms": float(np.percentile(late_ms, 95)),
+        "not_sent": float(not_sent),
     }
 
 
@@ -547,6 +847,17 @@ def quality(session: Session) -> Quality:
     q = Quality(duration_s=(span[1] - span[0]) / 1e9)
     for unit, (t, seq) in sorted(session.imu.items()):
         q.imu[unit] = imu_quality(t, seq)
+    if not session.imu:
+        meta = session.metadata.get("jointflow", {})
+        if meta.get("writer") == "jointflow process":
+            q.loss_unknown_because = (
+                "this file is the output of `jointflow process` of "
+                f"{meta.get('input', 'a recording')}, made without --copy-inputs: the "
+                "sensors' samples are not in it. Report the recording itself, or process it "
+                "again with --copy-inputs"
+            )
+        else:
+            q.loss_unknown_because = "the recording holds no sensor samples (no imu/ keys)"
     for cam, stream in sorted(session.cameras.items()):
         q.cameras[cam] = camera_quality(stream, span)
     for joint, cal in sorted(session.calib.items()):
@@ -557,6 +868,14 @@ def quality(session: Session) -> Quality:
         q.modes_s[joint] = modes
     q.rejected = {j: dict(c) for j, c in sorted(session.rejected.items())}
     q.undecodable = dict(session.undecodable)
+    firsts = [
+        int(s["fused"].t_ns[0])
+        for s in session.angles.values()
+        if "fused" in s and len(s["fused"].t_ns)
+    ]
+    if firsts:
+        q.first_estimate_s = (min(firsts) - span[0]) / 1e9
+    q.recovered = session.metadata.get("jointflow.recovered")
     return q
 
 
@@ -566,11 +885,24 @@ def quality(session: Session) -> Quality:
 @dataclass
 class JointResult:
     joint: str
-    source: str  # the series the repetitions were counted on
+    kind: str
+    side: str
+    source: str  # the series measured
+    #: the joint whose movement counts the repetitions of its side (itself, or another)
+    counted_on: str
     repetitions: list[Repetition]
-    truth_repetitions: list[Repetition] | None = None
+    curve: Curve
+    #: the repetitions on 0..100 % of their time (rows), degrees
+    normalised: F64
+    #: repetitions of the reference over the time the estimate covers (the side's
+    #: counted joint: the exercise's count)
+    truth_count: int | None = None
     truth_rom: list[tuple[float, float] | None] | None = None
     fused_rmse_deg: float | None = None
+
+    @property
+    def counted(self) -> bool:
+        return self.counted_on == self.joint
 
     @property
     def tolerance_deg(self) -> float | None:
@@ -579,7 +911,7 @@ class JointResult:
         return max(2.0, 1.5 * self.fused_rmse_deg)
 
     def truth_errors_deg(self) -> list[float] | None:
-        """Per repetition, the larger of |Δmin| and |Δmax| against the truth."""
+        """Per repetition, the larger of |Δmin| and |Δmax| against the reference."""
         if self.truth_rom is None:
             return None
         out = []
@@ -591,10 +923,10 @@ class JointResult:
         return out
 
     def matches_truth(self) -> bool | None:
-        """Same count as the truth and every ROM within max(2°, 1.5 × fused RMSE)."""
-        if self.truth_repetitions is None:
+        """Same count as the reference and every ROM within max(2°, 1.5 × fused RMSE)."""
+        if self.truth_count is None or self.truth_rom is None:
             return None
-        if len(self.truth_repetitions) != len(self.repetitions):
+        if self.truth_count != len(self.repetitions):
             return False
         tol = self.tolerance_deg
         errs = self.truth_errors_deg() or []
@@ -604,30 +936,73 @@ class JointResult:
 
 
 @dataclass
+class SideResult:
+    side: str
+    counted_joint: str
+    repetitions: int
+    #: the standard outcomes of the exercise measured on this side (None: cannot be)
+    outcomes: dict[str, float | None] = field(default_factory=dict)
+    #: movements not counted, cut by the "start" or the "end" of the measured angle
+    cut: list[str] = field(default_factory=list)
+
+
+@dataclass
 class Analysis:
     session: Session
+    exercise: Exercise
     joints: dict[str, JointResult]
+    sides: dict[str, SideResult]
     quality: Quality
     params: DetectParams
+
+    @property
+    def started(self) -> dt.datetime | None:
+        t0 = self.session.span_ns[0]
+        return dt.datetime.fromtimestamp(t0 / 1e9).astimezone() if t0 > 0 else None
+
+    def symmetry(self) -> list[dict[str, Any]]:
+        """Per joint kind measured on both sides: the mean ROM of each and the
+        symmetry index |L − R| / ((L + R) / 2) × 100 (Robinson et al. 1987)."""
+        by_kind: dict[str, dict[str, JointResult]] = defaultdict(dict)
+        for r in self.joints.values():
+            if r.side in ("left", "right") and r.repetitions:
+                by_kind[r.kind][r.side] = r
+        out = []
+        for kind, sides in sorted(by_kind.items()):
+            if set(sides) != {"left", "right"}:
+                continue
+            left = mean_sd([x.excursion_deg for x in sides["left"].repetitions])[0]
+            right = mean_sd([x.excursion_deg for x in sides["right"].repetitions])[0]
+            si = 100.0 * abs(left - right) / ((left + right) / 2) if left + right > 0 else math.nan
+            out.append({"kind": kind, "left_deg": left, "right_deg": right, "index_pct": si})
+        return out
 
     def summary(self) -> dict[str, Any]:
         t0 = self.session.span_ns[0]
         joints: dict[str, Any] = {}
         for name, r in self.joints.items():
+            rom = [x.excursion_deg for x in r.repetitions]
+            m, sd = mean_sd(rom)
             entry: dict[str, Any] = {
                 "repetitions": len(r.repetitions),
                 "rom_deg": [[_r2(x.min_deg), _r2(x.max_deg)] for x in r.repetitions],
-                "excursion_deg": [_r2(x.excursion_deg) for x in r.repetitions],
+                "excursion_deg": [_r2(x) for x in rom],
+                "rom_mean_deg": _r2(m),
+                "rom_sd_deg": _r2(sd),
                 "peak_s": [_r2((x.peak_ns - t0) / 1e9) for x in r.repetitions],
+                "duration_s": [_r2(x.duration_s) for x in r.repetitions],
+                "peak_velocity_deg_s": [_r2(x.peak_velocity_deg_s) for x in r.repetitions],
                 "source": r.source,
+                "kind": r.kind,
+                "side": r.side,
+                "counted_on": r.counted_on,
             }
-            if r.truth_repetitions is not None:
+            if r.truth_rom is not None:
                 errs = r.truth_errors_deg() or []
                 entry["truth"] = {
-                    "repetitions": len(r.truth_repetitions),
+                    "repetitions": r.truth_count,
                     "rom_deg": [
-                        [_r2(tr[0]), _r2(tr[1])] if tr is not None else None
-                        for tr in (r.truth_rom or [])
+                        [_r2(tr[0]), _r2(tr[1])] if tr is not None else None for tr in r.truth_rom
                     ],
                     "rom_error_deg": [_r2(e) for e in errs],
                     "fused_rmse_deg": _r2(r.fused_rmse_deg),
@@ -635,20 +1010,49 @@ class Analysis:
                     "ok": r.matches_truth(),
                 }
             joints[name] = entry
+        q = self.quality
+        started = self.started
         return {
             "recording": Path(self.session.path).name,
             "site": self.session.site,
             "subject": self.session.subject,
-            "duration_s": _r2(self.quality.duration_s),
+            "task": self.session.task,
+            "started": started.isoformat(timespec="seconds") if started else None,
+            "duration_s": _r2(q.duration_s),
+            "exercise": {
+                "name": self.exercise.name,
+                "sides": {
+                    side: {
+                        "counted_joint": sr.counted_joint,
+                        "repetitions": sr.repetitions,
+                        **{k: _r2(v) for k, v in sr.outcomes.items()},
+                    }
+                    for side, sr in self.sides.items()
+                },
+                "symmetry": [
+                    {k: (_r2(v) if isinstance(v, float) else v) for k, v in row.items()}
+                    for row in self.symmetry()
+                ],
+            },
             "joints": joints,
             "quality": {
-                "imu": {u: _round_dict(d) for u, d in self.quality.imu.items()},
-                "cameras": {c: _round_dict(d) for c, d in self.quality.cameras.items()},
-                "modes_s": {j: _round_dict(d) for j, d in self.quality.modes_s.items()},
-                "rejected": self.quality.rejected,
-                "undecodable": self.quality.undecodable,
+                "imu": {u: _round_dict(d) for u, d in q.imu.items()},
+                "samples_lost_unknown": q.loss_unknown_because,
+                "cameras": {c: _round_dict(d) for c, d in q.cameras.items()},
+                "modes_s": {j: _round_dict(d) for j, d in q.modes_s.items()},
+                "rejected": q.rejected,
+                "undecodable": q.undecodable,
+                "first_estimate_s": _r2(q.first_estimate_s),
             },
         }
+
+
+def mean_sd(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (NaN where undefined)."""
+    v = [x for x in values if math.isfinite(x)]
+    if not v:
+        return math.nan, math.nan
+    return float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else math.nan
 
 
 def _r2(x: float | None) -> float | None:
@@ -662,30 +1066,93 @@ def _round_dict(d: dict[str, float]) -> dict[str, float | None]:
 
 
 def analyse(session: Session, params: DetectParams = DetectParams()) -> Analysis:
-    results: dict[str, JointResult] = {}
+    exercise = EXERCISES.get(session.task, GENERIC)
+    measured: dict[str, tuple[str, AngleSeries]] = {}
     for joint in session.joints:
         sources = session.angles.get(joint, {})
-        source = next((s for s in DETECT_ORDER if s in sources and len(sources[s].t_ns)), None)
+        source = next((s for s in DETECT_ORDER if s in sources and len(sources[s].t_ns) > 1), None)
         if source is None:
             continue
         series = sources[source]
-        if params.settle_s > 0 and len(series.t_ns):
-            keep = series.t_ns >= series.t_ns[0] + int(params.settle_s * 1e9)
-            var = series.var_rad2[keep] if series.var_rad2 is not None else None
-            series = AngleSeries(series.t_ns[keep], series.angle_rad[keep], var)
-        reps = detect_repetitions(series.t_ns, series.deg, params)
-        result = JointResult(joint, source, reps)
-        truth = session.truth.get(joint)
+        settled = int(series.t_ns[0]) + int(params.settle_s * 1e9)
+        series = _trim(series, settled, int(series.t_ns[-1]))
+        if len(series.t_ns) > 1:
+            measured[joint] = (source, series)
+    curves = {j: Curve.of(s.t_ns, s.deg, params) for j, (_, s) in measured.items()}
+    by_side: dict[str, list[str]] = defaultdict(list)
+    for joint in measured:
+        by_side[side_of(joint)[1]].append(joint)
+    results: dict[str, JointResult] = {}
+    sides: dict[str, SideResult] = {}
+    for side, joints in sorted(by_side.items()):
+        wanted = [j for j in joints if session.joint_kind(j) == exercise.counted_kind]
+        counted = wanted[0] if wanted else max(joints, key=lambda j: _robust_range(curves[j]))
+        direction = exercise.direction if wanted else 0
+        reps, cut = _repetitions(curves[counted], params, direction)
+        for joint in joints:
+            own = reps if joint == counted else in_windows(curves[joint], reps)
+            source, series = measured[joint]
+            r = JointResult(
+                joint=joint,
+                kind=session.joint_kind(joint),
+                side=side,
+                source=source,
+                counted_on=counted,
+                repetitions=own,
+                curve=curves[joint],
+                normalised=normalised(curves[joint], own),
+            )
+            truth = session.truth.get(joint)
+            if truth is not None and len(truth.t_ns) > 1:
+                r.truth_rom = [rom_in_window(truth, x) for x in own]
+                fused = session.angles.get(joint, {}).get("fused")
+                if fused is not None and len(fused.t_ns):
+                    r.fused_rmse_deg = rmse_deg(fused, truth)
+            results[joint] = r
+        sides[side] = SideResult(
+            side, counted, len(reps), _outcomes(exercise, reps, curves[counted]), cut
+        )
+        # the reference's own count, over the time the estimate covers, by the same rule
+        truth = session.truth.get(counted)
         if truth is not None and len(truth.t_ns) > 1:
-            result.truth_repetitions = detect_repetitions(truth.t_ns, truth.deg, params)
-            result.truth_rom = [rom_in_window(truth, r) for r in reps]
-            if "fused" in sources:
-                result.fused_rmse_deg = rmse_deg(sources["fused"], truth)
-        results[joint] = result
-    return Analysis(session, results, quality(session), params)
+            span = measured[counted][1].t_ns
+            covered = _trim(truth, int(span[0]), int(span[-1]))
+            n = len(detect_repetitions(covered.t_ns, covered.deg, params, direction=direction))
+            for joint in joints:
+                if results[joint].truth_rom is not None:
+                    results[joint].truth_count = n
+    return Analysis(session, exercise, results, sides, quality(session), params)
+
+
+def _robust_range(c: Curve) -> float:
+    lo, hi = np.percentile(c.deg, [1.0, 99.0])
+    return float(hi - lo)
+
+
+def _outcomes(exercise: Exercise, reps: Sequence[Repetition], c: Curve) -> dict[str, float | None]:
+    """The standard outcomes of the exercise, as performed in the session."""
+    out: dict[str, float | None] = {}
+    if "chair_stand_30s" in exercise.outcomes:
+        # stands completed in the 30 s from leaving the chair the first time
+        start = reps[0].onset_ns if reps else None
+        covered = start is not None and int(c.t_ns[-1]) >= start + 30_000_000_000
+        out["chair_stand_30s"] = (
+            float(sum(1 for r in reps if r.reached_ns <= start + 30_000_000_000))
+            if covered and start is not None
+            else None
+        )
+    if "five_sit_to_stand_s" in exercise.outcomes:
+        # from leaving the chair to standing the fifth time
+        out["five_sit_to_stand_s"] = (
+            (reps[4].reached_ns - reps[0].onset_ns) / 1e9 if len(reps) >= 5 else None
+        )
+    return out
 
 
 # -- figures --------------------------------------------------------------------------
+
+FIG_W = 7.2  # inches: the width of an A4 page inside 14 mm margins
+DPI = 150
 
 
 def _thin(t: I64, y: F64, max_points: int = 3000) -> tuple[I64, F64]:
@@ -693,12 +1160,157 @@ def _thin(t: I64, y: F64, max_points: int = 3000) -> tuple[I64, F64]:
     return t[::step], y[::step]
 
 
-def joint_figure(analysis: Analysis, joint: str) -> Figure:
-    """Fig. 4/5 style: angles from every source, calibration shaded, b_ω and e_θ below."""
+def joint_words(analysis: Analysis, joint: str) -> str:
+    """``right knee`` for knee_right (of kind knee)."""
+    r = analysis.joints.get(joint)
+    kind = r.kind if r is not None else analysis.session.joint_kind(joint)
+    name = KIND_WORDS.get(kind, (side_of(joint)[0],))[0]
+    side = side_of(joint)[1]
+    return f"{side} {name}" if side else name
+
+
+def _limits(*series: F64) -> tuple[float, float]:
+    """Axis limits that show these series whole, however far a stray source goes."""
+    vals = np.concatenate([s[np.isfinite(s)] for s in series if len(s)]) if series else np.zeros(1)
+    if len(vals) == 0:
+        return -1.0, 1.0
+    lo, hi = np.percentile(vals, [0.2, 99.8])
+    pad = 0.08 * (hi - lo) + 2.0
+    return float(lo - pad), float(hi + pad)
+
+
+def _camera_periods(analysis: Analysis, joint: str) -> list[tuple[float, float]]:
+    s = analysis.session
+    cal = s.calib.get(joint)
+    if cal is None:
+        return []
+    t0 = s.span_ns[0]
+    return [
+        ((a - t0) / 1e9, (b - t0) / 1e9) for a, b, on in mode_intervals(cal, s.span_ns[1]) if on
+    ]
+
+
+def time_figure(analysis: Analysis, joint: str) -> Figure:
+    """The measured angle over time, scaled to it, with the camera's and the
+    reference's where the recording has them; repetitions numbered."""
+    s = analysis.session
+    t0 = s.span_ns[0]
+    fig = Figure(figsize=(FIG_W, 2.5), dpi=DPI)
+    ax = fig.subplots(1, 1)
+    sources = s.angles.get(joint, {})
+    r = analysis.joints.get(joint)
+    main = r.source if r is not None else next(iter(sources), "fused")
+    shown = sources.get(main)
+    truth = s.truth.get(joint)
+    scale = [x.deg for x in (shown, truth) if x is not None and len(x.t_ns)]
+    lo, hi = _limits(*scale)
+    for i, (a, b) in enumerate(_camera_periods(analysis, joint)):
+        label = "camera correcting the sensors" if i == 0 else None
+        ax.axvspan(a, b, color="#dde8f5", lw=0, label=label, zorder=0)
+    if truth is not None:
+        tt, yy = _thin(truth.t_ns, truth.deg)
+        ax.plot((tt - t0) / 1e9, yy, "--", lw=1.0, color=COLORS["truth"], label="reference")
+    cam = sources.get("camera")
+    if cam is not None and main != "camera" and len(cam.t_ns):
+        ax.plot((cam.t_ns - t0) / 1e9, cam.deg, ".", ms=1.6, color=COLORS["camera"], label="camera")
+    if shown is not None and len(shown.t_ns):
+        tt, yy = _thin(shown.t_ns, shown.deg)
+        ax.plot((tt - t0) / 1e9, yy, "-", lw=1.3, color=COLORS["fused"], label="measured")
+    if r is not None:
+        span = hi - lo
+        for i, rep in enumerate(r.repetitions, 1):
+            x = (rep.peak_ns - t0) / 1e9
+            at_peak = float(np.interp(rep.peak_ns, r.curve.t_ns, r.curve.deg))
+            up = at_peak >= (rep.min_deg + rep.max_deg) / 2
+            y = rep.max_deg + 0.04 * span if up else rep.min_deg - 0.04 * span
+            ax.text(x, y, str(i), ha="center", va="bottom" if up else "top", fontsize=7)
+    ax.set_ylim(lo, hi)
+    ax.set_xlim(0, max(1e-3, (s.span_ns[1] - t0) / 1e9))
+    ax.set_xlabel("time (s)", fontsize=8)
+    ax.set_ylabel("angle (°)", fontsize=8)
+    ax.set_title(
+        f"{joint_words(analysis, joint).capitalize()}: angle over time", fontsize=9, loc="left"
+    )
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=4, fontsize=7, frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def overlay_figure(analysis: Analysis, side: str) -> Figure | None:
+    """Each joint of a side: its repetitions on 0..100 % of their time, the
+    mean and ± 1 SD."""
+    rs = [r for r in analysis.joints.values() if r.side == side and len(r.normalised)]
+    if not rs:
+        return None
+    rs.sort(key=lambda r: (not r.counted, r.joint))
+    fig = Figure(figsize=(FIG_W, 2.3), dpi=DPI)
+    axes = fig.subplots(1, len(rs), squeeze=False)[0]
+    pct = np.linspace(0, 100, NORMALISED_POINTS)
+    for ax, r in zip(axes, rs, strict=True):
+        for row in r.normalised:
+            ax.plot(pct, row, color="#b8b8b8", lw=0.6)
+        m = r.normalised.mean(axis=0)
+        sd = r.normalised.std(axis=0, ddof=1) if len(r.normalised) > 1 else np.zeros_like(m)
+        ax.fill_between(
+            pct, m - sd, m + sd, color=COLORS["fused"], alpha=0.25, lw=0, label="± 1 SD"
+        )
+        ax.plot(pct, m, color=COLORS["fused"], lw=1.6, label="mean")
+        ax.set_title(
+            f"{joint_words(analysis, r.joint).capitalize()} ({len(r.normalised)} repetitions)",
+            fontsize=8,
+            loc="left",
+        )
+        ax.set_xlabel("% of the repetition", fontsize=7)
+        ax.set_ylabel("angle (°)", fontsize=7)
+        ax.tick_params(labelsize=7)
+        ax.set_xlim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="best", frameon=False)
+    fig.tight_layout()
+    return fig
+
+
+def rom_figure(analysis: Analysis) -> Figure | None:
+    """Range of motion of each repetition (floating bars), the mean ± SD, the
+    reference's as ticks."""
+    rs = [r for r in analysis.joints.values() if r.repetitions]
+    if not rs:
+        return None
+    rs.sort(key=lambda r: (r.side, not r.counted, r.joint))
+    fig = Figure(figsize=(FIG_W, 0.7 + 1.25 * len(rs)), dpi=DPI)
+    axes = fig.subplots(len(rs), 1, squeeze=False)[:, 0]
+    for ax, r in zip(axes, rs, strict=True):
+        idx = np.arange(1, len(r.repetitions) + 1)
+        lows = np.array([x.min_deg for x in r.repetitions])
+        highs = np.array([x.max_deg for x in r.repetitions])
+        ax.bar(idx, highs - lows, bottom=lows, color=COLORS["fused"], alpha=0.75, width=0.6)
+        if r.truth_rom is not None:
+            for i, tr in zip(idx, r.truth_rom, strict=True):
+                if tr is not None:
+                    ax.hlines(tr, i - 0.35, i + 0.35, colors=COLORS["truth"], lw=1.4)
+        m, sd = mean_sd([x.excursion_deg for x in r.repetitions])
+        sd_text = f" ± {sd:.0f}°" if math.isfinite(sd) else ""
+        ax.set_ylabel(joint_words(analysis, r.joint), fontsize=7)
+        ax.set_title(f"range of motion {m:.0f}°{sd_text}", fontsize=7, loc="right")
+        ax.set_xticks(idx)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3, axis="y")
+        ax.set_xlim(0.4, len(idx) + 0.6)
+    ref = " (orange ticks: the reference's)" if any(r.truth_rom for r in rs) else ""
+    axes[-1].set_xlabel(f"repetition{ref}", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def sources_figure(analysis: Analysis, joint: str) -> Figure:
+    """For the technical reader: every source's own angle (the paper's Figs.
+    4-5), the camera's correction periods shaded, the calibration state below."""
     s = analysis.session
     t0 = s.span_ns[0]
     cal = s.calib.get(joint)
-    fig = Figure(figsize=(10, 6.2 if cal is not None else 4.6), dpi=100)
+    fig = Figure(figsize=(FIG_W, 4.2 if cal is not None else 2.8), dpi=DPI)
     if cal is not None:
         ax, axc = fig.subplots(2, 1, sharex=True, height_ratios=[3, 1.3])
     else:
@@ -708,290 +1320,403 @@ def joint_figure(analysis: Analysis, joint: str) -> Figure:
         series = sources.get(src)
         if series is None or len(series.t_ns) == 0:
             continue
-        secs = (series.t_ns - t0) / 1e9
         if src == "camera":
-            ax.plot(secs, series.deg, ".", ms=2.5, color=COLORS[src], label="camera (Eq. 1)")
+            ax.plot(
+                (series.t_ns - t0) / 1e9,
+                series.deg,
+                ".",
+                ms=1.5,
+                color=COLORS[src],
+                label=SOURCE_WORDS[src],
+            )
             continue
         tt, yy = _thin(series.t_ns, series.deg)
-        label = {"gyro": "gyro (Eq. 2)", "accel": "accel (Eq. 3)", "fused": "fused (KF)"}[src]
         ax.plot(
             (tt - t0) / 1e9,
             yy,
             "-",
-            lw=1.4 if src == "fused" else 0.9,
+            lw=1.2 if src == "fused" else 0.8,
             color=COLORS[src],
-            label=label,
-            alpha=1.0 if src == "fused" else 0.8,
+            label=SOURCE_WORDS[src],
         )
-        if src == "fused" and series.var_rad2 is not None:
-            tv, var = _thin(series.t_ns, series.var_rad2)
-            _, yv = _thin(series.t_ns, series.deg)
-            band = 2.0 * np.degrees(np.sqrt(np.nan_to_num(var, nan=0.0)))
-            ax.fill_between(
-                (tv - t0) / 1e9,
-                yv - band,
-                yv + band,
-                color=COLORS[src],
-                alpha=0.2,
-                lw=0,
-                label="fused ±2σ",
-            )
     truth = s.truth.get(joint)
     if truth is not None:
         tt, yy = _thin(truth.t_ns, truth.deg)
-        ax.plot((tt - t0) / 1e9, yy, "--", lw=1.0, color=COLORS["truth"], label="truth")
-    result = analysis.joints.get(joint)
-    if result is not None:
-        for i, rep in enumerate(result.repetitions, 1):
-            x = (rep.peak_ns - t0) / 1e9
-            peak = rep.max_deg if abs(rep.max_deg) >= abs(rep.min_deg) else rep.min_deg
-            ax.annotate(
-                str(i),
-                (x, peak),
-                textcoords="offset points",
-                xytext=(0, 4),
-                ha="center",
-                fontsize=8,
+        ax.plot((tt - t0) / 1e9, yy, "--", lw=0.9, color=COLORS["truth"], label="reference")
+    for i, (a, b) in enumerate(_camera_periods(analysis, joint)):
+        for axis in (ax, axc) if axc is not None else (ax,):
+            axis.axvspan(
+                a,
+                b,
+                color="#dde8f5",
+                lw=0,
+                zorder=0,
+                label="camera correcting" if i == 0 and axis is ax else None,
             )
-    shaded = False
-    if cal is not None:
-        for a, b, calibrating in mode_intervals(cal, s.span_ns[1]):
-            if calibrating:
-                for axis in (ax, axc):
-                    axis.axvspan(
-                        (a - t0) / 1e9,
-                        (b - t0) / 1e9,
-                        color="#f2d16b",
-                        alpha=0.3,
-                        lw=0,
-                        label="calibrating (camera)" if not shaded else None,
-                    )
-                    shaded = True
+    if cal is not None and axc is not None:
         secs = (cal.t_ns - t0) / 1e9
         axc.step(
             secs,
             np.degrees(cal.gyro_bias_rad_s),
             where="post",
             color=COLORS["gyro"],
-            label="gyro bias b_ω (°/s)",
+            label="gyroscope bias (°/s)",
         )
         axc.step(
             secs,
             np.degrees(cal.accel_offset_rad),
             where="post",
             color=COLORS["accel"],
-            label="accel offset e_θ (°)",
+            label="accelerometer offset (°)",
         )
-        axc.set_ylabel("calibration")
-        axc.legend(loc="upper right", fontsize=7)
+        axc.set_ylabel("calibration", fontsize=7)
+        axc.legend(loc="upper right", fontsize=6)
         axc.grid(alpha=0.3)
-        axc.set_xlabel("time (s)")
+        axc.set_xlabel("time (s)", fontsize=7)
+        axc.tick_params(labelsize=7)
     else:
-        ax.set_xlabel("time (s)")
-    ax.set_ylabel(f"{joint} (°)")
-    ax.set_title(f"{joint}: angle by source, calibration periods shaded")
+        ax.set_xlabel("time (s)", fontsize=7)
+    ax.set_ylabel("angle (°)", fontsize=7)
+    ax.set_title(
+        f"{joint_words(analysis, joint).capitalize()}: each source", fontsize=8, loc="left"
+    )
+    ax.tick_params(labelsize=7)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=7, ncol=3)
-    fig.tight_layout()
-    return fig
-
-
-def rom_figure(analysis: Analysis) -> Figure | None:
-    """Range of motion of each repetition (floating bars), truth as ticks."""
-    joints = [j for j, r in analysis.joints.items() if r.repetitions]
-    if not joints:
-        return None
-    fig = Figure(figsize=(10, 1.0 + 1.6 * len(joints)), dpi=100)
-    axes = fig.subplots(len(joints), 1, squeeze=False)[:, 0]
-    for axis, joint in zip(axes, joints, strict=True):
-        r = analysis.joints[joint]
-        idx = np.arange(1, len(r.repetitions) + 1)
-        lows = np.array([x.min_deg for x in r.repetitions])
-        highs = np.array([x.max_deg for x in r.repetitions])
-        axis.bar(
-            idx,
-            highs - lows,
-            bottom=lows,
-            color=COLORS["fused"],
-            alpha=0.7,
-            width=0.6,
-            label=f"ROM ({r.source})",
-        )
-        if r.truth_rom is not None:
-            for i, tr in zip(idx, r.truth_rom, strict=True):
-                if tr is not None:
-                    axis.hlines(tr, i - 0.35, i + 0.35, colors="k", lw=1.2)
-        axis.set_ylabel(f"{joint} (°)", fontsize=8)
-        axis.set_xticks(idx)
-        axis.grid(alpha=0.3, axis="y")
-    axes[-1].set_xlabel("repetition (black ticks: truth min/max)")
-    axes[0].set_title("Range of motion per repetition")
+    ax.legend(
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.12 if cal is None else -0.05),
+        ncol=3,
+        fontsize=6,
+        frameon=False,
+    )
     fig.tight_layout()
     return fig
 
 
 def _png(fig: Figure) -> bytes:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fig.savefig(buf, format="png", facecolor="white")
     return buf.getvalue()
 
 
 # -- the page ---------------------------------------------------------------------------
 
+CSS = """
+@page{size:A4;margin:14mm}
+*{box-sizing:border-box}
+html{background:#fff}
+body{font-family:"DejaVu Sans",system-ui,sans-serif;font-size:10.5pt;line-height:1.35;
+ color:#1d1d1d;background:#fff;margin:0 auto;max-width:182mm;padding:10mm 0}
+h1{font-size:17pt;margin:0 0 2mm}
+h2{font-size:12.5pt;margin:6mm 0 2mm;border-bottom:1px solid #c9d3df;padding-bottom:1mm;
+ break-after:avoid}
+h3{font-size:10.5pt;margin:4mm 0 1mm;break-after:avoid}
+p{margin:1mm 0 2mm}
+.meta{color:#333}.signs{background:#f2f5f9;padding:1.5mm 3mm;border-left:3px solid #1f5fa8}
+.outcomes{display:flex;flex-wrap:wrap;gap:3mm;margin:3mm 0 1mm}
+.outcome{border:1px solid #c9d3df;border-radius:2mm;padding:2mm 4mm;min-width:48mm}
+.outcome .n{font-size:20pt;font-weight:bold;color:#1f5fa8}
+.outcome .what{display:block;font-size:9pt;color:#333}
+table{border-collapse:collapse;margin:1mm 0 3mm;font-size:9pt;break-inside:avoid}
+th,td{border:1px solid #c9d3df;padding:1mm 2.2mm;text-align:right;vertical-align:top}
+th{background:#eef2f7;font-weight:600}
+td:first-child,th:first-child{text-align:left}
+td.l,th.l{text-align:left}
+figure{margin:2mm 0 4mm;break-inside:avoid}
+figure img{width:100%;display:block}
+figcaption{font-size:8.5pt;color:#444}
+.note{color:#444;font-size:9pt}.warn{color:#8a3b00}
+ol.refs{font-size:8.5pt;color:#333;padding-left:5mm}
+@media print{body{padding:0;max-width:none}h2{break-before:auto}
+ .pagebreak{break-before:page}*{-webkit-print-color-adjust:exact;print-color-adjust:exact}}
+"""
 
-def _side_split(joints: Sequence[str]) -> dict[str, dict[str, str]]:
-    """``{"knee": {"left": "knee_left", "right": "knee_right"}, "x_incl": {"-": ...}}``."""
-    groups: dict[str, dict[str, str]] = defaultdict(dict)
-    for j in joints:
-        for side in ("left", "right"):
-            if j.endswith("_" + side):
-                groups[j[: -len(side) - 1]][side] = j
-                break
-            if f"_{side}_" in j:
-                groups[j.replace(f"_{side}_", "_")][side] = j
-                break
-        else:
-            groups[j]["-"] = j
-    return dict(groups)
 
-
-def _table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    body = "".join(
-        "<tr>" + "".join(f"<td>{html.escape(_fmt(c))}</td>" for c in row) + "</tr>" for row in rows
-    )
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
-def _fmt(x: object) -> str:
+def _fmt(x: object, digits: int = 1) -> str:
     if isinstance(x, float):
-        return "–" if not math.isfinite(x) else f"{x:.1f}"
+        return "–" if not math.isfinite(x) else f"{x:.{digits}f}"
     if x is None:
         return "–"
     return str(x)
 
 
-CSS = """
-body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1100px;color:#222}
-table{border-collapse:collapse;margin:0.6em 0 1.4em}
-th,td{border:1px solid #ccc;padding:3px 9px;text-align:right}
-th{background:#f3f3f3}td:first-child,th:first-child{text-align:left}
-img{max-width:100%;border:1px solid #eee}.ok{color:#1a7f37}.bad{color:#b42318}
-.note{color:#666;font-size:0.9em}
-"""
+def _deg(x: float) -> str:
+    """An angle in whole degrees, with a proper minus and no ``-0``."""
+    if not math.isfinite(x):
+        return "–"
+    v = round(x)
+    return f"−{-v}°" if v < 0 else f"{v}°"
 
 
-def render_html(analysis: Analysis, figures: dict[str, bytes]) -> str:
+def _pm(values: Sequence[float], unit: str, digits: int = 0) -> str:
+    m, sd = mean_sd(values)
+    if not math.isfinite(m):
+        return "–"
+    if not math.isfinite(sd):
+        return f"{m:.{digits}f}{unit}"
+    return f"{m:.{digits}f} ± {sd:.{digits}f}{unit}"
+
+
+def _span(values: Sequence[float], sep: str) -> str:
+    return f"{_deg(min(values))}{sep}{_deg(max(values))}" if values else "–"
+
+
+def _count(n: int, words: tuple[str, str]) -> str:
+    return f"{n} {words[0] if n == 1 else words[1]}"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[object]], *, left: int = 1) -> str:
+    def cell(tag: str, i: int, c: object) -> str:
+        cls = " class='l'" if i < left else ""
+        return f"<{tag}{cls}>{html.escape(_fmt(c))}</{tag}>"
+
+    head = "".join(cell("th", i, h) for i, h in enumerate(header))
+    body = "".join(
+        "<tr>" + "".join(cell("td", i, c) for i, c in enumerate(row)) + "</tr>" for row in rows
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _figure(png: bytes, alt: str, caption: str = "") -> str:
+    data = base64.b64encode(png).decode("ascii")
+    cap = f"<figcaption>{html.escape(caption)}</figcaption>" if caption else ""
+    return (
+        f"<figure><img alt='{html.escape(alt)}' src='data:image/png;base64,{data}'>{cap}</figure>"
+    )
+
+
+def _sides_words(analysis: Analysis) -> str:
+    sides = sorted({r.side for r in analysis.joints.values() if r.side})
+    if not sides:
+        return ""
+    return "both sides" if len(sides) == 2 else f"{sides[0]} side"
+
+
+def _header(analysis: Analysis) -> list[str]:
     s = analysis.session
     q = analysis.quality
-    out: list[str] = []
-    add = out.append
-    add("<!doctype html><html><head><meta charset='utf-8'>")
-    add(f"<title>jointflow report: {html.escape(s.subject)}</title><style>{CSS}</style></head>")
-    add("<body>")
-    add(f"<h1>Session report: {html.escape(s.site)} / {html.escape(s.subject)}</h1>")
-    add(
-        f"<p>Recording <code>{html.escape(Path(s.path).name)}</code>, "
-        f"{q.duration_s:.1f} s, joints: {html.escape(', '.join(s.joints) or 'none')}.</p>"
+    ex = analysis.exercise
+    title = ex.name if ex is not GENERIC else (s.task.replace("_", " ").capitalize() or "Session")
+    sides = _sides_words(analysis)
+    out = [f"<h1>{html.escape(title)}{' — ' + sides if sides else ''}</h1>"]
+    started = analysis.started
+    when = started.strftime("%A %d %B %Y, %H:%M") if started else "date unknown"
+    out.append(
+        f"<p class='meta'>Subject <b>{html.escape(s.subject)}</b> (site {html.escape(s.site)}) · "
+        f"recorded <b>{html.escape(when)}</b> · {q.duration_s:.0f} s · file "
+        f"<code>{html.escape(Path(s.path).name)}</code></p>"
     )
+    kinds = sorted(
+        {r.kind for r in analysis.joints.values()},
+        key=lambda k: list(KIND_WORDS).index(k) if k in KIND_WORDS else 99,
+    )
+    signs = "; ".join(f"{KIND_WORDS[k][0]}: {KIND_WORDS[k][1]}" for k in kinds if k in KIND_WORDS)
+    out.append(f"<p class='signs'>Angles in degrees. {html.escape(signs.capitalize())}.</p>")
     if s.other_subjects:
-        add(
-            f"<p class='note'>The recording also holds: "
-            f"{html.escape(', '.join(s.other_subjects))} (not in this report; "
-            "choose with --subject).</p>"
+        out.append(
+            f"<p class='note'>The recording also holds {html.escape(', '.join(s.other_subjects))}"
+            " (not in this report; choose with --subject).</p>"
         )
+    return out
 
-    add("<h2>Summary</h2>")
-    rows: list[list[object]] = []
-    for base, sides in sorted(_side_split(list(analysis.joints)).items()):
-        for side, joint in sorted(sides.items()):
-            r = analysis.joints[joint]
-            exc = [x.excursion_deg for x in r.repetitions]
-            rows.append(
-                [
-                    base,
-                    side,
-                    len(r.repetitions),
-                    float(np.mean(exc)) if exc else None,
-                    min((x.min_deg for x in r.repetitions), default=None),
-                    max((x.max_deg for x in r.repetitions), default=None),
-                    r.source,
-                ]
+
+def _outcome_boxes(analysis: Analysis) -> list[str]:
+    ex = analysis.exercise
+    boxes = []
+    notes = []
+    for side, sr in sorted(analysis.sides.items()):
+        where = f" ({side})" if side and len(analysis.sides) > 1 else ""
+        boxes.append(
+            (
+                f"{sr.repetitions}",
+                f"{ex.rep[0] if sr.repetitions == 1 else ex.rep[1]}{where}, "
+                f"counted on the {joint_words(analysis, sr.counted_joint)}",
             )
-        if {"left", "right"} <= set(sides):
-            le = [x.excursion_deg for x in analysis.joints[sides["left"]].repetitions]
-            ri = [x.excursion_deg for x in analysis.joints[sides["right"]].repetitions]
-            if le and ri:
-                rows.append(
-                    [
-                        base,
-                        "|left − right|",
-                        abs(len(le) - len(ri)),
-                        abs(float(np.mean(le)) - float(np.mean(ri))),
-                        None,
-                        None,
-                        "",
-                    ]
+        )
+        stand = sr.outcomes.get("chair_stand_30s", math.nan)
+        if "chair_stand_30s" in sr.outcomes:
+            if stand is None:
+                notes.append(
+                    "30 s chair stand: the session holds less than 30 s after the first stand."
                 )
-    add(
+            else:
+                boxes.append((f"{stand:.0f}", f"stands in 30 s{where} (30 s chair stand)"))
+        five = sr.outcomes.get("five_sit_to_stand_s")
+        if "five_sit_to_stand_s" in sr.outcomes:
+            if five is None:
+                notes.append("Five-times sit-to-stand: fewer than five stands in the session.")
+            else:
+                boxes.append((f"{five:.1f} s", f"for five stands{where} (five-times sit-to-stand)"))
+        for where_cut in ("start", "end"):
+            k = sr.cut.count(where_cut)
+            if k:
+                why = "the measurement began" if where_cut == "start" else "the recording ended"
+                notes.append(
+                    f"{_count(k, ex.rep).capitalize()} not counted{where}: cut short because "
+                    f"{why} during {'it' if k == 1 else 'them'}."
+                )
+        if len(analysis.sides) > 1 and ex.outcomes:
+            break  # both legs stand together: the outcomes once
+    out = ["<div class='outcomes'>"]
+    for n, what in boxes:
+        out.append(
+            f"<div class='outcome'><span class='n'>{html.escape(n)}</span>"
+            f"<span class='what'>{html.escape(what)}</span></div>"
+        )
+    out.append("</div>")
+    if ex.outcomes:
+        notes.append(
+            "The outcomes are the session's as performed: the standard tests ask for the "
+            "stands as fast as possible, arms folded across the chest, from a chair of "
+            "about 43 cm."
+        )
+    if ex is GENERIC:
+        notes.append(
+            "No exercise is recorded for this session: the repetitions are counted on the "
+            "joint that moved most."
+        )
+    out += [f"<p class='note'>{html.escape(n)}</p>" for n in notes]
+    return out
+
+
+def _repetition_tables(analysis: Analysis) -> list[str]:
+    s = analysis.session
+    t0 = s.span_ns[0]
+    out = ["<h2>Repetitions</h2>"]
+    rows = []
+    for r in sorted(analysis.joints.values(), key=lambda r: (r.side, not r.counted, r.joint)):
+        reps = r.repetitions
+        rows.append(
+            [
+                joint_words(analysis, r.joint),
+                len(reps),
+                _pm([x.excursion_deg for x in reps], "°"),
+                _span([x.excursion_deg for x in reps], " – "),
+                f"{_deg(min(x.min_deg for x in reps))} to {_deg(max(x.max_deg for x in reps))}"
+                if reps
+                else "–",
+                _pm([x.duration_s for x in reps], " s", 1),
+                _pm([x.peak_velocity_deg_s for x in reps], " °/s"),
+            ]
+        )
+    out.append(
         _table(
             [
                 "joint",
-                "side",
                 "repetitions",
-                "mean excursion (°)",
-                "min (°)",
-                "max (°)",
-                "counted on",
+                "range of motion (mean ± SD)",
+                "smallest – largest",
+                "angles reached",
+                "duration",
+                "peak angular velocity",
             ],
             rows,
         )
     )
-    if "rom" in figures:
-        add(_img(figures["rom"], "range of motion per repetition"))
+    out.append(
+        "<p class='note'>Range of motion: from the lowest to the highest angle of a repetition. "
+        "Duration: from leaving the resting posture to being back in it. Mean ± standard "
+        "deviation over the repetitions.</p>"
+    )
+    for side in sorted(analysis.sides):
+        rs = sorted(
+            (r for r in analysis.joints.values() if r.side == side),
+            key=lambda r: (not r.counted, r.joint),
+        )
+        counted = next((r for r in rs if r.counted), None)
+        if counted is None or not counted.repetitions:
+            continue
+        header = ["#", "start (s)", "duration (s)"]
+        for r in rs:
+            w = joint_words(analysis, r.joint)
+            header += [f"{w}: angles", f"{w}: range", f"{w}: peak °/s"]
+        body = []
+        for i, rep in enumerate(counted.repetitions):
+            row: list[object] = [i + 1, f"{(rep.onset_ns - t0) / 1e9:.1f}", f"{rep.duration_s:.1f}"]
+            for r in rs:
+                x = r.repetitions[i] if i < len(r.repetitions) else None
+                row += (
+                    [
+                        f"{_deg(x.min_deg)} to {_deg(x.max_deg)}",
+                        _deg(x.excursion_deg),
+                        f"{x.peak_velocity_deg_s:.0f}",
+                    ]
+                    if x is not None
+                    else ["–", "–", "–"]
+                )
+            body.append(row)
+        title = f"Each {analysis.exercise.rep[0]}" + (f", {side} side" if side else "")
+        out.append(f"<h3>{html.escape(title)}</h3>")
+        out.append(_table(header, body))
+    return out
 
-    add("<h2>Repetitions</h2>")
-    for joint, r in analysis.joints.items():
-        add(f"<h3>{html.escape(joint)}: {len(r.repetitions)} repetitions</h3>")
-        t0 = s.span_ns[0]
-        errs = r.truth_errors_deg()
-        header = ["#", "start (s)", "peak (s)", "end (s)", "min (°)", "max (°)", "excursion (°)"]
-        if r.truth_rom is not None:
-            header += ["truth min (°)", "truth max (°)", "error (°)"]
-        rrows: list[list[object]] = []
-        for i, rep in enumerate(r.repetitions):
-            row: list[object] = [
-                i + 1,
-                (rep.start_ns - t0) / 1e9,
-                (rep.peak_ns - t0) / 1e9,
-                (rep.end_ns - t0) / 1e9,
-                rep.min_deg,
-                rep.max_deg,
-                rep.excursion_deg,
-            ]
-            if r.truth_rom is not None:
-                tr = r.truth_rom[i]
-                row += [tr[0] if tr else None, tr[1] if tr else None, errs[i] if errs else None]
-            rrows.append(row)
-        add(_table(header, rrows))
-        if r.truth_repetitions is not None:
-            ok = r.matches_truth()
-            cls = "ok" if ok else "bad"
-            add(
-                f"<p class='{cls}'>Against the simulated truth: {len(r.truth_repetitions)} "
-                f"repetitions; fused RMSE {_fmt(r.fused_rmse_deg)}°, tolerance "
-                f"max(2°, 1.5 × RMSE) = {_fmt(r.tolerance_deg)}°: "
-                f"{'within' if ok else 'NOT within'}.</p>"
-            )
-        if f"joint:{joint}" in figures:
-            add(_img(figures[f"joint:{joint}"], f"{joint} angles"))
 
-    add("<h2>Data quality</h2>")
+def _references(analysis: Analysis) -> tuple[list[str], list[str]]:
+    """The reference-range table and the citations it uses."""
+    refs = list(analysis.exercise.references)
+    kinds = {r.kind for r in analysis.joints.values()}
+    for kind, ref in (
+        ("knee", KNEE_ROM),
+        ("ankle", ANKLE_ROM),
+        ("shoulder_abduction", SHOULDER_ROM),
+    ):
+        if kind in kinds and ref not in refs:
+            refs.append(ref)
+    if not refs:
+        return [], []
+    cited = [c.strip() for ref in refs for c in ref.source.split(";")]
+    out = ["<h3>Reference ranges</h3>"]
+    out.append(
+        _table(["", "reference", "source"], [[r.what, r.value, r.source] for r in refs], left=3)
+    )
+    out.append(
+        "<p class='note'>The full ranges of the joint, for comparison; an exercise uses part "
+        "of them (rising from a chair takes about 90° of knee flexion).</p>"
+    )
+    return out, cited
+
+
+def _symmetry(analysis: Analysis) -> list[str]:
+    rows = analysis.symmetry()
+    if not rows:
+        return []
+    out = ["<h3>Left and right</h3>"]
+    out.append(
+        _table(
+            ["joint", "left: range of motion", "right", "symmetry index"],
+            [
+                [
+                    KIND_WORDS.get(r["kind"], (r["kind"],))[0],
+                    _deg(r["left_deg"]),
+                    _deg(r["right_deg"]),
+                    f"{r['index_pct']:.0f} %",
+                ]
+                for r in rows
+            ],
+        )
+    )
+    out.append(
+        "<p class='note'>Symmetry index: |left − right| / mean of the two × 100; 0 % is "
+        "symmetrical (Robinson et al. 1987).</p>"
+    )
+    return out
+
+
+def _quality_section(analysis: Analysis) -> list[str]:
+    q = analysis.quality
+    p = analysis.params
+    out = ["<h2>Data quality</h2>"]
+    if q.first_estimate_s is not None:
+        out.append(
+            f"<p>The measured angle starts {q.first_estimate_s:.1f} s into the recording "
+            "(the sensors are set up from the camera's first frames); its first "
+            f"{p.settle_s:g} s, while the estimate settles, are not used for the repetitions.</p>"
+        )
+    out.append("<h3>Sensors</h3>")
     if q.imu:
-        add("<h3>Inertial units</h3>")
-        add(
+        out.append(
             _table(
-                ["unit", "received", "lost", "lost (%)", "duplicates", "rate (Hz)"],
+                ["sensor", "samples", "lost on the way", "lost (%)", "twice", "rate (Hz)"],
                 [
                     [
                         u,
@@ -1006,24 +1731,29 @@ def render_html(analysis: Analysis, figures: dict[str, bytes]) -> str:
             )
         )
     else:
-        add("<p class='note'>No imu/ topics in the recording: samples lost unknown.</p>")
+        out.append(
+            "<p class='warn'>Samples lost: unknown — "
+            f"{html.escape(q.loss_unknown_because or '')}.</p>"
+        )
+    out.append("<h3>Camera</h3>")
     if q.cameras:
-        add("<h3>Camera</h3>")
-        add(
+        out.append(
             _table(
                 [
                     "camera",
                     "frames",
+                    "not sent by the camera",
                     "rate (Hz)",
-                    "coverage (%)",
+                    "in view (% of the session)",
                     "longest gap (s)",
-                    "late p50 (ms)",
-                    "late p95 (ms)",
+                    "delay, median (ms)",
+                    "delay, 95 % (ms)",
                 ],
                 [
                     [
                         c,
                         int(d["frames"]),
+                        int(d.get("not_sent", 0)),
                         d.get("rate_hz"),
                         d["coverage_pct"],
                         d.get("longest_gap_s"),
@@ -1034,43 +1764,163 @@ def render_html(analysis: Analysis, figures: dict[str, bytes]) -> str:
                 ],
             )
         )
-        add(
-            f"<p class='note'>Coverage: time between consecutive frames no more than "
-            f"{CAMERA_PRESENT_GAP_S} s apart, over the session.</p>"
+        out.append(
+            "<p class='note'>Frames not sent: numbers the camera's frame counter skipped (it "
+            "found no body, or dropped the frame itself); they are not data lost by jointflow. "
+            f"In view: frames no more than {CAMERA_PRESENT_GAP_S} s apart.</p>"
         )
     else:
-        add("<p class='note'>No skeleton/ topics in the recording: camera coverage unknown.</p>")
+        out.append(
+            "<p class='note'>No camera frames in the recording: its coverage is unknown.</p>"
+        )
     if q.modes_s:
-        add("<h3>Time in each mode</h3>")
-        add(
+        out.append("<h3>Time the camera corrected the sensors</h3>")
+        out.append(
             _table(
-                ["joint", "calibrating (s)", "inertial (s)", "unknown (s)"],
-                [[j, d["calibrating"], d["inertial"], d["unknown"]] for j, d in q.modes_s.items()],
+                ["joint", "camera correcting (s)", "sensors alone (s)", "not known (s)"],
+                [
+                    [joint_words(analysis, j), d["calibrating"], d["inertial"], d["unknown"]]
+                    for j, d in q.modes_s.items()
+                ],
             )
         )
     if q.rejected:
-        add("<h3>Rejected corrections (gross errors)</h3>")
-        add(
-            _table(
-                ["joint", "source", "rejected"],
-                [[j, src, n] for j, c in q.rejected.items() for src, n in sorted(c.items())],
+        n = sum(sum(c.values()) for c in q.rejected.values())
+        out.append(
+            f"<p>{n} camera corrections were refused as gross errors (a joint of the skeleton "
+            "far from where the sensors put it): "
+            + html.escape(
+                ", ".join(
+                    f"{joint_words(analysis, j)} {sum(c.values())}" for j, c in q.rejected.items()
+                )
             )
+            + ".</p>"
         )
     if q.undecodable:
-        add(f"<p class='bad'>Messages that did not decode: {html.escape(str(q.undecodable))}</p>")
-    p = analysis.params
-    add(
-        f"<p class='note'>Repetitions: excursions of at least max({p.min_excursion_deg}°, "
-        f"{p.rel_prominence} × range), at least {p.min_period_s} s apart, on the angle smoothed "
-        f"over {p.smooth_s} s. jointflow report.</p>"
+        out.append(
+            "<p class='warn'>Messages that could not be read: "
+            + html.escape(", ".join(f"{k} {v}" for k, v in q.undecodable.items()))
+            + ".</p>"
+        )
+    if q.recovered:
+        out.append(
+            f"<p class='warn'>This file was recovered from a recording cut short "
+            f"({html.escape(q.recovered.get('source', ''))}): what followed the last whole "
+            "chunk is missing.</p>"
+        )
+    checks = [r for r in analysis.joints.values() if r.truth_rom is not None]
+    if checks:
+        out.append("<h3>Agreement with the reference</h3>")
+        rows = []
+        for r in checks:
+            errs = [e for e in (r.truth_errors_deg() or []) if math.isfinite(e)]
+            ok = r.matches_truth()
+            rows.append(
+                [
+                    joint_words(analysis, r.joint),
+                    f"{len(r.repetitions)} / {r.truth_count}",
+                    _fmt(r.fused_rmse_deg),
+                    _fmt(max(errs)) if errs else "–",
+                    _fmt(r.tolerance_deg),
+                    "yes" if ok else "no",
+                ]
+            )
+        out.append(
+            _table(
+                [
+                    "joint",
+                    "repetitions: measured / reference",
+                    "RMSE (°)",
+                    "largest range error (°)",
+                    "tolerance (°)",
+                    "within",
+                ],
+                rows,
+            )
+        )
+        out.append(
+            "<p class='note'>Over the time the measured angle covers. Tolerance: 2°, or 1.5 × "
+            "the RMSE where larger. Range error: the larger of the differences of the lowest "
+            "and of the highest angle of a repetition.</p>"
+        )
+    counted_on = (
+        "joint the exercise moves" if analysis.exercise is not GENERIC else "joint that moved most"
     )
-    add("</body></html>")
+    out.append(
+        f"<p class='note'>How repetitions are counted: on the {counted_on}, "
+        f"each movement away from rest of at least max({p.min_excursion_deg:g}°, "
+        f"{p.rel_prominence:g} × its range), at least {p.min_period_s:g} s apart, on the angle "
+        f"smoothed over {p.smooth_s:g} s; a movement cut by the start or the end is not "
+        "counted.</p>"
+    )
+    return out
+
+
+def render_html(analysis: Analysis, figures: dict[str, bytes]) -> str:
+    s = analysis.session
+    out: list[str] = ["<!doctype html><html lang='en'><head><meta charset='utf-8'>"]
+    title = f"{analysis.exercise.name}: {s.subject}"
+    out.append(f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>")
+    out += _header(analysis)
+    out += _outcome_boxes(analysis)
+    out += _repetition_tables(analysis)
+    refs, cited = _references(analysis)
+    out += refs
+    sym = _symmetry(analysis)
+    if sym:
+        cited.append("Robinson et al. 1987")
+    out += sym
+    out.append("<h2 class='pagebreak'>The movement</h2>")
+    for side in sorted(analysis.sides):
+        if f"overlay:{side}" in figures:
+            out.append(
+                _figure(
+                    figures[f"overlay:{side}"],
+                    "repetitions overlaid",
+                    "Each repetition from leaving rest (0 %) to being back (100 %): every "
+                    "repetition in grey, their mean in blue, ± 1 SD shaded.",
+                )
+            )
+    if "rom" in figures:
+        out.append(
+            _figure(
+                figures["rom"],
+                "range of motion per repetition",
+                "Range of motion of each repetition, from its lowest to its highest angle.",
+            )
+        )
+    for joint in s.joints:
+        if f"time:{joint}" in figures:
+            out.append(
+                _figure(
+                    figures[f"time:{joint}"],
+                    f"{joint} over time",
+                    "The measured angle (blue), the camera's (grey dots) and the "
+                    "reference (orange, dashed) where the recording has them; the "
+                    "repetitions numbered; shaded while the camera corrected the sensors.",
+                )
+            )
+    sources = [j for j in s.joints if f"sources:{j}" in figures]
+    if sources:
+        out.append("<h2 class='pagebreak'>Each source (technical)</h2>")
+        for joint in sources:
+            out.append(
+                _figure(
+                    figures[f"sources:{joint}"],
+                    f"{joint} by source",
+                    "Gyroscopes alone drift; accelerometers alone are disturbed by the "
+                    "movement; the measured angle combines them, corrected by the camera "
+                    "while it sees the subject (Bó, Hayashibe & Poignet 2011).",
+                )
+            )
+    out += _quality_section(analysis)
+    if cited:
+        out.append("<h3>References</h3><ol class='refs'>")
+        for key in dict.fromkeys(cited):
+            out.append(f"<li>{html.escape(REFERENCES.get(key, key))}</li>")
+        out.append("</ol>")
+    out.append("<p class='note'>jointflow report.</p></body></html>")
     return "\n".join(out)
-
-
-def _img(png: bytes, alt: str) -> str:
-    data = base64.b64encode(png).decode("ascii")
-    return f"<p><img alt='{html.escape(alt)}' src='data:image/png;base64,{data}'></p>"
 
 
 @dataclass
@@ -1082,16 +1932,19 @@ class Report:
     figure_paths: list[Path]
 
     def truth_failures(self) -> list[str]:
-        """Joints whose count or ROM does not match the truth (empty: all match)."""
+        """Joints whose count or ROM does not match the reference (empty: all match)."""
         bad = []
         for joint, r in self.analysis.joints.items():
             if r.matches_truth() is False:
-                truth_n = len(r.truth_repetitions or [])
                 bad.append(
-                    f"{joint}: {len(r.repetitions)} repetitions (truth {truth_n}), "
+                    f"{joint}: {len(r.repetitions)} repetitions (reference {r.truth_count}), "
                     f"ROM errors {r.truth_errors_deg()} vs tolerance {r.tolerance_deg}"
                 )
         return bad
+
+
+class NoAngles(ValueError):
+    """The recording holds no joint angle to report."""
 
 
 def build_report(
@@ -1100,43 +1953,61 @@ def build_report(
     *,
     params: DetectParams = DetectParams(),
     subject: str | None = None,
+    sources: bool = False,
 ) -> Report:
     """Read a recording, write ``report.html``, ``summary.json`` and figures to ``out_dir``.
 
     This is the function to call from code (the demo, benchmarks, tests);
-    ``Report.truth_failures()`` says whether a simulated session's repetitions
-    and ranges of motion match its truth within max(2°, 1.5 × fused RMSE).
+    ``Report.truth_failures()`` says whether a session's repetitions and ranges
+    of motion match its reference within max(2°, 1.5 × fused RMSE).
     """
-    return write_report(load_session(recording, subject=subject), out_dir, params=params)
+    session = load_session(recording, subject=subject)
+    return write_report(session, out_dir, params=params, sources=sources)
 
 
 def write_report(
-    session: Session, out_dir: str | Path, *, params: DetectParams = DetectParams()
+    session: Session,
+    out_dir: str | Path,
+    *,
+    params: DetectParams = DetectParams(),
+    sources: bool = False,
 ) -> Report:
     """``build_report`` for a session already read (``session_from_messages``)."""
+    if not session.angles:
+        from pipeline.cli import holds
+
+        raise NoAngles(
+            f"{session.path or 'the recording'} holds no joint angles (no angle/ keys; it holds "
+            f"{holds(session.topics)}): run `jointflow process {session.path or 'FILE'} -o "
+            "OUT.mcap` first, then report OUT.mcap"
+        )
     analysis = analyse(session, params)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    figures: dict[str, bytes] = {}
-    paths: list[Path] = []
+    figures: dict[str, Figure | None] = {}
+    for side in analysis.sides:
+        figures[f"overlay:{side}"] = overlay_figure(analysis, side)
+    figures["rom"] = rom_figure(analysis)
     for joint in session.joints:
         if joint in session.angles:
-            png = _png(joint_figure(analysis, joint))
-            figures[f"joint:{joint}"] = png
-            path = out / f"fig_{joint}.png"
-            path.write_bytes(png)
-            paths.append(path)
-    rom = rom_figure(analysis)
-    if rom is not None:
-        figures["rom"] = _png(rom)
-        path = out / "fig_rom.png"
-        path.write_bytes(figures["rom"])
+            figures[f"time:{joint}"] = time_figure(analysis, joint)
+            if sources:
+                figures[f"sources:{joint}"] = sources_figure(analysis, joint)
+    pngs: dict[str, bytes] = {}
+    paths: list[Path] = []
+    for name, fig in figures.items():
+        if fig is None:
+            continue
+        pngs[name] = _png(fig)
+        kind, _, what = name.partition(":")
+        path = out / f"fig_{kind}{'_' + what if what else ''}.png"
+        path.write_bytes(pngs[name])
         paths.append(path)
     summary = analysis.summary()
     summary_path = out / "summary.json"
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     html_path = out / "report.html"
-    html_path.write_text(render_html(analysis, figures), encoding="utf-8")
+    html_path.write_text(render_html(analysis, pngs), encoding="utf-8")
     return Report(analysis, summary, html_path, summary_path, paths)
 
 
@@ -1150,7 +2021,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--output",
         metavar="DIR",
         required=True,
-        help="directory for report.html, summary.json and the figures",
+        help="folder for report.html, summary.json and the figures",
     )
     parser.add_argument(
         "--subject",
@@ -1158,10 +2029,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="SITE/SUBJECT or SUBJECT to report (default: the one with most data)",
     )
     parser.add_argument(
+        "--sources",
+        action="store_true",
+        help="add each source's own curve (gyroscopes, accelerometers, camera) per joint",
+    )
+    parser.add_argument(
         "--min-excursion-deg",
         type=float,
         default=DetectParams.min_excursion_deg,
-        help="smallest excursion that counts as a repetition (default: %(default)s)",
+        help="smallest movement that counts as a repetition (default: %(default)s)",
     )
     parser.add_argument(
         "--min-period-s",
@@ -1178,11 +2054,19 @@ def main(args: argparse.Namespace) -> int:
         params = DetectParams(
             min_excursion_deg=args.min_excursion_deg, min_period_s=args.min_period_s
         )
-        report = build_report(args.recording, args.output, params=params, subject=args.subject)
+        report = build_report(
+            args.recording, args.output, params=params, subject=args.subject, sources=args.sources
+        )
     except ValueError as e:
         raise UserError(str(e)) from None
+    a = report.analysis
+    for side, sr in sorted(a.sides.items()):
+        where = f" ({side})" if side else ""
+        print(f"{a.exercise.name}{where}: {_count(sr.repetitions, a.exercise.rep)}")
     for joint, entry in report.summary["joints"].items():
-        roms = ", ".join(f"{lo:.0f}–{hi:.0f}°" for lo, hi in entry["rom_deg"])
-        print(f"{joint}: {entry['repetitions']} repetitions  {roms}")
+        print(
+            f"  {joint}: {entry['repetitions']} repetitions, range of motion "
+            f"{_pm(entry['excursion_deg'], '°')}"
+        )
     print(f"report: {report.html_path}")
     return 0

@@ -69,25 +69,26 @@ def test_summary_has_the_contract_shape(report_dir: Path) -> None:
 
 def test_figures_exist_and_are_not_blank(report_dir: Path) -> None:
     pngs = sorted(report_dir.glob("fig_*.png"))
-    assert {p.name for p in pngs} == {f"fig_{j}.png" for j in JOINTS} | {"fig_rom.png"}
+    expected = {f"fig_time_{j}.png" for j in JOINTS} | {"fig_rom.png"}
+    assert {p.name for p in pngs} == expected | {"fig_overlay_left.png", "fig_overlay_right.png"}
     for png in pngs:
         img = imread(png)[..., :3]
-        assert img.shape[0] > 300 and img.shape[1] > 600
+        assert img.shape[0] > 300 and img.shape[1] > 1000  # printed sharp on A4
         ink = np.mean(img.mean(axis=2) < 0.9)  # fraction of non-white pixels
         assert img.var() > 0.005 and ink > 0.03, (png.name, img.var(), ink)
-        # several colours: the sources are drawn, not only axes
+        # several colours: the curves are drawn, not only axes
         colours = {tuple(c) for c in (img[::7, ::7] * 8).astype(int).reshape(-1, 3)}
-        assert len(colours) > (8 if png.name == "fig_rom.png" else 20), png.name
+        assert len(colours) > 8, png.name
 
 
 def test_html_is_self_contained(report_dir: Path) -> None:
     page = (report_dir / "report.html").read_text()
-    assert page.count("data:image/png;base64,") == len(JOINTS) + 1
+    assert page.count("data:image/png;base64,") == len(JOINTS) + 3  # + overlays and ROM
     assert "http://" not in page.replace("http://www.w3.org", "")
     assert "https://" not in page
-    for joint in JOINTS:
-        assert joint in page
-    assert "|left − right|" in page  # left/right comparison in the summary table
+    for words in ("left knee", "right knee", "left ankle", "right ankle"):
+        assert words in page
+    assert "symmetry index" in page  # both sides measured
 
 
 def test_data_quality(report_dir: Path) -> None:

@@ -41,10 +41,14 @@ def sim_records(sim: Simulation) -> list[Record]:
     return records
 
 
-def true_repetitions(sim: Simulation, joint: str) -> list[tuple[float, float]]:
+def true_repetitions(
+    sim: Simulation, joint: str, within_ns: tuple[int, int] | None = None
+) -> list[tuple[float, float]]:
     """Repetitions of the truth by a different rule than the report's: each
     crossing above half the excursion from rest and back below it; (min, max)
-    in degrees from the previous repetition's end to the next one's start."""
+    in degrees from the previous repetition's end to the next one's start.
+    ``within_ns``: only those that leave rest and come back inside it (the
+    time an estimate covers)."""
     t = np.arange(sim.start_ns, sim.start_ns + int(sim.duration_s * 1e9), 5_000_000)
     x = np.degrees(sim.truth_at(joint, t))
     rest = float(np.median(x[: int(1.5 / 0.005)]))  # every task starts at rest, 2 s
@@ -54,6 +58,16 @@ def true_repetitions(sim: Simulation, joint: str) -> list[tuple[float, float]]:
     ups = list(np.flatnonzero(~above[:-1] & above[1:]))
     downs = list(np.flatnonzero(above[:-1] & ~above[1:]))
     pairs = [(u, next(dn for dn in downs if dn > u)) for u in ups if any(dn > u for dn in downs)]
+    if within_ns is not None:
+        at_rest = np.flatnonzero(d <= 0.1 * d.max())
+        pairs = [
+            (u, dn)
+            for u, dn in pairs
+            if at_rest[at_rest < u].size
+            and at_rest[at_rest > dn].size
+            and t[at_rest[at_rest < u][-1]] >= within_ns[0]
+            and t[at_rest[at_rest > dn][0]] <= within_ns[1]
+        ]
     reps = []
     for i, (_u, _dn) in enumerate(pairs):
         lo = pairs[i - 1][1] if i > 0 else 0
@@ -98,5 +112,10 @@ def test_other_tasks_count_their_repetitions(task: str, tmp_path: Path) -> None:
     for joint in sim.session.joints:
         got = report.summary["joints"][joint]["repetitions"]
         if joint.startswith("ankle"):
-            continue  # in sit-to-stand the ankle barely moves: not an exercise of its own
-        assert got == len(true_repetitions(sim, joint)), joint
+            # measured in the knee's repetitions: as many as the exercise has
+            assert got == report.summary["joints"][joint.replace("ankle", "knee")]["repetitions"]
+            continue
+        # what the estimate covers, its first second (settling) left out
+        fused = report.analysis.session.angles[joint]["fused"].t_ns
+        covered = (int(fused[0]) + 1_000_000_000, int(fused[-1]))
+        assert got == len(true_repetitions(sim, joint, covered)), joint

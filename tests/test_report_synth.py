@@ -242,11 +242,15 @@ def squat_messages(
     return out
 
 
-def write_mcap(path: Path, records: Iterable[Record]) -> Path:
-    """Write records in the docs/contract.md §5 layout."""
+def write_mcap(
+    path: Path, records: Iterable[Record], metadata: dict[str, dict[str, str]] | None = None
+) -> Path:
+    """Write records in the docs/contract.md §5 layout, with metadata records."""
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="jointflow-tests")
+        for name, record in (metadata or {}).items():
+            w.add_metadata(name, record)
         schemas: dict[type, int] = {}
         channels: dict[str, int] = {}
         for log_ns, key, msg in records:
