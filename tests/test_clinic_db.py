@@ -29,7 +29,7 @@ def _row(key: str, joints: int = 2, reps: int = 3) -> db.SessionRow:
         camera_coverage_pct=None,
         summary="{}",
         joints=[
-            db.JointRow(f"j{i}", "fused", [(0.0, 10.0 + n) for n in range(reps)], 5)
+            db.JointRow(f"j{i}", "fused", [(0.0, 10.0 + n, 10.0 + n) for n in range(reps)], 5)
             for i in range(joints)
         ],
     )
@@ -91,8 +91,8 @@ def test_sigkill_in_the_middle_of_a_recordings_transaction_leaves_none_of_it(
 
         conn = db.connect({str(path)!r})
         row = db.SessionRow("big", "home-0412", "s-0412", "home", 1, 2, "squat", 0.0, None,
-                            "x" * 30_000_000, [db.JointRow("knee", "fused", [(0.0, 1.0)], 0)])
-        bomb = db.JointRow("ankle", "fused", Bomb([(0.0, 1.0)]), 0)
+                            "x" * 30_000_000, [db.JointRow("knee", "fused", [(0.0, 1.0, 1.0)], 0)])
+        bomb = db.JointRow("ankle", "fused", Bomb([(0.0, 1.0, 1.0)]), 0)
         row2 = db.SessionRow("k2", "home-0412", "s-0412", "home", 1, 2, "squat", 0.0, None,
                              "{{}}", [bomb])
         db.replace_recording(conn, "a.mcap", size=2, mtime_ns=2, analysis="new",

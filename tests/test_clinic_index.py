@@ -167,6 +167,7 @@ def test_index_holds_the_reports_figures_and_the_calibration_each_session_ran_on
         for joint, j in s["joints"].items():
             assert j["repetitions"] == summary["joints"][joint]["repetitions"] > 0
             assert j["rom_deg"] == summary["joints"][joint]["rom_deg"]
+            assert j["excursion_deg"] == summary["joints"][joint]["excursion_deg"]
         assert s["loss_pct"] == 0.0
     visit, home15 = rows["clinic/visit.mcap"], rows["home/home-15.mcap"]
     assert visit["place"] == "clinic" and home15["place"] == "home"
@@ -311,11 +312,8 @@ def test_kill_9_while_indexing_leaves_a_consistent_index_that_completes_itself(
     assert "Traceback" not in log.read_text()
     conn = db.connect(path)
     assert db.check_consistent(conn) == []
-    live = db.index_rows(conn)
-    rebuilt = db.connect(tmp_path / "rebuilt.sqlite")
-    assert indexer.Indexer(root, rebuilt).update(force=True) == 8
-    assert db.index_rows(rebuilt) == live
-    assert len(live["sessions"]) == 8
+    assert len(db.index_rows(conn)["sessions"]) == 8
+    assert rows_equal_after_rebuild(root, conn, tmp_path / "rebuilt.sqlite") == []
 
 
 def rows_equal_after_rebuild(root: Path, live: sqlite3.Connection, out: Path) -> Sequence[str]:

@@ -313,7 +313,7 @@ def test_the_session_page_shows_its_report(server: Server) -> None:
     t0 = time.monotonic()
     r = ana.get(f"/sessions/{key}/report")
     first = time.monotonic() - t0
-    assert r.status == 200 and "home-0412 / s-0412" in r.body.decode()
+    assert r.status == 200 and "s-0412" in r.body.decode() and "<img" in r.body.decode()
     assert "script-src" not in r.headers["content-security-policy"]  # no script at all
     t0 = time.monotonic()
     assert ana.get(f"/sessions/{key}/report").body == r.body
@@ -365,7 +365,7 @@ def test_the_live_stream_shows_who_is_streaming_with_current_angles(server: Serv
         assert len(set(seen)) >= 3, seen  # it moves: new angles, not one snapshot
         assert seen == sorted(seen)  # 0.01 rad a step: increasing
         live = bob.get("/api/live").json()
-        assert live == {"connected": True, "streaming": []}  # not bob's subject
+        assert live == {"bus": "connected", "streaming": []}  # not bob's subject
         assert [
             s["subject"] for s in server.client("root").get("/api/live").json()["streaming"]
         ] == ["s-0412"]

@@ -108,7 +108,9 @@ class Clinic:
         self.settings = settings
         self.reports = settings.db.parent / "reports"
         self.live = LiveAngles()
-        self.live_connected = not settings.bus.isolated
+        #: the live page's bus: "isolated" (no endpoint given), "connecting" (a
+        #: client waits for its router), "connected", or what went wrong
+        self.bus_state = "isolated" if settings.bus.isolated else "connecting"
         self.stop = threading.Event()
         self.hasher = PasswordHasher()
         self._dummy = self.hasher.hash("not a password anybody has")
@@ -123,6 +125,27 @@ class Clinic:
             c = db.connect(self.settings.db)
             self._local.conn = c
         return c
+
+    def run_bus(self) -> None:
+        """The live sink on its own zenoh session, until ``stop`` (a thread: a
+        client's open waits for its router, and the pages must not)."""
+        from pipeline.adapter import Node
+
+        try:
+            node = Node(self.settings.bus)
+        except Exception as e:  # a bad zenoh file, an unreachable certificate
+            self.bus_state = f"cannot open the bus: {e}"
+            log.error("live page: %s", self.bus_state)
+            return
+        try:
+            if not self.stop.is_set():
+                node.add(self.live, site=self.settings.site, subject=self.settings.subject)
+                node.start()
+                if self.bus_state == "connecting":
+                    self.bus_state = "connected"
+                self.stop.wait()
+        finally:
+            node.stop()
 
     # -- logins ------------------------------------------------------------------
 
@@ -194,7 +217,7 @@ class Clinic:
         }
         out["stale"] = out["calibration"]["stale"]
         for j in out["joints"].values():
-            values = trend.arcs(j["rom_deg"])
+            values = trend.known(j["excursion_deg"])
             j["rom_mean_deg"] = round(sum(values) / len(values), 1) if values else None
         return out
 
@@ -418,7 +441,7 @@ def create_app(settings: Settings) -> ASGIApp:
 
     def live_page(request: Request) -> Response:
         now = clinic.live.streaming(request.state.login.may_see)
-        return page(request, "live.html", streaming=now, connected=clinic.live_connected)
+        return page(request, "live.html", streaming=now, bus=clinic.bus_state)
 
     async def live_events(request: Request) -> Response:
         login: db.Login = request.state.login
@@ -465,16 +488,15 @@ def create_app(settings: Settings) -> ASGIApp:
     def api_live(request: Request) -> Response:
         return JSONResponse(
             {
-                "connected": clinic.live_connected,
+                "bus": clinic.bus_state,
                 "streaming": clinic.live.streaming(request.state.login.may_see),
             }
         )
 
     @contextlib.asynccontextmanager
     async def lifespan(app: Starlette) -> AsyncIterator[None]:
-        threads = []
         indexer = Indexer(settings.data, db.connect(settings.db))
-        threads.append(
+        threads = [
             threading.Thread(
                 target=indexer.run,
                 args=(clinic.stop,),
@@ -482,23 +504,16 @@ def create_app(settings: Settings) -> ASGIApp:
                 name="clinic-index",
                 daemon=True,
             )
-        )
-        node = None
+        ]
         if settings.live:
-            from pipeline.adapter import Node
-
-            node = await run_in_threadpool(Node, settings.bus)
-            node.add(clinic.live, site=settings.site, subject=settings.subject)
-            node.start()
+            threads.append(threading.Thread(target=clinic.run_bus, name="clinic-bus", daemon=True))
         for t in threads:
             t.start()
         try:
             yield
         finally:
             clinic.stop.set()
-            if node is not None:
-                await run_in_threadpool(node.stop)
-            for t in threads:
+            for t in threads:  # a client still waiting for its router is left behind
                 await run_in_threadpool(t.join, 10.0)
             indexer.conn.close()
 

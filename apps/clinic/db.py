@@ -78,8 +78,9 @@ MIGRATIONS: Sequence[str] = (
         session TEXT NOT NULL,
         joint TEXT NOT NULL,
         n INTEGER NOT NULL,             -- 1, 2, ... in time order
-        min_deg REAL,
+        min_deg REAL,                   -- the angle's range in the repetition
         max_deg REAL,
+        rom_deg REAL,                   -- its range of motion (apps.report's excursion)
         PRIMARY KEY (session, joint, n),
         FOREIGN KEY (session, joint) REFERENCES session_joints(session, joint) ON DELETE CASCADE
     ) STRICT;
@@ -206,7 +207,8 @@ def _statements(script: str) -> list[str]:
 class JointRow:
     joint: str
     source: str
-    rom_deg: list[tuple[float | None, float | None]]  # per repetition, (min, max)
+    #: per repetition: (min, max, range of motion), degrees (None: not finite)
+    repetitions: list[tuple[float | None, float | None, float | None]]
     calibrated_ns: int | None
 
 
@@ -278,12 +280,12 @@ def replace_recording(
                 conn.execute(
                     "INSERT INTO session_joints (session, joint, source, repetitions, "
                     "calibrated_ns) VALUES (?, ?, ?, ?, ?)",
-                    (s.key, j.joint, j.source, len(j.rom_deg), j.calibrated_ns),
+                    (s.key, j.joint, j.source, len(j.repetitions), j.calibrated_ns),
                 )
                 conn.executemany(
-                    "INSERT INTO repetitions (session, joint, n, min_deg, max_deg) "
-                    "VALUES (?, ?, ?, ?, ?)",
-                    [(s.key, j.joint, n, lo, hi) for n, (lo, hi) in enumerate(j.rom_deg, 1)],
+                    "INSERT INTO repetitions (session, joint, n, min_deg, max_deg, rom_deg) "
+                    "VALUES (?, ?, ?, ?, ?, ?)",
+                    [(s.key, j.joint, n, *rep) for n, rep in enumerate(j.repetitions, 1)],
                 )
         conn.executemany(
             "INSERT INTO calibrations (recording, subject, joint, calibrated_ns, first_ns, site) "
@@ -491,13 +493,14 @@ def sessions(
                 ).fetchone()
                 where = found[0] if found else None
             reps = conn.execute(
-                "SELECT min_deg, max_deg FROM repetitions WHERE session = ? AND joint = ? "
-                "ORDER BY n",
+                "SELECT min_deg, max_deg, rom_deg FROM repetitions WHERE session = ? AND "
+                "joint = ? ORDER BY n",
                 (r["key"], j["joint"]),
             ).fetchall()
             joints[j["joint"]] = {
                 "repetitions": j["repetitions"],
                 "rom_deg": [[x[0], x[1]] for x in reps],
+                "excursion_deg": [x[2] for x in reps],
                 "source": j["source"],
                 "calibrated_ns": j["calibrated_ns"],
                 "calibrated_site": where,

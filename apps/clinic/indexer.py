@@ -249,9 +249,12 @@ def read_recording(
         quality = summary.get("quality", {})
         joints = []
         for joint, entry in sorted(summary["joints"].items()):
-            rom = [(lo, hi) for lo, hi in entry["rom_deg"]]
+            reps = [
+                (lo, hi, rom)
+                for (lo, hi), rom in zip(entry["rom_deg"], entry["excursion_deg"], strict=True)
+            ]
             joints.append(
-                db.JointRow(joint, str(entry.get("source", "")), rom, calibs.own.get(joint))
+                db.JointRow(joint, str(entry.get("source", "")), reps, calibs.own.get(joint))
             )
         if not joints:
             continue

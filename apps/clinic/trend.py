@@ -1,9 +1,9 @@
 """The trend of a subject's range of motion across sessions, as SVG geometry.
 
 One plot per (exercise, joint). Each session is a point: the mean over its
-repetitions of the range of motion of a repetition (max − min of the angle in
-it, degrees, from apps/report.py's repetitions), with a bar from its smallest
-to its largest repetition. Home and clinic sessions have different markers;
+repetitions of a repetition's range of motion (apps/report.py's excursion,
+max − min of the angle in it, degrees), with a bar from its smallest to its
+largest repetition. Home and clinic sessions have different markers;
 a session that ran on a stale calibration (older than the server's
 ``--stale-days``, never calibrated, or not recorded) is drawn hollow. The
 page's template draws the shapes; nothing here needs JavaScript.
@@ -60,9 +60,8 @@ class Plot:
         )
 
 
-def arcs(rom_deg: Sequence[Sequence[float | None]]) -> list[float]:
-    """Range of motion of each repetition (max − min), where both are known."""
-    return [hi - lo for lo, hi in rom_deg if lo is not None and hi is not None]
+def known(values: Sequence[float | None]) -> list[float]:
+    return [v for v in values if v is not None]
 
 
 def _nice_step(span: float) -> float:
@@ -79,7 +78,7 @@ def plots(sessions: Sequence[dict[str, Any]], *, fmt_day: Any = None) -> list[Pl
     series: dict[tuple[str, str], list[tuple[dict[str, Any], list[float]]]] = {}
     for s in sessions:
         for joint, j in s["joints"].items():
-            values = arcs(j["rom_deg"])
+            values = known(j["excursion_deg"])
             if values:
                 series.setdefault((s["exercise"] or "exercise not recorded", joint), []).append(
                     (s, values)
