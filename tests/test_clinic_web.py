@@ -375,7 +375,7 @@ def test_the_live_stream_shows_who_is_streaming_with_current_angles(server: Serv
         drop(pub)
 
 
-def test_the_command_line_refuses_what_it_must() -> None:
+def test_the_command_line_refuses_what_it_must(tmp_path: Path) -> None:
     with pytest.raises(UserError, match="refusing to listen on all interfaces"):
         parse_listen("0.0.0.0:8080", allow_any=False)
     with pytest.raises(UserError, match="refusing"):
@@ -384,8 +384,9 @@ def test_the_command_line_refuses_what_it_must() -> None:
     assert parse_listen("127.0.0.1:8080", allow_any=False) == ("127.0.0.1", 8080)
     with pytest.raises(UserError, match="HOST:PORT"):
         parse_listen("8080", allow_any=False)
-    done = jointflow("clinic", "serve", "--data", str(REPO), "--listen", "0.0.0.0:1")
+    done = jointflow("clinic", "serve", "--data", str(tmp_path), "--listen", "0.0.0.0:1")
     assert done.returncode == 2 and "refusing to listen on all interfaces" in done.stderr
+    assert list(tmp_path.iterdir()) == []  # refused before anything was written
 
 
 def test_users_are_added_only_with_a_password_on_stdin(tmp_path: Path) -> None:

@@ -157,6 +157,10 @@ def main(args: argparse.Namespace) -> int:
     data = Path(args.data)
     if not data.is_dir():
         raise UserError(f"{data} is not a directory (the directory of the recordings)")
+    if args.clinic == "serve":  # refused before anything is written
+        listen = parse_listen(args.listen, allow_any=args.allow_any_address)
+        if not args.stale_days > 0:
+            raise UserError(f"--stale-days must be > 0, got {args.stale_days}")
     try:
         conn = db.connect(db.db_path(data, args.db))
     except db.DatabaseError as e:
@@ -213,9 +217,6 @@ def main(args: argparse.Namespace) -> int:
     from apps.clinic.app import Settings, serve
     from pipeline.bus import BusOptions
 
-    host, port = parse_listen(args.listen, allow_any=args.allow_any_address)
-    if not args.stale_days > 0:
-        raise UserError(f"--stale-days must be > 0, got {args.stale_days}")
     conn.close()
     settings = Settings(
         data=data,
@@ -229,4 +230,4 @@ def main(args: argparse.Namespace) -> int:
         site=args.site,
         subject=args.subject,
     )
-    return serve(settings, host, port)
+    return serve(settings, *listen)
