@@ -53,6 +53,8 @@ from tests.zenoh_deploy import (
     sim_imus,
 )
 
+pytestmark = pytest.mark.slow
+
 CHROMIUM = Path("/usr/bin/chromium")
 PASSWORD = "correct horse battery"
 SITE, SUBJECT = "home-0412", "s-0412"

@@ -268,6 +268,7 @@ def _wait(pred: object, timeout: float, what: str) -> None:
     raise TimeoutError(f"{what}: not within {timeout} s")
 
 
+@pytest.mark.slow
 def test_kill_9_while_indexing_leaves_a_consistent_index_that_completes_itself(
     history: tuple[Path, dict[str, Path], int], tmp_path: Path
 ) -> None:
