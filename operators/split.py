@@ -43,7 +43,7 @@ from typing import Any
 import msgspec
 
 from operators.accel_angle import operator_session
-from operators.estimation import PUBLISH, EstimationCore, Params, camera_angle
+from operators.estimation import EstimationCore, Params, camera_angle
 from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs
@@ -103,10 +103,9 @@ class FusionCore(EstimationCore):
         session: Session,
         *,
         publish: Sequence[str] = FUSION_PUBLISH,
-        store_dir: str | None = None,
-        persist: bool = True,
-        rate_hz: float | None = None,
+        **options: Any,
     ) -> None:
+        """``options``: the estimation's (``store_dir``, ``persist``, …)."""
         if "camera" in publish:
             raise ValueError(
                 "publish: 'camera' is the fusion's input (kinect-angle publishes it), not an output"
@@ -114,12 +113,7 @@ class FusionCore(EstimationCore):
         self._swap_asked = session.supervisor.swap_check
         sup = msgspec.structs.replace(session.supervisor, swap_check=False)
         super().__init__(
-            name,
-            msgspec.structs.replace(session, supervisor=sup),
-            publish=publish,
-            store_dir=store_dir,
-            persist=persist,
-            rate_hz=rate_hz,
+            name, msgspec.structs.replace(session, supervisor=sup), publish=publish, **options
         )
 
     def inputs(self) -> Sequence[Input]:
@@ -168,21 +162,16 @@ def kinect_angle(name: str, params: dict[str, Any], ctx: Context) -> Core:
 
 
 def fusion(name: str, params: dict[str, Any], ctx: Context) -> Core:
-    """``params``: ``session``, ``persist``, ``rate_hz`` (as the estimation's),
-    ``publish`` (a subset of gyro/accel/fused/diag/calib; default
-    fused/diag/calib)."""
+    """``params``: the estimation's, but ``publish``: a subset of
+    gyro/accel/fused/diag/calib, default fused/diag/calib."""
     try:
         p = msgspec.convert(params, FusionParams)
     except msgspec.ValidationError as e:
         raise ValueError(f"fusion {name}: {e}") from None
-    bad = set(p.publish) - set(PUBLISH)
-    if bad:
-        raise ValueError(f"fusion {name}: publish: unknown output(s) {sorted(bad)!r}")
     s = operator_session({"session": p.session}, ctx)
-    store = s.supervisor.store_dir or os.path.join(ctx.state_dir, "calib")
+    options = {f: getattr(p, f) for f in p.__struct_fields__ if f not in ("session", "publish")}
+    options["store_dir"] = s.supervisor.store_dir or os.path.join(ctx.state_dir, "calib")
     try:
-        return FusionCore(
-            name, s, publish=p.publish, store_dir=store, persist=p.persist, rate_hz=p.rate_hz
-        )
+        return FusionCore(name, s, publish=p.publish, **options)
     except ValueError as e:
         raise ValueError(f"fusion {name}: {e}") from None
