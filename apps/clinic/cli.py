@@ -94,6 +94,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="flag sessions that ran on a calibration older than D days (default: %(default)s)",
     )
     p.add_argument(
+        "--scan-period",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="look for new and closed recordings every S seconds (default: %(default)s)",
+    )
+    p.add_argument(
         "--site", default="clinic", help="site of the server's own diag/alive keys on the bus"
     )
     p.add_argument(
@@ -159,8 +166,11 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"{data} is not a directory (the directory of the recordings)")
     if args.clinic == "serve":  # refused before anything is written
         listen = parse_listen(args.listen, allow_any=args.allow_any_address)
-        if not args.stale_days > 0:
-            raise UserError(f"--stale-days must be > 0, got {args.stale_days}")
+        for flag in ("stale_days", "scan_period"):
+            if not getattr(args, flag) > 0:
+                raise UserError(
+                    f"--{flag.replace('_', '-')} must be > 0, got {getattr(args, flag)}"
+                )
     try:
         conn = db.connect(db.db_path(data, args.db))
     except db.DatabaseError as e:
@@ -222,6 +232,7 @@ def main(args: argparse.Namespace) -> int:
         data=data,
         db=db.db_path(data, args.db),
         stale_days=args.stale_days,
+        index_period_s=args.scan_period,
         bus=BusOptions(
             mode=args.mode or ("client" if args.connect and not args.zenoh_config else "peer"),
             connect=tuple(args.connect),
