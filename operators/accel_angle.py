@@ -64,7 +64,7 @@ class SegmentAngle:
     """φ and r(f) of one unit's segment (Eq. 3-5, method.unit_columns), and its
     rate about the rotation axis: the paper's inclination source."""
 
-    __slots__ = ("_axes", "_one", "_p")
+    __slots__ = ("_axes", "_one", "_p", "_sample", "_t")
 
     def __init__(self, ax: Axes, *, form: str, g: float, r: float, lam: float, beta: float):
         self._axes = np.array([ax.v_along, ax.v_normal, ax.v_rot], dtype=np.float64)
@@ -72,7 +72,8 @@ class SegmentAngle:
         self._p[[m.U_ALPHA, m.U_ATAN2, m.U_G, m.U_R, m.U_LAMBDA, m.U_BETA]] = (
             ax.alpha, float(form == "atan2"), g, r, lam, beta
         )  # fmt: skip
-        self._one = np.empty((1, 3))  # a batch of one's row, reused
+        # a batch of one (``__call__``, ``rate``): its time, sample and row out, reused
+        self._t, self._sample, self._one = np.zeros(1, np.int64), np.zeros((1, 3)), np.empty((1, 3))
 
     def inputs(self, ts: NDArray[np.int64], acc: Columns, gyr: Columns) -> Columns:
         """φ, r(f), ω of each sample (a row each; the rows of ``acc`` and ``gyr``)."""
@@ -89,14 +90,16 @@ class SegmentAngle:
 
     def __call__(self, acc: Sequence[float]) -> tuple[float, float]:
         """(φ, r(f)) of one sample (a batch of one)."""
-        a = np.array((acc,), dtype=np.float64)
-        phi, r, _ = self.inputs(np.zeros(1, dtype=np.int64), a, a)[0].tolist()
+        a = self._sample
+        a[0] = acc
+        phi, r, _ = self.inputs(self._t, a, a)[0].tolist()
         return phi, r
 
     def rate(self, gyr: Sequence[float]) -> float:
         """ω about the rotation axis of one sample (a batch of one)."""
-        g = np.array((gyr,), dtype=np.float64)
-        return float(self.inputs(np.zeros(1, dtype=np.int64), g, g)[0, m.RATE])
+        g = self._sample
+        g[0] = gyr
+        return float(self.inputs(self._t, g, g)[0, m.RATE])
 
 
 def segment_angles(session: Session, *, form: str | None = None) -> dict[str, SegmentAngle]:

@@ -101,9 +101,8 @@ class JointFilter:
         self.ready = False
         self.h_i = np.zeros((_CAPACITY, m.NHI), dtype=np.int64)
         self.h_f = np.zeros((_CAPACITY, m.NHF))
-        #: a batch of one: t, w, z, r and the row out (``step``)
-        self._one = (np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1), np.zeros(1),
-                     np.zeros((1, 4)))  # fmt: skip
+        #: a batch of one (``step``): its time, (ω̃, z, r) and the row out
+        self._one = (np.zeros(1, dtype=np.int64), np.zeros((1, 3)), np.zeros((1, 4)))
         self._own = np.zeros(2)  # the last camera frame's (y, y²/S)
 
     # --- the arrays' room ------------------------------------------------------
@@ -250,10 +249,13 @@ class JointFilter:
         """One sample of the joint's distal unit: Eq. 6 up to ``t_ns`` with the
         held rate, then the accelerometer correction (``z`` None: none), then
         ``w`` becomes the rate held until the next step. A batch of one."""
-        t, ws, zs, rs, out = self._one
-        t[0], ws[0], rs[0] = t_ns, w, r
-        zs[0] = math.nan if z is None else z
-        self._steps(t, ws, zs, rs, out)
+        t, sample, out = self._one
+        t[0] = t_ns
+        sample[0] = (w, math.nan if z is None else z, r)
+        done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q, self.history_ns,
+                              t, sample, 0, out)  # fmt: skip
+        if done == 0:  # the history was full
+            self._steps(t, sample, out)
 
     def steps(
         self, ts: Sequence[int], ws: Sequence[float], zs: Sequence[float], rs: Sequence[float]
@@ -262,18 +264,16 @@ class JointFilter:
         current mode; returns θ, P_θθ, y and NIS after each (rows)."""
         t = np.asarray(ts, dtype=np.int64)
         out = np.empty((len(t), 4))
-        self._steps(t, np.asarray(ws, dtype=np.float64), np.asarray(zs, dtype=np.float64),
-                    np.asarray(rs, dtype=np.float64), out)  # fmt: skip
+        self._steps(t, np.column_stack([ws, zs, rs]).astype(np.float64), out)
         return out
 
-    def _steps(self, ts: I64, ws: F64, zs: F64, rs: F64, out: F64) -> None:
-        done = 0
-        while True:
-            done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q,
-                                  self.history_ns, ts, ws, zs, rs, done, out)  # fmt: skip
-            if done == len(ts):
-                return
+    def _steps(self, ts: I64, samples: F64, out: F64) -> None:
+        done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q, self.history_ns,
+                              ts, samples, 0, out)  # fmt: skip
+        while done < len(ts):  # the history was full
             self.grow(len(ts) - done)
+            done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q,
+                                  self.history_ns, ts, samples, done, out)  # fmt: skip
 
     def camera(self, t_ns: int, z: float, r: float) -> str:
         """A camera angle captured at ``t_ns``: ``fused``, ``rejected`` (the

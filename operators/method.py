@@ -116,6 +116,8 @@ FUSED, REFUSED, TOO_LATE, FULL = 0, 1, 2, 3
 # --- a joint's rows (``joint_steps``): one per sample of its distal unit --------------------
 ROW_GYRO, ROW_ACCEL, ROW_R, ROW_THETA, ROW_P, ROW_Y, ROW_NIS = 0, 1, 2, 3, 4, 5, 6
 NROW = 7
+# a filter's samples (``filter_steps``): the rate, the accelerometer angle, its variance
+S_W, S_Z, S_R = 0, 1, 2
 # a joint's coefficients (``joint_combination``)
 C_P, C_D, C_0 = 0, 1, 2
 # a unit's inputs to the fusion, per sample (``unit_columns``, the joints' scans)
@@ -452,16 +454,18 @@ def _trim_due(c: I64, h_i: I64, h_f: F64, history_ns: int) -> None:
 
 @compiled
 def filter_steps(
-    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int,
-    ts: I64, ws: F64, zs: F64, rs: F64, lo: int, out: F64,
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int, ts: I64, samples: F64,
+    lo: int, out: F64,
 ) -> int:  # fmt: skip
-    """New samples ``lo:`` of one joint's filter (``zs[i]`` NaN: no
-    correction), in its current mode; ``out[i]`` = θ, P_θθ, y, NIS after
-    sample i. Returns where it stopped: ``len(ts)``, or earlier when the
-    history is full."""
+    """New samples ``lo:`` of one joint's filter, in its current mode:
+    ``samples[i]`` = the rate ω̃, the accelerometer angle z (NaN: no
+    correction) and its variance r (S_W, S_Z, S_R); ``out[i]`` = θ, P_θθ, y,
+    NIS after sample i. Returns where it stopped: ``len(ts)``, or earlier
+    when the history is full."""
     for i in range(lo, ts.shape[0]):
-        kind = K_PREDICT if math.isnan(zs[i]) else K_IMU
-        if not _append_sample(x, c, h_i, h_f, q, history_ns, ts[i], kind, ws[i], zs[i], rs[i]):
+        w, z, r = samples[i, S_W], samples[i, S_Z], samples[i, S_R]
+        kind = K_PREDICT if math.isnan(z) else K_IMU
+        if not _append_sample(x, c, h_i, h_f, q, history_ns, ts[i], kind, w, z, r):
             return i
         out[i, 0], out[i, 1], out[i, 2], out[i, 3] = x[TH], x[P00], x[LAST_Y], x[LAST_NIS]
     _trim_due(c, h_i, h_f, history_ns)
@@ -625,14 +629,14 @@ def _warm_up() -> None:
     the cores pass: numba loads each from its cache (or compiles it) and sets
     itself up now, at import, not on the first sample of a live stream (a
     stall there queues the bus's inputs and lets the adapter reorder them)."""
-    t, f, one = np.zeros(1, dtype=np.int64), np.zeros(1), np.ones(1)
+    t, f = np.zeros(1, dtype=np.int64), np.zeros(1)
     v3, axis = np.zeros((1, 3)), np.array([1.0, 0.0, 0.0])
     unit_columns(v3, v3, np.eye(3), np.array([0.5, 1.0, 9.8, 0.1, 1.0, 1.0]), np.zeros((1, 3)))
     eq2_integral(t, f, np.zeros(2), np.full(1, -1, dtype=np.int64), f)
     x, c, q = np.zeros(NX), np.zeros(NC, dtype=np.int64), np.zeros((4, NQ))
     h_i, h_f = np.zeros((4, NHI), dtype=np.int64), np.zeros((4, NHF))
     filter_initialise(x, c, h_i, h_f, q, 0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, math.nan)
-    filter_steps(x, c, h_i, h_f, q, 1, t + 1, f, f, one, 0, np.zeros((1, 4)))
+    filter_steps(x, c, h_i, h_f, q, 1, t + 1, np.ones((1, 3)), 0, np.zeros((1, 4)))
     joint_steps(x, c, h_i, h_f, q, 1, t + 2, np.ones((1, 3)), 0, 1, np.zeros(3), np.ones(3),
                 np.zeros(2), np.full(1, -1, dtype=np.int64), np.zeros((1, NROW)))  # fmt: skip
     filter_camera(x, c, h_i, h_f, q, 1, 1, 0.0, 1.0, np.zeros(2))
