@@ -157,8 +157,18 @@ def new_samples(
     )
 
 
+def angle_keys(session: Session, joints: Sequence[str], source: str) -> dict[str, tuple[str, str]]:
+    """Per joint, its ``angle/{joint}/{source}`` key and that key's batch form."""
+    s = session
+    out = {}
+    for j in joints:
+        key = keys.angle(s.site, s.subject, j, source)
+        out[j] = (key, keys.batch(key))
+    return out
+
+
 def angles_output(
-    key: str,
+    key: tuple[str, str],
     joint: str,
     source: str,
     ts: Times,
@@ -166,14 +176,15 @@ def angles_output(
     var: list[float] | None,
     batch: bool,
 ) -> Output:
-    """A joint's angles of one message: a JointAngle for a sample, a
-    JointAngleBatch on the batch key for a batch (``var`` None: unknown)."""
+    """A joint's angles of one message: a JointAngle on ``key[0]`` for a
+    sample, a JointAngleBatch on ``key[1]`` (the batch key) for a batch
+    (``var`` None: unknown)."""
     if batch:
         t = ts.tolist()
-        return keys.batch(key), JointAngleBatch(t[-1], joint, source, t, angles, var or [])
+        return key[1], JointAngleBatch(t[-1], joint, source, t, angles, var or [])
     if var is None:
-        return key, JointAngle(int(ts[0]), joint, source, angles[0])
-    return key, JointAngle(int(ts[0]), joint, source, angles[0], var[0])
+        return key[0], JointAngle(int(ts[0]), joint, source, angles[0])
+    return key[0], JointAngle(int(ts[0]), joint, source, angles[0], var[0])
 
 
 class AccelAngleCore(Core):
@@ -189,18 +200,14 @@ class AccelAngleCore(Core):
         #: per unit: (φ, r(f)) of its last sample, and that sample's time
         self._latest: dict[str, tuple[float, float]] = {}
         self._t_last: dict[str, int] = {}
-        s = session
-        self._keys = {
-            j.name: keys.angle(s.site, s.subject, j.name, "accel")
-            for js in self._joints.values()
-            for j in js
-        }
+        names = [j.name for js in self._joints.values() for j in js]
+        self._keys = angle_keys(session, names, "accel")
 
     def inputs(self) -> Sequence[Input]:
         return imu_inputs(self.session)
 
     def outputs(self) -> Sequence[str]:
-        return [*self._keys.values(), *(keys.batch(k) for k in self._keys.values())]
+        return [k for pair in self._keys.values() for k in pair]
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         if type(msg) is not ImuSample and type(msg) is not ImuBatch:

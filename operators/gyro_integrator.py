@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from operators import method as m
 from operators.accel_angle import (
+    angle_keys,
     angles_output,
     imu_inputs,
     new_samples,
@@ -34,7 +35,6 @@ from operators.accel_angle import (
     segment_angles,
 )
 from operators.joints import JointSpec, joint_specs
-from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import ImuBatch, ImuSample
 from pipeline.session import Session
@@ -91,14 +91,13 @@ class GyroIntegratorCore(Core):
         #: per unit: ω about its rotation axis of its last sample, and that sample's time
         self._w: dict[str, float] = {}
         self._t_last: dict[str, int] = {}
-        s = session
-        self._keys = {n: keys.angle(s.site, s.subject, n, "gyro") for n in self._int}
+        self._keys = angle_keys(session, list(self._int), "gyro")
 
     def inputs(self) -> Sequence[Input]:
         return imu_inputs(self.session)
 
     def outputs(self) -> Sequence[str]:
-        return [*self._keys.values(), *(keys.batch(k) for k in self._keys.values())]
+        return [k for pair in self._keys.values() for k in pair]
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         if type(msg) is not ImuSample and type(msg) is not ImuBatch:

@@ -21,6 +21,11 @@ the sign keeps it unbiased.
 
 A missing skeleton joint or a zero-length segment gives no angle: counted in
 ``rejected`` (``missing_joint``, ``zero_length``), never a crash.
+
+This core is Eq. 1 alone, its variance from the frame's own segment lengths
+(``operators.kinect_angle:make``). The builtin kind ``kinect-angle``
+(operators/split.py) is what a camera PC runs: these functions with the
+supervisor's frame checks, the camera angles the estimation fuses.
 """
 
 from __future__ import annotations
