@@ -210,7 +210,7 @@ class Clinic:
         out["calibration"] = {
             "calibrated_ns": oldest,
             "calibrated_at": iso(oldest) if oldest else None,
-            "where": sorted(sites)[0] if len(sites) == 1 else (", ".join(sorted(sites)) or None),
+            "where": ", ".join(sorted(sites)) or None,
             "age_days": None if age is None else round(age, 2),
             "state": state,
             "stale": oldest is None or oldest == 0 or s["t_start_ns"] - oldest > stale_ns,
