@@ -10,15 +10,20 @@ on the same isolated zenoh session: no router, no configuration, nothing on
 the network.
 
 At the end the fused angle of every joint is compared with the simulated
-truth, while the camera was present and after it had gone.
+truth, while the camera was present and after it had gone, and the next
+commands to try are printed. The live status is one line redrawn in place on
+a terminal (cut to its width), a plain line every few seconds otherwise (a
+log file). ``--out`` holding an earlier demo's recording is replaced only
+with ``--force``; the calibration an earlier demo stored there
+(``DIR/state/calib``) is the one this demo starts from, and it says so.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -33,14 +38,14 @@ from drivers.imu import ImuDriver, ImuParams
 from drivers.sim import TASKS, Simulation, simulate
 from drivers.sim.device import Chunk, PtyDevice, render
 from operators.estimation import EstimationCore
-from operators.recorder import Recorder, config_metadata
+from operators.recorder import Recorder, config_metadata, format_recording, lost, not_sent
 from operators.viewrelay import ViewRelayCore, ViewRelayParams
 from pipeline import cpus, keys
 from pipeline import session as session_file
 from pipeline.adapter import Node, stop_on_signals
 from pipeline.bus import BusOptions, add_bus_arguments, options_from_args
 from pipeline.core import Core, Input, Outputs, SourceIO
-from pipeline.mcap_io import format_stats, iter_messages
+from pipeline.mcap_io import iter_messages
 from pipeline.messages import (
     CalibState,
     ImuBatch,
@@ -180,7 +185,22 @@ def main(args: argparse.Namespace) -> int:
     print(format_summary(summary))
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
+    print(next_commands(Path(summary["recording"])))
     return 0
+
+
+def next_commands(recording: Path) -> str:
+    folder = recording.parent
+    return "\n".join(
+        [
+            "next:",
+            f"  jointflow report {recording} -o {folder / 'report'}   "
+            "# the session report (open report.html)",
+            f"  jointflow view {recording}   # the 3D view and the curves (rerun)",
+            f"  jointflow process {recording} -o {folder / 'processed.mcap'}   "
+            "# the estimation again, offline",
+        ]
+    )
 
 
 def run(
@@ -199,6 +219,14 @@ def run(
     """Run the demo; returns the summary (also usable from tests and benchmarks)."""
     stop = stop or threading.Event()
     out.mkdir(parents=True, exist_ok=True)
+    earlier = sorted((out / "state" / "calib").glob("*/*.json"))
+    if earlier:
+        print(
+            f"demo: starting from the calibration an earlier demo stored in "
+            f"{out / 'state' / 'calib'} ({', '.join(p.stem for p in earlier)}); "
+            f"delete {out / 'state'} for a fresh start",
+            file=sys.stderr,
+        )
     lead_ns = 500_000_000  # time to open ports and sessions before the first sample
     t0_ns = time.time_ns() + lead_ns
     sim = simulate(task, seed, duration_s, camera_until_s=camera_until_s, start_ns=t0_ns)  # type: ignore[arg-type]
@@ -255,11 +283,6 @@ def run(
         (m.t_ns, keys.truth(site, subject, joint), m) for joint, ms in sim.truth.items() for m in ms
     ]
     node.add(Scheduled("truth", truth), site=site, subject=subject)
-    if status:
-        # The live line is the report while running; the recorder's statistics
-        # (sequence gaps included: the simulated camera drops 5 % of its
-        # frames) are printed at the end instead of interleaved with it.
-        logging.getLogger("operators.recorder").setLevel(logging.CRITICAL)
     node.start()
 
     writer = threading.Thread(
@@ -269,13 +292,14 @@ def run(
     end_ns = t0_ns + int(duration_s * 1e9)
     camera_gone_ns = t0_ns + int(camera_until_s * 1e9)
     camera_on = True
+    line = StatusLine(sys.stderr)
     try:
         while not stop.is_set() and time.time_ns() < end_ns + 300_000_000:
             if camera_on and time.time_ns() >= camera_gone_ns:
                 camera.stop()  # the camera leaves: frames stop and its token goes
                 camera_on = False
             if status:
-                _print_status(watch, t0_ns, duration_s, camera_on)
+                line.show(status_text(watch, recorder, t0_ns, duration_s, camera_on))
             stop.wait(0.25)
     finally:
         stop.set()
@@ -284,10 +308,10 @@ def run(
         for device in devices.values():
             device.close()
         if status:
-            print(file=sys.stderr)
+            line.end()
     if recorder.error is not None:
         raise recorder.error
-    print(format_stats(recorder.stats), file=sys.stderr)
+    print(format_recording(recorder.stats), file=sys.stderr)
     return summarise(recording, sim, camera_gone_ns)
 
 
@@ -312,15 +336,60 @@ def _write_devices(
         devices[unit].write(chunk.data)
 
 
-def _print_status(watch: Status, t0_ns: int, duration_s: float, camera_on: bool) -> None:
+class StatusLine:
+    """A live status on ``stream``: on a terminal one line redrawn in place,
+    cut to the terminal's width; otherwise (a pipe, a log file) a plain line
+    every ``period_s``."""
+
+    def __init__(self, stream: Any, *, period_s: float = 5.0) -> None:
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.period_s = period_s
+        self._next = 0.0
+
+    def width(self) -> int:
+        try:
+            return os.get_terminal_size(self.stream.fileno()).columns
+        except (OSError, ValueError):
+            return 80
+
+    def show(self, text: str) -> None:
+        if self.tty:
+            w = max(20, self.width() - 1)  # the last column would wrap on some terminals
+            self.stream.write("\r" + text[:w].ljust(w))
+            self.stream.flush()
+        elif time.monotonic() >= self._next:
+            self._next = time.monotonic() + self.period_s
+            print(text, file=self.stream, flush=True)
+
+    def end(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+MODE_WORDS = {"calibrating": "with camera", "inertial": "sensors only"}
+
+
+def status_text(
+    watch: Status, recorder: Recorder, t0_ns: int, duration_s: float, camera_on: bool
+) -> str:
+    """Most important first (a narrow terminal cuts the end): time, camera,
+    the joints' angles, loss, the units' rates."""
     elapsed = max(0.0, (time.time_ns() - t0_ns) * 1e-9)
-    rates = " ".join(f"{u}:{n / max(elapsed, 1e-3):.0f}Hz" for u, n in sorted(watch.counts.items()))
-    joints = " ".join(
-        f"{j}={a:6.1f}° [{watch.mode.get(j, '?')}]" for j, a in sorted(watch.angle_deg.items())
+    stats = recorder.stats
+    dropped = not_sent(stats)
+    cam = "camera present" if camera_on else "camera gone"
+    if dropped:
+        cam += f" ({dropped} frames not sent)"
+    joints = "  ".join(
+        f"{j} {a:5.1f}° {MODE_WORDS.get(watch.mode.get(j, ''), watch.mode.get(j, '?'))}"
+        for j, a in sorted(watch.angle_deg.items())
     )
-    cam = "camera: present" if camera_on else "camera: gone"
-    line = f"\r{elapsed:5.1f}/{duration_s:.0f}s  {cam}  {joints}  {rates}"
-    print(line[:200].ljust(120), end="", file=sys.stderr, flush=True)
+    rates = " ".join(
+        f"{u} {n / max(elapsed, 1e-3):.0f} Hz" for u, n in sorted(watch.counts.items())
+    )
+    return f"{elapsed:4.0f}/{duration_s:.0f} s  {cam}  {joints}  lost {lost(stats)}  {rates}"
 
 
 def summarise(recording: Path, sim: Simulation, camera_gone_ns: int) -> dict[str, Any]:

@@ -10,6 +10,12 @@ and what was seen to be lost (sequence gaps of ``imu/`` and ``skeleton/``,
 with the exact missing ``seq`` ranges) stored in the file, printed at the
 end, and published in the operator's ``diag/{operator}`` notes.
 
+A gap in ``skeleton/`` is not a lost message: a SkeletonFrame's ``seq`` is the
+camera's own frame counter, so the frames it skips are frames the camera
+never sent (no body found, dropped in the device). They are counted apart
+(``not_sent``, "device drops"), logged at INFO; a gap anywhere else is data
+lost on the way, logged as an ERROR, and makes ``jointflow record`` exit 1.
+
 Batch keys (``imu/{unit}/batch`` ImuBatch, ``angle/…/batch``, ``truth/…/batch``,
 ``diag/…/filter/…/batch``) are recorded and validated like the others; their
 statistics count samples (an ImuBatch with ``seq`` s and n samples is the
@@ -59,6 +65,38 @@ log = logging.getLogger(__name__)
 
 CALIB_SELECTOR = "jf/*/*/calib/*"
 ALIVE_KEYS = "jf/*/*/alive/*"
+#: kinds of key whose ``seq`` counts the device's frames: a gap is a device drop
+DEVICE_COUNTED = ("skeleton",)
+
+
+def device_counted(topic: str) -> bool:
+    parts = topic.split("/")
+    return len(parts) > 3 and parts[3] in DEVICE_COUNTED
+
+
+def lost(stats: dict[str, ChannelStats]) -> int:
+    """Samples lost on the way (sequence gaps but the device drops)."""
+    return sum(s.missed for t, s in stats.items() if not device_counted(t))
+
+
+def not_sent(stats: dict[str, ChannelStats]) -> int:
+    """Frames the devices never sent (their frame counters' gaps)."""
+    return sum(s.missed for t, s in stats.items() if device_counted(t))
+
+
+def format_recording(stats: dict[str, ChannelStats], *, title: str = "recorded") -> str:
+    """The statistics table (pipeline.mcap_io.format_stats), headed by what
+    was lost on the way and, apart, what the devices did not send."""
+    lines = format_stats(stats, title=title).splitlines()
+    messages = sum(s.messages for s in stats.values())
+    samples = sum(s.samples or s.messages for s in stats.values())
+    in_samples = f" ({samples} samples)" if samples != messages else ""
+    lines[0] = (
+        f"{title}: {messages} messages{in_samples} on {len(stats)} channels, "
+        f"{lost(stats)} lost on the way; {not_sent(stats)} frames the camera did not send "
+        "(device drops, not loss)"
+    )
+    return "\n".join(lines)
 
 
 class RecorderParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -234,7 +272,8 @@ class Recorder(Core):
         notes = {
             "recorded": str(sum(s.messages for s in stats.values())),
             "samples": str(sum(s.samples for s in stats.values())),
-            "missed": str(sum(s.missed for s in stats.values())),
+            "missed": str(lost(stats)),
+            "not_sent": str(not_sent(stats)),
             "invalid": str(sum(s.invalid for s in stats.values())),
         }
         if self.sink is not None:
@@ -255,7 +294,10 @@ class Recorder(Core):
     def _on_gap(self, key: str, first: int, last: int) -> None:
         self.gaps.append((key, first, last))
         n = last - first + 1
-        log.error("%s: %s lost %d sample(s): seq %d-%d", self.name, key, n, first, last)
+        if device_counted(key):  # the camera skipped frames: nothing for the user to do
+            log.info("%s: %s: %d frame(s) not sent: seq %d-%d", self.name, key, n, first, last)
+        else:
+            log.error("%s: %s lost %d sample(s): seq %d-%d", self.name, key, n, first, last)
 
     def _fail(self, e: OSError) -> RecordingError:
         sink = self.sink
@@ -372,16 +414,16 @@ def main(args: argparse.Namespace) -> int:
         site=args.site,
         subject=args.subject,
     )
-    print(format_stats(stats), file=sys.stderr)
+    print(format_recording(stats), file=sys.stderr)
     if core.error is not None:
         raise UserError(str(core.error))
-    lost = sum(s.missed for s in stats.values())
+    missed = lost(stats)
     invalid = sum(s.invalid for s in stats.values())
     paths = core.sink.paths if core.sink is not None else []
     print(f"wrote {', '.join(map(str, paths))}", file=sys.stderr)
-    if lost or invalid:
+    if missed or invalid:
         print(
-            f"jointflow record: ERROR: {lost} sample(s) lost upstream, {invalid} invalid "
+            f"jointflow record: ERROR: {missed} sample(s) lost upstream, {invalid} invalid "
             "(recorded on schemaless channels); see the statistics above",
             file=sys.stderr,
         )
