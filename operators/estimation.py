@@ -64,6 +64,7 @@ import math
 import os
 from collections import deque
 from collections.abc import Sequence
+from itertools import chain
 from operator import itemgetter
 from typing import Any
 
@@ -98,6 +99,7 @@ _NEVER = 1 << 62
 _PENDING = 64
 Rows = NDArray[np.float64]
 _first = itemgetter(0)
+_chain = chain.from_iterable
 #: the proximal inputs of a joint whose proximal segment has no unit
 _NO_UNIT = np.zeros(3)
 
@@ -178,14 +180,20 @@ class _Unit:
 
     def integrate(self) -> None:
         """Move the pending samples into the ring (Eq. 2, in sample order)."""
-        ring, (ts, ws) = self.ring, self.pending
-        if ring is None or not ts:
+        ts, ws = self.pending
+        if self.ring is None or not ts:
             return
-        th = np.empty(len(ts))
-        m.eq2_integral(np.array(ts, dtype=np.int64), np.array(ws), self.g_f, self.g_t, th)
-        ring.extend(zip(ts, th.tolist(), strict=True))
+        self.integrate_columns(np.array(ts, dtype=np.int64), np.array(ws))
         ts.clear()
         ws.clear()
+
+    def integrate_columns(self, ts: NDArray[np.int64], rates: Rows) -> None:
+        """Samples (after the pending ones) into the ring (Eq. 2)."""
+        assert self.ring is not None
+        th = np.empty(len(ts))
+        m.eq2_integral(ts, np.ascontiguousarray(rates), self.g_f, self.g_t, th)
+        keep = -_RING  # the ring's length: what it would keep of them
+        self.ring.extend(zip(ts[keep:].tolist(), th[keep:].tolist(), strict=True))
 
     def theta_at(self, t_ns: int) -> float | None:
         """∫ω dt about the unit's axis at ``t_ns`` (exact: the rate is held between
@@ -452,10 +460,11 @@ class EstimationCore(Core):
         u.t_last = ts[-1]
         if lo:
             ts = ts[lo:]
+        n = len(ts)
+        acc = np.fromiter(_chain(b.acc_m_s2[lo:] if lo else b.acc_m_s2), np.float64, 3 * n)
+        gyr = np.fromiter(_chain(b.gyr_rad_s[lo:] if lo else b.gyr_rad_s), np.float64, 3 * n)
         t = np.array(ts, dtype=np.int64)
-        acc = np.array(b.acc_m_s2[lo:] if lo else b.acc_m_s2, dtype=np.float64)
-        gyr = np.array(b.gyr_rad_s[lo:] if lo else b.gyr_rad_s, dtype=np.float64)
-        stepped = self._imu(u, t, acc, gyr, ts[0], ts[-1])
+        stepped = self._imu(u, t, acc.reshape(n, 3), gyr.reshape(n, 3), ts[0], ts[-1])
         out: list[Output] = []
         for j in stepped:
             if j.calib_out:
@@ -477,10 +486,14 @@ class EstimationCore(Core):
         n = len(inputs)
         u.latest[:] = inputs[n - 1]
         if u.ring is not None:
-            u.pending[0].extend(ts.tolist())
-            u.pending[1].extend(inputs[:, m.RATE].tolist())
-            if len(u.pending[0]) >= _PENDING:
+            if n == 1:
+                u.pending[0].append(t_first)
+                u.pending[1].append(float(inputs[0, m.RATE]))
+                if len(u.pending[0]) >= _PENDING:
+                    u.integrate()
+            else:
                 u.integrate()
+                u.integrate_columns(ts, inputs[:, m.RATE])
         stepped: list[_Joint] = []
         for j in u.joints:
             if j.proximal is not None and j.proximal.t_last < 0:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from functools import cache
+from itertools import chain
 from operator import lt as _lt
 from typing import Any, Literal, TypeVar
 
@@ -49,6 +50,7 @@ Mode = Literal["calibrating", "inertial"]
 
 
 _isfinite = math.isfinite
+_chain = chain.from_iterable
 
 
 def _finite(name: str, value: float) -> None:
@@ -83,11 +85,13 @@ def _columns(name: str, ts: list[int], t_ns: int, *cols: tuple[str, list[Any], b
 
 
 def _finite_rows(name: str, rows: list[Vec3]) -> None:
-    # one C-level sum instead of a Python test per number: a NaN or an infinity
-    # makes the sum non-finite (so would values near 1e308, garbage anyway)
-    if not math.isfinite(sum(map(sum, rows))):
-        bad = next(r for r in rows if not math.isfinite(sum(r)))
-        raise ValueError(f"{name} must be finite, got {list(bad)!r}")
+    # one C-level sum over every number instead of a Python test per number: a
+    # NaN or an infinity makes it non-finite (so would values near 1e308, garbage)
+    if not math.isfinite(sum(_chain(rows))):
+        bad = next((r for r in rows if not math.isfinite(sum(r))), None)
+        if bad is not None:
+            raise ValueError(f"{name} must be finite, got {list(bad)!r}")
+        raise ValueError(f"{name} must be finite, got values whose sum overflows")
 
 
 def _finite_col(name: str, col: list[float]) -> None:
