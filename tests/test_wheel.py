@@ -50,6 +50,17 @@ def test_wheel_installs_and_processes_a_recording(tmp_path: Path) -> None:
     where = _run([py, "-c", "import pipeline, apps; print(pipeline.__file__)"], cwd=tmp_path)
     assert str(env) in where, where
     assert "process" in _run([jointflow, "--help"], cwd=tmp_path)
+    # the clinic's pages and scripts are package data, not only Python
+    shipped = _run(
+        [
+            py,
+            "-c",
+            "import apps.clinic, pathlib; d = pathlib.Path(apps.clinic.__file__).parent;"
+            "print(*sorted(p.name for p in d.rglob('*') if p.suffix in ('.html', '.css', '.js')))",
+        ],
+        cwd=tmp_path,
+    ).split()
+    assert any(n.endswith(".html") for n in shipped) and any(n.endswith(".js") for n in shipped)
 
     out = tmp_path / "demo"
     _run([jointflow, "demo", "--duration", "6", "--quiet", "--out", out], cwd=tmp_path)
