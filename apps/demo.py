@@ -52,6 +52,7 @@ from pipeline.messages import (
     JointAngle,
     JointAngleBatch,
     Message,
+    OperatorDiag,
     decoder,
 )
 
@@ -96,10 +97,11 @@ class Status(Core):
 
     def inputs(self) -> Sequence[Input]:
         return [
-            Input(f"{self.prefix}/imu/*", None),
-            Input(keys.batch(f"{self.prefix}/imu/*"), ImuBatch, optional=True),
+            Input(f"{self.prefix}/imu/*", None, rate_check=True),
+            Input(keys.batch(f"{self.prefix}/imu/*"), ImuBatch, optional=True, rate_check=True),
             Input(f"{self.prefix}/angle/*/fused", JointAngle, queue="latest"),
             Input(f"{self.prefix}/calib/*", CalibState, queue="latest"),
+            Input(f"{self.prefix}/diag/estimation", OperatorDiag, queue="latest"),
         ]
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
@@ -107,6 +109,10 @@ class Status(Core):
             self.angle_deg[msg.joint] = math.degrees(msg.angle_rad)
         elif isinstance(msg, CalibState):
             self.mode[msg.joint] = msg.mode
+        elif isinstance(msg, OperatorDiag):  # a joint that stopped says so at once
+            for note in msg.notes:
+                if note.startswith("stopped/"):
+                    self.mode[note.removeprefix("stopped/")] = "STOPPED"
         elif isinstance(msg, ImuBatch):
             self.counts[msg.unit] += len(msg.ts_ns)
         else:
@@ -251,6 +257,7 @@ def run(
             keyexprs=[keys.subject_all(site, subject)],
         ),
         overwrite=True,
+        rate_check=True,  # a flood on one key is shed, counted, not recorded
     )
     node.add(recorder, site=site, subject=subject)
     node.add(

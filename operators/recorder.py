@@ -109,6 +109,10 @@ class RecorderParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     flush_s: float = 1.0
     dataflow: str | None = None  # the dataflow file, for the metadata
     query_calibration: bool = True
+    #: shed what comes faster than a key's plausible rate (pipeline/adapter.py),
+    #: counted: a hub's own recorder against a flood; never the clinic's, whose
+    #: catch-up republishes a whole outage as fast as it can
+    rate_check: bool = False
 
     def __post_init__(self) -> None:
         if self.max_size_mb is not None and not self.max_size_mb > 0:
@@ -173,8 +177,10 @@ class Recorder(Core):
         query_calibration: bool = True,
         calib_selector: str = CALIB_SELECTOR,
         overwrite: bool = False,
+        rate_check: bool = False,
     ) -> None:
         super().__init__(name)
+        self._rate_check = rate_check
         self.out = Path(out)
         self.keyexprs = list(keyexprs)
         for k in self.keyexprs:
@@ -195,7 +201,7 @@ class Recorder(Core):
     # -- the core interface ---------------------------------------------------
 
     def inputs(self) -> Sequence[Input]:
-        samples = [Input(k, None, "fifo") for k in self.keyexprs]
+        samples = [Input(k, None, "fifo", rate_check=self._rate_check) for k in self.keyexprs]
         tokens = [
             Input(k, kind="liveliness") for k in self.keyexprs if keys.intersects(k, ALIVE_KEYS)
         ]
@@ -343,6 +349,7 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Recorder:
         max_duration_s=p.max_duration_s,
         flush_s=p.flush_s,
         query_calibration=p.query_calibration,
+        rate_check=p.rate_check,
         # A router refuses a hub's query for other subjects' keys, silently:
         # ask only for this subject's calibration, from any site.
         calib_selector=f"jf/*/{keys.chunk(ctx.subject, 'subject')}/calib/*",

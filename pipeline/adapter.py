@@ -69,21 +69,27 @@ DIAG_PERIOD_S = 1.0
 PUMP_CAPACITY = 1 << 16
 #: at most this many samples per GIL hand-off of a pump
 PUMP_BATCH = 4096
+#: a pump that found this many waiting naps PUMP_NAP_S before the next batch:
+#: under a flood, one wake-up (a GIL hand-off) per message cost the process
+#: more than the messages themselves
+PUMP_NAP_AT = 32
+PUMP_NAP_S = 0.001
 #: a ``monotonic`` input refuses a message stamped further than this past the
 #: receive clock (machines are kept within milliseconds; a clock stepped or
 #: set this far ahead is a fault, reported by the clock operator)
 MAX_AHEAD_NS = 2_000_000_000
-#: ... and one whose time moved past the key's last accepted time by this much
-#: more than the receive clock did, unless the next message confirms the jump
+#: ... and one ahead of its key's timeline (``Host._time_refused``) by this
+#: much, unless the next message confirms the jump
 MAX_JUMP_NS = 1_000_000_000
 #: ``rate_check``: a key's rate is learned over its first LEARN_NS of messages
 #: and held to RATE_FACTOR times that (RATE_FACTOR times ``Input.rate_hz`` when
 #: given), never above MAX_RATE_HZ; a burst of RATE_BURST_S at that rate passes
 #: (what arrives together after a stall)
-LEARN_NS = 3_000_000_000
-RATE_FACTOR = 2.0
+LEARN_NS = 4_000_000_000
+RATE_FACTOR = 4.0
 MAX_RATE_HZ = 4000.0
-RATE_BURST_S = 2.0
+MIN_RATE_HZ = 100.0
+RATE_BURST_S = 0.5
 #: keys an input follows (rates, times, newest-wins slots): more are refused
 MAX_KEYS = 512
 #: publishers whose shed messages are told apart in the diagnostics
@@ -166,8 +172,9 @@ class Host:
         #: per rate-checked input, its keys' rates; what they shed, by key and publisher
         self._rates: list[dict[str, _KeyRate]] = []
         self._shed_by: dict[str, Counter[str]] = {}
-        #: per key of a ``monotonic`` input: the last accepted (t_ns, receive
-        #: ns), and a jump ahead waiting for a second message to confirm it
+        #: per key of a ``monotonic`` input: the last accepted t_ns and the key's
+        #: timeline (t_ns − receive ns, at its largest), and a jump ahead
+        #: (t_ns, its t_ns − receive ns) waiting for a second message to confirm it
         self._last_t: dict[str, tuple[int, int]] = {}
         self._jump: dict[str, tuple[int, int]] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -258,6 +265,7 @@ class Host:
 
         def pump() -> None:
             recv, try_recv = handler.recv, handler.try_recv
+            since = tns()  # what comes next arrived after this (at zenoh)
             try:
                 while True:
                     first = recv()  # blocks without the GIL
@@ -268,8 +276,11 @@ class Host:
                         if more is None:
                             break
                         append((index, more, tns()))
+                    busy = len(batch) >= PUMP_NAP_AT
                     if admit is not None:
-                        batch = admit(batch)
+                        batch, since = admit(batch, since), batch[-1][2]
+                    if busy:  # a flood: let it gather, a wake-up costs more than a message
+                        time.sleep(PUMP_NAP_S)
                     if not enqueue(batch):
                         continue
                     # the operator's thread is waiting: step here, in order (it
@@ -328,7 +339,7 @@ class Host:
 
     def _rate_gate(
         self, inp: Input
-    ) -> Callable[[list[tuple[int, Any, int]]], list[tuple[int, Any, int]]]:
+    ) -> Callable[[list[tuple[int, Any, int]], int], list[tuple[int, Any, int]]]:
         """The pump's rate check of one input: per key a token bucket (see
         ``_KeyRate``); what it sheds is counted by key and publisher."""
         rates: dict[str, _KeyRate] = {}
@@ -337,12 +348,16 @@ class Host:
 
         def shed(item: Any, key: str, reason: str) -> None:
             self.dropped[reason] += 1
-            by = shed_by.setdefault(key, Counter())
+            by = shed_by.get(key)
+            if by is None:
+                by = shed_by[key] = Counter()
             info = item.source_info  # what zenoh tells of the publisher, if it says
             who = "unidentified" if info is None else f"{info.source_id.zid}:{info.source_id.eid}"
             by[who if who in by or len(by) < MAX_PUBLISHERS else "other publishers"] += 1
 
-        def admit(batch: list[tuple[int, Any, int]]) -> list[tuple[int, Any, int]]:
+        def admit(batch: list[tuple[int, Any, int]], since: int) -> list[tuple[int, Any, int]]:
+            """What of ``batch`` passes; ``since``: its messages reached zenoh
+            after this (the pump may have been held up, and they with it)."""
             kept = []
             for entry in batch:
                 item, recv_ns = entry[1], entry[2]
@@ -352,7 +367,7 @@ class Host:
                     if len(rates) >= MAX_KEYS:
                         shed(item, key, "too many keys")
                         continue
-                    rate = rates[key] = _KeyRate(recv_ns, inp.rate_hz)
+                    rate = rates[key] = _KeyRate(recv_ns, inp.rate_hz, since_ns=since)
                 if rate.take(recv_ns):
                     kept.append(entry)
                 else:
@@ -458,7 +473,8 @@ class Host:
                 self._checkpoint_due()
                 if self._stop.is_set() or self.failed:
                     self._close_pumps()  # what zenoh already holds comes in too
-                    self._drain()  # lossless to the end
+                    while self._fifo and not self.failed:
+                        self._drain()  # lossless to the end
                     return
 
     def _checkpoint_due(self) -> None:
@@ -470,6 +486,9 @@ class Host:
                 self._next_checkpoint = now + self._restart.checkpoint_period_s
 
     def _drain(self) -> None:
+        """Step what the fifo held when called (at least PUMP_BATCH), then the
+        newest-wins slots: a fifo that refills as fast as it drains must not
+        keep the operator's thread from its ticks and diagnostics."""
         fifo = self._fifo
         depth = len(fifo)
         if depth > self.high_water:
@@ -478,7 +497,9 @@ class Host:
         fast = self._fast
         inputs = self._inputs
         deq = self._deq
-        while fifo:
+        for _ in range(max(depth, PUMP_BATCH)):
+            if not fifo:
+                break
             index, item, recv_ns = popleft()
             deq[index] += 1
             handle = fast[index]
@@ -488,6 +509,8 @@ class Host:
                 self._handle(inputs[index], item, recv_ns)
             if self.failed:
                 return
+        if fifo:
+            self._wake.set()  # more came in meanwhile: the loop comes straight back
         if self._latest:
             with self._latest_lock:
                 pending = dict(self._latest)
@@ -579,29 +602,32 @@ class Host:
         """Why a ``monotonic`` input's message is refused ("": accepted, and it
         becomes what the next is measured against). A refused one never does,
         so one bad sample cannot silence a key: ahead of the receive clock, or
-        a jump ahead that the receive clock did not make (a publisher whose
-        clock is wrong), it is refused and the next good sample is accepted. A
-        real jump (a replay skipping a pause) is confirmed by the message after
-        it and accepted from there: one message lost."""
+        ahead of the key's own timeline (its ``t_ns`` − receive time, at its
+        largest over the key's accepted messages: delays only lower it, so a
+        late or starved receive never looks like a jump) by MAX_JUMP_NS, it is
+        refused and the next good sample is accepted. A real jump (a replay
+        skipping a pause, a clock set forward) is confirmed by the message
+        after it, on the same new timeline, and accepted from there: one lost."""
         if t_ns > recv_ns + MAX_AHEAD_NS:
             return "time ahead of the clock"
+        offset = t_ns - recv_ns
         last = self._last_t.get(key)
         if last is not None:
-            last_t, last_recv = last
+            last_t, timeline = last
             if t_ns <= last_t:
                 return "duplicate time" if t_ns == last_t else "time went backwards"
-            if t_ns - last_t > recv_ns - last_recv + MAX_JUMP_NS:
+            if offset > timeline + MAX_JUMP_NS:
                 jump = self._jump.get(key)
-                if jump is None or not (
-                    jump[0] < t_ns <= jump[0] + (recv_ns - jump[1]) + MAX_JUMP_NS
-                ):
-                    self._jump[key] = (t_ns, recv_ns)
+                if jump is None or not (jump[0] < t_ns and abs(offset - jump[1]) <= MAX_JUMP_NS):
+                    self._jump[key] = (t_ns, offset)
                     return "time jumped ahead"
+                timeline = offset  # confirmed: the key's new timeline
             if self._jump:
                 self._jump.pop(key, None)
+            offset = max(offset, timeline)
         elif len(self._last_t) >= MAX_KEYS:
             return "too many keys"
-        self._last_t[key] = (t_ns, recv_ns)
+        self._last_t[key] = (t_ns, offset)
         return ""
 
     def _guarded(self, what: str, call: Callable[..., Iterable[Output]], *args: Any) -> None:
@@ -792,35 +818,46 @@ class Host:
 
 class _KeyRate:
     """One key's token bucket (``Input.rate_check``): RATE_BURST_S of messages
-    at ``limit_hz`` pass at once, then ``limit_hz``. The limit is RATE_FACTOR
+    at ``limit_hz`` (or, after a silence, as long as it lasted) pass at once,
+    then ``limit_hz``. The limit is RATE_FACTOR
     times the configured rate; without one, MAX_RATE_HZ (a plausible IMU) while
-    the key's rate is learned (the busiest half second of its first LEARN_NS: a pause does not
-    lower it), then RATE_FACTOR times that."""
+    the key's rate is learned (over its first LEARN_NS: the median of its busy
+    half seconds), then RATE_FACTOR times that, never below MIN_RATE_HZ (a
+    camera that starts slowly, a calibration at 1 Hz: never held below it)."""
 
-    __slots__ = ("first_ns", "last_ns", "learning", "limit_hz", "passed", "peak", "shed",
+    __slots__ = ("counts", "first_ns", "last_ns", "learning", "limit_hz", "passed", "shed",
                  "tokens", "window", "window_ns")  # fmt: skip
 
-    def __init__(self, now_ns: int, rate_hz: float | None) -> None:
-        self.first_ns = self.last_ns = self.window_ns = now_ns
+    def __init__(self, now_ns: int, rate_hz: float | None, *, since_ns: int | None = None) -> None:
+        """``since_ns``: the key's first messages may have waited since then
+        (a pump held up): they may pass at once, as after a silence."""
+        self.first_ns = self.window_ns = now_ns
+        self.last_ns = now_ns if since_ns is None else min(since_ns, now_ns)
         self.learning = rate_hz is None
         self.limit_hz = MAX_RATE_HZ if rate_hz is None else RATE_FACTOR * rate_hz
         self.tokens = self.limit_hz * RATE_BURST_S
-        self.passed = self.shed = self.window = self.peak = 0
+        self.passed = self.shed = self.window = 0
+        self.counts: list[int] = []  # messages per half second while learning
 
     def take(self, now_ns: int) -> bool:
         if now_ns > self.last_ns:
-            self.tokens = min(
-                self.limit_hz * RATE_BURST_S,
-                self.tokens + (now_ns - self.last_ns) * 1e-9 * self.limit_hz,
-            )
+            # after a silence of T (the process or the network held the key
+            # up), what was held may come at once: up to T at the limit
+            idle_s = (now_ns - self.last_ns) * 1e-9
+            cap = max(self.limit_hz * max(RATE_BURST_S, idle_s), self.tokens)
+            self.tokens = min(cap, self.tokens + idle_s * self.limit_hz)
             self.last_ns = now_ns
         if self.learning:
             if now_ns - self.window_ns >= 500_000_000:
-                self.peak = max(self.peak, self.window)
+                if self.window:
+                    self.counts.append(self.window)
                 self.window, self.window_ns = 0, now_ns
-            if now_ns - self.first_ns >= LEARN_NS:
-                learned_hz = max(self.peak, self.window) * 2.0
-                self.limit_hz = min(MAX_RATE_HZ, max(RATE_FACTOR * learned_hz, 10.0))
+            if now_ns - self.first_ns >= LEARN_NS and self.counts:
+                # the median busy half second: a pause does not lower it, a
+                # start-up burst does not raise it (messages that came bunched
+                # do: a looser limit, not a lost sample)
+                learned_hz = sorted(self.counts)[len(self.counts) // 2] * 2.0
+                self.limit_hz = min(MAX_RATE_HZ, max(RATE_FACTOR * learned_hz, MIN_RATE_HZ))
                 self.tokens = min(self.tokens, self.limit_hz * RATE_BURST_S)
                 self.learning = False
         if self.tokens >= 1.0:

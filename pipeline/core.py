@@ -51,10 +51,10 @@ class Input:
     ``max_queue``: at most this many messages of the input wait for the core;
     beyond, the newest are dropped and counted ("queue full"), so that a core
     that falls behind bounds its memory instead of growing without end.
-    ``rate_check``: each key's message rate is held to a plausible one (twice
-    ``rate_hz`` when given, else twice the rate learned over the key's first
-    seconds; pipeline/adapter.py); the excess is dropped before decoding and
-    counted per key and publisher ("over rate").
+    ``rate_check``: each key's message rate is held to a plausible one (4 x
+    ``rate_hz`` when given, else 4 x the rate learned over the key's first
+    seconds, at least 100 Hz; pipeline/adapter.py); the excess is dropped
+    before decoding and counted per key and publisher ("over rate").
     """
 
     keyexpr: str

@@ -12,6 +12,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "supervisor": ("apps.bench.supervisor", "simulated sessions: false alarms, displacements"),
     "pipeline": ("apps.bench.perf", "latency, throughput, filter step, offline, recording"),
     "load": ("apps.bench.load", "16 units x 1 kHz end to end: loss and memory"),
+    "flood": ("apps.bench.flood", "one unit's key flooded at 20 kHz into the demo's estimation"),
     "view-overhead": ("apps.bench.view", "what a live viewer costs the estimation's latency"),
 }
 
