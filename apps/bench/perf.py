@@ -70,6 +70,10 @@ GOALS = {
     "process_realtime_factor": (">=", 20.0),
     "record_ratio": (">=", 0.5),
     "record_lost": ("<=", 0.0),
+    # issue 17's raised goals: 16 units at 1 kHz through process, batched; the
+    # per-sample path (one ImuSample per message) through the bus
+    "process_realtime_factor_16x1k": (">=", 100.0),
+    "per_sample_throughput_samples_s": (">=", 50_000.0),
 }
 
 
@@ -88,6 +92,10 @@ class Sizes:
     # throughput's goals hold (docs/performance.md: 10 gives more samples/s and
     # a lower ratio to the raw receive, which batches make cheaper faster)
     batch: int = 4
+    #: seconds of the 16-unit recording, and its samples per message (100 ms
+    #: at 1 kHz: a recording's batches, not a live link's)
+    offline16_s: float = 10.0
+    batch16: int = 100
 
     @classmethod
     def quick(cls) -> Sizes:
@@ -96,6 +104,7 @@ class Sizes:
             throughput_ticks=2_000,
             filter_steps=2_000,
             offline_s=2.0,
+            offline16_s=0.5,
             record_ticks=2_000,
             memory_s=0.6,
             repeats=1,
@@ -546,6 +555,7 @@ def bench_throughput(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[s
         "raw_per_sample": raw1,
         "estimation_per_sample": est1,
         "throughput_per_sample_samples_s": est1["samples_s"] if est1["lost"] == 0 else 0.0,
+        "per_sample_throughput_samples_s": est1["samples_s"] if est1["lost"] == 0 else 0.0,
         "throughput_per_sample_ratio": (est1["samples_s"] if est1["lost"] == 0 else 0.0)
         / raw1["samples_s"],
         "estimation_all_outputs": full,
@@ -790,33 +800,38 @@ def estimation_core_step(ticks: int, *, publish: Sequence[str] | None = None) ->
 # -- 4. offline -------------------------------------------------------------------------------
 
 
-def write_recording(path: Path, seconds: float, batch: int = 1) -> int:
-    """An MCAP recording of the 3 units at 1 kHz, as the recorder writes one
+def write_recording(
+    path: Path, seconds: float, batch: int = 1, units: Sequence[str] = UNITS3
+) -> int:
+    """An MCAP recording of ``units`` at 1 kHz, as the recorder writes one
     (``batch`` > 1: the drivers' ImuBatch of that many samples); returns the
     number of samples."""
     from pipeline.mcap_io import McapSink
 
     ticks = int(seconds * 1000)
     t0 = 1_700_000_000_000_000_000
-    items = peers.samples(UNITS3, ticks, rate_hz=1000.0, t0_ns=t0, batch=batch)
-    per_tick = len(UNITS3) if batch <= 1 else len(UNITS3) / batch
+    items = peers.samples(units, ticks, rate_hz=1000.0, t0_ns=t0, batch=batch)
+    per_tick = len(units) if batch <= 1 else len(units) / batch
     with McapSink(path) as sink:
         for i, (u, payload) in enumerate(items):
             key = f"jf/{SITE}/{SUBJECT}/imu/{u}"
             # received 0.3 ms after the (last) sample of the message
-            log_ns = t0 + int(i // per_tick) * 1_000_000 + 300_000 + i % len(UNITS3)
+            log_ns = t0 + int(i // per_tick) * 1_000_000 + 300_000 + i % len(units)
             sink.write(keys.batch(key) if batch > 1 else key, payload, log_ns)
-    return ticks * len(UNITS3)
+    return ticks * len(units)
 
 
-def _offline(tmp: Path, sz: Sizes, batch: int) -> dict[str, Any]:
+def _offline(
+    tmp: Path, sz: Sizes, batch: int, session: Session | None = None, seconds: float = 0.0
+) -> dict[str, Any]:
     from apps.process import bare_pass, process_file
 
+    s = session or session3()
     tmp.mkdir(parents=True, exist_ok=True)
-    rec = tmp / f"input-{batch}.mcap"
-    n = write_recording(rec, sz.offline_s, batch)
-    cfg = tmp / "session.toml"
-    cfg.write_text(session_mod.dumps(session3()))
+    rec = tmp / f"input-{len(s.units)}-{batch}.mcap"
+    n = write_recording(rec, seconds or sz.offline_s, batch, list(s.units))
+    cfg = tmp / f"session-{len(s.units)}.toml"
+    cfg.write_text(session_mod.dumps(s))
     best = None
     bare = math.inf
     for i in range(sz.repeats):
@@ -845,14 +860,20 @@ def bench_offline(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str,
     over one message per sample."""
     res = _offline(tmp, sz, sz.batch)
     one = _offline(tmp, sz, 1)
-    for r in (res, one):
+    many = _offline(tmp, sz, sz.batch16, session16(), sz.offline16_s)
+    for r, what in ((res, ""), (one, ""), (many, "16 units: ")):
         log(
-            f"  batch {r['batch']}: process {r['process_samples_s']:,.0f} samples/s "
+            f"  {what}batch {r['batch']}: process {r['process_samples_s']:,.0f} samples/s "
             f"({r['process_realtime_factor']:.1f}× real time)   bare read+write "
             f"{r['bare_samples_s']:,.0f}/s   ({r['input_messages']} messages in, "
             f"{r['output_messages']} out)"
         )
-    return {**res, "per_sample": one}
+    return {
+        **res,
+        "per_sample": one,
+        "units_16": many,
+        "process_realtime_factor_16x1k": many["process_realtime_factor"],
+    }
 
 
 # -- 5. recording -----------------------------------------------------------------------------
