@@ -33,7 +33,8 @@ from tests.zenoh_deploy import (
 )
 
 HUBS = ["wearable-hub", "kinect-pc", "clinic-server", "home-hub"]
-ALL = ["router", *HUBS]
+#: split-router: the split deployment's router (deploy/split.toml, tests/test_split_acl.py)
+ALL = ["router", "split-router", *HUBS]
 
 
 def load(name: str) -> dict[str, Any]:
