@@ -54,10 +54,11 @@ class InclinationSource(Protocol):
     inclination φ (rad), the variance of φ (rad²) and the rate ω about the
     unit's rotation axis (rad/s), the columns method.PHI, VAR, RATE.
     ``SegmentAngle`` (Eq. 3-5) is the paper's; an orientation filter can give
-    φ and its variance instead. The array returned is valid until the next
-    call."""
+    φ and its variance instead. ``acc``, ``gyr``: n × 3 arrays, or for one
+    sample a 1-tuple of its 3-tuple (as the message holds it). The array
+    returned is valid until the next call."""
 
-    def inputs(self, ts: NDArray[np.int64], acc: Columns, gyr: Columns) -> Columns: ...
+    def inputs(self, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3) -> Columns: ...
 
 
 class SegmentAngle:
@@ -75,7 +76,7 @@ class SegmentAngle:
         # a batch of one (``__call__``, ``rate``): its time, sample and row out, reused
         self._t, self._sample, self._one = np.zeros(1, np.int64), np.zeros((1, 3)), np.empty((1, 3))
 
-    def inputs(self, ts: NDArray[np.int64], acc: Columns, gyr: Columns) -> Columns:
+    def inputs(self, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3) -> Columns:
         """φ, r(f), ω of each sample (a row each; the rows of ``acc`` and ``gyr``)."""
         out = self._one if len(acc) == 1 else np.empty((len(acc), 3))
         m.unit_columns(acc, gyr, self._axes, self._p, out)

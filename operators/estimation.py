@@ -95,8 +95,6 @@ PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
 #: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
 _RING = 96
 _NEVER = 1 << 62
-#: a joint without a fused angle for this long (receive clock) is reported stopped
-_STOPPED_NS = 500_000_000
 #: samples a unit integrates for the swap check in one go (``_Unit.integrate``)
 _PENDING = 64
 Rows = NDArray[np.float64]
@@ -171,8 +169,8 @@ class _Unit:
         self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
         #: the last sample's φ, r, ω (method.PHI, VAR, RATE): what its joints hold
         self.latest = np.zeros(3)
-        #: an ImuSample as a batch of one: t, acc, gyr
-        self.one = (np.zeros(1, dtype=np.int64), np.zeros((1, 3)), np.zeros((1, 3)))
+        #: an ImuSample's time as a batch of one (its acc and gyr go as 1-tuples)
+        self.one = np.zeros(1, dtype=np.int64)
         #: (t, ∫ω dt) per sample for the swap check, and the samples not yet in it
         self.ring: deque[tuple[int, float]] | None = deque(maxlen=_RING) if swap_check else None
         self.pending: tuple[list[int], list[float]] = ([], [])
@@ -221,15 +219,8 @@ class EstimationCore(Core):
         publish: Sequence[str] = PUBLISH,
         store_dir: str | None = None,
         persist: bool = True,
-        rate_hz: float | None = None,
     ) -> None:
         super().__init__(name)
-        #: each IMU key's nominal message rate (the adapter's rate check; None: learned)
-        self.rate_hz = rate_hz
-        #: joints that produced fused angles and then stopped (``tick``), and why
-        self.stopped: dict[str, str] = {}
-        self._seen: dict[str, tuple[int, int]] = {}
-        self._tell = False
         bad = set(publish) - set(PUBLISH)
         if bad:
             raise ValueError(f"publish: unknown output(s) {sorted(bad)!r} (of {PUBLISH})")
@@ -279,24 +270,14 @@ class EstimationCore(Core):
     def inputs(self) -> Sequence[Input]:
         s, v = self.session, self.session.supervisor
         ins = [
-            Input(
-                keys.imu(s.site, s.subject, "*"),
-                ImuSample,
-                monotonic=True,
-                rate_check=True,
-                rate_hz=self.rate_hz,
-            ),
+            Input(keys.imu(s.site, s.subject, "*"), ImuSample, monotonic=True),
             Input(
                 keys.batch(keys.imu(s.site, s.subject, "*")),
                 ImuBatch,
                 monotonic=True,
                 optional=True,
-                rate_check=True,
-                rate_hz=self.rate_hz,
             ),
-            Input(
-                keys.skeleton(s.site, s.subject, v.camera or "*"), SkeletonFrame, rate_check=True
-            ),
+            Input(keys.skeleton(s.site, s.subject, v.camera or "*"), SkeletonFrame),
         ]
         if v.camera_operator:
             ins.append(Input(keys.alive(s.site, s.subject, v.camera_operator), kind="liveliness"))
@@ -353,36 +334,8 @@ class EstimationCore(Core):
                     out.append((j.keys["calib"], c))
         return out
 
-    #: the adapter's clock, for ``tick``: a joint silent for _STOPPED_NS says so
-    tick_period_s = 0.1
-
-    def tick(self, now_ns: int) -> Outputs:
-        """Which joints stopped producing fused angles (by ``now_ns``, the
-        receive clock: in message time a joint whose unit is silent does not
-        stop, time does); a change is told at once (``diag_due``)."""
-        for jn, j in self.joints.items():
-            t = j.filt.t_ns if j.filt.ready else -1
-            seen = self._seen.get(jn)
-            if seen is None or seen[0] != t:
-                self._seen[jn] = (t, now_ns)
-                if self.stopped.pop(jn, None) is not None:
-                    self._tell = True
-            elif t >= 0 and jn not in self.stopped and now_ns - seen[1] >= _STOPPED_NS:
-                self.stopped[jn] = (
-                    f"no fused angle for {(now_ns - seen[1]) * 1e-9:.1f} s (the last at t_ns "
-                    f"{t}): unit {j.spec.distal}'s samples stopped or are refused (bad, dropped)"
-                )
-                self._tell = True
-        return ()
-
-    def diag_due(self) -> bool:
-        tell, self._tell = self._tell, False
-        return tell
-
     def notes(self) -> dict[str, str]:
         out: dict[str, str] = {j.name: MODES[j.mode] for j in self.joints.values()}
-        for jn, why in self.stopped.items():
-            out[f"stopped/{jn}"] = why
         for u, seg in self.sup.swapped.items():
             out[f"swap/{u}"] = f"seems to be on {seg}, not {self.session.units[u].segment}"
         for jn, w in self.sup.watch.items():
@@ -467,12 +420,10 @@ class EstimationCore(Core):
             self.rejected["time went backwards"] += 1
             return ()
         u.t_last = t
-        ts, acc, gyr = u.one
+        ts = u.one
         ts[0] = t
-        acc[0] = msg.acc_m_s2
-        gyr[0] = msg.gyr_rad_s
         out: list[Output] = []
-        for j in self._imu(u, ts, acc, gyr, t, t):
+        for j in self._imu(u, ts, (msg.acc_m_s2,), (msg.gyr_rad_s,), t, t):
             self._sample_messages(j, t, j.rows[0].tolist(), out)
         return out
 
@@ -523,19 +474,22 @@ class EstimationCore(Core):
         return out
 
     def _imu(
-        self, u: _Unit, ts: NDArray[np.int64], acc: Rows, gyr: Rows, t_first: int, t_last: int
-    ) -> list[_Joint]:
+        self, u: _Unit, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3, t_first: int,
+        t_last: int,
+    ) -> list[_Joint]:  # fmt: skip
         """A unit's samples (their times ``t_first`` … ``t_last``): the unit's
         inputs (φ, r, ω per sample), then, in runs of one mode (the camera's
         timeout may pass within), each joint it is the distal unit of. Returns
         the joints stepped (their rows: ``_Joint.rows``)."""
         inputs = u.source.inputs(ts, acc, gyr)
         n = len(inputs)
-        u.latest[:] = inputs[n - 1]
+        # the unit's latest row: a view, valid until the unit's next samples (when
+        # the source reuses its array the view follows it, as the latest should)
+        u.latest = inputs[n - 1]
         if u.ring is not None:
             if n == 1:
                 u.pending[0].append(t_first)
-                u.pending[1].append(float(inputs[0, m.RATE]))
+                u.pending[1].append(inputs.item(0, m.RATE))
                 if len(u.pending[0]) >= _PENDING:
                     u.integrate()
             else:
@@ -666,6 +620,9 @@ class EstimationCore(Core):
                 self.rejected[f"camera_{v.reason}"] += 1
                 continue
             if self.sup.mode_for(j.name, max(self.now_ns, t)) != "calibrating":
+                # older than the camera's timeout, or its token gone: counted
+                late = self.now_ns - t > self._timeout_ns
+                self.rejected["camera_too_old" if late else "camera_absent"] += 1
                 continue
             f = j.filt
             w = self.sup.watch[j.name]
@@ -738,7 +695,7 @@ class EstimationCore(Core):
         d = msgspec.json.decode(state)
         self.now_ns = int(d["now_ns"])
         for n, latest in d["latest"].items():
-            self._units[n].latest[:] = latest
+            self._units[n].latest = np.array(latest, dtype=np.float64)
         for n, jd in d["joints"].items():
             j = self.joints[n]
             j.mode = int(jd["mode"])
@@ -779,19 +736,12 @@ class Params(msgspec.Struct, forbid_unknown_fields=True):
     session: str | dict[str, Any] = ""
     publish: list[str] = msgspec.field(default_factory=lambda: list(PUBLISH))
     persist: bool = True
-    #: messages per second of each IMU key (None: learned), for the rate check
-    rate_hz: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.rate_hz is not None and not self.rate_hz > 0:
-            raise ValueError(f"rate_hz = {self.rate_hz!r}: must be > 0")
 
 
 def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     """``params``: ``session`` (a SESSION.toml path, relative to the dataflow, or
     an inline table; default the dataflow's), ``publish`` (subset of
-    gyro/accel/camera/fused/diag/calib), ``persist`` (the calibration store),
-    ``rate_hz`` (each IMU key's nominal message rate; default: learned)."""
+    gyro/accel/camera/fused/diag/calib), ``persist`` (the calibration store)."""
     try:
         p = msgspec.convert(params, Params)
     except msgspec.ValidationError as e:
@@ -800,9 +750,7 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     if ctx.site and ctx.subject and (ctx.site, ctx.subject) != (s.site, s.subject):
         s = msgspec.structs.replace(s, site=ctx.site, subject=ctx.subject)
     store = s.supervisor.store_dir or os.path.join(ctx.state_dir, "calib")
-    return EstimationCore(
-        name, s, publish=p.publish, store_dir=store, persist=p.persist, rate_hz=p.rate_hz
-    )
+    return EstimationCore(name, s, publish=p.publish, store_dir=store, persist=p.persist)
 
 
 __all__ = ["PUBLISH", "EstimationCore", "Params", "camera_angle", "make"]

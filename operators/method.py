@@ -56,6 +56,8 @@ from numpy.typing import NDArray
 F = TypeVar("F", bound=Callable[..., Any])
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
+#: samples' 3-vectors, one row each: an n × 3 array, or a tuple of 3-tuples
+Rows3 = F64 | tuple[tuple[float, float, float], ...]
 
 
 def compiled(fn: F) -> F:
@@ -227,9 +229,10 @@ def joint_variance(c_p: float, r_p: float, c_d: float, r_d: float) -> float:
 
 
 @compiled
-def unit_columns(acc: F64, gyr: F64, axes: F64, p: F64, out: F64) -> None:
+def unit_columns(acc: Rows3, gyr: Rows3, axes: F64, p: F64, out: F64) -> None:
     """A unit's inputs to the fusion, one row per sample (rows of ``acc``,
-    ``gyr``): its segment's inclination φ (Eq. 3 on the projections of f on
+    ``gyr``: n × 3 arrays, or a tuple of 3-tuples as a message holds one
+    sample): its segment's inclination φ (Eq. 3 on the projections of f on
     the segment's along and normal axes), the variance r(f) (Eq. 5, Eq. 4) and
     the rate ω about its rotation axis (columns PHI, VAR, RATE). ``axes``: the
     along, normal and rotation unit vectors (rows A_ALONG …; a signed sensor
@@ -237,8 +240,9 @@ def unit_columns(acc: F64, gyr: F64, axes: F64, p: F64, out: F64) -> None:
     α, the atan2 form (1) or the paper's (0), |g|, r, λ, β (U_*)."""
     a, nm, rot = axes[A_ALONG], axes[A_NORMAL], axes[A_ROTATION]
     g = p[U_G]
-    for i in range(acc.shape[0]):
-        fx, fy, fz = acc[i, 0], acc[i, 1], acc[i, 2]
+    for i in range(len(acc)):
+        f, w = acc[i], gyr[i]
+        fx, fy, fz = f[0], f[1], f[2]
         f_along = a[0] * fx + a[1] * fy + a[2] * fz
         f_normal = nm[0] * fx + nm[1] * fy + nm[2] * fz
         if p[U_ATAN2] != 0.0:
@@ -246,7 +250,7 @@ def unit_columns(acc: F64, gyr: F64, axes: F64, p: F64, out: F64) -> None:
         else:
             out[i, PHI] = eq3_alpha(f_along, f_normal, g, p[U_ALPHA])
         out[i, VAR] = eq4_variance(eq5_residual(fx, fy, fz, g), p[U_R], p[U_LAMBDA], p[U_BETA])
-        out[i, RATE] = rot[0] * gyr[i, 0] + rot[1] * gyr[i, 1] + rot[2] * gyr[i, 2]
+        out[i, RATE] = rot[0] * w[0] + rot[1] * w[1] + rot[2] * w[2]
 
 
 @compiled
@@ -631,7 +635,9 @@ def _warm_up() -> None:
     stall there queues the bus's inputs and lets the adapter reorder them)."""
     t, f = np.zeros(1, dtype=np.int64), np.zeros(1)
     v3, axis = np.zeros((1, 3)), np.array([1.0, 0.0, 0.0])
-    unit_columns(v3, v3, np.eye(3), np.array([0.5, 1.0, 9.8, 0.1, 1.0, 1.0]), np.zeros((1, 3)))
+    params = np.array([0.5, 1.0, 9.8, 0.1, 1.0, 1.0])
+    unit_columns(v3, v3, np.eye(3), params, np.zeros((1, 3)))
+    unit_columns(((0.0, 0.0, 9.8),), ((0.0, 0.0, 0.0),), np.eye(3), params, np.zeros((1, 3)))
     eq2_integral(t, f, np.zeros(2), np.full(1, -1, dtype=np.int64), f)
     x, c, q = np.zeros(NX), np.zeros(NC, dtype=np.int64), np.zeros((4, NQ))
     h_i, h_f = np.zeros((4, NHI), dtype=np.int64), np.zeros((4, NHF))
