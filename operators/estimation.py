@@ -423,7 +423,7 @@ class EstimationCore(Core):
         ts = u.one
         ts[0] = t
         out: list[Output] = []
-        for j in self._imu(u, ts, (msg.acc_m_s2,), (msg.gyr_rad_s,), t, t):
+        for j in self._imu(u, ts, [t], (msg.acc_m_s2,), (msg.gyr_rad_s,)):
             self._sample_messages(j, t, j.rows[0].tolist(), out)
         return out
 
@@ -462,7 +462,7 @@ class EstimationCore(Core):
         acc = np.fromiter(_chain(b.acc_m_s2[lo:] if lo else b.acc_m_s2), np.float64, 3 * n)
         gyr = np.fromiter(_chain(b.gyr_rad_s[lo:] if lo else b.gyr_rad_s), np.float64, 3 * n)
         t = np.array(ts, dtype=np.int64)
-        stepped = self._imu(u, t, acc.reshape(n, 3), gyr.reshape(n, 3), ts[0], ts[-1])
+        stepped = self._imu(u, t, ts, acc.reshape(n, 3), gyr.reshape(n, 3))
         out: list[Output] = []
         for j in stepped:
             if j.calib_out:
@@ -474,22 +474,22 @@ class EstimationCore(Core):
         return out
 
     def _imu(
-        self, u: _Unit, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3, t_first: int,
-        t_last: int,
-    ) -> list[_Joint]:  # fmt: skip
-        """A unit's samples (their times ``t_first`` … ``t_last``): the unit's
+        self, u: _Unit, ts: NDArray[np.int64], times: list[int], acc: m.Rows3, gyr: m.Rows3
+    ) -> list[_Joint]:
+        """A unit's samples (their times ``ts``, as ints ``times``): the unit's
         inputs (φ, r, ω per sample), then, in runs of one mode (the camera's
         timeout may pass within), each joint it is the distal unit of. Returns
         the joints stepped (their rows: ``_Joint.rows``)."""
         inputs = u.source.inputs(ts, acc, gyr)
-        n = len(inputs)
+        n = len(times)
+        t_first, t_last = times[0], times[n - 1]
         # the unit's latest row: a view, valid until the unit's next samples (when
         # the source reuses its array the view follows it, as the latest should)
         u.latest = inputs[n - 1]
         if u.ring is not None:
-            if n == 1:
-                u.pending[0].append(t_first)
-                u.pending[1].append(inputs.item(0, m.RATE))
+            if n < _PENDING:  # Eq. 2 in one go every _PENDING samples
+                u.pending[0].extend(times)
+                u.pending[1].extend(inputs[:, m.RATE].tolist())
                 if len(u.pending[0]) >= _PENDING:
                     u.integrate()
             else:
@@ -510,31 +510,30 @@ class EstimationCore(Core):
             self._refresh_modes()
         if t_last <= self._switch_ns:  # one mode throughout (always for a batch of one)
             for j in stepped:
-                self._joint_run(j, ts, inputs, 0, n, t_first)
+                self._joint_run(j, ts, times, inputs, 0, n)
             self.now_ns = max(self.now_ns, t_last)
             return stepped
         i = 0
         while i < n:  # the camera's timeout passes within: up to it, then the rest
-            self.now_ns = max(self.now_ns, int(ts[i]))
+            self.now_ns = max(self.now_ns, times[i])
             if self.now_ns > self._switch_ns:
                 self._refresh_modes()
-            k = max(i + 1, int(np.searchsorted(ts, self._switch_ns, "right")))
-            self.now_ns = max(self.now_ns, int(ts[k - 1]))
+            k = max(i + 1, bisect.bisect_right(times, self._switch_ns))
+            self.now_ns = max(self.now_ns, times[k - 1])
             for j in stepped:
-                self._joint_run(j, ts, inputs, i, k, int(ts[i]))
+                self._joint_run(j, ts, times, inputs, i, k)
             i = k
         return stepped
 
     def _joint_run(
-        self, j: _Joint, ts: NDArray[np.int64], inputs: Rows, lo: int, hi: int, t_lo: int
+        self, j: _Joint, ts: NDArray[np.int64], times: list[int], inputs: Rows, lo: int, hi: int
     ) -> None:
-        """Samples ``lo:hi`` (the first at ``t_lo``) of a joint's distal unit in
-        one mode: its initialisation from the resting pose if due, then the
-        compiled scan (method.joint_steps) in runs that end at the supervisor's
-        bookkeeping."""
+        """Samples ``lo:hi`` of a joint's distal unit in one mode: its
+        initialisation from the resting pose if due, then the compiled scan
+        (method.joint_steps) in runs that end at the supervisor's bookkeeping."""
         f = j.filt
         if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
-            self._initialise(j, t_lo, j.spec.rest_rad, self._p0[0])
+            self._initialise(j, times[lo], j.spec.rest_rad, self._p0[0])
         ready = f.ready
         if ready and j.ready_from > lo:
             j.ready_from = lo
@@ -544,7 +543,7 @@ class EstimationCore(Core):
         while lo < hi:
             e = hi
             if ready and hi - lo > 1:  # up to the first sample at or after the bookkeeping
-                e = min(hi, lo + 1 + int(np.searchsorted(ts[lo:hi], j.due_ns, "left")))
+                e = bisect.bisect_left(times, j.due_ns, lo, hi - 1) + 1
             done = lo
             while done < e:  # the scan stops early when the filter's history is full
                 done = m.joint_steps(
@@ -553,7 +552,7 @@ class EstimationCore(Core):
                 )  # fmt: skip
                 if done < e:
                     f.grow(e - done)
-            t_e = t_lo if hi == 1 else int(ts[e - 1])
+            t_e = times[e - 1]
             if ready and t_e >= j.due_ns:
                 c = self._bookkeep(j, t_e)
                 if c is not None:
