@@ -168,8 +168,8 @@ KNEE_ROM = Reference(
     "Roaas & Andersson 1982; Soucie et al. 2011",
 )
 ANKLE_ROM = Reference(
-    "ankle dorsiflexion, full active range, adults",
-    "about 15° (men aged 30–40)",
+    "ankle dorsiflexion, full active range, adults, the foot unloaded",
+    "about 15° (men aged 30–40); standing on the foot (a squat, a lunge) takes it further",
     "Roaas & Andersson 1982",
 )
 SHOULDER_ROM = Reference(
@@ -715,7 +715,8 @@ def in_windows(c: Curve, reps: Sequence[Repetition]) -> list[Repetition]:
         if not w.any():
             continue
         window = c.deg[w]
-        peak = int(np.flatnonzero(w)[0] + np.argmax(np.abs(window - np.median(window))))
+        rest = (window[0] + window[-1]) / 2  # the window begins and ends at rest
+        peak = int(np.flatnonzero(w)[0] + np.argmax(np.abs(window - rest)))
         out.append(
             Repetition(
                 start_ns=r.start_ns,
@@ -1222,8 +1223,19 @@ def time_figure(analysis: Analysis, joint: str) -> Figure:
             x = (rep.peak_ns - t0) / 1e9
             at_peak = float(np.interp(rep.peak_ns, r.curve.t_ns, r.curve.deg))
             up = at_peak >= (rep.min_deg + rep.max_deg) / 2
-            y = rep.max_deg + 0.04 * span if up else rep.min_deg - 0.04 * span
-            ax.text(x, y, str(i), ha="center", va="bottom" if up else "top", fontsize=7)
+            y = rep.max_deg + 0.03 * span if up else rep.min_deg - 0.03 * span
+            # room for the number inside the axes (about 8 % of its height)
+            lo, hi = (lo, max(hi, y + 0.1 * span)) if up else (min(lo, y - 0.1 * span), hi)
+            ax.text(
+                x,
+                y,
+                str(i),
+                ha="center",
+                va="bottom" if up else "top",
+                fontsize=7,
+                zorder=5,
+                bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.85},
+            )
     ax.set_ylim(lo, hi)
     ax.set_xlim(0, max(1e-3, (s.span_ns[1] - t0) / 1e9))
     ax.set_xlabel("time (s)", fontsize=8)
@@ -1669,9 +1681,14 @@ def _references(analysis: Analysis) -> tuple[list[str], list[str]]:
     out.append(
         _table(["", "reference", "source"], [[r.what, r.value, r.source] for r in refs], left=3)
     )
+    chair = (
+        " (rising from a chair takes about 90° of knee flexion)"
+        if "chair_stand_30s" in (analysis.exercise.outcomes)
+        else ""
+    )
     out.append(
-        "<p class='note'>The full ranges of the joint, for comparison; an exercise uses part "
-        "of them (rising from a chair takes about 90° of knee flexion).</p>"
+        "<p class='note'>The full ranges of the joints, for comparison; an exercise uses part "
+        f"of them{chair}.</p>"
     )
     return out, cited
 
