@@ -405,17 +405,29 @@ def summarise(recording: Path, sim: Simulation, camera_gone_ns: int) -> dict[str
     decode_batch = decoder(JointAngleBatch).decode
     errors: dict[str, tuple[list[float], list[float]]] = {}
     counts: Counter[str] = Counter()
+    known = sim.session.joints
     for m in iter_messages(recording):
-        counts[m.topic.split("/")[3]] += 1
+        # what anyone published on the subject's keys is in the recording: a
+        # message on the bare subject key, on a joint the session does not
+        # have, or that does not decode is counted, not a crash (issue 21)
+        parts = m.topic.split("/")
+        counts[parts[3] if len(parts) > 3 else "(other)"] += 1
         if "/angle/" not in m.topic:
             continue
-        if m.topic.endswith("/fused"):
-            angles = [decode(m.data)]
-        elif m.topic.endswith("/fused/batch"):
-            angles = decode_batch(m.data).items()
-        else:
+        try:
+            if m.topic.endswith("/fused"):
+                angles = [decode(m.data)]
+            elif m.topic.endswith("/fused/batch"):
+                angles = decode_batch(m.data).items()
+            else:
+                continue
+        except msgspec.DecodeError:
+            counts["(undecodable)"] += 1
             continue
         for a in angles:
+            if a.joint not in known:
+                counts["(other)"] += 1
+                continue
             err = math.degrees(a.angle_rad - float(sim.truth_at(a.joint, a.t_ns)))
             with_cam, without = errors.setdefault(a.joint, ([], []))
             (with_cam if a.t_ns < camera_gone_ns else without).append(err)

@@ -95,6 +95,8 @@ PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
 #: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
 _RING = 96
 _NEVER = 1 << 62
+#: a joint without a fused angle for this long (receive clock) is reported stopped
+_STOPPED_NS = 500_000_000
 #: samples a unit integrates for the swap check in one go (``_Unit.integrate``)
 _PENDING = 64
 Rows = NDArray[np.float64]
@@ -219,8 +221,15 @@ class EstimationCore(Core):
         publish: Sequence[str] = PUBLISH,
         store_dir: str | None = None,
         persist: bool = True,
+        rate_hz: float | None = None,
     ) -> None:
         super().__init__(name)
+        #: each IMU key's nominal message rate (the adapter's rate check; None: learned)
+        self.rate_hz = rate_hz
+        #: joints that produced fused angles and then stopped (``tick``), and why
+        self.stopped: dict[str, str] = {}
+        self._seen: dict[str, tuple[int, int]] = {}
+        self._tell = False
         bad = set(publish) - set(PUBLISH)
         if bad:
             raise ValueError(f"publish: unknown output(s) {sorted(bad)!r} (of {PUBLISH})")
@@ -270,14 +279,24 @@ class EstimationCore(Core):
     def inputs(self) -> Sequence[Input]:
         s, v = self.session, self.session.supervisor
         ins = [
-            Input(keys.imu(s.site, s.subject, "*"), ImuSample, monotonic=True),
+            Input(
+                keys.imu(s.site, s.subject, "*"),
+                ImuSample,
+                monotonic=True,
+                rate_check=True,
+                rate_hz=self.rate_hz,
+            ),
             Input(
                 keys.batch(keys.imu(s.site, s.subject, "*")),
                 ImuBatch,
                 monotonic=True,
                 optional=True,
+                rate_check=True,
+                rate_hz=self.rate_hz,
             ),
-            Input(keys.skeleton(s.site, s.subject, v.camera or "*"), SkeletonFrame),
+            Input(
+                keys.skeleton(s.site, s.subject, v.camera or "*"), SkeletonFrame, rate_check=True
+            ),
         ]
         if v.camera_operator:
             ins.append(Input(keys.alive(s.site, s.subject, v.camera_operator), kind="liveliness"))
@@ -334,8 +353,36 @@ class EstimationCore(Core):
                     out.append((j.keys["calib"], c))
         return out
 
+    #: the adapter's clock, for ``tick``: a joint silent for _STOPPED_NS says so
+    tick_period_s = 0.1
+
+    def tick(self, now_ns: int) -> Outputs:
+        """Which joints stopped producing fused angles (by ``now_ns``, the
+        receive clock: in message time a joint whose unit is silent does not
+        stop, time does); a change is told at once (``diag_due``)."""
+        for jn, j in self.joints.items():
+            t = j.filt.t_ns if j.filt.ready else -1
+            seen = self._seen.get(jn)
+            if seen is None or seen[0] != t:
+                self._seen[jn] = (t, now_ns)
+                if self.stopped.pop(jn, None) is not None:
+                    self._tell = True
+            elif t >= 0 and jn not in self.stopped and now_ns - seen[1] >= _STOPPED_NS:
+                self.stopped[jn] = (
+                    f"no fused angle for {(now_ns - seen[1]) * 1e-9:.1f} s (the last at t_ns "
+                    f"{t}): unit {j.spec.distal}'s samples stopped or are refused (bad, dropped)"
+                )
+                self._tell = True
+        return ()
+
+    def diag_due(self) -> bool:
+        tell, self._tell = self._tell, False
+        return tell
+
     def notes(self) -> dict[str, str]:
         out: dict[str, str] = {j.name: MODES[j.mode] for j in self.joints.values()}
+        for jn, why in self.stopped.items():
+            out[f"stopped/{jn}"] = why
         for u, seg in self.sup.swapped.items():
             out[f"swap/{u}"] = f"seems to be on {seg}, not {self.session.units[u].segment}"
         for jn, w in self.sup.watch.items():
@@ -735,12 +782,19 @@ class Params(msgspec.Struct, forbid_unknown_fields=True):
     session: str | dict[str, Any] = ""
     publish: list[str] = msgspec.field(default_factory=lambda: list(PUBLISH))
     persist: bool = True
+    #: messages per second of each IMU key (None: learned), for the rate check
+    rate_hz: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.rate_hz is not None and not self.rate_hz > 0:
+            raise ValueError(f"rate_hz = {self.rate_hz!r}: must be > 0")
 
 
 def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     """``params``: ``session`` (a SESSION.toml path, relative to the dataflow, or
     an inline table; default the dataflow's), ``publish`` (subset of
-    gyro/accel/camera/fused/diag/calib), ``persist`` (the calibration store)."""
+    gyro/accel/camera/fused/diag/calib), ``persist`` (the calibration store),
+    ``rate_hz`` (each IMU key's nominal message rate; default: learned)."""
     try:
         p = msgspec.convert(params, Params)
     except msgspec.ValidationError as e:
@@ -749,7 +803,9 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     if ctx.site and ctx.subject and (ctx.site, ctx.subject) != (s.site, s.subject):
         s = msgspec.structs.replace(s, site=ctx.site, subject=ctx.subject)
     store = s.supervisor.store_dir or os.path.join(ctx.state_dir, "calib")
-    return EstimationCore(name, s, publish=p.publish, store_dir=store, persist=p.persist)
+    return EstimationCore(
+        name, s, publish=p.publish, store_dir=store, persist=p.persist, rate_hz=p.rate_hz
+    )
 
 
 __all__ = ["PUBLISH", "EstimationCore", "Params", "camera_angle", "make"]

@@ -32,7 +32,7 @@ At start the recorder queries ``calib/`` keys (replies are recorded like any
 message), so the calibration in force is in the file even when the
 supervisor publishes it rarely.
 
-Durability: the chunk in progress is flushed to the OS about every second
+Durability: the chunk in progress is flushed to the OS every quarter second
 (``flush_s``), so a ``kill -9`` loses at most that much; ``jointflow recover``
 makes such a file whole. A write that fails (disk full) stops the recorder
 with a clear error naming the file; what was flushed before stays readable.
@@ -64,6 +64,9 @@ from pipeline.messages import encode
 log = logging.getLogger(__name__)
 
 CALIB_SELECTOR = "jf/*/*/calib/*"
+#: the chunk in progress goes to the OS this often: what a kill -9 can lose
+#: (with the restart's own time, under 1 s: issue 21 item 6)
+FLUSH_S = 0.25
 ALIVE_KEYS = "jf/*/*/alive/*"
 #: kinds of key whose ``seq`` counts the device's frames: a gap is a device drop
 DEVICE_COUNTED = ("skeleton",)
@@ -106,7 +109,7 @@ class RecorderParams(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     keyexprs: list[str] = []  # default: jf/{site}/{subject}/**
     max_size_mb: float | None = None
     max_duration_s: float | None = None
-    flush_s: float = 1.0
+    flush_s: float = FLUSH_S
     dataflow: str | None = None  # the dataflow file, for the metadata
     query_calibration: bool = True
     #: shed what comes faster than a key's plausible rate (pipeline/adapter.py),
@@ -173,7 +176,7 @@ class Recorder(Core):
         metadata: dict[str, dict[str, str]] | Callable[[], dict[str, dict[str, str]]] | None = None,
         max_size_bytes: int | None = None,
         max_duration_s: float | None = None,
-        flush_s: float = 1.0,
+        flush_s: float = FLUSH_S,
         query_calibration: bool = True,
         calib_selector: str = CALIB_SELECTOR,
         overwrite: bool = False,
@@ -312,7 +315,8 @@ class Recorder(Core):
         what = "disk full" if e.errno == 28 else (e.strerror or type(e).__name__)
         self.error = RecordingError(
             f"recording stopped: {what} writing {path} ({e}); {written} messages were "
-            f"received; what was flushed before (all but at most the last ~1 s) is readable: "
+            f"received; what was flushed before (all but at most the last "
+            f"{self._flush_ns / 1e9:g} s) is readable: "
             f"`jointflow recover {path}` makes the file whole"
         )
         if sink is not None:

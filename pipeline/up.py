@@ -39,6 +39,7 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="run just this operator (used for isolated operators' child processes)",
     )
+    parser.add_argument("--standby", action="store_true", help=argparse.SUPPRESS)
     cpus.add_argument(parser, "all", "all-but-last beside a live viewer on a small machine")
     add_bus_arguments(parser)
 
@@ -64,21 +65,35 @@ def _free_loopback_port() -> int:
         return port
 
 
-#: an isolated operator's first restart waits this long; each crash soon after
-#: a start doubles it, up to BACKOFF_MAX_S (a crash loop costs little)
+#: a child that ran HEALTHY_S was healthy: restarted at once when it dies; one
+#: that dies sooner waits BACKOFF_S, doubled at each such crash up to
+#: BACKOFF_MAX_S (a crash loop costs little)
 BACKOFF_S = 0.1
 BACKOFF_MAX_S = 5.0
-#: a child that ran this long was healthy: its next restart waits BACKOFF_S again
 HEALTHY_S = 10.0
+#: how often up looks at its children (a dead one is seen within this)
+POLL_S = 0.02
+#: a child's spare is started this long after a new process: not beside its
+#: start, which it would slow down (an estimation imports numba for seconds);
+#: half a second after a spare took over
+SPARE_AFTER_S = 10.0
 
 
 @dataclass
 class Child:
-    """An isolated operator in a process of its own, restarted with back-off."""
+    """An isolated operator in a process of its own, restarted with back-off.
+
+    A spare process waits beside it (``--standby``: imported, its core built,
+    no session yet), so that a restart is the spare opening its session, not
+    a new interpreter importing everything (~1 s on a busy machine: what a
+    killed recorder lost on top of what it had not flushed)."""
 
     name: str
     argv: list[str]
     proc: subprocess.Popen[bytes] | None = None
+    spare: subprocess.Popen[bytes] | None = None
+    #: the running one was started as a new process (not a spare that was ready)
+    fresh: bool = True
     restarts: int = 0
     next_start: float = 0.0
     backoff_s: float = BACKOFF_S
@@ -86,43 +101,59 @@ class Child:
 
     def poll(self, now: float) -> None:
         if self.proc is not None and self.proc.poll() is None:
+            wait = SPARE_AFTER_S if self.fresh else 0.5
+            if self.spare is None and now - self.history[-1] >= wait:
+                self.spare = subprocess.Popen([*self.argv, "--standby"], stdin=subprocess.PIPE)
             return
         if self.proc is not None:
+            delay = self.backoff_s
             if self.history and now - self.history[-1] >= HEALTHY_S:
-                self.backoff_s = BACKOFF_S  # it had recovered: not a crash loop
+                # it had been healthy: not a crash loop, back at once
+                delay, self.backoff_s = 0.0, BACKOFF_S
+            else:
+                self.backoff_s = min(BACKOFF_MAX_S, self.backoff_s * 2)
             log.warning(
-                "%s exited with %s; restarting in %.1f s",
-                self.name,
-                self.proc.returncode,
-                self.backoff_s,
+                "%s exited with %s; restarting in %.1f s", self.name, self.proc.returncode, delay
             )
-            self.next_start = now + self.backoff_s
-            self.backoff_s = min(BACKOFF_MAX_S, self.backoff_s * 2)
+            self.next_start = now + delay
             self.restarts += 1
             self.proc = None
         if now >= self.next_start:
-            self.proc = subprocess.Popen(self.argv)
+            spare, self.spare = self.spare, None
+            if spare is not None and spare.poll() is None and spare.stdin is not None:
+                spare.stdin.write(b"go\n")
+                spare.stdin.close()
+                self.proc, self.fresh = spare, False
+            else:
+                self.proc, self.fresh = subprocess.Popen(self.argv), True
+            if self.history:
+                how = "a new process" if self.fresh else "its spare, ready"
+                log.warning("%s restarted: pid %d, %s", self.name, self.proc.pid, how)
             self.history.append(now)
 
     def stop(self) -> None:
+        if self.spare is not None:
+            self.spare.kill()  # it holds nothing yet (no session, no file)
         if self.proc is not None and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
 
     def wait(self, timeout: float) -> None:
-        if self.proc is None:
-            return
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        for proc in (self.proc, self.spare):
+            if proc is None:
+                continue
+            try:
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 def up_main(args: argparse.Namespace) -> int:
     if args.cpus != "all":
         print(f"up: {cpus.place(args.cpus)}", file=sys.stderr)  # children inherit it
     loaded = dataflow.load(args.dataflow)
-    dataflow.validate(loaded)
+    if args.only is None:  # a child's parent did: building every core is slow
+        dataflow.validate(loaded)
     machine = loaded.machine(args.machine)
     bus = loaded.bus(args.machine)
     cli_bus = options_from_args(args)
@@ -160,17 +191,18 @@ def up_main(args: argparse.Namespace) -> int:
     Path(loaded.context(args.machine, ops[0]).state_dir if ops else ".").mkdir(
         parents=True, exist_ok=True
     )
+    cores = [(op, loaded.build(args.machine, op)) for op in local]
+    if args.standby and not sys.stdin.readline():  # ready; "go", or the parent is gone
+        return 0
     node = Node(bus)
-    for op in local:
+    for op, core in cores:
         ctx = loaded.context(args.machine, op)
-        policy = RestartPolicy(mode=op.restart)
-        core = loaded.build(args.machine, op)
         node.add(
             core,
             site=ctx.site,
             subject=ctx.subject,
             factory=functools.partial(loaded.build, args.machine, op),
-            restart=policy,
+            restart=RestartPolicy(mode=op.restart),
         )
     node.start()
     names = ", ".join(op.name for op in ops)
@@ -185,7 +217,7 @@ def up_main(args: argparse.Namespace) -> int:
                 log.error("operator(s) failed for good: %s", ", ".join(h.name for h in node.failed))
                 code = 1
                 break
-            stop.wait(0.1)
+            stop.wait(POLL_S)
     finally:
         for child in children:
             child.stop()

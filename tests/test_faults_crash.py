@@ -16,7 +16,9 @@ angle resumes, and that the main process's own operators never stopped.
 
 from __future__ import annotations
 
+import functools
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -61,12 +63,32 @@ def store_calib(path: Path, bias: float, offset: float, t_ns: int) -> None:
     os.replace(tmp, path)
 
 
-def children(pid: int) -> list[int]:
+def active_child(pid: int, log: Path) -> int:
+    """The operator's process under ``up`` (``pid``): the first child, or the
+    one ``up`` last restarted (a spare that took over keeps its argv)."""
+    restarted = re.findall(r"restarted: pid (\d+)", log.read_text())
+    if restarted:
+        return int(restarted[-1])
+    [child] = children(pid)
+    return child
+
+
+def children(pid: int, *, spares: bool = False) -> list[int]:
+    """The child processes of ``pid``: the active ones, or the spares that
+    ``up`` keeps ready beside them (``--standby``)."""
     try:
         text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
     except FileNotFoundError:
         return []
-    return [int(p) for p in text.split()]
+    out = []
+    for c in map(int, text.split()):
+        try:
+            argv = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
+        except FileNotFoundError:
+            continue
+        if (b"--standby" in argv) == spares:
+            out.append(c)
+    return out
 
 
 def test_an_isolated_operator_killed_restarts_from_the_persisted_calibration(
@@ -170,8 +192,8 @@ isolate = true
 def test_the_restart_back_off_resets_after_a_healthy_run() -> None:
     """Issue 21, item 5: five kills 12 s apart used to bring the operator back
     after 0.5, 1, 2, 4 and 5 s of back-off alone. A child that ran HEALTHY_S
-    was healthy: it restarts after BACKOFF_S again; only crashes soon after a
-    start back off further. Real child processes, killed for real; the clock
+    was healthy: it restarts at once; only crashes soon after a start back
+    off, from BACKOFF_S. Real child processes, killed for real; the clock
     handed to ``poll`` is the test's, so that 12 s pass at once."""
     from pipeline.up import BACKOFF_MAX_S, BACKOFF_S, HEALTHY_S, Child
 
@@ -189,7 +211,7 @@ def test_the_restart_back_off_resets_after_a_healthy_run() -> None:
             waits.append(child.next_start - now)
             now = child.next_start
             child.poll(now)  # started again
-        assert waits == pytest.approx([BACKOFF_S] * 5)
+        assert waits == [0.0] * 5  # healthy each time: back at once
         assert HEALTHY_S < 12.0
         crash_loop = []
         for _ in range(8):  # dies at once, again and again
@@ -201,9 +223,7 @@ def test_the_restart_back_off_resets_after_a_healthy_run() -> None:
             now = child.next_start
             child.poll(now)
         # each crash right after a start doubles the wait, up to the cap
-        assert crash_loop == pytest.approx(
-            [min(BACKOFF_MAX_S, BACKOFF_S * 2**k) for k in range(1, 9)]
-        )
+        assert crash_loop == pytest.approx([min(BACKOFF_MAX_S, BACKOFF_S * 2**k) for k in range(8)])
     finally:
         child.stop()
         child.wait(2.0)
@@ -260,3 +280,150 @@ def test_a_flag_raised_in_inertial_mode_is_in_the_file_at_once(tmp_path: Path) -
     again = SupervisorCore("sup", one_leg_session(SITE, SUBJECT), store_dir=str(tmp_path / "calib"))
     again.initial_calibration(JOINT)
     assert again.watch[JOINT].recal and again.watch[JOINT].reason == w.reason
+
+
+def test_an_isolated_recorder_killed_loses_at_most_a_second(tmp_path: Path) -> None:
+    """Issue 21, item 6: an isolated recorder under ``up`` lost 1.39 s to one
+    kill -9 (0.54 s not flushed, 0.84 s of restart). Now it flushes every
+    0.25 s, and the restart waits 0.1 s and builds only its own core: the
+    samples of a 200 Hz unit missing between the killed recorder's file
+    (recovered) and the new one's are at most a second's."""
+    from apps.recover import recover
+    from pipeline.mcap_io import iter_messages
+
+    flow = tmp_path / "flow.toml"
+    (tmp_path / "session.toml").write_text(session_toml(SITE, SUBJECT))
+    flow.write_text(f"""
+site = "{SITE}"
+subject = "{SUBJECT}"
+session = "session.toml"
+
+[machines.hub.bus]
+listen = ["tcp/127.0.0.1:{free_port()}"]
+
+[[machines.hub.operators]]
+name = "imu-u1"
+kind = "tests.test_faults_ops:swing"
+params = {{ unit = "u1", rate_hz = 200 }}
+
+[[machines.hub.operators]]
+name = "recorder"
+kind = "recorder"
+isolate = true
+params = {{ out = "rec.mcap", query_calibration = false }}
+""")
+    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115 - closed below
+    up = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    first, second = tmp_path / "rec.mcap", tmp_path / "rec-1.mcap"
+    try:
+        assert wait_for(lambda: first.exists() and first.stat().st_size > 20_000, timeout=60), (
+            tmp_path / "up.log"
+        ).read_text()
+        [child] = children(up.pid)
+        assert wait_for(lambda: children(up.pid, spares=True), timeout=30)
+        time.sleep(1.13)  # the spare ready; anywhere between two flushes
+        os.kill(child, signal.SIGKILL)
+        assert wait_for(lambda: second.exists() and second.stat().st_size > 20_000, timeout=30)
+    finally:
+        up.send_signal(signal.SIGTERM)
+        try:
+            up.wait(timeout=10)
+        finally:
+            if up.poll() is None:
+                up.kill()
+                up.wait()
+            log.close()
+    recovered = recover(first).output
+    imu = keys.imu(SITE, SUBJECT, "u1")
+
+    def seqs(path: Path) -> list[int]:
+        return [msgspec.json.decode(m.data)["seq"] for m in iter_messages(path) if m.topic == imu]
+
+    before, after = seqs(recovered), seqs(second)
+    missing = after[0] - before[-1] - 1
+    lost_s = missing / 200
+    assert before == list(range(before[0], before[-1] + 1))  # whole up to the kill
+    assert 0 <= lost_s <= 1.0, lost_s
+    print(f"recorder kill -9: {missing} samples ({lost_s:.2f} s at 200 Hz) not recorded")
+
+
+@pytest.mark.skipif(not os.environ.get("JF_FAULTS_LONG"), reason="70 s: JF_FAULTS_LONG=1 to run it")
+def test_five_kills_12_s_apart_each_back_within_a_second(tmp_path: Path) -> None:
+    """Issue 21, item 5, as it was measured: the isolated estimation killed
+    five times, 12 s apart; each time its fused angles are back within 1 s
+    (the back-off resets, and a spare that has imported everything takes
+    over)."""
+    (tmp_path / "session.toml").write_text(session_toml(SITE, SUBJECT))
+    flow = tmp_path / "flow.toml"
+    flow.write_text(f"""
+site = "{SITE}"
+subject = "{SUBJECT}"
+session = "session.toml"
+external = ["jf/{SITE}/{SUBJECT}/skeleton/*"]
+
+[machines.hub.bus]
+listen = ["tcp/127.0.0.1:{free_port()}"]
+
+[[machines.hub.operators]]
+name = "imu-u1"
+kind = "tests.test_faults_ops:swing"
+params = {{ unit = "u1", rate_hz = 200 }}
+
+[[machines.hub.operators]]
+name = "probe"
+kind = "tests.test_faults_ops:probe"
+params = {{ out = "probe.jsonl" }}
+
+[[machines.hub.operators]]
+name = "estimation"
+kind = "estimation"
+isolate = true
+""")
+    probe = tmp_path / "probe.jsonl"
+    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115 - closed below
+    up = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+
+    def fused_after(t_ns: int) -> list[int]:
+        return [
+            r["recv_ns"] for r in read_probe(probe) if r["kind"] == "fused" and r["recv_ns"] > t_ns
+        ]
+
+    back: list[float] = []
+    try:
+        assert wait_for(lambda: fused_after(0), timeout=90), (tmp_path / "up.log").read_text()
+        for _ in range(5):
+            time.sleep(12.0)
+            child = active_child(up.pid, tmp_path / "up.log")
+            t_kill = time.time_ns()
+            os.kill(child, signal.SIGKILL)
+            after = t_kill + 20_000_000
+            assert wait_for(functools.partial(fused_after, after), timeout=60)
+            back.append((min(fused_after(after)) - t_kill) / 1e9)
+    finally:
+        up.send_signal(signal.SIGTERM)
+        try:
+            t_term = time.monotonic()
+            up.wait(timeout=10)
+            stop_s = time.monotonic() - t_term
+        finally:
+            if up.poll() is None:
+                up.kill()
+                up.wait()
+            log.close()
+    print(
+        "five kills 12 s apart, fused angles back after "
+        + ", ".join(f"{b:.2f}" for b in back)
+        + " s"
+    )
+    print(f"up stopped {stop_s:.2f} s after SIGTERM")
+    assert all(b <= 1.0 for b in back), back

@@ -110,3 +110,23 @@ def test_backwards_is_measured_from_the_last_accepted_sample(rig: Rig) -> None:
     rig.settle()
     assert rig.est.bad == {"time went backwards": 1, "time jumped ahead": 1, "duplicate time": 1}
     rig.all_good_fused()
+
+
+def test_a_frame_older_than_the_camera_timeout_is_counted_not_dropped_silently() -> None:
+    """Issue 21, item 8: a skeleton frame that arrives after the camera's
+    timeout (220 ms) has passed for it is not fused; it is counted."""
+    from operators.estimation import EstimationCore
+    from pipeline import keys
+    from tests.test_faults_input import SITE, SUBJECT, T0, leg_frame
+    from tests.test_faults_ops import one_leg_session
+
+    core = EstimationCore("estimation", one_leg_session(SITE, SUBJECT), persist=False)
+    imu, skel = keys.imu(SITE, SUBJECT, "u1"), keys.skeleton(SITE, SUBJECT, "kinect")
+    for k in range(300):  # 3 s at 100 Hz, a frame every 30 ms for the first 2 s
+        t = T0 + k * PERIOD_NS
+        list(core.step(imu, swing_sample(t, k, "u1", k * 0.01, amp=0.0), 0))
+        if k % 3 == 0 and k < 200:
+            list(core.step(skel, leg_frame(t, k, 0.0), 0))
+    assert core.rejected["camera_too_old"] == 0
+    list(core.step(skel, leg_frame(T0 + 250 * PERIOD_NS, 999, 0.0), 0))  # 0.5 s old
+    assert core.rejected["camera_too_old"] == 1
