@@ -65,10 +65,6 @@ class JointSpec:
     plane: str
     side: str
 
-    def combine(self, phi_p: float, phi_d: float) -> float:
-        """θ from the two segment inclinations (docs/contract.md §1)."""
-        return self.c_p * phi_p + self.c_d * phi_d + self.c_0
-
 
 def unit_axes(session: Session, alpha: float | None = None) -> dict[str, Axes]:
     out = {}

@@ -81,6 +81,12 @@ def inclinations(
     return out
 
 
+def _combined(spec: JointSpec, relative: float) -> float:
+    """The joint from the camera's angle φ_d − φ_p (or φ_d against the
+    vertical): method.joint_combination with c_p = −c_d, so φ_p counts as 0."""
+    return float(method.joint_combination(spec.c_p, 0.0, spec.c_d, relative, spec.c_0))
+
+
 def _signed(p1: V, p2: V, normal: V) -> float | None:
     """method.signed_in_plane of one pair (None: a vector without length)."""
     out = np.empty(1)
@@ -163,7 +169,7 @@ def joint_angle(spec: JointSpec, joints: dict[str, V], plane: Plane | None) -> C
         th = _signed(_scale(plane.up, -1.0), pd, normal)
         if th is None:
             return "zero_length"
-        return CameraAngle(spec.c_d * th + spec.c_0, lengths)
+        return CameraAngle(_combined(spec, th), lengths)
     pp = segment_vector(joints, spec.proximal_segment)
     if pp is None:
         return "missing_joint"
@@ -174,7 +180,7 @@ def joint_angle(spec: JointSpec, joints: dict[str, V], plane: Plane | None) -> C
     th = _signed(pp, pd, normal)  # φ_d − φ_p
     if th is None:
         return "zero_length"
-    return CameraAngle(spec.c_d * th + spec.c_0, lengths)
+    return CameraAngle(_combined(spec, th), lengths)
 
 
 def shares_point(spec: JointSpec) -> bool:
