@@ -27,6 +27,11 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/pytest -q
 
+# The fast tier (pure functions and in-memory buses, nothing marked slow);
+# tiers are unit, bus, procs and netns (tests/conftest.py): pytest -m TIER.
+test-fast: $(STAMP)
+	$(BIN)/pytest -q -m "(unit or bus) and not slow"
+
 # Refresh the lock to the newest versions pyproject.toml allows, then prove them.
 lock: $(STAMP)
 	$(BIN)/uv lock --upgrade

@@ -55,3 +55,42 @@ def shared_data() -> Path:
             "(docs/datasets.md says where to download them)"
         )
     return SHARED_DATA
+
+
+# -- tiers ---------------------------------------------------------------------------------
+# Every test is in one tier, found from what its module touches, so that a new
+# test module needs no table entry (README, "Tests"):
+#   unit   pure functions and cores on signals and files (no zenoh, no processes)
+#   bus    operators on isolated in-memory zenoh sessions
+#   procs  real subprocesses: routers, drivers, the CLI, over 127.0.0.1
+#   netns  network namespaces (root)
+# ``pytest -m "unit or bus" -m "not slow"`` (make test-fast) is the fast tier.
+TIERS = ("unit", "bus", "procs", "netns")
+_PROCS = ("subprocess", "Popen", "sys.executable", "tests.zenoh_router", "tests.zenoh_deploy")
+_BUS = ("zenoh.open", "isolated_config", "pipeline.adapter", "pipeline.bus", "zenoh.Session")
+_tier_of_file: dict[str, str] = {}
+
+
+def tier_of(path: Path) -> str:
+    """The tier of a test module, from its source: the heaviest thing it uses."""
+    key = str(path)
+    if key not in _tier_of_file:
+        text = path.read_text(encoding="utf-8")
+        if "netns" in path.name or "pytest.mark.netns" in text:
+            tier = "netns"
+        elif any(s in text for s in _PROCS):
+            tier = "procs"
+        elif any(s in text for s in _BUS):
+            tier = "bus"
+        else:
+            tier = "unit"
+        _tier_of_file[key] = tier
+    return _tier_of_file[key]
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        tier = tier_of(Path(str(item.fspath)))
+        if tier == "unit" and "session" in getattr(item, "fixturenames", ()):
+            tier = "bus"
+        item.add_marker(getattr(pytest.mark, tier))
