@@ -73,7 +73,7 @@ PUMP_BATCH = 4096
 #: under a flood, one wake-up (a GIL hand-off) per message cost the process
 #: more than the messages themselves
 PUMP_NAP_AT = 32
-PUMP_NAP_S = 0.001
+PUMP_NAP_S = 0.004
 #: a ``monotonic`` input refuses a message stamped further than this past the
 #: receive clock (machines are kept within milliseconds; a clock stepped or
 #: set this far ahead is a fault, reported by the clock operator)
@@ -86,9 +86,11 @@ MAX_JUMP_NS = 1_000_000_000
 #: given), never above MAX_RATE_HZ; a burst of RATE_BURST_S at that rate passes
 #: (what arrives together after a stall)
 LEARN_NS = 4_000_000_000
-RATE_FACTOR = 4.0
+RATE_FACTOR = 2.0
 MAX_RATE_HZ = 4000.0
 MIN_RATE_HZ = 100.0
+ADAPT_NS = 2_000_000_000
+ADAPT_MAX = 4.0
 RATE_BURST_S = 0.5
 #: keys an input follows (rates, times, newest-wins slots): more are refused
 MAX_KEYS = 512
@@ -823,10 +825,12 @@ class _KeyRate:
     times the configured rate; without one, MAX_RATE_HZ (a plausible IMU) while
     the key's rate is learned (over its first LEARN_NS: the median of its busy
     half seconds), then RATE_FACTOR times that, never below MIN_RATE_HZ (a
-    camera that starts slowly, a calibration at 1 Hz: never held below it)."""
+    camera that starts slowly, a calibration at 1 Hz: never held below it).
+    A learned limit rises to RATE_FACTOR times what the key offers over
+    ADAPT_NS when that is over 3/4 of it and not over ADAPT_MAX times it."""
 
-    __slots__ = ("counts", "first_ns", "last_ns", "learning", "limit_hz", "passed", "shed",
-                 "tokens", "window", "window_ns")  # fmt: skip
+    __slots__ = ("adapts", "counts", "first_ns", "last_ns", "learning", "limit_hz", "offered",
+                 "passed", "shed", "tokens", "window", "window_ns")  # fmt: skip
 
     def __init__(self, now_ns: int, rate_hz: float | None, *, since_ns: int | None = None) -> None:
         """``since_ns``: the key's first messages may have waited since then
@@ -836,8 +840,9 @@ class _KeyRate:
         self.learning = rate_hz is None
         self.limit_hz = MAX_RATE_HZ if rate_hz is None else RATE_FACTOR * rate_hz
         self.tokens = self.limit_hz * RATE_BURST_S
-        self.passed = self.shed = self.window = 0
+        self.passed = self.shed = self.window = self.offered = 0
         self.counts: list[int] = []  # messages per half second while learning
+        self.adapts = rate_hz is None  # a learned limit may rise (``take``)
 
     def take(self, now_ns: int) -> bool:
         if now_ns > self.last_ns:
@@ -860,6 +865,17 @@ class _KeyRate:
                 self.limit_hz = min(MAX_RATE_HZ, max(RATE_FACTOR * learned_hz, MIN_RATE_HZ))
                 self.tokens = min(self.tokens, self.limit_hz * RATE_BURST_S)
                 self.learning = False
+                self.window, self.window_ns = 0, now_ns
+        elif self.adapts:
+            # a key that came slowly at first (an output once its filter is
+            # ready) and now offers more than 3/4 of its limit, but less than
+            # ADAPT_MAX times it (a flood is far more), has a new rate
+            self.offered += 1
+            if now_ns - self.window_ns >= ADAPT_NS:
+                offered_hz = self.offered * 1e9 / (now_ns - self.window_ns)
+                if 0.75 * self.limit_hz < offered_hz <= ADAPT_MAX * self.limit_hz:
+                    self.limit_hz = min(MAX_RATE_HZ, RATE_FACTOR * offered_hz)
+                self.offered, self.window_ns = 0, now_ns
         if self.tokens >= 1.0:
             self.tokens -= 1.0
             self.passed += 1

@@ -265,3 +265,26 @@ def test_the_learned_rate_holds_a_flood_and_passes_bursts_pauses_and_bunching() 
     assert quiet.limit_hz == MIN_RATE_HZ
     configured = _KeyRate(0, 100.0)
     assert not configured.learning and math.isclose(configured.limit_hz, RATE_FACTOR * 100.0)
+
+
+def test_a_key_that_starts_slowly_is_not_held_to_its_first_rate() -> None:
+    """An estimation output comes at 20 Hz while the filter starts, then at
+    134 Hz (one per sample): its limit rises with it and it loses at most
+    what came in the first ADAPT_NS; a flood on it later does not raise it."""
+    from pipeline.adapter import ADAPT_NS
+
+    slow = [k * 50_000_000 for k in range(round(LEARN_NS / 50_000_000) + 2)]
+    rate = _KeyRate(0, None)
+    feed(rate, slow)
+    assert rate.limit_hz == MIN_RATE_HZ
+    period = round(1e9 / 134)
+    t0 = slow[-1] + period
+    fast = [t0 + k * period for k in range(134 * 10)]  # 10 s at 134 Hz
+    feed(rate, fast)
+    assert rate.limit_hz >= RATE_FACTOR * 134 * 0.9
+    lost_in_first = rate.shed
+    assert lost_in_first <= (134 - MIN_RATE_HZ) * ADAPT_NS * 1e-9 + 1
+    limit = rate.limit_hz
+    t1 = fast[-1] + period
+    feed(rate, [t1 + k * 50_000 for k in range(60_000)])  # 3 s at 20 kHz
+    assert rate.limit_hz == limit
