@@ -74,8 +74,10 @@ from numpy.typing import NDArray
 
 from operators import method as m
 from operators.accel_angle import InclinationSource, load_session, segment_angles
+from operators.hinge import CentreFit, Hinge, HingeFit, HingeJoint, HingeParams
 from operators.joints import JointSpec, joint_specs, unit_axes
 from operators.kalman import CALIBRATING, MODES, JointFilter
+from operators.orientation import FrontParams, FrontSource
 from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -104,6 +106,8 @@ _first = itemgetter(0)
 _chain = chain.from_iterable
 #: the proximal inputs of a joint whose proximal segment has no unit
 _NO_UNIT = np.zeros(3)
+#: a hinge's coefficients: its inputs are the joint's angle, variance and rate
+_HINGE_COEF = np.array([0.0, 1.0, 0.0])
 
 
 class _Joint:
@@ -120,6 +124,8 @@ class _Joint:
         "filt",
         "g_f",
         "g_t",
+        "hinge",
+        "hinge_rows",
         "keys",
         "mode",
         "name",
@@ -157,17 +163,30 @@ class _Joint:
         self.ready_from = 0
         self.runs: list[tuple[int, int]] = []
         self.calib_out: list[CalibState] = []
+        #: ``[filter] method = "vqf"``, a knee or an ankle: its hinge, and the
+        #: hinge's inputs (θ_a, r, rate) of the message being stepped
+        self.hinge: HingeJoint | None = None
+        self.hinge_rows = _NO_UNIT.reshape(1, 3)
 
 
 class _Unit:
     """Per unit: its inputs' source (Eq. 3-5), its latest inputs, its joints,
     the swap-check ring."""
 
-    __slots__ = ("g_f", "g_t", "joints", "latest", "one", "pending", "ring", "source", "t_last")
+    __slots__ = (
+        "axes_fits", "axes_from", "g_f", "g_t", "hinges", "joints", "latest", "one", "pending",
+        "ring", "source", "t_last",
+    )  # fmt: skip
 
     def __init__(self, source: InclinationSource, swap_check: bool) -> None:
         self.source = source
         self.joints: list[_Joint] = []
+        #: the hinges this unit is the proximal unit of
+        self.hinges: list[HingeJoint] = []
+        #: the hinge (and the unit's role in it) its axes come from when they are
+        #: found from data (``[filter] method = "vqf"``), and that hinge's fits
+        self.axes_from: tuple[HingeJoint, str] | None = None
+        self.axes_fits = -1
         self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
         #: the last sample's φ, r, ω (method.PHI, VAR, RATE): what its joints hold
         self.latest = np.zeros(3)
@@ -243,6 +262,13 @@ class EstimationCore(Core):
             f"{name}.supervisor", session, store_dir=store_dir, persist=persist
         )
         sources: dict[str, InclinationSource] = dict(segment_angles(session))
+        vqf = f.method == "vqf"
+        if vqf:
+            params = FrontParams(tau_acc_s=f.front_tau_acc_s, r_rad2=f.r_front)
+            sources = {
+                u: FrontSource(ax.v_along, ax.v_normal, ax.v_rot, params)
+                for u, ax in unit_axes(session).items()
+            }
         self._units = {u: _Unit(sources[u], v.swap_check) for u in unit_axes(session)}
         self.joints: dict[str, _Joint] = {}
         for jn, spec in joint_specs(session).items():
@@ -263,6 +289,8 @@ class EstimationCore(Core):
             j.proximal = self._units[spec.proximal] if spec.proximal else None
             self.joints[jn] = j
             self._units[spec.distal].joints.append(j)
+        if vqf:
+            self._hinges(session)
         self.now_ns = 0
         self.init = v.init
         self.held = v.calibration == "none"
@@ -423,10 +451,27 @@ class EstimationCore(Core):
     # --- IMU ----------------------------------------------------------------
 
     def _initialise(
-        self, j: _Joint, t_ns: int, theta: float, p_theta: float, *, camera: bool = False
+        self,
+        j: _Joint,
+        t_ns: int,
+        theta: float,
+        p_theta: float,
+        *,
+        camera: bool = False,
+        accel: tuple[float, float] | None = None,
     ) -> None:
         c = self.sup.initial_calibration(j.name)
         _, p_b, p_e = self._p0
+        if j.hinge is not None:  # the hinge's zero is this session's data's: e_θ from θ_a
+            a = j.filt.accel_at(t_ns) if accel is None else accel
+            if a is None:
+                a = self._accel_now(j)
+            b = c.gyro_bias_rad_s if c is not None else 0.0
+            p_b = c.gyro_bias_var if c is not None else p_b
+            e, p_e = (theta - a[0], p_theta + a[1]) if a is not None else (0.0, p_e)
+            j.filt.initialise(t_ns, theta=theta, p_theta=p_theta, b=b, p_b=p_b, e=e, p_e=p_e)
+            self._refresh_modes()
+            return
         if c is not None:
             b, e, p_b, p_e = (
                 c.gyro_bias_rad_s,
@@ -449,6 +494,8 @@ class EstimationCore(Core):
 
     def _accel_now(self, j: _Joint) -> tuple[float, float] | None:
         """(θ_a, r) of the joint from its units' latest samples."""
+        if j.hinge is not None:
+            return j.hinge.last
         d = self._units[j.spec.distal]
         p = j.proximal
         if d.t_last < 0 or (p is not None and p.t_last < 0):
@@ -527,13 +574,16 @@ class EstimationCore(Core):
         inputs (φ, r, ω per sample), then, in runs of one mode (the camera's
         timeout may pass within), each joint it is the distal unit of. Returns
         the joints stepped (their rows: ``_Joint.rows``)."""
+        axes_known = self._unit_axes(u)
         inputs = u.source.inputs(ts, acc, gyr)
         n = len(times)
+        for h in u.hinges:
+            h.proximal(ts, acc, gyr)
         t_first, t_last = times[0], times[n - 1]
         # the unit's latest row: a view, valid until the unit's next samples (when
         # the source reuses its array the view follows it, as the latest should)
         u.latest = inputs[n - 1]
-        if u.ring is not None:
+        if u.ring is not None and axes_known:
             if n < _PENDING:  # Eq. 2 in one go every _PENDING samples
                 u.pending[0].extend(times)
                 u.pending[1].extend(inputs[:, m.RATE].tolist())
@@ -547,6 +597,12 @@ class EstimationCore(Core):
             if j.proximal is not None and j.proximal.t_last < 0:
                 self.rejected["no_proximal_yet"] += n  # it steps once its proximal unit has
                 continue
+            if j.hinge is not None:
+                rows = j.hinge.distal(ts, acc, gyr)
+                if rows is None:
+                    self.rejected["hinge_not_found_yet"] += n
+                    continue
+                j.hinge_rows = rows
             j.rows = j.rows_one if n == 1 else np.empty((n, m.NROW))
             j.ready_from = n
             j.runs.clear()
@@ -572,6 +628,48 @@ class EstimationCore(Core):
             i = k
         return stepped
 
+    def _hinges(self, s: Session) -> None:
+        """Each knee's and ankle's hinge (knees first: an ankle's sign may come
+        from its knee), and which hinge gives each unit its axes: the one it is
+        the distal unit of, else the one it is the proximal unit of."""
+        order = sorted(self.joints.values(), key=lambda j: j.spec.kind != "knee")
+        knees: dict[str, HingeJoint] = {}  # by the knee's distal unit
+        for j in order:
+            spec = j.spec
+            if spec.kind not in ("knee", "ankle") or not spec.proximal:
+                continue
+            j.hinge = _hinge(spec, s, knees.get(spec.proximal) if spec.kind == "ankle" else None)
+            if spec.kind == "knee":
+                knees[spec.distal] = j.hinge
+            self._units[spec.proximal].hinges.append(j.hinge)
+        for j in order:
+            if j.hinge is not None:
+                self._units[j.spec.distal].axes_from = (j.hinge, "distal")
+        for j in order:
+            u = self._units[j.spec.proximal] if j.hinge is not None else None
+            if u is not None and u.axes_from is None and j.hinge is not None:
+                u.axes_from = (j.hinge, "proximal")
+
+    def _unit_axes(self, u: _Unit) -> bool:
+        """A unit whose axes come from a hinge takes them when it is found or
+        refined (its swap-check integral starts again); False while unknown."""
+        if u.axes_from is None:
+            return True
+        h, role = u.axes_from
+        if h.fits != u.axes_fits:
+            axes = h.unit_axes(role)
+            if axes is None:
+                return False
+            assert isinstance(u.source, FrontSource)
+            u.source.set_axes(*axes)
+            u.axes_fits = h.fits
+            if u.ring is not None:
+                u.integrate()
+                u.ring.clear()
+                u.g_f[:] = 0.0
+                u.g_t[0] = -1
+        return True
+
     def _joint_run(
         self, j: _Joint, ts: NDArray[np.int64], times: list[int], inputs: Rows, lo: int, hi: int
     ) -> None:
@@ -579,14 +677,23 @@ class EstimationCore(Core):
         initialisation from the resting pose if due, then the compiled scan
         (method.joint_steps) in runs that end at the supervisor's bookkeeping."""
         f = j.filt
+        proximal, coef = _NO_UNIT if j.proximal is None else j.proximal.latest, j.coef
+        if j.hinge is not None:  # the hinge's inputs: the joint's θ_a, r and rate
+            inputs, proximal, coef = j.hinge_rows, _NO_UNIT, _HINGE_COEF
         if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
-            self._initialise(j, times[lo], j.spec.rest_rad, self._p0[0])
+            if j.hinge is not None:
+                # the rest pose is the hinge's first samples, where θ_a = c_0 (each
+                # unit's along axis is its gravity there): e_θ = rest − c_0, θ from θ_a now
+                a = (float(inputs[lo, m.PHI]), float(inputs[lo, m.VAR]))
+                e = j.spec.rest_rad - j.spec.c_0
+                self._initialise(j, times[lo], a[0] + e, self._p0[0] + a[1], accel=a)
+            else:
+                self._initialise(j, times[lo], j.spec.rest_rad, self._p0[0])
         ready = f.ready
         if ready and j.ready_from > lo:
             j.ready_from = lo
         if not j.runs or j.runs[-1][1] != j.mode:
             j.runs.append((lo, j.mode))
-        proximal = _NO_UNIT if j.proximal is None else j.proximal.latest
         while lo < hi:
             e = hi
             if ready and hi - lo > 1:  # up to the first sample at or after the bookkeeping
@@ -595,7 +702,7 @@ class EstimationCore(Core):
             while done < e:  # the scan stops early when the filter's history is full
                 done = m.joint_steps(
                     f.vec, f.ints, f.h_i, f.h_f, f.q, f.history_ns, ts, inputs, done, e,
-                    proximal, j.coef, j.g_f, j.g_t, j.rows,
+                    proximal, coef, j.g_f, j.g_t, j.rows,
                 )  # fmt: skip
                 if done < e:
                     f.grow(e - done)
@@ -670,6 +777,9 @@ class EstimationCore(Core):
                 late = self.now_ns - t > self._timeout_ns
                 self.rejected["camera_too_old" if late else "camera_absent"] += 1
                 continue
+            if j.hinge is not None and not j.hinge.ready:  # nothing to calibrate yet
+                self.rejected["hinge_not_found_yet"] += 1
+                continue
             f = j.filt
             w = self.sup.watch[j.name]
             if self.held:
@@ -721,6 +831,7 @@ class EstimationCore(Core):
                     "due": j.due_ns,
                     "filt": j.filt.snapshot(),
                     "gyro": [*j.g_f.tolist(), int(j.g_t[0])],
+                    "hinge": None if j.hinge is None else j.hinge.snapshot(),
                 }
                 for n, j in self.joints.items()
             },
@@ -729,6 +840,10 @@ class EstimationCore(Core):
                     "integral": [*u.g_f.tolist(), int(u.g_t[0])],
                     "ring": [list(e) for e in (u.ring or ())],
                     "t_last": u.t_last,
+                    "front": u.source.front.snapshot()
+                    if isinstance(u.source, FrontSource)
+                    else None,
+                    "axes_fits": u.axes_fits,
                 }
                 for n, u in self._units.items()
             },
@@ -748,6 +863,8 @@ class EstimationCore(Core):
             j.calibrated = bool(jd["calibrated"])
             j.due_ns = int(jd["due"])
             j.filt.restore(jd["filt"])
+            if j.hinge is not None and jd.get("hinge") is not None:
+                j.hinge.restore(jd["hinge"])
             theta, rate, t = jd["gyro"]
             j.g_f[:] = (theta, rate)
             j.g_t[0] = t
@@ -757,6 +874,9 @@ class EstimationCore(Core):
             u.g_f[:] = (theta, rate)
             u.g_t[0] = t
             u.t_last = int(ud["t_last"])
+            if isinstance(u.source, FrontSource) and ud.get("front") is not None:
+                u.source.front.restore(ud["front"])
+                u.axes_fits = -1  # the axes again from the restored hinge
             u.pending[0].clear()
             u.pending[1].clear()
             if u.ring is not None:
@@ -776,6 +896,26 @@ def camera_angle(t_ns: int, v: Verdict) -> JointAngle | None:
     if v.reason in ("missing_joint", "zero_length"):
         return None
     return JointAngle(t_ns, v.joint, "camera", v.theta, v.r or 0.0)
+
+
+def _hinge(spec: JointSpec, s: Session, link: HingeJoint | None) -> HingeJoint:
+    """A knee's or an ankle's hinge: the session's, else found from the data
+    (``link``: an ankle's knee, for the sign of its axes)."""
+    f, j = s.filter, s.joints[spec.name]
+    fit = None
+    if j.hinge_proximal is not None and j.hinge_distal is not None:
+        assert j.centre_proximal_m is not None and j.centre_distal_m is not None
+        fit = Hinge(
+            axes=HingeFit(np.array(j.hinge_proximal), np.array(j.hinge_distal), 0.0, 0.0, 0),
+            centres=CentreFit(np.array(j.centre_proximal_m), np.array(j.centre_distal_m), 0.0, 0),
+        )
+    params = HingeParams(
+        learn_s=f.hinge_learn_s, refit_s=f.hinge_refit_s, g=f.gravity_m_s2, r=f.r_accel,
+        lam=f.lambda_, beta=f.beta,
+    )  # fmt: skip
+    h = HingeJoint(spec.kind, spec.c_p, spec.c_d, spec.c_0, params, fit, link=link)
+    h.rest_rad = spec.rest_rad
+    return h
 
 
 class Params(msgspec.Struct, forbid_unknown_fields=True):

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
@@ -57,6 +58,10 @@ import numpy.typing as npt
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
+#: a joint's angle stays within this (deg): a knee bends one way only
+RANGE_DEG = {"knee": (-15.0, 150.0), "ankle": (-50.0, 40.0)}
+#: a foot's inclination standing (its distal direction, heel → toe, is horizontal)
+STANDING_RAD = math.pi / 2
 #: w_g / w_a, Olsson et al. 2020's default weighting of the two residuals
 W0 = 50.0
 #: samples a fit uses at most (the most moving ones, spread over the window)
@@ -438,3 +443,315 @@ def unit_frame(along: F64, axis: F64) -> F64:
     j = _unit(axis)
     a = along_perpendicular(along, j)
     return np.stack([a, np.cross(a, j), j])
+
+
+@dataclass(frozen=True)
+class HingeParams:
+    """How the estimation learns and measures a hinge. ``learn_s``: seconds of
+    the distal unit's samples before the first fit; ``refit_s``: refined
+    after every so many more; ``window_s``: the fit's window (the latest);
+    ``tau_s``: the causal ω̇'s low-pass; ``g``, ``r``, ``lam``, ``beta``:
+    |g| and Eq. 4's r, λ, β for the variance."""
+
+    learn_s: float = 10.0
+    refit_s: float = 30.0
+    window_s: float = 60.0
+    tau_s: float = 0.005
+    g: float = G_STANDARD
+    r: float = 4e-3
+    lam: float = 1e6
+    beta: float = 20.0
+
+
+class _Derivative:
+    """A unit's causal ω̇ across batches: the backward difference over the real
+    interval, low-passed with ``tau_s`` (``angular_acceleration``, streaming)."""
+
+    __slots__ = ("lp", "t", "tau_s", "w")
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = tau_s
+        self.t = -1
+        self.w = np.zeros(3)
+        self.lp = np.zeros(3)
+
+    def columns(self, ts: I64, gyr: F64) -> F64:
+        out = np.empty_like(gyr)
+        for i in range(len(ts)):
+            t = int(ts[i])
+            if self.t >= 0:
+                dt = max((t - self.t) * 1e-9, 1e-6)
+                k = dt / (self.tau_s + dt) if self.tau_s > 0 else 1.0
+                self.lp = self.lp + k * ((gyr[i] - self.w) / dt - self.lp)
+            self.t, self.w = t, np.array(gyr[i], dtype=float)
+            out[i] = self.lp
+        return out
+
+
+class _Window:
+    """A unit's latest samples (t, acc, gyr), ``window_s`` long, for a fit: rows
+    appended in place (the arrays grown by doubling), the oldest dropped by
+    moving the start."""
+
+    __slots__ = ("_t", "lo", "n", "rows", "window_ns")
+
+    def __init__(self, window_s: float) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self._t = np.zeros(256, dtype=np.int64)
+        self.rows = np.zeros((256, 6))  # acc, gyr
+        self.lo = self.n = 0
+
+    def add(self, ts: I64, acc: F64, gyr: F64) -> None:
+        k = len(ts)
+        if self.n + k > len(self._t):
+            live = self.n - self.lo
+            size = max(256, 2 * (live + k))
+            t, rows = np.zeros(size, dtype=np.int64), np.zeros((size, 6))
+            t[:live], rows[:live] = self._t[self.lo : self.n], self.rows[self.lo : self.n]
+            self._t, self.rows, self.n, self.lo = t, rows, live, 0
+        self._t[self.n : self.n + k] = ts
+        self.rows[self.n : self.n + k, :3] = acc
+        self.rows[self.n : self.n + k, 3:] = gyr
+        self.n += k
+        oldest = int(self._t[self.n - 1]) - self.window_ns
+        self.lo += int(np.searchsorted(self._t[self.lo : self.n], oldest, "right"))
+
+    @property
+    def t(self) -> I64:
+        return self._t[self.lo : self.n]
+
+    @property
+    def acc(self) -> F64:
+        return self.rows[self.lo : self.n, :3]
+
+    @property
+    def gyr(self) -> F64:
+        return self.rows[self.lo : self.n, 3:]
+
+
+class HingeJoint:
+    """One knee or ankle in the estimation (the module docstring's measurement):
+    the proximal unit's latest sample held, each distal sample's θ_a, variance
+    and rate. The hinge is the session's when given, else found from the
+    session's first ``learn_s`` seconds and refined every ``refit_s`` (at the
+    start of a distal batch). Each unit's along axis ⟂ j is its first
+    sample's gravity direction (the rest pose; the filter's e_θ, set at the
+    initialisation, takes the zero)."""
+
+    def __init__(
+        self,
+        kind: str,
+        c_p: float,
+        c_d: float,
+        c_0: float,
+        params: HingeParams,
+        fit: Hinge | None,
+        *,
+        link: HingeJoint | None = None,
+    ) -> None:
+        self.kind = kind
+        self.rest_rad = 0.0  # the joint's angle at rest (the first samples)
+        self.c_p, self.c_d, self.c_0 = c_p, c_d, c_0
+        self.params = params
+        self.fit = fit
+        self.given = fit is not None
+        #: an ankle's knee (the shank is its proximal unit and the knee's distal)
+        self.link = link
+        self.up_p: F64 | None = None
+        self.up_d: F64 | None = None
+        self.frames: tuple[F64, F64] | None = None
+        self._dp, self._dd = _Derivative(params.tau_s), _Derivative(params.tau_s)
+        #: the proximal's latest sample: acc, gyr, ω̇ (None before its first)
+        self.held: tuple[F64, F64, F64] | None = None
+        self._win_p, self._win_d = _Window(params.window_s), _Window(params.window_s)
+        self.next_fit_ns = -1  # the distal time at which the next fit is due (-1: not started)
+        self.fits = 0
+        #: (θ_a, r) of the latest distal sample measured (None before)
+        self.last: tuple[float, float] | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.fit is not None and self.frames is not None and self.held is not None
+
+    def proximal(self, ts: I64, acc: Any, gyr: Any) -> None:
+        """The proximal unit's samples (arrays, or tuples of 3-tuples as a
+        message holds them): the latest held, ω̇ kept, the window fed."""
+        acc, gyr = np.asarray(acc, dtype=np.float64), np.asarray(gyr, dtype=np.float64)
+        if self.up_p is None:
+            self.up_p = np.array(acc[0], dtype=float)
+        dw = self._dp.columns(ts, gyr)
+        n = len(ts) - 1
+        self.held = (np.array(acc[n], dtype=float), np.array(gyr[n], dtype=float), dw[n].copy())
+        if not self.given:
+            self._win_p.add(ts, acc, gyr)
+
+    def _refit(self, t_ns: int) -> None:
+        p, d = self._win_p, self._win_d
+        inside = (d.t >= p.t[0]) & (d.t <= p.t[-1]) if len(p.t) else d.t < 0
+        t = d.t[inside]
+        if len(t) < 50:
+            return
+
+        def at(x: F64) -> F64:
+            return np.stack([np.interp(t, p.t, x[:, k]) for k in range(3)], axis=1)
+
+        gyr_p, acc_p, gyr_d, acc_d = at(p.gyr), at(p.acc), d.gyr[inside], d.acc[inside]
+        try:
+            fit = fit_hinge(t, gyr_p, acc_p, gyr_d, acc_d, start=self.fit, rounds=1)
+        except (ValueError, np.linalg.LinAlgError):
+            return  # too little motion yet: try again at the next refit
+        self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        self.fits += 1
+        self._frames()
+
+    def _signed(self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64) -> Hinge:
+        """The fit with the common sign of its axes that makes flexion positive
+        (docs/contract.md §1.3): as the previous fit's; an ankle's as its knee's
+        axis in the shank; else the sign that keeps more of the window's angle
+        within the joint's range (``RANGE_DEG``: a knee bends one way only)."""
+        j_p = fit.axes.axis_p
+        if self.fit is not None:
+            s = float(j_p @ self.fit.axes.axis_p)
+        elif self.link is not None and self.link.fit is not None:
+            s = float(j_p @ self.link.fit.axes.axis_d)
+        else:
+            assert self.up_p is not None and self.up_d is not None
+            lo, hi = np.radians(RANGE_DEG[self.kind])
+            th = np.empty(len(t))
+            r, w = np.empty(len(t)), np.empty(len(t))
+            hinge_columns(
+                acc_p, gyr_p, angular_acceleration(t, gyr_p, central=True),
+                acc_d, gyr_d, angular_acceleration(t, gyr_d, central=True),
+                unit_frame(self.up_p, j_p), unit_frame(self.up_d, fit.axes.axis_d),
+                fit.centres.centre_p, fit.centres.centre_d, self.c_p, self.c_d, 0.0,
+                self.params.g, 1.0, 0.0, 0.0, th, r, w,
+            )  # fmt: skip
+            # at rest θ_a − c_0 = 0 and θ = the joint's rest angle; flipping the
+            # axes flips θ − rest
+            d = np.remainder(th + math.pi, 2 * math.pi) - math.pi
+            rest = self.rest_rad
+
+            def inside(sign: float) -> float:
+                return float(np.mean((rest + sign * d >= lo) & (rest + sign * d <= hi)))
+
+            s = inside(1.0) - inside(-1.0)
+        if s >= 0:
+            return fit
+        ax = fit.axes
+        return Hinge(
+            axes=HingeFit(
+                -ax.axis_p, -ax.axis_d, ax.gyro_residual_rad_s, ax.accel_residual_m_s2, ax.samples
+            ),
+            centres=fit.centres,
+        )
+
+    def unit_axes(self, role: str) -> tuple[F64, F64, F64] | None:
+        """(along, normal, rotation) of the proximal or distal unit from the
+        hinge: rotation = its axis, along = the unit's first gravity direction
+        ⟂ it, turned to the segment's standing inclination (``STANDING_RAD``;
+        0 but for a foot), normal = along × rotation."""
+        if self.fit is None:
+            return None
+        up, axis = (
+            (self.up_p, self.fit.axes.axis_p) if role == "proximal" else
+            (self.up_d, self.fit.axes.axis_d)
+        )  # fmt: skip
+        if up is None:
+            return None
+        standing = STANDING_RAD if (role == "distal" and self.kind == "ankle") else 0.0
+        b = along_perpendicular(up, axis)
+        c = np.cross(b, axis)
+        along = math.cos(standing) * b - math.sin(standing) * c
+        return along, np.cross(along, axis), axis
+
+    def _frames(self) -> None:
+        if self.fit is not None and self.up_p is not None and self.up_d is not None:
+            self.frames = (
+                unit_frame(self.up_p, self.fit.axes.axis_p),
+                unit_frame(self.up_d, self.fit.axes.axis_d),
+            )
+
+    def distal(self, ts: I64, acc: Any, gyr: Any) -> F64 | None:
+        """θ_a, its variance and the rate of each distal sample (a row each, as a
+        unit's inputs: method.PHI, VAR, RATE), or None while the hinge is not
+        found yet (or the proximal has given no sample)."""
+        acc, gyr = np.asarray(acc, dtype=np.float64), np.asarray(gyr, dtype=np.float64)
+        t0 = int(ts[0])
+        if self.up_d is None:
+            self.up_d = np.array(acc[0], dtype=float)
+            self.next_fit_ns = t0 + int(self.params.learn_s * 1e9)
+            self._frames()
+        # an ankle waits for its knee (its axes' sign is the knee's)
+        waiting = self.link is not None and self.link.fit is None
+        if not self.given and self.held is not None and t0 >= self.next_fit_ns >= 0 and not waiting:
+            self._refit(t0)
+            self.next_fit_ns = t0 + int(self.params.refit_s * 1e9)
+        dw = self._dd.columns(ts, gyr)
+        if not self.given:
+            self._win_d.add(ts, acc, gyr)
+        if not self.ready:
+            return None
+        assert self.fit is not None and self.frames is not None and self.held is not None
+        n = len(ts)
+        a_p, w_p, dw_p = (np.repeat(x[None, :], n, axis=0) for x in self.held)
+        th, r, w = np.empty(n), np.empty(n), np.empty(n)
+        p = self.params
+        hinge_columns(
+            a_p, w_p, dw_p, np.ascontiguousarray(acc), np.ascontiguousarray(gyr), dw,
+            self.frames[0], self.frames[1], self.fit.centres.centre_p, self.fit.centres.centre_d,
+            self.c_p, self.c_d, self.c_0, p.g, p.r, p.lam, p.beta, th, r, w,
+        )  # fmt: skip
+        self.last = (float(th[n - 1]), float(r[n - 1]))
+        return np.stack([th, r, w], axis=1)
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything ``restore`` needs, as lists and numbers (JSON-able)."""
+
+        def vec(x: F64 | None) -> list[float] | None:
+            return None if x is None else np.asarray(x).tolist()
+
+        fit = self.fit
+        return {
+            "fit": None
+            if fit is None
+            else [
+                vec(fit.axes.axis_p),
+                vec(fit.axes.axis_d),
+                vec(fit.centres.centre_p),
+                vec(fit.centres.centre_d),
+            ],
+            "up": [vec(self.up_p), vec(self.up_d)],
+            "held": None if self.held is None else [vec(x) for x in self.held],
+            "deriv": [[d.t, vec(d.w), vec(d.lp)] for d in (self._dp, self._dd)],
+            "windows": [
+                [w.t.tolist(), w.acc.tolist(), w.gyr.tolist()] for w in (self._win_p, self._win_d)
+            ],
+            "next_fit_ns": self.next_fit_ns,
+            "fits": self.fits,
+            "last": None if self.last is None else list(self.last),
+        }
+
+    def restore(self, d: dict[str, Any]) -> None:
+        def arr(x: Any) -> F64 | None:
+            return None if x is None else np.asarray(x, dtype=float)
+
+        if d["fit"] is None:
+            self.fit = None
+        else:
+            jp, jd, cp, cd = (np.asarray(x, dtype=float) for x in d["fit"])
+            self.fit = Hinge(HingeFit(jp, jd, 0.0, 0.0, 0), CentreFit(cp, cd, 0.0, 0))
+        self.up_p, self.up_d = arr(d["up"][0]), arr(d["up"][1])
+        self.held = None
+        if d["held"] is not None:
+            a, w, dw = (np.asarray(x, dtype=float) for x in d["held"])
+            self.held = (a, w, dw)
+        for der, (t, w, lp) in zip((self._dp, self._dd), d["deriv"], strict=True):
+            der.t, der.w, der.lp = int(t), np.asarray(w, dtype=float), np.asarray(lp, dtype=float)
+        for win, (t, acc, gyr) in zip((self._win_p, self._win_d), d["windows"], strict=True):
+            win.lo = win.n = 0
+            if t:
+                win.add(np.asarray(t, dtype=np.int64), np.asarray(acc), np.asarray(gyr))
+        self.next_fit_ns, self.fits = int(d["next_fit_ns"]), int(d["fits"])
+        self.last = None if d["last"] is None else (float(d["last"][0]), float(d["last"][1]))
+        self.frames = None
+        self._frames()

@@ -226,3 +226,39 @@ def unit_inputs(
         psi,
     )
     return phi, var, rate, psi
+
+
+class FrontSource:
+    """A unit's inputs to the fusion through its front end: the columns the
+    estimation takes from a unit (φ, its variance, the rate; as
+    accel_angle.SegmentAngle gives them for Eq. 3-5), and ψ of the last batch."""
+
+    __slots__ = ("_along", "_normal", "_rot", "front", "psi")
+
+    def __init__(
+        self,
+        along: tuple[float, float, float],
+        normal: tuple[float, float, float],
+        rotation: tuple[float, float, float],
+        params: FrontParams,
+    ) -> None:
+        self._along = np.array(along, dtype=np.float64)
+        self._normal = np.array(normal, dtype=np.float64)
+        self._rot = np.array(rotation, dtype=np.float64)
+        self.front = UnitFront(params)
+        self.psi = np.zeros(0)
+
+    def set_axes(self, along: F64, normal: F64, rotation: F64) -> None:
+        """New axes (found from data): the front end's state is the unit's own, kept."""
+        self._along, self._normal, self._rot = (np.array(v, dtype=np.float64)
+                                                for v in (along, normal, rotation))  # fmt: skip
+
+    def inputs(self, ts: I64, acc: Any, gyr: Any) -> F64:
+        """φ, var φ, dφ/dt of each sample (a row each, the rows of ``acc`` and
+        ``gyr``: arrays, or tuples of 3-tuples as a message holds them)."""
+        a = np.asarray(acc, dtype=np.float64)
+        g = np.asarray(gyr, dtype=np.float64)
+        phi, var, rate, self.psi = unit_inputs(
+            self.front, ts, a, g, self._along, self._normal, self._rot
+        )
+        return np.stack([phi, var, rate], axis=1)

@@ -163,6 +163,15 @@ class Filter(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     p0_theta_rest: float = 3e-3  # rad², θ variance after a resting-pose init
     p0_b: float = 1e-3  # (rad/s)², bias prior
     p0_e: float = 3e-2  # rad², offset prior
+    #: the inertial front end (docs/contract.md §1.7): "paper" — Eq. 3 on each
+    #: sample, the rate about the unit's axis; "vqf" — each unit's inclination
+    #: from VQF (operators/orientation.py) and each knee's and ankle's angle
+    #: from its hinge (operators/hinge.py), the filter above unchanged
+    method: Literal["paper", "vqf"] = "paper"
+    front_tau_acc_s: float = 3.0  # s, VQF's accelerometer time constant
+    r_front: float = 1e-6  # rad², the variance of φ from the front end (in plane)
+    hinge_learn_s: float = 10.0  # s of a hinge's first samples before it is found
+    hinge_refit_s: float = 30.0  # s between refinements of a found hinge
 
 
 class Supervisor(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -342,6 +351,10 @@ def check(s: Session) -> Session:
     _range("filter.gate_nis", f.gate_nis, 0.0, 1e6, lo_open=True)
     _range("filter.history_ms", f.history_ms, 0.0, 10_000.0)
     _range("filter.gravity_m_s2", f.gravity_m_s2, 9.7, 9.9)
+    _range("filter.front_tau_acc_s", f.front_tau_acc_s, 0.0, 1e6, lo_open=True)
+    _range("filter.r_front", f.r_front, 0.0, 1e3, lo_open=True)
+    _range("filter.hinge_learn_s", f.hinge_learn_s, 1.0, 3600.0)
+    _range("filter.hinge_refit_s", f.hinge_refit_s, 1.0, 3600.0)
     v = s.supervisor
     _range("supervisor.frame_timeout_ms", v.frame_timeout_ms, 0.0, 60_000.0, lo_open=True)
     _range("supervisor.min_confidence", v.min_confidence, 0.0, 1.0)
