@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml uv.lock uv-bootstrap.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/jointflow demo $(ARGS)
+	$(BIN)/jointflow demo --force $(ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
