@@ -65,7 +65,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("operators.viewer", "live or recorded 3D view and curves (rerun)"),
     "report": ("apps.report", "HTML session report with range of motion"),
     "clinic": ("apps.clinic.cli", "the clinic's web application: sessions, trends, live"),
-    "bench": ("apps.bench", "benchmarks: accuracy, real, supervisor, pipeline, load, flood, view-overhead"),
+    "bench": (
+        "apps.bench",
+        "benchmarks: accuracy, real, supervisor, pipeline, load, flood, view-overhead",
+    ),
 }
 
 
