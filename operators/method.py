@@ -17,7 +17,7 @@ calibration supervisor call these functions and hold no arithmetic of their own.
 | the accelerometer and camera corrections | ``innovation``, ``correct`` |
 | the camera's innovation gate | ``filter_entry`` (``K_CAMERA``) |
 | the supervisor's decisions | ``present_until``, ``filter_mode``, ``reinitialise``, |
-| | ``length_ok``, ``offset_moved``, ``pull_moved`` |
+| | ``length_ok``, ``offset_moved``, ``pull_step``, ``pull_moved``, ``swap_residual`` |
 
 Arrays in, arrays out: a single sample is a batch of one. The filter's state is
 data, not objects: per joint a float vector ``x`` (the slots ``TH`` … ``W``, then
@@ -620,12 +620,54 @@ def offset_moved(
     return abs(e - e_ref) > lim, lim
 
 
-def pull_moved(change: float, *, allowance: float, limit: float) -> bool:
-    """In inertial mode: the accelerometer's pull on θ moved (``change``, its
-    mean over a window against the window before) by more than a residual
-    bias's drift (``allowance``) plus ``limit`` (a displaced sensor while the
-    camera is away)."""
-    return abs(change) - allowance > limit
+def pull_step(
+    t_s: F64, pull: F64, theta: F64, split_s: float, scale_max: float
+) -> tuple[float, float, float]:
+    """In inertial mode (b_ω and e_θ held at a calibration) the accelerometer's
+    pull on θ (Σ k_θ·y) is z − e_θ − ∫(ω − b_ω)dt: a ramp where the gyro's bias
+    has moved since the calibration, a step where e_θ has (a displaced sensor).
+    Before ``split_s`` it is fitted as a + b·t + s·θ: b is the residual bias,
+    estimated against the accelerometer with e_θ held; s the gyro's scale
+    error (|s| ≤ ``scale_max``), which makes the pull follow a repetition's
+    excursions of θ. Returns (the mean departure of the pull after
+    ``split_s`` from the fit, b, the time from the fit's centre to the later
+    samples' centre): a drifting bias departs little, an offset step whole."""
+    old, new = t_s <= split_s, t_s > split_s
+    t0, th0 = float(t_s[old].mean()), float(theta[old].mean())
+    dt, dth = t_s - t0, theta - th0
+    cols = np.stack((np.ones(len(t_s)), dt, dth), axis=1)
+    (a, b, s), *_ = np.linalg.lstsq(cols[old], pull[old], rcond=None)
+    if abs(s) > scale_max:  # too little motion to tell it: bounded, a and b refitted
+        s = math.copysign(scale_max, s)
+        (a, b), *_ = np.linalg.lstsq(cols[old, :2], pull[old] - s * dth[old], rcond=None)
+    step = float(np.mean(pull[new] - a - b * dt[new] - s * dth[new]))
+    return step, float(b), float(dt[new].mean())
+
+
+def pull_moved(step: float, *, allowance: float, limit: float) -> bool:
+    """In inertial mode: the accelerometer's pull on θ stepped (``step``, from
+    ``pull_step``) by more than ``limit`` plus what a bias that changed since
+    it was estimated gives (``allowance``): a displaced sensor while the camera
+    is away."""
+    return abs(step) - allowance > limit
+
+
+def swap_residual(
+    d_unit: F64, d_seg: F64, dt_s: F64, moving: NDArray[np.bool_], min_pairs: int
+) -> float | None:
+    """The unit-swap check: how well a camera segment's rotation ``d_seg``
+    (Δφ over pairs of frames ``dt_s`` apart, NaN: not seen) explains a unit's
+    gyro rotation ``d_unit`` (Δ∫ω): the median |Δ∫ω − Δφ − b·Δt| on the
+    ``moving`` pairs, b the median (Δ∫ω − Δφ)/Δt of all pairs (the unit's
+    own bias were it on that segment: a large bias must not make the right
+    segment look wrong). None: fewer than ``min_pairs`` pairs to tell."""
+    e = d_unit - d_seg
+    seen = ~np.isnan(e)
+    use = seen & moving
+    if np.count_nonzero(use) < min_pairs:
+        return None
+    bias = float(np.median(e[seen] / dt_s[seen]))
+    return float(np.median(np.abs(e[use] - bias * dt_s[use])))
 
 
 def _warm_up() -> None:

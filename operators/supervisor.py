@@ -41,11 +41,16 @@ reference; a later e_θ beyond ``recal_offset_sigma`` random-walk σ (and at
 least ``recal_offset_min_deg``) from it, or a loaded calibration's e_θ that far
 from the camera's, sets ``recalibration_needed`` (a displaced sensor). In
 inertial mode, with b_ω and e_θ held at a calibration, the accelerometer's
-pull on θ (the filter's Σ k_θ·y) should only follow the residual bias: its
-mean over the last 6 s against its mean over the 6 s before moving by more
-than ``recal_inertial_deg`` beyond ``recal_inertial_drift_deg_s`` × 6 s flags a
-persistent disagreement between the accelerometer and the gyro (a displaced
-sensor while the camera is away).
+pull on θ (the filter's Σ k_θ·y) follows the gyro's bias as it drifts (a ramp)
+and steps when the sensor is displaced. The test (method.pull_step) keeps
+estimating that residual bias against the accelerometer, e_θ held: the pull
+over the last 6-12 s is fitted as a ramp plus the gyro's scale error times θ,
+and the pull's mean over the 2 s after departing from the fit by more than
+``recal_inertial_deg`` + ``recal_inertial_drift_deg_s`` × the time from the
+fit's centre (a bias that changed since) flags a displaced sensor while the
+camera is away. The windows were chosen on seeds 1-10 of ``jointflow bench
+supervisor`` (clean: the largest step 1.7°; displaced by 6°: at least 3.7°
+within 4.5 s); the limit is the defaults', 2.4-2.9°.
 """
 
 from __future__ import annotations
@@ -73,8 +78,12 @@ DEG = math.pi / 180.0
 _PERSIST_EVERY_NS = 10_000_000_000
 _SWAP_LAG_NS = 400_000_000  # lag of the rotation differences compared
 _SWAP_MIN_PAIRS = 10  # moving pairs needed to decide
-_SWAP_MIN_MOVE = 5.0 * DEG  # |Δ∫ω| for a pair to count as moving
-_RECAL_WINDOW_NS = 6_000_000_000  # the inertial test's averaging window
+_SWAP_MIN_MOVE = 5.0 * DEG  # |Δ∫ω − bias·Δt| for a pair to count as moving
+# the inertial test (seeds 1-10 of ``jointflow bench supervisor`` chose them):
+_RECAL_FIT_NS = 12_000_000_000  # the pull fitted over up to this (method.pull_step)
+_RECAL_FIT_MIN_NS = 6_000_000_000  # and at least this, before the test runs
+_RECAL_NEW_NS = 2_000_000_000  # then its mean over the last 2 s against the fit
+_RECAL_SCALE_MAX = 0.1  # the gyro scale error the fit may take (MEMS: a few %)
 
 
 class JointWatch:
@@ -84,14 +93,13 @@ class JointWatch:
         "calib",
         "camera_inited",
         "consecutive_rejects",
-        "cu_neg",
-        "cu_pos",
-        "cu_pull",
-        "cu_t",
-        "cu_win",
         "e_ref",
         "e_ref_ns",
         "e_ref_var",
+        "in_max",
+        "in_step",
+        "in_t",
+        "in_win",
         "last_persist_ns",
         "last_publish_ns",
         "mode",
@@ -111,10 +119,11 @@ class JointWatch:
         self.reason = ""
         self.last_persist_ns = 0
         self.last_publish_ns = 0
-        # the inertial-mode CUSUM on the accelerometer's pull (t = -1: not running)
-        self.cu_t = -1
-        self.cu_pull = self.cu_pos = self.cu_neg = 0.0
-        self.cu_win: deque[tuple[int, float]] = deque()
+        # the inertial test on the accelerometer's pull (t = -1: not running): its
+        # (t, pull, θ) samples, the last step, the largest |step| / limit (1: flag)
+        self.in_t = -1
+        self.in_step = self.in_max = 0.0
+        self.in_win: deque[tuple[int, float, float]] = deque()
 
 
 class Verdict(msgspec.Struct, frozen=True):
@@ -151,6 +160,8 @@ class SupervisorCore(Core):
         # per frame: (capture t_ns, {unit: ∫ω dt}, {segment: camera φ})
         self._swap_buf: deque[tuple[int, dict[str, float], dict[str, float]]] = deque()
         self.swapped: dict[str, str] = {}  # unit -> segment it seems to be on
+        #: per unit, how near the swap check came to a report (1: reported; diagnostics)
+        self.swap_peak: dict[str, float] = {}
         s = session
         self._calib_keys = {j: keys.calib(s.site, s.subject, j) for j in self.specs}
         # segments the camera is looked at for (joints' own and, for swaps, all in a plane)
@@ -217,7 +228,7 @@ class SupervisorCore(Core):
                     "reason": w.reason,
                     "persist": w.last_persist_ns,
                     "publish": w.last_publish_ns,
-                    "cusum": [w.cu_t, w.cu_pull, w.cu_pos, w.cu_neg, [list(x) for x in w.cu_win]],
+                    "inertial": [w.in_t, w.in_step, w.in_max, [list(x) for x in w.in_win]],
                 }
                 for j, w in self.watch.items()
             },
@@ -243,9 +254,9 @@ class SupervisorCore(Core):
             w.e_ref, w.e_ref_var, w.e_ref_ns = wd["e_ref"], wd["e_ref_var"], wd["e_ref_ns"]
             w.recal, w.reason = wd["recal"], wd["reason"]
             w.last_persist_ns, w.last_publish_ns = wd["persist"], wd["publish"]
-            ct, cp, cpos, cneg, win = wd.get("cusum", [-1, 0.0, 0.0, 0.0, []])
-            w.cu_t, w.cu_pull, w.cu_pos, w.cu_neg = int(ct), float(cp), float(cpos), float(cneg)
-            w.cu_win = deque((int(a), float(b)) for a, b in win)
+            it, step, most, win = wd.get("inertial", [-1, 0.0, 0.0, []])
+            w.in_t, w.in_step, w.in_max = int(it), float(step), float(most)
+            w.in_win = deque((int(a), float(b), float(c)) for a, b, c in win)
         self._swap_buf = deque(
             (int(t), {k: float(x) for k, x in th.items()}, {k: float(x) for k, x in ph.items()})
             for t, th, ph in d["swap_buf"]
@@ -401,43 +412,62 @@ class SupervisorCore(Core):
     def _swap_decide(self, u: str, pairs: list[tuple[int, int]]) -> None:
         buf = self._swap_buf
         own: str = self._unit_seg[u]
-        d_unit: list[float] = []
-        d_seg: dict[str, list[float | None]] = {g: [] for g in self._candidates[u]}
+        cands = self._candidates[u]
+        rows = []  # per pair: Δt s, Δ∫ω, then Δφ of each candidate (NaN: not seen)
         for a, b in pairs:
             ta, tb = buf[a][1].get(u), buf[b][1].get(u)
-            if ta is None or tb is None or abs(tb - ta) < _SWAP_MIN_MOVE:
+            if ta is None or tb is None:
                 continue
-            d_unit.append(tb - ta)
             pa, pb = buf[a][2], buf[b][2]
-            for g, lst in d_seg.items():
-                lst.append(pb[g] - pa[g] if g in pa and g in pb else None)
-        if len(d_unit) < _SWAP_MIN_PAIRS:
+            phis = [pb[g] - pa[g] if g in pa and g in pb else math.nan for g in cands]
+            rows.append([(buf[b][0] - buf[a][0]) * 1e-9, tb - ta, *phis])
+        if len(rows) < _SWAP_MIN_PAIRS:
             return
-        move = _median([abs(x) for x in d_unit])
-
-        def residual(g: str, sign: float) -> float | None:
-            ys = d_seg[g]
-            res = [abs(x - sign * y) for x, y in zip(d_unit, ys, strict=True) if y is not None]
-            return _median(res) if len(res) >= _SWAP_MIN_PAIRS else None
-
-        r_own = residual(own, 1.0)
-        if r_own is None:
+        arr = np.array(rows)
+        dt, d_unit = arr[:, 0], arr[:, 1]
+        # the unit moves where Δ∫ω departs from its median rate × Δt: a constant
+        # gyro bias (15-20 °/s on an MPU-6050) moves every Δ∫ω alike
+        motion = np.abs(d_unit - float(np.median(d_unit / dt)) * dt)
+        moving = motion >= _SWAP_MIN_MOVE
+        if np.count_nonzero(moving) < _SWAP_MIN_PAIRS:
             return
+        move = float(np.median(motion[moving]))
+
+        def residual(g: str, sign: float) -> tuple[float, float] | None:
+            """(residual, the segment's own motion) on the moving pairs"""
+            d_seg = arr[:, 2 + cands.index(g)]
+            r = method.swap_residual(d_unit, sign * d_seg, dt, moving, _SWAP_MIN_PAIRS)
+            if r is None:
+                return None
+            return r, float(np.nanmedian(np.abs(d_seg[moving])))
+
+        mine = residual(own, 1.0)
+        if mine is None:
+            return
+        r_own = mine[0]
         # what the camera's noise alone gives on the configured segment: Δφ has
         # σ = 2σ_cam/L (two points, two frames); its median |·| is 0.674 σ
         L = self.lengths.get(own, 0.4)
         noise = 0.674 * 2.0 * self.session.filter.camera_sigma_m / max(L, 0.05)
-        consistent = r_own <= 2.5 * noise + 0.15 * move
+        lim = 2.5 * noise + 0.15 * move
         best, r_best = own, r_own
-        for g in self._candidates[u]:
+        for g in cands:
             if g == own:
                 continue
             for sign in (1.0, -1.0):
-                r = residual(g, sign)
-                # prefer the configured side on a near tie (both legs may move alike)
+                other = residual(g, sign)
+                # a segment that stands still cannot be where a moving unit is (the
+                # foot flat in a squat); prefer the configured side on a near tie
+                if other is None or other[1] < 0.5 * move:
+                    continue
+                r = other[0]
                 same_side = side_of(g) == side_of(own)
-                if r is not None and (r < 0.9 * r_best or (same_side and r < r_best)):
+                if r < 0.9 * r_best or (same_side and r < r_best):
                     best, r_best = g, r
+        if best != own:  # how near a report (both above 1: reported), diagnostics
+            near = min(r_own / lim, 0.5 * r_own / max(r_best, 1e-9))
+            self.swap_peak[u] = max(self.swap_peak.get(u, 0.0), near)
+        consistent = r_own <= lim
         if not consistent and best != own and r_best < 0.5 * r_own:
             if self.swapped.get(u) != best:
                 self.swapped[u] = best
@@ -449,7 +479,8 @@ class SupervisorCore(Core):
                         w.reason = (
                             f"unit {u} seems to be on {best}, not {own} (its gyro follows "
                             f"{best}'s camera rotation within {math.degrees(r_best):.1f} deg, "
-                            f"{own}'s within {math.degrees(r_own):.1f})"
+                            f"{own}'s within {math.degrees(r_own):.1f}, each with the "
+                            f"gyro's own bias taken off)"
                         )
         elif consistent and u in self.swapped:
             del self.swapped[u]
@@ -538,7 +569,7 @@ class SupervisorCore(Core):
         leaving = changed and w.mode == "calibrating"
         w.mode = mode
         if pull is not None:
-            self._inertial_test(w, t_ns, mode, pull, changed)
+            self._inertial_test(w, t_ns, mode, pull, x[0], changed)
         if mode == "calibrating":
             fp = self.session.filter
             if w.e_ref is None:
@@ -596,50 +627,41 @@ class SupervisorCore(Core):
         return c
 
     def _inertial_test(
-        self, w: JointWatch, t_ns: int, mode: str, pull: float, changed: bool
+        self, w: JointWatch, t_ns: int, mode: str, pull: float, theta: float, changed: bool
     ) -> None:
-        """The windowed mean test on the accelerometer's pull while b_ω and e_θ
-        are held at a calibration (see the module docstring); ``cu_pos``/``cu_neg``
-        keep the largest excess seen (diagnostics)."""
+        """The step test on the accelerometer's pull while b_ω and e_θ are held
+        at a calibration (see the module docstring; method.pull_step)."""
         calibrated = w.calib is not None and w.calib.last_calibrated_ns > 0
         if mode == "calibrating" or not self.p.recal_inertial or not calibrated:
-            w.cu_t = -1
+            w.in_t = -1
             return
-        if w.cu_t < 0 or changed or t_ns <= w.cu_t:
-            w.cu_win.clear()
-        w.cu_t = t_ns
-        # the pull's mean over the last window against its mean over the window
-        # before: a repetition's reversible excursions (gyro scale error, inertial
-        # acceleration) average out, a residual bias drift gives at most
-        # allowance × window, a displaced sensor's step shows whole
-        win = w.cu_win
-        win.append((t_ns, pull))
-        while win[0][0] < t_ns - 2 * _RECAL_WINDOW_NS:
+        if w.in_t < 0 or changed or t_ns <= w.in_t:
+            w.in_win.clear()
+        w.in_t = t_ns
+        win = w.in_win
+        win.append((t_ns, pull, theta))
+        while win[0][0] < t_ns - _RECAL_FIT_NS - _RECAL_NEW_NS:
             win.popleft()
-        if win[-1][0] - win[0][0] < 1.9 * _RECAL_WINDOW_NS:
+        split = t_ns - _RECAL_NEW_NS
+        if split - win[0][0] < _RECAL_FIT_MIN_NS:
             return
-        mid = t_ns - _RECAL_WINDOW_NS
-        new = [p for t, p in win if t > mid]
-        old = [p for t, p in win if t <= mid]
-        d = sum(new) / len(new) - sum(old) / len(old)
-        allow = self.p.recal_inertial_drift_deg_s * DEG * _RECAL_WINDOW_NS * 1e-9
-        w.cu_pull = d
-        w.cu_pos = max(w.cu_pos, d - allow)
-        w.cu_neg = max(w.cu_neg, -d - allow)
-        moved = method.pull_moved(d, allowance=allow, limit=self.p.recal_inertial_deg * DEG)
-        if moved and not w.recal:
+        ts, pulls, thetas = (np.array(c) for c in zip(*win, strict=True))
+        step, bias, lag = method.pull_step(
+            (ts - split) * 1e-9, pulls, thetas, 0.0, _RECAL_SCALE_MAX
+        )
+        # a bias that changed by up to the drift allowance since the fit's centre
+        allow = self.p.recal_inertial_drift_deg_s * DEG * lag
+        limit = self.p.recal_inertial_deg * DEG
+        w.in_step = step
+        w.in_max = max(w.in_max, abs(step) / (allow + limit))
+        if method.pull_moved(step, allowance=allow, limit=limit) and not w.recal:
             w.recal = True
             w.reason = (
-                f"inertial mode: the accelerometer's pull on the angle moved "
-                f"{math.degrees(d):+.1f} deg in {_RECAL_WINDOW_NS * 1e-9:g} s beyond the gyro "
-                f"(limit {self.p.recal_inertial_deg:g} + drift): a displaced sensor?"
+                f"inertial mode: the accelerometer's pull on the angle stepped "
+                f"{math.degrees(step):+.1f} deg in {_RECAL_NEW_NS * 1e-9:g} s against the gyro "
+                f"(its residual bias {math.degrees(bias):+.2f} deg/s taken off; limit "
+                f"{math.degrees(limit + allow):.1f}): a displaced sensor?"
             )
-
-
-def _median(xs: Sequence[float]) -> float:
-    s = sorted(xs)
-    n = len(s)
-    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 
 
 def make(name: str, params: dict[str, Any], ctx: Context) -> Core:

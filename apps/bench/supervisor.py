@@ -22,7 +22,10 @@ JSON (``--json``; other tools read these keys):
   displacement, and no joint before it;
 - ``flag_delay_max_s``: the longest delay from displacement to that flag among
   the displaced sessions flagged after it (null when none was);
-- ``sessions``: each session's situation, unit, flags (time s, joint, reason).
+- ``clean_inertial_peak``: the inertial test's largest |step| / limit in any
+  clean session (1 flags; below 1, the margin);
+- ``sessions``: each session's situation, unit, flags (time s, joint, reason),
+  ``inertial_peak`` per joint.
 """
 
 from __future__ import annotations
@@ -99,6 +102,7 @@ def run_session(sit: Situation, seed: int, duration_s: float) -> dict[str, Any]:
         "displaced_at_s": None if unit is None else sit.at_fraction * duration_s,
         "flags": {j: {"t_s": t, "reason": r} for j, (t, r) in sorted(flags.items())},
         "swaps": dict(core.sup.swapped),
+        "inertial_peak": {j: w.in_max for j, w in sorted(core.sup.watch.items())},
         "swap_reports": core.sup.rejected["unit_swap"],
         "joints_of_unit": [
             j
@@ -140,6 +144,9 @@ def summary(
         "flag_delay_max_s": max(delays) if delays else None,
         "displaced_flagged_early": sum(1 for r in displaced if r["early_flag"]),
         "displaced_swaps": sum(1 for r in displaced if r["swap_reports"]),
+        "clean_inertial_peak": max(
+            (p for r in clean for p in r["inertial_peak"].values()), default=None
+        ),
     }
 
 
@@ -172,7 +179,8 @@ def main(args: argparse.Namespace) -> int:
             )
             swaps = f"; {r['swap_reports']} swap report(s)" if r["swap_reports"] else ""
             what = f"{r['situation']} ({r['task']})"
-            print(f"  seed {r['seed']:>3} {what:<32}{extra}: flags {flags}{swaps}")
+            peak = f" (peak {max(r['inertial_peak'].values(), default=0.0):.2f})"
+            print(f"  seed {r['seed']:>3} {what:<32}{extra}: flags {flags}{swaps}{peak}")
     print()
     for k, v in doc.items():
         print(f"{k}: {v if not isinstance(v, float) else round(v, 2)}")

@@ -1,0 +1,144 @@
+"""The supervisor without false alarms (issue 18 item 5): a drifting or large
+gyro bias is not a displaced sensor nor a unit swap; a displaced or swapped
+unit still is one. The decisions' arithmetic (operators/method.py) on known
+signals, then whole sessions through the estimation core."""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+import numpy as np
+
+from drivers.sim import Simulation, situations
+from operators import method
+from operators.estimation import EstimationCore
+from pipeline.messages import CalibState
+from pipeline.session import Session, Unit
+
+DEG = math.pi / 180.0
+
+
+def _sup(s: Session) -> Session:
+    return msgspec.structs.replace(
+        s, supervisor=msgspec.structs.replace(s.supervisor, camera_operator="", init="camera")
+    )
+
+
+def _flags(core: EstimationCore, sim: Simulation, camera_until_s: float) -> list[CalibState]:
+    """Run a session, the camera there until ``camera_until_s``; the flags."""
+    end = sim.start_ns + int(camera_until_s * 1e9)
+    out = []
+    for arrival, kind, msg in sim.events():
+        if kind == "imu" or msg.t_ns < end:
+            out += [m for _, m in core.step("", msg, arrival)]
+    return [m for m in out if isinstance(m, CalibState) and m.recalibration_needed]
+
+
+# --- the inertial step test (method.pull_step) ---------------------------------------------
+
+
+def _pull(rng: np.random.Generator, step_deg: float) -> tuple[np.ndarray, ...]:
+    """14 s of the pull at 2 Hz: a bias residual of 0.4 °/s drifting by
+    0.05 °/s/√s, a 2 % gyro scale error on a squat's θ, noise; ``step_deg``
+    at t = 0 (the split)."""
+    t = np.arange(-12.0, 2.01, 0.5)
+    theta = (45.0 - 45.0 * np.cos(2 * math.pi * t / 5.0)) * DEG
+    bias = 0.4 + np.cumsum(rng.normal(0.0, 0.05 * math.sqrt(0.5), t.size))  # °/s
+    pull = -np.cumsum(bias) * 0.5 * DEG + 0.02 * theta + rng.normal(0.0, 0.2, t.size) * DEG
+    return t, pull + np.where(t > 0, step_deg * DEG, 0.0), theta
+
+
+def test_pull_step_takes_the_drifting_bias_and_scale_error_off() -> None:
+    rng = np.random.default_rng(1)
+    steps, means = [], []
+    for _ in range(50):
+        t, pull, theta = _pull(rng, 0.0)
+        step, bias, lag = method.pull_step(t, pull, theta, 0.0, 0.1)
+        assert 6.0 < lag < 8.0  # from the fit's centre (−6 s) to the last 2 s' (1.25 s)
+        steps.append(abs(step))
+        # the test before: the mean of the last 6 s against the 6 s before
+        means.append(abs(pull[(t > -6) & (t <= 0)].mean() - pull[t <= -6].mean()))
+    assert max(steps) < 1.5 * DEG  # the default limit is 1.5° + 0.2 °/s × lag
+    assert np.median(means) > 4 * np.median(steps)  # a ramp moves the means whole
+    t, pull, theta = _pull(rng, 6.0)
+    step, bias, _ = method.pull_step(t, pull, theta, 0.0, 0.1)
+    assert abs(step - 6.0 * DEG) < 1.0 * DEG
+    assert bias < 0  # the pull ramps down where the gyro's bias grew: −b residual
+
+
+def test_pull_step_bounds_the_scale_error_without_motion() -> None:
+    t = np.arange(-12.0, 2.01, 0.5)
+    theta = np.where(t > 0, 60.0, 0.0) * DEG + 1e-9 * t  # still, then moved in the last 2 s
+    pull = np.random.default_rng(3).normal(0.0, 0.1 * DEG, t.size)
+    step, _, _ = method.pull_step(t, pull, theta, 0.0, 0.1)
+    # at most the bound × θ's move, not 60° × what a fit makes of noise over 1e-9 rad
+    assert abs(step) < (0.1 * 60.0 + 0.5) * DEG
+
+
+# --- the swap check's residual (method.swap_residual) --------------------------------------
+
+
+def test_swap_residual_takes_the_units_own_bias_off() -> None:
+    rng = np.random.default_rng(2)
+    n = 60
+    dt = 0.4 + rng.uniform(0.0, 0.033, n)
+    d_seg = 30.0 * DEG * np.sin(np.linspace(0.0, 6 * math.pi, n))
+    d_unit = d_seg + 18.0 * DEG * dt + rng.normal(0.0, 0.3 * DEG, n)  # 18 °/s of bias
+    moving = np.abs(d_unit - 18.0 * DEG * dt) >= 5.0 * DEG
+    r = method.swap_residual(d_unit, d_seg, dt, moving, 10)
+    assert r is not None and r < 1.0 * DEG
+    assert float(np.median(np.abs(d_unit - d_seg)[moving])) > 7.0 * DEG  # without: 18 × 0.4
+    still = np.zeros(n)
+    r_still = method.swap_residual(d_unit, still, dt, moving, 10)
+    assert r_still is not None and r_still > 5.0 * DEG
+    assert method.swap_residual(d_unit, np.full(n, np.nan), dt, moving, 10) is None
+
+
+# --- whole sessions ------------------------------------------------------------------------
+
+
+def test_a_large_bias_is_neither_a_swap_nor_a_displacement() -> None:
+    sit = situations.large_bias("squat")
+    for seed in (27, 28):  # sessions the check without the bias taken off called swapped
+        sim = sit.simulate(seed, 40.0)
+        core = EstimationCore("e", _sup(sim.session), persist=False)
+        flags = _flags(core, sim, 20.0)
+        assert not core.sup.swapped and not core.sup.rejected["unit_swap"], seed
+        assert not flags, (seed, [f.reason for f in flags])
+
+
+def test_a_swap_is_still_found_under_a_large_bias() -> None:
+    sim = situations.large_bias("sit_to_stand").simulate(6, 30.0)
+    s = sim.session
+    units = dict(s.units)
+    units["thigh_right"], units["shank_right"] = (
+        Unit(segment="shank_right"),
+        Unit(segment="thigh_right"),
+    )
+    joints = dict(s.joints)
+    joints["knee_right"] = msgspec.structs.replace(
+        joints["knee_right"], proximal="shank_right", distal="thigh_right"
+    )
+    joints["ankle_right"] = msgspec.structs.replace(joints["ankle_right"], proximal="thigh_right")
+    core = EstimationCore(
+        "e", _sup(msgspec.structs.replace(s, units=units, joints=joints)), persist=False
+    )
+    flags = _flags(core, sim, 30.0)
+    assert core.sup.swapped.get("thigh_right", "").startswith("thigh")
+    assert any("seems to be on thigh" in f.reason for f in flags)
+
+
+def test_a_drifting_bias_is_not_flagged_a_displacement_is() -> None:
+    sit = situations.drift("sit_to_stand")
+    sim = sit.simulate(22, 80.0)  # the windowed means without the ramp taken off flagged it
+    core = EstimationCore("e", _sup(sim.session), persist=False)
+    assert not _flags(core, sim, 30.0)
+    assert 0.0 < max(w.in_max for w in core.sup.watch.values()) < 1.0  # it ran, below its limit
+    moved = sit.displaced(6.0, 0.75)
+    sim = moved.simulate(22, 80.0)
+    core = EstimationCore("e", _sup(sim.session), persist=False)
+    flags = _flags(core, sim, 30.0)
+    at = sim.start_ns + 60 * 10**9
+    assert flags and at < min(f.t_ns for f in flags) < at + 5 * 10**9
+    assert all(f.mode == "inertial" and "stepped" in f.reason for f in flags)
