@@ -21,6 +21,7 @@ with ``--force``; the calibration an earlier demo stored there
 from __future__ import annotations
 
 import argparse
+import heapq
 import json
 import math
 import os
@@ -28,7 +29,8 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +51,7 @@ from pipeline.mcap_io import iter_messages
 from pipeline.messages import (
     CalibState,
     ImuBatch,
+    ImuSample,
     JointAngle,
     JointAngleBatch,
     Message,
@@ -63,26 +66,37 @@ class Scheduled(Core):
     """A source that publishes prepared messages at their due wall-clock times.
 
     The simulated camera and the simulated truth are such sources: what the
-    simulator produced, played in real time.
+    simulator produced, played in real time, ``offset_ns`` late (the demo's
+    set-up took longer than the lead it had: every time, due and ``t_ns``,
+    moves by it, so that nothing comes in a burst).
     """
 
-    def __init__(self, name: str, items: Sequence[tuple[int, str, Message]]) -> None:
+    def __init__(
+        self, name: str, items: Sequence[tuple[int, str, Message]], *, offset_ns: int = 0
+    ) -> None:
         super().__init__(name)
         self.items = sorted(items, key=lambda item: item[0])
         self.sent = 0
+        self.offset_ns = offset_ns
 
     def outputs(self) -> Sequence[str]:
         return sorted({key for _, key, _ in self.items})
 
     def run(self, io: SourceIO) -> None:
+        offset = self.offset_ns
         for due_ns, key, msg in self.items[self.sent :]:
-            delay = (due_ns - time.time_ns()) * 1e-9
+            delay = (due_ns + offset - time.time_ns()) * 1e-9
             if delay > 0 and io.stop.wait(delay):
                 return
             if io.stopped:
                 return
-            io.publish(key, msg)
+            io.publish(key, msg if not offset else _later(msg, offset))
             self.sent += 1
+
+
+def _later(msg: Message, offset_ns: int) -> Message:
+    """``msg`` (a frame, a truth angle) stamped ``offset_ns`` later."""
+    return msgspec.structs.replace(msg, t_ns=msg.t_ns + offset_ns)
 
 
 class Status(Core):
@@ -275,6 +289,11 @@ def run(
         node.add(
             ImuDriver(f"imu-{unit}", params, site=site, subject=subject), site=site, subject=subject
         )
+    # The simulation of a long session takes longer than the lead: rather than
+    # send what is overdue in a burst (a 1200 s demo's first seconds: its
+    # summary said 42.9° where every window after was under 1°), everything
+    # plays, and is stamped, that much later.
+    offset_ns = max(0, time.time_ns() + lead_ns - t0_ns)
     camera = node.add(
         Scheduled(
             CAMERA_OPERATOR,
@@ -282,6 +301,7 @@ def run(
                 (arrival, keys.skeleton(site, subject, frame.camera), frame)
                 for arrival, frame in sim.camera
             ],
+            offset_ns=offset_ns,
         ),
         site=site,
         subject=subject,
@@ -289,13 +309,14 @@ def run(
     truth = [
         (m.t_ns, keys.truth(site, subject, joint), m) for joint, ms in sim.truth.items() for m in ms
     ]
-    node.add(Scheduled("truth", truth), site=site, subject=subject)
+    node.add(Scheduled("truth", truth, offset_ns=offset_ns), site=site, subject=subject)
     node.start()
 
     writer = threading.Thread(
-        target=_write_devices, args=(sim, devices, fmt, seed, t0_ns, stop), daemon=True
+        target=_write_devices, args=(sim, devices, fmt, seed, offset_ns, stop), daemon=True
     )
     writer.start()
+    t0_ns += offset_ns
     end_ns = t0_ns + int(duration_s * 1e9)
     camera_gone_ns = t0_ns + int(camera_until_s * 1e9)
     camera_on = True
@@ -319,7 +340,7 @@ def run(
     if recorder.error is not None:
         raise recorder.error
     print(format_recording(recorder.stats), file=sys.stderr)
-    return summarise(recording, sim, camera_gone_ns)
+    return summarise(recording, sim, camera_gone_ns, offset_ns=offset_ns)
 
 
 def _write_devices(
@@ -327,17 +348,22 @@ def _write_devices(
     devices: dict[str, PtyDevice],
     fmt: str,
     seed: int,
-    t0_ns: int,
+    offset_ns: int,
     stop: threading.Event,
 ) -> None:
-    """All units' frames, merged in time order, each written at its sample time."""
-    chunks: list[tuple[int, str, Chunk]] = []
-    for n, (unit, samples) in enumerate(sim.imu.items()):
-        for chunk in render(samples, fmt=fmt, unit_number=n, seed=seed + n):  # type: ignore[arg-type]
-            chunks.append((chunk.t_ns, unit, chunk))
-    chunks.sort(key=lambda c: c[0])
-    for t_ns, unit, chunk in chunks:
-        delay = (t_ns - time.time_ns()) * 1e-9
+    """All units' frames, merged in time order, each written at its sample
+    time (``offset_ns`` later), rendered as they are due rather than all
+    first (the render of a long session took seconds: the start-up burst)."""
+
+    def stream(
+        n: int, unit: str, samples: list[ImuSample]
+    ) -> Iterator[tuple[int, int, str, Chunk]]:
+        for c in render(samples, fmt=fmt, unit_number=n, seed=seed + n):  # type: ignore[arg-type]
+            yield c.t_ns, n, unit, c
+
+    streams = [stream(n, unit, samples) for n, (unit, samples) in enumerate(sim.imu.items())]
+    for t_ns, _, unit, chunk in heapq.merge(*streams, key=itemgetter(0, 1)):
+        delay = (t_ns + offset_ns - time.time_ns()) * 1e-9
         if delay > 0 and stop.wait(delay):
             return
         devices[unit].write(chunk.data)
@@ -399,8 +425,11 @@ def status_text(
     return f"{elapsed:4.0f}/{duration_s:.0f} s  {cam}  {joints}  lost {lost(stats)}  {rates}"
 
 
-def summarise(recording: Path, sim: Simulation, camera_gone_ns: int) -> dict[str, Any]:
-    """Fused RMSE against the simulator's exact truth, with and without the camera."""
+def summarise(
+    recording: Path, sim: Simulation, camera_gone_ns: int, *, offset_ns: int = 0
+) -> dict[str, Any]:
+    """Fused RMSE against the simulator's exact truth, with and without the
+    camera; the session played ``offset_ns`` after the simulation's times."""
     decode = decoder(JointAngle).decode
     decode_batch = decoder(JointAngleBatch).decode
     errors: dict[str, tuple[list[float], list[float]]] = {}
@@ -428,7 +457,7 @@ def summarise(recording: Path, sim: Simulation, camera_gone_ns: int) -> dict[str
             if a.joint not in known:
                 counts["(other)"] += 1
                 continue
-            err = math.degrees(a.angle_rad - float(sim.truth_at(a.joint, a.t_ns)))
+            err = math.degrees(a.angle_rad - float(sim.truth_at(a.joint, a.t_ns - offset_ns)))
             with_cam, without = errors.setdefault(a.joint, ([], []))
             (with_cam if a.t_ns < camera_gone_ns else without).append(err)
 

@@ -6,7 +6,11 @@ came; the summary counts what it cannot use and goes on."""
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 from apps.demo import summarise
 from drivers.sim import simulate
@@ -42,3 +46,27 @@ def test_a_message_on_the_bare_subject_key_and_other_strays_are_counted(
     assert knee["rmse_with_camera_deg"] == 0.0 and knee["rmse_without_camera_deg"] == 0.0
     assert set(summary["joints"]) == {"knee_right"}
     assert not math.isnan(knee["rmse_with_camera_deg"])
+
+
+def test_a_slow_set_up_does_not_send_the_first_seconds_in_a_burst(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 21, item 7: the demo fixed its start time, then simulated the
+    whole session and rendered every frame; what that took past its 0.5 s
+    lead went out at once, and the summary of a 1200 s demo stopped after
+    12 s said 42.9° where every later window was under 1°. Here the set-up
+    takes 6 s more (the simulation, slowed): the session plays 6 s later
+    instead, and its summary is its accuracy (before: 22.8° for the ankle)."""
+    import apps.demo as demo
+
+    real = demo.simulate
+
+    def slow(*args: Any, **kwargs: Any) -> Any:
+        sim = real(*args, **kwargs)
+        time.sleep(6.0)
+        return sim
+
+    monkeypatch.setattr(demo, "simulate", slow)
+    summary = demo.run(task="squat", duration_s=12.0, out=tmp_path / "demo", camera_until_s=12.0)
+    for joint, s in summary["joints"].items():
+        assert s["rmse_with_camera_deg"] <= 3.0, (joint, s)
