@@ -62,6 +62,10 @@ I64 = npt.NDArray[np.int64]
 RANGE_DEG = {"knee": (-15.0, 150.0), "ankle": (-50.0, 40.0)}
 #: a foot's inclination standing (its distal direction, heel → toe, is horizontal)
 STANDING_RAD = math.pi / 2
+#: the centres' prior (m/s² per m): a slow motion, whose Γ(o) is small, does not
+#: tell a far centre from a near one; a centre a metre off costs this much RMS
+#: residual, nothing next to a walk's (several m/s² at 0.2 m)
+CENTRE_PRIOR = 0.5
 #: w_g / w_a, Olsson et al. 2020's default weighting of the two residuals
 W0 = 50.0
 #: samples a fit uses at most (the most moving ones, spread over the window)
@@ -279,6 +283,7 @@ def joint_centres(
         return np.asarray(wx @ wx + dx)
 
     k1, k2 = k_matrix(w1, dw1), k_matrix(w2, dw2)
+    prior = CENTRE_PRIOR * math.sqrt(len(w1))
 
     def resid(x: F64) -> tuple[F64, F64]:
         e1 = a1 + np.einsum("nij,j->ni", k1, x[:3])
@@ -292,7 +297,8 @@ def joint_centres(
             ],
             axis=1,
         )
-        return n1 - n2, jac
+        # the prior: a centre costs CENTRE_PRIOR m/s² (RMS over the rows) per metre
+        return np.concatenate([n1 - n2, prior * x]), np.concatenate([jac, prior * np.eye(6)])
 
     x = np.zeros(6) if start is None else np.concatenate([start[0], start[1]])
     mu = 1e-6
@@ -317,8 +323,12 @@ def joint_centres(
         j1, j2 = _unit(axes[0]), _unit(axes[1])
         s = -0.5 * (float(o1 @ j1) + float(o2 @ j2))
         o1, o2 = o1 + s * j1, o2 + s * j2
+    fit_rows = r[: len(w1)]
     return CentreFit(
-        centre_p=o1, centre_d=o2, residual_m_s2=float(np.sqrt(cost / len(w1))), samples=len(w1)
+        centre_p=o1,
+        centre_d=o2,
+        residual_m_s2=float(np.sqrt(np.mean(fit_rows**2))),
+        samples=len(w1),
     )
 
 
