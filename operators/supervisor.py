@@ -44,13 +44,16 @@ inertial mode, with b_ω and e_θ held at a calibration, the accelerometer's
 pull on θ (the filter's Σ k_θ·y) follows the gyro's bias as it drifts (a ramp)
 and steps when the sensor is displaced. The test (method.pull_step) keeps
 estimating that residual bias against the accelerometer, e_θ held: the pull
-over the last 6-12 s is fitted as a ramp plus the gyro's scale error times θ,
-and the pull's mean over the 2 s after departing from the fit by more than
+over 12 s is fitted as a ramp plus the gyro's scale error times θ, and the
+pull's mean over the 2 s after departing from the fit by more than
 ``recal_inertial_deg`` + ``recal_inertial_drift_deg_s`` × the time from the
-fit's centre (a bias that changed since) flags a displaced sensor while the
-camera is away. The windows were chosen on seeds 1-10 of ``jointflow bench
-supervisor`` (clean: the largest step 1.7°; displaced by 6°: at least 3.7°
-within 4.5 s); the limit is the defaults', 2.4-2.9°.
+fit's centre (a bias that changed since; the defaults: 1.5 + 0.2 × 7 = 2.9°)
+flags a displaced sensor while the camera is away. The test runs once 14 s of
+inertial mode are in: a displacement sooner goes into the fit unseen. The
+windows were chosen on seeds 1-10 of ``jointflow bench supervisor``; a fit
+over 6 s (one repetition of sit-to-stand: θ and the ramp confounded) flagged
+a clean session of seeds 11-20, so the fit waits for its 12 s
+(docs/contract.md §1 gives the figures).
 """
 
 from __future__ import annotations
@@ -80,8 +83,7 @@ _SWAP_LAG_NS = 400_000_000  # lag of the rotation differences compared
 _SWAP_MIN_PAIRS = 10  # moving pairs needed to decide
 _SWAP_MIN_MOVE = 5.0 * DEG  # |Δ∫ω − bias·Δt| for a pair to count as moving
 # the inertial test (seeds 1-10 of ``jointflow bench supervisor`` chose them):
-_RECAL_FIT_NS = 12_000_000_000  # the pull fitted over up to this (method.pull_step)
-_RECAL_FIT_MIN_NS = 6_000_000_000  # and at least this, before the test runs
+_RECAL_FIT_NS = 12_000_000_000  # the pull fitted over this (method.pull_step)
 _RECAL_NEW_NS = 2_000_000_000  # then its mean over the last 2 s against the fit
 _RECAL_SCALE_MAX = 0.1  # the gyro scale error the fit may take (MEMS: a few %)
 
@@ -643,8 +645,8 @@ class SupervisorCore(Core):
         while win[0][0] < t_ns - _RECAL_FIT_NS - _RECAL_NEW_NS:
             win.popleft()
         split = t_ns - _RECAL_NEW_NS
-        if split - win[0][0] < _RECAL_FIT_MIN_NS:
-            return
+        if win[0][0] > split - _RECAL_FIT_NS + self.p.publish_period_ms * 1e6:
+            return  # the fit's window not full yet (a sample every publish period)
         ts, pulls, thetas = (np.array(c) for c in zip(*win, strict=True))
         step, bias, lag = method.pull_step(
             (ts - split) * 1e-9, pulls, thetas, 0.0, _RECAL_SCALE_MAX
