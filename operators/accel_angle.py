@@ -65,7 +65,7 @@ class SegmentAngle:
     """φ and r(f) of one unit's segment (Eq. 3-5, method.unit_columns), and its
     rate about the rotation axis: the paper's inclination source."""
 
-    __slots__ = ("_axes", "_one", "_p", "_sample", "_t")
+    __slots__ = ("_axes", "_one", "_p", "_t")
 
     def __init__(self, ax: Axes, *, form: str, g: float, r: float, lam: float, beta: float):
         self._axes = np.array([ax.v_along, ax.v_normal, ax.v_rot], dtype=np.float64)
@@ -73,8 +73,8 @@ class SegmentAngle:
         self._p[[m.U_ALPHA, m.U_ATAN2, m.U_G, m.U_R, m.U_LAMBDA, m.U_BETA]] = (
             ax.alpha, float(form == "atan2"), g, r, lam, beta
         )  # fmt: skip
-        # a batch of one (``__call__``, ``rate``): its time, sample and row out, reused
-        self._t, self._sample, self._one = np.zeros(1, np.int64), np.zeros((1, 3)), np.empty((1, 3))
+        # a batch of one (``__call__``, ``rate``, the estimation's ImuSample): a time, a row out
+        self._t, self._one = np.zeros(1, np.int64), np.empty((1, 3))
 
     def inputs(self, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3) -> Columns:
         """φ, r(f), ω of each sample (a row each; the rows of ``acc`` and ``gyr``)."""
@@ -91,16 +91,14 @@ class SegmentAngle:
 
     def __call__(self, acc: Sequence[float]) -> tuple[float, float]:
         """(φ, r(f)) of one sample (a batch of one)."""
-        a = self._sample
-        a[0] = acc
-        phi, r, _ = self.inputs(self._t, a, a)[0].tolist()
+        a = (tuple(acc),)  # as a tuple: no copy into an array
+        phi, r, _ = self.inputs(self._t, a, a)[0].tolist()  # type: ignore[arg-type]
         return phi, r
 
     def rate(self, gyr: Sequence[float]) -> float:
         """ω about the rotation axis of one sample (a batch of one)."""
-        g = self._sample
-        g[0] = gyr
-        return float(self.inputs(self._t, g, g)[0, m.RATE])
+        g = (tuple(gyr),)
+        return float(self.inputs(self._t, g, g)[0, m.RATE])  # type: ignore[arg-type]
 
 
 def segment_angles(session: Session, *, form: str | None = None) -> dict[str, SegmentAngle]:

@@ -101,8 +101,8 @@ class JointFilter:
         self.ready = False
         self.h_i = np.zeros((_CAPACITY, m.NHI), dtype=np.int64)
         self.h_f = np.zeros((_CAPACITY, m.NHF))
-        #: a batch of one (``step``): its time, (ω̃, z, r) and the row out
-        self._one = (np.zeros(1, dtype=np.int64), np.zeros((1, 3)), np.zeros((1, 4)))
+        #: a batch of one's row out (``step``)
+        self._one = np.zeros((1, 4))
         self._own = np.zeros(2)  # the last camera frame's (y, y²/S)
 
     # --- the arrays' room ------------------------------------------------------
@@ -249,13 +249,11 @@ class JointFilter:
         """One sample of the joint's distal unit: Eq. 6 up to ``t_ns`` with the
         held rate, then the accelerometer correction (``z`` None: none), then
         ``w`` becomes the rate held until the next step. A batch of one."""
-        t, sample, out = self._one
-        t[0] = t_ns
-        sample[0] = (w, math.nan if z is None else z, r)
+        ts, sample = (t_ns,), ((w, math.nan if z is None else z, r),)  # as tuples: no copies
         done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q, self.history_ns,
-                              t, sample, 0, out)  # fmt: skip
+                              ts, sample, 0, self._one)  # fmt: skip
         if done == 0:  # the history was full
-            self._steps(t, sample, out)
+            self._steps(np.array(ts), np.array(sample), self._one)
 
     def steps(
         self, ts: Sequence[int], ws: Sequence[float], zs: Sequence[float], rs: Sequence[float]

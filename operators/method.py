@@ -458,16 +458,17 @@ def _trim_due(c: I64, h_i: I64, h_f: F64, history_ns: int) -> None:
 
 @compiled
 def filter_steps(
-    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int, ts: I64, samples: F64,
-    lo: int, out: F64,
+    x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int, ts: I64 | tuple[int, ...],
+    samples: Rows3, lo: int, out: F64,
 ) -> int:  # fmt: skip
-    """New samples ``lo:`` of one joint's filter, in its current mode:
-    ``samples[i]`` = the rate ω̃, the accelerometer angle z (NaN: no
-    correction) and its variance r (S_W, S_Z, S_R); ``out[i]`` = θ, P_θθ, y,
-    NIS after sample i. Returns where it stopped: ``len(ts)``, or earlier
-    when the history is full."""
-    for i in range(lo, ts.shape[0]):
-        w, z, r = samples[i, S_W], samples[i, S_Z], samples[i, S_R]
+    """New samples ``lo:`` of one joint's filter, in its current mode (arrays,
+    or for one sample tuples as the caller has them): ``samples[i]`` = the rate
+    ω̃, the accelerometer angle z (NaN: no correction) and its variance r
+    (S_W, S_Z, S_R); ``out[i]`` = θ, P_θθ, y, NIS after sample i. Returns
+    where it stopped: ``len(ts)``, or earlier when the history is full."""
+    for i in range(lo, len(ts)):
+        sample = samples[i]
+        w, z, r = sample[S_W], sample[S_Z], sample[S_R]
         kind = K_PREDICT if math.isnan(z) else K_IMU
         if not _append_sample(x, c, h_i, h_f, q, history_ns, ts[i], kind, w, z, r):
             return i
@@ -685,6 +686,7 @@ def _warm_up() -> None:
     h_i, h_f = np.zeros((4, NHI), dtype=np.int64), np.zeros((4, NHF))
     filter_initialise(x, c, h_i, h_f, q, 0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, math.nan)
     filter_steps(x, c, h_i, h_f, q, 1, t + 1, np.ones((1, 3)), 0, np.zeros((1, 4)))
+    filter_steps(x, c, h_i, h_f, q, 1, (2,), ((0.0, 0.0, 1.0),), 0, np.zeros((1, 4)))
     joint_steps(x, c, h_i, h_f, q, 1, t + 2, np.ones((1, 3)), 0, 1, np.zeros(3), np.ones(3),
                 np.zeros(2), np.full(1, -1, dtype=np.int64), np.zeros((1, NROW)))  # fmt: skip
     filter_camera(x, c, h_i, h_f, q, 1, 1, 0.0, 1.0, np.zeros(2))
