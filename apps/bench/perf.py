@@ -783,8 +783,12 @@ def estimation_core_step(ticks: int, *, publish: Sequence[str] | None = None) ->
 
     s = session3()
     with tempfile.TemporaryDirectory(prefix="jointflow-bench-") as state:
-        kw = {} if publish is None else {"publish": tuple(publish)}
-        core = EstimationCore("estimation", s, store_dir=state, persist=False, **kw)
+        if publish is None:
+            core = EstimationCore("estimation", s, store_dir=state, persist=False)
+        else:
+            core = EstimationCore(
+                "estimation", s, store_dir=state, persist=False, publish=tuple(publish)
+            )
         dec = decoder(ImuSample).decode
         items = peers.samples(UNITS3, ticks, rate_hz=1000.0, t0_ns=1_700_000_000_000_000_000)
         msgs = [(f"jf/{SITE}/{SUBJECT}/imu/{u}", dec(b)) for u, b in items]
