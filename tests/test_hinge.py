@@ -6,12 +6,18 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 
 from drivers.sim import Simulation, simulate
 from operators import hinge
+from operators.estimation import EstimationCore
+from pipeline import keys
+from pipeline import session as session_mod
+from pipeline.messages import ImuSample, JointAngle
 
 Z = np.array([0.0, 0.0, 1.0])  # the knee's and ankle's axis in the segment frames (right)
 
@@ -19,6 +25,11 @@ Z = np.array([0.0, 0.0, 1.0])  # the knee's and ankle's axis in the segment fram
 @functools.cache
 def walk(seed: int) -> Simulation:
     return simulate("walk", seed, 40.0)
+
+
+@functools.cache
+def short_walk(seed: int) -> Simulation:
+    return simulate("walk", seed, 25.0)
 
 
 def arrays(sim: Simulation, unit: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -124,3 +135,74 @@ def test_too_little_motion_is_refused() -> None:
     g = np.tile([0.0, 9.8, 0.0], (200, 1))
     with pytest.raises(ValueError, match="joint must flex"):
         hinge.fit_hinge(t, still, g, still, g)
+
+
+# -- through the estimation: [filter] method = "vqf" ----------------------------------
+
+
+def vqf_session(sim: Simulation) -> session_mod.Session:
+    """The simulator's session (segments and joints only) with the front end,
+    started from the resting pose, no camera."""
+    s = sim.session
+    return msgspec.structs.replace(
+        s,
+        filter=msgspec.structs.replace(s.filter, method="vqf"),
+        supervisor=msgspec.structs.replace(s.supervisor, init="rest", camera_operator=""),
+    )
+
+
+def fused(core: EstimationCore, sim: Simulation, until_ns: int | None = None) -> dict[str, Any]:
+    got: dict[str, tuple[list[int], list[float]]] = {}
+    s = core.session
+    for arrival, _, msg in sim.events():
+        if not isinstance(msg, ImuSample) or (until_ns is not None and arrival > until_ns):
+            continue
+        for _, m in core.step(keys.imu(s.site, s.subject, msg.unit), msg, arrival):
+            if type(m) is JointAngle and m.source == "fused":
+                t, v = got.setdefault(m.joint, ([], []))
+                t.append(m.t_ns)
+                v.append(m.angle_rad)
+    return got
+
+
+def test_walking_through_the_estimation_without_the_mounting() -> None:
+    """The session names segments and joints only: the estimation finds each
+    hinge from the first 10 s of walking, and the knees and ankles follow the
+    truth from there on, without a camera."""
+    sim = walk(3)
+    core = EstimationCore("estimation", vqf_session(sim), publish=("fused",), persist=False)
+    got = fused(core, sim)
+    assert core.rejected["hinge_not_found_yet"] > 0  # the first seconds: learning
+    for joint in ("knee_right", "ankle_right", "knee_left", "ankle_left"):
+        t, v = (np.asarray(x) for x in got[joint])
+        assert t[0] > sim.start_ns + 9_000_000_000  # not before the hinge is found
+        err = np.degrees(v - sim.truth_at(joint, t))
+        assert float(np.sqrt(np.mean(err**2))) < 4.0, joint
+
+
+def test_resume_with_a_hinge_equals_uninterrupted() -> None:
+    """A snapshot taken while the hinges are being learned, restored into a new
+    core: the rest of the session gives the very same angles."""
+    sim = short_walk(4)
+    s = vqf_session(sim)
+    whole = fused(EstimationCore("estimation", s, publish=("fused",), persist=False), sim)
+    first = EstimationCore("estimation", s, publish=("fused",), persist=False)
+    cut = sim.start_ns + 8_000_000_000  # before the first fit: its windows are restored
+    head = fused(first, sim, until_ns=cut)
+    second = EstimationCore("estimation", s, publish=("fused",), persist=False)
+    second.restore(first.snapshot())
+    tail: dict[str, tuple[list[int], list[float]]] = {}
+    st = second.session
+    for arrival, _, msg in sim.events():
+        if not isinstance(msg, ImuSample) or arrival <= cut:
+            continue
+        for _, m in second.step(keys.imu(st.site, st.subject, msg.unit), msg, arrival):
+            if type(m) is JointAngle and m.source == "fused":
+                t, v = tail.setdefault(m.joint, ([], []))
+                t.append(m.t_ns)
+                v.append(m.angle_rad)
+    for joint, (t, v) in whole.items():
+        ht, hv = head.get(joint, ([], []))
+        tt, tv = tail[joint]
+        assert ht + tt == t
+        assert np.array_equal(np.array(hv + tv), np.array(v)), joint
