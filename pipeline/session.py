@@ -194,8 +194,9 @@ class Supervisor(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     recal_offset_sigma: float = 5.0  # e jump beyond this many random-walk σ: flag
     recal_offset_min_deg: float = 2.0
     recal_inertial: bool = True  # also watch the accelerometer correction in inertial mode
-    recal_inertial_deg: float = 1.5  # window-mean test: threshold on the pull's move
-    recal_inertial_drift_deg_s: float = 0.2  # allowance for a residual bias drift
+    # inertial test (method.pull_step): the pull's step off its 12 s ramp fit
+    recal_inertial_deg: float = 1.5  # threshold on the step (deg) ...
+    recal_inertial_drift_deg_s: float = 0.2  # ... plus this per second of extrapolation
     swap_check: bool = True
     swap_window_s: float = 6.0
     store_dir: str = ""  # "" = the operator context's state_dir
