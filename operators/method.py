@@ -62,8 +62,10 @@ Rows3 = F64 | tuple[tuple[float, float, float], ...]
 
 def compiled(fn: F) -> F:
     """``fn`` compiled by numba in nopython mode, cached on disk (the same
-    Python source runs as is with NUMBA_DISABLE_JIT=1)."""
-    return cast(F, numba.njit(cache=True, nogil=True)(fn))
+    Python source runs as is with NUMBA_DISABLE_JIT=1). The GIL is kept: a
+    call lasts a microsecond or two, and releasing it would hand it to the
+    adapter's other threads and wait to get it back."""
+    return cast(F, numba.njit(cache=True)(fn))
 
 
 TAU = 2.0 * math.pi
