@@ -65,7 +65,7 @@ class SegmentAngle:
     """φ and r(f) of one unit's segment (Eq. 3-5, method.unit_columns), and its
     rate about the rotation axis: the paper's inclination source."""
 
-    __slots__ = ("_axes", "_one", "_p", "_t")
+    __slots__ = ("_axes", "_out", "_p", "_t")
 
     def __init__(self, ax: Axes, *, form: str, g: float, r: float, lam: float, beta: float):
         self._axes = np.array([ax.v_along, ax.v_normal, ax.v_rot], dtype=np.float64)
@@ -73,12 +73,15 @@ class SegmentAngle:
         self._p[[m.U_ALPHA, m.U_ATAN2, m.U_G, m.U_R, m.U_LAMBDA, m.U_BETA]] = (
             ax.alpha, float(form == "atan2"), g, r, lam, beta
         )  # fmt: skip
-        # a batch of one (``__call__``, ``rate``, the estimation's ImuSample): a time, a row out
-        self._t, self._one = np.zeros(1, np.int64), np.empty((1, 3))
+        # a batch of one's time (``__call__``, ``rate``) and the rows out, reused
+        self._t, self._out = np.zeros(1, np.int64), np.empty((64, 3))
 
     def inputs(self, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3) -> Columns:
         """φ, r(f), ω of each sample (a row each; the rows of ``acc`` and ``gyr``)."""
-        out = self._one if len(acc) == 1 else np.empty((len(acc), 3))
+        n = len(acc)
+        if len(self._out) < n:  # the rows are reused: valid until the next call
+            self._out = np.empty((max(n, 2 * len(self._out)), 3))
+        out = self._out[:n]
         m.unit_columns(acc, gyr, self._axes, self._p, out)
         return out
 

@@ -132,7 +132,7 @@ class _Joint:
         "proximal",
         "ready_from",
         "rows",
-        "rows_one",
+        "rows_buf",
         "runs",
         "spec",
     )
@@ -158,8 +158,8 @@ class _Joint:
         # the message being stepped: its rows (method.ROW_*), the first row with
         # the filter ready, the runs of one mode (first row, mode) and the
         # CalibState the supervisor gave
-        self.rows_one = np.empty((1, m.NROW))
-        self.rows = self.rows_one
+        self.rows_buf = np.empty((64, m.NROW))  # grows to the longest batch
+        self.rows = self.rows_buf[:1]
         self.ready_from = 0
         self.runs: list[tuple[int, int]] = []
         self.calib_out: list[CalibState] = []
@@ -553,10 +553,12 @@ class EstimationCore(Core):
         if lo:
             ts = ts[lo:]
         n = len(ts)
-        acc = np.fromiter(_chain(b.acc_m_s2[lo:] if lo else b.acc_m_s2), np.float64, 3 * n)
-        gyr = np.fromiter(_chain(b.gyr_rad_s[lo:] if lo else b.gyr_rad_s), np.float64, 3 * n)
+        # acc's rows then gyr's, in one pass over their numbers
+        rows = (b.acc_m_s2[lo:], b.gyr_rad_s[lo:]) if lo else (b.acc_m_s2, b.gyr_rad_s)
+        both = np.fromiter(_chain(_chain(rows)), np.float64, 6 * n).reshape(2 * n, 3)
+        acc, gyr = both[:n], both[n:]
         t = np.array(ts, dtype=np.int64)
-        stepped = self._imu(u, t, ts, acc.reshape(n, 3), gyr.reshape(n, 3))
+        stepped = self._imu(u, t, ts, acc, gyr)
         out: list[Output] = []
         for j in stepped:
             if j.calib_out:
@@ -603,7 +605,9 @@ class EstimationCore(Core):
                     self.rejected["hinge_not_found_yet"] += n
                     continue
                 j.hinge_rows = rows
-            j.rows = j.rows_one if n == 1 else np.empty((n, m.NROW))
+            if len(j.rows_buf) < n:
+                j.rows_buf = np.empty((max(n, 2 * len(j.rows_buf)), m.NROW))
+            j.rows = j.rows_buf[:n]
             j.ready_from = n
             j.runs.clear()
             stepped.append(j)
