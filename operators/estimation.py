@@ -91,7 +91,7 @@ from pipeline.messages import (
     JointAngleBatch,
     SkeletonFrame,
 )
-from pipeline.session import Session
+from pipeline.session import Session, axis_vector
 
 PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
 #: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
@@ -917,7 +917,11 @@ def _hinge(spec: JointSpec, s: Session, link: HingeJoint | None) -> HingeJoint:
         learn_s=f.hinge_learn_s, refit_s=f.hinge_refit_s, g=f.gravity_m_s2, r=f.r_accel,
         lam=f.lambda_, beta=f.beta,
     )  # fmt: skip
-    h = HingeJoint(spec.kind, spec.c_p, spec.c_d, spec.c_0, params, fit, link=link)
+    # the session's rotation axes: the relative sign where a planar motion cannot tell it
+    hint = tuple(np.array(axis_vector(s.units[u].rotation)) for u in (spec.proximal, spec.distal))
+    h = HingeJoint(
+        spec.kind, spec.c_p, spec.c_d, spec.c_0, params, fit, link=link, hint=(hint[0], hint[1])
+    )
     h.rest_rad = spec.rest_rad
     return h
 

@@ -47,6 +47,7 @@ the fits take ``central=True`` (they see the whole window).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -60,6 +61,11 @@ I64 = npt.NDArray[np.int64]
 
 #: a joint's angle stays within this (deg): a knee bends one way only
 RANGE_DEG = {"knee": (-15.0, 150.0), "ankle": (-50.0, 40.0)}
+#: with less acceleration along the axis than this (m/s² RMS) the data does not
+#: tell j_d's sign from j_p's (the simulator's planar tasks: 0.02-0.66 m/s²,
+#: relative cost margins 0.002-1.4, some of them for the wrong sign; walking
+#: 1.15-2.9 m/s², margins 1.46-415; the first 12 s of seeds 1-4)
+ALONG_AXIS_MIN = 0.8
 #: a foot's inclination standing (its distal direction, heel → toe, is horizontal)
 STANDING_RAD = math.pi / 2
 #: the centres' prior (m/s² per m): a slow motion, whose Γ(o) is small, does not
@@ -140,6 +146,13 @@ class HingeFit:
     #: RMS of a_p·j_p − a_d·j_d (m/s²), at the centres when they were given
     accel_residual_m_s2: float
     samples: int
+    #: how much worse (relative cost) the best fit with j_d's sign flipped is:
+    #: near 0, the data cannot tell the relative sign (a planar motion: the
+    #: accelerations lie in the plane, a·j = 0 either way)
+    sign_margin: float = math.inf
+    #: RMS of the accelerations along the axis (both units, m/s²): what tells
+    #: the relative sign; a planar motion has none
+    along_axis_m_s2: float = math.inf
 
 
 def select_samples(gyr_p: F64, gyr_d: F64, limit: int = MAX_FIT_SAMPLES) -> npt.NDArray[np.intp]:
@@ -228,6 +241,9 @@ def hinge_axes(
             if cost < best_cost:
                 best, best_cost = x, cost
     j1, j2 = _vec(best[0], best[1]), _vec(best[2], best[3])
+    flipped = best.copy()
+    flipped[2:] = _sph(-j2)
+    _, alt_cost = solve(flipped)
     gyro_res = np.linalg.norm(np.cross(w1, j1), axis=1) - np.linalg.norm(np.cross(w2, j2), axis=1)
     acc_res = a1 @ j1 - a2 @ j2
     return HingeFit(
@@ -236,6 +252,8 @@ def hinge_axes(
         gyro_residual_rad_s=float(np.sqrt(np.mean(gyro_res**2))),
         accel_residual_m_s2=float(np.sqrt(np.mean(acc_res**2))),
         samples=n,
+        sign_margin=(alt_cost - best_cost) / max(best_cost, 1e-12),
+        along_axis_m_s2=float(np.sqrt(0.5 * np.mean((a1 @ j1) ** 2 + (a2 @ j2) ** 2))),
     )
 
 
@@ -558,8 +576,12 @@ class HingeJoint:
         fit: Hinge | None,
         *,
         link: HingeJoint | None = None,
+        hint: tuple[F64, F64] | None = None,
     ) -> None:
         self.kind = kind
+        #: the two units' rotation axes as the session gives them: the relative
+        #: sign of j_p, j_d where the data cannot tell it (``ALONG_AXIS_MIN``)
+        self.hint = hint
         self.rest_rad = 0.0  # the joint's angle at rest (the first samples)
         self.c_p, self.c_d, self.c_0 = c_p, c_d, c_0
         self.params = params
@@ -615,13 +637,25 @@ class HingeJoint:
         self._frames()
 
     def _signed(self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64) -> Hinge:
-        """The fit with the common sign of its axes that makes flexion positive
-        (docs/contract.md §1.3): as the previous fit's; an ankle's as its knee's
-        axis in the shank; else the sign that keeps more of the window's angle
-        within the joint's range (``RANGE_DEG``: a knee bends one way only)."""
+        """The fit with the relative sign of its axes from the data, or from the
+        session's rotation axes (``hint``) where the data cannot tell it
+        (``ALONG_AXIS_MIN``), and the common sign that makes flexion positive
+        (docs/contract.md §1.3): as the previous fit's (unless the relative sign
+        changed); an ankle's as its knee's axis in the shank; else the sign that
+        keeps more of the window's angle within the joint's range (``RANGE_DEG``:
+        a knee bends one way only)."""
+        if fit.axes.along_axis_m_s2 < ALONG_AXIS_MIN and self.hint is not None:
+            hp, hd = self.hint
+            if (float(fit.axes.axis_p @ hp) >= 0) != (float(fit.axes.axis_d @ hd) >= 0):
+                ax = fit.axes
+                fit = Hinge(dataclasses.replace(ax, axis_d=-ax.axis_d), fit.centres)
         j_p = fit.axes.axis_p
-        if self.fit is not None:
-            s = float(j_p @ self.fit.axes.axis_p)
+        prev = self.fit
+        same = prev is not None and (float(j_p @ prev.axes.axis_p) >= 0) == (
+            float(fit.axes.axis_d @ prev.axes.axis_d) >= 0
+        )  # the relative sign as before: keep the common one too
+        if prev is not None and same:
+            s = float(j_p @ prev.axes.axis_p)
         elif self.link is not None and self.link.fit is not None:
             s = float(j_p @ self.link.fit.axes.axis_d)
         else:
