@@ -15,8 +15,12 @@ apps/process.py ``process_file``, the estimation core in log-time order):
   the first half's samples and frames only (operators/axes.py; vectors, the
   in-plane zero turned onto the camera's φ, see ``fit_from_camera``);
 - the bench writes a SESSION.toml per method: that unit with vector axes, the
-  ``inclination`` joint ``{segment}_incl``, ``[filter]`` = ``UTD_FILTER`` and
-  ``[supervisor]`` = ``UTD_SUPERVISOR`` (both say what was chosen where);
+  ``inclination`` joint ``{segment}_incl``; the product: ``[filter]`` =
+  ``UTD_FILTER`` (``method = "vqf"``: the unit's VQF front end, the paper's
+  filter on top) and ``[supervisor]`` = ``UTD_SUPERVISOR``, chosen on
+  subjects 1-2 and scored on 3-6 (the cross-subject protocol, issue 18 item
+  4: ``UTD_FILTER`` says what chose what); beside it the paper's mode,
+  ``UTD_PAPER_FILTER`` / ``UTD_PAPER_SUPERVISOR`` (chosen on a24_s1_t1);
 - the recording is cut: skeleton frames captured after the half are left out
   (the camera leaves), so the supervisor switches the joint to inertial
   through its own ``frame_timeout_ms``, b_ω and e_θ held at the calibration;
@@ -35,9 +39,10 @@ its README (the angle between the estimated and the reference gravity
 direction in the sensor frame, which equals 2·acos√(w² + z²) of
 q_est ⊗ q_opt⁻¹), RMSE over the ``movement`` samples, for the tilt filter
 (operators/tilt.py) with the Eq. 4 variance (on the vector residual, averaged
-over 0.35 s) and with a fixed one, the 1-DOF
-filter about the gyro's dominant axis (through ``jointflow process`` too:
-``one_dof_up``), and VQF (``vqf`` package, 6D, the
+over 0.35 s) and with a fixed one; the product (``product_deg``: an
+inclination joint with ``method = "vqf"`` through ``jointflow process``,
+``product_up``); the paper's 1-DOF filter about the gyro's dominant axis
+(through ``jointflow process`` too: ``one_dof_up``); and VQF (``vqf`` package, 6D, the
 causal ``VQF.updateBatch``; ``offlineVQF`` looks ahead and is printed for
 reference only). The tilt parameters were chosen on trial 02 alone and are
 held for every trial (``TILT_FIXED`` / ``TILT_ADAPTIVE`` below say how).
@@ -66,6 +71,7 @@ from apps.process import process_file
 from operators import axes
 from operators.joints import joint_specs
 from operators.kinect_angle import UP, body_plane, joint_angle
+from operators.orientation import FrontParams, UnitFront, front_update
 from operators.tilt import TiltParams, run_tilt
 from pipeline import keys
 from pipeline import session as session_mod
@@ -120,7 +126,8 @@ TILT_ADAPTIVE = TiltParams(
 #: ``jointflow process`` (the same grid, the same winner: 6.27° there). Eq. 4's λ, β
 #: are the earlier round's; ``gate_nis`` is the product's default (on a24_s1_t1
 #: it refuses no frame: 12 and 1e6 give the same figures). Held for every trial.
-UTD_FILTER = Filter(
+UTD_PAPER_FILTER = Filter(
+    method="paper",
     accel_form="atan2",
     q_theta=1e-2,
     q_b=1e-4,
@@ -144,7 +151,27 @@ UTD_FILTER = Filter(
 #: set from the trials' length, not fitted (a24_s1_t1 with 3/5/10/15 frames:
 #: calibrated second half 6.7/6.3/5.0/4.5°, uncalibrated 12.6/11.5/5.0/4.1°: the
 #: later the start, the shorter the calibration and the second half's drift).
-UTD_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_learn_frames=5)
+UTD_PAPER_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_learn_frames=5)
+
+#: The product on UTD-MHAD (issue 18 item 4, the cross-subject protocol):
+#: ``[filter] method = "vqf"`` with ``UTD_PAPER_FILTER``'s q_θ, q_b, r_front
+#: (its default) and priors, and the supervisor above, but for q_e, r_k and
+#: ``length_learn_frames``, **chosen on subjects 1 and 2 only** (a24, a25, a27:
+#: 6 trials; no look at subjects 3-6, a16 or a26) by the most trials where the
+#: calibrated second half beats the uncalibrated one, then the lowest median
+#: calibrated second half, through ``jointflow process``: one factor at a time
+#: about q_e = 1e-3, r_k = 3e-3 from the grid r_k {3e-3, 1e-2, 3e-2} × q_e
+#: {1e-4, 1e-3, 1e-2} (q_θ {1e-3, 0.1}, r_front {1e-8, 1e-4}, front_tau_acc_s
+#: {1, 10}, p0_e {3e-3, 0.3}, q_b {1e-6, 1e-3}, length_learn_frames {3, 10}
+#: moved nothing but the last), then length_learn_frames {5, 10, 15} × q_e
+#: {1e-3, 3e-3} × r_k {3e-3, 1e-2}: 10 frames, q_e = 1e-3, r_k = 1e-2 (6 of 6,
+#: median 5.34°; 5 frames: 5 of 6, 6.22°; 15: 3-4 of 6). Held for subjects
+#: 3-6, which score it (``format_tables``), and for every other trial.
+UTD_FILTER = msgspec.structs.replace(UTD_PAPER_FILTER, method="vqf", q_e=1e-3, r_camera=1e-2)
+UTD_SUPERVISOR = msgspec.structs.replace(UTD_PAPER_SUPERVISOR, length_learn_frames=10)
+#: the subjects the parameters were chosen on, and those that score them
+CHOICE_SUBJECTS = ("s1", "s2")
+LOWER_LIMB = ("a24", "a25", "a27")
 
 
 def _wrap(x: FloatArray) -> FloatArray:
@@ -243,10 +270,15 @@ def camera_reference(frames: list[dict[str, tuple[float, float, float]]], s: Ses
 
 @dataclass(frozen=True)
 class UtdResult:
+    """The product's figures (``UTD_FILTER``, ``UTD_SUPERVISOR``), and the
+    paper's mode's (``UTD_PAPER_FILTER``, ``UTD_PAPER_SUPERVISOR``) beside them."""
+
     calibrated_first: float
     calibrated_second: float
     uncalibrated_first: float
     uncalibrated_second: float
+    paper_calibrated_second: float
+    paper_uncalibrated_second: float
     #: frames of each half compared (the first half's before the filter's
     #: first estimate are not: lengths learned, initialisation)
     first_frames: str
@@ -284,8 +316,9 @@ def utd_axes(
         return rotation, along, normal, "too little motion for a camera fit: dominant gyro axis"
 
 
-def utd_trial(recording: Path, work: Path) -> UtdResult:
-    """One imported UTD-MHAD trial through ``jointflow process`` (see the module docstring)."""
+def utd_trial(recording: Path, work: Path, *, paper: bool = True) -> UtdResult:
+    """One imported UTD-MHAD trial through ``jointflow process`` (see the module
+    docstring); ``paper``: the paper's mode too (else its figures are NaN)."""
     rec = importers.load_recording(recording)
     meta = rec.metadata["jointflow.import"]
     (unit, imu), *_ = rec.imu.items()
@@ -304,8 +337,15 @@ def utd_trial(recording: Path, work: Path) -> UtdResult:
     res: dict[str, tuple[float, float, int]] = {}
     refused: dict[str, int] = {}
     ref: FloatArray | None = None
-    for method in ("online", "none"):
-        cfg = work / f"{recording.stem}.{method}.toml"
+    runs = [("vqf", "online"), ("vqf", "none")]
+    if paper:
+        runs += [("paper", "online"), ("paper", "none")]
+    for mode, method in runs:
+        filt, sup = (UTD_FILTER, UTD_SUPERVISOR) if mode == "vqf" else (
+            UTD_PAPER_FILTER, UTD_PAPER_SUPERVISOR)  # fmt: skip
+        # the product's as before ({stem}.{method}.*), the paper's beside them
+        name = f"{recording.stem}.{method}" if mode == "vqf" else f"{recording.stem}.paper.{method}"
+        cfg = work / f"{name}.toml"
         s = write_session(
             cfg,
             site=meta["site"],
@@ -315,14 +355,14 @@ def utd_trial(recording: Path, work: Path) -> UtdResult:
             rotation=rotation,
             along=along,
             normal=normal,
-            filt=UTD_FILTER,
-            supervisor=msgspec.structs.replace(UTD_SUPERVISOR, calibration=method),
+            filt=filt,
+            supervisor=msgspec.structs.replace(sup, calibration=method),
         )
         if ref is None:
             ref = camera_reference(rec.frames, s)
-        out = work / f"{recording.stem}.{method}.out.mcap"
+        out = work / f"{name}.out.mcap"
         stats = process_file(cut, cfg, out)
-        if method == "online":
+        if (mode, method) == ("vqf", "online"):
             refused = dict(stats.bad) | _core_refusals(out)
         ang = read_angles(out, joint)
         tf, vf = ang.get("fused", (np.zeros(0, dtype=np.int64), np.zeros(0)))
@@ -330,17 +370,20 @@ def utd_trial(recording: Path, work: Path) -> UtdResult:
         if len(tf):
             est = np.interp(ft, tf, vf, left=np.nan, right=np.nan)
         err = _wrap(est - ref)
-        res[method] = (
+        res[f"{mode}.{method}"] = (
             _rmse_deg(err[first]),
             _rmse_deg(err[second]),
             int(np.isfinite(err[first]).sum()),
         )
+    nan = (math.nan, math.nan, 0)
     return UtdResult(
-        calibrated_first=res["online"][0],
-        calibrated_second=res["online"][1],
-        uncalibrated_first=res["none"][0],
-        uncalibrated_second=res["none"][1],
-        first_frames=f"{res['online'][2]}/{int(first.sum())}",
+        calibrated_first=res["vqf.online"][0],
+        calibrated_second=res["vqf.online"][1],
+        uncalibrated_first=res["vqf.none"][0],
+        uncalibrated_second=res["vqf.none"][1],
+        paper_calibrated_second=res.get("paper.online", nan)[1],
+        paper_uncalibrated_second=res.get("paper.none", nan)[1],
+        first_frames=f"{res['vqf.online'][2]}/{int(first.sum())}",
         second_frames=int(second.sum()),
         axes=f"rot {_vec(rotation)} along {_vec(along)}",
         axis_note=note,
@@ -391,6 +434,7 @@ def broad_inclination(q_est: FloatArray, q_opt: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True)
 class BroadResult:
+    product: float
     tilt_adaptive: float
     tilt_fixed: float
     one_dof: float
@@ -436,6 +480,7 @@ def broad_trial(rec: importers.Recording, vqf_mod: Any, recording: Path, work: P
     )
     one = one_dof_up(rec, recording, work)
     return BroadResult(
+        product=rmse(product_up(rec, recording, work)),
         tilt_adaptive=rmse(adaptive),
         tilt_fixed=rmse(fixed),
         one_dof=rmse(one),
@@ -445,9 +490,65 @@ def broad_trial(rec: importers.Recording, vqf_mod: Any, recording: Path, work: P
     )
 
 
-#: the BROAD 1-DOF reference's [filter]: UTD-MHAD's with q_e = 0 and e_θ known
-#: (the in-plane zero is the first sample's gravity, at rest)
-BROAD_ONE_DOF_FILTER = msgspec.structs.replace(UTD_FILTER, q_e=0.0, p0_e=1e-12)
+#: the BROAD 1-DOF reference's [filter]: UTD-MHAD's paper-mode filter with q_e = 0
+#: and e_θ known (the in-plane zero is the first sample's gravity, at rest)
+BROAD_ONE_DOF_FILTER = msgspec.structs.replace(UTD_PAPER_FILTER, q_e=0.0, p0_e=1e-12)
+#: the product's [filter] on BROAD (``product_up``): the front end, e_θ known as
+#: above; q_θ and r_front chosen on trial 02 alone and held for every trial
+#: (BROAD_CHOICE says how)
+BROAD_FILTER = msgspec.structs.replace(
+    BROAD_ONE_DOF_FILTER, method="vqf", q_theta=1e-2, r_front=1e-6
+)
+
+
+def _hand_held_axes(imu: importers.ImuArrays) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(rotation, along, normal) of a hand-held unit: the rates' principal axis,
+    made perpendicular to the first sample's gravity direction (the unit starts
+    at rest), which is ``along`` (φ = 0 there); normal = along × rotation."""
+    a, _ = axes.dominant_axis(imu.gyr)
+    along = imu.acc[0] / np.linalg.norm(imu.acc[0])
+    rot = a - (a @ along) * along
+    rot /= np.linalg.norm(rot)
+    return rot, along, np.cross(along, rot)
+
+
+def product_up(rec: importers.Recording, recording: Path, work: Path) -> FloatArray:
+    """The product's inclination through ``jointflow process``, as an up vector:
+    an ``inclination`` joint of the one unit with ``[filter] method = "vqf"``
+    (the unit's VQF front end, the paper's filter on top; no camera: started
+    from the resting pose, e_θ known), its fused φ in the plane ⟂ ``rotation``
+    (``_hand_held_axes``), and ψ, how far the unit is out of that plane, from
+    the same front end on the same samples (operators/orientation.py, what the
+    core's front end computed): u = cos ψ·(cos φ·A + sin φ·N) + sin ψ·R."""
+    (unit, imu), *_ = rec.imu.items()
+    meta = rec.metadata["jointflow.import"]
+    rot, along, normal = _hand_held_axes(imu)
+    segment = "forearm_right"  # a hand-held unit; without a camera the segment only names the joint
+    cfg = work / f"{recording.stem}.product.toml"
+    s = write_session(
+        cfg,
+        site=meta["site"],
+        subject=meta["subject"],
+        unit=unit,
+        segment=segment,
+        rotation=rot,
+        along=along,
+        normal=normal,
+        filt=BROAD_FILTER,
+        supervisor=Supervisor(init="rest"),
+    )
+    out = work / f"{recording.stem}.product.out.mcap"
+    process_file(recording, cfg, out)
+    t, phi = read_angles(out, f"{segment}_incl")["fused"]
+    if not np.array_equal(t, imu.t_ns):
+        raise RuntimeError(f"{recording.name}: the core's fused angles are not one per sample")
+    front = UnitFront(FrontParams(tau_acc_s=s.filter.front_tau_acc_s, r_rad2=s.filter.r_front))
+    up, _ = front_update(front, imu.t_ns, imu.acc, imu.gyr)
+    psi = np.arcsin(np.clip(up @ rot, -1.0, 1.0))
+    return np.asarray(
+        np.cos(psi)[:, None] * (np.cos(phi)[:, None] * along + np.sin(phi)[:, None] * normal)
+        + np.sin(psi)[:, None] * rot
+    )
 
 
 def one_dof_up(rec: importers.Recording, recording: Path, work: Path) -> FloatArray:
@@ -578,6 +679,7 @@ def run(
             importers.import_broad(path, out)
             b = broad_trial(importers.load_recording(out), vqf_mod, out, work)
             result["broad"][stem] = {
+                "product_deg": round(b.product, 3),
                 "tilt_adaptive_deg": round(b.tilt_adaptive, 3),
                 "tilt_fixed_deg": round(b.tilt_fixed, 3),
                 "one_dof_deg": round(b.one_dof, 3),
@@ -594,26 +696,35 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
         "(estimated alignment; the camera present in the first half only: calibrated online,",
         "then inertial after the supervisor's timeout; uncalibrated: calibration = none)",
         f"  {'trial':<11} {'cal 1st':>8} {'cal 2nd':>8} {'uncal 1st':>9} {'uncal 2nd':>9} "
-        f"{'frames':>9}  refused (calibrated run)",
+        f"{'paper cal':>9} {'uncal':>6} {'frames':>9}  refused (calibrated run)",
     ]
     for stem, r in extra["utd_mhad"].items():
         refused = ", ".join(f"{k} {v}" for k, v in sorted(r.refused.items())) or "-"
         lines.append(
             f"  {stem:<11} {r.calibrated_first:8.2f} {r.calibrated_second:8.2f} "
             f"{r.uncalibrated_first:9.2f} {r.uncalibrated_second:9.2f} "
+            f"{r.paper_calibrated_second:9.2f} {r.paper_uncalibrated_second:6.2f} "
             f"{r.first_frames:>5}+{r.second_frames:<3}  {refused}"
         )
-    core = [s for s in extra["utd_mhad"] if s.split("_")[0] in ("a24", "a25", "a27")]
-    if core:
-        wins = sum(
-            extra["utd_mhad"][s].calibrated_second < extra["utd_mhad"][s].uncalibrated_second
-            for s in core
-        )
-        med = float(np.median([extra["utd_mhad"][s].calibrated_second for s in core]))
-        lines.append(
-            f"  sit-to-stand, stand-to-sit, squat: calibrated better in {wins} of {len(core)}, "
-            f"median calibrated 2nd half {med:.2f}°"
-        )
+    u = extra["utd_mhad"]
+    for label, chosen in (("chosen on", True), ("scored on", False)):
+        core = [
+            s for s in u
+            if s.split("_")[0] in LOWER_LIMB and (s.split("_")[1] in CHOICE_SUBJECTS) == chosen
+        ]  # fmt: skip
+        if not core:
+            continue
+        subjects = sorted({s.split("_")[1] for s in core})
+        for name, cal, unc in (
+            ("product", "calibrated_second", "uncalibrated_second"),
+            ("paper", "paper_calibrated_second", "paper_uncalibrated_second"),
+        ):
+            wins = sum(getattr(u[s], cal) < getattr(u[s], unc) for s in core)
+            med = float(np.median([getattr(u[s], cal) for s in core]))
+            lines.append(
+                f"  {label} {', '.join(subjects)} (a24, a25, a27), {name}: calibrated better "
+                f"in {wins} of {len(core)}, median calibrated 2nd half {med:.2f}°"
+            )
     if extra["utd_mhad"]:
         lines.append("  axes (found on the first half, operators/axes.py):")
         for stem, r in extra["utd_mhad"].items():
@@ -621,17 +732,19 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
     lines += [
         "",
         "BROAD: inclination RMSE over movement samples, degrees",
-        f"  {'trial':<46} {'tilt adapt':>10} {'tilt fixed':>10} {'1-DOF':>7} {'VQF':>6} "
-        f"{'VQF off':>7} {'gyro':>6}",
+        f"  {'trial':<46} {'product':>7} {'/VQF':>5} {'tilt adapt':>10} {'tilt fixed':>10} "
+        f"{'paper':>7} {'VQF':>6} {'VQF off':>7} {'gyro':>6}",
     ]
     for stem, b in extra["broad"].items():
         lines.append(
-            f"  {stem:<46} {b.tilt_adaptive:10.2f} {b.tilt_fixed:10.2f} {b.one_dof:7.2f} "
-            f"{b.vqf:6.2f} {b.vqf_offline:7.2f} {b.gyro_only:6.2f}"
+            f"  {stem:<46} {b.product:7.2f} {b.product / b.vqf:5.2f} {b.tilt_adaptive:10.2f} "
+            f"{b.tilt_fixed:10.2f} {b.one_dof:7.2f} {b.vqf:6.2f} {b.vqf_offline:7.2f} "
+            f"{b.gyro_only:6.2f}"
         )
     lines.append(
-        "  (1-DOF: through jointflow process; VQF: causal 6D; VQF off: offlineVQF, acausal, "
-        "for reference; gyro: gyro only)"
+        '  (product: [filter] method = "vqf" through jointflow process; paper: method = "paper", '
+        "the 1-DOF filter through process; VQF: causal 6D; VQF off: offlineVQF, acausal, for "
+        "reference; gyro: gyro only)"
     )
     return "\n".join(lines)
 
