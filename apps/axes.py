@@ -51,7 +51,7 @@ from operators.orientation import FrontParams, UnitFront, front_update
 from pipeline import session as session_mod
 from pipeline.mcap_io import iter_messages
 from pipeline.messages import SkeletonFrame, decoder
-from pipeline.session import Joint, Session, Unit, plane_of, side_of
+from pipeline.session import Joint, Session, Unit, axis_vector, plane_of, side_of
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -178,6 +178,18 @@ def _fit_joint(
     fit = hinge.fit_hinge(t, gyr_p, acc_p, gyr_d, acc_d)
     # the angle both ways, to sign it and to say how well the hinge holds
     j_p, j_d = fit.axes.axis_p, fit.axes.axis_d
+    relative = ""
+    if fit.axes.along_axis_m_s2 < hinge.ALONG_AXIS_MIN:
+        # a planar motion cannot tell j_d's sign from j_p's: the session's axes do
+        r_p, r_d = (
+            np.array(axis_vector(s.units[u].rotation)) for u in (spec.proximal, spec.distal)
+        )
+        if (float(j_p @ r_p) >= 0) != (float(j_d @ r_d) >= 0):
+            j_d = -j_d
+        relative = (
+            f"; the relative sign from the session's rotation axes (only "
+            f"{fit.axes.along_axis_m_s2:.2f} m/s² along the axis: a planar motion)"
+        )
     fp = hinge.unit_frame(_rest_up(p, rest_s), j_p)
     fd = hinge.unit_frame(_rest_up(d, rest_s), j_d)
     n = len(t)
@@ -224,7 +236,8 @@ def _fit_joint(
         f"{100 * np.linalg.norm(fit.centres.centre_p):.0f} cm / "
         f"{100 * np.linalg.norm(fit.centres.centre_d):.0f} cm from the units",
         f"{name}: accelerometer angle vs integrated rate {agree:.2f}° RMS (offset, drift removed); "
-        + how,
+        + how
+        + relative,
     ]
     if int(seen.sum()) >= 10:
         est = np.interp(cam_t[seen], t, theta_a)
