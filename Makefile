@@ -7,13 +7,16 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # never fetch an interpreter: the machine's python3 is the one we use
 export UV_PYTHON_DOWNLOADS := never
+# --compile-bytecode below: the .pyc files are written at install, so that a
+# machine with PYTHONDONTWRITEBYTECODE set does not compile numba's ~600
+# modules from source in every process it starts (3.2 s of CPU a start)
 
 .PHONY: demo test test-fast lint lock clean
 
 $(STAMP): pyproject.toml uv.lock uv-bootstrap.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --require-hashes -r uv-bootstrap.txt
-	$(BIN)/uv sync -q --locked --all-extras
+	$(BIN)/uv sync -q --locked --all-extras --compile-bytecode
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -35,7 +38,7 @@ test-fast: $(STAMP)
 # Refresh the lock to the newest versions pyproject.toml allows, then prove them.
 lock: $(STAMP)
 	$(BIN)/uv lock --upgrade
-	$(BIN)/uv sync -q --locked --all-extras
+	$(BIN)/uv sync -q --locked --all-extras --compile-bytecode
 	$(MAKE) test
 
 clean:
