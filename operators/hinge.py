@@ -737,7 +737,8 @@ class HingeJoint:
             return None
         assert self.fit is not None and self.frames is not None and self.held is not None
         n = len(ts)
-        a_p, w_p, dw_p = (np.repeat(x[None, :], n, axis=0) for x in self.held)
+        a_p, w_p, dw_p = (x[None, :] if n == 1 else np.repeat(x[None, :], n, axis=0)
+                          for x in self.held)  # fmt: skip
         th, r, w = np.empty(n), np.empty(n), np.empty(n)
         p = self.params
         hinge_columns(

@@ -145,6 +145,16 @@ def front_update(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, 
         front.ts0_s = first_dt if _DT_MIN_S <= first_dt <= _DT_MAX_S else 0.01
         front.vqf = _new_vqf(front.params, front.ts0_s)
         front.vqf.updateBatch(np.zeros((1, 3)), front.acc0.reshape(1, 3))
+    if n - k == 1:  # one sample (an ImuSample): VQF's own step, no batch arrays
+        dt1 = (int(t_ns[k]) - front.t_last_ns) * 1e-9
+        sc = (dt1 if _DT_MIN_S <= dt1 <= _DT_MAX_S else front.ts0_s) / front.ts0_s
+        v = front.vqf
+        v.update(gyr[k] * sc, np.ascontiguousarray(acc[k], dtype=float))
+        w, x, y, z = v.getQuat6D().tolist()
+        up[k] = (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+        unbiased[k] -= v.getBiasEstimate()[0] / sc
+        front.t_last_ns = int(t_ns[k])
+        return up, unbiased
     prev = np.concatenate([[front.t_last_ns], t_ns[k : n - 1]]).astype(np.int64)
     dt = (t_ns[k:] - prev) * 1e-9
     bad = (dt < _DT_MIN_S) | (dt > _DT_MAX_S)
