@@ -22,28 +22,22 @@ the sign keeps it unbiased.
 A missing skeleton joint or a zero-length segment gives no angle: counted in
 ``rejected`` (``missing_joint``, ``zero_length``), never a crash.
 
-This core is Eq. 1 alone, its variance from the frame's own segment lengths
-(``operators.kinect_angle:make``). The builtin kind ``kinect-angle``
-(operators/split.py) is what a camera PC runs: these functions with the
-supervisor's frame checks, the camera angles the estimation fuses.
+These are functions, not a core: the builtin kind ``kinect-angle``
+(operators/split.py) is what a camera PC runs, these functions with the
+supervisor's frame checks (operators/supervisor.py), the camera angles the
+estimation fuses.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from operators import method
-from operators.accel_angle import load_session
-from operators.joints import JointSpec, joint_specs
-from pipeline import keys
-from pipeline.core import Context, Core, Input, Outputs
-from pipeline.messages import JointAngle, SkeletonFrame
-from pipeline.session import SEGMENT_JOINTS, Session
+from operators.joints import JointSpec
+from pipeline.session import SEGMENT_JOINTS
 
 V = tuple[float, float, float]
 UP: V = (0.0, 1.0, 0.0)
@@ -189,43 +183,3 @@ def shares_point(spec: JointSpec) -> bool:
     a = SEGMENT_JOINTS[spec.proximal_segment]
     b = SEGMENT_JOINTS[spec.distal_segment]
     return bool(set(a) & set(b))
-
-
-class KinectAngleCore(Core):
-    def __init__(self, name: str, session: Session) -> None:
-        super().__init__(name)
-        self.session = session
-        self._joints = list(joint_specs(session).values())
-        s = session
-        self._keys = {j.name: keys.angle(s.site, s.subject, j.name, "camera") for j in self._joints}
-        self._sigma = session.filter.camera_sigma_m
-
-    def inputs(self) -> Sequence[Input]:
-        s = self.session
-        return [Input(keys.skeleton(s.site, s.subject, "*"), SkeletonFrame)]
-
-    def outputs(self) -> Sequence[str]:
-        return list(self._keys.values())
-
-    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        if not isinstance(msg, SkeletonFrame):
-            return ()
-        plane = body_plane(msg.joints)
-        out = []
-        for j in self._joints:
-            r = joint_angle(j, msg.joints, plane)
-            if isinstance(r, str):
-                self.rejected[r] += 1
-                continue
-            lens = list(r.lengths.values())
-            lp = lens[1] if len(lens) > 1 else 0.0
-            var = camera_variance(self._sigma, lp, lens[0], shares_point(j))
-            out.append((self._keys[j.name], JointAngle(msg.t_ns, j.name, "camera", r.theta, var)))
-        return out
-
-
-def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
-    extra = set(params) - {"session"}
-    if extra:
-        raise ValueError(f"kinect-angle: unknown parameter(s) {sorted(extra)!r}")
-    return KinectAngleCore(name, load_session(params, ctx))

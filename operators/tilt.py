@@ -58,6 +58,7 @@ import msgspec
 import numpy as np
 import numpy.typing as npt
 
+from operators import method as m
 from pipeline import keys
 from pipeline.core import Core, Input, Outputs
 from pipeline.messages import ImuBatch, ImuSample, JointAngle, JointAngleBatch
@@ -143,17 +144,17 @@ class TiltState(msgspec.Struct):
 
 
 def eq4(abs_residual: float, params: TiltParams) -> float:
-    """r(f) of Eq. 4 for a residual |r_i| (or r when not adaptive)."""
+    """r(f) of Eq. 4 (method.eq4_variance) for a residual |r_i| (or r when not adaptive)."""
     if not params.adaptive:
         return params.accel_var_rad2
-    return params.accel_var_rad2 + params.lambda_rad2 * math.expm1(
-        min(params.beta * abs_residual, 60.0)  # no overflow on an absurd |f|
-    ) / math.exp(params.beta)
+    return float(
+        m.eq4_variance(abs_residual, params.accel_var_rad2, params.lambda_rad2, params.beta)
+    )
 
 
 def accel_variance(f_norm: float, params: TiltParams) -> float:
-    """r(f) of Eq. 4 with r_i(f) of Eq. 5 (or r when not adaptive)."""
-    return eq4(abs((params.gravity_m_s2 - f_norm) / params.gravity_m_s2), params)  # Eq. 5
+    """r(f) of Eq. 4 with r_i(f) of Eq. 5 (method.eq5_residual; or r when not adaptive)."""
+    return eq4(abs(m.eq5_residual(f_norm, 0.0, 0.0, params.gravity_m_s2)), params)
 
 
 Mat3 = tuple[float, float, float, float, float, float, float, float, float]
@@ -361,7 +362,7 @@ class TiltFilter:
                 dx, dy, dz = fx - g * u[0], fy - g * u[1], fz - g * u[2]
                 r_i = math.sqrt(dx * dx + dy * dy + dz * dz) / g
             else:
-                r_i = abs((g - f_norm) / g)  # Eq. 5
+                r_i = abs(m.eq5_residual(fx, fy, fz, g))  # Eq. 5
             if p.residual_tau_s > 0.0:
                 if T > 0.0:
                     self.residual += -math.expm1(-T / p.residual_tau_s) * (r_i - self.residual)

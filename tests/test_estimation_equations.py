@@ -9,7 +9,7 @@ import pytest
 
 from operators.gyro_integrator import Integrator
 from operators.joints import joint_specs
-from operators.kinect_angle import KinectAngleCore
+from operators.kinect_angle import body_plane, joint_angle
 from operators.method import eq1_angle, eq3_alpha, eq3_atan2, eq4_variance, eq5_residual
 from pipeline.messages import SkeletonFrame
 from pipeline.session import Joint, Session, Unit
@@ -105,26 +105,35 @@ def _frame(knee_deg: float, shank_deg: float, foot_deg: float = 90.0) -> Skeleto
     return SkeletonFrame(t_ns=1, seq=1, camera="k", joints=joints)  # type: ignore[arg-type]
 
 
+def _camera_angles(f: SkeletonFrame) -> dict[str, float | str]:
+    """Each joint's camera angle (Eq. 1, kinect_angle.joint_angle: what the
+    supervisor and the kinect-angle kind compute), or the reason for none."""
+    plane = body_plane(f.joints)
+    out: dict[str, float | str] = {}
+    for spec in joint_specs(_session()).values():
+        a = joint_angle(spec, f.joints, plane)
+        out[spec.name] = a if isinstance(a, str) else a.theta
+    return out
+
+
 def test_kinect_angles_follow_the_conventions() -> None:
-    core = KinectAngleCore("k", _session())
-    out = {m.joint: m.angle_rad for _, m in core.step("", _frame(60.0, -20.0), 0)}  # type: ignore[union-attr]
+    out = _camera_angles(_frame(60.0, -20.0))
     assert out["knee_right"] == pytest.approx(D(60))
     assert out["ankle_right"] == pytest.approx(D(20))  # φ_foot − φ_shank − 90° = 90 + 20 − 90
     assert out["thigh_right_incl"] == pytest.approx(D(40))
     # hyperextension is negative, not |θ| (Eq. 1 signed in the plane)
-    out = {m.joint: m.angle_rad for _, m in core.step("", _frame(-5.0, 0.0), 0)}  # type: ignore[union-attr]
-    assert out["knee_right"] == pytest.approx(D(-5))
+    assert _camera_angles(_frame(-5.0, 0.0))["knee_right"] == pytest.approx(D(-5))
 
 
-def test_kinect_missing_joint_and_zero_length_are_counted() -> None:
-    core = KinectAngleCore("k", _session())
+def test_kinect_missing_joint_and_zero_length_are_told() -> None:
     f = _frame(30.0, 0.0)
     joints = dict(f.joints)
     del joints["foot_right"]
     joints["knee_right"] = joints["hip_right"]  # a zero-length thigh
-    f2 = SkeletonFrame(t_ns=2, seq=2, camera="k", joints=joints)
-    out = list(core.step("", f2, 0))
-    assert out == []
-    assert core.rejected["missing_joint"] == 1
-    assert core.rejected["zero_length"] == 2
+    out = _camera_angles(SkeletonFrame(t_ns=2, seq=2, camera="k", joints=joints))
+    assert out == {
+        "knee_right": "zero_length",
+        "ankle_right": "missing_joint",
+        "thigh_right_incl": "zero_length",
+    }
     assert set(joint_specs(_session())) == {"knee_right", "ankle_right", "thigh_right_incl"}
