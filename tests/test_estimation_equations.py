@@ -86,9 +86,12 @@ def _frame(knee_deg: float, shank_deg: float, foot_deg: float = 90.0) -> Skeleto
     # camera frame: y up, subject's right = +x, anterior = up × right = −z
     up, ant = (0.0, 1.0, 0.0), (0.0, 0.0, -1.0)
 
-    def seg(p: tuple[float, float, float], phi_deg: float, length: float) -> tuple[float, ...]:
+    V3 = tuple[float, float, float]
+
+    def seg(p: V3, phi_deg: float, length: float) -> V3:
         s, c = math.sin(D(phi_deg)), math.cos(D(phi_deg))
-        return tuple(p[i] + length * (s * ant[i] - c * up[i]) for i in range(3))
+        x, y, z = (p[i] + length * (s * ant[i] - c * up[i]) for i in range(3))
+        return (x, y, z)
 
     thigh = knee_deg + shank_deg  # knee = φ_thigh − φ_shank
     hip = (0.1, 1.0, 0.0)
@@ -102,7 +105,7 @@ def _frame(knee_deg: float, shank_deg: float, foot_deg: float = 90.0) -> Skeleto
         "ankle_right": ankle,
         "foot_right": foot,
     }
-    return SkeletonFrame(t_ns=1, seq=1, camera="k", joints=joints)  # type: ignore[arg-type]
+    return SkeletonFrame(t_ns=1, seq=1, camera="k", joints=joints)
 
 
 def _camera_angles(f: SkeletonFrame) -> dict[str, float | str]:
