@@ -6,7 +6,8 @@ this process on one zenoh session (docs/contract.md §6). An operator marked
 connected to this process's session over loopback, and is started again with
 back-off when it dies (the restart policy); an in-process operator that raises
 is rebuilt from its checkpoint by the adapter. SIGINT/SIGTERM stop everything
-within about a second, also when the router is gone.
+in well under a second (children killed after STOP_WAIT_S), also when the
+router is gone.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import functools
 import logging
+import os
 import signal
 import socket
 import subprocess
@@ -77,6 +79,8 @@ POLL_S = 0.02
 #: start, which it would slow down (an estimation imports numba for seconds);
 #: half a second after a spare took over
 SPARE_AFTER_S = 10.0
+#: on SIGTERM, the children have this long together to end before being killed
+STOP_WAIT_S = 1.0
 
 
 @dataclass
@@ -186,14 +190,16 @@ def up_main(args: argparse.Namespace) -> int:
             ]
             children.append(Child(op.name, argv))
 
-    stop = threading.Event()
-    stop_on_signals(stop)
     Path(loaded.context(args.machine, ops[0]).state_dir if ops else ".").mkdir(
         parents=True, exist_ok=True
     )
     cores = [(op, loaded.build(args.machine, op)) for op in local]
     if args.standby and not sys.stdin.readline():  # ready; "go", or the parent is gone
         return 0
+    # Only now: until here SIGTERM ends the process at once (nothing is open
+    # yet), where a handler would have let a child import numba for seconds.
+    stop = threading.Event()
+    stop_on_signals(stop)
     node = Node(bus)
     for op, core in cores:
         ctx = loaded.context(args.machine, op)
@@ -222,6 +228,12 @@ def up_main(args: argparse.Namespace) -> int:
         for child in children:
             child.stop()
         node.stop()
+        deadline = time.monotonic() + STOP_WAIT_S
         for child in children:
-            child.wait(1.0)
-    return code
+            child.wait(max(0.0, deadline - time.monotonic()))
+    # Everything is closed (files, session, children). The interpreter's own
+    # teardown frees numba's objects: 0.7-1.3 s of the exit here, for nothing.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
