@@ -193,23 +193,21 @@ def _tuple3(v: FloatArray) -> tuple[float, float, float]:
 
 def write_session(
     path: Path,
-    *,
-    site: str,
-    subject: str,
+    meta: dict[str, str],
     unit: str,
     segment: str,
-    rotation: FloatArray,
-    along: FloatArray,
-    normal: FloatArray,
+    unit_axes: tuple[FloatArray, FloatArray, FloatArray],
     filt: Filter,
     supervisor: Supervisor,
-    rest_deg: float = 0.0,
 ) -> Session:
-    """A SESSION.toml with one unit (vector axes) and the ``inclination`` joint
-    of its segment, ``{segment}_incl``; returns it as loaded back."""
+    """A SESSION.toml for a recording (``meta``: its ``jointflow.import``
+    metadata) with one unit, its (rotation, along, normal) as vectors, and the
+    ``inclination`` joint of its segment, ``{segment}_incl``; returns it as
+    loaded back."""
+    rotation, along, normal = unit_axes
     s = Session(
-        site=site,
-        subject=subject,
+        site=meta["site"],
+        subject=meta["subject"],
         task="jointflow bench real",
         units={
             unit: Unit(
@@ -219,7 +217,7 @@ def write_session(
                 rotation=_tuple3(rotation),
             )
         },
-        joints={f"{segment}_incl": Joint(kind="inclination", distal=unit, rest_deg=rest_deg)},
+        joints={f"{segment}_incl": Joint(kind="inclination", distal=unit)},
         filter=filt,
         supervisor=supervisor,
     )
@@ -348,15 +346,12 @@ def utd_trial(recording: Path, work: Path, *, paper: bool = True) -> UtdResult:
         cfg = work / f"{name}.toml"
         s = write_session(
             cfg,
-            site=meta["site"],
-            subject=meta["subject"],
-            unit=unit,
-            segment=segment,
-            rotation=rotation,
-            along=along,
-            normal=normal,
-            filt=filt,
-            supervisor=msgspec.structs.replace(sup, calibration=method),
+            meta,
+            unit,
+            segment,
+            (rotation, along, normal),
+            filt,
+            msgspec.structs.replace(sup, calibration=method),
         )
         if ref is None:
             ref = camera_reference(rec.frames, s)
@@ -512,6 +507,31 @@ def _hand_held_axes(imu: importers.ImuArrays) -> tuple[FloatArray, FloatArray, F
     return rot, along, np.cross(along, rot)
 
 
+def _hand_held_fused(
+    rec: importers.Recording,
+    recording: Path,
+    work: Path,
+    name: str,
+    unit_axes: tuple[FloatArray, FloatArray, FloatArray],
+    filt: Filter,
+) -> tuple[Session, FloatArray]:
+    """The fused angle, one per sample, of the one hand-held unit's
+    ``inclination`` joint through ``jointflow process``: a session with its
+    (rotation, along, normal), ``filt``, started from the resting pose, no
+    camera (written as ``{stem}.{name}.toml``); returns (session, angle)."""
+    (unit, imu), *_ = rec.imu.items()
+    meta = rec.metadata["jointflow.import"]
+    segment = "forearm_right"  # a hand-held unit; without a camera the segment only names the joint
+    cfg = work / f"{recording.stem}.{name}.toml"
+    s = write_session(cfg, meta, unit, segment, unit_axes, filt, Supervisor(init="rest"))
+    out = work / f"{recording.stem}.{name}.out.mcap"
+    process_file(recording, cfg, out)
+    t, angle = read_angles(out, f"{segment}_incl")["fused"]
+    if not np.array_equal(t, imu.t_ns):
+        raise RuntimeError(f"{recording.name}: the core's fused angles are not one per sample")
+    return s, angle
+
+
 def product_up(rec: importers.Recording, recording: Path, work: Path) -> FloatArray:
     """The product's inclination through ``jointflow process``, as an up vector:
     an ``inclination`` joint of the one unit with ``[filter] method = "vqf"``
@@ -520,28 +540,9 @@ def product_up(rec: importers.Recording, recording: Path, work: Path) -> FloatAr
     (``_hand_held_axes``), and ψ, how far the unit is out of that plane, from
     the same front end on the same samples (operators/orientation.py, what the
     core's front end computed): u = cos ψ·(cos φ·A + sin φ·N) + sin ψ·R."""
-    (unit, imu), *_ = rec.imu.items()
-    meta = rec.metadata["jointflow.import"]
+    (_, imu), *_ = rec.imu.items()
     rot, along, normal = _hand_held_axes(imu)
-    segment = "forearm_right"  # a hand-held unit; without a camera the segment only names the joint
-    cfg = work / f"{recording.stem}.product.toml"
-    s = write_session(
-        cfg,
-        site=meta["site"],
-        subject=meta["subject"],
-        unit=unit,
-        segment=segment,
-        rotation=rot,
-        along=along,
-        normal=normal,
-        filt=BROAD_FILTER,
-        supervisor=Supervisor(init="rest"),
-    )
-    out = work / f"{recording.stem}.product.out.mcap"
-    process_file(recording, cfg, out)
-    t, phi = read_angles(out, f"{segment}_incl")["fused"]
-    if not np.array_equal(t, imu.t_ns):
-        raise RuntimeError(f"{recording.name}: the core's fused angles are not one per sample")
+    s, phi = _hand_held_fused(rec, recording, work, "product", (rot, along, normal), BROAD_FILTER)
     front = UnitFront(FrontParams(tau_acc_s=s.filter.front_tau_acc_s, r_rad2=s.filter.r_front))
     up, _ = front_update(front, imu.t_ns, imu.acc, imu.gyr)
     psi = np.arcsin(np.clip(up @ rot, -1.0, 1.0))
@@ -557,32 +558,15 @@ def one_dof_up(rec: importers.Recording, recording: Path, work: Path) -> FloatAr
     from the resting pose, no camera: b_ω estimated from the accelerometer,
     e_θ held), as an up vector: the in-plane zero is the first sample's gravity
     (the unit starts at rest), the component along the axis is held from it."""
-    (unit, imu), *_ = rec.imu.items()
-    meta = rec.metadata["jointflow.import"]
+    (_, imu), *_ = rec.imu.items()
     a, _ = axes.dominant_axis(imu.gyr)
     u0 = imu.acc[0] / np.linalg.norm(imu.acc[0])
     perp = u0 - (u0 @ a) * a
     along = perp / np.linalg.norm(perp)
     normal = np.cross(along, a)
-    segment = "forearm_right"  # a hand-held unit; without a camera the segment only names the joint
-    cfg = work / f"{recording.stem}.one-dof.toml"
-    write_session(
-        cfg,
-        site=meta["site"],
-        subject=meta["subject"],
-        unit=unit,
-        segment=segment,
-        rotation=a,
-        along=along,
-        normal=normal,
-        filt=BROAD_ONE_DOF_FILTER,
-        supervisor=Supervisor(init="rest"),
+    _, theta = _hand_held_fused(
+        rec, recording, work, "one-dof", (a, along, normal), BROAD_ONE_DOF_FILTER
     )
-    out = work / f"{recording.stem}.one-dof.out.mcap"
-    process_file(recording, cfg, out)
-    t, theta = read_angles(out, f"{segment}_incl")["fused"]
-    if not np.array_equal(t, imu.t_ns):
-        raise RuntimeError(f"{recording.name}: the core's fused angles are not one per sample")
     return np.asarray(
         (u0 @ a) * a[None, :]
         + float(np.linalg.norm(perp))
