@@ -162,7 +162,7 @@ def _count(
     s.bytes += len(m.data)
     s.last_log_ns = m.log_time
     if seq is not None and t in SEQ_TYPES:
-        trackers[topic].observe(seq, (s,), n)
+        trackers[topic].observe(seq, (s,), n, log_ns=m.log_time, t_ns=m.publish_time)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

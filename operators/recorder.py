@@ -204,7 +204,10 @@ class Recorder(Core):
     # -- the core interface ---------------------------------------------------
 
     def inputs(self) -> Sequence[Input]:
-        samples = [Input(k, None, "fifo", rate_check=self._rate_check) for k in self.keyexprs]
+        samples = [
+            Input(k, None, "fifo", rate_check=self._rate_check, publisher=True)
+            for k in self.keyexprs
+        ]
         tokens = [
             Input(k, kind="liveliness") for k in self.keyexprs if keys.intersects(k, ALIVE_KEYS)
         ]
@@ -244,10 +247,13 @@ class Recorder(Core):
         if self.error is not None:
             raise self.error
         sink = self.sink or self.open()
+        source = ""
         if isinstance(msg, Presence):  # a liveliness token came or went
             msg = encode(msg)
+        elif isinstance(msg, tuple):  # the payload and its publisher
+            msg, source = msg
         try:
-            sink.write(key, msg, recv_ns)
+            sink.write(key, msg, recv_ns, source=source)
             if recv_ns - self._last_flush_ns >= self._flush_ns:
                 self._last_flush_ns = recv_ns
                 sink.flush()

@@ -353,8 +353,7 @@ class Host:
             by = shed_by.get(key)
             if by is None:
                 by = shed_by[key] = Counter()
-            info = item.source_info  # what zenoh tells of the publisher, if it says
-            who = "unidentified" if info is None else f"{info.source_id.zid}:{info.source_id.eid}"
+            who = publisher_of(item) or "unidentified"
             by[who if who in by or len(by) < MAX_PUBLISHERS else "other publishers"] += 1
 
         def admit(batch: list[tuple[int, Any, int]], since: int) -> list[tuple[int, Any, int]]:
@@ -587,6 +586,8 @@ class Host:
             return
         elif inp.msg_type is None:
             msg = item.payload.to_bytes()
+            if inp.publisher:
+                msg = (msg, publisher_of(item))
         else:
             try:
                 msg = decoder(inp.msg_type).decode(item.payload.to_bytes())
@@ -899,6 +900,13 @@ class _Pumped:
         if not self.closed:
             self.closed = True
             _quietly(self.sub.undeclare)
+
+
+def publisher_of(sample: zenoh.Sample) -> str:
+    """The zenoh id of a sample's publisher ("" unless the publisher attached
+    its ``source_info``: zenoh 1.10 carries it only then)."""
+    info = sample.source_info
+    return "" if info is None else f"{info.source_id.zid}:{info.source_id.eid}"
 
 
 def _quietly(call: Callable[[], Any]) -> None:

@@ -34,7 +34,9 @@ Outputs = Iterable[Output]
 class Input:
     """One subscription of a core.
 
-    ``msg_type`` None hands the core the raw payload bytes (the recorder).
+    ``msg_type`` None hands the core the raw payload bytes (the recorder);
+    with ``publisher`` too, as ``(payload, publisher)``: the sample's zenoh
+    source id, "" where zenoh does not tell it.
     ``queue``: ``fifo`` is lossless and keeps arrival order across all fifo
     inputs of the core; ``latest`` keeps only the newest message per key
     (a viewer). ``kind``: ``sample`` (publications), ``liveliness`` (the core
@@ -67,6 +69,7 @@ class Input:
     max_queue: int = 1 << 16
     rate_check: bool = False
     rate_hz: float | None = None
+    publisher: bool = False
 
 
 class Presence(Struct, frozen=True):

@@ -252,7 +252,9 @@ class ChannelStats(Struct):
     seen between the first and the last, ``missing`` lists them as inclusive
     ranges ``[first, last]``; ``duplicates``: samples seen twice (a ``seq``
     twice in a row, a batch again); ``restarts``: ``seq`` went back to numbers
-    never missed (a driver restarted; counted once per restart);
+    never missed (a driver restarted; counted once per restart); ``jumps``:
+    ``seq`` jumped further ahead than the time allows (another numbering on
+    the key: a second publisher, an injected sample; ``SeqTracker``);
     ``reordered``: missing samples that arrived late (they are then no longer
     missing).
     """
@@ -273,6 +275,30 @@ class ChannelStats(Struct):
     duplicates: int = 0
     reordered: int = 0
     restarts: int = 0
+    jumps: int = 0
+
+
+#: a forward jump of ``seq`` is a gap (samples lost) when plausible: at most
+#: SEQ_GAP_FLOOR samples, or what SEQ_MAX_RATE_HZ makes in the time since the
+#: series' last message (receive time or the messages' own, the longer);
+#: beyond, it is another numbering (a second publisher, an injected sample)
+SEQ_GAP_FLOOR = 1000
+SEQ_MAX_RATE_HZ = 10_000
+#: sequences followed per topic; the one seen least recently is forgotten
+MAX_SERIES = 16
+
+
+class _Series:
+    """One numbering on a topic: its publisher, last message and when."""
+
+    __slots__ = ("first", "last", "log_ns", "source", "t_ns")
+
+    def __init__(self, source: str, first: int, last: int, log_ns: int, t_ns: int) -> None:
+        self.source = source
+        self.first = first  # of the last message
+        self.last = last
+        self.log_ns = log_ns
+        self.t_ns = t_ns
 
 
 class SeqTracker:
@@ -281,36 +307,88 @@ class SeqTracker:
     ``observe(seq, sinks, n)`` takes a message covering the ``n`` sequence
     numbers ``seq`` … ``seq + n - 1`` (an ImuBatch; 1 for a sample): the
     gaps (``missed``, ``missing``, ``seq_first``/``seq_last``) are those of
-    the ``n`` samples one by one in that order. Numbers seen before count as
-    samples: the last message again is ``n`` duplicates, a batch that fills
-    part of a gap is reordered where it fills and duplicates elsewhere, one
-    that overlaps the end of the last is duplicates up to it; a message
-    wholly before the last that fills nothing is one restart.
+    the ``n`` samples one by one in that order.
+
+    A topic may carry several numberings at once: a second publisher on the
+    key (an injected sample, a misconfigured second driver), a driver
+    restarted from 0. Each is a series of its own, so that a gap is counted
+    only within one: per publisher where zenoh tells it (``source``), and
+    within a publisher, a message starts a new series when its ``seq`` goes
+    back to numbers never missed (``restarts``) or jumps further ahead than
+    the time since the series' last message allows (``jumps``; SEQ_GAP_FLOOR,
+    SEQ_MAX_RATE_HZ). Numbers seen before count as samples: the last message
+    again is ``n`` duplicates, a batch that fills part of a gap is reordered
+    where it fills and duplicates elsewhere, one that overlaps the end of the
+    last is duplicates up to it.
     """
 
-    __slots__ = ("first", "last")
+    __slots__ = ("_recent", "_series")
 
     def __init__(self) -> None:
-        self.first: int | None = None  # of the last message
-        self.last: int | None = None
+        self._series: list[_Series] = []  # the most recently seen last
+        self._recent: _Series | None = None
+
+    @property
+    def last(self) -> int | None:
+        """The last ``seq`` of the series seen last."""
+        return None if self._recent is None else self._recent.last
 
     def observe(
-        self, seq: int, sinks: Iterable[ChannelStats], n: int = 1
+        self,
+        seq: int,
+        sinks: Iterable[ChannelStats],
+        n: int = 1,
+        *,
+        source: str = "",
+        log_ns: int = 0,
+        t_ns: int = 0,
     ) -> tuple[int, int] | None:
-        """Count ``seq`` … ``seq + n - 1``; a new gap is returned as ``(first, last)`` missing."""
-        last = self.last
+        """Count ``seq`` … ``seq + n - 1`` of publisher ``source`` ("": not
+        told), received at ``log_ns``, stamped ``t_ns``; a new gap is returned
+        as ``(first, last)`` missing."""
         end = seq + n - 1
-        if last is None or seq == last + 1:
-            self.first, self.last = seq, end
+        r = self._recent
+        if r is not None and seq == r.last + 1 and r.source == source:  # the common case
+            r.first, r.last, r.log_ns, r.t_ns = seq, end, log_ns, t_ns
             for s in sinks:
-                if s.seq_first is None:
+                if s.seq_first is None:  # a new file of a rotated recording
                     s.seq_first = seq
                 s.seq_last = end
             return None
+        mine = [x for x in self._series if x.source == source]
+        below = [x for x in mine if x.last < seq]
+        r = max(below, key=lambda x: x.last) if below else None
+        if r is not None and seq - r.last - 1 > SEQ_GAP_FLOOR:
+            dt_ns = max(log_ns - r.log_ns, t_ns - r.t_ns, 0)
+            if seq - r.last - 1 > SEQ_GAP_FLOOR + SEQ_MAX_RATE_HZ * dt_ns // 1_000_000_000:
+                for s in sinks:  # a numbering of its own
+                    s.jumps += 1
+                self._start(source, seq, end, log_ns, t_ns, sinks)
+                return None
+        if r is None:
+            # at or before every series' last: the end of one again, or late
+            # samples filling a gap, or a new numbering (a restart)
+            r = next(
+                (x for x in mine if seq <= x.last < end or (seq, end) == (x.first, x.last)), None
+            )
+            if r is None:
+                filled = [(s, _fill(s, seq, end)) for s in sinks]
+                if any(k for _, k in filled):
+                    for s, k in filled:
+                        if k:
+                            s.duplicates += n - k
+                    return None
+                if mine:
+                    for s in sinks:
+                        s.restarts += 1
+                self._start(source, seq, end, log_ns, t_ns, sinks)
+                return None
+        self._touch(r)
+        last = r.last
         if seq > last + 1:
-            self.first, self.last = seq, end
+            r.first, r.last, r.log_ns, r.t_ns = seq, end, log_ns, t_ns
             for s in sinks:
-                if s.seq_first is None:  # a new file of a rotated recording
+                if s.seq_first is None:
                     s.seq_first = seq
                 s.missed += seq - last - 1
                 _add_range(s, last + 1, seq - 1)
@@ -319,27 +397,32 @@ class SeqTracker:
         if end > last:
             # a batch overlapping the end of the last one: the overlap is late
             # samples where missing, duplicates elsewhere; the rest is new
-            self.first, self.last = seq, end
+            r.first, r.last, r.log_ns, r.t_ns = seq, end, log_ns, t_ns
             for s in sinks:
                 s.duplicates += last - seq + 1 - _fill(s, seq, last)
                 s.seq_last = end
             return None
-        if seq == self.first and end == last:  # the last message again
-            for s in sinks:
-                s.duplicates += n
-            return None
-        # all before the last: late samples filling a gap, or a restart
-        filled = [(s, _fill(s, seq, end)) for s in sinks]
-        if not any(k for _, k in filled):
-            self.first, self.last = seq, end
-            for s in sinks:
-                s.restarts += 1
-                s.seq_last = end
-            return None
-        for s, k in filled:
-            if k:
-                s.duplicates += n - k
+        for s in sinks:  # the last message again
+            s.duplicates += n
         return None
+
+    def _start(
+        self, source: str, seq: int, end: int, log_ns: int, t_ns: int, sinks: Iterable[ChannelStats]
+    ) -> None:
+        if len(self._series) >= MAX_SERIES:
+            del self._series[0]
+        self._touch(_Series(source, seq, end, log_ns, t_ns))
+        for s in sinks:
+            if s.seq_first is None:  # the first message, or a new file of a rotated recording
+                s.seq_first = seq
+            s.seq_last = end
+
+    def _touch(self, r: _Series) -> None:
+        if self._recent is not r:
+            if r in self._series:
+                self._series.remove(r)
+            self._series.append(r)
+            self._recent = r
 
 
 def _add_range(s: ChannelStats, first: int, last: int) -> None:
@@ -681,14 +764,16 @@ def rotated_path(path: Path, index: int) -> Path:
 class McapSink:
     """Writes messages into one MCAP recording, rotated into numbered files.
 
-    ``write(key, payload, log_ns, publish_ns)`` keeps the payload bytes as
-    given. With ``validate`` each payload on a key of known type is decoded
-    with the contract type (one reused msgspec decoder per type): a payload
-    that does not validate goes to the topic's schemaless channel, and
-    ``seq`` of IMU samples, IMU batches (all their samples' numbers) and
-    skeleton frames feeds the gap statistics;
-    ``publish_ns`` None takes the message's ``t_ns``. Without ``validate``
-    (``process``, whose outputs are built by the contract types) payloads are
+    ``write(key, payload, log_ns, publish_ns, source)`` keeps the payload
+    bytes as given; ``source`` is the publisher where zenoh tells it (its
+    ``seq`` is a series of its own: ``SeqTracker``). With ``validate`` each
+    payload on a key of known type is decoded with the contract type (one
+    reused msgspec decoder per type): a payload that does not validate goes
+    to the topic's schemaless channel, and ``seq`` of IMU samples, IMU
+    batches (all their samples' numbers) and skeleton frames feeds the gap
+    statistics; ``publish_ns`` None takes the message's ``t_ns``. Without
+    ``validate`` (``process``, whose outputs are built by the contract types)
+    payloads are
     written as they are and ``publish_ns`` must be given.
 
     ``metadata`` is written at the start of every file; ``calibration`` holds
@@ -738,7 +823,9 @@ class McapSink:
 
     # the hot path ---------------------------------------------------------
 
-    def write(self, key: str, payload: bytes, log_ns: int, publish_ns: int | None = None) -> None:
+    def write(
+        self, key: str, payload: bytes, log_ns: int, publish_ns: int | None = None, source: str = ""
+    ) -> None:
         if self._rotating:
             self._maybe_rotate(log_ns)
         chan = self._channels.get(key)
@@ -761,7 +848,9 @@ class McapSink:
             if chan.track_seq:
                 seq = msg.seq
                 sequence = seq & 0xFFFFFFFF
-                gap = chan.tracker.observe(seq, chan.sinks, n)
+                gap = chan.tracker.observe(
+                    seq, chan.sinks, n, source=source, log_ns=log_ns, t_ns=msg.t_ns
+                )
                 if gap is not None and self.on_gap is not None:
                     self.on_gap(key, *gap)
             if key in self.calibration or type(msg) is CalibState:

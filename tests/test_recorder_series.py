@@ -1,0 +1,148 @@
+"""The recorder's "lost" counts only messages really missing from a series
+(issue 21, item 8): a second publisher on a key (an injected sample, a
+misconfigured second driver) or a restarted driver is a numbering of its
+own, not a gap (pipeline/mcap_io.py, ``SeqTracker``).
+
+Before: the flood's numbering from 10⁹ made "1 000 285 560 lost"; a driver
+numbering from 0 beside one at 5 000 made a 5 000-sample gap of each of its
+messages and filled it again with the next.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import msgspec
+import zenoh
+
+from operators.recorder import lost
+from pipeline import keys
+from pipeline.bus import BusOptions, build_config
+from pipeline.mcap_io import ChannelStats, SeqTracker, read_info, stats_from_metadata
+from pipeline.messages import ImuSample, encode
+from tests.support.bus import Running, publisher
+
+SITE, SUBJECT = "lab", "p01"
+IMU = keys.imu(SITE, SUBJECT, "u1")
+MS = 1_000_000
+
+
+def sample(seq: int, t_ns: int) -> bytes:
+    return encode(ImuSample(t_ns, seq, "u1", (0.0, 0.0, 9.8), (0.0, 0.0, 0.0)))
+
+
+def observe_all(events: list[tuple[int, int, str]]) -> tuple[ChannelStats, list[tuple[int, int]]]:
+    """``(seq, receive ms, source)`` one by one, as a recorder sees them."""
+    s = ChannelStats(topic=IMU, type="ImuSample")
+    tracker = SeqTracker()
+    gaps = []
+    for seq, ms, source in events:
+        gap = tracker.observe(seq, (s,), source=source, log_ns=ms * MS, t_ns=ms * MS)
+        if gap:
+            gaps.append(gap)
+    return s, gaps
+
+
+def test_an_injected_numbering_interleaved_is_not_a_gap() -> None:
+    # a 1 kHz driver, seq 0..1999 with 300..309 lost; an injector from 10**9 every 10 ms
+    events = []
+    for q in range(2000):
+        if not 300 <= q < 310:
+            events.append((q, q, ""))
+        if q % 10 == 5:
+            events.append((10**9 + q // 10, q, ""))
+    s, gaps = observe_all(events)
+    assert gaps == [(300, 309)]
+    assert (s.missed, s.missing, s.jumps, s.restarts, s.duplicates) == (10, [(300, 309)], 1, 0, 0)
+
+
+def test_a_second_driver_numbering_from_0_beside_one_at_5000() -> None:
+    events = []
+    for i in range(1000):
+        events.append((5000 + i, 5000 + i, ""))
+        if i >= 100:
+            events.append((i - 100, 5000 + i, ""))  # started 100 ms later, from 0
+    s, gaps = observe_all(events)
+    assert (gaps, s.missed, s.duplicates, s.reordered) == ([], 0, 0, 0)
+    assert s.restarts == 1  # one numbering more, once
+
+
+def test_a_restarted_driver_is_a_new_series_and_its_gaps_count() -> None:
+    events = [(q, q, "") for q in range(3000)]
+    events += [(q, 3500 + q, "") for q in range(500) if q != 42]  # back from 0, 42 lost
+    s, gaps = observe_all(events)
+    assert gaps == [(42, 42)]
+    assert (s.missed, s.restarts, s.jumps) == (1, 1, 0)
+
+
+def test_a_long_outage_is_still_a_gap() -> None:
+    # 10 minutes without samples of a 1 kHz unit: 600 000 lost, not a new numbering
+    events = [(q, q, "") for q in range(100)] + [(q, q, "") for q in range(600_100, 600_200)]
+    s, gaps = observe_all(events)
+    assert gaps == [(100, 600_099)] and (s.missed, s.jumps) == (600_000, 0)
+
+
+def test_publishers_told_by_zenoh_are_series_of_their_own() -> None:
+    # two publishers numbering alike: only zenoh's source id tells them apart
+    events = []
+    for q in range(1000):
+        events.append((q, q, "a:1"))
+        if q != 500:
+            events.append((q, q, "b:1"))
+    s, gaps = observe_all(events)
+    assert gaps == [(500, 500)]
+    assert (s.missed, s.duplicates, s.restarts, s.jumps) == (1, 0, 0, 0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def test_the_recorder_over_tcp_counts_only_the_drivers_lost_samples(tmp_path: Path) -> None:
+    """A recorder on one session, a driver and two injectors on another over
+    127.0.0.1: one plain ``put`` numbering from 10⁹ (zenoh does not tell its
+    publisher) and a second driver that attaches its ``source_info`` and
+    numbers as the first does, sending the 10 it lost too. The recorder's
+    lost count is the first driver's 10 lost samples."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rec_session = zenoh.open(build_config(BusOptions(listen=(endpoint,))))
+    pub_session = zenoh.open(build_config(BusOptions(connect=(endpoint,))))
+    out = tmp_path / "rec.mcap"
+    try:
+        rec = Running(rec_session, out, f"jf/{SITE}/{SUBJECT}/**")
+        driver, told = publisher(pub_session, IMU), publisher(pub_session, IMU)
+        # wait until the recorder's subscription is known to the publishing side
+        deadline = time.monotonic() + 10
+        while not driver.matching_status and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert driver.matching_status
+        t0 = time.time_ns()
+        for q in range(1000):
+            t = t0 + q * MS
+            if not 300 <= q < 310:
+                driver.put(sample(q, t))
+            # a second driver numbering as this one does, telling who it is
+            told.put(sample(q, t), source_info=zenoh.SourceInfo(told.id, q))
+            if q % 10 == 5:
+                pub_session.put(IMU, sample(10**9 + q // 10, t))  # unidentified
+            if q % 100 == 99:
+                time.sleep(0.01)
+        stats = rec.finish()
+        driver.undeclare()  # type: ignore[no-untyped-call]
+        told.undeclare()  # type: ignore[no-untyped-call]
+    finally:
+        pub_session.close()  # type: ignore[no-untyped-call]
+        rec_session.close()  # type: ignore[no-untyped-call]
+    s = stats[IMU]
+    assert s.messages == 990 + 1000 + 100
+    assert (s.missed, s.missing) == (10, [(300, 309)])
+    assert lost(stats) == 10
+    assert s.jumps == 1  # the unidentified numbering from 10**9
+    assert s.duplicates == 0  # the second driver's seq are its own, not repeats
+    stored = stats_from_metadata(read_info(out).metadata["jointflow.statistics"])
+    assert msgspec.to_builtins(stored[IMU]) == msgspec.to_builtins(s)
