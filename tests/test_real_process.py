@@ -103,3 +103,31 @@ def test_utd_trial_goes_through_process(shared_data: Path, tmp_path: Path) -> No
     timeout = int(on.supervisor.frame_timeout_ms * 1e6)
     assert all(m == "inertial" for t, m in modes if t > int(cut.frame_t_ns.max()) + timeout)
     assert modes[-1][1] == "inertial"
+
+
+@pytest.mark.parametrize("camera_share", [1.0, 0.8])
+def test_camera_turn_ratio_is_the_camera_turn_over_the_unit_turn(camera_share: float) -> None:
+    """A unit that turns 0° → 70° → 0° about its x axis (rest before and after)
+    and a camera whose thigh turns ``camera_share`` as far: the ratio is that share."""
+    t = np.arange(0.0, 4.0, 0.02)
+    swing = np.clip((t - 0.5) / 3.0, 0.0, 1.0)
+    phi = math.radians(70.0) * np.sin(math.pi * swing) ** 2
+    rate = np.gradient(phi, t)
+    g = 9.80665
+    # the specific force of a unit turned by φ about x, in its own frame
+    acc = np.column_stack([np.zeros_like(t), g * np.sin(phi), g * np.cos(phi)])
+    gyr = np.column_stack([rate, np.zeros_like(t), np.zeros_like(t)])
+    t_ns = (t * 1e9).astype(np.int64)
+    imu = importers.ImuArrays(t_ns, acc, gyr)
+    ft = t_ns[::2]
+    psi = camera_share * phi[::2]
+    frames = [
+        {
+            "hip_right": (0.1, 0.9, 3.0),
+            "knee_right": (0.1, 0.9 - 0.4 * math.cos(p), 3.0 - 0.4 * math.sin(p)),
+        }
+        for p in psi.tolist()
+    ]
+    rec = importers.Recording({}, {"thigh_right": imu}, ft, frames, {})
+    ratio = real.camera_turn_ratio(rec, imu, "hip_right", "knee_right")
+    assert ratio == pytest.approx(camera_share, abs=0.02)

@@ -32,7 +32,13 @@ apps/process.py ``process_file``, the estimation core in log-time order):
   the error wrapped to ±180°; the reference is the product's own camera angle
   (Eq. 1, operators/kinect_angle.py, what ``angle/{joint}/camera`` carries) on
   every frame, the second half's too; first-half frames before the filter's
-  first estimate (lengths being learned) are not counted (``frames``).
+  first estimate (lengths being learned) are not counted (``frames``);
+- ``cam/unit`` (``camera_turn_ratio``, printed only): how far the camera's
+  segment turns for each degree the unit turns, with no axes and no plane.
+  The thigh's is 0.63-1.02 (the forearm's, a16, 0.98-1.12): the Kinect
+  under-reports thigh flexion, so θ_camera − θ_a changes with the pose by
+  (1 − ratio) × the flexion, which no constant e_θ can calibrate; it bounds
+  what calibrating against this camera can give in the second half.
 
 BROAD (one unit moved by hand, optical reference). The inclination metric of
 its README (the angle between the estimated and the reference gravity
@@ -159,15 +165,36 @@ UTD_PAPER_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_le
 #: ``length_learn_frames``, **chosen on subjects 1 and 2 only** (a24, a25, a27:
 #: 6 trials; no look at subjects 3-6, a16 or a26) by the most trials where the
 #: calibrated second half beats the uncalibrated one, then the lowest median
-#: calibrated second half, through ``jointflow process``: one factor at a time
-#: about q_e = 1e-3, r_k = 3e-3 from the grid r_k {3e-3, 1e-2, 3e-2} × q_e
-#: {1e-4, 1e-3, 1e-2} (q_θ {1e-3, 0.1}, r_front {1e-8, 1e-4}, front_tau_acc_s
-#: {1, 10}, p0_e {3e-3, 0.3}, q_b {1e-6, 1e-3}, length_learn_frames {3, 10}
-#: moved nothing but the last), then length_learn_frames {5, 10, 15} × q_e
-#: {1e-3, 3e-3} × r_k {3e-3, 1e-2}: 10 frames, q_e = 1e-3, r_k = 1e-2 (6 of 6,
-#: median 5.34°; 5 frames: 5 of 6, 6.22°; 15: 3-4 of 6). Held for subjects
-#: 3-6, which score it (``format_tables``), and for every other trial.
-UTD_FILTER = msgspec.structs.replace(UTD_PAPER_FILTER, method="vqf", q_e=1e-3, r_camera=1e-2)
+#: calibrated second half, through ``jointflow process``:
+#:
+#: 1. one factor at a time about q_e = 1e-3, r_k = 3e-3 from the grid r_k {3e-3,
+#:    1e-2, 3e-2} × q_e {1e-4, 1e-3, 1e-2} (q_θ {1e-3, 0.1}, r_front {1e-8,
+#:    1e-4}, front_tau_acc_s {1, 10}, p0_e {3e-3, 0.3}, q_b {1e-6, 1e-3},
+#:    length_learn_frames {3, 10} moved nothing but the last), then
+#:    length_learn_frames {5, 10, 15} × q_e {1e-3, 3e-3} × r_k {3e-3, 1e-2}:
+#:    10 frames, r_k = 1e-2 (5 frames: 5 of 6; 15: 3-4 of 6);
+#: 2. q_e is the product's default (1e-6 rad²/s: a strapped unit's offset does
+#:    not wander within a trial), not step 1's 1e-3 (1.8°/√s), with which e_θ
+#:    followed the camera's pose-dependent error (cam/unit below: the Kinect's
+#:    thigh turns 0.63-1.02× as far as the unit) rather than the mounting.
+#:    With 1e-6, e_θ is the mean of θ_camera − θ_a over the first half's
+#:    trusted frames. On subjects 1-2: 6 of 6, median 5.16° (1e-4: 6 of 6,
+#:    5.17°; 1e-3: 6 of 6, 5.34°; 1e-4 had not been run with 10 frames in
+#:    step 1). Scored once on subjects 3-6: 9 of 12, median 7.84° (1e-3 had
+#:    given 9 of 12, 7.40°: the held-out subjects do not confirm the step, and
+#:    it was not taken back for that). Tried on subjects 1-2 and not taken
+#:    (an emulation of the e_θ recursion on the frames, not through
+#:    process): camera variances growing with the segment's depth (r_k / cos²
+#:    of its angle out of the image plane, powers 1, 2, 4: 6, 6, 5 of 6,
+#:    medians within 0.5° of the constant r_k's) or with its length off the
+#:    learned one (5 of 6, 0.8° worse); a tighter length gate (5 % to 20 %
+#:    of the length: 5-6 of 6, no better).
+#:
+#: Held for subjects 3-6, which score it (``format_tables``), and for every
+#: other trial.
+UTD_FILTER = msgspec.structs.replace(
+    UTD_PAPER_FILTER, method="vqf", q_e=Filter().q_e, r_camera=1e-2
+)
 UTD_SUPERVISOR = msgspec.structs.replace(UTD_PAPER_SUPERVISOR, length_learn_frames=10)
 #: the subjects the parameters were chosen on, and those that score them
 CHOICE_SUBJECTS = ("s1", "s2")
@@ -285,6 +312,9 @@ class UtdResult:
     axis_note: str
     #: the core's refusals in the calibrated run (reason: count)
     refused: dict[str, int]
+    #: how far the camera's segment turns for each degree the unit turns
+    #: (``camera_turn_ratio``; printed, not in the JSON)
+    camera_turn: float
 
 
 def utd_axes(
@@ -383,7 +413,36 @@ def utd_trial(recording: Path, work: Path, *, paper: bool = True) -> UtdResult:
         axes=f"rot {_vec(rotation)} along {_vec(along)}",
         axis_note=note,
         refused=refused,
+        camera_turn=camera_turn_ratio(rec, imu, prox, dist),
     )
+
+
+def camera_turn_ratio(
+    rec: importers.Recording, imu: importers.ImuArrays, prox: str, dist: str
+) -> float:
+    """The camera's largest turn of the segment (the 3D vector ``prox`` →
+    ``dist``, no plane, no axes) from its pose in the first 5 frames, over the
+    unit's largest turn of its gravity direction (the product's front end,
+    operators/orientation.py, no axes either) from its first 0.3 s, both
+    inside the inertial span and on the whole trial. Both start at rest, so
+    the two turns are the same rotation of the same segment: 1 when the
+    camera follows the unit; UTD-MHAD's thigh trials give 0.64-0.98."""
+    inside = (rec.frame_t_ns >= imu.t_ns[0]) & (rec.frame_t_ns <= imu.t_ns[-1])
+    frames = [f for f, k in zip(rec.frames, inside.tolist(), strict=True) if k]
+    seg = np.array([np.subtract(f[dist], f[prox]) for f in frames], dtype=float)
+    seg /= np.linalg.norm(seg, axis=1, keepdims=True)
+    filt = Filter()
+    front = UnitFront(FrontParams(tau_acc_s=filt.front_tau_acc_s, r_rad2=filt.r_front))
+    up, _ = front_update(front, imu.t_ns, imu.acc, imu.gyr)
+    at_rest = imu.t_ns <= imu.t_ns[0] + 300_000_000
+
+    def largest_turn(u: FloatArray, start: npt.NDArray[np.bool_]) -> float:
+        u0 = np.mean(u[start], axis=0)
+        u0 /= np.linalg.norm(u0)
+        return float(np.max(np.arccos(np.clip(u @ u0, -1.0, 1.0))))
+
+    first = np.arange(len(seg)) < 5
+    return largest_turn(seg, first) / largest_turn(up, at_rest)
 
 
 def _core_refusals(out: Path) -> dict[str, int]:
@@ -680,7 +739,7 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
         "(estimated alignment; the camera present in the first half only: calibrated online,",
         "then inertial after the supervisor's timeout; uncalibrated: calibration = none)",
         f"  {'trial':<11} {'cal 1st':>8} {'cal 2nd':>8} {'uncal 1st':>9} {'uncal 2nd':>9} "
-        f"{'paper cal':>9} {'uncal':>6} {'frames':>9}  refused (calibrated run)",
+        f"{'paper cal':>9} {'uncal':>6} {'cam/unit':>8} {'frames':>9}  refused (calibrated run)",
     ]
     for stem, r in extra["utd_mhad"].items():
         refused = ", ".join(f"{k} {v}" for k, v in sorted(r.refused.items())) or "-"
@@ -688,7 +747,7 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
             f"  {stem:<11} {r.calibrated_first:8.2f} {r.calibrated_second:8.2f} "
             f"{r.uncalibrated_first:9.2f} {r.uncalibrated_second:9.2f} "
             f"{r.paper_calibrated_second:9.2f} {r.paper_uncalibrated_second:6.2f} "
-            f"{r.first_frames:>5}+{r.second_frames:<3}  {refused}"
+            f"{r.camera_turn:8.2f} {r.first_frames:>5}+{r.second_frames:<3}  {refused}"
         )
     u = extra["utd_mhad"]
     for label, chosen in (("chosen on", True), ("scored on", False)):
@@ -709,7 +768,17 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
                 f"  {label} {', '.join(subjects)} (a24, a25, a27), {name}: calibrated better "
                 f"in {wins} of {len(core)}, median calibrated 2nd half {med:.2f}°"
             )
+        turn = [u[s].camera_turn for s in core]
+        lines.append(
+            f"  {label} {', '.join(subjects)}: the camera's segment turns "
+            f"{min(turn):.2f}-{max(turn):.2f}× (median {float(np.median(turn)):.2f}) "
+            "as far as the unit (cam/unit)"
+        )
     if extra["utd_mhad"]:
+        lines.append(
+            "  (cam/unit: the camera's largest turn of the segment from its first frames over the "
+            "unit's from its first 0.3 s, 3D, no axes: camera_turn_ratio)"
+        )
         lines.append("  axes (found on the first half, operators/axes.py):")
         for stem, r in extra["utd_mhad"].items():
             lines.append(f"    {stem:<11} {r.axes} ({r.axis_note})")
