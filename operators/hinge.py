@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -135,6 +136,50 @@ def gamma(gyr: F64, dgyr: F64, o: F64) -> F64:
     return np.cross(gyr, np.cross(gyr, o)) + np.cross(dgyr, o)
 
 
+def _skew(v: F64) -> F64:
+    """[v]× per row (N×3 → N×3×3): [v]× o = v × o."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return out
+
+
+def _least_squares(
+    resid: Callable[[F64], tuple[F64, F64]],
+    x0: F64,
+    iterations: int,
+    *,
+    mu: float,
+    mu_min: float,
+    tol: float,
+    scaled: bool = False,
+) -> tuple[F64, float, F64]:
+    """Damped Gauss-Newton (Levenberg-Marquardt) on ``resid`` (x → residuals,
+    Jacobian) from ``x0``: the damping μ·I, or μ·diag(JᵀJ) with ``scaled``
+    (parameters of unlike sizes); a step ``tol`` short ends it. Returns x, the
+    cost |r|² and r there."""
+    x = x0.copy()
+    r, jac = resid(x)
+    cost = float(r @ r)
+    eye = np.eye(len(x))
+    for _ in range(iterations):
+        h = jac.T @ jac
+        damp = mu * (np.diag(np.diag(h)) + 1e-9 * eye) if scaled else mu * eye
+        step = np.linalg.solve(h + damp, -jac.T @ r)
+        xn = x + step
+        rn, jn = resid(xn)
+        cn = float(rn @ rn)
+        if cn < cost:
+            x, r, jac, cost, mu = xn, rn, jn, cn, max(mu * 0.3, mu_min)
+            if float(np.linalg.norm(step)) < tol:
+                break
+        else:
+            mu *= 10.0
+            if mu > 1e8:
+                break
+    return x, cost, r
+
+
 @dataclass(frozen=True)
 class HingeFit:
     """A hinge found from data (unit vectors / metres in each unit's frame)."""
@@ -205,22 +250,7 @@ def hinge_axes(
         return r, jac
 
     def solve(x0: F64) -> tuple[F64, float]:
-        x, mu = x0.copy(), 1e-3
-        r, jac = resid(x)
-        cost = float(r @ r)
-        for _ in range(iterations):
-            step = np.linalg.solve(jac.T @ jac + mu * np.eye(4), -jac.T @ r)
-            xn = x + step
-            rn, jn = resid(xn)
-            cn = float(rn @ rn)
-            if cn < cost:
-                x, r, jac, cost, mu = xn, rn, jn, cn, max(mu * 0.3, 1e-9)
-                if float(np.linalg.norm(step)) < 1e-9:
-                    break
-            else:
-                mu *= 10.0
-                if mu > 1e8:
-                    break
+        x, cost, _ = _least_squares(resid, x0, iterations, mu=1e-3, mu_min=1e-9, tol=1e-9)
         return x, cost
 
     if start is not None:
@@ -291,14 +321,8 @@ def joint_centres(
 
     def k_matrix(w: F64, dw: F64) -> F64:
         """Γ(o) = K o per row: K = [ω]×² + [ω̇]×, N×3×3."""
-        n = len(w)
-        wx = np.zeros((n, 3, 3))
-        wx[:, 0, 1], wx[:, 0, 2], wx[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-        wx[:, 1, 0], wx[:, 2, 0], wx[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-        dx = np.zeros((n, 3, 3))
-        dx[:, 0, 1], dx[:, 0, 2], dx[:, 1, 2] = -dw[:, 2], dw[:, 1], -dw[:, 0]
-        dx[:, 1, 0], dx[:, 2, 0], dx[:, 2, 1] = dw[:, 2], -dw[:, 1], dw[:, 0]
-        return np.asarray(wx @ wx + dx)
+        wx = _skew(w)
+        return np.asarray(wx @ wx + _skew(dw))
 
     k1, k2 = k_matrix(w1, dw1), k_matrix(w2, dw2)
     prior = CENTRE_PRIOR * math.sqrt(len(w1))
@@ -318,24 +342,8 @@ def joint_centres(
         # the prior: a centre costs CENTRE_PRIOR m/s² (RMS over the rows) per metre
         return np.concatenate([n1 - n2, prior * x]), np.concatenate([jac, prior * np.eye(6)])
 
-    x = np.zeros(6) if start is None else np.concatenate([start[0], start[1]])
-    mu = 1e-6
-    r, jac = resid(x)
-    cost = float(r @ r)
-    for _ in range(iterations):
-        h = jac.T @ jac
-        step = np.linalg.solve(h + mu * (np.diag(np.diag(h)) + 1e-9 * np.eye(6)), -jac.T @ r)
-        xn = x + step
-        rn, jn = resid(xn)
-        cn = float(rn @ rn)
-        if cn < cost:
-            x, r, jac, cost, mu = xn, rn, jn, cn, max(mu * 0.3, 1e-12)
-            if float(np.linalg.norm(step)) < 1e-7:
-                break
-        else:
-            mu *= 10.0
-            if mu > 1e8:
-                break
+    x0 = np.zeros(6) if start is None else np.concatenate([start[0], start[1]])
+    x, _, r = _least_squares(resid, x0, iterations, mu=1e-6, mu_min=1e-12, tol=1e-7, scaled=True)
     o1, o2 = x[:3], x[3:]
     if axes is not None:
         j1, j2 = _unit(axes[0]), _unit(axes[1])
@@ -682,12 +690,7 @@ class HingeJoint:
         if s >= 0:
             return fit
         ax = fit.axes
-        return Hinge(
-            axes=HingeFit(
-                -ax.axis_p, -ax.axis_d, ax.gyro_residual_rad_s, ax.accel_residual_m_s2, ax.samples
-            ),
-            centres=fit.centres,
-        )
+        return Hinge(dataclasses.replace(ax, axis_p=-ax.axis_p, axis_d=-ax.axis_d), fit.centres)
 
     def unit_axes(self, role: str) -> tuple[F64, F64, F64] | None:
         """(along, normal, rotation) of the proximal or distal unit from the
