@@ -10,6 +10,11 @@ and what was seen to be lost (sequence gaps of ``imu/`` and ``skeleton/``,
 with the exact missing ``seq`` ranges) stored in the file, printed at the
 end, and published in the operator's ``diag/{operator}`` notes.
 
+A gap counts within one series of ``seq`` (pipeline/mcap_io.py,
+``SeqTracker``): a second publisher on a key (an injected sample, a second
+driver: apart by the publisher zenoh tells, else by its numbering) or a
+restarted driver is a series of its own, not a gap.
+
 A gap in ``skeleton/`` is not a lost message: a SkeletonFrame's ``seq`` is the
 camera's own frame counter, so the frames it skips are frames the camera
 never sent (no body found, dropped in the device). They are counted apart
