@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import os
-import time
-from collections.abc import Callable, Iterator
+import shutil
+import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,7 @@ import zenoh
 from hypothesis import HealthCheck, settings
 
 from pipeline.bus import isolated_config
+from tests.support import REPO, SHARED_DATA
 
 # Hypothesis: "ci" (the default run) and "thorough" (>= 10 000 cases a target):
 #   JOINTFLOW_HYPOTHESIS=thorough .venv/bin/pytest tests -k fuzz
@@ -23,11 +25,6 @@ settings.register_profile(
 )
 settings.load_profile(os.environ.get("JOINTFLOW_HYPOTHESIS", "ci"))
 
-REPO = Path(__file__).resolve().parents[1]
-#: the public recordings (docs/datasets.md): $JOINTFLOW_DATA, else the team's
-#: layout, a shared/data folder beside the repository
-SHARED_DATA = Path(os.environ.get("JOINTFLOW_DATA", REPO.parent / "shared" / "data"))
-
 
 @pytest.fixture
 def session() -> Iterator[zenoh.Session]:
@@ -35,16 +32,6 @@ def session() -> Iterator[zenoh.Session]:
     s = zenoh.open(isolated_config())
     yield s
     s.close()
-
-
-def wait_for(predicate: Callable[[], object], timeout: float = 5.0, period: float = 0.005) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout`` passes (no fixed sleeps)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period)
-    return bool(predicate())
 
 
 @pytest.fixture
@@ -57,6 +44,28 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
+@pytest.fixture(scope="session")
+def checker(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """tests/mcapcheck built once: an MCAP reader that is not jointflow's code
+    (tests/test_mcap_check.py); skipped without Go."""
+    go = shutil.which("go")
+    if go is None:
+        pytest.skip("Go is not installed (needed for the independent MCAP check)")
+    binary = tmp_path_factory.mktemp("mcapcheck") / "mcapcheck"
+    built = subprocess.run(
+        [go, "build", "-o", str(binary), "."],
+        cwd=REPO / "tests" / "mcapcheck",
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    if built.returncode != 0:
+        pytest.skip(
+            f"could not build tests/mcapcheck (Go modules unreachable?): {built.stderr[-300:]}"
+        )
+    return binary
+
+
 # -- tiers ---------------------------------------------------------------------------------
 # Every test is in one tier, found from what its module touches, so that a new
 # test module needs no table entry (README, "Tests"):
@@ -66,7 +75,13 @@ def shared_data() -> Path:
 #   netns  network namespaces (root)
 # ``pytest -m "unit or bus" -m "not slow"`` (make test-fast) is the fast tier.
 TIERS = ("unit", "bus", "procs", "netns")
-_PROCS = ("subprocess", "Popen", "sys.executable", "tests.zenoh_router", "tests.zenoh_deploy")
+_PROCS = (
+    "subprocess",
+    "Popen",
+    "sys.executable",
+    "tests.support.zenoh_router",
+    "tests.support.zenoh_deploy",
+)
 _BUS = ("zenoh.open", "isolated_config", "pipeline.adapter", "pipeline.bus", "zenoh.Session")
 _tier_of_file: dict[str, str] = {}
 
@@ -88,9 +103,15 @@ def tier_of(path: Path) -> str:
     return _tier_of_file[key]
 
 
+#: fixtures that put a test in a heavier tier than its module's source says
+_FIXTURE_TIER = {"session": "bus", "checker": "procs"}
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         tier = tier_of(Path(str(item.fspath)))
-        if tier == "unit" and "session" in getattr(item, "fixturenames", ()):
-            tier = "bus"
+        for name in getattr(item, "fixturenames", ()):
+            by_fixture = _FIXTURE_TIER.get(name, "unit")
+            if TIERS.index(by_fixture) > TIERS.index(tier):
+                tier = by_fixture
         item.add_marker(getattr(pytest.mark, tier))

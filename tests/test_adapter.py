@@ -15,7 +15,7 @@ from pipeline import keys
 from pipeline.adapter import Node, RestartPolicy
 from pipeline.core import Core, Fatal, Input, Outputs, Presence, Skip, SourceIO
 from pipeline.messages import ImuSample, JointAngle, OperatorDiag, decode, encode
-from tests.conftest import wait_for
+from tests.support import wait_for, wait_until
 
 SITE, SUBJECT = "lab", "p01"
 IMU = keys.imu(SITE, SUBJECT, "u1")
@@ -133,7 +133,7 @@ class Slow(Core):
         return [Input(IMU, ImuSample, queue="latest")]
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        time.sleep(0.01)
+        time.sleep(0.01)  # on purpose: a slow step is what the "latest" queue is for
         self.seen.append(msg.seq)
         return ()
 
@@ -165,9 +165,13 @@ def test_a_crashing_core_restarts_from_its_checkpoint(session: zenoh.Session) ->
     )
     node.start()
     pub = session.declare_publisher(IMU)
-    for i in range(10):
+    for i in range(10):  # one at a time: each step is checkpointed before the next
         pub.put(encode(sample(i)))
-        time.sleep(0.002)
+        wait_until(
+            lambda i=i: host.crashes == 1 if i == 5 else host.core.seen[-1:] == [i],  # type: ignore[misc]
+            5,
+            f"sample {i} stepped",
+        )
     assert wait_for(lambda: isinstance(host.core, Echo) and host.core.seen[-1:] == [9])
     node.stop()
     assert host.crashes == 1
@@ -222,9 +226,10 @@ def test_liveliness_and_sources(session: zenoh.Session) -> None:
 def test_stop_is_prompt_with_a_busy_source(session: zenoh.Session) -> None:
     node = Node(session)
     node.add(Ticker("t"), site=SITE, subject=SUBJECT)
-    node.add(Echo(), site=SITE, subject=SUBJECT)
+    echo = Echo()
+    node.add(echo, site=SITE, subject=SUBJECT)
     node.start()
-    time.sleep(0.05)
+    wait_until(lambda: len(echo.seen) > 10, 5, "the ticker's samples at the echo")
     t0 = time.monotonic()
     node.stop()
     assert time.monotonic() - t0 < 1.0

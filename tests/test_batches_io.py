@@ -42,7 +42,6 @@ from pipeline.mcap_io import (
     stats_from_metadata,
 )
 from pipeline.messages import (
-    BATCH_FOR,
     FilterDiag,
     FilterDiagBatch,
     ImuBatch,
@@ -54,92 +53,15 @@ from pipeline.messages import (
     encode,
     items,
 )
-from tests import test_mcap_check
-from tests.test_mcap_check import check
-from tests.test_mcap_io import foxglove_parsable
+from tests.support.mcap import batched, check, foxglove_parsable, to_batch
+from tests.support.squat import Record
 
 SITE, SUBJECT = "clinic-a", "p7"
 T0 = 1_700_000_000 * 10**9
-Record = tuple[int, str, Struct]  # (log time ns, key, message)
 BATCH_TYPES = (ImuBatch, JointAngleBatch, FilterDiagBatch)
-#: the fixture: tests/mcapcheck built once (skipped without Go)
-mcapcheck = test_mcap_check.checker
 
 
 # -- making batch recordings ---------------------------------------------------------
-
-
-def _fits(prev: Struct, msg: Struct) -> bool:
-    """Whether ``msg`` may follow ``prev`` in one batch."""
-    if prev.t_ns >= msg.t_ns:  # type: ignore[attr-defined]
-        return False
-    if isinstance(prev, ImuSample) and isinstance(msg, ImuSample):
-        return msg.seq == prev.seq + 1 and msg.unit == prev.unit
-    if isinstance(prev, JointAngle) and isinstance(msg, JointAngle):
-        return (prev.var_rad2 is msgspec.UNSET) == (msg.var_rad2 is msgspec.UNSET)
-    if isinstance(prev, FilterDiag) and isinstance(msg, FilterDiag):
-        return (prev.mode, prev.source) == (msg.mode, msg.source)
-    return False
-
-
-def to_batch(msgs: Sequence[Struct]) -> Struct:
-    """The batch of consecutive per-sample messages of one key."""
-    first, last = msgs[0], msgs[-1]
-    ts = [m.t_ns for m in msgs]  # type: ignore[attr-defined]
-    if isinstance(first, ImuSample):
-        s = [m for m in msgs if isinstance(m, ImuSample)]
-        return ImuBatch(
-            ts[-1], first.seq, first.unit, ts, [m.acc_m_s2 for m in s], [m.gyr_rad_s for m in s]
-        )
-    if isinstance(first, JointAngle):
-        a = [m for m in msgs if isinstance(m, JointAngle)]
-        var = [m.var_rad2 for m in a if not isinstance(m.var_rad2, msgspec.UnsetType)]
-        assert len(var) in (0, len(a))  # ``_fits``: all or none
-        return JointAngleBatch(ts[-1], first.joint, first.source, ts, [m.angle_rad for m in a], var)
-    assert isinstance(first, FilterDiag) and isinstance(last, FilterDiag)
-    d = [m for m in msgs if isinstance(m, FilterDiag)]
-    rejected = [m.rejected for m in d] if any(m.rejected for m in d) else []
-    return FilterDiagBatch(
-        ts[-1],
-        first.joint,
-        first.source,
-        first.mode,
-        ts,
-        [m.innovation_rad for m in d],
-        [m.nis for m in d],
-        [m.r_rad2 for m in d],
-        rejected,
-    )
-
-
-def batched(records: Iterable[Record], n: int, *, kinds: Sequence[str] = ()) -> list[Record]:
-    """Per key, runs of at most ``n`` consecutive per-sample messages (of the
-    key kinds ``kinds``, default all that have a batch type) as one batch on
-    ``keys.batch(key)``, at the log time of its last sample; a run ends where
-    the next message could not follow in a batch (a ``seq`` jump, a mode
-    change). Everything else as it is; log-time order."""
-    out: list[Record] = []
-    runs: dict[str, list[Record]] = {}
-
-    def close(key: str) -> None:
-        run = runs.pop(key)
-        out.append((run[-1][0], keys.batch(key), to_batch([m for _, _, m in run])))
-
-    for rec in records:
-        _log, key, msg = rec
-        if type(msg) not in BATCH_FOR or (kinds and keys.parse(key).kind not in kinds):
-            out.append(rec)
-            continue
-        run = runs.get(key)
-        if run and not _fits(run[-1][2], msg):
-            close(key)
-        runs.setdefault(key, []).append(rec)
-        if len(runs[key]) == n:
-            close(key)
-    for key in list(runs):
-        close(key)
-    out.sort(key=lambda r: r[0])
-    return out
 
 
 def write(path: Path, records: Iterable[Record], **kw: Any) -> McapSink:
@@ -294,14 +216,14 @@ def test_a_recording_of_batches_validates_message_by_message(tmp_path: Path) -> 
 
 
 def test_the_independent_checker_validates_batch_recordings(
-    mcapcheck: Path, config: Path, tmp_path: Path
+    checker: Path, config: Path, tmp_path: Path
 ) -> None:
     """tests/mcapcheck (the Go mcap library and another JSON-schema validator)
     on a recording of batches and on ``process``'s batch outputs."""
     write(tmp_path / "b.mcap", mixed_records())
     write(tmp_path / "in.mcap", batched(swing_records(1.0), 10))
     run_process(tmp_path / "in.mcap", tmp_path / "out.mcap", config)
-    reports = check(mcapcheck, tmp_path / "b.mcap", tmp_path / "out.mcap")
+    reports = check(checker, tmp_path / "b.mcap", tmp_path / "out.mcap")
     assert all(r["ok"] for r in reports), [r["errors"] for r in reports]
     schemas = {v["schema"] for r in reports for v in r["channels"].values()}
     assert {"ImuBatch", "JointAngleBatch", "FilterDiagBatch"} <= schemas
@@ -452,7 +374,7 @@ def test_16_units_at_1khz_in_batches_through_the_bus_lose_no_sample(
     """16 units x 1 kHz in 10 ms batches (3 s each), as fast as the bus takes them:
     every sample recorded, 0 lost samples in the printed and the stored statistics;
     one batch not sent on one unit is exactly its 10 samples."""
-    from tests.test_record_bus import Running, publisher
+    from tests.support.bus import Running, publisher
 
     out = tmp_path / "rec.mcap"
     rec = Running(session, out, f"jf/{SITE}/{SUBJECT}/**")
@@ -494,7 +416,7 @@ def test_replay_of_batches_recorded_again_is_the_same(
     """record → replay (remapped) → record: the same batch payloads, the same
     statistics in samples (a gap between batches included)."""
     from apps.replay import replay
-    from tests.test_record_bus import Running
+    from tests.support.bus import Running
 
     first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
     recs = mixed_records() + batched(
@@ -731,7 +653,7 @@ def test_process_with_the_estimation_on_batches(
 
 def test_report_on_batches_is_the_per_sample_report(tmp_path: Path) -> None:
     from apps.report import analyse, load_session, write_report
-    from tests.test_report_synth import Squat, squat_messages, write_mcap
+    from tests.support.squat import Squat, squat_messages, write_mcap
 
     sq = Squat(rate_hz=100.0)
     recs = squat_messages(sq, seed=3)

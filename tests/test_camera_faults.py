@@ -13,7 +13,6 @@ import itertools
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -31,18 +30,11 @@ from pipeline import keys
 from pipeline.adapter import Node
 from pipeline.bus import BusOptions, build_config
 from pipeline.messages import CalibState, JointAngle, SkeletonFrame, decode
-from tests.conftest import REPO, wait_for
+from tests.support import REPO, free_port, wait_for
 
 TASK, SEED, DURATION = "squat", 3, 40.0
 SITE, SUBJECT = "sim", "s01"
 FRAME_PERIOD_S, MAX_LATENCY_S = 1 / 30, 0.120
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 @pytest.fixture
@@ -152,7 +144,7 @@ def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, objec
     calib: list[tuple[int, CalibState]] = rig["calib"]  # type: ignore[assignment]
     fused: list[JointAngle] = rig["fused"]  # type: ignore[assignment]
     assert wait_for(lambda: mode_after(calib, 0, "calibrating"), timeout=10)
-    time.sleep(5.0)  # calibrating, through a squat or two
+    time.sleep(5.0)  # on purpose: calibrating, through a squat or two
 
     # Freeze: frames stop flowing; the token stays.
     t_stop = time.time_ns()
@@ -162,13 +154,13 @@ def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, objec
     freeze_wall_s = (mode_after(calib, t_stop, "inertial", wall=True) - t_stop) * 1e-9  # type: ignore[operator]
     limit = 3 * FRAME_PERIOD_S + MAX_LATENCY_S
     assert freeze_s <= limit, f"inertial {freeze_s * 1e3:.0f} ms after SIGSTOP (> {limit:.3f} s)"
-    time.sleep(1.0)
+    time.sleep(1.0)  # on purpose: frozen for a second
 
     # Thaw: calibration resumes.
     t_cont = time.time_ns()
     os.kill(camera.pid, signal.SIGCONT)
     assert wait_for(lambda: mode_after(calib, t_cont, "calibrating"), timeout=3)
-    time.sleep(3.0)
+    time.sleep(3.0)  # on purpose: calibrating again for 3 s
 
     # Death: the liveliness token goes with the process.
     t_kill = time.time_ns()
@@ -177,14 +169,14 @@ def test_camera_freeze_and_death_switch_to_inertial_in_time(rig: dict[str, objec
     death_s = (mode_after(calib, t_kill, "inertial") - t_kill) * 1e-9  # type: ignore[operator]
     death_wall_s = (mode_after(calib, t_kill, "inertial", wall=True) - t_kill) * 1e-9  # type: ignore[operator]
     assert death_s <= 0.100, f"inertial {death_s * 1e3:.0f} ms after kill -9 (limit 100)"
-    time.sleep(1.0)
+    time.sleep(1.0)  # on purpose: no camera for a second
 
     # A new camera process joins the session where it is: calibration resumes.
     t_back = time.time_ns()
     rig["restart"]()  # type: ignore[operator]
     assert wait_for(lambda: mode_after(calib, t_back, "calibrating"), timeout=10)
     back_s = (mode_after(calib, t_back, "calibrating") - t_back) * 1e-9  # type: ignore[operator]
-    time.sleep(0.6)
+    time.sleep(0.6)  # on purpose: fused angles after the return, for the jump
 
     sim = rig["sim"]
     jumps = [jump_deg(fused, sim, at) for at in (t_stop, t_cont, t_kill)]  # type: ignore[arg-type]

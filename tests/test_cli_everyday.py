@@ -24,9 +24,9 @@ from operators.recorder import Recorder, format_recording, lost, not_sent
 from pipeline import cli, keys
 from pipeline.mcap_io import iter_messages, read_info
 from pipeline.messages import ImuSample, SkeletonFrame, encode
-from tests.conftest import REPO
-from tests.test_cli_matrix import write_recording
-from tests.test_report_clinic import demo_recording
+from tests.support import REPO
+from tests.support.mcap import write_recording
+from tests.support.sim import demo_recording
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +164,7 @@ def test_the_status_is_plain_periodic_lines_in_a_log() -> None:
     began = time.monotonic()
     while time.monotonic() - began < 0.55:
         line.show("12/60 s  camera present")
-        time.sleep(0.01)
+        time.sleep(0.01)  # on purpose: calls at 100 Hz, what the line must thin out
     line.end()
     lines = log.getvalue().splitlines()
     assert "\r" not in log.getvalue()
@@ -221,7 +221,7 @@ def test_process_takes_the_session_recorded_in_the_file(squat: Path, tmp_path: P
 def test_a_recording_without_its_session_asks_for_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from tests.test_report_synth import squat_recording
+    from tests.support.squat import squat_recording
 
     rec = squat_recording(tmp_path / "bare.mcap")
     assert cli.main(["process", str(rec), "-o", str(tmp_path / "o.mcap")]) == 2

@@ -20,34 +20,12 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import cli, keys
-from pipeline.mcap_io import McapSink
-from pipeline.messages import ImuSample, encode
-from tests.conftest import REPO
+from pipeline import cli
+from tests.support import REPO
+from tests.support.mcap import SESSION_TOML, write_recording
 
-SESSION_TOML = """site = "s"
-subject = "p"
-
-[units.shank_right]
-segment = "shank_right"
-
-[joints.knee_right]
-kind = "knee"
-distal = "shank_right"
-proximal = "thigh_right"
-"""
 DATAFLOW_TOML = """[machines.m]
 """
-
-
-def write_recording(path: Path, n: int = 400) -> Path:
-    """A whole recording of one unit, with its session recorded."""
-    meta = {"jointflow.session": {"path": "session.toml", "text": SESSION_TOML}}
-    with McapSink(path, metadata=meta) as sink:
-        for seq in range(n):
-            msg = ImuSample(1_000_000_000 + seq * 10_000_000, seq, "u", (0, 0, 9.8), (0, 0, 0))
-            sink.write(keys.imu("s", "p", "u"), encode(msg), msg.t_ns)
-    return path
 
 
 @dataclass

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from apps.clinic import db
-from tests.zenoh_deploy import REPO
+from tests.support.zenoh_deploy import REPO
 
 
 def _row(key: str, joints: int = 2, reps: int = 3) -> db.SessionRow:
@@ -134,7 +134,7 @@ def test_users_grants_and_logins(tmp_path: Path) -> None:
     db.close_login(conn, token)
     assert db.find_login(conn, token) is None
     expired = db.open_login(conn, ana, ttl_s=0.001)
-    time.sleep(0.01)
+    time.sleep(0.01)  # on purpose: the login's 1 ms lifetime runs out
     assert db.find_login(conn, expired) is None
     assert db.find_login(conn, "made-up") is None
 

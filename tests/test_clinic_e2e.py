@@ -1,7 +1,7 @@
 """Issue 20's end to end: a home session reaches the clinic through the
 deployment's own path and a clinician follows it in a real browser.
 
-The shipped deploy/clinic.toml, installed as tests/zenoh_deploy.py installs
+The shipped deploy/clinic.toml, installed as tests/support/zenoh_deploy.py installs
 it (certificates by deploy/certs/make-certs.sh, 127.0.0.1 endpoints, the
 simulator's ptys), with one change: the home hub's own recording goes to its
 own directory (on the real machines it is another disk). Processes, each
@@ -42,8 +42,9 @@ from apps.clinic import db
 from apps.clinic.indexer import Indexer
 from pipeline import keys
 from pipeline.messages import encode
-from tests.test_clinic_index import DAY_NS, write_session
-from tests.zenoh_deploy import (
+from tests.support import wait_until
+from tests.support.sim import DAY_NS, write_session
+from tests.support.zenoh_deploy import (
     SQUAT_UNITS,
     Proc,
     free_port,
@@ -64,14 +65,16 @@ NO_NETWORK = ["--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1", "--no
 
 
 def wait(pred: Callable[[], object], timeout: float, what: str, *, procs: list[Proc]) -> float:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
+    """``wait_until``, failing at once if one of ``procs`` died meanwhile."""
+
+    def done() -> bool:
         if pred():
-            return time.monotonic() - t0
+            return True
         for p in procs:
             assert p.alive(), f"{p.log.name} died: {p.tail()}"
-        time.sleep(0.05)
-    raise TimeoutError(f"{what}: not within {timeout} s")
+        return False
+
+    return wait_until(done, timeout, what, period=0.05)
 
 
 def _session_of(path: Path, recording: str) -> tuple[str, int] | None:
@@ -205,7 +208,8 @@ def test_a_home_session_reaches_the_clinician_in_a_browser(tmp_path: Path) -> No
             # the archive is in the index (a server with no backlog: what is
             # measured below is a new recording's way in, not the queue before it)
             wait(lambda: _count(database) == 2, 90, "the archive indexed", procs=procs)
-            time.sleep(max(0.0, 10.0 - (time.monotonic() - t_seen)))  # a squat or two more
+            # on purpose: a session of at least 10 s, a squat or two more
+            time.sleep(max(0.0, 10.0 - (time.monotonic() - t_seen)))
 
             # the session ends at home, then the clinic's recorder closes its file
             print(f"stopping the home hub at {_t(t_start)}")

@@ -27,75 +27,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import msgspec
 import pytest
 
 from apps import report
 from apps.clinic import db, indexer
-from drivers.sim import simulate
-from operators.estimation import EstimationCore
-from pipeline import keys
-from pipeline import session as session_toml
-from pipeline.mcap_io import McapSink
-from pipeline.messages import CalibState, encode
-from tests.zenoh_deploy import REPO, free_port
-
-DAY_NS = 86_400 * 10**9
-Calibration = list[tuple[str, CalibState]]
-
-
-def write_session(
-    path: Path,
-    *,
-    start_ns: int,
-    site: str,
-    subject: str,
-    seed: int = 0,
-    duration_s: float = 20.0,
-    camera: bool = False,
-    calibration: Sequence[tuple[str, CalibState]] = (),
-    metadata: dict[str, dict[str, str]] | None = None,
-    task: str = "squat",
-) -> Calibration:
-    """A simulated session recorded at ``path``; returns the last CalibState
-    of each ``calib/`` key (what a later session's startup query gets)."""
-    sim = simulate(
-        task,  # type: ignore[arg-type]
-        seed,
-        duration_s,
-        camera_until_s=None if camera else 0.0,
-        start_ns=start_ns,
-        site=site,
-        subject=subject,
-    )
-    s = sim.session
-    s = msgspec.structs.replace(
-        s, supervisor=msgspec.structs.replace(s.supervisor, camera_operator="")
-    )
-    core = EstimationCore("estimation", s, persist=False)
-    meta = metadata or {
-        "jointflow.session": {"path": "session.toml", "text": session_toml.dumps(s)}
-    }
-    last: dict[str, CalibState] = {}
-    with McapSink(path, metadata=meta) as sink:
-        for key, c in calibration:  # the startup query's replies, as a hub records them
-            sink.write(key, encode(c), start_ns - 10**6)
-            core.step(key, c, start_ns - 10**6)
-        imu_key = {u: keys.imu(s.site, s.subject, u) for u in s.units}
-        skel_key = keys.skeleton(s.site, s.subject, sim.camera_name)
-        arrival = start_ns
-        for arrival, kind, msg in sim.events():
-            key = imu_key[msg.unit] if kind == "imu" else skel_key  # type: ignore[union-attr]
-            sink.write(key, encode(msg), arrival)
-            for k, m in core.step(key, msg, arrival):
-                sink.write(k, m if isinstance(m, bytes) else encode(m), arrival)
-                if isinstance(m, CalibState):
-                    last[k] = m
-        for k, m in core.close():
-            sink.write(k, m if isinstance(m, bytes) else encode(m), arrival)
-            if isinstance(m, CalibState):
-                last[k] = m
-    return sorted(last.items())
+from tests.support import wait_until
+from tests.support.sim import DAY_NS, write_session
+from tests.support.zenoh_deploy import REPO, free_port
 
 
 def patient_history(root: Path, t_now_ns: int) -> dict[str, Path]:
@@ -259,15 +197,6 @@ def _count(path: Path) -> int:
         return 0
 
 
-def _wait(pred: object, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():  # type: ignore[operator]
-            return
-        time.sleep(0.02)
-    raise TimeoutError(f"{what}: not within {timeout} s")
-
-
 @pytest.mark.slow
 def test_kill_9_while_indexing_leaves_a_consistent_index_that_completes_itself(
     history: tuple[Path, dict[str, Path], int], tmp_path: Path
@@ -285,7 +214,7 @@ def test_kill_9_while_indexing_leaves_a_consistent_index_that_completes_itself(
     log = tmp_path / "serve.log"
     proc = _serve(root, free_port(), log)
     try:
-        _wait(lambda: _count(path) >= 2, 90, "the first recordings indexed")
+        wait_until(lambda: _count(path) >= 2, 90, "the first recordings indexed", period=0.02)
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
@@ -305,7 +234,9 @@ def test_kill_9_while_indexing_leaves_a_consistent_index_that_completes_itself(
 
     proc = _serve(root, free_port(), log)
     try:
-        _wait(lambda: _count(path) == 8, 90, "the index completed after the restart")
+        wait_until(
+            lambda: _count(path) == 8, 90, "the index completed after the restart", period=0.02
+        )
     finally:
         proc.terminate()
         # uvicorn shuts down, then raises the signal again (exit status -15)

@@ -30,8 +30,9 @@ from pipeline import keys
 from pipeline.bus import BusOptions, build_config
 from pipeline.cli import UserError
 from pipeline.messages import JointAngle, encode
-from tests.test_clinic_index import DAY_NS, write_session
-from tests.zenoh_deploy import REPO, drop, free_port
+from tests.support import wait_until
+from tests.support.sim import DAY_NS, write_session
+from tests.support.zenoh_deploy import REPO, drop, free_port
 
 PASSWORD = "correct horse battery"
 
@@ -190,10 +191,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     try:
         root = Client(port)
         found: dict[str, str] = {}
-        deadline = time.monotonic() + 60
-        while len(found) < 3:  # up, and the three recordings indexed
-            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
-            time.sleep(0.2)
+
+        def indexed() -> bool:
+            assert proc.poll() is None, log.read_text()[-3000:]
             try:
                 if root.cookie is None:
                     root.login("root")
@@ -203,6 +203,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
                         found.update((x["recording"], x["key"]) for x in r.json())
             except ConnectionError:
                 pass
+            return len(found) >= 3
+
+        wait_until(indexed, 60, "the server up and the three recordings indexed", period=0.2)
         yield Server(port, data, router, found)
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -349,7 +352,7 @@ def test_the_live_stream_shows_who_is_streaming_with_current_angles(server: Serv
             )
             pub.put(encode(msg))
             i += 1
-            time.sleep(0.02)
+            time.sleep(0.02)  # on purpose: a hub's rate
 
     thread = threading.Thread(target=publish, daemon=True)
     thread.start()

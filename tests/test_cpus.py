@@ -12,7 +12,7 @@ import textwrap
 import pytest
 
 from pipeline.cpus import parse, place
-from tests.conftest import REPO
+from tests.support import REPO
 
 FOUR = frozenset({2, 3, 4, 5})  # a container's cpuset need not start at 0
 

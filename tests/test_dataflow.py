@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,14 +12,7 @@ from pathlib import Path
 import pytest
 
 from pipeline import dataflow
-from tests.conftest import REPO, wait_for
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
+from tests.support import REPO, free_port, wait_for
 
 
 def write_flow(tmp: Path, port: int, *, tally_units: str = "*", extra: str = "") -> Path:
@@ -36,7 +28,7 @@ listen = ["tcp/127.0.0.1:{port}"]
 
 [[machines.hub.operators]]
 name = "ticker"
-kind = "tests.ops:ticker"
+kind = "tests.support.ops:ticker"
 params = {{ unit = "u1", rate_hz = 200 }}
 
 [machines.server.bus]
@@ -45,7 +37,7 @@ connect = ["tcp/127.0.0.1:{port}"]
 
 [[machines.server.operators]]
 name = "tally"
-kind = "tests.ops:tally"
+kind = "tests.support.ops:tally"
 params = {{ out = "count.txt", units = "{tally_units}" }}
 """)
     return path
@@ -101,7 +93,7 @@ def test_a_client_exits_promptly_when_its_router_is_gone(tmp_path: Path) -> None
         assert wait_for(lambda: count(tmp_path / "count.txt") > 20, timeout=15)
         hub.kill()
         hub.wait()
-        time.sleep(0.3)
+        time.sleep(0.3)  # on purpose: the server runs on a while with its peer gone
         t0 = time.monotonic()
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=5)
@@ -137,7 +129,7 @@ def test_validate_refuses_an_input_that_matches_no_output(tmp_path: Path) -> Non
         ),
         (
             'site = "a"\nsubject = "b"\n[machines.m]\n'
-            'operators = [{name="x", kind="tests.ops:ticker", params={rate="x"}}]',
+            'operators = [{name="x", kind="tests.support.ops:ticker", params={rate="x"}}]',
             "unknown field `rate`",
         ),
         ("site = [", "not valid TOML"),

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.mcap_io import iter_messages
-from tests.conftest import REPO
+from tests.support import REPO
 
 
 @pytest.mark.parametrize(

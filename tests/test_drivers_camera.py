@@ -19,7 +19,7 @@ from pipeline import cli, keys
 from pipeline.adapter import Node
 from pipeline.core import Context, Fatal, SourceIO
 from pipeline.messages import OperatorDiag, SkeletonFrame, decode, encode
-from tests.conftest import wait_for
+from tests.support import wait_for
 
 SITE, SUBJECT = "lab", "p01"
 KEY = keys.skeleton(SITE, SUBJECT, "kinect0")
@@ -85,7 +85,7 @@ def test_sim_camera_loses_the_person_and_keeps_liveliness(session: zenoh.Session
         assert wait_for(lambda: len(got) >= 10, 5.0)
         assert wait_for(lambda: core.person == "lost", 5.0)
         n = len(got)
-        time.sleep(0.3)
+        time.sleep(0.3)  # on purpose: an absence (no condition to wait for)
         assert len(got) == n  # no skeleton while the person is away
         tokens = session.liveliness().get(keys.alive(SITE, SUBJECT, "camera"), timeout=1.0)
         assert [str(r.ok.key_expr) for r in tokens if r.ok is not None] == [

@@ -28,7 +28,7 @@ from pipeline import keys
 from pipeline.adapter import Node
 from pipeline.core import Context, SourceIO
 from pipeline.messages import ImuSample, decode
-from tests.conftest import wait_for
+from tests.support import wait_for, wait_until
 
 SITE, SUBJECT, UNIT = "lab", "p01", "thigh_right"
 KEY = keys.imu(SITE, SUBJECT, UNIT)
@@ -162,7 +162,7 @@ def test_csv_through_a_pty_to_the_bus(session: zenoh.Session, device: PtyDevice)
     with Bus(session, _driver(device, "csv")) as bus:
         stream(device, chunks)
         assert wait_for(lambda: len(bus.samples) >= 1000, 5.0)
-        time.sleep(0.1)  # nothing more may come
+        time.sleep(0.1)  # on purpose: nothing more may come (an absence)
         got = list(bus.samples)
         bad = Counter(bus.host.bad)
     _assert_same(got, chunks)
@@ -181,7 +181,7 @@ def test_binary_with_5_percent_corrupted_through_a_pty(
         stream(device, chunks)
         good = len(chunks) - corrupted
         assert wait_for(lambda: len(bus.samples) >= good, 5.0)
-        time.sleep(0.1)
+        time.sleep(0.1)  # on purpose: nothing more may come (an absence)
         got = list(bus.samples)
         bad = Counter(bus.host.bad)
     _assert_same(got, chunks)
@@ -205,7 +205,7 @@ def test_unplug_for_2_s_and_replug(session: zenoh.Session, device: PtyDevice) ->
             assert wait_for(lambda: len(bus.samples) > 100, 3.0)
             device.unplug()
             assert wait_for(lambda: core.disconnects == 1, 2.0), "the driver missed the unplug"
-            time.sleep(2.0)
+            time.sleep(2.0)  # on purpose: unplugged for 2 s
             before = len(bus.samples)
             device.replug()
             back = time.monotonic()
@@ -234,8 +234,11 @@ def test_the_driver_waits_for_a_port_that_is_not_there_yet(tmp_path: Path) -> No
     runner = threading.Thread(target=core.run, args=(io,))
     runner.start()
     try:
-        time.sleep(0.3)
-        assert "later" in core.last_error or "No such file" in core.last_error
+        wait_until(
+            lambda: "later" in core.last_error or "No such file" in core.last_error,
+            5,
+            "the driver's error on the missing port",
+        )
         dev = PtyDevice(link)
         try:
             assert wait_for(core.connected.is_set, 2.0)

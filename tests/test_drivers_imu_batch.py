@@ -30,7 +30,7 @@ from pipeline import keys
 from pipeline.adapter import Node
 from pipeline.core import Context, SourceIO
 from pipeline.messages import MAX_BATCH, ImuBatch, ImuSample, decode
-from tests.conftest import wait_for
+from tests.support import wait_for
 
 SITE, SUBJECT, UNIT = "lab", "p01", "thigh_right"
 KEY = keys.batch(keys.imu(SITE, SUBJECT, UNIT))
@@ -168,7 +168,7 @@ def test_batches_through_a_pty_are_the_per_sample_path_grouped(
     with Bus(session, core) as bus:
         stream(device, chunks)
         assert wait_for(lambda: bus.samples() >= len(want), 5.0)
-        time.sleep(0.1)  # nothing more may come
+        time.sleep(0.1)  # on purpose: nothing more may come (an absence)
         got = list(bus.batches)
         reads = list(core.spy.reads)
         wrong = bus.wrong
@@ -235,7 +235,7 @@ def test_a_stalled_stream_still_flushes_on_time(session: zenoh.Session, device: 
         held = (rx - core.spy.reads[0][2]) / MS
         device.write(b"".join(frames[3:5]))
         assert wait_for(lambda: len(core.spy.reads) >= 2 and core.spy.reads[-1][3] > 0, 2.0)
-        time.sleep(0.005)
+        time.sleep(0.005)  # on purpose: into the batch's 50 ms
         device.unplug()  # before the 50 ms are up: the pending two go out at once
         assert wait_for(lambda: bus.samples() == 5, 1.0)
         unplugged = [len(b.ts_ns) for b, _ in bus.batches]
@@ -263,7 +263,7 @@ def test_a_port_without_a_descriptor_is_polled(tmp_path: Path) -> None:
                 data = bytes(self.buf[:size])
                 del self.buf[:size]
             if not data:
-                time.sleep(0.01)  # a blocking read's timeout
+                time.sleep(0.01)  # on purpose: a blocking read's timeout
             return data
 
         def reset_input_buffer(self) -> None:
@@ -322,7 +322,9 @@ def test_a_dataflow_of_batching_drivers_validates(tmp_path: Path) -> None:
     assert cores[0].outputs() == [keys.batch(keys.imu("lab", "p01", "u1"))]
     bad = tmp_path / "bad.toml"
     bad.write_text(
-        head + driver + '[[machines.hub.operators]]\nname = "tally"\nkind = "tests.ops:tally"\n'
+        head
+        + driver
+        + '[[machines.hub.operators]]\nname = "tally"\nkind = "tests.support.ops:tally"\n'
         'params = { out = "count.txt", units = "u1" }\n'
     )
     with pytest.raises(ValueError, match=r"operator 'tally': input jf/lab/p01/imu/u1 matches no"):

@@ -15,7 +15,7 @@ from drivers.calibration import Calibration
 from drivers.frames import CsvLineParser, FrameParser, RawRecord
 from drivers.imu import Assembler
 from drivers.sim.device import render, simulated_unit, swinging_leg
-from tests.conftest import wait_for
+from tests.support import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 def test_render_through_the_assembler_wrap_and_drift() -> None:
     """Frames from the simulator's motion, device clock near its wrap and 60 ppm
     fast: the driver's pure path gets back exactly the quantised values."""
-    motion = simulated_unit("squat", "shank_right", 1, 8.0)
+    motion = list(simulated_unit("squat", "shank_right", 1, 8.0))
     chunks = list(render(motion, fmt="binary", t0_us=2**32 - 3_000_000, drift_ppm=60.0))
     asm = Assembler(unit="shank_right", fmt="binary", calibration=Calibration())
     got = []

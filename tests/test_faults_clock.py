@@ -37,8 +37,8 @@ from pipeline import keys
 from pipeline.adapter import Node
 from pipeline.core import Context, Core, Outputs, SourceIO
 from pipeline.messages import ImuSample, JointAngle, OperatorDiag, decode
-from tests.conftest import wait_for
-from tests.test_faults_ops import JOINT, one_leg_session, swing_sample
+from tests.support import wait_for
+from tests.support.faults import JOINT, one_leg_session, swing_sample
 
 SITE, SUBJECT = "lab", "p01"
 MS = 1_000_000
@@ -281,14 +281,14 @@ def test_skew_and_a_backward_step_through_the_bus(session: zenoh.Session) -> Non
         assert abs(measured - 8.0) < 1.0, notes
         assert notes["clock-b.status"] == "skew > 5 ms"
         assert abs(b.offset_ns("clock-a") + 8 * MS) < MS  # type: ignore[operator]
-        time.sleep(0.3)
+        time.sleep(0.3)  # on purpose: steady samples before the step
 
         with pub.lock:  # the step, between two samples
             before = len(pub.sent)
             last_t = pub.sent[-1].t_ns
             offset.ns -= 1_000_000_000
         assert wait_for(lambda: len(steps) >= 2, timeout=3)
-        time.sleep(1.3)  # B's time catches up with where it was, and goes on
+        time.sleep(1.3)  # on purpose: B's time catches up with where it was, and goes on
         with pub.lock:
             sent = list(pub.sent)
     finally:

@@ -20,7 +20,6 @@ import functools
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -31,17 +30,10 @@ import pytest
 
 from pipeline import keys
 from pipeline.messages import CalibState, encode
-from tests.conftest import REPO, wait_for
-from tests.test_faults_ops import JOINT, read_probe, session_toml
+from tests.support import REPO, free_port, wait_for
+from tests.support.faults import JOINT, read_probe, session_toml
 
 SITE, SUBJECT = "lab", "p01"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def store_calib(path: Path, bias: float, offset: float, t_ns: int) -> None:
@@ -107,12 +99,12 @@ listen = ["tcp/127.0.0.1:{free_port()}"]
 
 [[machines.hub.operators]]
 name = "imu-u1"
-kind = "tests.test_faults_ops:swing"
+kind = "tests.support.faults:swing"
 params = {{ unit = "u1", rate_hz = 200 }}
 
 [[machines.hub.operators]]
 name = "probe"
-kind = "tests.test_faults_ops:probe"
+kind = "tests.support.faults:probe"
 params = {{ out = "probe.jsonl" }}
 
 [[machines.hub.operators]]
@@ -145,7 +137,7 @@ isolate = true
         [child] = children(up.pid)
 
         store_calib(store, 0.0456, -0.020, 2_000)  # what this life would have persisted
-        time.sleep(0.5)
+        time.sleep(0.5)  # on purpose: the kill comes a while after the store changed
         t_kill = time.time_ns()
         os.kill(child, signal.SIGKILL)
         assert wait_for(lambda: calibs(t_kill + 20_000_000), timeout=30), (
@@ -197,7 +189,7 @@ def test_the_restart_back_off_resets_after_a_healthy_run() -> None:
     handed to ``poll`` is the test's, so that 12 s pass at once."""
     from pipeline.up import BACKOFF_MAX_S, BACKOFF_S, HEALTHY_S, Child
 
-    child = Child("sleeper", [sys.executable, "-c", "import time; time.sleep(60)"])
+    child = Child("sleeper", [sys.executable, "-c", "import time; time.sleep(60)"])  # idle
     now = 1000.0
     child.poll(now)
     waits = []
@@ -235,7 +227,7 @@ def test_a_restarted_estimation_keeps_recalibration_needed(tmp_path: Path) -> No
     in its calib/{joint} and its notes, until the camera recalibrates."""
     from operators.estimation import EstimationCore
     from pipeline.messages import ImuSample
-    from tests.test_faults_ops import one_leg_session
+    from tests.support.faults import one_leg_session
 
     store = tmp_path / "calib" / SUBJECT / f"{JOINT}.json"
     store_calib(store, 0.01, 0.05, 1_000)
@@ -263,7 +255,7 @@ def test_a_flag_raised_in_inertial_mode_is_in_the_file_at_once(tmp_path: Path) -
     to the calibration file when raised, not only at a clean close: a kill -9
     right after must not lose it."""
     from operators.supervisor import SupervisorCore
-    from tests.test_faults_ops import one_leg_session
+    from tests.support.faults import one_leg_session
 
     store = tmp_path / "calib" / SUBJECT / f"{JOINT}.json"
     store_calib(store, 0.01, 0.05, 1_000)
@@ -303,7 +295,7 @@ listen = ["tcp/127.0.0.1:{free_port()}"]
 
 [[machines.hub.operators]]
 name = "imu-u1"
-kind = "tests.test_faults_ops:swing"
+kind = "tests.support.faults:swing"
 params = {{ unit = "u1", rate_hz = 200 }}
 
 [[machines.hub.operators]]
@@ -326,7 +318,7 @@ params = {{ out = "rec.mcap", query_calibration = false }}
         ).read_text()
         [child] = children(up.pid)
         assert wait_for(lambda: children(up.pid, spares=True), timeout=30)
-        time.sleep(1.13)  # the spare ready; anywhere between two flushes
+        time.sleep(1.13)  # on purpose: the spare ready; anywhere between two flushes
         os.kill(child, signal.SIGKILL)
         assert wait_for(lambda: second.exists() and second.stat().st_size > 20_000, timeout=30)
     finally:
@@ -371,12 +363,12 @@ listen = ["tcp/127.0.0.1:{free_port()}"]
 
 [[machines.hub.operators]]
 name = "imu-u1"
-kind = "tests.test_faults_ops:swing"
+kind = "tests.support.faults:swing"
 params = {{ unit = "u1", rate_hz = 200 }}
 
 [[machines.hub.operators]]
 name = "probe"
-kind = "tests.test_faults_ops:probe"
+kind = "tests.support.faults:probe"
 params = {{ out = "probe.jsonl" }}
 
 [[machines.hub.operators]]
@@ -402,7 +394,7 @@ isolate = true
     try:
         assert wait_for(lambda: fused_after(0), timeout=90), (tmp_path / "up.log").read_text()
         for _ in range(5):
-            time.sleep(12.0)
+            time.sleep(12.0)  # on purpose: the kills 12 s apart
             child = active_child(up.pid, tmp_path / "up.log")
             t_kill = time.time_ns()
             os.kill(child, signal.SIGKILL)

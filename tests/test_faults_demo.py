@@ -55,18 +55,17 @@ def test_a_slow_set_up_does_not_send_the_first_seconds_in_a_burst(
     whole session and rendered every frame; what that took past its 0.5 s
     lead went out at once, and the summary of a 1200 s demo stopped after
     12 s said 42.9° where every later window was under 1°. Here the set-up
-    takes 6 s more (the simulation, slowed): the session plays 6 s later
+    takes 6 s more (the plan of the session, slowed): the session plays 6 s later
     instead, and its summary is its accuracy (before: 22.8° for the ankle)."""
     import apps.demo as demo
-
-    real = demo.simulate
+    from drivers.sim import plan as real
 
     def slow(*args: Any, **kwargs: Any) -> Any:
         sim = real(*args, **kwargs)
-        time.sleep(6.0)
+        time.sleep(6.0)  # on purpose: a slow set-up is what is under test
         return sim
 
-    monkeypatch.setattr(demo, "simulate", slow)
+    monkeypatch.setattr(demo, "plan", slow)
     summary = demo.run(task="squat", duration_s=12.0, out=tmp_path / "demo", camera_until_s=12.0)
     for joint, s in summary["joints"].items():
         assert s["rmse_with_camera_deg"] <= 3.0, (joint, s)

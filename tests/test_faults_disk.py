@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import random
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -31,7 +30,7 @@ from pipeline.adapter import Node
 from pipeline.bus import BusOptions, build_config
 from pipeline.mcap_io import iter_messages
 from pipeline.messages import ImuSample, OperatorDiag, decode, encode
-from tests.conftest import REPO, wait_for
+from tests.support import REPO, free_port, wait_for, wait_until
 
 SITE, SUBJECT = "lab", "p01"
 KEY = keys.imu(SITE, SUBJECT, "u1")
@@ -95,7 +94,7 @@ def test_disk_full_through_the_adapter(
             for _ in range(500):
                 pub.put(encode(noisy(sent, rng)))
                 sent += 1
-            time.sleep(0.002)
+            time.sleep(0.002)  # on purpose: the recorder's thread writes meanwhile
         assert host.failed, "the disk never filled"
         assert wait_for(lambda: diags and "error" in diags[-1].notes, timeout=3)
     finally:
@@ -108,13 +107,6 @@ def test_disk_full_through_the_adapter(
     assert diags[-1].notes["error"] == text
     kept = check_recovered(path, tmp_path / "recovered.mcap")
     print(f"disk full after {sent} samples sent; recovered an unbroken prefix of {kept}: {text}")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 JOINTFLOW = [str(Path(sys.executable).with_name("jointflow"))]
@@ -161,12 +153,13 @@ def test_disk_full_with_jointflow_record(
     sent = 0
     try:
         assert wait_for(path.exists, timeout=20)
-        time.sleep(0.5)  # the connection is up (the file opens before)
+        # the file opens before the connection is up
+        wait_until(lambda: pub.matching_status.matching, 20, "the recorder's subscription")
         while proc.poll() is None and sent < 1_000_000:
             for _ in range(300):  # ~3000 a second: the recorder flushes every second
                 pub.put(encode(noisy(sent, rng)))
                 sent += 1
-            time.sleep(0.1)
+            time.sleep(0.1)  # on purpose: the rate
         _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:

@@ -25,8 +25,8 @@ from pipeline import session as session_file
 from pipeline.adapter import LEARN_NS, MIN_RATE_HZ, RATE_BURST_S, RATE_FACTOR, Node, _KeyRate
 from pipeline.core import Core, Input, Outputs
 from pipeline.messages import ImuSample, JointAngle, OperatorDiag, decode, encode
-from tests.conftest import wait_for
-from tests.test_faults_ops import swing_sample
+from tests.support import wait_for
+from tests.support.faults import swing_sample
 
 SITE, SUBJECT = "lab", "p01"
 PERIOD_NS = 10_000_000  # 100 Hz
@@ -122,11 +122,12 @@ def test_a_flood_on_one_key_is_shed_and_counted_and_the_other_unit_is_unharmed(
         for k in range(n_flood):
             flooder.put(encode(swing_sample(time.time_ns(), 10**9 + k, "u2", 0.0)))
             if k % 100 == 99:
+                # on purpose: the flood's rate, 20 kHz
                 time.sleep(max(0.0, start + (k + 1) / 20_000 - time.monotonic()))
         t_end = time.time_ns()
-        time.sleep(1.0)
+        time.sleep(1.0)  # on purpose: the units go on for a second after the flood
         units.paused.add("u2")
-        time.sleep(0.3)
+        time.sleep(0.3)  # on purpose: u2 paused for a while
     finally:
         units.close()
         flooder.undeclare()  # type: ignore[no-untyped-call]
@@ -169,7 +170,7 @@ def test_a_joint_whose_unit_goes_silent_is_reported_stopped_within_a_second(
     units.thread.start()
     try:
         assert wait_for(lambda: core.joints["thigh_left_incl"].filt.ready, timeout=10)
-        time.sleep(0.5)
+        time.sleep(0.5)  # on purpose: both units run a while before the pause
         t_pause = time.time_ns()
         units.paused.add("u2")
 
@@ -204,7 +205,7 @@ class Slow(Core):
         return [Input(keys.imu(SITE, SUBJECT, "*"), ImuSample, max_queue=100)]
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
-        time.sleep(0.001)
+        time.sleep(0.001)  # on purpose: a core slower than its input
         self.n += 1
         return ()
 

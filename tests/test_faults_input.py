@@ -25,110 +25,17 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from operators.estimation import EstimationCore
-from operators.recorder import Recorder
-from pipeline import keys
-from pipeline.adapter import Host, Node
-from pipeline.messages import ImuSample, JointAngle, SkeletonFrame, decode, encode
-from tests.conftest import wait_for
-from tests.test_faults_ops import JOINT, G, one_leg_session, swing_sample
-
-SITE, SUBJECT = "lab", "p01"
-IMU = keys.imu(SITE, SUBJECT, "u1")
-SKEL = keys.skeleton(SITE, SUBJECT, "kinect")
-FUSED = keys.angle(SITE, SUBJECT, JOINT, "fused")
-ACCEL = keys.angle(SITE, SUBJECT, JOINT, "accel")
-PERIOD_NS = 10_000_000  # 100 Hz
-T0 = 1_700_000_000_000_000_000
-
-
-class Rig:
-    def __init__(self, session: zenoh.Session, out: Path) -> None:
-        self.session = session
-        self.node = Node(session)
-        self.est_core = EstimationCore("estimation", one_leg_session(SITE, SUBJECT), persist=False)
-        self.est: Host = self.node.add(self.est_core, site=SITE, subject=SUBJECT)
-        self.rec_core = Recorder(
-            "recorder", out=out, keyexprs=[IMU, SKEL], query_calibration=False, overwrite=True
-        )
-        self.rec: Host = self.node.add(self.rec_core, site=SITE, subject=SUBJECT)
-        self.fused: list[JointAngle] = []
-        self.accel: list[JointAngle] = []
-        self.subs = [
-            session.declare_subscriber(
-                FUSED, lambda s: self.fused.append(decode(JointAngle, s.payload.to_bytes()))
-            ),
-            session.declare_subscriber(
-                ACCEL, lambda s: self.accel.append(decode(JointAngle, s.payload.to_bytes()))
-            ),
-        ]
-        self.pub = session.declare_publisher(
-            IMU,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
-        self.skel_pub = session.declare_publisher(SKEL)
-        self.seq = 0
-        self.good_t: list[int] = []  # t_ns of every good sample sent
-        self.sent = 0
-        self.closed = False
-        self.node.start()
-
-    def good_sample(self, **kw: object) -> ImuSample:
-        t = T0 + self.seq * PERIOD_NS
-        s = swing_sample(t, self.seq, "u1", self.seq * PERIOD_NS * 1e-9)
-        if kw:
-            s = ImuSample(t, self.seq, "u1", kw.get("acc", s.acc_m_s2), s.gyr_rad_s)  # type: ignore[arg-type]
-        self.seq += 1
-        return s
-
-    def put(self, payload: bytes, key: str = IMU) -> None:
-        (self.pub if key == IMU else self.skel_pub).put(payload)
-        self.sent += 1
-
-    def good(self, n: int) -> list[ImuSample]:
-        out = []
-        for _ in range(n):
-            s = self.good_sample()
-            self.put(encode(s))
-            self.good_t.append(s.t_ns)
-            out.append(s)
-        return out
-
-    def settle(self) -> None:
-        assert wait_for(
-            lambda: self.est.received >= self.sent_imu() and not self.est._fifo, timeout=10
-        )
-
-    def sent_imu(self) -> int:
-        return self.sent - self.skel_sent
-
-    skel_sent = 0
-
-    def frame(self, frame: SkeletonFrame) -> None:
-        self.skel_pub.put(encode(frame))
-        self.skel_sent += 1
-        self.sent += 1
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        self.node.stop()
-        for s in self.subs:
-            s.undeclare()  # type: ignore[no-untyped-call]
-        self.pub.undeclare()  # type: ignore[no-untyped-call]
-        self.skel_pub.undeclare()  # type: ignore[no-untyped-call]
-
-    def all_good_fused(self) -> None:
-        def missing_now() -> list[int]:
-            fused = {f.t_ns for f in self.fused}
-            return [t for t in self.good_t if t not in fused]
-
-        # the last ones may still be on their way from the operator's thread
-        wait_for(lambda: not missing_now(), timeout=5)
-        missing = missing_now()
-        assert not missing, f"{len(missing)} good samples not fused, first {missing[:3]}"
+from pipeline.messages import encode
+from tests.support import wait_for
+from tests.support.faults import (
+    IMU,
+    PERIOD_NS,
+    T0,
+    G,
+    Rig,
+    leg_frame,
+    swing_sample,
+)
 
 
 @pytest.fixture
@@ -183,25 +90,6 @@ def test_times_going_backwards_and_duplicates_are_dropped_and_counted(rig: Rig) 
     stats = rig.rec_core.stats[IMU]
     assert stats.duplicates == 1  # the recorder sees the repeated seq too
     assert stats.restarts + stats.reordered >= 1  # seq 901.. then back: not silent
-
-
-def leg_frame(
-    t_ns: int, seq: int, phi: float, **over: tuple[float, float, float] | None
-) -> SkeletonFrame:
-    hip = (0.0, 1.0, 2.5)
-    knee = (0.0, hip[1] - 0.45 * math.cos(phi), hip[2] - 0.45 * math.sin(phi))
-    joints = {
-        "hip_left": (-0.2, 1.0, 2.5),
-        "hip_right": hip,
-        "knee_right": knee,
-        "ankle_right": (0.0, 0.1, 2.5),
-    }
-    for name, value in over.items():
-        if value is None:
-            del joints[name]
-        else:
-            joints[name] = value
-    return SkeletonFrame(t_ns, seq, "kinect", joints)
 
 
 def test_skeletons_with_missing_joints_or_zero_length_segments_are_counted(rig: Rig) -> None:

@@ -34,21 +34,14 @@ from pipeline import keys
 from pipeline.bus import BusOptions, build_config
 from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
 from pipeline.messages import ImuSample, JointAngle
-from tests.conftest import REPO, wait_for
-from tests.test_faults_ops import JOINT, session_toml
+from tests.support import REPO, free_port, wait_for
+from tests.support.faults import JOINT, session_toml
 
 SITE, SUBJECT = "lab", "p01"
 RATE_HZ = 200
 OUTAGE_S = 2.0
 IMU_KEY = keys.imu(SITE, SUBJECT, "u1")
 FUSED_KEY = keys.angle(SITE, SUBJECT, JOINT, "fused")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def write_flow(tmp: Path, port: int) -> Path:
@@ -73,7 +66,7 @@ connect = ["{endpoint}"]
 
 [[machines.hub.operators]]
 name = "imu-u1"
-kind = "tests.test_faults_ops:swing"
+kind = "tests.support.faults:swing"
 params = {{ unit = "u1", rate_hz = {RATE_HZ} }}
 
 [[machines.hub.operators]]
@@ -159,12 +152,12 @@ def test_router_killed_and_restarted(procs: Procs, tmp_path: Path) -> None:
     sub = watcher.declare_subscriber(IMU_KEY, lambda s: seen.append(time.time_ns()))
     try:
         assert wait_for(lambda: len(seen) > RATE_HZ, timeout=20), procs.logs_text()
-        time.sleep(1.0)
+        time.sleep(1.0)  # on purpose: a second of data before the kill
 
         procs.procs["router"].kill()  # kill -9
         procs.procs["router"].wait()
         t_kill = time.time_ns()
-        time.sleep(OUTAGE_S)
+        time.sleep(OUTAGE_S)  # on purpose: the outage
         assert not [t for t in seen if t > t_kill + 100_000_000], "samples flowed without router"
 
         procs.up("router", tag="-2")
@@ -172,11 +165,13 @@ def test_router_killed_and_restarted(procs: Procs, tmp_path: Path) -> None:
         t_back = time.time_ns()
         assert wait_for(lambda: seen[-1] > t_back, timeout=5), procs.logs_text()
         watcher_resume_ms = (min(t for t in seen if t > t_back) - t_back) / 1e6
-        time.sleep(2.0)
+        time.sleep(2.0)  # on purpose: data flows again for 2 s
 
         hub.send_signal(signal.SIGTERM)
         assert hub.wait(timeout=10) == 0, procs.logs_text()
-        time.sleep(0.5)  # what the hub sent last reaches the clinic
+        # on purpose: what the hub sent last reaches the clinic (in another
+        # process, whose file is read only after it exits)
+        time.sleep(0.5)
         procs.procs["clinic"].send_signal(signal.SIGTERM)
         assert procs.procs["clinic"].wait(timeout=10) == 0, procs.logs_text()
     finally:

@@ -21,8 +21,7 @@ import pytest
 import zenoh
 
 from pipeline.messages import ImuSample, encode
-from tests.test_faults_input import PERIOD_NS, Rig
-from tests.test_faults_ops import swing_sample
+from tests.support.faults import PERIOD_NS, Rig, swing_sample
 
 
 class LiveRig(Rig):
@@ -117,8 +116,7 @@ def test_a_frame_older_than_the_camera_timeout_is_counted_not_dropped_silently()
     timeout (220 ms) has passed for it is not fused; it is counted."""
     from operators.estimation import EstimationCore
     from pipeline import keys
-    from tests.test_faults_input import SITE, SUBJECT, T0, leg_frame
-    from tests.test_faults_ops import one_leg_session
+    from tests.support.faults import SITE, SUBJECT, T0, leg_frame, one_leg_session
 
     core = EstimationCore("estimation", one_leg_session(SITE, SUBJECT), persist=False)
     imu, skel = keys.imu(SITE, SUBJECT, "u1"), keys.skeleton(SITE, SUBJECT, "kinect")

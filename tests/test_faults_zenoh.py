@@ -9,7 +9,6 @@ each case checks both."""
 from __future__ import annotations
 
 import json
-import socket
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -17,18 +16,11 @@ from typing import Any
 import pytest
 import zenoh
 
-from tests.conftest import REPO, wait_for
+from tests.support import REPO, free_port, wait_for, wait_until
 
 HOME = "jf/home-0412/s-0412"
 CLINIC = "jf/clinic-a/s-0977"
 QUIET = {"scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def shipped(section: str) -> Any:
@@ -68,15 +60,20 @@ def test_a_homes_puts_yield_to_the_clinics_and_a_huge_one_is_refused(router: str
     sub = clinic.declare_subscriber(
         "jf/**", lambda s: got.append((str(s.key_expr), len(s.payload), str(s.priority)))
     )
-    time.sleep(0.3)  # the subscription reaches the hub through the router
+    # the subscription reaches the hub through the router: a marker subscribed
+    # after it arrives (declarations travel in order)
+    marker: list[int] = []
+    marker_sub = clinic.declare_subscriber("marker", lambda s: marker.append(1))
     try:
+        wait_until(lambda: marker or hub.put("marker", b""), 5, "the clinic's subscriptions")
         for key in (f"{HOME}/imu/thigh_right", f"{CLINIC}/imu/thigh_right"):
             hub.put(key, b"x" * 100)
             hub.put(key, b"y" * 2_000_000)  # over 1 MiB
             hub.put(key, b"z" * 500_000)  # an ImuBatch of 4096 samples is ~600 kB
         assert wait_for(lambda: len(got) >= 5, timeout=5)
-        time.sleep(0.3)  # what else would come
+        time.sleep(0.3)  # on purpose: what else would come (an absence)
     finally:
+        marker_sub.undeclare()  # type: ignore[no-untyped-call]
         sub.undeclare()  # type: ignore[no-untyped-call]
         hub.close()  # type: ignore[no-untyped-call]
         clinic.close()  # type: ignore[no-untyped-call]

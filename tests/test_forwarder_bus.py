@@ -21,7 +21,7 @@ from pipeline.adapter import Node
 from pipeline.core import Context, Query, Reply
 from pipeline.mcap_io import McapSink
 from pipeline.messages import ImuSample, encode
-from tests.conftest import wait_for
+from tests.support import wait_for
 
 SITE, SUBJECT = "home-0412", "s-0412"
 P = f"jf/{SITE}/{SUBJECT}"

@@ -1,7 +1,7 @@
 """deploy/clinic.toml end to end on 127.0.0.1, each machine its own process (issue 5 items 2, 4).
 
 The shipped dataflow and zenoh files, installed in a temporary directory with
-certificates made by deploy/certs/make-certs.sh (tests/zenoh_deploy.py
+certificates made by deploy/certs/make-certs.sh (tests/support/zenoh_deploy.py
 ``install_clinic``: only certificate paths, endpoints and the simulator's
 pty paths change). Five ``jointflow up deploy/clinic.toml --machine NAME``
 processes: the router (TLS, access control), the clinic server (a client:
@@ -23,12 +23,12 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from operators.forwarder import Range, RecordingIndex, recording_files
 from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
-from tests.zenoh_deploy import (
+from tests.support import wait_until
+from tests.support.zenoh_deploy import (
     SQUAT_UNITS,
     Proc,
     compare_recordings,
@@ -42,15 +42,6 @@ from tests.zenoh_deploy import (
 OUTAGE_S = float(os.environ.get("JF_ROUTER_OUTAGE_S", "3"))
 HOME = "jf/home-0412/s-0412"
 CLINIC = "jf/clinic-a/s-0977"
-
-
-def wait(pred: Callable[[], object], timeout: float, what: str) -> float:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if pred():
-            return time.monotonic() - t0
-        time.sleep(0.1)
-    raise TimeoutError(f"{what}: not within {timeout} s")
 
 
 def diag_notes(recording: Path, key: str) -> dict[str, str]:
@@ -97,29 +88,33 @@ def test_clinic_deployment_on_loopback_with_router_outage(tmp_path: Path) -> Non
             want = Range(f"{prefix}/angle/*/fused", 0, 2**62, 10)
             return any(True for _ in index.messages(want))
 
-        t_home = wait(lambda: fused(HOME), 40, "home fused angles at the clinic")
-        t_clinic = wait(lambda: fused(CLINIC), 20, "clinic fused angles at the clinic")
+        t_home = wait_until(lambda: fused(HOME), 40, "home fused angles at the clinic", period=0.1)
+        t_clinic = wait_until(lambda: fused(CLINIC), 20, "clinic fused angles", period=0.1)
         print(f"fused at the clinic: home {t_home:.1f} s, clinic subject +{t_clinic:.1f} s")
-        time.sleep(2.0)
+        time.sleep(2.0)  # on purpose: data flows for 2 s before the outage
 
         # the outage: the router goes, and comes back on the same port
         router.stop()
         t_cut = time.time_ns()
-        time.sleep(OUTAGE_S)
+        time.sleep(OUTAGE_S)  # on purpose: the outage
         router = up("clinic-router")
         t_back = time.time_ns()
         # the catch-up asks lag_s (3 s) after the gap's end: wait until the
         # clinic's recording holds the hub's samples from the middle of the outage
         mid = Range(f"{HOME}/imu/thigh_right", t_cut + 10**9, t_back - 10**9, 2**62)
         expected = 0.9 * 100 * max(0.5, OUTAGE_S - 2)
-        took = wait(lambda: sum(1 for _ in index.messages(mid)) >= expected, 60, "catch-up")
+        took = wait_until(
+            lambda: sum(1 for _ in index.messages(mid)) >= expected, 60, "catch-up", period=0.1
+        )
         print(f"the clinic had caught up {took:.1f} s after the router returned")
-        time.sleep(3.0)
+        time.sleep(3.0)  # on purpose: live data after the catch-up
         for m, p in up_.items():
             assert p.alive(), f"{m} died: {p.tail()}"
         # the hub first (its last samples go out live), then the clinic
         for m in ("home-hub", "wearable-hub", "kinect-pc"):
             up_[m].stop()
+        # on purpose: their last samples reach the clinic's recorder (in
+        # another process, read once it has exited)
         time.sleep(1.0)
         assert up_["clinic-server"].stop() == 0, up_["clinic-server"].tail()
 
@@ -161,6 +156,6 @@ def test_clinic_deployment_on_loopback_with_router_outage(tmp_path: Path) -> Non
 
 
 def _ids(path: Path) -> dict[tuple[str, tuple[str, int]], list[int]]:
-    from tests.zenoh_deploy import recorded_ids
+    from tests.support.zenoh_deploy import recorded_ids
 
     return recorded_ids(path, HOME)

@@ -57,7 +57,7 @@ from pipeline.messages import (
     decode,
     encode,
 )
-from tests.test_faults_ops import session_toml
+from tests.support.faults import session_toml
 
 FILES = settings(suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
@@ -321,14 +321,20 @@ def valid_dataflow() -> dict[str, Any]:
             "hub": {
                 "bus": {"mode": "peer", "connect": ["tcp/127.0.0.1:7447"]},
                 "operators": [
-                    {"name": "ticker", "kind": "tests.ops:ticker", "params": {"unit": "u1"}},
+                    {
+                        "name": "ticker",
+                        "kind": "tests.support.ops:ticker",
+                        "params": {"unit": "u1"},
+                    },
                     {"name": "estimation", "kind": "estimation", "params": {"persist": False}},
                     {"name": "rec", "kind": "recorder", "params": {"out": "x.mcap"}},
                 ],
             },
             "server": {
                 "bus": {"mode": "client"},
-                "operators": [{"name": "tally", "kind": "tests.ops:tally", "params": {"out": "n"}}],
+                "operators": [
+                    {"name": "tally", "kind": "tests.support.ops:tally", "params": {"out": "n"}}
+                ],
             },
         },
     }

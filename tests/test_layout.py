@@ -17,7 +17,7 @@ import ast
 from collections.abc import Iterator
 from pathlib import Path
 
-from tests.conftest import REPO
+from tests.support import REPO
 
 PACKAGES = ("pipeline", "operators", "drivers", "apps")
 #: what each package may import from the others

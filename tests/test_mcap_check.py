@@ -9,14 +9,10 @@ with the reason otherwise. By hand: ``cd tests/mcapcheck && go run . FILE.mcap``
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
 import threading
 from pathlib import Path
 from typing import Any
 
-import pytest
 import zenoh
 from mcap.writer import Writer
 
@@ -33,37 +29,7 @@ from pipeline.messages import (
     SkeletonFrame,
     encode,
 )
-
-CHECKER_SRC = Path(__file__).resolve().parent / "mcapcheck"
-
-
-@pytest.fixture(scope="module")
-def checker(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    go = shutil.which("go")
-    if go is None:
-        pytest.skip("Go is not installed (needed for the independent MCAP check)")
-    binary = tmp_path_factory.mktemp("mcapcheck") / "mcapcheck"
-    built = subprocess.run(
-        [go, "build", "-o", str(binary), "."],
-        cwd=CHECKER_SRC,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    if built.returncode != 0:
-        pytest.skip(
-            f"could not build tests/mcapcheck (Go modules unreachable?): {built.stderr[-300:]}"
-        )
-    return binary
-
-
-def check(checker: Path, *files: Path) -> list[dict[str, Any]]:
-    done = subprocess.run(
-        [str(checker), *map(str, files)], capture_output=True, text=True, timeout=120
-    )
-    reports = [json.loads(line) for line in done.stdout.splitlines()]
-    assert (done.returncode == 0) == all(r["ok"] for r in reports), done.stderr
-    return reports
+from tests.support.mcap import check
 
 
 def publish_everything(session: zenoh.Session) -> int:
@@ -201,7 +167,7 @@ def test_the_checker_catches_what_it_must(checker: Path, tmp_path: Path) -> None
 
 def test_process_output_passes(checker: Path, tmp_path: Path) -> None:
     from apps.process import process_file
-    from tests.test_process_offline import SITE, SUBJECT, Integrator, recording
+    from tests.support.offline import SITE, SUBJECT, Integrator, recording
 
     recording(tmp_path / "in.mcap")
     (tmp_path / "S.toml").write_text("")

@@ -36,28 +36,9 @@ from pipeline.messages import (
     decoder,
     encode,
 )
+from tests.support.mcap import foxglove_parsable
 
 TYPES = (ImuSample, SkeletonFrame, JointAngle, CalibState, OperatorDiag, FilterDiag, Presence)
-
-
-def foxglove_parsable(schema: dict[str, Any], path: str = "") -> None:
-    """The rules of Foxglove's (and Lichtblick's) parseJsonSchema: every
-    object has ``properties``, every field a supported ``type``, every array
-    an ``items`` object with a supported ``type``."""
-    assert schema.get("type") == "object", path
-    assert isinstance(schema.get("properties"), dict), f"{path}: object without properties"
-    for name, field in schema["properties"].items():
-        where = f"{path}.{name}"
-        kind = field.get("type")
-        assert kind in ("boolean", "string", "number", "integer", "object", "array"), where
-        if kind == "object":
-            foxglove_parsable(field, where)
-        if kind == "array":
-            items = field.get("items")
-            assert isinstance(items, dict), f"{where}: array items must be a schema"
-            assert items.get("type") in ("boolean", "string", "number", "integer", "object")
-            if items["type"] == "object":
-                foxglove_parsable(items, where)
 
 
 @pytest.mark.parametrize("msg_type", TYPES, ids=lambda t: t.__name__)

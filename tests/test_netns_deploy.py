@@ -1,11 +1,11 @@
 """deploy/clinic.toml across network namespaces (issue 5 item 5, issue 8 item 1).
 
-The test makes its own namespaces (tests/netns.py): the clinic (the router and
+The test makes its own namespaces (tests/support/netns.py): the clinic (the router and
 the clinic server's operators), the wearable hub, the Kinect PC, and subject
 s-0412's home hub, each hub joined to the clinic by its own veth pair
 (10.231.i.0/24, addresses only inside the namespaces). Every machine runs
 ``jointflow up clinic.toml --machine NAME`` on the shipped dataflow and zenoh
-files (tests/zenoh_deploy.py ``install_clinic``: only certificate paths,
+files (tests/support/zenoh_deploy.py ``install_clinic``: only certificate paths,
 addresses and the simulator's pty paths changed); the inertial units are
 ``jointflow sim imu`` pseudo-terminals.
 
@@ -33,15 +33,15 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from operators.forwarder import Range, RecordingIndex, recording_files
 from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
-from tests import netns
-from tests.zenoh_deploy import (
+from tests.support import netns, wait_until
+from tests.support.zenoh_deploy import (
     REPO,
     SQUAT_UNITS,
     Certs,
@@ -59,20 +59,11 @@ pytestmark = pytest.mark.netns
 
 REASON = netns.unavailable()
 OUTAGE_S = float(os.environ.get("JF_NETNS_OUTAGE_S", "12"))
-AGENT = str(Path(__file__).resolve().parent / "netns_agent.py")
+AGENT = str(Path(__file__).resolve().parent / "support" / "netns_agent.py")
 A = "jf/home-0412/s-0412"  # subject A, at home
 B = "jf/clinic-a/s-0977"  # subject B, at the clinic
 HUBS = ["wearable-hub", "kinect-pc", "home-hub"]
 PORT = 7447
-
-
-def _wait(pred: Callable[[], object], timeout: float, what: str) -> float:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if pred():
-            return time.monotonic() - t0
-        time.sleep(0.1)
-    raise TimeoutError(f"{what}: not within {timeout} s")
 
 
 @pytest.fixture
@@ -150,8 +141,8 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
             want = Range(f"{prefix}/angle/*/fused", 0, 2**62, 10)
             return any(True for _ in index.messages(want))
 
-        t_a = _wait(lambda: fused(A), 60, "home (A) fused angles at the clinic")
-        t_b = _wait(lambda: fused(B), 30, "clinic (B) fused angles at the clinic")
+        t_a = wait_until(lambda: fused(A), 60, "home (A) fused angles at the clinic", period=0.1)
+        t_b = wait_until(lambda: fused(B), 30, "clinic (B) fused angles at the clinic", period=0.1)
         print(f"fused angles at the clinic: A after {t_a:.1f} s, B {t_b:.1f} s later")
 
         # A's certificate, from A's home: B's keys neither written nor read
@@ -189,12 +180,12 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
             cwd=REPO,
         )
         assert probe.returncode == 3, probe.stdout + probe.stderr
-        time.sleep(3.0)  # B's data flows meanwhile (100 Hz x 3 units + angles)
+        time.sleep(3.0)  # on purpose: B's data flows meanwhile (100 Hz x 3 units + angles)
 
         # the outage: A's home link, cut inside its namespace
         topo.set_link("home-hub", up=False)
         t_cut = time.time_ns()
-        time.sleep(OUTAGE_S)
+        time.sleep(OUTAGE_S)  # on purpose: the outage
         topo.set_link("home-hub", up=True)
         t_back = time.time_ns()
         # the hub's token returns, the catch-up asks lag_s (3 s) after the
@@ -211,18 +202,19 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
         def caught_up() -> bool:
             if not hub_n:
                 hub_n.append(sum(1 for _ in at_hub.messages(mid)))
-            time.sleep(1.0)
             at_clinic[0] += index.count_new(mid, seen)
             return hub_n[0] > 0 and at_clinic[0] >= hub_n[0]
 
         # a page of 20 000 replies per query; 10 minutes are ~60 pages
-        took = _wait(caught_up, 120 + OUTAGE_S / 2, "catch-up at the clinic")
+        took = wait_until(caught_up, 120 + OUTAGE_S / 2, "catch-up at the clinic", period=1.0)
         print(f"the clinic had caught up {took:.1f} s after the link returned")
-        time.sleep(3.0)
+        time.sleep(3.0)  # on purpose: live data after the catch-up
         for m, p in running.items():
             assert p.alive(), f"{m} died: {p.tail()}"
         for m in HUBS:  # the hubs first: their last samples go out live
             running[m].stop()
+        # on purpose: their last samples reach the clinic's recorder (in
+        # another process, read once it has exited)
         time.sleep(1.0)
         assert running["clinic-server"].stop() == 0, running["clinic-server"].tail()
 
@@ -264,8 +256,8 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
             assert r["hub"] > 0 and r["missing"] == 0 and r["twice"] == 0 and r["hub_twice"] == 0, r
         outage = [
             ts
-            for (key, _i), ts in __import__("tests.zenoh_deploy")
-            .zenoh_deploy.recorded_ids(home_rec, A)
+            for (key, _i), ts in __import__("tests.support.zenoh_deploy")
+            .support.zenoh_deploy.recorded_ids(home_rec, A)
             .items()
             if "/imu/" in key and t_cut + 1_000_000_000 < ts[0] < t_back
         ]

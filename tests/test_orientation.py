@@ -16,7 +16,7 @@ from operators.orientation import (
     inclination_columns,
     unit_inputs,
 )
-from tests.conftest import SHARED_DATA
+from tests.support import SHARED_DATA
 
 G = 9.80665
 A = np.array([0.0, 1.0, 0.0])  # along

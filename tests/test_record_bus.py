@@ -6,10 +6,8 @@ from __future__ import annotations
 import errno
 import os
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import IO, Any
@@ -20,11 +18,12 @@ from mcap.reader import make_reader
 
 from apps.recover import recover
 from apps.replay import replay
-from operators.recorder import Recorder, record
+from operators.recorder import Recorder
 from pipeline import keys
 from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
 from pipeline.messages import ImuSample, encode
-from tests.conftest import REPO, wait_for
+from tests.support import REPO, free_port, wait_for
+from tests.support.bus import Running, publisher
 
 #: the command line in a child process (``python -m pipeline.cli`` would load
 #: pipeline.cli twice, as __main__ and as itself, and UserError with it)
@@ -36,37 +35,6 @@ def imu_payload(unit: str, seq: int) -> bytes:
     return encode(
         ImuSample(t, seq, unit, (0.1 * (seq % 7), 9.81, 0.2), (0.01, 0.02 * seq % 3, 0.0))
     )
-
-
-def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    return session.declare_publisher(
-        key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        reliability=zenoh.Reliability.RELIABLE,
-    )
-
-
-class Running:
-    """A recorder on its own thread, on the test's session."""
-
-    def __init__(self, session: zenoh.Session, out: Path, *exprs: str) -> None:
-        self.core = Recorder("rec", out=out, keyexprs=exprs or ("jf/**",), query_calibration=False)
-        self.stop = threading.Event()
-        ready = threading.Event()
-        self.stats: dict[str, Any] = {}
-        self.thread = threading.Thread(
-            target=lambda: self.stats.update(
-                record(self.core, session, stop=self.stop, ready=ready, install_signals=False)
-            )
-        )
-        self.thread.start()
-        assert ready.wait(5)
-
-    def finish(self) -> dict[str, Any]:
-        self.stop.set()
-        self.thread.join(30)
-        assert not self.thread.is_alive()
-        return self.stats
 
 
 def test_lossless_at_16_units(session: zenoh.Session, tmp_path: Path) -> None:
@@ -196,12 +164,6 @@ def test_disk_full_is_a_clear_error_and_the_file_stays_readable(tmp_path: Path) 
     assert sent - len(msgs) <= 60  # at most ~ one flush period (50 ms of 1 kHz) lost
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
     """A real ``jointflow record`` process, fed at 1 kHz over 127.0.0.1, killed."""
     out = tmp_path / "killed.mcap"
@@ -235,10 +197,10 @@ def test_kill_9_loses_at_most_about_a_second(tmp_path: Path) -> None:
             due = began + seq / 1000
             delay = due - time.monotonic()  # once: a second reading may be negative
             if delay > 0:
-                time.sleep(delay)
+                time.sleep(delay)  # on purpose: 1 kHz
             pub.put(imu_payload("u", seq))
             seq += 1
-        time.sleep(0.05)  # let the last samples arrive
+        time.sleep(0.05)  # on purpose: the last samples reach the child before its kill
         child.send_signal(signal.SIGKILL)
         child.wait(5)
         pub.undeclare()  # type: ignore[no-untyped-call]
@@ -325,7 +287,7 @@ def test_a_real_full_disk(tiny_disk: Path, tmp_path: Path) -> None:
             payload = b'"%s"' % rng.randbytes(500).hex().encode()
             pub.put(payload)
             sent.append(payload)
-            time.sleep(0.005)
+            time.sleep(0.005)  # on purpose: 200 Hz
         pub.undeclare()  # type: ignore[no-untyped-call]
         _, err = child.communicate(timeout=10)
     finally:
@@ -354,7 +316,7 @@ def test_replay_honours_ctrl_c(tmp_path: Path) -> None:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
-    time.sleep(1.5)
+    time.sleep(1.5)  # on purpose: Ctrl-C in the middle of a replay
     child.send_signal(signal.SIGINT)
     _, err = child.communicate(timeout=5)
     assert child.returncode == 130, err.decode()[-500:]

@@ -24,22 +24,12 @@ from apps.report import Report, build_report, time_figure
 from drivers.sim import Simulation, simulate
 from pipeline import cli
 from pipeline import session as session_file
-from tests.test_report_sim import sim_records
-from tests.test_report_synth import write_mcap
+from tests.support.sim import demo_recording
+from tests.support.squat import write_mcap
 
 CHROMIUM = Path("/usr/bin/chromium")
 NO_NETWORK = ["--host-resolver-rules=MAP * ~NOTFOUND", "--no-sandbox"]
 TASKS = ("sit_to_stand", "squat")
-
-
-def demo_recording(task: str, path: Path, *, duration_s: float = 60.0) -> tuple[Simulation, Path]:
-    """The default demo's session for ``task``, with its session recorded."""
-    sim = simulate(task, 1, duration_s, camera_until_s=duration_s / 2)  # type: ignore[arg-type]
-    meta = {
-        "jointflow": {"writer": "jointflow demo"},
-        "jointflow.session": {"path": "session.toml", "text": session_file.dumps(sim.session)},
-    }
-    return sim, write_mcap(path, sim_records(sim), meta)
 
 
 @pytest.fixture(scope="module")

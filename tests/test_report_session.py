@@ -21,7 +21,7 @@ from apps.report import (
 )
 from pipeline import cli
 from pipeline.messages import encode
-from tests.test_report_synth import JOINTS, Squat, squat_messages, squat_recording, truth_deg
+from tests.support.squat import JOINTS, Squat, squat_messages, squat_recording, truth_deg
 
 SQ = Squat(rate_hz=100.0)
 

@@ -8,37 +8,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import pytest
 
 from apps.report import build_report
 from drivers.sim import Simulation, simulate
-from operators.estimation import EstimationCore
-from pipeline import keys
-from tests.test_report_synth import Record, write_mcap
-
-
-def sim_records(sim: Simulation) -> list[Record]:
-    """What a recorder would hold: the sensors as they arrived, every output of
-    the estimation logged at the arrival of the input that produced it, the truth."""
-    s = sim.session
-    s = msgspec.structs.replace(
-        s, supervisor=msgspec.structs.replace(s.supervisor, camera_operator="")
-    )
-    core = EstimationCore("estimation", s, persist=False)
-    imu_key = {u: keys.imu(s.site, s.subject, u) for u in s.units}
-    skel_key = keys.skeleton(s.site, s.subject, sim.camera_name)
-    records: list[Record] = []
-    for arrival, kind, msg in sim.events():
-        key = imu_key[msg.unit] if kind == "imu" else skel_key  # type: ignore[union-attr]
-        records.append((arrival, key, msg))
-        records += [(arrival, k, m) for k, m in core.step(key, msg, arrival)]  # type: ignore[misc]
-    records += [(arrival, k, m) for k, m in core.close()]  # type: ignore[misc]
-    for joint, truth in sim.truth.items():
-        records += [(m.t_ns + 1_000_000, keys.truth(s.site, s.subject, joint), m) for m in truth]
-    records.sort(key=lambda r: r[0])
-    return records
+from tests.support.sim import sim_records
+from tests.support.squat import write_mcap
 
 
 def true_repetitions(

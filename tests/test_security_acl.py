@@ -17,16 +17,15 @@ owner, or by the clinic, passes).
 from __future__ import annotations
 
 import contextlib
-import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import pytest
 import zenoh
 
-from tests.zenoh_deploy import (
+from tests.support import wait_until
+from tests.support.zenoh_deploy import (
     CLINIC_SITE,
     CN_B,
     SITE_A,
@@ -34,50 +33,19 @@ from tests.zenoh_deploy import (
     SUBJECT_A,
     SUBJECT_B,
     Certs,
-    RouterProcess,
+    Inbox,
     drop,
-    free_port,
     make_certs,
+    matching,
     open_shipped,
-    shipped_config,
+    shipped_network,
     wait_connected,
-    write_config,
 )
 
 A = f"jf/{SITE_A}/{SUBJECT_A}"  # subject A's own prefix
 B = f"jf/{SITE_B}/{SUBJECT_B}"
 DEADLINE_S = 5.0
 BURSTS, BURST_N = 15, 200
-
-
-def wait_for(predicate: Callable[[], object], timeout: float = DEADLINE_S) -> float:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if predicate():
-            return time.monotonic() - t0
-        time.sleep(0.002)
-    raise TimeoutError("condition not met within the deadline")
-
-
-@dataclass
-class Inbox:
-    """Keys received by a subscriber, thread-safe."""
-
-    keys: list[str] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        with self.lock:
-            self.keys.append(str(sample.key_expr))
-
-    def has(self, key: str) -> bool:
-        with self.lock:
-            return key in self.keys
-
-    def matching(self, keyexpr: str) -> list[str]:
-        ke = zenoh.KeyExpr(keyexpr)
-        with self.lock:
-            return [k for k in self.keys if ke.intersects(zenoh.KeyExpr(k))]
 
 
 @dataclass
@@ -94,43 +62,15 @@ class Net:
 def net(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Net]:
     tmp = tmp_path_factory.mktemp("acl")
     certs = make_certs(tmp / "certs")
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    cfg = shipped_config("router", certs.dir, {"listen/endpoints": [endpoint]})
-    router = RouterProcess(write_config(tmp / "router.json5", cfg), log=tmp / "router.log")
-    sessions: list[zenoh.Session] = []
-    try:
-        zid = router.wait_ready()
-        clinic = open_shipped("clinic-server", certs, endpoint)
-        sessions.append(clinic)
-        hub_a = open_shipped("home-hub", certs, endpoint)
-        sessions.append(hub_a)
-        hub_b = open_shipped("home-hub", certs, endpoint, cert=CN_B)
-        sessions.append(hub_b)
-        for s in sessions:
-            wait_connected(s, zid)
-        yield Net(zid, clinic, hub_a, hub_b, endpoint, certs)
-    finally:
-        for s in sessions:
-            drop(s)
-        router.stop()
-
-
-def matching(publisher: Any) -> bool:
-    """Whether zenoh knows a subscriber for this publisher (the stubs type
-    ``matching_status`` as a bool; it is a MatchingStatus)."""
-    return bool(publisher.matching_status.matching)
+    machines = [("clinic-server", None), ("home-hub", None), ("home-hub", CN_B)]
+    with shipped_network(tmp, certs, "router", machines) as n:
+        yield Net(n.router_zid, *n.sessions, n.endpoint, certs)
 
 
 def put_until(session: zenoh.Session, key: str, done: Callable[[], object]) -> float:
     """Publish ``key`` until ``done()``: declarations take a moment to reach the
     router, so a first sample may precede the route."""
-    t0 = time.monotonic()
-    while not done():
-        if time.monotonic() - t0 > DEADLINE_S:
-            raise TimeoutError(f"{key} never arrived")
-        session.put(key, b"{}")
-        time.sleep(0.002)
-    return time.monotonic() - t0
+    return wait_until(lambda: done() or session.put(key, b"{}"), DEADLINE_S, f"{key} to arrive")
 
 
 def test_broad_clinic_subscription_sees_every_allowed_sample(net: Net) -> None:
@@ -156,7 +96,9 @@ def test_broad_clinic_subscription_sees_every_allowed_sample(net: Net) -> None:
             for i in range(BURST_N):
                 pub.put(str(i).encode())
             with contextlib.suppress(TimeoutError):
-                wait_for(lambda key=key: len(inbox.matching(key)) >= BURST_N, timeout=0.5)  # type: ignore[misc]
+                wait_until(
+                    lambda key=key: len(inbox.matching(key)) >= BURST_N, 0.5, "a whole burst"
+                )  # type: ignore[misc]
             if len(inbox.matching(key)) != BURST_N:
                 lossy[key] = len(inbox.matching(key))
             drop(pub)
@@ -176,24 +118,18 @@ def test_hub_does_not_learn_other_subjects_subscriptions(
     no clinic subscription is there to match). What A is told of are the
     clinic's subscriptions (docs/security.md)."""
     tmp = tmp_path_factory.mktemp("leak")
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    cfg = shipped_config("router", net.certs.dir, {"listen/endpoints": [endpoint]})
-    router = RouterProcess(write_config(tmp / "router.json5", cfg), log=tmp / "router.log")
-    try:
-        zid = router.wait_ready()
-        a = open_shipped("home-hub", net.certs, endpoint)
-        b = open_shipped("home-hub", net.certs, endpoint, cert=CN_B)
-        wait_connected(a, zid)
-        wait_connected(b, zid)
+    machines = [("home-hub", None), ("home-hub", CN_B)]
+    with shipped_network(tmp, net.certs, "router", machines) as n:
+        a, b = n.sessions
         sb = b.declare_subscriber(f"{B}/**", lambda s: None)
         pb = b.declare_publisher(f"{B}/imu/probe")
-        wait_for(lambda: matching(pb))  # B's own subscription is in place
+        wait_until(lambda: matching(pb), DEADLINE_S, "B's own subscriber")
         pa = a.declare_publisher(f"{B}/imu/probe")
+        # on purpose: an absence, no condition to wait for; A would be told
+        # within this time, as B was (the same router, declared after B's)
         time.sleep(0.2)
         assert not matching(pa)
-        drop(pa, pb, sb, a, b)
-    finally:
-        router.stop()
+        drop(pa, pb, sb)
 
 
 def test_broad_clinic_liveliness_subscription_sees_hub_tokens(net: Net) -> None:
@@ -201,7 +137,7 @@ def test_broad_clinic_liveliness_subscription_sees_hub_tokens(net: Net) -> None:
     sub = net.clinic.liveliness().declare_subscriber("jf/**", seen, history=True)
     token = net.hub_a.liveliness().declare_token(f"{A}/alive/imu-thigh")
     try:
-        wait_for(lambda: seen.has(f"{A}/alive/imu-thigh"))
+        wait_until(lambda: seen.has(f"{A}/alive/imu-thigh"), DEADLINE_S, "A's token")
     finally:
         drop(token, sub)
 
@@ -230,7 +166,7 @@ def test_hub_a_cannot_publish_outside_its_keys(net: Net) -> None:
         for key in FORBIDDEN_PUTS:
             net.hub_a.put(key, b"forged")
         net.hub_a.put(marker, b"{}")
-        wait_for(lambda: clinic.has(marker))
+        wait_until(lambda: clinic.has(marker), DEADLINE_S, "the marker")
         print(f"marker after the forbidden puts: {1000 * (time.monotonic() - t0):.1f} ms")
         assert [k for k in clinic.keys if k != marker] == []
         assert owner.keys == []
@@ -264,7 +200,9 @@ def test_hub_a_cannot_read_subject_b(net: Net) -> None:
         net.clinic.put(f"{B}/angle/knee_right/fused", b"{}")
         net.clinic.put(f"{B}/calib/knee_right", b"{}")
         net.clinic.put(f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/marker2", b"{}")
-        wait_for(lambda: a_got.has(f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/marker2"))
+        wait_until(
+            lambda: a_got.has(f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/marker2"), DEADLINE_S, "marker2"
+        )
         leaked = [k for k in a_got.keys if f"/{SUBJECT_B}/" in k]
         assert leaked == []
     finally:
@@ -291,7 +229,7 @@ def test_hub_a_cannot_query_subject_b(net: Net) -> None:
     qc = net.clinic.declare_queryable("jf/*/*/calib/**", calib)
     try:
         # controls: the clinic reaches B's queryable; each hub gets its own calibration
-        wait_for(lambda: _reply_keys(net.clinic, f"{B}/**")[0])
+        wait_until(lambda: _reply_keys(net.clinic, f"{B}/**")[0], DEADLINE_S, "B's reply")
         own, own_s = _reply_keys(net.hub_a, f"jf/*/{SUBJECT_A}/calib/**")
         assert own == [f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/knee_right"]
         b_own, _ = _reply_keys(net.hub_b, f"jf/*/{SUBJECT_B}/calib/**")
@@ -315,8 +253,9 @@ def test_hub_a_cannot_serve_subject_b(net: Net) -> None:
     qa = net.hub_a.declare_queryable(f"{B}/**", lambda q: q.reply(f"{B}/imu/forged", b"x"))
     qb = net.hub_b.declare_queryable(f"{B}/**", lambda q: q.reply(f"{B}/imu/thigh_right", b"{}"))
     try:
-        wait_for(lambda: _reply_keys(net.clinic, f"{B}/**")[0])
-        time.sleep(0.1)  # A's declaration was sent before B's; give it the same chance
+        wait_until(lambda: _reply_keys(net.clinic, f"{B}/**")[0], DEADLINE_S, "B's reply")
+        # on purpose: A's declaration was sent before B's; give it the same chance
+        time.sleep(0.1)
         keys, _ = _reply_keys(net.clinic, f"{B}/**")
         assert keys == [f"{B}/imu/thigh_right"]
     finally:
@@ -335,8 +274,8 @@ def test_hub_a_cannot_see_or_forge_liveliness_of_b(net: Net) -> None:
     lc = net.clinic.liveliness().declare_subscriber("jf/**", clinic_seen, history=True)
     try:
         # control: the clinic sees B's token and A's own (declared after the forged one)
-        wait_for(lambda: clinic_seen.has(f"{B}/alive/imu-thigh"))
-        wait_for(lambda: clinic_seen.has(f"{A}/alive/marker"))
+        wait_until(lambda: clinic_seen.has(f"{B}/alive/imu-thigh"), DEADLINE_S, "B's token")
+        wait_until(lambda: clinic_seen.has(f"{A}/alive/marker"), DEADLINE_S, "A's marker")
         assert not clinic_seen.has(f"{B}/alive/forged")
         got: list[str] = []
 
@@ -348,7 +287,7 @@ def test_hub_a_cannot_see_or_forge_liveliness_of_b(net: Net) -> None:
             ]
             return bool(got)
 
-        wait_for(clinic_lists)
+        wait_until(clinic_lists, DEADLINE_S, "the clinic's list of B's tokens")
         assert got == [f"{B}/alive/imu-thigh"]
         # A cannot list B's tokens
         a_list = [
@@ -362,9 +301,9 @@ def test_hub_a_cannot_see_or_forge_liveliness_of_b(net: Net) -> None:
         ]
         # A's liveliness subscribers saw nothing of B (its own forged token is local)
         tb2 = net.hub_b.liveliness().declare_token(f"{B}/alive/camera")
-        wait_for(lambda: clinic_seen.has(f"{B}/alive/camera"))
+        wait_until(lambda: clinic_seen.has(f"{B}/alive/camera"), DEADLINE_S, "B's camera token")
         marker = net.clinic.liveliness().declare_token(f"jf/{CLINIC_SITE}/{SUBJECT_A}/calib/marker")
-        time.sleep(0.05)
+        time.sleep(0.05)  # on purpose: an absence (no condition to wait for)
         assert [k for k in a_seen.keys if k.startswith(B) and k != f"{B}/alive/forged"] == []
         drop(tb2)
         drop(marker)
@@ -398,7 +337,7 @@ def test_clinic_catch_up_query_must_name_the_hubs_prefix(net: Net) -> None:
     catch-up (docs/deployment.md) asks jf/{site}/{subject}/**, never jf/**."""
     qb = net.hub_b.declare_queryable(f"{B}/**", lambda q: q.reply(f"{B}/imu/thigh_right", b"{}"))
     try:
-        wait_for(lambda: _reply_keys(net.clinic, f"{B}/**")[0])
+        wait_until(lambda: _reply_keys(net.clinic, f"{B}/**")[0], DEADLINE_S, "B's reply")
         assert _reply_keys(net.clinic, f"{B}/imu/**")[0] == [f"{B}/imu/thigh_right"]
         assert _reply_keys(net.clinic, "jf/**")[0] == []
     finally:
@@ -421,7 +360,7 @@ def test_clinic_puts_on_a_hubs_keys_do_not_reach_the_hub(net: Net) -> None:
             net.clinic.put(key, b"{}")
         own_calib = f"{A}/calib/knee_right"
         net.clinic.put(own_calib, b"{}")
-        wait_for(lambda: got.has(own_calib))
+        wait_until(lambda: got.has(own_calib), DEADLINE_S, "A's own calibration")
         assert [k for k in got.keys if "/calib/" not in k] == []
     finally:
         drop(sub)

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from tests.zenoh_deploy import (
+from tests.support.zenoh_deploy import (
     REPO,
     ROUTER_SCRIPT,
     ZENOH_DIR,
@@ -115,7 +115,7 @@ def _listening_of(config: zenoh.Config, tmp: Path) -> list[str]:
         assert proc.stdout is not None
         line = proc.stdout.readline().decode()
         assert line.startswith("ready"), proc.stderr.read().decode() if proc.stderr else ""
-        time.sleep(0.2)  # a listener opened after open() returns would show here
+        time.sleep(0.2)  # on purpose: a listener opened after open() returns would show here
         return listening_sockets(proc.pid)
     finally:
         proc.terminate()

@@ -21,7 +21,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from tests.zenoh_deploy import (
+from tests.support import wait_until
+from tests.support.zenoh_deploy import (
     Certs,
     RouterProcess,
     drop,
@@ -80,13 +81,10 @@ def test_good_certificate_links(
         open_s = time.monotonic() - t0
         wait_connected(hub, router[1])
         key = "jf/home-0412/s-0412/imu/thigh"
-        t1 = time.monotonic()
-        deadline = t1 + 5
-        while key not in got and time.monotonic() < deadline:
-            hub.put(key, b"{}")
-            time.sleep(0.001)
-        first_s = time.monotonic() - t1
-        assert key in got
+        # again until the route is up
+        first_s = wait_until(
+            lambda: key in got or hub.put(key, b"{}"), 5, "the first sample", 0.001
+        )
         print(
             f"good certificate: open {open_s * 1000:.0f} ms, first sample {first_s * 1000:.1f} ms"
         )
@@ -156,7 +154,7 @@ def test_refused_peer_never_links_and_nothing_passes(
         deadline = time.monotonic() + REFUSED_WATCH_S
         while time.monotonic() < deadline:
             hub.put("jf/home-0412/s-0412/imu/thigh", b"{}")
-            time.sleep(0.01)
+            time.sleep(0.01)  # on purpose: 100 Hz for the watch
         assert router_zids(hub) == []
         assert got == []
     finally:

@@ -23,10 +23,8 @@ from __future__ import annotations
 import contextlib
 import json
 import shutil
-import threading
-import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -34,18 +32,16 @@ import zenoh
 
 from pipeline import dataflow, keys
 from pipeline.adapter import Node
-from tests.zenoh_deploy import (
+from tests.support import wait_until
+from tests.support.zenoh_deploy import (
     DEPLOY,
     ZENOH_DIR,
     Certs,
-    RouterProcess,
+    Inbox,
     drop,
-    free_port,
     make_certs,
-    open_shipped,
-    shipped_config,
-    wait_connected,
-    write_config,
+    matching,
+    shipped_network,
 )
 
 SITE, SUBJECT = "clinic-a", "s-0977"  # deploy/split.toml's
@@ -53,36 +49,6 @@ P = f"jf/{SITE}/{SUBJECT}"
 SKELETONS = "jf/*/*/skeleton/**"
 #: camera angles to see at the clinic: a second of frames, both joints
 ANGLES = 60
-
-
-def wait_for(done: Callable[[], object], what: str, timeout: float = 10.0) -> float:
-    t0 = time.monotonic()
-    while not done():
-        if time.monotonic() - t0 > timeout:
-            raise TimeoutError(f"{what}: not within {timeout} s")
-        time.sleep(0.002)
-    return time.monotonic() - t0
-
-
-@dataclass
-class Inbox:
-    """Keys a subscriber received, thread-safe."""
-
-    keys: list[str] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        with self.lock:
-            self.keys.append(str(sample.key_expr))
-
-    def matching(self, keyexpr: str) -> list[str]:
-        with self.lock:
-            return [k for k in self.keys if keys.intersects(keyexpr, k)]
-
-
-def matching(publisher: zenoh.Publisher) -> bool:
-    """Whether zenoh knows a subscriber for this publisher."""
-    return bool(publisher.matching_status.matching)  # type: ignore[attr-defined]
 
 
 @dataclass
@@ -102,20 +68,9 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> Certs:
 @contextlib.contextmanager
 def network(tmp: Path, certs: Certs, router_file: str) -> Iterator[Net]:
     """The router of ``deploy/zenoh/{router_file}.json5`` and the three machines' sessions."""
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    cfg = shipped_config(router_file, certs.dir, {"listen/endpoints": [endpoint]})
-    router = RouterProcess(write_config(tmp / "router.json5", cfg), log=tmp / "router.log")
-    sessions: list[zenoh.Session] = []
-    try:
-        zid = router.wait_ready()
-        for name in ("clinic-server", "kinect-pc", "wearable-hub"):
-            sessions.append(open_shipped(name, certs, endpoint))
-            wait_connected(sessions[-1], zid)
-        yield Net(certs, endpoint, *sessions)
-    finally:
-        for s in sessions:
-            drop(s)
-        router.stop()
+    machines = [("clinic-server", None), ("kinect-pc", None), ("wearable-hub", None)]
+    with shipped_network(tmp, certs, router_file, machines) as n:
+        yield Net(certs, n.endpoint, *n.sessions)
 
 
 def install_split(dest: Path) -> dataflow.Loaded:
@@ -194,7 +149,7 @@ def _camera_run(net: Net, flow: dataflow.Loaded) -> Run:
         # what the Kinect PC is told of the clinic's subscriptions (before a
         # subscriber of its own matches its skeleton key)
         probe_angle = net.kinect.declare_publisher(f"{P}/angle/knee_right/camera")
-        wait_for(lambda: matching(probe_angle), "the clinic's angle subscription at the Kinect PC")
+        wait_until(lambda: matching(probe_angle), 10.0, "the clinic's angle subscription")
         probe = net.kinect.declare_publisher(f"{P}/skeleton/kinect0")
         told = matching(probe)
         drop(probe_angle, probe)
@@ -204,8 +159,8 @@ def _camera_run(net: Net, flow: dataflow.Loaded) -> Run:
             node.add(flow.build("kinect-pc", op), site=SITE, subject=SUBJECT)
         node.start()
         try:
-            took = wait_for(lambda: len(angles.matching(f"{P}/angle/*/camera")) >= ANGLES,
-                            "camera angles at the clinic", timeout=30.0)  # fmt: skip
+            took = wait_until(lambda: len(angles.matching(f"{P}/angle/*/camera")) >= ANGLES,
+                              30.0, "camera angles at the clinic")  # fmt: skip
         finally:
             node.stop()
         print(
@@ -255,14 +210,17 @@ def test_the_wearable_hub_publishes_its_angles_only(certs: Certs, tmp_path: Path
     with network(tmp_path, certs, "split-router") as net:
         subs = [net.clinic.declare_subscriber(f"{P}/{kind}/**", clinic)
                 for kind in ("angle", "calib")]  # fmt: skip
+
+        def forged_then_marker() -> bool:  # again until the route is up
+            if clinic.matching(marker):
+                return True
+            for key in forged:
+                net.wearable.put(key, b"{}")
+            net.wearable.put(marker, b"{}")
+            return False
+
         try:
-            t0 = time.monotonic()
-            while not clinic.matching(marker):  # the route takes a moment to be up
-                assert time.monotonic() - t0 < 10.0, "the accel angles never arrived"
-                for key in forged:
-                    net.wearable.put(key, b"{}")
-                net.wearable.put(marker, b"{}")
-                time.sleep(0.002)
+            wait_until(forged_then_marker, 10.0, "the accel angle (the marker)")
         finally:
             for s in subs:
                 drop(s)

@@ -33,6 +33,7 @@ from pipeline.messages import SkeletonFrame, decode
 from pipeline.registry import factory
 from pipeline.session import load
 from tests.golden.compare import GOLDEN, by_topic
+from tests.support import wait_until
 
 SESSION = GOLDEN / "session.toml"
 RECORDING = GOLDEN / "session.mcap"
@@ -45,14 +46,6 @@ OPERATORS = {
 }
 #: which operators take a message of each key kind
 TAKERS = {"imu": ("accel-angle", "gyro-integrator", "fusion"), "skeleton": ("kinect-angle",)}
-
-
-def _wait(done: Any, what: str, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not done():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what}: not within {timeout} s")
-        time.sleep(0.0001)
 
 
 class Outputs:
@@ -95,7 +88,12 @@ def _replay(hosts: dict[str, Host], session: zenoh.Session, twin: Any) -> int:
         if kind == "skeleton":  # the camera angles kinect-angle gives the fusion
             frame = decode(SkeletonFrame, m.data)
             want["fusion"] += len(list(twin.step(m.topic, frame, m.log_ns)))
-        _wait(lambda: all(hosts[h].received >= c for h, c in want.items()), f"message {n}")
+        wait_until(
+            lambda: all(hosts[h].received >= c for h, c in want.items()),
+            10,
+            f"message {n}",
+            period=0.0001,
+        )
     for pub in pubs.values():
         pub.undeclare()  # type: ignore[no-untyped-call]
     return n
@@ -134,7 +132,7 @@ def test_split_operators_give_the_composed_estimation_exactly(
     t_bus = time.monotonic() - t0
     # the fusion's last calibrations (at close) are in too
     total = sum(len(v) for v in want.values())
-    _wait(lambda: sum(outputs.count(k) for k in want) >= total, "the outputs", timeout=5.0)
+    wait_until(lambda: sum(outputs.count(k) for k in want) >= total, 5, "the outputs")
     sub.undeclare()  # type: ignore[no-untyped-call]
 
     got = dict(outputs.by_key)

@@ -29,9 +29,9 @@ from pipeline.messages import (
     JointAngleBatch,
     SkeletonFrame,
 )
-from tests.conftest import wait_for
-from tests.test_batches_io import batched
-from tests.test_report_synth import Squat, squat_messages, write_mcap
+from tests.support import wait_for
+from tests.support.mcap import batched
+from tests.support.squat import Squat, squat_messages, write_mcap
 
 SITE, SUBJECT = "clinic-a", "s01"
 ROOT = f"jf/{SITE}/{SUBJECT}"
@@ -118,7 +118,7 @@ def _publish_batches(host: Any, n_batches: int, *, period_s: float) -> int:
             diag,
             FilterDiagBatch(ts[-1], "knee_left", "accel", "inertial", ts, y, y, y, rejected),
         )
-        time.sleep(period_s)
+        time.sleep(period_s)  # on purpose: the rate
     return 3 * n_batches * N
 
 
@@ -161,7 +161,7 @@ def test_a_live_batched_stream_shows_its_samples(
             relay = view.relay
         total = _publish_batches(host, n_batches, period_s=0.003)
         assert wait_for(lambda: core.received + N * superseded() >= total)
-        time.sleep(0.1)
+        time.sleep(0.1)  # on purpose: nothing more may come (an absence)
         lost = superseded()
     finally:
         _finish(core, viewers, estimation)

@@ -42,8 +42,8 @@ from pipeline.bus import BusOptions, build_config
 from pipeline.core import Context, Core
 from pipeline.messages import CalibState, JointAngle, encode
 from pipeline.registry import factory
-from tests.conftest import REPO, wait_for
-from tests.test_report_synth import Squat, squat_recording
+from tests.support import REPO, wait_for
+from tests.support.squat import Squat, squat_recording
 
 SITE, SUBJECT = "clinic-a", "s01"
 ROOT = f"jf/{SITE}/{SUBJECT}"
@@ -84,7 +84,7 @@ def test_the_relay_is_idle_without_a_viewer_and_relays_every_sample_with_one(
             imu.put(b"{}")  # not a viewed key
             if i % 100 == 0:
                 calib.put(b'{"t_ns": 1}')
-            time.sleep(0.0005)
+            time.sleep(0.0005)  # on purpose: 2 kHz
         assert wait_for(lambda: sum(len(f.samples.get(fused, [])) for f in frames) == 300)
         got: dict[str, list[Any]] = defaultdict(list)
         for f in frames:
@@ -101,7 +101,7 @@ def test_the_relay_is_idle_without_a_viewer_and_relays_every_sample_with_one(
         assert wait_for(lambda: not relay.active)
         n = relay.frames
         pub.put(_angle(1000))
-        time.sleep(0.1)
+        time.sleep(0.1)  # on purpose: an absence (no frame without a viewer)
         assert relay.frames == n
     assert not any("@view" in k for k in recorder)  # a verbatim chunk: ** never matches it
     everything.undeclare()  # type: ignore[no-untyped-call]
@@ -260,8 +260,8 @@ def test_jointflow_view_over_loopback_takes_the_relay_frames(tmp_path: Path) -> 
                 if i % 100 == 0:
                     cs = CalibState(t, SUBJECT, "knee_left", "calibrating", 0.01, 1e-6, 0.02, 1e-6)
                     host.publish(f"{ROOT}/calib/knee_left", cs)
-                time.sleep(0.005)
-            time.sleep(0.5)
+                time.sleep(0.005)  # on purpose: 200 Hz
+            time.sleep(0.5)  # on purpose: the viewer draws what came before its Ctrl-C
             child.send_signal(2)
             out, _ = child.communicate(timeout=30)
             assert child.returncode == 0, out

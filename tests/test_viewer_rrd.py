@@ -23,7 +23,7 @@ from operators.viewer import (
 )
 from pipeline import cli
 from pipeline.messages import JointAngle
-from tests.test_report_synth import (
+from tests.support.squat import (
     JOINTS,
     L_SHANK,
     Squat,
@@ -74,8 +74,8 @@ def test_rerun_verifies_the_file(rrd: Path) -> None:
 def test_rerun_verifies_a_file_made_from_batches(tmp_path: Path) -> None:
     """The same session recorded as batches (docs/deviations.md item 9): the
     file loads with rerun's tools and has every sample of every series."""
-    from tests.test_batches_io import batched
-    from tests.test_report_synth import squat_messages, write_mcap
+    from tests.support.mcap import batched
+    from tests.support.squat import squat_messages, write_mcap
 
     sq = Squat(rate_hz=100.0, depths_knee_deg=(70.0, 90.0), camera_gap=(4.0, 6.0))
     records = squat_messages(sq, seed=3, with_imu=False)

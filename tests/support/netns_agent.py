@@ -1,8 +1,8 @@
 """A small zenoh program for the multi-host tests, run inside a namespace.
 
-python tests/netns_agent.py sub CONFIG OUT KEYEXPR   # append "key seq" lines to OUT
-python tests/netns_agent.py pub CONFIG RATE_HZ KEY [KEY ...]  # publish a counter
-python tests/netns_agent.py open CONFIG             # exit 0 if a client opens, 3 if refused
+python tests/support/netns_agent.py sub CONFIG OUT KEYEXPR   # append "key seq" lines to OUT
+python tests/support/netns_agent.py pub CONFIG RATE_HZ KEY [KEY ...]  # publish a counter
+python tests/support/netns_agent.py open CONFIG             # exit 0 if a client opens, 3 if refused
 """
 
 from __future__ import annotations

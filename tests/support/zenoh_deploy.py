@@ -7,27 +7,30 @@ machine changes when it is installed: where the certificates live
 namespaces). The access-control rules, TLS settings, modes and scouting are
 the shipped ones, so a test that passes proves the shipped file.
 
-The router is a real process (``tests/zenoh_router.py``), as on the clinic
+The router is a real process (``tests/support/zenoh_router.py``), as on the clinic
 server.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.support import REPO, free_port, wait_until
+
 ZENOH_DIR = REPO / "deploy" / "zenoh"
 MAKE_CERTS = REPO / "deploy" / "certs" / "make-certs.sh"
 ROUTER_SCRIPT = Path(__file__).resolve().parent / "zenoh_router.py"
@@ -43,13 +46,6 @@ CN_CLINIC = "clinic-server"
 CN_WEARABLE = "wearable-hub.clinic-a"
 CN_KINECT = "kinect-pc.clinic-a"
 ROUTER_CN = "router.clinic"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 @dataclass(frozen=True)
@@ -185,18 +181,74 @@ def open_shipped(
     return zenoh.open(shipped_config(name, certs.dir, overrides))
 
 
+@dataclass
+class Network:
+    router_zid: str
+    endpoint: str
+    sessions: list[zenoh.Session]
+
+
+@contextlib.contextmanager
+def shipped_network(
+    tmp: Path, certs: Certs, router_file: str, machines: Sequence[tuple[str, str | None]]
+) -> Iterator[Network]:
+    """A router process running the shipped ``deploy/zenoh/{router_file}.json5``
+    on a free TLS port of 127.0.0.1 (only the certificates' directory and the
+    port changed), and a session per machine, ``(shipped zenoh file,
+    certificate CN or None for the file's own)``, each connected to it; closes
+    them and stops the router after."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    cfg = shipped_config(router_file, certs.dir, {"listen/endpoints": [endpoint]})
+    router = RouterProcess(write_config(tmp / "router.json5", cfg), log=tmp / "router.log")
+    sessions: list[zenoh.Session] = []
+    try:
+        zid = router.wait_ready()
+        for name, cert in machines:
+            sessions.append(open_shipped(name, certs, endpoint, cert=cert))
+            wait_connected(sessions[-1], zid)
+        yield Network(zid, endpoint, sessions)
+    finally:
+        for s in sessions:
+            drop(s)
+        router.stop()
+
+
+@dataclass
+class Inbox:
+    """Keys a subscriber received (a subscriber's callback), thread-safe."""
+
+    keys: list[str] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.keys.append(str(sample.key_expr))
+
+    def has(self, key: str) -> bool:
+        with self.lock:
+            return key in self.keys
+
+    def matching(self, keyexpr: str) -> list[str]:
+        ke = zenoh.KeyExpr(keyexpr)
+        with self.lock:
+            return [k for k in self.keys if ke.intersects(zenoh.KeyExpr(k))]
+
+
+def matching(publisher: Any) -> bool:
+    """Whether zenoh knows a subscriber for this publisher (the stubs type
+    ``matching_status`` as a bool; it is a MatchingStatus)."""
+    return bool(publisher.matching_status.matching)
+
+
 def router_zids(session: zenoh.Session) -> list[str]:
     return [str(z) for z in session.info.routers_zid()]
 
 
 def wait_connected(session: zenoh.Session, router_zid: str, timeout: float = 5.0) -> float:
     """Seconds until ``session`` has a transport to the router (raises on timeout)."""
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if router_zid in router_zids(session):
-            return time.monotonic() - t0
-        time.sleep(0.002)
-    raise TimeoutError(f"no link to router {router_zid} within {timeout} s")
+    return wait_until(
+        lambda: router_zid in router_zids(session), timeout, f"a link to router {router_zid}"
+    )
 
 
 def listening_sockets(pid: int) -> list[str]:

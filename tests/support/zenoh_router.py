@@ -1,6 +1,6 @@
 """A zenoh session from a configuration file, as a process of its own (tests).
 
-    python tests/zenoh_router.py CONFIG.json5
+    python tests/support/zenoh_router.py CONFIG.json5
 
 Mostly the clinic router (``mode: "router"``), also a hub's session when a test
 looks at what a process listens on. Prints ``ready ZID`` on stdout once the
