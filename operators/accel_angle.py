@@ -62,19 +62,20 @@ class InclinationSource(Protocol):
 
 
 class SegmentAngle:
-    """φ and r(f) of one unit's segment (Eq. 3-5, method.unit_columns), and its
+    """φ and r(f) of one unit's segment (Eq. 3-5, method.unit_row), and its
     rate about the rotation axis: the paper's inclination source."""
 
-    __slots__ = ("_axes", "_out", "_p", "_t")
+    __slots__ = ("_out", "_row", "params")
 
     def __init__(self, ax: Axes, *, form: str, g: float, r: float, lam: float, beta: float):
-        self._axes = np.array([ax.v_along, ax.v_normal, ax.v_rot], dtype=np.float64)
-        self._p = np.zeros(6)
-        self._p[[m.U_ALPHA, m.U_ATAN2, m.U_G, m.U_R, m.U_LAMBDA, m.U_BETA]] = (
+        p = np.zeros(6)
+        p[[m.U_ALPHA, m.U_ATAN2, m.U_G, m.U_R, m.U_LAMBDA, m.U_BETA]] = (
             ax.alpha, float(form == "atan2"), g, r, lam, beta
         )  # fmt: skip
-        # a batch of one's time (``__call__``, ``rate``) and the rows out, reused
-        self._t, self._out = np.zeros(1, np.int64), np.empty((64, 3))
+        #: the unit's axes and Eq. 3-5's parameters (method.unit_params)
+        self.params = m.unit_params(ax.v_along, ax.v_normal, ax.v_rot, p)
+        # the rows out, reused, and one sample's
+        self._out, self._row = np.empty((64, 3)), np.empty(3)
 
     def inputs(self, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3) -> Columns:
         """φ, r(f), ω of each sample (a row each; the rows of ``acc`` and ``gyr``)."""
@@ -82,7 +83,11 @@ class SegmentAngle:
         if len(self._out) < n:  # the rows are reused: valid until the next call
             self._out = np.empty((max(n, 2 * len(self._out)), 3))
         out = self._out[:n]
-        m.unit_columns(acc, gyr, self._axes, self._p, out)
+        if isinstance(acc, tuple) or isinstance(gyr, tuple):  # as a message holds them
+            for i, (f, w) in enumerate(zip(acc, gyr, strict=True)):
+                m.unit_one(self.params, f[0], f[1], f[2], w[0], w[1], w[2], out[i])
+        else:
+            m.unit_columns(acc, gyr, self.params, out)
         return out
 
     def columns(
@@ -94,14 +99,15 @@ class SegmentAngle:
 
     def __call__(self, acc: Sequence[float]) -> tuple[float, float]:
         """(φ, r(f)) of one sample (a batch of one)."""
-        a = (tuple(acc),)  # as a tuple: no copy into an array
-        phi, r, _ = self.inputs(self._t, a, a)[0].tolist()  # type: ignore[arg-type]
-        return phi, r
+        row = self._row
+        m.unit_one(self.params, acc[0], acc[1], acc[2], 0.0, 0.0, 0.0, row)
+        return float(row[m.PHI]), float(row[m.VAR])
 
     def rate(self, gyr: Sequence[float]) -> float:
         """ω about the rotation axis of one sample (a batch of one)."""
-        g = (tuple(gyr),)
-        return float(self.inputs(self._t, g, g)[0, m.RATE])  # type: ignore[arg-type]
+        row = self._row
+        m.unit_one(self.params, 0.0, 0.0, 1.0, gyr[0], gyr[1], gyr[2], row)
+        return float(row[m.RATE])
 
 
 def segment_angles(session: Session, *, form: str | None = None) -> dict[str, SegmentAngle]:

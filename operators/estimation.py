@@ -62,7 +62,6 @@ from __future__ import annotations
 import bisect
 import math
 import os
-from collections import deque
 from collections.abc import Sequence
 from itertools import chain
 from operator import itemgetter
@@ -73,10 +72,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from operators import method as m
-from operators.accel_angle import InclinationSource, load_session, segment_angles
+from operators.accel_angle import InclinationSource, SegmentAngle, load_session, segment_angles
 from operators.hinge import CentreFit, Hinge, HingeFit, HingeJoint, HingeParams
 from operators.joints import JointSpec, joint_specs, unit_axes
-from operators.kalman import CALIBRATING, MODES, JointFilter
+from operators.kalman import CALIBRATING, MODES, Bank, JointFilter
 from operators.orientation import FrontParams, FrontSource
 from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
@@ -94,58 +93,56 @@ from pipeline.messages import (
 from pipeline.session import Session, axis_vector
 
 PUBLISH = ("gyro", "accel", "camera", "fused", "diag", "calib")
-#: samples of ∫ω dt kept per unit for the swap check (≥ the camera's latency)
-_RING = 96
 _NEVER = 1 << 62
 #: a joint without a fused angle for this long (receive clock) is reported stopped
 _STOPPED_NS = 500_000_000
-#: samples a unit integrates for the swap check in one go (``_Unit.integrate``)
-_PENDING = 64
 Rows = NDArray[np.float64]
 _first = itemgetter(0)
 _chain = chain.from_iterable
 #: the proximal inputs of a joint whose proximal segment has no unit
 _NO_UNIT = np.zeros(3)
 #: a hinge's coefficients: its inputs are the joint's angle, variance and rate
-_HINGE_COEF = np.array([0.0, 1.0, 0.0])
+_HINGE_COEF = (0.0, 1.0, 0.0)
+#: acc and gyr of a unit whose inputs are given (not read: method.unit_inputs)
+_GIVEN = np.zeros((1, 3))
 
 
 class _Joint:
-    """Per joint: its spec, filter, Eq. 2's state, precomputed keys and cached
-    mode, and its rows of the message being stepped."""
+    """Per joint: its spec, filter (slot ``ix`` of the core's bank, which also
+    holds its coefficients, Eq. 2's state, its next bookkeeping and its rows
+    of the message being stepped), precomputed keys and cached mode."""
 
     __slots__ = (
+        "bank",
         "bkeys",
         "calib_out",
         "calibrated",
-        "coef",
         "diag_key",
-        "due_ns",
         "filt",
-        "g_f",
-        "g_t",
         "hinge",
         "hinge_rows",
+        "ix",
         "keys",
         "mode",
         "name",
         "proximal",
         "ready_from",
         "rows",
-        "rows_buf",
         "runs",
         "spec",
+        "unit_ix",
     )
 
     def __init__(self, spec: JointSpec, filt: JointFilter, k: dict[str, str], dk: str) -> None:
         self.name = spec.name
         self.spec = spec
         self.filt = filt
-        #: c_p, c_d, c_0 of method.joint_combination
-        self.coef = np.array([spec.c_p, spec.c_d, spec.c_0])
-        # Eq. 2 of the joint's rate (method.eq2_sample): [θ_g, ω̃ held], [t of the last sample]
-        self.g_f = np.array([spec.rest_rad, 0.0])
-        self.g_t = np.array([-1], dtype=np.int64)
+        self.bank, self.ix = filt.bank, filt.j
+        #: the bank's unit whose samples step it (its distal unit; a hinge: its own)
+        self.unit_ix = -1
+        jf = self.bank.jf[self.ix]
+        jf[m.JF_COEF : m.JF_COEF + 3] = (spec.c_p, spec.c_d, spec.c_0)  # joint_combination
+        jf[m.JF_G] = spec.rest_rad  # Eq. 2 of the joint's rate starts at rest
         self.keys = k
         self.diag_key = dk
         #: the batch keys of the streams answered to an ImuBatch
@@ -154,12 +151,10 @@ class _Joint:
         self.mode = m.INERTIAL
         self.calibrated = False
         self.proximal: _Unit | None = None  # the proximal segment's unit (None: it has none)
-        self.due_ns = -1  # next supervisor bookkeeping (-1: at the first step)
         # the message being stepped: its rows (method.ROW_*), the first row with
         # the filter ready, the runs of one mode (first row, mode) and the
         # CalibState the supervisor gave
-        self.rows_buf = np.empty((64, m.NROW))  # grows to the longest batch
-        self.rows = self.rows_buf[:1]
+        self.rows = self.bank.out[self.ix, :1]
         self.ready_from = 0
         self.runs: list[tuple[int, int]] = []
         self.calib_out: list[CalibState] = []
@@ -168,18 +163,43 @@ class _Joint:
         self.hinge: HingeJoint | None = None
         self.hinge_rows = _NO_UNIT.reshape(1, 3)
 
+    @property
+    def due_ns(self) -> int:
+        """The next supervisor bookkeeping (−1: at the first step)."""
+        return int(self.bank.ji[self.ix, m.JI_DUE])
+
+    @due_ns.setter
+    def due_ns(self, t: int) -> None:
+        self.bank.ji[self.ix, m.JI_DUE] = t
+
+    @property
+    def coef(self) -> tuple[float, float, float]:
+        c = self.bank.jf[self.ix, m.JF_COEF : m.JF_COEF + 3].tolist()
+        return c[0], c[1], c[2]
+
+    def gyro_state(self) -> list[float]:
+        """Eq. 2 of its rate: [θ_g, ω̃ held, the last sample's time]."""
+        return [*self.bank.jf[self.ix, m.JF_G : m.JF_G + 2].tolist(),
+                int(self.bank.ji[self.ix, m.JI_G_T])]  # fmt: skip
+
+    def set_gyro_state(self, theta: float, rate: float, t: int) -> None:
+        self.bank.jf[self.ix, m.JF_G : m.JF_G + 2] = (theta, rate)
+        self.bank.ji[self.ix, m.JI_G_T] = t
+
 
 class _Unit:
-    """Per unit: its inputs' source (Eq. 3-5), its latest inputs, its joints,
-    the swap-check ring."""
+    """Per unit: its inputs' source (Eq. 3-5; the paper's are computed in the
+    bank), its slot ``ix`` of the core's bank (its parameters, latest inputs
+    and the swap check's ring of (t, ∫ω dt)), its joints."""
 
     __slots__ = (
-        "axes_fits", "axes_from", "g_f", "g_t", "hinges", "joints", "latest", "one", "pending",
-        "ring", "source", "t_last",
+        "axes_fits", "axes_from", "bank", "hinges", "ix", "joints", "one", "settled",
+        "source", "swap", "t_last",
     )  # fmt: skip
 
-    def __init__(self, source: InclinationSource, swap_check: bool) -> None:
+    def __init__(self, source: InclinationSource, bank: Bank, ix: int, swap_check: bool) -> None:
         self.source = source
+        self.bank, self.ix = bank, ix
         self.joints: list[_Joint] = []
         #: the hinges this unit is the proximal unit of
         self.hinges: list[HingeJoint] = []
@@ -188,45 +208,61 @@ class _Unit:
         self.axes_from: tuple[HingeJoint, str] | None = None
         self.axes_fits = -1
         self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
-        #: the last sample's φ, r, ω (method.PHI, VAR, RATE): what its joints hold
-        self.latest = np.zeros(3)
-        #: an ImuSample's time as a batch of one (its acc and gyr go as 1-tuples)
+        #: an ImuSample's time as a batch of one
         self.one = np.zeros(1, dtype=np.int64)
-        #: (t, ∫ω dt) per sample for the swap check, and the samples not yet in it
-        self.ring: deque[tuple[int, float]] | None = deque(maxlen=_RING) if swap_check else None
-        self.pending: tuple[list[int], list[float]] = ([], [])
-        # Eq. 2 of the unit's rate about its axis: [∫ω dt, ω held], [t of the last sample]
-        self.g_f = np.zeros(2)
-        self.g_t = np.array([-1], dtype=np.int64)
+        #: every joint it steps does so with each sample (its proximal unit has
+        #: samples, no hinge): nothing to decide per message
+        self.settled = False
+        self.swap = swap_check  # the swap check's ring kept
+        ui = bank.ui[ix]
+        if isinstance(source, SegmentAngle):  # the paper's Eq. 3-5, in the bank
+            bank.uf[ix, m.UF_UP : m.UF_UP + m.NUP] = source.params
+            ui[m.UI_EQ35] = 1
+        ui[m.UI_RING] = int(swap_check)
 
-    def integrate(self) -> None:
-        """Move the pending samples into the ring (Eq. 2, in sample order)."""
-        ts, ws = self.pending
-        if self.ring is None or not ts:
-            return
-        self.integrate_columns(np.array(ts, dtype=np.int64), np.array(ws))
-        ts.clear()
-        ws.clear()
+    @property
+    def latest(self) -> Rows:
+        """The last sample's φ, r, ω (method.PHI, VAR, RATE): what its joints hold."""
+        return self.bank.uf[self.ix, m.UF_LATEST : m.UF_LATEST + 3]  # type: ignore[no-any-return]
 
-    def integrate_columns(self, ts: NDArray[np.int64], rates: Rows) -> None:
-        """Samples (after the pending ones) into the ring (Eq. 2)."""
-        assert self.ring is not None
-        th = np.empty(len(ts))
-        m.eq2_integral(ts, np.ascontiguousarray(rates), self.g_f, self.g_t, th)
-        keep = -_RING  # the ring's length: what it would keep of them
-        self.ring.extend(zip(ts[keep:].tolist(), th[keep:].tolist(), strict=True))
+    def ring(self) -> list[tuple[int, float]]:
+        """The swap check's (t, ∫ω dt about the unit's axis), oldest first."""
+        ui = self.bank.ui[self.ix]
+        n, nxt = int(ui[m.UI_RING_N]), int(ui[m.UI_RING_NEXT])
+        order = [*range(nxt, m.RING), *range(nxt)] if n == m.RING else list(range(n))
+        t = self.bank.region(m.B_RT, self.bank.ui.shape[0], m.RING)[self.ix]
+        th = self.bank.region(m.B_RTH, self.bank.ui.shape[0], m.RING)[self.ix]
+        return [(int(t[k]), float(th[k])) for k in order]
+
+    def set_ring(self, ring: Sequence[tuple[int, float]], integral: Sequence[float]) -> None:
+        """The ring (oldest first) and Eq. 2's state [∫ω dt, ω held, t]."""
+        bank, u = self.bank, self.ix
+        t = bank.region(m.B_RT, bank.ui.shape[0], m.RING)[u]
+        th = bank.region(m.B_RTH, bank.ui.shape[0], m.RING)[u]
+        kept = list(ring)[-m.RING :]
+        for k, (a, b) in enumerate(kept):
+            t[k], th[k] = int(a), float(b)
+        ui = bank.ui[u]
+        ui[m.UI_RING_N], ui[m.UI_RING_NEXT] = len(kept), len(kept) % m.RING
+        bank.uf[u, m.UF_G : m.UF_G + 2] = integral[:2]
+        ui[m.UI_G_T] = int(integral[2])
+
+    def integral(self) -> list[float]:
+        """Eq. 2 of its rate: [∫ω dt, ω held, the last sample's time]."""
+        return [*self.bank.uf[self.ix, m.UF_G : m.UF_G + 2].tolist(),
+                int(self.bank.ui[self.ix, m.UI_G_T])]  # fmt: skip
 
     def theta_at(self, t_ns: int) -> float | None:
         """∫ω dt about the unit's axis at ``t_ns`` (exact: the rate is held between
         samples; None: older than the ring)."""
-        self.integrate()
-        ring = self.ring
+        ring = self.ring()
         if not ring or t_ns < ring[0][0]:
             return None
         i = bisect.bisect_right(ring, t_ns, key=_first)  # the first sample after t_ns
         t, th = ring[i - 1]
         if i == len(ring):  # after the newest sample: its rate held
-            return float(m.eq2_step(th, float(self.g_f[1]), (t_ns - t) * 1e-9))
+            w = float(self.bank.uf[self.ix, m.UF_G + 1])
+            return float(m.eq2_step(th, w, (t_ns - t) * 1e-9))
         nxt = ring[i]
         return th + (nxt[1] - th) * (t_ns - t) / (nxt[0] - t)
 
@@ -269,9 +305,15 @@ class EstimationCore(Core):
                 u: FrontSource(ax.v_along, ax.v_normal, ax.v_rot, params)
                 for u, ax in unit_axes(session).items()
             }
-        self._units = {u: _Unit(sources[u], v.swap_check) for u in unit_axes(session)}
+        specs = joint_specs(session)
+        names = list(unit_axes(session))
+        # every filter and unit in one bank (with vqf, a unit of its own per
+        # joint, for a hinge's inputs)
+        self._bank = bank = Bank(len(specs), len(names) + (len(specs) if vqf else 0))
+        self._units = {u: _Unit(sources[u], bank, ix, v.swap_check) for ix, u in enumerate(names)}
         self.joints: dict[str, _Joint] = {}
-        for jn, spec in joint_specs(session).items():
+        self._by_ix: list[_Joint] = []
+        for jn, spec in specs.items():
             filt = JointFilter(
                 q_theta=f.q_theta,
                 q_b=f.q_b,
@@ -279,6 +321,8 @@ class EstimationCore(Core):
                 q_b_inertial=f.q_b_inertial,
                 gate_nis=f.gate_nis,
                 history_ns=int(f.history_ms * 1e6),
+                bank=bank,
+                index=len(self._by_ix),
             )
             k = {
                 src: keys.angle(s.site, s.subject, jn, src)
@@ -287,10 +331,23 @@ class EstimationCore(Core):
             k["calib"] = keys.calib(s.site, s.subject, jn)
             j = _Joint(spec, filt, k, keys.diag(s.site, s.subject, name, "filter", jn))
             j.proximal = self._units[spec.proximal] if spec.proximal else None
+            j.unit_ix = self._units[spec.distal].ix
+            ji = bank.ji[j.ix]
+            ji[m.JI_UNIT], ji[m.JI_PROXIMAL] = (
+                j.unit_ix,
+                -1 if j.proximal is None else j.proximal.ix,
+            )
             self.joints[jn] = j
+            self._by_ix.append(j)
             self._units[spec.distal].joints.append(j)
         if vqf:
             self._hinges(session)
+            for j in self._by_ix:
+                if j.hinge is not None:  # steps on its hinge's inputs, a unit of its own
+                    j.unit_ix = len(names) + j.ix
+                    ji = bank.ji[j.ix]
+                    ji[m.JI_UNIT], ji[m.JI_PROXIMAL] = j.unit_ix, -1
+                    bank.jf[j.ix, m.JF_COEF : m.JF_COEF + 3] = _HINGE_COEF
         self.now_ns = 0
         self.init = v.init
         self.held = v.calibration == "none"
@@ -501,7 +558,7 @@ class EstimationCore(Core):
         if d.t_last < 0 or (p is not None and p.t_last < 0):
             return None
         dl, pl = d.latest, _NO_UNIT if p is None else p.latest
-        c_p, c_d, c_0 = j.coef.tolist()
+        c_p, c_d, c_0 = j.coef
         return (
             m.joint_combination(c_p, float(pl[m.PHI]), c_d, float(dl[m.PHI]), c_0),
             m.joint_variance(c_p, float(pl[m.VAR]), c_d, float(dl[m.VAR])),
@@ -572,65 +629,146 @@ class EstimationCore(Core):
     def _imu(
         self, u: _Unit, ts: NDArray[np.int64], times: list[int], acc: m.Rows3, gyr: m.Rows3
     ) -> list[_Joint]:
-        """A unit's samples (their times ``ts``, as ints ``times``): the unit's
-        inputs (φ, r, ω per sample), then, in runs of one mode (the camera's
-        timeout may pass within), each joint it is the distal unit of. Returns
-        the joints stepped (their rows: ``_Joint.rows``)."""
-        axes_known = self._unit_axes(u)
-        inputs = u.source.inputs(ts, acc, gyr)
+        """A unit's samples (their times ``ts``, as ints ``times``; ``acc``,
+        ``gyr``: n × 3 arrays, or a 1-tuple of a sample's 3-tuple): the unit's
+        inputs (φ, r, ω per sample: method.unit_inputs), then, in runs of one
+        mode (the camera's timeout may pass within), each joint it steps
+        (method.unit_joints). A sample of the paper's method in the common
+        case (its joints ready, one mode) is one call (method.unit_sample).
+        Returns the joints stepped (their rows: ``_Joint.rows``)."""
+        bank = self._bank
         n = len(times)
+        if n > bank.rows:
+            bank.resize(rows=max(n, 2 * bank.rows))
+        axes_known = self._unit_axes(u)
+        stepped = u.joints if u.settled else self._stepped(u, ts, acc, gyr, n)
+        t_first, t_last = times[0], times[n - 1]
+        if t_first > self.now_ns:
+            self.now_ns = t_first
+        if self.now_ns > self._switch_ns:
+            self._refresh_modes()
+        one_run = t_last <= self._switch_ns  # one mode throughout (always for a batch of one)
+        if one_run:
+            for j in stepped:
+                self._prepare(j, times, 0, n)
+        eq35 = u.source if type(u.source) is SegmentAngle else None
+        if one_run and n == 1 and eq35 is not None and u.settled:
+            f, w = acc[0], gyr[0]
+            status = m.unit_sample(bank.F, bank.Z, u.ix, t_first, f[0], f[1], f[2], w[0], w[1],
+                                   w[2])  # fmt: skip
+            self._resume(u.ix, ts, times, 0, 1, status)
+        else:
+            self._inputs(u, ts, acc, gyr, n, eq35 is None, axes_known)
+            calls = sorted({j.unit_ix for j in stepped})
+            if one_run:
+                for ix in calls:
+                    self._resume(
+                        ix, ts, times, 0, n, m.unit_joints(bank.F, bank.Z, ix, ts, 0, n, 0, 0)
+                    )
+            else:
+                i = 0
+                while i < n:  # the camera's timeout passes within: up to it, then the rest
+                    self.now_ns = max(self.now_ns, times[i])
+                    if self.now_ns > self._switch_ns:
+                        self._refresh_modes()
+                    k = max(i + 1, bisect.bisect_right(times, self._switch_ns))
+                    self.now_ns = max(self.now_ns, times[k - 1])
+                    for j in stepped:
+                        self._prepare(j, times, i, n)
+                    for ix in calls:
+                        status = m.unit_joints(bank.F, bank.Z, ix, ts, i, k, 0, i)
+                        self._resume(ix, ts, times, i, k, status)
+                    i = k
+        self.now_ns = max(self.now_ns, t_last)
+        out = bank.out
+        for j in stepped:
+            j.rows = out[j.ix, :n]
+        return stepped
+
+    def _stepped(
+        self, u: _Unit, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3, n: int
+    ) -> list[_Joint]:
+        """The joints a unit's samples step (a joint whose proximal unit has
+        no sample yet, or whose hinge is not found yet, waits: counted), its
+        hinges fed; ``u.settled`` once nothing of this is left to decide."""
         for h in u.hinges:
             h.proximal(ts, acc, gyr)
-        t_first, t_last = times[0], times[n - 1]
-        # the unit's latest row: a view, valid until the unit's next samples (when
-        # the source reuses its array the view follows it, as the latest should)
-        u.latest = inputs[n - 1]
-        if u.ring is not None and axes_known:
-            if n < _PENDING:  # Eq. 2 in one go every _PENDING samples
-                u.pending[0].extend(times)
-                u.pending[1].extend(inputs[:, m.RATE].tolist())
-                if len(u.pending[0]) >= _PENDING:
-                    u.integrate()
-            else:
-                u.integrate()
-                u.integrate_columns(ts, inputs[:, m.RATE])
+        bank = self._bank
         stepped: list[_Joint] = []
+        settled = not u.hinges
         for j in u.joints:
             if j.proximal is not None and j.proximal.t_last < 0:
                 self.rejected["no_proximal_yet"] += n  # it steps once its proximal unit has
+                settled = False
                 continue
+            bank.ji[j.ix, m.JI_STEP] = 1
             if j.hinge is not None:
+                settled = False
                 rows = j.hinge.distal(ts, acc, gyr)
                 if rows is None:
                     self.rejected["hinge_not_found_yet"] += n
                     continue
                 j.hinge_rows = rows
-            if len(j.rows_buf) < n:
-                j.rows_buf = np.empty((max(n, 2 * len(j.rows_buf)), m.NROW))
-            j.rows = j.rows_buf[:n]
+                bank.region(m.B_IN, bank.uf.shape[0], bank.rows, 3)[j.unit_ix, :n] = rows
+            stepped.append(j)
+        u.settled = settled
+        return stepped
+
+    def _inputs(
+        self, u: _Unit, ts: NDArray[np.int64], acc: m.Rows3, gyr: m.Rows3, n: int, given: bool,
+        axes_known: bool,
+    ) -> None:  # fmt: skip
+        """The unit's inputs to the fusion into the bank (method.unit_inputs:
+        Eq. 3-5 there, or ``given`` by its source), with its latest row and the
+        swap check's ring."""
+        bank = self._bank
+        if u.axes_from is not None:  # the ring waits for the axes found from data
+            bank.ui[u.ix, m.UI_RING] = int(u.swap and axes_known)
+        if given:
+            rows = u.source.inputs(ts, acc, gyr)
+            bank.region(m.B_IN, bank.uf.shape[0], bank.rows, 3)[u.ix, :n] = rows
+            acc = gyr = _GIVEN
+        elif isinstance(acc, tuple) or isinstance(gyr, tuple):
+            acc, gyr = np.array(acc, dtype=np.float64), np.array(gyr, dtype=np.float64)
+        m.unit_inputs(bank.F, bank.Z, u.ix, ts, acc, gyr)
+
+    def _resume(
+        self, ix: int, ts: NDArray[np.int64], times: list[int], lo: int, hi: int, status: int
+    ) -> None:
+        """Where method.unit_joints (or unit_sample) stopped: the supervisor's
+        bookkeeping of a joint, or a longer history; then on from there."""
+        bank = self._bank
+        while status != m.DONE:
+            j, i = self._by_ix[int(bank.Z[m.B_STOP_J])], int(bank.Z[m.B_STOP_I])
+            if status == m.HISTORY_FULL:
+                j.filt.grow(hi - i)
+            else:
+                c = self._bookkeep(j, times[i - 1])
+                if c is not None:
+                    j.calib_out.append(c)
+            status = m.unit_joints(bank.F, bank.Z, ix, ts, lo, hi, j.ix, i)
+
+    def _prepare(self, j: _Joint, times: list[int], lo: int, n: int) -> None:
+        """A joint before its samples ``lo:`` in one mode: its initialisation
+        from the resting pose if due, the first row it is ready from, its run
+        of one mode (the first message of a run: its rows start afresh)."""
+        f = j.filt
+        if lo == 0:
             j.ready_from = n
             j.runs.clear()
-            stepped.append(j)
-        if t_first > self.now_ns:
-            self.now_ns = t_first
-        if self.now_ns > self._switch_ns:
-            self._refresh_modes()
-        if t_last <= self._switch_ns:  # one mode throughout (always for a batch of one)
-            for j in stepped:
-                self._joint_run(j, ts, times, inputs, 0, n)
-            self.now_ns = max(self.now_ns, t_last)
-            return stepped
-        i = 0
-        while i < n:  # the camera's timeout passes within: up to it, then the rest
-            self.now_ns = max(self.now_ns, times[i])
-            if self.now_ns > self._switch_ns:
-                self._refresh_modes()
-            k = max(i + 1, bisect.bisect_right(times, self._switch_ns))
-            self.now_ns = max(self.now_ns, times[k - 1])
-            for j in stepped:
-                self._joint_run(j, ts, times, inputs, i, k)
-            i = k
-        return stepped
+        if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
+            if j.hinge is not None:
+                # the rest pose is the hinge's first samples, where θ_a = c_0 (each
+                # unit's along axis is its gravity there): e_θ = rest − c_0, θ from θ_a now
+                a = (float(j.hinge_rows[lo, m.PHI]), float(j.hinge_rows[lo, m.VAR]))
+                e = j.spec.rest_rad - j.spec.c_0
+                self._initialise(j, times[lo], a[0] + e, self._p0[0] + a[1], accel=a)
+            else:
+                self._initialise(j, times[lo], j.spec.rest_rad, self._p0[0])
+        if j.ready_from > lo and f.ready:
+            j.ready_from = lo
+        if not j.runs or j.runs[-1][1] != j.mode:
+            j.runs.append((lo, j.mode))
 
     def _hinges(self, s: Session) -> None:
         """Each knee's and ankle's hinge (knees first: an ankle's sign may come
@@ -667,55 +805,9 @@ class EstimationCore(Core):
             assert isinstance(u.source, FrontSource)
             u.source.set_axes(*axes)
             u.axes_fits = h.fits
-            if u.ring is not None:
-                u.integrate()
-                u.ring.clear()
-                u.g_f[:] = 0.0
-                u.g_t[0] = -1
+            if u.swap:
+                u.set_ring([], [0.0, 0.0, -1])
         return True
-
-    def _joint_run(
-        self, j: _Joint, ts: NDArray[np.int64], times: list[int], inputs: Rows, lo: int, hi: int
-    ) -> None:
-        """Samples ``lo:hi`` of a joint's distal unit in one mode: its
-        initialisation from the resting pose if due, then the compiled scan
-        (method.joint_steps) in runs that end at the supervisor's bookkeeping."""
-        f = j.filt
-        proximal, coef = _NO_UNIT if j.proximal is None else j.proximal.latest, j.coef
-        if j.hinge is not None:  # the hinge's inputs: the joint's θ_a, r and rate
-            inputs, proximal, coef = j.hinge_rows, _NO_UNIT, _HINGE_COEF
-        if not f.ready and (self.init == "rest" or (self.init == "auto" and not self._present)):
-            if j.hinge is not None:
-                # the rest pose is the hinge's first samples, where θ_a = c_0 (each
-                # unit's along axis is its gravity there): e_θ = rest − c_0, θ from θ_a now
-                a = (float(inputs[lo, m.PHI]), float(inputs[lo, m.VAR]))
-                e = j.spec.rest_rad - j.spec.c_0
-                self._initialise(j, times[lo], a[0] + e, self._p0[0] + a[1], accel=a)
-            else:
-                self._initialise(j, times[lo], j.spec.rest_rad, self._p0[0])
-        ready = f.ready
-        if ready and j.ready_from > lo:
-            j.ready_from = lo
-        if not j.runs or j.runs[-1][1] != j.mode:
-            j.runs.append((lo, j.mode))
-        while lo < hi:
-            e = hi
-            if ready and hi - lo > 1:  # up to the first sample at or after the bookkeeping
-                e = bisect.bisect_left(times, j.due_ns, lo, hi - 1) + 1
-            done = lo
-            while done < e:  # the scan stops early when the filter's history is full
-                done = m.joint_steps(
-                    f.vec, f.ints, f.h_i, f.h_f, f.q, f.history_ns, ts, inputs, done, e,
-                    proximal, coef, j.g_f, j.g_t, j.rows,
-                )  # fmt: skip
-                if done < e:
-                    f.grow(e - done)
-            t_e = times[e - 1]
-            if ready and t_e >= j.due_ns:
-                c = self._bookkeep(j, t_e)
-                if c is not None:
-                    j.calib_out.append(c)
-            lo = e
 
     def _batch_messages(self, j: _Joint, ts: list[int], out: list[Output]) -> None:
         """One joint's rows of a batch as batch messages: gyro and accel of every
@@ -754,7 +846,7 @@ class EstimationCore(Core):
         t = fr.t_ns
         thetas: dict[str, float] = {}
         for un, u in self._units.items():
-            if u.ring is not None:
+            if u.swap:
                 th = u.theta_at(t)
                 if th is not None:
                     thetas[un] = th
@@ -823,8 +915,6 @@ class EstimationCore(Core):
     # --- state --------------------------------------------------------------
 
     def snapshot(self) -> bytes:
-        for u in self._units.values():
-            u.integrate()
         d = {
             "now_ns": self.now_ns,
             "latest": {n: u.latest.tolist() for n, u in self._units.items() if u.t_last >= 0},
@@ -834,15 +924,15 @@ class EstimationCore(Core):
                     "calibrated": j.calibrated,
                     "due": j.due_ns,
                     "filt": j.filt.snapshot(),
-                    "gyro": [*j.g_f.tolist(), int(j.g_t[0])],
+                    "gyro": j.gyro_state(),
                     "hinge": None if j.hinge is None else j.hinge.snapshot(),
                 }
                 for n, j in self.joints.items()
             },
             "units": {
                 n: {
-                    "integral": [*u.g_f.tolist(), int(u.g_t[0])],
-                    "ring": [list(e) for e in (u.ring or ())],
+                    "integral": u.integral(),
+                    "ring": [list(e) for e in u.ring()] if u.swap else [],
                     "t_last": u.t_last,
                     "front": u.source.front.snapshot()
                     if isinstance(u.source, FrontSource)
@@ -860,7 +950,7 @@ class EstimationCore(Core):
         d = msgspec.json.decode(state)
         self.now_ns = int(d["now_ns"])
         for n, latest in d["latest"].items():
-            self._units[n].latest = np.array(latest, dtype=np.float64)
+            self._units[n].latest[:] = latest
         for n, jd in d["joints"].items():
             j = self.joints[n]
             j.mode = int(jd["mode"])
@@ -869,23 +959,15 @@ class EstimationCore(Core):
             j.filt.restore(jd["filt"])
             if j.hinge is not None and jd.get("hinge") is not None:
                 j.hinge.restore(jd["hinge"])
-            theta, rate, t = jd["gyro"]
-            j.g_f[:] = (theta, rate)
-            j.g_t[0] = t
+            j.set_gyro_state(*jd["gyro"])
         for n, ud in d["units"].items():
             u = self._units[n]
-            theta, rate, t = ud["integral"]
-            u.g_f[:] = (theta, rate)
-            u.g_t[0] = t
+            u.set_ring([(int(a), float(b)) for a, b in ud["ring"]], ud["integral"])
             u.t_last = int(ud["t_last"])
+            u.settled = False  # its joints' steps decided again
             if isinstance(u.source, FrontSource) and ud.get("front") is not None:
                 u.source.front.restore(ud["front"])
                 u.axes_fits = -1  # the axes again from the restored hinge
-            u.pending[0].clear()
-            u.pending[1].clear()
-            if u.ring is not None:
-                u.ring.clear()
-                u.ring.extend((int(a), float(b)) for a, b in ud["ring"])
         self.sup.restore(d["sup"].encode())
         self.rejected.clear()
         self.rejected.update(d["rejected"])

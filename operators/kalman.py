@@ -70,11 +70,78 @@ _STATE_SLOTS = (m.TH, m.B, m.E, m.P00, m.P01, m.P02, m.P11, m.P12, m.P22, m.PULL
 _CAPACITY = 1024
 
 
-class JointFilter:
-    """The 3-state filter of one joint: its arrays (``vec`` and ``ints``, method.py's
-    x and c; the history ``h_i``, ``h_f``) and the per-mode parameters ``q``."""
+class Bank:
+    """Every joint's filter (and, for the estimation, every unit) of one core
+    in two arrays, method.py's bank: ``F`` (floats) and ``Z`` (ints, ℤ), with
+    views of their regions. Growing (a longer history, a longer batch)
+    reallocates both: hold the bank, not its arrays."""
 
-    __slots__ = ("_one", "_own", "h_f", "h_i", "history_ns", "ints", "q", "ready", "vec")
+    __slots__ = ("F", "Z", "c", "cap", "hf", "hi", "jf", "ji", "out", "q", "rows", "uf", "ui",
+                 "x")  # fmt: skip
+
+    def __init__(self, joints: int, units: int = 0, *, cap: int = _CAPACITY, rows: int = 64):
+        self.F, self.Z = m.bank_arrays(joints, units, cap, rows)
+        self._views()
+
+    def _views(self) -> None:
+        F, Z = self.F, self.Z
+        J, U = int(Z[m.B_J]), int(Z[m.B_U])
+        self.cap, self.rows = int(Z[m.B_CAP]), int(Z[m.B_ROWS])
+
+        def region(a: Any, k: int, *shape: int) -> Any:
+            o = int(Z[k])
+            return a[o : o + math.prod(shape)].reshape(shape)
+
+        self.x, self.q, self.jf = region(F, m.B_X, J, m.NX), region(F, m.B_Q, J, 4, m.NQ), \
+            region(F, m.B_JF, J, m.NJF)  # fmt: skip
+        self.uf = region(F, m.B_UF, U, m.NUF)
+        self.hf = region(F, m.B_HF, J, self.cap, m.NHF)
+        self.out = region(F, m.B_OUT, J, self.rows, m.NROW)
+        self.c, self.ji, self.ui = region(Z, m.B_C, J, m.NC), region(Z, m.B_JI, J, m.NJI), \
+            region(Z, m.B_UI, U, m.NUI)  # fmt: skip
+        self.hi = region(Z, m.B_HI, J, self.cap, m.NHI)
+
+    def region(self, k: int, *shape: int) -> Any:
+        """A region of F (B_RTH, B_IN …) or Z (B_RT …) as an array of ``shape``."""
+        a = self.Z if k in (m.B_C, m.B_JI, m.B_UI, m.B_HI, m.B_RT, m.B_TS) else self.F
+        o = int(self.Z[k])
+        return a[o : o + math.prod(shape)].reshape(shape)
+
+    def resize(self, *, cap: int | None = None, rows: int | None = None) -> None:
+        """Room for ``cap`` history entries per joint, ``rows`` samples per call."""
+        cap = max(cap or self.cap, self.cap)
+        rows = max(rows or self.rows, self.rows)
+        J, U = int(self.Z[m.B_J]), int(self.Z[m.B_U])
+        old = (self.cap, self.rows)
+        keep = {k: self.region(k, n) for k, n in (
+            (m.B_X, J * m.NX), (m.B_Q, J * 4 * m.NQ), (m.B_JF, J * m.NJF), (m.B_UF, U * m.NUF),
+            (m.B_RTH, U * m.RING), (m.B_C, J * m.NC), (m.B_JI, J * m.NJI),
+            (m.B_UI, U * m.NUI), (m.B_RT, U * m.RING))}  # fmt: skip
+        hf, hi, out = self.hf, self.hi, self.out
+        inputs = self.region(m.B_IN, U, self.rows, 3)
+        self.F, self.Z = m.bank_arrays(J, U, cap, rows)
+        for k, v in keep.items():
+            self.region(k, v.size)[:] = v
+        self._views()
+        self.hf[:, : old[0]] = hf
+        self.hi[:, : old[0]] = hi
+        # a call's rows (a resumption after growing goes on with them)
+        self.out[:, : old[1]] = out
+        self.region(m.B_IN, U, rows, 3)[:, : old[1]] = inputs
+
+    def grow(self, j: int, n_more: int) -> None:
+        """Room in joint ``j``'s history for ``n_more`` entries more than it holds."""
+        need = int(self.c[j, m.N_HIST]) + n_more
+        if need > self.cap:
+            self.resize(cap=max(2 * self.cap, need))
+
+
+class JointFilter:
+    """The 3-state filter of one joint: its slot ``j`` of a bank (its own, or
+    the estimation's): x and c of method.py (``vec``, ``ints``), the history
+    (``h_i``, ``h_f``) and the per-mode parameters ``q``."""
+
+    __slots__ = ("bank", "j")
 
     def __init__(
         self,
@@ -85,36 +152,55 @@ class JointFilter:
         q_b_inertial: float = 0.0,
         gate_nis: float = 12.0,
         history_ns: int = 400_000_000,
+        bank: Bank | None = None,
+        index: int = 0,
     ) -> None:
-        q = np.zeros((4, m.NQ))
+        self.bank = Bank(1) if bank is None else bank
+        self.j = j = index
+        q = self.bank.q[j]
         # per mode: q_θ, q_b, q_e, b_ω held, e_θ held, the camera's gate
         q[CALIBRATING] = (q_theta, q_b, q_e, 0.0, 0.0, gate_nis)
         q[INERTIAL] = (q_theta, q_b_inertial, 0.0, float(q_b_inertial == 0.0), 1.0, gate_nis)
         q[INERTIAL_UNCALIBRATED] = (q_theta, q_b, 0.0, 0.0, 1.0, gate_nis)
         q[HELD] = (q_theta, 0.0, 0.0, 1.0, 1.0, gate_nis)
-        self.q = q
-        self.history_ns = int(history_ns)
-        self.vec = np.zeros(m.NX)
-        self.ints = np.zeros(m.NC, dtype=np.int64)
-        self.ints[m.MODE] = INERTIAL
-        #: initialised (ints[READY], kept here too: the operator asks it per sample)
-        self.ready = False
-        self.h_i = np.zeros((_CAPACITY, m.NHI), dtype=np.int64)
-        self.h_f = np.zeros((_CAPACITY, m.NHF))
-        #: a batch of one's row out (``step``)
-        self._one = np.zeros((1, 4))
-        self._own = np.zeros(2)  # the last camera frame's (y, y²/S)
+        self.bank.ji[j, m.JI_HISTORY_NS] = int(history_ns)
+        self.bank.c[j, m.MODE] = INERTIAL
 
-    # --- the arrays' room ------------------------------------------------------
+    # --- the arrays (views of the bank's: valid until it grows) ----------------
+
+    @property
+    def vec(self) -> F64:
+        return self.bank.x[self.j]  # type: ignore[no-any-return]
+
+    @property
+    def ints(self) -> I64:
+        return self.bank.c[self.j]  # type: ignore[no-any-return]
+
+    @property
+    def h_i(self) -> I64:
+        return self.bank.hi[self.j]  # type: ignore[no-any-return]
+
+    @property
+    def h_f(self) -> F64:
+        return self.bank.hf[self.j]  # type: ignore[no-any-return]
+
+    @property
+    def q(self) -> F64:
+        return self.bank.q[self.j]  # type: ignore[no-any-return]
+
+    @property
+    def history_ns(self) -> int:
+        return int(self.bank.ji[self.j, m.JI_HISTORY_NS])
+
+    @property
+    def ready(self) -> bool:
+        """Initialised."""
+        return bool(self.bank.c[self.j, m.READY])
 
     def grow(self, n_more: int = 1) -> None:
         """Room in the history for ``n_more`` entries more than it holds (the
         scans say when they need it: they stop, full)."""
-        need = int(self.ints[m.N_HIST]) + n_more
-        if need > len(self.h_i):
-            size = max(2 * len(self.h_i), need)
-            self.h_i = np.concatenate([self.h_i, np.zeros((size - len(self.h_i), m.NHI), np.int64)])
-            self.h_f = np.concatenate([self.h_f, np.zeros((size - len(self.h_f), m.NHF))])
+        self.bank.grow(self.j, n_more)
 
     # --- state ---------------------------------------------------------------
 
@@ -124,64 +210,65 @@ class JointFilter:
 
     def set_mode(self, mode: int) -> None:
         """The mode new samples and frames are stepped in."""
-        self.ints[m.MODE] = mode
+        self.bank.c[self.j, m.MODE] = mode
 
     @property
     def t_ns(self) -> int:
-        return int(self.ints[m.T_NS])
+        return int(self.bank.c[self.j, m.T_NS])
 
     @property
     def th(self) -> float:
-        return float(self.vec[m.TH])
+        return float(self.bank.x[self.j, m.TH])
 
     @property
     def b(self) -> float:
-        return float(self.vec[m.B])
+        return float(self.bank.x[self.j, m.B])
 
     @property
     def e(self) -> float:
-        return float(self.vec[m.E])
+        return float(self.bank.x[self.j, m.E])
 
     @property
     def w(self) -> float:
-        return float(self.vec[m.W])
+        return float(self.bank.x[self.j, m.W])
 
     @property
     def pull(self) -> float:
-        return float(self.vec[m.PULL])
+        return float(self.bank.x[self.j, m.PULL])
 
     @property
     def p00(self) -> float:
-        return float(self.vec[m.P00])
+        return float(self.bank.x[self.j, m.P00])
 
     @property
     def p11(self) -> float:
-        return float(self.vec[m.P11])
+        return float(self.bank.x[self.j, m.P11])
 
     @property
     def p22(self) -> float:
-        return float(self.vec[m.P22])
+        return float(self.bank.x[self.j, m.P22])
 
     @property
     def last_y(self) -> float:
-        return float(self.vec[m.LAST_Y])
+        return float(self.bank.x[self.j, m.LAST_Y])
 
     @property
     def last_nis(self) -> float:
-        return float(self.vec[m.LAST_NIS])
+        return float(self.bank.x[self.j, m.LAST_NIS])
 
     @property
     def last_r(self) -> float:
-        return float(self.vec[m.LAST_R])
+        return float(self.bank.x[self.j, m.LAST_R])
 
     @property
     def last_rejected(self) -> bool:
-        return bool(self.ints[m.REJECTED])
+        return bool(self.bank.c[self.j, m.REJECTED])
 
     @property
     def camera_innovation(self) -> tuple[float, float]:
         """The last camera frame's own innovation y and y²/S."""
-        return float(self._own[0]), float(self._own[1])
+        own = self.bank.jf[self.j, m.JF_OWN : m.JF_OWN + 2]
+        return float(own[0]), float(own[1])
 
     def state(self) -> State:
         x = self.vec
@@ -189,12 +276,12 @@ class JointFilter:
         return (self.t_ns, self.w, th, b, e, p00, p01, p02, p11, p12, p22, pull)
 
     def set_state(self, s: Sequence[Any]) -> None:
+        x = self.vec
         self.ints[m.T_NS] = int(s[0])
-        self.vec[m.W] = float(s[1])
+        x[m.W] = float(s[1])
         for k, v in zip(_STATE_SLOTS, s[2:], strict=False):
-            self.vec[k] = float(v)
+            x[k] = float(v)
         self.ints[m.READY] = 1
-        self.ready = True
 
     @property
     def x(self) -> tuple[float, float, float]:
@@ -215,11 +302,12 @@ class JointFilter:
         """(θ_a, r) of the last accelerometer sample at or before ``t_ns`` in the
         history (None: there is none)."""
         n = int(self.ints[m.N_HIST])
-        hit = np.flatnonzero((self.h_i[:n, m.H_T] <= t_ns) & (self.h_i[:n, m.H_KIND] == m.K_IMU))
+        h_i, h_f = self.h_i, self.h_f
+        hit = np.flatnonzero((h_i[:n, m.H_T] <= t_ns) & (h_i[:n, m.H_KIND] == m.K_IMU))
         if not hit.size:
             return None
         k = int(hit[-1])
-        return float(self.h_f[k, m.H_Z]), float(self.h_f[k, m.H_R])
+        return float(h_f[k, m.H_Z]), float(h_f[k, m.H_R])
 
     def initialise(
         self,
@@ -237,11 +325,9 @@ class JointFilter:
         from the last calibration (or 0 with their priors). Steps already in
         the history after ``t_ns`` are re-run from this state."""
         self.grow(1)
-        m.filter_initialise(
-            self.vec, self.ints, self.h_i, self.h_f, self.q, t_ns,
-            theta, p_theta, b, p_b, e, p_e, math.nan if w is None else w,
-        )  # fmt: skip
-        self.ready = True
+        bk = self.bank
+        m.bank_initialise(bk.F, bk.Z, self.j, t_ns, theta, p_theta, b, p_b, e, p_e,
+                          math.nan if w is None else w)  # fmt: skip
 
     # --- the step ------------------------------------------------------------
 
@@ -249,11 +335,10 @@ class JointFilter:
         """One sample of the joint's distal unit: Eq. 6 up to ``t_ns`` with the
         held rate, then the accelerometer correction (``z`` None: none), then
         ``w`` becomes the rate held until the next step. A batch of one."""
-        ts, sample = (t_ns,), ((w, math.nan if z is None else z, r),)  # as tuples: no copies
-        done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q, self.history_ns,
-                              ts, sample, 0, self._one)  # fmt: skip
-        if done == 0:  # the history was full
-            self._steps(np.array(ts), np.array(sample), self._one)
+        bk = self.bank
+        z = math.nan if z is None else z
+        while not m.bank_step(bk.F, bk.Z, self.j, t_ns, w, z, r):  # the history was full
+            self.grow(1)
 
     def steps(
         self, ts: Sequence[int], ws: Sequence[float], zs: Sequence[float], rs: Sequence[float]
@@ -262,16 +347,13 @@ class JointFilter:
         current mode; returns θ, P_θθ, y and NIS after each (rows)."""
         t = np.asarray(ts, dtype=np.int64)
         out = np.empty((len(t), 4))
-        self._steps(t, np.column_stack([ws, zs, rs]).astype(np.float64), out)
+        samples = np.column_stack([ws, zs, rs]).astype(np.float64)
+        bk = self.bank
+        done = m.bank_steps(bk.F, bk.Z, self.j, t, samples, 0, out)
+        while done < len(t):  # the history was full
+            self.grow(len(t) - done)
+            done = m.bank_steps(bk.F, bk.Z, self.j, t, samples, done, out)
         return out
-
-    def _steps(self, ts: I64, samples: F64, out: F64) -> None:
-        done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q, self.history_ns,
-                              ts, samples, 0, out)  # fmt: skip
-        while done < len(ts):  # the history was full
-            self.grow(len(ts) - done)
-            done = m.filter_steps(self.vec, self.ints, self.h_i, self.h_f, self.q,
-                                  self.history_ns, ts, samples, done, out)  # fmt: skip
 
     def camera(self, t_ns: int, z: float, r: float) -> str:
         """A camera angle captured at ``t_ns``: ``fused``, ``rejected`` (the
@@ -279,9 +361,9 @@ class JointFilter:
         ``not_ready`` (initialise first)."""
         if not self.ready:
             return "not_ready"
+        bk = self.bank
         while True:
-            res = m.filter_camera(self.vec, self.ints, self.h_i, self.h_f, self.q,
-                                  self.history_ns, t_ns, z, r, self._own)  # fmt: skip
+            res = m.bank_camera(bk.F, bk.Z, self.j, t_ns, z, r)
             if res != m.FULL:
                 return _CAMERA_RESULT[res]
             self.grow(1)
@@ -295,13 +377,12 @@ class JointFilter:
             "c": self.ints.tolist(),
             "h_i": self.h_i[:n].tolist(),
             "h_f": self.h_f[:n].tolist(),
-            "own": self._own.tolist(),
+            "own": list(self.camera_innovation),
         }
 
     def restore(self, d: dict[str, Any]) -> None:
         self.vec[:] = d["x"]
         self.ints[:] = d["c"]
-        self.ready = bool(self.ints[m.READY])
         n = len(d["h_i"])
         self.ints[m.N_HIST] = 0
         self.grow(n)
@@ -309,7 +390,7 @@ class JointFilter:
         if n:
             self.h_i[:n] = d["h_i"]
             self.h_f[:n] = d["h_f"]
-        self._own[:] = d["own"]
+        self.bank.jf[self.j, m.JF_OWN : m.JF_OWN + 2] = d["own"]
 
 
 class Filter:
@@ -372,6 +453,7 @@ __all__ = [
     "INERTIAL",
     "INERTIAL_UNCALIBRATED",
     "MODES",
+    "Bank",
     "Filter",
     "JointFilter",
     "State",

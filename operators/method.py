@@ -126,9 +126,42 @@ S_W, S_Z, S_R = 0, 1, 2
 C_P, C_D, C_0 = 0, 1, 2
 # a unit's inputs to the fusion, per sample (``unit_columns``, the joints' scans)
 PHI, VAR, RATE = 0, 1, 2
-# a unit's axes (rows) and the parameters of its Eq. 3-5 (``unit_columns``)
-A_ALONG, A_NORMAL, A_ROTATION = 0, 1, 2
+# a unit's parameters (``unit_row``): its axes, then those of its Eq. 3-5
+UP_ALONG, UP_NORMAL, UP_ROTATION, UP_PARAMS = 0, 3, 6, 9
 U_ALPHA, U_ATAN2, U_G, U_R, U_LAMBDA, U_BETA = 0, 1, 2, 3, 4, 5
+NUP = UP_PARAMS + 6
+
+# --- the bank: every joint's filter and every unit of one estimation in two arrays ----
+# (numba's dispatch costs about a microsecond per array argument: one call per
+# unit-sample takes the floats F and the ints Z, and slices what it needs)
+# Z[:NB]: the counts, then where each region starts (in F, then in Z)
+B_J, B_U, B_CAP, B_ROWS = 0, 1, 2, 3
+B_X, B_Q, B_JF, B_UF, B_HF, B_RTH, B_IN, B_OUT, B_SCR = 4, 5, 6, 7, 8, 9, 10, 11, 12
+B_C, B_JI, B_UI, B_HI, B_RT, B_TS = 13, 14, 15, 16, 17, 18
+B_STOP_J, B_STOP_I = 19, 20  # where ``unit_joints`` stopped (not DONE)
+NB = 21
+NSCR = 8  # F's scratch: a sample staged (≥ 6), a row out (4)
+#: samples of ∫ω dt a unit keeps for the swap check (≥ the camera's latency)
+RING = 96
+# per joint, floats: c_p, c_d, c_0 (C_P …), Eq. 2 of its rate [θ_g, ω̃ held], a
+# camera frame's own (y, y²/S)
+JF_COEF, JF_G, JF_OWN = 0, 3, 5
+NJF = 7
+# per joint, ints: the history's span (ns), Eq. 2's last time (−1: none), its
+# unit (distal; a hinge joint: its own), its proximal unit (−1: none), the
+# supervisor's next bookkeeping (ns), stepped with its unit's samples (1)
+JI_HISTORY_NS, JI_G_T, JI_UNIT, JI_PROXIMAL, JI_DUE, JI_STEP = 0, 1, 2, 3, 4, 5
+NJI = 6
+# per unit, floats: its parameters (``unit_row``), its latest inputs (PHI …),
+# Eq. 2 of its rate for the swap check [∫ω dt, ω held]
+UF_UP, UF_LATEST, UF_G = 0, NUP, NUP + 3
+NUF = NUP + 5
+# per unit, ints: its inputs from Eq. 3-5 here (1) or given, the ring on (1),
+# Eq. 2's last time (−1: none), entries in the ring, the ring's next slot
+UI_EQ35, UI_RING, UI_G_T, UI_RING_N, UI_RING_NEXT = 0, 1, 2, 3, 4
+NUI = 5
+# what ``unit_joints`` answers
+DONE, BOOKKEEP, HISTORY_FULL = 0, 1, 2
 
 
 # --- Eq. 1 -----------------------------------------------------------------------------------
@@ -231,28 +264,48 @@ def joint_variance(c_p: float, r_p: float, c_d: float, r_d: float) -> float:
 
 
 @compiled
-def unit_columns(acc: Rows3, gyr: Rows3, axes: F64, p: F64, out: F64) -> None:
-    """A unit's inputs to the fusion, one row per sample (rows of ``acc``,
-    ``gyr``: n × 3 arrays, or a tuple of 3-tuples as a message holds one
-    sample): its segment's inclination φ (Eq. 3 on the projections of f on
-    the segment's along and normal axes), the variance r(f) (Eq. 5, Eq. 4) and
-    the rate ω about its rotation axis (columns PHI, VAR, RATE). ``axes``: the
-    along, normal and rotation unit vectors (rows A_ALONG …; a signed sensor
-    axis is a unit vector: the projection is the component, exactly); ``p``:
-    α, the atan2 form (1) or the paper's (0), |g|, r, λ, β (U_*)."""
-    a, nm, rot = axes[A_ALONG], axes[A_NORMAL], axes[A_ROTATION]
-    g = p[U_G]
-    for i in range(len(acc)):
-        f, w = acc[i], gyr[i]
-        fx, fy, fz = f[0], f[1], f[2]
-        f_along = a[0] * fx + a[1] * fy + a[2] * fz
-        f_normal = nm[0] * fx + nm[1] * fy + nm[2] * fz
-        if p[U_ATAN2] != 0.0:
-            out[i, PHI] = eq3_atan2(f_along, f_normal)
-        else:
-            out[i, PHI] = eq3_alpha(f_along, f_normal, g, p[U_ALPHA])
-        out[i, VAR] = eq4_variance(eq5_residual(fx, fy, fz, g), p[U_R], p[U_LAMBDA], p[U_BETA])
-        out[i, RATE] = rot[0] * w[0] + rot[1] * w[1] + rot[2] * w[2]
+def unit_row(up: F64, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float,
+             out: F64) -> None:  # fmt: skip
+    """A unit's inputs to the fusion from one sample (f, ω): its segment's
+    inclination φ (Eq. 3 on the projections of f on the segment's along and
+    normal axes), the variance r(f) (Eq. 5, Eq. 4) and the rate ω about its
+    rotation axis, into ``out`` (PHI, VAR, RATE). ``up``: the unit's
+    parameters (``unit_params``: the along, normal and rotation unit vectors
+    at UP_ALONG …, a signed sensor axis being a unit vector: the projection is
+    the component, exactly; then α, the atan2 form (1) or the paper's (0), |g|,
+    r, λ, β at UP_PARAMS + U_*)."""
+    a, nm, rot, p = UP_ALONG, UP_NORMAL, UP_ROTATION, UP_PARAMS
+    g = up[p + U_G]
+    f_along = up[a] * fx + up[a + 1] * fy + up[a + 2] * fz
+    f_normal = up[nm] * fx + up[nm + 1] * fy + up[nm + 2] * fz
+    if up[p + U_ATAN2] != 0.0:
+        out[PHI] = eq3_atan2(f_along, f_normal)
+    else:
+        out[PHI] = eq3_alpha(f_along, f_normal, g, up[p + U_ALPHA])
+    out[VAR] = eq4_variance(
+        eq5_residual(fx, fy, fz, g), up[p + U_R], up[p + U_LAMBDA], up[p + U_BETA]
+    )
+    out[RATE] = up[rot] * wx + up[rot + 1] * wy + up[rot + 2] * wz
+
+
+@compiled
+def unit_columns(acc: F64, gyr: F64, up: F64, out: F64) -> None:
+    """``unit_row`` of each sample: rows of ``acc``, ``gyr`` (n × 3) into the
+    rows of ``out`` (n × 3)."""
+    for i in range(acc.shape[0]):
+        unit_row(up, acc[i, 0], acc[i, 1], acc[i, 2], gyr[i, 0], gyr[i, 1], gyr[i, 2], out[i])
+
+
+@compiled
+def unit_one(up: F64, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float,
+             out: F64) -> None:  # fmt: skip
+    """``unit_row`` of one sample (the caller's scalars: no arrays to build)."""
+    unit_row(up, fx, fy, fz, wx, wy, wz, out)
+
+
+def unit_params(along: Any, normal: Any, rotation: Any, p: Any) -> F64:
+    """A unit's parameters for ``unit_row``: its three axes, then Eq. 3-5's (U_*)."""
+    return np.concatenate([along, normal, rotation, p]).astype(np.float64)
 
 
 @compiled
@@ -576,6 +629,190 @@ def filter_initialise(
     filter_scan(x, c, h_i, h_f, q, 1)
 
 
+# --- the bank's entry points: one call per unit-sample, per batch, per frame --------------
+
+
+@compiled
+def bank_filter(F: F64, Z: I64, j: int) -> tuple[F64, I64, I64, F64, F64]:
+    """Joint ``j``'s filter in the bank: its x, c, h_i, h_f and q (views)."""
+    cap = Z[B_CAP]
+    x0, c0, q0 = Z[B_X] + j * NX, Z[B_C] + j * NC, Z[B_Q] + j * 4 * NQ
+    hi0, hf0 = Z[B_HI] + j * cap * NHI, Z[B_HF] + j * cap * NHF
+    h_i = Z[hi0 : hi0 + cap * NHI].reshape(cap, NHI)
+    h_f = F[hf0 : hf0 + cap * NHF].reshape(cap, NHF)
+    return F[x0 : x0 + NX], Z[c0 : c0 + NC], h_i, h_f, F[q0 : q0 + 4 * NQ].reshape(4, NQ)
+
+
+@compiled
+def _joint_rows(F: F64, Z: I64, j: int) -> F64:
+    """Joint ``j``'s rows out (B_ROWS × NROW)."""
+    rows = Z[B_ROWS]
+    o = Z[B_OUT] + j * rows * NROW
+    return F[o : o + rows * NROW].reshape(rows, NROW)
+
+
+@compiled
+def _unit_inputs_rows(F: F64, Z: I64, u: int) -> F64:
+    """Unit ``u``'s inputs to the fusion (B_ROWS × 3: PHI, VAR, RATE)."""
+    rows = Z[B_ROWS]
+    o = Z[B_IN] + u * rows * 3
+    return F[o : o + rows * 3].reshape(rows, 3)
+
+
+@compiled
+def unit_inputs(F: F64, Z: I64, u: int, ts: I64, acc: F64, gyr: F64) -> None:
+    """Unit ``u``'s new samples (``ts``; ``acc``, ``gyr`` n × 3): its inputs to
+    the fusion (``unit_row``; a unit whose inputs come from elsewhere has them
+    in place already), its latest row, and Eq. 2 of its rate into the swap
+    check's ring."""
+    n = ts.shape[0]
+    uf, ui = Z[B_UF] + u * NUF, Z[B_UI] + u * NUI
+    up = F[uf + UF_UP : uf + UF_UP + NUP]
+    inputs = _unit_inputs_rows(F, Z, u)
+    if Z[ui + UI_EQ35]:
+        for i in range(n):
+            unit_row(up, acc[i, 0], acc[i, 1], acc[i, 2], gyr[i, 0], gyr[i, 1], gyr[i, 2],
+                     inputs[i])  # fmt: skip
+    F[uf + UF_LATEST : uf + UF_LATEST + 3] = inputs[n - 1]
+    if Z[ui + UI_RING]:
+        g_f, g_t = F[uf + UF_G : uf + UF_G + 2], Z[ui + UI_G_T : ui + UI_G_T + 1]
+        r0 = Z[B_RT] + u * RING
+        rf0 = Z[B_RTH] + u * RING
+        for i in range(n):
+            th = eq2_sample(g_f, g_t, ts[i], inputs[i, RATE])
+            k = Z[ui + UI_RING_NEXT]
+            Z[r0 + k], F[rf0 + k] = ts[i], th
+            Z[ui + UI_RING_NEXT] = (k + 1) % RING
+            if Z[ui + UI_RING_N] < RING:
+                Z[ui + UI_RING_N] += 1
+
+
+@compiled
+def unit_joints(F: F64, Z: I64, u: int, ts: I64, lo: int, hi: int, k0: int, i0: int) -> int:
+    """The joints stepped with unit ``u``'s samples ``lo:hi`` (JI_UNIT = u,
+    JI_STEP on), each in its filter's current mode, from joint ``k0``'s
+    sample ``i0`` on (a resumption; fresh: 0, lo): ``joint_steps`` with the
+    proximal unit's latest inputs held, in runs that end at the sample at or
+    after the joint's next bookkeeping (JI_DUE) when its filter is ready.
+    Returns DONE, or BOOKKEEP (the joint's bookkeeping is due after sample
+    Z[B_STOP_I] − 1) or HISTORY_FULL (grow, then resume at Z[B_STOP_I]), the
+    joint Z[B_STOP_J]."""
+    inputs = _unit_inputs_rows(F, Z, u)
+    none = np.zeros(3)
+    for j in range(k0, Z[B_J]):
+        ji, jf = Z[B_JI] + j * NJI, Z[B_JF] + j * NJF
+        if Z[ji + JI_UNIT] != u or not Z[ji + JI_STEP]:
+            continue
+        x, c, h_i, h_f, q = bank_filter(F, Z, j)
+        p = Z[ji + JI_PROXIMAL]
+        uf = Z[B_UF] + p * NUF + UF_LATEST
+        proximal = none if p < 0 else F[uf : uf + 3]
+        coef, g_f = F[jf + JF_COEF : jf + JF_COEF + 3], F[jf + JF_G : jf + JF_G + 2]
+        g_t = Z[ji + JI_G_T : ji + JI_G_T + 1]
+        rows, history_ns, due = _joint_rows(F, Z, j), Z[ji + JI_HISTORY_NS], Z[ji + JI_DUE]
+        a = i0 if j == k0 else lo
+        while a < hi:
+            e = hi
+            if c[READY] and hi - a > 1:  # up to the first sample at or after the bookkeeping
+                e = int(np.searchsorted(ts[a : hi - 1], due, side="left")) + a + 1
+            done = joint_steps(x, c, h_i, h_f, q, history_ns, ts, inputs, a, e, proximal, coef,
+                               g_f, g_t, rows)  # fmt: skip
+            if done < e:
+                Z[B_STOP_J], Z[B_STOP_I] = j, done
+                return HISTORY_FULL
+            if c[READY] and ts[e - 1] >= due:
+                Z[B_STOP_J], Z[B_STOP_I] = j, e
+                return BOOKKEEP
+            a = e
+    return DONE
+
+
+@compiled
+def unit_sample(F: F64, Z: I64, u: int, t: int, fx: float, fy: float, fz: float, wx: float,
+                wy: float, wz: float) -> int:  # fmt: skip
+    """One sample of unit ``u`` (a batch of one, from the caller's scalars):
+    ``unit_inputs`` then ``unit_joints``, in one call. Its time stays at
+    Z[B_TS], for a resumption."""
+    s, t0 = Z[B_SCR], Z[B_TS]
+    F[s], F[s + 1], F[s + 2], F[s + 3], F[s + 4], F[s + 5] = fx, fy, fz, wx, wy, wz
+    Z[t0] = t
+    ts = Z[t0 : t0 + 1]
+    unit_inputs(F, Z, u, ts, F[s : s + 3].reshape(1, 3), F[s + 3 : s + 6].reshape(1, 3))
+    return unit_joints(F, Z, u, ts, 0, 1, 0, 0)
+
+
+@compiled
+def bank_steps(F: F64, Z: I64, j: int, ts: I64, samples: F64, lo: int, out: F64) -> int:
+    """``filter_steps`` of joint ``j``'s filter."""
+    x, c, h_i, h_f, q = bank_filter(F, Z, j)
+    history_ns = Z[Z[B_JI] + j * NJI + JI_HISTORY_NS]
+    return filter_steps(x, c, h_i, h_f, q, history_ns, ts, samples, lo, out)
+
+
+@compiled
+def bank_step(F: F64, Z: I64, j: int, t: int, w: float, z: float, r: float) -> int:
+    """``filter_steps`` of one sample (the caller's scalars), its row out at
+    F[B_SCR + 3:]; 0: the history was full, nothing done."""
+    s, t0 = Z[B_SCR], Z[B_TS]
+    F[s], F[s + 1], F[s + 2] = w, z, r
+    Z[t0] = t
+    out = F[s + 3 : s + 7].reshape(1, 4)
+    return bank_steps(F, Z, j, Z[t0 : t0 + 1], F[s : s + 3].reshape(1, 3), 0, out)
+
+
+@compiled
+def bank_camera(F: F64, Z: I64, j: int, t: int, z: float, r: float) -> int:
+    """``filter_camera`` of joint ``j``'s filter, its own (y, y²/S) at JF_OWN."""
+    x, c, h_i, h_f, q = bank_filter(F, Z, j)
+    history_ns = Z[Z[B_JI] + j * NJI + JI_HISTORY_NS]
+    o = Z[B_JF] + j * NJF + JF_OWN
+    return filter_camera(x, c, h_i, h_f, q, history_ns, t, z, r, F[o : o + 2])
+
+
+@compiled
+def bank_initialise(
+    F: F64, Z: I64, j: int, t: int, theta: float, p_theta: float, b: float, p_b: float,
+    e: float, p_e: float, w: float,
+) -> None:  # fmt: skip
+    """``filter_initialise`` of joint ``j``'s filter."""
+    x, c, h_i, h_f, q = bank_filter(F, Z, j)
+    filter_initialise(x, c, h_i, h_f, q, t, theta, p_theta, b, p_b, e, p_e, w)
+
+
+@compiled
+def bank_trim(F: F64, Z: I64, j: int, limit: int, keep_base: bool) -> None:
+    """``trim`` of joint ``j``'s history."""
+    _, c, h_i, h_f, _ = bank_filter(F, Z, j)
+    trim(c, h_i, h_f, limit, keep_base)
+
+
+def bank_arrays(joints: int, units: int, cap: int, rows: int) -> tuple[F64, I64]:
+    """A bank's F and Z for ``joints`` filters with room for ``cap`` history
+    entries each, ``units`` units, and ``rows`` samples per call: zeros, the
+    regions laid out in Z's header (B_*), every time −1 (none yet)."""
+    f_sizes = ((B_X, joints * NX), (B_Q, joints * 4 * NQ), (B_JF, joints * NJF),
+               (B_UF, units * NUF), (B_HF, joints * cap * NHF), (B_RTH, units * RING),
+               (B_IN, units * rows * 3), (B_OUT, joints * rows * NROW), (B_SCR, NSCR))  # fmt: skip
+    i_sizes = ((B_C, joints * NC), (B_JI, joints * NJI), (B_UI, units * NUI),
+               (B_HI, joints * cap * NHI), (B_RT, units * RING), (B_TS, 1))  # fmt: skip
+    head = np.zeros(NB, dtype=np.int64)
+    head[B_J], head[B_U], head[B_CAP], head[B_ROWS] = joints, units, cap, rows
+    nf = 0
+    for k, size in f_sizes:
+        head[k], nf = nf, nf + size
+    ni = NB
+    for k, size in i_sizes:
+        head[k], ni = ni, ni + size
+    F, Z = np.zeros(nf), np.zeros(ni, dtype=np.int64)
+    Z[:NB] = head
+    for j in range(joints):
+        ji = head[B_JI] + j * NJI
+        Z[ji + JI_G_T], Z[ji + JI_PROXIMAL], Z[ji + JI_DUE] = -1, -1, -1
+    for u in range(units):
+        Z[head[B_UI] + u * NUI + UI_G_T] = -1
+    return F, Z
+
+
 # --- the supervisor's decisions (the paper's experimental flow) ------------------------------
 
 
@@ -680,24 +917,29 @@ def _warm_up() -> None:
     stall there queues the bus's inputs and lets the adapter reorder them)."""
     t, f = np.zeros(1, dtype=np.int64), np.zeros(1)
     v3, axis = np.zeros((1, 3)), np.array([1.0, 0.0, 0.0])
-    params = np.array([0.5, 1.0, 9.8, 0.1, 1.0, 1.0])
-    unit_columns(v3, v3, np.eye(3), params, np.zeros((1, 3)))
-    unit_columns(((0.0, 0.0, 9.8),), ((0.0, 0.0, 0.0),), np.eye(3), params, np.zeros((1, 3)))
+    up = unit_params(axis, axis, axis, np.array([0.5, 1.0, 9.8, 0.1, 1.0, 1.0]))
+    unit_columns(v3, v3, up, np.zeros((1, 3)))
+    unit_one(up, 0.0, 0.0, 9.8, 0.0, 0.0, 0.0, np.zeros(3))
     eq2_integral(t, f, np.zeros(2), np.full(1, -1, dtype=np.int64), f)
-    x, c, q = np.zeros(NX), np.zeros(NC, dtype=np.int64), np.zeros((4, NQ))
-    h_i, h_f = np.zeros((4, NHI), dtype=np.int64), np.zeros((4, NHF))
-    filter_initialise(x, c, h_i, h_f, q, 0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, math.nan)
-    filter_steps(x, c, h_i, h_f, q, 1, t + 1, np.ones((1, 3)), 0, np.zeros((1, 4)))
-    filter_steps(x, c, h_i, h_f, q, 1, (2,), ((0.0, 0.0, 1.0),), 0, np.zeros((1, 4)))
-    joint_steps(x, c, h_i, h_f, q, 1, t + 2, np.ones((1, 3)), 0, 1, np.zeros(3), np.ones(3),
-                np.zeros(2), np.full(1, -1, dtype=np.int64), np.zeros((1, NROW)))  # fmt: skip
-    filter_camera(x, c, h_i, h_f, q, 1, 1, 0.0, 1.0, np.zeros(2))
-    trim(c, h_i, h_f, 0, True)
+    F, Z = bank_arrays(1, 1, 4, 1)
+    F[Z[B_UF] : Z[B_UF] + NUP] = up
+    Z[Z[B_UI] + UI_EQ35], Z[Z[B_UI] + UI_RING], Z[Z[B_JI] + JI_STEP] = 1, 1, 1
+    F[Z[B_JF] + JF_COEF : Z[B_JF] + JF_COEF + 2] = 1.0  # r > 0: no S = 0
+    bank_initialise(F, Z, 0, 0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, math.nan)
+    bank_steps(F, Z, 0, t + 1, np.ones((1, 3)), 0, np.zeros((1, 4)))
+    bank_step(F, Z, 0, 2, 0.0, 0.0, 1.0)
+    unit_sample(F, Z, 0, 3, 0.0, 0.0, 9.8, 0.0, 0.0, 0.0)
+    unit_inputs(F, Z, 0, t + 4, v3, v3)
+    unit_joints(F, Z, 0, t + 4, 0, 1, 0, 0)
+    bank_camera(F, Z, 0, 1, 0.0, 1.0)
+    bank_trim(F, Z, 0, 0, True)
     signed_in_plane(v3, v3, v3 + axis, f)
     eq1_angle(axis, axis)
     eq2_step(0.0, 0.0, 0.0)
     joint_combination(1.0, 0.0, 1.0, 0.0, 0.0)
     joint_variance(1.0, 0.0, 1.0, 0.0)
+    eq4_variance(0.0, 1.0, 1.0, 1.0)
+    eq5_residual(1.0, 0.0, 0.0, 1.0)
 
 
 if not getattr(numba.config, "DISABLE_JIT", False):
