@@ -152,7 +152,22 @@ def fused_per_tick(s: Session) -> int:
     return len(s.joints)
 
 
-def write_dataflow(tmp: Path, s: Session, *, publish: Sequence[str]) -> Path:
+#: what a flood (the throughput runs) stamps its samples at and tells the
+#: estimation's rate check, per unit: at least what one Python publisher
+#: reaches, so that message time never runs ahead of the receive clock (the
+#: adapter refuses that) and the rate check passes the flood it was told of
+FLOOD_HZ = 50_000.0
+#: messages of one flood: within an input's bounded queue (pipeline/core.py
+#: Input.max_queue, 65 536), so that a flood faster than the estimation waits
+#: there instead of being shed: the rate measured is the estimation's own
+FLOOD_MESSAGES = 60_000
+
+
+def write_dataflow(
+    tmp: Path, s: Session, *, publish: Sequence[str], rate_hz: float = 1000.0
+) -> Path:
+    """A one-operator dataflow: the estimation of ``s``, each IMU key's rate
+    (the adapter's rate check) ``rate_hz``, what the bench's source sends."""
     tmp.mkdir(parents=True, exist_ok=True)
     (tmp / "session.toml").write_text(session_mod.dumps(s))
     flow = tmp / "flow.toml"
@@ -166,11 +181,11 @@ external = ["jf/{SITE}/{SUBJECT}/imu/*", "jf/{SITE}/{SUBJECT}/skeleton/*"]
 [machines.server.bus]
 mode = "peer"
 
-# the sources are unpaced on purpose: the adapter's rate check is told so
+# the adapter's rate check is told the rate the bench's source sends at
 [[machines.server.operators]]
 name = "estimation"
 kind = "estimation"
-params = {{ publish = [{pub}], persist = false, rate_hz = 1000000.0 }}
+params = {{ publish = [{pub}], persist = false, rate_hz = {rate_hz!r} }}
 """
     )
     return flow
@@ -459,7 +474,7 @@ def raw_receive(tmp: Path, ticks: int, batch: int = 1) -> dict[str, Any]:
         source = c.peers(
             "raw-source", "source",
             "--connect", ep, "--count", str(ticks), "--units", ",".join(UNITS3),
-            "--batch", str(batch),
+            "--batch", str(batch), "--rate-hz", str(FLOOD_HZ),
         )  # fmt: skip
         src = c.wait_result(source, 60)
         out = c.wait_result(sink, 60)
@@ -482,7 +497,7 @@ def estimation_throughput(
     ep = endpoint(port)
     n_in = ticks * len(UNITS3)
     n_out = ticks * fused_per_tick(s)
-    flow = write_dataflow(tmp, s, publish=publish)
+    flow = write_dataflow(tmp, s, publish=publish, rate_hz=FLOOD_HZ)
     with cluster(tmp) as c:
         est = c.start("estimation", up_argv(flow, "--listen", ep), wait="stderr")
         if not wait_operator(ep, mode="peer"):
@@ -498,7 +513,7 @@ def estimation_throughput(
         source = c.peers(
             "est-source", "source",
             "--connect", ep, "--count", str(ticks), "--units", ",".join(UNITS3),
-            "--batch", str(batch),
+            "--batch", str(batch), "--rate-hz", str(FLOOD_HZ),
         )  # fmt: skip
         src = c.wait_result(source, 60)
         out = c.wait_result(sink, 70)
@@ -516,6 +531,7 @@ def estimation_throughput(
         "operator_received": diag.get("received"),
         "operator_bad": diag.get("bad"),
         "queue_high_water": diag.get("queue_high_water"),
+        "operator_dropped": diag.get("dropped"),
         "rss_kib": rss[0],
     }
 
@@ -524,7 +540,7 @@ def _best_pair(
     tmp: Path, sz: Sizes, batch: int, log: Callable[[str], None]
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     raws, ests = [], []
-    ticks = sz.throughput_ticks * (4 if batch > 1 else 1)  # long enough to measure
+    ticks = flood_ticks(sz, batch)
     for i in range(sz.repeats):
         raws.append(raw_receive(tmp / f"raw{batch}-{i}", ticks, batch))
         ests.append(
@@ -540,13 +556,20 @@ def _best_pair(
     return raw, est
 
 
+def flood_ticks(sz: Sizes, batch: int) -> int:
+    """Ticks of every unit in one flood: long enough to measure (batches: 4
+    times the samples), no more than FLOOD_MESSAGES messages in all."""
+    ticks = sz.throughput_ticks * (4 if batch > 1 else 1)
+    return min(ticks, FLOOD_MESSAGES // len(UNITS3) * max(batch, 1))
+
+
 def bench_throughput(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
     """The headline with the drivers' batches of ``sz.batch`` samples (4 ms at
     1 kHz), and the same with one message per sample."""
     raw, est = _best_pair(tmp, sz, sz.batch, log)
     raw1, est1 = _best_pair(tmp, sz, 1, log)
     full = estimation_throughput(
-        tmp / "est-full", sz.throughput_ticks * 4, publish=PUBLISH_ALL, batch=sz.batch
+        tmp / "est-full", flood_ticks(sz, sz.batch), publish=PUBLISH_ALL, batch=sz.batch
     )
     log(f"  estimation publishing everything: {full['samples_s']:,.0f}/s, lost {full['lost']}")
     return {
@@ -606,6 +629,41 @@ class ClosedForm:
         self.p11 = p11 - k1 * v1
         self.p12 = p12 - k1 * v2
         self.p22 = p22 - k2 * v2
+
+
+class ClosedFormAccel:
+    """Eq. 3 (the session's form), Eq. 5 and Eq. 4 of one unit in pure
+    Python, from the unit's axes: the distal unit's share of the step the
+    filter's bench measures on both sides (``bench_filter``)."""
+
+    __slots__ = ("a", "alpha", "atan2", "beta", "g", "lam", "n", "r")
+
+    def __init__(self, s: Session, unit: str) -> None:
+        from operators.joints import unit_axes
+
+        ax, f = unit_axes(s)[unit], s.filter
+        self.a, self.n = ax.v_along, ax.v_normal
+        self.alpha, self.atan2 = ax.alpha, f.accel_form == "atan2"
+        self.g, self.r, self.lam, self.beta = f.gravity_m_s2, f.r_accel, f.lambda_, f.beta
+
+    def __call__(self, f: Sequence[float]) -> tuple[float, float]:
+        a, n, g = self.a, self.n, self.g
+        fx, fy, fz = f[0], f[1], f[2]
+        f_along = a[0] * fx + a[1] * fy + a[2] * fz
+        f_normal = n[0] * fx + n[1] * fy + n[2] * fz
+        if self.atan2:
+            phi = math.atan2(f_normal, f_along)
+        else:
+            ac = math.acos(min(max(f_along / g, -1.0), 1.0))
+            ac = -ac if f_normal < 0.0 else ac
+            phi = self.alpha * ac + (1.0 - self.alpha) * math.asin(
+                min(max(f_normal / g, -1.0), 1.0)
+            )
+        ri = (g - math.sqrt(fx * fx + fy * fy + fz * fz)) / g  # Eq. 5
+        r = self.r + self.lam * (math.exp(min(self.beta * abs(ri), 60.0)) - 1.0) / math.exp(
+            self.beta
+        )
+        return phi, r
 
 
 def _filter_inputs(n: int) -> list[tuple[int, float, float, float, Any]]:
@@ -687,10 +745,13 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
             float(np.max(np.abs(kf.x[:, 0] - np.array(x_cf)))),
             float(np.max(np.abs(kf.P - P_cf))),
         )
-    tol = 1e-9
-    verified = max_dx < tol and max_dp < tol and max_dkf < tol
-
     seg = segment_angles(s)["shank_right"]
+    acf = ClosedFormAccel(s, "shank_right")
+    max_da = 0.0
+    for *_, (_, _, acc) in data[1 : n_check + 1]:
+        max_da = max(max_da, *(abs(a - b) for a, b in zip(seg(acc), acf(acc), strict=True)))
+    tol = 1e-9
+    verified = max_dx < tol and max_dp < tol and max_dkf < tol and max_da < tol
     rest = data[1 : n + 1]
 
     def run_jointflow() -> float:
@@ -704,6 +765,20 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
         return (time.perf_counter() - t0) / n
 
     def run_closed() -> float:
+        """The same work as ``run_jointflow``: the distal unit's Eq. 3-5, then
+        the predict + update."""
+        cf = ClosedForm(p0, q)
+        step, accel = cf.step, acf
+        prev = data[0][0]
+        t0 = time.perf_counter()
+        for t_ns, w, _, _, (phi_p, r_p, acc) in rest:
+            phi, r = accel(acc)
+            step((t_ns - prev) * 1e-9, w, phi_p - phi, r_p + r)
+            prev = t_ns
+        return (time.perf_counter() - t0) / n
+
+    def run_closed_filter_only() -> float:
+        """The predict + update alone, Eq. 3-5 given (the fifth round's limit)."""
         cf = ClosedForm(p0, q)
         step = cf.step
         prev = data[0][0]
@@ -735,9 +810,10 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
 
     reps = max(3, sz.repeats + 1)
     # interleaved, best of each: load from other processes hits both alike
-    pairs = [(run_jointflow(), run_closed()) for _ in range(reps)]
-    t_jf = min(p[0] for p in pairs)
-    t_cf = min(p[1] for p in pairs)
+    runs = [(run_jointflow(), run_closed(), run_closed_filter_only()) for _ in range(reps)]
+    t_jf = min(p[0] for p in runs)
+    t_cf = min(p[1] for p in runs)
+    t_cf_only = min(p[2] for p in runs)
     t_fp = min(run_filterpy() for _ in range(max(1, sz.repeats)))
     # the whole estimation core per joint-sample (the supervisor, modes, the
     # proximal unit's hold and the swap check's ring on top of the filter step),
@@ -750,8 +826,9 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
         t_cf2 = min(t_cf2, run_closed())
         t_core = min(t_core, estimation_core_step(ticks))
     log(
-        f"  jointflow {t_jf * 1e6:.2f} µs   closed form {t_cf * 1e6:.2f} µs   "
-        f"filterpy {t_fp * 1e6:.1f} µs   (lockstep max |Δ| {max(max_dx, max_dp, max_dkf):.1e})"
+        f"  [filter] method {s.filter.method!r}: jointflow {t_jf * 1e6:.2f} µs   closed form "
+        f"{t_cf * 1e6:.2f} µs (Eq. 3-5 + 6; {t_cf_only * 1e6:.2f} µs Eq. 6 alone)   filterpy "
+        f"{t_fp * 1e6:.1f} µs   (lockstep max |Δ| {max(max_dx, max_dp, max_dkf, max_da):.1e})"
     )
     log(
         f"  whole estimation core per joint-sample {t_bare * 1e6:.2f} µs "
@@ -759,15 +836,18 @@ def bench_filter(sz: Sizes, log: Callable[[str], None]) -> dict[str, Any]:
         f"{t_core * 1e6:.2f} µs)"
     )
     return {
+        "filter_method": s.filter.method,
         "jointflow_step_us": t_jf * 1e6,
         "closed_form_step_us": t_cf * 1e6,
+        "closed_form_filter_only_step_us": t_cf_only * 1e6,
+        "filter_step_ratio_closed_form_filter_only": t_jf / t_cf_only,
         "filterpy_step_us": t_fp * 1e6,
         "estimation_core_per_joint_sample_us": t_core * 1e6,
         "estimation_core_nothing_built_us": t_bare * 1e6,
         "estimation_core_closed_form_us": t_cf2 * 1e6,
         "estimation_core_ratio_closed_form": t_bare / t_cf2,
         "lockstep_steps": n_check,
-        "lockstep_max_abs_diff": max(max_dx, max_dp, max_dkf),
+        "lockstep_max_abs_diff": max(max_dx, max_dp, max_dkf, max_da),
         "lockstep_verified": verified,
         "filter_step_ratio_closed_form": t_jf / t_cf,
         "filter_speedup_vs_filterpy": t_fp / t_jf,
@@ -1031,11 +1111,15 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
 
 
 def run(sz: Sizes, log: Callable[[str], None], only: Sequence[str] = ()) -> dict[str, Any]:
+    # the sessions take the default [filter] method: the one measured
+    method = session3().filter.method
     report: dict[str, Any] = {
+        "filter_method": method,
         "sizes": msgspec.to_builtins(sz.__dict__),
         "cpus": os.cpu_count(),
         "loadavg_before": os.getloadavg(),
     }
+    log(f"[filter] method = {method!r} (the default), load average {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory(prefix="jointflow-bench-") as d:
         tmp = Path(d)
         steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [
@@ -1133,7 +1217,11 @@ def main(args: argparse.Namespace) -> int:
     report["seconds"] = round(time.monotonic() - t0, 1)
     print()
     print(table(report))
-    print(f"\n(one run, {report['seconds']} s, {os.cpu_count()} CPUs)")
+    print(
+        f"\n(one run, {report['seconds']} s, {os.cpu_count()} CPUs, [filter] method "
+        f"{report['filter_method']!r}, load average {report['loadavg_before'][0]:.1f} before, "
+        f"{report['loadavg_after'][0]:.1f} after)"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2, default=str) + "\n")
     return 0
