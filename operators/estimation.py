@@ -105,6 +105,8 @@ _NO_UNIT = np.zeros(3)
 _HINGE_COEF = (0.0, 1.0, 0.0)
 #: acc and gyr of a unit whose inputs are given (not read: method.unit_inputs)
 _GIVEN = np.zeros((1, 3))
+#: the runs of a message stepped in one mode throughout, from its first row, per mode
+_RUN0 = tuple([(0, mode)] for mode in range(4))
 
 
 class _Joint:
@@ -193,7 +195,7 @@ class _Unit:
     and the swap check's ring of (t, ∫ω dt)), its joints."""
 
     __slots__ = (
-        "axes_fits", "axes_from", "bank", "hinges", "ix", "joints", "one", "settled",
+        "axes_fits", "axes_from", "bank", "eq35", "hinges", "ix", "joints", "one", "settled",
         "source", "swap", "t_last",
     )  # fmt: skip
 
@@ -215,7 +217,10 @@ class _Unit:
         self.settled = False
         self.swap = swap_check  # the swap check's ring kept
         ui = bank.ui[ix]
-        if isinstance(source, SegmentAngle):  # the paper's Eq. 3-5, in the bank
+        #: its inputs are the paper's Eq. 3-5, computed in the bank
+        self.eq35 = isinstance(source, SegmentAngle)
+        if self.eq35:
+            assert isinstance(source, SegmentAngle)
             bank.uf[ix, m.UF_UP : m.UF_UP + m.NUP] = source.params
             ui[m.UI_EQ35] = 1
         ui[m.UI_RING] = int(swap_check)
@@ -574,8 +579,9 @@ class EstimationCore(Core):
         ts = u.one
         ts[0] = t
         out: list[Output] = []
+        rows = self._bank.out
         for j in self._imu(u, ts, [t], (msg.acc_m_s2,), (msg.gyr_rad_s,)):
-            self._sample_messages(j, t, j.rows[0].tolist(), out)
+            self._sample_messages(j, t, rows[j.ix, 0].tolist(), out)
         return out
 
     def _sample_messages(self, j: _Joint, t: int, row: list[float], out: list[Output]) -> None:
@@ -640,7 +646,7 @@ class EstimationCore(Core):
         n = len(times)
         if n > bank.rows:
             bank.resize(rows=max(n, 2 * bank.rows))
-        axes_known = self._unit_axes(u)
+        axes_known = True if u.axes_from is None else self._unit_axes(u)
         stepped = u.joints if u.settled else self._stepped(u, ts, acc, gyr, n)
         t_first, t_last = times[0], times[n - 1]
         if t_first > self.now_ns:
@@ -650,35 +656,37 @@ class EstimationCore(Core):
         one_run = t_last <= self._switch_ns  # one mode throughout (always for a batch of one)
         if one_run:
             for j in stepped:
-                self._prepare(j, times, 0, n)
-        eq35 = u.source if type(u.source) is SegmentAngle else None
-        if one_run and n == 1 and eq35 is not None and u.settled:
+                if j.filt.ready:  # the common case, in short
+                    j.ready_from = 0
+                    j.runs[:] = _RUN0[j.mode]
+                else:
+                    self._prepare(j, times, 0, n)
+        if one_run and type(acc) is tuple and u.eq35 and u.settled:  # an ImuSample
             f, w = acc[0], gyr[0]
             status = m.unit_sample(bank.F, bank.Z, u.ix, t_first, f[0], f[1], f[2], w[0], w[1],
                                    w[2])  # fmt: skip
-            self._resume(u.ix, ts, times, 0, 1, status)
+            if status != m.DONE:
+                self._resume(u.ix, ts, times, 0, 1, status)
+            return stepped
+        self._inputs(u, ts, acc, gyr, n, not u.eq35, axes_known)
+        calls = [u.ix] if u.settled else sorted({j.unit_ix for j in stepped})
+        if one_run:
+            for ix in calls:
+                self._resume(ix, ts, times, 0, n, m.unit_joints(bank.F, bank.Z, ix, ts, 0, n, 0, 0))
         else:
-            self._inputs(u, ts, acc, gyr, n, eq35 is None, axes_known)
-            calls = sorted({j.unit_ix for j in stepped})
-            if one_run:
+            i = 0
+            while i < n:  # the camera's timeout passes within: up to it, then the rest
+                self.now_ns = max(self.now_ns, times[i])
+                if self.now_ns > self._switch_ns:
+                    self._refresh_modes()
+                k = max(i + 1, bisect.bisect_right(times, self._switch_ns))
+                self.now_ns = max(self.now_ns, times[k - 1])
+                for j in stepped:
+                    self._prepare(j, times, i, n)
                 for ix in calls:
-                    self._resume(
-                        ix, ts, times, 0, n, m.unit_joints(bank.F, bank.Z, ix, ts, 0, n, 0, 0)
-                    )
-            else:
-                i = 0
-                while i < n:  # the camera's timeout passes within: up to it, then the rest
-                    self.now_ns = max(self.now_ns, times[i])
-                    if self.now_ns > self._switch_ns:
-                        self._refresh_modes()
-                    k = max(i + 1, bisect.bisect_right(times, self._switch_ns))
-                    self.now_ns = max(self.now_ns, times[k - 1])
-                    for j in stepped:
-                        self._prepare(j, times, i, n)
-                    for ix in calls:
-                        status = m.unit_joints(bank.F, bank.Z, ix, ts, i, k, 0, i)
-                        self._resume(ix, ts, times, i, k, status)
-                    i = k
+                    status = m.unit_joints(bank.F, bank.Z, ix, ts, i, k, 0, i)
+                    self._resume(ix, ts, times, i, k, status)
+                i = k
         self.now_ns = max(self.now_ns, t_last)
         out = bank.out
         for j in stepped:

@@ -141,7 +141,7 @@ class JointFilter:
     the estimation's): x and c of method.py (``vec``, ``ints``), the history
     (``h_i``, ``h_f``) and the per-mode parameters ``q``."""
 
-    __slots__ = ("bank", "j")
+    __slots__ = ("bank", "j", "ready")
 
     def __init__(
         self,
@@ -165,6 +165,8 @@ class JointFilter:
         q[HELD] = (q_theta, 0.0, 0.0, 1.0, 1.0, gate_nis)
         self.bank.ji[j, m.JI_HISTORY_NS] = int(history_ns)
         self.bank.c[j, m.MODE] = INERTIAL
+        #: initialised (c[READY], kept here too: the estimation asks it per sample)
+        self.ready = False
 
     # --- the arrays (views of the bank's: valid until it grows) ----------------
 
@@ -191,11 +193,6 @@ class JointFilter:
     @property
     def history_ns(self) -> int:
         return int(self.bank.ji[self.j, m.JI_HISTORY_NS])
-
-    @property
-    def ready(self) -> bool:
-        """Initialised."""
-        return bool(self.bank.c[self.j, m.READY])
 
     def grow(self, n_more: int = 1) -> None:
         """Room in the history for ``n_more`` entries more than it holds (the
@@ -282,6 +279,7 @@ class JointFilter:
         for k, v in zip(_STATE_SLOTS, s[2:], strict=False):
             x[k] = float(v)
         self.ints[m.READY] = 1
+        self.ready = True
 
     @property
     def x(self) -> tuple[float, float, float]:
@@ -328,6 +326,7 @@ class JointFilter:
         bk = self.bank
         m.bank_initialise(bk.F, bk.Z, self.j, t_ns, theta, p_theta, b, p_b, e, p_e,
                           math.nan if w is None else w)  # fmt: skip
+        self.ready = True
 
     # --- the step ------------------------------------------------------------
 
@@ -383,6 +382,7 @@ class JointFilter:
     def restore(self, d: dict[str, Any]) -> None:
         self.vec[:] = d["x"]
         self.ints[:] = d["c"]
+        self.ready = bool(self.ints[m.READY])
         n = len(d["h_i"])
         self.ints[m.N_HIST] = 0
         self.grow(n)
