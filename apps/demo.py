@@ -29,15 +29,16 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from operator import itemgetter
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import msgspec
 
 from drivers.imu import ImuDriver, ImuParams
-from drivers.sim import TASKS, Simulation, simulate
+from drivers.sim import TASKS, Options, SessionPlan, plan, windows
 from drivers.sim.device import Chunk, PtyDevice, render
 from operators.estimation import EstimationCore
 from operators.recorder import Recorder, config_metadata, format_recording, lost, not_sent
@@ -60,37 +61,59 @@ from pipeline.messages import (
 )
 
 CAMERA_OPERATOR = "camera"
+#: the simulated session is evaluated this many seconds at a time, as it plays
+WINDOW_S = 2.0
+T = TypeVar("T")
 
 
 class Scheduled(Core):
-    """A source that publishes prepared messages at their due wall-clock times.
+    """A source that publishes messages ``(due_ns, key, msg)`` at their due
+    wall-clock times.
 
     The simulated camera and the simulated truth are such sources: what the
-    simulator produced, played in real time, ``offset_ns`` late (the demo's
-    set-up took longer than the lead it had: every time, due and ``t_ns``,
-    moves by it, so that nothing comes in a burst).
+    simulator evaluates, window by window as the session plays (``items`` in
+    due order, on ``keys``), played in real time, ``offset_ns`` late (the
+    demo's set-up took longer than the lead it had: every time, due and
+    ``t_ns``, moves by it, so that nothing comes in a burst). Without
+    ``keys``, ``items`` is everything at once, in any order.
     """
 
     def __init__(
-        self, name: str, items: Sequence[tuple[int, str, Message]], *, offset_ns: int = 0
+        self,
+        name: str,
+        items: Iterable[tuple[int, str, Message]],
+        *,
+        keys: Sequence[str] | None = None,
+        offset_ns: int = 0,
     ) -> None:
         super().__init__(name)
-        self.items = sorted(items, key=lambda item: item[0])
+        if keys is None:
+            items = sorted(items, key=itemgetter(0))
+            keys = sorted({key for _, key, _ in items})
+        self.keys = list(keys)
+        self.items = iter(items)
+        self.next: tuple[int, str, Message] | None = None  # due, not yet published
         self.sent = 0
         self.offset_ns = offset_ns
 
     def outputs(self) -> Sequence[str]:
-        return sorted({key for _, key, _ in self.items})
+        return self.keys
 
     def run(self, io: SourceIO) -> None:
         offset = self.offset_ns
-        for due_ns, key, msg in self.items[self.sent :]:
+        while True:
+            if self.next is None:
+                self.next = next(self.items, None)
+                if self.next is None:
+                    return
+            due_ns, key, msg = self.next
             delay = (due_ns + offset - time.time_ns()) * 1e-9
             if delay > 0 and io.stop.wait(delay):
                 return
             if io.stopped:
                 return
             io.publish(key, msg if not offset else _later(msg, offset))
+            self.next = None
             self.sent += 1
 
 
@@ -249,7 +272,7 @@ def run(
         )
     lead_ns = 500_000_000  # time to open ports and sessions before the first sample
     t0_ns = time.time_ns() + lead_ns
-    sim = simulate(task, seed, duration_s, camera_until_s=camera_until_s, start_ns=t0_ns)  # type: ignore[arg-type]
+    sim = plan(task, seed, duration_s, Options(camera_until_s=camera_until_s, start_ns=t0_ns))  # type: ignore[arg-type]
     sess = msgspec.structs.replace(
         sim.session,
         supervisor=msgspec.structs.replace(sim.session.supervisor, camera_operator=CAMERA_OPERATOR),
@@ -257,7 +280,7 @@ def run(
     (out / "session.toml").write_text(session_file.dumps(sess))
     site, subject = sess.site, sess.subject
 
-    devices = {unit: PtyDevice() for unit in sim.imu}
+    devices = {unit: PtyDevice() for unit in sess.units}
     node = Node(bus)
     recording = out / "session.mcap"
     recorder = Recorder(
@@ -289,27 +312,33 @@ def run(
         node.add(
             ImuDriver(f"imu-{unit}", params, site=site, subject=subject), site=site, subject=subject
         )
-    # The simulation of a long session takes longer than the lead: rather than
-    # send what is overdue in a burst (a 1200 s demo's first seconds: its
-    # summary said 42.9° where every window after was under 1°), everything
-    # plays, and is stamped, that much later.
+    # A set-up that takes longer than the lead: rather than send what is
+    # overdue in a burst (a 1200 s demo's first seconds: its summary said 42.9°
+    # where every window after was under 1°), everything plays, and is
+    # stamped, that much later.
     offset_ns = max(0, time.time_ns() + lead_ns - t0_ns)
+    skeleton = keys.skeleton(site, subject, sim.camera_name)
     camera = node.add(
         Scheduled(
             CAMERA_OPERATOR,
-            [
-                (arrival, keys.skeleton(site, subject, frame.camera), frame)
-                for arrival, frame in sim.camera
-            ],
+            _ahead(
+                [(arrival, skeleton, frame) for arrival, frame in sim.camera_window(t0, t1)]
+                for t0, t1 in windows(duration_s, WINDOW_S)
+            ),
+            keys=[skeleton],
             offset_ns=offset_ns,
         ),
         site=site,
         subject=subject,
     )
-    truth = [
-        (m.t_ns, keys.truth(site, subject, joint), m) for joint, ms in sim.truth.items() for m in ms
-    ]
-    node.add(Scheduled("truth", truth, offset_ns=offset_ns), site=site, subject=subject)
+    truth_keys = {joint: keys.truth(site, subject, joint) for joint in sess.joints}
+    node.add(
+        Scheduled(
+            "truth", _truth(sim, truth_keys), keys=list(truth_keys.values()), offset_ns=offset_ns
+        ),
+        site=site,
+        subject=subject,
+    )
     node.start()
 
     writer = threading.Thread(
@@ -343,8 +372,31 @@ def run(
     return summarise(recording, sim, camera_gone_ns, offset_ns=offset_ns)
 
 
+def _ahead(windows: Iterator[list[T]]) -> Iterator[T]:
+    """The items of every window in turn, the next window evaluated (in a
+    thread) while this one plays: evaluating a window of a session does not
+    hold up its messages (it held up a 10 s window's first samples 30-60 ms)."""
+    with ThreadPoolExecutor(1) as pool:
+        upcoming = pool.submit(next, windows, None)
+        while (items := upcoming.result()) is not None:
+            upcoming = pool.submit(next, windows, None)
+            yield from items
+
+
+def _truth(sim: SessionPlan, truth_keys: dict[str, str]) -> Iterator[tuple[int, str, JointAngle]]:
+    """Every joint's truth, in time order."""
+
+    def window(t0: float, t1: float) -> list[tuple[int, str, JointAngle]]:
+        due = [
+            (a.t_ns, key, a) for j, key in truth_keys.items() for a in sim.truth_window(j, t0, t1)
+        ]
+        return sorted(due, key=itemgetter(0))
+
+    return _ahead(window(t0, t1) for t0, t1 in windows(sim.duration_s, WINDOW_S))
+
+
 def _write_devices(
-    sim: Simulation,
+    sim: SessionPlan,
     devices: dict[str, PtyDevice],
     fmt: str,
     seed: int,
@@ -352,16 +404,18 @@ def _write_devices(
     stop: threading.Event,
 ) -> None:
     """All units' frames, merged in time order, each written at its sample
-    time (``offset_ns`` later), rendered as they are due rather than all
-    first (the render of a long session took seconds: the start-up burst)."""
+    time (``offset_ns`` later), evaluated and rendered window by window as
+    they are due rather than all first (the render of a long session took
+    seconds: the start-up burst; its simulation, memory)."""
 
-    def stream(
-        n: int, unit: str, samples: list[ImuSample]
-    ) -> Iterator[tuple[int, int, str, Chunk]]:
-        for c in render(samples, fmt=fmt, unit_number=n, seed=seed + n):  # type: ignore[arg-type]
+    def samples(unit: str) -> Iterator[ImuSample]:
+        return _ahead(sim.imu_window(unit, t0, t1) for t0, t1 in windows(sim.duration_s, WINDOW_S))
+
+    def stream(n: int, unit: str) -> Iterator[tuple[int, int, str, Chunk]]:
+        for c in render(samples(unit), fmt=fmt, unit_number=n, seed=seed + n):  # type: ignore[arg-type]
             yield c.t_ns, n, unit, c
 
-    streams = [stream(n, unit, samples) for n, (unit, samples) in enumerate(sim.imu.items())]
+    streams = [stream(n, unit) for n, unit in enumerate(devices)]
     for t_ns, _, unit, chunk in heapq.merge(*streams, key=itemgetter(0, 1)):
         delay = (t_ns + offset_ns - time.time_ns()) * 1e-9
         if delay > 0 and stop.wait(delay):
@@ -426,7 +480,7 @@ def status_text(
 
 
 def summarise(
-    recording: Path, sim: Simulation, camera_gone_ns: int, *, offset_ns: int = 0
+    recording: Path, sim: SessionPlan, camera_gone_ns: int, *, offset_ns: int = 0
 ) -> dict[str, Any]:
     """Fused RMSE against the simulator's exact truth, with and without the
     camera; the session played ``offset_ns`` after the simulation's times."""

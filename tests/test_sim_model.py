@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from drivers.sim import PLANAR_TASKS, simulate
+import drivers.sim.model as model
+from drivers.sim import PLANAR_TASKS, Displacement, Options, Plan, plan, simulate, windows
 from pipeline.session import dumps, loads
 
 
@@ -109,3 +111,74 @@ def test_bench_recording_in_batches_holds_the_same_samples(tmp_path: Path) -> No
     topics = {c.topic for c in read_info(d / "batch.mcap").channels.values()}
     kinds = {(keys.parse(t).kind, keys.parse(t).batch) for t in topics}
     assert kinds == {("imu", True), ("truth", True), ("skeleton", False)}
+
+
+def test_windows_of_any_size_are_the_whole_session_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 21, item 7: a plan evaluates any window of a session alone. Its
+    generator states kept every 97 draws here (so that windows start and end
+    inside the runs of draws, and carry random walks across them), windows
+    of odd sizes in sequence are the whole session drawn in one go (no state
+    kept inside a run: as the simulator drew it before plans), bit for bit:
+    the same draws from the same states, the same elementwise arithmetic,
+    running sums added in the same order."""
+    options = Options(camera_until_s=30.0, displace=Displacement("thigh_right", at_fraction=0.5))
+    monkeypatch.setattr(model, "EVERY", 10**9)
+    whole = simulate("sit_to_stand", 4, 20.0, **vars(options))
+    monkeypatch.setattr(model, "EVERY", 97)
+    session = plan("sit_to_stand", 4, 20.0, options)
+    for step in (6.7, 0.93):
+        spans = list(windows(session.duration_s, step))
+        imu = {u: [s for a, b in spans for s in session.imu_window(u, a, b)] for u in whole.imu}
+        assert imu == whole.imu
+        assert [f for a, b in spans for f in session.camera_window(a, b)] == whole.camera
+        truth = {
+            j: [x for a, b in spans for x in session.truth_window(j, a, b)] for j in whole.truth
+        }
+        assert truth == whole.truth
+    alone = session.imu_window("shank_right", 12.05, 12.4)
+    t0, t1 = whole.start_ns + 12_050_000_000, whole.start_ns + 12_400_000_000
+    assert alone and alone == [s for s in whole.imu["shank_right"] if t0 <= s.t_ns < t1]
+    assert isinstance(session, Plan)
+    again = session.whole()
+    assert (again.imu, again.camera, again.truth) == (whole.imu, whole.camera, whole.truth)
+
+
+def test_a_window_of_a_long_session_costs_what_it_costs_in_a_short_one() -> None:
+    """Issue 21, item 7: the simulator built every sample of every unit and
+    frame of the session ahead (the demo: 661 MiB at start-up for 1200 s, 206
+    MiB for 60 s). A plan keeps what must be fixed up front and evaluates a
+    window on demand: planning 1200 s and evaluating 10 s of it takes about
+    the memory of doing so for 150 s (here 1.8 and 1.4 MB; before, 1200 s
+    held hundreds of MB)."""
+
+    def peak(duration_s: float) -> int:
+        tracemalloc.start()
+        try:
+            session = plan("squat", 1, duration_s, Options(camera_until_s=duration_s / 2))
+            t0 = duration_s / 2 - 5.0
+            got = (
+                session.imu_window("thigh_right", t0, t0 + 10.0),
+                session.camera_window(t0, t0 + 10.0),
+                session.truth_window("knee_right", t0, t0 + 10.0),
+            )
+            assert all(got)
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    peak(20.0)  # what a first plan allocates once (caches), apart
+    short, long = peak(150.0), peak(1200.0)
+    assert long < short + 1_000_000 and long < 8_000_000, (short, long)
+
+
+def test_a_walking_session_in_windows_is_the_whole_session() -> None:
+    """Walking is evaluated ahead (a Simulation); its windows are slices of it."""
+    sim = simulate("walk", 2, 6.0)
+    spans = list(windows(sim.duration_s, 2.3))
+    for unit, samples in sim.imu.items():
+        assert [s for a, b in spans for s in sim.imu_window(unit, a, b)] == samples
+    assert [f for a, b in spans for f in sim.camera_window(a, b)] == sim.camera
+    for joint, series in sim.truth.items():
+        assert [x for a, b in spans for x in sim.truth_window(joint, a, b)] == series

@@ -19,6 +19,17 @@ Usage::
                                      # truth/{joint}/batch (batch_ms 0: per-sample keys)
     sim.net_offset_rad, sim.units    # what the error model drew (for tests)
 
+    session = plan("squat", 1, 1200.0, Options(camera_until_s=600.0))
+    for t0, t1 in windows(session.duration_s, 10.0):
+        session.imu_window("shank_right", t0, t1)   # what ``sim.imu`` holds in [t0, t1)
+        session.camera_window(t0, t1)               # frames captured in [t0, t1)
+        session.truth_window("knee_right", t0, t1)
+
+``simulate`` evaluates every message of the session at once; ``plan`` draws
+what must be fixed up front (the motion, the subject, every random draw's
+generator state every EVERY draws) and evaluates any window on demand, the
+same samples bit for bit: a long session's memory is its window's.
+
 Tasks: ``sit_to_stand`` and ``squat`` (units thigh_right, shank_right,
 foot_right; joints knee_right, ankle_right) and ``shoulder_abduction`` (unit
 upper_arm_right; joint shoulder_abduction_right), planar (PLANAR_TASKS); and
@@ -32,6 +43,8 @@ the supervisor's situations. Everything is deterministic in ``seed``.
 
 from __future__ import annotations
 
+from typing import Any
+
 from drivers.sim.model import (
     PLANAR_TASKS,
     TASKS,
@@ -39,59 +52,52 @@ from drivers.sim.model import (
     Displacement,
     GrossError,
     ImuErrors,
+    Options,
+    Plan,
+    SessionPlan,
     SimMessage,
     Simulation,
     Task,
     UnitTruth,
     default_session,
-    simulate_planar,
+    windows,
 )
 from drivers.sim.walk import simulate_walk
 
 
-def simulate(
-    task: Task,
-    seed: int,
-    duration_s: float = 120.0,
-    *,
-    camera_until_s: float | None = None,
-    displace: Displacement | None = None,
-    imu_errors: ImuErrors | None = None,
-    camera_errors: CameraErrors | None = None,
-    start_ns: int = 1_700_000_000_000_000_000,
-    site: str = "sim",
-    subject: str = "s01",
-    camera_name: str = "kinect0",
-) -> Simulation:
-    """Simulate one session of ``task`` (see the module docstring)."""
+def plan(
+    task: Task, seed: int, duration_s: float = 120.0, options: Options | None = None
+) -> SessionPlan:
+    """One session of ``task`` drawn ahead, its messages in any time window:
+    planar tasks evaluated on demand (memory grows with the window, not the
+    session), walking all evaluated ahead (drivers/sim/walk.py)."""
+    options = options or Options()
     if task != "walk":
-        return simulate_planar(
-            task,
-            seed,
-            duration_s,
-            camera_until_s=camera_until_s,
-            displace=displace,
-            imu_errors=imu_errors,
-            camera_errors=camera_errors,
-            start_ns=start_ns,
-            site=site,
-            subject=subject,
-            camera_name=camera_name,
-        )
+        return Plan(task, seed, duration_s, options)
     if duration_s <= 0:
         raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
     return simulate_walk(
         seed,
         duration_s,
-        camera_until_s=camera_until_s,
-        displace=displace,
-        imu_errors=imu_errors or ImuErrors(),
-        camera_errors=camera_errors or CameraErrors(),
-        start_ns=start_ns,
-        site=site,
-        subject=subject,
-        camera_name=camera_name,
+        camera_until_s=options.camera_until_s,
+        displace=options.displace,
+        imu_errors=options.imu_errors,
+        camera_errors=options.camera_errors,
+        start_ns=options.start_ns,
+        site=options.site,
+        subject=options.subject,
+        camera_name=options.camera_name,
     )
+
+
+def simulate(task: Task, seed: int, duration_s: float = 120.0, **options: Any) -> Simulation:
+    """Simulate one session of ``task``, every message evaluated (see the
+    module docstring); ``options``: the fields of ``Options``."""
+    session = plan(task, seed, duration_s, Options(**options))
+    if isinstance(session, Simulation):  # walking: evaluated ahead
+        return session
+    assert isinstance(session, Plan)
+    return session.whole()
 
 
 __all__ = [
@@ -101,10 +107,15 @@ __all__ = [
     "Displacement",
     "GrossError",
     "ImuErrors",
+    "Options",
+    "Plan",
+    "SessionPlan",
     "SimMessage",
     "Simulation",
     "Task",
     "UnitTruth",
     "default_session",
+    "plan",
     "simulate",
+    "windows",
 ]

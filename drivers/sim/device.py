@@ -37,6 +37,8 @@ from drivers.frames import INT16_MAX, INT16_MIN, encode_frame, format_csv_line
 from pipeline.messages import ImuSample
 
 Format = Literal["binary", "csv"]
+#: the simulated motion is evaluated this many seconds at a time
+WINDOW_S = 10.0
 
 
 class PtyDevice:
@@ -273,18 +275,43 @@ def swinging_leg(
         k += 1
 
 
-def simulated_unit(task: str, unit: str, seed: int, duration_s: float) -> list[ImuSample]:
-    """The IMU samples of one unit from the motion simulator (drivers/sim)."""
-    from drivers.sim import TASKS, simulate
+def simulated_unit(
+    task: str, unit: str, seed: int, duration_s: float, *, loop: bool = False
+) -> Iterator[ImuSample]:
+    """The IMU samples of one unit from the motion simulator (drivers/sim),
+    evaluated a window at a time as they are taken; ``loop``: the motion again
+    and again, each pass one span later."""
+    from drivers.sim import TASKS, plan, windows
     from pipeline.cli import UserError
 
     chosen = next((t for t in TASKS if t == task), None)
     if chosen is None:
         raise UserError(f"--task {task!r}: one of {', '.join(TASKS)}")
-    sim = simulate(chosen, seed, duration_s)
-    if unit not in sim.imu:
-        raise UserError(f"task {task!r} has no unit {unit!r} (units: {', '.join(sim.imu)})")
-    return sim.imu[unit]
+    session = plan(chosen, seed, duration_s)
+    if unit not in session.session.units:
+        units = ", ".join(session.session.units)
+        raise UserError(f"task {task!r} has no unit {unit!r} (units: {units})")
+    first = session.imu_window(unit, 0.0, 1.0)[:2]
+    last = session.imu_window(unit, max(0.0, duration_s - 1.0), math.inf)[-1]
+    span = last.t_ns - first[0].t_ns + (first[-1].t_ns - first[0].t_ns)
+
+    def passes() -> Iterator[ImuSample]:
+        n = 0
+        while True:
+            for t0, t1 in windows(duration_s, WINDOW_S):
+                for s in session.imu_window(unit, t0, t1):
+                    yield ImuSample(
+                        t_ns=s.t_ns + n * span,
+                        seq=(s.seq + n * (last.seq + 1)) % 65536,
+                        unit=s.unit,
+                        acc_m_s2=s.acc_m_s2,
+                        gyr_rad_s=s.gyr_rad_s,
+                    )
+            n += 1
+            if not loop:
+                return
+
+    return passes()
 
 
 # -- command line ------------------------------------------------------------------
@@ -323,28 +350,11 @@ def main(args: argparse.Namespace) -> int:
     if not 0 <= args.t0_us < 1 << 32:
         raise UserError(f"--t0-us {args.t0_us}: must be in 0..2^32-1")
     cal = Calibration.load(args.calibration, fmt=args.format) if args.calibration else None
-
-    def samples() -> Iterator[ImuSample]:
-        if args.task is None:
-            yield from swinging_leg(
-                unit=args.unit, rate_hz=args.rate, duration_s=args.duration, seed=args.seed
-            )
-            return
-        motion = simulated_unit(args.task, args.unit, args.seed, args.duration or 60.0)
-        span = motion[-1].t_ns - motion[0].t_ns + (motion[1].t_ns - motion[0].t_ns)
-        n = 0
-        while True:
-            for s in motion:
-                yield ImuSample(
-                    t_ns=s.t_ns + n * span,
-                    seq=(s.seq + n * len(motion)) % 65536,
-                    unit=s.unit,
-                    acc_m_s2=s.acc_m_s2,
-                    gyr_rad_s=s.gyr_rad_s,
-                )
-            n += 1
-            if not args.loop:
-                return
+    samples = (
+        swinging_leg(unit=args.unit, rate_hz=args.rate, duration_s=args.duration, seed=args.seed)
+        if args.task is None
+        else simulated_unit(args.task, args.unit, args.seed, args.duration or 60.0, loop=args.loop)
+    )
 
     device = PtyDevice(args.link)
     stop = threading.Event()
@@ -364,7 +374,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"(-> {device.device})", file=sys.stderr, flush=True)
     try:
         chunks = render(
-            samples(),
+            samples,
             fmt=args.format,
             calibration=cal,
             unit_number=args.unit_number,

@@ -8,6 +8,13 @@ rate; a low-cost MEMS error model corrupts them; a Kinect-like camera sees the
 skeleton at 30 Hz, late, noisy, with dropped frames and gross errors. Every
 random number comes from one ``numpy.random.Generator`` seeded by ``seed``.
 
+A planar session is a Plan: what is fixed up front (the motion's key poses,
+the subject, each unit's rate, mounting, scale errors and initial bias, the
+camera's pose and gross errors) and, for every run of draws (sample
+intervals, bias random walks, noise, drops, latencies), the generator's state
+every EVERY draws with the running sums there; any time window is evaluated
+on demand from them, the same samples bit for bit as the whole session.
+
 World frame: X anterior, Y up, Z to the subject's right (metres). A segment's
 inclination φ (docs/contract.md §1) is the angle of its distal direction
 d = (sin φ, −cos φ) from the downward vertical in its plane of motion.
@@ -15,10 +22,12 @@ d = (sin φ, −cos φ) from the downward vertical in its plane of motion.
 
 from __future__ import annotations
 
+import bisect
 import math
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Literal, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,6 +63,7 @@ Arr = NDArray[np.float64]
 SimMessage = ImuSample | ImuBatch | SkeletonFrame | JointAngle | JointAngleBatch
 #: a camera's pose: world (x, y, z) -> camera coordinates (Kinect: y up, z away)
 ToCamera = Callable[[float, float, float], tuple[float, float, float]]
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -132,6 +142,20 @@ class UnitTruth:
     lever_arm_m: tuple[float, float, float] | None = None
 
 
+@dataclass(frozen=True)
+class Options:
+    """What a simulated session is, besides its task, seed and length."""
+
+    camera_until_s: float | None = None
+    displace: Displacement | None = None
+    imu_errors: ImuErrors = field(default_factory=ImuErrors)
+    camera_errors: CameraErrors = field(default_factory=CameraErrors)
+    start_ns: int = 1_700_000_000_000_000_000
+    site: str = "sim"
+    subject: str = "s01"
+    camera_name: str = "kinect0"
+
+
 @dataclass
 class Simulation:
     """One simulated session (see drivers/sim/__init__.py)."""
@@ -160,6 +184,18 @@ class Simulation:
             return self.body.joint_angle(joint, np.atleast_1d(t)).reshape(t.shape)
         j = self.session.joints[joint]
         return _joint_angle(j, self.session, self._traj, t)
+
+    def imu_window(self, unit: str, t0_s: float, t1_s: float) -> list[ImuSample]:
+        """``unit``'s samples in [t0_s, t1_s) (s from the start)."""
+        return _between(self.imu[unit], self.start_ns, t0_s, t1_s, lambda s: s.t_ns)
+
+    def camera_window(self, t0_s: float, t1_s: float) -> list[tuple[int, SkeletonFrame]]:
+        """``(arrival_ns, frame)`` of the frames captured in [t0_s, t1_s)."""
+        return _between(self.camera, self.start_ns, t0_s, t1_s, lambda af: af[1].t_ns)
+
+    def truth_window(self, joint: str, t0_s: float, t1_s: float) -> list[JointAngle]:
+        """The truth of ``joint`` in [t0_s, t1_s)."""
+        return _between(self.truth[joint], self.start_ns, t0_s, t1_s, lambda a: a.t_ns)
 
     def events(self) -> list[tuple[int, str, ImuSample | SkeletonFrame]]:
         """Every message as ``(arrival_ns, kind, msg)`` in arrival order, kind
@@ -219,6 +255,35 @@ class Simulation:
                     ev.append((first + window + late, 2, bkey, tb))
         ev.sort(key=lambda e: (e[0], e[1]))
         return [(a, k, m) for a, _, k, m in ev]
+
+
+class SessionPlan(Protocol):
+    """A simulated session whose messages come in time windows: a Plan (planar
+    tasks, evaluated on demand) or a Simulation (everything evaluated ahead)."""
+
+    @property
+    def task(self) -> Task: ...
+    @property
+    def duration_s(self) -> float: ...
+    @property
+    def start_ns(self) -> int: ...
+    @property
+    def session(self) -> Session: ...
+    @property
+    def camera_name(self) -> str: ...
+
+    def truth_at(self, joint: str, t_ns: int | NDArray[np.int64]) -> Arr: ...
+    def imu_window(self, unit: str, t0_s: float, t1_s: float) -> list[ImuSample]: ...
+    def camera_window(self, t0_s: float, t1_s: float) -> list[tuple[int, SkeletonFrame]]: ...
+    def truth_window(self, joint: str, t0_s: float, t1_s: float) -> list[JointAngle]: ...
+
+
+def _between(
+    items: list[_T], start_ns: int, t0_s: float, t1_s: float, t_ns: Callable[[_T], int]
+) -> list[_T]:
+    """The items (in time order) whose time is in [t0_s, t1_s) from ``start_ns``."""
+    lo = bisect.bisect_left(items, _ns(start_ns, t0_s), key=t_ns)
+    return items[lo : bisect.bisect_left(items, _ns(start_ns, t1_s), key=t_ns)]
 
 
 def _windows(t_ns: list[int], window_ns: int) -> list[slice]:
@@ -371,22 +436,241 @@ def _point_accel(c: float, h: float, phi: Arr, w: Arr, a: Arr) -> Arr:
     return c * (a * n - w**2 * d) + h * (-a * d - w**2 * n)
 
 
+# --- drawn ahead, evaluated in windows ----------------------------------------
+
+#: draws between two kept states of the generator: a window is drawn again from
+#: the kept state before it, at most this many draws early
+EVERY = 1024
+
+
+class _Run:
+    """``n`` draws in a row from the session's generator, ``draw(generator,
+    m)`` at a time. Planning draws them all once, keeping the generator's state
+    every EVERY draws (and calling ``each(first, values)`` on every EVERY, for
+    what must be carried across them); any part is then drawn again alone, bit
+    for bit: numpy's generators fill an array element by element, so m draws
+    and then k more are the m + k draws of one call."""
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        n: int,
+        draw: Callable[[np.random.Generator, int], Arr],
+        each: Callable[[int, Arr], None] | None = None,
+    ) -> None:
+        bits = rng.bit_generator.state
+        if bits["bit_generator"] != "PCG64":
+            raise ValueError(f"a plan needs numpy's PCG64, not {bits['bit_generator']}")
+        self.n = n
+        self.draw = draw
+        self._inc: int = bits["state"]["inc"]
+        kept: list[tuple[int, int, int, int]] = []  # the 128-bit state in two halves
+        for first in range(0, n, EVERY):
+            s = rng.bit_generator.state
+            state = s["state"]["state"]
+            kept.append((state >> 64, state & (2**64 - 1), s["has_uint32"], s["uinteger"]))
+            values = draw(rng, min(EVERY, n - first))
+            if each is not None:
+                each(first, values)
+        self._states = np.array(kept, dtype=np.uint64).reshape(-1, 4)
+
+    def values(self, a: int, b: int) -> Arr:
+        """Draws ``a`` to ``b`` (not included)."""
+        a, b = max(0, a), min(b, self.n)
+        g = _scratch()
+        if b <= a:
+            return self.draw(g, 0)
+        high, low, has_uint32, uinteger = self._states[a // EVERY].tolist()
+        g.bit_generator.state = {
+            "bit_generator": "PCG64",
+            "state": {"state": high << 64 | low, "inc": self._inc},
+            "has_uint32": has_uint32,
+            "uinteger": uinteger,
+        }
+        if a % EVERY:
+            self.draw(g, a % EVERY)
+        return self.draw(g, b - a)
+
+
+_local = threading.local()
+
+
+def _scratch() -> np.random.Generator:
+    """This thread's generator to draw runs again in (its state is set each
+    time; making one costs more than drawing a window)."""
+    g: np.random.Generator | None = getattr(_local, "generator", None)
+    if g is None:
+        g = _local.generator = np.random.Generator(np.random.PCG64(0))
+    return g
+
+
+def _carried(values: Arr, carry: float | None) -> Arr:
+    """The running sum of ``values`` after ``carry`` (the sum before them;
+    None at the start), added in the order of one running sum of all."""
+    if carry is None:
+        return np.cumsum(values)
+    return np.cumsum(np.concatenate(([carry], values)))[1:]
+
+
+def _ns(start_ns: int, t_s: float) -> int:
+    """A window's bound in ns (``math.inf``: the end)."""
+    return 2**63 - 1 if math.isinf(t_s) else start_ns + round(t_s * 1e9)
+
+
+def windows(duration_s: float, step_s: float) -> Iterator[tuple[float, float]]:
+    """Consecutive windows ``(t0_s, t1_s)`` of a session, the last one open."""
+    if not step_s > 0:
+        raise ValueError(f"step_s must be > 0, got {step_s!r}")
+    k = 0
+    while (k + 1) * step_s < duration_s:
+        yield k * step_s, (k + 1) * step_s
+        k += 1
+    yield k * step_s, math.inf
+
+
 # --- the inertial units -----------------------------------------------------
+
+
+class _Times:
+    """A unit's rate and its jittered sample times: sample intervals drawn
+    ahead, summed on demand from the sum kept every EVERY samples."""
+
+    def __init__(
+        self, rng: np.random.Generator, ie: ImuErrors, t_end: float, start_ns: int
+    ) -> None:
+        self.rate = rate = float(rng.uniform(*ie.rate_hz))
+        self.start_ns = start_ns
+        period = 1.0 / rate
+        sigma = ie.jitter_ms * 1e-3
+        sums: list[float | None] = []
+
+        def keep_sum(first: int, dts: Arr) -> None:
+            sums.append(_carried(dts, sums[-1] if sums else None)[-1])
+
+        self._dts = _Run(
+            rng,
+            int(t_end * rate * 1.05) + 10,
+            lambda g, m: np.clip(period + g.normal(0.0, sigma, m), 0.5 * period, 1.5 * period),
+            keep_sum,
+        )
+        #: the running sum before each kept state
+        self._sums: list[float | None] = [None, *sums[:-1]]
+        self._d0 = float(self._dts.values(0, 1)[0])
+        self._offset = float(rng.uniform(0, period))
+        # the last sample time of every EVERY (s, then ns): which samples a window holds
+        last = np.array(sums, dtype=np.float64) - self._d0 + self._offset
+        self._last_ns = self._to_ns(last)
+        self.n = self._dts.n
+        k = int(np.searchsorted(last, t_end, side="left"))  # the first EVERY reaching t_end
+        if k * EVERY < self.n:  # only the samples before t_end
+            self.n = k * EVERY + int(np.searchsorted(self._raw(k * EVERY), t_end, side="left"))
+
+    def _raw(self, first: int, b: int | None = None) -> Arr:
+        """Times (s) of samples ``first`` (a multiple of EVERY) to ``b``, unrounded."""
+        dts = self._dts.values(first, first + EVERY if b is None else b)
+        return _carried(dts, self._sums[first // EVERY]) - self._d0 + self._offset
+
+    def _to_ns(self, t: Arr) -> NDArray[np.int64]:
+        return self.start_ns + np.round(t * 1e9).astype(np.int64)
+
+    def at(self, a: int, b: int) -> tuple[NDArray[np.int64], Arr]:
+        """Samples ``a`` to ``b``: their times (ns, and s from the start)."""
+        a, b = max(0, a), min(b, self.n)
+        if b <= a:
+            return np.empty(0, dtype=np.int64), np.empty(0)
+        first = (a // EVERY) * EVERY
+        t_ns = self._to_ns(self._raw(first, b))[a - first :]
+        return t_ns, (t_ns - self.start_ns).astype(np.float64) * 1e-9
+
+    def seconds(self, a: int, b: int) -> Arr:
+        return self.at(a, b)[1]
+
+    def index(self, t_ns: int) -> int:
+        """The number of samples at or before ``t_ns``."""
+        k = int(np.searchsorted(self._last_ns, t_ns, side="right"))
+        if k * EVERY >= self.n:
+            return self.n
+        times, _ = self.at(k * EVERY, (k + 1) * EVERY)
+        return k * EVERY + int(np.searchsorted(times, t_ns, side="right"))
+
+    def between(self, t0_ns: int, t1_ns: int) -> tuple[int, int]:
+        """The samples in [t0_ns, t1_ns)."""
+        return self.index(t0_ns - 1), self.index(t1_ns - 1)
+
+
+class _Errors:
+    """The MEMS error model of one unit (scale errors; a gyro bias: initial,
+    random walk, and a jump on every axis; white noise), drawn ahead for its
+    ``n`` samples and applied to any run of them. ``seconds(a, b)``: the
+    times of samples a to b (s)."""
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        ie: ImuErrors,
+        rate: float,
+        n: int,
+        seconds: Callable[[int, int], Arr],
+    ) -> None:
+        self.seconds = seconds
+        self._rw_sigma = ie.gyro_bias_rw_deg_s_sqrt_s
+        self.accel_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
+        self.gyro_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
+        self.bias0 = rng.choice([-1, 1], 3) * rng.uniform(*ie.gyro_bias_deg_s, 3) * DEG
+        #: the random walk's value before each kept state, per axis
+        self._walked: list[list[float | None]] = []
+        self._walk: list[_Run] = []
+        for _ in range(3):
+            walked: list[float | None] = [None]
+
+            def keep_walk(first: int, z: Arr, walked: list[float | None] = walked) -> None:
+                walked.append(float(self._walked_from(first, z, walked[-1])[-1]))
+
+            self._walk.append(_Run(rng, n, lambda g, m: g.normal(0.0, 1.0, m), keep_walk))
+            self._walked.append(walked)
+        gyro_sigma = ie.gyro_noise_deg_s_sqrt_hz * DEG * math.sqrt(rate / 2)
+        acc_sigma = ie.accel_noise_ug_sqrt_hz * 1e-6 * G * math.sqrt(rate / 2)
+        self._gyro_noise = [
+            _Run(rng, n, lambda g, m: g.normal(0.0, gyro_sigma, m)) for _ in range(3)
+        ]
+        self._acc_noise = [_Run(rng, n, lambda g, m: g.normal(0.0, acc_sigma, m)) for _ in range(3)]
+
+    def _walked_from(self, first: int, z: Arr, carry: float | None) -> Arr:
+        """The bias random walk over samples ``first`` on (``z`` their draws)."""
+        if first == 0:
+            t = self.seconds(0, z.size)
+            dt = np.diff(t, prepend=t[0])
+        else:
+            dt = np.diff(self.seconds(first - 1, first + z.size))
+        return _carried(z * np.sqrt(dt) * self._rw_sigma * DEG, carry)
+
+    def measure(self, a: int, acc_s: Arr, gyr_s: Arr, bias_jump: Arr) -> tuple[Arr, Arr]:
+        """Readings (3, m) of samples ``a`` on from their exact specific force
+        and rate (3, m), sensor frame, and ``bias_jump`` (m)."""
+        b = a + acc_s.shape[1]
+        first = (a // EVERY) * EVERY
+        rw = np.stack(
+            [
+                self._walked_from(first, run.values(first, b), walked[a // EVERY])[a - first :]
+                for run, walked in zip(self._walk, self._walked, strict=True)
+            ]
+        )
+        bias = self.bias0[:, None] + rw + bias_jump[None, :]
+        gyro_noise = np.stack([run.values(a, b) for run in self._gyro_noise])
+        acc_noise = np.stack([run.values(a, b) for run in self._acc_noise])
+        gyr = self.gyro_scale[:, None] * gyr_s + bias + gyro_noise
+        acc = self.accel_scale[:, None] * acc_s + acc_noise
+        return acc, gyr
 
 
 def _sample_times(
     rng: np.random.Generator, ie: ImuErrors, t_end: float, start_ns: int
 ) -> tuple[float, NDArray[np.int64], Arr]:
-    """A unit's rate and its jittered sample times (ns, and s from the start)."""
-    rate = rng.uniform(*ie.rate_hz)
-    period = 1.0 / rate
-    n = int(t_end * rate * 1.05) + 10
-    dts = period + rng.normal(0.0, ie.jitter_ms * 1e-3, n)
-    dts = np.clip(dts, 0.5 * period, 1.5 * period)
-    t = np.cumsum(dts) - dts[0] + rng.uniform(0, period)
-    t = t[t < t_end]
-    t_ns = start_ns + np.round(t * 1e9).astype(np.int64)
-    return rate, t_ns, (t_ns - start_ns).astype(np.float64) * 1e-9
+    """A unit's rate and its jittered sample times (ns, and s from the start),
+    all of them (walking, drivers/sim/walk.py)."""
+    times = _Times(rng, ie, t_end, start_ns)
+    t_ns, t = times.at(0, times.n)
+    return times.rate, t_ns, t
 
 
 @dataclass(frozen=True)
@@ -409,31 +693,28 @@ def _measure(
     gyr_s: Arr,
     bias_jump: Arr,
 ) -> _Measured:
-    """The MEMS error model on a unit's exact specific force and rate (3, n),
-    sensor frame: scale errors, a gyro bias (initial, random walk, and
-    ``bias_jump`` on every axis), white noise."""
-    a_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
-    g_scale = 1.0 + rng.uniform(-ie.scale_error, ie.scale_error, 3)
-    bias0 = rng.choice([-1, 1], 3) * rng.uniform(*ie.gyro_bias_deg_s, 3) * DEG
-    dt = np.diff(t, prepend=t[0])
-    rw = np.cumsum(
-        rng.normal(0.0, 1.0, (3, t.size)) * np.sqrt(dt) * ie.gyro_bias_rw_deg_s_sqrt_s * DEG,
-        axis=1,
-    )
-    bias = bias0[:, None] + rw + bias_jump[None, :]
-    gyro_sigma = ie.gyro_noise_deg_s_sqrt_hz * DEG * math.sqrt(rate / 2)
-    acc_sigma = ie.accel_noise_ug_sqrt_hz * 1e-6 * G * math.sqrt(rate / 2)
-    gyr = g_scale[:, None] * gyr_s + bias + rng.normal(0.0, gyro_sigma, (3, t.size))
-    accm = a_scale[:, None] * acc_s + rng.normal(0.0, acc_sigma, (3, t.size))
-    a3, g3, b3 = a_scale.tolist(), g_scale.tolist(), bias0.tolist()
-    return _Measured(accm, gyr, (a3[0], a3[1], a3[2]), (g3[0], g3[1], g3[2]), (b3[0], b3[1], b3[2]))
+    """The MEMS error model (_Errors) on all of a unit's exact specific force
+    and rate (3, n), sensor frame (walking, drivers/sim/walk.py)."""
+    errors = _Errors(rng, ie, rate, t.size, lambda a, b: t[a:b])
+    acc, gyr = errors.measure(0, acc_s, gyr_s, bias_jump)
+    return _Measured(acc, gyr, *_drawn(errors))
 
 
-def _samples(unit: str, t_ns: NDArray[np.int64], acc: Arr, gyr: Arr) -> list[ImuSample]:
+def _drawn(
+    errors: _Errors,
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    """The scale errors and initial bias drawn: accelerometer, gyroscope, bias."""
+    a3, g3, b3 = errors.accel_scale.tolist(), errors.gyro_scale.tolist(), errors.bias0.tolist()
+    return (a3[0], a3[1], a3[2]), (g3[0], g3[1], g3[2]), (b3[0], b3[1], b3[2])
+
+
+def _samples(
+    unit: str, t_ns: NDArray[np.int64], acc: Arr, gyr: Arr, first: int = 0
+) -> list[ImuSample]:
     gl, al = gyr.T.tolist(), acc.T.tolist()
     tl = t_ns.tolist()
     return [
-        ImuSample(t_ns=tl[k], seq=k, unit=unit, acc_m_s2=(*al[k],), gyr_rad_s=(*gl[k],))
+        ImuSample(t_ns=tl[k], seq=first + k, unit=unit, acc_m_s2=(*al[k],), gyr_rad_s=(*gl[k],))
         for k in range(len(tl))
     ]
 
@@ -491,168 +772,215 @@ def default_session(task: Task, *, site: str = "sim", subject: str = "s01") -> S
     )
 
 
-def simulate_planar(
-    task: Task,
-    seed: int,
-    duration_s: float = 120.0,
-    *,
-    camera_until_s: float | None = None,
-    displace: Displacement | None = None,
-    imu_errors: ImuErrors | None = None,
-    camera_errors: CameraErrors | None = None,
-    start_ns: int = 1_700_000_000_000_000_000,
-    site: str = "sim",
-    subject: str = "s01",
-    camera_name: str = "kinect0",
-) -> Simulation:
-    """Simulate one session of a planar ``task`` (``drivers.sim.simulate``
-    dispatches walking to drivers/sim/walk.py)."""
-    if task not in PLANAR_TASKS:
-        raise ValueError(f"task {task!r} is not one of {PLANAR_TASKS}")
-    if duration_s <= 0:
-        raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
-    ie = imu_errors or ImuErrors()
-    ce = camera_errors or CameraErrors()
-    rng = np.random.default_rng(seed)
-    session = default_session(task, site=site, subject=subject)
-    side = "right"
-    traj, _rest = _task_trajectories(task, rng, duration_s, side)
-    height = rng.uniform(1.55, 1.90)
-    lengths = {
-        "thigh": 0.245 * height,
-        "shank": 0.246 * height,
-        "foot": 0.11 * height,
-        "upper_arm": 0.186 * height,
-        "forearm": 0.146 * height,
-        "hand": 0.06 * height,
-        "trunk": 0.30 * height,
-        "ankle_h": 0.039 * height,
-        "hip_w": 0.191 * height,
-        "shoulder_w": 0.259 * height,
-    }
+class _Unit:
+    """One unit of a planar session: its mounting, times and errors drawn; its
+    readings on demand."""
 
-    # mounting misalignments: every joint's net offset (distal − proximal) 3-10°
-    mis: dict[str, float] = {}
-    if task == "shoulder_abduction":
-        mis["upper_arm_right"] = rng.choice([-1, 1]) * rng.uniform(*ie.net_offset_deg) * DEG
-    else:
-        mis["shank_right"] = rng.uniform(-5, 5) * DEG
-        mis["thigh_right"] = (
-            mis["shank_right"] + rng.choice([-1, 1]) * rng.uniform(*ie.net_offset_deg) * DEG
-        )
-        mis["foot_right"] = (
-            mis["shank_right"] + rng.choice([-1, 1]) * rng.uniform(*ie.net_offset_deg) * DEG
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        name: str,
+        segment: str,
+        ie: ImuErrors,
+        t_end: float,
+        start_ns: int,
+    ) -> None:
+        self.name, self.segment = name, segment
+        self.times = _Times(rng, ie, t_end, start_ns)
+        self.frac = float(rng.uniform(*ie.mount_fraction))
+        self.h = float(rng.uniform(*ie.skin_offset_m))
+        self.errors = _Errors(rng, ie, self.times.rate, self.times.n, self.times.seconds)
+
+
+class Plan:
+    """A planar session drawn ahead (the motion's key poses, the subject, every
+    unit's mounting, rate and errors, the camera's pose and gross errors, and
+    the generator's state every EVERY draws of each noise), its messages
+    evaluated on demand in any time window: memory grows with the window, not
+    with the session. Windows give the same samples, bit for bit, as the whole
+    session (``whole()``, what ``simulate`` returns)."""
+
+    def __init__(self, task: Task, seed: int, duration_s: float, options: Options) -> None:
+        if task not in PLANAR_TASKS:
+            raise ValueError(f"task {task!r} is not one of {PLANAR_TASKS}")
+        if duration_s <= 0:
+            raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
+        ie, ce = options.imu_errors, options.camera_errors
+        self.task, self.seed, self.duration_s = task, seed, duration_s
+        self.start_ns, self.camera_name = options.start_ns, options.camera_name
+        self.displace = options.displace
+        rng = np.random.default_rng(seed)
+        self.session = default_session(task, site=options.site, subject=options.subject)
+        self.side = side = "right"
+        self.traj, _rest = _task_trajectories(task, rng, duration_s, side)
+        height = rng.uniform(1.55, 1.90)
+        self.lengths = lengths = {
+            "thigh": 0.245 * height,
+            "shank": 0.246 * height,
+            "foot": 0.11 * height,
+            "upper_arm": 0.186 * height,
+            "forearm": 0.146 * height,
+            "hand": 0.06 * height,
+            "trunk": 0.30 * height,
+            "ankle_h": 0.039 * height,
+            "hip_w": 0.191 * height,
+            "shoulder_w": 0.259 * height,
+        }
+        # mounting misalignments: every joint's net offset (distal − proximal) 3-10°
+        mis: dict[str, float] = {}
+        if task == "shoulder_abduction":
+            mis["upper_arm_right"] = rng.choice([-1, 1]) * rng.uniform(*ie.net_offset_deg) * DEG
+        else:
+            mis["shank_right"] = rng.uniform(-5, 5) * DEG
+            mis["thigh_right"] = (
+                mis["shank_right"] + rng.choice([-1, 1]) * rng.uniform(*ie.net_offset_deg) * DEG
+            )
+            mis["foot_right"] = (
+                mis["shank_right"] + rng.choice([-1, 1]) * rng.uniform(*ie.net_offset_deg) * DEG
+            )
+        self.misalignment = mis
+        self._units: dict[str, _Unit] = {}
+        self.units: dict[str, UnitTruth] = {}
+        for uname, unit in self.session.units.items():
+            u = _Unit(rng, uname, unit.segment, ie, duration_s, self.start_ns)
+            self._units[uname] = u
+            accel_scale, gyro_scale, bias0 = _drawn(u.errors)
+            self.units[uname] = UnitTruth(
+                segment=unit.segment,
+                rate_hz=u.times.rate,
+                misalignment_rad=mis[uname],
+                gyro_bias_rad_s=bias0,
+                accel_scale=accel_scale,
+                gyro_scale=gyro_scale,
+                mount_fraction=u.frac,
+                skin_offset_m=u.h,
+            )
+        # e_θ = θ − θ_a per joint
+        self.net_offset_rad: dict[str, float] = {}
+        for jname, j in self.session.joints.items():
+            cp, cd, _ = JOINT_FORM[j.kind]
+            self.net_offset_rad[jname] = -cd * mis[j.distal] - (
+                cp * mis[j.proximal] if j.proximal in mis else 0.0
+            )
+        candidates = (
+            [f"elbow_{side}", f"wrist_{side}", f"shoulder_{side}"]
+            if task == "shoulder_abduction"
+            else [f"knee_{side}", f"ankle_{side}", f"foot_{side}", f"hip_{side}"]
         )
 
-    t_end = duration_s
-    imu: dict[str, list[ImuSample]] = {}
-    unit_truth: dict[str, UnitTruth] = {}
-    sample_times: dict[str, NDArray[np.int64]] = {}
-    for uname, unit in session.units.items():
-        seg = unit.segment
-        seg_kind = seg.rsplit("_", 1)[0]
-        rate, t_ns, t = _sample_times(rng, ie, t_end, start_ns)
-        sample_times[uname] = t_ns
-        phi, w, a = traj[seg].eval(t)
-        frac = rng.uniform(*ie.mount_fraction)
-        h = rng.uniform(*ie.skin_offset_m)
+        def in_front(rng: np.random.Generator) -> ToCamera:
+            depth = rng.uniform(2.2, 3.0)
+            # camera frame (Kinect): x = subject's right, y up, z depth away from the camera
+            return lambda x, y, z: (float(z), float(y), float(depth - x))
+
+        self._camera = _Camera(
+            rng,
+            ce,
+            duration_s,
+            options.camera_until_s,
+            self.start_ns,
+            self.camera_name,
+            candidates,
+            lambda t: (_skeleton(task, self.traj, lengths, t, side), {}),
+            in_front,
+        )
+        self.gross_errors = self._camera.gross
+        self.segment_lengths_m = {
+            f"thigh_{side}": lengths["thigh"],
+            f"shank_{side}": lengths["shank"],
+            f"foot_{side}": lengths["foot"],
+            f"upper_arm_{side}": lengths["upper_arm"],
+        }
+
+    def _readings(self, u: _Unit, a: int, b: int) -> list[ImuSample]:
+        """Samples ``a`` to ``b`` of unit ``u``."""
+        t_ns, t = u.times.at(a, b)
+        side, lengths, frac, h = self.side, self.lengths, u.frac, u.h
+        seg_kind = u.segment.rsplit("_", 1)[0]
+        phi, w, acc_angular = self.traj[u.segment].eval(t)
         # linear acceleration of the mounting point (world plane), chain from the
         # fixed ankle (legs) or shoulder (arm)
         if seg_kind == "shank":
-            acc = _point_accel(-(1 - frac) * lengths["shank"], h, phi, w, a)
+            acc = _point_accel(-(1 - frac) * lengths["shank"], h, phi, w, acc_angular)
         elif seg_kind == "thigh":
-            sphi, sw, sa = traj[f"shank_{side}"].eval(t)
+            sphi, sw, sa = self.traj[f"shank_{side}"].eval(t)
             acc = _point_accel(-lengths["shank"], 0.0, sphi, sw, sa)
-            acc = acc + _point_accel(-(1 - frac) * lengths["thigh"], h, phi, w, a)
+            acc = acc + _point_accel(-(1 - frac) * lengths["thigh"], h, phi, w, acc_angular)
         elif seg_kind == "foot":
-            acc = _point_accel(0.0, 0.0, phi, w, a)  # the foot stays flat on the floor
+            acc = _point_accel(0.0, 0.0, phi, w, acc_angular)  # the foot stays flat on the floor
         else:  # upper arm about a fixed shoulder
-            acc = _point_accel(frac * lengths["upper_arm"], h, phi, w, a)
+            acc = _point_accel(frac * lengths["upper_arm"], h, phi, w, acc_angular)
         f_world = acc + np.array([[0.0], [G]])
         # misalignment about the joint axis, and a displacement mid-session
-        delta = np.full_like(t, mis[uname])
+        delta = np.full_like(t, self.misalignment[u.name])
         bias_jump = np.zeros_like(t)
-        if displace is not None and displace.unit == uname:
-            after = t >= displace.start_s(duration_s)
-            delta = delta + np.where(after, displace.delta_deg * DEG, 0.0)
-            bias_jump = np.where(after, displace.bias_change_deg_s * DEG, 0.0)
+        d = self.displace
+        if d is not None and d.unit == u.name:
+            after = t >= d.start_s(self.duration_s)
+            delta = delta + np.where(after, d.delta_deg * DEG, 0.0)
+            bias_jump = np.where(after, d.bias_change_deg_s * DEG, 0.0)
         ps = phi + delta
         f_along = f_world[0] * -np.sin(ps) + f_world[1] * np.cos(ps)
         f_normal = f_world[0] * np.cos(ps) + f_world[1] * np.sin(ps)
         # sensor frame: x along (proximal), z normal, y the joint axis (+dφ/dt)
         acc_s = np.stack([f_along, np.zeros_like(t), f_normal])
         gyr_s = np.stack([np.zeros_like(t), w, np.zeros_like(t)])
-        drawn = _measure(rng, ie, rate, t, acc_s, gyr_s, bias_jump)
-        imu[uname] = _samples(uname, t_ns, drawn.acc, drawn.gyr)
-        unit_truth[uname] = UnitTruth(
-            segment=seg,
-            rate_hz=rate,
-            misalignment_rad=mis[uname],
-            gyro_bias_rad_s=drawn.bias0,
-            accel_scale=drawn.accel_scale,
-            gyro_scale=drawn.gyro_scale,
-            mount_fraction=frac,
-            skin_offset_m=h,
-        )
+        accm, gyr = u.errors.measure(a, acc_s, gyr_s, bias_jump)
+        return _samples(u.name, t_ns, accm, gyr, a)
 
-    # truth per joint at its distal unit's sample times; e_θ = θ − θ_a
-    truth: dict[str, list[JointAngle]] = {}
-    net: dict[str, float] = {}
-    for jname, j in session.joints.items():
-        tn = sample_times[j.distal]
-        vals = _joint_angle(j, session, traj, (tn - start_ns).astype(np.float64) * 1e-9)
-        truth[jname] = [
-            JointAngle(t_ns=a, joint=jname, source="truth", angle_rad=b)
-            for a, b in zip(tn.tolist(), vals.tolist(), strict=True)
+    def _truth(self, joint: str, a: int, b: int) -> list[JointAngle]:
+        """The truth of ``joint`` at its distal unit's samples ``a`` to ``b``."""
+        t_ns, t = self._units[self.session.joints[joint].distal].times.at(a, b)
+        vals = _joint_angle(self.session.joints[joint], self.session, self.traj, t)
+        return [
+            JointAngle(t_ns=x, joint=joint, source="truth", angle_rad=y)
+            for x, y in zip(t_ns.tolist(), vals.tolist(), strict=True)
         ]
-        cp, cd, _ = JOINT_FORM[j.kind]
-        e = -cd * mis[j.distal] - (cp * mis[j.proximal] if j.proximal in mis else 0.0)
-        net[jname] = e
 
-    candidates = (
-        [f"elbow_{side}", f"wrist_{side}", f"shoulder_{side}"]
-        if task == "shoulder_abduction"
-        else [f"knee_{side}", f"ankle_{side}", f"foot_{side}", f"hip_{side}"]
-    )
+    def imu_window(self, unit: str, t0_s: float, t1_s: float) -> list[ImuSample]:
+        """``unit``'s samples in [t0_s, t1_s) (s from the start)."""
+        u = self._units[unit]
+        return self._readings(u, *u.times.between(self._ns(t0_s), self._ns(t1_s)))
 
-    def in_front(rng: np.random.Generator) -> ToCamera:
-        depth = rng.uniform(2.2, 3.0)
-        # camera frame (Kinect): x = subject's right, y up, z depth away from the camera
-        return lambda x, y, z: (float(z), float(y), float(depth - x))
+    def camera_window(self, t0_s: float, t1_s: float) -> list[tuple[int, SkeletonFrame]]:
+        """``(arrival_ns, frame)`` of the frames captured in [t0_s, t1_s), in
+        arrival order."""
+        return self._camera.frames(self._ns(t0_s), self._ns(t1_s))
 
-    camera, gross = _camera(
-        rng,
-        ce,
-        duration_s,
-        camera_until_s,
-        start_ns,
-        camera_name,
-        candidates,
-        lambda t: (_skeleton(task, traj, lengths, t, side), {}),
-        in_front,
-    )
-    seg_len = {
-        f"thigh_{side}": lengths["thigh"],
-        f"shank_{side}": lengths["shank"],
-        f"foot_{side}": lengths["foot"],
-        f"upper_arm_{side}": lengths["upper_arm"],
-    }
-    return Simulation(
-        task=task,
-        seed=seed,
-        duration_s=duration_s,
-        start_ns=start_ns,
-        session=session,
-        camera_name=camera_name,
-        imu=imu,
-        camera=camera,
-        truth=truth,
-        units=unit_truth,
-        net_offset_rad=net,
-        gross_errors=gross,
-        segment_lengths_m=seg_len,
-        _traj=traj,
-    )
+    def truth_window(self, joint: str, t0_s: float, t1_s: float) -> list[JointAngle]:
+        """The truth of ``joint`` in [t0_s, t1_s), at its distal unit's sample times."""
+        times = self._units[self.session.joints[joint].distal].times
+        return self._truth(joint, *times.between(self._ns(t0_s), self._ns(t1_s)))
+
+    def _ns(self, t_s: float) -> int:
+        return _ns(self.start_ns, t_s)
+
+    def truth_at(self, joint: str, t_ns: int | NDArray[np.int64]) -> Arr:
+        """The true joint angle (rad) at any time(s)."""
+        t = (np.asarray(t_ns, dtype=np.int64) - self.start_ns).astype(np.float64) * 1e-9
+        return _joint_angle(self.session.joints[joint], self.session, self.traj, t)
+
+    def whole(self) -> Simulation:
+        """The whole session, every message evaluated."""
+        return Simulation(
+            task=self.task,
+            seed=self.seed,
+            duration_s=self.duration_s,
+            start_ns=self.start_ns,
+            session=self.session,
+            camera_name=self.camera_name,
+            imu={name: self._readings(u, 0, u.times.n) for name, u in self._units.items()},
+            camera=self._camera.frames(self.start_ns, _ns(self.start_ns, math.inf)),
+            truth={
+                joint: self._truth(joint, 0, self._units[j.distal].times.n)
+                for joint, j in self.session.joints.items()
+            },
+            units=self.units,
+            net_offset_rad=self.net_offset_rad,
+            gross_errors=self.gross_errors,
+            segment_lengths_m=self.segment_lengths_m,
+            _traj=self.traj,
+        )
 
 
 def _skeleton(
@@ -712,6 +1040,155 @@ def _skeleton(
     return out
 
 
+class _Camera:
+    """The camera's frames (capture times, drops, latency, gross errors on one
+    of ``candidates``, noise), drawn ahead, any run of them on demand.
+    ``world(t)``: the skeleton's world positions (3, n) at capture times t and,
+    per joint, the frames in which the camera does not track it (absent:
+    tracked all along); ``place(rng)``: the camera's pose, a map from world to
+    camera coordinates."""
+
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        ce: CameraErrors,
+        duration_s: float,
+        until_s: float | None,
+        start_ns: int,
+        name: str,
+        candidates: list[str],
+        world: Callable[[Arr], tuple[dict[str, Arr], dict[str, NDArray[np.bool_]]]],
+        place: Callable[[np.random.Generator], ToCamera],
+    ) -> None:
+        self.ce, self.until_s, self.start_ns, self.name, self.world = (
+            ce,
+            until_s,
+            start_ns,
+            name,
+            world,
+        )
+        self.period = period = 1.0 / ce.rate_hz
+        self.n = n = int(duration_s / period)
+        self._jitter = _Run(rng, n, lambda g, m: g.uniform(-ce.jitter_ms, ce.jitter_ms, m))
+        self._keep = _Run(rng, n, lambda g, m: g.uniform(0, 1, m))
+        # latency: a slow random walk inside its range, kept every EVERY frames
+        lo, hi = ce.latency_ms
+        self._latency0: list[float] = [float(rng.uniform(lo, hi))]
+
+        def keep_latency(first: int, steps: Arr) -> None:
+            self._latency0.append(float(self._latency_from(self._latency0[-1], steps)[-1]))
+
+        self._steps = _Run(rng, n, lambda g, m: g.normal(0.0, 3.0, m), keep_latency)
+        # gross errors: a Poisson process, one skeleton joint moved for 3-10 frames
+        self.gross: list[GrossError] = []
+        tg = rng.exponential(60.0 / ce.gross_per_min) if ce.gross_per_min > 0 else math.inf
+        while tg < duration_s:
+            nf = int(rng.integers(ce.gross_frames[0], ce.gross_frames[1] + 1))
+            direc = rng.normal(0.0, 1.0, 3)
+            direc /= np.linalg.norm(direc)
+            off = direc * rng.uniform(*ce.gross_m)
+            self.gross.append(
+                GrossError(
+                    t0_ns=start_ns + int(tg * 1e9),
+                    t1_ns=start_ns + int((tg + nf * period) * 1e9),
+                    joint=str(rng.choice(candidates)),
+                    offset_m=(float(off[0]), float(off[1]), float(off[2])),
+                )
+            )
+            tg += nf * period + rng.exponential(60.0 / ce.gross_per_min)
+        self.to_camera = place(rng)
+        joints = list(world(np.zeros(1))[0])
+        self._noise = {
+            j: [_Run(rng, n, lambda g, m: g.normal(0.0, ce.noise_m, m)) for _ in range(3)]
+            for j in joints
+        }
+        # frames arrive in order, at least 1 ms apart: the last arrival before
+        # every EVERY frames
+        self._arrived: list[int] = [0]
+        for first in range(0, n, EVERY):
+            _, _, arrival = self._arrivals(first, min(n, first + EVERY))
+            self._arrived.append(max(self._arrived[-1], int(arrival.max(initial=-1))))
+
+    def _latency_from(self, x: float, steps: Arr) -> Arr:
+        """Latencies (ms) after ``x``, one per step (ms)."""
+        lo, hi = self.ce.latency_ms
+        out = []
+        for z in steps.tolist():
+            x = min(max(x + z, lo), hi)
+            out.append(x)
+        return np.array(out)
+
+    def _arrivals(self, first: int, b: int) -> tuple[Arr, NDArray[np.int64], NDArray[np.int64]]:
+        """Frames ``first`` (a multiple of EVERY) to ``b``: capture times (s
+        from the start, and ns), and arrival times of the frames kept (-1:
+        dropped)."""
+        ce = self.ce
+        t = np.arange(first, b) * self.period + self._jitter.values(first, b) * 1e-3
+        t = np.clip(t, 0.0, None)
+        keep = self._keep.values(first, b) >= ce.drop
+        if self.until_s is not None:
+            keep &= t < self.until_s
+        lat = (
+            self._latency_from(self._latency0[first // EVERY], self._steps.values(first, b)) * 1e-3
+        )
+        t_ns = self.start_ns + np.round(t * 1e9).astype(np.int64)
+        arrival = np.full(t_ns.size, -1, dtype=np.int64)
+        last = self._arrived[first // EVERY]
+        for k in np.flatnonzero(keep).tolist():
+            last = max(int(t_ns[k]) + int(lat[k] * 1e9), last + 1_000_000)
+            arrival[k] = last
+        return t, t_ns, arrival
+
+    def frames(self, t0_ns: int, t1_ns: int) -> list[tuple[int, SkeletonFrame]]:
+        """``(arrival_ns, frame)`` of the frames captured in [t0_ns, t1_ns),
+        in arrival order."""
+        reach = self.ce.jitter_ms * 1e-3 + self.period
+        lo = max(0, int(((t0_ns - self.start_ns) * 1e-9 - reach) / self.period))
+        hi = min(self.n, int(((t1_ns - self.start_ns) * 1e-9 + reach) / self.period) + 1)
+        if hi <= lo:
+            return []
+        first = (lo // EVERY) * EVERY
+        t, t_ns, arrival = self._arrivals(first, hi)
+        ks = [
+            k
+            for k in range(lo, hi)
+            if arrival[k - first] >= 0 and t0_ns <= int(t_ns[k - first]) < t1_ns
+        ]
+        if not ks:
+            return []
+        a, b = ks[0], ks[-1] + 1
+        pos, untracked = self.world(t[a - first : b - first])
+        # seen: where the camera puts each joint, noise included (3 lists)
+        seen = {
+            j: (p + np.stack([run.values(a, b) for run in self._noise[j]])).tolist()
+            for j, p in pos.items()
+        }
+        lost_in = {j: lost.tolist() for j, lost in untracked.items()}
+        t_a, t_b = int(t_ns[a - first]), int(t_ns[b - 1 - first])
+        gross = [g for g in self.gross if g.t0_ns <= t_b and g.t1_ns > t_a]
+        frames: list[tuple[int, SkeletonFrame]] = []
+        for k in ks:
+            i = k - a
+            t_k = int(t_ns[k - first])
+            joints: dict[str, tuple[float, float, float]] = {}
+            confidence: dict[str, float] = {}
+            for j, (xs, ys, zs) in seen.items():
+                lost = j in lost_in and bool(lost_in[j][i])
+                if lost and self.ce.untracked == "missing":
+                    continue
+                x, y, zz = xs[i], ys[i], zs[i]
+                for g in gross:
+                    if g.joint == j and g.t0_ns <= t_k < g.t1_ns:
+                        x, y, zz = x + g.offset_m[0], y + g.offset_m[1], zz + g.offset_m[2]
+                joints[j] = self.to_camera(x, y, zz)
+                confidence[j] = 0.0 if lost else 1.0
+            frame = SkeletonFrame(
+                t_ns=t_k, seq=k, camera=self.name, joints=joints, confidence=confidence
+            )
+            frames.append((int(arrival[k - first]), frame))
+        return frames
+
+
 def _camera(
     rng: np.random.Generator,
     ce: CameraErrors,
@@ -723,69 +1200,7 @@ def _camera(
     world: Callable[[Arr], tuple[dict[str, Arr], dict[str, NDArray[np.bool_]]]],
     place: Callable[[np.random.Generator], ToCamera],
 ) -> tuple[list[tuple[int, SkeletonFrame]], list[GrossError]]:
-    """The camera's frames: capture times, drops, latency, gross errors on one of
-    ``candidates``, noise. ``world(t)``: the skeleton's world positions (3, n) at
-    the capture times and, per joint, the frames in which the camera does not
-    track it (absent: tracked all along); ``place(rng)``: the camera's pose, a
-    map from world to camera coordinates."""
-    period = 1.0 / ce.rate_hz
-    n = int(duration_s / period)
-    t = np.arange(n) * period + rng.uniform(-ce.jitter_ms, ce.jitter_ms, n) * 1e-3
-    t = np.clip(t, 0.0, None)
-    keep = rng.uniform(0, 1, n) >= ce.drop
-    if until_s is not None:
-        keep &= t < until_s
-    # latency: a slow random walk inside its range; frames arrive in order
-    lo, hi = ce.latency_ms
-    lat = np.empty(n)
-    x = rng.uniform(lo, hi)
-    for k in range(n):
-        x = float(np.clip(x + rng.normal(0.0, 3.0), lo, hi))
-        lat[k] = x * 1e-3
-    # gross errors: a Poisson process, one skeleton joint moved for 3-10 frames
-    gross: list[GrossError] = []
-    tg = rng.exponential(60.0 / ce.gross_per_min) if ce.gross_per_min > 0 else math.inf
-    while tg < duration_s:
-        nf = int(rng.integers(ce.gross_frames[0], ce.gross_frames[1] + 1))
-        direc = rng.normal(0.0, 1.0, 3)
-        direc /= np.linalg.norm(direc)
-        off = direc * rng.uniform(*ce.gross_m)
-        gross.append(
-            GrossError(
-                t0_ns=start_ns + int(tg * 1e9),
-                t1_ns=start_ns + int((tg + nf * period) * 1e9),
-                joint=str(rng.choice(candidates)),
-                offset_m=(float(off[0]), float(off[1]), float(off[2])),
-            )
-        )
-        tg += nf * period + rng.exponential(60.0 / ce.gross_per_min)
-    pos, untracked = world(t)
-    to_camera = place(rng)
-    frames: list[tuple[int, SkeletonFrame]] = []
-    noise = {j: rng.normal(0.0, ce.noise_m, (3, n)) for j in pos}
-    last_arrival = 0
-    for k in range(n):
-        if not keep[k]:
-            continue
-        t_ns = start_ns + round(float(t[k]) * 1e9)
-        joints: dict[str, tuple[float, float, float]] = {}
-        confidence: dict[str, float] = {}
-        for j, p in pos.items():
-            lost = j in untracked and bool(untracked[j][k])
-            if lost and ce.untracked == "missing":
-                continue
-            x, y, zz = p[0, k] + noise[j][0, k], p[1, k] + noise[j][1, k], p[2, k] + noise[j][2, k]
-            for g in gross:
-                if g.joint == j and g.t0_ns <= t_ns < g.t1_ns:
-                    x, y, zz = x + g.offset_m[0], y + g.offset_m[1], zz + g.offset_m[2]
-            joints[j] = to_camera(x, y, zz)
-            confidence[j] = 0.0 if lost else 1.0
-        arrival = max(t_ns + int(lat[k] * 1e9), last_arrival + 1_000_000)
-        last_arrival = arrival
-        frames.append(
-            (
-                arrival,
-                SkeletonFrame(t_ns=t_ns, seq=k, camera=name, joints=joints, confidence=confidence),
-            )
-        )
-    return frames, gross
+    """All the camera's frames (_Camera) and its gross errors (walking,
+    drivers/sim/walk.py)."""
+    camera = _Camera(rng, ce, duration_s, until_s, start_ns, name, candidates, world, place)
+    return camera.frames(start_ns, 2**63 - 1), camera.gross
