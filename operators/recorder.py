@@ -467,12 +467,18 @@ def record(
     quiet_max_s: float = 2.0,
 ) -> dict[str, ChannelStats]:
     """Run a recorder on its own node until ``stop``, ``duration_s`` or Ctrl-C;
-    drain everything received, close the file, return the statistics."""
+    drain everything received, close the file, return the statistics.
+
+    After ``stop`` or ``duration_s``, what was put may still be on its way:
+    the recorder waits until its input is quiet. After SIGINT/SIGTERM it
+    does not (a live source is never quiet: that wait was 2 s of the exit),
+    and stops with what zenoh has delivered."""
     from pipeline.adapter import Node, stop_on_signals
 
     stop = stop or threading.Event()
+    signalled = threading.Event()
     if install_signals and threading.current_thread() is threading.main_thread():
-        stop_on_signals(stop)
+        stop_on_signals(signalled)
     core.open()
     node = Node(bus)
     host = node.add(core, site=site, subject=subject)
@@ -481,16 +487,16 @@ def record(
         ready.set()
     deadline = None if duration_s is None else time.monotonic() + duration_s
     try:
-        while not stop.is_set() and not host.failed:
+        while not stop.is_set() and not signalled.is_set() and not host.failed:
             remaining = None if deadline is None else deadline - time.monotonic()
             if remaining is not None and remaining <= 0:
                 break
-            stop.wait(0.1 if remaining is None else min(0.1, remaining))
+            stop.wait(0.05 if remaining is None else min(0.05, remaining))
     finally:
         # Samples already put may still be on their way: wait until the input
         # has been quiet for ``quiet_s`` (at most ``quiet_max_s``), then stop
         # the inputs and drain the whole queue before the session goes.
-        quiet_until = time.monotonic() + quiet_max_s
+        quiet_until = time.monotonic() + (0.0 if signalled.is_set() else quiet_max_s)
         seen, since = -1, time.monotonic()
         while time.monotonic() < quiet_until and not host.failed:
             arrived = host.received + len(host._fifo)

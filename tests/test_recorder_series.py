@@ -118,9 +118,9 @@ def test_the_recorder_over_tcp_counts_only_the_drivers_lost_samples(tmp_path: Pa
         driver, told = publisher(pub_session, IMU), publisher(pub_session, IMU)
         # wait until the recorder's subscription is known to the publishing side
         deadline = time.monotonic() + 10
-        while not driver.matching_status and time.monotonic() < deadline:
+        while not driver.matching_status.matching and time.monotonic() < deadline:  # type: ignore[attr-defined]
             time.sleep(0.01)
-        assert driver.matching_status
+        assert driver.matching_status.matching  # type: ignore[attr-defined]
         t0 = time.time_ns()
         for q in range(1000):
             t = t0 + q * MS
