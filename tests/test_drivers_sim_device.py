@@ -41,6 +41,25 @@ def test_render_through_the_assembler_wrap_and_drift() -> None:
     assert max(late) - min(late) < 200_000
 
 
+def test_a_simulated_unit_loops_one_span_later_and_is_the_session() -> None:
+    """``--task --loop``: the unit's samples of the session (evaluated a
+    window at a time), then the same again one span later, the sequence
+    numbers going on (mod 2^16)."""
+    from itertools import islice
+
+    from drivers.sim import simulate
+
+    once = list(simulated_unit("squat", "thigh_right", 2, 25.0))
+    assert once == simulate("squat", 2, 25.0).imu["thigh_right"]
+    twice = list(islice(simulated_unit("squat", "thigh_right", 2, 25.0, loop=True), 2 * len(once)))
+    assert twice[: len(once)] == once
+    span = once[-1].t_ns - once[0].t_ns + (once[1].t_ns - once[0].t_ns)
+    again = twice[len(once) :]
+    assert [s.t_ns - span for s in again] == [s.t_ns for s in once]
+    assert [s.seq for s in again] == [(s.seq + len(once)) % 65536 for s in once]
+    assert [s.acc_m_s2 for s in again] == [s.acc_m_s2 for s in once]
+
+
 def test_csv_render_values_round_trip() -> None:
     motion = list(swinging_leg(rate_hz=100.0, duration_s=1.0))
     p = CsvLineParser()
