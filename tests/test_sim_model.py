@@ -150,8 +150,8 @@ def test_a_window_of_a_long_session_costs_what_it_costs_in_a_short_one() -> None
     frame of the session ahead (the demo: 661 MiB at start-up for 1200 s, 206
     MiB for 60 s). A plan keeps what must be fixed up front and evaluates a
     window on demand: planning 1200 s and evaluating 10 s of it takes about
-    the memory of doing so for 150 s (here 1.8 and 1.4 MB; before, 1200 s
-    held hundreds of MB)."""
+    the memory of doing so for 150 s (here 1.7 and 1.1 MB; evaluating the
+    whole session instead, as before: 332 and 42 MB)."""
 
     def peak(duration_s: float) -> int:
         tracemalloc.start()
