@@ -293,11 +293,14 @@ class SupervisorCore(Core):
             return []
         if self.last_frame_ns is None or f.t_ns > self.last_frame_ns:
             self.last_frame_ns = f.t_ns
-        joints = f.joints
+        joints, conf, least = f.joints, f.confidence, self.p.min_confidence
         plane = body_plane(joints, UP)
+        # the segments the camera tracks: an untracked joint (the far leg side-on,
+        # confidence 0) stands at the tracker's guess, so neither a length nor a
+        # swap can be judged from it
         seen: dict[str, float] = {}
         for seg, (a, b) in SEGMENT_JOINTS.items():
-            if a in joints and b in joints:
+            if a in joints and b in joints and min(conf.get(a, 1.0), conf.get(b, 1.0)) >= least:
                 v = segment_vector(joints, seg)
                 if v is not None:
                     seen[seg] = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])

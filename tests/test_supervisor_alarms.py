@@ -10,11 +10,13 @@ import math
 import msgspec
 import numpy as np
 
-from drivers.sim import Simulation, situations
+from drivers.sim import Simulation, default_session, situations
 from operators import method
 from operators.estimation import EstimationCore
-from pipeline.messages import CalibState
-from pipeline.session import Session, Unit
+from operators.kinect_angle import UP, body_plane, inclinations, segment_vector
+from operators.supervisor import SupervisorCore
+from pipeline.messages import CalibState, SkeletonFrame
+from pipeline.session import Session, Unit, plane_of, side_of
 
 DEG = math.pi / 180.0
 
@@ -142,3 +144,61 @@ def test_a_drifting_bias_is_not_flagged_a_displacement_is() -> None:
     at = sim.start_ns + 60 * 10**9
     assert flags and at < min(f.t_ns for f in flags) < at + 5 * 10**9
     assert all(f.mode == "inertial" and "stepped" in f.reason for f in flags)
+
+
+# --- the swap check and the joints the camera does not track -------------------------------
+
+
+def _legs(t: float) -> dict[str, tuple[float, float, float]]:
+    """Both legs swinging in antiphase in the sagittal plane (x forward, y up, z
+    right), the knees bending with them."""
+    out: dict[str, tuple[float, float, float]] = {}
+    for side, z, sign in (("right", 0.1, 1.0), ("left", -0.1, -1.0)):
+        hip = np.array([0.0, 0.9, z])
+        thigh = sign * 0.4 * math.sin(2 * math.pi * t / 1.1)
+        shank = thigh - 0.3 * (1 - math.cos(2 * math.pi * t / 1.1))
+        knee = hip + 0.42 * np.array([math.sin(thigh), -math.cos(thigh), 0.0])
+        ankle = knee + 0.4 * np.array([math.sin(shank), -math.cos(shank), 0.0])
+        for name, p in (("hip", hip), ("knee", knee), ("ankle", ankle)):
+            out[f"{name}_{side}"] = (float(p[0]), float(p[1]), float(p[2]))
+        out[f"foot_{side}"] = (float(ankle[0] + 0.15), float(ankle[1]), float(ankle[2]))
+    return out
+
+
+def _guessed_far_leg(confidence: float) -> SupervisorCore:
+    """12 s of frames in which the camera puts the left leg's knee, ankle and foot
+    at the right leg's, moved across (a walk side-on, drivers/sim/walk.py), with
+    ``confidence``; each unit's ∫ω follows its own (true) segment."""
+    s = _sup(default_session("walk"))
+    sup = SupervisorCore("s", s, persist=False)
+    far = ("knee_left", "ankle_left", "foot_left")
+    for k in range(360):
+        t = k / 30.0
+        true = _legs(t)
+        plane = body_plane(true, UP)
+        assert plane is not None
+        segs = [u.segment for u in s.units.values()]
+        vectors = np.array([segment_vector(true, g) for g in segs])
+        normals = np.array([plane.normal(plane_of(g), side_of(g)) for g in segs])
+        theta = dict(zip(s.units, inclinations(vectors, normals, UP).tolist(), strict=True))
+        seen = dict(true)
+        for j in far:
+            near = np.array(true[j.replace("left", "right")])
+            across = np.array(true["hip_left"]) - np.array(true["hip_right"])
+            seen[j] = tuple((near + across).tolist())
+        conf = dict.fromkeys(far, confidence)
+        sup.frame(SkeletonFrame(t_ns=k * 33_333_333, seq=k, camera="kinect0", joints=seen,
+                                confidence=conf), theta)  # fmt: skip
+    return sup
+
+
+def test_untracked_joints_are_no_unit_swap() -> None:
+    """The far leg's guessed segments turn with the near leg: judged from them, the
+    far leg's units looked swapped (walk seeds 1, 2 and 5, whose far-leg joints
+    then never started from the camera); untracked, they are not judged."""
+    taken_as_seen = _guessed_far_leg(1.0)
+    assert set(taken_as_seen.swapped) >= {"thigh_left"}  # what the guess alone does
+    sup = _guessed_far_leg(0.0)
+    assert not sup.swapped and not sup.rejected["unit_swap"]
+    assert "thigh_left" not in sup.lengths  # nor a length learned from a guess
+    assert {"thigh_right", "shank_right"} <= set(sup.lengths)

@@ -40,6 +40,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -633,6 +634,11 @@ def simulate_walk(
     ie, ce = imu_errors, camera_errors
     rng = np.random.default_rng(seed)
     session = model.default_session("walk", site=site, subject=subject)
+    # walking needs the front end robust to acceleration, and hinges found from
+    # data (the mounting is not in the session): [filter] method = "vqf"
+    session = msgspec.structs.replace(
+        session, filter=msgspec.structs.replace(session.filter, method="vqf")
+    )
     body = WalkBody(rng, gait or Gait(), rng.uniform(1.55, 1.90), duration_s)
     mount = mounting or Mounting()
     imu: dict[str, list[ImuSample]] = {}
