@@ -58,6 +58,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--per-seed", action="store_true", help="also print each seed's table")
     parser.add_argument(
+        "--method",
+        choices=("paper", "vqf"),
+        help="[filter] method for every session (default: each task's session's own)",
+    )
+    parser.add_argument(
         "--task",
         action="append",
         choices=TASKS,
@@ -110,16 +115,17 @@ def _rmse(sim: Simulation, joint: str, series: tuple[list[int], list[float]]) ->
 
 
 def evaluate(
-    task: str, seed: int, duration_s: float = DURATION_S
+    task: str, seed: int, duration_s: float = DURATION_S, front: str | None = None
 ) -> dict[str, dict[str, dict[str, float]]]:
-    """{joint: {method: {rmse_deg, first_half_deg, second_half_deg}}} for one session."""
+    """{joint: {method: {rmse_deg, first_half_deg, second_half_deg}}} for one
+    session; ``front``: its ``[filter] method`` (None: the session's own)."""
     sim = simulate(task, seed, duration_s)  # type: ignore[arg-type]
     half = sim.start_ns + int(duration_s / 2 * 1e9)
     ev = sim.events()
     imu_only = [e for e in ev if e[1] == "imu"]
     cam_first = [e for e in ev if e[1] == "imu" or e[2].t_ns < half]
     cam_only = [e for e in ev if e[1] == "skeleton"]
-    base = sim.session
+    base = sim.session if front is None else _variant(sim.session, method=front)
 
     def core(s: Session, publish: tuple[str, ...]) -> EstimationCore:
         return EstimationCore("estimation", s, publish=publish, persist=False)
@@ -153,9 +159,9 @@ def evaluate(
     return out
 
 
-def _job(args: tuple[str, int, float]) -> tuple[str, int, dict[str, Any]]:
-    task, seed, dur = args
-    return task, seed, evaluate(task, seed, dur)
+def _job(args: tuple[str, int, float, str | None]) -> tuple[str, int, dict[str, Any]]:
+    task, seed, dur, front = args
+    return task, seed, evaluate(task, seed, dur, front)
 
 
 def average(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
@@ -238,7 +244,7 @@ def goals(avg: dict[str, dict[str, Any]]) -> list[str]:
 def main(args: argparse.Namespace) -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     tasks = list(dict.fromkeys(args.task or PLANAR_TASKS))
-    jobs = [(t, s, float(args.duration)) for t in tasks for s in seeds]
+    jobs = [(t, s, float(args.duration), args.method) for t in tasks for s in seeds]
     t0 = time.perf_counter()
     per: dict[str, dict[int, dict[str, Any]]] = {str(t): {} for t in tasks}
     if args.jobs > 1:
@@ -253,7 +259,9 @@ def main(args: argparse.Namespace) -> int:
         for s in seeds:
             print(table({str(t): per[t][s] for t in tasks}, f"seed {s}"))
             print()
-    print(table(avg, f"mean over seeds {seeds[0]}..{seeds[-1]} ({args.duration:g} s sessions)"))
+    front = f", [filter] method = {args.method}" if args.method else ""
+    title = f"mean over seeds {seeds[0]}..{seeds[-1]} ({args.duration:g} s sessions{front})"
+    print(table(avg, title))
     fails = goals(avg)
     print()
     which = (
@@ -268,6 +276,7 @@ def main(args: argparse.Namespace) -> int:
             "tasks": avg,
             "seeds": {t: {str(s): per[t][s] for s in seeds} for t in tasks},
             "duration_s": args.duration,
+            "method": args.method or "session",
             "goals_met": not fails,
         }
         with open(args.json, "w", encoding="utf-8") as fh:
