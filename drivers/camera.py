@@ -176,32 +176,40 @@ class CameraDriver(Core):
         return out
 
 
+#: the simulated session is evaluated this many seconds at a time
+SIM_WINDOW_S = 10.0
+
+
 # -- backends --------------------------------------------------------------------
 
 
 def sim_events(p: CameraParams, *, site: str, subject: str) -> Iterator[Event]:
     """The simulator's camera frames, due at their simulated arrival times."""
-    from drivers.sim import TASKS, simulate
+    from drivers.sim import TASKS, Options, plan, windows
 
     task = next((t for t in TASKS if t == p.task), None)
     if task is None:
         raise ValueError(f"task {p.task!r}: one of {', '.join(TASKS)}")
     anchor: dict[str, Any] = {} if p.start_ns is None else {"start_ns": p.start_ns}
-    sim = simulate(
+    # planned, then evaluated a window at a time: memory bounded by the window
+    sim = plan(
         task,
         p.seed,
         p.duration_s,
-        camera_until_s=p.camera_until_s,
-        site=site,
-        subject=subject,
-        camera_name=p.camera,
-        **anchor,
+        Options(
+            camera_until_s=p.camera_until_s,
+            site=site,
+            subject=subject,
+            camera_name=p.camera,
+            **anchor,
+        ),
     )
     loops = 0
     while True:
         base = loops * round(p.duration_s * 1e9)
-        for arrival, frame in sim.camera:
-            yield arrival + base, msgspec.structs.replace(frame, t_ns=frame.t_ns + base)
+        for t0, t1 in windows(p.duration_s, SIM_WINDOW_S):
+            for arrival, frame in sim.camera_window(t0, t1):
+                yield arrival + base, msgspec.structs.replace(frame, t_ns=frame.t_ns + base)
         loops += 1
         if not p.loop:
             return

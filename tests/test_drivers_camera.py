@@ -8,13 +8,16 @@ import importlib.util
 import itertools
 import threading
 import time
+import tracemalloc
 from collections import Counter
 from pathlib import Path
 
+import msgspec
 import pytest
 import zenoh
 
-from drivers.camera import CameraDriver, CameraParams, make
+from drivers.camera import CameraDriver, CameraParams, make, sim_events
+from drivers.sim import simulate
 from pipeline import cli, keys
 from pipeline.adapter import Node
 from pipeline.core import Context, Fatal, SourceIO
@@ -99,6 +102,22 @@ def test_sim_camera_loses_the_person_and_keeps_liveliness(session: zenoh.Session
     # capture times precede arrival (latency 60-120 ms) and increase
     assert all(b.t_ns > a.t_ns for a, b in itertools.pairwise(got))
     assert 9 <= len(got) <= 40
+
+
+def test_sim_frames_are_the_simulators_evaluated_a_window_at_a_time() -> None:
+    p = CameraParams(source="sim", task="sit_to_stand", seed=3, duration_s=31.3, camera_until_s=12)
+    whole = simulate("sit_to_stand", 3, 31.3, camera_until_s=12, site="s", subject="x")
+    assert list(sim_events(p, site="s", subject="x")) == whole.camera
+    # a long session's first frames come without the whole session evaluated
+    tracemalloc.start()
+    first = list(
+        itertools.islice(
+            sim_events(msgspec.structs.replace(p, duration_s=1200.0), site="s", subject="x"), 5
+        )
+    )
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert len(first) == 5 and peak < 40e6, f"{peak / 1e6:.1f} MB traced for 5 frames"
 
 
 def test_factory_and_params(tmp_path: Path) -> None:
