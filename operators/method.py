@@ -11,7 +11,7 @@ calibration supervisor call these functions and hold no arithmetic of their own.
 | Eq. 3, accelerometer angle | ``eq3_alpha`` (the paper's form), ``eq3_atan2`` |
 | Eq. 5, acceleration residual | ``eq5_residual`` |
 | Eq. 4, adaptive accelerometer variance | ``eq4_variance`` |
-| a unit's inputs to the fusion (Eq. 3-5, ω) | ``unit_columns`` |
+| a unit's inputs to the fusion (Eq. 3-5, ω) | ``unit_row`` (rows: ``unit_columns``) |
 | the joint combination θ = c_p·φ_p + c_d·φ_d + c_0 | ``joint_combination``, ``joint_variance`` |
 | Eq. 6, process model with gyro bias | ``eq6_predict`` |
 | the accelerometer and camera corrections | ``innovation``, ``correct`` |
@@ -28,6 +28,15 @@ mode, history length) and the history, ``h_i`` (int columns) and ``h_f``
 are compiled by numba from this source (``cache=True``: compiled once per
 machine, loaded afterwards); ``NUMBA_DISABLE_JIT=1`` runs the same source as
 Python (tests/test_estimation_method.py does).
+
+The bank: numba's dispatch costs about a microsecond per array argument, so
+the filters and units of one core live in two arrays, F (floats) and Z
+(ints), their regions laid out in Z's header (``bank_arrays``;
+operators/kalman.py's Bank grows them). The entry points take the bank and
+slice what they need: ``unit_sample`` (one sample of a unit, from the
+caller's scalars: Eq. 3-5, the swap check's Eq. 2, every joint it steps),
+``unit_inputs`` + ``unit_joints`` (a batch), ``bank_steps``, ``bank_step``,
+``bank_camera``, ``bank_initialise`` (one filter).
 
 The filter, per joint, x = [θ, b_ω, e_θ], one step of length T (the real,
 irregular interval), ω̃ the rate held from the sample that opens it:
@@ -779,13 +788,6 @@ def bank_initialise(
     filter_initialise(x, c, h_i, h_f, q, t, theta, p_theta, b, p_b, e, p_e, w)
 
 
-@compiled
-def bank_trim(F: F64, Z: I64, j: int, limit: int, keep_base: bool) -> None:
-    """``trim`` of joint ``j``'s history."""
-    _, c, h_i, h_f, _ = bank_filter(F, Z, j)
-    trim(c, h_i, h_f, limit, keep_base)
-
-
 def bank_arrays(joints: int, units: int, cap: int, rows: int) -> tuple[F64, I64]:
     """A bank's F and Z for ``joints`` filters with room for ``cap`` history
     entries each, ``units`` units, and ``rows`` samples per call: zeros, the
@@ -932,7 +934,6 @@ def _warm_up() -> None:
     unit_inputs(F, Z, 0, t + 4, v3, v3)
     unit_joints(F, Z, 0, t + 4, 0, 1, 0, 0)
     bank_camera(F, Z, 0, 1, 0.0, 1.0)
-    bank_trim(F, Z, 0, 0, True)
     signed_in_plane(v3, v3, v3 + axis, f)
     eq1_angle(axis, axis)
     eq2_step(0.0, 0.0, 0.0)
