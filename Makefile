@@ -27,13 +27,20 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
+# The whole suite on TEST_WORKERS processes (pytest-xdist): much of its time
+# is spent waiting on subprocesses and real-time scenarios. Each module's tests
+# stay on one worker (--dist loadfile: a module's fixtures are made once). Two
+# on two cores: more (3, 4) were faster on a loaded machine but broke the
+# tests that bound a latency in real time; TEST_WORKERS=1 runs it serially.
+TEST_WORKERS ?= 2
 test: lint
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
-# The fast tier (pure functions and in-memory buses, nothing marked slow);
-# tiers are unit, bus, procs and netns (tests/conftest.py): pytest -m TIER.
+# The fast tier (pure functions and in-memory buses, nothing marked slow, a
+# few dozen property cases a target); tiers are unit, bus, procs and netns
+# (tests/conftest.py): pytest -m TIER.
 test-fast: $(STAMP)
-	$(BIN)/pytest -q -m "(unit or bus) and not slow"
+	JOINTFLOW_HYPOTHESIS=fast $(BIN)/pytest -q -n 2 -m "(unit or bus) and not slow"
 
 # Refresh the lock to the newest versions pyproject.toml allows, then prove them.
 lock: $(STAMP)

@@ -15,10 +15,14 @@ from hypothesis import HealthCheck, settings
 from pipeline.bus import isolated_config
 from tests.support import REPO, SHARED_DATA
 
-# Hypothesis: "ci" (the default run) and "thorough" (>= 10 000 cases a target):
+# Hypothesis: "ci" (the default run), "fast" (make test-fast) and "thorough"
+# (>= 10 000 cases a target):
 #   JOINTFLOW_HYPOTHESIS=thorough .venv/bin/pytest tests -k fuzz
 settings.register_profile(
     "ci", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile(
+    "fast", max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 settings.register_profile(
     "thorough", max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck)

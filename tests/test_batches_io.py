@@ -651,6 +651,7 @@ def test_process_with_the_estimation_on_batches(
 # -- report ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_report_on_batches_is_the_per_sample_report(tmp_path: Path) -> None:
     from apps.report import analyse, load_session, write_report
     from tests.support.squat import Squat, squat_messages, write_mcap

@@ -193,6 +193,7 @@ def test_binary_with_5_percent_corrupted_through_a_pty(
     print(f"binary: {len(got)} of {len(chunks)} frames, {corrupted} corrupted; refused {dict(bad)}")
 
 
+@pytest.mark.slow
 def test_unplug_for_2_s_and_replug(session: zenoh.Session, device: PtyDevice) -> None:
     motion = swinging_leg(unit=UNIT, rate_hz=200.0, duration_s=None, seed=5)
     chunks = render(motion, fmt="binary")

@@ -57,6 +57,7 @@ def _run(events: list[tuple[int, str, Any]]) -> dict[tuple[str, str], list[Any]]
 SIM = simulate("squat", 3, 12.0, camera_until_s=6.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("per", [1, 7, 10])
 def test_a_batch_gives_what_its_samples_give(per: int) -> None:
     batched = _batched(SIM.events(), per)

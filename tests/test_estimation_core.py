@@ -229,6 +229,7 @@ def test_left_right_unit_swap_is_detected_and_not_fused() -> None:
     assert not good.sup.swapped
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["sit_to_stand", "squat", "shoulder_abduction"])
 def test_no_swap_or_recalibration_is_reported_on_clean_sessions(task: str) -> None:
     for seed in (7, 8):

@@ -48,6 +48,7 @@ def test_a_message_on_the_bare_subject_key_and_other_strays_are_counted(
     assert not math.isnan(knee["rmse_with_camera_deg"])
 
 
+@pytest.mark.slow
 def test_a_slow_set_up_does_not_send_the_first_seconds_in_a_burst(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

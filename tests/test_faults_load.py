@@ -14,6 +14,8 @@ import pytest
 
 from apps.bench import load
 
+pytestmark = pytest.mark.slow  # 16 units in real time, twice
+
 
 @pytest.mark.parametrize("batch_ms", [10.0, 0.0])
 def test_load_smoke(tmp_path: Path, batch_ms: float) -> None:

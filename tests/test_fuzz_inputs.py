@@ -531,6 +531,7 @@ def test_regression_absurd_but_finite_values_are_an_import_error(tmp_path: Path)
             read_broad(broad)
 
 
+@pytest.mark.slow
 @FILES
 @given(st.data())
 def test_fuzz_importers_on_corrupted_mat(tmp_path: Path, data: st.DataObject) -> None:

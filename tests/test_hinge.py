@@ -67,6 +67,7 @@ def truth(sim: Simulation, prox: str, dist: str) -> tuple[np.ndarray, ...]:
     return j_p, j_d, o_p + s * j_p, o_d + s * j_d
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("seed", "prox", "dist"),
     [(3, "thigh_right", "shank_right"), (4, "shank_left", "foot_left")],
@@ -165,6 +166,7 @@ def fused(core: EstimationCore, sim: Simulation, until_ns: int | None = None) ->
     return got
 
 
+@pytest.mark.slow
 def test_walking_through_the_estimation_without_the_mounting() -> None:
     """The session names segments and joints only: the estimation finds each
     hinge from the first 10 s of walking, and the knees and ankles follow the
@@ -180,6 +182,7 @@ def test_walking_through_the_estimation_without_the_mounting() -> None:
         assert float(np.sqrt(np.mean(err**2))) < 4.0, joint
 
 
+@pytest.mark.slow
 def test_resume_with_a_hinge_equals_uninterrupted() -> None:
     """A snapshot taken while the hinges are being learned, restored into a new
     core: the rest of the session gives the very same angles."""

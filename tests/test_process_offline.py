@@ -96,6 +96,7 @@ def test_bare_pass_writes_as_many_messages(rec: Path, tmp_path: Path) -> None:
         assert seconds > 0 and read_info(out).message_count == 1234
 
 
+@pytest.mark.slow
 def test_the_command_with_the_estimation_operator_twice(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -27,6 +27,8 @@ from pipeline import session as session_file
 from tests.support.sim import demo_recording
 from tests.support.squat import write_mcap
 
+pytestmark = pytest.mark.slow  # two 60 s demo sessions simulated and estimated
+
 CHROMIUM = Path("/usr/bin/chromium")
 NO_NETWORK = ["--host-resolver-rules=MAP * ~NOTFOUND", "--no-sandbox"]
 TASKS = ("sit_to_stand", "squat")

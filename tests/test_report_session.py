@@ -23,6 +23,8 @@ from pipeline import cli
 from pipeline.messages import encode
 from tests.support.squat import JOINTS, Squat, squat_messages, squat_recording, truth_deg
 
+pytestmark = pytest.mark.slow  # a squat session's report, its figures
+
 SQ = Squat(rate_hz=100.0)
 
 

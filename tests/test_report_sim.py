@@ -16,6 +16,8 @@ from drivers.sim import Simulation, simulate
 from tests.support.sim import sim_records
 from tests.support.squat import write_mcap
 
+pytestmark = pytest.mark.slow  # sessions simulated and estimated
+
 
 def true_repetitions(
     sim: Simulation, joint: str, within_ns: tuple[int, int] | None = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from numpy.typing import NDArray
 
 from drivers.sim import Simulation, situations
@@ -14,6 +15,7 @@ def _gyro(sim: Simulation, unit: str) -> NDArray[np.float64]:
     return np.array([s.gyr_rad_s for s in sim.imu[unit]])
 
 
+@pytest.mark.slow
 def test_drift_is_a_random_walk_of_the_bias() -> None:
     """A still unit (the squat's foot) reads its bias: over 100 s it moves by
     0.05 °/s/√s × √100 = 0.5 °/s (σ per axis) in ``drift``, ten times the default's."""

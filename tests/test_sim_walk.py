@@ -35,6 +35,7 @@ def _body(sim: Simulation) -> WalkBody:
     return sim.body
 
 
+@pytest.mark.slow
 def test_curves_are_the_cited_ranges(sim: Simulation) -> None:
     """Schwartz et al. 2008, free speed: knee ~5° at heel strike, ~19° in loading
     response, ~59° peak in swing near 72 %; ankle ~-20° at toe off, ~+12° late
@@ -113,6 +114,7 @@ def test_stance_foot_stands_still(sim: Simulation) -> None:
         assert np.median(speed[swing]) > 2.0
 
 
+@pytest.mark.slow
 def test_accelerometer_and_gyro_are_the_kinematics(sim: Simulation) -> None:
     """f = R_sᵀ(a + g↑) and ω from finite differences of the units' poses (world
     position and orientation): the simulator's ω̇×r + ω×(ω×r) + a_joint and ω."""
@@ -146,6 +148,7 @@ def test_accelerometer_and_gyro_are_the_kinematics(sim: Simulation) -> None:
         assert np.max(np.abs(bias - np.array(ut.gyro_bias_rad_s))) < math.radians(0.1)
 
 
+@pytest.mark.slow
 def test_mountings_drawn_per_seed_and_not_in_the_session() -> None:
     a, b = simulate("walk", 5, 6.0), simulate("walk", 6, 6.0)
     assert simulate("walk", 5, 6.0).imu == a.imu
@@ -166,6 +169,7 @@ def test_mountings_drawn_per_seed_and_not_in_the_session() -> None:
     assert len({tuple(np.round(s, 3)) for s in spins}) == len(spins)
 
 
+@pytest.mark.slow
 def test_far_leg_lost_side_on(sim: Simulation) -> None:
     frames = [f for _, f in sim.camera]
     seen = {"side_on": 0, "facing": 0}
@@ -222,6 +226,7 @@ def test_messages_are_valid_contract_messages(sim: Simulation) -> None:
     assert set(sim.truth) == {"knee_right", "ankle_right", "knee_left", "ankle_left"}
 
 
+@pytest.mark.slow
 def test_displacement_turns_the_unit_from_then_on() -> None:
     clean = simulate("walk", 4, 20.0)
     moved = simulate(

@@ -9,6 +9,7 @@ import math
 
 import msgspec
 import numpy as np
+import pytest
 
 from drivers.sim import Simulation, default_session, situations
 from operators import method
@@ -100,6 +101,7 @@ def test_swap_residual_takes_the_units_own_bias_off() -> None:
 # --- whole sessions ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_large_bias_is_neither_a_swap_nor_a_displacement() -> None:
     sit = situations.large_bias("squat")
     for seed in (27, 28):  # sessions the check without the bias taken off called swapped
@@ -110,6 +112,7 @@ def test_a_large_bias_is_neither_a_swap_nor_a_displacement() -> None:
         assert not flags, (seed, [f.reason for f in flags])
 
 
+@pytest.mark.slow
 def test_a_swap_is_still_found_under_a_large_bias() -> None:
     sim = situations.large_bias("sit_to_stand").simulate(6, 30.0)
     s = sim.session
@@ -131,6 +134,7 @@ def test_a_swap_is_still_found_under_a_large_bias() -> None:
     assert any("seems to be on thigh" in f.reason for f in flags)
 
 
+@pytest.mark.slow
 def test_a_drifting_bias_is_not_flagged_a_displacement_is() -> None:
     sit = situations.drift("sit_to_stand")
     sim = sit.simulate(22, 80.0)  # the windowed means without the ramp taken off flagged it
