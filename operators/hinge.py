@@ -67,6 +67,13 @@ RANGE_DEG = {"knee": (-15.0, 150.0), "ankle": (-50.0, 40.0)}
 #: relative cost margins 0.002-1.4, some of them for the wrong sign; walking
 #: 1.15-2.9 m/s², margins 1.46-415; the first 12 s of seeds 1-4)
 ALONG_AXIS_MIN = 0.8
+#: ... nor where the fit with j_d flipped costs less than this much more
+#: (relative): sit-to-stand seed 4's ankle had 0.99 m/s² along the axis and a
+#: margin of 0.001, squat seed 7's knee 0.90 and 0.44, both the wrong sign;
+#: walking 1.46-415 (the first 12 s of seeds 1-4). A refit the data does not
+#: tell keeps the previous fit's relative sign (sit-to-stand seed 4 flipped
+#: its ankle at 40 s and back at 70 s).
+SIGN_MARGIN_MIN = 1.0
 #: a foot's inclination standing (its distal direction, heel → toe, is horizontal)
 STANDING_RAD = math.pi / 2
 #: the centres' prior (m/s² per m): a slow motion, whose Γ(o) is small, does not
@@ -645,20 +652,22 @@ class HingeJoint:
         self._frames()
 
     def _signed(self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64) -> Hinge:
-        """The fit with the relative sign of its axes from the data, or from the
-        session's rotation axes (``hint``) where the data cannot tell it
-        (``ALONG_AXIS_MIN``), and the common sign that makes flexion positive
+        """The fit with the relative sign of its axes from the data where it tells
+        it (``ALONG_AXIS_MIN``, ``SIGN_MARGIN_MIN``), else the previous fit's, else
+        the session's rotation axes' (``hint``); and the common sign that makes flexion positive
         (docs/contract.md §1.3): as the previous fit's (unless the relative sign
         changed); an ankle's as its knee's axis in the shank; else the sign that
         keeps more of the window's angle within the joint's range (``RANGE_DEG``:
         a knee bends one way only)."""
-        if fit.axes.along_axis_m_s2 < ALONG_AXIS_MIN and self.hint is not None:
-            hp, hd = self.hint
-            if (float(fit.axes.axis_p @ hp) >= 0) != (float(fit.axes.axis_d @ hd) >= 0):
-                ax = fit.axes
+        prev = self.fit
+        ax = fit.axes
+        tells = ax.along_axis_m_s2 >= ALONG_AXIS_MIN and ax.sign_margin >= SIGN_MARGIN_MIN
+        ref = (prev.axes.axis_p, prev.axes.axis_d) if prev is not None else self.hint
+        if not tells and ref is not None:
+            hp, hd = ref
+            if (float(ax.axis_p @ hp) >= 0) != (float(ax.axis_d @ hd) >= 0):
                 fit = Hinge(dataclasses.replace(ax, axis_d=-ax.axis_d), fit.centres)
         j_p = fit.axes.axis_p
-        prev = self.fit
         same = prev is not None and (float(j_p @ prev.axes.axis_p) >= 0) == (
             float(fit.axes.axis_d @ prev.axes.axis_d) >= 0
         )  # the relative sign as before: keep the common one too
