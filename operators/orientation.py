@@ -61,12 +61,21 @@ class FrontParams:
     """The front end's parameters. ``tau_acc_s``: VQF's accelerometer time
     constant (its default, 3 s; longer trusts the gyro longer);
     ``rest_bias`` / ``motion_bias``: VQF's bias estimation at rest and in
-    motion; ``r_rad2``: the variance of φ from the front end when the
-    segment is in its plane (the filter's r for this method)."""
+    motion; ``bias_clip_deg_s``: the largest gyro bias VQF estimates, per
+    axis (VQF's ``biasClip``; its default, 2 °/s, is for calibrated units:
+    a bias beyond it is never estimated and, as VQF's rest detection also
+    asks the low-passed rate to be within it, rest is never detected, and the
+    bias left tilts the estimate by about bias × ``tau_acc_s``; MEMS units
+    such as the MPU-6050 have a zero-rate offset of up to ±20 °/s, the
+    simulator 0.5-3 °/s: shoulder abduction 0.83° → 0.62° on seeds 6-10 of
+    ``jointflow bench accuracy``, the same with 5 or 20); ``r_rad2``: the
+    variance of φ from the front end when the segment is in its plane (the
+    filter's r for this method)."""
 
     tau_acc_s: float = 3.0
     rest_bias: bool = True
     motion_bias: bool = True
+    bias_clip_deg_s: float = 20.0
     r_rad2: float = 1e-4
 
 
@@ -111,7 +120,7 @@ class UnitFront:
 def _new_vqf(p: FrontParams, ts_s: float) -> Any:
     from vqf import VQF
 
-    v = VQF(ts_s, tauAcc=p.tau_acc_s)
+    v = VQF(ts_s, tauAcc=p.tau_acc_s, biasClip=p.bias_clip_deg_s)
     v.setRestBiasEstEnabled(p.rest_bias)
     v.setMotionBiasEstEnabled(p.motion_bias)
     return v
