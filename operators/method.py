@@ -54,6 +54,7 @@ are fused through the history.
 
 from __future__ import annotations
 
+import gc
 import math
 from collections.abc import Callable
 from typing import Any, TypeVar, cast
@@ -945,3 +946,8 @@ def _warm_up() -> None:
 
 if not getattr(numba.config, "DISABLE_JIT", False):
     _warm_up()
+# numba leaves about 10^5 Python objects behind, which every full collection
+# of the garbage collector walks (50-100 ms: a stall of a live stream, the
+# latency's p99): they are frozen, and the collector walks what comes later
+gc.collect()
+gc.freeze()
