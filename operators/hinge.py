@@ -140,7 +140,15 @@ def angular_acceleration(t_ns: I64, gyr: F64, *, central: bool = False, tau_s: f
 
 def gamma(gyr: F64, dgyr: F64, o: F64) -> F64:
     """Γ(o) = ω × (ω × o) + ω̇ × o per row: the centre's acceleration less the unit's."""
-    return np.cross(gyr, np.cross(gyr, o)) + np.cross(dgyr, o)
+    return _cross(gyr, _cross(gyr, o)) + _cross(dgyr, o)
+
+
+def _cross(a: F64, b: F64) -> F64:
+    """a × b per row (either may be one vector): np.cross's arithmetic, without
+    its axis handling (most of a fit's time went there)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def _skew(v: F64) -> F64:
@@ -242,12 +250,12 @@ def hinge_axes(
 
     def resid(x: F64) -> tuple[F64, F64]:
         j1, j2 = _vec(x[0], x[1]), _vec(x[2], x[3])
-        c1, c2 = np.cross(w1, j1), np.cross(w2, j2)
+        c1, c2 = _cross(w1, j1), _cross(w2, j2)
         n1, n2 = np.linalg.norm(c1, axis=1), np.linalg.norm(c2, axis=1)
         r = np.concatenate([wg * (n1 - n2), wa * (a1 @ j1 - a2 @ j2)])
         # d|ω × j|/dj = ((ω × j) × ω)/|ω × j|
-        g1 = np.cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
-        g2 = np.cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
+        g1 = _cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
+        g2 = _cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
         d1, d2 = _dvec(x[0], x[1]), _dvec(x[2], x[3])
         jac = np.empty((2 * n, 4))
         jac[:n, :2] = wg * g1 @ d1.T
