@@ -821,26 +821,28 @@ class EstimationCore(Core):
         """One joint's rows of a batch as batch messages: gyro and accel of every
         row, fused and the accelerometer corrections of the rows where the filter
         was ready (FilterDiagBatch per run of one mode)."""
-        k, name, rows = j.bkeys, j.name, j.rows
+        k, name = j.bkeys, j.name
+        cols = j.rows.T.tolist()  # the columns ROW_* as lists, in one go
         if self._p_gyro:
-            out.append((k["gyro"], JointAngleBatch(ts[-1], name, "gyro", ts,
-                                                   rows[:, m.ROW_GYRO].tolist())))  # fmt: skip
+            out.append((k["gyro"], JointAngleBatch(ts[-1], name, "gyro", ts, cols[m.ROW_GYRO])))
         if self._p_accel:
             out.append((k["accel"], JointAngleBatch(ts[-1], name, "accel", ts,
-                                                    rows[:, m.ROW_ACCEL].tolist(),
-                                                    rows[:, m.ROW_R].tolist())))  # fmt: skip
+                                                    cols[m.ROW_ACCEL], cols[m.ROW_R])))  # fmt: skip
         first = j.ready_from
         if first == len(ts):
             return  # the filter is not ready yet
         if first:  # it became ready within the batch
-            ts, rows = ts[first:], rows[first:]
+            ts, cols = ts[first:], [c[first:] for c in cols]
         if self._p_fused:
             out.append((k["fused"], JointAngleBatch(ts[-1], name, "fused", ts,
-                                                    rows[:, m.ROW_THETA].tolist(),
-                                                    rows[:, m.ROW_P].tolist())))  # fmt: skip
+                                                    cols[m.ROW_THETA], cols[m.ROW_P])))  # fmt: skip
         if self._p_diag:
-            ys, nis, rs = (rows[:, c].tolist() for c in (m.ROW_Y, m.ROW_NIS, m.ROW_R))
+            ys, nis, rs = cols[m.ROW_Y], cols[m.ROW_NIS], cols[m.ROW_R]
             runs = [(max(lo - first, 0), mode) for lo, mode in j.runs]
+            if len(runs) == 1:  # one mode throughout: the columns as they are
+                out.append((k["diag"], FilterDiagBatch(ts[-1], name, "accel", MODES[runs[0][1]],
+                                                       ts, ys, nis, rs)))  # fmt: skip
+                return
             for i, (lo, mode) in enumerate(runs):  # one message per run of one mode
                 hi = runs[i + 1][0] if i + 1 < len(runs) else len(ts)
                 if lo < hi:
