@@ -532,7 +532,7 @@ def test_regression_absurd_but_finite_values_are_an_import_error(tmp_path: Path)
 
 
 @pytest.mark.slow
-@FILES
+@settings(FILES, max_examples=examples(100))  # each case a child process: ~0.3 s
 @given(st.data())
 def test_fuzz_importers_on_corrupted_mat(tmp_path: Path, data: st.DataObject) -> None:
     which = data.draw(st.sampled_from(["utd-inertial", "utd-skeleton", "broad"]))
