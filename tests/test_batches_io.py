@@ -563,6 +563,7 @@ def sim_file(tmp_path: Path, seconds: float = 4.0) -> tuple[Path, Path]:
     return rec, sim_recording(rec, seconds=seconds)
 
 
+@pytest.mark.slow
 def test_process_with_the_estimation_on_batched_truth_is_the_same(tmp_path: Path) -> None:
     """The real estimation operator, IMU per sample, truth in batches: the very
     same estimates, so the very same summary, and the command prints it."""
@@ -605,6 +606,7 @@ def _takes_batches(cfg: Path, tmp_path: Path) -> bool:
     return any(i.msg_type is ImuBatch for i in factory(ctx).inputs())
 
 
+@pytest.mark.slow
 def test_process_with_the_estimation_on_batches(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -155,6 +155,7 @@ def device(tmp_path: Path) -> Iterator[PtyDevice]:
     d.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("fmt", "batch_ms"), [("binary", 10.0), ("csv", 25.0)])
 def test_batches_through_a_pty_are_the_per_sample_path_grouped(
     session: zenoh.Session, device: PtyDevice, fmt: str, batch_ms: float

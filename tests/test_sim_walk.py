@@ -97,6 +97,7 @@ def test_path_walks_10_m_turns_180_deg_within_60_deg_s() -> None:
         assert 1.0 <= body.speed <= 1.6 and np.max(v) <= body.speed + 1e-9
 
 
+@pytest.mark.slow
 def test_stance_foot_stands_still(sim: Simulation) -> None:
     body = _body(sim)
     t = np.arange(4.0, 55.0, 0.002)
@@ -211,6 +212,7 @@ def test_far_leg_lost_side_on(sim: Simulation) -> None:
         assert len(f.joints) in (17, 20)
 
 
+@pytest.mark.slow
 def test_messages_are_valid_contract_messages(sim: Simulation) -> None:
     for _, key, msg in sim.messages(truth=True)[::97]:
         kind = type(msg)

@@ -63,6 +63,7 @@ def test_batch_keys_have_their_batch_types() -> None:
     assert {"angle/*/*/batch", "truth/*/batch", "diag/*/filter/*/batch"} <= set(VIEWED)
 
 
+@pytest.mark.slow
 def test_a_recording_of_batches_gives_the_rows_of_its_samples(tmp_path: Path) -> None:
     records = squat_messages(SQ, seed=2, with_imu=False)
     kinds = {keys.parse(k).kind for _, k, _ in records}
