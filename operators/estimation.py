@@ -705,11 +705,12 @@ class EstimationCore(Core):
         stepped: list[_Joint] = []
         settled = not u.hinges
         for j in u.joints:
-            if j.proximal is not None and j.proximal.t_last < 0:
+            waits = j.proximal is not None and j.proximal.t_last < 0
+            bank.ji[j.ix, m.JI_STEP] = int(not waits)  # (a restored core decides again)
+            if waits:
                 self.rejected["no_proximal_yet"] += n  # it steps once its proximal unit has
                 settled = False
                 continue
-            bank.ji[j.ix, m.JI_STEP] = 1
             if j.hinge is not None:
                 settled = False
                 rows = j.hinge.distal(ts, acc, gyr)

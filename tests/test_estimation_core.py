@@ -17,7 +17,7 @@ from operators.supervisor import SupervisorCore
 from pipeline import keys
 from pipeline.core import Context, Presence
 from pipeline.messages import CalibState, FilterDiag, JointAngle
-from pipeline.session import Session, Unit
+from pipeline.session import Joint, Session, Unit
 
 
 def _sup(s: Session, **kw: object) -> Session:
@@ -238,3 +238,30 @@ def test_no_swap_or_recalibration_is_reported_on_clean_sessions(task: str) -> No
         _feed(core, sim.events())
         assert not core.sup.swapped, (task, seed)
         assert not any(w.recal for w in core.sup.watch.values()), (task, seed)
+
+
+def test_a_restored_core_waits_again_for_a_proximal_unit(squat, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A snapshot taken before a joint's proximal unit gave a sample, restored
+    into a core whose joints all stepped: the joint waits again (counted),
+    while the unit's other joint (an inclination) steps."""
+    s = _sup(squat.session)
+    specs = {j.distal: j.proximal for j in s.joints.values()}
+    distal = next(u for u, p in specs.items() if p)  # a unit with a proximal unit
+    incl = Joint(kind="inclination", distal=distal)
+    s = msgspec.structs.replace(s, joints={**s.joints, "incl": incl})
+    imu = [e for e in squat.events() if type(e[2]).__name__ == "ImuSample"]
+    early = EstimationCore("e", s, store_dir=str(tmp_path / "a"))
+    _feed(early, [e for e in imu[:300] if e[2].unit == distal])  # its proximal unit silent
+    busy = EstimationCore("e", s, store_dir=str(tmp_path / "b"))
+    _feed(busy, imu[:300])  # every joint stepping
+    busy.restore(early.snapshot())
+    waited = busy.rejected["no_proximal_yet"]
+    waiting = {n for n, j in s.joints.items() if j.distal == distal and j.proximal}
+    filters = {n: busy.joints[n].filt.snapshot() for n in waiting}
+    later = [e for e in imu[300:] if e[2].unit == distal][:5]
+    out = _feed(busy, later)
+    assert busy.rejected["no_proximal_yet"] >= waited + len(later)
+    fused = [m for _, m in out if isinstance(m, JointAngle) and m.source == "fused"]
+    assert not [m for m in fused if m.joint in waiting]
+    assert {n: busy.joints[n].filt.snapshot() for n in waiting} == filters  # not stepped
+    assert [m for m in fused if m.joint == "incl"]  # the unit's other joint did
