@@ -67,12 +67,11 @@ RANGE_DEG = {"knee": (-15.0, 150.0), "ankle": (-50.0, 40.0)}
 #: relative cost margins 0.002-1.4, some of them for the wrong sign; walking
 #: 1.15-2.9 m/s², margins 1.46-415; the first 12 s of seeds 1-4)
 ALONG_AXIS_MIN = 0.8
-#: ... nor where the fit with j_d flipped costs less than this much more
-#: (relative): sit-to-stand seed 4's ankle had 0.99 m/s² along the axis and a
-#: margin of 0.001, squat seed 7's knee 0.90 and 0.44, both the wrong sign;
-#: walking 1.46-415 (the first 12 s of seeds 1-4). A refit the data does not
-#: tell keeps the previous fit's relative sign (sit-to-stand seed 4 flipped
-#: its ankle at 40 s and back at 70 s).
+#: a refit changes the relative sign only where the fit with j_d flipped costs
+#: this much more (relative), else it keeps the previous fit's: sit-to-stand
+#: seed 4's ankle (0.84 m/s² along the axis, margin 0.007) flipped it at 40 s
+#: and back at 70 s. Not for a first fit: walking's can be right with 0.63
+#: (seed 2's left knee), a planar one wrong with 0.44 (squat seed 7's knee).
 SIGN_MARGIN_MIN = 1.0
 #: a foot's inclination standing (its distal direction, heel → toe, is horizontal)
 STANDING_RAD = math.pi / 2
@@ -661,15 +660,19 @@ class HingeJoint:
 
     def _signed(self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64) -> Hinge:
         """The fit with the relative sign of its axes from the data where it tells
-        it (``ALONG_AXIS_MIN``, ``SIGN_MARGIN_MIN``), else the previous fit's, else
-        the session's rotation axes' (``hint``); and the common sign that makes flexion positive
+        it (``ALONG_AXIS_MIN``; a refit ``SIGN_MARGIN_MIN``), else the previous fit's,
+        else the session's rotation axes' (``hint``); the common sign that makes flexion positive
         (docs/contract.md §1.3): as the previous fit's (unless the relative sign
         changed); an ankle's as its knee's axis in the shank; else the sign that
         keeps more of the window's angle within the joint's range (``RANGE_DEG``:
         a knee bends one way only)."""
         prev = self.fit
         ax = fit.axes
-        tells = ax.along_axis_m_s2 >= ALONG_AXIS_MIN and ax.sign_margin >= SIGN_MARGIN_MIN
+        # a first fit: the data wherever it has the acceleration along the axis; a
+        # refit: only where the flipped fit also costs much more, else as before
+        tells = ax.along_axis_m_s2 >= ALONG_AXIS_MIN and (
+            prev is None or ax.sign_margin >= SIGN_MARGIN_MIN
+        )
         ref = (prev.axes.axis_p, prev.axes.axis_d) if prev is not None else self.hint
         if not tells and ref is not None:
             hp, hd = ref
