@@ -77,6 +77,17 @@ GOALS = {
 }
 
 
+#: what a flood (the throughput runs) stamps its samples at and tells the
+#: estimation's rate check, per unit: at least what one Python publisher
+#: reaches, so that message time never runs ahead of the receive clock (the
+#: adapter refuses that) and the rate check passes the flood it was told of
+FLOOD_HZ = 50_000.0
+#: messages of one flood: within an input's bounded queue (pipeline/core.py
+#: Input.max_queue, 65 536), so that a flood faster than the estimation waits
+#: there instead of being shed: the rate measured is the estimation's own
+FLOOD_MESSAGES = 60_000
+
+
 @dataclass
 class Sizes:
     """How much each measurement does (``--quick`` for the smoke test)."""
@@ -85,7 +96,9 @@ class Sizes:
     throughput_ticks: int = 40_000  # x 3 units
     filter_steps: int = 100_000
     offline_s: float = 60.0
-    record_ticks: int = 40_000  # x 3 units
+    # x 3 units: FLOOD_MESSAGES in all, within the recorder's bounded queue, so
+    # that a burst faster than the file is written waits there, not shed
+    record_ticks: int = FLOOD_MESSAGES // 3
     memory_s: float = 5.0
     repeats: int = 2
     # samples per message: a driver's batch_ms = 4 at 1 kHz, where both of the
@@ -150,17 +163,6 @@ def session16() -> Session:
 def fused_per_tick(s: Session) -> int:
     """Fused angles per tick of every unit (one per joint, on its distal sample)."""
     return len(s.joints)
-
-
-#: what a flood (the throughput runs) stamps its samples at and tells the
-#: estimation's rate check, per unit: at least what one Python publisher
-#: reaches, so that message time never runs ahead of the receive clock (the
-#: adapter refuses that) and the rate check passes the flood it was told of
-FLOOD_HZ = 50_000.0
-#: messages of one flood: within an input's bounded queue (pipeline/core.py
-#: Input.max_queue, 65 536), so that a flood faster than the estimation waits
-#: there instead of being shed: the rate measured is the estimation's own
-FLOOD_MESSAGES = 60_000
 
 
 def write_dataflow(
@@ -995,6 +997,7 @@ def recording_run(tmp: Path, ticks: int) -> dict[str, Any]:
         source = c.peers(
             "rec-source", "source",
             "--connect", ep, "--count", str(ticks), "--units", ",".join(UNITS3),
+            "--rate-hz", str(FLOOD_HZ),
         )  # fmt: skip
         src = c.wait_result(source, 60)
         out = c.wait_result(rec, 70)
