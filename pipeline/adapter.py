@@ -96,6 +96,11 @@ RATE_BURST_S = 0.5
 MAX_KEYS = 512
 #: publishers whose shed messages are told apart in the diagnostics
 MAX_PUBLISHERS = 16
+#: a fifo's outputs are put in bursts of up to this many, at the latest when
+#: the fifo is empty: one zenoh put after another costs ~1.5 µs, one put
+#: between two steps ~9 µs (it wakes zenoh's sender for each); under a backlog
+#: an output waits for at most this many outputs' steps, otherwise none
+OUTBOX = 64
 _LOG_FIRST = 5  # log the first few bad messages of each reason, then every 1000th
 #: the input through which the replies to a core's own queries (``Query``) come
 _REPLIES = Input("(replies)")
@@ -183,6 +188,8 @@ class Host:
         #: each declared publisher's ``put``, by key (the per-sample path)
         self._puts: dict[str, Callable[[bytes], None]] = {}
         self._pub_lock = threading.Lock()
+        #: the fast path's encoded outputs, (put, payload), until ``_flush``
+        self._outbox: list[tuple[Callable[[bytes], None], bytes]] = []
         self._declared: list[Any] = []
         self._pumps: list[tuple[_Pumped, threading.Thread]] = []
         self._token: zenoh.LivelinessToken | None = None
@@ -498,18 +505,25 @@ class Host:
         fast = self._fast
         inputs = self._inputs
         deq = self._deq
-        for _ in range(max(depth, PUMP_BATCH)):
-            if not fifo:
-                break
-            index, item, recv_ns = popleft()
-            deq[index] += 1
-            handle = fast[index]
-            if handle is not None:
-                handle(item, recv_ns)
-            else:
-                self._handle(inputs[index], item, recv_ns)
-            if self.failed:
-                return
+        outbox, flush = self._outbox, self._flush
+        try:
+            for _ in range(max(depth, PUMP_BATCH)):
+                if not fifo:
+                    break
+                index, item, recv_ns = popleft()
+                deq[index] += 1
+                handle = fast[index]
+                if handle is not None:
+                    handle(item, recv_ns)
+                    if len(outbox) >= OUTBOX:
+                        flush()
+                else:
+                    flush()  # in order with what this one publishes
+                    self._handle(inputs[index], item, recv_ns)
+                if self.failed:
+                    return
+        finally:
+            flush()
         if fifo:
             self._wake.set()  # more came in meanwhile: the loop comes straight back
         if self._latest:
@@ -534,6 +548,7 @@ class Host:
         puts = self._puts
         count_bad = self._count_bad
         enc = encode
+        post = self._outbox.append
 
         def handle(item: Any, recv_ns: int) -> None:
             self.received += 1
@@ -556,10 +571,10 @@ class Host:
                 for out_key, out_msg in self.core.step(key, msg, recv_ns):
                     put = puts.get(out_key)
                     if put is None:
+                        self._flush()
                         self.publish(out_key, out_msg)  # declares the publisher
                         continue
-                    put(out_msg if isinstance(out_msg, bytes) else enc(out_msg))
-                    self.published += 1
+                    post((put, out_msg if isinstance(out_msg, bytes) else enc(out_msg)))
             except Skip as s:
                 count_bad(s.reason, key, s.reason)
             except Fatal as e:
@@ -568,6 +583,19 @@ class Host:
                 self._recover(key)
 
         return handle
+
+    def _flush(self) -> None:
+        """Put what the fast path left in the outbox, in order."""
+        outbox = self._outbox
+        if outbox:
+            try:
+                for put, data in outbox:
+                    put(data)
+                    self.published += 1
+            except Exception:  # the session is closing, say: as a failed step
+                self._recover("publish")
+            finally:
+                outbox.clear()
 
     def _handle(self, inp: Input, item: Any, recv_ns: int) -> None:
         self.received += 1
