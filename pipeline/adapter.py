@@ -877,9 +877,13 @@ class _KeyRate:
         if now_ns > self.last_ns:
             # after a silence of T (the process or the network held the key
             # up), what was held may come at once: up to T at the limit
+            # (without max/min: this runs for every message of the key)
             idle_s = (now_ns - self.last_ns) * 1e-9
-            cap = max(self.limit_hz * max(RATE_BURST_S, idle_s), self.tokens)
-            self.tokens = min(cap, self.tokens + idle_s * self.limit_hz)
+            limit = self.limit_hz
+            cap = limit * (idle_s if idle_s > RATE_BURST_S else RATE_BURST_S)
+            if self.tokens < cap:
+                tokens = self.tokens + idle_s * limit
+                self.tokens = tokens if tokens < cap else cap
             self.last_ns = now_ns
         if self.learning:
             if now_ns - self.window_ns >= 500_000_000:
