@@ -69,8 +69,7 @@ DIAG_PERIOD_S = 1.0
 PUMP_CAPACITY = 1 << 16
 #: at most this many samples per GIL hand-off of a pump
 PUMP_BATCH = 4096
-#: a pump that found this many waiting (but not a full PUMP_BATCH: more is
-#: there already) naps PUMP_NAP_S before the next batch:
+#: a pump that found this many waiting naps PUMP_NAP_S before the next batch:
 #: under a flood, one wake-up (a GIL hand-off) per message cost the process
 #: more than the messages themselves
 PUMP_NAP_AT = 32
@@ -286,8 +285,7 @@ class Host:
                         if more is None:
                             break
                         append((index, more, tns()))
-                    # (a full batch: more is waiting already, a nap gathers nothing)
-                    busy = PUMP_NAP_AT <= len(batch) < PUMP_BATCH
+                    busy = len(batch) >= PUMP_NAP_AT
                     if admit is not None:
                         batch, since = admit(batch, since), batch[-1][2]
                     if busy:  # a flood: let it gather, a wake-up costs more than a message
