@@ -29,12 +29,13 @@ lint: $(STAMP)
 
 # The whole suite on TEST_WORKERS processes (pytest-xdist): much of its time
 # is spent waiting on subprocesses and real-time scenarios. Each module's tests
-# stay on one worker (--dist loadfile: a module's fixtures are made once). Two
+# stay on one worker (--dist loadgroup, the groups tests/conftest.py sets: a
+# module's fixtures are made once, the router-outage scenarios one at a time). Two
 # on two cores: more (3, 4) were faster on a loaded machine but broke the
 # tests that bound a latency in real time; TEST_WORKERS=1 runs it serially.
 TEST_WORKERS ?= 2
 test: lint
-	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 # The fast tier (pure functions and in-memory buses, nothing marked slow, a
 # few dozen property cases a target); tiers are unit, bus, procs and netns

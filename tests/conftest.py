@@ -111,8 +111,18 @@ def tier_of(path: Path) -> str:
 _FIXTURE_TIER = {"session": "bus", "checker": "procs"}
 
 
+#: modules whose scenarios kill routers and bound how long the data stops: on
+#: two workers they run one after another (one xdist group), never beside each
+#: other, where each starved the other's processes (a 107 ms stop against 50)
+SERIAL_OUTAGES = {"test_faults_router", "test_forwarder_deploy", "test_netns_deploy"}
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
+        module = Path(str(item.fspath)).stem
+        # make test's --dist loadgroup: a module's tests on one worker (its
+        # fixtures made once), the outage scenarios all on one
+        item.add_marker(pytest.mark.xdist_group("outages" if module in SERIAL_OUTAGES else module))
         tier = tier_of(Path(str(item.fspath)))
         for name in getattr(item, "fixturenames", ()):
             by_fixture = _FIXTURE_TIER.get(name, "unit")
