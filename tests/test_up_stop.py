@@ -13,25 +13,17 @@ loaded machine; the old code took 1.4-2.5 s.
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from tests.support import REPO, wait_for
+from tests.support import REPO, free_port, wait_for
 from tests.support.faults import read_probe, session_toml
 
 SITE, SUBJECT = "lab", "p01"
 #: the goal is 0.5 s; twice that on a loaded 2-core machine
 BOUND_S = 1.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def start_up(tmp_path: Path) -> subprocess.Popen[bytes]:
