@@ -9,9 +9,10 @@ estimation operator, the recorder (``DIR/session.mcap``) and a status sink run
 on the same isolated zenoh session: no router, no configuration, nothing on
 the network.
 
-At the end the fused angle of every joint is compared with the simulated
-truth, while the camera was present and after it had gone, and the next
-commands to try are printed. The live status is one line redrawn in place on
+The fused angle of every joint is compared with the simulated truth as it
+comes (``Accuracy``), while the camera was present and after it had gone; at
+the end (or at once on SIGINT/SIGTERM) that summary and the next commands to
+try are printed. The live status is one line redrawn in place on
 a terminal (cut to its width), a plain line every few seconds otherwise (a
 log file). ``--out`` holding an earlier demo's recording is replaced only
 with ``--force``; the calibration an earlier demo stored there
@@ -36,6 +37,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import msgspec
+import numpy as np
 
 from drivers.imu import ImuDriver, ImuParams
 from drivers.sim import TASKS, Options, SessionPlan, plan, windows
@@ -48,7 +50,7 @@ from pipeline import session as session_file
 from pipeline.adapter import Node, stop_on_signals
 from pipeline.bus import BusOptions, add_bus_arguments, options_from_args
 from pipeline.core import Core, Input, Outputs, SourceIO
-from pipeline.mcap_io import iter_messages
+from pipeline.mcap_io import ChannelStats
 from pipeline.messages import (
     CalibState,
     ImuBatch,
@@ -339,15 +341,17 @@ def run(
         site=site,
         subject=subject,
     )
+    t0_ns += offset_ns
+    camera_gone_ns = t0_ns + int(camera_until_s * 1e9)
+    accuracy = Accuracy("accuracy", sim, camera_gone_ns, offset_ns=offset_ns)
+    node.add(accuracy, site=site, subject=subject)
     node.start()
 
     writer = threading.Thread(
         target=_write_devices, args=(sim, devices, fmt, seed, offset_ns, stop), daemon=True
     )
     writer.start()
-    t0_ns += offset_ns
     end_ns = t0_ns + int(duration_s * 1e9)
-    camera_gone_ns = t0_ns + int(camera_until_s * 1e9)
     camera_on = True
     line = StatusLine(sys.stderr)
     try:
@@ -369,7 +373,7 @@ def run(
     if recorder.error is not None:
         raise recorder.error
     print(format_recording(recorder.stats), file=sys.stderr)
-    return summarise(recording, sim, camera_gone_ns, offset_ns=offset_ns)
+    return accuracy.summary(recording, recorder.stats)
 
 
 def _ahead(windows: Iterator[list[T]]) -> Iterator[T]:
@@ -479,54 +483,92 @@ def status_text(
     return f"{elapsed:4.0f}/{duration_s:.0f} s  {cam}  {joints}  lost {lost(stats)}  {rates}"
 
 
-def summarise(
-    recording: Path, sim: SessionPlan, camera_gone_ns: int, *, offset_ns: int = 0
-) -> dict[str, Any]:
-    """Fused RMSE against the simulator's exact truth, with and without the
-    camera; the session played ``offset_ns`` after the simulation's times."""
-    decode = decoder(JointAngle).decode
-    decode_batch = decoder(JointAngleBatch).decode
-    errors: dict[str, tuple[list[float], list[float]]] = {}
-    counts: Counter[str] = Counter()
-    known = sim.session.joints
-    for m in iter_messages(recording):
-        # what anyone published on the subject's keys is in the recording: a
-        # message on the bare subject key, on a joint the session does not
-        # have, or that does not decode is counted, not a crash (issue 21)
-        parts = m.topic.split("/")
-        counts[parts[3] if len(parts) > 3 else "(other)"] += 1
-        if "/angle/" not in m.topic:
-            continue
+class Accuracy(Core):
+    """Every fused angle against the simulator's exact truth as it comes, with
+    and without the camera (``camera_gone_ns``; the session played
+    ``offset_ns`` after the simulation's times). Comparing as the session runs
+    makes the summary ready at its end, however long: reading the recording
+    back after the signal took 1 s per 20 s of session. What cannot be used (a
+    joint the session does not have, a payload that does not decode) is
+    counted, not a crash (issue 21)."""
+
+    #: fused angles of a joint compared at once (the truth evaluated for all)
+    CHUNK = 256
+
+    def __init__(
+        self, name: str, sim: SessionPlan, camera_gone_ns: int, *, offset_ns: int = 0
+    ) -> None:
+        super().__init__(name)
+        self.sim, self.camera_gone_ns, self.offset_ns = sim, camera_gone_ns, offset_ns
+        self.prefix = keys.prefix(sim.session.site, sim.session.subject)
+        self.counts: Counter[str] = Counter()
+        #: per joint: the times (ns) and angles (rad) not yet compared
+        self.pending: dict[str, tuple[list[int], list[float]]] = {}
+        #: per joint, with and without the camera: sum of squared errors (deg²), count
+        self.sums: dict[str, tuple[list[float], list[float]]] = {}
+        self._decode = decoder(JointAngle).decode
+        self._decode_batch = decoder(JointAngleBatch).decode
+
+    def inputs(self) -> Sequence[Input]:
+        fused = f"{self.prefix}/angle/*/fused"
+        return [
+            Input(fused, None, rate_check=True),
+            Input(keys.batch(fused), None, optional=True, rate_check=True),
+        ]
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         try:
-            if m.topic.endswith("/fused"):
-                angles = [decode(m.data)]
-            elif m.topic.endswith("/fused/batch"):
-                angles = decode_batch(m.data).items()
+            if key.endswith("/batch"):
+                angles: Iterable[JointAngle] = self._decode_batch(msg).items()
             else:
-                continue
+                angles = [self._decode(msg)]
         except msgspec.DecodeError:
-            counts["(undecodable)"] += 1
-            continue
+            self.counts["(undecodable)"] += 1
+            return ()
+        known = self.sim.session.joints
         for a in angles:
             if a.joint not in known:
-                counts["(other)"] += 1
+                self.counts["(other)"] += 1
                 continue
-            err = math.degrees(a.angle_rad - float(sim.truth_at(a.joint, a.t_ns - offset_ns)))
-            with_cam, without = errors.setdefault(a.joint, ([], []))
-            (with_cam if a.t_ns < camera_gone_ns else without).append(err)
+            t_ns, angle_rad = self.pending.setdefault(a.joint, ([], []))
+            t_ns.append(a.t_ns)
+            angle_rad.append(a.angle_rad)
+            if len(t_ns) >= self.CHUNK:
+                self._compare(a.joint)
+        return ()
 
-    def rmse(e: list[float]) -> float:
-        return math.sqrt(sum(x * x for x in e) / len(e)) if e else math.nan
+    def _compare(self, joint: str) -> None:
+        t_ns, angle_rad = (np.array(x) for x in self.pending.pop(joint))
+        sq = np.degrees(angle_rad - self.sim.truth_at(joint, t_ns - self.offset_ns)) ** 2
+        present = t_ns < self.camera_gone_ns
+        with_cam, without = self.sums.setdefault(joint, ([0.0, 0.0], [0.0, 0.0]))
+        for sums, part in ((with_cam, present), (without, ~present)):
+            sums[0] += float(sq[part].sum())
+            sums[1] += int(part.sum())
 
-    joints = {
-        joint: {
-            "rmse_with_camera_deg": round(rmse(w), 3),
-            "rmse_without_camera_deg": round(rmse(wo), 3),
-            "samples": len(w) + len(wo),
+    def summary(self, recording: Path, stats: dict[str, ChannelStats]) -> dict[str, Any]:
+        """Fused RMSE per joint, with and without the camera, and what the
+        recording holds per kind (``stats``: the recorder's)."""
+        for joint in list(self.pending):
+            self._compare(joint)
+        counts: Counter[str] = Counter()
+        for topic, s in stats.items():  # a message on the bare subject key too
+            parts = topic.split("/")
+            counts[parts[3] if len(parts) > 3 else "(other)"] += s.messages + s.invalid
+        counts.update(self.counts)
+
+        def rmse(sums: list[float]) -> float:
+            return round(math.sqrt(sums[0] / sums[1]), 3) if sums[1] else math.nan
+
+        joints = {
+            joint: {
+                "rmse_with_camera_deg": rmse(w),
+                "rmse_without_camera_deg": rmse(wo),
+                "samples": int(w[1] + wo[1]),
+            }
+            for joint, (w, wo) in sorted(self.sums.items())
         }
-        for joint, (w, wo) in sorted(errors.items())
-    }
-    return {"recording": str(recording), "messages": dict(counts), "joints": joints}
+        return {"recording": str(recording), "messages": dict(counts), "joints": joints}
 
 
 def format_summary(summary: dict[str, Any]) -> str:

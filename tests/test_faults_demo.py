@@ -1,5 +1,5 @@
 """What anyone publishes on the demo's keys cannot break its summary (issue 21,
-item 3): one message on the bare subject key ``jf/sim/s01`` made ``summarise``
+item 3): one message on the bare subject key ``jf/sim/s01`` made the summary
 raise IndexError (exit 1, after the whole session). The recording holds what
 came; the summary counts what it cannot use and goes on."""
 
@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from apps.demo import summarise
+from apps.demo import Accuracy
 from drivers.sim import simulate
 from pipeline import keys
 from pipeline.mcap_io import McapSink
@@ -26,21 +26,28 @@ def test_a_message_on_the_bare_subject_key_and_other_strays_are_counted(
     site, subject = sim.session.site, sim.session.subject
     recording = tmp_path / "session.mcap"
     sink = McapSink(recording)
+    accuracy = Accuracy("accuracy", sim, sim.start_ns + 1_500_000_000)
     fused = keys.angle(site, subject, "knee_right", "fused")
+
+    def put(key: str, payload: bytes, t_ns: int) -> None:
+        """What the demo's recorder and its accuracy sink get of one message."""
+        sink.write(key, payload, t_ns)
+        if "/angle/" in key:  # what the accuracy sink subscribes to
+            accuracy.step(key, payload, t_ns)
+
     t_last = 0
     for a in sim.truth["knee_right"]:  # the estimate is the truth: RMSE 0
-        sink.write(fused, encode(JointAngle(a.t_ns, "knee_right", "fused", a.angle_rad)), a.t_ns)
+        put(fused, encode(JointAngle(a.t_ns, "knee_right", "fused", a.angle_rad)), a.t_ns)
         t_last = a.t_ns
-    frame = encode(sim.camera[0][1])
-    sink.write(keys.prefix(site, subject), frame, t_last + 1)  # the bare subject key
-    sink.write(fused, b"{not json", t_last + 2)
+    put(keys.prefix(site, subject), encode(sim.camera[0][1]), t_last + 1)  # the bare subject key
+    put(fused, b"{not json", t_last + 2)
     stray = keys.angle(site, subject, "elbow_left", "fused")  # no such joint in the session
-    sink.write(stray, encode(JointAngle(t_last + 3, "elbow_left", "fused", 0.1)), t_last + 3)
+    put(stray, encode(JointAngle(t_last + 3, "elbow_left", "fused", 0.1)), t_last + 3)
     sink.close()
-    camera_gone_ns = sim.start_ns + 1_500_000_000
-    summary = summarise(recording, sim, camera_gone_ns)
+    summary = accuracy.summary(recording, sink.stats)
     assert summary["messages"]["(other)"] == 2  # the bare key and the stray joint
     assert summary["messages"]["(undecodable)"] == 1
+    assert summary["messages"]["angle"] == len(sim.truth["knee_right"]) + 2
     knee = summary["joints"]["knee_right"]
     assert knee["samples"] == len(sim.truth["knee_right"])
     assert knee["rmse_with_camera_deg"] == 0.0 and knee["rmse_without_camera_deg"] == 0.0
