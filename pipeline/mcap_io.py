@@ -357,6 +357,12 @@ class SeqTracker:
             return None
         mine = [x for x in self._series if x.source == source]
         below = [x for x in mine if x.last < seq]
+        if t_ns and any(x.last >= end and x.t_ns > t_ns for x in mine):
+            # stamped before a series' message that numbered past it: an old
+            # message again (a catch-up, a retransmission), not a restart
+            for s in sinks:
+                s.duplicates += n - _fill(s, seq, end)
+            return None
         r = max(below, key=lambda x: x.last) if below else None
         if r is not None and seq - r.last - 1 > SEQ_GAP_FLOOR:
             dt_ns = max(log_ns - r.log_ns, t_ns - r.t_ns, 0)
@@ -390,8 +396,7 @@ class SeqTracker:
             for s in sinks:
                 if s.seq_first is None:
                     s.seq_first = seq
-                s.missed += seq - last - 1
-                _add_range(s, last + 1, seq - 1)
+                _add_gap(s, last + 1, seq - 1)
                 s.seq_last = end
             return (last + 1, seq - 1)
         if end > last:
@@ -425,11 +430,29 @@ class SeqTracker:
             self._recent = r
 
 
-def _add_range(s: ChannelStats, first: int, last: int) -> None:
-    if len(s.missing) < MAX_RANGES:
-        s.missing.append((first, last))
-    else:
-        s.missing_truncated = True
+def _add_gap(s: ChannelStats, first: int, last: int) -> None:
+    """Count ``first`` … ``last`` as missing, less what is missing already (a
+    series' gap may lie over another's), keeping ``missing`` sorted."""
+    missing = s.missing
+    i = bisect.bisect_left(missing, (first, first))
+    if i and missing[i - 1][1] >= first:
+        i -= 1
+    new = []
+    while first <= last:
+        if i < len(missing) and missing[i][0] <= last:
+            a, b = missing[i]
+            if a > first:
+                new.append((first, a - 1))
+            first, i = max(first, b + 1), i + 1
+        else:
+            new.append((first, last))
+            break
+    for a, b in new:
+        s.missed += b - a + 1
+        if len(missing) < MAX_RANGES:
+            bisect.insort(missing, (a, b))
+        else:
+            s.missing_truncated = True
 
 
 def _fill(s: ChannelStats, first: int, last: int) -> int:

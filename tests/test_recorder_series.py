@@ -96,6 +96,43 @@ def test_publishers_told_by_zenoh_are_series_of_their_own() -> None:
     assert (s.missed, s.duplicates, s.restarts, s.jumps) == (1, 0, 0, 0)
 
 
+def test_a_catch_up_after_an_outage_fills_the_gap_whatever_it_repeats() -> None:
+    """A hub's link is cut from seq 1000 to 2199 (100 Hz, stamped as sent).
+    The live samples come back first; the catch-up then replays the cut from
+    its recording, widened to 950..2249 and with some of what arrived live
+    again (its de-duplication is not complete). Before the fix, the first
+    repeated number began a "restarted" series that swallowed the late
+    samples: the whole cut stayed missing. The hub itself lost 1500. The
+    same when the catch-up comes before the live samples do."""
+    live = [(q, q * 10, "") for q in range(3000) if not 1000 <= q < 2200]
+    live = [(q, ms + (20_000 if q >= 2200 else 0), "") for q, ms, _ in live]
+    replay = [q for q in range(950, 2250) if q != 1500 and (1000 <= q < 2200 or q % 3 == 0)]
+    for before_live in (False, True):
+        at = 22_000 + (0 if before_live else 30_000)
+        catch_up = [(q, at + i, "") for i, q in enumerate(replay)]
+        events = sorted(live + catch_up, key=lambda e: e[1])
+        s = ChannelStats(topic=IMU, type="ImuSample")
+        tracker = SeqTracker()
+        for seq, ms, source in events:  # stamped when the hub sent it
+            tracker.observe(seq, (s,), source=source, log_ns=ms * MS, t_ns=seq * 10 * MS)
+        assert (s.missed, s.missing, s.restarts, s.jumps) == (1, [(1500, 1500)], 0, 0)
+        repeated = sum(1 for q in replay if not 1000 <= q < 2200)
+        if not before_live:  # the cut came late, what was there before came again
+            assert (s.reordered, s.duplicates) == (1199, repeated)
+
+
+def test_gaps_of_two_series_stay_sorted_and_counted_once() -> None:
+    s = ChannelStats(topic=IMU, type="ImuSample")
+    tracker = SeqTracker()
+    for seq, ms in [(0, 0), (1, 1), (500, 2), (501, 3)]:  # 2..499 missing
+        tracker.observe(seq, (s,), log_ns=ms * MS, t_ns=ms * MS)
+    for seq, ms in [(10**6, 4), (10**6 + 1, 5), (10**6 + 900, 6)]:  # a numbering of its own
+        tracker.observe(seq, (s,), log_ns=ms * MS, t_ns=ms * MS)
+    tracker.observe(505, (s,), log_ns=7 * MS, t_ns=7 * MS)
+    assert s.missing == [(2, 499), (502, 504), (10**6 + 2, 10**6 + 899)]
+    assert s.missed == 498 + 3 + 898
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
