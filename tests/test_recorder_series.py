@@ -10,12 +10,15 @@ messages and filled it again with the next.
 
 from __future__ import annotations
 
+import random
 import socket
 import time
 from pathlib import Path
 
 import msgspec
 import zenoh
+from hypothesis import given
+from hypothesis import strategies as st
 
 from operators.recorder import lost
 from pipeline import keys
@@ -119,6 +122,37 @@ def test_a_catch_up_after_an_outage_fills_the_gap_whatever_it_repeats() -> None:
         repeated = sum(1 for q in replay if not 1000 <= q < 2200)
         if not before_live:  # the cut came late, what was there before came again
             assert (s.reordered, s.duplicates) == (1199, repeated)
+
+
+@given(st.integers(0, 2**32 - 1))
+def test_any_outage_and_catch_up_leaves_only_what_the_hub_lost(seed: int) -> None:
+    """A 100 Hz unit whose hub loses a few samples of its own; a cut of 2-18 s;
+    the live samples back after 0-20 s; a catch-up of the cut widened by up
+    to 0.5 s each side, repeating half of what the clinic had, in 1-5 pages,
+    before or after the live samples: only the hub's own losses stay missing."""
+    rnd = random.Random(seed)
+    lost = {q for q in range(3000) if rnd.random() < 0.002}
+    cut = rnd.randrange(300, 1200)
+    back = cut + rnd.randrange(200, 1800)
+    delay = rnd.choice([0, 1, 2, 5, 20]) * 1000
+    live = [(q, q * 10 + (delay if q >= back else 0)) for q in range(3000) if q not in lost]
+    live = [e for e in live if not cut <= e[0] < back]
+    k0, k1 = rnd.randrange(50), rnd.randrange(50)
+    replay = [
+        q
+        for q in range(cut - k0, back + k1)
+        if q not in lost and (cut <= q < back or rnd.random() < 0.5)
+    ]
+    at = (back + k1) * 10 + rnd.choice([0, delay]) + rnd.choice([100, 1000, 3000, 15000])
+    pages = rnd.choice([1, 2, 5])
+    catch_up = [(q, at + i * pages // len(replay) * 1000) for i, q in enumerate(replay)]
+    s = ChannelStats(topic=IMU, type="ImuSample")
+    tracker = SeqTracker()
+    for seq, ms in sorted(live + catch_up, key=lambda e: e[1]):
+        tracker.observe(seq, (s,), log_ns=ms * MS, t_ns=seq * 10 * MS)
+    want = sorted(q for q in lost if live[0][0] < q < live[-1][0])
+    assert [q for a, b in s.missing for q in range(a, b + 1)] == want
+    assert s.missed == len(want) and (s.restarts, s.jumps) == (0, 0)
 
 
 def test_gaps_of_two_series_stay_sorted_and_counted_once() -> None:
