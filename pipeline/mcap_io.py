@@ -47,6 +47,7 @@ import json
 import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import cache
 from pathlib import Path
 from typing import IO, Any, NamedTuple
@@ -550,6 +551,12 @@ class FastWriter:
     compression=ZSTD, enable_data_crcs=True)`` at ``zstd_level=3`` (the
     library's); tests/test_mcap_io.py checks
     it byte for byte, and tests/mcapcheck checks the files independently.
+
+    A full chunk's CRC and compression run on a thread of their own while the
+    caller fills the next chunk (zlib and zstd release the GIL: for
+    ``process`` at 16 units, about a tenth of its time off the main thread);
+    the chunk is written, in order, before anything that follows it in the
+    file (the next chunk, a metadata record, ``flush``, ``finish``).
     """
 
     def __init__(
@@ -573,6 +580,11 @@ class FastWriter:
         self._last = 0
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._packer: ThreadPoolExecutor | None = None
+        #: the chunk being packed: (its CRC and compressed bytes), start, end,
+        #: message index, uncompressed size
+        self._packing: tuple[Future[tuple[int, bytes]], int, int, dict[int, list[int]], int] | None
+        self._packing = None
 
     def _write(self, data: bytes | bytearray) -> None:
         self._out.write(data)
@@ -635,15 +647,22 @@ class FastWriter:
             self._finish_chunk()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._write_packed()
         record = self._record(Metadata(name=name, metadata=data))
         self._metadata_indexes.append(
             MetadataIndex(offset=self._pos, length=len(record), name=name)
         )
         self._write(record)
 
+    def size(self) -> int:
+        """Bytes in the file so far, the chunk being packed included (waits for it)."""
+        self._write_packed()
+        return self._pos
+
     def flush(self) -> None:
         """Close the chunk in progress and hand everything to the OS."""
         self._finish_chunk()
+        self._write_packed()
         self._out.flush()
 
     def _finish_chunk(self) -> None:
@@ -666,18 +685,34 @@ class FastWriter:
         else:
             self._first, self._last = min(self._first, self._start), max(self._last, self._end)
         self._messages += self._n
-        raw = bytes(self._chunk)
-        compressed = zstandard.compress(raw, self._zstd_level)
+        raw = self._chunk
+        self._write_packed()  # the chunk before this one
+        if self._packer is None:
+            self._packer = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunk")
+        packed = self._packer.submit(_pack_chunk, raw, self._zstd_level)
+        self._packing = (packed, self._start, self._end, self._index, len(raw))
+        self._chunk = bytearray()
+        self._index = {}
+        self._n = 0
+        self._start = self._end = 0
+
+    def _write_packed(self) -> None:
+        """The chunk being packed, when it is: its record and message indexes."""
+        if self._packing is None:
+            return
+        packed, start, end, index, size = self._packing
+        self._packing = None
+        crc, compressed = packed.result()
         chunk_start = self._pos
         self._write(
             self._record(
                 Chunk(
                     compression="zstd",
                     data=compressed,
-                    message_start_time=self._start,
-                    message_end_time=self._end,
-                    uncompressed_crc=zlib.crc32(raw),
-                    uncompressed_size=len(raw),
+                    message_start_time=start,
+                    message_end_time=end,
+                    uncompressed_crc=crc,
+                    uncompressed_size=size,
                 )
             )
         )
@@ -685,7 +720,7 @@ class FastWriter:
         offsets: dict[int, int] = {}
         parts = []
         at = self._pos
-        for cid, entries in self._index.items():
+        for cid, entries in index.items():
             n = len(entries)
             part = struct.pack(f"<BQHI{n}Q", Opcode.MESSAGE_INDEX, 6 + 8 * n, cid, 8 * n, *entries)
             offsets[cid] = at
@@ -695,25 +730,25 @@ class FastWriter:
         self._write(b"".join(parts))
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=self._start,
-                message_end_time=self._end,
+                message_start_time=start,
+                message_end_time=end,
                 chunk_start_offset=chunk_start,
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
                 message_index_length=self._pos - index_start,
                 compression="zstd",
                 compressed_size=len(compressed),
-                uncompressed_size=len(raw),
+                uncompressed_size=size,
             )
         )
-        self._chunk = bytearray()
-        self._index = {}
-        self._n = 0
-        self._start = self._end = 0
 
     def finish(self) -> None:
         """Summary (schemas, channels, statistics, indexes, offsets), footer, magic."""
         self._finish_chunk()
+        self._write_packed()
+        if self._packer is not None:
+            self._packer.shutdown()
+            self._packer = None
         self._write(self._record(DataEnd(data_section_crc=self._crc)))
         summary_start = self._pos
         builder = RecordBuilder()
@@ -767,6 +802,11 @@ class FastWriter:
             )
         )
         self._out.write(MAGIC)
+
+
+def _pack_chunk(raw: bytearray, level: int) -> tuple[int, bytes]:
+    """A chunk's records: their CRC and their zstd compression (on the packer's thread)."""
+    return zlib.crc32(raw), zstandard.compress(raw, level)
 
 
 class _Chan(NamedTuple):
@@ -971,8 +1011,8 @@ class McapSink:
             self._since_size_check += 1
             if self._since_size_check >= 256:
                 self._since_size_check = 0
-                assert self._file is not None
-                due = self._file.tell() >= self._max_size
+                assert self._writer is not None
+                due = self._writer.size() >= self._max_size
         if due and self.file_stats:
             start = log_ns
             if self._max_duration_ns is not None:  # files cover whole windows of time
