@@ -39,7 +39,7 @@ from pathlib import Path
 import pytest
 
 from operators.forwarder import Range, RecordingIndex, recording_files
-from pipeline.mcap_io import iter_messages, read_info, stats_from_metadata
+from pipeline.mcap_io import ChannelStats, iter_messages, read_info, stats_from_metadata
 from tests.support import netns, wait_until
 from tests.support.zenoh_deploy import (
     REPO,
@@ -270,11 +270,17 @@ def test_clinic_deployment_across_namespaces_with_home_outage(
         assert back - t_back < 5 * 10**9  # not the kernel's next retransmission (netns.SYSCTL)
         assert int(notes.get("caught_up", "0")) >= len(outage) > 0
 
-        def missing(path: Path) -> dict[str, list[tuple[int, int]]]:
-            stats = stats_from_metadata(read_info(path).metadata["jointflow.statistics"])
-            return {k: s.missing for k, s in stats.items() if k.startswith(f"{A}/imu/")}
+        def stats(path: Path) -> dict[str, ChannelStats]:
+            record = stats_from_metadata(read_info(path).metadata["jointflow.statistics"])
+            return {k: s for k, s in record.items() if k.startswith(f"{A}/imu/")}
 
-        assert missing(clinic_rec) == missing(home_rec)
+        # the clinic's statistics miss exactly what the hub's do, from the
+        # clinic's first sample on (it may have joined after the hub's first losses)
+        clinic_stats, hub_stats = stats(clinic_rec), stats(home_rec)
+        assert clinic_stats.keys() == hub_stats.keys()
+        for key, c in clinic_stats.items():
+            hub_lost = [r for r in hub_stats[key].missing if r[0] > (c.seq_first or 0)]
+            assert (key, c.missing) == (key, hub_lost)
     finally:
         topo.set_link("home-hub", up=True)
         for p in reversed(procs):
