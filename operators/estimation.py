@@ -952,13 +952,14 @@ class EstimationCore(Core):
                 }
                 for n, u in self._units.items()
             },
-            "sup": self.sup.snapshot().decode(),
+            "sup": self.sup.snapshot(),
             "rejected": dict(self.rejected),
         }
-        return msgspec.json.encode(d)
+        # msgpack: the filters' histories are bytes (JointFilter.snapshot)
+        return msgspec.msgpack.encode(d)
 
     def restore(self, state: bytes) -> None:
-        d = msgspec.json.decode(state)
+        d = msgspec.msgpack.decode(state)
         self.now_ns = int(d["now_ns"])
         for n, latest in d["latest"].items():
             self._units[n].latest[:] = latest
@@ -979,7 +980,7 @@ class EstimationCore(Core):
             if isinstance(u.source, FrontSource) and ud.get("front") is not None:
                 u.source.front.restore(ud["front"])
                 u.axes_fits = -1  # the axes again from the restored hinge
-        self.sup.restore(d["sup"].encode())
+        self.sup.restore(d["sup"])
         self.rejected.clear()
         self.rejected.update(d["rejected"])
         self._refresh_modes()

@@ -370,12 +370,15 @@ class JointFilter:
     # --- serialisable state ---------------------------------------------------
 
     def snapshot(self) -> dict[str, Any]:
+        """The state; the history as its rows' bytes: under a flood it holds
+        tens of thousands of rows, and as lists of numbers a checkpoint of
+        them held the stepping thread for ~100 ms (docs/performance.md)."""
         n = int(self.ints[m.N_HIST])
         return {
             "x": self.vec.tolist(),
             "c": self.ints.tolist(),
-            "h_i": self.h_i[:n].tolist(),
-            "h_f": self.h_f[:n].tolist(),
+            "h_i": self.h_i[:n].tobytes(),
+            "h_f": self.h_f[:n].tobytes(),
             "own": list(self.camera_innovation),
         }
 
@@ -383,13 +386,15 @@ class JointFilter:
         self.vec[:] = d["x"]
         self.ints[:] = d["c"]
         self.ready = bool(self.ints[m.READY])
-        n = len(d["h_i"])
+        h_i = np.frombuffer(d["h_i"], dtype=np.int64).reshape(-1, m.NHI)
+        h_f = np.frombuffer(d["h_f"], dtype=np.float64).reshape(-1, m.NHF)
+        n = len(h_i)
         self.ints[m.N_HIST] = 0
         self.grow(n)
         self.ints[m.N_HIST] = n
         if n:
-            self.h_i[:n] = d["h_i"]
-            self.h_f[:n] = d["h_f"]
+            self.h_i[:n] = h_i
+            self.h_f[:n] = h_f
         self.bank.jf[self.j, m.JF_OWN : m.JF_OWN + 2] = d["own"]
 
 
