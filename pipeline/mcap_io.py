@@ -1151,25 +1151,35 @@ def iter_messages(
             return
         lo = -1 if start_ns is None else start_ns
         hi = 2**64 if end_ns is None else end_ns
-        for ci in chunk_list:
-            if ci.message_end_time < lo or ci.message_start_time >= hi:
-                continue
-            batch = _read_chunk(f, ci.chunk_start_offset, ci.chunk_length)
-            items: list[LogMessage] = []
-            sorted_ = True
-            prev = -1
-            for cid, seq, log_ns, pub_ns, data in batch:
-                if log_ns < prev:
-                    sorted_ = False
-                prev = log_ns
-                if lo <= log_ns < hi and wanted.get(cid, False):
-                    items.append(LogMessage(chans[cid].topic, log_ns, pub_ns, data, seq))
-            if not sorted_:
-                items.sort(key=lambda m: m.log_ns)  # stable: ties stay in file order
-            yield from items
+        todo = [c for c in chunk_list if c.message_end_time >= lo and c.message_start_time < hi]
+        with ThreadPoolExecutor(1, thread_name_prefix="mcap-read") as unpacker:
+            # the next chunk is read, decompressed and checked (GIL released)
+            # while this one is parsed and consumed
+            ahead = [unpacker.submit(_unpack_chunk, f, c.chunk_start_offset, c.chunk_length)
+                     for c in todo[:1]]  # fmt: skip
+            for k in range(len(todo)):
+                data = ahead.pop().result()
+                if k + 1 < len(todo):
+                    c = todo[k + 1]
+                    ahead.append(
+                        unpacker.submit(_unpack_chunk, f, c.chunk_start_offset, c.chunk_length)
+                    )
+                items: list[LogMessage] = []
+                sorted_ = True
+                prev = -1
+                for cid, seq, log_ns, pub_ns, payload in _records(data):
+                    if log_ns < prev:
+                        sorted_ = False
+                    prev = log_ns
+                    if lo <= log_ns < hi and wanted.get(cid, False):
+                        items.append(LogMessage(chans[cid].topic, log_ns, pub_ns, payload, seq))
+                if not sorted_:
+                    items.sort(key=lambda m: m.log_ns)  # stable: ties stay in file order
+                yield from items
 
 
-def _read_chunk(f: IO[bytes], offset: int, length: int) -> list[tuple[int, int, int, int, bytes]]:
+def _unpack_chunk(f: IO[bytes], offset: int, length: int) -> bytes:
+    """A chunk's records, decompressed and checked against its CRC."""
     f.seek(offset)
     record = f.read(length)
     # chunk record: opcode u8, length u64, start u64, end u64, size u64, crc u32,
@@ -1194,6 +1204,11 @@ def _read_chunk(f: IO[bytes], offset: int, length: int) -> list[tuple[int, int, 
         data = lz4.frame.decompress(raw)
     if crc != 0 and zlib.crc32(data) != crc:
         raise ValueError(f"chunk at offset {offset}: CRC mismatch")
+    return data
+
+
+def _records(data: bytes) -> list[tuple[int, int, int, int, bytes]]:
+    """``(channel, sequence, log_ns, publish_ns, payload)`` of a chunk's messages."""
     out: list[tuple[int, int, int, int, bytes]] = []
     append = out.append
     unpack_head = _RECORD_HEAD.unpack_from
