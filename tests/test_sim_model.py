@@ -173,12 +173,54 @@ def test_a_window_of_a_long_session_costs_what_it_costs_in_a_short_one() -> None
     assert long < short + 1_000_000 and long < 8_000_000, (short, long)
 
 
-def test_a_walking_session_in_windows_is_the_whole_session() -> None:
-    """Walking is evaluated ahead (a Simulation); its windows are slices of it."""
-    sim = simulate("walk", 2, 6.0)
-    spans = list(windows(sim.duration_s, 2.3))
-    for unit, samples in sim.imu.items():
-        assert [s for a, b in spans for s in sim.imu_window(unit, a, b)] == samples
-    assert [f for a, b in spans for f in sim.camera_window(a, b)] == sim.camera
-    for joint, series in sim.truth.items():
-        assert [x for a, b in spans for x in sim.truth_window(joint, a, b)] == series
+def test_a_walking_session_in_windows_is_the_whole_session_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Walking was evaluated ahead for the whole session (the demo's memory
+    grew with --duration). Its plan evaluates any window alone, as the
+    planar tasks' (above): odd windows, generator states kept every 97 draws,
+    a unit displaced and the camera leaving mid-session, are the session
+    drawn in one go, bit for bit. (The gait curves were a matrix product,
+    whose rows changed in the last bits with the number of rows.)"""
+    options = Options(camera_until_s=5.0, displace=Displacement("shank_left", at_fraction=0.5))
+    monkeypatch.setattr(model, "EVERY", 10**9)
+    whole = simulate("walk", 2, 8.0, **vars(options))
+    monkeypatch.setattr(model, "EVERY", 97)
+    session = plan("walk", 2, 8.0, options)
+    for step in (2.3, 0.37):
+        spans = list(windows(session.duration_s, step))
+        imu = {u: [s for a, b in spans for s in session.imu_window(u, a, b)] for u in whole.imu}
+        assert imu == whole.imu
+        assert [f for a, b in spans for f in session.camera_window(a, b)] == whole.camera
+        truth = {
+            j: [x for a, b in spans for x in session.truth_window(j, a, b)] for j in whole.truth
+        }
+        assert truth == whole.truth
+    assert session.units == whole.units and session.gross_errors == whole.gross_errors
+
+
+def test_a_walking_window_of_a_long_session_costs_what_it_costs_in_a_short_one() -> None:
+    """As the planar tasks' (above): planning 1200 s of walking and evaluating
+    10 s of it takes about the memory of doing so for 150 s (here 4.9 and 3.9
+    MB: the plan keeps its path's 50 ms grid and the generator's states, 1.3
+    MB for 1200 s; the demo's RSS 30 s into 1200 s of walking was 995 MiB
+    when the session was evaluated ahead)."""
+
+    def peak(duration_s: float) -> int:
+        tracemalloc.start()
+        try:
+            session = plan("walk", 1, duration_s, Options(camera_until_s=duration_s / 2))
+            t0 = duration_s / 2 - 5.0
+            got = (
+                session.imu_window("thigh_right", t0, t0 + 10.0),
+                session.camera_window(t0, t0 + 10.0),
+                session.truth_window("knee_right", t0, t0 + 10.0),
+            )
+            assert all(got)
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    peak(20.0)  # what a first plan allocates once (caches), apart
+    short, long = peak(150.0), peak(1200.0)
+    assert long < short + 1_500_000 and long < 8_000_000, (short, long)

@@ -31,7 +31,7 @@ def sim() -> Simulation:
 
 
 def _body(sim: Simulation) -> WalkBody:
-    assert sim.body is not None
+    assert isinstance(sim.body, WalkBody)
     return sim.body
 
 

@@ -54,6 +54,7 @@ from drivers.sim.model import (
     ImuErrors,
     Options,
     Plan,
+    Planned,
     SessionPlan,
     SimMessage,
     Simulation,
@@ -62,42 +63,24 @@ from drivers.sim.model import (
     default_session,
     windows,
 )
-from drivers.sim.walk import simulate_walk
+from drivers.sim.walk import WalkPlan
 
 
 def plan(
     task: Task, seed: int, duration_s: float = 120.0, options: Options | None = None
-) -> SessionPlan:
-    """One session of ``task`` drawn ahead, its messages in any time window:
-    planar tasks evaluated on demand (memory grows with the window, not the
-    session), walking all evaluated ahead (drivers/sim/walk.py)."""
+) -> Planned[Any]:
+    """One session of ``task`` drawn ahead, its messages evaluated on demand
+    in any time window (memory grows with the window, not the session)."""
     options = options or Options()
-    if task != "walk":
-        return Plan(task, seed, duration_s, options)
-    if duration_s <= 0:
-        raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
-    return simulate_walk(
-        seed,
-        duration_s,
-        camera_until_s=options.camera_until_s,
-        displace=options.displace,
-        imu_errors=options.imu_errors,
-        camera_errors=options.camera_errors,
-        start_ns=options.start_ns,
-        site=options.site,
-        subject=options.subject,
-        camera_name=options.camera_name,
-    )
+    if task == "walk":
+        return WalkPlan(seed, duration_s, options)
+    return Plan(task, seed, duration_s, options)
 
 
 def simulate(task: Task, seed: int, duration_s: float = 120.0, **options: Any) -> Simulation:
     """Simulate one session of ``task``, every message evaluated (see the
     module docstring); ``options``: the fields of ``Options``."""
-    session = plan(task, seed, duration_s, Options(**options))
-    if isinstance(session, Simulation):  # walking: evaluated ahead
-        return session
-    assert isinstance(session, Plan)
-    return session.whole()
+    return plan(task, seed, duration_s, Options(**options)).whole()
 
 
 __all__ = [
@@ -109,11 +92,13 @@ __all__ = [
     "ImuErrors",
     "Options",
     "Plan",
+    "Planned",
     "SessionPlan",
     "SimMessage",
     "Simulation",
     "Task",
     "UnitTruth",
+    "WalkPlan",
     "default_session",
     "plan",
     "simulate",

@@ -8,12 +8,13 @@ rate; a low-cost MEMS error model corrupts them; a Kinect-like camera sees the
 skeleton at 30 Hz, late, noisy, with dropped frames and gross errors. Every
 random number comes from one ``numpy.random.Generator`` seeded by ``seed``.
 
-A planar session is a Plan: what is fixed up front (the motion's key poses,
-the subject, each unit's rate, mounting, scale errors and initial bias, the
-camera's pose and gross errors) and, for every run of draws (sample
-intervals, bias random walks, noise, drops, latencies), the generator's state
-every EVERY draws with the running sums there; any time window is evaluated
-on demand from them, the same samples bit for bit as the whole session.
+A planar session is a Plan (a walking one a walk.WalkPlan; both Planned):
+what is fixed up front (the motion's key poses, the subject, each unit's
+rate, mounting, scale errors and initial bias, the camera's pose and gross
+errors) and, for every run of draws (sample intervals, bias random walks,
+noise, drops, latencies), the generator's state every EVERY draws with the
+running sums there; any time window is evaluated on demand from them, the
+same samples bit for bit as the whole session.
 
 World frame: X anterior, Y up, Z to the subject's right (metres). A segment's
 inclination φ (docs/contract.md §1) is the angle of its distal direction
@@ -27,7 +28,7 @@ import math
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, TypeVar
+from typing import Generic, Literal, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -180,10 +181,7 @@ class Simulation:
     def truth_at(self, joint: str, t_ns: int | NDArray[np.int64]) -> Arr:
         """The true joint angle (rad) at any time(s)."""
         t = (np.asarray(t_ns, dtype=np.int64) - self.start_ns).astype(np.float64) * 1e-9
-        if self.body is not None:
-            return self.body.joint_angle(joint, np.atleast_1d(t)).reshape(t.shape)
-        j = self.session.joints[joint]
-        return _joint_angle(j, self.session, self._traj, t)
+        return _true_angle(self.session, self._traj, self.body, joint, t)
 
     def imu_window(self, unit: str, t0_s: float, t1_s: float) -> list[ImuSample]:
         """``unit``'s samples in [t0_s, t1_s) (s from the start)."""
@@ -258,8 +256,9 @@ class Simulation:
 
 
 class SessionPlan(Protocol):
-    """A simulated session whose messages come in time windows: a Plan (planar
-    tasks, evaluated on demand) or a Simulation (everything evaluated ahead)."""
+    """A simulated session whose messages come in time windows: a Plan or a
+    walk.WalkPlan (evaluated on demand) or a Simulation (everything evaluated
+    ahead)."""
 
     @property
     def task(self) -> Task: ...
@@ -420,6 +419,16 @@ def _joint_angle(j: Joint, s: Session, traj: dict[str, _Trajectory], t: Arr) -> 
         if seg in traj:
             out = out + coef * traj[seg].eval(t)[0]
     return out
+
+
+def _true_angle(
+    session: Session, traj: dict[str, _Trajectory], body: Body | None, joint: str, t: Arr
+) -> Arr:
+    """The true angle (rad) of ``joint`` at times t (s from the start): the
+    planar trajectories' ``traj``, or walking's ``body``."""
+    if body is not None:
+        return body.joint_angle(joint, np.atleast_1d(t)).reshape(t.shape)
+    return _joint_angle(session.joints[joint], session, traj, t)
 
 
 def _d(phi: Arr) -> Arr:
@@ -663,43 +672,6 @@ class _Errors:
         return acc, gyr
 
 
-def _sample_times(
-    rng: np.random.Generator, ie: ImuErrors, t_end: float, start_ns: int
-) -> tuple[float, NDArray[np.int64], Arr]:
-    """A unit's rate and its jittered sample times (ns, and s from the start),
-    all of them (walking, drivers/sim/walk.py)."""
-    times = _Times(rng, ie, t_end, start_ns)
-    t_ns, t = times.at(0, times.n)
-    return times.rate, t_ns, t
-
-
-@dataclass(frozen=True)
-class _Measured:
-    """A unit's readings and the errors drawn for them."""
-
-    acc: Arr
-    gyr: Arr
-    accel_scale: tuple[float, float, float]
-    gyro_scale: tuple[float, float, float]
-    bias0: tuple[float, float, float]
-
-
-def _measure(
-    rng: np.random.Generator,
-    ie: ImuErrors,
-    rate: float,
-    t: Arr,
-    acc_s: Arr,
-    gyr_s: Arr,
-    bias_jump: Arr,
-) -> _Measured:
-    """The MEMS error model (_Errors) on all of a unit's exact specific force
-    and rate (3, n), sensor frame (walking, drivers/sim/walk.py)."""
-    errors = _Errors(rng, ie, rate, t.size, lambda a, b: t[a:b])
-    acc, gyr = errors.measure(0, acc_s, gyr_s, bias_jump)
-    return _Measured(acc, gyr, *_drawn(errors))
-
-
 def _drawn(
     errors: _Errors,
 ) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
@@ -792,7 +764,98 @@ class _Unit:
         self.errors = _Errors(rng, ie, self.times.rate, self.times.n, self.times.seconds)
 
 
-class Plan:
+class _Timed(Protocol):
+    """A unit of a Planned session: its sample times."""
+
+    @property
+    def times(self) -> _Times: ...
+
+
+_U = TypeVar("_U", bound=_Timed)
+
+
+class Planned(Generic[_U]):
+    """What a session drawn ahead and evaluated in windows has (a Plan, a
+    walk.WalkPlan): its units' times (``_units[name].times``), its camera,
+    and ``_readings``: the messages of any window, bit for bit those of the
+    whole session (``whole()``, what ``simulate`` returns)."""
+
+    task: Task
+    seed: int
+    duration_s: float
+    start_ns: int
+    camera_name: str
+    session: Session
+    units: dict[str, UnitTruth]
+    net_offset_rad: dict[str, float]
+    gross_errors: list[GrossError]
+    segment_lengths_m: dict[str, float]
+    _units: dict[str, _U]
+    _camera: _Camera
+    traj: dict[str, _Trajectory]
+    body: Body | None = None
+
+    def _readings(self, unit: str, a: int, b: int) -> list[ImuSample]:
+        """Samples ``a`` to ``b`` of ``unit``."""
+        raise NotImplementedError
+
+    def _truth(self, joint: str, a: int, b: int) -> list[JointAngle]:
+        """The truth of ``joint`` at its distal unit's samples ``a`` to ``b``."""
+        t_ns, t = self._units[self.session.joints[joint].distal].times.at(a, b)
+        vals = _true_angle(self.session, self.traj, self.body, joint, t)
+        return [
+            JointAngle(t_ns=x, joint=joint, source="truth", angle_rad=y)
+            for x, y in zip(t_ns.tolist(), vals.tolist(), strict=True)
+        ]
+
+    def imu_window(self, unit: str, t0_s: float, t1_s: float) -> list[ImuSample]:
+        """``unit``'s samples in [t0_s, t1_s) (s from the start)."""
+        times = self._units[unit].times
+        return self._readings(unit, *times.between(self._ns(t0_s), self._ns(t1_s)))
+
+    def camera_window(self, t0_s: float, t1_s: float) -> list[tuple[int, SkeletonFrame]]:
+        """``(arrival_ns, frame)`` of the frames captured in [t0_s, t1_s), in
+        arrival order."""
+        return self._camera.frames(self._ns(t0_s), self._ns(t1_s))
+
+    def truth_window(self, joint: str, t0_s: float, t1_s: float) -> list[JointAngle]:
+        """The truth of ``joint`` in [t0_s, t1_s), at its distal unit's sample times."""
+        times = self._units[self.session.joints[joint].distal].times
+        return self._truth(joint, *times.between(self._ns(t0_s), self._ns(t1_s)))
+
+    def _ns(self, t_s: float) -> int:
+        return _ns(self.start_ns, t_s)
+
+    def truth_at(self, joint: str, t_ns: int | NDArray[np.int64]) -> Arr:
+        """The true joint angle (rad) at any time(s)."""
+        t = (np.asarray(t_ns, dtype=np.int64) - self.start_ns).astype(np.float64) * 1e-9
+        return _true_angle(self.session, self.traj, self.body, joint, t)
+
+    def whole(self) -> Simulation:
+        """The whole session, every message evaluated."""
+        return Simulation(
+            task=self.task,
+            seed=self.seed,
+            duration_s=self.duration_s,
+            start_ns=self.start_ns,
+            session=self.session,
+            camera_name=self.camera_name,
+            imu={name: self._readings(name, 0, u.times.n) for name, u in self._units.items()},
+            camera=self._camera.frames(self.start_ns, _ns(self.start_ns, math.inf)),
+            truth={
+                joint: self._truth(joint, 0, self._units[j.distal].times.n)
+                for joint, j in self.session.joints.items()
+            },
+            units=self.units,
+            net_offset_rad=self.net_offset_rad,
+            gross_errors=self.gross_errors,
+            segment_lengths_m=self.segment_lengths_m,
+            _traj=self.traj,
+            body=self.body,
+        )
+
+
+class Plan(Planned[_Unit]):
     """A planar session drawn ahead (the motion's key poses, the subject, every
     unit's mounting, rate and errors, the camera's pose and gross errors, and
     the generator's state every EVERY draws of each noise), its messages
@@ -839,7 +902,7 @@ class Plan:
                 mis["shank_right"] + rng.choice([-1, 1]) * rng.uniform(*ie.net_offset_deg) * DEG
             )
         self.misalignment = mis
-        self._units: dict[str, _Unit] = {}
+        self._units = {}
         self.units: dict[str, UnitTruth] = {}
         for uname, unit in self.session.units.items():
             u = _Unit(rng, uname, unit.segment, ie, duration_s, self.start_ns)
@@ -892,8 +955,8 @@ class Plan:
             f"upper_arm_{side}": lengths["upper_arm"],
         }
 
-    def _readings(self, u: _Unit, a: int, b: int) -> list[ImuSample]:
-        """Samples ``a`` to ``b`` of unit ``u``."""
+    def _readings(self, unit: str, a: int, b: int) -> list[ImuSample]:
+        u = self._units[unit]
         t_ns, t = u.times.at(a, b)
         side, lengths, frac, h = self.side, self.lengths, u.frac, u.h
         seg_kind = u.segment.rsplit("_", 1)[0]
@@ -927,60 +990,6 @@ class Plan:
         gyr_s = np.stack([np.zeros_like(t), w, np.zeros_like(t)])
         accm, gyr = u.errors.measure(a, acc_s, gyr_s, bias_jump)
         return _samples(u.name, t_ns, accm, gyr, a)
-
-    def _truth(self, joint: str, a: int, b: int) -> list[JointAngle]:
-        """The truth of ``joint`` at its distal unit's samples ``a`` to ``b``."""
-        t_ns, t = self._units[self.session.joints[joint].distal].times.at(a, b)
-        vals = _joint_angle(self.session.joints[joint], self.session, self.traj, t)
-        return [
-            JointAngle(t_ns=x, joint=joint, source="truth", angle_rad=y)
-            for x, y in zip(t_ns.tolist(), vals.tolist(), strict=True)
-        ]
-
-    def imu_window(self, unit: str, t0_s: float, t1_s: float) -> list[ImuSample]:
-        """``unit``'s samples in [t0_s, t1_s) (s from the start)."""
-        u = self._units[unit]
-        return self._readings(u, *u.times.between(self._ns(t0_s), self._ns(t1_s)))
-
-    def camera_window(self, t0_s: float, t1_s: float) -> list[tuple[int, SkeletonFrame]]:
-        """``(arrival_ns, frame)`` of the frames captured in [t0_s, t1_s), in
-        arrival order."""
-        return self._camera.frames(self._ns(t0_s), self._ns(t1_s))
-
-    def truth_window(self, joint: str, t0_s: float, t1_s: float) -> list[JointAngle]:
-        """The truth of ``joint`` in [t0_s, t1_s), at its distal unit's sample times."""
-        times = self._units[self.session.joints[joint].distal].times
-        return self._truth(joint, *times.between(self._ns(t0_s), self._ns(t1_s)))
-
-    def _ns(self, t_s: float) -> int:
-        return _ns(self.start_ns, t_s)
-
-    def truth_at(self, joint: str, t_ns: int | NDArray[np.int64]) -> Arr:
-        """The true joint angle (rad) at any time(s)."""
-        t = (np.asarray(t_ns, dtype=np.int64) - self.start_ns).astype(np.float64) * 1e-9
-        return _joint_angle(self.session.joints[joint], self.session, self.traj, t)
-
-    def whole(self) -> Simulation:
-        """The whole session, every message evaluated."""
-        return Simulation(
-            task=self.task,
-            seed=self.seed,
-            duration_s=self.duration_s,
-            start_ns=self.start_ns,
-            session=self.session,
-            camera_name=self.camera_name,
-            imu={name: self._readings(u, 0, u.times.n) for name, u in self._units.items()},
-            camera=self._camera.frames(self.start_ns, _ns(self.start_ns, math.inf)),
-            truth={
-                joint: self._truth(joint, 0, self._units[j.distal].times.n)
-                for joint, j in self.session.joints.items()
-            },
-            units=self.units,
-            net_offset_rad=self.net_offset_rad,
-            gross_errors=self.gross_errors,
-            segment_lengths_m=self.segment_lengths_m,
-            _traj=self.traj,
-        )
 
 
 def _skeleton(
@@ -1187,20 +1196,3 @@ class _Camera:
             )
             frames.append((int(arrival[k - first]), frame))
         return frames
-
-
-def _camera(
-    rng: np.random.Generator,
-    ce: CameraErrors,
-    duration_s: float,
-    until_s: float | None,
-    start_ns: int,
-    name: str,
-    candidates: list[str],
-    world: Callable[[Arr], tuple[dict[str, Arr], dict[str, NDArray[np.bool_]]]],
-    place: Callable[[np.random.Generator], ToCamera],
-) -> tuple[list[tuple[int, SkeletonFrame]], list[GrossError]]:
-    """All the camera's frames (_Camera) and its gross errors (walking,
-    drivers/sim/walk.py)."""
-    camera = _Camera(rng, ce, duration_s, until_s, start_ns, name, candidates, world, place)
-    return camera.frames(start_ns, 2**63 - 1), camera.gross

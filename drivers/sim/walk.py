@@ -1,4 +1,5 @@
-"""Walking (``simulate("walk", ...)``): 3D kinematics of the pelvis and both legs.
+"""Walking (``simulate("walk", ...)``, ``plan("walk", ...)``: WalkPlan): 3D
+kinematics of the pelvis and both legs.
 
 The subject stands 2 s, starts walking, walks 10 m, turns 180° (a yaw rate of
 at most 60 °/s), walks back, turns the same way (a closed racetrack) and so on
@@ -45,18 +46,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 import drivers.sim.model as model
-from drivers.sim.model import (
-    DEG,
-    Arr,
-    CameraErrors,
-    Displacement,
-    G,
-    ImuErrors,
-    Simulation,
-    ToCamera,
-    UnitTruth,
-)
-from pipeline.messages import ImuSample, JointAngle
+from drivers.sim.model import DEG, Arr, G, Options, ToCamera, UnitTruth
+from pipeline.messages import ImuSample
 
 #: Schwartz, Rozumalski & Trost 2008, free speed: the mean at 0, 2, ..., 98 % of
 #: the gait cycle from heel strike (degrees; flexion, adduction, internal
@@ -222,11 +213,22 @@ class _Curves:
         self.w = 2 * np.pi * np.arange(1, HARMONICS + 1)
 
     def eval(self, p: Arr) -> dict[str, tuple[Arr, Arr, Arr]]:
-        """{name: (value, d/dp, d²/dp²)} at phases p."""
-        e = np.exp(1j * np.outer(p, self.w))  # (n, K)
-        f = self.mean[None, :] + 2 * np.real(e @ self.c.T)
-        f1 = 2 * np.real(e @ (1j * self.w * self.c).T)
-        f2 = 2 * np.real(e @ (-(self.w**2) * self.c).T)
+        """{name: (value, d/dp, d²/dp²)} at phases p: F = mean + 2 Σ Re(c_k e^{iω_k p}),
+        summed harmonic by harmonic, elementwise, so that each phase's value
+        does not depend on the others evaluated with it (a matrix product's
+        did: a window of a session is bit for bit the whole session's)."""
+        x = np.outer(p, self.w)  # (n, K)
+        cos, sin = np.cos(x), np.sin(x)
+        re, im = self.c.real, self.c.imag  # (curves, K)
+        f = np.broadcast_to(self.mean, (p.size, self.mean.size)).copy()
+        f1, f2 = np.zeros_like(f), np.zeros_like(f)
+        for k, w in enumerate(self.w.tolist()):
+            c, s = cos[:, k : k + 1], sin[:, k : k + 1]
+            even = 2 * (re[:, k] * c - im[:, k] * s)  # 2 Re(c_k e^{iω_k p})
+            odd = 2 * (re[:, k] * s + im[:, k] * c)  # 2 Im(c_k e^{iω_k p})
+            f += even
+            f1 -= w * odd
+            f2 -= w * w * even
         return {n: (f[:, i], f1[:, i], f2[:, i]) for i, n in enumerate(self.names)}
 
 
@@ -281,7 +283,12 @@ class _Path:
         self.t0 = np.array([p.t0 for p in pieces])
         ends = [p.t0 for p in pieces] + [pieces[-1].t1]
         grid = np.union1d(np.arange(0.0, ends[-1], 0.05), ends)
-        steps = self._integral(grid[:-1], grid[1:])
+        # 4096 intervals at a time: planning a long session holds little more
+        # than its grid (each interval's integral is its own, bit for bit)
+        lo, hi = grid[:-1], grid[1:]
+        steps = np.concatenate(
+            [self._integral(lo[k : k + 4096], hi[k : k + 4096]) for k in range(0, lo.size, 4096)]
+        )
         self.grid = grid
         self.at_grid = np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
 
@@ -615,100 +622,107 @@ def unit_readings(
 # --- the session ----------------------------------------------------------------
 
 
-def simulate_walk(
-    seed: int,
-    duration_s: float,
-    *,
-    camera_until_s: float | None,
-    displace: Displacement | None,
-    imu_errors: ImuErrors,
-    camera_errors: CameraErrors,
-    start_ns: int,
-    site: str,
-    subject: str,
-    camera_name: str,
-    gait: Gait | None = None,
-    mounting: Mounting | None = None,
-) -> Simulation:
-    """``simulate("walk", ...)`` (drivers/sim/model.py)."""
-    ie, ce = imu_errors, camera_errors
-    rng = np.random.default_rng(seed)
-    session = model.default_session("walk", site=site, subject=subject)
-    # walking needs the front end robust to acceleration, and hinges found from
-    # data (the mounting is not in the session): [filter] method = "vqf"
-    session = msgspec.structs.replace(
-        session, filter=msgspec.structs.replace(session.filter, method="vqf")
-    )
-    body = WalkBody(rng, gait or Gait(), rng.uniform(1.55, 1.90), duration_s)
-    mount = mounting or Mounting()
-    imu: dict[str, list[ImuSample]] = {}
-    units: dict[str, UnitTruth] = {}
-    times: dict[str, NDArray[np.int64]] = {}
-    for uname, unit in session.units.items():
-        kind = unit.segment.rsplit("_", 1)[0]
-        rate, t_ns, t = model._sample_times(rng, ie, duration_s, start_ns)
-        times[uname] = t_ns
-        orientation, lever = draw_mounting(rng, kind, body.lengths[kind], mount)
-        placed: Arr = orientation
-        bias_jump = np.zeros_like(t)
-        if displace is not None and displace.unit == uname:
-            # the unit slips: it turns about the segment's left-right axis
-            after = t >= displace.start_s(duration_s)
-            turned = _rot1(2, displace.delta_deg * DEG) @ orientation
-            placed = np.where(after[:, None, None], turned, orientation)
-            bias_jump = np.where(after, displace.bias_change_deg_s * DEG, 0.0)
-        f_s, w_s, _, _ = unit_readings(body, body.state(t), unit.segment, placed, lever)
-        got = model._measure(rng, ie, rate, t, f_s, w_s, bias_jump)
-        imu[uname] = model._samples(uname, t_ns, got.acc, got.gyr)
-        along = abs(lever[0]) if kind == "foot" else abs(lever[1])
-        units[uname] = UnitTruth(
-            segment=unit.segment,
-            rate_hz=rate,
-            misalignment_rad=0.0,
-            gyro_bias_rad_s=got.bias0,
-            accel_scale=got.accel_scale,
-            gyro_scale=got.gyro_scale,
-            mount_fraction=along / body.lengths[kind],
-            skin_offset_m=float(math.sqrt(float(lever @ lever) - along**2)),
-            mounting=tuple((float(r[0]), float(r[1]), float(r[2])) for r in orientation),
-            lever_arm_m=(float(lever[0]), float(lever[1]), float(lever[2])),
+@dataclass(frozen=True)
+class _Placed:
+    """One unit of a walking session: its times, mounting and errors drawn."""
+
+    segment: str
+    times: model._Times
+    orientation: Arr  # sensor -> segment
+    lever: Arr  # position in the segment frame from the proximal joint
+    errors: model._Errors
+
+
+class WalkPlan(model.Planned[_Placed]):
+    """A walking session drawn ahead (the subject and its path, every unit's
+    rate, mounting and errors, the camera's pose and gross errors, and the
+    generator's state every EVERY draws of each noise, as model.Plan), its
+    messages evaluated on demand in any time window: memory grows with the
+    window, not with the session; bit for bit the whole session
+    (``whole()``, what ``simulate("walk", ...)`` returns)."""
+
+    def __init__(
+        self,
+        seed: int,
+        duration_s: float,
+        options: Options,
+        *,
+        gait: Gait | None = None,
+        mounting: Mounting | None = None,
+    ) -> None:
+        if duration_s <= 0:
+            raise ValueError(f"duration_s must be > 0, got {duration_s!r}")
+        ie, ce = options.imu_errors, options.camera_errors
+        self.task, self.seed, self.duration_s = "walk", seed, duration_s
+        self.start_ns, self.camera_name = options.start_ns, options.camera_name
+        self.displace = options.displace
+        self.traj = {}
+        rng = np.random.default_rng(seed)
+        session = model.default_session("walk", site=options.site, subject=options.subject)
+        # walking needs the front end robust to acceleration, and hinges found
+        # from data (the mounting is not in the session): [filter] method = "vqf"
+        self.session = msgspec.structs.replace(
+            session, filter=msgspec.structs.replace(session.filter, method="vqf")
         )
-    truth: dict[str, list[JointAngle]] = {}
-    for jname, j in session.joints.items():
-        tn = times[j.distal]
-        vals = body.joint_angle(jname, (tn - start_ns).astype(np.float64) * 1e-9)
-        truth[jname] = [
-            JointAngle(t_ns=a, joint=jname, source="truth", angle_rad=b)
-            for a, b in zip(tn.tolist(), vals.tolist(), strict=True)
-        ]
-    camera, gross = model._camera(
-        rng,
-        ce,
-        duration_s,
-        camera_until_s,
-        start_ns,
-        camera_name,
-        [f"{j}_{side}" for side in SIDES for j in ("knee", "ankle", "foot", "hip")],
-        *_beside_the_walkway(rng, body, duration_s),
-    )
-    return Simulation(
-        task="walk",
-        seed=seed,
-        duration_s=duration_s,
-        start_ns=start_ns,
-        session=session,
-        camera_name=camera_name,
-        imu=imu,
-        camera=camera,
-        truth=truth,
-        units=units,
-        net_offset_rad={},
-        gross_errors=gross,
-        segment_lengths_m={
+        self.body = body = WalkBody(rng, gait or Gait(), rng.uniform(1.55, 1.90), duration_s)
+        mount = mounting or Mounting()
+        self._units = {}
+        self.units = {}
+        for uname, unit in self.session.units.items():
+            kind = unit.segment.rsplit("_", 1)[0]
+            times = model._Times(rng, ie, duration_s, self.start_ns)
+            orientation, lever = draw_mounting(rng, kind, body.lengths[kind], mount)
+            errors = model._Errors(rng, ie, times.rate, times.n, times.seconds)
+            self._units[uname] = _Placed(unit.segment, times, orientation, lever, errors)
+            accel_scale, gyro_scale, bias0 = model._drawn(errors)
+            along = abs(lever[0]) if kind == "foot" else abs(lever[1])
+            self.units[uname] = UnitTruth(
+                segment=unit.segment,
+                rate_hz=times.rate,
+                misalignment_rad=0.0,
+                gyro_bias_rad_s=bias0,
+                accel_scale=accel_scale,
+                gyro_scale=gyro_scale,
+                mount_fraction=along / body.lengths[kind],
+                skin_offset_m=float(math.sqrt(float(lever @ lever) - along**2)),
+                mounting=tuple((float(r[0]), float(r[1]), float(r[2])) for r in orientation),
+                lever_arm_m=(float(lever[0]), float(lever[1]), float(lever[2])),
+            )
+        self.net_offset_rad = {}
+        self._camera = model._Camera(
+            rng,
+            ce,
+            duration_s,
+            options.camera_until_s,
+            self.start_ns,
+            self.camera_name,
+            [f"{j}_{side}" for side in SIDES for j in ("knee", "ankle", "foot", "hip")],
+            *_beside_the_walkway(rng, body, duration_s),
+        )
+        self.gross_errors = self._camera.gross
+        self.segment_lengths_m = {
             f"{k}_{side}": length for side in SIDES for k, length in body.lengths.items()
-        },
-        body=body,
-    )
+        }
+
+    def _readings(self, unit: str, a: int, b: int) -> list[ImuSample]:
+        u = self._units[unit]
+        t_ns, t = u.times.at(a, b)
+        if not t.size:
+            return []
+        placed = u.orientation
+        bias_jump = np.zeros_like(t)
+        d = self.displace
+        if d is not None and d.unit == unit:
+            # the unit slips: it turns about the segment's left-right axis
+            after = t >= d.start_s(self.duration_s)
+            turned = _rot1(2, d.delta_deg * DEG) @ u.orientation
+            placed = np.where(after[:, None, None], turned, u.orientation)
+            bias_jump = np.where(after, d.bias_change_deg_s * DEG, 0.0)
+        body = self.body
+        assert isinstance(body, WalkBody)
+        f_s, w_s, _, _ = unit_readings(body, body.state(t), u.segment, placed, u.lever)
+        acc, gyr = u.errors.measure(a, f_s, w_s, bias_jump)
+        return model._samples(unit, t_ns, acc, gyr, a)
 
 
 def _beside_the_walkway(
