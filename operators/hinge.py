@@ -83,6 +83,10 @@ CENTRE_PRIOR = 0.5
 W0 = 50.0
 #: samples a fit uses at most (the most moving ones, spread over the window)
 MAX_FIT_SAMPLES = 3000
+#: a fit's step that lowers the cost by less than this (relative) ends it
+COST_RTOL = 1e-10
+#: samples a first fit's search over its starts uses (evenly among those)
+SEARCH_SAMPLES = 500
 G_STANDARD = 9.80665
 
 
@@ -100,16 +104,6 @@ def _sph(v: F64) -> tuple[float, float]:
 
 def _vec(th: float, ph: float) -> F64:
     return np.array([math.cos(th) * math.cos(ph), math.cos(th) * math.sin(ph), math.sin(th)])
-
-
-def _dvec(th: float, ph: float) -> F64:
-    """∂j/∂(θ, φ) of the spherical parametrisation, 2×3."""
-    return np.array(
-        [
-            [-math.sin(th) * math.cos(ph), -math.sin(th) * math.sin(ph), math.cos(th)],
-            [-math.cos(th) * math.sin(ph), math.cos(th) * math.cos(ph), 0.0],
-        ]
-    )
 
 
 def angular_acceleration(t_ns: I64, gyr: F64, *, central: bool = False, tau_s: float = 0.0) -> F64:
@@ -150,16 +144,8 @@ def _cross(a: F64, b: F64) -> F64:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def _skew(v: F64) -> F64:
-    """[v]× per row (N×3 → N×3×3): [v]× o = v × o."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return out
-
-
 def _least_squares(
-    resid: Callable[[F64], tuple[F64, F64]],
+    normal: Callable[[F64], tuple[F64, F64, float]],
     x0: F64,
     iterations: int,
     *,
@@ -167,31 +153,135 @@ def _least_squares(
     mu_min: float,
     tol: float,
     scaled: bool = False,
-) -> tuple[F64, float, F64]:
-    """Damped Gauss-Newton (Levenberg-Marquardt) on ``resid`` (x → residuals,
-    Jacobian) from ``x0``: the damping μ·I, or μ·diag(JᵀJ) with ``scaled``
-    (parameters of unlike sizes); a step ``tol`` short ends it. Returns x, the
-    cost |r|² and r there."""
+) -> tuple[F64, float]:
+    """Damped Gauss-Newton (Levenberg-Marquardt) from ``x0`` on the normal
+    equations ``normal`` gives (x → JᵀJ, Jᵀr, |r|² of the residuals r and
+    their Jacobian J): the damping μ·I, or μ·diag(JᵀJ) with ``scaled``
+    (parameters of unlike sizes); a step ``tol`` short ends it, or one that
+    gains less than ``COST_RTOL``. Returns x and
+    the cost |r|² there."""
     x = x0.copy()
-    r, jac = resid(x)
-    cost = float(r @ r)
+    h, g, cost = normal(x)
     eye = np.eye(len(x))
     for _ in range(iterations):
-        h = jac.T @ jac
         damp = mu * (np.diag(np.diag(h)) + 1e-9 * eye) if scaled else mu * eye
-        step = np.linalg.solve(h + damp, -jac.T @ r)
+        step = np.linalg.solve(h + damp, -g)
         xn = x + step
-        rn, jn = resid(xn)
-        cn = float(rn @ rn)
+        hn, gn, cn = normal(xn)
         if cn < cost:
-            x, r, jac, cost, mu = xn, rn, jn, cn, max(mu * 0.3, mu_min)
-            if float(np.linalg.norm(step)) < tol:
+            # converged: a short step, or one that gains nothing the rows can tell
+            done = float(np.linalg.norm(step)) < tol or cost - cn < COST_RTOL * cost
+            x, h, g, cost, mu = xn, hn, gn, cn, max(mu * 0.3, mu_min)
+            if done:
                 break
         else:
             mu *= 10.0
             if mu > 1e8:
                 break
-    return x, cost, r
+    return x, cost
+
+
+@numba.njit(cache=True, nogil=True)
+def _axes_normal(
+    w1: F64, w2: F64, a1: F64, a2: F64, x: F64, wg: float, wa: float, h: F64, g: F64
+) -> float:
+    """``hinge_axes``' normal equations at x = (θ_p, φ_p, θ_d, φ_d): into h
+    (JᵀJ, 4×4) and g (Jᵀr) of the residuals wg·(|ω_p × j_p| − |ω_d × j_d|)
+    and wa·(a_p·j_p − a_d·j_d), a row of each per sample; returns |r|².
+    d|ω × j|/dj = ((ω × j) × ω)/|ω × j|, j = (cos θ cos φ, cos θ sin φ, sin θ)."""
+    j = np.empty((2, 3))
+    dj = np.empty((2, 2, 3))
+    for u in range(2):
+        th, ph = x[2 * u], x[2 * u + 1]
+        ct, st, cp, sp = math.cos(th), math.sin(th), math.cos(ph), math.sin(ph)
+        j[u, 0], j[u, 1], j[u, 2] = ct * cp, ct * sp, st
+        dj[u, 0, 0], dj[u, 0, 1], dj[u, 0, 2] = -st * cp, -st * sp, ct
+        dj[u, 1, 0], dj[u, 1, 1], dj[u, 1, 2] = -ct * sp, ct * cp, 0.0
+    h[:, :] = 0.0
+    g[:] = 0.0
+    cost = 0.0
+    jr = np.empty(4)
+    ja = np.empty(4)
+    for i in range(w1.shape[0]):
+        rg = 0.0
+        ra = 0.0
+        for u in range(2):
+            w = w1[i] if u == 0 else w2[i]
+            a = a1[i] if u == 0 else a2[i]
+            sign = 1.0 if u == 0 else -1.0
+            c0 = w[1] * j[u, 2] - w[2] * j[u, 1]
+            c1 = w[2] * j[u, 0] - w[0] * j[u, 2]
+            c2 = w[0] * j[u, 1] - w[1] * j[u, 0]
+            nc = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+            rg += sign * nc
+            ra += sign * (a[0] * j[u, 0] + a[1] * j[u, 1] + a[2] * j[u, 2])
+            inv = 1.0 / max(nc, 1e-9)
+            d0 = (c1 * w[2] - c2 * w[1]) * inv
+            d1 = (c2 * w[0] - c0 * w[2]) * inv
+            d2 = (c0 * w[1] - c1 * w[0]) * inv
+            for k in range(2):
+                jr[2 * u + k] = sign * wg * (d0 * dj[u, k, 0] + d1 * dj[u, k, 1] + d2 * dj[u, k, 2])
+                ja[2 * u + k] = (
+                    sign * wa * (a[0] * dj[u, k, 0] + a[1] * dj[u, k, 1] + a[2] * dj[u, k, 2])
+                )
+        rg *= wg
+        ra *= wa
+        cost += rg * rg + ra * ra
+        for p in range(4):
+            g[p] += jr[p] * rg + ja[p] * ra
+            for q in range(p, 4):
+                h[p, q] += jr[p] * jr[q] + ja[p] * ja[q]
+    for p in range(4):
+        for q in range(p):
+            h[p, q] = h[q, p]
+    return cost
+
+
+@numba.njit(cache=True, nogil=True)
+def _centres_normal(
+    w1: F64, dw1: F64, a1: F64, w2: F64, dw2: F64, a2: F64, x: F64, prior: float, h: F64, g: F64
+) -> tuple[float, float]:
+    """``joint_centres``' normal equations at x = (o_p, o_d): into h (6×6) and
+    g of the residuals |e_p| − |e_d|, e = a + Γ(o) = a + (ω·o)ω − |ω|²o + ω̇ × o
+    (a row per sample; d|e|/do = (ê·ω)ω − |ω|²ê + ê × ω̇), and prior·o;
+    returns (|r|², the samples' part of it)."""
+    h[:, :] = 0.0
+    g[:] = 0.0
+    fit = 0.0
+    jr = np.empty(6)
+    for i in range(w1.shape[0]):
+        r = 0.0
+        for u in range(2):
+            w = w1[i] if u == 0 else w2[i]
+            dw = dw1[i] if u == 0 else dw2[i]
+            a = a1[i] if u == 0 else a2[i]
+            o0, o1, o2 = x[3 * u], x[3 * u + 1], x[3 * u + 2]
+            sign = 1.0 if u == 0 else -1.0
+            wo = w[0] * o0 + w[1] * o1 + w[2] * o2
+            ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+            e0 = a[0] + wo * w[0] - ww * o0 + (dw[1] * o2 - dw[2] * o1)
+            e1 = a[1] + wo * w[1] - ww * o1 + (dw[2] * o0 - dw[0] * o2)
+            e2 = a[2] + wo * w[2] - ww * o2 + (dw[0] * o1 - dw[1] * o0)
+            ne = max(math.sqrt(e0 * e0 + e1 * e1 + e2 * e2), 1e-9)
+            r += sign * ne
+            e0, e1, e2 = e0 / ne, e1 / ne, e2 / ne
+            ew = e0 * w[0] + e1 * w[1] + e2 * w[2]
+            jr[3 * u] = sign * (ew * w[0] - ww * e0 + (e1 * dw[2] - e2 * dw[1]))
+            jr[3 * u + 1] = sign * (ew * w[1] - ww * e1 + (e2 * dw[0] - e0 * dw[2]))
+            jr[3 * u + 2] = sign * (ew * w[2] - ww * e2 + (e0 * dw[1] - e1 * dw[0]))
+        fit += r * r
+        for p in range(6):
+            g[p] += jr[p] * r
+            for q in range(p, 6):
+                h[p, q] += jr[p] * jr[q]
+    cost = fit
+    for p in range(6):
+        for q in range(p):
+            h[p, q] = h[q, p]
+        h[p, p] += prior * prior
+        g[p] += prior * prior * x[p]
+        cost += prior * prior * x[p] * x[p]
+    return cost, fit
 
 
 @dataclass(frozen=True)
@@ -244,28 +334,16 @@ def hinge_axes(
     a1, a2 = np.asarray(acc_p, dtype=float), np.asarray(acc_d, dtype=float)
     if not (w1.shape == w2.shape == a1.shape == a2.shape) or w1.ndim != 2 or len(w1) < 20:
         raise ValueError(f"hinge_axes: need four N×3 arrays, N >= 20; got {w1.shape}")
+    w1, w2, a1, a2 = (np.ascontiguousarray(v) for v in (w1, w2, a1, a2))
     wg, wa = math.sqrt(w0), 1.0 / math.sqrt(w0)
     n = len(w1)
 
-    def resid(x: F64) -> tuple[F64, F64]:
-        j1, j2 = _vec(x[0], x[1]), _vec(x[2], x[3])
-        c1, c2 = _cross(w1, j1), _cross(w2, j2)
-        n1, n2 = np.linalg.norm(c1, axis=1), np.linalg.norm(c2, axis=1)
-        r = np.concatenate([wg * (n1 - n2), wa * (a1 @ j1 - a2 @ j2)])
-        # d|ω × j|/dj = ((ω × j) × ω)/|ω × j|
-        g1 = _cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
-        g2 = _cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
-        d1, d2 = _dvec(x[0], x[1]), _dvec(x[2], x[3])
-        jac = np.empty((2 * n, 4))
-        jac[:n, :2] = wg * g1 @ d1.T
-        jac[:n, 2:] = -wg * g2 @ d2.T
-        jac[n:, :2] = wa * a1 @ d1.T
-        jac[n:, 2:] = -wa * a2 @ d2.T
-        return r, jac
+    def normal(x: F64) -> tuple[F64, F64, float]:
+        h, g = np.empty((4, 4)), np.empty(4)
+        return h, g, _axes_normal(w1, w2, a1, a2, x, wg, wa, h, g)
 
     def solve(x0: F64) -> tuple[F64, float]:
-        x, cost, _ = _least_squares(resid, x0, iterations, mu=1e-3, mu_min=1e-9, tol=1e-9)
-        return x, cost
+        return _least_squares(normal, x0, iterations, mu=1e-3, mu_min=1e-9, tol=1e-9)
 
     if start is not None:
         starts = [np.array([*_sph(start[0]), *_sph(start[1])])]
@@ -274,6 +352,10 @@ def hinge_axes(
         _, vecs = np.linalg.eigh(rel.T @ rel)
         cands = [vecs[:, -1], *np.eye(3)]
         starts = [np.array([*_sph(c1), *_sph(c2)]) for c1 in cands for c2 in cands]
+    # the starts are searched on every few rows (a 1/k subsample has the same
+    # minima; SEARCH_SAMPLES of them cost a sixth), the best one refined on all
+    k = max(1, n // SEARCH_SAMPLES) if len(starts) > 1 else 1
+    c1, c2, c3, c4 = (np.ascontiguousarray(v[::k]) for v in (w1, w2, a1, a2))
     best, best_cost = starts[0], math.inf
     for x0 in starts:
         # the relative sign: from each start, also with j_d flipped (Olsson's two runs)
@@ -281,9 +363,16 @@ def hinge_axes(
             s = x0.copy()
             if flip:
                 s[2:] = _sph(-_vec(s[2], s[3]))
-            x, cost = solve(s)
+
+            def coarse(x: F64) -> tuple[F64, F64, float]:
+                h, g = np.empty((4, 4)), np.empty(4)
+                return h, g, _axes_normal(c1, c2, c3, c4, x, wg, wa, h, g)
+
+            x, cost = _least_squares(coarse, s, iterations, mu=1e-3, mu_min=1e-9, tol=1e-9)
             if cost < best_cost:
                 best, best_cost = x, cost
+    if k > 1:
+        best, best_cost = solve(best)
     j1, j2 = _vec(best[0], best[1]), _vec(best[2], best[3])
     flipped = best.copy()
     flipped[2:] = _sph(-j2)
@@ -333,41 +422,28 @@ def joint_centres(
     if len(w1) < 20:
         raise ValueError(f"joint_centres: {len(w1)} rows, need at least 20")
 
-    def k_matrix(w: F64, dw: F64) -> F64:
-        """Γ(o) = K o per row: K = [ω]×² + [ω̇]×, N×3×3."""
-        wx = _skew(w)
-        return np.asarray(wx @ wx + _skew(dw))
-
-    k1, k2 = k_matrix(w1, dw1), k_matrix(w2, dw2)
+    w1, dw1, a1, w2, dw2, a2 = (np.ascontiguousarray(v) for v in (w1, dw1, a1, w2, dw2, a2))
+    # the prior: a centre costs CENTRE_PRIOR m/s² (RMS over the rows) per metre
     prior = CENTRE_PRIOR * math.sqrt(len(w1))
+    fit = [0.0]
 
-    def resid(x: F64) -> tuple[F64, F64]:
-        e1 = a1 + np.einsum("nij,j->ni", k1, x[:3])
-        e2 = a2 + np.einsum("nij,j->ni", k2, x[3:])
-        n1 = np.maximum(np.linalg.norm(e1, axis=1), 1e-9)
-        n2 = np.maximum(np.linalg.norm(e2, axis=1), 1e-9)
-        jac = np.concatenate(
-            [
-                np.einsum("ni,nij->nj", e1 / n1[:, None], k1),
-                -np.einsum("ni,nij->nj", e2 / n2[:, None], k2),
-            ],
-            axis=1,
-        )
-        # the prior: a centre costs CENTRE_PRIOR m/s² (RMS over the rows) per metre
-        return np.concatenate([n1 - n2, prior * x]), np.concatenate([jac, prior * np.eye(6)])
+    def normal(x: F64) -> tuple[F64, F64, float]:
+        h, g = np.empty((6, 6)), np.empty(6)
+        cost, fit[0] = _centres_normal(w1, dw1, a1, w2, dw2, a2, x, prior, h, g)
+        return h, g, cost
 
     x0 = np.zeros(6) if start is None else np.concatenate([start[0], start[1]])
-    x, _, r = _least_squares(resid, x0, iterations, mu=1e-6, mu_min=1e-12, tol=1e-7, scaled=True)
+    x, _ = _least_squares(normal, x0, iterations, mu=1e-6, mu_min=1e-12, tol=1e-7, scaled=True)
+    normal(x)  # the samples' residual at x
     o1, o2 = x[:3], x[3:]
     if axes is not None:
         j1, j2 = _unit(axes[0]), _unit(axes[1])
         s = -0.5 * (float(o1 @ j1) + float(o2 @ j2))
         o1, o2 = o1 + s * j1, o2 + s * j2
-    fit_rows = r[: len(w1)]
     return CentreFit(
         centre_p=o1,
         centre_d=o2,
-        residual_m_s2=float(np.sqrt(np.mean(fit_rows**2))),
+        residual_m_s2=math.sqrt(fit[0] / len(w1)),
         samples=len(w1),
     )
 
@@ -431,6 +507,43 @@ def along_perpendicular(up: F64, axis: F64) -> F64:
 
 
 @numba.njit(cache=True, nogil=True)
+def _in_plane(a: F64, w: F64, dw: F64, fr: F64, o: F64) -> tuple[float, float]:
+    """A unit's acceleration moved to the centre, a' = a + ω × (ω × o) + ω̇ × o,
+    in its plane ⟂ j: (a'·A, a'·N) with ``fr`` = [A; N; j]."""
+    wo0 = w[1] * o[2] - w[2] * o[1]
+    wo1 = w[2] * o[0] - w[0] * o[2]
+    wo2 = w[0] * o[1] - w[1] * o[0]
+    m0 = a[0] + (w[1] * wo2 - w[2] * wo1) + (dw[1] * o[2] - dw[2] * o[1])
+    m1 = a[1] + (w[2] * wo0 - w[0] * wo2) + (dw[2] * o[0] - dw[0] * o[2])
+    m2 = a[2] + (w[0] * wo1 - w[1] * wo0) + (dw[0] * o[1] - dw[1] * o[0])
+    fa = fr[0, 0] * m0 + fr[0, 1] * m1 + fr[0, 2] * m2
+    fn = fr[1, 0] * m0 + fr[1, 1] * m1 + fr[1, 2] * m2
+    return fa, fn
+
+
+@numba.njit(cache=True, nogil=True)
+def _hinge_row(
+    a_p: F64, w_p: F64, dw_p: F64, a_d: F64, w_d: F64, dw_d: F64, frames: F64, centres: F64,
+    coef: F64, g: float, r: float, eb: float, beta: float, out: F64,
+) -> None:  # fmt: skip
+    """One row of ``hinge_columns``: θ_a, its variance, the rate into ``out``
+    (``frames``: 2×3×3, ``centres``: 2×3, ``coef``: c_p, c_d, c_0)."""
+    pa, pn = _in_plane(a_p, w_p, dw_p, frames[0], centres[0])
+    da, dn = _in_plane(a_d, w_d, dw_d, frames[1], centres[1])
+    c_p, c_d = coef[0], coef[1]
+    out[0] = c_p * math.atan2(pn, pa) + c_d * math.atan2(dn, da) + coef[2]
+    mp, md = math.sqrt(pa * pa + pn * pn), math.sqrt(da * da + dn * dn)
+    x = beta * abs((mp - md) / g)
+    var = r + eb * (math.exp(min(x, 60.0)) - 1.0)
+    short = 0.5 * (mp + md) / g
+    out[1] = var / max(short * short, 1e-2)
+    jp, jd = frames[0, 2], frames[1, 2]
+    out[2] = c_p * (w_p[0] * jp[0] + w_p[1] * jp[1] + w_p[2] * jp[2]) + c_d * (
+        w_d[0] * jd[0] + w_d[1] * jd[1] + w_d[2] * jd[2]
+    )
+
+
+@numba.njit(cache=True, nogil=True)
 def hinge_columns(
     acc_p: F64,
     gyr_p: F64,
@@ -457,34 +570,16 @@ def hinge_columns(
     θ_a, its variance and its rate (module docstring). ``frame_*`` is a unit's
     3×3 [A; N; j] (rows: its along axis ⟂ j, N = A × j, the hinge axis)."""
     eb = lam / math.exp(beta)
+    frames = np.empty((2, 3, 3))
+    frames[0], frames[1] = frame_p, frame_d
+    centres = np.empty((2, 3))
+    centres[0], centres[1] = centre_p, centre_d
+    coef = np.array([c_p, c_d, c_0])
+    out = np.empty(3)
     for i in range(acc_d.shape[0]):
-        mag = np.empty(2)
-        phi = np.empty(2)
-        for u in range(2):
-            if u == 0:
-                a, w, dw, fr, o = acc_p[i], gyr_p[i], dgyr_p[i], frame_p, centre_p
-            else:
-                a, w, dw, fr, o = acc_d[i], gyr_d[i], dgyr_d[i], frame_d, centre_d
-            # a' = a + ω × (ω × o) + ω̇ × o (the centre's acceleration in this unit's frame)
-            wo0 = w[1] * o[2] - w[2] * o[1]
-            wo1 = w[2] * o[0] - w[0] * o[2]
-            wo2 = w[0] * o[1] - w[1] * o[0]
-            m0 = a[0] + (w[1] * wo2 - w[2] * wo1) + (dw[1] * o[2] - dw[2] * o[1])
-            m1 = a[1] + (w[2] * wo0 - w[0] * wo2) + (dw[2] * o[0] - dw[0] * o[2])
-            m2 = a[2] + (w[0] * wo1 - w[1] * wo0) + (dw[0] * o[1] - dw[1] * o[0])
-            fa = fr[0, 0] * m0 + fr[0, 1] * m1 + fr[0, 2] * m2
-            fn = fr[1, 0] * m0 + fr[1, 1] * m1 + fr[1, 2] * m2
-            phi[u] = math.atan2(fn, fa)
-            mag[u] = math.sqrt(fa * fa + fn * fn)
-        theta_out[i] = c_p * phi[0] + c_d * phi[1] + c_0
-        ri = (mag[0] - mag[1]) / g
-        x = beta * abs(ri)
-        var = r + eb * (math.exp(min(x, 60.0)) - 1.0)
-        short = 0.5 * (mag[0] + mag[1]) / g
-        r_out[i] = var / max(short * short, 1e-2)
-        jp = gyr_p[i, 0] * frame_p[2, 0] + gyr_p[i, 1] * frame_p[2, 1] + gyr_p[i, 2] * frame_p[2, 2]
-        jd = gyr_d[i, 0] * frame_d[2, 0] + gyr_d[i, 1] * frame_d[2, 1] + gyr_d[i, 2] * frame_d[2, 2]
-        w_out[i] = c_p * jp + c_d * jd
+        _hinge_row(acc_p[i], gyr_p[i], dgyr_p[i], acc_d[i], gyr_d[i], dgyr_d[i], frames,
+                   centres, coef, g, r, eb, beta, out)  # fmt: skip
+        theta_out[i], r_out[i], w_out[i] = out[0], out[1], out[2]
 
 
 def unit_frame(along: F64, axis: F64) -> F64:
@@ -513,70 +608,136 @@ class HingeParams:
     beta: float = 20.0
 
 
-class _Derivative:
-    """A unit's causal ω̇ across batches: the backward difference over the real
-    interval, low-passed with ``tau_s`` (``angular_acceleration``, streaming)."""
+# a hinge's streaming state (HingeJoint.sf, floats): each unit's last ω and its
+# causal ω̇ (S_W, S_DW; + 6 for the distal unit), the proximal's latest sample
+# held (acc, gyr, ω̇), the measurement's frames ([A; N; j] of each unit) and
+# centres, c_p, c_d, c_0, then |g|, r, λ/e^β, β and the ω̇'s low-pass τ
+S_W, S_DW, S_HELD, S_FRAMES, S_CENTRES, S_COEF, S_PAR = 0, 3, 12, 21, 39, 45, 48
+P_G, P_R, P_EB, P_BETA, P_TAU = 0, 1, 2, 3, 4
+NSF = S_PAR + 5
+# ints (HingeJoint.si): each unit's last time (−1: none; + 1 for the distal),
+# its window's first row and its rows end (+ 1 likewise), the windows' span (ns),
+# the windows fed (1: the hinge is learned), the proximal's sample held (1)
+I_T, I_LO, I_END, I_SPAN, I_FEED, I_HELD = 0, 2, 4, 6, 7, 8
+NSI = 9
 
-    __slots__ = ("lp", "t", "tau_s", "w")
 
-    def __init__(self, tau_s: float) -> None:
-        self.tau_s = tau_s
-        self.t = -1
-        self.w = np.zeros(3)
-        self.lp = np.zeros(3)
+@numba.njit(cache=True, nogil=True)
+def _feed(
+    sf: F64, si: I64, side: int, t: int, f: F64, w: F64, win_t: I64, win: F64
+) -> None:  # fmt: skip
+    """One sample of a unit (``side`` 0: proximal, 1: distal): its ω̇, the
+    backward difference over the real interval low-passed with τ (as
+    ``angular_acceleration``), and the window fed (its rows older than the
+    span dropped by moving its start)."""
+    o = 6 * side
+    if si[I_T + side] >= 0:
+        dt = max((t - si[I_T + side]) * 1e-9, 1e-6)
+        tau = sf[S_PAR + P_TAU]
+        k = dt / (tau + dt) if tau > 0 else 1.0
+        for c in range(3):
+            lp = sf[o + S_DW + c]
+            sf[o + S_DW + c] = lp + k * ((w[c] - sf[o + S_W + c]) / dt - lp)
+    si[I_T + side] = t
+    sf[o + S_W : o + S_W + 3] = w
+    if si[I_FEED]:
+        n = si[I_END + side]
+        win_t[n] = t
+        win[n, :3], win[n, 3:] = f, w
+        si[I_END + side] = n + 1
+        lo, oldest = si[I_LO + side], t - si[I_SPAN]
+        while win_t[lo] <= oldest:
+            lo += 1
+        si[I_LO + side] = lo
 
-    def columns(self, ts: I64, gyr: F64) -> F64:
-        out = np.empty_like(gyr)
-        for i in range(len(ts)):
-            t = int(ts[i])
-            if self.t >= 0:
-                dt = max((t - self.t) * 1e-9, 1e-6)
-                k = dt / (self.tau_s + dt) if self.tau_s > 0 else 1.0
-                self.lp = self.lp + k * ((gyr[i] - self.w) / dt - self.lp)
-            self.t, self.w = t, np.array(gyr[i], dtype=float)
-            out[i] = self.lp
-        return out
+
+@numba.njit(cache=True, nogil=True)
+def hinge_proximal(
+    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64
+) -> None:  # fmt: skip
+    """The proximal unit's samples: ω̇ kept, the window fed, the latest held."""
+    for i in range(ts.shape[0]):
+        _feed(sf, si, 0, ts[i], acc[i], gyr[i], win_t, win)
+    n = ts.shape[0] - 1
+    sf[S_HELD : S_HELD + 3], sf[S_HELD + 3 : S_HELD + 6] = acc[n], gyr[n]
+    sf[S_HELD + 6 : S_HELD + 9] = sf[S_DW : S_DW + 3]
+    si[I_HELD] = 1
+
+
+@numba.njit(cache=True, nogil=True)
+def hinge_distal(
+    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64, measure: bool,
+    out: F64,
+) -> None:  # fmt: skip
+    """The distal unit's samples: ω̇ kept, the window fed and, with ``measure``,
+    each one's θ_a, variance and rate into ``out``'s rows (the proximal's
+    latest sample held: ``_hinge_row``)."""
+    frames = sf[S_FRAMES : S_FRAMES + 18].reshape(2, 3, 3)
+    centres = sf[S_CENTRES : S_CENTRES + 6].reshape(2, 3)
+    coef, p = sf[S_COEF : S_COEF + 3], S_PAR
+    h = S_HELD
+    for i in range(ts.shape[0]):
+        _feed(sf, si, 1, ts[i], acc[i], gyr[i], win_t, win)
+        if measure:
+            _hinge_row(sf[h : h + 3], sf[h + 3 : h + 6], sf[h + 6 : h + 9], acc[i], gyr[i],
+                       sf[6 + S_DW : 6 + S_DW + 3], frames, centres, coef, sf[p + P_G],
+                       sf[p + P_R], sf[p + P_EB], sf[p + P_BETA], out[i])  # fmt: skip
 
 
 class _Window:
-    """A unit's latest samples (t, acc, gyr), ``window_s`` long, for a fit: rows
-    appended in place (the arrays grown by doubling), the oldest dropped by
-    moving the start."""
+    """A unit's latest samples (t, acc, gyr), the span of ``HingeJoint.si``
+    long, for a fit: rows appended in place by ``_feed`` (the arrays grown by
+    doubling here), the oldest dropped by moving the start."""
 
-    __slots__ = ("_t", "lo", "n", "rows", "window_ns")
+    __slots__ = ("rows", "si", "side", "t_ns")
 
-    def __init__(self, window_s: float) -> None:
-        self.window_ns = int(window_s * 1e9)
-        self._t = np.zeros(256, dtype=np.int64)
+    def __init__(self, si: I64, side: int) -> None:
+        self.si, self.side = si, side
+        self.t_ns = np.zeros(256, dtype=np.int64)
         self.rows = np.zeros((256, 6))  # acc, gyr
-        self.lo = self.n = 0
 
-    def add(self, ts: I64, acc: F64, gyr: F64) -> None:
-        k = len(ts)
-        if self.n + k > len(self._t):
-            live = self.n - self.lo
-            size = max(256, 2 * (live + k))
-            t, rows = np.zeros(size, dtype=np.int64), np.zeros((size, 6))
-            t[:live], rows[:live] = self._t[self.lo : self.n], self.rows[self.lo : self.n]
-            self._t, self.rows, self.n, self.lo = t, rows, live, 0
-        self._t[self.n : self.n + k] = ts
-        self.rows[self.n : self.n + k, :3] = acc
-        self.rows[self.n : self.n + k, 3:] = gyr
-        self.n += k
-        oldest = int(self._t[self.n - 1]) - self.window_ns
-        self.lo += int(np.searchsorted(self._t[self.lo : self.n], oldest, "right"))
+    def room(self, k: int) -> None:
+        """Room for ``k`` more rows: the live rows moved to the start, the
+        arrays doubled where that is not enough."""
+        si, side = self.si, self.side
+        lo, end = int(si[I_LO + side]), int(si[I_END + side])
+        if end + k <= len(self.t_ns):
+            return
+        live = end - lo
+        size = max(len(self.t_ns), 2 * (live + k))
+        t, rows = np.zeros(size, dtype=np.int64), np.zeros((size, 6))
+        t[:live], rows[:live] = self.t_ns[lo:end], self.rows[lo:end]
+        self.t_ns, self.rows = t, rows
+        si[I_LO + side], si[I_END + side] = 0, live
+
+    def _span(self) -> slice:
+        side = self.side
+        return slice(int(self.si[I_LO + side]), int(self.si[I_END + side]))
 
     @property
     def t(self) -> I64:
-        return self._t[self.lo : self.n]
+        return self.t_ns[self._span()]
 
     @property
     def acc(self) -> F64:
-        return self.rows[self.lo : self.n, :3]
+        return self.rows[self._span(), :3]
 
     @property
     def gyr(self) -> F64:
-        return self.rows[self.lo : self.n, 3:]
+        return self.rows[self._span(), 3:]
+
+    def load(self, t: Any, acc: Any, gyr: Any) -> None:
+        """Its rows from a snapshot."""
+        k = len(t)
+        self.si[I_LO + self.side] = self.si[I_END + self.side] = 0
+        self.room(k)
+        if k:
+            self.t_ns[:k], self.rows[:k, :3], self.rows[:k, 3:] = t, acc, gyr
+        self.si[I_END + self.side] = k
+
+
+def _rows3(x: Any) -> F64:
+    return np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
 
 
 class HingeJoint:
@@ -586,7 +747,8 @@ class HingeJoint:
     session's first ``learn_s`` seconds and refined every ``refit_s`` (at the
     start of a distal batch). Each unit's along axis ⟂ j is its first
     sample's gravity direction (the rest pose; the filter's e_θ, set at the
-    initialisation, takes the zero)."""
+    initialisation, takes the zero). The streaming state is two arrays (``sf``,
+    ``si``: S_*, I_*) stepped by compiled functions, a call per message."""
 
     def __init__(
         self,
@@ -614,30 +776,48 @@ class HingeJoint:
         self.up_p: F64 | None = None
         self.up_d: F64 | None = None
         self.frames: tuple[F64, F64] | None = None
-        self._dp, self._dd = _Derivative(params.tau_s), _Derivative(params.tau_s)
-        #: the proximal's latest sample: acc, gyr, ω̇ (None before its first)
-        self.held: tuple[F64, F64, F64] | None = None
-        self._win_p, self._win_d = _Window(params.window_s), _Window(params.window_s)
+        self.sf, self.si = np.zeros(NSF), np.zeros(NSI, dtype=np.int64)
+        self.sf[S_COEF : S_COEF + 3] = c_p, c_d, c_0
+        p = params
+        self.sf[S_PAR : S_PAR + 5] = p.g, p.r, p.lam / math.exp(p.beta), p.beta, p.tau_s
+        self.si[I_T], self.si[I_T + 1] = -1, -1
+        self.si[I_SPAN], self.si[I_FEED] = int(p.window_s * 1e9), int(not self.given)
+        self._win_p, self._win_d = _Window(self.si, 0), _Window(self.si, 1)
+        self._one = np.zeros((1, 6))  # a message's sample: acc, gyr
+        self._rows = np.zeros((1, 3))  # the distal samples' θ_a, variance, rate
         self.next_fit_ns = -1  # the distal time at which the next fit is due (-1: not started)
         self.fits = 0
         #: (θ_a, r) of the latest distal sample measured (None before)
         self.last: tuple[float, float] | None = None
 
     @property
+    def held(self) -> tuple[F64, F64, F64] | None:
+        """The proximal's latest sample: acc, gyr, ω̇ (None before its first)."""
+        if not self.si[I_HELD]:
+            return None
+        h = self.sf[S_HELD : S_HELD + 9]
+        return h[:3].copy(), h[3:6].copy(), h[6:].copy()
+
+    @property
     def ready(self) -> bool:
-        return self.fit is not None and self.frames is not None and self.held is not None
+        return self.fit is not None and self.frames is not None and bool(self.si[I_HELD])
+
+    def _arrays(self, acc: Any, gyr: Any) -> tuple[F64, F64]:
+        if type(acc) is tuple and len(acc) == 1:  # a message's one sample: no arrays built
+            one = self._one
+            one[0, :3], one[0, 3:] = acc[0], gyr[0]
+            return one[:, :3], one[:, 3:]
+        return _rows3(acc), _rows3(gyr)
 
     def proximal(self, ts: I64, acc: Any, gyr: Any) -> None:
         """The proximal unit's samples (arrays, or tuples of 3-tuples as a
         message holds them): the latest held, ω̇ kept, the window fed."""
-        acc, gyr = np.asarray(acc, dtype=np.float64), np.asarray(gyr, dtype=np.float64)
+        a, g = self._arrays(acc, gyr)
         if self.up_p is None:
-            self.up_p = np.array(acc[0], dtype=float)
-        dw = self._dp.columns(ts, gyr)
-        n = len(ts) - 1
-        self.held = (np.array(acc[n], dtype=float), np.array(gyr[n], dtype=float), dw[n].copy())
-        if not self.given:
-            self._win_p.add(ts, acc, gyr)
+            self.up_p = a[0].copy()
+        w = self._win_p
+        w.room(len(ts))
+        hinge_proximal(self.sf, self.si, ts, a, g, w.t_ns, w.rows)
 
     def _refit(self, t_ns: int) -> None:
         p, d = self._win_p, self._win_d
@@ -737,40 +917,42 @@ class HingeJoint:
                 unit_frame(self.up_p, self.fit.axes.axis_p),
                 unit_frame(self.up_d, self.fit.axes.axis_d),
             )
+            sf = self.sf
+            sf[S_FRAMES : S_FRAMES + 18] = np.concatenate(self.frames).ravel()
+            c = self.fit.centres
+            sf[S_CENTRES : S_CENTRES + 6] = np.concatenate([c.centre_p, c.centre_d])
 
     def distal(self, ts: I64, acc: Any, gyr: Any) -> F64 | None:
         """θ_a, its variance and the rate of each distal sample (a row each, as a
         unit's inputs: method.PHI, VAR, RATE), or None while the hinge is not
         found yet (or the proximal has given no sample)."""
-        acc, gyr = np.asarray(acc, dtype=np.float64), np.asarray(gyr, dtype=np.float64)
+        a, g = self._arrays(acc, gyr)
         t0 = int(ts[0])
         if self.up_d is None:
-            self.up_d = np.array(acc[0], dtype=float)
+            self.up_d = a[0].copy()
             self.next_fit_ns = t0 + int(self.params.learn_s * 1e9)
             self._frames()
         # an ankle waits for its knee (its axes' sign is the knee's)
-        waiting = self.link is not None and self.link.fit is None
-        if not self.given and self.held is not None and t0 >= self.next_fit_ns >= 0 and not waiting:
+        if (
+            not self.given
+            and self.si[I_HELD]
+            and t0 >= self.next_fit_ns >= 0
+            and (self.link is None or self.link.fit is not None)
+        ):
             self._refit(t0)
             self.next_fit_ns = t0 + int(self.params.refit_s * 1e9)
-        dw = self._dd.columns(ts, gyr)
-        if not self.given:
-            self._win_d.add(ts, acc, gyr)
-        if not self.ready:
-            return None
-        assert self.fit is not None and self.frames is not None and self.held is not None
         n = len(ts)
-        a_p, w_p, dw_p = (x[None, :] if n == 1 else np.repeat(x[None, :], n, axis=0)
-                          for x in self.held)  # fmt: skip
-        th, r, w = np.empty(n), np.empty(n), np.empty(n)
-        p = self.params
-        hinge_columns(
-            a_p, w_p, dw_p, np.ascontiguousarray(acc), np.ascontiguousarray(gyr), dw,
-            self.frames[0], self.frames[1], self.fit.centres.centre_p, self.fit.centres.centre_d,
-            self.c_p, self.c_d, self.c_0, p.g, p.r, p.lam, p.beta, th, r, w,
-        )  # fmt: skip
-        self.last = (float(th[n - 1]), float(r[n - 1]))
-        return np.stack([th, r, w], axis=1)
+        if len(self._rows) < n:
+            self._rows = np.zeros((max(n, 2 * len(self._rows)), 3))
+        rows = self._rows[:n]
+        ready = self.ready
+        w = self._win_d
+        w.room(n)
+        hinge_distal(self.sf, self.si, ts, a, g, w.t_ns, w.rows, ready, rows)
+        if not ready:
+            return None
+        self.last = (float(rows[n - 1, 0]), float(rows[n - 1, 1]))
+        return rows
 
     def snapshot(self) -> dict[str, Any]:
         """Everything ``restore`` needs, as lists and numbers (JSON-able)."""
@@ -778,7 +960,7 @@ class HingeJoint:
         def vec(x: F64 | None) -> list[float] | None:
             return None if x is None else np.asarray(x).tolist()
 
-        fit = self.fit
+        fit, sf, si = self.fit, self.sf, self.si
         return {
             "fit": None
             if fit is None
@@ -789,8 +971,15 @@ class HingeJoint:
                 vec(fit.centres.centre_d),
             ],
             "up": [vec(self.up_p), vec(self.up_d)],
-            "held": None if self.held is None else [vec(x) for x in self.held],
-            "deriv": [[d.t, vec(d.w), vec(d.lp)] for d in (self._dp, self._dd)],
+            "held": None if not si[I_HELD] else vec(sf[S_HELD : S_HELD + 9].reshape(3, 3)),
+            "deriv": [
+                [
+                    int(si[I_T + k]),
+                    vec(sf[S_W + 6 * k : S_W + 6 * k + 3]),
+                    vec(sf[S_DW + 6 * k : S_DW + 6 * k + 3]),
+                ]
+                for k in (0, 1)
+            ],
             "windows": [
                 [w.t.tolist(), w.acc.tolist(), w.gyr.tolist()] for w in (self._win_p, self._win_d)
             ],
@@ -809,16 +998,16 @@ class HingeJoint:
             jp, jd, cp, cd = (np.asarray(x, dtype=float) for x in d["fit"])
             self.fit = Hinge(HingeFit(jp, jd, 0.0, 0.0, 0), CentreFit(cp, cd, 0.0, 0))
         self.up_p, self.up_d = arr(d["up"][0]), arr(d["up"][1])
-        self.held = None
+        sf, si = self.sf, self.si
+        si[I_HELD] = d["held"] is not None
         if d["held"] is not None:
-            a, w, dw = (np.asarray(x, dtype=float) for x in d["held"])
-            self.held = (a, w, dw)
-        for der, (t, w, lp) in zip((self._dp, self._dd), d["deriv"], strict=True):
-            der.t, der.w, der.lp = int(t), np.asarray(w, dtype=float), np.asarray(lp, dtype=float)
+            sf[S_HELD : S_HELD + 9] = np.asarray(d["held"], dtype=float).ravel()
+        for k, (t, w, lp) in enumerate(d["deriv"]):
+            si[I_T + k] = int(t)
+            sf[6 * k + S_W : 6 * k + S_W + 3] = w
+            sf[6 * k + S_DW : 6 * k + S_DW + 3] = lp
         for win, (t, acc, gyr) in zip((self._win_p, self._win_d), d["windows"], strict=True):
-            win.lo = win.n = 0
-            if t:
-                win.add(np.asarray(t, dtype=np.int64), np.asarray(acc), np.asarray(gyr))
+            win.load(t, acc, gyr)
         self.next_fit_ns, self.fits = int(d["next_fit_ns"]), int(d["fits"])
         self.last = None if d["last"] is None else (float(d["last"][0]), float(d["last"][1]))
         self.frames = None

@@ -154,21 +154,9 @@ def front_update(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, 
         front.ts0_s = first_dt if _DT_MIN_S <= first_dt <= _DT_MAX_S else 0.01
         front.vqf = _new_vqf(front.params, front.ts0_s)
         front.vqf.updateBatch(np.zeros((1, 3)), front.acc0.reshape(1, 3))
-    if n - k == 1:  # one sample (an ImuSample): VQF's own step, no batch arrays
-        dt1 = (int(t_ns[k]) - front.t_last_ns) * 1e-9
-        sc = (dt1 if _DT_MIN_S <= dt1 <= _DT_MAX_S else front.ts0_s) / front.ts0_s
-        v = front.vqf
-        v.update(gyr[k] * sc, np.ascontiguousarray(acc[k], dtype=float))
-        w, x, y, z = v.getQuat6D().tolist()
-        up[k] = (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-        unbiased[k] -= v.getBiasEstimate()[0] / sc
-        front.t_last_ns = int(t_ns[k])
-        return up, unbiased
     prev = np.concatenate([[front.t_last_ns], t_ns[k : n - 1]]).astype(np.int64)
     dt = (t_ns[k:] - prev) * 1e-9
-    bad = (dt < _DT_MIN_S) | (dt > _DT_MAX_S)
-    dt[bad] = front.ts0_s
-    scale = dt / front.ts0_s
+    scale = _scale(dt, front.ts0_s)
     g = np.ascontiguousarray(gyr[k:] * scale[:, None])
     out = front.vqf.updateBatch(g, np.ascontiguousarray(acc[k:], dtype=float))
     up[k:] = up_from_quat(out["quat6D"])
@@ -177,9 +165,35 @@ def front_update(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, 
     return up, unbiased
 
 
+def _scale(dt: F64, ts0_s: float) -> F64:
+    """ω's factor for VQF over intervals ``dt`` (s): dt/T₀, an interval outside
+    [_DT_MIN_S, _DT_MAX_S] taken as T₀ (a clock jump, not a rate)."""
+    return np.where((dt < _DT_MIN_S) | (dt > _DT_MAX_S), ts0_s, dt) / ts0_s
+
+
 def _direction(a: F64) -> F64:
     norm = float(np.linalg.norm(a))
     return a / norm if norm > 0 and math.isfinite(norm) else np.array([0.0, 0.0, 1.0])
+
+
+@numba.njit(cache=True, nogil=True)
+def _inclination(
+    ux: float, uy: float, uz: float, wx: float, wy: float, wz: float, along: F64, normal: F64,
+    rotation: F64, r: float,
+) -> tuple[float, float, float, float]:  # fmt: skip
+    """One sample's (φ, var φ, dφ/dt, ψ) from its gravity direction u and rate ω
+    (``inclination_columns``)."""
+    a = along[0] * ux + along[1] * uy + along[2] * uz
+    n = normal[0] * ux + normal[1] * uy + normal[2] * uz
+    s = rotation[0] * ux + rotation[1] * uy + rotation[2] * uz
+    s = min(1.0, max(-1.0, s))
+    c2 = a * a + n * n
+    # k = (a·(N × u) − n·(A × u)) / (a² + n²); dφ/dt = ω·k
+    kx = a * (normal[1] * uz - normal[2] * uy) - n * (along[1] * uz - along[2] * uy)
+    ky = a * (normal[2] * ux - normal[0] * uz) - n * (along[2] * ux - along[0] * uz)
+    kz = a * (normal[0] * uy - normal[1] * ux) - n * (along[0] * uy - along[1] * ux)
+    rate = (wx * kx + wy * ky + wz * kz) / max(c2, 1e-6)
+    return math.atan2(n, a), r / max(c2, 1e-6), rate, math.asin(s)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -200,21 +214,23 @@ def inclination_columns(
     the rate dφ/dt = ω·k(u) (module docstring) and ψ = asin(u·R), the angle out
     of the plane of motion."""
     for i in range(up.shape[0]):
-        ux, uy, uz = up[i, 0], up[i, 1], up[i, 2]
-        a = along[0] * ux + along[1] * uy + along[2] * uz
-        n = normal[0] * ux + normal[1] * uy + normal[2] * uz
-        s = rotation[0] * ux + rotation[1] * uy + rotation[2] * uz
-        s = min(1.0, max(-1.0, s))
-        phi_out[i] = math.atan2(n, a)
-        psi_out[i] = math.asin(s)
-        c2 = a * a + n * n
-        r_out[i] = r / max(c2, 1e-6)
-        # k = (a·(N × u) − n·(A × u)) / (a² + n²); dφ/dt = ω·k
-        kx = a * (normal[1] * uz - normal[2] * uy) - n * (along[1] * uz - along[2] * uy)
-        ky = a * (normal[2] * ux - normal[0] * uz) - n * (along[2] * ux - along[0] * uz)
-        kz = a * (normal[0] * uy - normal[1] * ux) - n * (along[0] * uy - along[1] * ux)
-        c2 = max(c2, 1e-6)
-        w_out[i] = (gyr[i, 0] * kx + gyr[i, 1] * ky + gyr[i, 2] * kz) / c2
+        phi_out[i], r_out[i], w_out[i], psi_out[i] = _inclination(
+            up[i, 0], up[i, 1], up[i, 2], gyr[i, 0], gyr[i, 1], gyr[i, 2], along, normal,
+            rotation, r,
+        )  # fmt: skip
+
+
+@numba.njit(cache=True, nogil=True)
+def _inclination_one(
+    q: F64, bias: F64, gyr: F64, scale: float, axes: F64, r: float, out: F64
+) -> None:  # fmt: skip
+    """``inclination_columns`` of one sample from VQF's quaternion ``q`` (its
+    up: ``up_from_quat``) and bias (ω·scale was stepped) into ``out``."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    wx, wy, wz = gyr[0] - bias[0] / scale, gyr[1] - bias[1] / scale, gyr[2] - bias[2] / scale
+    out[0], out[1], out[2], out[3] = _inclination(ux, uy, uz, wx, wy, wz, axes[0], axes[1],
+                                                  axes[2], r)  # fmt: skip
 
 
 def unit_inputs(
@@ -252,7 +268,7 @@ class FrontSource:
     estimation takes from a unit (φ, its variance, the rate; as
     accel_angle.SegmentAngle gives them for Eq. 3-5), and ψ of the last batch."""
 
-    __slots__ = ("_along", "_normal", "_rot", "front", "psi")
+    __slots__ = ("_acc1", "_axes", "_gyr1", "_one", "front", "psi")
 
     def __init__(
         self,
@@ -261,23 +277,36 @@ class FrontSource:
         rotation: tuple[float, float, float],
         params: FrontParams,
     ) -> None:
-        self._along = np.array(along, dtype=np.float64)
-        self._normal = np.array(normal, dtype=np.float64)
-        self._rot = np.array(rotation, dtype=np.float64)
+        self._axes = np.array([along, normal, rotation], dtype=np.float64)
         self.front = UnitFront(params)
+        #: a message's one sample: its acc and gyr, its φ, var φ, dφ/dt, ψ
+        self._acc1, self._gyr1, self._one = np.zeros(3), np.zeros(3), np.zeros((1, 4))
         self.psi = np.zeros(0)
 
     def set_axes(self, along: F64, normal: F64, rotation: F64) -> None:
         """New axes (found from data): the front end's state is the unit's own, kept."""
-        self._along, self._normal, self._rot = (np.array(v, dtype=np.float64)
-                                                for v in (along, normal, rotation))  # fmt: skip
+        self._axes = np.array([along, normal, rotation], dtype=np.float64)
 
     def inputs(self, ts: I64, acc: Any, gyr: Any) -> F64:
         """φ, var φ, dφ/dt of each sample (a row each, the rows of ``acc`` and
         ``gyr``: arrays, or tuples of 3-tuples as a message holds them)."""
+        f = self.front
+        if type(acc) is tuple and len(acc) == 1 and f.vqf is not None:
+            # a message's one sample: VQF's own step, no batch arrays
+            t = int(ts[0])
+            dt = (t - f.t_last_ns) * 1e-9
+            sc = dt / f.ts0_s if _DT_MIN_S <= dt <= _DT_MAX_S else 1.0  # as _scale
+            a, g = self._acc1, self._gyr1
+            a[:], g[:] = acc[0], gyr[0]
+            v = f.vqf
+            v.update(g * sc, a)
+            _inclination_one(v.getQuat6D(), v.getBiasEstimate()[0], g, sc, self._axes,
+                             f.params.r_rad2, self._one[0])  # fmt: skip
+            f.t_last_ns = t
+            self.psi = self._one[:, 3]
+            return self._one[:, :3]
         a = np.asarray(acc, dtype=np.float64)
         g = np.asarray(gyr, dtype=np.float64)
-        phi, var, rate, self.psi = unit_inputs(
-            self.front, ts, a, g, self._along, self._normal, self._rot
-        )
+        ax = self._axes
+        phi, var, rate, self.psi = unit_inputs(f, ts, a, g, ax[0], ax[1], ax[2])
         return np.stack([phi, var, rate], axis=1)
