@@ -104,6 +104,9 @@ OUTBOX = 64
 _LOG_FIRST = 5  # log the first few bad messages of each reason, then every 1000th
 #: the input through which the replies to a core's own queries (``Query``) come
 _REPLIES = Input("(replies)")
+#: a fifo's entry: (input index, sample / query / reply, receive ns, key): the
+#: key's string built once per message, where it comes in
+_Entry = tuple[int, Any, int, str]
 
 
 @dataclass(frozen=True)
@@ -160,7 +163,8 @@ class Host:
         self.fatal = ""
         self.high_water = 0
 
-        self._fifo: deque[tuple[int, Any, int]] = deque()
+        #: (input index, item, receive ns, its key: built once, by the producer)
+        self._fifo: deque[_Entry] = deque()
         self._latest: dict[tuple[int, str], tuple[Any, int]] = {}
         self._latest_lock = threading.Lock()
         self._wake = threading.Event()
@@ -278,13 +282,13 @@ class Host:
             try:
                 while True:
                     first = recv()  # blocks without the GIL
-                    batch = [(index, first, tns())]
+                    batch = [(index, first, tns(), str(first.key_expr))]
                     append = batch.append
-                    while len(batch) < PUMP_BATCH:
+                    for _ in range(PUMP_BATCH - 1):
                         more = try_recv()
                         if more is None:
                             break
-                        append((index, more, tns()))
+                        append((index, more, tns(), str(more.key_expr)))
                     busy = len(batch) >= PUMP_NAP_AT
                     if admit is not None:
                         batch, since = admit(batch, since), batch[-1][2]
@@ -324,14 +328,14 @@ class Host:
             if thread is not threading.current_thread():
                 thread.join(timeout)
 
-    def _enqueuer(self, index: int, inp: Input) -> Callable[[list[tuple[int, Any, int]]], int]:
+    def _enqueuer(self, index: int, inp: Input) -> Callable[[list[_Entry]], int]:
         """Puts what fits of a batch into the fifo (the input's ``max_queue``),
         counts the rest as "queue full"; returns how many went in. One writer
         per counter: ``_enq`` this input's producer, ``_deq`` whoever drains
         (under the core lock)."""
         fifo, enq, deq, cap = self._fifo, self._enq, self._deq, inp.max_queue
 
-        def enqueue(batch: list[tuple[int, Any, int]]) -> int:
+        def enqueue(batch: list[_Entry]) -> int:
             room = cap - (enq[index] - deq[index])
             if len(batch) > room:
                 lost = len(batch) - max(room, 0)
@@ -346,9 +350,7 @@ class Host:
 
         return enqueue
 
-    def _rate_gate(
-        self, inp: Input
-    ) -> Callable[[list[tuple[int, Any, int]], int], list[tuple[int, Any, int]]]:
+    def _rate_gate(self, inp: Input) -> Callable[[list[_Entry], int], list[_Entry]]:
         """The pump's rate check of one input: per key a token bucket (see
         ``_KeyRate``); what it sheds is counted by key and publisher."""
         rates: dict[str, _KeyRate] = {}
@@ -363,13 +365,12 @@ class Host:
             who = publisher_of(item) or "unidentified"
             by[who if who in by or len(by) < MAX_PUBLISHERS else "other publishers"] += 1
 
-        def admit(batch: list[tuple[int, Any, int]], since: int) -> list[tuple[int, Any, int]]:
+        def admit(batch: list[_Entry], since: int) -> list[_Entry]:
             """What of ``batch`` passes; ``since``: its messages reached zenoh
             after this (the pump may have been held up, and they with it)."""
             kept = []
             for entry in batch:
-                item, recv_ns = entry[1], entry[2]
-                key = str(item.key_expr)
+                _, item, recv_ns, key = entry
                 rate = rates.get(key)
                 if rate is None:
                     if len(rates) >= MAX_KEYS:
@@ -391,7 +392,7 @@ class Host:
         if inp.kind == "query":
 
             def on_query(query: zenoh.Query) -> None:
-                if not enqueue([(index, query, time.time_ns())]):
+                if not enqueue([(index, query, time.time_ns(), "")]):
                     query.drop()  # type: ignore[no-untyped-call]
                 wake.set()
 
@@ -415,7 +416,7 @@ class Host:
         else:
 
             def on_fifo(sample: zenoh.Sample) -> None:
-                enqueue([(index, sample, time.time_ns())])
+                enqueue([(index, sample, time.time_ns(), str(sample.key_expr))])
                 wake.set()
 
             callback = on_fifo
@@ -510,16 +511,16 @@ class Host:
             for _ in range(max(depth, PUMP_BATCH)):
                 if not fifo:
                     break
-                index, item, recv_ns = popleft()
+                index, item, recv_ns, key = popleft()
                 deq[index] += 1
                 handle = fast[index]
                 if handle is not None:
-                    handle(item, recv_ns)
+                    handle(item, recv_ns, key)
                     if len(outbox) >= OUTBOX:
                         flush()
                 else:
                     flush()  # in order with what this one publishes
-                    self._handle(inputs[index], item, recv_ns)
+                    self._handle(inputs[index], item, recv_ns, key)
                 if self.failed:
                     return
         finally:
@@ -530,10 +531,10 @@ class Host:
             with self._latest_lock:
                 pending = dict(self._latest)
                 self._latest.clear()
-            for (index, _), (item, recv_ns) in pending.items():
-                self._handle(self._inputs[index], item, recv_ns)
+            for (index, key), (item, recv_ns) in pending.items():
+                self._handle(self._inputs[index], item, recv_ns, key)
 
-    def _fast_handler(self, inp: Input) -> Callable[[Any, int], None] | None:
+    def _fast_handler(self, inp: Input) -> Callable[[Any, int, str], None] | None:
         """The per-sample path of a decoded sample input, with everything
         constant bound once (the decoder, the limits, the publishers' ``put``):
         what ``_handle`` and ``publish`` do, in the same order, without their
@@ -550,9 +551,8 @@ class Host:
         enc = encode
         post = self._outbox.append
 
-        def handle(item: Any, recv_ns: int) -> None:
+        def handle(item: Any, recv_ns: int, key: str) -> None:
             self.received += 1
-            key = str(item.key_expr)
             payload = item.payload
             if len(payload) > max_bytes:
                 count_bad("too large", key, f"{len(payload)} bytes > {max_bytes}")
@@ -597,7 +597,7 @@ class Host:
             finally:
                 outbox.clear()
 
-    def _handle(self, inp: Input, item: Any, recv_ns: int) -> None:
+    def _handle(self, inp: Input, item: Any, recv_ns: int, key: str) -> None:
         self.received += 1
         if inp is _REPLIES:
             selector, reply, error = item
@@ -606,7 +606,6 @@ class Host:
         if inp.kind == "query":
             self._answer(item)
             return
-        key = str(item.key_expr)
         if inp.kind == "liveliness":
             msg: Any = Presence(t_ns=recv_ns, alive=item.kind == zenoh.SampleKind.PUT)
         elif len(item.payload) > inp.max_bytes:
@@ -726,11 +725,11 @@ class Host:
         fifo, wake, index = self._fifo, self._wake, self._replies_index
 
         def on_reply(reply: zenoh.Reply) -> None:
-            fifo.append((index, (selector, reply, ""), time.time_ns()))
+            fifo.append((index, (selector, reply, ""), time.time_ns(), selector))
             wake.set()
 
         def on_end() -> None:
-            fifo.append((index, (selector, None, ""), time.time_ns()))
+            fifo.append((index, (selector, None, ""), time.time_ns(), selector))
             wake.set()
 
         try:
@@ -741,7 +740,9 @@ class Host:
                 consolidation=zenoh.ConsolidationMode.NONE,
             )
         except zenoh.ZError as e:
-            fifo.append((index, (selector, None, str(e) or "query failed"), time.time_ns()))
+            fifo.append(
+                (index, (selector, None, str(e) or "query failed"), time.time_ns(), selector)
+            )
             wake.set()
 
     def _reply(self, selector: str, reply: zenoh.Reply | None, error: str, recv_ns: int) -> None:
