@@ -5,10 +5,8 @@ from __future__ import annotations
 import json
 import math
 import re
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import msgspec
@@ -16,7 +14,7 @@ import numpy as np
 import pytest
 
 from pipeline.mcap_io import iter_messages
-from tests.support import REPO, wait_for
+from tests.support import REPO, stop_within, wait_for
 
 #: issue 21: every process exits on SIGTERM in under 0.5 s; twice that on a
 #: loaded 2-core machine (as tests/test_up_stop.py)
@@ -74,8 +72,8 @@ def test_demo_runs_records_and_meets_its_accuracy(
 
 def test_demo_ends_on_sigterm_within_the_bound_with_its_summary(tmp_path: Path) -> None:
     """The demo read its whole recording back after the signal to compare the
-    fused angles with the truth: 1.2-1.8 s after 10-20 s of a session here,
-    growing with the session. It now compares them as they come: its summary
+    fused angles with the truth: 1.2-2.3 s after 10-20 s of a session here
+    (2.26 s in this test), growing with the session. It now compares them as they come: its summary
     is every fused angle of the recording, against the truth recorded beside
     them (interpolated to the angles' times, so within a small tolerance)."""
     out, summary, log = tmp_path / "demo", tmp_path / "summary.json", tmp_path / "demo.log"
@@ -94,14 +92,8 @@ def test_demo_ends_on_sigterm_within_the_bound_with_its_summary(tmp_path: Path) 
             return float(lines[-1]) if lines else 0.0
 
         assert wait_for(lambda: elapsed_s() >= 15, timeout=120), log.read_text()
-        t0 = time.monotonic()
-        demo.send_signal(signal.SIGTERM)
-        code = demo.wait(timeout=30)
-        took = time.monotonic() - t0
     finally:
-        if demo.poll() is None:
-            demo.kill()
-            demo.wait()
+        code, took = stop_within(demo)
     print(f"demo (15 s into its session) ended {took:.3f} s after SIGTERM")
     assert code == 0, log.read_text()[-2000:]
     assert took < BOUND_S, (took, log.read_text()[-2000:])

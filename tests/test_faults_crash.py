@@ -20,7 +20,6 @@ import functools
 import os
 import re
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,8 +29,18 @@ import pytest
 
 from pipeline import keys
 from pipeline.messages import CalibState, encode
-from tests.support import REPO, free_port, wait_for
-from tests.support.faults import JOINT, read_probe, session_toml
+from tests.support import stop_within, wait_for
+from tests.support.faults import (
+    ISOLATED_ESTIMATION,
+    JOINT,
+    PROBE_OPERATOR,
+    SWING_OPERATOR,
+    children,
+    hub_flow,
+    read_probe,
+    recorder_operator,
+    start_up,
+)
 
 SITE, SUBJECT = "lab", "p01"
 
@@ -61,67 +70,18 @@ def active_child(pid: int, log: Path) -> int:
     restarted = re.findall(r"restarted: pid (\d+)", log.read_text())
     if restarted:
         return int(restarted[-1])
-    [child] = children(pid)
+    [child] = children(pid, spares=False)
     return child
-
-
-def children(pid: int, *, spares: bool = False) -> list[int]:
-    """The child processes of ``pid``: the active ones, or the spares that
-    ``up`` keeps ready beside them (``--standby``)."""
-    try:
-        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
-    except FileNotFoundError:
-        return []
-    out = []
-    for c in map(int, text.split()):
-        try:
-            argv = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
-        except FileNotFoundError:
-            continue
-        if (b"--standby" in argv) == spares:
-            out.append(c)
-    return out
 
 
 def test_an_isolated_operator_killed_restarts_from_the_persisted_calibration(
     tmp_path: Path,
 ) -> None:
-    (tmp_path / "session.toml").write_text(session_toml(SITE, SUBJECT))
-    flow = tmp_path / "flow.toml"
-    flow.write_text(f"""
-site = "{SITE}"
-subject = "{SUBJECT}"
-session = "session.toml"
-external = ["jf/{SITE}/{SUBJECT}/skeleton/*"]
-
-[machines.hub.bus]
-listen = ["tcp/127.0.0.1:{free_port()}"]
-
-[[machines.hub.operators]]
-name = "imu-u1"
-kind = "tests.support.faults:swing"
-params = {{ unit = "u1", rate_hz = 200 }}
-
-[[machines.hub.operators]]
-name = "probe"
-kind = "tests.support.faults:probe"
-params = {{ out = "probe.jsonl" }}
-
-[[machines.hub.operators]]
-name = "estimation"
-kind = "estimation"
-isolate = true
-""")
+    flow = hub_flow(tmp_path, SWING_OPERATOR, PROBE_OPERATOR, ISOLATED_ESTIMATION)
     store = tmp_path / "state" / "calib" / SUBJECT / f"{JOINT}.json"
     store_calib(store, 0.0123, 0.050, 1_000)
     probe = tmp_path / "probe.jsonl"
-    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115 - closed below
-    up = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
-        cwd=REPO,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    up = start_up(flow)
     try:
 
         def calibs(after_ns: int = 0) -> list[dict[str, object]]:
@@ -134,7 +94,7 @@ isolate = true
         assert wait_for(lambda: calibs(), timeout=30), (tmp_path / "up.log").read_text()
         first = calibs()[0]
         assert (first["gyro_bias_rad_s"], first["accel_offset_rad"]) == (0.0123, 0.050)
-        [child] = children(up.pid)
+        [child] = children(up.pid, spares=False)
 
         store_calib(store, 0.0456, -0.020, 2_000)  # what this life would have persisted
         time.sleep(0.5)  # on purpose: the kill comes a while after the store changed
@@ -152,17 +112,10 @@ isolate = true
             timeout=10,
         )
         rows = read_probe(probe)
-        [new_child] = children(up.pid)
+        [new_child] = children(up.pid, spares=False)
         assert up.poll() is None, "the main process must go on"
     finally:
-        up.send_signal(signal.SIGTERM)
-        try:
-            code = up.wait(timeout=10)
-        finally:
-            if up.poll() is None:
-                up.kill()
-                up.wait()
-            log.close()
+        code, _ = stop_within(up, timeout=10)
     assert code == 0
     assert new_child != child
     after = [r for r in rows if r["recv_ns"] > t_kill + 20_000_000]
@@ -283,53 +236,20 @@ def test_an_isolated_recorder_killed_loses_at_most_a_second(tmp_path: Path) -> N
     from apps.recover import recover
     from pipeline.mcap_io import iter_messages
 
-    flow = tmp_path / "flow.toml"
-    (tmp_path / "session.toml").write_text(session_toml(SITE, SUBJECT))
-    flow.write_text(f"""
-site = "{SITE}"
-subject = "{SUBJECT}"
-session = "session.toml"
-
-[machines.hub.bus]
-listen = ["tcp/127.0.0.1:{free_port()}"]
-
-[[machines.hub.operators]]
-name = "imu-u1"
-kind = "tests.support.faults:swing"
-params = {{ unit = "u1", rate_hz = 200 }}
-
-[[machines.hub.operators]]
-name = "recorder"
-kind = "recorder"
-isolate = true
-params = {{ out = "rec.mcap", query_calibration = false }}
-""")
-    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115 - closed below
-    up = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
-        cwd=REPO,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    flow = hub_flow(tmp_path, SWING_OPERATOR, recorder_operator(isolate=True))
+    up = start_up(flow)
     first, second = tmp_path / "rec.mcap", tmp_path / "rec-1.mcap"
     try:
         assert wait_for(lambda: first.exists() and first.stat().st_size > 20_000, timeout=60), (
             tmp_path / "up.log"
         ).read_text()
-        [child] = children(up.pid)
+        [child] = children(up.pid, spares=False)
         assert wait_for(lambda: children(up.pid, spares=True), timeout=30)
         time.sleep(1.13)  # on purpose: the spare ready; anywhere between two flushes
         os.kill(child, signal.SIGKILL)
         assert wait_for(lambda: second.exists() and second.stat().st_size > 20_000, timeout=30)
     finally:
-        up.send_signal(signal.SIGTERM)
-        try:
-            up.wait(timeout=10)
-        finally:
-            if up.poll() is None:
-                up.kill()
-                up.wait()
-            log.close()
+        stop_within(up, timeout=10)
     recovered = recover(first).output
     imu = keys.imu(SITE, SUBJECT, "u1")
 
@@ -350,40 +270,9 @@ def test_five_kills_12_s_apart_each_back_within_a_second(tmp_path: Path) -> None
     five times, 12 s apart; each time its fused angles are back within 1 s
     (the back-off resets, and a spare that has imported everything takes
     over)."""
-    (tmp_path / "session.toml").write_text(session_toml(SITE, SUBJECT))
-    flow = tmp_path / "flow.toml"
-    flow.write_text(f"""
-site = "{SITE}"
-subject = "{SUBJECT}"
-session = "session.toml"
-external = ["jf/{SITE}/{SUBJECT}/skeleton/*"]
-
-[machines.hub.bus]
-listen = ["tcp/127.0.0.1:{free_port()}"]
-
-[[machines.hub.operators]]
-name = "imu-u1"
-kind = "tests.support.faults:swing"
-params = {{ unit = "u1", rate_hz = 200 }}
-
-[[machines.hub.operators]]
-name = "probe"
-kind = "tests.support.faults:probe"
-params = {{ out = "probe.jsonl" }}
-
-[[machines.hub.operators]]
-name = "estimation"
-kind = "estimation"
-isolate = true
-""")
+    flow = hub_flow(tmp_path, SWING_OPERATOR, PROBE_OPERATOR, ISOLATED_ESTIMATION)
     probe = tmp_path / "probe.jsonl"
-    log = open(tmp_path / "up.log", "wb")  # noqa: SIM115 - closed below
-    up = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
-        cwd=REPO,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    up = start_up(flow)
 
     def fused_after(t_ns: int) -> list[int]:
         return [
@@ -402,16 +291,7 @@ isolate = true
             assert wait_for(functools.partial(fused_after, after), timeout=60)
             back.append((min(fused_after(after)) - t_kill) / 1e9)
     finally:
-        up.send_signal(signal.SIGTERM)
-        try:
-            t_term = time.monotonic()
-            up.wait(timeout=10)
-            stop_s = time.monotonic() - t_term
-        finally:
-            if up.poll() is None:
-                up.kill()
-                up.wait()
-            log.close()
+        _, stop_s = stop_within(up, timeout=10)
     print(
         "five kills 12 s apart, fused angles back after "
         + ", ".join(f"{b:.2f}" for b in back)

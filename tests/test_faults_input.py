@@ -19,14 +19,9 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Iterator
-from pathlib import Path
-
-import pytest
-import zenoh
 
 from pipeline.messages import encode
-from tests.support import wait_for
+from tests.support import fixtures, wait_for
 from tests.support.faults import (
     IMU,
     PERIOD_NS,
@@ -37,14 +32,7 @@ from tests.support.faults import (
     swing_sample,
 )
 
-
-@pytest.fixture
-def rig(session: zenoh.Session, tmp_path: Path) -> Iterator[Rig]:
-    r = Rig(session, tmp_path / "rec.mcap")
-    try:
-        yield r
-    finally:
-        r.close()
+rig = fixtures.rig
 
 
 def imu_json(t_ns: int, seq: int, acc: str, gyr: str = "[0,0,0]") -> bytes:

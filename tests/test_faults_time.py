@@ -14,60 +14,27 @@ refused.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
-import pytest
-import zenoh
+from pipeline.messages import encode
+from tests.support import fixtures
+from tests.support.faults import PERIOD_NS, LiveRig, Rig, swing_sample
 
-from pipeline.messages import ImuSample, encode
-from tests.support.faults import PERIOD_NS, Rig, swing_sample
-
-
-class LiveRig(Rig):
-    """The fault rig with samples stamped on the wall clock (as a live unit's):
-    the stream starts 20 s ago, so that it stays behind the receive clock."""
-
-    def __init__(self, session: zenoh.Session, out: Path) -> None:
-        super().__init__(session, out)
-        self.t0 = time.time_ns() - 20_000_000_000
-
-    def good_sample(self, **kw: object) -> ImuSample:
-        s = swing_sample(self.t0 + self.seq * PERIOD_NS, self.seq, "u1", self.seq * 0.01)
-        self.seq += 1
-        return s
-
-
-@pytest.fixture
-def rig(session: zenoh.Session, tmp_path: Path) -> Iterator[Rig]:
-    r = Rig(session, tmp_path / "rec.mcap")
-    try:
-        yield r
-    finally:
-        r.close()
-
-
-@pytest.fixture
-def live(session: zenoh.Session, tmp_path: Path) -> Iterator[LiveRig]:
-    r = LiveRig(session, tmp_path / "rec.mcap")
-    try:
-        yield r
-    finally:
-        r.close()
+rig = fixtures.rig
+live_rig = fixtures.live_rig
 
 
 def test_one_sample_60_s_ahead_of_the_clock_is_refused_and_the_joint_goes_on(
-    live: LiveRig,
+    live_rig: LiveRig,
 ) -> None:
-    live.good(100)
-    live.settle()
-    last = live.good_t[-1]
-    live.put(encode(swing_sample(time.time_ns() + 60_000_000_000, 10_000, "u1", 0.0)))
-    live.good(100)
-    live.settle()
-    assert live.est.bad == {"time ahead of the clock": 1}
-    live.all_good_fused()  # the 100 after it too
-    assert max(f.t_ns for f in live.fused) == live.good_t[-1] > last
+    live_rig.good(100)
+    live_rig.settle()
+    last = live_rig.good_t[-1]
+    live_rig.put(encode(swing_sample(time.time_ns() + 60_000_000_000, 10_000, "u1", 0.0)))
+    live_rig.good(100)
+    live_rig.settle()
+    assert live_rig.est.bad == {"time ahead of the clock": 1}
+    live_rig.all_good_fused()  # the 100 after it too
+    assert max(f.t_ns for f in live_rig.fused) == live_rig.good_t[-1] > last
 
 
 def test_one_sample_60_s_ahead_of_its_key_is_refused_also_on_an_old_clock(rig: Rig) -> None:

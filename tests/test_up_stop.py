@@ -12,87 +12,47 @@ loaded machine; the old code took 1.4-2.5 s.
 
 from __future__ import annotations
 
-import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
-from tests.support import REPO, free_port, wait_for
-from tests.support.faults import read_probe, session_toml
+from tests.support import stop_within, wait_for
+from tests.support.faults import (
+    ISOLATED_ESTIMATION,
+    PROBE_OPERATOR,
+    SWING_OPERATOR,
+    children,
+    hub_flow,
+    read_probe,
+    recorder_operator,
+    start_up,
+)
 
-SITE, SUBJECT = "lab", "p01"
 #: the goal is 0.5 s; twice that on a loaded 2-core machine
 BOUND_S = 1.0
 
 
-def start_up(tmp_path: Path) -> subprocess.Popen[bytes]:
-    (tmp_path / "session.toml").write_text(session_toml(SITE, SUBJECT))
-    flow = tmp_path / "flow.toml"
-    flow.write_text(f"""
-site = "{SITE}"
-subject = "{SUBJECT}"
-session = "session.toml"
-external = ["jf/{SITE}/{SUBJECT}/skeleton/*"]
-
-[machines.hub.bus]
-listen = ["tcp/127.0.0.1:{free_port()}"]
-
-[[machines.hub.operators]]
-name = "imu-u1"
-kind = "tests.support.faults:swing"
-params = {{ unit = "u1", rate_hz = 200 }}
-
-[[machines.hub.operators]]
-name = "probe"
-kind = "tests.support.faults:probe"
-params = {{ out = "probe.jsonl" }}
-
-[[machines.hub.operators]]
-name = "recorder"
-kind = "recorder"
-params = {{ out = "rec.mcap", query_calibration = false }}
-
-[[machines.hub.operators]]
-name = "estimation"
-kind = "estimation"
-isolate = true
-""")
-    with open(tmp_path / "up.log", "wb") as log:  # the child keeps its own descriptor
-        return subprocess.Popen(
-            [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
-            cwd=REPO,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-
-
-def children(pid: int) -> list[int]:
-    try:
-        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except FileNotFoundError:
-        return []
+def start(tmp_path: Path) -> subprocess.Popen[bytes]:
+    flow = hub_flow(
+        tmp_path,
+        SWING_OPERATOR,
+        PROBE_OPERATOR,
+        recorder_operator(isolate=False),
+        ISOLATED_ESTIMATION,
+    )
+    return start_up(flow)
 
 
 def stop_s(up: subprocess.Popen[bytes]) -> float:
     """SIGTERM to ``up``; the seconds until it has exited (its children reaped)."""
     kids = children(up.pid)
-    t0 = time.monotonic()
-    up.send_signal(signal.SIGTERM)
-    try:
-        code = up.wait(timeout=20)
-    finally:
-        if up.poll() is None:
-            up.kill()
-            up.wait()
-    took = time.monotonic() - t0
+    code, took = stop_within(up, timeout=20)
     assert code == 0
     assert kids and not any(Path(f"/proc/{k}").exists() for k in kids)
     return took
 
 
 def test_up_running_ends_on_sigterm_within_the_bound(tmp_path: Path) -> None:
-    up = start_up(tmp_path)
+    up = start(tmp_path)
     try:
         probe = tmp_path / "probe.jsonl"
         assert wait_for(lambda: any(r["kind"] == "fused" for r in read_probe(probe)), 120), (
@@ -108,7 +68,7 @@ def test_up_running_ends_on_sigterm_within_the_bound(tmp_path: Path) -> None:
 def test_up_with_a_child_still_importing_ends_on_sigterm_within_the_bound(
     tmp_path: Path,
 ) -> None:
-    up = start_up(tmp_path)
+    up = start(tmp_path)
     try:
         # the main process is up and its child started: the child imports numba
         # and builds its core for seconds (13 s here) before it opens a session

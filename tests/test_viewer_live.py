@@ -24,7 +24,6 @@ from apps.report import iter_recording
 from operators.viewer import (
     ViewerCore,
     ViewerParams,
-    _free_loopback_port,
     messages_for_viewer,
     stream_factory,
 )
@@ -42,7 +41,7 @@ from pipeline.bus import BusOptions, build_config
 from pipeline.core import Context, Core
 from pipeline.messages import CalibState, JointAngle, encode
 from pipeline.registry import factory
-from tests.support import REPO, wait_for
+from tests.support import REPO, free_port, wait_for
 from tests.support.squat import Squat, squat_recording
 
 SITE, SUBJECT = "clinic-a", "s01"
@@ -220,7 +219,7 @@ def test_a_view_relay_is_an_operator_placed_where_the_angles_are(session: zenoh.
 
 
 def test_jointflow_view_over_loopback_takes_the_relay_frames(tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = zenoh.open(build_config(BusOptions(listen=(endpoint,))))
     try:
         node = Node(session)

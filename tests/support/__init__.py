@@ -1,18 +1,23 @@
-"""Helpers the test modules share (fixtures are in tests/conftest.py).
+"""Helpers the test modules share (fixtures everyone uses are in
+tests/conftest.py; ``stop_within``: a process's exit after a signal, timed).
 
 Test modules import from here, never from one another: ``faults`` (the fault
-rig and its operators), ``squat`` (a synthetic squat recording), ``sim`` (the
-simulator through the estimation, as records), ``mcap`` (batches, schemas,
-the independent checker), ``bus`` (a recorder on the test's session),
-``offline`` (a tiny core for ``process``), ``ops`` (tiny operators for
-dataflow files), ``zenoh_deploy`` / ``zenoh_router`` (the shipped router as a
-process), ``netns`` / ``netns_agent`` (network namespaces).
+rig and its operators, one machine's dataflow under ``jointflow up``),
+``fixtures`` (fixtures some modules share: ``rig = fixtures.rig``),
+``squat`` (a synthetic squat recording), ``sim`` (the simulator through the
+estimation, as records), ``mcap`` (batches, schemas, the independent
+checker), ``bus`` (a recorder on the test's session), ``offline`` (a tiny
+core for ``process``), ``ops`` (tiny operators for dataflow files),
+``zenoh_deploy`` / ``zenoh_router`` (the shipped router as a process),
+``netns`` / ``netns_agent`` (network namespaces).
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -51,3 +56,19 @@ def wait_until(
             raise TimeoutError(f"{what}: not within {timeout:g} s")
         time.sleep(period)
     return time.monotonic() - t0
+
+
+def stop_within(
+    proc: subprocess.Popen[bytes], sig: int = signal.SIGTERM, timeout: float = 30.0
+) -> tuple[int, float]:
+    """Send ``sig`` to ``proc``; its exit code and the seconds it took to
+    exit. Killed (and the wait's TimeoutExpired raised) past ``timeout``."""
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        code = proc.wait(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return code, time.monotonic() - t0

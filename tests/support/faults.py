@@ -1,6 +1,8 @@
 """Helpers of the fault tests: a one-leg session, a simulated IMU source usable
-from dataflow files (``kind = "tests.support.faults:swing"``), and ``Rig``, a
-real adapter on the test's session running the estimation and the recorder.
+from dataflow files (``kind = "tests.support.faults:swing"``), ``Rig``, a
+real adapter on the test's session running the estimation and the recorder
+(``LiveRig``: on the wall clock; both as fixtures in tests/support/fixtures.py),
+and ``hub_flow`` / ``start_up``: one machine's dataflow under ``jointflow up``.
 
 The source publishes ImuSample at ``rate_hz`` from a thigh swinging about the
 hip (φ = A·sin 2πft), stamped with the wall clock plus ``offset_ms`` (a
@@ -12,6 +14,8 @@ z anterior, y the joint axis, as drivers.sim's units).
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,7 +31,7 @@ from pipeline import session as session_file
 from pipeline.adapter import Host, Node
 from pipeline.core import Context, Core, Input, Outputs, SourceIO
 from pipeline.messages import CalibState, ImuSample, JointAngle, SkeletonFrame, decode, encode
-from tests.support import wait_for
+from tests.support import REPO, free_port, wait_for
 
 G = 9.80665
 JOINT = "thigh_right_incl"
@@ -264,6 +268,104 @@ class Rig:
         wait_for(lambda: not missing_now(), timeout=5)
         missing = missing_now()
         assert not missing, f"{len(missing)} good samples not fused, first {missing[:3]}"
+
+
+class LiveRig(Rig):
+    """The fault rig with samples stamped on the wall clock (as a live unit's):
+    the stream starts 20 s ago, so that it stays behind the receive clock."""
+
+    def __init__(self, session: zenoh.Session, out: Path) -> None:
+        super().__init__(session, out)
+        self.t0 = time.time_ns() - 20_000_000_000
+
+    def good_sample(self, **kw: object) -> ImuSample:
+        s = swing_sample(self.t0 + self.seq * PERIOD_NS, self.seq, "u1", self.seq * 0.01)
+        self.seq += 1
+        return s
+
+
+# -- one machine under ``jointflow up`` ---------------------------------------------
+
+#: operators of ``hub_flow``: the swinging thigh's unit at 200 Hz, a probe
+#: (probe.jsonl), the estimation in a child process
+SWING_OPERATOR = """
+[[machines.hub.operators]]
+name = "imu-u1"
+kind = "tests.support.faults:swing"
+params = { unit = "u1", rate_hz = 200 }
+"""
+PROBE_OPERATOR = """
+[[machines.hub.operators]]
+name = "probe"
+kind = "tests.support.faults:probe"
+params = { out = "probe.jsonl" }
+"""
+ISOLATED_ESTIMATION = """
+[[machines.hub.operators]]
+name = "estimation"
+kind = "estimation"
+isolate = true
+"""
+
+
+def recorder_operator(*, isolate: bool) -> str:
+    """A recorder to rec.mcap, in ``up``'s process or in a child of its own."""
+    return f"""
+[[machines.hub.operators]]
+name = "recorder"
+kind = "recorder"
+isolate = {str(isolate).lower()}
+params = {{ out = "rec.mcap", query_calibration = false }}
+"""
+
+
+def hub_flow(folder: Path, *operators: str) -> Path:
+    """``folder/flow.toml``: one machine, ``hub``, listening on a free port of
+    127.0.0.1 and running ``operators`` (its ``[[machines.hub.operators]]``
+    tables), on the one-leg session (``folder/session.toml``, written too)."""
+    (folder / "session.toml").write_text(session_toml(SITE, SUBJECT))
+    flow = folder / "flow.toml"
+    head = f"""
+site = "{SITE}"
+subject = "{SUBJECT}"
+session = "session.toml"
+external = ["jf/{SITE}/{SUBJECT}/skeleton/*"]
+
+[machines.hub.bus]
+listen = ["tcp/127.0.0.1:{free_port()}"]
+"""
+    flow.write_text(head + "".join(operators))
+    return flow
+
+
+def children(pid: int, *, spares: bool | None = None) -> list[int]:
+    """The child processes of ``pid``: all of them, or (``spares`` False) the
+    active ones, or (True) the spares that ``up`` keeps ready beside them
+    (``--standby``)."""
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except FileNotFoundError:
+        return []
+    out = []
+    for c in map(int, text.split()):
+        try:
+            argv = Path(f"/proc/{c}/cmdline").read_bytes().split(b"\0")
+        except FileNotFoundError:
+            continue
+        if spares is None or (b"--standby" in argv) == spares:
+            out.append(c)
+    return out
+
+
+def start_up(flow: Path) -> subprocess.Popen[bytes]:
+    """``jointflow up FLOW --machine hub``, its output in ``up.log`` beside ``flow``."""
+    with open(flow.parent / "up.log", "wb") as log:  # the child keeps its own descriptor
+        return subprocess.Popen(
+            [sys.executable, "-m", "pipeline.cli", "up", str(flow), "--machine", "hub"],
+            cwd=REPO,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
 
 
 def leg_frame(
