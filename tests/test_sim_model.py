@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import drivers.sim.model as model
-from drivers.sim import PLANAR_TASKS, Displacement, Options, Plan, plan, simulate, windows
+from drivers.sim import PLANAR_TASKS, Displacement, Options, plan, simulate, windows
 from pipeline.session import dumps, loads
 
 
@@ -113,8 +113,21 @@ def test_bench_recording_in_batches_holds_the_same_samples(tmp_path: Path) -> No
     assert kinds == {("imu", True), ("truth", True), ("skeleton", False)}
 
 
+@pytest.mark.parametrize(
+    "task, seed, duration_s, options, steps",
+    [
+        ("sit_to_stand", 4, 20.0, Options(30.0, Displacement("thigh_right", at_fraction=0.5)),
+         (6.7, 0.93)),
+        ("walk", 2, 8.0, Options(5.0, Displacement("shank_left", at_fraction=0.5)), (2.3, 0.37)),
+    ],
+)  # fmt: skip
 def test_windows_of_any_size_are_the_whole_session_bit_for_bit(
     monkeypatch: pytest.MonkeyPatch,
+    task: str,
+    seed: int,
+    duration_s: float,
+    options: Options,
+    steps: tuple[float, float],
 ) -> None:
     """Issue 21, item 7: a plan evaluates any window of a session alone. Its
     generator states kept every 97 draws here (so that windows start and end
@@ -122,13 +135,15 @@ def test_windows_of_any_size_are_the_whole_session_bit_for_bit(
     of odd sizes in sequence are the whole session drawn in one go (no state
     kept inside a run: as the simulator drew it before plans), bit for bit:
     the same draws from the same states, the same elementwise arithmetic,
-    running sums added in the same order."""
-    options = Options(camera_until_s=30.0, displace=Displacement("thigh_right", at_fraction=0.5))
+    running sums added in the same order; a unit displaced and the camera
+    leaving mid-session. Walking too, which was evaluated ahead for the whole
+    session (the demo's memory grew with --duration); its gait curves were a
+    matrix product, whose rows changed in their last bits with their number."""
     monkeypatch.setattr(model, "EVERY", 10**9)
-    whole = simulate("sit_to_stand", 4, 20.0, **vars(options))
+    whole = simulate(task, seed, duration_s, **vars(options))  # type: ignore[arg-type]
     monkeypatch.setattr(model, "EVERY", 97)
-    session = plan("sit_to_stand", 4, 20.0, options)
-    for step in (6.7, 0.93):
+    session = plan(task, seed, duration_s, options)  # type: ignore[arg-type]
+    for step in steps:
         spans = list(windows(session.duration_s, step))
         imu = {u: [s for a, b in spans for s in session.imu_window(u, a, b)] for u in whole.imu}
         assert imu == whole.imu
@@ -137,26 +152,33 @@ def test_windows_of_any_size_are_the_whole_session_bit_for_bit(
             j: [x for a, b in spans for x in session.truth_window(j, a, b)] for j in whole.truth
         }
         assert truth == whole.truth
-    alone = session.imu_window("shank_right", 12.05, 12.4)
-    t0, t1 = whole.start_ns + 12_050_000_000, whole.start_ns + 12_400_000_000
+    t0_s = 0.6 * duration_s + 0.05
+    alone = session.imu_window("shank_right", t0_s, t0_s + 0.35)
+    t0, t1 = whole.start_ns + round(t0_s * 1e9), whole.start_ns + round((t0_s + 0.35) * 1e9)
     assert alone and alone == [s for s in whole.imu["shank_right"] if t0 <= s.t_ns < t1]
-    assert isinstance(session, Plan)
     again = session.whole()
     assert (again.imu, again.camera, again.truth) == (whole.imu, whole.camera, whole.truth)
+    assert (session.units, session.gross_errors) == (whole.units, whole.gross_errors)
 
 
-def test_a_window_of_a_long_session_costs_what_it_costs_in_a_short_one() -> None:
+@pytest.mark.parametrize("task, more", [("squat", 1_000_000), ("walk", 1_500_000)])
+def test_a_window_of_a_long_session_costs_what_it_costs_in_a_short_one(
+    task: str, more: int
+) -> None:
     """Issue 21, item 7: the simulator built every sample of every unit and
     frame of the session ahead (the demo: 661 MiB at start-up for 1200 s, 206
-    MiB for 60 s). A plan keeps what must be fixed up front and evaluates a
-    window on demand: planning 1200 s and evaluating 10 s of it takes about
-    the memory of doing so for 150 s (here 1.7 and 1.1 MB; evaluating the
-    whole session instead, as before: 332 and 42 MB)."""
+    MiB for 60 s; walking, 995 MiB 30 s into 1200 s). A plan keeps what must
+    be fixed up front and evaluates a window on demand: planning 1200 s and
+    evaluating 10 s of it takes about the memory of doing so for 150 s (here
+    1.7 and 1.1 MB for the squat, whose whole session took 332 and 42 MB;
+    4.9 and 3.9 MB walking, whose plan keeps its path's 50 ms grid and the
+    generator's states of six units, 1.3 MB for 1200 s)."""
 
     def peak(duration_s: float) -> int:
         tracemalloc.start()
         try:
-            session = plan("squat", 1, duration_s, Options(camera_until_s=duration_s / 2))
+            opts = Options(camera_until_s=duration_s / 2)
+            session = plan(task, 1, duration_s, opts)  # type: ignore[arg-type]
             t0 = duration_s / 2 - 5.0
             got = (
                 session.imu_window("thigh_right", t0, t0 + 10.0),
@@ -170,57 +192,4 @@ def test_a_window_of_a_long_session_costs_what_it_costs_in_a_short_one() -> None
 
     peak(20.0)  # what a first plan allocates once (caches), apart
     short, long = peak(150.0), peak(1200.0)
-    assert long < short + 1_000_000 and long < 8_000_000, (short, long)
-
-
-def test_a_walking_session_in_windows_is_the_whole_session_bit_for_bit(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """Walking was evaluated ahead for the whole session (the demo's memory
-    grew with --duration). Its plan evaluates any window alone, as the
-    planar tasks' (above): odd windows, generator states kept every 97 draws,
-    a unit displaced and the camera leaving mid-session, are the session
-    drawn in one go, bit for bit. (The gait curves were a matrix product,
-    whose rows changed in the last bits with the number of rows.)"""
-    options = Options(camera_until_s=5.0, displace=Displacement("shank_left", at_fraction=0.5))
-    monkeypatch.setattr(model, "EVERY", 10**9)
-    whole = simulate("walk", 2, 8.0, **vars(options))
-    monkeypatch.setattr(model, "EVERY", 97)
-    session = plan("walk", 2, 8.0, options)
-    for step in (2.3, 0.37):
-        spans = list(windows(session.duration_s, step))
-        imu = {u: [s for a, b in spans for s in session.imu_window(u, a, b)] for u in whole.imu}
-        assert imu == whole.imu
-        assert [f for a, b in spans for f in session.camera_window(a, b)] == whole.camera
-        truth = {
-            j: [x for a, b in spans for x in session.truth_window(j, a, b)] for j in whole.truth
-        }
-        assert truth == whole.truth
-    assert session.units == whole.units and session.gross_errors == whole.gross_errors
-
-
-def test_a_walking_window_of_a_long_session_costs_what_it_costs_in_a_short_one() -> None:
-    """As the planar tasks' (above): planning 1200 s of walking and evaluating
-    10 s of it takes about the memory of doing so for 150 s (here 4.9 and 3.9
-    MB: the plan keeps its path's 50 ms grid and the generator's states, 1.3
-    MB for 1200 s; the demo's RSS 30 s into 1200 s of walking was 995 MiB
-    when the session was evaluated ahead)."""
-
-    def peak(duration_s: float) -> int:
-        tracemalloc.start()
-        try:
-            session = plan("walk", 1, duration_s, Options(camera_until_s=duration_s / 2))
-            t0 = duration_s / 2 - 5.0
-            got = (
-                session.imu_window("thigh_right", t0, t0 + 10.0),
-                session.camera_window(t0, t0 + 10.0),
-                session.truth_window("knee_right", t0, t0 + 10.0),
-            )
-            assert all(got)
-            return tracemalloc.get_traced_memory()[1]
-        finally:
-            tracemalloc.stop()
-
-    peak(20.0)  # what a first plan allocates once (caches), apart
-    short, long = peak(150.0), peak(1200.0)
-    assert long < short + 1_500_000 and long < 8_000_000, (short, long)
+    assert long < short + more and long < 8_000_000, (short, long)
