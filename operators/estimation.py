@@ -879,6 +879,8 @@ class EstimationCore(Core):
             if not v.ok:
                 self.rejected[f"camera_{v.reason}"] += 1
                 continue
+            if j.hinge is not None:  # the signs of its axes from the camera where it sees
+                j.hinge.camera(t, v.theta)
             if self.sup.mode_for(j.name, max(self.now_ns, t)) != "calibrating":
                 # older than the camera's timeout, or its token gone: counted
                 late = self.now_ns - t > self._timeout_ns

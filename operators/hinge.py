@@ -47,6 +47,7 @@ the fits take ``central=True`` (they see the whole window).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from collections.abc import Callable
@@ -73,6 +74,13 @@ ALONG_AXIS_MIN = 0.8
 #: and back at 70 s. Not for a first fit: walking's can be right with 0.63
 #: (seed 2's left knee), a planar one wrong with 0.44 (squat seed 7's knee).
 SIGN_MARGIN_MIN = 1.0
+#: where the camera saw the joint move in a fit's window (this many angles, their
+#: spread at least CAMERA_SPREAD_DEG RMS), both signs of the axes are the ones
+#: whose θ_a follows the camera's angle best, if that is at most
+#: CAMERA_SIGN_RATIO of the next best's RMS (up to a constant, e_θ's): the
+#: data cannot tell the relative sign of a planar motion, and can seem to (squat
+#: seed 7's knee: 0.9 m/s² along a fitted axis tilted toward gravity, margin 0.44)
+CAMERA_MIN_ANGLES, CAMERA_SPREAD_DEG, CAMERA_SIGN_RATIO = 30, 5.0, 0.5
 #: a foot's inclination standing (its distal direction, heel → toe, is horizontal)
 STANDING_RAD = math.pi / 2
 #: the centres' prior (m/s² per m): a slow motion, whose Γ(o) is small, does not
@@ -614,12 +622,16 @@ class HingeParams:
 # centres, c_p, c_d, c_0, then |g|, r, λ/e^β, β and the ω̇'s low-pass τ
 S_W, S_DW, S_HELD, S_FRAMES, S_CENTRES, S_COEF, S_PAR = 0, 3, 12, 21, 39, 45, 48
 P_G, P_R, P_EB, P_BETA, P_TAU = 0, 1, 2, 3, 4
-NSF = S_PAR + 5
+S_LAST = S_PAR + 5  # θ_a and its variance of the latest distal sample measured
+NSF = S_LAST + 2
 # ints (HingeJoint.si): each unit's last time (−1: none; + 1 for the distal),
 # its window's first row and its rows end (+ 1 likewise), the windows' span (ns),
-# the windows fed (1: the hinge is learned), the proximal's sample held (1)
-I_T, I_LO, I_END, I_SPAN, I_FEED, I_HELD = 0, 2, 4, 6, 7, 8
-NSI = 9
+# the windows fed (1: the hinge is learned), the proximal's sample held (1),
+# the frames set (1: a hinge known), a distal sample measured (1)
+I_T, I_LO, I_END, I_SPAN, I_FEED, I_HELD, I_FRAMED, I_LAST = 0, 2, 4, 6, 7, 8, 9, 10
+NSI = 11
+#: what the stepping functions answer: a window has no room (grow it, again)
+NO_ROOM = -1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -652,26 +664,49 @@ def _feed(
 
 
 @numba.njit(cache=True, nogil=True)
+def _room(si: I64, side: int, k: int, win_t: I64, win: F64) -> bool:
+    """Room in a window for ``k`` more rows, its live rows moved to the start
+    where needed; False: not even so (the caller grows it)."""
+    if not si[I_FEED] or si[I_END + side] + k <= win_t.shape[0]:
+        return True
+    lo, end = si[I_LO + side], si[I_END + side]
+    if end - lo + k > win_t.shape[0]:
+        return False
+    win_t[: end - lo] = win_t[lo:end].copy()
+    win[: end - lo] = win[lo:end].copy()
+    si[I_LO + side], si[I_END + side] = 0, end - lo
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
 def hinge_proximal(
     sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64
-) -> None:  # fmt: skip
-    """The proximal unit's samples: ω̇ kept, the window fed, the latest held."""
+) -> int:  # fmt: skip
+    """The proximal unit's samples: ω̇ kept, the window fed, the latest held
+    (0; NO_ROOM: nothing done)."""
+    if not _room(si, 0, ts.shape[0], win_t, win):
+        return NO_ROOM
     for i in range(ts.shape[0]):
         _feed(sf, si, 0, ts[i], acc[i], gyr[i], win_t, win)
     n = ts.shape[0] - 1
     sf[S_HELD : S_HELD + 3], sf[S_HELD + 3 : S_HELD + 6] = acc[n], gyr[n]
     sf[S_HELD + 6 : S_HELD + 9] = sf[S_DW : S_DW + 3]
     si[I_HELD] = 1
+    return 0
 
 
 @numba.njit(cache=True, nogil=True)
 def hinge_distal(
-    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64, measure: bool,
-    out: F64,
-) -> None:  # fmt: skip
-    """The distal unit's samples: ω̇ kept, the window fed and, with ``measure``,
-    each one's θ_a, variance and rate into ``out``'s rows (the proximal's
-    latest sample held: ``_hinge_row``)."""
+    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64, out: F64
+) -> int:  # fmt: skip
+    """The distal unit's samples: ω̇ kept, the window fed and, once the hinge
+    is known and the proximal has a sample, each one's θ_a, variance and rate
+    into ``out``'s rows (the proximal's latest sample held: ``_hinge_row``).
+    Returns 1 (measured), 0 (not yet) or NO_ROOM (nothing done)."""
+    n = ts.shape[0]
+    if not _room(si, 1, n, win_t, win):
+        return NO_ROOM
+    measure = si[I_FRAMED] and si[I_HELD]
     frames = sf[S_FRAMES : S_FRAMES + 18].reshape(2, 3, 3)
     centres = sf[S_CENTRES : S_CENTRES + 6].reshape(2, 3)
     coef, p = sf[S_COEF : S_COEF + 3], S_PAR
@@ -682,12 +717,18 @@ def hinge_distal(
             _hinge_row(sf[h : h + 3], sf[h + 3 : h + 6], sf[h + 6 : h + 9], acc[i], gyr[i],
                        sf[6 + S_DW : 6 + S_DW + 3], frames, centres, coef, sf[p + P_G],
                        sf[p + P_R], sf[p + P_EB], sf[p + P_BETA], out[i])  # fmt: skip
+    if not measure:
+        return 0
+    sf[S_LAST], sf[S_LAST + 1] = out[n - 1, 0], out[n - 1, 1]
+    si[I_LAST] = 1
+    return 1
 
 
 class _Window:
     """A unit's latest samples (t, acc, gyr), the span of ``HingeJoint.si``
-    long, for a fit: rows appended in place by ``_feed`` (the arrays grown by
-    doubling here), the oldest dropped by moving the start."""
+    long, for a fit: rows appended in place by ``_feed``, the oldest dropped by
+    moving the start (the live rows moved back to it by ``_room``; the arrays
+    grown by doubling here)."""
 
     __slots__ = ("rows", "si", "side", "t_ns")
 
@@ -696,13 +737,11 @@ class _Window:
         self.t_ns = np.zeros(256, dtype=np.int64)
         self.rows = np.zeros((256, 6))  # acc, gyr
 
-    def room(self, k: int) -> None:
-        """Room for ``k`` more rows: the live rows moved to the start, the
-        arrays doubled where that is not enough."""
+    def grow(self, k: int) -> None:
+        """Room for ``k`` more rows: the live rows moved to the start of
+        arrays twice their size."""
         si, side = self.si, self.side
         lo, end = int(si[I_LO + side]), int(si[I_END + side])
-        if end + k <= len(self.t_ns):
-            return
         live = end - lo
         size = max(len(self.t_ns), 2 * (live + k))
         t, rows = np.zeros(size, dtype=np.int64), np.zeros((size, 6))
@@ -730,7 +769,8 @@ class _Window:
         """Its rows from a snapshot."""
         k = len(t)
         self.si[I_LO + self.side] = self.si[I_END + self.side] = 0
-        self.room(k)
+        if k > len(self.t_ns):
+            self.grow(k)
         if k:
             self.t_ns[:k], self.rows[:k, :3], self.rows[:k, 3:] = t, acc, gyr
         self.si[I_END + self.side] = k
@@ -783,20 +823,29 @@ class HingeJoint:
         self.si[I_T], self.si[I_T + 1] = -1, -1
         self.si[I_SPAN], self.si[I_FEED] = int(p.window_s * 1e9), int(not self.given)
         self._win_p, self._win_d = _Window(self.si, 0), _Window(self.si, 1)
-        self._one = np.zeros((1, 6))  # a message's sample: acc, gyr
+        one = np.zeros((1, 6))  # a message's sample: acc, gyr
+        self._one = one, one[:, :3], one[:, 3:]
         self._rows = np.zeros((1, 3))  # the distal samples' θ_a, variance, rate
         self.next_fit_ns = -1  # the distal time at which the next fit is due (-1: not started)
         self.fits = 0
-        #: (θ_a, r) of the latest distal sample measured (None before)
-        self.last: tuple[float, float] | None = None
+        #: the camera's trusted angles of the joint (t, θ_k) in the latest window
+        self.seen: collections.deque[tuple[int, float]] = collections.deque()
+
+    def camera(self, t_ns: int, theta: float) -> None:
+        """A trusted camera angle of the joint: the signs of the next fit's axes."""
+        if self.given:
+            return
+        seen = self.seen
+        seen.append((t_ns, theta))
+        while seen[0][0] < t_ns - self.si[I_SPAN]:
+            seen.popleft()
 
     @property
-    def held(self) -> tuple[F64, F64, F64] | None:
-        """The proximal's latest sample: acc, gyr, ω̇ (None before its first)."""
-        if not self.si[I_HELD]:
+    def last(self) -> tuple[float, float] | None:
+        """(θ_a, r) of the latest distal sample measured (None before)."""
+        if not self.si[I_LAST]:
             return None
-        h = self.sf[S_HELD : S_HELD + 9]
-        return h[:3].copy(), h[3:6].copy(), h[6:].copy()
+        return float(self.sf[S_LAST]), float(self.sf[S_LAST + 1])
 
     @property
     def ready(self) -> bool:
@@ -804,9 +853,9 @@ class HingeJoint:
 
     def _arrays(self, acc: Any, gyr: Any) -> tuple[F64, F64]:
         if type(acc) is tuple and len(acc) == 1:  # a message's one sample: no arrays built
-            one = self._one
+            one, a, g = self._one
             one[0, :3], one[0, 3:] = acc[0], gyr[0]
-            return one[:, :3], one[:, 3:]
+            return a, g
         return _rows3(acc), _rows3(gyr)
 
     def proximal(self, ts: I64, acc: Any, gyr: Any) -> None:
@@ -816,8 +865,8 @@ class HingeJoint:
         if self.up_p is None:
             self.up_p = a[0].copy()
         w = self._win_p
-        w.room(len(ts))
-        hinge_proximal(self.sf, self.si, ts, a, g, w.t_ns, w.rows)
+        while hinge_proximal(self.sf, self.si, ts, a, g, w.t_ns, w.rows) == NO_ROOM:
+            w.grow(len(ts))
 
     def _refit(self, t_ns: int) -> None:
         p, d = self._win_p, self._win_d
@@ -831,7 +880,15 @@ class HingeJoint:
 
         gyr_p, acc_p, gyr_d, acc_d = at(p.gyr), at(p.acc), d.gyr[inside], d.acc[inside]
         try:
-            fit = fit_hinge(t, gyr_p, acc_p, gyr_d, acc_d, start=self.fit, rounds=1)
+            fit = fit_hinge(
+                t,
+                gyr_p,
+                acc_p,
+                gyr_d,
+                acc_d,
+                start=self.fit,
+                rounds=0 if self.fit is not None else 1,
+            )
         except (ValueError, np.linalg.LinAlgError):
             return  # too little motion yet: try again at the next refit
         self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
@@ -846,6 +903,9 @@ class HingeJoint:
         changed); an ankle's as its knee's axis in the shank; else the sign that
         keeps more of the window's angle within the joint's range (``RANGE_DEG``:
         a knee bends one way only)."""
+        seen = self._camera_signs(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        if seen is not None:
+            return seen
         prev = self.fit
         ax = fit.axes
         # a first fit: the data wherever it has the acceleration along the axis; a
@@ -867,17 +927,8 @@ class HingeJoint:
         elif self.link is not None and self.link.fit is not None:
             s = float(j_p @ self.link.fit.axes.axis_d)
         else:
-            assert self.up_p is not None and self.up_d is not None
             lo, hi = np.radians(RANGE_DEG[self.kind])
-            th = np.empty(len(t))
-            r, w = np.empty(len(t)), np.empty(len(t))
-            hinge_columns(
-                acc_p, gyr_p, angular_acceleration(t, gyr_p, central=True),
-                acc_d, gyr_d, angular_acceleration(t, gyr_d, central=True),
-                unit_frame(self.up_p, j_p), unit_frame(self.up_d, fit.axes.axis_d),
-                fit.centres.centre_p, fit.centres.centre_d, self.c_p, self.c_d, 0.0,
-                self.params.g, 1.0, 0.0, 0.0, th, r, w,
-            )  # fmt: skip
+            th = self._angle(fit, t, gyr_p, acc_p, gyr_d, acc_d)
             # at rest θ_a − c_0 = 0 and θ = the joint's rest angle; flipping the
             # axes flips θ − rest
             d = np.remainder(th + math.pi, 2 * math.pi) - math.pi
@@ -891,6 +942,49 @@ class HingeJoint:
             return fit
         ax = fit.axes
         return Hinge(dataclasses.replace(ax, axis_p=-ax.axis_p, axis_d=-ax.axis_d), fit.centres)
+
+    def _angle(
+        self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64
+    ) -> F64:  # fmt: skip
+        """θ_a − c_0 over a fit's window (``hinge_columns``, ω̇ central)."""
+        assert self.up_p is not None and self.up_d is not None
+        th, r, w = np.empty(len(t)), np.empty(len(t)), np.empty(len(t))
+        hinge_columns(
+            acc_p, gyr_p, angular_acceleration(t, gyr_p, central=True),
+            acc_d, gyr_d, angular_acceleration(t, gyr_d, central=True),
+            unit_frame(self.up_p, fit.axes.axis_p), unit_frame(self.up_d, fit.axes.axis_d),
+            fit.centres.centre_p, fit.centres.centre_d, self.c_p, self.c_d, 0.0,
+            self.params.g, 1.0, 0.0, 0.0, th, r, w,
+        )  # fmt: skip
+        return th
+
+    def _camera_signs(
+        self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64
+    ) -> Hinge | None:
+        """The fit with the signs of its axes (of the four) whose θ_a follows
+        the camera's angles in the window best, up to a constant, where the
+        camera saw the joint move (``CAMERA_MIN_ANGLES`` …); else None."""
+        cam = [(tc, th) for tc, th in self.seen if t[0] <= tc <= t[-1]]
+        if len(cam) < CAMERA_MIN_ANGLES:
+            return None
+        tc = np.array([c[0] for c in cam], dtype=np.int64)
+        theta_k = np.array([c[1] for c in cam])
+        if float(np.std(theta_k)) < math.radians(CAMERA_SPREAD_DEG):
+            return None
+        ax = fit.axes
+        fits, costs = [], []
+        for sp, sd in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)):
+            f = Hinge(dataclasses.replace(ax, axis_p=sp * ax.axis_p, axis_d=sd * ax.axis_d),
+                      fit.centres)  # fmt: skip
+            th = np.unwrap(self._angle(f, t, gyr_p, acc_p, gyr_d, acc_d))
+            d = theta_k - np.interp(tc, t, th)
+            d = np.remainder(d - d[0] + math.pi, 2 * math.pi) - math.pi  # one turn
+            fits.append(f)
+            costs.append(float(np.std(d)))
+        order = np.argsort(costs)
+        if costs[order[0]] > CAMERA_SIGN_RATIO * costs[order[1]]:
+            return None
+        return fits[int(order[0])]
 
     def unit_axes(self, role: str) -> tuple[F64, F64, F64] | None:
         """(along, normal, rotation) of the proximal or distal unit from the
@@ -921,6 +1015,7 @@ class HingeJoint:
             sf[S_FRAMES : S_FRAMES + 18] = np.concatenate(self.frames).ravel()
             c = self.fit.centres
             sf[S_CENTRES : S_CENTRES + 6] = np.concatenate([c.centre_p, c.centre_d])
+            self.si[I_FRAMED] = 1
 
     def distal(self, ts: I64, acc: Any, gyr: Any) -> F64 | None:
         """θ_a, its variance and the rate of each distal sample (a row each, as a
@@ -944,15 +1039,11 @@ class HingeJoint:
         n = len(ts)
         if len(self._rows) < n:
             self._rows = np.zeros((max(n, 2 * len(self._rows)), 3))
-        rows = self._rows[:n]
-        ready = self.ready
+        rows = self._rows if len(self._rows) == n else self._rows[:n]
         w = self._win_d
-        w.room(n)
-        hinge_distal(self.sf, self.si, ts, a, g, w.t_ns, w.rows, ready, rows)
-        if not ready:
-            return None
-        self.last = (float(rows[n - 1, 0]), float(rows[n - 1, 1]))
-        return rows
+        while (done := hinge_distal(self.sf, self.si, ts, a, g, w.t_ns, w.rows, rows)) == NO_ROOM:
+            w.grow(n)
+        return rows if done else None
 
     def snapshot(self) -> dict[str, Any]:
         """Everything ``restore`` needs, as lists and numbers (JSON-able)."""
@@ -985,6 +1076,7 @@ class HingeJoint:
             ],
             "next_fit_ns": self.next_fit_ns,
             "fits": self.fits,
+            "seen": [list(c) for c in self.seen],
             "last": None if self.last is None else list(self.last),
         }
 
@@ -1009,6 +1101,10 @@ class HingeJoint:
         for win, (t, acc, gyr) in zip((self._win_p, self._win_d), d["windows"], strict=True):
             win.load(t, acc, gyr)
         self.next_fit_ns, self.fits = int(d["next_fit_ns"]), int(d["fits"])
-        self.last = None if d["last"] is None else (float(d["last"][0]), float(d["last"][1]))
+        self.seen = collections.deque((int(tc), float(th)) for tc, th in d["seen"])
+        si[I_LAST] = d["last"] is not None
+        if d["last"] is not None:
+            sf[S_LAST : S_LAST + 2] = d["last"]
         self.frames = None
+        si[I_FRAMED] = 0
         self._frames()
