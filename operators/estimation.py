@@ -713,12 +713,11 @@ class EstimationCore(Core):
                 continue
             if j.hinge is not None:
                 settled = False
-                rows = j.hinge.distal(ts, acc, gyr)
+                rows = j.hinge.distal(ts, acc, gyr, bank.inp[j.unit_ix, :n])
                 if rows is None:
                     self.rejected["hinge_not_found_yet"] += n
                     continue
                 j.hinge_rows = rows
-                bank.region(m.B_IN, bank.uf.shape[0], bank.rows, 3)[j.unit_ix, :n] = rows
             stepped.append(j)
         u.settled = settled
         return stepped
@@ -734,8 +733,7 @@ class EstimationCore(Core):
         if u.axes_from is not None:  # the ring waits for the axes found from data
             bank.ui[u.ix, m.UI_RING] = int(u.swap and axes_known)
         if given:
-            rows = u.source.inputs(ts, acc, gyr)
-            bank.region(m.B_IN, bank.uf.shape[0], bank.rows, 3)[u.ix, :n] = rows
+            bank.inp[u.ix, :n] = u.source.inputs(ts, acc, gyr)
             acc = gyr = _GIVEN
         elif isinstance(acc, tuple) or isinstance(gyr, tuple):
             acc, gyr = np.array(acc, dtype=np.float64), np.array(gyr, dtype=np.float64)

@@ -1017,10 +1017,10 @@ class HingeJoint:
             sf[S_CENTRES : S_CENTRES + 6] = np.concatenate([c.centre_p, c.centre_d])
             self.si[I_FRAMED] = 1
 
-    def distal(self, ts: I64, acc: Any, gyr: Any) -> F64 | None:
+    def distal(self, ts: I64, acc: Any, gyr: Any, out: F64 | None = None) -> F64 | None:
         """θ_a, its variance and the rate of each distal sample (a row each, as a
-        unit's inputs: method.PHI, VAR, RATE), or None while the hinge is not
-        found yet (or the proximal has given no sample)."""
+        unit's inputs: method.PHI, VAR, RATE; into ``out`` if given), or None
+        while the hinge is not found yet (or the proximal has given no sample)."""
         a, g = self._arrays(acc, gyr)
         t0 = int(ts[0])
         if self.up_d is None:
@@ -1037,9 +1037,9 @@ class HingeJoint:
             self._refit(t0)
             self.next_fit_ns = t0 + int(self.params.refit_s * 1e9)
         n = len(ts)
-        if len(self._rows) < n:
+        if out is None and len(self._rows) < n:
             self._rows = np.zeros((max(n, 2 * len(self._rows)), 3))
-        rows = self._rows if len(self._rows) == n else self._rows[:n]
+        rows = out if out is not None else self._rows[:n]
         w = self._win_d
         while (done := hinge_distal(self.sf, self.si, ts, a, g, w.t_ns, w.rows, rows)) == NO_ROOM:
             w.grow(n)
