@@ -4,7 +4,8 @@ A dataflow names its machines, the operators each runs (kind, instance name,
 parameters), each machine's bus, and the SESSION.toml it serves. Parsed with
 msgspec, unknown fields refused. ``validate`` builds every core (cores have no
 side effects in their constructors) and refuses a dataflow whose inputs match
-no output, naming the machine, the operator and the key (dora's ``validate``).
+no output, naming the machine, the operator and the key (dora's ``validate``);
+``build_machine`` builds one machine's, all that ``up`` checks.
 """
 
 from __future__ import annotations
@@ -124,13 +125,11 @@ def load(path: str | Path) -> Loaded:
     return Loaded(df, path)
 
 
-def validate(loaded: Loaded) -> dict[str, list[Core]]:
-    """Build every core and check the wiring; returns the cores per machine."""
-    cores: dict[str, list[Core]] = {}
+def _check_names(loaded: Loaded, machines: list[str]) -> None:
+    """Operator names are key chunks, each used once per site and subject."""
     names: dict[tuple[str, str, str], str] = {}
-    for machine, spec in loaded.dataflow.machines.items():
-        cores[machine] = []
-        for op in spec.operators:
+    for machine in machines:
+        for op in loaded.machine(machine).operators:
             keys.chunk(op.name, "operator name")
             ctx = loaded.context(machine, op)
             where = (ctx.site, ctx.subject, op.name)
@@ -140,7 +139,21 @@ def validate(loaded: Loaded) -> dict[str, list[Core]]:
                     f"(machines {names[where]!r} and {machine!r})"
                 )
             names[where] = machine
-            cores[machine].append(loaded.build(machine, op))
+
+
+def build_machine(loaded: Loaded, machine: str) -> list[Core]:
+    """Build one machine's cores (kinds, parameters and names checked): what
+    ``up`` checks. Not the other machines': their modules (the estimation's
+    numba) and their files (sessions) are theirs, and the wiring between
+    machines is ``validate``'s."""
+    _check_names(loaded, [machine])
+    return [loaded.build(machine, op) for op in loaded.machine(machine).operators]
+
+
+def validate(loaded: Loaded) -> dict[str, list[Core]]:
+    """Build every core and check the wiring; returns the cores per machine."""
+    _check_names(loaded, list(loaded.dataflow.machines))
+    cores = {machine: build_machine(loaded, machine) for machine in loaded.dataflow.machines}
     outputs = list(loaded.dataflow.external)
     alive: list[str] = []
     for machine, spec in loaded.dataflow.machines.items():

@@ -1,7 +1,9 @@
 """``jointflow up DATAFLOW --machine NAME`` and ``jointflow validate DATAFLOW``.
 
 ``up`` runs the operators the dataflow gives one machine: by default all in
-this process on one zenoh session (docs/contract.md §6). An operator marked
+this process on one zenoh session (docs/contract.md §6). It builds (checks)
+that machine's operators only; ``validate`` checks the whole file, where it is
+written. An operator marked
 ``isolate = true`` runs in a child process of its own (``up --only NAME``),
 connected to this process's session over loopback, and is started again with
 back-off when it dies (the restart policy); an in-process operator that raises
@@ -156,8 +158,6 @@ def up_main(args: argparse.Namespace) -> int:
     if args.cpus != "all":
         print(f"up: {cpus.place(args.cpus)}", file=sys.stderr)  # children inherit it
     loaded = dataflow.load(args.dataflow)
-    if args.only is None:  # a child's parent did: building every core is slow
-        dataflow.validate(loaded)
     machine = loaded.machine(args.machine)
     bus = loaded.bus(args.machine)
     cli_bus = options_from_args(args)
@@ -168,6 +168,14 @@ def up_main(args: argparse.Namespace) -> int:
         raise ValueError(f"machine {args.machine!r} has no operator {args.only!r}")
     local = ops if args.only else [op for op in ops if not op.isolate]
     isolated = [] if args.only else [op for op in ops if op.isolate]
+    if args.only is None:
+        # This machine's operators, the isolated ones too (a bad parameter is
+        # refused here, not a child's crash loop); not the other machines'
+        # (``validate``'s): the router imported the estimation's numba for that.
+        built = zip(machine.operators, dataflow.build_machine(loaded, args.machine), strict=True)
+        cores = [(op, core) for op, core in built if not op.isolate]
+    else:  # the parent checked it
+        cores = [(op, loaded.build(args.machine, op)) for op in local]
 
     children: list[Child] = []
     if isolated:
@@ -193,7 +201,6 @@ def up_main(args: argparse.Namespace) -> int:
     Path(loaded.context(args.machine, ops[0]).state_dir if ops else ".").mkdir(
         parents=True, exist_ok=True
     )
-    cores = [(op, loaded.build(args.machine, op)) for op in local]
     if args.standby and not sys.stdin.readline():  # ready; "go", or the parent is gone
         return 0
     # Only now: until here SIGTERM ends the process at once (nothing is open
