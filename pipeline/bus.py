@@ -65,6 +65,7 @@ def build_config(opts: BusOptions) -> zenoh.Config:
         # Safe defaults first; a config file is taken as written.
         _insert(config, "scouting/multicast/enabled", False)
         _insert(config, "scouting/gossip/enabled", False)
+        _insert(config, "scouting/delay", 0)  # nothing to scout: open 0.5 s sooner
         _insert(config, "listen/endpoints", [])
         _insert(config, "connect/endpoints", [])
     if opts.config_file is None or opts.mode != "peer":
