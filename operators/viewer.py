@@ -80,6 +80,7 @@ from pipeline.messages import (
     SkeletonFrame,
     decoder,
 )
+from pipeline.up import free_loopback_port
 
 log = logging.getLogger(__name__)
 
@@ -881,12 +882,6 @@ def _rerun_binary() -> str | None:
     return shutil.which("rerun")
 
 
-def _free_loopback_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def can_spawn() -> str | None:
     """None when a local viewer can be spawned, else the reason why not."""
     if not (
@@ -908,7 +903,7 @@ def spawn_loopback_viewer(*, timeout_s: float = 10.0) -> str:
     binary = _rerun_binary()
     if binary is None:
         raise RuntimeError("no rerun viewer binary")
-    port = _free_loopback_port()
+    port = free_loopback_port()
     subprocess.Popen(  # our own binary, fixed arguments
         [
             binary,

@@ -62,11 +62,11 @@ def validate_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _free_loopback_port() -> int:
+def free_loopback_port() -> int:
+    """A TCP port of 127.0.0.1 that was free a moment ago (the viewer's too)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
+        return int(s.getsockname()[1])
 
 
 #: a child that ran HEALTHY_S was healthy: restarted at once when it dies; one
@@ -181,7 +181,7 @@ def up_main(args: argparse.Namespace) -> int:
     if isolated:
         # Isolated operators reach this process's session over loopback.
         if not bus.listen:
-            bus = replace(bus, listen=(f"tcp/127.0.0.1:{_free_loopback_port()}",))
+            bus = replace(bus, listen=(f"tcp/127.0.0.1:{free_loopback_port()}",))
         for op in isolated:
             argv = [
                 sys.executable,

@@ -9,8 +9,6 @@ the recording is whole up to there.
 
 from __future__ import annotations
 
-import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,19 +22,12 @@ from pipeline import keys
 from pipeline.bus import BusOptions, build_config
 from pipeline.mcap_io import iter_messages
 from pipeline.messages import ImuSample, encode
-from tests.support import REPO, wait_for
+from tests.support import REPO, free_port, stop_within, wait_for
 from tests.support.bus import publisher
 
 IMU = keys.imu("lab", "p01", "u1")
 #: the goal is 0.5 s; twice that on a loaded 2-core machine
 BOUND_S = 1.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def test_record_with_a_live_source_ends_on_sigterm_within_the_bound(tmp_path: Path) -> None:
@@ -70,15 +61,9 @@ def test_record_with_a_live_source_ends_on_sigterm_within_the_bound(tmp_path: Pa
         try:
             # (zenoh's stub says bool; it is a MatchingStatus)
             assert wait_for(lambda: pub.matching_status.matching, timeout=60)  # type: ignore[attr-defined]
-            time.sleep(1.0)  # recording
-            t0 = time.monotonic()
-            rec.send_signal(signal.SIGTERM)
-            code = rec.wait(timeout=20)
-            took = time.monotonic() - t0
+            time.sleep(1.0)  # on purpose: recording while the source goes on
         finally:
-            if rec.poll() is None:
-                rec.kill()
-                rec.wait()
+            code, took = stop_within(rec, timeout=20)
     finally:
         going.clear()
         thread.join()

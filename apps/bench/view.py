@@ -27,12 +27,13 @@ import zenoh
 
 from drivers.sim import simulate
 from operators.estimation import EstimationCore
-from operators.viewer import ViewerCore, ViewerParams, _free_loopback_port, stream_factory
+from operators.viewer import ViewerCore, ViewerParams, stream_factory
 from operators.viewrelay import ViewRelayCore, ViewRelayParams
 from pipeline import cpus, keys
 from pipeline.adapter import Node
 from pipeline.bus import BusOptions, build_config
 from pipeline.messages import JointAngle, decoder, encode
+from pipeline.up import free_loopback_port
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -183,7 +184,7 @@ def measure_overhead(
     use_relay = not direct and not in_process
 
     def one_round(r: int, with_viewer: bool) -> tuple[list[float], dict[str, Any]]:
-        port = _free_loopback_port()
+        port = free_loopback_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         session = zenoh.open(build_config(BusOptions(listen=(endpoint,))))
         # The node's view relay only in the rounds with a viewer: whatever it
@@ -392,7 +393,7 @@ def measure_put_cost(*, n: int = 3000, rate_hz: float = 470.0, keys_n: int = 8) 
     ]
     out: dict[str, Any] = {}
     for label, overrides, remote, local in conditions:
-        endpoint = f"tcp/127.0.0.1:{_free_loopback_port()}"
+        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         pub_s = zenoh.open(build_config(BusOptions(listen=(endpoint,), overrides=overrides)))
         sub_s = zenoh.open(build_config(BusOptions(connect=(endpoint,)))) if remote else None
         subs: list[Any] = []
