@@ -169,7 +169,12 @@ class Filter(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     #: from its hinge (operators/hinge.py), the filter above unchanged
     method: Literal["paper", "vqf"] = "paper"
     front_tau_acc_s: float = 3.0  # s, VQF's accelerometer time constant
-    r_front: float = 1e-6  # rad², the variance of φ from the front end (in plane)
+    #: rad², the variance of φ from the front end (in plane): chosen on the
+    #: simulator's shoulder abduction, seeds 6-10 (kf_calibrated, mean RMSE over
+    #: {1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 3e-2, 0.1}: 0.62, 0.61, 0.60, 0.57, 0.51,
+    #: 0.53, 0.60°; the paper's method 0.61°): VQF's φ wanders by ~1° over tens of
+    #: seconds, which a tight r hands to θ; a knee's or ankle's hinge uses r_accel
+    r_front: float = 1e-2
     hinge_learn_s: float = 10.0  # s of a hinge's first samples before it is found
     hinge_refit_s: float = 30.0  # s between refinements of a found hinge
 

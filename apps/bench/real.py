@@ -161,11 +161,12 @@ UTD_PAPER_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_le
 
 #: The product on UTD-MHAD (issue 18 item 4, the cross-subject protocol):
 #: ``[filter] method = "vqf"`` with ``UTD_PAPER_FILTER``'s q_θ, q_b, r_front
-#: (its default) and priors, and the supervisor above, but for q_e, r_k and
-#: ``length_learn_frames``, **chosen on subjects 1 and 2 only** (a24, a25, a27:
-#: 6 trials; no look at subjects 3-6, a16 or a26) by the most trials where the
-#: calibrated second half beats the uncalibrated one, then the lowest median
-#: calibrated second half, through ``jointflow process``:
+#: (1e-6, the product's default when these were chosen: held) and priors, and
+#: the supervisor above, but for q_e, r_k and ``length_learn_frames``,
+#: **chosen on subjects 1 and 2 only** (a24, a25, a27: 6 trials; no look at
+#: subjects 3-6, a16 or a26) by the most trials where the calibrated second
+#: half beats the uncalibrated one, then the lowest median calibrated second
+#: half, through ``jointflow process``:
 #:
 #: 1. one factor at a time about q_e = 1e-3, r_k = 3e-3 from the grid r_k {3e-3,
 #:    1e-2, 3e-2} × q_e {1e-4, 1e-3, 1e-2} (q_θ {1e-3, 0.1}, r_front {1e-8,
@@ -193,7 +194,7 @@ UTD_PAPER_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_le
 #: Held for subjects 3-6, which score it (``format_tables``), and for every
 #: other trial.
 UTD_FILTER = msgspec.structs.replace(
-    UTD_PAPER_FILTER, method="vqf", q_e=Filter().q_e, r_camera=1e-2
+    UTD_PAPER_FILTER, method="vqf", q_e=Filter().q_e, r_camera=1e-2, r_front=1e-6
 )
 UTD_SUPERVISOR = msgspec.structs.replace(UTD_PAPER_SUPERVISOR, length_learn_frames=10)
 #: the subjects the parameters were chosen on, and those that score them
