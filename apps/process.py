@@ -460,7 +460,10 @@ def bare_pass(
     """Seconds to read ``input_path`` in log-time order and write
     ``output_messages`` messages (spread evenly over the input, each an input
     payload on one of a few channels) with the mcap library's writer, with the
-    same chunking and compression as ``process``; no decoding, no estimation.
+    same chunk size as ``process`` and zstd at the library's level (3;
+    ``process`` writes level 1); no decoding, no estimation. The payloads are
+    the input's, so the bytes written are not ``process``'s: with batches of
+    100 at 16 units, 46 MB against ``process``'s 27 MB.
 
     ``reader="library"`` reads with the mcap library's reader (the baseline of
     issue 9); ``"fast"`` with jointflow's chunk reader (the one ``process`` uses).
