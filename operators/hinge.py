@@ -828,6 +828,7 @@ class HingeJoint:
         self._rows = np.zeros((1, 3))  # the distal samples' θ_a, variance, rate
         self.next_fit_ns = -1  # the distal time at which the next fit is due (-1: not started)
         self.fits = 0
+        _warm_up()
         #: the camera's trusted angles of the joint (t, θ_k) in the latest window
         self.seen: collections.deque[tuple[int, float]] = collections.deque()
 
@@ -1108,3 +1109,31 @@ class HingeJoint:
         self.frames = None
         si[I_FRAMED] = 0
         self._frames()
+
+
+_WARM: list[bool] = []
+
+
+def _warm_up() -> None:
+    """Every compiled function of the streaming path and of a fit called once,
+    with the types the estimation passes, when the first hinge is made: numba
+    loads each from its cache (or compiles it) now, not on a live stream's
+    first samples (a stall there queues the bus's inputs: the latency's p99)."""
+    if _WARM or getattr(numba.config, "DISABLE_JIT", False):
+        return
+    _WARM.append(True)
+    rng = np.random.default_rng(0)
+    w1, w2 = rng.normal(size=(30, 3)), rng.normal(size=(30, 3))
+    g = np.array([0.0, 0.0, 9.8])
+    a1, a2 = rng.normal(size=(30, 3)) + g, rng.normal(size=(30, 3)) + g
+    t = np.arange(30, dtype=np.int64) * 10_000_000
+    fit = fit_hinge(t, w1, a1, w2, a2, rounds=0)
+    for given in (fit, None):
+        h = HingeJoint("knee", -1.0, 1.0, 0.0, HingeParams(learn_s=0.0), given)
+        out = np.zeros((2, 4, 3))
+        for k in range(2):
+            h.proximal(t[k : k + 1], (tuple(a1[k]),), (tuple(w1[k]),))
+            h.distal(t[k : k + 1], (tuple(a2[k]),), (tuple(w2[k]),), out[0, :1])
+        h.proximal(t[2:4], a1[2:4], w1[2:4])
+        h.distal(t[2:4], a2[2:4], w2[2:4], out[0, :2])
+        h.distal(t[4:6], a2[4:6], w2[4:6])

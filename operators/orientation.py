@@ -282,6 +282,7 @@ class FrontSource:
         #: a message's one sample: its acc and gyr, its φ, var φ, dφ/dt, ψ
         self._acc1, self._gyr1, self._one = np.zeros(3), np.zeros(3), np.zeros((1, 4))
         self.psi = np.zeros(0)
+        _warm_up()
 
     def set_axes(self, along: F64, normal: F64, rotation: F64) -> None:
         """New axes (found from data): the front end's state is the unit's own, kept."""
@@ -310,3 +311,21 @@ class FrontSource:
         ax = self._axes
         phi, var, rate, self.psi = unit_inputs(f, ts, a, g, ax[0], ax[1], ax[2])
         return np.stack([phi, var, rate], axis=1)
+
+
+_WARM: list[bool] = []
+
+
+def _warm_up() -> None:
+    """The compiled functions called once, with the types the estimation
+    passes, when the first front end is made (as hinge._warm_up): not on a
+    live stream's first samples."""
+    if _WARM or getattr(numba.config, "DISABLE_JIT", False):
+        return
+    _WARM.append(True)
+    f = FrontSource((1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0), FrontParams())
+    t = np.arange(4, dtype=np.int64) * 10_000_000
+    acc, gyr = np.array([[0.0, 0.0, 9.8]] * 4), np.zeros((4, 3))
+    f.inputs(t[:2], acc[:2], gyr[:2])
+    f.inputs(t[2:3], ((0.0, 0.0, 9.8),), ((0.0, 0.0, 0.0),))
+    f.inputs(t[3:], acc[3:], gyr[3:])
