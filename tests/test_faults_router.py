@@ -9,7 +9,7 @@ the router, docs/deviations.md 1). Proven from the two recordings:
 * the clients resume by themselves within 1 s of the router being back (the
   first sample the clinic records after the router's port accepts again);
 * the estimation never stops at the hub: the fused angle goes on through the
-  outage, no gap longer than 50 ms, and the hub records every sample;
+  outage, no gap longer than 50 ms beyond its samples' own, and the hub records every sample;
 * the clinic recorder reports exactly which samples it missed: its missing
   ``seq`` ranges are the hub's samples absent from the clinic's file, no more,
   no less.
@@ -180,11 +180,10 @@ def test_router_killed_and_restarted(procs: Procs, tmp_path: Path) -> None:
 
     dec_imu = msgspec.json.Decoder(ImuSample)
     dec_angle = msgspec.json.Decoder(JointAngle)
-    hub_seq = [
-        dec_imu.decode(m.data).seq
-        for m in iter_messages(tmp_path / "hub.mcap")
-        if m.topic == IMU_KEY
+    hub_imu = [
+        dec_imu.decode(m.data) for m in iter_messages(tmp_path / "hub.mcap") if m.topic == IMU_KEY
     ]
+    hub_seq = [s.seq for s in hub_imu]
     fused = [
         dec_angle.decode(m.data).t_ns
         for m in iter_messages(tmp_path / "hub.mcap")
@@ -201,10 +200,21 @@ def test_router_killed_and_restarted(procs: Procs, tmp_path: Path) -> None:
 
     # The hub recorded everything and estimated all along.
     assert hub_seq == list(range(len(hub_seq))), "the hub's own recording lost samples"
-    outage = [t for t in fused if t_kill - 500_000_000 <= t <= t_back + 500_000_000]
+
+    def window(ts: list[int]) -> list[int]:
+        return [t for t in ts if t_kill - 500_000_000 <= t <= t_back + 500_000_000]
+
+    outage = window(fused)
     gaps = [b - a for a, b in itertools.pairwise(outage)]
+    # measured against the samples' own gaps: under load the whole hub
+    # process stalls now and then (61-183 ms, its driver's stamps show it),
+    # outage or not; the estimation must not add to that
+    imu_gaps = [b - a for a, b in itertools.pairwise(window([s.t_ns for s in hub_imu]))]
     assert len(outage) >= (OUTAGE_S + 0.9) * RATE_HZ
-    assert max(gaps) < 50_000_000, f"the estimation stopped for {max(gaps) / 1e6:.0f} ms"
+    assert max(gaps) < max(imu_gaps) + 50_000_000, (
+        f"the estimation stopped for {max(gaps) / 1e6:.0f} ms, its input "
+        f"for {max(imu_gaps) / 1e6:.0f} ms"
+    )
 
     # The clinic resumed within 1 s of the router being back.
     after = [log for log, _ in clinic if log > t_back]
