@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -1137,3 +1138,7 @@ def _warm_up() -> None:
         h.proximal(t[2:4], a1[2:4], w1[2:4])
         h.distal(t[2:4], a2[2:4], w2[2:4], out[0, :2])
         h.distal(t[4:6], a2[4:6], w2[4:6])
+    # what numba left behind frozen, as method.py does at import: a full
+    # collection walking it would stall the stream 50-100 ms
+    gc.collect()
+    gc.freeze()

@@ -41,6 +41,7 @@ f/|f|.
 
 from __future__ import annotations
 
+import gc
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -329,3 +330,5 @@ def _warm_up() -> None:
     f.inputs(t[:2], acc[:2], gyr[:2])
     f.inputs(t[2:3], ((0.0, 0.0, 9.8),), ((0.0, 0.0, 0.0),))
     f.inputs(t[3:], acc[3:], gyr[3:])
+    gc.collect()  # what numba and vqf's import left behind frozen (hinge._warm_up)
+    gc.freeze()
