@@ -155,15 +155,21 @@ def front_update(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, 
         front.ts0_s = first_dt if _DT_MIN_S <= first_dt <= _DT_MAX_S else 0.01
         front.vqf = _new_vqf(front.params, front.ts0_s)
         front.vqf.updateBatch(np.zeros((1, 3)), front.acc0.reshape(1, 3))
-    prev = np.concatenate([[front.t_last_ns], t_ns[k : n - 1]]).astype(np.int64)
-    dt = (t_ns[k:] - prev) * 1e-9
-    scale = _scale(dt, front.ts0_s)
-    g = np.ascontiguousarray(gyr[k:] * scale[:, None])
-    out = front.vqf.updateBatch(g, np.ascontiguousarray(acc[k:], dtype=float))
-    up[k:] = up_from_quat(out["quat6D"])
-    unbiased[k:] -= out["bias"] / scale[:, None]
-    front.t_last_ns = int(t_ns[-1])
+    quat, bias, scale = _vqf_batch(front, t_ns[k:], acc[k:], gyr[k:])
+    up[k:] = up_from_quat(quat)
+    unbiased[k:] -= bias / scale[:, None]
     return up, unbiased
+
+
+def _vqf_batch(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, F64, F64]:
+    """VQF (started) stepped over rows after the last one: its quaternions,
+    its bias estimates (of ω·scale) and each row's ω scale (``_scale``)."""
+    prev = np.concatenate([[front.t_last_ns], t_ns[:-1]]).astype(np.int64)
+    scale = _scale((t_ns - prev) * 1e-9, front.ts0_s)
+    g = np.ascontiguousarray(gyr * scale[:, None])
+    out = front.vqf.updateBatch(g, np.ascontiguousarray(acc, dtype=float))
+    front.t_last_ns = int(t_ns[-1])
+    return out["quat6D"], out["bias"], scale
 
 
 def _scale(dt: F64, ts0_s: float) -> F64:
@@ -222,16 +228,34 @@ def inclination_columns(
 
 
 @numba.njit(cache=True, nogil=True)
-def _inclination_one(
-    q: F64, bias: F64, gyr: F64, scale: float, axes: F64, r: float, out: F64
-) -> None:  # fmt: skip
-    """``inclination_columns`` of one sample from VQF's quaternion ``q`` (its
-    up: ``up_from_quat``) and bias (ω·scale was stepped) into ``out``."""
+def _from_quat(
+    q: F64, bias: F64, gyr: F64, scale: float, axes: F64, r: float
+) -> tuple[float, float, float, float]:  # fmt: skip
+    """``_inclination`` of one sample from VQF's quaternion ``q`` (its up:
+    ``up_from_quat``) and bias (ω·scale was stepped)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
     wx, wy, wz = gyr[0] - bias[0] / scale, gyr[1] - bias[1] / scale, gyr[2] - bias[2] / scale
-    out[0], out[1], out[2], out[3] = _inclination(ux, uy, uz, wx, wy, wz, axes[0], axes[1],
-                                                  axes[2], r)  # fmt: skip
+    return _inclination(ux, uy, uz, wx, wy, wz, axes[0], axes[1], axes[2], r)
+
+
+@numba.njit(cache=True, nogil=True)
+def _inclination_one(
+    q: F64, bias: F64, gyr: F64, scale: float, axes: F64, r: float, out: F64
+) -> None:  # fmt: skip
+    """(φ, var φ, dφ/dt, ψ) of one sample into ``out`` (``_from_quat``)."""
+    out[0], out[1], out[2], out[3] = _from_quat(q, bias, gyr, scale, axes, r)
+
+
+@numba.njit(cache=True, nogil=True)
+def _inclination_rows(
+    quat: F64, bias: F64, gyr: F64, scale: F64, axes: F64, r: float, out: F64
+) -> None:  # fmt: skip
+    """(φ, var φ, dφ/dt, ψ) of each row into ``out``'s (``_from_quat``)."""
+    for i in range(quat.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = _from_quat(
+            quat[i], bias[i], gyr[i], scale[i], axes, r
+        )
 
 
 def unit_inputs(
@@ -310,8 +334,14 @@ class FrontSource:
         a = np.asarray(acc, dtype=np.float64)
         g = np.asarray(gyr, dtype=np.float64)
         ax = self._axes
-        phi, var, rate, self.psi = unit_inputs(f, ts, a, g, ax[0], ax[1], ax[2])
-        return np.stack([phi, var, rate], axis=1)
+        if f.vqf is None:  # the unit's first samples start VQF (front_update)
+            phi, var, rate, self.psi = unit_inputs(f, ts, a, g, ax[0], ax[1], ax[2])
+            return np.stack([phi, var, rate], axis=1)
+        quat, bias, scale = _vqf_batch(f, ts, a, g)
+        rows = np.empty((len(ts), 4))
+        _inclination_rows(quat, bias, g, scale, ax, f.params.r_rad2, rows)
+        self.psi = rows[:, 3]
+        return rows[:, :3]
 
 
 _WARM: list[bool] = []
