@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import logging
 import math
 import os
 import sys
@@ -231,7 +232,14 @@ def main(args: argparse.Namespace) -> int:
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(next_commands(Path(summary["recording"])))
-    return 0
+    # Everything is closed (the recording, the session, the devices), as in
+    # pipeline/up.py: the interpreter's teardown only frees numba's objects
+    # and joins zenoh's and the windows' threads, and once in about twenty
+    # SIGTERMs under a full test run it did not end within 30 s.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def next_commands(recording: Path) -> str:
