@@ -140,7 +140,7 @@ def test_any_outage_and_catch_up_leaves_only_what_the_hub_lost(seed: int) -> Non
     k0, k1 = rnd.randrange(50), rnd.randrange(50)
     replay = [
         q
-        for q in range(cut - k0, back + k1)
+        for q in range(cut - k0, min(back + k1, 3000))  # what the hub has
         if q not in lost and (cut <= q < back or rnd.random() < 0.5)
     ]
     at = (back + k1) * 10 + rnd.choice([0, delay]) + rnd.choice([100, 1000, 3000, 15000])
