@@ -357,13 +357,13 @@ class SeqTracker:
                 s.seq_last = end
             return None
         mine = [x for x in self._series if x.source == source]
-        below = [x for x in mine if x.last < seq]
         if t_ns and any(x.last >= end and x.t_ns > t_ns for x in mine):
             # stamped before a series' message that numbered past it: an old
             # message again (a catch-up, a retransmission), not a restart
             for s in sinks:
                 s.duplicates += n - _fill(s, seq, end)
             return None
+        below = [x for x in mine if x.last < seq]
         r = max(below, key=lambda x: x.last) if below else None
         if r is not None and seq - r.last - 1 > SEQ_GAP_FLOOR:
             dt_ns = max(log_ns - r.log_ns, t_ns - r.t_ns, 0)
