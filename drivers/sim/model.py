@@ -26,6 +26,7 @@ from __future__ import annotations
 import bisect
 import math
 import threading
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Generic, Literal, Protocol, TypeVar
@@ -774,7 +775,7 @@ class _Timed(Protocol):
 _U = TypeVar("_U", bound=_Timed)
 
 
-class Planned(Generic[_U]):
+class Planned(ABC, Generic[_U]):
     """What a session drawn ahead and evaluated in windows has (a Plan, a
     walk.WalkPlan): its units' times (``_units[name].times``), its camera,
     and ``_readings``: the messages of any window, bit for bit those of the
@@ -795,9 +796,9 @@ class Planned(Generic[_U]):
     traj: dict[str, _Trajectory]
     body: Body | None = None
 
+    @abstractmethod
     def _readings(self, unit: str, a: int, b: int) -> list[ImuSample]:
-        """Samples ``a`` to ``b`` of ``unit``."""
-        raise NotImplementedError
+        """Samples ``a`` to ``b`` of ``unit`` (each plan computes its own)."""
 
     def _truth(self, joint: str, a: int, b: int) -> list[JointAngle]:
         """The truth of ``joint`` at its distal unit's samples ``a`` to ``b``."""
