@@ -131,3 +131,34 @@ def test_camera_turn_ratio_is_the_camera_turn_over_the_unit_turn(camera_share: f
     rec = importers.Recording({}, {"thigh_right": imu}, ft, frames, {})
     ratio = real.camera_turn_ratio(rec, imu, "hip_right", "knee_right")
     assert ratio == pytest.approx(camera_share, abs=0.02)
+
+
+def test_camera_turn_upright_leaves_out_the_shortened_depth() -> None:
+    """A camera that reads the thigh's depth at 0.6 of its length (the Kinect's
+    hip→knee shrinks as the thigh turns toward it) turns short in 3D; rebuilt
+    from its vertical component over the longest length it turns as the unit."""
+    t = np.arange(0.0, 4.0, 0.02)
+    swing = np.clip((t - 0.5) / 3.0, 0.0, 1.0)
+    phi = math.radians(70.0) * np.sin(math.pi * swing) ** 2
+    g = 9.80665
+    acc = np.column_stack([np.zeros_like(t), g * np.sin(phi), g * np.cos(phi)])
+    gyr = np.column_stack([np.gradient(phi, t), np.zeros_like(t), np.zeros_like(t)])
+    t_ns = (t * 1e9).astype(np.int64)
+    imu = importers.ImuArrays(t_ns, acc, gyr)
+    # the subject faces the camera (−z forward): its right hip at +x
+    frames = [
+        {
+            "hip_left": (-0.1, 0.9, 3.0),
+            "hip_right": (0.1, 0.9, 3.0),
+            "knee_right": (0.1, 0.9 - 0.4 * math.cos(p), 3.0 - 0.6 * 0.4 * math.sin(p)),
+        }
+        for p in phi[::2].tolist()
+    ]
+    rec = importers.Recording({}, {"thigh_right": imu}, t_ns[::2], frames, {})
+    shortened = real.camera_turn_ratio(rec, imu, "hip_right", "knee_right")
+    upright = real.camera_turn_ratio(rec, imu, "hip_right", "knee_right", upright_length=True)
+    top = math.radians(70.0)  # the 3D turn of the shortened segment at the unit's 70°
+    seen = math.atan2(0.6 * math.sin(top), math.cos(top))
+    assert shortened == pytest.approx(seen / top, abs=0.02)
+    assert shortened < 0.9
+    assert upright == pytest.approx(1.0, abs=0.02)

@@ -39,6 +39,11 @@ apps/process.py ``process_file``, the estimation core in log-time order):
   under-reports thigh flexion, so θ_camera − θ_a changes with the pose by
   (1 − ratio) × the flexion, which no constant e_θ can calibrate; it bounds
   what calibrating against this camera can give in the second half.
+  ``upright``: the same turn rebuilt from the segment's vertical component
+  over its longest length (the depth, which the Kinect shortens, left out):
+  0.97-1.16 on a24/a25 of subjects 1-5, so the shortfall is the camera's
+  depth, not the unit. ``floor``: the calibrated second half less its own
+  mean error, what the best constant e_θ for that half would leave.
 
 BROAD (one unit moved by hand, optical reference). The inclination metric of
 its README (the angle between the estimated and the reference gravity
@@ -316,6 +321,13 @@ class UtdResult:
     #: how far the camera's segment turns for each degree the unit turns
     #: (``camera_turn_ratio``; printed, not in the JSON)
     camera_turn: float
+    #: the same from the camera's vertical component and its longest length
+    #: (``upright_length``: the depth left out; printed only)
+    camera_turn_upright: float
+    #: the calibrated second half with its mean error taken out: what the best
+    #: constant e_θ for that half (chosen with its own reference, an oracle)
+    #: would leave of this run (printed only)
+    calibrated_second_floor: float
 
 
 def utd_axes(
@@ -366,6 +378,7 @@ def utd_trial(recording: Path, work: Path, *, paper: bool = True) -> UtdResult:
     res: dict[str, tuple[float, float, int]] = {}
     refused: dict[str, int] = {}
     ref: FloatArray | None = None
+    floor = math.nan
     runs = [("vqf", "online"), ("vqf", "none")]
     if paper:
         runs += [("paper", "online"), ("paper", "none")]
@@ -401,6 +414,8 @@ def utd_trial(recording: Path, work: Path, *, paper: bool = True) -> UtdResult:
             _rmse_deg(err[second]),
             int(np.isfinite(err[first]).sum()),
         )
+        if (mode, method) == ("vqf", "online"):
+            floor = _rmse_deg(err[second] - np.nanmean(err[second]))
     nan = (math.nan, math.nan, 0)
     return UtdResult(
         calibrated_first=res["vqf.online"][0],
@@ -415,11 +430,18 @@ def utd_trial(recording: Path, work: Path, *, paper: bool = True) -> UtdResult:
         axis_note=note,
         refused=refused,
         camera_turn=camera_turn_ratio(rec, imu, prox, dist),
+        camera_turn_upright=camera_turn_ratio(rec, imu, prox, dist, upright_length=True),
+        calibrated_second_floor=floor,
     )
 
 
 def camera_turn_ratio(
-    rec: importers.Recording, imu: importers.ImuArrays, prox: str, dist: str
+    rec: importers.Recording,
+    imu: importers.ImuArrays,
+    prox: str,
+    dist: str,
+    *,
+    upright_length: bool = False,
 ) -> float:
     """The camera's largest turn of the segment (the 3D vector ``prox`` →
     ``dist``, no plane, no axes) from its pose in the first 5 frames, over the
@@ -427,11 +449,20 @@ def camera_turn_ratio(
     operators/orientation.py, no axes either) from its first 0.3 s, both
     inside the inertial span and on the whole trial. Both start at rest, so
     the two turns are the same rotation of the same segment: 1 when the
-    camera follows the unit; UTD-MHAD's thigh trials give 0.64-0.98."""
+    camera follows the unit; UTD-MHAD's thigh trials give 0.63-1.02.
+
+    ``upright_length``: the camera's turn from the vertical instead, rebuilt
+    from the segment's vertical component alone over its longest length (the
+    90th percentile of its lengths in the trial): cos φ = −(v·up)/L, signed
+    by the segment's anterior component (operators/axes.py). The
+    vertical lies in the image plane; the depth, which the Kinect shortens as
+    the thigh turns toward it (its hip→knee length falls from 0.44 to 0.29 m
+    in a27_s3), is left out. Near the vertical the arccos is steep, so a
+    segment that returns to standing (a27) reads high."""
     inside = (rec.frame_t_ns >= imu.t_ns[0]) & (rec.frame_t_ns <= imu.t_ns[-1])
     frames = [f for f, k in zip(rec.frames, inside.tolist(), strict=True) if k]
     seg = np.array([np.subtract(f[dist], f[prox]) for f in frames], dtype=float)
-    seg /= np.linalg.norm(seg, axis=1, keepdims=True)
+    length = np.linalg.norm(seg, axis=1)
     filt = Filter()
     front = UnitFront(FrontParams(tau_acc_s=filt.front_tau_acc_s, r_rad2=filt.r_front))
     up, _ = front_update(front, imu.t_ns, imu.acc, imu.gyr)
@@ -443,7 +474,14 @@ def camera_turn_ratio(
         return float(np.max(np.arccos(np.clip(u @ u0, -1.0, 1.0))))
 
     first = np.arange(len(seg)) < 5
-    return largest_turn(seg, first) / largest_turn(up, at_rest)
+    if upright_length:
+        vertical = -(seg @ np.asarray(UP)) / float(np.percentile(length, 90))
+        forward = np.sign(seg @ axes.anterior_direction(frames, up=UP))
+        incl = forward * np.arccos(np.clip(vertical, -1.0, 1.0))
+        camera = float(np.max(np.abs(incl - np.mean(incl[first]))))
+    else:
+        camera = largest_turn(seg / length[:, None], first)
+    return camera / largest_turn(up, at_rest)
 
 
 def _core_refusals(out: Path) -> dict[str, int]:
@@ -740,7 +778,8 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
         "(estimated alignment; the camera present in the first half only: calibrated online,",
         "then inertial after the supervisor's timeout; uncalibrated: calibration = none)",
         f"  {'trial':<11} {'cal 1st':>8} {'cal 2nd':>8} {'uncal 1st':>9} {'uncal 2nd':>9} "
-        f"{'paper cal':>9} {'uncal':>6} {'cam/unit':>8} {'frames':>9}  refused (calibrated run)",
+        f"{'paper cal':>9} {'uncal':>6} {'floor':>6} {'cam/unit':>8} {'upright':>7} {'frames':>9}  "
+        "refused (calibrated run)",
     ]
     for stem, r in extra["utd_mhad"].items():
         refused = ", ".join(f"{k} {v}" for k, v in sorted(r.refused.items())) or "-"
@@ -748,7 +787,8 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
             f"  {stem:<11} {r.calibrated_first:8.2f} {r.calibrated_second:8.2f} "
             f"{r.uncalibrated_first:9.2f} {r.uncalibrated_second:9.2f} "
             f"{r.paper_calibrated_second:9.2f} {r.paper_uncalibrated_second:6.2f} "
-            f"{r.camera_turn:8.2f} {r.first_frames:>5}+{r.second_frames:<3}  {refused}"
+            f"{r.calibrated_second_floor:6.2f} {r.camera_turn:8.2f} {r.camera_turn_upright:7.2f} "
+            f"{r.first_frames:>5}+{r.second_frames:<3}  {refused}"
         )
     u = extra["utd_mhad"]
     for label, chosen in (("chosen on", True), ("scored on", False)):
@@ -769,16 +809,24 @@ def format_tables(result: dict[str, Any], extra: dict[str, Any]) -> str:
                 f"  {label} {', '.join(subjects)} (a24, a25, a27), {name}: calibrated better "
                 f"in {wins} of {len(core)}, median calibrated 2nd half {med:.2f}°"
             )
-        turn = [u[s].camera_turn for s in core]
+        floor = float(np.median([u[s].calibrated_second_floor for s in core]))
         lines.append(
-            f"  {label} {', '.join(subjects)}: the camera's segment turns "
-            f"{min(turn):.2f}-{max(turn):.2f}× (median {float(np.median(turn)):.2f}) "
-            "as far as the unit (cam/unit)"
+            f"  {label} {', '.join(subjects)}: the best constant e_θ per second half would leave "
+            f"a median of {floor:.2f}° (floor)"
         )
+        for what, key in (("", "camera_turn"), (" from its vertical", "camera_turn_upright")):
+            turn = [getattr(u[s], key) for s in core]
+            lines.append(
+                f"  {label} {', '.join(subjects)}: the camera's segment turns{what} "
+                f"{min(turn):.2f}-{max(turn):.2f}× (median {float(np.median(turn)):.2f}) "
+                f"as far as the unit ({'upright' if what else 'cam/unit'})"
+            )
     if extra["utd_mhad"]:
         lines.append(
             "  (cam/unit: the camera's largest turn of the segment from its first frames over the "
-            "unit's from its first 0.3 s, 3D, no axes: camera_turn_ratio)"
+            "unit's from its first 0.3 s, 3D, no axes: camera_turn_ratio; upright: the same from "
+            "the segment's vertical component over its longest length, the depth left out; "
+            "floor: the calibrated 2nd half less its mean error, an oracle)"
         )
         lines.append("  axes (found on the first half, operators/axes.py):")
         for stem, r in extra["utd_mhad"].items():
