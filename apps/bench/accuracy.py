@@ -17,6 +17,13 @@ drives it. Methods, each overall and per half of the session's time:
 
 Filters without a camera start from the known resting pose. RMSE is against
 the simulator's exact truth at each output's ``t_ns``.
+
+Issue 3's table is the paper's method's (its reference mode, docs/contract.md
+§1.7): the paper's three tasks run with ``[filter] method = "paper"`` unless
+``--method`` says otherwise (``--method vqf``: the product's default, whose
+filters without a camera take their zero from the data, so issue 3's ratios of
+kf_calibrated to kf_adaptive and of kf_adaptive to kf_fixed are not its goals;
+the absolute ones are); walking runs its session's own (``vqf``).
 """
 
 from __future__ import annotations
@@ -60,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--method",
         choices=("paper", "vqf"),
-        help="[filter] method for every session (default: each task's session's own)",
+        help="[filter] method for every session (default: paper for the paper's three "
+        "tasks, issue 3's reference; walking's session's own, vqf)",
     )
     parser.add_argument(
         "--task",
@@ -205,9 +213,19 @@ def table(results: dict[str, dict[str, Any]], title: str) -> str:
 WALK_GOALS_DEG = {"knee": (2.0, 3.0), "ankle": (3.0, 4.0)}
 
 
-def goals(avg: dict[str, dict[str, Any]]) -> list[str]:
+def front_of(task: str, method: str | None) -> str | None:
+    """A task's ``[filter] method``: ``method`` if given, else the paper's for
+    the paper's three tasks (issue 3's reference), else the session's own."""
+    if method is not None:
+        return method
+    return "paper" if task in PLANAR_TASKS else None
+
+
+def goals(avg: dict[str, dict[str, Any]], method: str | None = None) -> list[str]:
     """The issues' 'done when' (issue 3; issue 18 for walking), checked; the
-    failures as text."""
+    failures as text. Issue 3's ratios (kf_calibrated's second half at most half
+    kf_adaptive's, kf_adaptive below kf_fixed) are the paper's method's goals:
+    with ``method = "vqf"`` only the absolute ones are checked."""
     fails = []
     for task, joints in avg.items():
         for joint, m in joints.items():
@@ -228,6 +246,8 @@ def goals(avg: dict[str, dict[str, Any]]) -> list[str]:
                 fails.append(
                     f"{task}/{joint}: kf_calibrated 2nd half {c['second_half_deg']:.2f} > 2.5"
                 )
+            if front_of(task, method) == "vqf":
+                continue
             if not c["second_half_deg"] <= 0.5 * a["second_half_deg"]:
                 fails.append(
                     f"{task}/{joint}: kf_calibrated 2nd half {c['second_half_deg']:.2f} > "
@@ -244,7 +264,7 @@ def goals(avg: dict[str, dict[str, Any]]) -> list[str]:
 def main(args: argparse.Namespace) -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     tasks = list(dict.fromkeys(args.task or PLANAR_TASKS))
-    jobs = [(t, s, float(args.duration), args.method) for t in tasks for s in seeds]
+    jobs = [(t, s, float(args.duration), front_of(t, args.method)) for t in tasks for s in seeds]
     t0 = time.perf_counter()
     per: dict[str, dict[int, dict[str, Any]]] = {str(t): {} for t in tasks}
     if args.jobs > 1:
@@ -259,10 +279,13 @@ def main(args: argparse.Namespace) -> int:
         for s in seeds:
             print(table({str(t): per[t][s] for t in tasks}, f"seed {s}"))
             print()
-    front = f", [filter] method = {args.method}" if args.method else ""
-    title = f"mean over seeds {seeds[0]}..{seeds[-1]} ({args.duration:g} s sessions{front})"
+    fronts = ", ".join(f"{t} {front_of(t, args.method) or 'session'}" for t in tasks)
+    title = (
+        f"mean over seeds {seeds[0]}..{seeds[-1]} ({args.duration:g} s sessions, "
+        f"[filter] method: {fronts})"
+    )
     print(table(avg, title))
-    fails = goals(avg)
+    fails = goals(avg, args.method)
     print()
     which = (
         "issue 18, walking"
@@ -277,6 +300,7 @@ def main(args: argparse.Namespace) -> int:
             "seeds": {t: {str(s): per[t][s] for s in seeds} for t in tasks},
             "duration_s": args.duration,
             "method": args.method or "session",
+            "methods": {t: front_of(t, args.method) or "session" for t in tasks},
             "goals_met": not fails,
         }
         with open(args.json, "w", encoding="utf-8") as fh:

@@ -53,7 +53,7 @@ import msgspec
 from apps.bench import peers
 from pipeline import keys
 from pipeline import session as session_mod
-from pipeline.session import Joint, Session, Unit
+from pipeline.session import Filter, Joint, Session, Unit
 
 SITE, SUBJECT = "bench", "p01"
 UNITS3 = ("thigh_right", "shank_right", "foot_right")
@@ -127,12 +127,19 @@ class Sizes:
 # -- sessions ------------------------------------------------------------------------
 
 
+#: the sessions' front end, pinned: the paper's (the reference mode, docs/contract.md
+#: §1.7), the one issue 9's goals and docs/performance.md's figures are of, whatever
+#: the default is
+PAPER = Filter(method="paper")
+
+
 def session3() -> Session:
     """The subject's knee + ankle: 3 units (the simulator's squat session)."""
     return Session(
         site=SITE,
         subject=SUBJECT,
         task="squat",
+        filter=PAPER,
         units={u: Unit(segment=u) for u in UNITS3},  # type: ignore[arg-type]
         joints={
             "knee_right": Joint(kind="knee", proximal="thigh_right", distal="shank_right"),
@@ -157,7 +164,9 @@ def session16() -> Session:
     joints["shoulder_abduction_0"] = Joint(
         kind="shoulder_abduction", proximal="trunk", distal="upper_arm_0"
     )
-    return Session(site=SITE, subject=SUBJECT, task="bench", units=units, joints=joints)
+    return Session(
+        site=SITE, subject=SUBJECT, task="bench", units=units, joints=joints, filter=PAPER
+    )
 
 
 def fused_per_tick(s: Session) -> int:
@@ -1114,7 +1123,7 @@ def bench_memory(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str, 
 
 
 def run(sz: Sizes, log: Callable[[str], None], only: Sequence[str] = ()) -> dict[str, Any]:
-    # the sessions take the default [filter] method: the one measured
+    # the sessions' [filter] method (PAPER): the one measured
     method = session3().filter.method
     report: dict[str, Any] = {
         "filter_method": method,
@@ -1122,7 +1131,7 @@ def run(sz: Sizes, log: Callable[[str], None], only: Sequence[str] = ()) -> dict
         "cpus": os.cpu_count(),
         "loadavg_before": os.getloadavg(),
     }
-    log(f"[filter] method = {method!r} (the default), load average {os.getloadavg()[0]:.1f}")
+    log(f"[filter] method = {method!r} (the sessions'), load average {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory(prefix="jointflow-bench-") as d:
         tmp = Path(d)
         steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [

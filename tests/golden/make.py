@@ -82,7 +82,10 @@ def main() -> None:
         site="golden",
         subject="g01",
     )
-    s = sim.session
+    # the paper's method, the reference mode (docs/contract.md §1.7): its figures pinned
+    s = msgspec.structs.replace(
+        sim.session, filter=msgspec.structs.replace(sim.session.filter, method="paper")
+    )
     (HERE / "session.toml").write_text(session_mod.dumps(s))
     events: list[tuple[int, int, str, bytes]] = []
     for unit, raw in sim.imu.items():
