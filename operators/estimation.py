@@ -478,6 +478,10 @@ class EstimationCore(Core):
         for jn, w in self.sup.watch.items():
             if w.recal:
                 out[f"recal/{jn}"] = w.reason
+        for j in self.joints.values():
+            learning = None if j.hinge is None else j.hinge.learning()
+            if learning is not None:
+                out[f"hinge/{j.name}"] = learning
         return out
 
     # --- modes --------------------------------------------------------------
@@ -713,6 +717,8 @@ class EstimationCore(Core):
                 continue
             if j.hinge is not None:
                 settled = False
+                # calibrated by a camera that is gone: its hinge held as calibrated
+                j.hinge.hold = j.calibrated and j.mode != CALIBRATING
                 rows = j.hinge.distal(ts, acc, gyr, bank.inp[j.unit_ix, :n])
                 if rows is None:
                     self.rejected["hinge_not_found_yet"] += n
@@ -884,8 +890,13 @@ class EstimationCore(Core):
                 late = self.now_ns - t > self._timeout_ns
                 self.rejected["camera_too_old" if late else "camera_absent"] += 1
                 continue
-            if j.hinge is not None and not j.hinge.ready:  # nothing to calibrate yet
+            if j.hinge is not None and not j.hinge.ready:
+                # nothing to calibrate yet, nor an angle of its own: the joint's
+                # fused angle is the camera's (Eq. 1, its variance) until the hinge
+                # is found, and the first trusted frame after initialises the filter
                 self.rejected["hinge_not_found_yet"] += 1
+                if self._p_fused:
+                    out.append((j.keys["fused"], JointAngle(t, j.name, "fused", v.theta, v.r)))
                 continue
             f = j.filt
             w = self.sup.watch[j.name]

@@ -96,6 +96,8 @@ MAX_FIT_SAMPLES = 3000
 COST_RTOL = 1e-10
 #: samples a first fit's search over its starts uses (evenly among those)
 SEARCH_SAMPLES = 500
+#: s of samples before a first fit that found nothing (the joint kept still) is tried again
+FIRST_RETRY_S = 1.0
 G_STANDARD = 9.80665
 
 
@@ -829,6 +831,10 @@ class HingeJoint:
         self._rows = np.zeros((1, 3))  # the distal samples' θ_a, variance, rate
         self.next_fit_ns = -1  # the distal time at which the next fit is due (-1: not started)
         self.fits = 0
+        self.tries = 0  # fits tried (a first one finds nothing while the joint is still)
+        #: no refit while set (the estimation's: the camera calibrated e_θ against
+        #: this fit and is gone, so a refit's new zero could not be learned again)
+        self.hold = False
         _warm_up()
         #: the camera's trusted angles of the joint (t, θ_k) in the latest window
         self.seen: collections.deque[tuple[int, float]] = collections.deque()
@@ -853,6 +859,27 @@ class HingeJoint:
     def ready(self) -> bool:
         return self.fit is not None and self.frames is not None and bool(self.si[I_HELD])
 
+    def learning(self) -> str | None:
+        """Why the joint has no angle of its own yet (None: it has one): its
+        hinge, not in SESSION.toml, is being found from the motion."""
+        if self.ready:
+            return None
+        if self.given:
+            return "its hinge waits for a sample of both units"
+        why = "its hinge (not in SESSION.toml) is being found from the session's motion"
+        if self.up_d is None or not self.si[I_HELD]:
+            return f"{why}: no sample of both units yet"
+        left = (self.next_fit_ns - int(self.si[I_T + 1])) * 1e-9
+        when = (
+            f"too little motion so far (tried {self.tries}×, again every {FIRST_RETRY_S:g} s)"
+            if self.tries
+            else f"{max(left, 0.0):.1f} s of samples to go"
+        )
+        return (
+            f"{why}: {when} (jointflow axes writes it into SESSION.toml); the camera's "
+            "angle meanwhile where it sees the joint, none without it"
+        )
+
     def _arrays(self, acc: Any, gyr: Any) -> tuple[F64, F64]:
         if type(acc) is tuple and len(acc) == 1:  # a message's one sample: no arrays built
             one, a, g = self._one
@@ -871,6 +898,7 @@ class HingeJoint:
             w.grow(len(ts))
 
     def _refit(self, t_ns: int) -> None:
+        self.tries += 1
         p, d = self._win_p, self._win_d
         inside = (d.t >= p.t[0]) & (d.t <= p.t[-1]) if len(p.t) else d.t < 0
         t = d.t[inside]
@@ -1035,9 +1063,12 @@ class HingeJoint:
             and self.si[I_HELD]
             and t0 >= self.next_fit_ns >= 0
             and (self.link is None or self.link.fit is not None)
+            and not (self.hold and self.fit is not None)
         ):
             self._refit(t0)
-            self.next_fit_ns = t0 + int(self.params.refit_s * 1e9)
+            # a first fit that found nothing (too little motion) is tried again soon
+            wait = self.params.refit_s if self.fit is not None else FIRST_RETRY_S
+            self.next_fit_ns = t0 + int(wait * 1e9)
         n = len(ts)
         if out is None and len(self._rows) < n:
             self._rows = np.zeros((max(n, 2 * len(self._rows)), 3))
@@ -1078,6 +1109,7 @@ class HingeJoint:
             ],
             "next_fit_ns": self.next_fit_ns,
             "fits": self.fits,
+            "tries": self.tries,
             "seen": [list(c) for c in self.seen],
             "last": None if self.last is None else list(self.last),
         }
@@ -1103,6 +1135,7 @@ class HingeJoint:
         for win, (t, acc, gyr) in zip((self._win_p, self._win_d), d["windows"], strict=True):
             win.load(t, acc, gyr)
         self.next_fit_ns, self.fits = int(d["next_fit_ns"]), int(d["fits"])
+        self.tries = int(d.get("tries", self.fits))
         self.seen = collections.deque((int(tc), float(th)) for tc, th in d["seen"])
         si[I_LAST] = d["last"] is not None
         if d["last"] is not None:

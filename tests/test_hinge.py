@@ -209,3 +209,68 @@ def test_resume_with_a_hinge_equals_uninterrupted() -> None:
         tt, tv = tail[joint]
         assert ht + tt == t
         assert np.array_equal(np.array(hv + tv), np.array(v)), joint
+
+
+@functools.cache
+def short_squat(seed: int) -> Simulation:
+    return simulate("squat", seed, 14.0)
+
+
+def test_while_a_hinge_is_learned_the_joint_follows_the_camera() -> None:
+    """A knee whose hinge is not in SESSION.toml: while it is being learned,
+    its fused angle is the camera's at each trusted frame (Eq. 1, its variance),
+    and the notes say why it has none of its own; once found, the filter's."""
+    sim = short_squat(1)
+    s = sim.session
+    s = msgspec.structs.replace(
+        s,
+        filter=msgspec.structs.replace(s.filter, method="vqf"),
+        supervisor=msgspec.structs.replace(s.supervisor, init="camera", camera_operator=""),
+    )
+    core = EstimationCore("estimation", s, publish=("fused", "camera"), persist=False)
+    got: dict[str, list[JointAngle]] = {"fused": [], "camera": []}
+    learning = []
+    for arrival, _, msg in sim.events():
+        if isinstance(msg, ImuSample):
+            key = keys.imu(s.site, s.subject, msg.unit)
+        else:
+            key = keys.skeleton(s.site, s.subject, "kinect0")
+        for _, m in core.step(key, msg, arrival):
+            if type(m) is JointAngle and m.joint == "knee_right":
+                got[m.source].append(m)
+        learning.append((arrival, "hinge/knee_right" in core.notes()))
+    fused = got["fused"]
+    camera = {m.t_ns: m for m in got["camera"] if isinstance(m.var_rad2, float) and m.var_rad2 > 0}
+    found = next(a for a, busy in learning if not busy) - sim.start_ns
+    assert 9e9 < found < 11e9  # hinge_learn_s of samples, then found
+    first = [m for m in fused if m.t_ns - sim.start_ns < 9e9]
+    assert first and first[0].t_ns - sim.start_ns < 2e9  # an angle from the start
+    for m in first:  # the camera's own angle and variance
+        assert (m.angle_rad, m.var_rad2) == (camera[m.t_ns].angle_rad, camera[m.t_ns].var_rad2)
+    after = [m for m in fused if m.t_ns - sim.start_ns > 11e9]
+    assert len(after) > 200 and not any(m.t_ns in camera for m in after)
+    t = np.array([m.t_ns for m in after])
+    err = np.degrees(np.array([m.angle_rad for m in after]) - sim.truth_at("knee_right", t))
+    assert float(np.sqrt(np.mean(err**2))) < 2.0
+
+
+def test_without_a_camera_a_hinge_being_learned_says_so() -> None:
+    """No camera: no angle until the hinge is found, the samples counted and
+    the notes saying why."""
+    sim = short_squat(1)
+    core = EstimationCore("estimation", vqf_session(sim), publish=("fused",), persist=False)
+    s = core.session
+    early = ""
+    first_fused = None
+    for arrival, _, msg in sim.events():
+        if not isinstance(msg, ImuSample):
+            continue
+        for _, m in core.step(keys.imu(s.site, s.subject, msg.unit), msg, arrival):
+            if type(m) is JointAngle and m.joint == "knee_right" and first_fused is None:
+                first_fused = m.t_ns - sim.start_ns
+        if not early and arrival - sim.start_ns > 5e9:
+            early = core.notes().get("hinge/knee_right", "")
+    assert "being found from the session's motion" in early and "s of samples to go" in early
+    assert first_fused is not None and first_fused > 9e9
+    assert core.rejected["hinge_not_found_yet"] > 0
+    assert "hinge/knee_right" not in core.notes()
