@@ -65,10 +65,12 @@ I64 = npt.NDArray[np.int64]
 #: a joint's angle stays within this (deg): a knee bends one way only
 RANGE_DEG = {"knee": (-15.0, 150.0), "ankle": (-50.0, 40.0)}
 #: with less acceleration along the axis than this (m/s² RMS) the data does not
-#: tell j_d's sign from j_p's (the simulator's planar tasks: 0.02-0.66 m/s²,
-#: relative cost margins 0.002-1.4, some of them for the wrong sign; walking
-#: 1.15-2.9 m/s², margins 1.46-415; the first 12 s of seeds 1-4)
-ALONG_AXIS_MIN = 0.8
+#: tell j_d's sign from j_p's: a fitted axis tilted toward gravity by up to 6°
+#: finds that much in a planar motion. Chosen on the first fits (10 s) of the
+#: 120 s sessions of bench accuracy: squat seeds 1-10 0.02-0.50 m/s² but seed 7's
+#: knee, 0.90 and the wrong sign (34° RMSE without a camera, 0.8 before);
+#: sit-to-stand 1-5 0.03-0.99; walking 1-5 1.20-1.75 (knees), 2.82-4.48 (ankles)
+ALONG_AXIS_MIN = 1.0
 #: a refit changes the relative sign only where the fit with j_d flipped costs
 #: this much more (relative), else it keeps the previous fit's: sit-to-stand
 #: seed 4's ankle (0.84 m/s² along the axis, margin 0.007) flipped it at 40 s
