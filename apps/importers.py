@@ -234,6 +234,7 @@ def estimate_alignment(
     scales: FloatArray | None = None,
     offsets_s: FloatArray | None = None,
     min_coverage: float = 0.9,
+    until_s: float | None = None,
 ) -> Alignment:
     """The skeleton's offset and rate against the inertial stream (files without
     timestamps). For each candidate map (scale 0.85–1.15 of the span, offset
@@ -241,7 +242,9 @@ def estimate_alignment(
     the camera's segment angle φ is regressed on the integrated rate about the
     gyro's principal axis (Eq. 2) plus an offset and a drift; the map with the
     smallest residual wins. The slope is left free: the Kinect's thigh angle
-    moves 0.65–1.05× the unit's on these trials, which no time map explains."""
+    moves 0.65–1.05× the unit's on these trials, which no time map explains.
+    ``until_s``: only the frames a map places at most that long after the
+    first sample count (a later camera that must stay unseen)."""
     from operators.axes import dominant_axis
 
     t = (np.asarray(imu_t_ns) - imu_t_ns[0]).astype(float) * 1e-9
@@ -259,6 +262,8 @@ def estimate_alignment(
             inside = (tc >= 0.0) & (tc <= t[-1])
             if inside.sum() < max(3, min_coverage * frames):
                 continue
+            if until_s is not None:
+                inside &= tc <= until_s
             g = np.interp(tc[inside], t, angle)
             design = np.column_stack([g, np.ones_like(g), tc[inside]])
             sol, *_ = np.linalg.lstsq(design, frame_phi[inside], rcond=None)
@@ -277,6 +282,7 @@ def read_utd(
     t0_ns: int = DEFAULT_T0_NS,
     skeleton_offset_ns: int = 0,
     align: str = "span",
+    align_until_s: float | None = None,
 ) -> UtdTrial:
     """Read a UTD-MHAD pair: convert units, assign times (``align``: ``span``,
     or ``estimate`` with ``estimate_alignment``)."""
@@ -319,7 +325,7 @@ def read_utd(
 
         _, prox, dist = axes.PLACEMENT_SEGMENTS[utd_placement(action)]
         phi = axes.segment_inclination(joints, prox, dist)
-        a = estimate_alignment(np.asarray(imu_t, dtype=np.int64), gyr, phi)
+        a = estimate_alignment(np.asarray(imu_t, dtype=np.int64), gyr, phi, until_s=align_until_s)
         skel_t = [
             t0_ns + skeleton_offset_ns + round(a.offset_s * 1e9 + a.scale * (t - t0_ns))
             for t in span_times(frames, t0_ns=t0_ns, span_ns=span_ns)
@@ -366,14 +372,17 @@ def import_utd(
     t0_ns: int = DEFAULT_T0_NS,
     skeleton_offset_ms: float = 0.0,
     align: str = "span",
+    align_until_s: float | None = None,
 ) -> dict[str, Any]:
-    """Write one UTD-MHAD trial as a recording; returns the import metadata."""
+    """Write one UTD-MHAD trial as a recording; returns the import metadata
+    (``align_until_s``: ``estimate_alignment``'s ``until_s``)."""
     trial = read_utd(
         inertial,
         skeleton,
         t0_ns=t0_ns,
         skeleton_offset_ns=round(skeleton_offset_ms * 1e6),
         align=align,
+        align_until_s=align_until_s,
     )
     n, frames = len(trial.imu_t_ns), len(trial.skel_t_ns)
     span_s = (trial.imu_t_ns[-1] - trial.imu_t_ns[0]) * 1e-9
@@ -392,6 +401,7 @@ def import_utd(
             f"segment angle); first frame at {(trial.skel_t_ns[0] - t0_ns) * 1e-9:+.3f} s, "
             f"camera span {cam_s:.3f} s against the inertial {span_s:.3f} s, "
             f"{(frames - 1) / cam_s:.2f} fps; extra offset {skeleton_offset_ms:g} ms"
+            + ("" if align_until_s is None else f"; from the frames up to {align_until_s:.3f} s")
         )
     meta = {
         "dataset": "UTD-MHAD (C. Chen, R. Jafari, N. Kehtarnavaz, ICIP 2015)",

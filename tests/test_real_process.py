@@ -22,11 +22,8 @@ from pipeline.messages import CalibState, decoder
 def _utd(shared_data: Path, stem: str, tmp_path: Path) -> Path:
     root = shared_data / "utd-mhad"
     out = tmp_path / f"{stem}.mcap"
-    importers.import_utd(
-        root / "Inertial" / f"{stem}_inertial.mat",
-        root / "Skeleton" / f"{stem}_skeleton.mat",
-        out,
-        align="estimate",
+    real.utd_import(
+        root / "Inertial" / f"{stem}_inertial.mat", root / "Skeleton" / f"{stem}_skeleton.mat", out
     )
     return out
 
@@ -64,7 +61,7 @@ def test_fitted_along_reads_gravity_at_zero_on_a27_s2(shared_data: Path, tmp_pat
 
 
 def test_utd_trial_goes_through_process(shared_data: Path, tmp_path: Path) -> None:
-    rec_path = _utd(shared_data, "a25_s2_t1", tmp_path)
+    rec_path = _utd(shared_data, "a25_s1_t1", tmp_path)
     r = real.utd_trial(rec_path, tmp_path)
     assert r.calibrated_second < r.uncalibrated_second
     assert all(
@@ -74,18 +71,18 @@ def test_utd_trial_goes_through_process(shared_data: Path, tmp_path: Path) -> No
     imu = rec.imu["thigh_right"]
     half = int(imu.t_ns[0] + (imu.t_ns[-1] - imu.t_ns[0]) // 2)
     # the sessions the bench wrote: vector axes, the thigh's inclination, the two methods
-    on = session_mod.load(tmp_path / "a25_s2_t1.online.toml")
-    off = session_mod.load(tmp_path / "a25_s2_t1.none.toml")
+    on = session_mod.load(tmp_path / "a25_s1_t1.online.toml")
+    off = session_mod.load(tmp_path / "a25_s1_t1.none.toml")
     assert isinstance(on.units["thigh_right"].rotation, tuple)
     assert on.joints["thigh_right_incl"].kind == "inclination"
     assert (on.supervisor.calibration, off.supervisor.calibration) == ("online", "none")
     assert on.supervisor.init == off.supervisor.init == "camera"
     assert on.supervisor.init_offset == "camera" and on.filter == off.filter
     # the camera leaves at the half
-    cut = importers.load_recording(tmp_path / "a25_s2_t1.camera-first-half.mcap")
+    cut = importers.load_recording(tmp_path / "a25_s1_t1.camera-first-half.mcap")
     assert cut.frame_t_ns.max() <= half < rec.frame_t_ns.max()
     # the reference is the product's camera angle: what process published, frame for frame
-    out = tmp_path / "a25_s2_t1.online.out.mcap"
+    out = tmp_path / "a25_s1_t1.online.out.mcap"
     cam_t, cam = real.read_angles(out, "thigh_right_incl")["camera"]
     ref = real.camera_reference(rec.frames, on)
     idx = np.searchsorted(rec.frame_t_ns, cam_t)
@@ -162,3 +159,22 @@ def test_camera_turn_upright_leaves_out_the_shortened_depth() -> None:
     assert shortened == pytest.approx(seen / top, abs=0.02)
     assert shortened < 0.9
     assert upright == pytest.approx(1.0, abs=0.02)
+
+
+def test_the_time_map_is_found_without_the_second_half() -> None:
+    """The bench's alignment (``utd_import``: ``until_s`` at the half): the
+    camera's frames after the half, the score's reference, change nothing."""
+    t = np.arange(0.0, 4.0, 0.02)
+    angle = 0.8 * np.sin(2 * math.pi * 0.7 * t) + 0.3 * np.sin(2 * math.pi * 1.9 * t)
+    gyr = np.column_stack([np.gradient(angle, t), np.zeros_like(t), np.zeros_like(t)])
+    t_ns = (t * 1e9).astype(np.int64)
+    scale, offset = 1.05, -0.1  # the skeleton's true map
+    tc = offset + scale * np.linspace(0.0, t[-1], 60)
+    phi = np.interp(tc, t, angle)
+    later = tc > t[-1] / 2
+    other = phi.copy()
+    other[later] = np.random.default_rng(5).uniform(-1.0, 1.0, int(later.sum()))
+    seen = importers.estimate_alignment(t_ns, gyr, phi, until_s=t[-1] / 2)
+    assert (seen.scale, seen.offset_s) == pytest.approx((scale, offset), abs=0.011)
+    assert importers.estimate_alignment(t_ns, gyr, other, until_s=t[-1] / 2) == seen
+    assert importers.estimate_alignment(t_ns, gyr, other) != seen

@@ -6,7 +6,8 @@ read back from it, so the benchmark sees what ``jointflow process`` sees.
 UTD-MHAD (Kinect v1 + one unit; docs/datasets.md). The files have no
 timestamps: the skeleton's offset and rate are estimated from the data at
 import (``jointflow import utd-mhad --align estimate``,
-importers.estimate_alignment, over the whole trial). Per trial, the
+importers.estimate_alignment) on the first half's frames only (``utd_import``:
+the second half's camera is the score's reference). Per trial, the
 inclination φ of the segment carrying the unit (thigh for a24–a27, forearm
 for a16) against the camera's, through the product (``jointflow process``,
 apps/process.py ``process_file``, the estimation core in log-time order):
@@ -335,6 +336,15 @@ class UtdResult:
     #: constant e_θ for that half (chosen with its own reference, an oracle)
     #: would leave of this run (printed only)
     calibrated_second_floor: float
+
+
+def utd_import(inertial: Path, skeleton: Path, out: Path) -> None:
+    """``jointflow import utd-mhad --align estimate`` with the time map found on
+    the frames of the first half of the inertial span only: the second half's
+    camera is what the product is scored against, so it must not have seen it."""
+    imu_t = importers.read_utd(inertial, skeleton).imu_t_ns
+    half_s = (imu_t[-1] - imu_t[0]) * 1e-9 / 2
+    importers.import_utd(inertial, skeleton, out, align="estimate", align_until_s=half_s)
 
 
 def utd_axes(
@@ -753,7 +763,7 @@ def run(
             if only not in stem:
                 continue
             out = work / f"{stem}.mcap"
-            importers.import_utd(inertial, skel, out, align="estimate")
+            utd_import(inertial, skel, out)
             r = utd_trial(out, work)
             result["utd_mhad"][stem] = {
                 "calibrated_second_half_deg": round(r.calibrated_second, 3),
