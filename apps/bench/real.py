@@ -42,7 +42,7 @@ apps/process.py ``process_file``, the estimation core in log-time order):
   what calibrating against this camera can give in the second half.
   ``upright``: the same turn rebuilt from the segment's vertical component
   over its longest length (the depth, which the Kinect shortens, left out):
-  0.97-1.16 on a24/a25 of subjects 1-5, so the shortfall is the camera's
+  0.97-1.17 on a24/a25 of subjects 1-5, so the shortfall is the camera's
   depth, not the unit. ``floor``: the calibrated second half less its own
   mean error, what the best constant e_θ for that half would leave.
 
@@ -196,13 +196,16 @@ UTD_PAPER_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_le
 #:    medians within 0.5° of the constant r_k's) or with its length off the
 #:    learned one (5 of 6, 0.8° worse); a tighter length gate (5 % to 20 %
 #:    of the length: 5-6 of 6, no better).
-#: 3. Tried later on subjects 1-2 and not taken (docs/datasets.md, "Where the
-#:    second-half error comes from"): the camera's variance + (σ_t·ω)², motion
+#: 3. Tried later on subjects 1-2 and not taken (docs/datasets.md; with the
+#:    whole-trial time map): the camera's variance + (σ_t·ω)², motion
 #:    trusted less than rest (σ_t 0.02-0.2 s: 6 of 6, 5.29-6.51°); e_θ against
 #:    the camera rebuilt from its vertical component (6.73°); a gain fitted on
 #:    the first half (5.05-6.78°: not identifiable from 1.3 s); a fixed
 #:    camera gain (2.66°, but it copies the Kinect's foreshortening into the
 #:    product's angle).
+#: 4. The time map then moved to the first half's frames (``utd_import``), the
+#:    parameters held, not chosen again: 5 of 6, 5.41° on subjects 1-2; scored
+#:    once on 3-6: 10 of 12, 8.73°.
 #:
 #: Held for subjects 3-6, which score it (``format_tables``), and for every
 #: other trial.
