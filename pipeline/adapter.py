@@ -51,6 +51,7 @@ import types
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from operator import itemgetter
 from typing import Any
 
 import msgspec
@@ -107,6 +108,7 @@ _REPLIES = Input("(replies)")
 #: a fifo's entry: (input index, sample / query / reply, receive ns, key): the
 #: key's string built once per message, where it comes in
 _Entry = tuple[int, Any, int, str]
+_key_of = itemgetter(3)
 
 
 @dataclass(frozen=True)
@@ -282,16 +284,20 @@ class Host:
             try:
                 while True:
                     first = recv()  # blocks without the GIL
-                    batch = [(index, first, tns(), str(first.key_expr))]
-                    append = batch.append
+                    items = [first]
+                    append = items.append
                     for _ in range(PUMP_BATCH - 1):
                         more = try_recv()
                         if more is None:
                             break
-                        append((index, more, tns(), str(more.key_expr)))
+                        append(more)
+                    # one receive time for the batch: every item of it was in
+                    # by then (a clock read per message cost more than its use)
+                    now = tns()
+                    batch = [(index, x, now, str(x.key_expr)) for x in items]
                     busy = len(batch) >= PUMP_NAP_AT
                     if admit is not None:
-                        batch, since = admit(batch, since), batch[-1][2]
+                        batch, since = admit(batch, since, now), now
                     if busy:  # a flood: let it gather, a wake-up costs more than a message
                         time.sleep(PUMP_NAP_S)
                     if not enqueue(batch):
@@ -350,9 +356,10 @@ class Host:
 
         return enqueue
 
-    def _rate_gate(self, inp: Input) -> Callable[[list[_Entry], int], list[_Entry]]:
+    def _rate_gate(self, inp: Input) -> Callable[[list[_Entry], int, int], list[_Entry]]:
         """The pump's rate check of one input: per key a token bucket (see
-        ``_KeyRate``); what it sheds is counted by key and publisher."""
+        ``_KeyRate``), taken once per key and batch; what it sheds is counted
+        by key and publisher."""
         rates: dict[str, _KeyRate] = {}
         self._rates.append(rates)
         shed_by = self._shed_by
@@ -365,22 +372,34 @@ class Host:
             who = publisher_of(item) or "unidentified"
             by[who if who in by or len(by) < MAX_PUBLISHERS else "other publishers"] += 1
 
-        def admit(batch: list[_Entry], since: int) -> list[_Entry]:
-            """What of ``batch`` passes; ``since``: its messages reached zenoh
-            after this (the pump may have been held up, and they with it)."""
-            kept = []
-            for entry in batch:
-                _, item, recv_ns, key = entry
+        def admit(batch: list[_Entry], since: int, now: int) -> list[_Entry]:
+            """What of ``batch`` (received by ``now``) passes: of each key, its
+            first messages up to what its bucket holds. ``since``: they reached
+            zenoh after this (the pump may have been held up, and they with it)."""
+            left: dict[str, int] = {}  # of a key that sheds: how many more pass
+            for key, n in Counter(map(_key_of, batch)).items():
                 rate = rates.get(key)
                 if rate is None:
                     if len(rates) >= MAX_KEYS:
-                        shed(item, key, "too many keys")
+                        left[key] = -1
                         continue
-                    rate = rates[key] = _KeyRate(recv_ns, inp.rate_hz, since_ns=since)
-                if rate.take(recv_ns):
+                    rate = rates[key] = _KeyRate(now, inp.rate_hz, since_ns=since)
+                passed = rate.take(now, n)
+                if passed < n:
+                    left[key] = passed
+            if not left:
+                return batch
+            kept = []
+            for entry in batch:
+                key = entry[3]
+                k = left.get(key)
+                if k is None:
+                    kept.append(entry)
+                elif k > 0:
+                    left[key] = k - 1
                     kept.append(entry)
                 else:
-                    shed(item, key, "over rate")
+                    shed(entry[1], key, "too many keys" if k < 0 else "over rate")
             return kept
 
         return admit
@@ -531,18 +550,27 @@ class Host:
             with self._latest_lock:
                 pending = dict(self._latest)
                 self._latest.clear()
-            for (index, key), (item, recv_ns) in pending.items():
-                self._handle(self._inputs[index], item, recv_ns, key)
+            try:
+                for (index, key), (item, recv_ns) in pending.items():
+                    handle = fast[index]
+                    if handle is not None:
+                        handle(item, recv_ns, key)
+                    else:  # a latest liveliness input
+                        flush()
+                        self._handle(inputs[index], item, recv_ns, key)
+            finally:
+                flush()
 
     def _fast_handler(self, inp: Input) -> Callable[[Any, int, str], None] | None:
-        """The per-sample path of a decoded sample input, with everything
-        constant bound once (the decoder, the limits, the publishers' ``put``):
-        what ``_handle`` and ``publish`` do, in the same order, without their
-        per-sample lookups. None for inputs ``_handle`` keeps (raw bytes,
-        liveliness, queries)."""
-        if inp.kind != "sample" or inp.msg_type is None:
+        """The path of a sample input's messages, with everything constant bound
+        once (the decoder, the limits, the publishers' ``put``): the size
+        check, then the payload decoded (or as bytes, with its publisher where
+        the input asks), the time check, the step, its outputs into the outbox.
+        None for the inputs ``_handle`` keeps (liveliness, queries, replies)."""
+        if inp.kind != "sample":
             return None
-        decode = decoder(inp.msg_type).decode
+        decode = None if inp.msg_type is None else decoder(inp.msg_type).decode
+        with_publisher = inp.publisher
         max_bytes = inp.max_bytes
         monotonic = inp.monotonic
         time_refused = self._time_refused
@@ -553,20 +581,25 @@ class Host:
 
         def handle(item: Any, recv_ns: int, key: str) -> None:
             self.received += 1
-            payload = item.payload
-            if len(payload) > max_bytes:
-                count_bad("too large", key, f"{len(payload)} bytes > {max_bytes}")
+            data = item.payload.to_bytes()
+            if len(data) > max_bytes:
+                count_bad("too large", key, f"{len(data)} bytes > {max_bytes}")
                 return
-            try:
-                msg = decode(payload.to_bytes())
-            except msgspec.DecodeError as e:
-                count_bad(classify(e), key, str(e))
-                return
-            if monotonic:
-                refused = time_refused(key, msg.t_ns, recv_ns)
-                if refused:
-                    count_bad(refused, key, f"t_ns {msg.t_ns} (received at {recv_ns})")
+            msg: Any = data
+            if decode is None:
+                if with_publisher:
+                    msg = (data, publisher_of(item))
+            else:
+                try:
+                    msg = decode(data)
+                except msgspec.DecodeError as e:
+                    count_bad(classify(e), key, str(e))
                     return
+                if monotonic:
+                    refused = time_refused(key, msg.t_ns, recv_ns)
+                    if refused:
+                        count_bad(refused, key, f"t_ns {msg.t_ns} (received at {recv_ns})")
+                        return
             try:
                 for out_key, out_msg in self.core.step(key, msg, recv_ns):
                     put = puts.get(out_key)
@@ -598,35 +631,17 @@ class Host:
                 outbox.clear()
 
     def _handle(self, inp: Input, item: Any, recv_ns: int, key: str) -> None:
+        """What is not a sample input's message (``_fast_handler``): a reply,
+        a query, a liveliness token."""
         self.received += 1
         if inp is _REPLIES:
             selector, reply, error = item
             self._reply(selector, reply, error, recv_ns)
-            return
-        if inp.kind == "query":
+        elif inp.kind == "query":
             self._answer(item)
-            return
-        if inp.kind == "liveliness":
-            msg: Any = Presence(t_ns=recv_ns, alive=item.kind == zenoh.SampleKind.PUT)
-        elif len(item.payload) > inp.max_bytes:
-            self._count_bad("too large", key, f"{len(item.payload)} bytes > {inp.max_bytes}")
-            return
-        elif inp.msg_type is None:
-            msg = item.payload.to_bytes()
-            if inp.publisher:
-                msg = (msg, publisher_of(item))
         else:
-            try:
-                msg = decoder(inp.msg_type).decode(item.payload.to_bytes())
-            except msgspec.DecodeError as e:
-                self._count_bad(classify(e), key, str(e))
-                return
-            if inp.monotonic:
-                refused = self._time_refused(key, msg.t_ns, recv_ns)
-                if refused:
-                    self._count_bad(refused, key, f"t_ns {msg.t_ns} (received at {recv_ns})")
-                    return
-        self._guarded(key, self.core.step, key, msg, recv_ns)
+            msg = Presence(t_ns=recv_ns, alive=item.kind == zenoh.SampleKind.PUT)
+            self._guarded(key, self.core.step, key, msg, recv_ns)
 
     def _time_refused(self, key: str, t_ns: int, recv_ns: int) -> str:
         """Why a ``monotonic`` input's message is refused ("": accepted, and it
@@ -874,7 +889,8 @@ class _KeyRate:
         self.counts: list[int] = []  # messages per half second while learning
         self.adapts = rate_hz is None  # a learned limit may rise (``take``)
 
-    def take(self, now_ns: int) -> bool:
+    def take(self, now_ns: int, n: int = 1) -> int:
+        """How many of ``n`` messages that came by ``now_ns`` pass."""
         if now_ns > self.last_ns:
             # after a silence of T (the process or the network held the key
             # up), what was held may come at once: up to T at the limit
@@ -904,20 +920,19 @@ class _KeyRate:
             # a key that came slowly at first (an output once its filter is
             # ready) and now offers more than 3/4 of its limit, but less than
             # ADAPT_MAX times it (a flood is far more), has a new rate
-            self.offered += 1
+            self.offered += n
             if now_ns - self.window_ns >= ADAPT_NS:
                 offered_hz = self.offered * 1e9 / (now_ns - self.window_ns)
                 if 0.75 * self.limit_hz < offered_hz <= ADAPT_MAX * self.limit_hz:
                     self.limit_hz = min(MAX_RATE_HZ, RATE_FACTOR * offered_hz)
                 self.offered, self.window_ns = 0, now_ns
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
-            self.passed += 1
-            if self.learning:
-                self.window += 1
-            return True
-        self.shed += 1
-        return False
+        passed = n if self.tokens >= n else int(self.tokens)
+        self.tokens -= passed
+        self.passed += passed
+        self.shed += n - passed
+        if self.learning:
+            self.window += passed
+        return passed
 
 
 class _Pumped:
