@@ -63,7 +63,6 @@ import bisect
 import math
 import os
 from collections.abc import Sequence
-from itertools import chain
 from operator import itemgetter
 from typing import Any
 
@@ -98,7 +97,6 @@ _NEVER = 1 << 62
 _STOPPED_NS = 500_000_000
 Rows = NDArray[np.float64]
 _first = itemgetter(0)
-_chain = chain.from_iterable
 #: the proximal inputs of a joint whose proximal segment has no unit
 _NO_UNIT = np.zeros(3)
 #: a hinge's coefficients: its inputs are the joint's angle, variance and rate
@@ -574,17 +572,36 @@ class EstimationCore(Core):
         )
 
     def _sample(self, u: _Unit, msg: ImuSample) -> Outputs:
-        """One sample: a batch of one through ``_imu``, answered per sample."""
+        """One sample, answered per sample: a batch of one through ``_imu``,
+        or, in the common case (the paper's Eq. 3-5, every joint of the unit
+        ready, no mode change due), one call (method.unit_sample)."""
         t = msg.t_ns
         if t <= u.t_last:  # the batch key gave this time already
             self.rejected["time went backwards"] += 1
             return ()
         u.t_last = t
-        ts = u.one
-        ts[0] = t
+        if t > self.now_ns:
+            self.now_ns = t
+        stepped = u.joints
+        one_call = u.settled and u.eq35 and self.now_ns <= self._switch_ns
+        for j in stepped if one_call else ():
+            if not j.filt.ready:
+                one_call = False
+                break
+            j.ready_from = 0
+        if one_call:
+            bank = self._bank
+            f, w = msg.acc_m_s2, msg.gyr_rad_s
+            status = m.unit_sample(bank.F, bank.Z, u.ix, t, f[0], f[1], f[2], w[0], w[1], w[2])
+            if status != m.DONE:
+                u.one[0] = t
+                self._resume(u.ix, u.one, [t], 0, 1, status)
+        else:
+            u.one[0] = t
+            stepped = self._imu(u, u.one, [t], (msg.acc_m_s2,), (msg.gyr_rad_s,))
         out: list[Output] = []
-        rows = self._bank.out
-        for j in self._imu(u, ts, [t], (msg.acc_m_s2,), (msg.gyr_rad_s,)):
+        rows = self._bank.out  # after the step: a history that grew in it is a new bank
+        for j in stepped:
             self._sample_messages(j, t, rows[j.ix, 0].tolist(), out)
         return out
 
@@ -599,8 +616,7 @@ class EstimationCore(Core):
             if self._p_fused:
                 out.append((j.keys["fused"], JointAngle(t, name, "fused", theta, p_theta)))
             if self._p_diag:
-                mode = MODES[j.runs[0][1]]
-                out.append((j.diag_key, FilterDiag(t, name, "accel", mode, y, nis, r)))
+                out.append((j.diag_key, FilterDiag(t, name, "accel", MODES[j.mode], y, nis, r)))
         if j.calib_out:
             if self._p_calib:
                 out += [(j.keys["calib"], c) for c in j.calib_out]
@@ -611,29 +627,24 @@ class EstimationCore(Core):
         ts = b.ts_ns
         lo = 0
         if ts[0] <= u.t_last:  # overlaps what this unit already gave: the rest only
-            while lo < len(ts) and ts[lo] <= u.t_last:
-                lo += 1
+            lo = int(np.searchsorted(ts, u.t_last, side="right"))
             self.rejected["time went backwards"] += lo
-        if lo == len(ts):
-            return ()
-        u.t_last = ts[-1]
-        if lo:
-            ts = ts[lo:]
-        n = len(ts)
-        # acc's rows then gyr's, in one pass over their numbers
-        rows = (b.acc_m_s2[lo:], b.gyr_rad_s[lo:]) if lo else (b.acc_m_s2, b.gyr_rad_s)
-        both = np.fromiter(_chain(_chain(rows)), np.float64, 6 * n).reshape(2 * n, 3)
-        acc, gyr = both[:n], both[n:]
-        t = np.array(ts, dtype=np.int64)
-        stepped = self._imu(u, t, ts, acc, gyr)
+            if lo == len(ts):
+                return ()
+        # writable copies (numba compiles a read-only array as a type of its own)
+        t, acc, gyr = np.array(ts[lo:]), np.array(b.acc_m_s2[lo:]), np.array(b.gyr_rad_s[lo:])
+        times = t.tolist()
+        u.t_last = times[-1]
+        stepped = self._imu(u, t, times, acc, gyr)
         out: list[Output] = []
         for j in stepped:
             if j.calib_out:
                 if self._p_calib:
                     out += [(j.keys["calib"], c) for c in j.calib_out]
                 j.calib_out.clear()
+        ts_raw = b.ts_ns_le[8 * lo :] if lo else b.ts_ns_le
         for j in stepped:
-            self._batch_messages(j, ts, out)
+            self._batch_messages(j, ts_raw, times, out)
         return out
 
     def _imu(
@@ -643,9 +654,8 @@ class EstimationCore(Core):
         ``gyr``: n × 3 arrays, or a 1-tuple of a sample's 3-tuple): the unit's
         inputs (φ, r, ω per sample: method.unit_inputs), then, in runs of one
         mode (the camera's timeout may pass within), each joint it steps
-        (method.unit_joints). A sample of the paper's method in the common
-        case (its joints ready, one mode) is one call (method.unit_sample).
-        Returns the joints stepped (their rows: ``_Joint.rows``)."""
+        (method.unit_joints). Returns the joints stepped (their rows:
+        ``_Joint.rows``)."""
         bank = self._bank
         n = len(times)
         if n > bank.rows:
@@ -665,13 +675,6 @@ class EstimationCore(Core):
                     j.runs[:] = _RUN0[j.mode]
                 else:
                     self._prepare(j, times, 0, n)
-        if one_run and type(acc) is tuple and u.eq35 and u.settled:  # an ImuSample
-            f, w = acc[0], gyr[0]
-            status = m.unit_sample(bank.F, bank.Z, u.ix, t_first, f[0], f[1], f[2], w[0], w[1],
-                                   w[2])  # fmt: skip
-            if status != m.DONE:
-                self._resume(u.ix, ts, times, 0, 1, status)
-            return stepped
         self._inputs(u, ts, acc, gyr, n, not u.eq35, axes_known)
         calls = [u.ix] if u.settled else sorted({j.unit_ix for j in stepped})
         if one_run:
@@ -822,37 +825,44 @@ class EstimationCore(Core):
                 u.set_ring([], [0.0, 0.0, -1])
         return True
 
-    def _batch_messages(self, j: _Joint, ts: list[int], out: list[Output]) -> None:
-        """One joint's rows of a batch as batch messages: gyro and accel of every
-        row, fused and the accelerometer corrections of the rows where the filter
-        was ready (FilterDiagBatch per run of one mode)."""
-        k, name = j.bkeys, j.name
-        cols = j.rows.T.tolist()  # the columns ROW_* as lists, in one go
+    def _batch_messages(self, j: _Joint, ts: bytes, times: list[int], out: list[Output]) -> None:
+        """One joint's rows of a batch as batch messages, their columns the rows'
+        bytes (``ts``: the samples' times as a column): gyro and accel of every
+        row, fused and the accelerometer corrections of the rows where the
+        filter was ready (FilterDiagBatch per run of one mode)."""
+        k, name, t_last = j.bkeys, j.name, times[-1]
+        cols = j.rows.T.copy()  # the columns ROW_*, each contiguous
         if self._p_gyro:
-            out.append((k["gyro"], JointAngleBatch(ts[-1], name, "gyro", ts, cols[m.ROW_GYRO])))
+            out.append((k["gyro"], JointAngleBatch(t_last, name, "gyro", ts,
+                                                   cols[m.ROW_GYRO].tobytes())))  # fmt: skip
         if self._p_accel:
-            out.append((k["accel"], JointAngleBatch(ts[-1], name, "accel", ts,
-                                                    cols[m.ROW_ACCEL], cols[m.ROW_R])))  # fmt: skip
+            out.append((k["accel"], JointAngleBatch(t_last, name, "accel", ts,
+                                                    cols[m.ROW_ACCEL].tobytes(),
+                                                    cols[m.ROW_R].tobytes())))  # fmt: skip
         first = j.ready_from
-        if first == len(ts):
+        if first == len(times):
             return  # the filter is not ready yet
         if first:  # it became ready within the batch
-            ts, cols = ts[first:], [c[first:] for c in cols]
+            ts, cols = ts[8 * first :], cols[:, first:]
         if self._p_fused:
-            out.append((k["fused"], JointAngleBatch(ts[-1], name, "fused", ts,
-                                                    cols[m.ROW_THETA], cols[m.ROW_P])))  # fmt: skip
+            out.append((k["fused"], JointAngleBatch(t_last, name, "fused", ts,
+                                                    cols[m.ROW_THETA].tobytes(),
+                                                    cols[m.ROW_P].tobytes())))  # fmt: skip
         if self._p_diag:
             ys, nis, rs = cols[m.ROW_Y], cols[m.ROW_NIS], cols[m.ROW_R]
             runs = [(max(lo - first, 0), mode) for lo, mode in j.runs]
             if len(runs) == 1:  # one mode throughout: the columns as they are
-                out.append((k["diag"], FilterDiagBatch(ts[-1], name, "accel", MODES[runs[0][1]],
-                                                       ts, ys, nis, rs)))  # fmt: skip
+                out.append((k["diag"], FilterDiagBatch(t_last, name, "accel", MODES[runs[0][1]],
+                                                       ts, ys.tobytes(), nis.tobytes(),
+                                                       rs.tobytes())))  # fmt: skip
                 return
+            n = len(times) - first
             for i, (lo, mode) in enumerate(runs):  # one message per run of one mode
-                hi = runs[i + 1][0] if i + 1 < len(runs) else len(ts)
+                hi = runs[i + 1][0] if i + 1 < len(runs) else n
                 if lo < hi:
-                    diag = FilterDiagBatch(ts[hi - 1], name, "accel", MODES[mode], ts[lo:hi],
-                                           ys[lo:hi], nis[lo:hi], rs[lo:hi])  # fmt: skip
+                    diag = FilterDiagBatch(times[first + hi - 1], name, "accel", MODES[mode],
+                                           ts[8 * lo : 8 * hi], ys[lo:hi].tobytes(),
+                                           nis[lo:hi].tobytes(), rs[lo:hi].tobytes())  # fmt: skip
                     out.append((k["diag"], diag))
 
     # --- camera -------------------------------------------------------------
