@@ -617,9 +617,9 @@ def load_recording(path: str | Path) -> Recording:
         if kind == "imu" and parsed.batch:
             b = dec_imu_b.decode(m.data)
             ts, acc, gyr = imu.setdefault(b.unit, ([], [], []))
-            ts += b.ts_ns
-            acc += b.acc_m_s2
-            gyr += b.gyr_rad_s
+            ts += b.ts_ns.tolist()
+            acc += b.acc_m_s2.tolist()
+            gyr += b.gyr_rad_s.tolist()
         elif kind == "imu":
             s = dec_imu.decode(m.data)
             ts, acc, gyr = imu.setdefault(s.unit, ([], [], []))
@@ -633,8 +633,8 @@ def load_recording(path: str | Path) -> Recording:
         elif kind == "truth" and parsed.batch:
             ab = dec_angle_b.decode(m.data)
             tt, vv = truth.setdefault(ab.joint, ([], []))
-            tt += ab.ts_ns
-            vv += ab.angle_rad
+            tt += ab.ts_ns.tolist()
+            vv += ab.angle_rad.tolist()
         elif kind == "truth":
             a = dec_angle.decode(m.data)
             tt, vv = truth.setdefault(a.joint, ([], []))

@@ -64,7 +64,15 @@ from pipeline.mcap_io import (
     iter_messages_library,
     read_info,
 )
-from pipeline.messages import BATCH_OF, JointAngle, JointAngleBatch, OperatorDiag, decoder, encode
+from pipeline.messages import (
+    BATCH_OF,
+    JointAngle,
+    JointAngleBatch,
+    OperatorDiag,
+    decoder,
+    encode,
+    extend_packed,
+)
 
 DIAG_PERIOD_NS = 1_000_000_000
 CoreFactory = Callable[[Context], Core]
@@ -246,8 +254,8 @@ def process_file(
                     series = ch[1]
                     if series is not None:
                         if type(a) is JointAngleBatch:  # a batch: its samples
-                            series[0].extend(a.ts_ns)
-                            series[1].extend(a.angle_rad)
+                            extend_packed(series[0], a.ts_ns_le)
+                            extend_packed(series[1], a.angle_rad_le)
                         else:
                             series[0].append(t_ns)
                             series[1].append(a.angle_rad)
@@ -291,7 +299,7 @@ def process_file(
                     bad[_reason(e)] += 1
                     continue
                 if r.batch:
-                    extra += len(msg.ts_ns) - 1
+                    extra += len(msg) - 1
                 if inp.monotonic:
                     last = r.last_t
                     if last is not None and msg.t_ns <= last:
@@ -398,9 +406,9 @@ def _collect_truth(truth: dict[str, Series], m: LogMessage, batch: bool = False)
     if series is None:
         series = truth[a.joint] = _series()
     if type(a) is JointAngleBatch:
-        series[0].extend(a.ts_ns)
-        series[1].extend(a.angle_rad)
-        return len(a.ts_ns) - 1
+        extend_packed(series[0], a.ts_ns_le)
+        extend_packed(series[1], a.angle_rad_le)
+        return len(a) - 1
     assert type(a) is JointAngle
     series[0].append(a.t_ns)
     series[1].append(a.angle_rad)

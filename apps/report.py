@@ -85,6 +85,7 @@ from pipeline.messages import (
     JointAngle,
     JointAngleBatch,
     SkeletonFrame,
+    TimesColumn,
     decoder,
 )
 
@@ -233,7 +234,11 @@ class _SeqBatch(msgspec.Struct):
     """The part of an ImuBatch the report needs: sample i is (ts_ns[i], seq + i)."""
 
     seq: int
-    ts_ns: list[int]
+    ts_ns: TimesColumn  # the binary column, or an older recording's list
+
+    def times(self) -> list[int]:
+        ts = self.ts_ns
+        return np.frombuffer(ts, "<i8").tolist() if isinstance(ts, bytes) else ts
 
 
 @dataclass
@@ -394,7 +399,7 @@ def session_from_messages(
                 if batch:
                     b = angle_batch_decoder.decode(data)
                     bucket[f"angle/{rest[0]}/{rest[1]}"].append(b)
-                    angle_count[who] += len(b.ts_ns)
+                    angle_count[who] += len(b)
                 else:
                     bucket[f"angle/{rest[0]}/{rest[1]}"].append(angle_decoder.decode(data))
                     angle_count[who] += 1
@@ -409,8 +414,9 @@ def session_from_messages(
                     cols += [[], []]
                 if batch:
                     sb = seq_batch_decoder.decode(data)
-                    cols[0].extend(sb.ts_ns)
-                    cols[1].extend(range(sb.seq, sb.seq + len(sb.ts_ns)))
+                    times = sb.times()
+                    cols[0].extend(times)
+                    cols[1].extend(range(sb.seq, sb.seq + len(times)))
                 else:
                     s = seq_decoder.decode(data)
                     cols[0].append(s.t_ns)
@@ -421,8 +427,9 @@ def session_from_messages(
             elif kind == "diag" and len(rest) == 3 and rest[1] == "filter":
                 if batch:
                     db = decoder(FilterDiagBatch).decode(data)
-                    if any(db.rejected):
-                        bucket[f"rejected/{rest[2]}"].extend([db.source] * sum(db.rejected))
+                    rejected = int(np.count_nonzero(db.rejected))
+                    if rejected:
+                        bucket[f"rejected/{rest[2]}"].extend([db.source] * rejected)
                 else:
                     d = decoder(FilterDiag).decode(data)
                     if d.rejected:
@@ -461,13 +468,13 @@ def _angles(msgs: list[JointAngle | JointAngleBatch]) -> AngleSeries:
     nan = math.nan
     for m in msgs:
         if type(m) is JointAngleBatch:
-            t += m.ts_ns
-            a += m.angle_rad
-            if m.var_rad2:
-                v += m.var_rad2
+            t += m.ts_ns.tolist()
+            a += m.angle_rad.tolist()
+            if m.var_rad2_le:
+                v += m.var_rad2.tolist()
                 has_var = True
             else:
-                v += [nan] * len(m.ts_ns)
+                v += [nan] * len(m)
         else:
             assert type(m) is JointAngle
             t.append(m.t_ns)

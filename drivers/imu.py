@@ -40,6 +40,7 @@ import logging
 import select
 import threading
 import time
+from array import array
 from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -52,7 +53,7 @@ from drivers.clock import ClockMapper, ClockParams
 from drivers.frames import CsvLineParser, FrameParser, RawRecord
 from pipeline import keys
 from pipeline.core import Context, Core, SourceIO
-from pipeline.messages import MAX_BATCH, ImuBatch, ImuSample
+from pipeline.messages import MAX_BATCH, ImuBatch, ImuSample, packed_bytes
 
 log = logging.getLogger(__name__)
 
@@ -336,9 +337,8 @@ class Batcher:
         self.unit = unit
         self.window_ns = window_ns
         self.max = max_samples
-        self._ts: list[int] = []
-        self._acc: list[tuple[float, float, float]] = []
-        self._gyr: list[tuple[float, float, float]] = []
+        # the columns as they fill, packed (a batch's bytes without a Python number kept)
+        self._ts, self._acc, self._gyr = array("q"), array("d"), array("d")
         self._seq0 = 0
         self._next_seq = 0
         #: monotonic ns by which the pending batch must be published (None: none pending)
@@ -364,8 +364,8 @@ class Batcher:
             self._seq0 = sample.seq
             self.deadline_ns = read_ns + self.window_ns
         ts.append(t)
-        self._acc.append(sample.acc_m_s2)
-        self._gyr.append(sample.gyr_rad_s)
+        self._acc.extend(sample.acc_m_s2)
+        self._gyr.extend(sample.gyr_rad_s)
         self._next_seq = sample.seq + 1
         if done is None and len(ts) >= self.max:
             done = self.flush()
@@ -375,8 +375,9 @@ class Batcher:
         ts = self._ts
         if not ts:
             return None
-        batch = ImuBatch(ts[-1], self._seq0, self.unit, ts, self._acc, self._gyr)
-        self._ts, self._acc, self._gyr = [], [], []
+        batch = ImuBatch(ts[-1], self._seq0, self.unit, packed_bytes(ts),
+                         packed_bytes(self._acc), packed_bytes(self._gyr))  # fmt: skip
+        self._ts, self._acc, self._gyr = array("q"), array("d"), array("d")
         self.deadline_ns = None
         return batch
 

@@ -29,7 +29,6 @@ filter's, not this operator's. The equations are operators/method.py's.
 
 from __future__ import annotations
 
-import bisect
 from collections import Counter
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -152,17 +151,14 @@ def new_samples(
         return t, acc, np.array([msg.gyr_rad_s], dtype=np.float64)
     assert isinstance(msg, ImuBatch)
     ts = msg.ts_ns
-    lo = bisect.bisect_right(ts, last)
+    lo = int(np.searchsorted(ts, last, side="right"))
     if lo:
         rejected["time went backwards"] += lo
     if lo == len(ts):
         return None
-    t_last[msg.unit] = ts[-1]
-    return (
-        np.array(ts[lo:], dtype=np.int64),
-        np.array(msg.acc_m_s2[lo:], dtype=np.float64),
-        np.array(msg.gyr_rad_s[lo:], dtype=np.float64),
-    )
+    t_last[msg.unit] = int(ts[-1])
+    # writable copies (numba compiles a read-only array as a type of its own)
+    return np.array(ts[lo:]), np.array(msg.acc_m_s2[lo:]), np.array(msg.gyr_rad_s[lo:])
 
 
 def angle_keys(session: Session, joints: Sequence[str], source: str) -> dict[str, tuple[str, str]]:
@@ -188,8 +184,7 @@ def angles_output(
     sample, a JointAngleBatch on ``key[1]`` (the batch key) for a batch
     (``var`` None: unknown)."""
     if batch:
-        t = ts.tolist()
-        return key[1], JointAngleBatch(t[-1], joint, source, t, angles, var or [])
+        return key[1], JointAngleBatch.of(joint, source, ts, angles, () if var is None else var)
     if var is None:
         return key[0], JointAngle(int(ts[0]), joint, source, angles[0])
     return key[0], JointAngle(int(ts[0]), joint, source, angles[0], var[0])

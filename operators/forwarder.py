@@ -71,6 +71,7 @@ import zstandard
 
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence, Query, Reply, Skip
+from pipeline.messages import TimesColumn, sample_count
 
 log = logging.getLogger(__name__)
 
@@ -424,7 +425,7 @@ class ServeCore(Core):
 class _Ident(msgspec.Struct):
     t_ns: int | None = None
     seq: int | None = None
-    ts_ns: list[int] = []  # a batch's sample times (docs/deviations.md item 9)
+    ts_ns: TimesColumn = b""  # a batch's sample times (docs/deviations.md item 9)
 
 
 _ident = msgspec.json.Decoder(_Ident)
@@ -437,7 +438,7 @@ def _decode(kind: str, payload: bytes) -> tuple[Ident, int | None, int | None, i
     except msgspec.DecodeError:
         m = _Ident()
     if kind in SEQ_KINDS and m.seq is not None:
-        return ("seq", m.seq), m.t_ns, m.seq, len(m.ts_ns) or 1
+        return ("seq", m.seq), m.t_ns, m.seq, sample_count(m.ts_ns) or 1
     digest = int.from_bytes(hashlib.blake2b(payload, digest_size=8).digest(), "big")
     return ("d", digest), m.t_ns, None, 1
 

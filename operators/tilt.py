@@ -497,7 +497,7 @@ class TiltCore(Core):
                     variances.append(var)
             if not ts:
                 return ()
-            batch = JointAngleBatch(ts[-1], self.joint, "fused", ts, angles, variances)
+            batch = JointAngleBatch.of(self.joint, "fused", ts, angles, variances)
             return [(self._bout, batch)]
         assert isinstance(msg, ImuSample)
         if not fresh(msg.t_ns):

@@ -71,6 +71,7 @@ from pipeline import cpus
 from pipeline.core import Context, Core, Input, Outputs
 from pipeline.messages import (
     BATCH_FOR,
+    BATCH_OF,
     SKELETON_JOINTS,
     CalibState,
     FilterDiag,
@@ -408,10 +409,11 @@ class ViewerCore(Core):
     def _decode_all(self, msg_type: type[msgspec.Struct], samples: msgspec.Raw) -> list[Any]:
         """A key's samples (one JSON array); where the array does not decode,
         each sample on its own, the malformed ones counted and skipped."""
-        try:
-            return _array_decoder(msg_type).decode(samples)
-        except msgspec.DecodeError:
-            pass
+        if msg_type not in BATCH_OF:  # a batch: its own decoder (values checked, older forms)
+            try:
+                return _array_decoder(msg_type).decode(samples)
+            except msgspec.DecodeError:
+                pass
         try:
             raws = _RAWS.decode(samples)
         except msgspec.DecodeError:
@@ -439,12 +441,12 @@ class ViewerCore(Core):
                 parts = parts[:-1]
                 key = key[: -len("/batch")]
         if batch and kind in ("angle", "truth"):
-            self._angle_columns(key, parts, msg.joint, msg.ts_ns, msg.angle_rad, msg.var_rad2)
+            self._angle_columns(key, parts, msg.joint, msg.ts_ns.tolist(),
+                                msg.angle_rad.tolist(), msg.var_rad2.tolist())  # fmt: skip
         elif batch and kind == "diag":
-            for i, rejected in enumerate(msg.rejected):  # empty: none was
-                if rejected:
-                    t, y, nis = msg.ts_ns[i], msg.innovation_rad[i], msg.nis[i]
-                    self._rejected(parts, msg.joint, msg.source, t, y, nis)
+            for i in np.flatnonzero(msg.rejected).tolist():  # empty: none was
+                t, y, nis = int(msg.ts_ns[i]), float(msg.innovation_rad[i]), float(msg.nis[i])
+                self._rejected(parts, msg.joint, msg.source, t, y, nis)
         elif batch:
             pass
         elif kind in ("angle", "truth"):
@@ -455,7 +457,7 @@ class ViewerCore(Core):
             self._skeleton(key, parts, msg)
         elif kind == "diag" and msg.rejected:
             self._rejected(parts, msg.joint, msg.source, msg.t_ns, msg.innovation_rad, msg.nis)
-        self._account(len(msg.ts_ns) if batch else 1, int(getattr(msg, "t_ns", 0)), started)
+        self._account(len(msg) if batch else 1, int(getattr(msg, "t_ns", 0)), started)
 
     def _account(self, n: int, t_ns: int, started: float) -> None:
         """After ``n`` samples up to data time ``t_ns``: the counts, and a flush

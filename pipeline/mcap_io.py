@@ -87,8 +87,11 @@ from pipeline.messages import (
     JointAngle,
     OperatorDiag,
     SkeletonFrame,
+    TimesColumn,
     decoder,
+    encode,
     json_schema,
+    sample_count,
 )
 
 SCHEMA_ENCODING = "jsonschema"
@@ -224,7 +227,7 @@ class _Span(Struct):
     (``recover``, and batches written without validation)."""
 
     seq: int | None = None
-    ts_ns: list[int] = []
+    ts_ns: TimesColumn = b""
 
 
 _span_decoder = msgspec.json.Decoder(_Span)
@@ -237,7 +240,7 @@ def span(payload: bytes) -> tuple[int | None, int]:
         m = _span_decoder.decode(payload)
     except msgspec.DecodeError:
         return None, 1
-    return m.seq, len(m.ts_ns) or 1
+    return m.seq, sample_count(m.ts_ns) or 1
 
 
 # -- statistics ----------------------------------------------------------------
@@ -811,7 +814,7 @@ def _pack_chunk(raw: bytearray, level: int) -> tuple[int, bytes]:
 
 class _Chan(NamedTuple):
     id: int
-    decoder: msgspec.json.Decoder[Any] | None
+    decoder: Any  # messages.decoder(type) (a batch type's: BatchDecoder), None: not validated
     track_seq: bool
     batch: bool  # messages carry several samples (``ts_ns``)
     #: the statistics it feeds: the recording's and the file's (a new _Chan per file)
@@ -900,14 +903,18 @@ class McapSink:
         n = 1
         if chan.decoder is not None:
             try:
-                msg = chan.decoder.decode(payload)
+                if chan.batch:
+                    msg, lists = chan.decoder.decode_form(payload)
+                    if lists:  # an older publisher's list form: its channel is binary
+                        payload = encode(msg)
+                    n = len(msg)
+                else:
+                    msg = chan.decoder.decode(payload)
             except msgspec.DecodeError:
                 self._write_invalid(key, payload, log_ns, publish_ns)
                 return
             if publish_ns is None:
                 publish_ns = msg.t_ns
-            if chan.batch:
-                n = len(msg.ts_ns)
             if chan.track_seq:
                 seq = msg.seq
                 sequence = seq & 0xFFFFFFFF

@@ -10,14 +10,22 @@ column, several consecutive samples in one message, on the key of the
 per-sample message with ``/batch`` appended (``keys.batch``). At 1 kHz one
 message per sample costs more in zenoh, JSON and Python per message than the
 estimation itself; a batch of 10 ms divides those costs by ten
-(docs/deviations.md). ``items()`` gives a batch's per-sample messages.
+(docs/deviations.md 9). A batch's columns are binary: the little-endian bytes
+of int64 times, float64 numbers (n × 3 for a Vec3 column), uint8 bools, which
+JSON carries as base64 strings (docs/deviations.md 16). A column's attribute
+(``b.acc_m_s2``) is a read-only numpy view of its bytes (field ``acc_m_s2_le``);
+``T.of(...)`` builds a batch from arrays, ``items()`` gives its per-sample
+messages. ``decoder(T)`` also reads the JSON lists of numbers that recordings
+made before the binary columns hold (``BatchDecoder``).
 
-Every message refuses NaN and infinities when it is built *and* when it is
-decoded: msgspec's encoder would silently write them as ``null`` and its
-decoder turns ``1e999`` into ``inf``. ``__post_init__`` runs in both paths, and
-a ValueError raised there surfaces from ``decode`` as ``msgspec.ValidationError``
-(a ``msgspec.DecodeError``), so one ``except msgspec.DecodeError`` at the edge
-catches malformed JSON, wrong types and non-finite numbers alike.
+Every message refuses NaN and infinities when it is decoded, and every
+per-sample message when it is built as well: msgspec's encoder would silently
+write them as ``null`` and its decoder turns ``1e999`` into ``inf``.
+``__post_init__`` runs in both paths, and a ValueError raised there surfaces
+from ``decode`` as ``msgspec.ValidationError`` (a ``msgspec.DecodeError``), so
+one ``except msgspec.DecodeError`` at the edge catches malformed JSON, wrong
+types and non-finite numbers alike. A batch checks its shape when built and
+its numbers when decoded (``_Batch``): binary columns carry a NaN as a NaN.
 
 Use ``encode(msg)`` and ``decoder(T).decode(buf)``: one encoder for all types
 and one cached decoder per type.
@@ -26,14 +34,18 @@ and one cached decoder per type.
 from __future__ import annotations
 
 import math
+import operator
+import sys
+from array import array
 from collections.abc import Callable
 from functools import cache
-from itertools import chain
 from operator import lt as _lt
-from typing import Any, Literal, TypeVar
+from typing import Any, ClassVar, Generic, Literal, NamedTuple, NoReturn, Protocol, TypeVar
 
 import msgspec
+import numpy as np
 from msgspec import UNSET, Struct, UnsetType
+from numpy.typing import NDArray
 
 Vec3 = tuple[float, float, float]
 
@@ -50,7 +62,6 @@ Mode = Literal["calibrating", "inertial"]
 
 
 _isfinite = math.isfinite
-_chain = chain.from_iterable
 
 
 def _finite(name: str, value: float) -> None:
@@ -66,38 +77,6 @@ def _finite_vec(name: str, values: Vec3 | list[float]) -> None:
 
 #: the most samples one batch message may carry
 MAX_BATCH = 4096
-
-
-def _columns(name: str, ts: list[int], t_ns: int, *cols: tuple[str, list[Any], bool]) -> None:
-    """A batch's shape: 1..MAX_BATCH samples, times strictly increasing and the
-    last one ``t_ns``, every column as long as ``ts_ns`` (an optional one may
-    be empty), every number finite."""
-    n = len(ts)
-    if not 0 < n <= MAX_BATCH:
-        raise ValueError(f"{name}: 1 to {MAX_BATCH} samples, got {n}")
-    if ts[-1] != t_ns:
-        raise ValueError(f"{name}: t_ns {t_ns} is not the last sample's time {ts[-1]}")
-    if not all(map(_lt, ts, ts[1:])):  # C-level: a generator costs 8x
-        raise ValueError(f"{name}: ts_ns must increase strictly")
-    for field, col, optional in cols:
-        if len(col) != n and not (optional and not col):
-            raise ValueError(f"{name}: {field} has {len(col)} values for {n} samples")
-
-
-def _finite_rows(name: str, rows: list[Vec3]) -> None:
-    # one C-level sum over every number instead of a Python test per number: a
-    # NaN or an infinity makes it non-finite (so would values near 1e308, garbage)
-    if not math.isfinite(sum(_chain(rows))):
-        bad = next((r for r in rows if not math.isfinite(sum(r))), None)
-        if bad is not None:
-            raise ValueError(f"{name} must be finite, got {list(bad)!r}")
-        raise ValueError(f"{name} must be finite, got values whose sum overflows")
-
-
-def _finite_col(name: str, col: list[float]) -> None:
-    if not math.isfinite(sum(col)):
-        bad = next(v for v in col if not math.isfinite(v))
-        raise ValueError(f"{name} must be finite, got {bad!r}")
 
 
 class ImuSample(Struct, frozen=True, gc=False):
@@ -222,113 +201,391 @@ class FilterDiag(Struct, frozen=True, gc=False):
         _finite("r_rad2", self.r_rad2)
 
 
-class ImuBatch(Struct, frozen=True, gc=False):
-    """Consecutive samples of one unit (``imu/{unit}/batch``): sample i is
-    ImuSample(ts_ns[i], seq + i, unit, acc_m_s2[i], gyr_rad_s[i]); ``t_ns`` is
-    the last sample's time (the message's time: MCAP publish time, order checks)."""
+#: the columns' byte order and types on the wire (docs/contract.md §3.4)
+I64, F64, U8 = np.dtype("<i8"), np.dtype("<f8"), np.dtype("u1")
+Ints = NDArray[np.int64]
+Floats = NDArray[np.float64]
+
+
+class Column(NamedTuple):
+    """A batch column: its name on the wire (and of its array accessor; the
+    bytes are the field ``raw``), its element type and numbers per sample,
+    whether it may be empty (unknown for all) and must be >= 0."""
+
+    name: str
+    raw: str
+    dtype: np.dtype[Any]
+    width: int = 1
+    optional: bool = False
+    nonnegative: bool = False
+
+
+def _column(name: str, dtype: np.dtype[Any], width: int = 1, **kw: bool) -> Column:
+    return Column(name, f"{name}_le", dtype, width, **kw)
+
+
+def _array(raw: bytes, dtype: np.dtype[Any], width: int) -> NDArray[Any]:
+    a = np.frombuffer(raw, dtype)
+    return a.reshape(-1, width) if width > 1 else a
+
+
+def column_bytes(values: Any, dtype: np.dtype[Any]) -> bytes:
+    """An array-like's numbers as the little-endian bytes of a column."""
+    return np.ascontiguousarray(values, dtype=dtype).tobytes()
+
+
+def packed_bytes(values: array[Any]) -> bytes:
+    """An ``array.array`` of int64 ('q') or float64 ('d') as a column's
+    little-endian bytes (an array is in the machine's order)."""
+    if sys.byteorder == "big":
+        values = array(values.typecode, values)
+        values.byteswap()
+    return values.tobytes()
+
+
+def extend_packed(values: array[Any], raw: bytes) -> None:
+    """Append a column's little-endian bytes to an ``array.array`` of its type."""
+    if sys.byteorder == "little":
+        values.frombytes(raw)
+    else:
+        values.extend(np.frombuffer(raw, I64 if values.typecode == "q" else F64).tolist())
+
+
+#: x · 0 is 0 for every finite x and NaN for NaN and ±inf: one dot product
+#: tells whether a column is finite (a reduction such as isfinite().all()
+#: costs 2-3x as much per call at a batch's sizes)
+_ZEROS = np.zeros(MAX_BATCH * 3)
+#: columns up to this many bytes are checked in Python over a memoryview (in
+#: the machine's order): at a few samples a batch, a numpy call costs more
+_SMALL = 256 if sys.byteorder == "little" else 0
+
+
+def _increasing(raw: bytes) -> bool:
+    if len(raw) <= _SMALL:
+        t = memoryview(raw).cast("q")
+        return all(map(_lt, t, t[1:]))
+    a = np.frombuffer(raw, I64)
+    return not np.count_nonzero(a[1:] <= a[:-1])
+
+
+def _finite_column(raw: bytes) -> bool:
+    # a NaN or an infinity makes the sum non-finite; so may finite numbers
+    # near 1e308, which the exact test then tells apart
+    if len(raw) <= _SMALL and math.isfinite(sum(memoryview(raw).cast("d"))):
+        return True
+    a = np.frombuffer(raw, F64)
+    return math.isfinite(a.dot(_ZEROS[: len(a)]))
+
+
+def _nonnegative(raw: bytes) -> bool:
+    if len(raw) <= _SMALL:
+        return min(memoryview(raw).cast("d")) >= 0.0
+    return not np.count_nonzero(np.frombuffer(raw, F64) < 0.0)
+
+
+class _Batch(Struct, frozen=True, gc=False):
+    """What the three batch types share: binary columns (``bytes``, read as
+    numpy arrays without a copy). ``__post_init__`` (built or decoded) checks
+    their shape: 1..MAX_BATCH samples, every column as long as ``ts_ns`` (an
+    optional one may be empty), ``t_ns`` the last time. ``check_values`` (run
+    by ``decoder``'s decode) checks the numbers: finite, times strictly
+    increasing, variances >= 0, bools 0 or 1. A batch built from arrays is not
+    checked for values: its bytes carry a NaN as a NaN (JSON's ``null`` was
+    the reason to check when built), and every decoder refuses it."""
+
+    COLUMNS: ClassVar[tuple[Column, ...]]
 
     t_ns: int
+
+    def _shape_error(self) -> NoReturn:
+        """What is wrong with the shape (each type's ``__post_init__`` found
+        something, in one expression)."""
+        name = type(self).__name__
+        for col in self.COLUMNS:
+            v = getattr(self, col.raw)
+            if type(v) is not bytes:
+                raise TypeError(
+                    f"{name}: {col.raw} is the column's little-endian bytes, got "
+                    f"{type(v).__name__} ({name}.of takes arrays)"
+                )
+        ts_raw: bytes = getattr(self, "ts_ns_le")  # noqa: B009 (the subclasses' field)
+        n, rest = divmod(len(ts_raw), 8)
+        if rest or not 0 < n <= MAX_BATCH:
+            raise ValueError(f"{name}: 1 to {MAX_BATCH} samples, got {len(ts_raw)} bytes of ts_ns")
+        last = int.from_bytes(ts_raw[-8:], "little", signed=True)
+        if last != self.t_ns:
+            raise ValueError(f"{name}: t_ns {self.t_ns} is not the last sample's time {last}")
+        for col in self.COLUMNS[1:]:
+            size = len(getattr(self, col.raw))
+            if size != n * col.width * col.dtype.itemsize and not (col.optional and not size):
+                per = col.width * col.dtype.itemsize
+                raise ValueError(
+                    f"{name}: {col.name} has {size} bytes ({size / per:g} samples) for {n} samples"
+                )
+        raise AssertionError(f"{name}: a shape error not found again")
+
+    def check_values(self) -> None:
+        """Raise ValueError unless every number is finite, the times increase
+        strictly, variances are >= 0 and bools 0 or 1."""
+        if not _increasing(getattr(self, "ts_ns_le")):  # noqa: B009
+            raise ValueError(f"{type(self).__name__}: ts_ns must increase strictly")
+        for col in self.COLUMNS[1:]:
+            raw = getattr(self, col.raw)
+            if not raw:
+                continue
+            if col.dtype is U8:
+                if max(raw) > 1:
+                    raise ValueError(f"{col.name} must be 0 or 1, got {max(raw)}")
+                continue
+            if not _finite_column(raw):
+                a = np.frombuffer(raw, F64)
+                raise ValueError(f"{col.name} must be finite, got {float(a[~np.isfinite(a)][0])!r}")
+            if col.nonnegative and not _nonnegative(raw):
+                raise ValueError(
+                    f"{col.name} must be >= 0, got {float(np.frombuffer(raw, F64).min())!r}"
+                )
+
+    def __len__(self) -> int:
+        return len(getattr(self, "ts_ns_le")) // 8  # noqa: B009
+
+    @property
+    def ts_ns(self) -> Ints:
+        """The samples' times, ns (read-only int64 view)."""
+        return np.frombuffer(getattr(self, "ts_ns_le"), I64)  # noqa: B009
+
+
+B = TypeVar("B", bound=_Batch)
+
+_RENAME_IMU = {"ts_ns_le": "ts_ns", "acc_m_s2_le": "acc_m_s2", "gyr_rad_s_le": "gyr_rad_s"}
+
+
+class ImuBatch(_Batch, frozen=True, gc=False, rename=_RENAME_IMU):
+    """Consecutive samples of one unit (``imu/{unit}/batch``): sample i is
+    ImuSample(ts_ns[i], seq + i, unit, acc_m_s2[i], gyr_rad_s[i]); ``t_ns`` is
+    the last sample's time (the message's time: MCAP publish time, order checks).
+    Columns: ``ts_ns`` int64, ``acc_m_s2`` and ``gyr_rad_s`` n × 3 float64."""
+
+    COLUMNS: ClassVar[tuple[Column, ...]] = (
+        _column("ts_ns", I64),
+        _column("acc_m_s2", F64, 3),
+        _column("gyr_rad_s", F64, 3),
+    )
+
     seq: int
     unit: str
-    ts_ns: list[int]
-    acc_m_s2: list[Vec3]
-    gyr_rad_s: list[Vec3]
+    ts_ns_le: bytes
+    acc_m_s2_le: bytes
+    gyr_rad_s_le: bytes
 
     def __post_init__(self) -> None:
-        _columns(
-            "ImuBatch",
-            self.ts_ns,
-            self.t_ns,
-            ("acc_m_s2", self.acc_m_s2, False),
-            ("gyr_rad_s", self.gyr_rad_s, False),
-        )
-        _finite_rows("acc_m_s2", self.acc_m_s2)
-        _finite_rows("gyr_rad_s", self.gyr_rad_s)
+        ts = self.ts_ns_le
+        size = 3 * len(ts)
+        if (
+            len(ts) & 7
+            or not 0 < len(ts) <= 8 * MAX_BATCH
+            or len(self.acc_m_s2_le) != size
+            or len(self.gyr_rad_s_le) != size
+            or int.from_bytes(ts[-8:], "little", signed=True) != self.t_ns
+        ):
+            self._shape_error()
+
+    @property
+    def acc_m_s2(self) -> Floats:
+        """n × 3, m/s² (read-only view)."""
+        return _array(self.acc_m_s2_le, F64, 3)
+
+    @property
+    def gyr_rad_s(self) -> Floats:
+        """n × 3, rad/s (read-only view)."""
+        return _array(self.gyr_rad_s_le, F64, 3)
+
+    @classmethod
+    def of(cls, seq: int, unit: str, ts_ns: Any, acc_m_s2: Any, gyr_rad_s: Any) -> ImuBatch:
+        """From array-likes (times; n × 3 rows); ``t_ns`` is the last time."""
+        ts = column_bytes(ts_ns, I64)
+        t_ns = int(np.frombuffer(ts, I64)[-1]) if ts else 0
+        return cls(t_ns, seq, unit, ts, column_bytes(acc_m_s2, F64),
+                   column_bytes(gyr_rad_s, F64))  # fmt: skip
 
     def items(self) -> list[ImuSample]:
         s, u = self.seq, self.unit
+        acc, gyr = map(tuple, self.acc_m_s2.tolist()), map(tuple, self.gyr_rad_s.tolist())
         return [
             ImuSample(t, s + i, u, a, g)
-            for i, (t, a, g) in enumerate(
-                zip(self.ts_ns, self.acc_m_s2, self.gyr_rad_s, strict=True)
-            )
+            for i, (t, a, g) in enumerate(zip(self.ts_ns.tolist(), acc, gyr, strict=True))
         ]
 
 
-class JointAngleBatch(Struct, frozen=True, gc=False):
-    """Consecutive angles of one joint and source (``angle/{joint}/{source}/batch``,
-    ``truth/{joint}/batch``); ``var_rad2`` empty where unknown."""
+_RENAME_ANGLE = {"ts_ns_le": "ts_ns", "angle_rad_le": "angle_rad", "var_rad2_le": "var_rad2"}
 
-    t_ns: int
+
+class JointAngleBatch(_Batch, frozen=True, gc=False, rename=_RENAME_ANGLE):
+    """Consecutive angles of one joint and source (``angle/{joint}/{source}/batch``,
+    ``truth/{joint}/batch``). Columns: ``ts_ns`` int64, ``angle_rad`` float64,
+    ``var_rad2`` float64 ≥ 0, empty where unknown."""
+
+    COLUMNS: ClassVar[tuple[Column, ...]] = (
+        _column("ts_ns", I64),
+        _column("angle_rad", F64),
+        _column("var_rad2", F64, optional=True, nonnegative=True),
+    )
+
     joint: str
     source: str
-    ts_ns: list[int]
-    angle_rad: list[float]
-    var_rad2: list[float] = []
+    ts_ns_le: bytes
+    angle_rad_le: bytes
+    var_rad2_le: bytes = b""
 
     def __post_init__(self) -> None:
-        _columns(
-            "JointAngleBatch",
-            self.ts_ns,
-            self.t_ns,
-            ("angle_rad", self.angle_rad, False),
-            ("var_rad2", self.var_rad2, True),
-        )
-        _finite_col("angle_rad", self.angle_rad)
-        if self.var_rad2:
-            _finite_col("var_rad2", self.var_rad2)
-            if min(self.var_rad2) < 0.0:
-                raise ValueError(f"var_rad2 must be >= 0, got {min(self.var_rad2)!r}")
+        ts = self.ts_ns_le
+        size = len(ts)
+        if (
+            size & 7
+            or not 0 < size <= 8 * MAX_BATCH
+            or len(self.angle_rad_le) != size
+            or len(self.var_rad2_le) not in (size, 0)
+            or int.from_bytes(ts[-8:], "little", signed=True) != self.t_ns
+        ):
+            self._shape_error()
+
+    @property
+    def angle_rad(self) -> Floats:
+        """rad (read-only view)."""
+        return _array(self.angle_rad_le, F64, 1)
+
+    @property
+    def var_rad2(self) -> Floats:
+        """rad², empty where unknown (read-only view)."""
+        return _array(self.var_rad2_le, F64, 1)
+
+    @classmethod
+    def of(cls, joint: str, source: str, ts_ns: Any, angle_rad: Any,
+           var_rad2: Any = ()) -> JointAngleBatch:  # fmt: skip
+        """From array-likes; ``var_rad2`` empty: unknown for all."""
+        ts = column_bytes(ts_ns, I64)
+        t_ns = int(np.frombuffer(ts, I64)[-1]) if ts else 0
+        return cls(t_ns, joint, source, ts, column_bytes(angle_rad, F64),
+                   column_bytes(var_rad2, F64))  # fmt: skip
 
     def items(self) -> list[JointAngle]:
-        j, src = self.joint, self.source
-        if not self.var_rad2:
-            return [
-                JointAngle(t, j, src, a) for t, a in zip(self.ts_ns, self.angle_rad, strict=True)
-            ]
+        j, src, ts, angles = self.joint, self.source, self.ts_ns.tolist(), self.angle_rad.tolist()
+        if not self.var_rad2_le:
+            return [JointAngle(t, j, src, a) for t, a in zip(ts, angles, strict=True)]
         return [
             JointAngle(t, j, src, a, v)
-            for t, a, v in zip(self.ts_ns, self.angle_rad, self.var_rad2, strict=True)
+            for t, a, v in zip(ts, angles, self.var_rad2.tolist(), strict=True)
         ]
 
 
-class FilterDiagBatch(Struct, frozen=True, gc=False):
-    """Consecutive corrections of one joint's filter from one source, in one mode
-    (``diag/{operator}/filter/{joint}/batch``); ``rejected`` empty: none was."""
+_RENAME_DIAG = {
+    "ts_ns_le": "ts_ns",
+    "innovation_rad_le": "innovation_rad",
+    "nis_le": "nis",
+    "r_rad2_le": "r_rad2",
+    "rejected_le": "rejected",
+}
 
-    t_ns: int
+
+class FilterDiagBatch(_Batch, frozen=True, gc=False, rename=_RENAME_DIAG):
+    """Consecutive corrections of one joint's filter from one source, in one mode
+    (``diag/{operator}/filter/{joint}/batch``). Columns: ``ts_ns`` int64,
+    ``innovation_rad``, ``nis``, ``r_rad2`` float64, ``rejected`` uint8 0/1,
+    empty: none was."""
+
+    COLUMNS: ClassVar[tuple[Column, ...]] = (
+        _column("ts_ns", I64),
+        _column("innovation_rad", F64),
+        _column("nis", F64),
+        _column("r_rad2", F64),
+        _column("rejected", U8, optional=True),
+    )
+
     joint: str
     source: str
     mode: Mode
-    ts_ns: list[int]
-    innovation_rad: list[float]
-    nis: list[float]
-    r_rad2: list[float]
-    rejected: list[bool] = []
+    ts_ns_le: bytes
+    innovation_rad_le: bytes
+    nis_le: bytes
+    r_rad2_le: bytes
+    rejected_le: bytes = b""
 
     def __post_init__(self) -> None:
-        _columns(
-            "FilterDiagBatch",
-            self.ts_ns,
-            self.t_ns,
-            ("innovation_rad", self.innovation_rad, False),
-            ("nis", self.nis, False),
-            ("r_rad2", self.r_rad2, False),
-            ("rejected", self.rejected, True),
-        )
-        _finite_col("innovation_rad", self.innovation_rad)
-        _finite_col("nis", self.nis)
-        _finite_col("r_rad2", self.r_rad2)
+        ts = self.ts_ns_le
+        size = len(ts)
+        if (
+            size & 7
+            or not 0 < size <= 8 * MAX_BATCH
+            or len(self.innovation_rad_le) != size
+            or len(self.nis_le) != size
+            or len(self.r_rad2_le) != size
+            or len(self.rejected_le) not in (size >> 3, 0)
+            or int.from_bytes(ts[-8:], "little", signed=True) != self.t_ns
+        ):
+            self._shape_error()
+
+    @property
+    def innovation_rad(self) -> Floats:
+        return _array(self.innovation_rad_le, F64, 1)
+
+    @property
+    def nis(self) -> Floats:
+        return _array(self.nis_le, F64, 1)
+
+    @property
+    def r_rad2(self) -> Floats:
+        return _array(self.r_rad2_le, F64, 1)
+
+    @property
+    def rejected(self) -> NDArray[np.uint8]:
+        """0/1, empty: none was rejected."""
+        return _array(self.rejected_le, U8, 1)
+
+    @classmethod
+    def of(cls, joint: str, source: str, mode: Mode, ts_ns: Any, innovation_rad: Any,
+           nis: Any, r_rad2: Any, rejected: Any = ()) -> FilterDiagBatch:  # fmt: skip
+        """From array-likes; ``rejected`` (bools) empty: none was."""
+        ts = column_bytes(ts_ns, I64)
+        t_ns = int(np.frombuffer(ts, I64)[-1]) if ts else 0
+        return cls(t_ns, joint, source, mode, ts, column_bytes(innovation_rad, F64),
+                   column_bytes(nis, F64), column_bytes(r_rad2, F64),
+                   column_bytes(rejected, U8))  # fmt: skip
 
     def items(self) -> list[FilterDiag]:
-        rej = self.rejected or [False] * len(self.ts_ns)
+        n = len(self)
+        rej = self.rejected.astype(bool).tolist() if self.rejected_le else [False] * n
         j, src, m = self.joint, self.source, self.mode
+        ts, ys = self.ts_ns.tolist(), self.innovation_rad.tolist()
+        nis, rs = self.nis.tolist(), self.r_rad2.tolist()
         return [
-            FilterDiag(t, j, src, m, y, n, r, x)
-            for t, y, n, r, x in zip(
-                self.ts_ns, self.innovation_rad, self.nis, self.r_rad2, rej, strict=True
-            )
+            FilterDiag(t, j, src, m, y, s, r, x)
+            for t, y, s, r, x in zip(ts, ys, nis, rs, rej, strict=True)
         ]
+
+
+#: a batch's ``ts_ns`` as a reader that only counts samples declares it: the
+#: binary column, or the list of a recording made before it
+TimesColumn = bytes | list[int]
+
+
+def sample_count(ts_ns: TimesColumn) -> int:
+    """The samples of a batch's ``ts_ns`` read as a TimesColumn."""
+    return len(ts_ns) // 8 if type(ts_ns) is bytes else len(ts_ns)
+
+
+def as_lists(batch: _Batch) -> dict[str, Any]:
+    """A batch as the JSON object of its list form (the columns as lists of
+    numbers, bools for a bool column): what a recording made before the
+    binary columns holds, for tools and comparisons."""
+    out: dict[str, Any] = {}
+    cols = {c.raw: c for c in batch.COLUMNS}
+    for f in msgspec.structs.fields(batch):
+        v = getattr(batch, f.name)
+        c = cols.get(f.name)
+        if c is not None:
+            a = _array(v, c.dtype, c.width)
+            v = (a.astype(bool) if c.dtype is U8 else a).tolist()
+        out[f.encode_name] = v
+    return out
 
 
 #: a batch type -> the type of its items
@@ -360,6 +617,7 @@ Message = (
     | FilterDiagBatch
 )
 M = TypeVar("M", bound=Struct)
+M_co = TypeVar("M_co", covariant=True)
 
 _encoder = msgspec.json.Encoder()
 
@@ -368,9 +626,85 @@ _encoder = msgspec.json.Encoder()
 encode: Callable[[Struct], bytes] = _encoder.encode
 
 
+class Decoder(Protocol[M_co]):
+    def decode(self, buf: bytes | bytearray | memoryview, /) -> M_co: ...
+
+
+class BatchDecoder(Generic[B]):
+    """A batch type's decoder. Its columns are base64 of little-endian binary;
+    a recording made before that (docs/deviations.md 16) has them as JSON
+    lists of numbers, which are read too (into the same binary columns, checked
+    alike): tried when the binary form does not validate, so that a current
+    payload pays nothing for it, and a bad payload's error is the one of the
+    form it is in."""
+
+    def __init__(self, batch_type: type[B]) -> None:
+        self.type = batch_type
+        self._binary = msgspec.json.Decoder(batch_type)
+        self._either = msgspec.json.Decoder(_either_form(batch_type))
+
+    def decode(self, buf: bytes | bytearray | memoryview, /) -> B:
+        return self.decode_form(buf)[0]
+
+    def decode_form(self, buf: bytes | bytearray | memoryview) -> tuple[B, bool]:
+        """The batch, and whether ``buf`` had its columns in the list form."""
+        try:
+            b = self._binary.decode(buf)
+        except msgspec.ValidationError:
+            pass
+        else:
+            try:
+                b.check_values()
+            except ValueError as e:
+                raise msgspec.ValidationError(str(e)) from None
+            return b, False
+        w = self._either.decode(buf)  # raises this form's own error
+        values = msgspec.structs.asdict(w)
+        for col in self.type.COLUMNS:
+            v = values[col.raw]
+            if type(v) is list:
+                try:
+                    values[col.raw] = column_bytes(v, col.dtype)
+                except (ValueError, OverflowError) as e:
+                    raise msgspec.ValidationError(f"{col.name}: {e}") from None
+        try:
+            b = self.type(**values)
+            b.check_values()
+        except ValueError as e:
+            raise msgspec.ValidationError(str(e)) from None
+        return b, True
+
+
+#: a column's numbers in the list form of recordings before the binary columns
+_LIST_ITEM: dict[tuple[str, int], Any] = {
+    ("i", 1): int,
+    ("f", 1): float,
+    ("f", 3): Vec3,
+    ("u", 1): bool,
+}
+
+
 @cache
-def decoder(msg_type: type[M]) -> msgspec.json.Decoder[M]:
-    """The one reused decoder of a message type."""
+def _either_form(batch_type: type[_Batch]) -> type[Struct]:
+    """``batch_type`` with each column either binary (base64) or a list of
+    numbers, unchecked."""
+    cols = {c.raw: c for c in batch_type.COLUMNS}
+    fields: list[Any] = []
+    for f in msgspec.structs.fields(batch_type):
+        kind: Any = f.type
+        if f.name in cols:
+            c = cols[f.name]
+            kind = operator.or_(bytes, list.__class_getitem__(_LIST_ITEM[c.dtype.kind, c.width]))
+        fields.append((f.name, kind) if f.required else (f.name, kind, f.default))
+    rename = {f.name: f.encode_name for f in msgspec.structs.fields(batch_type)}
+    return msgspec.defstruct(f"{batch_type.__name__}Either", fields, rename=rename)
+
+
+@cache
+def decoder(msg_type: type[M]) -> Decoder[M]:
+    """The one reused decoder of a message type (a batch type's: BatchDecoder)."""
+    if issubclass(msg_type, _Batch):
+        return BatchDecoder(msg_type)
     return msgspec.json.Decoder(msg_type)
 
 

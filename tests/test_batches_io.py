@@ -49,6 +49,7 @@ from pipeline.messages import (
     JointAngle,
     JointAngleBatch,
     Mode,
+    as_lists,
     decoder,
     encode,
     items,
@@ -107,12 +108,9 @@ def test_batch_schemas_are_valid_and_viewers_can_parse_them(msg_type: type[Struc
     text = json.dumps(schema)
     assert "$ref" not in text and '"null"' not in text and "prefixItems" not in text
     foxglove_parsable(schema)
-    # every field is declared: the viewers' typed fields, or (arrays of Vec3) in allOf
-    declared = set(schema["properties"])
-    for extra in schema.get("allOf", []):
-        declared |= set(extra["properties"])
-    assert declared == {f.name for f in msgspec.structs.fields(msg_type)}
-    assert {"ts_ns", "t_ns"} <= set(schema["properties"])
+    # every field is declared, by its name on the wire; the columns are base64 strings
+    assert set(schema["properties"]) == {f.encode_name for f in msgspec.structs.fields(msg_type)}
+    assert schema["properties"]["ts_ns"] == {"type": "string", "contentEncoding": "base64"}
 
 
 def test_batch_schemas_refuse_what_the_types_refuse() -> None:
@@ -120,16 +118,16 @@ def test_batch_schemas_refuse_what_the_types_refuse() -> None:
     v = jsonschema.Draft202012Validator(json.loads(schema_data(ImuBatch)))
     v.validate(imu_b)
     for field, bad in (
-        ("acc_m_s2", [[0.0, 9.8], [0.0, 0.0, 9.8]]),  # a Vec3 of two
-        ("gyr_rad_s", [[0.0, 0.0, "x"], [0.0, 0.0, 0.0]]),
-        ("ts_ns", [1.5, 2.5]),
+        ("acc_m_s2", [[0.0, 0.0, 9.8], [0.0, 0.0, 9.8]]),  # the list form is not what is written
+        ("gyr_rad_s", 5),
+        ("ts_ns", [1, 2]),
     ):
         assert not v.is_valid({**imu_b, field: bad}), field
     assert not v.is_valid({k: x for k, x in imu_b.items() if k != "gyr_rad_s"})
-    ja = json.loads(encode(JointAngleBatch(3, "knee_left", "fused", [2, 3], [0.1, 0.2])))
+    ja = json.loads(encode(JointAngleBatch.of("knee_left", "fused", [2, 3], [0.1, 0.2])))
     va = jsonschema.Draft202012Validator(json.loads(schema_data(JointAngleBatch)))
     va.validate(ja)
-    assert not va.is_valid({**ja, "angle_rad": [0.1, "x"]})
+    assert not va.is_valid({**ja, "angle_rad": [0.1, 0.2]})
 
 
 def test_batch_keys_have_batch_types() -> None:
@@ -231,17 +229,23 @@ def test_the_independent_checker_validates_batch_recordings(
 
 def test_an_invalid_batch_goes_to_the_schemaless_channel(tmp_path: Path) -> None:
     key = keys.batch(keys.imu(SITE, SUBJECT, "u"))
-    good = encode(to_batch([imu("u", 0), imu("u", 1)]))
+    b = to_batch([imu("u", 0), imu("u", 1)])
+    assert isinstance(b, ImuBatch)
+    good = as_lists(b)
+    acc = b.acc_m_s2.copy()
+    acc[1, 2] = math.nan
     bad = [
-        good.replace(b'"ts_ns":[', b'"ts_ns":[0,'),  # a column longer than the others
-        good.replace(b"9.81", b"1e999", 1),  # not finite
+        {**good, "ts_ns": [0, *good["ts_ns"]]},  # a column longer than the others
+        {**good, "acc_m_s2": acc.tobytes()},  # not finite
+        {**good, "ts_ns": good["ts_ns"][::-1], "t_ns": good["ts_ns"][0]},  # time backwards
     ]
     with McapSink(tmp_path / "x.mcap") as sink:
-        sink.write(key, good, 10)
-        for i, b in enumerate(bad):
-            sink.write(key, b, 11 + i)
+        sink.write(key, encode(b), 10)
+        for i, x in enumerate(bad):
+            sink.write(key, msgspec.json.encode(x), 11 + i)
+        sink.write(key, encode(b).replace(b'"ts_ns":"', b'"ts_ns":"!'), 20)  # not base64
     s = sink.stats[key]
-    assert (s.messages, s.samples, s.invalid) == (1, 2, 2)
+    assert (s.messages, s.samples, s.invalid) == (1, 2, 4)
 
 
 # -- statistics --------------------------------------------------------------------------
@@ -468,7 +472,7 @@ class Integrator(Core):
         out = keys.angle(SITE, SUBJECT, joint, "gyro")
         if isinstance(msg, ImuBatch):
             th = [self._one(m) for m in msg.items()]
-            return [(keys.batch(out), JointAngleBatch(msg.t_ns, joint, "gyro", msg.ts_ns, th))]
+            return [(keys.batch(out), JointAngleBatch.of(joint, "gyro", msg.ts_ns, th))]
         return [(out, JointAngle(msg.t_ns, joint, "gyro", self._one(msg)))]
 
 

@@ -32,8 +32,7 @@ def _batched(events: list[tuple[int, str, Any]], per: int) -> list[tuple[int, st
 
 
 def _batch(s: list[ImuSample]) -> ImuBatch:
-    return ImuBatch(
-        s[-1].t_ns,
+    return ImuBatch.of(
         s[0].seq,
         s[0].unit,
         [m.t_ns for m in s],

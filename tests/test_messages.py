@@ -171,19 +171,19 @@ def test_batches_are_their_samples_column_by_column() -> None:
     from pipeline.messages import BATCH_FOR, FilterDiagBatch, ImuBatch, JointAngleBatch, items
 
     acc, gyr = [(0.1, 0.2, 9.8), (0.0, 0.1, 9.7)], [(0.01, 0.0, 0.0), (0.02, 0.0, 0.0)]
-    b = decode(ImuBatch, encode(ImuBatch(20, 7, "shank", [10, 20], acc, gyr)))
+    b = decode(ImuBatch, encode(ImuBatch.of(7, "shank", [10, 20], acc, gyr)))
     assert items(b) == [
         ImuSample(10, 7, "shank", acc[0], gyr[0]),
         ImuSample(20, 8, "shank", acc[1], gyr[1]),
     ]
-    a = JointAngleBatch(20, "knee", "fused", [10, 20], [0.1, 0.2], [1e-4, 2e-4])
+    a = JointAngleBatch.of("knee", "fused", [10, 20], [0.1, 0.2], [1e-4, 2e-4])
     assert [x.var_rad2 for x in a.items()] == [1e-4, 2e-4]
     assert (
-        JointAngleBatch(20, "knee", "gyro", [10, 20], [0.1, 0.2]).items()[0].var_rad2
+        JointAngleBatch.of("knee", "gyro", [10, 20], [0.1, 0.2]).items()[0].var_rad2
         is msgspec.UNSET
     )
-    d = FilterDiagBatch(
-        20, "knee", "accel", "inertial", [10, 20], [0.0, 0.1], [0.0, 1.0], [1e-3] * 2
+    d = FilterDiagBatch.of(
+        "knee", "accel", "inertial", [10, 20], [0.0, 0.1], [0.0, 1.0], [1e-3] * 2
     )
     assert [x.rejected for x in d.items()] == [False, False]
     assert BATCH_FOR[ImuSample] is ImuBatch
@@ -204,7 +204,7 @@ def test_batches_are_their_samples_column_by_column() -> None:
         ),
         (
             b'{"t_ns":20,"seq":0,"unit":"u","ts_ns":[10,20],"acc_m_s2":[[0,0,9]],"gyr_rad_s":[[0,0,0],[0,0,0]]}',
-            "acc_m_s2 has 1",
+            "acc_m_s2 has 24 bytes",
         ),
         (
             b'{"t_ns":20,"seq":0,"unit":"u","ts_ns":[10,20],"acc_m_s2":[[0,0,9],[0,0,9]],"gyr_rad_s":[[0,0,0],[0,0,1e999]]}',

@@ -171,7 +171,7 @@ def test_tilt_core_on_batches_gives_the_per_sample_values() -> None:
         wire = decode(ImuBatch, encode(b))
         ((key, msg),) = core.step(imu_b, wire, 0)
         assert key == keys.batch(keys.angle("s", "p1", "u1_incl", "fused"))
-        assert isinstance(msg, JointAngleBatch) and msg.ts_ns == b.ts_ns
+        assert isinstance(msg, JointAngleBatch) and msg.ts_ns_le == b.ts_ns_le
         got += decode(JointAngleBatch, encode(msg)).items()
     assert len(batches) == 200 and got == want
     # the same samples again, as a batch or one by one: refused, counted, no output
@@ -183,5 +183,5 @@ def test_tilt_core_on_batches_gives_the_per_sample_values() -> None:
     for s in samples[:7]:
         core2.step("", s, 0)
     ((_, part),) = core2.step(imu_b, batches[1], 0)  # samples 5..9
-    assert part.ts_ns == [s.t_ns for s in samples[7:10]]
+    assert part.ts_ns.tolist() == [s.t_ns for s in samples[7:10]]
     assert part.items() == want[7:10]

@@ -117,8 +117,7 @@ def test_a_sample_comes_once_whichever_key_brings_it(tmp_path: Path, kind: str) 
     core.step("", thigh, 0)
     first = list(core.step("", shank[0], 0))
     assert len(first) == 1 and isinstance(first[0][1], JointAngle)
-    batch = ImuBatch(
-        shank[2].t_ns,
+    batch = ImuBatch.of(
         shank[0].seq,
         "shank_right",
         [m.t_ns for m in shank[:3]],
@@ -127,7 +126,7 @@ def test_a_sample_comes_once_whichever_key_brings_it(tmp_path: Path, kind: str) 
     )
     ((key, out),) = core.step("", batch, 0)
     assert key.endswith("/batch") and isinstance(out, JointAngleBatch)
-    assert out.ts_ns == batch.ts_ns[1:]
+    assert out.ts_ns.tolist() == batch.ts_ns[1:].tolist()
     assert core.rejected["time went backwards"] == 1
     assert list(core.step("", shank[1], 0)) == []  # already stepped, by the batch
     assert core.rejected["time went backwards"] == 2

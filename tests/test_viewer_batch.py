@@ -111,13 +111,13 @@ def _publish_batches(host: Any, n_batches: int, *, period_s: float) -> int:
     for b in range(n_batches):
         ts = [t0 + (b * N + i) * 1_000_000 for i in range(N)]
         a = [0.001 * (b * N + i) for i in range(N)]
-        host.publish(fused, JointAngleBatch(ts[-1], "knee_left", "fused", ts, a, [1e-4] * N))
-        host.publish(truth, JointAngleBatch(ts[-1], "knee_left", "truth", ts, a))
+        host.publish(fused, JointAngleBatch.of("knee_left", "fused", ts, a, [1e-4] * N))
+        host.publish(truth, JointAngleBatch.of("knee_left", "truth", ts, a))
         rejected = [i == 3 for i in range(N)] if b % 10 == 0 else []
         y = [0.01] * N
         host.publish(
             diag,
-            FilterDiagBatch(ts[-1], "knee_left", "accel", "inertial", ts, y, y, y, rejected),
+            FilterDiagBatch.of("knee_left", "accel", "inertial", ts, y, y, y, rejected),
         )
         time.sleep(period_s)  # on purpose: the rate
     return 3 * n_batches * N

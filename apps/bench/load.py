@@ -51,6 +51,7 @@ from drivers.sim.device import PtyDevice, to_raw
 from pipeline import keys
 from pipeline.core import Context, Core, Outputs, SourceIO
 from pipeline.mcap_io import iter_messages
+from pipeline.messages import TimesColumn, sample_count
 
 SITE, SUBJECT = "bench", "load"
 G = 9.80665
@@ -492,7 +493,7 @@ class _Span(msgspec.Struct):
     JointAngleBatch: ``seq`` and the number of samples (``ts_ns``)."""
 
     seq: int = 0
-    ts_ns: list[int] = []
+    ts_ns: TimesColumn = b""
 
 
 def recorded_samples(
@@ -511,10 +512,11 @@ def recorded_samples(
             continue
         if k.kind == "imu" and k.rest[0] in runs:
             span = dec.decode(m.data)
-            runs[k.rest[0]].append((span.seq, len(span.ts_ns) if k.batch else 1))
+            runs[k.rest[0]].append((span.seq, sample_count(span.ts_ns) if k.batch else 1))
         elif k.kind == "angle" and k.rest[1] == "fused":
             topic = m.topic.removesuffix("/batch")
-            fused[topic] = fused.get(topic, 0) + (len(dec.decode(m.data).ts_ns) if k.batch else 1)
+            n = sample_count(dec.decode(m.data).ts_ns) if k.batch else 1
+            fused[topic] = fused.get(topic, 0) + n
     return runs, fused
 
 

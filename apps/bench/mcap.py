@@ -43,7 +43,7 @@ import zenoh
 
 from pipeline import keys
 from pipeline.mcap_io import McapSink, read_info, stats_from_metadata
-from pipeline.messages import ImuBatch, ImuSample, encode
+from pipeline.messages import ImuBatch, ImuSample, TimesColumn, encode, sample_count
 
 REPO = Path(__file__).resolve().parents[1]
 JOINTFLOW = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())"]
@@ -94,7 +94,7 @@ def sim_recording(path: Path, *, seconds: float, seed: int = 1, batch_ms: float 
 
 
 class _Span(msgspec.Struct):
-    ts_ns: list[int] = []
+    ts_ns: TimesColumn = b""
 
 
 _span = msgspec.json.Decoder(_Span)
@@ -108,7 +108,7 @@ def count_samples(path: Path, kind: str = "imu") -> tuple[int, int]:
     messages = samples = 0
     for m in iter_messages(path, topics=lambda t: f"/{kind}/" in t):
         messages += 1
-        samples += len(_span.decode(m.data).ts_ns) if m.topic.endswith("/batch") else 1
+        samples += sample_count(_span.decode(m.data).ts_ns) if m.topic.endswith("/batch") else 1
     return messages, samples
 
 
@@ -228,7 +228,7 @@ def bench_record(
                 ts = [t0_ns + int(i * 1e9 / rate_hz) for i in range(seq, seq + k)]
                 for u, pub in zip(names, pubs, strict=True):
                     if batch_ms > 0:
-                        pub.put(encode(ImuBatch(ts[-1], seq, u, ts, [acc] * k, [gyr] * k)))
+                        pub.put(encode(ImuBatch.of(seq, u, ts, [acc] * k, [gyr] * k)))
                     else:
                         pub.put(encode(ImuSample(ts[0], seq, u, acc, gyr)))
                 sent += units * k

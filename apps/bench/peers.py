@@ -42,7 +42,7 @@ import zenoh
 
 from pipeline import keys
 from pipeline.bus import BusOptions, build_config
-from pipeline.messages import ImuBatch, ImuSample, OperatorDiag, encode
+from pipeline.messages import ImuBatch, ImuSample, OperatorDiag, TimesColumn, encode, sample_count
 
 G = 9.80665
 
@@ -55,7 +55,7 @@ _t_decode = msgspec.json.Decoder(_T).decode
 
 
 class _Ts(msgspec.Struct):
-    ts_ns: list[int]
+    ts_ns: TimesColumn
 
 
 _ts_decode = msgspec.json.Decoder(_Ts).decode
@@ -136,13 +136,8 @@ def samples(
 
 
 def _batch(s: list[ImuSample]) -> ImuBatch:
-    return ImuBatch(
-        s[-1].t_ns,
-        s[0].seq,
-        s[0].unit,
-        [m.t_ns for m in s],
-        [m.acc_m_s2 for m in s],
-        [m.gyr_rad_s for m in s],
+    return ImuBatch.of(
+        s[0].seq, s[0].unit, [m.t_ns for m in s], [m.acc_m_s2 for m in s], [m.gyr_rad_s for m in s]
     )
 
 
@@ -302,7 +297,7 @@ def run_sink(args: argparse.Namespace) -> int:
         counter = [0]
         first = [0]
         tns = time.time_ns
-        per = (lambda p: len(_ts_decode(p.to_bytes()).ts_ns)) if args.samples else None
+        per = (lambda p: sample_count(_ts_decode(p.to_bytes()).ts_ns)) if args.samples else None
 
         def on_count(sample: zenoh.Sample) -> None:
             c = counter[0] + (1 if per is None else per(sample.payload))

@@ -56,9 +56,7 @@ class LiveAngles(Core):
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         parts = key.split("/")
         if isinstance(msg, JointAngleBatch):
-            if not msg.ts_ns:
-                return ()
-            t_ns, angle = msg.ts_ns[-1], msg.angle_rad[-1]
+            t_ns, angle = msg.t_ns, float(msg.angle_rad[-1])  # t_ns: the last sample's
         else:
             t_ns, angle = msg.t_ns, msg.angle_rad
         who = (parts[1], parts[2], parts[4])

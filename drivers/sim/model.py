@@ -237,7 +237,7 @@ class Simulation:
             last = batcher.flush()
             if last is not None:
                 batches.append(last)
-            ev += [(b.ts_ns[0] + window + late, 0, bkey, b) for b in batches]
+            ev += [(int(b.ts_ns[0]) + window + late, 0, bkey, b) for b in batches]
         skel = keys.skeleton(site, subject, self.camera_name)
         ev += [(a, 1, skel, f) for a, f in self.camera]
         if truth:
@@ -250,7 +250,7 @@ class Simulation:
                 for run in _windows([a.t_ns for a in series], window):
                     first, part = series[run.start].t_ns, series[run]
                     ts = [a.t_ns for a in part]
-                    tb = JointAngleBatch(ts[-1], joint, "truth", ts, [a.angle_rad for a in part])
+                    tb = JointAngleBatch.of(joint, "truth", ts, [a.angle_rad for a in part])
                     ev.append((first + window + late, 2, bkey, tb))
         ev.sort(key=lambda e: (e[0], e[1]))
         return [(a, k, m) for a, _, k, m in ev]

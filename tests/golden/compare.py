@@ -9,7 +9,8 @@ from typing import Any
 
 import msgspec
 
-from pipeline.mcap_io import iter_messages
+from pipeline.mcap_io import iter_messages, message_type
+from pipeline.messages import BATCH_OF, as_lists, decoder
 
 GOLDEN = Path(__file__).resolve().parent
 #: numbers equal to this, absolute or relative (rad for the angles)
@@ -20,8 +21,17 @@ def by_topic(path: Path) -> dict[str, list[tuple[int, Any]]]:
     """Every message of a recording as (log time, decoded JSON), per topic."""
     out: dict[str, list[tuple[int, Any]]] = defaultdict(list)
     for m in iter_messages(path):
-        out[m.topic].append((m.log_ns, msgspec.json.decode(m.data)))
+        out[m.topic].append((m.log_ns, _plain(m.topic, m.data)))
     return out
+
+
+def _plain(topic: str, data: bytes) -> Any:
+    """A payload as JSON values; a batch's columns as lists of numbers, so
+    that binary columns and the list form of older recordings compare."""
+    t = message_type(topic)
+    if t in BATCH_OF:
+        return as_lists(decoder(t).decode(data))
+    return msgspec.json.decode(data)
 
 
 def _differences(want: Any, got: Any, where: str) -> list[str]:

@@ -77,19 +77,17 @@ def to_batch(msgs: Sequence[Struct]) -> Struct:
     ts = [m.t_ns for m in msgs]  # type: ignore[attr-defined]
     if isinstance(first, ImuSample):
         s = [m for m in msgs if isinstance(m, ImuSample)]
-        return ImuBatch(
-            ts[-1], first.seq, first.unit, ts, [m.acc_m_s2 for m in s], [m.gyr_rad_s for m in s]
-        )
+        return ImuBatch.of(first.seq, first.unit, ts, [m.acc_m_s2 for m in s],
+                           [m.gyr_rad_s for m in s])  # fmt: skip
     if isinstance(first, JointAngle):
         a = [m for m in msgs if isinstance(m, JointAngle)]
         var = [m.var_rad2 for m in a if not isinstance(m.var_rad2, msgspec.UnsetType)]
         assert len(var) in (0, len(a))  # ``_fits``: all or none
-        return JointAngleBatch(ts[-1], first.joint, first.source, ts, [m.angle_rad for m in a], var)
+        return JointAngleBatch.of(first.joint, first.source, ts, [m.angle_rad for m in a], var)
     assert isinstance(first, FilterDiag) and isinstance(last, FilterDiag)
     d = [m for m in msgs if isinstance(m, FilterDiag)]
     rejected = [m.rejected for m in d] if any(m.rejected for m in d) else []
-    return FilterDiagBatch(
-        ts[-1],
+    return FilterDiagBatch.of(
         first.joint,
         first.source,
         first.mode,
