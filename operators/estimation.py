@@ -80,6 +80,8 @@ from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
 from pipeline.messages import (
+    F64,
+    I64,
     CalibState,
     FilterDiag,
     FilterDiagBatch,
@@ -624,25 +626,29 @@ class EstimationCore(Core):
 
     def _batch(self, u: _Unit, b: ImuBatch) -> Outputs:
         """A unit's batch (the samples after its last only), answered in batches."""
-        ts = b.ts_ns
-        lo = 0
-        if ts[0] <= u.t_last:  # overlaps what this unit already gave: the rest only
-            lo = int(np.searchsorted(ts, u.t_last, side="right"))
+        ts_raw, acc_raw, gyr_raw = b.ts_ns_le, b.acc_m_s2_le, b.gyr_rad_s_le
+        if b.ts_ns[0] <= u.t_last:  # overlaps what this unit already gave: the rest only
+            lo = int(np.searchsorted(b.ts_ns, u.t_last, side="right"))
             self.rejected["time went backwards"] += lo
-            if lo == len(ts):
+            if lo == len(b):
                 return ()
-        # writable copies (numba compiles a read-only array as a type of its own)
-        t, acc, gyr = np.array(ts[lo:]), np.array(b.acc_m_s2[lo:]), np.array(b.gyr_rad_s[lo:])
+            ts_raw, acc_raw, gyr_raw = ts_raw[8 * lo :], acc_raw[24 * lo :], gyr_raw[24 * lo :]
+        # the columns copied into writable arrays (numba compiles a read-only
+        # array as a type of its own), acc's rows then gyr's in one
+        t = np.frombuffer(bytearray(ts_raw), I64)
+        rows = bytearray(acc_raw)
+        rows += gyr_raw
+        n = len(t)
+        both = np.frombuffer(rows, F64).reshape(2 * n, 3)
         times = t.tolist()
         u.t_last = times[-1]
-        stepped = self._imu(u, t, times, acc, gyr)
+        stepped = self._imu(u, t, times, both[:n], both[n:])
         out: list[Output] = []
         for j in stepped:
             if j.calib_out:
                 if self._p_calib:
                     out += [(j.keys["calib"], c) for c in j.calib_out]
                 j.calib_out.clear()
-        ts_raw = b.ts_ns_le[8 * lo :] if lo else b.ts_ns_le
         for j in stepped:
             self._batch_messages(j, ts_raw, times, out)
         return out
