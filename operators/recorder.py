@@ -253,10 +253,10 @@ class Recorder(Core):
             raise self.error
         sink = self.sink or self.open()
         source = ""
-        if isinstance(msg, Presence):  # a liveliness token came or went
-            msg = encode(msg)
-        elif isinstance(msg, tuple):  # the payload and its publisher
+        if type(msg) is tuple:  # the payload and its publisher
             msg, source = msg
+        elif isinstance(msg, Presence):  # a liveliness token came or went
+            msg = encode(msg)
         try:
             sink.write(key, msg, recv_ns, source=source)
             if recv_ns - self._last_flush_ns >= self._flush_ns:

@@ -51,7 +51,6 @@ import types
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from operator import itemgetter
 from typing import Any
 
 import msgspec
@@ -108,7 +107,6 @@ _REPLIES = Input("(replies)")
 #: a fifo's entry: (input index, sample / query / reply, receive ns, key): the
 #: key's string built once per message, where it comes in
 _Entry = tuple[int, Any, int, str]
-_key_of = itemgetter(3)
 
 
 @dataclass(frozen=True)
@@ -376,8 +374,12 @@ class Host:
             """What of ``batch`` (received by ``now``) passes: of each key, its
             first messages up to what its bucket holds. ``since``: they reached
             zenoh after this (the pump may have been held up, and they with it)."""
+            counts: dict[str, int] = {}
+            for entry in batch:
+                key = entry[3]
+                counts[key] = counts.get(key, 0) + 1
             left: dict[str, int] = {}  # of a key that sheds: how many more pass
-            for key, n in Counter(map(_key_of, batch)).items():
+            for key, n in counts.items():
                 rate = rates.get(key)
                 if rate is None:
                     if len(rates) >= MAX_KEYS:
