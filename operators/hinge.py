@@ -100,6 +100,17 @@ COST_RTOL = 1e-10
 SEARCH_SAMPLES = 500
 #: s of samples before a first fit that found nothing (the joint kept still) is tried again
 FIRST_RETRY_S = 1.0
+#: s of samples before a first, provisional fit where the camera sees the joint: kept
+#: only if the camera says its angle moves the joint's way (``HingeJoint._provisional``),
+#: tried again every FIRST_RETRY_S, and refitted afresh once ``learn_s`` of samples are
+#: in; until then the joint's angle is the camera's
+PROVISIONAL_S = 3.0
+#: ... and its angle holds: its RMS against the camera's, up to a constant, at most
+#: this many times the camera angles' own noise (about 1 for a right fit). Chosen on
+#: squat and sit-to-stand seeds 1-10 (their first fits from 3 s, with the camera):
+#: kept fits 0.89-1.10; squat seed 2's knee, 65° off the fit learned at 10 s and
+#: 14° RMSE until then, 1.24
+PROVISIONAL_HOLDS = 1.15
 G_STANDARD = 9.80665
 
 
@@ -834,6 +845,12 @@ class HingeJoint:
         self.next_fit_ns = -1  # the distal time at which the next fit is due (-1: not started)
         self.fits = 0
         self.tries = 0  # fits tried (a first one finds nothing while the joint is still)
+        #: the distal time from which the fit is the learned one (learn_s after its
+        #: first sample; -1: not started), and whether the fit is a provisional one
+        self.learned_ns = -1
+        self.provisional = False
+        #: the last provisional fit's RMS against the camera over the camera's noise
+        self.holds = math.nan
         #: no refit while set (the estimation's: the camera calibrated e_θ against
         #: this fit and is gone, so a refit's new zero could not be learned again)
         self.hold = False
@@ -871,11 +888,11 @@ class HingeJoint:
         why = "its hinge (not in SESSION.toml) is being found from the session's motion"
         if self.up_d is None or not self.si[I_HELD]:
             return f"{why}: no sample of both units yet"
-        left = (self.next_fit_ns - int(self.si[I_T + 1])) * 1e-9
+        left = (self.learned_ns - int(self.si[I_T + 1])) * 1e-9
         when = (
-            f"too little motion so far (tried {self.tries}×, again every {FIRST_RETRY_S:g} s)"
-            if self.tries
-            else f"{max(left, 0.0):.1f} s of samples to go"
+            f"{left:.1f} s of samples to go"
+            if left > 0
+            else f"too little motion so far (tried again every {FIRST_RETRY_S:g} s)"
         )
         return (
             f"{why}: {when} (jointflow axes writes it into SESSION.toml); the camera's "
@@ -899,7 +916,10 @@ class HingeJoint:
         while hinge_proximal(self.sf, self.si, ts, a, g, w.t_ns, w.rows) == NO_ROOM:
             w.grow(len(ts))
 
-    def _refit(self, t_ns: int) -> None:
+    def _refit(self, t_ns: int, *, provisional: bool = False) -> None:
+        """A fit over the windows: a first one, a refit from the previous, or
+        (``provisional``, before ``learn_s``) one kept only if the camera tells
+        its axes' signs; the first fit after a provisional one starts afresh."""
         self.tries += 1
         p, d = self._win_p, self._win_d
         inside = (d.t >= p.t[0]) & (d.t <= p.t[-1]) if len(p.t) else d.t < 0
@@ -911,19 +931,21 @@ class HingeJoint:
             return np.stack([np.interp(t, p.t, x[:, k]) for k in range(3)], axis=1)
 
         gyr_p, acc_p, gyr_d, acc_d = at(p.gyr), at(p.acc), d.gyr[inside], d.acc[inside]
+        start = None if self.provisional else self.fit
         try:
             fit = fit_hinge(
-                t,
-                gyr_p,
-                acc_p,
-                gyr_d,
-                acc_d,
-                start=self.fit,
-                rounds=0 if self.fit is not None else 1,
+                t, gyr_p, acc_p, gyr_d, acc_d, start=start, rounds=0 if start is not None else 1
             )
         except (ValueError, np.linalg.LinAlgError):
             return  # too little motion yet: try again at the next refit
-        self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        if provisional:
+            kept = self._provisional(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+            if kept is None:
+                return  # the camera does not tell its way (yet): not kept
+            self.fit = kept
+        else:
+            self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        self.provisional = provisional
         self.fits += 1
         self._frames()
 
@@ -996,6 +1018,22 @@ class HingeJoint:
         """The fit with the signs of its axes (of the four) whose θ_a follows
         the camera's angles in the window best, up to a constant, where the
         camera saw the joint move (``CAMERA_MIN_ANGLES`` …); else None."""
+        signed = self._camera_costs(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        if signed is None:
+            return None
+        costs = sorted(signed[0], key=lambda c: c[1])
+        if costs[0][1] > CAMERA_SIGN_RATIO * costs[1][1]:
+            return None
+        return costs[0][0]
+
+    def _camera_costs(
+        self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64
+    ) -> tuple[list[tuple[Hinge, float]], float] | None:
+        """The fit with each of the four signs of its axes, (+, +), (+, −), (−, +),
+        (−, −), and the RMS of the camera's angles less its θ_a, up to a constant
+        (rad), where the camera saw the joint move in the window, and the camera
+        angles' own noise (the RMS of one frame's change over √2: white noise's;
+        the motion adds a little); else None."""
         cam = [(tc, th) for tc, th in self.seen if t[0] <= tc <= t[-1]]
         if len(cam) < CAMERA_MIN_ANGLES:
             return None
@@ -1004,19 +1042,35 @@ class HingeJoint:
         if float(np.std(theta_k)) < math.radians(CAMERA_SPREAD_DEG):
             return None
         ax = fit.axes
-        fits, costs = [], []
+        out = []
         for sp, sd in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)):
             f = Hinge(dataclasses.replace(ax, axis_p=sp * ax.axis_p, axis_d=sd * ax.axis_d),
                       fit.centres)  # fmt: skip
             th = np.unwrap(self._angle(f, t, gyr_p, acc_p, gyr_d, acc_d))
             d = theta_k - np.interp(tc, t, th)
             d = np.remainder(d - d[0] + math.pi, 2 * math.pi) - math.pi  # one turn
-            fits.append(f)
-            costs.append(float(np.std(d)))
-        order = np.argsort(costs)
-        if costs[order[0]] > CAMERA_SIGN_RATIO * costs[order[1]]:
+            out.append((f, float(np.std(d))))
+        return out, float(np.std(np.diff(theta_k))) / math.sqrt(2.0)
+
+    def _provisional(
+        self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64
+    ) -> Hinge | None:
+        """A first fit signed as any first fit (``_signed``), kept as provisional
+        where the camera says its θ_a moves the joint's way: its RMS against the
+        camera at most ``CAMERA_SIGN_RATIO`` of the fit with both signs flipped
+        (the relative sign, which a segment that keeps still cannot tell, need
+        not be the camera's); else None."""
+        seen = self._camera_costs(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        if seen is None:
             return None
-        return fits[int(order[0])]
+        costs, noise = seen
+        signed = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        ax, s = fit.axes, signed.axes
+        k = 2 * int(float(s.axis_p @ ax.axis_p) < 0) + int(float(s.axis_d @ ax.axis_d) < 0)
+        self.holds = costs[k][1] / max(noise, 1e-9)
+        if costs[k][1] > CAMERA_SIGN_RATIO * costs[3 - k][1] or self.holds > PROVISIONAL_HOLDS:
+            return None
+        return signed
 
     def unit_axes(self, role: str) -> tuple[F64, F64, F64] | None:
         """(along, normal, rotation) of the proximal or distal unit from the
@@ -1057,7 +1111,8 @@ class HingeJoint:
         t0 = int(ts[0])
         if self.up_d is None:
             self.up_d = a[0].copy()
-            self.next_fit_ns = t0 + int(self.params.learn_s * 1e9)
+            self.learned_ns = t0 + int(self.params.learn_s * 1e9)
+            self.next_fit_ns = t0 + int(min(PROVISIONAL_S, self.params.learn_s) * 1e9)
             self._frames()
         # an ankle waits for its knee (its axes' sign is the knee's)
         if (
@@ -1067,10 +1122,15 @@ class HingeJoint:
             and (self.link is None or self.link.fit is not None)
             and not (self.hold and self.fit is not None)
         ):
-            self._refit(t0)
-            # a first fit that found nothing (too little motion) is tried again soon
+            early = t0 < self.learned_ns
+            if not early or len(self.seen) >= CAMERA_MIN_ANGLES:
+                self._refit(t0, provisional=early)
+            # a first fit that found nothing (too little motion) is tried again soon;
+            # a provisional one refitted afresh once learn_s of samples are in
             wait = self.params.refit_s if self.fit is not None else FIRST_RETRY_S
             self.next_fit_ns = t0 + int(wait * 1e9)
+            if early:
+                self.next_fit_ns = min(self.next_fit_ns, self.learned_ns)
         n = len(ts)
         if out is None and len(self._rows) < n:
             self._rows = np.zeros((max(n, 2 * len(self._rows)), 3))
@@ -1110,6 +1170,8 @@ class HingeJoint:
                 [w.t.tolist(), w.acc.tolist(), w.gyr.tolist()] for w in (self._win_p, self._win_d)
             ],
             "next_fit_ns": self.next_fit_ns,
+            "learned_ns": self.learned_ns,
+            "provisional": self.provisional,
             "fits": self.fits,
             "tries": self.tries,
             "seen": [list(c) for c in self.seen],
@@ -1138,6 +1200,8 @@ class HingeJoint:
             win.load(t, acc, gyr)
         self.next_fit_ns, self.fits = int(d["next_fit_ns"]), int(d["fits"])
         self.tries = int(d.get("tries", self.fits))
+        self.learned_ns = int(d.get("learned_ns", self.next_fit_ns if not self.fits else -1))
+        self.provisional = bool(d.get("provisional", False))
         self.seen = collections.deque((int(tc), float(th)) for tc, th in d["seen"])
         si[I_LAST] = d["last"] is not None
         if d["last"] is not None:

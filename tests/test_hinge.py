@@ -217,9 +217,11 @@ def short_squat(seed: int) -> Simulation:
 
 
 def test_while_a_hinge_is_learned_the_joint_follows_the_camera() -> None:
-    """A knee whose hinge is not in SESSION.toml: while it is being learned,
-    its fused angle is the camera's at each trusted frame (Eq. 1, its variance),
-    and the notes say why it has none of its own; once found, the filter's."""
+    """A knee whose hinge is not in SESSION.toml: until a first fit holds
+    (provisional, from 3 s of samples, where the camera says its angle moves the
+    knee's way), its fused angle is the camera's at each trusted frame (Eq. 1,
+    its variance) and the notes say why it has none of its own; then the
+    filter's, the fit learned afresh at 10 s."""
     sim = short_squat(1)
     s = sim.session
     s = msgspec.structs.replace(
@@ -241,12 +243,14 @@ def test_while_a_hinge_is_learned_the_joint_follows_the_camera() -> None:
         learning.append((arrival, "hinge/knee_right" in core.notes()))
     fused = got["fused"]
     camera = {m.t_ns: m for m in got["camera"] if isinstance(m.var_rad2, float) and m.var_rad2 > 0}
-    found = next(a for a, busy in learning if not busy) - sim.start_ns
-    assert 9e9 < found < 11e9  # hinge_learn_s of samples, then found
-    first = [m for m in fused if m.t_ns - sim.start_ns < 9e9]
+    found = next(a for a, busy in learning if not busy)
+    assert 2.9e9 < found - sim.start_ns < 9e9  # a provisional fit, before hinge_learn_s
+    first = [m for m in fused if m.t_ns < found - 200_000_000]  # frames arrive late
     assert first and first[0].t_ns - sim.start_ns < 2e9  # an angle from the start
     for m in first:  # the camera's own angle and variance
         assert (m.angle_rad, m.var_rad2) == (camera[m.t_ns].angle_rad, camera[m.t_ns].var_rad2)
+    h = core.joints["knee_right"].hinge
+    assert h is not None and h.fits >= 2  # learned afresh at 10 s
     after = [m for m in fused if m.t_ns - sim.start_ns > 11e9]
     assert len(after) > 200 and not any(m.t_ns in camera for m in after)
     t = np.array([m.t_ns for m in after])
