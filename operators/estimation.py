@@ -836,39 +836,35 @@ class EstimationCore(Core):
         bytes (``ts``: the samples' times as a column): gyro and accel of every
         row, fused and the accelerometer corrections of the rows where the
         filter was ready (FilterDiagBatch per run of one mode)."""
-        k, name, t_last = j.bkeys, j.name, times[-1]
-        cols = j.rows.T.copy()  # the columns ROW_*, each contiguous
+        k, name, t_last, n = j.bkeys, j.name, times[-1], len(times)
+        raw: bytes = j.rows.T.tobytes()  # the columns ROW_* one after another, in one copy
+
+        def col(c: int, lo: int = 0, hi: int = n) -> bytes:  # column c's rows lo:hi
+            return raw[8 * (c * n + lo) : 8 * (c * n + hi)]
+
         if self._p_gyro:
-            out.append((k["gyro"], JointAngleBatch(t_last, name, "gyro", ts,
-                                                   cols[m.ROW_GYRO].tobytes())))  # fmt: skip
+            out.append((k["gyro"], JointAngleBatch(t_last, name, "gyro", ts, col(m.ROW_GYRO))))
         if self._p_accel:
-            out.append((k["accel"], JointAngleBatch(t_last, name, "accel", ts,
-                                                    cols[m.ROW_ACCEL].tobytes(),
-                                                    cols[m.ROW_R].tobytes())))  # fmt: skip
+            out.append((k["accel"], JointAngleBatch(t_last, name, "accel", ts, col(m.ROW_ACCEL),
+                                                    col(m.ROW_R))))  # fmt: skip
         first = j.ready_from
-        if first == len(times):
+        if first == n:
             return  # the filter is not ready yet
         if first:  # it became ready within the batch
-            ts, cols = ts[8 * first :], cols[:, first:]
+            ts = ts[8 * first :]
         if self._p_fused:
             out.append((k["fused"], JointAngleBatch(t_last, name, "fused", ts,
-                                                    cols[m.ROW_THETA].tobytes(),
-                                                    cols[m.ROW_P].tobytes())))  # fmt: skip
+                                                    col(m.ROW_THETA, first),
+                                                    col(m.ROW_P, first))))  # fmt: skip
         if self._p_diag:
-            ys, nis, rs = cols[m.ROW_Y], cols[m.ROW_NIS], cols[m.ROW_R]
-            runs = [(max(lo - first, 0), mode) for lo, mode in j.runs]
-            if len(runs) == 1:  # one mode throughout: the columns as they are
-                out.append((k["diag"], FilterDiagBatch(t_last, name, "accel", MODES[runs[0][1]],
-                                                       ts, ys.tobytes(), nis.tobytes(),
-                                                       rs.tobytes())))  # fmt: skip
-                return
-            n = len(times) - first
+            runs = [(max(lo, first), mode) for lo, mode in j.runs]
             for i, (lo, mode) in enumerate(runs):  # one message per run of one mode
                 hi = runs[i + 1][0] if i + 1 < len(runs) else n
                 if lo < hi:
-                    diag = FilterDiagBatch(times[first + hi - 1], name, "accel", MODES[mode],
-                                           ts[8 * lo : 8 * hi], ys[lo:hi].tobytes(),
-                                           nis[lo:hi].tobytes(), rs[lo:hi].tobytes())  # fmt: skip
+                    diag = FilterDiagBatch(times[hi - 1], name, "accel", MODES[mode],
+                                           ts[8 * (lo - first) : 8 * (hi - first)],
+                                           col(m.ROW_Y, lo, hi), col(m.ROW_NIS, lo, hi),
+                                           col(m.ROW_R, lo, hi))  # fmt: skip
                     out.append((k["diag"], diag))
 
     # --- camera -------------------------------------------------------------
