@@ -627,7 +627,7 @@ class EstimationCore(Core):
     def _batch(self, u: _Unit, b: ImuBatch) -> Outputs:
         """A unit's batch (the samples after its last only), answered in batches."""
         ts_raw, acc_raw, gyr_raw = b.ts_ns_le, b.acc_m_s2_le, b.gyr_rad_s_le
-        if b.ts_ns[0] <= u.t_last:  # overlaps what this unit already gave: the rest only
+        if int.from_bytes(ts_raw[:8], "little", signed=True) <= u.t_last:  # overlaps: the rest only
             lo = int(np.searchsorted(b.ts_ns, u.t_last, side="right"))
             self.rejected["time went backwards"] += lo
             if lo == len(b):

@@ -644,7 +644,12 @@ class BatchDecoder(Generic[B]):
         self._either = msgspec.json.Decoder(_either_form(batch_type))
 
     def decode(self, buf: bytes | bytearray | memoryview, /) -> B:
-        return self.decode_form(buf)[0]
+        try:
+            b = self._binary.decode(buf)
+            b.check_values()
+            return b
+        except (msgspec.ValidationError, ValueError):
+            return self.decode_form(buf)[0]  # the error, or the list form
 
     def decode_form(self, buf: bytes | bytearray | memoryview) -> tuple[B, bool]:
         """The batch, and whether ``buf`` had its columns in the list form."""
