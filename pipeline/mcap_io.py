@@ -23,7 +23,10 @@ process and recover.
   others, typed with their batch type. Their statistics count samples as
   well as messages, and sequence tracking sees an ImuBatch of ``n`` samples
   with ``seq`` = s as the samples s … s+n−1: a gap is between two batches,
-  counted in samples, exactly as if the samples had come one by one.
+  counted in samples, exactly as if the samples had come one by one. A
+  batch's columns are binary (base64 in the JSON, docs/contract.md §3.4); a
+  batch that comes in the list form of older software is written in the
+  binary form, so that its channel holds what the schema describes.
 * A payload that does not validate against its key's contract type is still
   recorded, byte for byte, but on a second channel of the same topic without a
   schema (channel metadata ``jointflow.invalid=true``), so that every channel
