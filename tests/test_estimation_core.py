@@ -26,6 +26,12 @@ def _sup(s: Session, **kw: object) -> Session:
     )
 
 
+def _paper(s: Session) -> Session:
+    """The paper's method (docs/contract.md §1.7): its e_θ is the mounting's,
+    the simulator's, and crosses sessions (a hinge's zero is each session's data's)."""
+    return msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, method="paper"))
+
+
 def _feed(core: EstimationCore | AccelAngleCore | GyroIntegratorCore, events: list) -> list:  # type: ignore[type-arg]
     out = []
     for arrival, _kind, msg in events:
@@ -63,7 +69,7 @@ def test_resume_equals_uninterrupted(squat, tmp_path: Path) -> None:  # type: ig
 
 
 def test_calibrated_session_is_accurate_and_modes_switch(squat) -> None:  # type: ignore[no-untyped-def]
-    s = _sup(squat.session, init="camera")
+    s = _paper(_sup(squat.session, init="camera"))
     core = EstimationCore("e", s, persist=False)
     out = _feed(core, squat.events())
     half = squat.start_ns + 12 * 10**9
@@ -107,7 +113,7 @@ def test_liveliness_loss_switches_to_inertial(squat) -> None:  # type: ignore[no
 
 
 def test_calibration_is_persisted_atomically_and_answered(squat, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    s = _sup(squat.session, init="camera")
+    s = _paper(_sup(squat.session, init="camera"))
     core = make(
         "e", {"session": msgspec.to_builtins(s)}, Context("sim", "s01", state_dir=str(tmp_path))
     )

@@ -49,7 +49,9 @@ def test_vector_axes_are_normalised_and_checked() -> None:
 
 def test_vector_axes_give_the_same_angles_as_signed_axes() -> None:
     sim = simulate("shoulder_abduction", 2, 8.0)
-    s = sim.session
+    # the paper's Eq. 3 reads the axes as given (VQF's bias clip and rest
+    # thresholds are per sensor axis: a turned frame differs by 1e-5 rad)
+    s = _paper(sim.session)
     u = s.units["upper_arm_right"]
     vec = msgspec.structs.replace(
         u, along=(1.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), rotation=(0.0, 1.0, 0.0)
@@ -105,8 +107,14 @@ def _sup(s: Session, **kw: object) -> Session:
     )
 
 
+def _paper(s: Session) -> Session:
+    """The paper's method (docs/contract.md §1.7): its e_θ is the simulator's."""
+    return msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, method="paper"))
+
+
 def test_camera_offset_initialisation_and_uncalibrated_mode() -> None:
     sim = simulate("squat", 3, 30.0, camera_until_s=15.0)
+    sim.session = _paper(sim.session)
     ev = sim.events()
     e_true = sim.net_offset_rad["knee_right"]
     # e_θ = θ_camera − θ_a at the first trusted frame (one frame: the camera's and

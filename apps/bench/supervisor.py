@@ -38,12 +38,13 @@ from typing import Any
 
 import msgspec
 
-from apps.bench.accuracy import _supervised
+from apps.bench.accuracy import _supervised, _variant
 from drivers.sim import situations
 from drivers.sim.situations import Situation
 from operators.estimation import EstimationCore
 from pipeline import keys
 from pipeline.messages import CalibState, ImuSample
+from pipeline.session import Filter
 
 DURATION_S = 120.0
 SITUATIONS = ("foot_flat", "drift_sit_to_stand", "drift_shoulder_abduction", "large_bias")
@@ -74,14 +75,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"cycled over the seeds (default {','.join(SITUATIONS)}; also drift_walk)",
     )
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument(
+        "--method",
+        choices=("paper", "vqf"),
+        help="[filter] method of every session (default: the sessions' own, the default's)",
+    )
 
 
-def run_session(sit: Situation, seed: int, duration_s: float) -> dict[str, Any]:
-    """One session through the estimation core: its flags and swap reports."""
+def run_session(
+    sit: Situation, seed: int, duration_s: float, method: str | None = None
+) -> dict[str, Any]:
+    """One session through the estimation core (``method``: its ``[filter]
+    method``, None: the session's own): its flags and swap reports."""
     sim = sit.simulate(seed, duration_s)
     half = sim.start_ns + int(duration_s / 2 * 1e9)
     events = [e for e in sim.events() if e[1] == "imu" or e[2].t_ns < half]
     s = _supervised(sim.session, "camera")
+    if method is not None:
+        s = _variant(s, method=method)
     core = EstimationCore("estimation", s, publish=("calib",), persist=False)
     imu_key = {u: keys.imu(s.site, s.subject, u) for u in s.units}
     skel_key = keys.skeleton(s.site, s.subject, sim.camera_name)
@@ -112,12 +123,12 @@ def run_session(sit: Situation, seed: int, duration_s: float) -> dict[str, Any]:
     }
 
 
-def _job(args: tuple[str, float, float, float, int, float]) -> dict[str, Any]:
-    name, drift, delta, at, seed, dur = args
+def _job(args: tuple[str, float, float, float, int, float, str | None]) -> dict[str, Any]:
+    name, drift, delta, at, seed, dur, method = args
     sit = situation(name, drift)
     if delta:
         sit = sit.displaced(delta, at)
-    return run_session(sit, seed, dur)
+    return run_session(sit, seed, dur, method)
 
 
 def summary(
@@ -156,7 +167,7 @@ def main(args: argparse.Namespace) -> int:
         situation(n, args.drift)  # an unknown name fails before any work
     seeds = list(range(args.first_seed, args.first_seed + args.sessions))
     jobs = [
-        (names[k % len(names)], args.drift, delta, args.at, seed, float(args.duration))
+        (names[k % len(names)], args.drift, delta, args.at, seed, float(args.duration), args.method)
         for delta in (0.0, args.delta)
         for k, seed in enumerate(seeds)
     ]
@@ -189,7 +200,10 @@ def main(args: argparse.Namespace) -> int:
         and doc["false_swaps"] == 0
         and doc["displacements_flagged"] == doc["displaced_sessions"]
     )
-    print(f"goals (issue 18, supervisor): {'all met' if ok else 'NOT met'}")
+    front = args.method or f"the sessions' own, {Filter().method}"
+    print(
+        f"goals (issue 18, supervisor, [filter] method {front}): {'all met' if ok else 'NOT met'}"
+    )
     print(f"({time.perf_counter() - t0:.1f} s)")
     if args.json:
         doc.update(
@@ -200,6 +214,7 @@ def main(args: argparse.Namespace) -> int:
                 "at_fraction": args.at,
                 "within_s": args.within,
                 "goals_met": ok,
+                "method": args.method or Filter().method,
                 "sessions": {"clean": clean, "displaced": displaced},
             }
         )
