@@ -602,7 +602,7 @@ class EstimationCore(Core):
             u.one[0] = t
             stepped = self._imu(u, u.one, [t], (msg.acc_m_s2,), (msg.gyr_rad_s,))
         out: list[Output] = []
-        rows = self._bank.out  # after the step: a history that grew in it is a new bank
+        rows = self._bank.out0  # after the step: a history that grew in it is a new bank
         for j in stepped:
             self._sample_messages(j, t, rows[j.ix, 0].tolist(), out)
         return out

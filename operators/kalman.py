@@ -76,8 +76,8 @@ class Bank:
     views of their regions. Growing (a longer history, a longer batch)
     reallocates both: hold the bank, not its arrays."""
 
-    __slots__ = ("F", "Z", "c", "cap", "hf", "hi", "inp", "jf", "ji", "out", "q", "rows", "uf",
-                 "ui", "x")  # fmt: skip
+    __slots__ = ("F", "Z", "c", "cap", "hf", "hi", "inp", "jf", "ji", "out", "out0", "q", "rows",
+                 "uf", "ui", "x")  # fmt: skip
 
     def __init__(self, joints: int, units: int = 0, *, cap: int = _CAPACITY, rows: int = 64):
         self.F, self.Z = m.bank_arrays(joints, units, cap, rows)
@@ -97,6 +97,8 @@ class Bank:
         self.uf = region(F, m.B_UF, U, m.NUF)
         self.hf = region(F, m.B_HF, J, self.cap, m.NHF)
         self.out = region(F, m.B_OUT, J, self.rows, m.NROW)
+        #: each joint's first row of ``out`` (a sample's), a view made once
+        self.out0 = [self.out[j, 0] for j in range(J)]
         self.inp = region(F, m.B_IN, U, self.rows, 3)  # the units' inputs (PHI, VAR, RATE)
         self.c, self.ji, self.ui = region(Z, m.B_C, J, m.NC), region(Z, m.B_JI, J, m.NJI), \
             region(Z, m.B_UI, U, m.NUI)  # fmt: skip
