@@ -604,7 +604,7 @@ class EstimationCore(Core):
         out: list[Output] = []
         rows = self._bank.out0  # after the step: a history that grew in it is a new bank
         for j in stepped:
-            self._sample_messages(j, t, rows[j.ix, 0].tolist(), out)
+            self._sample_messages(j, t, rows[j.ix].tolist(), out)
         return out
 
     def _sample_messages(self, j: _Joint, t: int, row: list[float], out: list[Output]) -> None:
