@@ -158,13 +158,8 @@ def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:
     ``/topic.joints.knee_left[1]`` plots), none elsewhere, the map itself
     still open through ``additionalProperties``.
 
-    An array of arrays (a batch's ``acc_m_s2``: one Vec3 per sample) has no
-    equivalent in their field types (an array item must be a number, string,
-    boolean or object; ``parseJsonSchema`` throws on any other), so such a
-    field is declared in an ``allOf`` entry next to ``properties``: JSON-schema
-    validators apply it exactly, the viewers, which read only ``properties``,
-    do not list it as a typed field (their raw message view still shows it).
-    Validation is unchanged.
+    A batch's columns are base64 strings (docs/contract.md §3.4): typed
+    fields to the viewers, which show the string, not the numbers.
     """
 
     def fix(node: Any, field: str = "") -> Any:
@@ -188,12 +183,6 @@ def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:
             )
         if "properties" in node:
             node["properties"] = {k: fix(v, k) for k, v in node["properties"].items()}
-            nested = {k: v for k, v in node["properties"].items() if _nested_array(v)}
-            if nested:
-                node["properties"] = {
-                    k: v for k, v in node["properties"].items() if k not in nested
-                }
-                node["allOf"] = [*node.get("allOf", []), {"properties": nested}]
         if node.get("type") == "object" and "properties" not in node:
             extra = node.get("additionalProperties")
             if isinstance(extra, dict):
@@ -206,11 +195,6 @@ def viewer_schema(msg_type: type[Struct]) -> dict[str, Any]:
 
     schema: dict[str, Any] = fix(json_schema(msg_type))
     return schema
-
-
-def _nested_array(node: Any) -> bool:
-    items = node.get("items") if isinstance(node, dict) else None
-    return node.get("type") == "array" and isinstance(items, dict) and items.get("type") == "array"
 
 
 @cache

@@ -40,7 +40,17 @@ from array import array
 from collections.abc import Callable
 from functools import cache
 from operator import lt as _lt
-from typing import Any, ClassVar, Generic, Literal, NamedTuple, NoReturn, Protocol, TypeVar
+from typing import (
+    Annotated,
+    Any,
+    ClassVar,
+    Generic,
+    Literal,
+    NamedTuple,
+    NoReturn,
+    Protocol,
+    TypeVar,
+)
 
 import msgspec
 import numpy as np
@@ -205,6 +215,20 @@ class FilterDiag(Struct, frozen=True, gc=False):
 I64, F64, U8 = np.dtype("<i8"), np.dtype("<f8"), np.dtype("u1")
 Ints = NDArray[np.int64]
 Floats = NDArray[np.float64]
+
+
+#: the column fields' types: bytes, described in the JSON schema
+_B64 = "base64 of the bytes, sample after sample, of "
+_TS = Annotated[bytes, msgspec.Meta(description=_B64 + "int64 little-endian: times, ns")]
+_ACC = Annotated[bytes, msgspec.Meta(description=_B64 + "3 float64 little-endian (x y z): m/s²")]
+_GYR = Annotated[bytes, msgspec.Meta(description=_B64 + "3 float64 little-endian (x y z): rad/s")]
+_RAD = Annotated[bytes, msgspec.Meta(description=_B64 + "float64 little-endian: rad")]
+_RAD2 = Annotated[bytes, msgspec.Meta(description=_B64 + "float64 little-endian: rad²")]
+_NUM = Annotated[bytes, msgspec.Meta(description=_B64 + "float64 little-endian")]
+_VAR = Annotated[
+    bytes, msgspec.Meta(description=_B64 + "float64 little-endian: rad²; empty: unknown")
+]
+_BOOL = Annotated[bytes, msgspec.Meta(description=_B64 + "uint8, 0 or 1; empty: none")]
 
 
 class Column(NamedTuple):
@@ -373,9 +397,9 @@ class ImuBatch(_Batch, frozen=True, gc=False, rename=_RENAME_IMU):
 
     seq: int
     unit: str
-    ts_ns_le: bytes
-    acc_m_s2_le: bytes
-    gyr_rad_s_le: bytes
+    ts_ns_le: _TS
+    acc_m_s2_le: _ACC
+    gyr_rad_s_le: _GYR
 
     def __post_init__(self) -> None:
         ts = self.ts_ns_le
@@ -432,9 +456,9 @@ class JointAngleBatch(_Batch, frozen=True, gc=False, rename=_RENAME_ANGLE):
 
     joint: str
     source: str
-    ts_ns_le: bytes
-    angle_rad_le: bytes
-    var_rad2_le: bytes = b""
+    ts_ns_le: _TS
+    angle_rad_le: _RAD
+    var_rad2_le: _VAR = b""
 
     def __post_init__(self) -> None:
         ts = self.ts_ns_le
@@ -503,11 +527,11 @@ class FilterDiagBatch(_Batch, frozen=True, gc=False, rename=_RENAME_DIAG):
     joint: str
     source: str
     mode: Mode
-    ts_ns_le: bytes
-    innovation_rad_le: bytes
-    nis_le: bytes
-    r_rad2_le: bytes
-    rejected_le: bytes = b""
+    ts_ns_le: _TS
+    innovation_rad_le: _RAD
+    nis_le: _NUM
+    r_rad2_le: _RAD2
+    rejected_le: _BOOL = b""
 
     def __post_init__(self) -> None:
         ts = self.ts_ns_le

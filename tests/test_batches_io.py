@@ -110,7 +110,9 @@ def test_batch_schemas_are_valid_and_viewers_can_parse_them(msg_type: type[Struc
     foxglove_parsable(schema)
     # every field is declared, by its name on the wire; the columns are base64 strings
     assert set(schema["properties"]) == {f.encode_name for f in msgspec.structs.fields(msg_type)}
-    assert schema["properties"]["ts_ns"] == {"type": "string", "contentEncoding": "base64"}
+    ts = schema["properties"]["ts_ns"]
+    assert ts["type"] == "string" and ts["contentEncoding"] == "base64"
+    assert "int64 little-endian" in ts["description"]
 
 
 def test_batch_schemas_refuse_what_the_types_refuse() -> None:
