@@ -569,7 +569,7 @@ class Host:
         check, then the payload decoded (or as bytes, with its publisher where
         the input asks), the time check, the step, its outputs into the outbox.
         None for the inputs ``_handle`` keeps (liveliness, queries, replies)."""
-        if inp.kind != "sample":
+        if inp.kind != "sample" or inp is _REPLIES:  # a reply is a tuple, not a Sample
             return None
         decode = None if inp.msg_type is None else decoder(inp.msg_type).decode
         with_publisher = inp.publisher
