@@ -119,15 +119,15 @@ def test_tilt_core_publishes_inclination() -> None:
 def test_bench_real_json_shape_on_utd(shared_data: Path, tmp_path: Path) -> None:
     pytest.importorskip("vqf")
     out = tmp_path / "r.json"
-    ns = argparse.Namespace(json=out, data=shared_data, only="a25_s2")
+    ns = argparse.Namespace(json=out, data=shared_data, only="a25_s1")
     assert real.main(ns) == 0
     d = json.loads(out.read_text())
     assert set(d) == {"utd_mhad", "broad"} and d["broad"] == {}
-    assert set(d["utd_mhad"]["a25_s2_t1"]) == {
+    assert set(d["utd_mhad"]["a25_s1_t1"]) == {
         "calibrated_second_half_deg",
         "uncalibrated_second_half_deg",
     }
-    r = d["utd_mhad"]["a25_s2_t1"]
+    r = d["utd_mhad"]["a25_s1_t1"]
     assert r["calibrated_second_half_deg"] < r["uncalibrated_second_half_deg"]
 
 
