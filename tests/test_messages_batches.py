@@ -193,3 +193,27 @@ def test_a_list_form_batch_is_recorded_in_the_binary_form(tmp_path: Path) -> Non
     (m,) = iter_messages(tmp_path / "r.mcap")
     assert m.data == encode(b) and sink.stats[IMU_BATCH].invalid == 0
     assert decoder(ImuBatch).decode(msgspec.json.encode(lists)) == b
+
+
+def test_a_replayed_older_recording_is_recorded_again_in_the_binary_form(
+    session: zenoh.Session, tmp_path: Path
+) -> None:
+    """``replay`` publishes an older recording's list-form batches as they
+    are; a recorder on the bus reads them and writes the same batches,
+    binary, every sample counted."""
+    from apps.replay import replay
+    from tests.support.bus import Running
+
+    old, again = tmp_path / "old.mcap", tmp_path / "again.mcap"
+    sent = [imu_batch(i, 10) for i in range(0, 100, 10)]
+    with McapSink(old, validate=False) as sink:  # payloads as older software wrote them
+        for b in sent:
+            sink.write(IMU_BATCH, msgspec.json.encode(as_lists(b)), b.t_ns + 1)
+    assert all(b'"ts_ns":[' in m.data for m in iter_messages(old))
+    rec = Running(session, again, "jf/**")
+    result = replay(old, session, rate=None)
+    stats = rec.finish()
+    assert result.published == len(sent)
+    got = [m.data for m in iter_messages(again) if m.topic == IMU_BATCH]
+    assert got == [encode(b) for b in sent]
+    assert (stats[IMU_BATCH].samples, stats[IMU_BATCH].invalid) == (100, 0)
