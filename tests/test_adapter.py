@@ -13,7 +13,7 @@ import zenoh
 
 from pipeline import keys
 from pipeline.adapter import Node, RestartPolicy
-from pipeline.core import Core, Fatal, Input, Outputs, Presence, Skip, SourceIO
+from pipeline.core import Core, Fatal, Input, Outputs, Presence, Query, Reply, Skip, SourceIO
 from pipeline.messages import ImuSample, JointAngle, OperatorDiag, decode, encode
 from tests.support import wait_for, wait_until
 
@@ -275,3 +275,38 @@ def test_a_huge_payload_is_refused_without_decoding(session: zenoh.Session) -> N
     assert wait_for(lambda: core.seen == [0])
     node.stop()
     assert host.bad == {"too large": 1}
+
+
+class Asker(Core):
+    """Asks ``lab/ask/**`` at its first sample; keeps what comes back."""
+
+    def __init__(self) -> None:
+        super().__init__("asker")
+        self.replies: list[Reply] = []
+
+    def inputs(self) -> Sequence[Input]:
+        return [Input(IMU, ImuSample)]
+
+    def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
+        if isinstance(msg, Reply):
+            self.replies.append(msg)
+            return ()
+        return [("lab/ask/**", Query(timeout_s=2.0))] if msg.seq == 0 else ()
+
+
+def test_a_cores_query_gets_its_replies_and_its_end_among_the_samples(
+    session: zenoh.Session,
+) -> None:
+    answers = session.declare_queryable("lab/ask/a", lambda q: q.reply("lab/ask/a", b"42"))
+    node = Node(session)
+    core = Asker()
+    host = node.add(core, site=SITE, subject=SUBJECT)
+    node.start()
+    session.put(IMU, encode(sample(0)))
+    assert wait_for(lambda: any(r.done for r in core.replies), timeout=5)
+    session.put(IMU, encode(sample(1)))  # the core still steps after them
+    assert wait_for(lambda: host.received == 4)  # 2 samples, a reply and the end
+    node.stop()
+    answers.undeclare()  # type: ignore[no-untyped-call]
+    assert [(r.payload, r.done) for r in core.replies] == [(b"42", False), (b"", True)]
+    assert not host.failed and host.crashes == 0
