@@ -619,11 +619,19 @@ def test_process_with_the_estimation_on_batches(
     """The real estimation operator over IMU and truth batches: batch outputs,
     every one of them in the summary. The estimation holds the proximal unit's
     latest sample, which with batches may be a batch older (docs/deviations.md
-    item 9), so the figures are close, not equal."""
+    item 9), so the figures are close, not equal. The paper's method (the
+    reference mode): a 4 s recording is all hinge learning in the vqf default,
+    whose fits batching moves (tests/test_estimation_batch.py bounds that)."""
     pytest.importorskip("operators.estimation")
+    import msgspec
+
+    from pipeline import session as session_mod
     from pipeline.cli import main
 
     rec, cfg = sim_file(tmp_path)
+    s = session_mod.load(cfg)
+    paper = msgspec.structs.replace(s.filter, method="paper")
+    cfg.write_text(session_mod.dumps(msgspec.structs.replace(s, filter=paper)))
     if not _takes_batches(cfg, tmp_path):
         pytest.skip("the estimation operator takes no ImuBatch")
     write(tmp_path / "b.mcap", batched(read_records(rec), 10))

@@ -3,9 +3,12 @@ on the wire), and a batch that overlaps what a unit already gave is trimmed."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections import defaultdict
 from typing import Any
 
+import msgspec
+import numpy as np
 import pytest
 
 from drivers.sim import simulate
@@ -41,9 +44,9 @@ def _batch(s: list[ImuSample]) -> ImuBatch:
     )
 
 
-def _run(events: list[tuple[int, str, Any]]) -> dict[tuple[str, str], list[Any]]:
+def _run(events: list[tuple[int, str, Any]], sim: Any = None) -> dict[tuple[str, str], list[Any]]:
     """Every output of a fresh core over ``events``, per stream, per sample."""
-    sim_core = EstimationCore("est", SIM.session, persist=False)
+    sim_core = EstimationCore("est", (sim or SIM).session, persist=False)
     got: dict[tuple[str, str], list[Any]] = defaultdict(list)
     for arrival, _kind, msg in events:
         for key, out in sim_core.step("", msg, arrival):
@@ -53,7 +56,19 @@ def _run(events: list[tuple[int, str, Any]]) -> dict[tuple[str, str], list[Any]]
     return got
 
 
-SIM = simulate("squat", 3, 12.0, camera_until_s=6.0)
+_SQUAT = simulate("squat", 3, 12.0, camera_until_s=6.0)
+#: The equality holds for the paper's method (the reference mode) and for any
+#: method once its inputs are known. A hinge learned online (the vqf default with
+#: no hinge in SESSION.toml) is fitted at the first message at or after its fit
+#: time, over what has come in by then, so other batches give other fits:
+#: ``test_a_hinge_learned_online_is_close_in_batches`` bounds that
+#: (docs/deviations.md item 9).
+SIM = dataclasses.replace(
+    _SQUAT,
+    session=msgspec.structs.replace(
+        _SQUAT.session, filter=msgspec.structs.replace(_SQUAT.session.filter, method="paper")
+    ),
+)
 
 
 @pytest.mark.slow
@@ -69,6 +84,29 @@ def test_a_batch_gives_what_its_samples_give(per: int) -> None:
     }
     for stream, msgs in want.items():
         assert got[stream] == msgs, stream
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("per", [7, 10])
+def test_a_hinge_learned_online_is_close_in_batches(per: int) -> None:
+    """The vqf default, its hinges learned online: the same streams, and once the
+    hinges are learned and the camera has gone (6 s), fused angles within 0.5°
+    of the same samples one by one (measured: 0.05-0.34°; up to 2.6° while the
+    first fits are taken at different messages)."""
+    assert _SQUAT.session.filter.method == "vqf"
+    batched = _batched(_SQUAT.events(), per)
+    one_by_one = [(a, k, m) for a, k, b in batched for m in items(b)]
+    got, want = _run(batched, _SQUAT), _run(one_by_one, _SQUAT)
+    assert set(got) == set(want)
+    t_gone = _SQUAT.events()[0][2].t_ns + 6_000_000_000
+    for joint in _SQUAT.session.joints:
+        stream = ("angle", f"{joint}/fused")
+        g = {m.t_ns: m.angle_rad for m in got[stream] if m.t_ns > t_gone}
+        w = {m.t_ns: m.angle_rad for m in want[stream] if m.t_ns > t_gone}
+        assert len(g) > 400 and abs(len(g) - len(w)) <= per, stream
+        common = sorted(g.keys() & w.keys())
+        worst = max(abs(g[t] - w[t]) for t in common)
+        assert np.degrees(worst) < 0.5, (stream, np.degrees(worst))
 
 
 def test_overlapping_samples_are_stepped_once() -> None:
