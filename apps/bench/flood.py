@@ -11,7 +11,8 @@ What runs, all on 127.0.0.1:
   (``diag/*``) and the demo's resident size (VmRSS) and CPU;
 * a flooder, in a process of its own (so that its publishing does not delay
   what this process measures): ``--warmup`` seconds after the demo's first
-  fused angles (the estimation learns its keys' rates meanwhile) it publishes
+  fused angles and its hinges learned (the estimation learns its keys' rates
+  meanwhile) it publishes
   ``--rate`` valid-looking ImuSample a second on ``imu/{--unit}`` for
   ``--seconds`` (RELIABLE, BLOCK: every one is delivered), stamped with its
   own clock, ``seq`` from FLOOD_SEQ.
@@ -165,6 +166,12 @@ class Watch:
         with self.lock:
             self.fused.append((a.joint, a.t_ns, recv))
 
+    def hinges_learned(self) -> bool:
+        """The estimation's last diagnostics name no hinge still being learned."""
+        with self.lock:
+            d = self.last.get("estimation")
+        return d is not None and not any(k.startswith("hinge/") for k in d.notes)
+
     def on_diag(self, sample: Any) -> None:
         d = decode(OperatorDiag, sample.payload.to_bytes())
         with self.lock:
@@ -211,6 +218,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     try:
         deadline = time.monotonic() + START_S
         while len({j for j, _, _ in watch.fused}) < 2 and time.monotonic() < deadline:
+            if demo.poll() is not None:
+                raise RuntimeError(f"the demo ended at start: {(out / 'demo.log').read_text()}")
+            time.sleep(0.1)
+        # The default front end learns each knee's and ankle's hinge from the
+        # data first; meanwhile a joint's fused angle is the camera's, aged by
+        # the camera's latency. The flood is measured against the steady state.
+        while not watch.hinges_learned() and time.monotonic() < deadline:
             if demo.poll() is not None:
                 raise RuntimeError(f"the demo ended at start: {(out / 'demo.log').read_text()}")
             time.sleep(0.1)
