@@ -75,7 +75,7 @@ from operators.accel_angle import InclinationSource, SegmentAngle, load_session,
 from operators.hinge import CentreFit, Hinge, HingeFit, HingeJoint, HingeParams
 from operators.joints import JointSpec, joint_specs, unit_axes
 from operators.kalman import CALIBRATING, MODES, Bank, JointFilter
-from operators.orientation import FrontParams, FrontSource
+from operators.orientation import P_PULL, FrontParams, FrontSource
 from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -121,7 +121,9 @@ class _Joint:
         "calibrated",
         "diag_key",
         "filt",
+        "front_pull",
         "hinge",
+        "hinge_fits",
         "hinge_rows",
         "ix",
         "keys",
@@ -164,6 +166,10 @@ class _Joint:
         #: hinge's inputs (θ_a, r, rate) of the message being stepped
         self.hinge: HingeJoint | None = None
         self.hinge_rows = _NO_UNIT.reshape(1, 3)
+        self.hinge_fits = 0  # the hinge's fits the supervisor was told of
+        #: ``vqf``, not a hinge: the inertial test's input, each unit's raw pull
+        #: (orientation.UnitFront.pull) with its coefficient (None: the filter's)
+        self.front_pull: list[tuple[float, NDArray[np.float64]]] | None = None
 
     @property
     def due_ns(self) -> int:
@@ -353,6 +359,12 @@ class EstimationCore(Core):
                     ji = bank.ji[j.ix]
                     ji[m.JI_UNIT], ji[m.JI_PROXIMAL] = j.unit_ix, -1
                     bank.jf[j.ix, m.JF_COEF : m.JF_COEF + 3] = _HINGE_COEF
+                else:  # VQF's angle lags a displacement: the test reads Eq. 3's own
+                    j.front_pull = [
+                        (c, self._units[u].source.front.pull)  # type: ignore[attr-defined]
+                        for c, u in ((j.spec.c_d, j.spec.distal), (j.spec.c_p, j.spec.proximal))
+                        if u and c
+                    ]
         self.now_ns = 0
         self.init = v.init
         self.held = v.calibration == "none"
@@ -508,8 +520,10 @@ class EstimationCore(Core):
 
     def _bookkeep(self, j: _Joint, t: int, *, force: bool = False) -> CalibState | None:
         f = j.filt
+        fp = j.front_pull
+        pull = f.pull if fp is None else sum(c * float(p[P_PULL]) for c, p in fp)
         c = self.sup.update(
-            j.name, t, MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=f.pull
+            j.name, t, MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=pull
         )
         j.due_ns = self.sup.watch[j.name].last_publish_ns + self._period_ns
         return c
@@ -536,6 +550,7 @@ class EstimationCore(Core):
             p_b = c.gyro_bias_var if c is not None else p_b
             e, p_e = (theta - a[0], p_theta + a[1]) if a is not None else (0.0, p_e)
             j.filt.initialise(t_ns, theta=theta, p_theta=p_theta, b=b, p_b=p_b, e=e, p_e=p_e)
+            self.sup.new_zero(j.name)
             self._refresh_modes()
             return
         if c is not None:
@@ -712,7 +727,10 @@ class EstimationCore(Core):
         """The joints a unit's samples step (a joint whose proximal unit has
         no sample yet, or whose hinge is not found yet, waits: counted), its
         hinges fed; ``u.settled`` once nothing of this is left to decide."""
-        for h in u.hinges:
+        known = True  # a hinge takes rates less VQF's bias once VQF has it (its first rest)
+        if isinstance(u.source, FrontSource):
+            known, gyr = u.source.front.rested or u.source.front.scaled, u.source.unbiased(gyr)
+        for h in u.hinges if known else ():
             h.proximal(ts, acc, gyr)
         bank = self._bank
         stepped: list[_Joint] = []
@@ -726,9 +744,15 @@ class EstimationCore(Core):
                 continue
             if j.hinge is not None:
                 settled = False
+                if not known:
+                    self.rejected["hinge_not_found_yet"] += n
+                    continue
                 # calibrated by a camera that is gone: its hinge held as calibrated
                 j.hinge.hold = j.calibrated and j.mode != CALIBRATING
                 rows = j.hinge.distal(ts, acc, gyr, bank.inp[j.unit_ix, :n])
+                if j.hinge.fits != j.hinge_fits:  # a new zero of θ_a: e_θ learned again
+                    j.hinge_fits = j.hinge.fits
+                    self.sup.new_zero(j.name)
                 if rows is None:
                     self.rejected["hinge_not_found_yet"] += n
                     continue

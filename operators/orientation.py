@@ -33,10 +33,23 @@ in-plane mounting offset, as for Eq. 3.
 
 Irregular sampling. VQF's coefficients are set for one sample time T₀ (the
 first interval). A sample that comes dt after the previous one steps VQF
-with ω·dt/T₀, the rotation over its real interval (Eq. 6's T_s); the
-accelerometer's low-pass is per sample. The first sample of a unit only
-starts it (no rotation: there is no interval before it): its ``up`` is
-f/|f|.
+with (ω − b)·dt/T₀ + b, the rotation over its real interval (Eq. 6's T_s)
+and VQF's bias estimate b unscaled: a bias scaled by the intervals' jitter
+(15-20 °/s × 5 %) is noise that keeps VQF's rest detection off, and its
+bias estimate with it (squat seed 16 of ``jointflow bench supervisor``: 7-20
+°/s of the bias left after 10 s). Until VQF's first rest is over (at most
+``FIRST_REST_S``; the session starts at rest) b is not known: ω is scaled by
+whole lost samples only. The accelerometer's low-pass is per sample. The
+first sample of a unit only starts it (no rotation: there is no interval
+before it): its ``up`` is f/|f|.
+
+The supervisor's input in inertial mode (``UnitFront.pull``): VQF's angle
+turns over τ_acc when a unit slips on its segment, and the filter on top
+follows it over ``r_front``'s 10 s more: a ramp, which the inertial test
+takes for a drifting bias. So the test reads Eq. 3's angle of the
+accelerometer itself in the unit's plane less the integral of the rate the
+filter takes, low-passed over ``PULL_TAU_S``: a step when the unit slips
+(docs/contract.md §1.6).
 """
 
 from __future__ import annotations
@@ -55,6 +68,13 @@ I64 = npt.NDArray[np.int64]
 
 #: intervals outside this (s) are taken as the first one: a clock jump, not a rate
 _DT_MIN_S, _DT_MAX_S = 1e-5, 1.0
+#: the raw pull's low-pass (s): the supervisor reads it once a publish period (0.5 s)
+PULL_TAU_S = 0.5
+#: ``UnitFront.pull``'s slots: ∫ rate dt, the low-passed pull, started, the rate held
+P_GYRO, P_PULL, P_STARTED, P_RATE = range(4)
+#: VQF is given ω unscaled until its first rest is over (``_gyro_in``), at most this
+#: long (s) after a unit's first sample: twice the 1.5 s of stillness VQF's rest needs
+FIRST_REST_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -91,6 +111,15 @@ class UnitFront:
     ts0_s: float = 0.0
     t_last_ns: int = -1
     acc0: F64 = field(default_factory=lambda: np.zeros(3))
+    #: the supervisor's input in inertial mode (``raw_pull``; slots P_*)
+    pull: F64 = field(default_factory=lambda: np.zeros(4))
+    #: VQF's latest bias estimate (rad/s), whether it detected a rest yet, and
+    #: whether the rotation is scaled to each interval yet (``_gyro_in``), at
+    #: the latest from ``scaled_from_ns``
+    bias: F64 = field(default_factory=lambda: np.zeros(3))
+    rested: bool = False
+    scaled: bool = False
+    scaled_from_ns: int = 0
 
     def snapshot(self) -> dict[str, Any]:
         """Everything ``restore`` needs (plain lists and numbers: JSON-able)."""
@@ -101,6 +130,11 @@ class UnitFront:
             "ts0_s": self.ts0_s,
             "t_last_ns": self.t_last_ns,
             "acc0": self.acc0.tolist(),
+            "pull": self.pull.tolist(),
+            "bias": self.bias.tolist(),
+            "rested": self.rested,
+            "scaled": self.scaled,
+            "scaled_from_ns": self.scaled_from_ns,
             "vqf": state,
         }
 
@@ -108,6 +142,10 @@ class UnitFront:
         self.ts0_s = float(snap["ts0_s"])
         self.t_last_ns = int(snap["t_last_ns"])
         self.acc0 = np.asarray(snap["acc0"], dtype=float)
+        self.pull = np.asarray(snap.get("pull", [0.0] * 4), dtype=float)
+        self.bias = np.asarray(snap.get("bias", [0.0] * 3), dtype=float)
+        self.rested, self.scaled = bool(snap.get("rested")), bool(snap.get("scaled", True))
+        self.scaled_from_ns = int(snap.get("scaled_from_ns", 0))
         self.vqf = None
         if snap["vqf"] is not None:
             self.vqf = _new_vqf(self.params, self.ts0_s)
@@ -154,22 +192,66 @@ def front_update(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, 
         first_dt = (int(t_ns[k]) - front.t_last_ns) * 1e-9
         front.ts0_s = first_dt if _DT_MIN_S <= first_dt <= _DT_MAX_S else 0.01
         front.vqf = _new_vqf(front.params, front.ts0_s)
+        rests = front.params.rest_bias  # (VQF detects no rest without it)
+        front.scaled = not rests
+        front.scaled_from_ns = front.t_last_ns + int(FIRST_REST_S * 1e9 * rests)
         front.vqf.updateBatch(np.zeros((1, 3)), front.acc0.reshape(1, 3))
-    quat, bias, scale = _vqf_batch(front, t_ns[k:], acc[k:], gyr[k:])
+    quat, bias, _ = _vqf_batch(front, t_ns[k:], acc[k:], gyr[k:])
     up[k:] = up_from_quat(quat)
-    unbiased[k:] -= bias / scale[:, None]
+    unbiased[k:] -= bias
     return up, unbiased
 
 
 def _vqf_batch(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, F64, F64]:
-    """VQF (started) stepped over rows after the last one: its quaternions,
-    its bias estimates (of ω·scale) and each row's ω scale (``_scale``)."""
+    """VQF (started) stepped over rows after the last one (``_gyro_in``): its
+    quaternions, its bias estimates (rad/s) and each row's interval (s)."""
     prev = np.concatenate([[front.t_last_ns], t_ns[:-1]]).astype(np.int64)
     scale = _scale((t_ns - prev) * 1e-9, front.ts0_s)
-    g = np.ascontiguousarray(gyr * scale[:, None])
-    out = front.vqf.updateBatch(g, np.ascontiguousarray(acc, dtype=float))
-    front.t_last_ns = int(t_ns[-1])
-    return out["quat6D"], out["bias"], scale
+    n = len(t_ns)
+    quat, bias = np.empty((n, 4)), np.empty((n, 3))
+    k = 0
+    while k < n and not front.scaled:  # a sample at a time until then: as a message's
+        quat[k] = _vqf_one(front, int(t_ns[k]), np.ascontiguousarray(acc[k], dtype=float),
+                           gyr[k], float(scale[k]))  # fmt: skip
+        bias[k] = front.bias
+        k += 1
+    if k < n:
+        g = _gyro_in(gyr[k:], scale[k:, None], front)
+        out = front.vqf.updateBatch(np.ascontiguousarray(g, dtype=float),
+                                    np.ascontiguousarray(acc[k:], dtype=float))  # fmt: skip
+        quat[k:], bias[k:] = out["quat6D"], out["bias"]
+        front.t_last_ns = int(t_ns[-1])
+        front.bias = bias[-1].copy()
+    return quat, bias, scale * front.ts0_s
+
+
+def _vqf_one(front: UnitFront, t_ns: int, a: F64, g: F64, sc: float) -> F64:
+    """VQF (started) stepped by one sample (``_gyro_in``): its quaternion."""
+    v = front.vqf
+    v.update(_gyro_in(g, sc, front), a)
+    front.bias = v.getBiasEstimate()[0]
+    front.t_last_ns = t_ns
+    if not front.scaled:
+        rest = bool(v.getRestDetected())
+        front.rested = front.rested or rest
+        front.scaled = (front.rested and not rest) or t_ns >= front.scaled_from_ns
+    q: F64 = v.getQuat6D()
+    return q
+
+
+def _gyro_in(g: F64, sc: Any, front: UnitFront) -> F64:
+    """What VQF is given of a rate ``g`` whose interval is ``sc`` × T₀: the
+    rotation over the real interval, (ω − b)·sc, plus VQF's bias b unscaled
+    (a bias scaled by the intervals' jitter is noise that keeps VQF's rest
+    detection off, and its bias estimate with it: 15-20 °/s × 5 % of jitter).
+    Until VQF's first rest is over (``FIRST_REST_S`` at most) its bias is not
+    known (the session starts at rest): ω scaled by whole lost samples only."""
+    if not front.scaled:
+        whole: F64 = g * np.maximum(1.0, np.rint(sc))
+        return whole
+    b = front.bias
+    out: F64 = (g - b) * sc + b
+    return out
 
 
 def _scale(dt: F64, ts0_s: float) -> F64:
@@ -229,33 +311,58 @@ def inclination_columns(
 
 @numba.njit(cache=True, nogil=True)
 def _from_quat(
-    q: F64, bias: F64, gyr: F64, scale: float, axes: F64, r: float
+    q: F64, bias: F64, gyr: F64, axes: F64, r: float
 ) -> tuple[float, float, float, float]:  # fmt: skip
     """``_inclination`` of one sample from VQF's quaternion ``q`` (its up:
-    ``up_from_quat``) and bias (ω·scale was stepped)."""
+    ``up_from_quat``) and bias."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-    wx, wy, wz = gyr[0] - bias[0] / scale, gyr[1] - bias[1] / scale, gyr[2] - bias[2] / scale
+    wx, wy, wz = gyr[0] - bias[0], gyr[1] - bias[1], gyr[2] - bias[2]
     return _inclination(ux, uy, uz, wx, wy, wz, axes[0], axes[1], axes[2], r)
 
 
 @numba.njit(cache=True, nogil=True)
 def _inclination_one(
-    q: F64, bias: F64, gyr: F64, scale: float, axes: F64, r: float, out: F64
+    q: F64, bias: F64, gyr: F64, axes: F64, r: float, out: F64
 ) -> None:  # fmt: skip
     """(φ, var φ, dφ/dt, ψ) of one sample into ``out`` (``_from_quat``)."""
-    out[0], out[1], out[2], out[3] = _from_quat(q, bias, gyr, scale, axes, r)
+    out[0], out[1], out[2], out[3] = _from_quat(q, bias, gyr, axes, r)
 
 
 @numba.njit(cache=True, nogil=True)
 def _inclination_rows(
-    quat: F64, bias: F64, gyr: F64, scale: F64, axes: F64, r: float, out: F64
+    quat: F64, bias: F64, gyr: F64, axes: F64, r: float, out: F64
 ) -> None:  # fmt: skip
     """(φ, var φ, dφ/dt, ψ) of each row into ``out``'s (``_from_quat``)."""
     for i in range(quat.shape[0]):
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = _from_quat(
-            quat[i], bias[i], gyr[i], scale[i], axes, r
-        )
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = _from_quat(quat[i], bias[i], gyr[i], axes, r)
+
+
+@numba.njit(cache=True, nogil=True)
+def _pull_one(st: F64, fx: float, fy: float, fz: float, axes: F64, rate: float, dt: float) -> None:
+    """One sample into the raw pull ``st`` (``UnitFront.pull``): Eq. 3's φ of
+    the accelerometer itself in the unit's plane, less the integral of the
+    rate the filter takes (``dt``: the interval before it), low-passed over
+    ``PULL_TAU_S``, each sample weighted by cos² of f's angle out of the plane."""
+    a = axes[0, 0] * fx + axes[0, 1] * fy + axes[0, 2] * fz
+    n = axes[1, 0] * fx + axes[1, 1] * fy + axes[1, 2] * fz
+    st[P_GYRO] += st[P_RATE] * dt  # the rate held over the interval, as Eq. 6
+    st[P_RATE] = rate
+    d = math.atan2(n, a) - st[P_GYRO]
+    if st[P_STARTED] == 0.0:
+        st[P_PULL], st[P_STARTED] = d, 1.0
+        return
+    e = d - st[P_PULL]
+    e = (e + math.pi) % (2.0 * math.pi) - math.pi  # φ's turn
+    w = (a * a + n * n) / max(fx * fx + fy * fy + fz * fz, 1e-12)
+    st[P_PULL] += min(1.0, dt / PULL_TAU_S) * w * e
+
+
+@numba.njit(cache=True, nogil=True)
+def _pull_rows(st: F64, acc: F64, axes: F64, rows: F64, dt: F64) -> None:
+    """``_pull_one`` of each row (``rows``: φ, var φ, dφ/dt, ψ)."""
+    for i in range(acc.shape[0]):
+        _pull_one(st, acc[i, 0], acc[i, 1], acc[i, 2], axes, rows[i, 2], dt[i])
 
 
 def unit_inputs(
@@ -313,6 +420,15 @@ class FrontSource:
         """New axes (found from data): the front end's state is the unit's own, kept."""
         self._axes = np.array([along, normal, rotation], dtype=np.float64)
 
+    def unbiased(self, gyr: Any) -> Any:
+        """Rates (as ``inputs`` takes them) less VQF's latest bias estimate: a
+        hinge's (its axes' fit, its rate and its centres' ω × (ω × o))."""
+        b = self.front.bias
+        if type(gyr) is tuple and len(gyr) == 1:
+            g = gyr[0]
+            return ((g[0] - b[0], g[1] - b[1], g[2] - b[2]),)
+        return np.asarray(gyr, dtype=np.float64) - b
+
     def inputs(self, ts: I64, acc: Any, gyr: Any) -> F64:
         """φ, var φ, dφ/dt of each sample (a row each, the rows of ``acc`` and
         ``gyr``: arrays, or tuples of 3-tuples as a message holds them)."""
@@ -324,11 +440,9 @@ class FrontSource:
             sc = dt / f.ts0_s if _DT_MIN_S <= dt <= _DT_MAX_S else 1.0  # as _scale
             a, g = self._acc1, self._gyr1
             a[:], g[:] = acc[0], gyr[0]
-            v = f.vqf
-            v.update(g * sc, a)
-            _inclination_one(v.getQuat6D(), v.getBiasEstimate()[0], g, sc, self._axes,
-                             f.params.r_rad2, self._one[0])  # fmt: skip
-            f.t_last_ns = t
+            q = _vqf_one(f, t, a, g, sc)
+            _inclination_one(q, f.bias, g, self._axes, f.params.r_rad2, self._one[0])
+            _pull_one(f.pull, a[0], a[1], a[2], self._axes, self._one[0, 2], sc * f.ts0_s)
             self.psi = self._one[:, 3]
             return self._one[:, :3]
         a = np.asarray(acc, dtype=np.float64)
@@ -337,9 +451,10 @@ class FrontSource:
         if f.vqf is None:  # the unit's first samples start VQF (front_update)
             phi, var, rate, self.psi = unit_inputs(f, ts, a, g, ax[0], ax[1], ax[2])
             return np.stack([phi, var, rate], axis=1)
-        quat, bias, scale = _vqf_batch(f, ts, a, g)
+        quat, bias, dts = _vqf_batch(f, ts, a, g)
         rows = np.empty((len(ts), 4))
-        _inclination_rows(quat, bias, g, scale, ax, f.params.r_rad2, rows)
+        _inclination_rows(quat, bias, g, ax, f.params.r_rad2, rows)
+        _pull_rows(f.pull, a, ax, rows, dts)
         self.psi = rows[:, 3]
         return rows[:, :3]
 

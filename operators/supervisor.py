@@ -37,12 +37,17 @@ Persistence: the last calibration of each joint, ``{store}/{subject}/{joint}.jso
 (CalibState JSON), written atomically (temp file + os.replace) when a joint
 leaves ``calibrating``, every 10 s while calibrating, and at close; read on the
 first step. Recalibration: once e_θ has converged (σ < 1°) its value is the
-reference; a later e_θ beyond ``recal_offset_sigma`` random-walk σ (and at
-least ``recal_offset_min_deg``) from it, or a loaded calibration's e_θ that far
+reference (taken again when a hinge's θ_a gets a new zero: a fit, or an
+initialisation of e_θ from it, ``new_zero``); a later e_θ beyond
+``recal_offset_sigma`` random-walk σ (and at least ``recal_offset_min_deg``)
+from it, or a loaded calibration's e_θ that far
 from the camera's, sets ``recalibration_needed`` (a displaced sensor). In
 inertial mode, with b_ω and e_θ held at a calibration, the accelerometer's
-pull on θ (the filter's Σ k_θ·y) follows the gyro's bias as it drifts (a ramp)
-and steps when the sensor is displaced. The test (method.pull_step) keeps
+pull on θ (the filter's Σ k_θ·y; with ``[filter] method = "vqf"``, for a
+joint that is not a hinge, Eq. 3's angle less the rate's integral,
+orientation.UnitFront.pull: VQF's angle, and the filter on top, would only
+ramp) follows the gyro's bias as it drifts (a ramp) and steps when the
+sensor is displaced. The test (method.pull_step) keeps
 estimating that residual bias against the accelerometer, e_θ held: the pull
 over 12 s is fitted as a ramp plus the gyro's scale error times θ, and the
 pull's mean over the 2 s after departing from the fit by more than
@@ -489,6 +494,12 @@ class SupervisorCore(Core):
                         )
         elif consistent and u in self.swapped:
             del self.swapped[u]
+
+    def new_zero(self, joint: str) -> None:
+        """The joint's accelerometer angle has a new zero (its hinge fitted
+        again, or the filter initialised with e_θ from it): e_θ is learned
+        again, and its reference taken again once it has converged."""
+        self.watch[joint].e_ref = None
 
     def camera_result(self, joint: str, result: str, lengths_ok: bool = True) -> bool:
         """The filter's answer to a verdict; True: re-initialise θ from the camera."""

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from operators.orientation import (
+    P_PULL,
     FrontParams,
+    FrontSource,
     UnitFront,
     front_update,
     inclination_columns,
@@ -89,14 +91,20 @@ def test_resume_equals_uninterrupted() -> None:
     t_ns = (t * 1e9).astype(np.int64)
     _, acc, gyr = planar_motion(t, push_m_s2=2.0, seed=3)
     whole = unit_inputs(UnitFront(FrontParams()), t_ns, acc, gyr, A, N, R)
+    runs = (slice(0, 1), slice(1, 2000), slice(2000, None))
+    same = UnitFront(FrontParams())
+    kept = [unit_inputs(same, t_ns[r], acc[r], gyr[r], A, N, R) for r in runs]
     first = UnitFront(FrontParams())
-    parts = [unit_inputs(first, t_ns[:1], acc[:1], gyr[:1], A, N, R)]
-    parts.append(unit_inputs(first, t_ns[1:2000], acc[1:2000], gyr[1:2000], A, N, R))
+    parts = [unit_inputs(first, t_ns[r], acc[r], gyr[r], A, N, R) for r in runs[:2]]
     again = UnitFront(FrontParams())
     again.restore(first.snapshot())
     parts.append(unit_inputs(again, t_ns[2000:], acc[2000:], gyr[2000:], A, N, R))
     for k in range(4):
-        assert np.array_equal(np.concatenate([p[k] for p in parts]), whole[k])
+        resumed = np.concatenate([p[k] for p in parts])
+        assert np.array_equal(resumed, np.concatenate([p[k] for p in kept]))
+        # VQF is given its bias as it was at a batch's start (_gyro_in): the
+        # same to far below any figure however the samples are batched
+        assert np.allclose(resumed, whole[k], rtol=0.0, atol=1e-9)
 
 
 def test_irregular_samples_are_stepped_over_their_real_interval() -> None:
@@ -116,6 +124,57 @@ def test_irregular_samples_are_stepped_over_their_real_interval() -> None:
     gyro_only = unit_inputs(slow, t_ns, acc, gyr, A, N, R)[0]
     assert _rms_deg(got[t > 5] - phi[t > 5]) < 1.0
     assert _rms_deg(gyro_only - phi) < 1.0
+
+
+def _jittered(duration_s: float, seed: int) -> np.ndarray:
+    """Sample times (s) 5 ms apart with an interval jitter of σ 0.3 ms (the
+    simulator's): each sample taken at its own time."""
+    rng = np.random.default_rng(seed)
+    return np.cumsum(np.r_[0.0, 0.005 + rng.normal(0.0, 3e-4, int(duration_s / 0.005))])
+
+
+def test_a_large_bias_is_estimated_over_jittered_intervals() -> None:
+    """A MEMS bias of 18 °/s per axis, 3 s at rest then swinging, the intervals
+    jittered: VQF must be given the bias unscaled, or the jitter makes it
+    noise that keeps its rest detection off (measured before: 8-17 °/s of the
+    bias left after 10 s, rest never detected)."""
+    t = _jittered(20.0, 7)
+    t_ns = (t * 1e9).astype(np.int64)
+    _, acc, gyr = planar_motion(np.maximum(t - 3.0, 0.0), push_m_s2=0.0, seed=7)
+    still = t < 3.0
+    gyr[still] = np.random.default_rng(8).normal(0.0, 0.003, (int(still.sum()), 3))
+    bias = np.radians([18.0, -18.0, 18.0])
+    front = UnitFront(FrontParams())
+    unit_inputs(front, t_ns[:2000], acc[:2000], gyr[:2000] + bias, A, N, R)  # to 10 s
+    assert front.rested and front.scaled
+    assert np.degrees(np.abs(front.bias - bias)).max() < 1.0
+
+
+def test_the_raw_pull_steps_when_the_unit_is_turned() -> None:
+    """A unit turned by 6° about its rotation axis (a strap that slips): Eq. 3's
+    angle less the rate's integral (the inertial test's input) steps within
+    a second; VQF's own φ turns over its τ_acc (3 s)."""
+    t = np.arange(0.0, 20.0, 0.005)
+    t_ns = (t * 1e9).astype(np.int64)
+    truth, acc, gyr = planar_motion(t, push_m_s2=0.0, seed=2)
+    slip = t >= 15.0
+    c, s = math.cos(math.radians(6.0)), math.sin(math.radians(6.0))
+    turn = np.stack([c * A + s * N, -s * A + c * N, R])  # rows: the sensor's axes turned
+    acc[slip] = (acc[slip] @ np.stack([A, N, R]).T) @ turn
+    src = FrontSource(tuple(A), tuple(N), tuple(R), FrontParams())
+    before = None
+    phi = np.empty(len(t))
+    for k in range(0, len(t), 20):  # batches of 0.1 s
+        phi[k : k + 20] = src.inputs(t_ns[k : k + 20], acc[k : k + 20], gyr[k : k + 20])[:, 0]
+        if t[min(k + 19, len(t) - 1)] < 15.0:
+            before = float(src.front.pull[P_PULL])
+        if abs(t[k] - 16.0) < 1e-9:
+            after = float(src.front.pull[P_PULL])
+    assert before is not None
+    assert abs(math.degrees(after - before) - 6.0) < 1.0
+    err = np.degrees(phi - truth)
+    step_phi = np.mean(err[(t > 15.9) & (t < 16.0)]) - np.mean(err[(t > 14.9) & (t < 15.0)])
+    assert abs(step_phi) < 3.0  # VQF's φ: less than half of it yet
 
 
 def test_first_sample_only_starts_the_filter() -> None:

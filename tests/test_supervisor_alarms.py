@@ -206,3 +206,23 @@ def test_untracked_joints_are_no_unit_swap() -> None:
     assert not sup.swapped and not sup.rejected["unit_swap"]
     assert "thigh_left" not in sup.lengths  # nor a length learned from a guess
     assert {"thigh_right", "shank_right"} <= set(sup.lengths)
+
+
+def test_a_new_zero_of_the_accelerometer_angle_is_no_displacement() -> None:
+    """A hinge fitted again gives θ_a another zero, which e_θ learns again
+    (squat seed 4 with a 15-20 °/s bias: a first fit's e_θ 22°, the next 0°):
+    the reference is taken again (``new_zero``), so that is not a displaced
+    sensor; the same move of e_θ without it is one."""
+    s = default_session("squat")
+    flagged = []
+    for told in (True, False):
+        sup = SupervisorCore("s", s, persist=False)
+        j = next(iter(s.joints))
+        converged = (1.0 * DEG) ** 2 / 4.0
+        sup.update(j, 1_000_000_000, "calibrating", (0.0, 0.0, 22.0 * DEG), 1e-6, converged)
+        assert sup.watch[j].e_ref == 22.0 * DEG
+        if told:
+            sup.new_zero(j)
+        c = sup.update(j, 2_000_000_000, "calibrating", (0.0, 0.0, 0.0), 1e-6, converged)
+        flagged.append(c is not None and c.recalibration_needed)
+    assert flagged == [False, True]
