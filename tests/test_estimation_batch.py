@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 from collections import defaultdict
-from typing import Any
+from typing import Any, Literal
 
 import msgspec
 import numpy as np
 import pytest
 
 from drivers.sim import simulate
+from drivers.sim.model import Simulation
 from operators.estimation import EstimationCore
 from pipeline import keys
 from pipeline.messages import ImuBatch, ImuSample, items
@@ -56,19 +57,21 @@ def _run(events: list[tuple[int, str, Any]], sim: Any = None) -> dict[tuple[str,
     return got
 
 
+def _with_method(sim: Simulation, method: Literal["paper", "vqf"]) -> Simulation:
+    s = sim.session
+    f = msgspec.structs.replace(s.filter, method=method)
+    return dataclasses.replace(sim, session=msgspec.structs.replace(s, filter=f))
+
+
 _SQUAT = simulate("squat", 3, 12.0, camera_until_s=6.0)
 #: The equality holds for the paper's method (the reference mode) and for any
-#: method once its inputs are known. A hinge learned online (the vqf default with
-#: no hinge in SESSION.toml) is fitted at the first message at or after its fit
-#: time, over what has come in by then, so other batches give other fits:
+#: method once its inputs are known. A hinge learned online (vqf with no hinge
+#: in SESSION.toml) is fitted at the first message at or after its fit time,
+#: over what has come in by then, so other batches give other fits:
 #: ``test_a_hinge_learned_online_is_close_in_batches`` bounds that
 #: (docs/deviations.md item 9).
-SIM = dataclasses.replace(
-    _SQUAT,
-    session=msgspec.structs.replace(
-        _SQUAT.session, filter=msgspec.structs.replace(_SQUAT.session.filter, method="paper")
-    ),
-)
+SIM = _with_method(_SQUAT, "paper")
+VQF_SIM = _with_method(_SQUAT, "vqf")
 
 
 @pytest.mark.slow
@@ -89,17 +92,16 @@ def test_a_batch_gives_what_its_samples_give(per: int) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("per", [7, 10])
 def test_a_hinge_learned_online_is_close_in_batches(per: int) -> None:
-    """The vqf default, its hinges learned online: the same streams, and once the
+    """The vqf front end, its hinges learned online: the same streams, and once the
     hinges are learned and the camera has gone (6 s), fused angles within 0.5°
     of the same samples one by one (measured: 0.05-0.34°; up to 2.6° while the
     first fits are taken at different messages)."""
-    assert _SQUAT.session.filter.method == "vqf"
-    batched = _batched(_SQUAT.events(), per)
+    batched = _batched(VQF_SIM.events(), per)
     one_by_one = [(a, k, m) for a, k, b in batched for m in items(b)]
-    got, want = _run(batched, _SQUAT), _run(one_by_one, _SQUAT)
+    got, want = _run(batched, VQF_SIM), _run(one_by_one, VQF_SIM)
     assert set(got) == set(want)
-    t_gone = _SQUAT.events()[0][2].t_ns + 6_000_000_000
-    for joint in _SQUAT.session.joints:
+    t_gone = VQF_SIM.events()[0][2].t_ns + 6_000_000_000
+    for joint in VQF_SIM.session.joints:
         stream = ("angle", f"{joint}/fused")
         g = {m.t_ns: m.angle_rad for m in got[stream] if m.t_ns > t_gone}
         w = {m.t_ns: m.angle_rad for m in want[stream] if m.t_ns > t_gone}
