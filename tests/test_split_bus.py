@@ -20,7 +20,6 @@ from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
-import msgspec
 import pytest
 import zenoh
 
@@ -32,7 +31,7 @@ from pipeline.mcap_io import iter_messages
 from pipeline.messages import SkeletonFrame, decode
 from pipeline.registry import factory
 from pipeline.session import load
-from tests.golden.compare import GOLDEN, by_topic
+from tests.golden.compare import GOLDEN, by_topic, plain
 from tests.support import wait_until
 
 SESSION = GOLDEN / "session.toml"
@@ -60,7 +59,7 @@ class Outputs:
         p = keys.parse(key)
         if p.kind in ("angle", "calib") or (p.kind == "diag" and len(p.rest) == 3):
             with self.lock:
-                self.by_key[key].append(msgspec.json.decode(sample.payload.to_bytes()))
+                self.by_key[key].append(plain(key, sample.payload.to_bytes()))
 
     def count(self, key: str) -> int:
         with self.lock:

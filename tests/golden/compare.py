@@ -21,11 +21,11 @@ def by_topic(path: Path) -> dict[str, list[tuple[int, Any]]]:
     """Every message of a recording as (log time, decoded JSON), per topic."""
     out: dict[str, list[tuple[int, Any]]] = defaultdict(list)
     for m in iter_messages(path):
-        out[m.topic].append((m.log_ns, _plain(m.topic, m.data)))
+        out[m.topic].append((m.log_ns, plain(m.topic, m.data)))
     return out
 
 
-def _plain(topic: str, data: bytes) -> Any:
+def plain(topic: str, data: bytes) -> Any:
     """A payload as JSON values; a batch's columns as lists of numbers, so
     that binary columns and the list form of older recordings compare."""
     t = message_type(topic)
