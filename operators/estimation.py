@@ -522,9 +522,11 @@ class EstimationCore(Core):
         f = j.filt
         fp = j.front_pull
         pull = f.pull if fp is None else sum(c * float(p[P_PULL]) for c, p in fp)
+        along = math.nan if j.hinge is None else j.hinge.along
         c = self.sup.update(
-            j.name, t, MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=pull
-        )
+            j.name, t, MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=pull,
+            along=along,
+        )  # fmt: skip
         j.due_ns = self.sup.watch[j.name].last_publish_ns + self._period_ns
         return c
 

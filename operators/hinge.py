@@ -531,9 +531,9 @@ def along_perpendicular(up: F64, axis: F64) -> F64:
 
 
 @numba.njit(cache=True, nogil=True)
-def _in_plane(a: F64, w: F64, dw: F64, fr: F64, o: F64) -> tuple[float, float]:
+def _in_plane(a: F64, w: F64, dw: F64, fr: F64, o: F64) -> tuple[float, float, float]:
     """A unit's acceleration moved to the centre, a' = a + ω × (ω × o) + ω̇ × o,
-    in its plane ⟂ j: (a'·A, a'·N) with ``fr`` = [A; N; j]."""
+    in its plane ⟂ j and along j: (a'·A, a'·N, a'·j) with ``fr`` = [A; N; j]."""
     wo0 = w[1] * o[2] - w[2] * o[1]
     wo1 = w[2] * o[0] - w[0] * o[2]
     wo2 = w[0] * o[1] - w[1] * o[0]
@@ -542,18 +542,21 @@ def _in_plane(a: F64, w: F64, dw: F64, fr: F64, o: F64) -> tuple[float, float]:
     m2 = a[2] + (w[0] * wo1 - w[1] * wo0) + (dw[0] * o[1] - dw[1] * o[0])
     fa = fr[0, 0] * m0 + fr[0, 1] * m1 + fr[0, 2] * m2
     fn = fr[1, 0] * m0 + fr[1, 1] * m1 + fr[1, 2] * m2
-    return fa, fn
+    fj = fr[2, 0] * m0 + fr[2, 1] * m1 + fr[2, 2] * m2
+    return fa, fn, fj
 
 
 @numba.njit(cache=True, nogil=True)
 def _hinge_row(
     a_p: F64, w_p: F64, dw_p: F64, a_d: F64, w_d: F64, dw_d: F64, frames: F64, centres: F64,
     coef: F64, g: float, r: float, eb: float, beta: float, out: F64,
-) -> None:  # fmt: skip
+) -> float:  # fmt: skip
     """One row of ``hinge_columns``: θ_a, its variance, the rate into ``out``
-    (``frames``: 2×3×3, ``centres``: 2×3, ``coef``: c_p, c_d, c_0)."""
-    pa, pn = _in_plane(a_p, w_p, dw_p, frames[0], centres[0])
-    da, dn = _in_plane(a_d, w_d, dw_d, frames[1], centres[1])
+    (``frames``: 2×3×3, ``centres``: 2×3, ``coef``: c_p, c_d, c_0). Returns
+    the hinge's accelerometer residual a'_p·j_p − a'_d·j_d (Olsson 2020: 0 for
+    a hinge whose units sit where they were fitted)."""
+    pa, pn, pj = _in_plane(a_p, w_p, dw_p, frames[0], centres[0])
+    da, dn, dj = _in_plane(a_d, w_d, dw_d, frames[1], centres[1])
     c_p, c_d = coef[0], coef[1]
     out[0] = c_p * math.atan2(pn, pa) + c_d * math.atan2(dn, da) + coef[2]
     mp, md = math.sqrt(pa * pa + pn * pn), math.sqrt(da * da + dn * dn)
@@ -565,6 +568,7 @@ def _hinge_row(
     out[2] = c_p * (w_p[0] * jp[0] + w_p[1] * jp[1] + w_p[2] * jp[2]) + c_d * (
         w_d[0] * jd[0] + w_d[1] * jd[1] + w_d[2] * jd[2]
     )
+    return pj - dj
 
 
 @numba.njit(cache=True, nogil=True)
@@ -639,7 +643,12 @@ class HingeParams:
 S_W, S_DW, S_HELD, S_FRAMES, S_CENTRES, S_COEF, S_PAR = 0, 3, 12, 21, 39, 45, 48
 P_G, P_R, P_EB, P_BETA, P_TAU = 0, 1, 2, 3, 4
 S_LAST = S_PAR + 5  # θ_a and its variance of the latest distal sample measured
-NSF = S_LAST + 2
+#: the accelerometer residual (``_hinge_row``) low-passed over ``ALONG_TAU_S``, and
+#: the time (s) of its latest sample (negative: none): the supervisor's input
+S_ALONG = S_LAST + 2
+NSF = S_ALONG + 2
+#: its low-pass (s): the publish period, at which the supervisor reads it
+ALONG_TAU_S = 0.5
 # ints (HingeJoint.si): each unit's last time (−1: none; + 1 for the distal),
 # its window's first row and its rows end (+ 1 likewise), the windows' span (ns),
 # the windows fed (1: the hinge is learned), the proximal's sample held (1),
@@ -730,9 +739,13 @@ def hinge_distal(
     for i in range(ts.shape[0]):
         _feed(sf, si, 1, ts[i], acc[i], gyr[i], win_t, win)
         if measure:
-            _hinge_row(sf[h : h + 3], sf[h + 3 : h + 6], sf[h + 6 : h + 9], acc[i], gyr[i],
-                       sf[6 + S_DW : 6 + S_DW + 3], frames, centres, coef, sf[p + P_G],
-                       sf[p + P_R], sf[p + P_EB], sf[p + P_BETA], out[i])  # fmt: skip
+            res = _hinge_row(sf[h : h + 3], sf[h + 3 : h + 6], sf[h + 6 : h + 9], acc[i], gyr[i],
+                             sf[6 + S_DW : 6 + S_DW + 3], frames, centres, coef, sf[p + P_G],
+                             sf[p + P_R], sf[p + P_EB], sf[p + P_BETA], out[i])  # fmt: skip
+            t, t_last = ts[i] * 1e-9, sf[S_ALONG + 1]
+            k = 1.0 if t_last < 0.0 else min(1.0, max(0.0, t - t_last) / ALONG_TAU_S)
+            sf[S_ALONG] += k * (res - sf[S_ALONG])
+            sf[S_ALONG + 1] = t
     if not measure:
         return 0
     sf[S_LAST], sf[S_LAST + 1] = out[n - 1, 0], out[n - 1, 1]
@@ -833,6 +846,7 @@ class HingeJoint:
         self.up_d: F64 | None = None
         self.frames: tuple[F64, F64] | None = None
         self.sf, self.si = np.zeros(NSF), np.zeros(NSI, dtype=np.int64)
+        self.sf[S_ALONG + 1] = -1.0
         self.sf[S_COEF : S_COEF + 3] = c_p, c_d, c_0
         p = params
         self.sf[S_PAR : S_PAR + 5] = p.g, p.r, p.lam / math.exp(p.beta), p.beta, p.tau_s
@@ -866,6 +880,14 @@ class HingeJoint:
         seen.append((t_ns, theta))
         while seen[0][0] < t_ns - self.si[I_SPAN]:
             seen.popleft()
+
+    @property
+    def along(self) -> float:
+        """The accelerometer residual a'_p·j_p − a'_d·j_d, low-passed (m/s²; NaN
+        before a sample is measured): a unit turned on its segment out of the
+        plane ⟂ j steps it, where θ_a may see little (a still foot's j_d)."""
+        sf = self.sf
+        return float(sf[S_ALONG]) if sf[S_ALONG + 1] >= 0.0 else math.nan
 
     @property
     def last(self) -> tuple[float, float] | None:
@@ -1176,6 +1198,7 @@ class HingeJoint:
             "tries": self.tries,
             "seen": [list(c) for c in self.seen],
             "last": None if self.last is None else list(self.last),
+            "along": [float(sf[S_ALONG]), float(sf[S_ALONG + 1])],
         }
 
     def restore(self, d: dict[str, Any]) -> None:
@@ -1206,6 +1229,7 @@ class HingeJoint:
         si[I_LAST] = d["last"] is not None
         if d["last"] is not None:
             sf[S_LAST : S_LAST + 2] = d["last"]
+        sf[S_ALONG : S_ALONG + 2] = d.get("along", [0.0, -1.0])
         self.frames = None
         si[I_FRAMED] = 0
         self._frames()

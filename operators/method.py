@@ -887,6 +887,18 @@ def pull_step(
     return step, float(b), float(dt[new].mean())
 
 
+def along_step(t_s: F64, along: F64, split_s: float) -> tuple[float, float]:
+    """In inertial mode, a hinge's accelerometer residual a'_p·j_p − a'_d·j_d
+    (Olsson 2020; about 0 where the units sit as fitted, whatever the motion):
+    (its mean after ``split_s`` less its mean before, its standard deviation
+    before). A unit turned on its segment by δ out of the fitted plane ⟂ j
+    steps it by up to |g|·sin δ: where θ_a sees little of the turn (a foot
+    that stood still while its axis was fitted: j_d is then anywhere ⟂ its
+    gravity), this sees the rest."""
+    old = t_s <= split_s
+    return float(along[~old].mean() - along[old].mean()), float(along[old].std())
+
+
 def pull_moved(step: float, *, allowance: float, limit: float) -> bool:
     """In inertial mode: the accelerometer's pull on θ stepped (``step``, from
     ``pull_step``) by more than ``limit`` plus what a bias that changed since

@@ -53,7 +53,10 @@ over 12 s is fitted as a ramp plus the gyro's scale error times θ, and the
 pull's mean over the 2 s after departing from the fit by more than
 ``recal_inertial_deg`` + ``recal_inertial_drift_deg_s`` × the time from the
 fit's centre (a bias that changed since; the defaults: 1.5 + 0.2 × 7 = 2.9°)
-flags a displaced sensor while the camera is away. The test runs once 14 s of
+flags a displaced sensor while the camera is away; a hinge's accelerometer
+residual (hinge.HingeJoint.along) stepping by more than 10 of its standard
+deviations over the same windows does too (a unit turned out of the plane its
+hinge was fitted in, which θ_a sees little of). The test runs once 14 s of
 inertial mode are in: a displacement sooner goes into the fit unseen. The
 windows were chosen on seeds 1-10 of ``jointflow bench supervisor``; a fit
 over 6 s (one repetition of sit-to-stand: θ and the ramp confounded) flagged
@@ -91,6 +94,11 @@ _SWAP_MIN_MOVE = 5.0 * DEG  # |Δ∫ω − bias·Δt| for a pair to count as mov
 _RECAL_FIT_NS = 12_000_000_000  # the pull fitted over this (method.pull_step)
 _RECAL_NEW_NS = 2_000_000_000  # then its mean over the last 2 s against the fit
 _RECAL_SCALE_MAX = 0.1  # the gyro scale error the fit may take (MEMS: a few %)
+# a hinge's accelerometer residual a'_p·j_p − a'_d·j_d whose mean over the last
+# 2 s departs from the 12 s before by more than this many of their standard
+# deviations flags (method.along_step; seeds 1-20 chose it: clean ≤ 2.7, a
+# displaced still foot 107-260)
+_RECAL_ALONG_SIGMAS = 10.0
 
 
 class JointWatch:
@@ -103,6 +111,7 @@ class JointWatch:
         "e_ref",
         "e_ref_ns",
         "e_ref_var",
+        "in_along_max",
         "in_max",
         "in_step",
         "in_t",
@@ -127,10 +136,11 @@ class JointWatch:
         self.last_persist_ns = 0
         self.last_publish_ns = 0
         # the inertial test on the accelerometer's pull (t = -1: not running): its
-        # (t, pull, θ) samples, the last step, the largest |step| / limit (1: flag)
+        # (t, pull, θ, a hinge's accelerometer residual or NaN) samples, the last
+        # step, the largest |step| / limit (1: flag), the residual's likewise
         self.in_t = -1
-        self.in_step = self.in_max = 0.0
-        self.in_win: deque[tuple[int, float, float]] = deque()
+        self.in_step = self.in_max = self.in_along_max = 0.0
+        self.in_win: deque[tuple[int, float, float, float]] = deque()
 
 
 class Verdict(msgspec.Struct, frozen=True):
@@ -235,7 +245,13 @@ class SupervisorCore(Core):
                     "reason": w.reason,
                     "persist": w.last_persist_ns,
                     "publish": w.last_publish_ns,
-                    "inertial": [w.in_t, w.in_step, w.in_max, [list(x) for x in w.in_win]],
+                    "inertial": [
+                        w.in_t,
+                        w.in_step,
+                        w.in_max,
+                        [list(x) for x in w.in_win],
+                        w.in_along_max,
+                    ],
                 }
                 for j, w in self.watch.items()
             },
@@ -261,9 +277,13 @@ class SupervisorCore(Core):
             w.e_ref, w.e_ref_var, w.e_ref_ns = wd["e_ref"], wd["e_ref_var"], wd["e_ref_ns"]
             w.recal, w.reason = wd["recal"], wd["reason"]
             w.last_persist_ns, w.last_publish_ns = wd["persist"], wd["publish"]
-            it, step, most, win = wd.get("inertial", [-1, 0.0, 0.0, []])
+            it, step, most, win, *along = wd.get("inertial", [-1, 0.0, 0.0, []])
             w.in_t, w.in_step, w.in_max = int(it), float(step), float(most)
-            w.in_win = deque((int(a), float(b), float(c)) for a, b, c in win)
+            w.in_along_max = float(along[0]) if along else 0.0
+            w.in_win = deque(  # (a NaN residual, no hinge, is JSON's null)
+                (int(x[0]), float(x[1]), float(x[2]), math.nan if x[3:4] in ([], [None]) else x[3])
+                for x in win
+            )
         self._swap_buf = deque(
             (int(t), {k: float(x) for k, x in th.items()}, {k: float(x) for k, x in ph.items()})
             for t, th, ph in d["swap_buf"]
@@ -576,16 +596,18 @@ class SupervisorCore(Core):
         *,
         force: bool = False,
         pull: float | None = None,
+        along: float = math.nan,
     ) -> CalibState | None:
         """After a filter step: the CalibState to publish on calib/{joint}, when
         the mode changed, the period passed, or ``force``; persists it. ``pull``:
-        the filter's accumulated accelerometer pull on θ (the inertial test)."""
+        the filter's accumulated accelerometer pull on θ (the inertial test);
+        ``along``: a hinge's accelerometer residual (hinge.HingeJoint.along)."""
         w = self.watch[joint]
         changed = mode != w.mode
         leaving = changed and w.mode == "calibrating"
         w.mode = mode
         if pull is not None:
-            self._inertial_test(w, t_ns, mode, pull, x[0], changed)
+            self._inertial_test(w, t_ns, mode, pull, x[0], changed, along)
         if mode == "calibrating":
             fp = self.session.filter
             if w.e_ref is None:
@@ -643,7 +665,14 @@ class SupervisorCore(Core):
         return c
 
     def _inertial_test(
-        self, w: JointWatch, t_ns: int, mode: str, pull: float, theta: float, changed: bool
+        self,
+        w: JointWatch,
+        t_ns: int,
+        mode: str,
+        pull: float,
+        theta: float,
+        changed: bool,
+        along: float = math.nan,
     ) -> None:
         """The step test on the accelerometer's pull while b_ω and e_θ are held
         at a calibration (see the module docstring; method.pull_step)."""
@@ -655,13 +684,13 @@ class SupervisorCore(Core):
             w.in_win.clear()
         w.in_t = t_ns
         win = w.in_win
-        win.append((t_ns, pull, theta))
+        win.append((t_ns, pull, theta, along))
         while win[0][0] < t_ns - _RECAL_FIT_NS - _RECAL_NEW_NS:
             win.popleft()
         split = t_ns - _RECAL_NEW_NS
         if win[0][0] > split - _RECAL_FIT_NS + self.p.publish_period_ms * 1e6:
             return  # the fit's window not full yet (a sample every publish period)
-        ts, pulls, thetas = (np.array(c) for c in zip(*win, strict=True))
+        ts, pulls, thetas, alongs = (np.array(c) for c in zip(*win, strict=True))
         step, bias, lag = method.pull_step(
             (ts - split) * 1e-9, pulls, thetas, 0.0, _RECAL_SCALE_MAX
         )
@@ -677,6 +706,18 @@ class SupervisorCore(Core):
                 f"{math.degrees(step):+.1f} deg in {_RECAL_NEW_NS * 1e-9:g} s against the gyro "
                 f"(its residual bias {math.degrees(bias):+.2f} deg/s taken off; limit "
                 f"{math.degrees(limit + allow):.1f}): a displaced sensor?"
+            )
+        if np.isnan(alongs).any():
+            return
+        moved, sd = method.along_step((ts - split) * 1e-9, alongs, 0.0)
+        sigmas = abs(moved) / max(sd, 1e-9)
+        w.in_along_max = max(w.in_along_max, sigmas / _RECAL_ALONG_SIGMAS)
+        if sigmas > _RECAL_ALONG_SIGMAS and not w.recal:
+            w.recal = True
+            w.reason = (
+                f"inertial mode: the hinge's accelerometer residual stepped "
+                f"{moved:+.2f} m/s² in {_RECAL_NEW_NS * 1e-9:g} s, {sigmas:.0f} times its "
+                f"spread (limit {_RECAL_ALONG_SIGMAS:g}): a sensor turned on its segment?"
             )
 
 

@@ -150,6 +150,34 @@ def test_a_drifting_bias_is_not_flagged_a_displacement_is() -> None:
     assert all(f.mode == "inertial" and "stepped" in f.reason for f in flags)
 
 
+def test_along_step_is_the_residuals_step_over_its_spread() -> None:
+    rng = np.random.default_rng(3)
+    t = np.arange(-12.0, 2.01, 0.5)
+    along = rng.normal(0.0, 0.02, t.size) + np.where(t > 0, 0.9, 0.0)  # m/s²
+    step, sd = method.along_step(t, along, 0.0)
+    assert step == pytest.approx(0.9, abs=0.05)
+    assert 0.005 < sd < 0.05
+
+
+def test_a_foot_turned_out_of_its_fitted_plane_is_flagged() -> None:
+    """A foot that stood still while its hinge was fitted has j_d anywhere ⟂ its
+    gravity (here about 57° off the true axis): θ_a sees half of a 6° turn on
+    the segment, which the pull test takes for less than its limit; the hinge's
+    accelerometer residual a'_p·j_p − a'_d·j_d steps by |g|·sin 6°·sin 57°."""
+    moved = situations.large_bias("squat").displaced(6.0, 0.75)
+    assert moved.unit(28) == "foot_right"
+    sim = moved.simulate(28, 80.0)
+    s = _sup(sim.session)
+    s = msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, method="vqf"))
+    core = EstimationCore("e", s, persist=False)
+    flags = _flags(core, sim, 30.0)
+    at = sim.start_ns + 60 * 10**9
+    assert {f.joint for f in flags} == {"ankle_right"}
+    assert at < flags[0].t_ns < at + 5 * 10**9
+    assert "accelerometer residual" in flags[0].reason
+    assert core.sup.watch["knee_right"].in_along_max < 1.0
+
+
 # --- the swap check and the joints the camera does not track -------------------------------
 
 

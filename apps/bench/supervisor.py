@@ -24,8 +24,10 @@ JSON (``--json``; other tools read these keys):
   the displaced sessions flagged after it (null when none was);
 - ``clean_inertial_peak``: the inertial test's largest |step| / limit in any
   clean session (1 flags; below 1, the margin);
+- ``clean_along_peak``: likewise the hinges' accelerometer residual test's
+  (``[filter] method = "vqf"``; 0 without a hinge);
 - ``sessions``: each session's situation, unit, flags (time s, joint, reason),
-  ``inertial_peak`` per joint.
+  ``inertial_peak`` and ``along_peak`` per joint.
 """
 
 from __future__ import annotations
@@ -114,6 +116,7 @@ def run_session(
         "flags": {j: {"t_s": t, "reason": r} for j, (t, r) in sorted(flags.items())},
         "swaps": dict(core.sup.swapped),
         "inertial_peak": {j: w.in_max for j, w in sorted(core.sup.watch.items())},
+        "along_peak": {j: w.in_along_max for j, w in sorted(core.sup.watch.items())},
         "swap_reports": core.sup.rejected["unit_swap"],
         "joints_of_unit": [
             j
@@ -158,6 +161,7 @@ def summary(
         "clean_inertial_peak": max(
             (p for r in clean for p in r["inertial_peak"].values()), default=None
         ),
+        "clean_along_peak": max((p for r in clean for p in r["along_peak"].values()), default=None),
     }
 
 
@@ -190,7 +194,10 @@ def main(args: argparse.Namespace) -> int:
             )
             swaps = f"; {r['swap_reports']} swap report(s)" if r["swap_reports"] else ""
             what = f"{r['situation']} ({r['task']})"
-            peak = f" (peak {max(r['inertial_peak'].values(), default=0.0):.2f})"
+            peak = (
+                f" (peak {max(r['inertial_peak'].values(), default=0.0):.2f},"
+                f" hinge {max(r['along_peak'].values(), default=0.0):.2f})"
+            )
             print(f"  seed {r['seed']:>3} {what:<32}{extra}: flags {flags}{swaps}{peak}")
     print()
     for k, v in doc.items():
