@@ -99,6 +99,10 @@ _RECAL_SCALE_MAX = 0.1  # the gyro scale error the fit may take (MEMS: a few %)
 # deviations flags (method.along_step; seeds 1-20 chose it: clean ≤ 2.7, a
 # displaced still foot 107-260)
 _RECAL_ALONG_SIGMAS = 10.0
+# ... and by at least this (m/s²): |g|·sin 2°, a turn below what a strap holds
+# to, so that a joint held so still that its residual hardly varies is not
+# flagged for a change no sensor turn makes (displaced feet step it 0.86-1.05)
+_RECAL_ALONG_MIN = 9.80665 * math.sin(math.radians(2.0))
 
 
 class JointWatch:
@@ -712,7 +716,7 @@ class SupervisorCore(Core):
         moved, sd = method.along_step((ts - split) * 1e-9, alongs, 0.0)
         sigmas = abs(moved) / max(sd, 1e-9)
         w.in_along_max = max(w.in_along_max, sigmas / _RECAL_ALONG_SIGMAS)
-        if sigmas > _RECAL_ALONG_SIGMAS and not w.recal:
+        if sigmas > _RECAL_ALONG_SIGMAS and abs(moved) > _RECAL_ALONG_MIN and not w.recal:
             w.recal = True
             w.reason = (
                 f"inertial mode: the hinge's accelerometer residual stepped "
