@@ -66,10 +66,15 @@ def test_a_homes_puts_yield_to_the_clinics_and_a_huge_one_is_refused(router: str
     marker_sub = clinic.declare_subscriber("marker", lambda s: marker.append(1))
     try:
         wait_until(lambda: marker or hub.put("marker", b""), 30, "the clinic's subscriptions")
+        # BLOCK: on a loaded machine zenoh's default (DROP) may drop a large put
+        # whose fragments find the queue full; what is tested is the router's
+        # refusal and priorities, not that
+        block = zenoh.CongestionControl.BLOCK
         for key in (f"{HOME}/imu/thigh_right", f"{CLINIC}/imu/thigh_right"):
-            hub.put(key, b"x" * 100)
-            hub.put(key, b"y" * 2_000_000)  # over 1 MiB
-            hub.put(key, b"z" * 500_000)  # an ImuBatch of 4096 samples is ~600 kB
+            hub.put(key, b"x" * 100, congestion_control=block)
+            hub.put(key, b"y" * 2_000_000, congestion_control=block)  # over 1 MiB
+            # an ImuBatch of 4096 samples is ~600 kB
+            hub.put(key, b"z" * 500_000, congestion_control=block)
         assert wait_for(lambda: len(got) >= 5, timeout=30)
         time.sleep(0.3)  # on purpose: what else would come (an absence)
     finally:
