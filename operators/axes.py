@@ -18,13 +18,17 @@ saw the segment, its inclination φ (rad, docs/contract.md §1); no keys, no bus
   sin φ·N) + c, linear in the unknown vectors A (``along``) and N
   (``normal``); then the rotation axis is N × A. The gyro's principal axis
   gives the same axis independently; its sign comes from the regression of
-  the camera's φ on the integrated rate (Eq. 2), whose slope should be ≈ 1.
+  the camera's φ on the integrated rate (Eq. 2), whose slope should be ≈ 1,
+  unless the camera's φ turns less than ``MIN_CAMERA_GAIN`` of the rate (it
+  does not follow the unit): then from ``excursion_sign``.
   ``along`` and ``normal`` are then turned about the rotation axis
   (``zero_in_plane``) so that the accelerometer angle atan2(f·N, f·A) matches
   the camera's φ on average, which is what SESSION.toml's ``along`` means
   (+|g| at φ = 0): with little motion the regression fixes the plane well but
   its zero poorly (UTD-MHAD a27_s2: 154° off), and an accelerometer angle that
   far from φ crosses ±180° during the motion.
+- ``excursion_sign``: the sign of a rotation axis from the segment's own
+  excursions from its rest pose (mostly positive φ: flexion), no camera.
 - ``joint_axes_from_gyros``: the hinge axis of a joint in each of its two
   units' frames from their gyros alone (Seel, Raisch, Schauer, Sensors 2012:
   |ω₁ × j₁| = |ω₂ × j₂| for a hinge), by Gauss-Newton over spherical angles.
@@ -43,10 +47,18 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from operators.orientation import FrontParams, UnitFront, front_update
 from pipeline.messages import ImuBatch, ImuSample, items
 
 FloatArray = npt.NDArray[np.float64]
 AXIS_NAMES = ("x", "y", "z")
+#: ``fit_from_camera`` takes the rotation's sign from the camera only where
+#: the camera's φ turns at least this far per unit of integrated rate. Chosen
+#: on UTD-MHAD subjects 1-2, where the first halves give 0.59-1.06 (a24, a25,
+#: a27: 0.63-0.99; the Kinect's thigh turns 0.63-1.03× as far as the unit
+#: over the whole trial): half of the rate, below all of them. Held for
+#: subjects 3-6 (there a25_s4 gives −0.17; the others 0.58-1.30).
+MIN_CAMERA_GAIN = 0.5
 
 
 def imu_arrays(
@@ -100,7 +112,8 @@ class AxisFit:
     rotation: FloatArray  # positive rate about it is dφ/dt
     along: FloatArray  # reads +|g| at φ = 0
     normal: FloatArray  # reads |g|·sin φ
-    #: slope of the camera's φ against the integrated gyro rate (≈ 1 when consistent)
+    #: slope of the camera's φ against the integrated gyro rate, with an offset
+    #: (≈ 1 when consistent; the Kinect's thigh 0.6-1.0)
     gyro_scale: float
     #: RMS (rad) of the camera's φ about the integrated gyro rate (Eq. 2 + offset + drift)
     gyro_residual_rad: float
@@ -113,6 +126,10 @@ class AxisFit:
     samples: int
     #: the in-plane turn (rad) ``zero_in_plane`` gave ``along``/``normal``
     zero_offset_rad: float = 0.0
+    #: where the rotation's sign came from: ``camera`` (its φ follows the
+    #: integrated rate, ``gyro_scale`` >= ``MIN_CAMERA_GAIN``) or ``excursions``
+    #: (``excursion_sign``: the camera did not follow the unit)
+    sign_from: str = "camera"
 
     def signed_axes(self) -> SignedAxes:
         return nearest_signed_axes(self.rotation, self.along, self.normal)
@@ -217,17 +234,26 @@ def fit_from_camera(
     coef, *_ = np.linalg.lstsq(basis, a / gravity, rcond=None)
     along_raw, normal_raw = coef[0], coef[1]
     axis_acc = _unit(np.cross(normal_raw, along_raw))
-    # Gyroscope: principal axis, sign from the regression on the camera (Eq. 2).
+    # Gyroscope: principal axis, sign from the camera's φ against the integrated
+    # rate (Eq. 2) with an offset. No drift term there: over a short motion from
+    # rest (UTD-MHAD's first halves, about 1.3 s) a drift in time is the motion
+    # itself and takes its slope, up to its sign.
     axis_gyr, ratio = dominant_axis(w)
     dt = np.diff(t).astype(float) * 1e-9
     rate = w @ axis_gyr
     angle = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * dt)])
+    (scale, _), *_ = np.linalg.lstsq(np.column_stack([angle, np.ones_like(angle)]), phi, rcond=None)
+    sign_from, sign = "camera", math.copysign(1.0, scale)
+    if abs(scale) < MIN_CAMERA_GAIN:
+        # the camera does not follow the unit (UTD-MHAD a25_s4's first half: the
+        # Kinect's thigh tilts back 12° while the unit turns 57° forward): its
+        # sign is no evidence; the segment's own excursions from rest are
+        sign_from = "excursions"
+        up, _ = front_update(UnitFront(FrontParams()), t, a, w)
+        sign = excursion_sign(up, axis_gyr)
+    axis_gyr, scale, angle = sign * axis_gyr, sign * scale, sign * angle
     secs = (t - t[0]).astype(float) * 1e-9
     design = np.column_stack([angle, np.ones_like(angle), secs])
-    (scale, _, _), *_ = np.linalg.lstsq(design, phi, rcond=None)
-    if scale < 0:
-        axis_gyr, scale, angle = -axis_gyr, -scale, -angle
-        design[:, 0] = angle
     sol, *_ = np.linalg.lstsq(design, phi, rcond=None)
     gyro_res = float(np.sqrt(np.mean((design @ sol - phi) ** 2)))
     disagreement = math.acos(min(1.0, abs(float(axis_gyr @ axis_acc))))
@@ -251,7 +277,27 @@ def fit_from_camera(
         eigen_ratio=ratio,
         samples=len(t),
         zero_offset_rad=zero,
+        sign_from=sign_from,
     )
+
+
+def excursion_sign(up: FloatArray, rotation: FloatArray) -> float:
+    """+1 when the segment's angle about ``rotation`` (φ = atan2(u·N, u·A), A =
+    the first ``up`` ⟂ rotation, N = A × rotation, unwrapped) lies mostly above
+    its start (the median of its first 2 % of samples), else −1: a segment's
+    excursions from its rest pose are mostly the positive φ of
+    docs/contract.md §1 (flexion: anterior, lateral), so ``excursion_sign ·
+    rotation`` is the signed axis when no camera tells it. ``up``: the
+    gravity direction per sample in the sensor frame, the front end's
+    (operators/orientation.py): a fast forearm curl accelerates f by up to
+    1.2 g (UTD-MHAD a16_s2), which turns f's own angle the wrong way.
+    A segment that starts flexed (UTD-MHAD a24 starts seated) gets the wrong
+    sign: it is the fallback of ``fit_from_camera``, not its rule."""
+    r = _unit(np.asarray(rotation, dtype=float))
+    along = _unit(up[0] - float(up[0] @ r) * r)
+    normal = np.cross(along, r)
+    phi = np.unwrap(np.arctan2(up @ normal, up @ along))  # a forearm curls past ±180°
+    return 1.0 if float(np.mean(phi - np.median(phi[: max(1, len(phi) // 50)]))) >= 0 else -1.0
 
 
 def _wrap(x: FloatArray) -> FloatArray:

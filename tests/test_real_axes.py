@@ -47,6 +47,48 @@ def test_fit_from_camera_recovers_a_random_mounting(seed: int) -> None:
     assert fit.accel_residual_rad < math.radians(1.5)
 
 
+def _flexing_unit(start_deg: float, end_deg: float) -> tuple[np.ndarray, ...]:
+    """A segment at rest at ``start_deg``, turning to ``end_deg`` in 1 s, at rest
+    again (a sit or a stand, 1.5 s at 50 Hz); the unit at a random mounting."""
+    rng = np.random.default_rng(5)
+    M = _rot(rng.normal(size=3), 1.7)  # segment frame -> sensor frame
+    t = np.arange(75) * 0.02
+    s = np.clip((t - 0.25) / 1.0, 0.0, 1.0)
+    phi = np.radians(start_deg + (end_deg - start_deg) * (3 * s**2 - 2 * s**3))
+    g = 9.80665
+    f_seg = np.stack([g * np.cos(phi), np.zeros_like(phi), g * np.sin(phi)], axis=1)
+    w_seg = np.stack([np.zeros_like(phi), np.gradient(phi, t), np.zeros_like(phi)], axis=1)
+    acc = f_seg @ M.T + rng.normal(0, 0.05, size=f_seg.shape)
+    gyr = w_seg @ M.T + rng.normal(0, 0.01, size=w_seg.shape)
+    return (t * 1e9).astype(np.int64), acc, gyr, phi, M
+
+
+def test_a_camera_that_does_not_follow_the_unit_does_not_sign_its_axis() -> None:
+    """UTD-MHAD a25_s4's first half: the Kinect's thigh tilts back a little
+    while the unit turns 57° forward. The sign comes from the segment's
+    excursions from rest (it flexes), not from the camera's slope."""
+    t_ns, acc, gyr, phi, M = _flexing_unit(0.0, 60.0)
+    backwards = -0.2 * phi - 0.2  # turns a fifth as far, the other way
+    fit = axes.fit_from_camera(t_ns, acc, gyr, t_ns[::3], backwards[::3])
+    assert fit.sign_from == "excursions"
+    assert abs(fit.gyro_scale + 0.2) < 0.02  # the camera's slope, against the signed axis
+    assert float(fit.rotation @ M[:, 1]) > math.cos(math.radians(2))
+    follows = axes.fit_from_camera(t_ns, acc, gyr, t_ns[::3], 0.8 * phi[::3])
+    assert follows.sign_from == "camera" and abs(follows.gyro_scale - 0.8) < 0.02
+    assert float(follows.rotation @ M[:, 1]) > math.cos(math.radians(2))
+
+
+def test_a_camera_that_follows_signs_a_segment_that_starts_flexed() -> None:
+    """A stand from sitting (a24): the excursions from rest are an extension,
+    so they would sign the axis wrongly; the camera that follows decides."""
+    t_ns, acc, gyr, phi, M = _flexing_unit(80.0, 0.0)
+    fit = axes.fit_from_camera(t_ns, acc, gyr, t_ns[::3], 0.85 * phi[::3])
+    assert fit.sign_from == "camera"
+    assert float(fit.rotation @ M[:, 1]) > math.cos(math.radians(2))
+    up = acc / np.linalg.norm(acc, axis=1, keepdims=True)
+    assert axes.excursion_sign(up, M[:, 1]) == -1.0  # what the fallback alone would say
+
+
 def test_imu_arrays_from_samples_or_batches_fit_alike() -> None:
     """The same unit's samples as ImuSample or as ImuBatch (imu/{unit}/batch)
     give the same arrays, so the same fit."""
@@ -69,11 +111,11 @@ def test_imu_arrays_from_samples_or_batches_fit_alike() -> None:
     for x, y, z in zip(one, many, (t_ns, acc, gyr), strict=True):
         np.testing.assert_array_equal(x, y)
         np.testing.assert_array_equal(x, z)
-    a = axes.fit_from_camera(*one, t_ns, phi)
-    b = axes.fit_from_camera(*many, t_ns, phi)
-    for v, w in ((a.rotation, b.rotation), (a.along, b.along), (a.normal, b.normal)):
+    fa = axes.fit_from_camera(*one, t_ns, phi)
+    fb = axes.fit_from_camera(*many, t_ns, phi)
+    for v, w in ((fa.rotation, fb.rotation), (fa.along, fb.along), (fa.normal, fb.normal)):
         np.testing.assert_array_equal(v, w)
-    assert (a.gyro_scale, a.samples) == (b.gyro_scale, b.samples)
+    assert (fa.gyro_scale, fa.samples) == (fb.gyro_scale, fb.samples)
     empty = axes.imu_arrays([])
     assert [x.shape for x in empty] == [(0,), (0, 3), (0, 3)]
 

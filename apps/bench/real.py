@@ -362,19 +362,26 @@ def utd_axes(
         note = (
             f"slope {fit.gyro_scale:.2f}, {off:.0f}° from a signed axis, "
             f"zero turned {math.degrees(fit.zero_offset_rad):+.0f}°"
+            + ("" if fit.sign_from == "camera" else f", sign from the {fit.sign_from}")
         )
         return fit.rotation, fit.along, fit.normal, note
     except ValueError:
         # The segment barely moved while the camera saw it: the gyro's principal
         # axis, the in-plane zero from the camera all the same.
+        inside = (imu.t_ns >= frame_t_ns[0]) & (imu.t_ns <= frame_t_ns[-1])
         rotation, _ = axes.dominant_axis(imu.gyr[imu.t_ns <= frame_t_ns[-1]])
+        front = UnitFront(FrontParams())
+        up, _ = front_update(front, imu.t_ns[inside], imu.acc[inside], imu.gyr[inside])
+        rotation *= axes.excursion_sign(up, rotation)
         along = np.array([1.0, 0.0, 0.0]) - rotation[0] * rotation
         along /= np.linalg.norm(along)
         normal = np.cross(along, rotation)
-        inside = (imu.t_ns >= frame_t_ns[0]) & (imu.t_ns <= frame_t_ns[-1])
         ph = np.interp(imu.t_ns[inside], frame_t_ns, phi_cam)
         along, normal, _ = axes.zero_in_plane(imu.acc[inside], ph, along, normal)
-        return rotation, along, normal, "too little motion for a camera fit: dominant gyro axis"
+        return (
+            rotation, along, normal,
+            "too little motion for a camera fit: dominant gyro axis, sign from the excursions",
+        )  # fmt: skip
 
 
 def utd_trial(recording: Path, work: Path, *, paper: bool = True) -> UtdResult:
