@@ -18,7 +18,8 @@ joint's units; the sensor axes it may give are ignored and found again.
 - Each unit: ``rotation`` = the hinge axis of its joint (as the distal unit,
   else as the proximal), or, for a unit in no hinge, the principal axis of
   its rates (operators/axes.py ``dominant_axis``) signed so that its
-  segment's excursions from rest are mostly positive (anterior, lateral);
+  segment's excursions from rest are mostly positive (anterior, lateral;
+  ``excursion_sign``, on the front end's gravity direction);
   ``along`` = the rest pose's gravity direction (the first ``--rest-s``
   seconds' mean) ⟂ rotation, turned to the segment's standing inclination
   (``STANDING_DEG``: 90° for a foot, 0 otherwise); with a camera, ``along`` and
@@ -275,10 +276,8 @@ def _unit_axes(
                 break
     if rotation is None:
         rotation, ratio = axfit.dominant_axis(imu.gyr)
-        along, normal = _turned_along(up, rotation, 0.0)
-        phi = np.arctan2(imu.acc @ normal, imu.acc @ along)
-        if float(np.mean(phi - np.median(phi[: max(1, len(phi) // 50)]))) < 0:
-            rotation = -rotation
+        up_all, _ = front_update(UnitFront(FrontParams()), imu.t_ns, imu.acc, imu.gyr)
+        rotation = rotation * axfit.excursion_sign(up_all, rotation)
         notes.append(
             f"{name}: rotation = the rates' principal axis (eigenvalue ratio {ratio:.1f}), "
             "signed so that the segment's excursions are mostly positive"
