@@ -14,7 +14,9 @@ apps/process.py ``process_file``, the estimation core in log-time order):
 
 - the half is the middle of the inertial span; the unit's axes are found from
   the first half's samples and frames only (operators/axes.py; vectors, the
-  in-plane zero turned onto the camera's φ, see ``fit_from_camera``);
+  in-plane zero turned onto the camera's φ, the rotation's sign from the
+  camera where it follows the unit, else from the segment's excursions, see
+  ``fit_from_camera``);
 - the bench writes a SESSION.toml per method: that unit with vector axes, the
   ``inclination`` joint ``{segment}_incl``; the product: ``[filter]`` =
   ``UTD_FILTER`` (``method = "vqf"``: the unit's VQF front end, the paper's
@@ -206,6 +208,11 @@ UTD_PAPER_SUPERVISOR = Supervisor(init="camera", init_offset="camera", length_le
 #: 4. The time map then moved to the first half's frames (``utd_import``), the
 #:    parameters held, not chosen again: 5 of 6, 5.41° on subjects 1-2; scored
 #:    once on 3-6: 10 of 12, 8.73°.
+#: 5. The axes' sign from the camera only where its φ turns at least
+#:    ``axes.MIN_CAMERA_GAIN`` (0.5, chosen on subjects 1-2) as far as the
+#:    integrated rate, else from the segment's excursions: on 1-2 nothing
+#:    changes; on 3-6 a25_s4 (its first half's Kinect thigh tilts back while
+#:    the unit flexes 57°) 106.31 → 9.40°; 10 of 12, 8.73° all the same.
 #:
 #: Held for subjects 3-6, which score it (``format_tables``), and for every
 #: other trial.
