@@ -85,6 +85,7 @@ from pipeline.messages import (
     CalibState,
     FilterDiag,
     FilterDiagBatch,
+    HingeMounting,
     ImuBatch,
     ImuSample,
     JointAngle,
@@ -125,6 +126,7 @@ class _Joint:
         "hinge",
         "hinge_fits",
         "hinge_rows",
+        "hinge_told",
         "ix",
         "keys",
         "mode",
@@ -167,6 +169,7 @@ class _Joint:
         self.hinge: HingeJoint | None = None
         self.hinge_rows = _NO_UNIT.reshape(1, 3)
         self.hinge_fits = 0  # the hinge's fits the supervisor was told of
+        self.hinge_told = ""  # why its stored hinge was refused, as the supervisor was told
         #: ``vqf``, not a hinge: the inertial test's input, each unit's raw pull
         #: (orientation.UnitFront.pull) with its coefficient (None: the filter's)
         self.front_pull: list[tuple[float, NDArray[np.float64]]] | None = None
@@ -366,6 +369,7 @@ class EstimationCore(Core):
                         if u and c
                     ]
         self.now_ns = 0
+        self._adopt_due = vqf  # the stored hinges, at the first sample (``_adopt_stored``)
         self.init = v.init
         self.held = v.calibration == "none"
         self.offset_from_camera = v.init_offset == "camera"
@@ -525,7 +529,7 @@ class EstimationCore(Core):
         along = math.nan if j.hinge is None else j.hinge.along
         c = self.sup.update(
             j.name, t, MODES[j.mode], (f.th, f.b, f.e), f.p11, f.p22, force=force, pull=pull,
-            along=along,
+            along=along, hinge=None if j.hinge is None else _mounting(j.hinge),
         )  # fmt: skip
         j.due_ns = self.sup.watch[j.name].last_publish_ns + self._period_ns
         return c
@@ -544,12 +548,21 @@ class EstimationCore(Core):
     ) -> None:
         c = self.sup.initial_calibration(j.name)
         _, p_b, p_e = self._p0
-        if j.hinge is not None:  # the hinge's zero is this session's data's: e_θ from θ_a
+        if j.hinge is not None:
             a = j.filt.accel_at(t_ns) if accel is None else accel
             if a is None:
                 a = self._accel_now(j)
             b = c.gyro_bias_rad_s if c is not None else 0.0
             p_b = c.gyro_bias_var if c is not None else p_b
+            if c is not None and j.hinge.zero_kept and not j.filt.ready:
+                # the stored hinge's zero: its e_θ holds, and gives the angle at rest
+                e, p_e = c.accel_offset_rad, c.accel_offset_var
+                if not camera and a is not None:
+                    theta, p_theta = a[0] + e, p_e + a[1]
+                j.filt.initialise(t_ns, theta=theta, p_theta=p_theta, b=b, p_b=p_b, e=e, p_e=p_e)
+                self._refresh_modes()
+                return
+            # the hinge's zero is this session's data's: e_θ from θ_a
             e, p_e = (theta - a[0], p_theta + a[1]) if a is not None else (0.0, p_e)
             j.filt.initialise(t_ns, theta=theta, p_theta=p_theta, b=b, p_b=p_b, e=e, p_e=p_e)
             self.sup.new_zero(j.name)
@@ -729,6 +742,8 @@ class EstimationCore(Core):
         """The joints a unit's samples step (a joint whose proximal unit has
         no sample yet, or whose hinge is not found yet, waits: counted), its
         hinges fed; ``u.settled`` once nothing of this is left to decide."""
+        if self._adopt_due:
+            self._adopt_stored()
         known = True  # a hinge takes rates less VQF's bias once VQF has it (its first rest)
         if isinstance(u.source, FrontSource):
             known, gyr = u.source.front.rested or u.source.front.scaled, u.source.unbiased(gyr)
@@ -749,12 +764,16 @@ class EstimationCore(Core):
                 if not known:
                     self.rejected["hinge_not_found_yet"] += n
                     continue
-                # calibrated by a camera that is gone: its hinge held as calibrated
-                j.hinge.hold = j.calibrated and j.mode != CALIBRATING
-                rows = j.hinge.distal(ts, acc, gyr, bank.inp[j.unit_ix, :n])
-                if j.hinge.fits != j.hinge_fits:  # a new zero of θ_a: e_θ learned again
-                    j.hinge_fits = j.hinge.fits
+                # calibrated by a camera that is gone, or by a stored calibration
+                # whose zero it keeps: its hinge held as calibrated
+                h = j.hinge
+                h.hold = (j.calibrated or h.zero_kept) and j.mode != CALIBRATING
+                rows = h.distal(ts, acc, gyr, bank.inp[j.unit_ix, :n])
+                if h.fits != j.hinge_fits:  # a new zero of θ_a: e_θ learned again
+                    j.hinge_fits = h.fits
                     self.sup.new_zero(j.name)
+                if h.refused != j.hinge_told:
+                    self._refused(j, int(ts[0]), rows)
                 if rows is None:
                     self.rejected["hinge_not_found_yet"] += n
                     continue
@@ -817,6 +836,48 @@ class EstimationCore(Core):
             j.ready_from = lo
         if not j.runs or j.runs[-1][1] != j.mode:
             j.runs.append((lo, j.mode))
+
+    def _adopt_stored(self) -> None:
+        """Before the first sample: each hinge found from data takes the one of
+        its stored calibration (the store, or the startup query), where it has
+        one (CalibState.hinge; docs/contract.md §1.7)."""
+        self._adopt_due = False
+        tol = self.session.supervisor.recal_offset_min_deg * math.pi / 180.0
+        for j in self._by_ix:
+            c = self.sup.initial_calibration(j.name)
+            if j.hinge is None or c is None or isinstance(c.hinge, msgspec.UnsetType):
+                continue
+            mh = c.hinge
+            fit = Hinge(
+                axes=HingeFit(np.array(mh.hinge_proximal), np.array(mh.hinge_distal), 0.0, 0.0, 0),
+                centres=CentreFit(
+                    np.array(mh.centre_proximal_m), np.array(mh.centre_distal_m), 0.0, 0
+                ),
+            )
+            expect = j.spec.rest_rad - c.accel_offset_rad  # θ_a at rest, as stored
+            j.hinge.adopt(fit, np.array(mh.along_proximal), np.array(mh.along_distal),
+                          expect=expect, tol=tol)  # fmt: skip
+
+    def _refused(self, j: _Joint, t_ns: int, rows: Rows | None) -> None:
+        """A stored hinge refused (``HingeJoint._check_zero``, ``_check``): the
+        supervisor flags it; a filter running on the stored zero takes this
+        session's, e_θ from the angle it has where the camera calibrates, else
+        from the rest pose (where θ_a is c_0 with this session's zero)."""
+        assert j.hinge is not None
+        j.hinge_told = j.hinge.refused
+        self.sup.flag(j.name, j.hinge.refused)
+        f = j.filt
+        if not f.ready or rows is None:
+            return
+        a = (float(rows[0, m.PHI]), float(rows[0, m.VAR]))
+        if j.mode == CALIBRATING:
+            e, theta = f.th - a[0], f.th
+        else:
+            e = j.spec.rest_rad - j.spec.c_0
+            theta = a[0] + e
+        f.initialise(t_ns, theta=theta, p_theta=self._p0[0] + a[1], b=f.b,
+                     p_b=f.p11, e=e, p_e=self._p0[0] + a[1])  # fmt: skip
+        self.sup.new_zero(j.name)
 
     def _hinges(self, s: Session) -> None:
         """Each knee's and ankle's hinge (knees first: an ankle's sign may come
@@ -977,6 +1038,7 @@ class EstimationCore(Core):
     def snapshot(self) -> bytes:
         d = {
             "now_ns": self.now_ns,
+            "adopt_due": self._adopt_due,
             "latest": {n: u.latest.tolist() for n, u in self._units.items() if u.t_last >= 0},
             "joints": {
                 n: {
@@ -986,6 +1048,7 @@ class EstimationCore(Core):
                     "filt": j.filt.snapshot(),
                     "gyro": j.gyro_state(),
                     "hinge": None if j.hinge is None else j.hinge.snapshot(),
+                    "told": j.hinge_told,
                 }
                 for n, j in self.joints.items()
             },
@@ -1010,6 +1073,7 @@ class EstimationCore(Core):
     def restore(self, state: bytes) -> None:
         d = msgspec.msgpack.decode(state)
         self.now_ns = int(d["now_ns"])
+        self._adopt_due = bool(d.get("adopt_due", False))
         for n, latest in d["latest"].items():
             self._units[n].latest[:] = latest
         for n, jd in d["joints"].items():
@@ -1020,6 +1084,7 @@ class EstimationCore(Core):
             j.filt.restore(jd["filt"])
             if j.hinge is not None and jd.get("hinge") is not None:
                 j.hinge.restore(jd["hinge"])
+            j.hinge_told = str(jd.get("told", ""))
             j.set_gyro_state(*jd["gyro"])
         for n, ud in d["units"].items():
             u = self._units[n]
@@ -1033,6 +1098,22 @@ class EstimationCore(Core):
         self.rejected.clear()
         self.rejected.update(d["rejected"])
         self._refresh_modes()
+
+
+def _mounting(h: HingeJoint) -> HingeMounting | None:
+    """A hinge as θ_a is measured now, as CalibState carries it (None: not known)."""
+    got = h.mounting()
+    if got is None:
+        return None
+    fit, along_p, along_d = got
+
+    def v(x: NDArray[np.float64]) -> tuple[float, float, float]:
+        return float(x[0]), float(x[1]), float(x[2])
+
+    return HingeMounting(
+        v(fit.axes.axis_p), v(fit.axes.axis_d), v(fit.centres.centre_p),
+        v(fit.centres.centre_d), v(along_p), v(along_d),
+    )  # fmt: skip
 
 
 def camera_angle(t_ns: int, v: Verdict) -> JointAngle | None:

@@ -111,6 +111,10 @@ PROVISIONAL_S = 3.0
 #: kept fits 0.89-1.10; squat seed 2's knee, 65° off the fit learned at 10 s and
 #: 14° RMSE until then, 1.24
 PROVISIONAL_HOLDS = 1.15
+#: an adopted hinge (a stored calibration's) is refused where its gyro residual over
+#: this session's first fit's samples is more than CHECK_RATIO times the fit's own and
+#: CHECK_FLOOR (rad/s) more: chosen on the simulator (docs/contract.md §1.7)
+CHECK_RATIO, CHECK_FLOOR = 2.0, 0.05
 G_STANDARD = 9.80665
 
 
@@ -871,6 +875,21 @@ class HingeJoint:
         _warm_up()
         #: the camera's trusted angles of the joint (t, θ_k) in the latest window
         self.seen: collections.deque[tuple[int, float]] = collections.deque()
+        #: each unit's first sample (f, its gravity at rest): this session's zero
+        self.first_p: F64 | None = None
+        self.first_d: F64 | None = None
+        #: a stored calibration's hinge adopted (``adopt``); its zero kept (the
+        #: stored along directions: e_θ means what it meant there); the θ_a the
+        #: stored calibration expects at rest, checked at the first samples (None:
+        #: done), within ``zero_tol``; its axes checked against this session's
+        #: motion at the first fit (``_check``) while ``check_due``
+        self.adopted = self.zero_kept = self.check_due = False
+        self.expect: float | None = None
+        self.zero_tol = math.inf
+        #: why the stored hinge was refused (empty: it was not, or none adopted), and
+        #: the check's gyro residuals (rad/s RMS: the stored axes', the fit's)
+        self.refused = ""
+        self.check: tuple[float, float] | None = None
 
     def camera(self, t_ns: int, theta: float) -> None:
         """A trusted camera angle of the joint: the signs of the next fit's axes."""
@@ -932,8 +951,10 @@ class HingeJoint:
         """The proximal unit's samples (arrays, or tuples of 3-tuples as a
         message holds them): the latest held, ω̇ kept, the window fed."""
         a, g = self._arrays(acc, gyr)
+        if self.first_p is None:
+            self.first_p = a[0].copy()
         if self.up_p is None:
-            self.up_p = a[0].copy()
+            self.up_p = self.first_p
         w = self._win_p
         while hinge_proximal(self.sf, self.si, ts, a, g, w.t_ns, w.rows) == NO_ROOM:
             w.grow(len(ts))
@@ -942,17 +963,14 @@ class HingeJoint:
         """A fit over the windows: a first one, a refit from the previous, or
         (``provisional``, before ``learn_s``) one kept only if the camera tells
         its axes' signs; the first fit after a provisional one starts afresh."""
-        self.tries += 1
-        p, d = self._win_p, self._win_d
-        inside = (d.t >= p.t[0]) & (d.t <= p.t[-1]) if len(p.t) else d.t < 0
-        t = d.t[inside]
-        if len(t) < 50:
+        if self.check_due:
+            self._check()
             return
-
-        def at(x: F64) -> F64:
-            return np.stack([np.interp(t, p.t, x[:, k]) for k in range(3)], axis=1)
-
-        gyr_p, acc_p, gyr_d, acc_d = at(p.gyr), at(p.acc), d.gyr[inside], d.acc[inside]
+        self.tries += 1
+        window = self._window()
+        if window is None:
+            return
+        t, gyr_p, acc_p, gyr_d, acc_d = window
         start = None if self.provisional else self.fit
         try:
             fit = fit_hinge(
@@ -968,6 +986,119 @@ class HingeJoint:
         else:
             self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
         self.provisional = provisional
+        self.fits += 1
+        self._frames()
+
+    def _window(self) -> tuple[I64, F64, F64, F64, F64] | None:
+        """The windows' rows for a fit: the distal samples within the proximal's,
+        the proximal's interpolated at their times (t, gyr_p, acc_p, gyr_d,
+        acc_d); None with fewer than 50."""
+        p, d = self._win_p, self._win_d
+        inside = (d.t >= p.t[0]) & (d.t <= p.t[-1]) if len(p.t) else d.t < 0
+        t = d.t[inside]
+        if len(t) < 50:
+            return None
+
+        def at(x: F64) -> F64:
+            return np.stack([np.interp(t, p.t, x[:, k]) for k in range(3)], axis=1)
+
+        return t, at(p.gyr), at(p.acc), d.gyr[inside], d.acc[inside]
+
+    def adopt(self, fit: Hinge, along_p: F64, along_d: F64, *, expect: float, tol: float) -> None:
+        """A stored calibration's hinge (docs/contract.md §1.7), before the first
+        sample: known at once, θ_a's zero the stored one (each unit's ``along``),
+        so that the stored e_θ holds. ``expect``: the θ_a the stored calibration
+        gives the rest pose (rest − e_θ); more than ``tol`` off at the first
+        samples, the zero is this session's (``_check_zero``). The axes are
+        checked against the session's motion when a first fit would be made
+        (``_check``). A session's own hinge (SESSION.toml) takes only the zero,
+        and only where the stored axes and centres are its own."""
+        if self.given:
+            assert self.fit is not None
+            mine = (self.fit.axes.axis_p, self.fit.axes.axis_d,
+                    self.fit.centres.centre_p, self.fit.centres.centre_d)  # fmt: skip
+            theirs = (fit.axes.axis_p, fit.axes.axis_d, fit.centres.centre_p, fit.centres.centre_d)
+            if not all(np.allclose(a, b, atol=1e-9) for a, b in zip(mine, theirs, strict=True)):
+                return
+        else:
+            self.fit = fit
+            self.check_due = True
+        self.up_p, self.up_d = np.array(along_p, dtype=float), np.array(along_d, dtype=float)
+        self.adopted = self.zero_kept = True
+        self.expect, self.zero_tol = expect, tol
+        self._frames()
+
+    def mounting(self) -> tuple[Hinge, F64, F64] | None:
+        """The hinge as θ_a is measured now: the fit and each unit's along
+        direction ⟂ its axis (what sets the zero); None before it is known."""
+        if self.frames is None or self.fit is None:
+            return None
+        return self.fit, self.frames[0][0], self.frames[1][0]
+
+    def _check_zero(self) -> None:
+        """The adopted zero at the first samples of both units (at rest): θ_a
+        there against the stored calibration's rest θ_a (``expect``). Beyond
+        ``zero_tol`` a unit sits otherwise about its axis than when e_θ was
+        learned (re-strapped, or another rest pose): the zero is this session's,
+        as without a stored hinge, and ``refused`` says why."""
+        expect, self.expect = self.expect, None
+        frames, f_p, f_d = self.frames, self.first_p, self.first_d
+        assert expect is not None and frames is not None and f_p is not None and f_d is not None
+        phi = [math.atan2(float(f @ fr[1]), float(f @ fr[0]))
+               for f, fr in ((f_p, frames[0]), (f_d, frames[1]))]  # fmt: skip
+        theta_a = self.c_p * phi[0] + self.c_d * phi[1] + self.c_0
+        off = math.remainder(theta_a - expect, 2 * math.pi)
+        if abs(off) <= self.zero_tol:
+            return
+        self.zero_kept = False
+        self.up_p, self.up_d = self.first_p, self.first_d
+        self.refused = (
+            f"the stored calibration puts this session's rest pose {math.degrees(off):+.1f} deg "
+            f"off (limit {math.degrees(self.zero_tol):.1f}): a unit turned on its segment "
+            "since (re-strapped), or another rest pose; its e_θ not taken"
+        )
+        self._frames()
+
+    def _check(self) -> None:
+        """An adopted hinge against this session's motion, once ``learn_s`` of
+        samples are in: a first fit from them (as without a stored hinge), and
+        the gyro residual |ω_p × j_p| − |ω_d × j_d| of the stored axes over the
+        samples it used against the fit's own. More than ``CHECK_RATIO`` times it
+        (and ``CHECK_FLOOR`` more), the units do not sit as stored (re-strapped):
+        the fit and this session's zero replace them, and ``refused`` says why.
+        Too little motion to fit: checked at the next fit."""
+        assert self.fit is not None
+        window = self._window()
+        if window is None:
+            return
+        t, gyr_p, acc_p, gyr_d, acc_d = window
+        try:
+            fit = fit_hinge(t, gyr_p, acc_p, gyr_d, acc_d, rounds=1)
+        except (ValueError, np.linalg.LinAlgError):
+            return
+        self.check_due = False
+        idx = select_samples(gyr_p, gyr_d)
+        w1, w2 = gyr_p[idx], gyr_d[idx]
+
+        def residual(h: Hinge) -> float:
+            r = np.linalg.norm(_cross(w1, h.axes.axis_p), axis=1) - np.linalg.norm(
+                _cross(w2, h.axes.axis_d), axis=1
+            )
+            return float(np.sqrt(np.mean(r**2)))
+
+        stored, own = residual(self.fit), residual(fit)
+        self.check = (stored, own)
+        if stored <= CHECK_RATIO * own + CHECK_FLOOR:
+            return
+        self.fit = None  # signed as a first fit: nothing stored to follow
+        self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+        self.up_p, self.up_d = self.first_p, self.first_d
+        self.zero_kept = False
+        self.refused = (
+            f"the stored hinge does not fit this session's motion: its gyro residual "
+            f"{stored:.3f} rad/s against {own:.3f} of a fit from it (limit {CHECK_RATIO:g}× "
+            f"+ {CHECK_FLOOR:g}): the units re-strapped since? Found from the data again"
+        )
         self.fits += 1
         self._frames()
 
@@ -1131,18 +1262,24 @@ class HingeJoint:
         while the hinge is not found yet (or the proximal has given no sample)."""
         a, g = self._arrays(acc, gyr)
         t0 = int(ts[0])
-        if self.up_d is None:
-            self.up_d = a[0].copy()
+        if self.first_d is None:
+            self.first_d = a[0].copy()
+            if self.up_d is None:
+                self.up_d = self.first_d
             self.learned_ns = t0 + int(self.params.learn_s * 1e9)
             self.next_fit_ns = t0 + int(min(PROVISIONAL_S, self.params.learn_s) * 1e9)
+            if self.adopted:  # known: checked against the data when a first fit would be
+                self.next_fit_ns = self.learned_ns
             self._frames()
+        if self.expect is not None and self.first_p is not None:
+            self._check_zero()
         # an ankle waits for its knee (its axes' sign is the knee's)
         if (
             not self.given
             and self.si[I_HELD]
             and t0 >= self.next_fit_ns >= 0
             and (self.link is None or self.link.fit is not None)
-            and not (self.hold and self.fit is not None)
+            and (self.check_due or not (self.hold and self.fit is not None))
         ):
             early = t0 < self.learned_ns
             if not early or len(self.seen) >= CAMERA_MIN_ANGLES:
@@ -1199,7 +1336,12 @@ class HingeJoint:
             "seen": [list(c) for c in self.seen],
             "last": None if self.last is None else list(self.last),
             "along": [float(sf[S_ALONG]), float(sf[S_ALONG + 1])],
-        }
+            "first": [vec(self.first_p), vec(self.first_d)],
+            "adopted": [
+                self.adopted, self.zero_kept, self.check_due, self.expect,
+                None if math.isinf(self.zero_tol) else self.zero_tol, self.refused,
+            ],
+        }  # fmt: skip
 
     def restore(self, d: dict[str, Any]) -> None:
         def arr(x: Any) -> F64 | None:
@@ -1230,6 +1372,12 @@ class HingeJoint:
         if d["last"] is not None:
             sf[S_LAST : S_LAST + 2] = d["last"]
         sf[S_ALONG : S_ALONG + 2] = d.get("along", [0.0, -1.0])
+        self.first_p, self.first_d = (arr(x) for x in d.get("first", d["up"]))
+        none = [False, False, False, None, None, ""]  # a snapshot from before adoption
+        adopted, kept, due, expect, tol, why = d.get("adopted", none)
+        self.adopted, self.zero_kept, self.check_due = bool(adopted), bool(kept), bool(due)
+        self.expect = None if expect is None else float(expect)
+        self.zero_tol, self.refused = math.inf if tol is None else float(tol), str(why)
         self.frames = None
         si[I_FRAMED] = 0
         self._frames()

@@ -82,7 +82,7 @@ from operators.joints import JointSpec, joint_specs
 from operators.kinect_angle import UP, V, body_plane, inclinations, segment_vector
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Outputs, Presence
-from pipeline.messages import CalibState, SkeletonFrame, decode, encode
+from pipeline.messages import CalibState, HingeMounting, SkeletonFrame, decode, encode
 from pipeline.session import SEGMENT_JOINTS, Session, limb_of, plane_of, side_of
 
 DEG = math.pi / 180.0
@@ -525,6 +525,12 @@ class SupervisorCore(Core):
         again, and its reference taken again once it has converged."""
         self.watch[joint].e_ref = None
 
+    def flag(self, joint: str, reason: str) -> None:
+        """``recalibration_needed`` for ``joint`` (the first reason stays)."""
+        w = self.watch[joint]
+        if not w.recal:
+            w.recal, w.reason = True, reason
+
     def camera_result(self, joint: str, result: str, lengths_ok: bool = True) -> bool:
         """The filter's answer to a verdict; True: re-initialise θ from the camera."""
         w = self.watch[joint]
@@ -601,11 +607,13 @@ class SupervisorCore(Core):
         force: bool = False,
         pull: float | None = None,
         along: float = math.nan,
+        hinge: HingeMounting | None = None,
     ) -> CalibState | None:
         """After a filter step: the CalibState to publish on calib/{joint}, when
         the mode changed, the period passed, or ``force``; persists it. ``pull``:
         the filter's accumulated accelerometer pull on θ (the inertial test);
-        ``along``: a hinge's accelerometer residual (hinge.HingeJoint.along)."""
+        ``along``: a hinge's accelerometer residual (hinge.HingeJoint.along);
+        ``hinge``: a hinge's mounting as θ_a is measured (what e_θ is against)."""
         w = self.watch[joint]
         changed = mode != w.mode
         leaving = changed and w.mode == "calibrating"
@@ -656,6 +664,7 @@ class SupervisorCore(Core):
             site=self.session.site,
             recalibration_needed=w.recal,
             reason=w.reason,
+            hinge=msgspec.UNSET if hinge is None else hinge,
         )
         if mode == "calibrating" or leaving:
             w.calib = c

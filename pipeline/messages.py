@@ -142,12 +142,33 @@ class JointAngle(Struct, frozen=True, gc=False):
             raise ValueError(f"var_rad2 must be >= 0, got {v!r}")
 
 
+class HingeMounting(Struct, frozen=True):
+    """A hinge found from data as e_θ was learned against it (CalibState.hinge),
+    in the two units' frames: the axes j_p, j_d (unit vectors), the centres
+    o_p, o_d (m), and each unit's along direction ⟂ j (unit vector: its
+    gravity at the hinge's first sample), which sets θ_a's zero."""
+
+    hinge_proximal: Vec3
+    hinge_distal: Vec3
+    centre_proximal_m: Vec3
+    centre_distal_m: Vec3
+    along_proximal: Vec3
+    along_distal: Vec3
+
+    def __post_init__(self) -> None:
+        for name in self.__struct_fields__:
+            _finite_vec(name, getattr(self, name))
+
+
 class CalibState(Struct, frozen=True):
     """The calibration of one joint's sensors (``calib/{joint}``).
 
     ``gyro_bias_rad_s`` is b_ω and ``accel_offset_rad`` is e_θ of the state
     [θ, b_ω, e_θ] (docs/contract.md §1): the accelerometer measures θ − e_θ.
     ``last_calibrated_ns`` is 0 when the joint was never calibrated.
+    ``hinge``: a knee's or ankle's hinge found from data (``[filter] method =
+    "vqf"``), what e_θ was learned against, for a later session to adopt
+    (§1.7); absent (not null) otherwise, and in every file written before it.
     """
 
     t_ns: int
@@ -162,6 +183,7 @@ class CalibState(Struct, frozen=True):
     site: str = ""
     recalibration_needed: bool = False
     reason: str = ""
+    hinge: HingeMounting | UnsetType = UNSET
 
     def __post_init__(self) -> None:
         for name in ("gyro_bias_rad_s", "gyro_bias_var", "accel_offset_rad", "accel_offset_var"):

@@ -174,13 +174,17 @@ def test_the_status_is_plain_periodic_lines_in_a_log() -> None:
 def test_the_demo_ends_with_the_next_commands_and_keeps_its_calibration(tmp_path: Path) -> None:
     """In a real process, its stderr a pipe: plain status lines, the
     statistics with device drops apart, the next commands; a second demo
-    into the same folder needs --force and says it starts from the first
-    one's calibration."""
+    into the same folder needs --force, says it starts from the first one's
+    calibration, and does: the knee has its angle within its 3 s (with
+    ``method = "vqf"`` its hinge is the stored one, not learned again over
+    10 s). The first demo runs 12 s: a hinge is found from its motion (the
+    sit-to-stand's knee, about 10 s with the camera's half), before which
+    there is nothing to store."""
     out = tmp_path / "demo"
     argv = [sys.executable, "-m", "pipeline.cli", "demo", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     r = subprocess.run(
-        [*argv, "--duration", "4"], cwd=REPO, capture_output=True, text=True, timeout=240, env=env
+        [*argv, "--duration", "12"], cwd=REPO, capture_output=True, text=True, timeout=240, env=env
     )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "\r" not in r.stderr and "camera present" in r.stderr
@@ -191,8 +195,10 @@ def test_the_demo_ends_with_the_next_commands_and_keeps_its_calibration(tmp_path
     assert f"jointflow view {rec}" in r.stdout
     again = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=240, env=env)
     assert again.returncode == 2 and "exists: add --force" in again.stderr
+    stored = sorted(p.stem for p in (out / "state" / "calib").glob("*/*.json"))
+    assert "knee_right" in stored
     forced = subprocess.run(
-        [*argv, "--duration", "2", "--force", "--quiet"],
+        [*argv, "--duration", "3", "--force", "--quiet"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -203,6 +209,8 @@ def test_the_demo_ends_with_the_next_commands_and_keeps_its_calibration(tmp_path
     assert f"starting from the calibration an earlier demo stored in {out / 'state' / 'calib'}" in (
         forced.stderr
     )
+    knee = keys.angle("sim", "s01", "knee_right", "fused")
+    assert any(m.topic in (knee, keys.batch(knee)) for m in iter_messages(rec))
 
 
 # -- 7. process's session, -v, bare jointflow, rerun's analytics ------------------------------
