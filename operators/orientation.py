@@ -75,6 +75,13 @@ P_GYRO, P_PULL, P_STARTED, P_RATE = range(4)
 #: VQF is given ω unscaled until its first rest is over (``_gyro_in``), at most this
 #: long (s) after a unit's first sample: twice the 1.5 s of stillness VQF's rest needs
 FIRST_REST_S = 3.0
+#: an accelerometer reading beyond this (m/s², 6 g) is not a segment's motion plus
+#: gravity but an impact or a clipped axis: VQF steps it on the gyro alone (it skips
+#: a [0 0 0] accelerometer) and the pull holds. Without it, 0.5 s clipped at 16 g
+#: tilts VQF's gravity 43° and it takes over 10 s to come back (τ_acc's low-pass
+#: averages the clip in). 6 g from BROAD: 5.5 g is the largest of its undisturbed
+#: trials (15, fast translation), its tapping (24) reaches 16 g.
+ACC_MAX = 6.0 * 9.81
 
 
 @dataclass(frozen=True)
@@ -117,6 +124,8 @@ class UnitFront:
     #: whether the rotation is scaled to each interval yet (``_gyro_in``), at
     #: the latest from ``scaled_from_ns``
     bias: F64 = field(default_factory=lambda: np.zeros(3))
+    #: samples whose accelerometer was beyond ``ACC_MAX`` (stepped on the gyro alone)
+    implausible: int = 0
     rested: bool = False
     scaled: bool = False
     scaled_from_ns: int = 0
@@ -209,6 +218,7 @@ def _vqf_batch(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, F6
     scale = _scale((t_ns - prev) * 1e-9, front.ts0_s)
     n = len(t_ns)
     quat, bias = np.empty((n, 4)), np.empty((n, 3))
+    acc = _plausible(front, acc)
     k = 0
     while k < n and not front.scaled:  # a sample at a time until then: as a message's
         quat[k] = _vqf_one(front, int(t_ns[k]), np.ascontiguousarray(acc[k], dtype=float),
@@ -228,6 +238,9 @@ def _vqf_batch(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, F6
 def _vqf_one(front: UnitFront, t_ns: int, a: F64, g: F64, sc: float) -> F64:
     """VQF (started) stepped by one sample (``_gyro_in``): its quaternion."""
     v = front.vqf
+    if a[0] * a[0] + a[1] * a[1] + a[2] * a[2] > ACC_MAX * ACC_MAX:
+        front.implausible += 1
+        a = np.zeros(3)
     v.update(_gyro_in(g, sc, front), a)
     front.bias = v.getBiasEstimate()[0]
     front.t_last_ns = t_ns
@@ -237,6 +250,16 @@ def _vqf_one(front: UnitFront, t_ns: int, a: F64, g: F64, sc: float) -> F64:
         front.scaled = (front.rested and not rest) or t_ns >= front.scaled_from_ns
     q: F64 = v.getQuat6D()
     return q
+
+
+def _plausible(front: UnitFront, acc: F64) -> F64:
+    """``acc`` with each row beyond ``ACC_MAX`` zeroed (VQF skips it), counted."""
+    bad = np.einsum("ij,ij->i", acc, acc) > ACC_MAX * ACC_MAX
+    if not bad.any():
+        return acc
+    front.implausible += int(bad.sum())
+    out: F64 = np.where(bad[:, None], 0.0, acc)
+    return out
 
 
 def _gyro_in(g: F64, sc: Any, front: UnitFront) -> F64:
@@ -343,18 +366,22 @@ def _pull_one(st: F64, fx: float, fy: float, fz: float, axes: F64, rate: float, 
     """One sample into the raw pull ``st`` (``UnitFront.pull``): Eq. 3's φ of
     the accelerometer itself in the unit's plane, less the integral of the
     rate the filter takes (``dt``: the interval before it), low-passed over
-    ``PULL_TAU_S``, each sample weighted by cos² of f's angle out of the plane."""
+    ``PULL_TAU_S``, each sample weighted by cos² of f's angle out of the plane;
+    an accelerometer beyond ``ACC_MAX`` only integrates the rate."""
     a = axes[0, 0] * fx + axes[0, 1] * fy + axes[0, 2] * fz
     n = axes[1, 0] * fx + axes[1, 1] * fy + axes[1, 2] * fz
     st[P_GYRO] += st[P_RATE] * dt  # the rate held over the interval, as Eq. 6
     st[P_RATE] = rate
+    f2 = fx * fx + fy * fy + fz * fz
+    if f2 > ACC_MAX * ACC_MAX:
+        return
     d = math.atan2(n, a) - st[P_GYRO]
     if st[P_STARTED] == 0.0:
         st[P_PULL], st[P_STARTED] = d, 1.0
         return
     e = d - st[P_PULL]
     e = (e + math.pi) % (2.0 * math.pi) - math.pi  # φ's turn
-    w = (a * a + n * n) / max(fx * fx + fy * fy + fz * fz, 1e-12)
+    w = (a * a + n * n) / max(f2, 1e-12)
     st[P_PULL] += min(1.0, dt / PULL_TAU_S) * w * e
 
 

@@ -116,10 +116,12 @@ def test_accelerometer_at_saturation_is_trusted_less_and_the_estimate_holds(rig:
     sat_ts = set(rig.good_t[200:250])
     sat_accel = [a for a in rig.accel if a.t_ns in sat_ts]
     assert len(sat_accel) == 50
-    # Eq. 4 widens the paper's accelerometer variance; VQF's front end (the
-    # default, docs/contract.md §1.7) does not (its τ_acc low-pass, the gyro below)
+    # Eq. 4 widens the paper's accelerometer variance; VQF's front end
+    # (docs/contract.md §1.7) takes no accelerometer beyond 6 g at all
     if rig.est_core.session.filter.method == "paper":
         assert all(a.var_rad2 > 1e6 * r_normal for a in sat_accel)  # type: ignore[operator]
+    else:  # VQF steps the clipped samples on the gyro alone, and says so
+        assert rig.est_core.notes()["accel/u1"].startswith("50 samples beyond 6 g")
     fused = {f.t_ns: f.angle_rad for f in rig.fused}
     during = [fused[t] for t in sorted(sat_ts)]
     assert all(math.isfinite(x) for x in fused.values())

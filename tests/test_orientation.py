@@ -177,6 +177,33 @@ def test_the_raw_pull_steps_when_the_unit_is_turned() -> None:
     assert abs(step_phi) < 3.0  # VQF's φ: less than half of it yet
 
 
+@pytest.mark.parametrize("batch", [1, 20])
+def test_a_clipped_accelerometer_is_stepped_on_the_gyro_alone(batch: int) -> None:
+    """0.5 s of an accelerometer clipped at ±16 g on every axis (an impact, a
+    fall): neither VQF's gravity nor the supervisor's pull follows it (VQF alone
+    tilts 43° and takes over 10 s to come back); the samples are counted."""
+    t = np.arange(0.0, 12.0, 0.01)
+    t_ns = (t * 1e9).astype(np.int64)
+    truth, acc, gyr = planar_motion(t, push_m_s2=0.0, seed=3)
+    clip = (t >= 4.0) & (t < 4.5)
+    acc[clip] = [16 * G, -16 * G, 16 * G]
+    src = FrontSource(tuple(A), tuple(N), tuple(R), FrontParams())
+    phi = np.empty(len(t))
+    pull = np.empty(len(t))
+    for k in range(0, len(t), batch):
+        s = slice(k, k + batch)
+        if batch == 1 and k > 1:  # a message's one sample, as the estimation passes it
+            phi[s] = src.inputs(t_ns[s], (tuple(acc[k]),), (tuple(gyr[k]),))[:, 0]
+        else:
+            phi[s] = src.inputs(t_ns[s], acc[s], gyr[s])[:, 0]
+        pull[s] = src.front.pull[P_PULL]
+    assert src.front.implausible == int(clip.sum())
+    late = t > 3.0
+    assert _rms_deg((phi - truth)[late]) < 1.0
+    assert np.degrees(np.abs(phi - truth)[late]).max() < 2.0
+    assert np.degrees(np.abs(np.diff(pull[late]))).max() < 1.0
+
+
 def test_first_sample_only_starts_the_filter() -> None:
     f = UnitFront(FrontParams())
     acc = np.array([[0.0, 9.0, 3.0]])
