@@ -23,15 +23,17 @@ the output's ``jointflow.accuracy`` record.
 
 Batches (docs/deviations.md item 9) go through the same path: an ImuBatch
 input is stepped as one message (the core answers it with JointAngleBatch and
-FilterDiagBatch outputs on ``/batch`` keys, written like any output), and the
-accuracy summary takes the samples of ``truth/{joint}/batch`` and of the
-JointAngleBatch outputs column by column, so a recording of batches gives
-the summary its per-sample recording gives. ``ProcessStats.input_samples``
-counts the samples of the batches it decodes (inputs stepped, truth).
+FilterDiagBatch outputs on ``/batch`` keys, written like any output; a joint's
+rows of consecutive batches answered together, ``BATCH_OUT_S`` at a time:
+docs/deviations.md item 17), and the accuracy summary takes the samples of
+``truth/{joint}/batch`` and of the JointAngleBatch outputs column by column,
+so a recording of batches gives the summary its per-sample recording gives.
+``ProcessStats.input_samples`` counts the samples of the batches it decodes
+(inputs stepped, truth).
 
 For benchmarks: ``process_file(...)`` returns ``ProcessStats``;
 ``bare_pass(...)`` is the I/O limit (read the same file with the mcap library
-and write as many messages, no estimation).
+and write what ``process`` wrote, no estimation).
 """
 
 from __future__ import annotations
@@ -75,6 +77,9 @@ from pipeline.messages import (
 )
 
 DIAG_PERIOD_NS = 1_000_000_000
+#: seconds of samples in each batch output (a joint's rows of several ImuBatch
+#: in one message per stream: fewer messages to build, encode and write)
+BATCH_OUT_S = 1.0
 CoreFactory = Callable[[Context], Core]
 
 
@@ -116,7 +121,8 @@ def estimation_factory(config: str | Path) -> tuple[CoreFactory, str, str]:
     make = factory("estimation")
 
     def build(ctx: Context) -> Core:
-        return make("estimation", {"persist": False}, ctx)  # no calibration store
+        # no calibration store; batch outputs of BATCH_OUT_S each
+        return make("estimation", {"persist": False, "batch_out_s": BATCH_OUT_S}, ctx)
 
     return build, s.site, s.subject
 
@@ -461,21 +467,27 @@ def format_accuracy(acc: dict[str, dict[str, float]]) -> str:
 def bare_pass(
     input_path: str | Path,
     output_path: str | Path,
-    output_messages: int,
+    outputs: int | str | Path,
     *,
     reader: str = "library",
 ) -> float:
-    """Seconds to read ``input_path`` in log-time order and write
-    ``output_messages`` messages (spread evenly over the input, each an input
-    payload on one of a few channels) with the mcap library's writer, with the
-    same chunk size as ``process`` and zstd at the library's level (3;
-    ``process`` writes level 1); no decoding, no estimation. The payloads are
-    the input's, so the bytes written are not ``process``'s: with batches of
-    100 at 16 units, 46 MB against ``process``'s 27 MB.
+    """Seconds to read ``input_path`` in log-time order and write ``outputs``
+    with the mcap library's writer, spread evenly over the input, on a few
+    channels, with the same chunk size as ``process`` and zstd at the
+    library's level (3; ``process`` writes level 1); no decoding, no
+    estimation. ``outputs``: ``process``'s output file, whose payloads are
+    written (read before the clock starts: the bytes ``process`` wrote, in as
+    many messages), or a number of messages, each an input payload.
 
     ``reader="library"`` reads with the mcap library's reader (the baseline of
     issue 9); ``"fast"`` with jointflow's chunk reader (the one ``process`` uses).
     """
+    if isinstance(outputs, int):
+        payloads: list[bytes] | None = None
+        count = outputs
+    else:
+        payloads = [m.data for m in iter_messages(outputs)]
+        count = len(payloads)
     began = time.perf_counter()
     messages = (
         iter_messages_library(input_path) if reader == "library" else iter_messages(input_path)
@@ -490,9 +502,10 @@ def bare_pass(
         chans = [w.register_channel(f"bare/{i}", "json", sid) for i in range(4)]
         written = 0
         for i, m in enumerate(messages):
-            due = (i + 1) * output_messages // max(1, n_in)
+            due = (i + 1) * count // max(1, n_in)
             while written < due:
-                w.add_message(chans[written & 3], m.log_ns, m.data, m.publish_ns)
+                data = m.data if payloads is None else payloads[written]
+                w.add_message(chans[written & 3], m.log_ns, data, m.publish_ns)
                 written += 1
         w.finish()  # type: ignore[no-untyped-call]
     return time.perf_counter() - began

@@ -82,6 +82,7 @@ from pipeline.core import Context, Core, Input, Output, Outputs, Presence
 from pipeline.messages import (
     F64,
     I64,
+    MAX_BATCH,
     CalibState,
     FilterDiag,
     FilterDiagBatch,
@@ -108,6 +109,20 @@ _HINGE_COEF = (0.0, 1.0, 0.0)
 _GIVEN = np.zeros((1, 3))
 #: the runs of a message stepped in one mode throughout, from its first row, per mode
 _RUN0 = tuple([(0, mode)] for mode in range(4))
+
+
+class _Pending:
+    """A joint's batch rows not answered yet (EstimationCore.batch_out_ns): the
+    first ``n`` of ``rows``, their times' column ``ts``, the first row with the
+    filter ready, the runs of one mode (first row, mode), the first time."""
+
+    __slots__ = ("n", "ready_from", "rows", "runs", "t_first", "ts")
+
+    def __init__(self, width: int) -> None:
+        self.rows: Rows = np.empty((1024, width))
+        self.ts = bytearray()
+        self.n = self.ready_from = self.t_first = 0
+        self.runs: list[tuple[int, int]] = []
 
 
 class _Joint:
@@ -291,8 +306,14 @@ class EstimationCore(Core):
         store_dir: str | None = None,
         persist: bool = True,
         rate_hz: float | None = None,
+        batch_out_s: float = 0.0,
     ) -> None:
         super().__init__(name)
+        #: > 0: a joint's batch rows are answered once they span this long, as one
+        #: batch per stream (``process``: fewer, longer messages); 0: each ImuBatch's
+        self.batch_out_ns = round(batch_out_s * 1e9)
+        #: by joint index: its rows not answered yet (``batch_out_ns``)
+        self._pending: dict[int, _Pending] = {}
         #: each IMU key's nominal message rate (the adapter's rate check; None: learned)
         self.rate_hz = rate_hz
         #: joints that produced fused angles and then stopped (``tick``), and why
@@ -452,6 +473,8 @@ class EstimationCore(Core):
 
     def close(self) -> Outputs:
         out: list[Output] = []
+        for j in self.joints.values():
+            self._flush(j, out)
         for j in self.joints.values():
             if j.filt.ready:
                 c = self._bookkeep(j, j.filt.t_ns, force=True)
@@ -686,6 +709,46 @@ class EstimationCore(Core):
         for j in stepped:
             self._batch_messages(j, ts_raw, times, out)
         return out
+
+    def _pend(self, j: _Joint, ts: bytes, times: list[int], out: list[Output]) -> None:
+        """A joint's rows of a batch kept with its rows before (``batch_out_ns``),
+        answered as one batch per stream once they span ``batch_out_ns`` (a
+        sample's interval included); the rows before answered first where they
+        would span more with this batch, or exceed MAX_BATCH, or where rows of a
+        filter not ready would follow ready ones."""
+        p = self._pending.get(j.ix)
+        if p is None:
+            p = self._pending[j.ix] = _Pending(j.rows.shape[1])
+        n = len(times)
+        interval = (times[-1] - times[0]) // (n - 1) if n > 1 else 0
+        if p.n and (
+            times[-1] - p.t_first + interval > self.batch_out_ns
+            or p.n + n > MAX_BATCH
+            or (j.ready_from and p.ready_from < p.n)
+        ):
+            self._flush(j, out)
+        k = p.n
+        if not k:
+            p.t_first, p.ready_from = times[0], 0
+        if k + n > len(p.rows):
+            p.rows = np.concatenate((p.rows[:k], np.empty((max(n, k), p.rows.shape[1]))))
+        p.rows[k : k + n] = j.rows
+        p.ts += ts
+        if p.ready_from == k:  # none ready before: from this batch's first ready row
+            p.ready_from = k + j.ready_from
+        for lo, mode in j.runs:
+            if not p.runs or p.runs[-1][1] != mode:
+                p.runs.append((k + lo, mode))
+        p.n = k + n
+        if times[-1] - p.t_first + interval >= self.batch_out_ns:
+            self._flush(j, out)
+
+    def _flush(self, j: _Joint, out: list[Output]) -> None:
+        """A joint's kept rows (``_pend``) as batch messages."""
+        p = self._pending.get(j.ix)
+        if p is not None and p.n:
+            self._messages(j, p.rows[: p.n], bytes(p.ts), p.ready_from, p.runs, out)
+            p.n, p.ts, p.runs = 0, bytearray(), []
 
     def _imu(
         self, u: _Unit, ts: NDArray[np.int64], times: list[int], acc: m.Rows3, gyr: m.Rows3
@@ -923,12 +986,25 @@ class EstimationCore(Core):
         return True
 
     def _batch_messages(self, j: _Joint, ts: bytes, times: list[int], out: list[Output]) -> None:
-        """One joint's rows of a batch as batch messages, their columns the rows'
-        bytes (``ts``: the samples' times as a column): gyro and accel of every
-        row, fused and the accelerometer corrections of the rows where the
-        filter was ready (FilterDiagBatch per run of one mode)."""
-        k, name, t_last, n = j.bkeys, j.name, times[-1], len(times)
-        raw: bytes = j.rows.T.tobytes()  # the columns ROW_* one after another, in one copy
+        """A joint's rows of a batch (``ts``: the samples' times as a column) as
+        batch messages, or kept to be (``batch_out_ns``)."""
+        if self.batch_out_ns:
+            self._pend(j, ts, times, out)
+        else:
+            self._messages(j, j.rows, ts, j.ready_from, j.runs, out)
+
+    def _messages(
+        self, j: _Joint, rows: Rows, ts: bytes, first: int, runs: list[tuple[int, int]],
+        out: list[Output],
+    ) -> None:  # fmt: skip
+        """One joint's rows (method.ROW_*) as batch messages, their columns the
+        rows' bytes (``ts``: the samples' times as a column): gyro and accel of
+        every row, fused and the accelerometer corrections of the rows from
+        ``first``, where the filter was ready (FilterDiagBatch per run of one
+        mode: ``runs``, their first rows)."""
+        k, name, n = j.bkeys, j.name, len(rows)
+        t_last = int.from_bytes(ts[-8:], "little", signed=True)
+        raw: bytes = rows.T.tobytes()  # the columns ROW_* one after another, in one copy
 
         def col(c: int, lo: int = 0, hi: int = n) -> bytes:  # column c's rows lo:hi
             return raw[8 * (c * n + lo) : 8 * (c * n + hi)]
@@ -938,9 +1014,9 @@ class EstimationCore(Core):
         if self._p_accel:
             out.append((k["accel"], JointAngleBatch(t_last, name, "accel", ts, col(m.ROW_ACCEL),
                                                     col(m.ROW_R))))  # fmt: skip
-        first = j.ready_from
         if first == n:
             return  # the filter is not ready yet
+        tr = ts
         if first:  # it became ready within the batch
             ts = ts[8 * first :]
         if self._p_fused:
@@ -948,11 +1024,12 @@ class EstimationCore(Core):
                                                     col(m.ROW_THETA, first),
                                                     col(m.ROW_P, first))))  # fmt: skip
         if self._p_diag:
-            runs = [(max(lo, first), mode) for lo, mode in j.runs]
+            runs = [(max(lo, first), mode) for lo, mode in runs]
             for i, (lo, mode) in enumerate(runs):  # one message per run of one mode
                 hi = runs[i + 1][0] if i + 1 < len(runs) else n
                 if lo < hi:
-                    diag = FilterDiagBatch(times[hi - 1], name, "accel", MODES[mode],
+                    t = int.from_bytes(tr[8 * hi - 8 : 8 * hi], "little", signed=True)
+                    diag = FilterDiagBatch(t, name, "accel", MODES[mode],
                                            ts[8 * (lo - first) : 8 * (hi - first)],
                                            col(m.ROW_Y, lo, hi), col(m.ROW_NIS, lo, hi),
                                            col(m.ROW_R, lo, hi))  # fmt: skip
@@ -1160,17 +1237,22 @@ class Params(msgspec.Struct, forbid_unknown_fields=True):
     persist: bool = True
     #: messages per second of each IMU key (None: learned), for the rate check
     rate_hz: float | None = None
+    #: > 0: batch outputs of this many seconds of samples (EstimationCore.batch_out_ns)
+    batch_out_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.rate_hz is not None and not self.rate_hz > 0:
             raise ValueError(f"rate_hz = {self.rate_hz!r}: must be > 0")
+        if not 0.0 <= self.batch_out_s <= 4.0:
+            raise ValueError(f"batch_out_s = {self.batch_out_s!r}: must be within 0..4")
 
 
 def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
     """``params``: ``session`` (a SESSION.toml path, relative to the dataflow, or
     an inline table; default the dataflow's), ``publish`` (subset of
     gyro/accel/camera/fused/diag/calib), ``persist`` (the calibration store),
-    ``rate_hz`` (each IMU key's nominal message rate; default: learned)."""
+    ``rate_hz`` (each IMU key's nominal message rate; default: learned),
+    ``batch_out_s`` (batch outputs of that many seconds; default 0: one per ImuBatch)."""
     try:
         p = msgspec.convert(params, Params)
     except msgspec.ValidationError as e:
@@ -1180,7 +1262,13 @@ def make(name: str, params: dict[str, Any], ctx: Context) -> Core:
         s = msgspec.structs.replace(s, site=ctx.site, subject=ctx.subject)
     store = s.supervisor.store_dir or os.path.join(ctx.state_dir, "calib")
     return EstimationCore(
-        name, s, publish=p.publish, store_dir=store, persist=p.persist, rate_hz=p.rate_hz
+        name,
+        s,
+        publish=p.publish,
+        store_dir=store,
+        persist=p.persist,
+        rate_hz=p.rate_hz,
+        batch_out_s=p.batch_out_s,
     )
 
 

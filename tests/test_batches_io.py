@@ -42,6 +42,7 @@ from pipeline.mcap_io import (
     stats_from_metadata,
 )
 from pipeline.messages import (
+    BATCH_OF,
     FilterDiag,
     FilterDiagBatch,
     ImuBatch,
@@ -662,6 +663,68 @@ def test_process_with_the_estimation_on_batches(
     )
     captured = capsys.readouterr()
     assert "knee_right/fused" in captured.out and "samples)" in captured.err
+
+
+def _samples_by_key(path: Path) -> dict[str, list[bytes]]:
+    """Each key's messages, a batch as its per-sample messages (encoded), but
+    the operator's own diagnostics (they count the messages published)."""
+    out: dict[str, list[bytes]] = {}
+    for m in iter_messages(path):
+        if m.topic.endswith("/diag/estimation"):
+            continue
+        t = message_type(m.topic)
+        kept = out.setdefault(m.topic, [])
+        if t in BATCH_OF:
+            kept += [encode(x) for x in items(decoder(t).decode(m.data))]
+        else:
+            kept.append(m.data)
+    return out
+
+
+@pytest.mark.parametrize("method", ["paper", "vqf"])
+def test_process_answers_a_second_of_batches_at_once_with_the_same_samples(
+    method: str, tmp_path: Path
+) -> None:
+    """``process`` answers a joint's batches once a second (BATCH_OUT_S): the
+    golden session (camera then gone: modes change; the ankle on 50 ms
+    batches) and a squat in batches of 10 give, key by key, the very samples
+    that one answer per ImuBatch gives, in fewer messages of at most 1 s."""
+    pytest.importorskip("operators.estimation")
+    from apps.process import BATCH_OUT_S
+    from pipeline import session as session_mod
+    from pipeline.registry import factory
+    from tests.golden.compare import GOLDEN
+
+    make = factory("estimation")
+    rec, cfg = sim_file(tmp_path)
+    write(tmp_path / "b.mcap", batched(read_records(rec), 10))
+    golden = tmp_path / "golden.toml"
+    for path, src in ((cfg, cfg), (golden, GOLDEN / "session.toml")):
+        s = session_mod.load(src)
+        f = msgspec.structs.replace(s.filter, method=method)
+        path.write_text(session_mod.dumps(msgspec.structs.replace(s, filter=f)))
+    for i, (inp, config) in enumerate(
+        ((GOLDEN / "session.mcap", golden), (tmp_path / "b.mcap", cfg))
+    ):
+        s = session_mod.load(config)
+
+        def each_batch(ctx: Context) -> Core:
+            return make("estimation", {"persist": False}, ctx)
+
+        one = process_file(inp, config, tmp_path / f"{i}-one.mcap", factory=each_batch,
+                           site=s.site, subject=s.subject)  # fmt: skip
+        long = process_file(inp, config, tmp_path / f"{i}-long.mcap")
+        want, got = (
+            _samples_by_key(tmp_path / f"{i}-one.mcap"),
+            _samples_by_key(tmp_path / f"{i}-long.mcap"),
+        )
+        assert got == want and any(k.endswith("/gyro/batch") for k in got)
+        assert long.output_messages < one.output_messages
+        for m in iter_messages(tmp_path / f"{i}-long.mcap"):
+            t = message_type(m.topic)
+            if t in BATCH_OF:
+                b = decoder(t).decode(m.data)
+                assert int(b.ts_ns[-1] - b.ts_ns[0]) < BATCH_OUT_S * 1e9, m.topic
 
 
 # -- report ------------------------------------------------------------------------------

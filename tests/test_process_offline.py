@@ -96,6 +96,13 @@ def test_bare_pass_writes_as_many_messages(rec: Path, tmp_path: Path) -> None:
         assert seconds > 0 and read_info(out).message_count == 1234
 
 
+def test_bare_pass_writes_what_process_wrote(rec: Path, config: Path, tmp_path: Path) -> None:
+    run(rec, config, tmp_path / "out.mcap")
+    bare_pass(rec, tmp_path / "bare.mcap", tmp_path / "out.mcap")
+    payloads = [m.data for m in iter_messages(tmp_path / "out.mcap")]
+    assert payloads and [m.data for m in iter_messages(tmp_path / "bare.mcap")] == payloads
+
+
 @pytest.mark.slow
 def test_the_command_with_the_estimation_operator_twice(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]

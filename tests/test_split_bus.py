@@ -103,8 +103,11 @@ def test_split_operators_give_the_composed_estimation_exactly(
     session: zenoh.Session, tmp_path: Path
 ) -> None:
     composed = tmp_path / "composed.mcap"
+    s = load(SESSION)
+    estimation = factory("estimation")  # answering each ImuBatch, as live (not BATCH_OUT_S)
     t0 = time.monotonic()
-    process_file(RECORDING, SESSION, composed)
+    process_file(RECORDING, SESSION, composed, site=s.site, subject=s.subject,
+                 factory=lambda ctx: estimation("estimation", {"persist": False}, ctx))  # fmt: skip
     t_process = time.monotonic() - t0
     topics = by_topic(composed)
     counters = [m for k, v in topics.items() if k.endswith("/diag/estimation") for _, m in v]
@@ -114,7 +117,6 @@ def test_split_operators_give_the_composed_estimation_exactly(
         if not k.endswith("/diag/estimation")  # the operator's counters: compared below
     }
 
-    s = load(SESSION)
     ctx = Context(s.site, s.subject, str(SESSION), str(GOLDEN), str(tmp_path / "state"))
     cores = {n: factory(kind)(n, dict(params), ctx) for n, (kind, params) in OPERATORS.items()}
     twin = factory("kinect-angle")("twin", {}, ctx)

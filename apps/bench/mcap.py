@@ -125,8 +125,8 @@ def bench_process(
         made = time.perf_counter() - t0
         imu_messages, imu = count_samples(rec, "imu")
         st = process_file(rec, cfg, work / "out.mcap")
-        bare_lib = bare_pass(rec, work / "bare.mcap", st.output_messages, reader="library")
-        bare_fast = bare_pass(rec, work / "bare-fast.mcap", st.output_messages, reader="fast")
+        bare_lib = bare_pass(rec, work / "bare.mcap", work / "out.mcap", reader="library")
+        bare_fast = bare_pass(rec, work / "bare-fast.mcap", work / "out.mcap", reader="fast")
         out = {
             "batch_ms": batch_ms,
             "recording_s": round(st.recording_s, 1),

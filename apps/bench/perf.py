@@ -19,7 +19,7 @@ machine, with the same messages (absolute times drift on shared machines):
    ``KalmanFilter``, the three checked equal in lockstep first;
 4. offline — ``apps.process.process_file`` over a recording of the same
    units at 1 kHz, next to ``apps.process.bare_pass`` (mcap library read
-   + write of as many messages), and the real-time factor;
+   + write of process's output payloads), and the real-time factor;
 5. recording — the recorder operator in a process of its own, fed over
    loopback, next to the mcap library writing the same messages directly;
 6. memory — resident size (VmRSS, VmHWM) of every process of a 16 units ×
@@ -930,10 +930,11 @@ def _offline(
     best = None
     bare = math.inf
     for i in range(sz.repeats):
-        st = process_file(rec, cfg, tmp / f"out{batch}-{i}.mcap")
+        out = tmp / f"out{batch}-{i}.mcap"
+        st = process_file(rec, cfg, out)
         if best is None or st.seconds < best.seconds:
             best = st
-        bare = min(bare, bare_pass(rec, tmp / f"bare{batch}-{i}.mcap", st.output_messages))
+        bare = min(bare, bare_pass(rec, tmp / f"bare{batch}-{i}.mcap", out))
     assert best is not None
     return {
         "batch": batch,
