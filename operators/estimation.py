@@ -698,8 +698,32 @@ class EstimationCore(Core):
         n = len(t)
         both = np.frombuffer(rows, F64).reshape(2 * n, 3)
         times = t.tolist()
-        u.t_last = times[-1]
-        stepped = self._imu(u, t, times, both[:n], both[n:])
+        u.t_last = t_last = times[-1]
+        bank = self._bank
+        stepped = u.joints
+        one_call = (
+            u.settled and u.eq35 and u.axes_from is None and n <= bank.rows
+            and max(self.now_ns, t_last) <= self._switch_ns
+        )  # fmt: skip
+        for j in stepped if one_call else ():
+            if not j.filt.ready:
+                one_call = False
+                break
+        if one_call:  # the common case of ``_imu``, in short (as ``_sample``'s)
+            if times[0] > self.now_ns:
+                self.now_ns = times[0]
+            for j in stepped:
+                j.ready_from = 0
+                j.runs[:] = _RUN0[j.mode]
+            m.unit_inputs(bank.F, bank.Z, u.ix, t, both[:n], both[n:])
+            self._resume(u.ix, t, times, 0, n, m.unit_joints(bank.F, bank.Z, u.ix, t, 0, n, 0, 0))
+            if t_last > self.now_ns:
+                self.now_ns = t_last
+            rows_out = bank.out
+            for j in stepped:
+                j.rows = rows_out[j.ix, :n]
+        else:
+            stepped = self._imu(u, t, times, both[:n], both[n:])
         out: list[Output] = []
         for j in stepped:
             if j.calib_out:

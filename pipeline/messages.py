@@ -300,7 +300,7 @@ def extend_packed(values: array[Any], raw: bytes) -> None:
 #: x · 0 is 0 for every finite x and NaN for NaN and ±inf: one dot product
 #: tells whether a column is finite (a reduction such as isfinite().all()
 #: costs 2-3x as much per call at a batch's sizes)
-_ZEROS = np.zeros(MAX_BATCH * 3)
+_ZEROS = np.zeros(MAX_BATCH * 6)  # an ImuBatch's acc and gyr together
 #: columns up to this many bytes are checked in Python over a memoryview (in
 #: the machine's order): at a few samples a batch, a numpy call costs more
 _SMALL = 256 if sys.byteorder == "little" else 0
@@ -434,6 +434,13 @@ class ImuBatch(_Batch, frozen=True, gc=False, rename=_RENAME_IMU):
             or int.from_bytes(ts[-8:], "little", signed=True) != self.t_ns
         ):
             self._shape_error()
+
+    def check_values(self) -> None:
+        # the common case in two tests (acc and gyr one column), the error
+        # found and told by the general check
+        both = self.acc_m_s2_le + self.gyr_rad_s_le
+        if not (_increasing(self.ts_ns_le) and _finite_column(both)):
+            super().check_values()
 
     @property
     def acc_m_s2(self) -> Floats:
