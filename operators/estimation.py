@@ -539,10 +539,12 @@ class EstimationCore(Core):
         # liveliness change or an adopted calibration (all refresh) changes it
         self._switch_ns = until if present else _NEVER
         for j in self.joints.values():
+            # a stored calibration whose hinge was refused: b_ω learned again too
+            stored = sup.watch[j.name].calib is not None and not (j.hinge and j.hinge.refused)
             mode = m.filter_mode(
                 held=self.held,
                 calibrate=present and sup.trusted(j.name),
-                calibrated=j.calibrated or sup.watch[j.name].calib is not None,
+                calibrated=j.calibrated or stored,
             )
             if mode != j.mode:
                 j.mode = mode
@@ -579,6 +581,8 @@ class EstimationCore(Core):
             a = j.filt.accel_at(t_ns) if accel is None else accel
             if a is None:
                 a = self._accel_now(j)
+            if j.hinge.refused:  # the stored calibration refused: as if there were none
+                c = None
             b = c.gyro_bias_rad_s if c is not None else 0.0
             p_b = c.gyro_bias_var if c is not None else p_b
             if c is not None and j.hinge.zero_kept and not j.filt.ready:
@@ -951,9 +955,10 @@ class EstimationCore(Core):
 
     def _refused(self, j: _Joint, t_ns: int, rows: Rows | None) -> None:
         """A stored hinge refused (``HingeJoint._check_zero``, ``_check``): the
-        supervisor flags it; a filter running on the stored zero takes this
-        session's, e_θ from the angle it has where the camera calibrates, else
-        from the rest pose (where θ_a is c_0 with this session's zero)."""
+        supervisor flags it, and the joint goes on as if never calibrated (b_ω
+        estimated against the accelerometer); a filter running on the stored zero
+        takes this session's, e_θ from the angle it has where the camera
+        calibrates, else from the rest pose (where θ_a is c_0 with this zero)."""
         assert j.hinge is not None
         j.hinge_told = j.hinge.refused
         self.sup.flag(j.name, j.hinge.refused)
@@ -967,8 +972,9 @@ class EstimationCore(Core):
             e = j.spec.rest_rad - j.spec.c_0
             theta = a[0] + e
         f.initialise(t_ns, theta=theta, p_theta=self._p0[0] + a[1], b=f.b,
-                     p_b=f.p11, e=e, p_e=self._p0[0] + a[1])  # fmt: skip
+                     p_b=max(f.p11, self._p0[1]), e=e, p_e=self._p0[0] + a[1])  # fmt: skip
         self.sup.new_zero(j.name)
+        self._refresh_modes()  # b_ω learned again too (never calibrated)
 
     def _hinges(self, s: Session) -> None:
         """Each knee's and ankle's hinge (knees first: an ankle's sign may come

@@ -113,8 +113,11 @@ PROVISIONAL_S = 3.0
 PROVISIONAL_HOLDS = 1.15
 #: an adopted hinge (a stored calibration's) is refused where its gyro residual over
 #: this session's first fit's samples is more than CHECK_RATIO times the fit's own and
-#: CHECK_FLOOR (rad/s) more: chosen on the simulator (docs/contract.md §1.7)
-CHECK_RATIO, CHECK_FLOOR = 2.0, 0.05
+#: CHECK_FLOOR (rad/s) more. On squat seeds 1-6 the right axes on another session's
+#: motion (seed s's on s + 1: the planar simulator's axes are every seed's) were 1.01-
+#: 2.85 times and at most 0.003 more; a unit turned 10° about its segment 23-84 times
+#: and 0.044-0.147 more (docs/contract.md §1.7)
+CHECK_RATIO, CHECK_FLOOR = 2.0, 0.02
 G_STANDARD = 9.80665
 
 
@@ -1089,6 +1092,12 @@ class HingeJoint:
         stored, own = residual(self.fit), residual(fit)
         self.check = (stored, own)
         if stored <= CHECK_RATIO * own + CHECK_FLOOR:
+            if not self.hold and not self.zero_kept:
+                # the stored zero not taken (nor its e_θ): the session's own fit, as
+                # without a stored hinge (its centres too), signed as the stored one
+                self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
+                self.fits += 1
+                self._frames()
             return
         self.fit = None  # signed as a first fit: nothing stored to follow
         self.fit = self._signed(fit, t, gyr_p, acc_p, gyr_d, acc_d)
