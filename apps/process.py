@@ -305,7 +305,7 @@ def process_file(
                     bad[_reason(e)] += 1
                     continue
                 if r.batch:
-                    extra += len(msg) - 1
+                    extra += (len(msg.ts_ns_le) >> 3) - 1  # its samples (len(), in short)
                 if inp.monotonic:
                     last = r.last_t
                     if last is not None and msg.t_ns <= last:
@@ -314,7 +314,9 @@ def process_file(
                     r.last_t = msg.t_ns
             stepped += 1
             try:
-                published += emit(core.step(m.topic, msg, log_ns), log_ns)
+                outputs = core.step(m.topic, msg, log_ns)
+                if outputs:  # most batches answer nothing yet (BATCH_OUT_S)
+                    published += emit(outputs, log_ns)
             except Skip as s:
                 bad[s.reason] += 1
             if progress is not None and (n_in & 4095) == 0:

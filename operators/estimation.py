@@ -720,7 +720,9 @@ class EstimationCore(Core):
                 j.ready_from = 0
                 j.runs[:] = _RUN0[j.mode]
             m.unit_inputs(bank.F, bank.Z, u.ix, t, both[:n], both[n:])
-            self._resume(u.ix, t, times, 0, n, m.unit_joints(bank.F, bank.Z, u.ix, t, 0, n, 0, 0))
+            if stepped:  # (a unit only proximal: its inputs, nothing to step)
+                status = m.unit_joints(bank.F, bank.Z, u.ix, t, 0, n, 0, 0)
+                self._resume(u.ix, t, times, 0, n, status)
             if t_last > self.now_ns:
                 self.now_ns = t_last
             rows_out = bank.out
