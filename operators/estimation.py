@@ -685,7 +685,7 @@ class EstimationCore(Core):
                 out += [(j.keys["calib"], c) for c in j.calib_out]
             j.calib_out.clear()
 
-    def _batch(self, u: _Unit, b: ImuBatch) -> Outputs:
+    def _batch(self, u: _Unit, b: ImuBatch, *, whole: bool = False) -> Outputs:
         """A unit's batch (the samples after its last only), answered in batches."""
         ts_raw, acc_raw, gyr_raw = b.ts_ns_le, b.acc_m_s2_le, b.gyr_rad_s_le
         if int.from_bytes(ts_raw[:8], "little", signed=True) <= u.t_last:  # overlaps: the rest only
@@ -694,6 +694,20 @@ class EstimationCore(Core):
             if lo == len(b):
                 return ()
             ts_raw, acc_raw, gyr_raw = ts_raw[8 * lo :], acc_raw[24 * lo :], gyr_raw[24 * lo :]
+        if not whole and (cut := self._fit_cut(u, ts_raw)):
+            # a hinge's fit within (or VQF's first rest not over): answered in
+            # parts cut at those samples, as the samples one by one give it
+            out_parts: list[Output] = []
+            lo, n = 0, len(ts_raw) // 8
+            while lo < n:
+                hi = min(n, lo + cut) if cut else n
+                part = ImuBatch(int.from_bytes(ts_raw[8 * hi - 8 : 8 * hi], "little", signed=True),
+                                b.seq + lo, b.unit, ts_raw[8 * lo : 8 * hi],
+                                acc_raw[24 * lo : 24 * hi], gyr_raw[24 * lo : 24 * hi])  # fmt: skip
+                out_parts += self._batch(u, part, whole=True)
+                lo = hi
+                cut = self._fit_cut(u, ts_raw[8 * lo :]) if lo < n else 0
+            return out_parts
         # the columns copied into writable arrays (numba compiles a read-only
         # array as a type of its own), acc's rows then gyr's in one
         t = np.frombuffer(bytearray(ts_raw), I64)
@@ -739,6 +753,32 @@ class EstimationCore(Core):
         for j in stepped:
             self._batch_messages(j, ts_raw, times, out)
         return out
+
+    def _fit_cut(self, u: _Unit, ts: bytes) -> int:
+        """Where to cut a unit's batch (its times' column; 0: nowhere) so that
+        what is decided at a message's start is decided at the sample one by one
+        would decide it (docs/deviations.md item 9): at a hinge's next fit
+        (``HingeJoint.next_fit_ns``), after the first sample where a fit is due
+        there, and after each sample until VQF's first rest is over (from which
+        on the unit's hinges are fed). The cost: those samples one at a time, in
+        a session's first seconds and once per fit."""
+        if u.settled:
+            return 0
+        t = np.frombuffer(ts, I64)
+        front = u.source.front if isinstance(u.source, FrontSource) else None
+        if len(t) > 1 and front is not None and not (front.rested or front.scaled):
+            return 1  # its hinges are fed from the sample after VQF's first rest on
+        cut = 0
+        for j in u.joints:
+            h = j.hinge
+            if h is None or h.given:
+                continue
+            if h.due(int(t[0])):
+                return 1  # at the first sample: the next fit's time known after it
+            if t[0] < h.next_fit_ns <= t[-1]:
+                k = int(np.searchsorted(t, h.next_fit_ns))
+                cut = k if not cut else min(cut, k)
+        return cut
 
     def _pend(self, j: _Joint, ts: bytes, times: list[int], out: list[Output]) -> None:
         """A joint's rows of a batch kept with its rows before (``batch_out_ns``),

@@ -1265,6 +1265,18 @@ class HingeJoint:
             sf[S_CENTRES : S_CENTRES + 6] = np.concatenate([c.centre_p, c.centre_d])
             self.si[I_FRAMED] = 1
 
+    def due(self, t_ns: int) -> bool:
+        """A fit (or the check of an adopted hinge) is made at a distal sample at
+        ``t_ns``: its time has come, the proximal has a sample, an ankle's knee
+        has its fit (its axes' sign is the knee's), and the hinge is not held."""
+        return bool(
+            not self.given
+            and self.si[I_HELD]
+            and t_ns >= self.next_fit_ns >= 0
+            and (self.link is None or self.link.fit is not None)
+            and (self.check_due or not (self.hold and self.fit is not None))
+        )
+
     def distal(self, ts: I64, acc: Any, gyr: Any, out: F64 | None = None) -> F64 | None:
         """θ_a, its variance and the rate of each distal sample (a row each, as a
         unit's inputs: method.PHI, VAR, RATE; into ``out`` if given), or None
@@ -1282,14 +1294,7 @@ class HingeJoint:
             self._frames()
         if self.expect is not None and self.first_p is not None:
             self._check_zero()
-        # an ankle waits for its knee (its axes' sign is the knee's)
-        if (
-            not self.given
-            and self.si[I_HELD]
-            and t0 >= self.next_fit_ns >= 0
-            and (self.link is None or self.link.fit is not None)
-            and (self.check_due or not (self.hold and self.fit is not None))
-        ):
+        if self.due(t0):
             early = t0 < self.learned_ns
             if not early or len(self.seen) >= CAMERA_MIN_ANGLES:
                 self._refit(t0, provisional=early)

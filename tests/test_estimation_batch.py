@@ -66,8 +66,9 @@ def _with_method(sim: Simulation, method: Literal["paper", "vqf"]) -> Simulation
 _SQUAT = simulate("squat", 3, 12.0, camera_until_s=6.0)
 #: The equality holds for the paper's method (the reference mode) and for any
 #: method once its inputs are known. A hinge learned online (vqf with no hinge
-#: in SESSION.toml) is fitted at the first message at or after its fit time,
-#: over what has come in by then, so other batches give other fits:
+#: in SESSION.toml) is fitted at its fit time's sample and fed from VQF's first
+#: rest on, in batches as one by one (the estimation cuts a batch there), but
+#: its rates are taken less VQF's bias as it was at the message's start:
 #: ``test_a_hinge_learned_online_is_close_in_batches`` bounds that
 #: (docs/deviations.md item 9).
 SIM = _with_method(_SQUAT, "paper")
@@ -92,23 +93,22 @@ def test_a_batch_gives_what_its_samples_give(per: int) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("per", [7, 10])
 def test_a_hinge_learned_online_is_close_in_batches(per: int) -> None:
-    """The vqf front end, its hinges learned online: the same streams, and once the
-    hinges are learned and the camera has gone (6 s), fused angles within 0.5°
-    of the same samples one by one (measured: 0.05-0.34°; up to 2.6° while the
-    first fits are taken at different messages)."""
+    """The vqf front end, its hinges learned online: the same streams and samples,
+    fused angles within 0.01° of the same samples one by one (measured 0.0002-
+    0.0003°: a batch's rates less VQF's bias as it was at the message's start;
+    before the batches were cut at the fits and at VQF's first rest, 1.9-6.2°
+    while the first fits were taken, 0.08-0.34° once the camera had gone)."""
     batched = _batched(VQF_SIM.events(), per)
     one_by_one = [(a, k, m) for a, k, b in batched for m in items(b)]
     got, want = _run(batched, VQF_SIM), _run(one_by_one, VQF_SIM)
     assert set(got) == set(want)
-    t_gone = VQF_SIM.events()[0][2].t_ns + 6_000_000_000
     for joint in VQF_SIM.session.joints:
         stream = ("angle", f"{joint}/fused")
-        g = {m.t_ns: m.angle_rad for m in got[stream] if m.t_ns > t_gone}
-        w = {m.t_ns: m.angle_rad for m in want[stream] if m.t_ns > t_gone}
-        assert len(g) > 400 and abs(len(g) - len(w)) <= per, stream
-        common = sorted(g.keys() & w.keys())
-        worst = max(abs(g[t] - w[t]) for t in common)
-        assert np.degrees(worst) < 0.5, (stream, np.degrees(worst))
+        g = {m.t_ns: m.angle_rad for m in got[stream]}
+        w = {m.t_ns: m.angle_rad for m in want[stream]}
+        assert len(g) > 1000 and g.keys() == w.keys(), stream
+        worst = max(abs(g[t] - w[t]) for t in g)
+        assert np.degrees(worst) < 0.01, (stream, np.degrees(worst))
 
 
 def test_overlapping_samples_are_stepped_once() -> None:
