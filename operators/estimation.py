@@ -131,6 +131,8 @@ class _Joint:
     of the message being stepped), precomputed keys and cached mode."""
 
     __slots__ = (
+        "ahead",
+        "backlog",
         "bank",
         "bkeys",
         "calib_out",
@@ -144,6 +146,7 @@ class _Joint:
         "hinge_told",
         "ix",
         "keys",
+        "learning_frames",
         "mode",
         "name",
         "proximal",
@@ -182,6 +185,14 @@ class _Joint:
         #: ``[filter] method = "vqf"``, a knee or an ankle: its hinge, and the
         #: hinge's inputs (θ_a, r, rate) of the message being stepped
         self.hinge: HingeJoint | None = None
+        #: while the hinge is learned: the trusted camera angles (t, θ_k, r_k), and
+        #: once it is found, the fused angles (t, θ, P_θθ) of the samples since the
+        #: rest pose the filter ran over then (``_replay``), to be published
+        self.learning_frames: list[tuple[int, float, float]] = []
+        #: trusted camera angles (t, θ_k, r_k) captured after its latest sample,
+        #: waiting for the samples to pass them (``_caught_up``)
+        self.ahead: list[tuple[int, float, float]] = []
+        self.backlog: tuple[NDArray[np.int64], Rows] | None = None
         self.hinge_rows = _NO_UNIT.reshape(1, 3)
         self.hinge_fits = 0  # the hinge's fits the supervisor was told of
         self.hinge_told = ""  # why its stored hinge was refused, as the supervisor was told
@@ -665,7 +676,11 @@ class EstimationCore(Core):
         out: list[Output] = []
         rows = self._bank.out0  # after the step: a history that grew in it is a new bank
         for j in stepped:
+            if j.backlog is not None:
+                self._backlog_messages(j, out, batch=False)
             self._sample_messages(j, t, rows[j.ix].tolist(), out)
+            if j.ahead:
+                self._caught_up(j, out)
         return out
 
     def _sample_messages(self, j: _Joint, t: int, row: list[float], out: list[Output]) -> None:
@@ -751,7 +766,11 @@ class EstimationCore(Core):
                     out += [(j.keys["calib"], c) for c in j.calib_out]
                 j.calib_out.clear()
         for j in stepped:
+            if j.backlog is not None:
+                self._backlog_messages(j, out, batch=True)
             self._batch_messages(j, ts_raw, times, out)
+            if j.ahead:
+                self._caught_up(j, out)
         return out
 
     def _fit_cut(self, u: _Unit, ts: bytes) -> int:
@@ -915,6 +934,8 @@ class EstimationCore(Core):
                     self.rejected["hinge_not_found_yet"] += n
                     continue
                 j.hinge_rows = rows
+                if not j.filt.ready:
+                    self._replay(j, int(ts[0]))
             stepped.append(j)
         u.settled = settled
         return stepped
@@ -951,6 +972,89 @@ class EstimationCore(Core):
                 if c is not None:
                     j.calib_out.append(c)
             status = m.unit_joints(bank.F, bank.Z, ix, ts, lo, hi, j.ix, i)
+
+    def _replay(self, j: _Joint, until_ns: int) -> None:
+        """The hinge just found, the filter not ready: initialised at the rest
+        pose (the hinge's first samples) as it would have been had the hinge been
+        known (e_θ from the camera's trusted angles of the while, else from the
+        resting pose as ``_prepare`` does), and run over the samples since, up
+        to ``until_ns``, fusing those angles (calibrating while they came): the
+        joint's first seconds are fused as the rest are, and the state at the
+        switch is a fused one. Their angles go out with this message
+        (``j.backlog``)."""
+        assert j.hinge is not None
+        frames, j.learning_frames = j.learning_frames, []
+        got = j.hinge.backlog(until_ns)
+        if got is None:
+            return
+        ts, rows = got
+        j.ahead += [c for c in frames if c[0] >= until_ns]  # fused once the samples pass
+        frames = [c for c in frames if int(ts[0]) <= c[0] < until_ns]
+        f = j.filt
+        a = (float(rows[0, 0]), float(rows[0, 1]))
+        if frames and self.init != "rest":
+            # e_θ from all the while's frames against θ_a at once (one frame's
+            # error is the camera's, 5-9° on the simulator's ankle)
+            e, p_e = _offset(frames, ts, rows[:, 0])
+            self._initialise(j, int(ts[0]), a[0] + e, p_e, camera=True, accel=a)
+            self.sup.watch[j.name].camera_inited = True
+        elif self.init == "camera":
+            return  # the next trusted frame initialises it (``_verdicts``)
+        else:  # the resting pose, θ_a = c_0 there (``_prepare``)
+            e = j.spec.rest_rad - j.spec.c_0
+            self._initialise(j, int(ts[0]), a[0] + e, self._p0[0] + a[1], accel=a)
+        # calibrating up to the camera's timeout after its last frame, as live
+        fuse = bool(frames) and not self.held
+        seen_until = frames[-1][0] + self._timeout_ns if fuse else -1
+        mode = j.mode
+        if fuse:
+            j.mode = CALIBRATING
+            f.set_mode(CALIBRATING)
+        done: list[Rows] = []
+        i = 1
+
+        def step_to(k: int) -> None:  # samples i:k, the supervisor's bookkeeping as live
+            nonlocal i
+            while i < k:
+                due = j.due_ns
+                e = k if k - i <= 1 else int(np.searchsorted(ts[i : k - 1], due)) + i + 1
+                w, z, r = rows[i:e, 2].tolist(), rows[i:e, 0].tolist(), rows[i:e, 1].tolist()
+                done.append(f.steps(ts[i:e].tolist(), w, z, r)[:, :2])
+                if ts[e - 1] >= due:
+                    c = self._bookkeep(j, int(ts[e - 1]))
+                    if c is not None:
+                        j.calib_out.append(c)
+                i = e
+
+        marks = [(c[0], c) for c in frames if fuse] + [(seen_until, None), (until_ns, None)]
+        for t_k, c in sorted(marks, key=_first):
+            step_to(int(np.searchsorted(ts, min(t_k, until_ns), side="right")))
+            if c is not None:
+                f.camera(c[0], c[1], c[2])
+                j.calibrated = True
+            elif t_k == seen_until:
+                j.mode = mode
+                f.set_mode(mode)
+        j.mode = mode
+        f.set_mode(mode)
+        self._refresh_modes()
+        if done:
+            j.backlog = ts[len(ts) - sum(len(d) for d in done) :], np.concatenate(done)
+
+    def _backlog_messages(self, j: _Joint, out: list[Output], *, batch: bool) -> None:
+        """The fused angles ``_replay`` gave (earlier than the message's)."""
+        got, j.backlog = j.backlog, None
+        if got is None or not self._p_fused:
+            return
+        ts, x = got
+        if batch:
+            col = np.ascontiguousarray(x.T)
+            out.append((j.bkeys["fused"], JointAngleBatch(int(ts[-1]), j.name, "fused",
+                        ts.tobytes(), col[0].tobytes(), col[1].tobytes())))  # fmt: skip
+        else:
+            key, name = j.keys["fused"], j.name
+            out += [(key, JointAngle(t, name, "fused", th, p))
+                    for t, (th, p) in zip(ts.tolist(), x.tolist(), strict=True)]  # fmt: skip
 
     def _prepare(self, j: _Joint, times: list[int], lo: int, n: int) -> None:
         """A joint before its samples ``lo:`` in one mode: its initialisation
@@ -1143,48 +1247,69 @@ class EstimationCore(Core):
                 self.rejected["camera_too_old" if late else "camera_absent"] += 1
                 continue
             if j.hinge is not None and not j.hinge.ready:
-                # nothing to calibrate yet, nor an angle of its own: the joint's
-                # fused angle is the camera's (Eq. 1, its variance) until the hinge
-                # is found, and the first trusted frame after initialises the filter
+                # nothing to calibrate yet, nor an angle of its own: kept for the
+                # filter that runs over the while once the hinge is found (``_replay``)
                 self.rejected["hinge_not_found_yet"] += 1
-                if self._p_fused:
-                    out.append((j.keys["fused"], JointAngle(t, j.name, "fused", v.theta, v.r)))
+                kept = j.learning_frames
+                kept.append((t, v.theta, v.r))
+                while kept[0][0] < t - int(j.hinge.params.window_s * 1e9):
+                    kept.pop(0)
                 continue
             f = j.filt
-            w = self.sup.watch[j.name]
-            if self.held:
-                if not f.ready:  # uncalibrated: the camera only initialises
-                    self._initialise(j, t, v.theta, v.r, camera=True)
-                    w.camera_inited = True
+            if j.hinge is not None and f.ready and t > f.t_ns and not self.held:
+                # a hinge's, captured after its latest sample: fused now, it would move
+                # the filter's time past the samples still to come, taken then as at
+                # the frame's. After a hinge's fit (50-150 ms) the bus hands on what
+                # queued meanwhile input by input, the frames up to 0.2 s ahead: the
+                # demo's knee then 3-46° RMSE, b_ω 3°/s off. It waits for them.
+                j.ahead.append((t, v.theta, v.r))
                 continue
-            j.calibrated = True
-            if j.mode != CALIBRATING:
-                j.mode = CALIBRATING
-                f.set_mode(CALIBRATING)
-                j.due_ns = -1
-            if not f.ready:
-                self._initialise(j, t, v.theta, v.r, camera=True)
-                w.camera_inited = True
-                res = "init"
-            else:
-                res = f.camera(t, v.theta, v.r)
-                if res == "too_late":
-                    self.rejected["camera_too_late"] += 1
-                    continue
-                if self.sup.camera_result(j.name, res):
-                    self.rejected["camera_reinit"] += 1
-                    self._initialise(j, t, v.theta, v.r)
-            if "diag" in pub:  # the frame's own innovation (0: it initialised)
-                y, nis = f.camera_innovation if res != "init" else (0.0, 0.0)
-                out.append(
-                    (
-                        j.diag_key,
-                        FilterDiag(
-                            t, j.name, "camera", "calibrating", y, nis, v.r, res == "rejected"
-                        ),
-                    )
-                )
+            self._fuse(j, t, v.theta, v.r, out)
         return out
+
+    def _caught_up(self, j: _Joint, out: list[Output]) -> None:
+        """The frames that waited for the joint's samples (``_verdicts``), once
+        these passed them: fused as late frames."""
+        ahead = j.ahead
+        while ahead and ahead[0][0] <= j.filt.t_ns:
+            t, theta, r = ahead.pop(0)
+            self._fuse(j, t, theta, r, out)
+
+    def _fuse(self, j: _Joint, t: int, theta: float, r: float, out: list[Output]) -> None:
+        """A trusted camera angle of a joint in calibrating mode: θ initialised
+        where due, else fused (Eq. 1)."""
+        f = j.filt
+        w = self.sup.watch[j.name]
+        if self.held:
+            if not f.ready:  # uncalibrated: the camera only initialises
+                self._initialise(j, t, theta, r, camera=True)
+                w.camera_inited = True
+            return
+        j.calibrated = True
+        if j.mode != CALIBRATING:
+            j.mode = CALIBRATING
+            f.set_mode(CALIBRATING)
+            j.due_ns = -1
+        if not f.ready:
+            self._initialise(j, t, theta, r, camera=True)
+            w.camera_inited = True
+            res = "init"
+        else:
+            res = f.camera(t, theta, r)
+            if res == "too_late":
+                self.rejected["camera_too_late"] += 1
+                return
+            if self.sup.camera_result(j.name, res):
+                self.rejected["camera_reinit"] += 1
+                self._initialise(j, t, theta, r)
+        if "diag" in self.pub:  # the frame's own innovation (0: it initialised)
+            y, nis = f.camera_innovation if res != "init" else (0.0, 0.0)
+            out.append(
+                (
+                    j.diag_key,
+                    FilterDiag(t, j.name, "camera", "calibrating", y, nis, r, res == "rejected"),
+                )
+            )
 
     # --- state --------------------------------------------------------------
 
@@ -1277,6 +1402,26 @@ def camera_angle(t_ns: int, v: Verdict) -> JointAngle | None:
     if v.reason in ("missing_joint", "zero_length"):
         return None
     return JointAngle(t_ns, v.joint, "camera", v.theta, v.r or 0.0)
+
+
+def _offset(
+    frames: Sequence[tuple[int, float, float]], ts: NDArray[np.int64], theta_a: Rows
+) -> tuple[float, float]:
+    """e_θ = θ_k − θ_a (1.5) from camera angles (t, θ_k, r_k) against θ_a at the
+    sample before each, and its variance: their mean weighted by 1/r_k, each
+    within 3 √r_k of their median (a turn taken off), as a filter that saw them
+    all would have it."""
+    tk = np.array([c[0] for c in frames], dtype=np.int64)
+    r = np.array([c[2] for c in frames])
+    k = np.maximum(np.searchsorted(ts, tk, side="right") - 1, 0)
+    d = np.array([c[1] for c in frames]) - theta_a[k]
+    mid = float(np.median(np.remainder(d + math.pi, 2 * math.pi) - math.pi))
+    d = np.remainder(d - mid + math.pi, 2 * math.pi) - math.pi
+    keep = np.abs(d) <= 3.0 * np.sqrt(r)
+    if not keep.any():
+        keep[:] = True
+    w = 1.0 / np.maximum(r[keep], 1e-12)
+    return mid + float(np.sum(w * d[keep]) / np.sum(w)), float(1.0 / np.sum(w))
 
 
 def _hinge(spec: JointSpec, s: Session, link: HingeJoint | None) -> HingeJoint:

@@ -943,6 +943,35 @@ class HingeJoint:
             "angle meanwhile where it sees the joint, none without it"
         )
 
+    def backlog(self, until_ns: int) -> tuple[I64, F64] | None:
+        """The distal samples in the window before ``until_ns`` (those with a
+        proximal sample before them) and their θ_a, variance and rate (rows), as
+        the stream would have measured them with the hinge as now (the proximal's
+        latest sample held, ω̇ causal): what the filter runs over when the hinge
+        is found, from the rest pose on. None: no hinge yet, or no such sample."""
+        if self.frames is None or self.fit is None:
+            return None
+        p, d = self._win_p, self._win_d
+        t_d = d.t
+        keep = (t_d < until_ns) & (t_d >= (p.t[0] if len(p.t) else until_ns))
+        if not keep.any():
+            return None
+        tau = self.params.tau_s
+        k = np.searchsorted(p.t, t_d[keep], side="right") - 1  # the proximal held
+        dw_p = angular_acceleration(p.t, p.gyr, tau_s=tau)[k]
+        dw_d = angular_acceleration(t_d, d.gyr, tau_s=tau)[keep]
+        n = int(keep.sum())
+        rows = np.empty((n, 3))
+        th, r, w = np.empty(n), np.empty(n), np.empty(n)
+        c, pr = self.fit.centres, self.params
+        hinge_columns(
+            p.acc[k], p.gyr[k], dw_p, d.acc[keep], d.gyr[keep], dw_d,
+            self.frames[0], self.frames[1], c.centre_p, c.centre_d, self.c_p, self.c_d,
+            self.c_0, pr.g, pr.r, pr.lam, pr.beta, th, r, w,
+        )  # fmt: skip
+        rows[:, 0], rows[:, 1], rows[:, 2] = th, r, w
+        return t_d[keep], rows
+
     def _arrays(self, acc: Any, gyr: Any) -> tuple[F64, F64]:
         if type(acc) is tuple and len(acc) == 1:  # a message's one sample: no arrays built
             one, a, g = self._one

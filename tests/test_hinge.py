@@ -170,14 +170,15 @@ def fused(core: EstimationCore, sim: Simulation, until_ns: int | None = None) ->
 def test_walking_through_the_estimation_without_the_mounting() -> None:
     """The session names segments and joints only: the estimation finds each
     hinge from the first 10 s of walking, and the knees and ankles follow the
-    truth from there on, without a camera."""
+    truth from the rest pose on (the filter run over those seconds then),
+    without a camera."""
     sim = walk(3)
     core = EstimationCore("estimation", vqf_session(sim), publish=("fused",), persist=False)
     got = fused(core, sim)
     assert core.rejected["hinge_not_found_yet"] > 0  # the first seconds: learning
     for joint in ("knee_right", "ankle_right", "knee_left", "ankle_left"):
         t, v = (np.asarray(x) for x in got[joint])
-        assert t[0] > sim.start_ns + 9_000_000_000  # not before the hinge is found
+        assert t[0] < sim.start_ns + 3_000_000_000  # from VQF's first rest on
         err = np.degrees(v - sim.truth_at(joint, t))
         assert float(np.sqrt(np.mean(err**2))) < 4.0, joint
 
@@ -219,9 +220,11 @@ def short_squat(seed: int) -> Simulation:
 def test_while_a_hinge_is_learned_the_joint_follows_the_camera() -> None:
     """A knee whose hinge is not in SESSION.toml: until a first fit holds
     (provisional, from 3 s of samples, where the camera says its angle moves the
-    knee's way), its fused angle is the camera's at each trusted frame (Eq. 1,
-    its variance) and the notes say why it has none of its own; then the
-    filter's, the fit learned afresh at 10 s."""
+    knee's way) it has no fused angle and the notes say why; then the filter,
+    initialised at the rest pose with e_θ from all the camera's angles of the
+    while, runs over those seconds with them, and their fused angles come out
+    at once, as accurate as the rest (not the camera's own: 5° noise); the fit
+    learned afresh at 10 s."""
     sim = short_squat(1)
     s = sim.session
     s = msgspec.structs.replace(
@@ -231,7 +234,7 @@ def test_while_a_hinge_is_learned_the_joint_follows_the_camera() -> None:
     )
     core = EstimationCore("estimation", s, publish=("fused", "camera"), persist=False)
     got: dict[str, list[JointAngle]] = {"fused": [], "camera": []}
-    learning = []
+    learning, arrivals = [], []
     for arrival, _, msg in sim.events():
         if isinstance(msg, ImuSample):
             key = keys.imu(s.site, s.subject, msg.unit)
@@ -240,15 +243,20 @@ def test_while_a_hinge_is_learned_the_joint_follows_the_camera() -> None:
         for _, m in core.step(key, msg, arrival):
             if type(m) is JointAngle and m.joint == "knee_right":
                 got[m.source].append(m)
+                if m.source == "fused":
+                    arrivals.append(arrival)
         learning.append((arrival, "hinge/knee_right" in core.notes()))
     fused = got["fused"]
     camera = {m.t_ns: m for m in got["camera"] if isinstance(m.var_rad2, float) and m.var_rad2 > 0}
     found = next(a for a, busy in learning if not busy)
     assert 2.9e9 < found - sim.start_ns < 9e9  # a provisional fit, before hinge_learn_s
-    first = [m for m in fused if m.t_ns < found - 200_000_000]  # frames arrive late
-    assert first and first[0].t_ns - sim.start_ns < 2e9  # an angle from the start
-    for m in first:  # the camera's own angle and variance
-        assert (m.angle_rad, m.var_rad2) == (camera[m.t_ns].angle_rad, camera[m.t_ns].var_rad2)
+    assert arrivals[0] >= found  # none before the hinge is found
+    first = [m for m in fused if m.t_ns < found - 200_000_000]
+    assert first and first[0].t_ns - sim.start_ns < 2e9  # the while's, from the rest pose on
+    assert not any(m.t_ns in camera for m in first)  # the filter's, at the samples' times
+    t = np.array([m.t_ns for m in first])
+    err = np.degrees(np.array([m.angle_rad for m in first]) - sim.truth_at("knee_right", t))
+    assert float(np.sqrt(np.mean(err**2))) < 2.0
     h = core.joints["knee_right"].hinge
     assert h is not None and h.fits >= 2  # learned afresh at 10 s
     after = [m for m in fused if m.t_ns - sim.start_ns > 11e9]
@@ -260,7 +268,7 @@ def test_while_a_hinge_is_learned_the_joint_follows_the_camera() -> None:
 
 def test_without_a_camera_a_hinge_being_learned_says_so() -> None:
     """No camera: no angle until the hinge is found, the samples counted and
-    the notes saying why."""
+    the notes saying why; then the angles from the rest pose on, at once."""
     sim = short_squat(1)
     core = EstimationCore("estimation", vqf_session(sim), publish=("fused",), persist=False)
     s = core.session
@@ -271,10 +279,11 @@ def test_without_a_camera_a_hinge_being_learned_says_so() -> None:
             continue
         for _, m in core.step(keys.imu(s.site, s.subject, msg.unit), msg, arrival):
             if type(m) is JointAngle and m.joint == "knee_right" and first_fused is None:
-                first_fused = m.t_ns - sim.start_ns
+                first_fused = (m.t_ns - sim.start_ns, arrival - sim.start_ns)
         if not early and arrival - sim.start_ns > 5e9:
             early = core.notes().get("hinge/knee_right", "")
     assert "being found from the session's motion" in early and "s of samples to go" in early
-    assert first_fused is not None and first_fused > 9e9
+    assert first_fused is not None
+    assert first_fused[1] > 9e9 and first_fused[0] < 3e9  # at the fit, from the rest pose
     assert core.rejected["hinge_not_found_yet"] > 0
     assert "hinge/knee_right" not in core.notes()

@@ -78,7 +78,10 @@ def test_squat_repetitions_and_rom_match_the_simulation(
             assert abs(lo - tlo) <= tol and abs(hi - thi) <= tol, (joint, lo, hi, tlo, thi, tol)
     assert report.truth_failures() == []
     modes = summary["quality"]["modes_s"][sim.session.joints.__iter__().__next__()]
-    assert modes["calibrating"] == pytest.approx(20.0, abs=1.0)  # camera until 20 s
+    # camera until 20 s; with ``[filter] method = "vqf"`` a hinge's estimate starts at
+    # its first samples, at VQF's first rest (1.5 s): "unknown" before
+    assert modes["calibrating"] + modes["unknown"] == pytest.approx(20.0, abs=1.0)
+    assert modes["unknown"] < 2.0
     assert summary["quality"]["cameras"]["kinect0"]["coverage_pct"] == pytest.approx(50, abs=3)
 
 
