@@ -720,9 +720,11 @@ def test_process_answers_a_second_of_batches_at_once_with_the_same_samples(
         )
         assert got == want and any(k.endswith("/gyro/batch") for k in got)
         assert long.output_messages < one.output_messages
+        # (a hinge's fused backlog is one batch either way: vqf)
+        answered = {m.data for m in iter_messages(tmp_path / f"{i}-one.mcap")}
         for m in iter_messages(tmp_path / f"{i}-long.mcap"):
             t = message_type(m.topic)
-            if t in BATCH_OF:
+            if t in BATCH_OF and m.data not in answered:
                 b = decoder(t).decode(m.data)
                 assert int(b.ts_ns[-1] - b.ts_ns[0]) < BATCH_OUT_S * 1e9, m.topic
 
