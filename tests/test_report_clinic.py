@@ -12,11 +12,13 @@ printed page that holds what is read first.
 
 from __future__ import annotations
 
+import dataclasses
 import html
 import math
 import re
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -24,7 +26,7 @@ from apps.report import Report, build_report, time_figure
 from drivers.sim import Simulation, simulate
 from pipeline import cli
 from pipeline import session as session_file
-from tests.support.sim import demo_recording
+from tests.support.sim import demo_recording, sim_records
 from tests.support.squat import write_mcap
 
 pytestmark = pytest.mark.slow  # two 60 s demo sessions simulated and estimated
@@ -127,12 +129,17 @@ def test_the_standard_outcomes_against_the_simulation(
     assert "Jones et al. 1999" in text and "Bohannon 2006" in text
 
 
-def test_the_curve_is_scaled_to_the_measured_angle(
-    reports: dict[str, tuple[Simulation, Report]],
-) -> None:
+def test_the_curve_is_scaled_to_the_measured_angle(tmp_path: Path) -> None:
     """The gyroscopes alone drift the ankle to −250°: the figure shows the
-    measured 0–18° full height, not squashed to a few pixels."""
-    _, report = reports["sit_to_stand"]
+    measured 0–18° full height, not squashed to a few pixels. The default
+    demo's sit-to-stand with ``[filter] method = "paper"`` pinned: its gyro
+    angle is Eq. 2 of the raw rates; with ``vqf`` it is the hinge's rate less
+    VQF's bias, which drifts to −7° only (no premise to test)."""
+    sim = simulate("sit_to_stand", 1, 60.0, camera_until_s=30.0)
+    s = sim.session
+    paper = msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, method="paper"))
+    sim = dataclasses.replace(sim, session=paper)
+    report = build_report(write_mcap(tmp_path / "s.mcap", sim_records(sim)), tmp_path / "r")
     a = report.analysis
     gyro = a.session.angles["ankle_right"]["gyro"].deg
     fused = a.session.angles["ankle_right"]["fused"].deg
