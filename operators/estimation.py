@@ -532,9 +532,10 @@ class EstimationCore(Core):
             learning = None if j.hinge is None else j.hinge.learning()
             if learning is not None:
                 out[f"hinge/{j.name}"] = learning
-        for un, u in self._units.items():
-            if isinstance(u.source, FrontSource) and u.source.front.implausible:
-                n = u.source.front.implausible
+        for un, unit in self._units.items():
+            src = unit.source
+            if isinstance(src, FrontSource) and src.front.implausible:
+                n = src.front.implausible
                 out[f"accel/{un}"] = f"{n} samples beyond 6 g (an impact, clipped): gyro alone"
         return out
 
