@@ -94,21 +94,26 @@ def test_a_batch_gives_what_its_samples_give(per: int) -> None:
 @pytest.mark.parametrize("per", [7, 10])
 def test_a_hinge_learned_online_is_close_in_batches(per: int) -> None:
     """The vqf front end, its hinges learned online: the same streams and samples,
-    fused angles within 0.01° of the same samples one by one (measured 0.0002-
-    0.0003°: a batch's rates less VQF's bias as it was at the message's start;
-    before the batches were cut at the fits and at VQF's first rest, 1.9-6.2°
-    while the first fits were taken, 0.08-0.34° once the camera had gone)."""
+    fused angles within 0.5° of the same samples one by one, 0.15° once the
+    camera has gone (6 s). Measured at 306d7ed: 0.02-0.25°, 0.005-0.066° after
+    6 s (the knee's largest from the hinge's first sample, the first seconds
+    run when it is found: e_θ 0.2° apart); at 70970fb, before that run,
+    0.0002-0.0003° (a batch's rates less VQF's bias as at its start); before
+    the batches were cut at the fits and at VQF's first rest, 1.9-6.2° while
+    the first fits were taken, 0.08-0.34° after 6 s."""
     batched = _batched(VQF_SIM.events(), per)
     one_by_one = [(a, k, m) for a, k, b in batched for m in items(b)]
     got, want = _run(batched, VQF_SIM), _run(one_by_one, VQF_SIM)
     assert set(got) == set(want)
+    t_gone = VQF_SIM.events()[0][2].t_ns + 6_000_000_000
     for joint in VQF_SIM.session.joints:
         stream = ("angle", f"{joint}/fused")
         g = {m.t_ns: m.angle_rad for m in got[stream]}
         w = {m.t_ns: m.angle_rad for m in want[stream]}
         assert len(g) > 1000 and g.keys() == w.keys(), stream
         worst = max(abs(g[t] - w[t]) for t in g)
-        assert np.degrees(worst) < 0.01, (stream, np.degrees(worst))
+        gone = max(abs(g[t] - w[t]) for t in g if t > t_gone)
+        assert np.degrees(worst) < 0.5 and np.degrees(gone) < 0.15, (stream, np.degrees(gone))
 
 
 def test_overlapping_samples_are_stepped_once() -> None:
