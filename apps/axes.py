@@ -180,7 +180,7 @@ def _fit_joint(
     # the angle both ways, to sign it and to say how well the hinge holds
     j_p, j_d = fit.axes.axis_p, fit.axes.axis_d
     relative = ""
-    if fit.axes.along_axis_m_s2 < hinge.ALONG_AXIS_MIN:
+    if fit.axes.sign_ratio < hinge.SIGN_RATIO_MIN:
         # a planar motion cannot tell j_d's sign from j_p's: the session's axes do
         r_p, r_d = (
             np.array(axis_vector(s.units[u].rotation)) for u in (spec.proximal, spec.distal)
@@ -188,8 +188,8 @@ def _fit_joint(
         if (float(j_p @ r_p) >= 0) != (float(j_d @ r_d) >= 0):
             j_d = -j_d
         relative = (
-            f"; the relative sign from the session's rotation axes (only "
-            f"{fit.axes.along_axis_m_s2:.2f} m/s² along the axis: a planar motion)"
+            f"; the relative sign from the session's rotation axes (j_d flipped fits as well: "
+            f"{fit.axes.sign_ratio:.2f}× the accelerometer residual, a planar motion)"
         )
     fp = hinge.unit_frame(_rest_up(p, rest_s), j_p)
     fd = hinge.unit_frame(_rest_up(d, rest_s), j_d)

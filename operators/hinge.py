@@ -64,19 +64,16 @@ I64 = npt.NDArray[np.int64]
 
 #: a joint's angle stays within this (deg): a knee bends one way only
 RANGE_DEG = {"knee": (-15.0, 150.0), "ankle": (-50.0, 40.0)}
-#: with less acceleration along the axis than this (m/s² RMS) the data does not
-#: tell j_d's sign from j_p's: a fitted axis tilted toward gravity by up to 6°
-#: finds that much in a planar motion. Chosen on the first fits (10 s) of the
-#: 120 s sessions of bench accuracy: squat seeds 1-10 0.02-0.50 m/s² but seed 7's
-#: knee, 0.90 and the wrong sign (34° RMSE without a camera, 0.8 before);
-#: sit-to-stand 1-5 0.03-0.99; walking 1-5 1.20-1.75 (knees), 2.82-4.48 (ankles)
-ALONG_AXIS_MIN = 1.0
-#: a refit changes the relative sign only where the fit with j_d flipped costs
-#: this much more (relative), else it keeps the previous fit's: sit-to-stand
-#: seed 4's ankle (0.84 m/s² along the axis, margin 0.007) flipped it at 40 s
-#: and back at 70 s. Not for a first fit: walking's can be right with 0.63
-#: (seed 2's left knee), a planar one wrong with 0.44 (squat seed 7's knee).
-SIGN_MARGIN_MIN = 1.0
+#: the data tells j_d's sign from j_p's (a first fit's and a refit's alike) where
+#: the best fit with j_d flipped leaves this many times the accelerometer residual
+#: (``HingeFit.sign_ratio``), else the previous fit's or the session's axes decide.
+#: A planar motion gives about 1 however the fitted axes tilt (j_d mirrored through
+#: the plane fits as well), where the acceleration along a tilted axis could pass
+#: a floor (1.0 m/s² before: squat seed 7's knee once had 0.9 and the wrong sign)
+#: and walking at 70-85 steps/min stays under it (knees 0.64-0.94 m/s²). Chosen on
+#: the first fits and refits of bench accuracy's 120 s sessions, seeds 1-10: squat
+#: and sit-to-stand 0.95-1.20, walking 9.0-65 (docs/contract.md §1.7: held-out seeds)
+SIGN_RATIO_MIN = 3.0
 #: where the camera saw the joint move in a fit's window (this many angles, their
 #: spread at least CAMERA_SPREAD_DEG RMS), both signs of the axes are the ones
 #: whose θ_a follows the camera's angle best, if that is at most
@@ -326,10 +323,11 @@ class HingeFit:
     #: RMS of a_p·j_p − a_d·j_d (m/s²), at the centres when they were given
     accel_residual_m_s2: float
     samples: int
-    #: how much worse (relative cost) the best fit with j_d's sign flipped is:
-    #: near 0, the data cannot tell the relative sign (a planar motion: the
-    #: accelerations lie in the plane, a·j = 0 either way)
-    sign_margin: float = math.inf
+    #: the accelerometer residual (RMS) of the best fit with j_d's sign flipped
+    #: over this fit's: about 1 where the data cannot tell the relative sign (a
+    #: planar motion: a·j = 0 either way, and j_d mirrored through the plane fits
+    #: as well), about 2·along/residual where it can (``SIGN_RATIO_MIN``)
+    sign_ratio: float = math.inf
     #: RMS of the accelerations along the axis (both units, m/s²): what tells
     #: the relative sign; a planar motion has none
     along_axis_m_s2: float = math.inf
@@ -407,16 +405,18 @@ def hinge_axes(
     j1, j2 = _vec(best[0], best[1]), _vec(best[2], best[3])
     flipped = best.copy()
     flipped[2:] = _sph(-j2)
-    _, alt_cost = solve(flipped)
+    alt, _ = solve(flipped)
     gyro_res = np.linalg.norm(np.cross(w1, j1), axis=1) - np.linalg.norm(np.cross(w2, j2), axis=1)
     acc_res = a1 @ j1 - a2 @ j2
+    alt_res = a1 @ _vec(alt[0], alt[1]) - a2 @ _vec(alt[2], alt[3])
+    acc_rms = float(np.sqrt(np.mean(acc_res**2)))
     return HingeFit(
         axis_p=j1,
         axis_d=j2,
         gyro_residual_rad_s=float(np.sqrt(np.mean(gyro_res**2))),
-        accel_residual_m_s2=float(np.sqrt(np.mean(acc_res**2))),
+        accel_residual_m_s2=acc_rms,
         samples=n,
-        sign_margin=(alt_cost - best_cost) / max(best_cost, 1e-12),
+        sign_ratio=float(np.sqrt(np.mean(alt_res**2))) / max(acc_rms, 1e-12),
         along_axis_m_s2=float(np.sqrt(0.5 * np.mean((a1 @ j1) ** 2 + (a2 @ j2) ** 2))),
     )
 
@@ -840,7 +840,7 @@ class HingeJoint:
     ) -> None:
         self.kind = kind
         #: the two units' rotation axes as the session gives them: the relative
-        #: sign of j_p, j_d where the data cannot tell it (``ALONG_AXIS_MIN``)
+        #: sign of j_p, j_d where the data cannot tell it (``SIGN_RATIO_MIN``)
         self.hint = hint
         self.rest_rad = 0.0  # the joint's angle at rest (the first samples)
         self.c_p, self.c_d, self.c_0 = c_p, c_d, c_0
@@ -1142,7 +1142,7 @@ class HingeJoint:
 
     def _signed(self, fit: Hinge, t: I64, gyr_p: F64, acc_p: F64, gyr_d: F64, acc_d: F64) -> Hinge:
         """The fit with the relative sign of its axes from the data where it tells
-        it (``ALONG_AXIS_MIN``; a refit ``SIGN_MARGIN_MIN``), else the previous fit's,
+        it (``SIGN_RATIO_MIN``), else the previous fit's,
         else the session's rotation axes' (``hint``); the common sign that makes flexion positive
         (docs/contract.md §1.3): as the previous fit's (unless the relative sign
         changed); an ankle's as its knee's axis in the shank; else the sign that
@@ -1153,11 +1153,7 @@ class HingeJoint:
             return seen
         prev = self.fit
         ax = fit.axes
-        # a first fit: the data wherever it has the acceleration along the axis; a
-        # refit: only where the flipped fit also costs much more, else as before
-        tells = ax.along_axis_m_s2 >= ALONG_AXIS_MIN and (
-            prev is None or ax.sign_margin >= SIGN_MARGIN_MIN
-        )
+        tells = ax.sign_ratio >= SIGN_RATIO_MIN
         ref = (prev.axes.axis_p, prev.axes.axis_d) if prev is not None else self.hint
         if not tells and ref is not None:
             hp, hd = ref
