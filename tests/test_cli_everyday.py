@@ -175,9 +175,9 @@ def test_the_demo_ends_with_the_next_commands_and_keeps_its_calibration(tmp_path
     """In a real process, its stderr a pipe: plain status lines, the
     statistics with device drops apart, the next commands; a second demo
     into the same folder needs --force, says it starts from the first one's
-    calibration, and does: the knee has its angle within its 3 s (with
+    calibration, and does: the knee has its angle within its 5 s (with
     ``method = "vqf"`` its hinge is the stored one, not learned again over
-    10 s). The first demo runs 12 s: a hinge is found from its motion (the
+    10 s: fed once VQF's first rest is over in both units, at most 3 s). The first demo runs 12 s: a hinge is found from its motion (the
     sit-to-stand's knee, about 10 s with the camera's half), before which
     there is nothing to store."""
     out = tmp_path / "demo"
@@ -198,7 +198,7 @@ def test_the_demo_ends_with_the_next_commands_and_keeps_its_calibration(tmp_path
     stored = sorted(p.stem for p in (out / "state" / "calib").glob("*/*.json"))
     assert "knee_right" in stored
     forced = subprocess.run(
-        [*argv, "--duration", "3", "--force", "--quiet"],
+        [*argv, "--duration", "5", "--force", "--quiet"],
         cwd=REPO,
         capture_output=True,
         text=True,
