@@ -115,6 +115,9 @@ PROVISIONAL_HOLDS = 1.15
 #: 2.85 times and at most 0.003 more; a unit turned 10° about its segment 23-84 times
 #: and 0.044-0.147 more (docs/contract.md §1.7)
 CHECK_RATIO, CHECK_FLOOR = 2.0, 0.02
+#: a unit's sample at rest (rad/s, m/s²): the adopted zero is checked at the first
+#: samples only where both units are so (the check assumes the rest pose)
+STILL = (0.2, 0.5)
 G_STANDARD = 9.80665
 
 
@@ -878,9 +881,11 @@ class HingeJoint:
         _warm_up()
         #: the camera's trusted angles of the joint (t, θ_k) in the latest window
         self.seen: collections.deque[tuple[int, float]] = collections.deque()
-        #: each unit's first sample (f, its gravity at rest): this session's zero
+        #: each unit's first sample (f, its gravity at rest): this session's zero,
+        #: and whether the unit was still there (``_still``)
         self.first_p: F64 | None = None
         self.first_d: F64 | None = None
+        self.still_p = self.still_d = False
         #: a stored calibration's hinge adopted (``adopt``); its zero kept (the
         #: stored along directions: e_θ means what it meant there); the θ_a the
         #: stored calibration expects at rest, checked at the first samples (None:
@@ -985,6 +990,7 @@ class HingeJoint:
         a, g = self._arrays(acc, gyr)
         if self.first_p is None:
             self.first_p = a[0].copy()
+            self.still_p = self._still(a[0], g[0])
         if self.up_p is None:
             self.up_p = self.first_p
         w = self._win_p
@@ -1067,13 +1073,23 @@ class HingeJoint:
             return None
         return self.fit, self.frames[0][0], self.frames[1][0]
 
+    def _still(self, f: F64, w: F64) -> bool:
+        """A sample of a unit at rest: |ω| and | |f| − |g| | within ``STILL``."""
+        return bool(
+            float(np.linalg.norm(w)) < STILL[0]
+            and abs(float(np.linalg.norm(f)) - self.params.g) < STILL[1]
+        )
+
     def _check_zero(self) -> None:
-        """The adopted zero at the first samples of both units (at rest): θ_a
-        there against the stored calibration's rest θ_a (``expect``). Beyond
+        """The adopted zero at the first samples of both units, where both were
+        still (the rest pose): θ_a there against the stored calibration's rest
+        θ_a (``expect``); not checked where either moved. Beyond
         ``zero_tol`` a unit sits otherwise about its axis than when e_θ was
         learned (re-strapped, or another rest pose): the zero is this session's,
         as without a stored hinge, and ``refused`` says why."""
         expect, self.expect = self.expect, None
+        if not (self.still_p and self.still_d):
+            return  # not started at rest (a hub started mid-motion): nothing to check it by
         frames, f_p, f_d = self.frames, self.first_p, self.first_d
         assert expect is not None and frames is not None and f_p is not None and f_d is not None
         phi = [math.atan2(float(f @ fr[1]), float(f @ fr[0]))
@@ -1310,6 +1326,7 @@ class HingeJoint:
         t0 = int(ts[0])
         if self.first_d is None:
             self.first_d = a[0].copy()
+            self.still_d = self._still(a[0], g[0])
             if self.up_d is None:
                 self.up_d = self.first_d
             self.learned_ns = t0 + int(self.params.learn_s * 1e9)
@@ -1376,6 +1393,7 @@ class HingeJoint:
             "last": None if self.last is None else list(self.last),
             "along": [float(sf[S_ALONG]), float(sf[S_ALONG + 1])],
             "first": [vec(self.first_p), vec(self.first_d)],
+            "still": [self.still_p, self.still_d],
             "adopted": [
                 self.adopted, self.zero_kept, self.check_due, self.expect,
                 None if math.isinf(self.zero_tol) else self.zero_tol, self.refused,
@@ -1412,6 +1430,7 @@ class HingeJoint:
             sf[S_LAST : S_LAST + 2] = d["last"]
         sf[S_ALONG : S_ALONG + 2] = d.get("along", [0.0, -1.0])
         self.first_p, self.first_d = (arr(x) for x in d.get("first", d["up"]))
+        self.still_p, self.still_d = (bool(x) for x in d.get("still", [False, False]))
         none = [False, False, False, None, None, ""]  # a snapshot from before adoption
         adopted, kept, due, expect, tol, why = d.get("adopted", none)
         self.adopted, self.zero_kept, self.check_due = bool(adopted), bool(kept), bool(due)
