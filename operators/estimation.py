@@ -657,6 +657,10 @@ class EstimationCore(Core):
         u.t_last = t
         if t > self.now_ns:
             self.now_ns = t
+        out: list[Output] = []
+        for j in u.joints:
+            if j.ahead:
+                self._caught_up(j, t, out)
         stepped = u.joints
         one_call = u.settled and u.eq35 and self.now_ns <= self._switch_ns
         for j in stepped if one_call else ():
@@ -680,8 +684,6 @@ class EstimationCore(Core):
             if j.backlog is not None:
                 self._backlog_messages(j, out, batch=False)
             self._sample_messages(j, t, rows[j.ix].tolist(), out)
-            if j.ahead:
-                self._caught_up(j, out)
         return out
 
     def _sample_messages(self, j: _Joint, t: int, row: list[float], out: list[Output]) -> None:
@@ -733,6 +735,10 @@ class EstimationCore(Core):
         both = np.frombuffer(rows, F64).reshape(2 * n, 3)
         times = t.tolist()
         u.t_last = t_last = times[-1]
+        out: list[Output] = []
+        for j in u.joints:
+            if j.ahead:
+                self._caught_up(j, times[0], out)
         bank = self._bank
         stepped = u.joints
         one_call = (
@@ -770,8 +776,6 @@ class EstimationCore(Core):
             if j.backlog is not None:
                 self._backlog_messages(j, out, batch=True)
             self._batch_messages(j, ts_raw, times, out)
-            if j.ahead:
-                self._caught_up(j, out)
         return out
 
     def _fit_cut(self, u: _Unit, ts: bytes) -> int:
@@ -786,8 +790,19 @@ class EstimationCore(Core):
             return 0
         t = np.frombuffer(ts, I64)
         front = u.source.front if isinstance(u.source, FrontSource) else None
-        if len(t) > 1 and front is not None and not (front.rested or front.scaled):
-            return 1  # its hinges are fed from the sample after VQF's first rest on
+        if (
+            len(t) > 1
+            and front is not None
+            and (
+                not (front.rested or front.scaled)
+                or (u.axes_from is not None and t[0] < front.scaled_from_ns)
+            )
+        ):
+            # its hinges are fed from the sample after VQF's first rest on, and until
+            # scaled_from_ns its bias estimate still moves (0.65 °/s from a batch's
+            # start to its samples, test_estimation_batch's squat): the first
+            # seconds the filter runs over when the hinge is found (``_replay``)
+            return 1
         cut = 0
         for j in u.joints:
             h = j.hinge
@@ -798,6 +813,8 @@ class EstimationCore(Core):
             if t[0] < h.next_fit_ns <= t[-1]:
                 k = int(np.searchsorted(t, h.next_fit_ns))
                 cut = k if not cut else min(cut, k)
+            if j.ahead and 0 < (k := int(np.searchsorted(t, j.ahead[0][0], side="right"))) < len(t):
+                cut = k if not cut else min(cut, k)  # a frame that waits: fused there
         return cut
 
     def _pend(self, j: _Joint, ts: bytes, times: list[int], out: list[Output]) -> None:
@@ -1268,11 +1285,12 @@ class EstimationCore(Core):
             self._fuse(j, t, v.theta, v.r, out)
         return out
 
-    def _caught_up(self, j: _Joint, out: list[Output]) -> None:
-        """The frames that waited for the joint's samples (``_verdicts``), once
-        these passed them: fused as late frames."""
+    def _caught_up(self, j: _Joint, before_ns: int, out: list[Output]) -> None:
+        """The frames that waited for the joint's samples (``_verdicts``), before
+        its sample at ``before_ns`` is stepped: fused on time, in time order with
+        the samples (a batch is cut after them: ``_fit_cut``)."""
         ahead = j.ahead
-        while ahead and ahead[0][0] <= j.filt.t_ns:
+        while ahead and ahead[0][0] < before_ns:
             t, theta, r = ahead.pop(0)
             self._fuse(j, t, theta, r, out)
 
@@ -1409,20 +1427,16 @@ def _offset(
     frames: Sequence[tuple[int, float, float]], ts: NDArray[np.int64], theta_a: Rows
 ) -> tuple[float, float]:
     """e_θ = θ_k − θ_a (1.5) from camera angles (t, θ_k, r_k) against θ_a at the
-    sample before each, and its variance: their mean weighted by 1/r_k, each
-    within 3 √r_k of their median (a turn taken off), as a filter that saw them
-    all would have it."""
+    sample before each, and its variance: their mean weighted by 1/r_k (about
+    their median, a turn taken off), as a filter that saw them all would have it
+    (the supervisor trusted each)."""
     tk = np.array([c[0] for c in frames], dtype=np.int64)
-    r = np.array([c[2] for c in frames])
+    w = 1.0 / np.maximum(np.array([c[2] for c in frames]), 1e-12)
     k = np.maximum(np.searchsorted(ts, tk, side="right") - 1, 0)
     d = np.array([c[1] for c in frames]) - theta_a[k]
     mid = float(np.median(np.remainder(d + math.pi, 2 * math.pi) - math.pi))
     d = np.remainder(d - mid + math.pi, 2 * math.pi) - math.pi
-    keep = np.abs(d) <= 3.0 * np.sqrt(r)
-    if not keep.any():
-        keep[:] = True
-    w = 1.0 / np.maximum(r[keep], 1e-12)
-    return mid + float(np.sum(w * d[keep]) / np.sum(w)), float(1.0 / np.sum(w))
+    return mid + float(np.sum(w * d) / np.sum(w)), float(1.0 / np.sum(w))
 
 
 def _hinge(spec: JointSpec, s: Session, link: HingeJoint | None) -> HingeJoint:
