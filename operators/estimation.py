@@ -678,7 +678,6 @@ class EstimationCore(Core):
         else:
             u.one[0] = t
             stepped = self._imu(u, u.one, [t], (msg.acc_m_s2,), (msg.gyr_rad_s,))
-        out: list[Output] = []
         rows = self._bank.out0  # after the step: a history that grew in it is a new bank
         for j in stepped:
             if j.backlog is not None:
@@ -766,7 +765,6 @@ class EstimationCore(Core):
                 j.rows = rows_out[j.ix, :n]
         else:
             stepped = self._imu(u, t, times, both[:n], both[n:])
-        out: list[Output] = []
         for j in stepped:
             if j.calib_out:
                 if self._p_calib:
