@@ -177,7 +177,8 @@ def test_the_demo_ends_with_the_next_commands_and_keeps_its_calibration(tmp_path
     into the same folder needs --force, says it starts from the first one's
     calibration, and does: the knee has its angle within its 5 s (with
     ``method = "vqf"`` its hinge is the stored one, not learned again over
-    10 s: fed once VQF's first rest is over in both units, at most 3 s). The first demo runs 12 s: a hinge is found from its motion (the
+    10 s: fed once VQF's first rest is over in both units, at most 3 s).
+    The first demo runs 12 s: a hinge is found from its motion (the
     sit-to-stand's knee, about 10 s with the camera's half), before which
     there is nothing to store."""
     out = tmp_path / "demo"
