@@ -577,7 +577,8 @@ def test_process_with_the_estimation_on_batched_truth_is_the_same(tmp_path: Path
     pytest.importorskip("operators.estimation")
     from pipeline.cli import main
 
-    rec, cfg = sim_file(tmp_path)
+    # 8 s: a knee's hinge is found from its data (vqf, the default) after ~4.5 s
+    rec, cfg = sim_file(tmp_path, seconds=8.0)
     write(tmp_path / "bt.mcap", batched(read_records(rec), 10, kinds=("truth",)))
     one = process_file(rec, cfg, tmp_path / "a.mcap")
     many = process_file(tmp_path / "bt.mcap", cfg, tmp_path / "b.mcap")

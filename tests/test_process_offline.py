@@ -114,7 +114,7 @@ def test_the_command_with_the_estimation_operator_twice(
     from pipeline.cli import main
 
     rec = tmp_path / "squat.mcap"
-    cfg = sim_recording(rec, seconds=4.0)
+    cfg = sim_recording(rec, seconds=8.0)  # a hinge found (vqf) after ~4.5 s
     outs = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
     for out in outs:
         assert (

@@ -63,7 +63,8 @@ def test_wheel_installs_and_processes_a_recording(tmp_path: Path) -> None:
     assert any(n.endswith(".html") for n in shipped) and any(n.endswith(".js") for n in shipped)
 
     out = tmp_path / "demo"
-    _run([jointflow, "demo", "--duration", "6", "--quiet", "--out", out], cwd=tmp_path)
+    # 12 s: the knee's hinge is found from its data (vqf) while the camera sees it (half)
+    _run([jointflow, "demo", "--duration", "12", "--quiet", "--out", out], cwd=tmp_path)
     fused = tmp_path / "fused.mcap"
     _run(
         [jointflow, "process", out / "session.mcap", "--config", out / "session.toml", "-o", fused],
