@@ -82,6 +82,15 @@ FIRST_REST_S = 3.0
 #: averages the clip in). 6 g from BROAD: 5.5 g is the largest of its undisturbed
 #: trials (15, fast translation), its tapping (24) reaches 16 g.
 ACC_MAX = 6.0 * 9.81
+#: VQF's sample time T₀ is set again from the median of a unit's first intervals
+#: (this many) where it is more than ``T0_TOLERANCE`` off the first one: one interval
+#: of a jittered stream (the simulator's units, 5-6.5 ms) can be a third of the rest,
+#: and ω scaled by whole lost samples until the first rest (``_gyro_in``) then doubles
+#: or triples a unit's bias, which keeps VQF's rest detection off until
+#: ``FIRST_REST_S``: a hinge then starts mid-motion (the live demo's knee 10-12°
+#: in 1 run of 3 under load, where its first message came at another sample)
+T0_INTERVALS = 16
+T0_TOLERANCE = 0.25
 
 
 @dataclass(frozen=True)
@@ -129,6 +138,9 @@ class UnitFront:
     rested: bool = False
     scaled: bool = False
     scaled_from_ns: int = 0
+    #: the first intervals (s) until T₀ is settled (``_settle_t0``)
+    intervals: list[float] = field(default_factory=list)
+    t0_settled: bool = False
 
     def snapshot(self) -> dict[str, Any]:
         """Everything ``restore`` needs (plain lists and numbers: JSON-able)."""
@@ -144,6 +156,8 @@ class UnitFront:
             "rested": self.rested,
             "scaled": self.scaled,
             "scaled_from_ns": self.scaled_from_ns,
+            "intervals": list(self.intervals),
+            "t0_settled": self.t0_settled,
             "vqf": state,
         }
 
@@ -155,6 +169,8 @@ class UnitFront:
         self.bias = np.asarray(snap.get("bias", [0.0] * 3), dtype=float)
         self.rested, self.scaled = bool(snap.get("rested")), bool(snap.get("scaled", True))
         self.scaled_from_ns = int(snap.get("scaled_from_ns", 0))
+        self.intervals = [float(x) for x in snap.get("intervals", [])]
+        self.t0_settled = bool(snap.get("t0_settled", True))
         self.vqf = None
         if snap["vqf"] is not None:
             self.vqf = _new_vqf(self.params, self.ts0_s)
@@ -215,6 +231,8 @@ def _vqf_batch(front: UnitFront, t_ns: I64, acc: F64, gyr: F64) -> tuple[F64, F6
     """VQF (started) stepped over rows after the last one (``_gyro_in``): its
     quaternions, its bias estimates (rad/s) and each row's interval (s)."""
     prev = np.concatenate([[front.t_last_ns], t_ns[:-1]]).astype(np.int64)
+    if not front.t0_settled:
+        _settle_t0(front, (t_ns - prev) * 1e-9, acc[0])
     scale = _scale((t_ns - prev) * 1e-9, front.ts0_s)
     n = len(t_ns)
     quat, bias = np.empty((n, 4)), np.empty((n, 3))
@@ -250,6 +268,23 @@ def _vqf_one(front: UnitFront, t_ns: int, a: F64, g: F64, sc: float) -> F64:
         front.scaled = (front.rested and not rest) or t_ns >= front.scaled_from_ns
     q: F64 = v.getQuat6D()
     return q
+
+
+def _settle_t0(front: UnitFront, dt: F64, acc: F64) -> None:
+    """The unit's first intervals ``dt`` (s) kept; once ``T0_INTERVALS`` are in,
+    VQF started afresh (at rest yet: the session starts at rest) with their
+    median as T₀ where the first interval was more than ``T0_TOLERANCE`` off it."""
+    front.intervals += [float(x) for x in dt if _DT_MIN_S <= x <= _DT_MAX_S]
+    if len(front.intervals) < T0_INTERVALS:
+        return
+    front.t0_settled = True
+    t0 = float(np.median(front.intervals))
+    front.intervals = []
+    if abs(t0 / front.ts0_s - 1.0) > T0_TOLERANCE:
+        front.ts0_s = t0
+        front.vqf = _new_vqf(front.params, t0)
+        a = np.asarray(acc, dtype=float).reshape(1, 3)
+        front.vqf.updateBatch(np.zeros((1, 3)), _plausible(front, a))
 
 
 def _plausible(front: UnitFront, acc: F64) -> F64:
@@ -464,9 +499,11 @@ class FrontSource:
             # a message's one sample: VQF's own step, no batch arrays
             t = int(ts[0])
             dt = (t - f.t_last_ns) * 1e-9
-            sc = dt / f.ts0_s if _DT_MIN_S <= dt <= _DT_MAX_S else 1.0  # as _scale
             a, g = self._acc1, self._gyr1
             a[:], g[:] = acc[0], gyr[0]
+            if not f.t0_settled:
+                _settle_t0(f, np.array([dt]), a)
+            sc = dt / f.ts0_s if _DT_MIN_S <= dt <= _DT_MAX_S else 1.0  # as _scale
             q = _vqf_one(f, t, a, g, sc)
             _inclination_one(q, f.bias, g, self._axes, f.params.r_rad2, self._one[0])
             _pull_one(f.pull, a[0], a[1], a[2], self._axes, self._one[0, 2], sc * f.ts0_s)

@@ -204,6 +204,35 @@ def test_a_clipped_accelerometer_is_stepped_on_the_gyro_alone(batch: int) -> Non
     assert np.degrees(np.abs(np.diff(pull[late]))).max() < 1.0
 
 
+@pytest.mark.parametrize("batch", [1, 10])
+def test_a_short_first_interval_does_not_keep_rest_from_being_detected(batch: int) -> None:
+    """A unit at 175 Hz with ±10 % jitter whose first interval (the first two
+    samples a session sees) is 2.1 ms, its gyro biased 3 °/s: T₀ comes from the
+    median of its first intervals, so VQF finds its rest (1.5 s still) and its
+    bias; with T₀ the first interval, ω tripled by 'lost samples' kept it off."""
+    rng = np.random.default_rng(5)
+    dt = rng.uniform(0.0051, 0.0063, 700)
+    dt[0] = 0.0021
+    t_ns = (np.concatenate([[0.0], np.cumsum(dt)]) * 1e9).astype(np.int64)
+    n = len(t_ns)
+    acc = np.array([0.0, G, 0.0]) + rng.normal(0.0, 0.02, (n, 3))
+    bias = np.radians([3.0, -2.0, 1.0])
+    gyr = bias + rng.normal(0.0, 0.002, (n, 3))
+    src = FrontSource(tuple(A), tuple(N), tuple(R), FrontParams())
+    rested_at = None
+    for k in range(0, n, batch):
+        s = slice(k, k + batch)
+        if batch == 1 and k > 1:
+            src.inputs(t_ns[s], (tuple(acc[k]),), (tuple(gyr[k]),))
+        else:
+            src.inputs(t_ns[s], acc[s], gyr[s])
+        if src.front.rested and rested_at is None:
+            rested_at = t_ns[k] * 1e-9
+    assert rested_at is not None and rested_at < 2.5
+    assert abs(src.front.ts0_s - float(np.median(dt))) < 0.0005
+    assert np.degrees(np.abs(src.front.bias - bias)).max() < 0.5
+
+
 def test_first_sample_only_starts_the_filter() -> None:
     f = UnitFront(FrontParams())
     acc = np.array([[0.0, 9.0, 3.0]])
