@@ -163,12 +163,12 @@ class Filter(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     p0_theta_rest: float = 3e-3  # rad², θ variance after a resting-pose init
     p0_b: float = 1e-3  # (rad/s)², bias prior
     p0_e: float = 3e-2  # rad², offset prior
-    #: the inertial front end (docs/contract.md §1.7): "paper" (the default, the
-    #: reference mode) — Eq. 3 on each sample, the rate about the unit's axis;
-    #: "vqf" — each unit's inclination from VQF (operators/orientation.py) and
-    #: each knee's and ankle's angle from its hinge (operators/hinge.py), the
-    #: filter above unchanged (what it still lacks to be the default: §1.7)
-    method: Literal["paper", "vqf"] = "paper"
+    #: the inertial front end (docs/contract.md §1.7): "vqf" (the default) —
+    #: each unit's inclination from VQF (operators/orientation.py) and each
+    #: knee's and ankle's angle from its hinge (operators/hinge.py), the filter
+    #: above unchanged; "paper" (the reference mode) — Eq. 3 on each sample, the
+    #: rate about the unit's axis
+    method: Literal["paper", "vqf"] = "vqf"
     front_tau_acc_s: float = 3.0  # s, VQF's accelerometer time constant
     #: rad², the variance of φ from the front end (in plane): chosen on the
     #: simulator's shoulder abduction, seeds 6-10 (kf_calibrated, mean RMSE over
