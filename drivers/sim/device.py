@@ -362,9 +362,14 @@ def main(args: argparse.Namespace) -> int:
     def on_stop(signum: int, frame: types.FrameType | None) -> None:
         stop.set()
 
-    def on_toggle(signum: int, frame: types.FrameType | None) -> None:
+    def toggle() -> None:
         device.toggle()
         print(f"{'plugged' if device.plugged else 'unplugged'} {device.path}", flush=True)
+
+    def on_toggle(signum: int, frame: types.FrameType | None) -> None:
+        # not in the handler: it runs on the main thread, maybe inside device.write's
+        # lock, which it would then wait for forever; a thread takes it once free
+        threading.Thread(target=toggle, name="toggle", daemon=True).start()
 
     signal.signal(signal.SIGINT, on_stop)
     signal.signal(signal.SIGTERM, on_stop)
