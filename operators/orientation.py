@@ -305,7 +305,10 @@ def _gyro_in(g: F64, sc: Any, front: UnitFront) -> F64:
     Until VQF's first rest is over (``FIRST_REST_S`` at most) its bias is not
     known (the session starts at rest): ω scaled by whole lost samples only."""
     if not front.scaled:
-        whole: F64 = g * np.maximum(1.0, np.rint(sc))
+        # an interval counts as k lost samples from (k − 0.25) T₀ on, not k − 0.5:
+        # a jittered stream's intervals reach 1.5 T₀, and ω doubled there doubles a
+        # unit's bias, which keeps VQF's rest detection off
+        whole: F64 = g * np.maximum(1.0, np.floor(np.asarray(sc) + 0.25))
         return whole
     b = front.bias
     out: F64 = (g - b) * sc + b
