@@ -133,6 +133,7 @@ def test_calibration_is_persisted_atomically_and_answered(squat, tmp_path: Path)
     assert home.joints["knee_right"].filt.e == pytest.approx(stored.accel_offset_rad, abs=1e-12)
 
 
+@pytest.mark.slow  # 3.5-4.5 s: the fast tier stays under a minute
 def test_displaced_sensor_flags_recalibration() -> None:
     sim = simulate("squat", 5, 40.0, displace=Displacement("shank_right", 20.0, 8.0))
     core = EstimationCore("e", _sup(sim.session, init="camera"), persist=False)
@@ -145,6 +146,7 @@ def test_displaced_sensor_flags_recalibration() -> None:
     assert not [m for _, m in out2 if isinstance(m, CalibState) and m.recalibration_needed]
 
 
+@pytest.mark.slow  # 3.5-4.5 s: the fast tier stays under a minute
 def test_thigh_shank_unit_swap_is_detected_and_not_fused() -> None:
     sim = simulate("sit_to_stand", 6, 30.0)
     s = sim.session
@@ -183,6 +185,7 @@ def test_supervisor_timeout_without_frames() -> None:
     assert not sup.camera_present(t_last + 300_000_000)
 
 
+@pytest.mark.slow  # 3.5-4.5 s: the fast tier stays under a minute
 def test_displaced_sensor_is_flagged_in_inertial_mode() -> None:
     # the camera calibrates for 20 s, then leaves; the shank unit slips at 32 s
     disp = simulate(

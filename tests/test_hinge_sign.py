@@ -13,6 +13,7 @@ from typing import Any
 
 import msgspec
 import numpy as np
+import pytest
 
 from drivers.sim import Options, Simulation, WalkPlan, simulate
 from drivers.sim.walk import Gait
@@ -79,6 +80,7 @@ def rmse_deg(sim: Simulation, s: session_mod.Session, joint: str) -> float:
     return float(np.sqrt(np.mean(err**2)))
 
 
+@pytest.mark.slow  # 3.5-4.5 s: the fast tier stays under a minute
 def test_a_slow_walk_tells_the_sign_with_little_acceleration_along_the_axis() -> None:
     """At 70-85 steps/min a knee has less than 1 m/s² along its axis, yet with
     j_d flipped the fit leaves many times the accelerometer residual: the sign

@@ -159,6 +159,7 @@ def test_along_step_is_the_residuals_step_over_its_spread() -> None:
     assert 0.005 < sd < 0.05
 
 
+@pytest.mark.slow  # 3.5-4.5 s: the fast tier stays under a minute
 def test_a_foot_turned_out_of_its_fitted_plane_is_flagged() -> None:
     """A foot that stood still while its hinge was fitted has j_d anywhere ⟂ its
     gravity (here about 57° off the true axis): θ_a sees half of a 6° turn on
