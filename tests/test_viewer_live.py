@@ -206,6 +206,8 @@ def test_a_view_relay_is_an_operator_placed_where_the_angles_are(session: zenoh.
     host = node.add(core, site=SITE, subject=SUBJECT)
     with node:
         assert wait_for(lambda: _relays(session) == [token_key(SITE, SUBJECT, "view")])
+        # the relay declares its token before the core holds it: wait for both
+        assert wait_for(lambda: core.relay is not None)
         assert core.relay is not None and core.relay.period_s == 0.05
         assert host.diagnostics().notes["frames"] == "0"
     assert wait_for(lambda: _relays(session) == [])
