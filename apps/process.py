@@ -513,6 +513,41 @@ def bare_pass(
     return time.perf_counter() - began
 
 
+def floor_pass(input_path: str | Path, output_path: str | Path, outputs: str | Path) -> float:
+    """Seconds for what ``process`` does besides the estimation: ``input_path``
+    read with its reader, every message of a known type decoded and checked
+    as it decodes them (``decoder``), and the messages of ``outputs`` (a
+    ``process`` output, decoded before the clock starts) encoded and written
+    with its writer, each after the input message of the same rank. The
+    floor of ``process``'s time: an estimation that cost nothing would take
+    this long (docs/performance.md)."""
+    from pipeline.mcap_io import message_type
+
+    built: list[tuple[str, int, int, Struct]] = []
+    for m in iter_messages(outputs):
+        t = message_type(m.topic)
+        if t is not None:
+            built.append((m.topic, m.log_ns, m.publish_ns, decoder(t).decode(m.data)))
+    n_in = read_info(input_path).message_count
+    decoders: dict[str, Callable[[bytes], Any] | None] = {}
+    began = time.perf_counter()
+    written = 0
+    with McapSink(output_path, validate=False) as sink:
+        for i, m in enumerate(iter_messages(input_path)):
+            if m.topic not in decoders:
+                t = message_type(m.topic)
+                decoders[m.topic] = None if t is None else decoder(t).decode
+            decode = decoders[m.topic]
+            if decode is not None:
+                decode(m.data)
+            due = (i + 1) * len(built) // max(1, n_in)
+            while written < due:
+                key, log_ns, publish_ns, msg = built[written]
+                sink.write(key, encode(msg), log_ns, publish_ns)
+                written += 1
+    return time.perf_counter() - began
+
+
 # -- the command ------------------------------------------------------------------
 
 

@@ -919,7 +919,7 @@ def write_recording(
 def _offline(
     tmp: Path, sz: Sizes, batch: int, session: Session | None = None, seconds: float = 0.0
 ) -> dict[str, Any]:
-    from apps.process import bare_pass, process_file
+    from apps.process import bare_pass, floor_pass, process_file
 
     s = session or session3()
     tmp.mkdir(parents=True, exist_ok=True)
@@ -928,13 +928,14 @@ def _offline(
     cfg = tmp / f"session-{len(s.units)}.toml"
     cfg.write_text(session_mod.dumps(s))
     best = None
-    bare = math.inf
+    bare = floor = math.inf
     for i in range(sz.repeats):
         out = tmp / f"out{batch}-{i}.mcap"
         st = process_file(rec, cfg, out)
         if best is None or st.seconds < best.seconds:
             best = st
         bare = min(bare, bare_pass(rec, tmp / f"bare{batch}-{i}.mcap", out))
+        floor = min(floor, floor_pass(rec, tmp / f"floor{batch}-{i}.mcap", out))
     assert best is not None
     return {
         "batch": batch,
@@ -947,6 +948,9 @@ def _offline(
         "bare_samples_s": n / bare,
         "process_ratio": bare / best.seconds,
         "process_realtime_factor": best.realtime_factor,
+        # process less its estimation: read, decode, encode, write (floor_pass)
+        "floor_seconds": floor,
+        "floor_realtime_factor": best.recording_s / floor,
         "bad": dict(best.bad),
     }
 
@@ -962,7 +966,8 @@ def bench_offline(tmp: Path, sz: Sizes, log: Callable[[str], None]) -> dict[str,
             f"  {what}batch {r['batch']}: process {r['process_samples_s']:,.0f} samples/s "
             f"({r['process_realtime_factor']:.1f}× real time)   bare read+write "
             f"{r['bare_samples_s']:,.0f}/s   ({r['input_messages']} messages in, "
-            f"{r['output_messages']} out)"
+            f"{r['output_messages']} out)   without the estimation "
+            f"{r['floor_realtime_factor']:.1f}× real time"
         )
     return {
         **res,
