@@ -35,7 +35,8 @@ named):
 Output, in DIR: ``report.html`` (self-contained: the PNG figures are embedded
 as data URIs; A4 print layout), the same figures as ``fig_*.png``, and
 ``summary.json`` shaped ``{"joints": {JOINT: {"repetitions": n, "rom_deg":
-[[min, max], ...], ...}}, "exercise": {...}, "quality": {...}}`` (degrees,
+[[min, max], ...], ...}}, "exercise": {"sides": {SIDE: {"repetitions": n,
+"partial": {"start": n, "end": n}, ...}}}, "quality": {...}}`` (degrees,
 seconds; per joint also ``excursion_deg``, ``peak_s``, ``duration_s``,
 ``peak_velocity_deg_s`` and, with a reference, ``truth``: the same figures from
 the reference and the errors).
@@ -48,12 +49,15 @@ accel, gyro) is averaged into 10 ms bins and smoothed (Savitzky-Golay, which
 keeps the peaks); each excursion whose prominence is at least
 ``max(min_excursion_deg, rel_prominence × robust range)`` is one repetition,
 its window running from the lowest point before it to the lowest point after
-it. A repetition cut by the start or end of the estimate (the first has no
-rest before it) is not counted. The other joints of that side are measured in
-the same windows. Per repetition: the range of motion (min, max of the
-smoothed angle in the window), the duration (from leaving rest, 10 % of the
-excursion, to being back, 10 %), the peak angular velocity (the largest
-|dθ/dt| of the smoothed angle in that time).
+it. The estimate's first ``settle_s`` (1 s) are left out while its filter
+settles, except a knee's or ankle's hinge found from data, whose filter starts
+settled at the rest pose (``settled_ns``). A repetition cut by the start or end
+of the estimate (the first has no rest before it) is not counted, and is
+reported (``partial`` in the summary, a note on the page). The other joints
+of that side are measured in the same windows. Per repetition: the range of
+motion (min, max of the smoothed angle in the window), the duration (from
+leaving rest, 10 % of the excursion, to being back, 10 %), the peak angular
+velocity (the largest |dθ/dt| of the smoothed angle in that time).
 """
 
 from __future__ import annotations
@@ -258,6 +262,9 @@ class CalibSeries:
     calibrating: npt.NDArray[np.bool_]
     gyro_bias_rad_s: F64
     accel_offset_rad: F64
+    #: a knee's or ankle's hinge found from data (``hinge`` set: ``[filter] method = "vqf"``)
+    hinge: npt.NDArray[np.bool_]
+    recalibration_needed: npt.NDArray[np.bool_]
 
 
 @dataclass
@@ -517,6 +524,8 @@ def _to_session(
                 np.array([c.mode == "calibrating" for c in cs], dtype=bool),
                 np.array([c.gyro_bias_rad_s for c in cs], dtype=np.float64),
                 np.array([c.accel_offset_rad for c in cs], dtype=np.float64),
+                np.array([c.hinge is not msgspec.UNSET for c in cs], dtype=bool),
+                np.array([c.recalibration_needed for c in cs], dtype=bool),
             )
         elif kind == "imu":
             imu[rest] = (np.asarray(items[0], dtype=np.int64), np.asarray(items[1], dtype=np.int64))
@@ -553,7 +562,7 @@ class DetectParams:
     min_period_s: float = 0.8
     smooth_s: float = 0.3
     #: the estimate's first seconds (the filter converging from its initial state) are
-    #: left out of repetitions and ROM
+    #: left out of repetitions and ROM (``settled_ns``: not a hinge's that starts settled)
     settle_s: float = 1.0
 
     def __post_init__(self) -> None:
@@ -907,6 +916,8 @@ class JointResult:
     truth_count: int | None = None
     truth_rom: list[tuple[float, float] | None] | None = None
     fused_rmse_deg: float | None = None
+    #: seconds of the estimate's start not used while it settled (``settled_ns``)
+    left_out_s: float = 0.0
 
     @property
     def counted(self) -> bool:
@@ -1033,6 +1044,7 @@ class Analysis:
                     side: {
                         "counted_joint": sr.counted_joint,
                         "repetitions": sr.repetitions,
+                        "partial": {w: sr.cut.count(w) for w in ("start", "end")},
                         **{k: _r2(v) for k, v in sr.outcomes.items()},
                     }
                     for side, sr in self.sides.items()
@@ -1076,16 +1088,18 @@ def _round_dict(d: dict[str, float]) -> dict[str, float | None]:
 def analyse(session: Session, params: DetectParams = DetectParams()) -> Analysis:
     exercise = EXERCISES.get(session.task, GENERIC)
     measured: dict[str, tuple[str, AngleSeries]] = {}
+    left_out_s: dict[str, float] = {}
     for joint in session.joints:
         sources = session.angles.get(joint, {})
         source = next((s for s in DETECT_ORDER if s in sources and len(sources[s].t_ns) > 1), None)
         if source is None:
             continue
         series = sources[source]
-        settled = int(series.t_ns[0]) + int(params.settle_s * 1e9)
-        series = _trim(series, settled, int(series.t_ns[-1]))
+        first = int(series.t_ns[0])
+        series = _trim(series, settled_ns(session, joint, first, params), int(series.t_ns[-1]))
         if len(series.t_ns) > 1:
             measured[joint] = (source, series)
+            left_out_s[joint] = (int(series.t_ns[0]) - first) / 1e9
     curves = {j: Curve.of(s.t_ns, s.deg, params) for j, (_, s) in measured.items()}
     by_side: dict[str, list[str]] = defaultdict(list)
     for joint in measured:
@@ -1109,6 +1123,7 @@ def analyse(session: Session, params: DetectParams = DetectParams()) -> Analysis
                 repetitions=own,
                 curve=curves[joint],
                 normalised=normalised(curves[joint], own),
+                left_out_s=left_out_s[joint],
             )
             truth = session.truth.get(joint)
             if truth is not None and len(truth.t_ns) > 1:
@@ -1130,6 +1145,29 @@ def analyse(session: Session, params: DetectParams = DetectParams()) -> Analysis
                 if results[joint].truth_rom is not None:
                     results[joint].truth_count = n
     return Analysis(session, exercise, results, sides, quality(session), params)
+
+
+def settled_ns(session: Session, joint: str, first_ns: int, params: DetectParams) -> int:
+    """From when the estimate of ``joint`` (its first sample at ``first_ns``)
+    is used for repetitions: ``settle_s`` after its first sample, the filter
+    converging from its initial state (θ from ``rest_deg`` or a camera frame,
+    e_θ from the last calibration or 0: ``method = "paper"``, a segment's
+    inclination). A knee's or ankle's hinge found from data (``vqf``: its
+    CalibStates carry the hinge) starts settled: its filter is initialised at
+    the rest pose at θ = θ_a + e_θ (e_θ from the camera's angles of the while,
+    else from the rest pose, or the stored calibration's) and run over the
+    seconds since as over the rest (docs/contract.md §1.7); leaving out its
+    first second cut a squat begun 2 s in. Not where its calibration is to be
+    learned again (a stored one refused: e_θ from one camera frame, 2.6-4.9°
+    off in its first 0.5 s in the simulator)."""
+    settle_ns = int(params.settle_s * 1e9)
+    cal = session.calib.get(joint)
+    if cal is not None:
+        # this session's own states (a stored calibration replayed at the start is older)
+        own = (cal.t_ns >= first_ns) & (cal.t_ns <= first_ns + settle_ns)
+        if own.any() and (cal.hinge[own] & ~cal.recalibration_needed[own]).all():
+            return first_ns
+    return first_ns + settle_ns
 
 
 def _robust_range(c: Curve) -> float:
@@ -1731,10 +1769,21 @@ def _quality_section(analysis: Analysis) -> list[str]:
     p = analysis.params
     out = ["<h2>Data quality</h2>"]
     if q.first_estimate_s is not None:
+        settling = [joint_words(analysis, j) for j, r in analysis.joints.items() if r.left_out_s]
+        if not settling:
+            left_out = "it starts settled: all of it is used for the repetitions"
+        else:
+            whose = (
+                "its" if len(settling) == len(analysis.joints) else f"the {', '.join(settling)}'s"
+            )
+            left_out = (
+                f"{whose} first {p.settle_s:g} s, while the estimate settles, are not used for "
+                "the repetitions"
+            )
         out.append(
             f"<p>The measured angle starts {q.first_estimate_s:.1f} s into the recording "
-            "(the sensors are set up from the camera's first frames); its first "
-            f"{p.settle_s:g} s, while the estimate settles, are not used for the repetitions.</p>"
+            f"(the sensors are set up at the rest pose or from the camera's first frames); "
+            f"{left_out}.</p>"
         )
     out.append("<h3>Sensors</h3>")
     if q.imu:

@@ -107,7 +107,8 @@ def test_the_standard_outcomes_against_the_simulation(
     sim, report = reports["sit_to_stand"]
     side = report.summary["exercise"]["sides"]["right"]
     fused = report.analysis.session.angles["knee_right"]["fused"].t_ns
-    t = np.arange(int(fused[0]) + 1_000_000_000, int(fused[-1]), 1_000_000)
+    left_out_ns = round(report.analysis.joints["knee_right"].left_out_s * 1e9)
+    t = np.arange(int(fused[0]) + left_out_ns, int(fused[-1]), 1_000_000)
     x = np.degrees(sim.truth_at("knee_right", t))
     seated, standing = float(np.percentile(x, 99)), float(np.percentile(x, 1))
     exc = seated - standing

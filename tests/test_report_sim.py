@@ -5,15 +5,17 @@ max(2°, 1.5 × fused RMSE) of the truth."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
-from apps.report import build_report
+from apps.report import analyse, build_report, load_session
 from drivers.sim import Simulation, simulate
-from tests.support.sim import sim_records
+from tests.support.sim import DAY_NS, sim_records, write_session
 from tests.support.squat import write_mcap
 
 pytestmark = pytest.mark.slow  # sessions simulated and estimated
@@ -96,7 +98,60 @@ def test_other_tasks_count_their_repetitions(task: str, tmp_path: Path) -> None:
             # measured in the knee's repetitions: as many as the exercise has
             assert got == report.summary["joints"][joint.replace("ankle", "knee")]["repetitions"]
             continue
-        # what the estimate covers, its first second (settling) left out
+        # what the estimate covers, less what it took to settle (vqf's hinges: none)
         fused = report.analysis.session.angles[joint]["fused"].t_ns
-        covered = (int(fused[0]) + 1_000_000_000, int(fused[-1]))
+        left_out_ns = round(report.analysis.joints[joint].left_out_s * 1e9)
+        covered = (int(fused[0]) + left_out_ns, int(fused[-1]))
         assert got == len(true_repetitions(sim, joint, covered)), joint
+
+
+@pytest.mark.parametrize("method", ["vqf", "paper"])
+def test_the_first_squat_is_counted(method: str, tmp_path: Path) -> None:
+    """The simulator's squat leaves rest 2 s in. With vqf a knee's and an
+    ankle's estimate starts at VQF's first rest (about 1.5 s), its filter
+    initialised from the hinge at the rest pose (θ = θ_a + e_θ) and replayed
+    from there: nothing to settle, yet the report left out its first second,
+    and the first squat with it (seed 1: one squat of two). With paper the
+    filter starts at the first sample from ``rest_deg`` and converges: its
+    first second is still left out."""
+    sim = simulate("squat", 1, 12.0)  # the camera the whole session
+    s = sim.session
+    s = msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, method=method))
+    sim = dataclasses.replace(sim, session=s)
+    report = build_report(write_mcap(tmp_path / "s.mcap", sim_records(sim)), tmp_path / "r")
+    left_out_ns = {"vqf": 0, "paper": 1_000_000_000}[method]
+    for joint in sim.session.joints:
+        fused = report.analysis.session.angles[joint]["fused"].t_ns
+        first = int(fused[0])
+        assert (first - sim.start_ns) / 1e9 < {"vqf": 1.8, "paper": 0.1}[method]
+        r = report.analysis.joints[joint]
+        assert int(r.curve.t_ns[0]) - first == pytest.approx(left_out_ns, abs=10_000_000)
+        truth = true_repetitions(sim, joint, (first + left_out_ns, int(fused[-1])))
+        entry = report.summary["joints"][joint]
+        assert len(truth) == entry["repetitions"] == 2, joint
+        tol = max(2.0, 1.5 * entry["truth"]["fused_rmse_deg"])
+        for (lo, hi), (tlo, thi) in zip(entry["rom_deg"], truth, strict=True):
+            assert abs(lo - tlo) <= tol and abs(hi - thi) <= tol, (joint, lo, hi, tlo, thi, tol)
+    assert report.summary["exercise"]["sides"]["right"]["partial"]["start"] == 0
+    assert report.truth_failures() == []
+
+
+def test_a_stored_hinge_starts_settled_unless_refused(tmp_path: Path) -> None:
+    """A later session adopting a visit's stored calibration (its hinge, its
+    e_θ) starts settled as a hinge found from data does; one whose stored
+    calibration is refused (another seed's units: they sit otherwise) learns
+    e_θ again, from one camera frame, and is left its first second."""
+    visit_ns = 1_800_000_000_000_000_000
+    home = {"start_ns": visit_ns + 11 * DAY_NS, "site": "home", "subject": "s1", "camera": True}
+    for visit_seed, seed, refused in ((0, 2, False), (1, 3, True)):
+        visit = tmp_path / f"visit{visit_seed}.mcap"
+        cal = write_session(visit, start_ns=visit_ns, site="clinic", subject="s1", seed=visit_seed,
+                            camera=True, duration_s=14.0)  # fmt: skip
+        path = tmp_path / f"home{seed}.mcap"
+        write_session(path, seed=seed, calibration=cal, duration_s=8.0, **home)  # type: ignore[arg-type]
+        a = analyse(load_session(path))
+        assert set(a.joints) == {"knee_right", "ankle_right"}
+        for joint, r in a.joints.items():
+            calib = a.session.calib[joint]
+            assert calib.hinge.all() and calib.recalibration_needed.any() == refused, joint
+            assert r.left_out_s == pytest.approx(1.0 if refused else 0.0, abs=0.02), joint
