@@ -128,9 +128,7 @@ def test_a_home_session_reaches_the_clinician_in_a_browser(tmp_path: Path) -> No
         site="clinic-a",
         subject=SUBJECT,
         camera=True,
-        # 14 s: with vqf a knee's angle starts at the rest pose (1.5 s) and the
-        # report drops its first settle_s, which cuts the first squat of 10 s
-        duration_s=14.0,
+        duration_s=10.0,
     )
     store = etc / "state" / "home-hub" / "calib" / SUBJECT
     store.mkdir(parents=True)
