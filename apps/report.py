@@ -1607,7 +1607,11 @@ def _outcome_boxes(analysis: Analysis) -> list[str]:
         for where_cut in ("start", "end"):
             k = sr.cut.count(where_cut)
             if k:
-                why = "the measurement began" if where_cut == "start" else "the recording ended"
+                why = (
+                    "the measurement began, or was still settling,"
+                    if where_cut == "start"
+                    else "the recording ended"
+                )
                 notes.append(
                     f"{_count(k, ex.rep).capitalize()} not counted{where}: cut short because "
                     f"{why} during {'it' if k == 1 else 'them'}."

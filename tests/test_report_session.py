@@ -153,3 +153,22 @@ def test_load_session_reads_every_topic_kind(recording: Path) -> None:
     assert s.angles["knee_left"]["gyro"].var_rad2 is None
     assert set(s.imu) == {"thigh_left", "shank_left", "foot_left"}
     assert "kinect0" in s.cameras and set(s.calib) == set(JOINTS)
+
+
+def test_a_squat_cut_by_the_settling_second_is_reported_partial(tmp_path: Path) -> None:
+    """The estimate's first second is left out while its filter settles (the
+    fixture's joints have no hinge): a squat begun 0.3 s in is cut by it, not
+    counted, and reported as cut, on the page and in summary.json."""
+    sq = Squat(depths_knee_deg=(70.0, 85.0, 92.0), rest_s=0.3, rate_hz=100.0)
+    report = build_report(squat_recording(tmp_path / "s.mcap", sq, seed=4), tmp_path / "r")
+    for side, entry in report.summary["exercise"]["sides"].items():
+        assert entry["partial"] == {"start": 1, "end": 0}, side
+        assert entry["repetitions"] == len(sq.depths_knee_deg) - 1, side
+    for joint, entry in report.summary["joints"].items():
+        assert entry["truth"]["ok"] is True, joint  # the reference counted over the same time
+    page = report.html_path.read_text()
+    for side in ("left", "right"):
+        assert (
+            f"1 repetition not counted ({side}): cut short because the measurement began, or "
+            "was still settling, during it." in page
+        )

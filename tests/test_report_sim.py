@@ -133,6 +133,11 @@ def test_the_first_squat_is_counted(method: str, tmp_path: Path) -> None:
         for (lo, hi), (tlo, thi) in zip(entry["rom_deg"], truth, strict=True):
             assert abs(lo - tlo) <= tol and abs(hi - thi) <= tol, (joint, lo, hi, tlo, thi, tol)
     assert report.summary["exercise"]["sides"]["right"]["partial"]["start"] == 0
+    said = {
+        "vqf": "it starts settled: all of it is used for the repetitions",
+        "paper": "its first 1 s, while the estimate settles, are not used for the repetitions",
+    }
+    assert said[method] in report.html_path.read_text()
     assert report.truth_failures() == []
 
 
