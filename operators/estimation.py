@@ -20,8 +20,10 @@ Inputs:
 Outputs, per joint (rad, rad², rad/s):
 - ``angle/{joint}/gyro`` JointAngle (Eq. 2), ``angle/{joint}/accel`` JointAngle
   (Eq. 3, ``var_rad2`` = r(f) of Eq. 4) and ``angle/{joint}/fused`` JointAngle
-  (``var_rad2`` = P_θθ), on each sample of the joint's distal unit, the proximal
-  unit's latest sample held (docs/contract.md §1), in ``t_ns`` order;
+  (``var_rad2`` = P_θθ), on each sample of the joint's distal unit, with the
+  proximal unit's sample of its time (at or just before it: a distal sample
+  beyond the proximal's latest waits for it, at most ``PROXIMAL_WAIT_NS``;
+  docs/contract.md §1.3), in ``t_ns`` order;
 - ``angle/{joint}/camera`` JointAngle (Eq. 1, at the frame's capture time);
 - ``calib/{joint}`` CalibState (on mode changes and every ``publish_period_ms``);
 - ``diag/{name}/filter/{joint}`` FilterDiag (each accelerometer and camera correction).
@@ -62,6 +64,7 @@ from __future__ import annotations
 import bisect
 import math
 import os
+from collections import deque
 from collections.abc import Sequence
 from operator import itemgetter
 from typing import Any
@@ -109,6 +112,20 @@ _HINGE_COEF = (0.0, 1.0, 0.0)
 _GIVEN = np.zeros((1, 3))
 #: the runs of a message stepped in one mode throughout, from its first row, per mode
 _RUN0 = tuple([(0, mode)] for mode in range(4))
+#: how far (in its own sample time) a unit's newest sample may run ahead of a
+#: joint's proximal unit before its samples stop waiting for the proximal's of
+#: the same time (``_release``; docs/contract.md §1.3). Separate hubs, a
+#: driver's batch_ms and a loaded machine deliver a unit's samples 4-60 ms
+#: after another's (90 ms with their jitter); beyond 150 ms the proximal is
+#: taken as stopped, its latest sample held and the samples counted
+#: (``proximal_late_held``). Below the filter's history (400 ms) less the
+#: camera's latency (up to 120 ms), so late frames still find their place.
+PROXIMAL_WAIT_NS = 150_000_000
+#: a proximal unit's next sample is not expected before this fraction of its
+#: interval after its latest: a distal sample before that takes the latest as
+#: the one at or before its time, without waiting (units on their own clocks,
+#: in step); the simulator's intervals jitter by 0.3 ms of 5-10 ms
+NEXT_FRACTION = 0.75
 
 
 class _Pending:
@@ -224,14 +241,26 @@ class _Joint:
         self.bank.ji[self.ix, m.JI_G_T] = t
 
 
+class _HeldVerdict:
+    """The camera's verdict on a joint (captured at ``t``), waiting behind the
+    joint's samples that came before it (``EstimationCore._release``), with
+    the estimation's time when it came."""
+
+    __slots__ = ("j", "now_ns", "t", "v")
+
+    def __init__(self, j: _Joint, t: int, v: Verdict, now_ns: int) -> None:
+        self.j, self.t, self.v, self.now_ns = j, t, v, now_ns
+
+
 class _Unit:
     """Per unit: its inputs' source (Eq. 3-5; the paper's are computed in the
     bank), its slot ``ix`` of the core's bank (its parameters, latest inputs
     and the swap check's ring of (t, ∫ω dt)), its joints."""
 
     __slots__ = (
-        "axes_fits", "axes_from", "bank", "eq35", "hinges", "ix", "joints", "one", "settled",
-        "source", "swap", "t_last",
+        "axes_fits", "axes_from", "bank", "eq35", "held", "hinges", "interval", "ix", "joints",
+        "mode_at",
+        "needs", "next_ns", "one", "settled", "source", "swap", "switch_ns", "t_last",
     )  # fmt: skip
 
     def __init__(self, source: InclinationSource, bank: Bank, ix: int, swap_check: bool) -> None:
@@ -245,6 +274,20 @@ class _Unit:
         self.axes_from: tuple[HingeJoint, str] | None = None
         self.axes_fits = -1
         self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
+        #: its sample interval (ns, a running mean; 0: not known yet), and the time
+        #: before which its next sample is not expected (``NEXT_FRACTION`` of it on)
+        self.interval = 0.0
+        self.next_ns = -1
+        #: the proximal units of its joints, whose samples its own wait for (the
+        #: same time: ``EstimationCore._release``)
+        self.needs: tuple[_Unit, ...] = ()
+        #: its messages waiting for them, in arrival order, with the camera's
+        #: verdicts on its joints that came after them
+        self.held: deque[ImuSample | ImuBatch | _HeldVerdict] = deque()
+        #: its joints' modes were decided at its sample time ``mode_at`` (-1: not
+        #: yet), and hold for its samples up to ``switch_ns`` (the camera's timeout
+        #: passes there; -1: decide again, ``EstimationCore._refresh_modes``)
+        self.mode_at = self.switch_ns = -1
         #: an ImuSample's time as a batch of one
         self.one = np.zeros(1, dtype=np.int64)
         #: every joint it steps does so with each sample (its proximal unit has
@@ -400,6 +443,18 @@ class EstimationCore(Core):
                         for c, u in ((j.spec.c_d, j.spec.distal), (j.spec.c_p, j.spec.proximal))
                         if u and c
                     ]
+        for j in self._by_ix:
+            p = bank.ji[j.ix, m.JI_PROXIMAL]
+            if p >= 0:  # its rows kept, each distal sample meets the one of its time
+                bank.ui[p, m.UI_PAST] = 1
+        for u in self._units.values():
+            u.needs = tuple({j.proximal.ix: j.proximal for j in u.joints if j.proximal}.values())
+        #: the units, each after the proximal units its samples wait for
+        self._order: list[_Unit] = []
+        for u in self._units.values():
+            self._after_needs(u)
+        self._now_in = -1  # the newest sample time received, of any unit (stepped or waiting)
+        self._n_held = 0  # messages waiting (``_release``)
         self.now_ns = 0
         self._adopt_due = vqf  # the stored hinges, at the first sample (``_adopt_stored``)
         self.init = v.init
@@ -409,7 +464,6 @@ class EstimationCore(Core):
         self._period_ns = int(v.publish_period_ms * 1e6)
         self._timeout_ns = math.floor(v.frame_timeout_ms * 1e6)
         self._present = False
-        self._switch_ns = _NEVER  # now_ns beyond this: presence may change (refresh)
         self._refresh_modes()
 
     # --- interface ----------------------------------------------------------
@@ -468,7 +522,26 @@ class EstimationCore(Core):
             if u is None:
                 self.rejected["unknown_unit"] += 1
                 return ()
-            return self._sample(u, msg) if kind is ImuSample else self._batch(u, msg)
+            t = msg.t_ns
+            if t > self._now_in:
+                self._now_in = t
+            wait = bool(u.held)
+            for p in u.needs if not wait else ():
+                if p.t_last >= 0 and t >= p.next_ns:  # its proximal's of the same time to come
+                    wait = True
+                    break
+            if wait:
+                u.held.append(msg)
+                self._n_held += 1
+                out: list[Output] = []
+                self._release(out)
+                return out
+            got = self._sample(u, msg) if kind is ImuSample else self._batch(u, msg)
+            if not self._n_held:
+                return got
+            out = list(got)
+            self._release(out)
+            return out
         if kind is SkeletonFrame:
             return self._frame(msg)
         if isinstance(msg, Presence):
@@ -484,6 +557,7 @@ class EstimationCore(Core):
 
     def close(self) -> Outputs:
         out: list[Output] = []
+        self._release(out, closing=True)  # what waits for a proximal that said no more
         for j in self.joints.values():
             self._flush(j, out)
         for j in self.joints.values():
@@ -539,18 +613,78 @@ class EstimationCore(Core):
                 out[f"accel/{un}"] = f"{n} samples beyond 6 g (an impact, clipped): gyro alone"
         return out
 
+    def _after_needs(self, u: _Unit) -> None:
+        if u not in self._order:
+            for p in u.needs:
+                self._after_needs(p)
+            self._order.append(u)
+
+    def _release(self, out: list[Output], *, closing: bool = False) -> None:
+        """The waiting messages that may go now, each unit's in arrival order,
+        the proximal units' first: those whose last sample is before the next
+        sample the proximal units of its joints are expected to give (their
+        latest plus NEXT_FRACTION of their interval: each sample then meets
+        the proximal's at or before its time, method.joint_steps,
+        HingeJoint.distal); or, once a
+        proximal is PROXIMAL_WAIT_NS behind the newest sample of any unit and
+        waits for nothing itself (stopped, or later than that), or
+        ``closing``, with its latest held (the samples beyond it counted,
+        ``proximal_late_held``). The camera's verdicts that waited behind them
+        follow them."""
+        for u in self._order:
+            held = u.held
+            while held:
+                msg = held[0]
+                if isinstance(msg, _HeldVerdict):
+                    held.popleft()
+                    self._apply_verdict(msg.j, msg.t, msg.v, msg.now_ns, out)
+                    continue
+                t = msg.t_ns  # a batch's: its last sample's
+                behind = [p for p in u.needs if p.t_last >= 0 and t >= p.next_ns]
+                if behind and not closing:
+                    if any(p.held for p in behind):
+                        break  # it waits for its own proximal: that one goes first
+                    if self._now_in - min(p.t_last for p in behind) <= PROXIMAL_WAIT_NS:
+                        break
+                held.popleft()
+                self._n_held -= 1
+                if behind:
+                    due = min(p.next_ns for p in behind)  # the samples that waited for it
+                    late = 1
+                    if isinstance(msg, ImuBatch):
+                        late = len(msg) - int(np.searchsorted(msg.ts_ns, due))
+                    self.rejected["proximal_late_held"] += late
+                if isinstance(msg, ImuSample):
+                    out += self._sample(u, msg)
+                else:
+                    out += self._batch(u, msg)
+
     # --- modes --------------------------------------------------------------
 
-    def _refresh_modes(self) -> None:
-        """Recompute every joint's mode (after a frame, a liveliness change, an
-        adopted calibration, or when the camera's timeout passes)."""
+    def _refresh_modes(self, unit: _Unit | None = None, at: int = -1) -> None:
+        """Recompute the joints' modes: every joint's (after a frame, a liveliness
+        change, an adopted calibration), each at its unit's time of its last
+        decision; or ``unit``'s joints at its sample time ``at`` (its samples
+        reach the camera's timeout, or a decision is due). The camera is present
+        for a sample within the timeout of the last frame at the sample's own
+        time, so a unit's samples that waited (``_release``) are decided as
+        they would have been on time."""
         sup = self.sup
         until = m.present_until(sup.last_frame_ns, sup.alive, self._timeout_ns)
-        present = self._present = self.now_ns <= until
-        # present: it ends once now_ns passes ``until``; absent: only a frame, a
-        # liveliness change or an adopted calibration (all refresh) changes it
-        self._switch_ns = until if present else _NEVER
-        for j in self.joints.values():
+        self._present = self.now_ns <= until
+        for u in self._units.values() if unit is None else (unit,):
+            if unit is not None:
+                u.mode_at = at
+            t = u.mode_at if u.mode_at >= 0 else self.now_ns
+            present = t <= until
+            # present: it ends once its samples pass ``until``; absent: only a frame, a
+            # liveliness change or an adopted calibration (all refresh) changes it
+            u.switch_ns = until if present else _NEVER
+            self._joint_modes(u.joints, present)
+
+    def _joint_modes(self, joints: list[_Joint], present: bool) -> None:
+        sup = self.sup
+        for j in joints:
             # a stored calibration whose hinge was refused: b_ω learned again too
             stored = sup.watch[j.name].calib is not None and not (j.hinge and j.hinge.refused)
             mode = m.filter_mode(
@@ -654,7 +788,11 @@ class EstimationCore(Core):
         if t <= u.t_last:  # the batch key gave this time already
             self.rejected["time went backwards"] += 1
             return ()
+        if u.t_last >= 0:  # its interval (units sample on their own clocks)
+            dt = t - u.t_last
+            u.interval += (dt - u.interval) / 16 if u.interval else dt
         u.t_last = t
+        u.next_ns = t + int(NEXT_FRACTION * u.interval)
         if t > self.now_ns:
             self.now_ns = t
         out: list[Output] = []
@@ -662,7 +800,7 @@ class EstimationCore(Core):
             if j.ahead:
                 self._caught_up(j, t, out)
         stepped = u.joints
-        one_call = u.settled and u.eq35 and self.now_ns <= self._switch_ns
+        one_call = u.settled and u.eq35 and u.mode_at >= 0 and t <= u.switch_ns
         for j in stepped if one_call else ():
             if not j.filt.ready:
                 one_call = False
@@ -733,7 +871,11 @@ class EstimationCore(Core):
         n = len(t)
         both = np.frombuffer(rows, F64).reshape(2 * n, 3)
         times = t.tolist()
+        if u.t_last >= 0:  # its interval: the batch's mean, with the gap before it
+            dt = (times[-1] - u.t_last) / n
+            u.interval += (dt - u.interval) * min(1.0, n / 16) if u.interval else dt
         u.t_last = t_last = times[-1]
+        u.next_ns = t_last + int(NEXT_FRACTION * u.interval)
         out: list[Output] = []
         for j in u.joints:
             if j.ahead:
@@ -742,7 +884,7 @@ class EstimationCore(Core):
         stepped = u.joints
         one_call = (
             u.settled and u.eq35 and u.axes_from is None and n <= bank.rows
-            and max(self.now_ns, t_last) <= self._switch_ns
+            and u.mode_at >= 0 and t_last <= u.switch_ns
         )  # fmt: skip
         for j in stepped if one_call else ():
             if not j.filt.ready:
@@ -873,9 +1015,9 @@ class EstimationCore(Core):
         t_first, t_last = times[0], times[n - 1]
         if t_first > self.now_ns:
             self.now_ns = t_first
-        if self.now_ns > self._switch_ns:
-            self._refresh_modes()
-        one_run = t_last <= self._switch_ns  # one mode throughout (always for a batch of one)
+        if u.mode_at < 0 or t_first > u.switch_ns:
+            self._refresh_modes(u, t_first)
+        one_run = t_last <= u.switch_ns  # one mode throughout (always for a batch of one)
         if one_run:
             for j in stepped:
                 if j.filt.ready:  # the common case, in short
@@ -892,9 +1034,9 @@ class EstimationCore(Core):
             i = 0
             while i < n:  # the camera's timeout passes within: up to it, then the rest
                 self.now_ns = max(self.now_ns, times[i])
-                if self.now_ns > self._switch_ns:
-                    self._refresh_modes()
-                k = max(i + 1, bisect.bisect_right(times, self._switch_ns))
+                if times[i] > u.switch_ns:
+                    self._refresh_modes(u, times[i])
+                k = max(i + 1, bisect.bisect_right(times, u.switch_ns))
                 self.now_ns = max(self.now_ns, times[k - 1])
                 for j in stepped:
                     self._prepare(j, times, i, n)
@@ -1255,33 +1397,43 @@ class EstimationCore(Core):
             if not v.ok:
                 self.rejected[f"camera_{v.reason}"] += 1
                 continue
-            if j.hinge is not None:  # the signs of its axes from the camera where it sees
-                j.hinge.camera(t, v.theta)
-            if self.sup.mode_for(j.name, max(self.now_ns, t)) != "calibrating":
-                # older than the camera's timeout, or its token gone: counted
-                late = self.now_ns - t > self._timeout_ns
-                self.rejected["camera_too_old" if late else "camera_absent"] += 1
+            d = self._units[j.spec.distal]
+            if d.held:  # after the joint's samples that came before it
+                d.held.append(_HeldVerdict(j, t, v, self.now_ns))
                 continue
-            if j.hinge is not None and not j.hinge.ready:
-                # nothing to calibrate yet, nor an angle of its own: kept for the
-                # filter that runs over the while once the hinge is found (``_replay``)
-                self.rejected["hinge_not_found_yet"] += 1
-                kept = j.learning_frames
-                kept.append((t, v.theta, v.r))
-                while kept[0][0] < t - int(j.hinge.params.window_s * 1e9):
-                    kept.pop(0)
-                continue
-            f = j.filt
-            if j.hinge is not None and f.ready and t > f.t_ns and not self.held:
-                # a hinge's, captured after its latest sample: fused now, it would move
-                # the filter's time past the samples still to come, taken then as at
-                # the frame's. After a hinge's fit (50-150 ms) the bus hands on what
-                # queued meanwhile input by input, the frames up to 0.2 s ahead: the
-                # demo's knee then 3-46° RMSE, b_ω 3°/s off. It waits for them.
-                j.ahead.append((t, v.theta, v.r))
-                continue
-            self._fuse(j, t, v.theta, v.r, out)
+            self._apply_verdict(j, t, v, self.now_ns, out)
         return out
+
+    def _apply_verdict(self, j: _Joint, t: int, v: Verdict, now_ns: int, out: list[Output]) -> None:
+        """A trusted camera angle of joint ``j`` captured at ``t`` (the
+        estimation's time ``now_ns`` when it came): fused, initialising θ where
+        due, or kept (its hinge not found yet, or its samples not there yet)."""
+        if j.hinge is not None:  # the signs of its axes from the camera where it sees
+            j.hinge.camera(t, v.theta)
+        if self.sup.mode_for(j.name, max(now_ns, t)) != "calibrating":
+            # older than the camera's timeout, or its token gone: counted
+            late = now_ns - t > self._timeout_ns
+            self.rejected["camera_too_old" if late else "camera_absent"] += 1
+            return
+        if j.hinge is not None and not j.hinge.ready:
+            # nothing to calibrate yet, nor an angle of its own: kept for the
+            # filter that runs over the while once the hinge is found (``_replay``)
+            self.rejected["hinge_not_found_yet"] += 1
+            kept = j.learning_frames
+            kept.append((t, v.theta, v.r))
+            while kept[0][0] < t - int(j.hinge.params.window_s * 1e9):
+                kept.pop(0)
+            return
+        f = j.filt
+        if j.hinge is not None and f.ready and t > f.t_ns and not self.held:
+            # a hinge's, captured after its latest sample: fused now, it would move
+            # the filter's time past the samples still to come, taken then as at
+            # the frame's. After a hinge's fit (50-150 ms) the bus hands on what
+            # queued meanwhile input by input, the frames up to 0.2 s ahead: the
+            # demo's knee then 3-46° RMSE, b_ω 3°/s off. It waits for them.
+            j.ahead.append((t, v.theta, v.r))
+            return
+        self._fuse(j, t, v.theta, v.r, out)
 
     def _caught_up(self, j: _Joint, before_ns: int, out: list[Output]) -> None:
         """The frames that waited for the joint's samples (``_verdicts``), before
@@ -1356,6 +1508,9 @@ class EstimationCore(Core):
                     if isinstance(u.source, FrontSource)
                     else None,
                     "axes_fits": u.axes_fits,
+                    "mode_at": u.mode_at,
+                    "interval": u.interval,
+                    "held": [_held_item(x) for x in u.held],
                 }
                 for n, u in self._units.items()
             },
@@ -1365,9 +1520,15 @@ class EstimationCore(Core):
         # msgpack: the filters' histories are bytes (JointFilter.snapshot)
         return msgspec.msgpack.encode(d)
 
+    def _held_from(self, x: list[Any]) -> ImuSample | ImuBatch | _HeldVerdict:
+        if x[0] == "verdict":
+            v = msgspec.json.decode(x[4], type=Verdict)
+            return _HeldVerdict(self.joints[x[1]], int(x[2]), v, int(x[3]))
+        return msgspec.json.decode(x[1], type=ImuSample if x[0] == "sample" else ImuBatch)
+
     def restore(self, state: bytes) -> None:
         d = msgspec.msgpack.decode(state)
-        self.now_ns = int(d["now_ns"])
+        self.now_ns = self._now_in = int(d["now_ns"])
         self._adopt_due = bool(d.get("adopt_due", False))
         for n, latest in d["latest"].items():
             self._units[n].latest[:] = latest
@@ -1385,14 +1546,32 @@ class EstimationCore(Core):
             u = self._units[n]
             u.set_ring([(int(a), float(b)) for a, b in ud["ring"]], ud["integral"])
             u.t_last = int(ud["t_last"])
+            u.interval = float(ud.get("interval", 0.0))
+            u.next_ns = u.t_last + int(NEXT_FRACTION * u.interval)
             u.settled = False  # its joints' steps decided again
+            ui = self._bank.ui[u.ix]
+            if ui[m.UI_PAST] and u.t_last >= 0:  # its past rows: from its latest on
+                ui[m.UI_PAST_N], ui[m.UI_PAST_T] = 1, u.t_last
+                self._bank.uf[u.ix, m.UF_PAST : m.UF_PAST + 3] = u.latest
             if isinstance(u.source, FrontSource) and ud.get("front") is not None:
                 u.source.front.restore(ud["front"])
                 u.axes_fits = -1  # the axes again from the restored hinge
+            u.mode_at = int(ud.get("mode_at", -1))
+            u.held = deque(self._held_from(x) for x in ud.get("held", []))
+        self._n_held = sum(
+            type(x) is not _HeldVerdict for u in self._units.values() for x in u.held
+        )
         self.sup.restore(d["sup"])
         self.rejected.clear()
         self.rejected.update(d["rejected"])
         self._refresh_modes()
+
+
+def _held_item(x: ImuSample | ImuBatch | _HeldVerdict) -> list[Any]:
+    """A waiting message (or verdict) as snapshot data."""
+    if type(x) is _HeldVerdict:
+        return ["verdict", x.j.name, x.t, x.now_ns, msgspec.json.encode(x.v)]
+    return ["sample" if type(x) is ImuSample else "batch", msgspec.json.encode(x)]
 
 
 def _mounting(h: HingeJoint) -> HingeMounting | None:

@@ -59,6 +59,8 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
+from operators.method import PAST, past_append, past_row
+
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
@@ -664,7 +666,11 @@ ALONG_TAU_S = 0.5
 # the windows fed (1: the hinge is learned), the proximal's sample held (1),
 # the frames set (1: a hinge known), a distal sample measured (1)
 I_T, I_LO, I_END, I_SPAN, I_FEED, I_HELD, I_FRAMED, I_LAST = 0, 2, 4, 6, 7, 8, 9, 10
-NSI = 11
+#: the proximal's past samples kept (``HingeJoint.past``: method.PAST of them, each
+#: acc, gyr and ω̇), so that each distal sample meets the proximal's at or before
+#: its time (docs/contract.md §1.3)
+I_PAST_N = 11
+NSI = 12
 #: what the stepping functions answer: a window has no room (grow it, again)
 NO_ROOM = -1
 
@@ -715,14 +721,18 @@ def _room(si: I64, side: int, k: int, win_t: I64, win: F64) -> bool:
 
 @numba.njit(cache=True, nogil=True)
 def hinge_proximal(
-    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64
+    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64, past_t: I64,
+    past: F64,
 ) -> int:  # fmt: skip
-    """The proximal unit's samples: ω̇ kept, the window fed, the latest held
-    (0; NO_ROOM: nothing done)."""
+    """The proximal unit's samples: ω̇ kept, the window fed, each kept in the
+    past rows (acc, gyr, ω̇) and the latest held (0; NO_ROOM: nothing done)."""
     if not _room(si, 0, ts.shape[0], win_t, win):
         return NO_ROOM
+    rows = np.empty((ts.shape[0], 9))
     for i in range(ts.shape[0]):
         _feed(sf, si, 0, ts[i], acc[i], gyr[i], win_t, win)
+        rows[i, :3], rows[i, 3:6], rows[i, 6:] = acc[i], gyr[i], sf[S_DW : S_DW + 3]
+    past_append(past, past_t, si[I_PAST_N : I_PAST_N + 1], ts, rows, ts.shape[0])
     n = ts.shape[0] - 1
     sf[S_HELD : S_HELD + 3], sf[S_HELD + 3 : S_HELD + 6] = acc[n], gyr[n]
     sf[S_HELD + 6 : S_HELD + 9] = sf[S_DW : S_DW + 3]
@@ -732,12 +742,14 @@ def hinge_proximal(
 
 @numba.njit(cache=True, nogil=True)
 def hinge_distal(
-    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64, out: F64
+    sf: F64, si: I64, ts: I64, acc: F64, gyr: F64, win_t: I64, win: F64, past_t: I64,
+    past: F64, out: F64,
 ) -> int:  # fmt: skip
     """The distal unit's samples: ω̇ kept, the window fed and, once the hinge
     is known and the proximal has a sample, each one's θ_a, variance and rate
-    into ``out``'s rows (the proximal's latest sample held: ``_hinge_row``).
-    Returns 1 (measured), 0 (not yet) or NO_ROOM (nothing done)."""
+    into ``out``'s rows (with the proximal's sample at or before its time, of
+    the past rows: ``_hinge_row``). Returns 1 (measured), 0 (not yet) or
+    NO_ROOM (nothing done)."""
     n = ts.shape[0]
     if not _room(si, 1, n, win_t, win):
         return NO_ROOM
@@ -745,11 +757,13 @@ def hinge_distal(
     frames = sf[S_FRAMES : S_FRAMES + 18].reshape(2, 3, 3)
     centres = sf[S_CENTRES : S_CENTRES + 6].reshape(2, 3)
     coef, p = sf[S_COEF : S_COEF + 3], S_PAR
-    h = S_HELD
+    kp, n_past = -1, si[I_PAST_N]  # the proximal's row (``past_row``'s cursor)
     for i in range(ts.shape[0]):
         _feed(sf, si, 1, ts[i], acc[i], gyr[i], win_t, win)
         if measure:
-            res = _hinge_row(sf[h : h + 3], sf[h + 3 : h + 6], sf[h + 6 : h + 9], acc[i], gyr[i],
+            kp = past_row(past_t, n_past, ts[i], kp)
+            h = past[kp]
+            res = _hinge_row(h[:3], h[3:6], h[6:], acc[i], gyr[i],
                              sf[6 + S_DW : 6 + S_DW + 3], frames, centres, coef, sf[p + P_G],
                              sf[p + P_R], sf[p + P_EB], sf[p + P_BETA], out[i])  # fmt: skip
             t, t_last = ts[i] * 1e-9, sf[S_ALONG + 1]
@@ -821,9 +835,10 @@ def _rows3(x: Any) -> F64:
 
 class HingeJoint:
     """One knee or ankle in the estimation (the module docstring's measurement):
-    the proximal unit's latest sample held, each distal sample's θ_a, variance
-    and rate. The hinge is the session's when given, else found from the
-    session's first ``learn_s`` seconds and refined every ``refit_s`` (at the
+    each distal sample's θ_a, variance and rate, with the proximal unit's
+    sample at or before its time (its past ones kept). The hinge is the
+    session's when given, else found from the session's first ``learn_s``
+    seconds and refined every ``refit_s`` (at the
     start of a distal batch). Each unit's along axis ⟂ j is its first
     sample's gravity direction (the rest pose; the filter's e_θ, set at the
     initialisation, takes the zero). The streaming state is two arrays (``sf``,
@@ -863,6 +878,8 @@ class HingeJoint:
         self.si[I_T], self.si[I_T + 1] = -1, -1
         self.si[I_SPAN], self.si[I_FEED] = int(p.window_s * 1e9), int(not self.given)
         self._win_p, self._win_d = _Window(self.si, 0), _Window(self.si, 1)
+        #: the proximal's past samples (``hinge_proximal``: t; acc, gyr, ω̇)
+        self._past_t, self._past = np.zeros(PAST, dtype=np.int64), np.zeros((PAST, 9))
         one = np.zeros((1, 6))  # a message's sample: acc, gyr
         self._one = one, one[:, :3], one[:, 3:]
         self._rows = np.zeros((1, 3))  # the distal samples' θ_a, variance, rate
@@ -986,7 +1003,8 @@ class HingeJoint:
 
     def proximal(self, ts: I64, acc: Any, gyr: Any) -> None:
         """The proximal unit's samples (arrays, or tuples of 3-tuples as a
-        message holds them): the latest held, ω̇ kept, the window fed."""
+        message holds them): kept (the past ones, the latest held), ω̇ kept,
+        the window fed."""
         a, g = self._arrays(acc, gyr)
         if self.first_p is None:
             self.first_p = a[0].copy()
@@ -994,7 +1012,10 @@ class HingeJoint:
         if self.up_p is None:
             self.up_p = self.first_p
         w = self._win_p
-        while hinge_proximal(self.sf, self.si, ts, a, g, w.t_ns, w.rows) == NO_ROOM:
+        while (
+            hinge_proximal(self.sf, self.si, ts, a, g, w.t_ns, w.rows, self._past_t, self._past)
+            == NO_ROOM
+        ):
             w.grow(len(ts))
 
     def _refit(self, t_ns: int, *, provisional: bool = False) -> None:
@@ -1351,7 +1372,10 @@ class HingeJoint:
             self._rows = np.zeros((max(n, 2 * len(self._rows)), 3))
         rows = out if out is not None else self._rows[:n]
         w = self._win_d
-        while (done := hinge_distal(self.sf, self.si, ts, a, g, w.t_ns, w.rows, rows)) == NO_ROOM:
+        past_t, past = self._past_t, self._past
+        while (
+            done := hinge_distal(self.sf, self.si, ts, a, g, w.t_ns, w.rows, past_t, past, rows)
+        ) == NO_ROOM:
             w.grow(n)
         return rows if done else None
 
@@ -1414,6 +1438,9 @@ class HingeJoint:
         si[I_HELD] = d["held"] is not None
         if d["held"] is not None:
             sf[S_HELD : S_HELD + 9] = np.asarray(d["held"], dtype=float).ravel()
+        # the past rows start again from the held one, at the proximal's last time
+        si[I_PAST_N] = int(si[I_HELD])
+        self._past_t[0], self._past[0] = int(d["deriv"][0][0]), sf[S_HELD : S_HELD + 9]
         for k, (t, w, lp) in enumerate(d["deriv"]):
             si[I_T + k] = int(t)
             sf[6 * k + S_W : 6 * k + S_W + 3] = w

@@ -162,14 +162,21 @@ NJF = 7
 # supervisor's next bookkeeping (ns), stepped with its unit's samples (1)
 JI_HISTORY_NS, JI_G_T, JI_UNIT, JI_PROXIMAL, JI_DUE, JI_STEP = 0, 1, 2, 3, 4, 5
 NJI = 6
+#: a proximal unit's latest input rows kept (their times and PHI, VAR, RATE), so
+#: that a joint combines each distal sample with the proximal's at or before its
+#: time (``joint_steps``; docs/contract.md §1.3): the span a distal sample can
+#: lag its proximal's newest (its batch, its bus; 256 ms at 1 kHz)
+PAST = 256
 # per unit, floats: its parameters (``unit_row``), its latest inputs (PHI …),
-# Eq. 2 of its rate for the swap check [∫ω dt, ω held]
-UF_UP, UF_LATEST, UF_G = 0, NUP, NUP + 3
-NUF = NUP + 5
+# Eq. 2 of its rate for the swap check [∫ω dt, ω held], its past rows (PAST × 3)
+UF_UP, UF_LATEST, UF_G, UF_PAST = 0, NUP, NUP + 3, NUP + 5
+NUF = UF_PAST + 3 * PAST
 # per unit, ints: its inputs from Eq. 3-5 here (1) or given, the ring on (1),
-# Eq. 2's last time (−1: none), entries in the ring, the ring's next slot
+# Eq. 2's last time (−1: none), entries in the ring, the ring's next slot, its
+# past rows kept (1: it is a joint's proximal), how many, their times (PAST)
 UI_EQ35, UI_RING, UI_G_T, UI_RING_N, UI_RING_NEXT = 0, 1, 2, 3, 4
-NUI = 5
+UI_PAST, UI_PAST_N, UI_PAST_T = 5, 6, 7
+NUI = UI_PAST_T + PAST
 # what ``unit_joints`` answers
 DONE, BOOKKEEP, HISTORY_FULL = 0, 1, 2
 
@@ -543,19 +550,38 @@ def filter_steps(
 
 
 @compiled
+def past_row(past_t: I64, n: int, t: int, k: int) -> int:
+    """The index of the last of a unit's ``n`` past rows (times ``past_t``,
+    ascending) at or before ``t``, searched from ``k`` on (a cursor: the
+    times a scan asks for ascend; −1: from a search); the oldest when ``t``
+    is before them all."""
+    if k < 0:
+        k = int(np.searchsorted(past_t[:n], t, side="right")) - 1
+    while k + 1 < n and past_t[k + 1] <= t:
+        k += 1
+    return max(k, 0)
+
+
+@compiled
 def joint_steps(
     x: F64, c: I64, h_i: I64, h_f: F64, q: F64, history_ns: int, ts: I64, inputs: F64,
-    lo: int, hi: int, proximal: F64, coef: F64, g_f: F64, g_t: I64, rows: F64,
+    lo: int, hi: int, past_t: I64, past: F64, n_past: int, coef: F64, g_f: F64, g_t: I64,
+    rows: F64,
 ) -> int:  # fmt: skip
     """One joint over samples ``lo:hi`` of its distal unit's ``inputs`` (rows
-    of φ, r, ω: ``unit_columns``), the proximal unit's latest row
-    (``proximal``; zeros without one) held: the joint combination (``coef``:
+    of φ, r, ω: ``unit_columns``), each with the proximal unit's row at or
+    before its time (its ``n_past`` past rows ``past`` at times ``past_t``:
+    the same instant, or its latest held while it has none later; one row
+    of zeros without a proximal unit): the joint combination (``coef``:
     c_p, c_d, c_0) of the angles, rates and variances, Eq. 2 of the joint's
     rate, the filter (Eq. 6 and the accelerometer correction, when ready).
     ``rows[i]``: θ_g, θ_a, r, θ (NaN: not ready), P_θθ, y, NIS (see ROW_*).
     Returns where it stopped: ``hi``, or earlier when the history is full."""
     c_p, c_d, c_0 = coef[C_P], coef[C_D], coef[C_0]
+    k = -1
     for i in range(lo, hi):
+        k = past_row(past_t, n_past, ts[i], k)
+        proximal = past[k]
         theta_a = joint_combination(c_p, proximal[PHI], c_d, inputs[i, PHI], c_0)
         rate = joint_combination(c_p, proximal[RATE], c_d, inputs[i, RATE], 0.0)
         r_j = joint_variance(c_p, proximal[VAR], c_d, inputs[i, VAR])
@@ -670,6 +696,25 @@ def _unit_inputs_rows(F: F64, Z: I64, u: int) -> F64:
 
 
 @compiled
+def past_append(past: F64, past_t: I64, count: I64, ts: I64, rows: F64, n: int) -> None:
+    """A unit's new rows ``rows[:n]`` (times ``ts``) after its past ones
+    (``count[0]`` of them, oldest first); when full, the newest half kept."""
+    size = past_t.shape[0]
+    keep = min(n, size)
+    end = count[0]
+    if end + keep > size:
+        live = min(end, size // 2, size - keep)
+        for k in range(live):
+            past_t[k] = past_t[end - live + k]
+            past[k] = past[end - live + k]
+        end = live
+    for k in range(keep):
+        past_t[end + k] = ts[n - keep + k]
+        past[end + k] = rows[n - keep + k]
+    count[0] = end + keep
+
+
+@compiled
 def unit_inputs(F: F64, Z: I64, u: int, ts: I64, acc: F64, gyr: F64) -> None:
     """Unit ``u``'s new samples (``ts``; ``acc``, ``gyr`` n × 3): its inputs to
     the fusion (``unit_row``; a unit whose inputs come from elsewhere has them
@@ -684,6 +729,10 @@ def unit_inputs(F: F64, Z: I64, u: int, ts: I64, acc: F64, gyr: F64) -> None:
             unit_row(up, acc[i, 0], acc[i, 1], acc[i, 2], gyr[i, 0], gyr[i, 1], gyr[i, 2],
                      inputs[i])  # fmt: skip
     F[uf + UF_LATEST : uf + UF_LATEST + 3] = inputs[n - 1]
+    if Z[ui + UI_PAST]:
+        past_append(F[uf + UF_PAST : uf + NUF].reshape(PAST, 3),
+                    Z[ui + UI_PAST_T : ui + NUI], Z[ui + UI_PAST_N : ui + UI_PAST_N + 1], ts,
+                    inputs, n)  # fmt: skip
     if Z[ui + UI_RING]:
         g_f, g_t = F[uf + UF_G : uf + UF_G + 2], Z[ui + UI_G_T : ui + UI_G_T + 1]
         r0 = Z[B_RT] + u * RING
@@ -702,21 +751,25 @@ def unit_joints(F: F64, Z: I64, u: int, ts: I64, lo: int, hi: int, k0: int, i0: 
     """The joints stepped with unit ``u``'s samples ``lo:hi`` (JI_UNIT = u,
     JI_STEP on), each in its filter's current mode, from joint ``k0``'s
     sample ``i0`` on (a resumption; fresh: 0, lo): ``joint_steps`` with the
-    proximal unit's latest inputs held, in runs that end at the sample at or
-    after the joint's next bookkeeping (JI_DUE) when its filter is ready.
+    proximal unit's past inputs (at or before each sample's time), in runs
+    that end at the sample at or after the joint's next bookkeeping (JI_DUE)
+    when its filter is ready.
     Returns DONE, or BOOKKEEP (the joint's bookkeeping is due after sample
     Z[B_STOP_I] − 1) or HISTORY_FULL (grow, then resume at Z[B_STOP_I]), the
     joint Z[B_STOP_J]."""
     inputs = _unit_inputs_rows(F, Z, u)
-    none = np.zeros(3)
+    none_t, none = np.zeros(1, dtype=np.int64), np.zeros((1, 3))
     for j in range(k0, Z[B_J]):
         ji, jf = Z[B_JI] + j * NJI, Z[B_JF] + j * NJF
         if Z[ji + JI_UNIT] != u or not Z[ji + JI_STEP]:
             continue
         x, c, h_i, h_f, q = bank_filter(F, Z, j)
         p = Z[ji + JI_PROXIMAL]
-        uf = Z[B_UF] + p * NUF + UF_LATEST
-        proximal = none if p < 0 else F[uf : uf + 3]
+        past_t, past, n_past = none_t, none, 1
+        if p >= 0:  # the proximal's past rows (``unit_inputs``)
+            uf, ui = Z[B_UF] + p * NUF, Z[B_UI] + p * NUI
+            past = F[uf + UF_PAST : uf + NUF].reshape(PAST, 3)
+            past_t, n_past = Z[ui + UI_PAST_T : ui + NUI], Z[ui + UI_PAST_N]
         coef, g_f = F[jf + JF_COEF : jf + JF_COEF + 3], F[jf + JF_G : jf + JF_G + 2]
         g_t = Z[ji + JI_G_T : ji + JI_G_T + 1]
         rows, history_ns, due = _joint_rows(F, Z, j), Z[ji + JI_HISTORY_NS], Z[ji + JI_DUE]
@@ -725,8 +778,8 @@ def unit_joints(F: F64, Z: I64, u: int, ts: I64, lo: int, hi: int, k0: int, i0: 
             e = hi
             if c[READY] and hi - a > 1:  # up to the first sample at or after the bookkeeping
                 e = int(np.searchsorted(ts[a : hi - 1], due, side="left")) + a + 1
-            done = joint_steps(x, c, h_i, h_f, q, history_ns, ts, inputs, a, e, proximal, coef,
-                               g_f, g_t, rows)  # fmt: skip
+            done = joint_steps(x, c, h_i, h_f, q, history_ns, ts, inputs, a, e, past_t, past,
+                               n_past, coef, g_f, g_t, rows)  # fmt: skip
             if done < e:
                 Z[B_STOP_J], Z[B_STOP_I] = j, done
                 return HISTORY_FULL
@@ -939,6 +992,7 @@ def _warm_up() -> None:
     F, Z = bank_arrays(1, 1, 4, 1)
     F[Z[B_UF] : Z[B_UF] + NUP] = up
     Z[Z[B_UI] + UI_EQ35], Z[Z[B_UI] + UI_RING], Z[Z[B_JI] + JI_STEP] = 1, 1, 1
+    Z[Z[B_UI] + UI_PAST] = 1
     F[Z[B_JF] + JF_COEF : Z[B_JF] + JF_COEF + 2] = 1.0  # r > 0: no S = 0
     bank_initialise(F, Z, 0, 0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, math.nan)
     bank_steps(F, Z, 0, t + 1, np.ones((1, 3)), 0, np.zeros((1, 4)))

@@ -49,8 +49,10 @@ def _run(events: list[tuple[int, str, Any]], sim: Any = None) -> dict[tuple[str,
     """Every output of a fresh core over ``events``, per stream, per sample."""
     sim_core = EstimationCore("est", (sim or SIM).session, persist=False)
     got: dict[tuple[str, str], list[Any]] = defaultdict(list)
-    for arrival, _kind, msg in events:
-        for key, out in sim_core.step("", msg, arrival):
+    ends = [(0, "", None)]  # the end of the stream: what waits for a proximal unit steps
+    for arrival, _kind, msg in [*events, *ends]:
+        outs = sim_core.close() if msg is None else sim_core.step("", msg, arrival)
+        for key, out in outs:
             p = keys.parse(key)
             stream = (p.kind, "/".join(p.rest))
             got[stream] += items(out)
