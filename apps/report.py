@@ -36,10 +36,10 @@ Output, in DIR: ``report.html`` (self-contained: the PNG figures are embedded
 as data URIs; A4 print layout), the same figures as ``fig_*.png``, and
 ``summary.json`` shaped ``{"joints": {JOINT: {"repetitions": n, "rom_deg":
 [[min, max], ...], ...}}, "exercise": {"sides": {SIDE: {"repetitions": n,
-"partial": {"start": n, "end": n}, ...}}}, "quality": {...}}`` (degrees,
-seconds; per joint also ``excursion_deg``, ``peak_s``, ``duration_s``,
-``peak_velocity_deg_s`` and, with a reference, ``truth``: the same figures from
-the reference and the errors).
+"partial": {"start": n, "end": n}, "seen_before": n, ...}}}, "quality": {...}}``
+(degrees, seconds; per joint also ``excursion_deg``, ``peak_s``,
+``duration_s``, ``peak_velocity_deg_s`` and, with a reference, ``truth``: the
+same figures from the reference and the errors).
 
 Repetitions are counted once per exercise and side, on the joint the exercise
 moves (the knee for a sit-to-stand or a squat, the shoulder for an
@@ -53,7 +53,8 @@ it. The estimate's first ``settle_s`` (1 s) are left out while its filter
 settles, except a knee's or ankle's hinge found from data, whose filter starts
 settled at the rest pose (``settled_ns``). A repetition cut by the start or end
 of the estimate (the first has no rest before it) is not counted, and is
-reported (``partial`` in the summary, a note on the page). The other joints
+reported (``partial`` in the summary, a note on the page), as are those the
+camera saw before the estimate began (``seen_before``). The other joints
 of that side are measured in the same windows. Per repetition: the range of
 motion (min, max of the smoothed angle in the window), the duration (from
 leaving rest, 10 % of the excursion, to being back, 10 %), the peak angular
@@ -961,7 +962,8 @@ class SideResult:
     repetitions: int
     #: the standard outcomes of the exercise measured on this side (None: cannot be)
     outcomes: dict[str, float | None] = field(default_factory=dict)
-    #: movements not counted, cut by the "start" or the "end" of the measured angle
+    #: movements not counted, cut by the "start" or the "end" of the measured angle, or
+    #: "before" it began (seen by the camera alone)
     cut: list[str] = field(default_factory=list)
 
 
@@ -1045,6 +1047,7 @@ class Analysis:
                         "counted_joint": sr.counted_joint,
                         "repetitions": sr.repetitions,
                         "partial": {w: sr.cut.count(w) for w in ("start", "end")},
+                        "seen_before": sr.cut.count("before"),
                         **{k: _r2(v) for k, v in sr.outcomes.items()},
                     }
                     for side, sr in self.sides.items()
@@ -1111,6 +1114,8 @@ def analyse(session: Session, params: DetectParams = DetectParams()) -> Analysis
         counted = wanted[0] if wanted else max(joints, key=lambda j: _robust_range(curves[j]))
         direction = exercise.direction if wanted else 0
         reps, cut = _repetitions(curves[counted], params, direction)
+        before = seen_before(session, counted, measured[counted], params, direction)
+        cut = ["before"] * len(before) + cut
         for joint in joints:
             own = reps if joint == counted else in_windows(curves[joint], reps)
             source, series = measured[joint]
@@ -1168,6 +1173,26 @@ def settled_ns(session: Session, joint: str, first_ns: int, params: DetectParams
         if own.any() and (cal.hinge[own] & ~cal.recalibration_needed[own]).all():
             return first_ns
     return first_ns + settle_ns
+
+
+def seen_before(
+    session: Session,
+    joint: str,
+    measured: tuple[str, AngleSeries],
+    params: DetectParams,
+    direction: int,
+) -> list[Repetition]:
+    """The camera's repetitions of ``joint`` that peaked before its measured
+    angle (``measured``: source, series as used) begins: a hinge's estimate
+    starts at VQF's first rest, after any movement before it. The measured
+    angle cannot see them (a repetition cut by its start peaks in it)."""
+    source, series = measured
+    camera = session.angles.get(joint, {}).get("camera")
+    start = int(series.t_ns[0])
+    if source == "camera" or camera is None or not len(camera.t_ns) or camera.t_ns[0] >= start:
+        return []
+    seen = detect_repetitions(camera.t_ns, camera.deg, params, direction=direction)
+    return [r for r in seen if r.peak_ns < start]
 
 
 def _robust_range(c: Curve) -> float:
@@ -1616,6 +1641,12 @@ def _outcome_boxes(analysis: Analysis) -> list[str]:
                     f"{_count(k, ex.rep).capitalize()} not counted{where}: cut short because "
                     f"{why} during {'it' if k == 1 else 'them'}."
                 )
+        k = sr.cut.count("before")
+        if k:
+            notes.append(
+                f"{_count(k, ex.rep).capitalize()} not counted{where}: before the measured angle "
+                "began, seen by the camera alone."
+            )
         if len(analysis.sides) > 1 and ex.outcomes:
             break  # both legs stand together: the outcomes once
     out = ["<div class='outcomes'>"]

@@ -15,6 +15,7 @@ import pytest
 
 from apps.report import analyse, build_report, load_session
 from drivers.sim import Simulation, simulate
+from pipeline.messages import JointAngleBatch
 from tests.support.sim import DAY_NS, sim_records, write_session
 from tests.support.squat import write_mcap
 
@@ -160,3 +161,34 @@ def test_a_stored_hinge_starts_settled_unless_refused(tmp_path: Path) -> None:
             calib = a.session.calib[joint]
             assert calib.hinge.all() and calib.recalibration_needed.any() == refused, joint
             assert r.left_out_s == pytest.approx(1.0 if refused else 0.0, abs=0.02), joint
+
+
+def test_a_squat_before_the_measured_angle_is_said(tmp_path: Path) -> None:
+    """A hinge's estimate starts at VQF's first rest: a subject who squats
+    before it has a squat the measured angle never sees. The camera saw it:
+    not counted, and said. The simulator's session with its knee's and
+    ankle's estimates (not the camera's angles) cut until between its first
+    two squats."""
+    sim = simulate("squat", 1, 12.0)
+    t = np.arange(sim.start_ns, sim.start_ns + 12_000_000_000, 10_000_000)
+    x = np.degrees(sim.truth_at("knee_right", t))
+    edges = np.flatnonzero(np.diff((x > x.max() / 2).astype(np.int8)))
+    assert len(edges) >= 3  # the first squat's rise and fall, the second's rise
+    cut_ns = int(t[edges[1]] + t[edges[2]]) // 2
+
+    def kept(key: str, msg: object) -> bool:
+        if "/angle/" not in key or "/camera" in key:
+            return True
+        t_ns = msg.ts_ns[0] if isinstance(msg, JointAngleBatch) else msg.t_ns  # type: ignore[attr-defined]
+        return int(t_ns) >= cut_ns
+
+    records = [r for r in sim_records(sim) if kept(r[1], r[2])]
+    report = build_report(write_mcap(tmp_path / "s.mcap", records), tmp_path / "r")
+    side = report.summary["exercise"]["sides"]["right"]
+    assert side["seen_before"] == 1 and side["partial"]["start"] == 0
+    assert side["repetitions"] == report.summary["joints"]["knee_right"]["truth"]["repetitions"]
+    assert (
+        side["repetitions"] == len(true_repetitions(sim, "knee_right", (cut_ns, int(t[-1])))) >= 1
+    )
+    page = report.html_path.read_text()
+    assert "1 repetition not counted: before the measured angle began, seen by the camera" in page
