@@ -42,12 +42,11 @@ from apps.clinic import db
 from apps.clinic.indexer import Indexer
 from pipeline import keys
 from pipeline.messages import encode
-from tests.support import wait_until
+from tests.support import free_port, wait_until
 from tests.support.sim import DAY_NS, write_session
 from tests.support.zenoh_deploy import (
     SQUAT_UNITS,
     Proc,
-    free_port,
     install_clinic,
     jointflow,
     make_certs,
