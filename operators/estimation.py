@@ -260,7 +260,8 @@ class _Unit:
     __slots__ = (
         "axes_fits", "axes_from", "bank", "eq35", "held", "hinges", "interval", "ix", "joints",
         "mode_at",
-        "needs", "next_ns", "one", "settled", "source", "swap", "switch_ns", "t_last",
+        "needs", "next_ns", "one", "paces", "settled", "source", "swap", "switch_ns",
+        "t_last",
     )  # fmt: skip
 
     def __init__(self, source: InclinationSource, bank: Bank, ix: int, swap_check: bool) -> None:
@@ -277,7 +278,8 @@ class _Unit:
         #: its sample interval (ns, a running mean; 0: not known yet), and the time
         #: before which its next sample is not expected (``NEXT_FRACTION`` of it on)
         self.interval = 0.0
-        self.next_ns = -1
+        self.next_ns = _NEVER  # (no sample yet: nothing to wait for)
+        self.paces = False  # it is a joint's proximal: its interval kept
         #: the proximal units of its joints, whose samples its own wait for (the
         #: same time: ``EstimationCore._release``)
         self.needs: tuple[_Unit, ...] = ()
@@ -449,6 +451,8 @@ class EstimationCore(Core):
                 bank.ui[p, m.UI_PAST] = 1
         for u in self._units.values():
             u.needs = tuple({j.proximal.ix: j.proximal for j in u.joints if j.proximal}.values())
+            for p in u.needs:
+                p.paces = True
         #: the units, each after the proximal units its samples wait for
         self._order: list[_Unit] = []
         for u in self._units.values():
@@ -523,14 +527,14 @@ class EstimationCore(Core):
                 self.rejected["unknown_unit"] += 1
                 return ()
             t = msg.t_ns
-            if t > self._now_in:
-                self._now_in = t
             wait = bool(u.held)
             for p in u.needs if not wait else ():
-                if p.t_last >= 0 and t >= p.next_ns:  # its proximal's of the same time to come
+                if t >= p.next_ns:  # its proximal's sample of the same time is still to come
                     wait = True
                     break
             if wait:
+                if t > self._now_in:
+                    self._now_in = t
                 u.held.append(msg)
                 self._n_held += 1
                 out: list[Output] = []
@@ -640,11 +644,12 @@ class EstimationCore(Core):
                     self._apply_verdict(msg.j, msg.t, msg.v, msg.now_ns, out)
                     continue
                 t = msg.t_ns  # a batch's: its last sample's
-                behind = [p for p in u.needs if p.t_last >= 0 and t >= p.next_ns]
+                behind = [p for p in u.needs if t >= p.next_ns]
                 if behind and not closing:
                     if any(p.held for p in behind):
                         break  # it waits for its own proximal: that one goes first
-                    if self._now_in - min(p.t_last for p in behind) <= PROXIMAL_WAIT_NS:
+                    now = max(self._now_in, self.now_ns)
+                    if now - min(p.t_last for p in behind) <= PROXIMAL_WAIT_NS:
                         break
                 held.popleft()
                 self._n_held -= 1
@@ -788,11 +793,12 @@ class EstimationCore(Core):
         if t <= u.t_last:  # the batch key gave this time already
             self.rejected["time went backwards"] += 1
             return ()
-        if u.t_last >= 0:  # its interval (units sample on their own clocks)
-            dt = t - u.t_last
-            u.interval += (dt - u.interval) / 16 if u.interval else dt
+        if u.paces:  # its interval (units sample on their own clocks), its next sample due
+            if u.t_last >= 0:
+                dt = t - u.t_last
+                u.interval += (dt - u.interval) / 16 if u.interval else dt
+            u.next_ns = t + int(NEXT_FRACTION * u.interval)
         u.t_last = t
-        u.next_ns = t + int(NEXT_FRACTION * u.interval)
         if t > self.now_ns:
             self.now_ns = t
         out: list[Output] = []
@@ -871,11 +877,12 @@ class EstimationCore(Core):
         n = len(t)
         both = np.frombuffer(rows, F64).reshape(2 * n, 3)
         times = t.tolist()
-        if u.t_last >= 0:  # its interval: the batch's mean, with the gap before it
-            dt = (times[-1] - u.t_last) / n
-            u.interval += (dt - u.interval) * min(1.0, n / 16) if u.interval else dt
+        if u.paces:  # its interval: the batch's mean, with the gap before it
+            if u.t_last >= 0:
+                dt = (times[-1] - u.t_last) / n
+                u.interval += (dt - u.interval) * min(1.0, n / 16) if u.interval else dt
+            u.next_ns = times[-1] + int(NEXT_FRACTION * u.interval)
         u.t_last = t_last = times[-1]
-        u.next_ns = t_last + int(NEXT_FRACTION * u.interval)
         out: list[Output] = []
         for j in u.joints:
             if j.ahead:
@@ -1547,7 +1554,7 @@ class EstimationCore(Core):
             u.set_ring([(int(a), float(b)) for a, b in ud["ring"]], ud["integral"])
             u.t_last = int(ud["t_last"])
             u.interval = float(ud.get("interval", 0.0))
-            u.next_ns = u.t_last + int(NEXT_FRACTION * u.interval)
+            u.next_ns = u.t_last + int(NEXT_FRACTION * u.interval) if u.t_last >= 0 else _NEVER
             u.settled = False  # its joints' steps decided again
             ui = self._bank.ui[u.ix]
             if ui[m.UI_PAST] and u.t_last >= 0:  # its past rows: from its latest on

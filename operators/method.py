@@ -555,11 +555,14 @@ def past_row(past_t: I64, n: int, t: int, k: int) -> int:
     ascending) at or before ``t``, searched from ``k`` on (a cursor: the
     times a scan asks for ascend; −1: from a search); the oldest when ``t``
     is before them all."""
-    if k < 0:
-        k = int(np.searchsorted(past_t[:n], t, side="right")) - 1
+    if k < 0:  # from the newest back: it is the one, or a few before it
+        k = n - 1
+        while k > 0 and past_t[k] > t:
+            k -= 1
+        return max(k, 0)
     while k + 1 < n and past_t[k + 1] <= t:
         k += 1
-    return max(k, 0)
+    return k
 
 
 @compiled
