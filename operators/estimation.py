@@ -258,7 +258,8 @@ class _Unit:
     and the swap check's ring of (t, ∫ω dt)), its joints."""
 
     __slots__ = (
-        "axes_fits", "axes_from", "bank", "eq35", "held", "hinges", "interval", "ix", "joints",
+        "axes_fits", "axes_from", "bank", "eq35", "held", "held_recv", "hinges", "interval", "ix",
+        "joints",
         "mode_at",
         "needs", "next_ns", "one", "paces", "settled", "source", "swap", "switch_ns",
         "t_last",
@@ -286,6 +287,7 @@ class _Unit:
         #: its messages waiting for them, in arrival order, with the camera's
         #: verdicts on its joints that came after them
         self.held: deque[ImuSample | ImuBatch | _HeldVerdict] = deque()
+        self.held_recv: deque[int] = deque()  # when each waiting message came (receive clock)
         #: its joints' modes were decided at its sample time ``mode_at`` (-1: not
         #: yet), and hold for its samples up to ``switch_ns`` (the camera's timeout
         #: passes there; -1: decide again, ``EstimationCore._refresh_modes``)
@@ -529,13 +531,14 @@ class EstimationCore(Core):
             t = msg.t_ns
             wait = bool(u.held)
             for p in u.needs if not wait else ():
-                if t >= p.next_ns:  # its proximal's sample of the same time is still to come
+                if t >= p.next_ns or (p.t_last < 0 and p.held):  # its proximal's still to come
                     wait = True
                     break
             if wait:
                 if t > self._now_in:
                     self._now_in = t
                 u.held.append(msg)
+                u.held_recv.append(recv_ns)
                 self._n_held += 1
                 out: list[Output] = []
                 self._release(out)
@@ -591,7 +594,10 @@ class EstimationCore(Core):
                     f"{t}): unit {j.spec.distal}'s samples stopped or are refused (bad, dropped)"
                 )
                 self._tell = True
-        return ()
+        out: list[Output] = []
+        if self._n_held:  # what waits, once the receive clock says it waited too long
+            self._release(out, came_by=now_ns - PROXIMAL_WAIT_NS)
+        return out
 
     def diag_due(self) -> bool:
         tell, self._tell = self._tell, False
@@ -623,7 +629,7 @@ class EstimationCore(Core):
                 self._after_needs(p)
             self._order.append(u)
 
-    def _release(self, out: list[Output], *, closing: bool = False) -> None:
+    def _release(self, out: list[Output], *, closing: bool = False, came_by: int = -1) -> None:
         """The waiting messages that may go now, each unit's in arrival order,
         the proximal units' first: those whose last sample is before the next
         sample the proximal units of its joints are expected to give (their
@@ -632,8 +638,9 @@ class EstimationCore(Core):
         HingeJoint.distal); or, once a
         proximal is PROXIMAL_WAIT_NS behind the newest sample of any unit and
         waits for nothing itself (stopped, or later than that), or
-        ``closing``, with its latest held (the samples beyond it counted,
-        ``proximal_late_held``). The camera's verdicts that waited behind them
+        ``closing``, or (``tick``) where it came by ``came_by`` (the receive
+        clock: no unit sends any more), with its latest held (the samples
+        beyond it counted, ``proximal_late_held``). The camera's verdicts that waited behind them
         follow them."""
         for u in self._order:
             held = u.held
@@ -644,14 +651,15 @@ class EstimationCore(Core):
                     self._apply_verdict(msg.j, msg.t, msg.v, msg.now_ns, out)
                     continue
                 t = msg.t_ns  # a batch's: its last sample's
-                behind = [p for p in u.needs if t >= p.next_ns]
-                if behind and not closing:
+                behind = [p for p in u.needs if t >= p.next_ns or (p.t_last < 0 and p.held)]
+                if behind and not closing and u.held_recv[0] > came_by:
                     if any(p.held for p in behind):
                         break  # it waits for its own proximal: that one goes first
                     now = max(self._now_in, self.now_ns)
                     if now - min(p.t_last for p in behind) <= PROXIMAL_WAIT_NS:
                         break
                 held.popleft()
+                u.held_recv.popleft()
                 self._n_held -= 1
                 if behind:
                     due = min(p.next_ns for p in behind)  # the samples that waited for it
@@ -1518,6 +1526,7 @@ class EstimationCore(Core):
                     "mode_at": u.mode_at,
                     "interval": u.interval,
                     "held": [_held_item(x) for x in u.held],
+                    "held_recv": list(u.held_recv),
                 }
                 for n, u in self._units.items()
             },
@@ -1565,6 +1574,7 @@ class EstimationCore(Core):
                 u.axes_fits = -1  # the axes again from the restored hinge
             u.mode_at = int(ud.get("mode_at", -1))
             u.held = deque(self._held_from(x) for x in ud.get("held", []))
+            u.held_recv = deque(int(x) for x in ud.get("held_recv", []))
         self._n_held = sum(
             type(x) is not _HeldVerdict for u in self._units.values() for x in u.held
         )

@@ -17,11 +17,11 @@ import pytest
 
 from apps.process import process_file
 from drivers.sim import Simulation, simulate
-from operators.estimation import NEXT_FRACTION, PROXIMAL_WAIT_NS
+from operators.estimation import NEXT_FRACTION, PROXIMAL_WAIT_NS, EstimationCore
 from pipeline import keys
 from pipeline import session as session_mod
 from pipeline.mcap_io import McapSink, iter_messages
-from pipeline.messages import ImuBatch, ImuSample, OperatorDiag, encode
+from pipeline.messages import ImuBatch, ImuSample, JointAngle, OperatorDiag, encode
 
 SECONDS = 20.0
 Method = Literal["paper", "vqf"]
@@ -156,3 +156,30 @@ def test_what_waits_at_the_end_is_stepped(tmp_path: Path) -> None:
     knee = [m for m in iter_messages(out) if m.topic.endswith("/angle/knee_right/fused")]
     assert msgspec.json.decode(knee[-1].data)["t_ns"] == sim.imu["shank_right"][-1].t_ns
     assert _last_diag(out).bad.get("proximal_late_held", 0) > 0
+
+
+def test_what_waits_when_every_unit_stops_goes_on_the_receive_clock() -> None:
+    """Live, no sample comes after the last ones (the session stopped, its hub
+    gone): what waits for the thigh goes PROXIMAL_WAIT_NS after it came, by the
+    adapter's tick (the receive clock), not only at ``close``."""
+    sim = _sim()
+    s = sim.session
+    s = msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, method="paper"))
+    core = EstimationCore("estimation", s, persist=False)
+    end_ns = sim.start_ns + 2_000_000_000
+    imu = [(a, m) for a, _, m in sim.events() if isinstance(m, ImuSample) and m.t_ns < end_ns]
+    thigh = [m.t_ns for _, m in imu if m.unit == "thigh_right"]
+    shank = [m.t_ns for _, m in imu if m.unit == "shank_right"]
+    last_arrival = 0
+    for arrival, msg in imu:
+        if msg.unit == "thigh_right" and msg.t_ns >= thigh[-3]:
+            continue  # the thigh's last three never come
+        core.step("", msg, arrival)
+        last_arrival = arrival
+    waiting = len(core._units["shank_right"].held)
+    assert waiting > 0
+    assert not core.tick(last_arrival + PROXIMAL_WAIT_NS // 2)
+    out = core.tick(last_arrival + PROXIMAL_WAIT_NS + 1)
+    knee = [m for k, m in out if k.endswith("/angle/knee_right/fused")]
+    assert isinstance(knee[-1], JointAngle) and knee[-1].t_ns == shank[-1]
+    assert len(knee) == waiting and core.rejected["proximal_late_held"] == waiting
