@@ -79,6 +79,9 @@ from operators.hinge import CentreFit, Hinge, HingeFit, HingeJoint, HingeParams
 from operators.joints import JointSpec, joint_specs, unit_axes
 from operators.kalman import CALIBRATING, MODES, Bank, JointFilter
 from operators.orientation import P_PULL, FrontParams, FrontSource
+from operators.pairing import NEXT_FRACTION as NEXT_FRACTION  # (re-exported: where it was)
+from operators.pairing import PROXIMAL_WAIT_NS as PROXIMAL_WAIT_NS
+from operators.pairing import Paced, order, release
 from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -112,20 +115,6 @@ _HINGE_COEF = (0.0, 1.0, 0.0)
 _GIVEN = np.zeros((1, 3))
 #: the runs of a message stepped in one mode throughout, from its first row, per mode
 _RUN0 = tuple([(0, mode)] for mode in range(4))
-#: how far (in its own sample time) a unit's newest sample may run ahead of a
-#: joint's proximal unit before its samples stop waiting for the proximal's of
-#: the same time (``_release``; docs/contract.md §1.3). Separate hubs, a
-#: driver's batch_ms and a loaded machine deliver a unit's samples 4-60 ms
-#: after another's (90 ms with their jitter); beyond 150 ms the proximal is
-#: taken as stopped, its latest sample held and the samples counted
-#: (``proximal_late_held``). Below the filter's history (400 ms) less the
-#: camera's latency (up to 120 ms), so late frames still find their place.
-PROXIMAL_WAIT_NS = 150_000_000
-#: a proximal unit's next sample is not expected before this fraction of its
-#: interval after its latest: a distal sample before that takes the latest as
-#: the one at or before its time, without waiting (units on their own clocks,
-#: in step); the simulator's intervals jitter by 0.3 ms of 5-10 ms
-NEXT_FRACTION = 0.75
 
 
 class _Pending:
@@ -252,20 +241,20 @@ class _HeldVerdict:
         self.j, self.t, self.v, self.now_ns = j, t, v, now_ns
 
 
-class _Unit:
+class _Unit(Paced):
     """Per unit: its inputs' source (Eq. 3-5; the paper's are computed in the
     bank), its slot ``ix`` of the core's bank (its parameters, latest inputs
-    and the swap check's ring of (t, ∫ω dt)), its joints."""
+    and the swap check's ring of (t, ∫ω dt)), its joints; its place in the wait
+    for its proximal units (operators/pairing.py: its ``held`` messages, with
+    the camera's verdicts on its joints that came after them)."""
 
     __slots__ = (
-        "axes_fits", "axes_from", "bank", "eq35", "held", "held_recv", "hinges", "interval", "ix",
-        "joints",
-        "mode_at",
-        "needs", "next_ns", "one", "paces", "settled", "source", "swap", "switch_ns",
-        "t_last",
+        "axes_fits", "axes_from", "bank", "eq35", "hinges", "ix", "joints", "mode_at", "one",
+        "settled", "source", "swap", "switch_ns",
     )  # fmt: skip
 
     def __init__(self, source: InclinationSource, bank: Bank, ix: int, swap_check: bool) -> None:
+        super().__init__()
         self.source = source
         self.bank, self.ix = bank, ix
         self.joints: list[_Joint] = []
@@ -275,19 +264,6 @@ class _Unit:
         #: found from data (``[filter] method = "vqf"``), and that hinge's fits
         self.axes_from: tuple[HingeJoint, str] | None = None
         self.axes_fits = -1
-        self.t_last = -1  # the newest sample time stepped (either key: no sample twice)
-        #: its sample interval (ns, a running mean; 0: not known yet), and the time
-        #: before which its next sample is not expected (``NEXT_FRACTION`` of it on)
-        self.interval = 0.0
-        self.next_ns = _NEVER  # (no sample yet: nothing to wait for)
-        self.paces = False  # it is a joint's proximal: its interval kept
-        #: the proximal units of its joints, whose samples its own wait for (the
-        #: same time: ``EstimationCore._release``)
-        self.needs: tuple[_Unit, ...] = ()
-        #: its messages waiting for them, in arrival order, with the camera's
-        #: verdicts on its joints that came after them
-        self.held: deque[ImuSample | ImuBatch | _HeldVerdict] = deque()
-        self.held_recv: deque[int] = deque()  # when each waiting message came (receive clock)
         #: its joints' modes were decided at its sample time ``mode_at`` (-1: not
         #: yet), and hold for its samples up to ``switch_ns`` (the camera's timeout
         #: passes there; -1: decide again, ``EstimationCore._refresh_modes``)
@@ -456,9 +432,7 @@ class EstimationCore(Core):
             for p in u.needs:
                 p.paces = True
         #: the units, each after the proximal units its samples wait for
-        self._order: list[_Unit] = []
-        for u in self._units.values():
-            self._after_needs(u)
+        self._order = order(list(self._units.values()))
         self._now_in = -1  # the newest sample time received, of any unit (stepped or waiting)
         self._n_held = 0  # messages waiting (``_release``)
         self.now_ns = 0
@@ -529,12 +503,7 @@ class EstimationCore(Core):
                 self.rejected["unknown_unit"] += 1
                 return ()
             t = msg.t_ns
-            wait = bool(u.held)
-            for p in u.needs if not wait else ():
-                if t >= p.next_ns or (p.t_last < 0 and p.held):  # its proximal's still to come
-                    wait = True
-                    break
-            if wait:
+            if u.waits(t):  # its proximal's sample of its time is still to come
                 if t > self._now_in:
                     self._now_in = t
                 u.held.append(msg)
@@ -623,54 +592,19 @@ class EstimationCore(Core):
                 out[f"accel/{un}"] = f"{n} samples beyond 6 g (an impact, clipped): gyro alone"
         return out
 
-    def _after_needs(self, u: _Unit) -> None:
-        if u not in self._order:
-            for p in u.needs:
-                self._after_needs(p)
-            self._order.append(u)
-
     def _release(self, out: list[Output], *, closing: bool = False, came_by: int = -1) -> None:
-        """The waiting messages that may go now, each unit's in arrival order,
-        the proximal units' first: those whose last sample is before the next
-        sample the proximal units of its joints are expected to give (their
-        latest plus NEXT_FRACTION of their interval: each sample then meets
-        the proximal's at or before its time, method.joint_steps,
-        HingeJoint.distal); or, once a
-        proximal is PROXIMAL_WAIT_NS behind the newest sample of any unit and
-        waits for nothing itself (stopped, or later than that), or
-        ``closing``, or (``tick``) where it came by ``came_by`` (the receive
-        clock: no unit sends any more), with its latest held (the samples
-        beyond it counted, ``proximal_late_held``). The camera's verdicts that waited behind them
-        follow them."""
-        for u in self._order:
-            held = u.held
-            while held:
-                msg = held[0]
-                if isinstance(msg, _HeldVerdict):
-                    held.popleft()
-                    self._apply_verdict(msg.j, msg.t, msg.v, msg.now_ns, out)
-                    continue
-                t = msg.t_ns  # a batch's: its last sample's
-                behind = [p for p in u.needs if t >= p.next_ns or (p.t_last < 0 and p.held)]
-                if behind and not closing and u.held_recv[0] > came_by:
-                    if any(p.held for p in behind):
-                        break  # it waits for its own proximal: that one goes first
-                    now = max(self._now_in, self.now_ns)
-                    if now - min(p.t_last for p in behind) <= PROXIMAL_WAIT_NS:
-                        break
-                held.popleft()
-                u.held_recv.popleft()
-                self._n_held -= 1
-                if behind:
-                    due = min(p.next_ns for p in behind)  # the samples that waited for it
-                    late = 1
-                    if isinstance(msg, ImuBatch):
-                        late = len(msg) - int(np.searchsorted(msg.ts_ns, due))
-                    self.rejected["proximal_late_held"] += late
-                if isinstance(msg, ImuSample):
-                    out += self._sample(u, msg)
-                else:
-                    out += self._batch(u, msg)
+        """The waiting messages that may go now (operators/pairing.py's
+        ``release``), the camera's verdicts that waited behind them after them."""
+
+        def go(u: _Unit, msg: ImuSample | ImuBatch | _HeldVerdict) -> None:
+            if isinstance(msg, _HeldVerdict):
+                self._apply_verdict(msg.j, msg.t, msg.v, msg.now_ns, out)
+                return
+            self._n_held -= 1
+            out.extend(self._sample(u, msg) if isinstance(msg, ImuSample) else self._batch(u, msg))
+
+        release(self._order, lambda: max(self._now_in, self.now_ns), go, self.rejected,
+                closing=closing, came_by=came_by)  # fmt: skip
 
     # --- modes --------------------------------------------------------------
 
@@ -801,12 +735,7 @@ class EstimationCore(Core):
         if t <= u.t_last:  # the batch key gave this time already
             self.rejected["time went backwards"] += 1
             return ()
-        if u.paces:  # its interval (units sample on their own clocks), its next sample due
-            if u.t_last >= 0:
-                dt = t - u.t_last
-                u.interval += (dt - u.interval) / 16 if u.interval else dt
-            u.next_ns = t + int(NEXT_FRACTION * u.interval)
-        u.t_last = t
+        u.stepped(t, 1)  # its interval (units sample on their own clocks), its next sample due
         if t > self.now_ns:
             self.now_ns = t
         out: list[Output] = []
@@ -885,12 +814,8 @@ class EstimationCore(Core):
         n = len(t)
         both = np.frombuffer(rows, F64).reshape(2 * n, 3)
         times = t.tolist()
-        if u.paces:  # its interval: the batch's mean, with the gap before it
-            if u.t_last >= 0:
-                dt = (times[-1] - u.t_last) / n
-                u.interval += (dt - u.interval) * min(1.0, n / 16) if u.interval else dt
-            u.next_ns = times[-1] + int(NEXT_FRACTION * u.interval)
-        u.t_last = t_last = times[-1]
+        t_last = times[-1]
+        u.stepped(t_last, n)  # its interval: the batch's mean, with the gap before it
         out: list[Output] = []
         for j in u.joints:
             if j.ahead:
@@ -1561,9 +1486,7 @@ class EstimationCore(Core):
         for n, ud in d["units"].items():
             u = self._units[n]
             u.set_ring([(int(a), float(b)) for a, b in ud["ring"]], ud["integral"])
-            u.t_last = int(ud["t_last"])
-            u.interval = float(ud.get("interval", 0.0))
-            u.next_ns = u.t_last + int(NEXT_FRACTION * u.interval) if u.t_last >= 0 else _NEVER
+            u.restored(int(ud["t_last"]), float(ud.get("interval", 0.0)))
             u.settled = False  # its joints' steps decided again
             ui = self._bank.ui[u.ix]
             if ui[m.UI_PAST] and u.t_last >= 0:  # its past rows: from its latest on
