@@ -4,14 +4,19 @@ Inputs:  ``jf/{site}/{subject}/imu/{unit}`` — ImuSample (acc_m_s2 m/s², fifo)
          ``imu/{unit}/batch`` — ImuBatch (the same samples, several per message).
 Outputs: ``jf/{site}/{subject}/angle/{joint}/accel`` — JointAngle (rad), with
          ``var_rad2`` = the adaptive variance r(f) of Eq. 4 (rad²), published on
-         each sample of the joint's distal unit, the proximal unit's latest held;
-         an ImuBatch is answered with a JointAngleBatch on ``angle/{joint}/accel/batch``.
+         each sample of the joint's distal unit, with the proximal unit's sample at or
+         before its time (docs/contract.md §1.3); an ImuBatch is answered with a
+         JointAngleBatch on ``angle/{joint}/accel/batch``.
 
 These are the estimation's ``accel`` angles, value for value: the same
-functions, the same stepping (a unit's sample whose time is not after its
-last, from either key, is refused and counted; a joint steps once its
-proximal unit has given a sample). It runs where the units are (the wearable
-hub) when only angles are to leave it.
+functions, the same stepping (``PairedCore``: a unit's sample whose time is
+not after its last, from either key, is refused and counted; a joint steps
+once its proximal unit has given a sample; a distal message whose proximal's
+sample of its time is still to come waits for it, operators/pairing.py, at
+most PROXIMAL_WAIT_NS, beyond which its latest is held and the samples
+counted, ``proximal_late_held``; ``close`` and ``tick`` step what waits as
+the estimation's do). It runs where the units are (the wearable hub) when
+only angles are to leave it.
 
 Per segment, from the unit's two in-plane axes (pipeline/session.py): f_along
 reads |g|·cos φ and f_normal reads |g|·sin φ at rest. Eq. 3 (the paper's form)
@@ -29,7 +34,7 @@ filter's, not this operator's. The equations are operators/method.py's.
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -39,6 +44,7 @@ from numpy.typing import NDArray
 
 from operators import method as m
 from operators.joints import Axes, JointSpec, joint_specs, unit_axes
+from operators.pairing import PROXIMAL_WAIT_NS, Paced, order, release
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs
 from pipeline.messages import ImuBatch, ImuSample, JointAngle, JointAngleBatch
@@ -135,17 +141,16 @@ def imu_inputs(session: Session) -> list[Input]:
 
 
 def new_samples(
-    msg: ImuSample | ImuBatch, t_last: dict[str, int], rejected: Counter[str]
+    msg: ImuSample | ImuBatch, last: int, rejected: Counter[str]
 ) -> tuple[Times, Columns, Columns] | None:
     """A unit's message as columns (t, f, ω), an ImuSample a batch of one: the
-    samples after the unit's last only (either key brings each sample once,
-    as the estimation steps them; the others are counted); None: none new."""
-    last = t_last.get(msg.unit, -1)
+    samples after the unit's last (at ``last``) only (either key brings each
+    sample once, as the estimation steps them; the others are counted); None:
+    none new."""
     if type(msg) is ImuSample:
         if msg.t_ns <= last:
             rejected["time went backwards"] += 1
             return None
-        t_last[msg.unit] = msg.t_ns
         t = np.array([msg.t_ns], dtype=np.int64)
         acc = np.array([msg.acc_m_s2], dtype=np.float64)
         return t, acc, np.array([msg.gyr_rad_s], dtype=np.float64)
@@ -156,7 +161,6 @@ def new_samples(
         rejected["time went backwards"] += lo
     if lo == len(ts):
         return None
-    t_last[msg.unit] = int(ts[-1])
     # writable copies (numba compiles a read-only array as a type of its own)
     return np.array(ts[lo:]), np.array(msg.acc_m_s2[lo:]), np.array(msg.gyr_rad_s[lo:])
 
@@ -190,21 +194,56 @@ def angles_output(
     return key[0], JointAngle(int(ts[0]), joint, source, angles[0], var[0])
 
 
-class AccelAngleCore(Core):
-    """Eq. 3-5 per joint, standalone: the estimation's ``accel`` angles."""
+class _Unit(Paced):
+    """A unit of ``PairedCore``: its source, the joints it is the distal unit
+    of, and where it is a joint's proximal its latest rows (φ, r, ω:
+    method.PHI, VAR, RATE) and their times, as the estimation keeps them."""
 
-    def __init__(self, name: str, session: Session) -> None:
+    __slots__ = ("joints", "past", "past_n", "past_t", "seg")
+
+    def __init__(self, seg: SegmentAngle) -> None:
+        super().__init__()
+        self.seg = seg
+        self.joints: list[JointSpec] = []
+        self.past = np.zeros((m.PAST, 3))
+        self.past_t = np.zeros(m.PAST, dtype=np.int64)
+        self.past_n = np.zeros(1, dtype=np.int64)
+
+    def rows_at(self, ts: Times) -> Columns:
+        """Its past row at or before each of the times ``ts`` (method.past_row)."""
+        k, n, idx = -1, int(self.past_n[0]), []
+        for t in ts.tolist():
+            k = m.past_row(self.past_t, n, t, k)
+            idx.append(k)
+        return self.past[idx]
+
+
+class PairedCore(Core):
+    """Each joint on each sample of its distal unit, with its proximal unit's
+    sample at or before that sample's time: the estimation's stepping
+    (operators/pairing.py: a distal message waits for the proximal's sample
+    of its time, at most PROXIMAL_WAIT_NS, counted ``proximal_late_held``
+    beyond it). ``answer_joint`` gives a joint's output of one message."""
+
+    #: the receive clock lets go what waited PROXIMAL_WAIT_NS (``tick``), as the estimation
+    tick_period_s = 0.1
+
+    def __init__(self, name: str, session: Session, source: str) -> None:
         super().__init__(name)
         self.session = session
-        self._seg = segment_angles(session)
-        self._joints: dict[str, list[JointSpec]] = {u: [] for u in self._seg}
+        self._units = {u: _Unit(seg) for u, seg in segment_angles(session).items()}
         for j in joint_specs(session).values():
-            self._joints[j.distal].append(j)
-        #: per unit: (φ, r(f)) of its last sample, and that sample's time
-        self._latest: dict[str, tuple[float, float]] = {}
-        self._t_last: dict[str, int] = {}
-        names = [j.name for js in self._joints.values() for j in js]
-        self._keys = angle_keys(session, names, "accel")
+            self._units[j.distal].joints.append(j)
+        for u in self._units.values():
+            u.needs = tuple({j.proximal: self._units[j.proximal] for j in u.joints
+                             if j.proximal}.values())  # fmt: skip
+            for p in u.needs:
+                p.paces = True
+        self._order = order(list(self._units.values()))
+        self._newest = -1  # the newest sample time received, of any unit (stepped or waiting)
+        self._n_held = 0
+        names = [j.name for u in self._units.values() for j in u.joints]
+        self._keys = angle_keys(session, names, source)
 
     def inputs(self) -> Sequence[Input]:
         return imu_inputs(self.session)
@@ -212,40 +251,128 @@ class AccelAngleCore(Core):
     def outputs(self) -> Sequence[str]:
         return [k for pair in self._keys.values() for k in pair]
 
+    def answer_joint(
+        self, j: JointSpec, ts: Times, distal: Columns, proximal: Columns, batch: bool
+    ) -> Output:
+        """Joint ``j``'s output of a message: its distal unit's rows and the
+        proximal unit's at the same times (φ, r, ω each; zeros without one)."""
+        raise NotImplementedError
+
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         if type(msg) is not ImuSample and type(msg) is not ImuBatch:
             self.rejected["unexpected_message"] += 1
             return ()
-        seg = self._seg.get(msg.unit)
-        if seg is None:
+        u = self._units.get(msg.unit)
+        if u is None:
             self.rejected["unknown_unit"] += 1
             return ()
-        new = new_samples(msg, self._t_last, self.rejected)
-        if new is None:
-            return ()
-        ts, acc, gyr = new
-        phi, r, _ = seg.columns(ts, acc, gyr)
-        self._latest[msg.unit] = (float(phi[-1]), float(r[-1]))
-        phis, rs = phi.tolist(), r.tolist()
-        out = []
-        for j in self._joints[msg.unit]:
-            p = self._latest.get(j.proximal) if j.proximal else (0.0, 0.0)
-            if p is None:
-                self.rejected["no_proximal_yet"] += len(phis)
-                continue
-            theta = [m.joint_combination(j.c_p, p[0], j.c_d, x, j.c_0) for x in phis]
-            var = [m.joint_variance(j.c_p, p[1], j.c_d, x) for x in rs]
-            batch = type(msg) is ImuBatch
-            out.append(angles_output(self._keys[j.name], j.name, "accel", ts, theta, var, batch))
+        out: list[Output] = []
+        if u.waits(msg.t_ns):  # its proximal's sample of its time is still to come
+            self._newest = max(self._newest, msg.t_ns)
+            u.held.append(msg)
+            u.held_recv.append(recv_ns)
+            self._n_held += 1
+        else:
+            self._unit(u, msg, out)
+        if self._n_held:
+            self._release(out)
         return out
 
+    def close(self) -> Outputs:
+        out: list[Output] = []
+        self._release(out, closing=True)  # what waits for a proximal that said no more
+        return out
+
+    def tick(self, now_ns: int) -> Outputs:
+        out: list[Output] = []
+        if self._n_held:  # what waits, once the receive clock says it waited too long
+            self._release(out, came_by=now_ns - PROXIMAL_WAIT_NS)
+        return out
+
+    def _release(self, out: list[Output], *, closing: bool = False, came_by: int = -1) -> None:
+        def go(u: _Unit, msg: ImuSample | ImuBatch) -> None:
+            self._n_held -= 1
+            self._unit(u, msg, out)
+
+        release(self._order, lambda: self._newest, go, self.rejected,
+                closing=closing, came_by=came_by)  # fmt: skip
+
+    def _unit(self, u: _Unit, msg: ImuSample | ImuBatch, out: list[Output]) -> None:
+        """A unit's message stepped: its rows kept where it is a proximal, its joints answered."""
+        new = new_samples(msg, u.t_last, self.rejected)
+        if new is None:
+            return
+        ts, acc, gyr = new
+        n = len(ts)
+        u.stepped(int(ts[-1]), n)
+        self._newest = max(self._newest, u.t_last)
+        rows = u.seg.inputs(ts, acc, gyr)
+        if u.paces:
+            m.past_append(u.past, u.past_t, u.past_n, ts, rows, n)
+        batch = type(msg) is ImuBatch
+        for j in u.joints:
+            p = self._units[j.proximal] if j.proximal else None
+            if p is not None and p.t_last < 0:
+                self.rejected["no_proximal_yet"] += n
+                continue
+            proximal = np.zeros((n, 3)) if p is None else p.rows_at(ts)
+            out.append(self.answer_joint(j, ts, rows, proximal, batch))
+
     def snapshot(self) -> bytes:
-        return msgspec.json.encode({"latest": self._latest, "t_last": self._t_last})
+        return msgspec.json.encode(self._state())
 
     def restore(self, state: bytes) -> None:
-        raw = msgspec.json.decode(state)
-        self._latest = {u: (float(a), float(b)) for u, (a, b) in raw["latest"].items()}
-        self._t_last = {u: int(t) for u, t in raw["t_last"].items()}
+        self._set_state(msgspec.json.decode(state))
+
+    def _state(self) -> dict[str, Any]:
+        """The core's state as JSON data (a subclass adds its own)."""
+        units = {
+            name: {
+                "t_last": u.t_last,
+                "interval": u.interval,
+                "past_t": u.past_t[: u.past_n[0]].tolist(),
+                "past": u.past[: u.past_n[0]].tolist(),
+                "held": [_held_item(x) for x in u.held],
+                "held_recv": list(u.held_recv),
+            }
+            for name, u in self._units.items()
+        }
+        return {"units": units, "newest": self._newest, "rejected": dict(self.rejected)}
+
+    def _set_state(self, d: dict[str, Any]) -> None:
+        for name, ud in d["units"].items():
+            u = self._units[name]
+            u.restored(int(ud["t_last"]), float(ud["interval"]))
+            n = u.past_n[0] = len(ud["past_t"])
+            u.past_t[:n], u.past[:n] = ud["past_t"], np.array(ud["past"]).reshape(n, 3)
+            u.held = deque(msgspec.json.decode(x, type=ImuSample if k == "sample" else ImuBatch)
+                           for k, x in ud["held"])  # fmt: skip
+            u.held_recv = deque(int(t) for t in ud["held_recv"])
+        self._newest = int(d["newest"])
+        self._n_held = sum(len(u.held) for u in self._units.values())
+        self.rejected.clear()
+        self.rejected.update(d["rejected"])
+
+
+def _held_item(x: ImuSample | ImuBatch) -> list[Any]:
+    """A waiting message as snapshot data."""
+    return ["sample" if type(x) is ImuSample else "batch", msgspec.json.encode(x).decode()]
+
+
+class AccelAngleCore(PairedCore):
+    """Eq. 3-5 per joint, standalone: the estimation's ``accel`` angles."""
+
+    def __init__(self, name: str, session: Session) -> None:
+        super().__init__(name, session, "accel")
+
+    def answer_joint(
+        self, j: JointSpec, ts: Times, distal: Columns, proximal: Columns, batch: bool
+    ) -> Output:
+        c_p, c_d, c_0 = j.c_p, j.c_d, j.c_0
+        pairs = list(zip(proximal.tolist(), distal.tolist(), strict=True))
+        theta = [m.joint_combination(c_p, p[m.PHI], c_d, d[m.PHI], c_0) for p, d in pairs]
+        var = [m.joint_variance(c_p, p[m.VAR], c_d, d[m.VAR]) for p, d in pairs]
+        return angles_output(self._keys[j.name], j.name, "accel", ts, theta, var, batch)
 
 
 class _Params(msgspec.Struct, forbid_unknown_fields=True):

@@ -109,12 +109,14 @@ def test_kinect_angle_refuses_another_camera_and_counts_the_checks(tmp_path: Pat
 @pytest.mark.parametrize("kind", ["accel-angle", "gyro-integrator"])
 def test_a_sample_comes_once_whichever_key_brings_it(tmp_path: Path, kind: str) -> None:
     """A batch that repeats samples the per-sample key gave is stepped from the
-    first new one (the rest counted), and answered with a batch."""
+    first new one (the rest counted), and answered with a batch. The thigh's
+    samples of their times came first: nothing waits for them."""
     core = build(kind, tmp_path)
-    (_, thigh), *_ = [(k, m) for k, m in recording("imu", 40) if "/thigh_right" in k]
+    thigh = [m for k, m in recording("imu", 40) if "/thigh_right" in k]
     shank = [m for k, m in recording("imu", 40) if "/shank_right" in k]
-    assert isinstance(thigh, ImuSample)
-    core.step("", thigh, 0)
+    assert all(isinstance(m, ImuSample) for m in thigh) and shank[2].t_ns < thigh[-1].t_ns
+    for m in thigh:
+        core.step("", m, 0)
     first = list(core.step("", shank[0], 0))
     assert len(first) == 1 and isinstance(first[0][1], JointAngle)
     batch = ImuBatch.of(
