@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from operators import method as m
 from operators.joints import Axes, JointSpec, joint_specs, unit_axes
-from operators.pairing import PROXIMAL_WAIT_NS, Paced, order, release
+from operators.pairing import STOPPED_WAIT_NS, Paced, order, release
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs
 from pipeline.messages import ImuBatch, ImuSample, JointAngle, JointAngleBatch
@@ -225,7 +225,7 @@ class PairedCore(Core):
     of its time, at most PROXIMAL_WAIT_NS, counted ``proximal_late_held``
     beyond it). ``answer_joint`` gives a joint's output of one message."""
 
-    #: the receive clock lets go what waited PROXIMAL_WAIT_NS (``tick``), as the estimation
+    #: the receive clock lets go what waited STOPPED_WAIT_NS (``tick``), as the estimation
     tick_period_s = 0.1
 
     def __init__(self, name: str, session: Session, source: str) -> None:
@@ -286,7 +286,7 @@ class PairedCore(Core):
     def tick(self, now_ns: int) -> Outputs:
         out: list[Output] = []
         if self._n_held:  # what waits, once the receive clock says it waited too long
-            self._release(out, came_by=now_ns - PROXIMAL_WAIT_NS)
+            self._release(out, came_by=now_ns - STOPPED_WAIT_NS)
         return out
 
     def _release(self, out: list[Output], *, closing: bool = False, came_by: int = -1) -> None:

@@ -81,7 +81,7 @@ from operators.kalman import CALIBRATING, MODES, Bank, JointFilter
 from operators.orientation import P_PULL, FrontParams, FrontSource
 from operators.pairing import NEXT_FRACTION as NEXT_FRACTION  # (re-exported: where it was)
 from operators.pairing import PROXIMAL_WAIT_NS as PROXIMAL_WAIT_NS
-from operators.pairing import Paced, order, release
+from operators.pairing import STOPPED_WAIT_NS, Paced, order, release
 from operators.supervisor import SupervisorCore, Verdict
 from pipeline import keys
 from pipeline.core import Context, Core, Input, Output, Outputs, Presence
@@ -565,7 +565,7 @@ class EstimationCore(Core):
                 self._tell = True
         out: list[Output] = []
         if self._n_held:  # what waits, once the receive clock says it waited too long
-            self._release(out, came_by=now_ns - PROXIMAL_WAIT_NS)
+            self._release(out, came_by=now_ns - STOPPED_WAIT_NS)
         return out
 
     def diag_due(self) -> bool:

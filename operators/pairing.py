@@ -34,6 +34,12 @@ PROXIMAL_WAIT_NS = 150_000_000
 #: the one at or before its time, without waiting (units on their own clocks,
 #: in step); the simulator's intervals jitter by 0.3 ms of 5-10 ms
 NEXT_FRACTION = 0.75
+#: what waits goes once it came this long ago by the receive clock (a core's
+#: ``tick``), for when no unit sends any more and no sample can release it:
+#: a second, not PROXIMAL_WAIT_NS, so that a loaded machine's stall of a few
+#: hundred ms between a distal message and its proximal's never lets the
+#: distal go first (live the angles would then depend on the machine's load)
+STOPPED_WAIT_NS = 1_000_000_000
 #: no sample yet: nothing to wait for
 NEVER = 1 << 62
 

@@ -18,6 +18,7 @@ import pytest
 from apps.process import process_file
 from drivers.sim import Simulation, simulate
 from operators.estimation import NEXT_FRACTION, PROXIMAL_WAIT_NS, EstimationCore
+from operators.pairing import STOPPED_WAIT_NS
 from pipeline import keys
 from pipeline import session as session_mod
 from pipeline.mcap_io import McapSink, iter_messages
@@ -160,8 +161,9 @@ def test_what_waits_at_the_end_is_stepped(tmp_path: Path) -> None:
 
 def test_what_waits_when_every_unit_stops_goes_on_the_receive_clock() -> None:
     """Live, no sample comes after the last ones (the session stopped, its hub
-    gone): what waits for the thigh goes PROXIMAL_WAIT_NS after it came, by the
-    adapter's tick (the receive clock), not only at ``close``."""
+    gone): what waits for the thigh goes STOPPED_WAIT_NS after it came, by the
+    adapter's tick (the receive clock), not only at ``close``; a stall of a few
+    hundred ms (a loaded machine) lets nothing go before its proximal's."""
     sim = _sim()
     s = sim.session
     s = msgspec.structs.replace(s, filter=msgspec.structs.replace(s.filter, method="paper"))
@@ -178,8 +180,8 @@ def test_what_waits_when_every_unit_stops_goes_on_the_receive_clock() -> None:
         last_arrival = arrival
     waiting = len(core._units["shank_right"].held)
     assert waiting > 0
-    assert not core.tick(last_arrival + PROXIMAL_WAIT_NS // 2)
-    out = core.tick(last_arrival + PROXIMAL_WAIT_NS + 1)
+    assert not core.tick(last_arrival + 3 * PROXIMAL_WAIT_NS)
+    out = core.tick(last_arrival + STOPPED_WAIT_NS + 1)
     knee = [m for k, m in out if k.endswith("/angle/knee_right/fused")]
     assert isinstance(knee[-1], JointAngle) and knee[-1].t_ns == shank[-1]
     assert len(knee) == waiting and core.rejected["proximal_late_held"] == waiting

@@ -24,6 +24,7 @@ from drivers.sim import Simulation, simulate
 from operators.accel_angle import AccelAngleCore
 from operators.estimation import PROXIMAL_WAIT_NS, EstimationCore
 from operators.gyro_integrator import GyroIntegratorCore
+from operators.pairing import STOPPED_WAIT_NS
 from pipeline.core import Core
 from pipeline.messages import ImuBatch, ImuSample, JointAngle, JointAngleBatch
 
@@ -172,7 +173,8 @@ def test_a_proximal_that_stops_is_held_after_the_wait_as_the_estimation_holds_it
 
 def test_what_waits_goes_on_the_receive_clock_and_a_snapshot_keeps_it() -> None:
     """No sample after the last ones (the hub gone): what waits for the thigh
-    goes PROXIMAL_WAIT_NS after it came, by ``tick``; a core restored from a
+    goes STOPPED_WAIT_NS after it came, by ``tick`` (a stall of a few hundred
+    ms lets nothing go); a core restored from a
     snapshot taken while it waits gives what the uninterrupted one gives."""
     end_ns = _sim().start_ns + 2_000_000_000
     events = [
@@ -189,13 +191,13 @@ def test_what_waits_goes_on_the_receive_clock_and_a_snapshot_keeps_it() -> None:
         assert waiting > 0
         twin = _split(kind)
         twin.restore(core.snapshot())
-        assert not core.tick(last + PROXIMAL_WAIT_NS // 2)
-        out = core.tick(last + PROXIMAL_WAIT_NS + 1)
+        assert not core.tick(last + 3 * PROXIMAL_WAIT_NS)
+        out = core.tick(last + STOPPED_WAIT_NS + 1)
         knee = [m for k, m in out if "/knee_right/" in k]
         assert len(knee) == waiting and core.rejected["proximal_late_held"] == waiting
         assert isinstance(knee[-1], JointAngle)
         assert knee[-1].t_ns == max(m.t_ns for _, m in events if m.unit == "shank_right")
-        assert list(twin.tick(last + PROXIMAL_WAIT_NS + 1)) == out
+        assert list(twin.tick(last + STOPPED_WAIT_NS + 1)) == out
         assert twin.rejected == core.rejected
 
 
