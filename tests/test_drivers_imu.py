@@ -161,7 +161,9 @@ def test_csv_through_a_pty_to_the_bus(session: zenoh.Session, device: PtyDevice)
     assert len(motion) == 1000 and sum(c.data.count(b"\n") == 2 for c in chunks) > 250
     with Bus(session, _driver(device, "csv")) as bus:
         stream(device, chunks)
-        assert wait_for(lambda: len(bus.samples) >= 1000, 5.0)
+        # 1 s of samples; a loaded machine (a clean-clone run beside benchmarks)
+        # took over 5 s to deliver them
+        assert wait_for(lambda: len(bus.samples) >= 1000, 15.0), len(bus.samples)
         time.sleep(0.1)  # on purpose: nothing more may come (an absence)
         got = list(bus.samples)
         bad = Counter(bus.host.bad)
@@ -180,7 +182,7 @@ def test_binary_with_5_percent_corrupted_through_a_pty(
     with Bus(session, _driver(device, "binary")) as bus:
         stream(device, chunks)
         good = len(chunks) - corrupted
-        assert wait_for(lambda: len(bus.samples) >= good, 5.0)
+        assert wait_for(lambda: len(bus.samples) >= good, 15.0), (len(bus.samples), good)
         time.sleep(0.1)  # on purpose: nothing more may come (an absence)
         got = list(bus.samples)
         bad = Counter(bus.host.bad)
