@@ -40,9 +40,16 @@ sensor axis need be written down:
   c_d·ω_d·j_d + c_p·ω_p·j_p (= ω_d·j_d − ω_p·j_p for knee and ankle, up to
   the sign of flexion): a rotation both segments share cancels.
 
-ω̇ in Γ: ``angular_acceleration`` is causal (a backward difference over the
-real intervals, low-passed with ``tau_s``) for the streaming measurement;
-the fits take ``central=True`` (they see the whole window).
+ω̇ in Γ: Γ takes both units' samples and ω̇ at one instant (Seel 2012). The
+stream measures θ_a at the proximal's sample before the one it holds, its ω̇
+the central difference of its neighbours, the distal interpolated there from
+its latest samples, and carries it to the distal sample's time by the rate
+(``_central``: causal, no wait); where it cannot, and for the variance and the
+residual, ω̇ is causal (``angular_acceleration``: a backward difference over
+the real intervals, low-passed with ``tau_s``) and the proximal's sample the
+one at or before. A causal ω̇ lags a step's ω̈, and the sample held lags the
+distal's: θ_a's error then followed the walking speed (docs/contract.md §1.7).
+The fits take ``central=True`` (they see the whole window).
 """
 
 from __future__ import annotations
@@ -584,6 +591,58 @@ def _hinge_row(
 
 
 @numba.njit(cache=True, nogil=True)
+def _central(
+    p_t: I64, p_rows: F64, kp: int, d_t: I64, d_rows: F64, lo: int, i: int, frames: F64,
+    centres: F64, coef: F64, par: F64, rate: float, tmp: F64,
+) -> float:  # fmt: skip
+    """θ_a of the distal sample ``i`` (of its rows ``lo:i + 1``: t; acc, gyr)
+    with both units' samples and ω̇ at one instant, as Seel 2012's Γ takes them:
+    at the proximal's sample before its row ``kp`` (the one at or before the
+    distal's time), its ω̇ the central difference of its neighbours, the
+    distal interpolated there between its two samples about it (ω̇ their
+    difference); carried to sample ``i``'s time by the rate (trapezoid of that
+    instant's and ``rate``, the sample's own). NaN where the proximal has no
+    two rows before ``kp`` or the distal's rows do not reach back to it."""
+    t_d = d_t[i]
+    if kp < 2 or p_t[kp] > t_d:
+        return math.nan
+    t_e = p_t[kp - 1]
+    j = i
+    while j > lo and d_t[j - 1] > t_e:
+        j -= 1
+    if j == lo or d_t[j] <= t_e:
+        return math.nan
+    t0, t1 = d_t[j - 1], d_t[j]
+    f = (t_e - t0) / (t1 - t0)
+    a0, a1 = d_rows[j - 1], d_rows[j]
+    dw_p = (p_rows[kp, 3:6] - p_rows[kp - 2, 3:6]) / ((p_t[kp] - p_t[kp - 2]) * 1e-9)
+    dw_d = (a1[3:6] - a0[3:6]) / ((t1 - t0) * 1e-9)
+    at = a0 + f * (a1 - a0)
+    e = p_rows[kp - 1]
+    _hinge_row(e[:3], e[3:6], dw_p, at[:3], at[3:6], dw_d, frames, centres, coef, par[P_G],
+               par[P_R], par[P_EB], par[P_BETA], tmp)  # fmt: skip
+    return float(tmp[0] + 0.5 * (tmp[2] + rate) * ((t_d - t_e) * 1e-9))
+
+
+@numba.njit(cache=True, nogil=True)
+def central_columns(
+    p_t: I64, p_rows: F64, kp: I64, d_t: I64, d_rows: F64, idx: I64, frames: F64,
+    centres: F64, coef: F64, par: F64, theta: F64, rate: F64,
+) -> None:  # fmt: skip
+    """``_central`` over a window (the proximal's rows ``p_*``, the distal's
+    ``d_*``: t; acc, gyr) at the distal rows ``idx`` (``kp``: each one's
+    proximal row at or before it), into ``theta`` where it measures (the
+    rows' ``rate``: the held measurement's), as the stream does with its ring."""
+    tmp = np.empty(3)
+    for m in range(idx.shape[0]):
+        i = idx[m]
+        th = _central(p_t, p_rows, kp[m], d_t, d_rows, max(i - RING + 1, 0), i, frames, centres,
+                      coef, par, rate[m], tmp)  # fmt: skip
+        if not math.isnan(th):
+            theta[m] = th
+
+
+@numba.njit(cache=True, nogil=True)
 def hinge_columns(
     acc_p: F64,
     gyr_p: F64,
@@ -658,7 +717,11 @@ S_LAST = S_PAR + 5  # θ_a and its variance of the latest distal sample measured
 #: the accelerometer residual (``_hinge_row``) low-passed over ``ALONG_TAU_S``, and
 #: the time (s) of its latest sample (negative: none): the supervisor's input
 S_ALONG = S_LAST + 2
-NSF = S_ALONG + 2
+#: the distal's latest samples (acc, gyr; oldest first, their times ``I_RING_T``),
+#: RING of them: θ_a is measured between two of them (``_central``)
+S_RING = S_ALONG + 2
+RING = 8
+NSF = S_RING + 6 * RING
 #: its low-pass (s): the publish period, at which the supervisor reads it
 ALONG_TAU_S = 0.5
 # ints (HingeJoint.si): each unit's last time (−1: none; + 1 for the distal),
@@ -670,7 +733,9 @@ I_T, I_LO, I_END, I_SPAN, I_FEED, I_HELD, I_FRAMED, I_LAST = 0, 2, 4, 6, 7, 8, 9
 #: acc, gyr and ω̇), so that each distal sample meets the proximal's at or before
 #: its time (docs/contract.md §1.3)
 I_PAST_N = 11
-NSI = 12
+#: the distal's samples in its ring (up to RING) and their times (oldest first)
+I_RING_N, I_RING_T = 12, 13
+NSI = I_RING_T + RING
 #: what the stepping functions answer: a window has no room (grow it, again)
 NO_ROOM = -1
 
@@ -748,8 +813,9 @@ def hinge_distal(
     """The distal unit's samples: ω̇ kept, the window fed and, once the hinge
     is known and the proximal has a sample, each one's θ_a, variance and rate
     into ``out``'s rows (with the proximal's sample at or before its time, of
-    the past rows: ``_hinge_row``). Returns 1 (measured), 0 (not yet) or
-    NO_ROOM (nothing done)."""
+    the past rows: ``_hinge_row``; θ_a where both units' samples and ω̇ are at
+    one instant, of the distal's ring: ``_central``, where it reaches). Returns
+    1 (measured), 0 (not yet) or NO_ROOM (nothing done)."""
     n = ts.shape[0]
     if not _room(si, 1, n, win_t, win):
         return NO_ROOM
@@ -758,14 +824,24 @@ def hinge_distal(
     centres = sf[S_CENTRES : S_CENTRES + 6].reshape(2, 3)
     coef, p = sf[S_COEF : S_COEF + 3], S_PAR
     kp, n_past = -1, si[I_PAST_N]  # the proximal's row (``past_row``'s cursor)
+    ring_t, ring = si[I_RING_T : I_RING_T + RING], sf[S_RING : S_RING + 6 * RING].reshape(RING, 6)
+    tmp = np.empty(3)
     for i in range(ts.shape[0]):
         _feed(sf, si, 1, ts[i], acc[i], gyr[i], win_t, win)
+        for q in range(RING - 1):  # the ring shifted by one, this sample the newest
+            ring_t[q], ring[q] = ring_t[q + 1], ring[q + 1]
+        ring_t[RING - 1], ring[RING - 1, :3], ring[RING - 1, 3:] = ts[i], acc[i], gyr[i]
+        si[I_RING_N] = min(si[I_RING_N] + 1, RING)
         if measure:
             kp = past_row(past_t, n_past, ts[i], kp)
             h = past[kp]
             res = _hinge_row(h[:3], h[3:6], h[6:], acc[i], gyr[i],
                              sf[6 + S_DW : 6 + S_DW + 3], frames, centres, coef, sf[p + P_G],
                              sf[p + P_R], sf[p + P_EB], sf[p + P_BETA], out[i])  # fmt: skip
+            th = _central(past_t, past, kp, ring_t, ring, RING - si[I_RING_N], RING - 1, frames,
+                          centres, coef, sf[p : p + 4], out[i, 2], tmp)  # fmt: skip
+            if not math.isnan(th):
+                out[i, 0] = th
             t, t_last = ts[i] * 1e-9, sf[S_ALONG + 1]
             k = 1.0 if t_last < 0.0 else min(1.0, max(0.0, t - t_last) / ALONG_TAU_S)
             sf[S_ALONG] += k * (res - sf[S_ALONG])
@@ -968,9 +1044,10 @@ class HingeJoint:
     def backlog(self, until_ns: int) -> tuple[I64, F64] | None:
         """The distal samples in the window before ``until_ns`` (those with a
         proximal sample before them) and their θ_a, variance and rate (rows), as
-        the stream would have measured them with the hinge as now (the proximal's
-        latest sample held, ω̇ causal): what the filter runs over when the hinge
-        is found, from the rest pose on. None: no hinge yet, or no such sample."""
+        the stream would have measured them with the hinge as now (``hinge_distal``:
+        the proximal's latest sample held, ω̇ causal, θ_a from ``_central``): what
+        the filter runs over when the hinge is found, from the rest pose on. None:
+        no hinge yet, or no such sample."""
         if self.frames is None or self.fit is None:
             return None
         p, d = self._win_p, self._win_d
@@ -990,6 +1067,13 @@ class HingeJoint:
             p.acc[k], p.gyr[k], dw_p, d.acc[keep], d.gyr[keep], dw_d,
             self.frames[0], self.frames[1], c.centre_p, c.centre_d, self.c_p, self.c_d,
             self.c_0, pr.g, pr.r, pr.lam, pr.beta, th, r, w,
+        )  # fmt: skip
+        par = np.array([pr.g, pr.r, pr.lam / math.exp(pr.beta), pr.beta])
+        coef = np.array([self.c_p, self.c_d, self.c_0])
+        centres = np.stack([c.centre_p, c.centre_d])
+        central_columns(
+            p.t, p.rows[p._span()], k, t_d, d.rows[d._span()], np.flatnonzero(keep),
+            np.stack(self.frames), centres, coef, par, th, w,
         )  # fmt: skip
         rows[:, 0], rows[:, 1], rows[:, 2] = th, r, w
         return t_d[keep], rows
@@ -1386,6 +1470,8 @@ class HingeJoint:
             return None if x is None else np.asarray(x).tolist()
 
         fit, sf, si = self.fit, self.sf, self.si
+        n, m = int(si[I_PAST_N]), int(si[I_RING_N])
+        last = slice(max(n - 3, 0), n)
         return {
             "fit": None
             if fit is None
@@ -1397,6 +1483,10 @@ class HingeJoint:
             ],
             "up": [vec(self.up_p), vec(self.up_d)],
             "held": None if not si[I_HELD] else vec(sf[S_HELD : S_HELD + 9].reshape(3, 3)),
+            # the proximal's last past rows and the distal's ring: ``_central``'s
+            "past": [self._past_t[last].tolist(), self._past[last].tolist()],
+            "ring": [si[I_RING_T + RING - m : I_RING_T + RING].tolist(),
+                     sf[S_RING : S_RING + 6 * RING].reshape(RING, 6)[RING - m :].tolist()],
             "deriv": [
                 [
                     int(si[I_T + k]),
@@ -1438,9 +1528,16 @@ class HingeJoint:
         si[I_HELD] = d["held"] is not None
         if d["held"] is not None:
             sf[S_HELD : S_HELD + 9] = np.asarray(d["held"], dtype=float).ravel()
-        # the past rows start again from the held one, at the proximal's last time
-        si[I_PAST_N] = int(si[I_HELD])
-        self._past_t[0], self._past[0] = int(d["deriv"][0][0]), sf[S_HELD : S_HELD + 9]
+        # the past rows start again from the last ones (from before them: the held one)
+        past_t, past = d.get("past", [[int(d["deriv"][0][0])], [sf[S_HELD : S_HELD + 9]]])
+        si[I_PAST_N] = len(past_t) if si[I_HELD] else 0
+        if si[I_HELD]:
+            self._past_t[: len(past_t)], self._past[: len(past_t)] = past_t, past
+        ring_t, ring = d.get("ring", [[], []])
+        m = si[I_RING_N] = len(ring_t)
+        if m:
+            si[I_RING_T + RING - m : I_RING_T + RING] = ring_t
+            sf[S_RING : S_RING + 6 * RING].reshape(RING, 6)[RING - m :] = ring
         for k, (t, w, lp) in enumerate(d["deriv"]):
             si[I_T + k] = int(t)
             sf[6 * k + S_W : 6 * k + S_W + 3] = w
@@ -1494,6 +1591,11 @@ def _warm_up() -> None:
         h.proximal(t[2:4], a1[2:4], w1[2:4])
         h.distal(t[2:4], a2[2:4], w2[2:4], out[0, :2])
         h.distal(t[4:6], a2[4:6], w2[4:6])
+    one_row, rows = np.zeros(1, dtype=np.int64), np.zeros((30, 6))  # the backlog's, at a fit
+    central_columns(
+        t, rows, one_row, t, rows, one_row, np.zeros((2, 3, 3)), np.zeros((2, 3)), np.zeros(3),
+        np.ones(4), np.zeros(1), np.zeros(1),
+    )  # fmt: skip
     # what numba left behind frozen, as method.py does at import: a full
     # collection walking it would stall the stream 50-100 ms
     gc.collect()

@@ -130,6 +130,48 @@ def test_the_measurement_cancels_translation_and_turning() -> None:
     assert np.all(var > 0)
 
 
+def test_walking_speed_does_not_bias_the_streamed_angle() -> None:
+    """The stream's θ_a with the true hinge (the units' samples one at a time, as
+    they arrive, each at its own rate, 100-200 Hz) follows the knee alike walking
+    straight and turning: Γ's ω̇ and both units' samples at one instant (a causal
+    ω̇ and the proximal's sample held put the 1/r-weighted mean error of seed 402's
+    knee 1.9° apart, fast straights against slow turns, which the supervisor's
+    inertial pull test read as a displaced unit)."""
+    sim = walk(3)
+    prox, dist = "thigh_right", "shank_right"
+    j_p, j_d, o_p, o_d = truth(sim, prox, dist)
+    fit = hinge.Hinge(hinge.HingeFit(j_p, j_d, 0.0, 0.0, 0), hinge.CentreFit(o_p, o_d, 0.0, 0))
+    h = hinge.HingeJoint("knee", 1.0, -1.0, 0.0, hinge.HingeParams(), fit)
+    t, rows = [], []
+    for _, _, msg in sim.events():
+        if not isinstance(msg, ImuSample) or msg.unit not in (prox, dist):
+            continue
+        if msg.unit == dist and h.first_p is None:
+            continue  # as the estimation: a distal sample waits for its proximal's
+        ts = np.array([msg.t_ns], dtype=np.int64)
+        if msg.unit == prox:
+            h.proximal(ts, (msg.acc_m_s2,), (msg.gyr_rad_s,))
+        elif (got := h.distal(ts, (msg.acc_m_s2,), (msg.gyr_rad_s,))) is not None:
+            t.append(msg.t_ns)
+            rows.append(got[0, :2].copy())
+    td, (theta, var) = np.array(t), np.array(rows).T
+    err = np.degrees(np.unwrap(theta) - sim.truth_at("knee_right", td))
+    # turning: the thigh's rate about gravity (its accelerometer over 0.5 s) above 15 °/s
+    tp, ap, gp = arrays(sim, prox)
+    box = np.ones(100) / 100
+    up = np.stack([np.convolve(ap[:, k], box, "same") for k in range(3)], axis=1)
+    yaw = np.convolve(np.sum(gp * up, axis=1) / np.linalg.norm(up, axis=1), box, "same")
+    turning = np.interp(td, tp, np.abs(yaw)) > math.radians(15.0)
+    walking = td > sim.start_ns + 5_000_000_000
+    straight, turn = walking & ~turning, walking & turning
+    assert straight.sum() > 2000 and turn.sum() > 500
+
+    def mean(keep: np.ndarray) -> float:  # what the filter's pull follows: 1/r-weighted
+        return float(np.sum(err[keep] / var[keep]) / np.sum(1.0 / var[keep]))
+
+    assert abs(mean(straight) - mean(turn)) < 0.3
+
+
 def test_too_little_motion_is_refused() -> None:
     t = np.arange(200, dtype=np.int64) * 10_000_000
     still = np.zeros((200, 3))
