@@ -682,7 +682,8 @@ def _samples_by_key(path: Path) -> dict[str, list[bytes]]:
     return out
 
 
-@pytest.mark.parametrize("method", ["paper", "vqf"])
+# vqf's case (6 s) in the slow tier: the fast tier stays under a minute
+@pytest.mark.parametrize("method", ["paper", pytest.param("vqf", marks=pytest.mark.slow)])
 def test_process_answers_a_second_of_batches_at_once_with_the_same_samples(
     method: str, tmp_path: Path
 ) -> None:

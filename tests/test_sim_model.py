@@ -161,7 +161,10 @@ def test_windows_of_any_size_are_the_whole_session_bit_for_bit(
     assert (session.units, session.gross_errors) == (whole.units, whole.gross_errors)
 
 
-@pytest.mark.parametrize("task, more", [("squat", 1_000_000), ("walk", 1_500_000)])
+# walking's case (4 s) in the slow tier: the fast tier stays under a minute
+@pytest.mark.parametrize(
+    "task, more", [("squat", 1_000_000), pytest.param("walk", 1_500_000, marks=pytest.mark.slow)]
+)
 def test_a_window_of_a_long_session_costs_what_it_costs_in_a_short_one(
     task: str, more: int
 ) -> None:
