@@ -34,6 +34,7 @@ filter's, not this operator's. The equations are operators/method.py's.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections import Counter, deque
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -218,7 +219,7 @@ class _Unit(Paced):
         return self.past[idx]
 
 
-class PairedCore(Core):
+class PairedCore(Core, ABC):
     """Each joint on each sample of its distal unit, with its proximal unit's
     sample at or before that sample's time: the estimation's stepping
     (operators/pairing.py: a distal message waits for the proximal's sample
@@ -251,12 +252,12 @@ class PairedCore(Core):
     def outputs(self) -> Sequence[str]:
         return [k for pair in self._keys.values() for k in pair]
 
+    @abstractmethod
     def answer_joint(
         self, j: JointSpec, ts: Times, distal: Columns, proximal: Columns, batch: bool
     ) -> Output:
         """Joint ``j``'s output of a message: its distal unit's rows and the
         proximal unit's at the same times (φ, r, ω each; zeros without one)."""
-        raise NotImplementedError
 
     def step(self, key: str, msg: Any, recv_ns: int) -> Outputs:
         if type(msg) is not ImuSample and type(msg) is not ImuBatch:
